@@ -1,0 +1,42 @@
+# crossllm — the two commands a newcomer needs are `make run` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+OUT ?= runs/paper
+SEED ?= 0
+
+.PHONY: install install-bench run test lint bench clean
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test,dev]'
+	touch $@
+
+install-bench: $(VENV)/.installed-bench
+
+$(VENV)/.installed-bench: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e '.[test,dev,bench]'
+	touch $@
+
+## The main job: C1-C4 with the paper's settings (N = 3, K = 30, T_max = 1000) on the stub LLM.
+run: install
+	$(VENV)/bin/crossllm run --config all --rounds 30 --max-ticks 1000 --seed $(SEED) --out $(OUT) --run-id paper-s$(SEED)
+
+# pytest exits 5 when it collects no tests: that is a failure here, not a pass.
+test: install
+	@$(PY) -m pytest -q; status=$$?; \
+	if [ $$status -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; \
+	exit $$status
+
+lint: install
+	$(VENV)/bin/ruff check shared contracts services tests bench
+	$(VENV)/bin/mypy
+
+bench: install-bench
+	$(PY) -m bench
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,169 @@
+"""The `crossllm` command line: run configurations, show presets and resolved configurations."""
+
+from __future__ import annotations
+
+import datetime as dt
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import click
+import orjson
+
+from shared.board import RoundSummary
+from shared.config import PAPER_CONFIGS, PRESETS, ConfigError, ExperimentConfig, load_config_file, parse_override, resolve_config
+from shared.experiment import run_experiment
+from shared.exports import render_json
+from shared.llm import PolicyWriter, StubPolicyWriter
+from shared.stub_llm import StubFaults
+from shared.tables import table_ii, table_iii, table_iv
+
+from services.run_files import summary_document, write_run
+
+
+def _fail(message: str) -> None:
+    click.echo(f"crossllm: error: {message}", err=True)
+    sys.exit(2)
+
+
+def build_configs(
+    config: str,
+    config_file: Path | None,
+    sets: Sequence[str],
+    flags: dict[str, Any],
+) -> list[ExperimentConfig]:
+    """The configurations one invocation asks for, each fully resolved and validated."""
+    file_values = load_config_file(config_file) if config_file else {}
+    where = f"config file {config_file}" if config_file else "command line"
+    overrides = [parse_override(item) for item in sets]
+    overrides += [(key, value) for key, value in flags.items() if value is not None]
+    names = list(PAPER_CONFIGS) if config == "all" else [config]
+    return [resolve_config(name, file_values, overrides, where=where) for name in names]
+
+
+def make_writer(cfg: ExperimentConfig) -> PolicyWriter:
+    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
+    return StubPolicyWriter(seed=cfg.seed, faults=faults, latency_ms=cfg.llm.stub_latency_ms)
+
+
+def _progress_printer(name: str, rounds: int, quiet: bool) -> Any:
+    def report(k: int, summaries: Sequence[RoundSummary]) -> None:
+        if quiet:
+            return
+        parts = [f"{s.robot_id} {'ok' if s.success else 'TO'} {s.finish_tick:>4}" for s in summaries]
+        click.echo(f"  {name} round {k:>3}/{rounds}: " + "  ".join(parts), err=True)
+
+    return report
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def main() -> None:
+    """crossllm: one LLM per robot, UCB-guided refinement, a policy-conditioned Double DQN."""
+
+
+_config_option = click.option(
+    "--config", "config", default="C4", show_default=True,
+    help=f"Preset ({', '.join(PRESETS)}) or 'all' for C1-C4 side by side.",
+)  # fmt: skip
+_file_option = click.option(
+    "--config-file", type=click.Path(path_type=Path, dir_okay=False),
+    help="TOML or JSON file of factor values (keys as in `crossllm config`).",
+)  # fmt: skip
+_set_option = click.option(
+    "--set", "sets", multiple=True, metavar="KEY=VALUE",
+    help="Override one factor, dotted keys allowed (e.g. --set ucb_c=2.8 --set world.topology=torus).",
+)  # fmt: skip
+
+
+@main.command()
+@_config_option
+@click.option("--rounds", type=click.IntRange(min=1), help="K, rounds per experiment [paper: 30].")
+@click.option("--max-ticks", type=click.IntRange(min=1), help="T_max, ticks per round [paper: 1000].")
+@click.option("--seed", type=int, help="Master seed [0].")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), help="Run directory [runs/<run-id>].")
+@click.option("--run-id", help="Run id recorded in every export [<config>-s<seed>-<time>].")
+@click.option("--in-process", is_flag=True, help="Run every component in this process (currently the only mode).")
+@click.option("--stub-faults", help="Stub LLM fault mix, e.g. 'garbage=0.1,python_dict=0.2' or 'all=0.05'.")
+@_file_option
+@_set_option
+@click.option("--quiet", "-q", is_flag=True, help="No per-round progress lines.")
+def run(
+    config: str,
+    rounds: int | None,
+    max_ticks: int | None,
+    seed: int | None,
+    out: Path | None,
+    run_id: str | None,
+    in_process: bool,
+    stub_faults: str | None,
+    config_file: Path | None,
+    sets: tuple[str, ...],
+    quiet: bool,
+) -> None:
+    """Run one configuration (or C1-C4 with --config all) and write its exports."""
+    flags = {"rounds": rounds, "max_ticks": max_ticks, "seed": seed, "llm.stub_faults": stub_faults}
+    try:
+        configs = build_configs(config, config_file, sets, flags)
+        writers = [make_writer(cfg) for cfg in configs]
+    except (ConfigError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    first = configs[0]
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+    base_id = run_id or f"{config}-s{first.seed}-{stamp}"
+    out_dir = out or Path("runs") / base_id
+    several = len(configs) > 1
+    summaries: dict[str, dict[str, Any]] = {}
+    for cfg, writer in zip(configs, writers, strict=True):
+        rid = f"{base_id}-{cfg.config}" if several else base_id
+        target = out_dir / cfg.config if several else out_dir
+        started = time.perf_counter()
+        result = run_experiment(cfg, writer, rid, _progress_printer(cfg.config, cfg.rounds, quiet))
+        summaries[cfg.config] = write_run(target, result)
+        s = summaries[cfg.config]
+        click.echo(
+            f"{cfg.config}: {s['successes']}/{s['records']} successes, median {s['median']}, "
+            f"{time.perf_counter() - started:.1f} s -> {target}",
+            err=True,
+        )
+    if several:
+        doc = summary_document(base_id, first.seed, summaries)
+        (out_dir / "summary.json").write_bytes(render_json(doc))
+    labels = {slot.robot_id: slot.model for slot in first.robots}
+    click.echo("\nTable II: overall performance (ours, with the paper's values beneath)\n")
+    click.echo(table_ii(summaries, reference=True))
+    click.echo("\nTable III: complementary efficiency and slow-tail summaries\n")
+    click.echo(table_iii(summaries, reference=True))
+    click.echo("\nTable IV: successful completion-tick medians by robot\n")
+    click.echo(table_iv(summaries, labels, reference=True))
+    click.echo(f"\nOutputs: {out_dir.resolve()}")
+
+
+@main.command("config")
+@_config_option
+@_file_option
+@_set_option
+def show_config(config: str, config_file: Path | None, sets: tuple[str, ...]) -> None:
+    """Print the fully resolved configuration as JSON (nothing is run)."""
+    try:
+        configs = build_configs(config, config_file, sets, {})
+    except (ConfigError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    for cfg in configs:
+        data = cfg.model_dump(mode="json")
+        data["roster"] = [slot.model_dump(mode="json") for slot in cfg.robots]
+        click.echo(orjson.dumps(data, option=orjson.OPT_INDENT_2).decode())
+
+
+@main.command()
+def presets() -> None:
+    """List the named presets and their factor values."""
+    for name, factors in PRESETS.items():
+        click.echo(f"{name}: " + ", ".join(f"{k}={v}" for k, v in factors.items()))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,236 @@
+"""Experiment configuration: named presets over independent factors (SPEC section 6).
+
+A configuration is resolved in layers: the preset's factor values, then a config file (TOML or
+JSON), then explicit overrides (CLI). Every factor is a field below with its paper default.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from shared.world import WorldSpec, distance_to, patch_of
+
+PAPER_GOAL = (10, -5)
+PAPER_STARTS: tuple[tuple[int, int], ...] = ((49, 40), (-29, 40), (-29, -50))
+PAPER_MODELS: tuple[str, ...] = ("Llama-3.3-70B-Instruct", "Phi-4", "Llama-3.1-70B-Instruct")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run; the message says what and where."""
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class WorldConfig(_Frozen):
+    """The patch span and edge rule of the world."""
+
+    min: int = -50
+    """Lowest patch coordinate on both axes."""
+    max: int = 50
+    """Highest patch coordinate on both axes."""
+    topology: Literal["box", "torus"] = "box"
+    """`box` stops at the edge with NetLogo `fd` semantics; `torus` wraps both axes."""
+
+    @model_validator(mode="after")
+    def _check_span(self) -> WorldConfig:
+        if self.max < self.min:
+            raise ValueError(f"world.max ({self.max}) is below world.min ({self.min})")
+        return self
+
+    def spec(self) -> WorldSpec:
+        return WorldSpec(self.min, self.max, self.topology)
+
+
+class RobotSlot(_Frozen):
+    """One roster slot: the robot's identity, start pose and LLM backend."""
+
+    robot_id: str = Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")
+    """Stable id used in exports and key expressions."""
+    start: tuple[float, float]
+    """Start position (x, y); the robot starts facing the goal unless `heading` is given."""
+    model: str = Field(min_length=1)
+    """Model name sent to the LLM backend (and the stub's personality)."""
+    heading: float | None = None
+    """Initial heading in degrees (0 = north, clockwise); None = facing the goal."""
+
+
+class LlmConfig(_Frozen):
+    """How policies are written. `stub` is the deterministic in-process policy writer."""
+
+    backend: Literal["stub"] = "stub"
+    """Policy writer backend."""
+    stub_faults: str = ""
+    """Stub fault mix, e.g. `garbage=0.1,python_dict=0.1` or `all=0.05`; empty = no faults."""
+    stub_latency_ms: float = Field(default=0.0, ge=0.0)
+    """Latency the stub reports (deterministic; not slept in-process)."""
+
+
+class ExperimentConfig(_Frozen):
+    """The fully resolved configuration of one run."""
+
+    config: str = "C4"
+    """Preset name this configuration was built from (C1-C4 or a variant)."""
+    seed: int = 0
+    """Master seed; every robot's generator derives from (seed, slot index)."""
+    rounds: int = Field(default=30, ge=1)
+    """K: rounds per experiment (= LLM calls per robot)."""
+    max_ticks: int = Field(default=1000, ge=1)
+    """T_max: control ticks per round before a timeout."""
+    goal: tuple[int, int] = PAPER_GOAL
+    """Goal patch (x, y)."""
+    world: WorldConfig = WorldConfig()
+    roster: tuple[RobotSlot, ...] = ()
+    """Robots in slot order; empty = the paper's three robots."""
+    board: bool = True
+    """Shared board on: refinement prompts carry B^k and the best shared policy."""
+    ucb: bool = True
+    """UCB1 refinement-mode advice on."""
+    ucb_c: float = Field(default=1.4, ge=0.0)
+    """UCB exploration coefficient c."""
+    controller: Literal["rule", "dqn", "double_dqn"] = "double_dqn"
+    """Tick-level control: regional rule (C3), vanilla DQN (C1/C2), Double DQN (C4)."""
+    state_dim: Literal[5, 15] = 15
+    """DQN input: 5 = navigation only, 15 = navigation + policy + prior."""
+    gamma: float = Field(default=0.99, gt=0.0, le=1.0)
+    loss: Literal["smooth_l1", "mse"] = "smooth_l1"
+    epsilon_decay: float = Field(default=0.997, gt=0.0, le=1.0)
+    reward: Literal["c4", "progress"] = "c4"
+    """Tick reward: paper Table I (`c4`) or the C1/C2 distance-progress reward."""
+    beta: float = Field(default=0.05, ge=0.0)
+    """Additive LLM-prior bias in action selection and in the Double DQN target's argmax."""
+    learner_backend: Literal["fast", "reference"] = "fast"
+    """`fast` = hand-written numpy MLP; `reference` = plain torch autograd (same updates)."""
+    llm: LlmConfig = LlmConfig()
+
+    @model_validator(mode="after")
+    def _check_task(self) -> ExperimentConfig:
+        world = self.world.spec()
+        gx, gy = self.goal
+        if not world.contains_patch(gx, gy):
+            raise ValueError(f"goal {list(self.goal)} lies outside the world [{world.min_pcor}, {world.max_pcor}]")
+        ids = [slot.robot_id for slot in self.roster]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"roster robot_ids must be unique, got {ids}")
+        for i, slot in enumerate(self.roster):
+            x, y = slot.start
+            if not (math.isfinite(x) and math.isfinite(y)) or not world.contains(x, y):
+                raise ValueError(f"roster[{i}] ({slot.robot_id}): start {list(slot.start)} lies outside the world")
+            if (patch_of(x), patch_of(y)) == (gx, gy):
+                raise ValueError(f"roster[{i}] ({slot.robot_id}): start {list(slot.start)} is on the goal patch")
+        return self
+
+    @property
+    def world_spec(self) -> WorldSpec:
+        return self.world.spec()
+
+    @property
+    def robots(self) -> tuple[RobotSlot, ...]:
+        return self.roster or paper_roster()
+
+    def start_distance(self, slot: RobotSlot) -> float:
+        return distance_to(self.world_spec, slot.start[0], slot.start[1], *self.goal)
+
+
+def paper_roster() -> tuple[RobotSlot, ...]:
+    """The paper's three robots: fixed starts, each paired with its model."""
+    return tuple(
+        RobotSlot(robot_id=f"r{i + 1}", start=(float(x), float(y)), model=model)
+        for i, ((x, y), model) in enumerate(zip(PAPER_STARTS, PAPER_MODELS, strict=True))
+    )
+
+
+# SPEC section 6 / paper Table "Controller Configurations": each preset's factor values.
+PRESETS: Mapping[str, Mapping[str, Any]] = {
+    "C1": dict(board=False, ucb=False, controller="dqn", state_dim=5, gamma=0.95, loss="mse",
+               epsilon_decay=0.9995, reward="progress", beta=0.0),
+    "C2": dict(board=True, ucb=True, controller="dqn", state_dim=5, gamma=0.95, loss="mse",
+               epsilon_decay=0.9995, reward="progress", beta=0.0),
+    "C3": dict(board=True, ucb=True, controller="rule"),
+    "C4": dict(board=True, ucb=True, controller="double_dqn", state_dim=15, gamma=0.99,
+               loss="smooth_l1", epsilon_decay=0.997, reward="c4", beta=0.05),
+}  # fmt: skip
+PAPER_CONFIGS: tuple[str, ...] = ("C1", "C2", "C3", "C4")
+
+
+def _set_dotted(target: dict[str, Any], dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    node = target
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {dotted!r}: {part!r} is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`key=value` with a dotted key; the value is JSON when it parses (numbers, lists, bools)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"override {text!r} must look like key=value (e.g. ucb_c=2.8)")
+    try:
+        value: Any = json.loads(raw)
+    except ValueError:
+        value = raw
+    return key.strip(), value
+
+
+def load_config_file(path: Path) -> dict[str, Any]:
+    """A TOML or JSON file of factor values (same keys as ExperimentConfig)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"config file {path}: cannot read it ({exc.strerror})") from exc
+    try:
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"config file {path}: not valid {path.suffix.lstrip('.') or 'TOML'}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: the top level must be a table/object")
+    return data
+
+
+def _format_validation(exc: ValidationError, where: str) -> str:
+    lines = [f"{where}: invalid configuration"]
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"].removeprefix("Value error, ")
+        lines.append(f"  {loc}: {msg}" + (f" (got {err['input']!r})" if err["type"] != "value_error" else ""))
+    return "\n".join(lines)
+
+
+def resolve_config(
+    preset: str | None = None,
+    file_values: Mapping[str, Any] | None = None,
+    overrides: Sequence[tuple[str, Any]] = (),
+    where: str = "configuration",
+) -> ExperimentConfig:
+    """preset factors <- config file <- overrides, validated once at the end.
+
+    The preset is the CLI's, else the file's `preset`, else the file's `config` when that names
+    a preset, else C4. The file's `config` may also be a free label for a variant.
+    """
+    values = dict(file_values or {})
+    file_preset = values.pop("preset", None)
+    label = values.get("config")
+    name = preset or file_preset or (label if label in PRESETS else None) or "C4"
+    if name not in PRESETS:
+        raise ConfigError(f"{where}: unknown preset {name!r}; presets are {', '.join(PRESETS)}")
+    layered: dict[str, Any] = {**PRESETS[name], "config": name}
+    for key, value in values.items():
+        _set_dotted(layered, key, value)
+    for key, value in overrides:
+        _set_dotted(layered, key, value)
+    try:
+        return ExperimentConfig.model_validate(layered)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation(exc, where)) from exc

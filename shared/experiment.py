@@ -1,0 +1,113 @@
+"""Algorithm 1 of the paper for one configuration, in one process (SPEC sections 1-5).
+
+Exactly K LLM calls per robot: one initialisation before round 1 and one refinement after every
+non-final round, the N calls of a boundary issued concurrently; none inside the tick loop, none
+after round K. Everything is seeded: the same configuration and seed give the same rows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from shared.board import RoundSummary, build_board
+from shared.config import ExperimentConfig
+from shared.exports import llm_call_row, record_row, tick_row
+from shared.llm import LlmRequest, PolicyWriter, complete_all
+from shared.metrics import RoundOutcome, summarize
+from shared.robot import PolicyInstall, RobotAgent
+from shared.rollout import Rollout
+
+
+@dataclass
+class RunResult:
+    """Everything one run exports, as rows ready for the SPEC section 9 files."""
+
+    config: ExperimentConfig
+    run_id: str
+    records: list[dict[str, Any]] = field(default_factory=list)
+    ticks: list[dict[str, Any]] = field(default_factory=list)
+    llm_calls: list[dict[str, Any]] = field(default_factory=list)
+    transcripts: list[dict[str, Any]] = field(default_factory=list)
+    outcomes: list[RoundOutcome] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        cfg = self.config
+        order = [slot.robot_id for slot in cfg.robots]
+        return summarize(self.outcomes, cfg.rounds, cfg.max_ticks, order)
+
+
+ProgressFn = Callable[[int, Sequence[RoundSummary]], None]
+
+
+def _boundary(
+    writer: PolicyWriter, robots: Sequence[RobotAgent], requests: Sequence[LlmRequest], result: RunResult
+) -> None:
+    """Query the N dedicated LLMs concurrently; each reply is loaded only by its own robot."""
+    responses = complete_all(writer, requests)
+    installs = [robot.install(req, resp) for robot, req, resp in zip(robots, requests, responses, strict=True)]
+    for install in installs:
+        result.llm_calls.append(llm_call_row(install))
+        result.transcripts.append(
+            {
+                "robot_id": install.request.robot_id,
+                "round": install.request.policy_round,
+                "stage": install.request.stage,
+                "messages": list(install.request.messages),
+                "reply": install.response.text,
+            }
+        )
+
+
+def run_rollout(cfg: ExperimentConfig, robots: Sequence[RobotAgent], round_index: int, result: RunResult) -> Rollout:
+    """One round's tick loop: every active robot acts once per tick, then the tick advances."""
+    rollout = Rollout(
+        world=cfg.world_spec,
+        goal=cfg.goal,
+        max_ticks=cfg.max_ticks,
+        round=round_index,
+        starts=[(r.robot_id, r.start) for r in robots],
+    )
+    by_id = {r.robot_id: r for r in robots}
+    for robot in robots:
+        robot.begin_round(round_index)
+    while not rollout.finished and rollout.ticks < cfg.max_ticks:
+        for robot_id in rollout.active():
+            if rollout.settle_if_on_goal(robot_id):
+                continue
+            robot = by_id[robot_id]
+            choice = robot.act(rollout.observe(robot_id))
+            transition = rollout.step(robot_id, choice.action, robot.policy)
+            learned = robot.learn(transition)
+            result.ticks.append(tick_row(result.run_id, transition, choice, learned))
+        rollout.advance_tick()
+    return rollout
+
+
+def run_experiment(
+    cfg: ExperimentConfig, writer: PolicyWriter, run_id: str, progress: ProgressFn | None = None
+) -> RunResult:
+    """Algorithm 1: initialise, then K rounds of rollout, round processing and refinement."""
+    result = RunResult(cfg, run_id)
+    robots = [RobotAgent(cfg, i) for i in range(len(cfg.robots))]
+    _boundary(writer, robots, [r.init_request() for r in robots], result)
+    for k in range(1, cfg.rounds + 1):
+        rollout = run_rollout(cfg, robots, k, result)
+        summaries = []
+        for robot in robots:
+            outcome = rollout.outcome(robot.robot_id)
+            if outcome is None:  # unreachable: the loop ends only when every robot is terminal
+                raise RuntimeError(f"round {k}: robot {robot.robot_id} never became terminal")
+            summary = robot.end_round(outcome)
+            summaries.append(summary)
+            result.records.append(record_row(cfg, run_id, robot, summary))
+            result.outcomes.append(
+                RoundOutcome(robot.robot_id, k, outcome.success, outcome.finish_tick, robot.lower_bound)
+            )
+        if progress is not None:
+            progress(k, summaries)
+        if k < cfg.rounds:
+            board = build_board(k, summaries) if cfg.board else None
+            _boundary(writer, robots, [r.refine_request(board) for r in robots], result)
+    return result

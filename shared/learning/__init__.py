@@ -1,0 +1,33 @@
+"""The tick-level DQN learners of the pure core (SPEC section 5, paper section III-D).
+
+`DqnAgent` is the entry point: epsilon-greedy selection with the LLM prior bias, a replay ring
+buffer, and one mini-batch update per stored transition, on either backend:
+`reference` (torch autograd, the readable yardstick) or `fast` (hand-written numpy, the default).
+"""
+
+from shared.learning.agent import AgentState, DqnAgent
+from shared.learning.fast import Adam, FastLearner, double_dqn_target, dqn_target
+from shared.learning.network import Learner, LearnerState, init_params, param_shapes
+from shared.learning.reference import ReferenceLearner
+from shared.learning.replay import Batch, ReplayBuffer, ReplayState
+from shared.learning.spec import LearnerSpec, double_dqn_spec, vanilla_dqn_spec
+
+__all__ = [
+    "Adam",
+    "AgentState",
+    "Batch",
+    "DqnAgent",
+    "FastLearner",
+    "Learner",
+    "LearnerSpec",
+    "LearnerState",
+    "ReferenceLearner",
+    "ReplayBuffer",
+    "ReplayState",
+    "double_dqn_spec",
+    "double_dqn_target",
+    "dqn_target",
+    "init_params",
+    "param_shapes",
+    "vanilla_dqn_spec",
+]
