@@ -12,15 +12,22 @@ from typing import Any
 import click
 import orjson
 
+from services.run_files import summary_document, write_run
 from shared.board import RoundSummary
-from shared.config import PAPER_CONFIGS, PRESETS, ConfigError, ExperimentConfig, load_config_file, parse_override, resolve_config
+from shared.config import (
+    PAPER_CONFIGS,
+    PRESETS,
+    ConfigError,
+    ExperimentConfig,
+    load_config_file,
+    parse_override,
+    resolve_config,
+)
 from shared.experiment import run_experiment
 from shared.exports import render_json
 from shared.llm import PolicyWriter, StubPolicyWriter
 from shared.stub_llm import StubFaults
 from shared.tables import table_ii, table_iii, table_iv
-
-from services.run_files import summary_document, write_run
 
 
 def _fail(message: str) -> None:
@@ -82,9 +89,13 @@ _set_option = click.option(
 @click.option("--rounds", type=click.IntRange(min=1), help="K, rounds per experiment [paper: 30].")
 @click.option("--max-ticks", type=click.IntRange(min=1), help="T_max, ticks per round [paper: 1000].")
 @click.option("--seed", type=int, help="Master seed [0].")
-@click.option("--out", type=click.Path(path_type=Path, file_okay=False), help="Run directory [runs/<run-id>].")
+@click.option(
+    "--out", type=click.Path(path_type=Path, file_okay=False), help="Run directory [runs/<run-id>]."
+)
 @click.option("--run-id", help="Run id recorded in every export [<config>-s<seed>-<time>].")
-@click.option("--in-process", is_flag=True, help="Run every component in this process (currently the only mode).")
+@click.option(
+    "--in-process", is_flag=True, help="Run every component in this process (currently the only mode)."
+)
 @click.option("--stub-faults", help="Stub LLM fault mix, e.g. 'garbage=0.1,python_dict=0.2' or 'all=0.05'.")
 @_file_option
 @_set_option

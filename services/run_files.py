@@ -8,7 +8,14 @@ from typing import Any
 from shared.experiment import RunResult
 from shared.exports import RECORD_COLUMNS, TICK_COLUMNS, render_csv, render_json, render_jsonl
 
-EXPORT_FILES = ("records.csv", "ticks.csv", "llm_calls.jsonl", "llm_transcripts.jsonl", "summary.json", "config.json")
+EXPORT_FILES = (
+    "records.csv",
+    "ticks.csv",
+    "llm_calls.jsonl",
+    "llm_transcripts.jsonl",
+    "summary.json",
+    "config.json",
+)
 
 
 def resolved_config(result: RunResult) -> dict[str, Any]:

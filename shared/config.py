@@ -116,16 +116,22 @@ class ExperimentConfig(_Frozen):
         world = self.world.spec()
         gx, gy = self.goal
         if not world.contains_patch(gx, gy):
-            raise ValueError(f"goal {list(self.goal)} lies outside the world [{world.min_pcor}, {world.max_pcor}]")
+            raise ValueError(
+                f"goal {list(self.goal)} lies outside the world [{world.min_pcor}, {world.max_pcor}]"
+            )
         ids = [slot.robot_id for slot in self.roster]
         if len(set(ids)) != len(ids):
             raise ValueError(f"roster robot_ids must be unique, got {ids}")
         for i, slot in enumerate(self.roster):
             x, y = slot.start
             if not (math.isfinite(x) and math.isfinite(y)) or not world.contains(x, y):
-                raise ValueError(f"roster[{i}] ({slot.robot_id}): start {list(slot.start)} lies outside the world")
+                raise ValueError(
+                    f"roster[{i}] ({slot.robot_id}): start {list(slot.start)} lies outside the world"
+                )
             if (patch_of(x), patch_of(y)) == (gx, gy):
-                raise ValueError(f"roster[{i}] ({slot.robot_id}): start {list(slot.start)} is on the goal patch")
+                raise ValueError(
+                    f"roster[{i}] ({slot.robot_id}): start {list(slot.start)} is on the goal patch"
+                )
         return self
 
     @property
@@ -193,7 +199,9 @@ def load_config_file(path: Path) -> dict[str, Any]:
     try:
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (ValueError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"config file {path}: not valid {path.suffix.lstrip('.') or 'TOML'}: {exc}") from exc
+        raise ConfigError(
+            f"config file {path}: not valid {path.suffix.lstrip('.') or 'TOML'}: {exc}"
+        ) from exc
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path}: the top level must be a table/object")
     return data

@@ -50,8 +50,8 @@ class Controller(Protocol):
     def choose(self, policy: Policy, obs: Observation) -> Choice: ...
     def learn(self, policy: Policy, transition: Transition) -> Learned: ...
     def round_stats(self) -> RoundStats: ...
-    def state_dict(self) -> dict[str, Any]: ...
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def state_dict(self) -> Any: ...
+    def load_state_dict(self, state: Any) -> None: ...
 
 
 class RuleController:
@@ -129,10 +129,10 @@ class DqnController:
         mean_loss = float(np.mean(self._losses)) if self._losses else None
         return RoundStats(self._episode_reward, self.agent.epsilon, mean_loss)
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> Any:
         return self.agent.state_dict()
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: Any) -> None:
         self.agent.load_state_dict(state)
 
 

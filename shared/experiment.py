@@ -16,7 +16,7 @@ from shared.config import ExperimentConfig
 from shared.exports import llm_call_row, record_row, tick_row
 from shared.llm import LlmRequest, PolicyWriter, complete_all
 from shared.metrics import RoundOutcome, summarize
-from shared.robot import PolicyInstall, RobotAgent
+from shared.robot import RobotAgent
 from shared.rollout import Rollout
 
 
@@ -46,7 +46,9 @@ def _boundary(
 ) -> None:
     """Query the N dedicated LLMs concurrently; each reply is loaded only by its own robot."""
     responses = complete_all(writer, requests)
-    installs = [robot.install(req, resp) for robot, req, resp in zip(robots, requests, responses, strict=True)]
+    installs = [
+        robot.install(req, resp) for robot, req, resp in zip(robots, requests, responses, strict=True)
+    ]
     for install in installs:
         result.llm_calls.append(llm_call_row(install))
         result.transcripts.append(
@@ -60,7 +62,9 @@ def _boundary(
         )
 
 
-def run_rollout(cfg: ExperimentConfig, robots: Sequence[RobotAgent], round_index: int, result: RunResult) -> Rollout:
+def run_rollout(
+    cfg: ExperimentConfig, robots: Sequence[RobotAgent], round_index: int, result: RunResult
+) -> Rollout:
     """One round's tick loop: every active robot acts once per tick, then the tick advances."""
     rollout = Rollout(
         world=cfg.world_spec,

@@ -12,7 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
-from shared.stub_llm import StubFaults, estimate_tokens, stub_reply
+from shared.stub_llm import NO_FAULTS, StubFaults, estimate_tokens, stub_reply
 
 Stage = Literal["init", "refine"]
 
@@ -54,7 +54,7 @@ class StubPolicyWriter:
     """The deterministic stub LLM behind the PolicyWriter seam: same prompt, same reply."""
 
     seed: int
-    faults: StubFaults = StubFaults()
+    faults: StubFaults = NO_FAULTS
     latency_ms: float = 0.0
 
     def complete(self, request: LlmRequest) -> LlmResponse:

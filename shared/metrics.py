@@ -90,9 +90,7 @@ def early_late_windows(rounds: int) -> tuple[range, range]:
     return range(1, width + 1), range(rounds - width + 1, rounds + 1)
 
 
-def early_late_medians(
-    outcomes: Sequence[RoundOutcome], rounds: int
-) -> tuple[float | None, float | None]:
+def early_late_medians(outcomes: Sequence[RoundOutcome], rounds: int) -> tuple[float | None, float | None]:
     """(M_early, M_late): medians of the successful records pooled over the early / late windows."""
     early, late = early_late_windows(rounds)
     m_early = _median(_successful_ticks(o for o in outcomes if o.round in early))
@@ -141,15 +139,10 @@ def per_robot_medians(
     so no record is silently dropped.
     """
     order = list(dict.fromkeys([*robot_order, *(o.robot_id for o in outcomes)]))
-    return {
-        robot: _median(_successful_ticks(o for o in outcomes if o.robot_id == robot))
-        for robot in order
-    }
+    return {robot: _median(_successful_ticks(o for o in outcomes if o.robot_id == robot)) for robot in order}
 
 
-def round_medians(
-    outcomes: Sequence[RoundOutcome], rounds: int, max_ticks: int
-) -> list[float | None]:
+def round_medians(outcomes: Sequence[RoundOutcome], rounds: int, max_ticks: int) -> list[float | None]:
     """Round-wise trace: per round 1..K the median of the N values, a timeout kept at T_max."""
     return [
         _median([float(tick_cost(o, max_ticks)) for o in outcomes if o.round == k])

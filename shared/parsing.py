@@ -24,14 +24,13 @@ _TRAILING_COMMA = re.compile(r",\s*([}\]])")
 _NESTINGS = ("policy", "motion", "parameters", "regional_actions", "rho", "actions")
 
 
+def _loads_without_trailing_commas(text: str) -> Any:
+    return json.loads(_TRAILING_COMMA.sub(r"\1", text))
+
+
 def _load(candidate: str) -> dict[str, Any] | None:
     """JSON, then a Python literal, then JSON with trailing commas removed."""
-    attempts = (
-        lambda s: json.loads(s),
-        lambda s: ast.literal_eval(s),
-        lambda s: json.loads(_TRAILING_COMMA.sub(r"\1", s)),
-    )
-    for attempt in attempts:
+    for attempt in (json.loads, ast.literal_eval, _loads_without_trailing_commas):
         try:
             value = attempt(candidate)
         except (ValueError, SyntaxError, TypeError, RecursionError, MemoryError):

@@ -11,11 +11,11 @@ import math
 import unicodedata
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 
-class Action(str, Enum):
+class Action(StrEnum):
     """The five action categories; this order is the DQN output order and the one-hot order."""
 
     FORWARD = "FORWARD"

@@ -15,7 +15,7 @@ import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from shared.board import Board, BestRecord
+from shared.board import BestRecord, Board
 from shared.policy import ACTIONS, NUMERIC_FIELDS, POLICY_FIELDS, POLICY_RANGES, REGION_FIELDS, TEXT_FIELDS
 from shared.ucb import Arm
 
@@ -23,7 +23,9 @@ Message = dict[str, str]
 
 MODE_INSTRUCTIONS: Mapping[Arm | None, str] = {
     Arm.KEEP_CURRENT: "KEEP_CURRENT: retain the current policy; change nothing unless a field is invalid.",
-    Arm.ADOPT_BEST_SHARED: "ADOPT_BEST_SHARED: adopt useful components from the best shared policy on the board.",
+    Arm.ADOPT_BEST_SHARED: (
+        "ADOPT_BEST_SHARED: adopt useful components from the best shared policy on the board."
+    ),
     Arm.SMALL_MUTATION: "SMALL_MUTATION: apply a small numerical mutation to the current policy.",
     Arm.EXPLORE_NEW: "EXPLORE_NEW: explore a substantially different policy.",
     Arm.HYBRID_WITH_BEST: (
@@ -130,7 +132,10 @@ def init_messages(
         f"{start['heading']:.1f} deg, distance to goal {start['distance']:.2f}. "
         f"Write the initial policy for round 1 of {rounds_total}.\n" + _context_block(context)
     )
-    return [{"role": "system", "content": system_prompt(goal, world, max_ticks)}, {"role": "user", "content": user}]
+    return [
+        {"role": "system", "content": system_prompt(goal, world, max_ticks)},
+        {"role": "user", "content": user},
+    ]
 
 
 def _board_lines(board: Board) -> str:
@@ -194,10 +199,18 @@ def refine_messages(
             )
     parts.append(f"Refinement advice: {MODE_INSTRUCTIONS[mode]}")
     user = "\n".join(parts) + "\n" + _context_block(context)
-    return [{"role": "system", "content": system_prompt(goal, world, max_ticks)}, {"role": "user", "content": user}]
+    return [
+        {"role": "system", "content": system_prompt(goal, world, max_ticks)},
+        {"role": "user", "content": user},
+    ]
 
 
 def _best_dict(best: BestRecord | None) -> dict[str, Any] | None:
     if best is None:
         return None
-    return {"robot_id": best.robot_id, "round": best.round, "finish_tick": best.finish_tick, "policy": dict(best.policy)}
+    return {
+        "robot_id": best.robot_id,
+        "round": best.round,
+        "finish_tick": best.finish_tick,
+        "policy": dict(best.policy),
+    }

@@ -115,9 +115,7 @@ class Rollout:
     def _finish(self, turtle: _Turtle, success: bool, tick: int) -> None:
         gx, gy = self.goal
         p = turtle.pose
-        turtle.outcome = Outcome(
-            turtle.robot_id, success, tick, p, distance_to(self.world, p.x, p.y, gx, gy)
-        )
+        turtle.outcome = Outcome(turtle.robot_id, success, tick, p, distance_to(self.world, p.x, p.y, gx, gy))
 
     def settle_if_on_goal(self, robot_id: str) -> bool:
         """Start of a turn: a turtle already on the goal patch executes nothing, T = ticks."""

@@ -240,10 +240,7 @@ def table_iv(
             rows.append(
                 [
                     _paper_label(markdown),
-                    *(
-                        fmt_number(paper[j], 1) if j < len(paper) else ""
-                        for j in range(len(robots))
-                    ),
+                    *(fmt_number(paper[j], 1) if j < len(paper) else "" for j in range(len(robots))),
                 ]
             )
     return _render(["Config.", *(labels.get(r, r) for r in robots)], rows, markdown)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 from shared.policy import STEP_SIZE_MAX
@@ -14,7 +14,7 @@ TIE_TOLERANCE = 1e-12  # SPEC 10: scores within this are tied; the earlier arm w
 DEFAULT_C = 1.4
 
 
-class Arm(str, Enum):
+class Arm(StrEnum):
     """Refinement modes, in the fixed order used for untried arms and for ties."""
 
     KEEP_CURRENT = "KEEP_CURRENT"

@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 
+from services.run_files import write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment
 from shared.exports import LLM_CALL_FIELDS, RECORD_COLUMNS, TICK_COLUMNS
@@ -24,8 +25,6 @@ from shared.rewards import c4_reward, progress_reward
 from shared.stub_llm import StubFaults
 from shared.ucb import ARMS, Arm, UcbState, ucb_credit
 from shared.world import Pose, WorldSpec, action_motion, execute
-
-from services.run_files import write_run
 
 ROUNDS = 7
 MAX_TICKS = 300
@@ -56,13 +55,19 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def _policies(records: list[dict[str, str]]) -> dict[tuple[str, int], Any]:
-    return {(r["robot_id"], int(r["round"])): policy_from_dict({f: r[f] for f in POLICY_FIELDS}) for r in records}
+    return {
+        (r["robot_id"], int(r["round"])): policy_from_dict({f: r[f] for f in POLICY_FIELDS}) for r in records
+    }
 
 
 @pytest.mark.parametrize("name", ["C1", "C2", "C3", "C4"])
 def test_exports_carry_every_column_and_the_llm_schedule(runs: dict[str, Path], name: str) -> None:
     out = runs[name]
-    records, ticks, calls = _csv(out / "records.csv"), _csv(out / "ticks.csv"), _jsonl(out / "llm_calls.jsonl")
+    records, ticks, calls = (
+        _csv(out / "records.csv"),
+        _csv(out / "ticks.csv"),
+        _jsonl(out / "llm_calls.jsonl"),
+    )
     assert tuple(records[0]) == RECORD_COLUMNS
     assert tuple(ticks[0]) == TICK_COLUMNS
     assert all(set(LLM_CALL_FIELDS) <= set(c) for c in calls)
@@ -73,7 +78,9 @@ def test_exports_carry_every_column_and_the_llm_schedule(runs: dict[str, Path], 
     # exactly K calls per robot: one init for round 1, one refinement producing rounds 2..K
     for rid in ("r1", "r2", "r3"):
         mine = [c for c in calls if c["robot_id"] == rid]
-        assert [(c["stage"], c["round"]) for c in mine] == [("init", 1)] + [("refine", k) for k in range(2, ROUNDS + 1)]
+        assert [(c["stage"], c["round"]) for c in mine] == [("init", 1)] + [
+            ("refine", k) for k in range(2, ROUNDS + 1)
+        ]
         assert all(c["mode"] == "" for c in mine if c["stage"] == "init")
     config = json.loads((out / "config.json").read_text())
     assert config["config"] == name and config["rounds"] == ROUNDS and config["max_ticks"] == MAX_TICKS
@@ -95,9 +102,16 @@ def test_motion_and_tick_accounting_rederived_from_ticks(runs: dict[str, Path], 
         pose = Pose(float(row["x"]), float(row["y"]), float(row["heading"]))
         motion = action_motion(Action(row["action"]), policy, float(row["angle_error"]))
         after = execute(world, pose, motion)
-        assert (after.x, after.y, after.heading) == (float(row["x_next"]), float(row["y_next"]), float(row["heading_next"]))
+        assert (after.x, after.y, after.heading) == (
+            float(row["x_next"]),
+            float(row["y_next"]),
+            float(row["heading_next"]),
+        )
         assert (motion.turn_deg, motion.forward) == (float(row["turn_deg"]), float(row["forward"]))
-        assert row["llm_action"] == regional_action(policy, float(row["distance"]), float(row["angle_error"])).value
+        assert (
+            row["llm_action"]
+            == regional_action(policy, float(row["distance"]), float(row["angle_error"])).value
+        )
         assert row["timeout_next"] == ("1" if int(row["tick"]) + 1 >= MAX_TICKS else "0")
     for rec in records:
         rows = per_round[(rec["robot_id"], int(rec["round"]))]
@@ -135,7 +149,12 @@ def test_rewards_and_epsilon_rederived(runs: dict[str, Path], name: str) -> None
     last_eps: dict[str, float] = {}
     for row in ticks:
         key = (row["robot_id"], int(row["round"]))
-        args = (float(row["distance"]), float(row["distance_next"]), row["on_goal_next"] == "1", row["timeout_next"] == "1")
+        args = (
+            float(row["distance"]),
+            float(row["distance_next"]),
+            row["on_goal_next"] == "1",
+            row["timeout_next"] == "1",
+        )
         if name == "C4":
             r = c4_reward(policies[key], Action(row["action"]), args[0], float(row["angle_error"]), args[1],
                           float(row["angle_error_next"]), args[2], args[3])  # fmt: skip
@@ -147,7 +166,9 @@ def test_rewards_and_epsilon_rederived(runs: dict[str, Path], name: str) -> None
         assert eps <= last_eps.get(row["robot_id"], 1.0)  # epsilon never grows
         last_eps[row["robot_id"]] = eps
     for rec in records:
-        assert float(rec["episode_reward"]) == pytest.approx(episode[(rec["robot_id"], int(rec["round"]))], abs=1e-9)
+        assert float(rec["episode_reward"]) == pytest.approx(
+            episode[(rec["robot_id"], int(rec["round"]))], abs=1e-9
+        )
     first = [t for t in ticks if t["round"] == "1" and t["tick"] == "0"]
     assert all(float(t["epsilon"]) == 1.0 for t in first)
 
@@ -179,7 +200,9 @@ def test_ucb_credit_and_choices_rederived(runs: dict[str, Path], name: str) -> N
 def test_summary_rederived_from_records(runs: dict[str, Path], name: str) -> None:
     records = _csv(runs[name] / "records.csv")
     outcomes = [
-        RoundOutcome(r["robot_id"], int(r["round"]), r["success"] == "1", int(r["finish_tick"]), int(r["lower_bound"]))
+        RoundOutcome(
+            r["robot_id"], int(r["round"]), r["success"] == "1", int(r["finish_tick"]), int(r["lower_bound"])
+        )
         for r in records
     ]
     expected = summarize(outcomes, ROUNDS, MAX_TICKS, ["r1", "r2", "r3"])
@@ -189,7 +212,14 @@ def test_summary_rederived_from_records(runs: dict[str, Path], name: str) -> Non
 
 def test_same_seed_gives_byte_identical_exports(tmp_path: Path) -> None:
     a, b = _run(tmp_path / "a", "C4"), _run(tmp_path / "b", "C4")
-    for name in ("records.csv", "ticks.csv", "llm_calls.jsonl", "llm_transcripts.jsonl", "summary.json", "config.json"):
+    for name in (
+        "records.csv",
+        "ticks.csv",
+        "llm_calls.jsonl",
+        "llm_transcripts.jsonl",
+        "summary.json",
+        "config.json",
+    ):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
     c = _run(tmp_path / "c", "C4", run_id="other")
     assert (a / "ticks.csv").read_text().replace("\nt,", "\nother,") == (c / "ticks.csv").read_text()
@@ -205,7 +235,9 @@ def test_faulty_llm_replies_fall_back_and_are_counted(tmp_path: Path) -> None:
     by_round = {(c["robot_id"], c["round"]): c for c in calls}
     for rec in records:
         call = by_round[(rec["robot_id"], int(rec["round"]))]
-        expected = {"none": "llm", "default": "fallback_default", "previous": "fallback_previous"}[call["fallback"]]
+        expected = {"none": "llm", "default": "fallback_default", "previous": "fallback_previous"}[
+            call["fallback"]
+        ]
         assert rec["policy_source"] == expected
         assert call["parsed"] == (call["fallback"] == "none")
     # a refinement that fell back keeps the previous round's policy
@@ -217,8 +249,8 @@ def test_faulty_llm_replies_fall_back_and_are_counted(tmp_path: Path) -> None:
 
 
 def test_torus_and_more_robots_run(tmp_path: Path) -> None:
-    roster = [{"robot_id": f"a{i}", "start": [-40 + 10 * i, 40], "model": m}
-              for i, m in enumerate(["Phi-4", "Phi-4", "some-other-model", "Llama-3.1-70B-Instruct"])]  # fmt: skip
+    models = ["Phi-4", "Phi-4", "some-other-model", "Llama-3.1-70B-Instruct"]
+    roster = [{"robot_id": f"a{i}", "start": [-40 + 10 * i, 40], "model": m} for i, m in enumerate(models)]
     out = _run(tmp_path, "C4", roster=roster, **{"world.topology": "torus"})
     records = _csv(out / "records.csv")
     assert len(records) == 4 * ROUNDS

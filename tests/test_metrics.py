@@ -41,15 +41,11 @@ T_MAX = 1000
 
 
 def ok(tick: int, rnd: int = 1, robot: str = "r0", lower: int = 20) -> RoundOutcome:
-    return RoundOutcome(
-        robot_id=robot, round=rnd, success=True, finish_tick=tick, lower_bound=lower
-    )
+    return RoundOutcome(robot_id=robot, round=rnd, success=True, finish_tick=tick, lower_bound=lower)
 
 
 def timeout(rnd: int = 1, robot: str = "r0", lower: int = 20) -> RoundOutcome:
-    return RoundOutcome(
-        robot_id=robot, round=rnd, success=False, finish_tick=T_MAX, lower_bound=lower
-    )
+    return RoundOutcome(robot_id=robot, round=rnd, success=False, finish_tick=T_MAX, lower_bound=lower)
 
 
 def ticks(values: Sequence[int]) -> list[RoundOutcome]:

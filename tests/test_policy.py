@@ -3,7 +3,14 @@
 import pytest
 
 from shared.parsing import parse_policy_reply
-from shared.policy import DEFAULT_POLICY, Action, clean_text, policy_from_dict, regional_action, sanitize_policy
+from shared.policy import (
+    DEFAULT_POLICY,
+    Action,
+    clean_text,
+    policy_from_dict,
+    regional_action,
+    sanitize_policy,
+)
 
 GOOD = {
     "step_size": 2.0,
@@ -20,8 +27,14 @@ GOOD = {
 
 def test_default_policy_is_the_spec_decision() -> None:
     assert DEFAULT_POLICY.numeric_vector() == (1.5, 0.5, 30.0, 10.0, 5.0)
-    assert (DEFAULT_POLICY.far_misaligned, DEFAULT_POLICY.far_aligned) == (Action.TURN_AND_FORWARD, Action.FORWARD)
-    assert (DEFAULT_POLICY.near_misaligned, DEFAULT_POLICY.near_aligned) == (Action.TURN_ONLY, Action.FORWARD_SMALL)
+    assert (DEFAULT_POLICY.far_misaligned, DEFAULT_POLICY.far_aligned) == (
+        Action.TURN_AND_FORWARD,
+        Action.FORWARD,
+    )
+    assert (DEFAULT_POLICY.near_misaligned, DEFAULT_POLICY.near_aligned) == (
+        Action.TURN_ONLY,
+        Action.FORWARD_SMALL,
+    )
 
 
 def test_action_order_is_the_paper_order() -> None:
@@ -36,13 +49,25 @@ def test_sanitize_clamps_each_range_and_reports_it() -> None:
            "near_distance": 10.5}  # fmt: skip
     policy, report = sanitize_policy(raw)
     assert policy.numeric_vector() == (3.0, 0.01, 60.0, 1.0, 10.0)
-    assert set(report.clamped) == {"step_size", "near_step_size", "max_turn_deg", "align_threshold_deg", "near_distance"}
+    assert set(report.clamped) == {
+        "step_size",
+        "near_step_size",
+        "max_turn_deg",
+        "align_threshold_deg",
+        "near_distance",
+    }
     assert report.defaulted == ()
 
 
 def test_sanitize_keeps_per_field_defaults_for_missing_or_invalid() -> None:
-    raw = {"step_size": "2.5", "near_step_size": "abc", "max_turn_deg": True, "align_threshold_deg": float("nan"),
-           "far_aligned": "turn only", "near_aligned": "JUMP"}  # fmt: skip
+    raw = {
+        "step_size": "2.5",
+        "near_step_size": "abc",
+        "max_turn_deg": True,
+        "align_threshold_deg": float("nan"),
+        "far_aligned": "turn only",
+        "near_aligned": "JUMP",
+    }
     policy, report = sanitize_policy(raw)
     assert policy.step_size == 2.5  # numeric strings validate
     assert policy.near_step_size == 0.5 and policy.max_turn_deg == 30.0 and policy.align_threshold_deg == 10.0

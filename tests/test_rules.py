@@ -16,9 +16,23 @@ P = DEFAULT_POLICY  # delta 1.5, delta_near 0.5, omega 30, alpha 10, d_near 5
 
 def test_state_15_layout_and_d_prev_channel() -> None:
     s = encode_state(15, P, distance=50.0, error=-90.0, prev_distance=51.5)
-    expected = [0.5, -0.5, 0.0, 0.0, 0.515,  # nav: d/100, e/180, near, aligned, d_prev/100
-                0.5, 0.5, 0.5, 10 / 45, 0.5,  # policy: 1.5/3, 0.5/1, 30/60, 10/45, 5/10
-                0.0, 0.0, 0.0, 1.0, 0.0]  # prior: far + misaligned -> TURN_AND_FORWARD
+    expected = [
+        0.5,
+        -0.5,
+        0.0,
+        0.0,
+        0.515,  # nav: d/100, e/180, near, aligned, d_prev/100
+        0.5,
+        0.5,
+        0.5,
+        10 / 45,
+        0.5,  # policy: 1.5/3, 0.5/1, 30/60, 10/45, 5/10
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+        0.0,
+    ]  # prior: far + misaligned -> TURN_AND_FORWARD
     np.testing.assert_allclose(s, np.array(expected, dtype=np.float32), rtol=1e-6)
     assert s.dtype == np.float32
     near = encode_state(5, P, distance=4.0, error=5.0, prev_distance=4.0)

@@ -281,9 +281,7 @@ def test_hybrid_mixes_current_and_best(model: str) -> None:
 
 def test_hybrid_without_best_is_a_small_mutation() -> None:
     for seed in range(10):
-        new = policy_fields(
-            write(seed, "Phi-4", refine_context("HYBRID_WITH_BEST", best_shared=None))
-        )
+        new = policy_fields(write(seed, "Phi-4", refine_context("HYBRID_WITH_BEST", best_shared=None)))
         for name in NUMERIC_FIELDS:
             assert abs(new[name] - MIDDLE[name]) <= 0.12 * width(name) + 1e-3
 
@@ -461,9 +459,7 @@ def test_no_faults_pick_nothing_and_full_faults_always_pick() -> None:
 def test_fault_spec_parsing() -> None:
     assert StubFaults.parse("") == NO_FAULTS
     assert StubFaults.parse("none") == NO_FAULTS
-    assert StubFaults.parse(" garbage=0.2 , python_dict=0.1 ") == StubFaults(
-        garbage=0.2, python_dict=0.1
-    )
+    assert StubFaults.parse(" garbage=0.2 , python_dict=0.1 ") == StubFaults(garbage=0.2, python_dict=0.1)
     assert StubFaults.parse("all=0.1") == StubFaults(*(0.1,) * len(FAULT_KINDS))
     assert StubFaults.parse("garbage=0.5,all=0.1").garbage == 0.5
     assert StubFaults.parse("all=0.1,garbage=0.5").garbage == 0.5
@@ -528,9 +524,7 @@ def test_prompt_ranges_and_actions_are_respected() -> None:
         for seed in range(10):
             for ctx in (
                 init_context(ranges=ranges, actions=allowed),
-                refine_context(
-                    mode, ranges=ranges, actions=allowed, current_policy=DEFAULT_POLICY.as_dict()
-                ),
+                refine_context(mode, ranges=ranges, actions=allowed, current_policy=DEFAULT_POLICY.as_dict()),
             ):
                 new = policy_fields(write(seed, "Phi-4", ctx))
                 assert 0.8 <= new["step_size"] <= 1.2

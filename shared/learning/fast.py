@@ -173,9 +173,7 @@ class FastLearner:
         if q_next_online is None:
             return dqn_target(q_next_target, rewards, dones, gamma)
         priors = self._cast(batch.next_priors)
-        return double_dqn_target(
-            q_next_online, q_next_target, priors, rewards, dones, gamma, self.spec.beta
-        )
+        return double_dqn_target(q_next_online, q_next_target, priors, rewards, dones, gamma, self.spec.beta)
 
     def _backward(self, acts: list[Array], g: Array, b: int) -> None:
         """Gradients from the first `b` rows into `self._grads`: dW = g^T h, db = sum_j g."""

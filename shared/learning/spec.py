@@ -107,9 +107,7 @@ class LearnerSpec:
         _require_float(self.epsilon_start, "epsilon_start", lo=0.0, hi=1.0)
         _require_float(self.epsilon_min, "epsilon_min", lo=0.0, hi=1.0)
         if self.epsilon_min > self.epsilon_start:
-            raise ValueError(
-                f"epsilon_min ({self.epsilon_min}) exceeds epsilon_start ({self.epsilon_start})"
-            )
+            raise ValueError(f"epsilon_min ({self.epsilon_min}) exceeds epsilon_start ({self.epsilon_start})")
         _require_float(self.epsilon_decay, "epsilon_decay", lo=0.0, hi=1.0, lo_open=True)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
@@ -148,9 +146,7 @@ def _require_int(value: object, name: str, *, minimum: int) -> None:
         raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
 
 
-def _require_float(
-    value: object, name: str, *, lo: float, hi: float, lo_open: bool = False
-) -> None:
+def _require_float(value: object, name: str, *, lo: float, hi: float, lo_open: bool = False) -> None:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     if value < lo or value > hi or (lo_open and value == lo):

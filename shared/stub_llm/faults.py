@@ -84,9 +84,7 @@ class StubFaults:
 
     def to_spec(self) -> str:
         """Inverse of parse: "none" or the non-zero kinds, e.g. "prose=0.1,garbage=0.2"."""
-        parts = [
-            f"{f.name}={getattr(self, f.name)!r}" for f in fields(self) if getattr(self, f.name)
-        ]
+        parts = [f"{f.name}={getattr(self, f.name)!r}" for f in fields(self) if getattr(self, f.name)]
         return ",".join(parts) or "none"
 
     @property
@@ -107,9 +105,7 @@ class StubFaults:
             if probability > 0.0 and draw < cumulative:
                 return kind
         if total >= 1.0:  # float round-off in the cumulative sum must not skip the fault
-            return next(
-                k for k, p in reversed(list(zip(FAULT_KINDS, probabilities, strict=True))) if p > 0
-            )
+            return next(k for k, p in reversed(list(zip(FAULT_KINDS, probabilities, strict=True))) if p > 0)
         return None
 
 

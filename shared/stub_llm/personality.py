@@ -151,9 +151,7 @@ def derived_personality(model: str) -> Personality:
         max_turn_deg=round(float(rng.uniform(15.0, 50.0)), 1),
         align_threshold_deg=round(float(rng.uniform(4.0, 20.0)), 1),
         near_distance=round(float(rng.uniform(3.0, 8.0)), 1),
-        far_misaligned=_pick(
-            rng, (Action.TURN_AND_FORWARD, Action.TURN_ONLY, Action.TURN_AND_FORWARD_SMALL)
-        ),
+        far_misaligned=_pick(rng, (Action.TURN_AND_FORWARD, Action.TURN_ONLY, Action.TURN_AND_FORWARD_SMALL)),
         far_aligned=_pick(rng, (Action.FORWARD, Action.FORWARD, Action.TURN_AND_FORWARD)),
         near_misaligned=_pick(rng, (Action.TURN_ONLY, Action.TURN_AND_FORWARD_SMALL)),
         near_aligned=_pick(rng, (Action.FORWARD_SMALL, Action.TURN_AND_FORWARD_SMALL)),

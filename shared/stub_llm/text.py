@@ -120,9 +120,7 @@ def _cross(ctx: StubContext, draft: Draft) -> str:
         "ADOPT_BEST_SHARED": "adopted it",
         "HYBRID_WITH_BEST": "blended it with ours",
     }.get(ctx.mode or "", "kept our own line")
-    return (
-        f"Board best: {safe(shared.robot_id or 'unknown')} in {shared.finish_tick} ticks; {verb}."
-    )
+    return f"Board best: {safe(shared.robot_id or 'unknown')} in {shared.finish_tick} ticks; {verb}."
 
 
 def text_fields(ctx: StubContext, persona: Personality, draft: Draft) -> dict[str, str]:

@@ -97,8 +97,7 @@ def initial_policy(ctx: StubContext, persona: Personality, rng: np.random.Genera
     """init: the personality's preferred policy with seeded jitter; rarely one other action."""
     pref = _numbers(persona.preferred)
     values = {
-        name: pref[name] + rng.normal(0.0, persona.init_noise * _width(ctx, name))
-        for name in NUMERIC_FIELDS
+        name: pref[name] + rng.normal(0.0, persona.init_noise * _width(ctx, name)) for name in NUMERIC_FIELDS
     }
     actions = {
         region: (
@@ -138,9 +137,7 @@ def small_mutation(
     return mutated
 
 
-def explore_new(
-    policy: Policy, ctx: StubContext, persona: Personality, rng: np.random.Generator
-) -> Policy:
+def explore_new(policy: Policy, ctx: StubContext, persona: Personality, rng: np.random.Generator) -> Policy:
     """EXPLORE_NEW: every numeric field heads for a fresh point of its range, well away from the
     current value; each regional action is redrawn from the sensible ones with probability 1/2."""
     current = _numbers(policy)
@@ -156,9 +153,7 @@ def explore_new(
     # A plausible writer keeps the near step no longer than the far step.
     values["near_step_size"] = min(values["near_step_size"], values["step_size"])
     actions = {
-        region: _choice(rng, _candidates(region, ctx))
-        for region in REGION_FIELDS
-        if rng.random() < 0.5
+        region: _choice(rng, _candidates(region, ctx)) for region in REGION_FIELDS if rng.random() < 0.5
     }
     return _with_numbers(_updated(policy, actions), values, ctx, persona)
 
@@ -182,9 +177,7 @@ def hybrid(
     return _with_numbers(mixed, averaged, ctx, persona) if averaged else mixed
 
 
-def _toward(
-    policy: Policy, target: Policy, weight: float, ctx: StubContext, persona: Personality
-) -> Policy:
+def _toward(policy: Policy, target: Policy, weight: float, ctx: StubContext, persona: Personality) -> Policy:
     a, b = _numbers(policy), _numbers(target)
     values = {name: a[name] + weight * (b[name] - a[name]) for name in NUMERIC_FIELDS}
     actions = {region: getattr(target, region) for region in REGION_FIELDS}
