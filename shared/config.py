@@ -50,6 +50,25 @@ class WorldConfig(_Frozen):
         return WorldSpec(self.min, self.max, self.topology)
 
 
+class LlmEndpoint(_Frozen):
+    """An OpenAI-compatible chat-completions endpoint (a real LLM server or the HTTP stub)."""
+
+    base_url: str = Field(pattern=r"^https?://")
+    """Base URL including the API prefix, e.g. http://127.0.0.1:8000/v1."""
+    api_key_env: str | None = None
+    """Name of the environment variable holding the API key (the key itself is never stored)."""
+    response_format: Literal["json_schema", "json_object", "none"] = "json_schema"
+    """Structured output request: the policy JSON schema, plain JSON mode, or nothing."""
+    timeout_s: float = Field(default=60.0, gt=0.0)
+    """Per-attempt request timeout."""
+    max_retries: int = Field(default=3, ge=0, le=10)
+    """Retries on 429, 5xx, timeouts and connection errors, with exponential backoff."""
+    backoff_s: float = Field(default=0.5, ge=0.0)
+    """First backoff delay; doubles per retry."""
+    temperature: float | None = Field(default=None, ge=0.0, le=2.0)
+    max_tokens: int | None = Field(default=800, ge=1)
+
+
 class RobotSlot(_Frozen):
     """One roster slot: the robot's identity, start pose and LLM backend."""
 
@@ -61,13 +80,17 @@ class RobotSlot(_Frozen):
     """Model name sent to the LLM backend (and the stub's personality)."""
     heading: float | None = None
     """Initial heading in degrees (0 = north, clockwise); None = facing the goal."""
+    llm: LlmEndpoint | None = None
+    """This robot's own endpoint when `llm.backend = "http"`; None = `llm.endpoint`."""
 
 
 class LlmConfig(_Frozen):
     """How policies are written. `stub` is the deterministic in-process policy writer."""
 
-    backend: Literal["stub"] = "stub"
-    """Policy writer backend."""
+    backend: Literal["stub", "http"] = "stub"
+    """`stub`: the deterministic stub in-process; `http`: an OpenAI-compatible endpoint."""
+    endpoint: LlmEndpoint | None = None
+    """Default endpoint of every robot for the `http` backend (a slot's `llm` overrides it)."""
     stub_faults: str = ""
     """Stub fault mix, e.g. `garbage=0.1,python_dict=0.1` or `all=0.05`; empty = no faults."""
     stub_latency_ms: float = Field(default=0.0, ge=0.0)
@@ -132,7 +155,18 @@ class ExperimentConfig(_Frozen):
                 raise ValueError(
                     f"roster[{i}] ({slot.robot_id}): start {list(slot.start)} is on the goal patch"
                 )
+        if self.llm.backend == "http":
+            missing = [slot.robot_id for slot in self.robots if self.endpoint_for(slot) is None]
+            if missing:
+                raise ValueError(
+                    f"llm.backend is 'http' but robots {missing} have no endpoint: "
+                    "set llm.endpoint.base_url or a roster slot's llm.base_url"
+                )
         return self
+
+    def endpoint_for(self, slot: RobotSlot) -> LlmEndpoint | None:
+        """The endpoint a robot's LLM calls go to: its slot's own, else the default."""
+        return slot.llm or self.llm.endpoint
 
     @property
     def world_spec(self) -> WorldSpec:

@@ -151,7 +151,7 @@ def action_motion(action: Action, policy: Policy, error: float) -> Motion:
     turn = 0.0
     if turns:
         magnitude = min(policy.max_turn_deg, abs(error))
-        turn = magnitude if error > 0 else -magnitude
+        turn = magnitude if error > 0 else -magnitude if magnitude > 0 else 0.0
     if action in (Action.FORWARD, Action.TURN_AND_FORWARD):
         dist = policy.step_size
     elif action in (Action.FORWARD_SMALL, Action.TURN_AND_FORWARD_SMALL):

@@ -1,0 +1,43 @@
+"""`make bench`: every benchmark side by side, printed as medians and ratios.
+
+1. the learner step, ours vs the torch reference vs Stable-Baselines3 (bench/learner.py);
+2. the wall time of one full in-process C4 run (K = 30, T_max = 1000, N = 3, stub LLM).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+from bench import learner
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm import StubPolicyWriter
+
+
+def c4_wall_time(reps: int = 3) -> None:
+    cfg = resolve_config("C4")
+    times = []
+    steps = 0
+    for _ in range(reps):
+        started = time.perf_counter()
+        result = run_experiment(cfg, StubPolicyWriter(seed=cfg.seed), "bench")
+        times.append(time.perf_counter() - started)
+        steps = len(result.ticks)
+    median = statistics.median(times)
+    print(
+        f"\nFull in-process C4 run (K = {cfg.rounds}, T_max = {cfg.max_ticks}, N = {len(cfg.robots)}, stub LLM):"
+    )
+    print(
+        f"  wall time median {median:.2f} s over {reps} runs ({min(times):.2f}-{max(times):.2f} s), "
+        f"{steps} robot steps, {steps / median:,.0f} steps/s"
+    )
+
+
+def main() -> None:
+    learner.main([])
+    c4_wall_time()
+
+
+if __name__ == "__main__":
+    main()

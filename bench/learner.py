@@ -1,0 +1,152 @@
+"""Learner step rate: our fast backend vs our reference backend vs Stable-Baselines3 DQN.
+
+One step = select an action for one 15-D state, step a trivial environment, store the
+transition, one mini-batch update (batch 32, 15 -> 64 -> 64 -> 5, Adam 1e-3, buffer 5000,
+learning starts 32, target sync every 100). All three run single-threaded on the same env.
+Reports the median steps/s over repetitions; repetitions of the three sides are interleaved so
+that noise from the shared machine hits them alike.
+
+    python -m bench.learner [--steps 2000] [--reps 3] [--warmup 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import DQN  # bench-only dependency
+
+from shared.learning import DqnAgent, double_dqn_spec
+
+torch.set_num_threads(1)
+
+OBS_DIM = 15
+N_ACTIONS = 5
+EPISODE_STEPS = 200
+
+
+class SyntheticNavEnv(gym.Env[np.ndarray, Any]):
+    """15-D observation [10 drifting features, one-hot 'prior' of the argmax of the first 5].
+
+    Cheap random dynamics; +0.1 for taking the prior's action, -0.01 otherwise; episodes are
+    truncated after EPISODE_STEPS steps and never terminate (SB3 treats that as a timeout).
+    """
+
+    def __init__(self, seed: int) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (OBS_DIM,), np.float32)
+        self.action_space = gym.spaces.Discrete(N_ACTIONS)
+        self._rng = np.random.default_rng(seed)
+        self._features = np.zeros(OBS_DIM - N_ACTIONS, dtype=np.float32)
+        self._t = 0
+
+    def _obs(self) -> np.ndarray:
+        prior = np.zeros(N_ACTIONS, dtype=np.float32)
+        prior[int(np.argmax(self._features[:N_ACTIONS]))] = 1.0
+        return np.concatenate((self._features, prior))
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._features = self._rng.uniform(-1.0, 1.0, OBS_DIM - N_ACTIONS).astype(np.float32)
+        self._t = 0
+        return self._obs(), {}
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        prior_action = int(np.argmax(self._features[:N_ACTIONS]))
+        noise = self._rng.standard_normal(OBS_DIM - N_ACTIONS).astype(np.float32)
+        self._features = np.clip(self._features + 0.1 * noise, -1.0, 1.0)
+        self._t += 1
+        reward = 0.1 if int(action) == prior_action else -0.01
+        return self._obs(), reward, False, self._t >= EPISODE_STEPS, {}
+
+
+class OursRunner:
+    """Drives a DqnAgent on the env; `run(n)` takes n learner steps."""
+
+    def __init__(self, backend: str, seed: int) -> None:
+        spec = double_dqn_spec("fast" if backend == "fast" else "reference")
+        self.agent = DqnAgent(spec, seed)
+        self.env = SyntheticNavEnv(seed)
+        self.obs, _ = self.env.reset()
+
+    def run(self, n: int) -> None:
+        agent, env, obs = self.agent, self.env, self.obs
+        for _ in range(n):
+            action = agent.select_action(obs, obs[-N_ACTIONS:])
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            agent.observe(obs, action, reward, next_obs, next_obs[-N_ACTIONS:], terminated)
+            obs = env.reset()[0] if terminated or truncated else next_obs
+        self.obs = obs
+
+
+class Sb3Runner:
+    """SB3 DQN configured like our learner (SB3 is vanilla DQN with grad-norm clipping 10)."""
+
+    def __init__(self, seed: int) -> None:
+        self.model = DQN(
+            "MlpPolicy",
+            SyntheticNavEnv(seed),
+            learning_rate=1e-3,
+            buffer_size=5000,
+            learning_starts=32,
+            batch_size=32,
+            gamma=0.99,
+            train_freq=1,
+            gradient_steps=1,
+            target_update_interval=100,
+            exploration_initial_eps=1.0,
+            exploration_final_eps=0.05,
+            policy_kwargs={"net_arch": [64, 64]},
+            device="cpu",
+            seed=seed,
+            verbose=0,
+        )
+        self._started = False
+
+    def run(self, n: int) -> None:
+        self.model.learn(total_timesteps=n, reset_num_timesteps=not self._started)
+        self._started = True
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    parser.add_argument("--steps", type=int, default=2000, help="timed steps per repetition")
+    parser.add_argument("--reps", type=int, default=3, help="timed repetitions per side")
+    parser.add_argument("--warmup", type=int, default=1000, help="untimed steps first")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    runners: dict[str, OursRunner | Sb3Runner] = {
+        "ours (fast)": OursRunner("fast", args.seed),
+        "reference (torch)": OursRunner("reference", args.seed),
+        "SB3 DQN": Sb3Runner(args.seed),
+    }
+    for runner in runners.values():
+        runner.run(args.warmup)  # fills past learning_starts; epsilon decays to ~0.05
+    rates: dict[str, list[float]] = {name: [] for name in runners}
+    for _ in range(args.reps):
+        for name, runner in runners.items():
+            t0 = time.perf_counter()
+            runner.run(args.steps)
+            rates[name].append(args.steps / (time.perf_counter() - t0))
+
+    medians = {name: statistics.median(r) for name, r in rates.items()}
+    sb3 = medians["SB3 DQN"]
+    print(
+        f"learner step rate: {args.reps} x {args.steps} steps after {args.warmup} warmup, "
+        f"1 torch thread, torch {torch.__version__}"
+    )
+    print(f"{'side':<20} {'median steps/s':>15} {'vs SB3':>8}   per-rep steps/s")
+    for name, median in medians.items():
+        reps = ", ".join(f"{r:.0f}" for r in rates[name])
+        print(f"{name:<20} {median:>15.0f} {median / sb3:>7.2f}x   {reps}")
+
+
+if __name__ == "__main__":
+    main()

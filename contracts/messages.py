@@ -1,0 +1,335 @@
+"""Every message on the bus: pydantic v2 models, frozen, extra fields rejected, versioned.
+
+These are the only shared vocabulary of the services. Field names follow the exports (SPEC
+section 9) so a row travels unchanged from the robot that computed it to the metrics store.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+SCHEMA_VERSION = 1
+ActionName = Literal["FORWARD", "FORWARD_SMALL", "TURN_ONLY", "TURN_AND_FORWARD", "TURN_AND_FORWARD_SMALL"]
+ArmName = Literal["KEEP_CURRENT", "ADOPT_BEST_SHARED", "SMALL_MUTATION", "EXPLORE_NEW", "HYBRID_WITH_BEST"]
+
+
+class Message(BaseModel):
+    """Base of every wire message."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    """Wire schema version; a receiver rejects versions it does not know."""
+
+
+class PolicyFields(Message):
+    """theta = (m, rho): the five numeric motion fields and four regional actions."""
+
+    step_size: float
+    near_step_size: float
+    max_turn_deg: float
+    align_threshold_deg: float
+    near_distance: float
+    far_misaligned: ActionName
+    far_aligned: ActionName
+    near_misaligned: ActionName
+    near_aligned: ActionName
+
+
+# -- world ---------------------------------------------------------------------------------
+class ConfigQuery(Message):
+    """Ask the world for the experiment configuration."""
+
+    requester: str
+    """Who asks (a service instance id), for the world's log."""
+
+
+class ConfigReply(Message):
+    """The fully resolved configuration, as `crossllm config` prints it."""
+
+    run_id: str
+    config: dict[str, Any]
+
+
+class SlotClaim(Message):
+    """A robot instance asks for a roster slot (a pinned one, or any free one)."""
+
+    instance_id: str
+    """Unique per process (e.g. host name + pid + random suffix)."""
+    slot: int | None = None
+    """Pinned slot index (ROBOT_SLOT); None = any free slot."""
+
+
+class SlotAssignment(Message):
+    """The world's answer to a claim."""
+
+    instance_id: str
+    granted: bool
+    slot: int | None = None
+    robot_id: str | None = None
+    reason: str = ""
+    """Why a claim was refused (slot taken, out of range, roster full)."""
+
+
+class RunStatus(Message):
+    """The world's phase, for people and for the launcher."""
+
+    phase: Literal["waiting", "running", "done", "failed"]
+    round: int = 0
+    message: str = ""
+
+
+class BoundaryStart(Message):
+    """Round-level boundary before round 1: every robot makes its initialisation call."""
+
+    policy_round: int = Field(ge=1)
+    stage: Literal["init"] = "init"
+
+
+class ObservationMsg(Message):
+    """What a robot senses before acting at `tick`."""
+
+    x: float
+    y: float
+    heading: float
+    distance: float
+    angle_error: float
+
+
+class TransitionMsg(Message):
+    """The result of the robot's previous action."""
+
+    action: ActionName
+    turn_deg: float
+    forward: float
+    x_next: float
+    y_next: float
+    heading_next: float
+    distance_next: float
+    angle_error_next: float
+    on_goal_next: bool
+    timeout_next: bool
+
+
+class Step(Message):
+    """Lock-step tick message: learn from `previous`, then act on `observation` (if any).
+
+    `observation` is None once the robot is terminal: the reply is then an acknowledgement.
+    """
+
+    round: int = Field(ge=1)
+    tick: int = Field(ge=0)
+    observation: ObservationMsg | None
+    previous: TransitionMsg | None
+
+
+class ActionMsg(Message):
+    """A robot's reply to a Step: the chosen action (None = acknowledgement only)."""
+
+    round: int = Field(ge=1)
+    tick: int = Field(ge=0)
+    action: ActionName | None
+    llm_action: ActionName | None = None
+    epsilon: float | None = None
+
+
+class OutcomeMsg(Message):
+    """y_i^k, T_i^k and the final state of one robot-round."""
+
+    robot_id: str
+    success: bool
+    finish_tick: int
+    final_x: float
+    final_y: float
+    final_heading: float
+    final_distance: float
+
+
+class RoundEnd(Message):
+    """All robots are terminal: round `round` is over."""
+
+    round: int = Field(ge=1)
+    outcomes: list[OutcomeMsg]
+
+
+class PolicyReady(Message):
+    """A robot installed the sanitized policy it will run in `round`."""
+
+    robot_id: str
+    round: int = Field(ge=1)
+    policy: PolicyFields
+    source: Literal["llm", "default", "fallback_default", "fallback_previous"]
+
+
+# -- board ---------------------------------------------------------------------------------
+class BestRecordMsg(Message):
+    robot_id: str
+    round: int
+    finish_tick: int
+    policy: PolicyFields
+
+
+class RoundSummaryMsg(Message):
+    """One robot's completed round as it goes onto the board (SPEC section 3)."""
+
+    slot: int = Field(ge=0)
+    robot_id: str
+    model: str
+    round: int = Field(ge=1)
+    success: bool
+    finish_tick: int
+    final_x: float
+    final_y: float
+    final_heading: float
+    final_distance: float
+    policy: PolicyFields
+    policy_source: str
+    mission: str
+    rationale: str
+    expected_dqn_improvement: str
+    cross_llm_summary: str
+    current_arm: ArmName | None
+    next_arm: ArmName | None
+    ucb_credit: float | None
+    episode_reward: float | None
+    epsilon: float | None
+    action_counts: dict[ActionName, int]
+    mean_loss: float | None
+    best: BestRecordMsg | None
+
+
+class BoardMsg(Message):
+    """B^k: every robot's summary of round k (roster order) and the best shared policy."""
+
+    round: int = Field(ge=1)
+    entries: list[RoundSummaryMsg]
+    best_shared: BestRecordMsg | None
+
+
+class BoardQuery(Message):
+    """Ask the board for B^k (`round`), or for every board so far (None)."""
+
+    round: int | None = None
+
+
+class BoardHistory(Message):
+    boards: list[BoardMsg]
+
+
+# -- telemetry and exports -----------------------------------------------------------------
+class TickRow(Message):
+    """One row of ticks.csv (SPEC section 9)."""
+
+    run_id: str
+    robot_id: str
+    round: int
+    tick: int
+    x: float
+    y: float
+    heading: float
+    action: ActionName
+    turn_deg: float
+    forward: float
+    x_next: float
+    y_next: float
+    heading_next: float
+    distance: float
+    angle_error: float
+    distance_next: float
+    angle_error_next: float
+    on_goal_next: bool
+    timeout_next: bool
+    reward: float | None
+    epsilon: float | None
+    llm_action: ActionName
+
+
+class TickBatch(Message):
+    """A robot's executed actions of one round, sent at the round's end."""
+
+    robot_id: str
+    round: int
+    rows: list[TickRow]
+
+
+class RecordRow(Message):
+    """One row of records.csv (SPEC section 9)."""
+
+    run_id: str
+    config: str
+    seed: int
+    robot_id: str
+    model: str
+    round: int
+    success: bool
+    finish_tick: int
+    start_distance: float
+    lower_bound: int
+    ucb_arm: ArmName | None
+    ucb_credit: float | None
+    next_arm: ArmName | None
+    step_size: float
+    near_step_size: float
+    max_turn_deg: float
+    align_threshold_deg: float
+    near_distance: float
+    far_misaligned: ActionName
+    far_aligned: ActionName
+    near_misaligned: ActionName
+    near_aligned: ActionName
+    policy_source: str
+    episode_reward: float | None
+    epsilon_end: float | None
+    mean_loss: float | None
+
+
+class LlmCallRow(Message):
+    """One line of llm_calls.jsonl plus the transcript (request messages, raw reply)."""
+
+    robot_id: str
+    model: str
+    round: int
+    stage: Literal["init", "refine"]
+    mode: str
+    latency_ms: float
+    prompt_tokens: int | None
+    completion_tokens: int | None
+    http_status: int | None
+    retries: int
+    parsed: bool
+    fallback: Literal["none", "default", "previous"]
+    error: str | None
+    policy_source: str
+    clamped: list[str]
+    defaulted: list[str]
+    messages: list[dict[str, str]]
+    reply: str | None
+
+
+class RobotProgress(Message):
+    robot_id: str
+    x: float
+    y: float
+    distance: float
+    action: ActionName | None
+    done: bool
+
+
+class TickProgress(Message):
+    """Live per-tick view of the world (may be dropped under load; not used for exports)."""
+
+    round: int
+    tick: int
+    robots: list[RobotProgress]
+
+
+class ExportsWritten(Message):
+    """The metrics service wrote the run directory."""
+
+    out_dir: str
+    records: int
+    ticks: int
+    llm_calls: int
+    summary: dict[str, Any]

@@ -1,0 +1,211 @@
+"""The Zenoh bus: the only module that imports `zenoh`.
+
+zenoh-python is synchronous and runs callbacks on its own threads. Each callback decodes and
+validates the sample there, then hands it to the service's event loop with
+`loop.call_soon_threadsafe` into a bounded asyncio queue. Messages the lock-step protocol cannot
+lose go out with reliable delivery and BLOCK congestion control (DROP lost up to a third of a
+burst in our measurements). Every session is closed on every exit path: an unclosed session
+keeps the process alive.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from collections.abc import Sequence
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from contracts.messages import Message
+from contracts.registry import InvalidMessage, decode, decode_as, encode, topic_for
+
+from services.bus import BusError, BusStats, Presence, PresenceWatch, QueryHandler, Sample, Subscription, count_invalid
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def session_config(mode: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Config:
+    """Explicit endpoints, multicast scouting off: nothing is discovered behind our back."""
+    conf: dict[str, Any] = {"mode": mode, "scouting": {"multicast": {"enabled": False}}}
+    if connect:
+        conf["connect"] = {"endpoints": list(connect)}
+    if listen:
+        conf["listen"] = {"endpoints": list(listen)}
+    return zenoh.Config.from_json5(json.dumps(conf))
+
+
+def open_session(mode: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Session:
+    try:
+        return zenoh.open(session_config(mode, connect, listen))
+    except zenoh.ZError as exc:
+        where = ", ".join(connect or listen) or "(no endpoint)"
+        raise BusError(f"cannot open a Zenoh {mode} session at {where}: {exc}") from exc
+
+
+@dataclass
+class _Declared:
+    entity: Any
+
+    def close(self) -> None:
+        entity, self.entity = self.entity, None
+        if entity is not None:
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass  # the session is already closed
+
+
+class ZenohBus:
+    """A Bus over one Zenoh session (client of a router by default)."""
+
+    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
+        self.session = session
+        self.loop = loop
+        self.stats = BusStats()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list[_Declared] = []
+        self._lock = threading.Lock()
+        self._closed = False
+
+    @classmethod
+    async def connect(cls, endpoints: Sequence[str] = (DEFAULT_ENDPOINT,), mode: str = "client") -> ZenohBus:
+        session = await asyncio.to_thread(open_session, mode, endpoints)
+        return cls(session, asyncio.get_running_loop())
+
+    # -- pub/sub ----------------------------------------------------------------------------
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._publishers.get(key)
+        if pub is None:
+            topic = topic_for(key)
+            reliable = topic.reliable if topic else True
+            pub = self.session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
+            )
+            self._publishers[key] = pub
+        return pub
+
+    async def publish(self, key: str, message: Message) -> None:
+        self._publisher(key).put(encode(message))
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        """Put arbitrary bytes on a key (tests of the validation edge)."""
+        self._publisher(key).put(payload)
+
+    def _enqueue(self, queue: asyncio.Queue[Any], item: Any) -> None:
+        try:
+            queue.put_nowait(item)
+        except asyncio.QueueFull:
+            self.stats.overflow += 1
+
+    def subscribe(self, *patterns: str) -> Subscription:
+        declared = [_Declared(None) for _ in patterns]
+        sub = Subscription(patterns, lambda: [d.close() for d in declared] and None)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            try:
+                message = decode(key, sample.payload.to_bytes())
+            except InvalidMessage as exc:
+                self.loop.call_soon_threadsafe(count_invalid, self.stats, key, exc)
+                return
+            if not self.loop.is_closed():
+                self.loop.call_soon_threadsafe(self._enqueue, sub.queue, Sample(key, message))
+
+        for pattern, handle in zip(patterns, declared, strict=True):
+            handle.entity = self.session.declare_subscriber(pattern, on_sample)
+            self._declared.append(handle)
+        return sub
+
+    # -- queries ----------------------------------------------------------------------------
+    def serve(self, pattern: str, handler: QueryHandler) -> _Declared:
+        """A queryable whose handler runs on the service's loop (single-threaded state)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            key = str(query.key_expr)
+            topic = topic_for(key)
+            try:
+                if topic is None or topic.reply is None:
+                    raise InvalidMessage(f"{key}: no query is registered for this key")
+                payload = query.payload.to_bytes() if query.payload is not None else b"{}"
+                request = decode_as(topic.model, payload, key)
+                future = asyncio.run_coroutine_threadsafe(handler(key, request), self.loop)
+                reply = future.result(timeout=10.0)
+                if reply is not None:
+                    query.reply(key, encode(reply))
+            except InvalidMessage as exc:
+                self.loop.call_soon_threadsafe(count_invalid, self.stats, key, exc)
+                query.reply_err(str(exc).encode())
+            except (FutureTimeout, RuntimeError) as exc:
+                query.reply_err(f"{key}: handler failed: {exc!r}".encode())
+            finally:
+                query.drop()
+
+        declared = _Declared(self.session.declare_queryable(pattern, on_query))
+        self._declared.append(declared)
+        return declared
+
+    async def query(self, key: str, request: Message, timeout: float = 5.0) -> list[Message]:
+        topic = topic_for(key)
+        if topic is None or topic.reply is None:
+            raise BusError(f"{key}: no query is registered for this key")
+        reply_model = topic.reply
+
+        def run() -> list[Message]:
+            out: list[Message] = []
+            for reply in self.session.get(key, payload=encode(request), timeout=timeout):
+                if reply.ok is None:
+                    continue
+                try:
+                    out.append(decode_as(reply_model, reply.ok.payload.to_bytes(), key))
+                except InvalidMessage as exc:
+                    self.loop.call_soon_threadsafe(count_invalid, self.stats, key, exc)
+            return out
+
+        return await asyncio.to_thread(run)
+
+    # -- presence ---------------------------------------------------------------------------
+    def token(self, key: str) -> _Declared:
+        declared = _Declared(self.session.liveliness().declare_token(key))
+        self._declared.append(declared)
+        return declared
+
+    def watch_presence(self, pattern: str) -> PresenceWatch:
+        declared = _Declared(None)
+        watch = PresenceWatch(declared.close)
+
+        def on_change(sample: zenoh.Sample) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            if not self.loop.is_closed():
+                self.loop.call_soon_threadsafe(watch.queue.put_nowait, Presence(str(sample.key_expr), alive))
+
+        declared.entity = self.session.liveliness().declare_subscriber(pattern, on_change, history=True)
+        self._declared.append(declared)
+        return watch
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for declared in self._declared:
+            declared.close()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        await asyncio.to_thread(self.session.close)
+
+
+def run_router(listen: Sequence[str] = (DEFAULT_ENDPOINT,), stop: threading.Event | None = None) -> None:
+    """A Zenoh router (no zenohd exists here: a Python session in router mode is a real one)."""
+    session = open_session("router", listen=listen)
+    try:
+        (stop or threading.Event()).wait()
+    finally:
+        session.close()

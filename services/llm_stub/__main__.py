@@ -1,0 +1,3 @@
+from services.llm_stub.server import main
+
+main()

@@ -1,0 +1,66 @@
+"""Running the stub server: `serve` (blocking, for the CLI and `python -m services.llm_stub`) and
+`background_server` (a thread on a free loopback port, for tests and in-process distributed runs)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+
+import uvicorn
+
+from services.llm_stub.app import create_app
+from services.llm_stub.settings import StubServerSettings
+
+
+def _config(settings: StubServerSettings, graceful_s: int | None) -> uvicorn.Config:
+    return uvicorn.Config(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level="warning",
+        lifespan="off",
+        timeout_graceful_shutdown=graceful_s,
+    )
+
+
+def serve(settings: StubServerSettings) -> None:
+    """Serve the stub on settings.host:settings.port until interrupted (Ctrl-C / SIGTERM)."""
+    uvicorn.Server(_config(settings, graceful_s=5)).run()
+
+
+@contextmanager
+def background_server(settings: StubServerSettings, *, start_timeout_s: float = 10.0) -> Iterator[str]:
+    """Run the stub in a daemon thread and yield its base URL (`http://host:port/v1`).
+
+    With settings.port = 0 a free port is picked. On exit the server stops accepting, in-flight
+    requests get at most a second to finish, and the thread is joined.
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((settings.host, settings.port))
+    host, port = sock.getsockname()[:2]
+    server = uvicorn.Server(_config(settings, graceful_s=1))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="llm-stub", daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + start_timeout_s
+        while not server.started:
+            if not thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"stub LLM server on {host}:{port} did not start")
+            time.sleep(0.01)
+        yield f"http://{host}:{port}/v1"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=start_timeout_s)
+        sock.close()
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """`python -m services.llm_stub [--port 8001 --seed 3 --http_500 0.2 ...]`; every option
+    also reads from its STUB_* environment variable."""
+    settings = StubServerSettings(_cli_parse_args=list(argv) if argv is not None else True)  # type: ignore[call-arg]
+    print(f"stub LLM serving http://{settings.host}:{settings.port}/v1", flush=True)
+    serve(settings)

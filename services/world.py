@@ -1,0 +1,243 @@
+"""The world service: owns poses, ticks and rounds; runs the lock-step and round protocols.
+
+Per tick it sends every robot that needs one a Step (its previous transition, and its next
+observation while it is active), waits for every reply, then executes the actions in roster order.
+Robots are independent in the world, so this equals the in-process loop action for action. A
+robot whose liveliness token disappears ends the run with a clear failure instead of a hang.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from dataclasses import dataclass, field
+
+from contracts import keys
+from contracts import messages as m
+from contracts.messages import Message
+
+from services.bus import Bus, Sample, Subscription
+from shared.config import ExperimentConfig
+from shared.policy import Action, Policy
+from shared.robot import start_pose
+from shared.rollout import Rollout
+from shared.wire import observation_msg, outcome_msg, policy_of, transition_msg
+
+log = logging.getLogger("crossllm.world")
+LOST = "!lost"  # sentinel key pushed into the world's queues when a participant disappears
+
+
+class RunFailed(RuntimeError):
+    """The run cannot go on (a participant vanished or stopped answering)."""
+
+
+@dataclass
+class WorldTimeouts:
+    join_s: float = 120.0  # robots, board and metrics to appear
+    step_s: float = 60.0  # one tick's replies
+    boundary_s: float = 1800.0  # one LLM boundary (real models can be slow)
+    board_s: float = 60.0
+
+
+@dataclass
+class WorldService:
+    bus: Bus
+    cfg: ExperimentConfig
+    run_id: str
+    timeouts: WorldTimeouts = field(default_factory=WorldTimeouts)
+    config_doc: dict[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.order = [slot.robot_id for slot in self.cfg.robots]
+        self.slots = {rid: i for i, rid in enumerate(self.order)}
+        self.claims: dict[str, int] = {}  # instance id -> slot
+        self.alive: set[str] = set()
+        self.running = False
+        self.policies: dict[str, Policy] = {}
+        self._waiting: list[Subscription] = []
+        self._joined = asyncio.Event()
+
+    # -- queries ----------------------------------------------------------------------------
+    async def _on_config(self, key: str, request: Message) -> Message:
+        return m.ConfigReply(run_id=self.run_id, config=dict(self.config_doc))
+
+    async def _on_claim(self, key: str, request: Message) -> Message:
+        assert isinstance(request, m.SlotClaim)
+        iid = request.instance_id
+        if iid in self.claims:
+            slot = self.claims[iid]
+            return m.SlotAssignment(instance_id=iid, granted=True, slot=slot, robot_id=self.order[slot])
+        taken = set(self.claims.values())
+        if request.slot is not None:
+            if not 0 <= request.slot < len(self.order):
+                return m.SlotAssignment(
+                    instance_id=iid, granted=False, reason=f"slot {request.slot} is outside the roster 0..{len(self.order) - 1}"
+                )
+            if request.slot in taken:
+                return m.SlotAssignment(instance_id=iid, granted=False, reason=f"slot {request.slot} is taken")
+            slot = request.slot
+        else:
+            free = [i for i in range(len(self.order)) if i not in taken]
+            if not free:
+                return m.SlotAssignment(instance_id=iid, granted=False, reason="every roster slot is taken")
+            slot = free[0]
+        self.claims[iid] = slot
+        log.info("slot %d (%s) claimed by %s", slot, self.order[slot], iid)
+        return m.SlotAssignment(instance_id=iid, granted=True, slot=slot, robot_id=self.order[slot])
+
+    # -- presence ---------------------------------------------------------------------------
+    def _required(self) -> set[str]:
+        robots = {keys.alive(self.run_id, "robot", rid) for rid in self.order}
+        return robots | {keys.alive(self.run_id, "board"), keys.alive(self.run_id, "metrics")}
+
+    async def _watch_presence(self) -> None:
+        watch = self.bus.watch_presence(keys.alive_all(self.run_id))
+        required = self._required()
+        try:
+            while True:
+                change = await watch.get()
+                if change.alive:
+                    self.alive.add(change.key)
+                    if required <= self.alive:
+                        self._joined.set()
+                    continue
+                self.alive.discard(change.key)
+                if self.running and change.key in required:
+                    who = change.key.rsplit("/alive/", 1)[-1]
+                    status = m.RunStatus(phase="failed", message=f"{who} disappeared")
+                    for sub in self._waiting:
+                        sub.queue.put_nowait(Sample(LOST, status))
+        finally:
+            watch.close()
+
+    async def _next(self, sub: Subscription, timeout: float, what: str) -> Sample:
+        try:
+            sample = await sub.get(timeout)
+        except TimeoutError:
+            raise RunFailed(f"no {what} within {timeout:.0f} s") from None
+        if sample.key == LOST:
+            assert isinstance(sample.message, m.RunStatus)
+            raise RunFailed(f"{sample.message.message} while waiting for {what}")
+        return sample
+
+    async def _status(self, phase: str, round_index: int = 0, message: str = "") -> None:
+        await self.bus.publish(keys.world_status(self.run_id), m.RunStatus(phase=phase, round=round_index, message=message))  # type: ignore[arg-type]
+
+    # -- protocol ---------------------------------------------------------------------------
+    async def _collect_policies(self, sub: Subscription, round_index: int) -> None:
+        waiting = set(self.order)
+        while waiting:
+            sample = await self._next(sub, self.timeouts.boundary_s, f"policies for round {round_index} from {sorted(waiting)}")
+            msg = sample.message
+            if isinstance(msg, m.PolicyReady) and msg.round == round_index and msg.robot_id in waiting:
+                self.policies[msg.robot_id] = policy_of(msg.policy)
+                waiting.discard(msg.robot_id)
+
+    async def _run_round(self, k: int, actions: Subscription) -> Rollout:
+        cfg = self.cfg
+        rollout = Rollout(cfg.world_spec, cfg.goal, cfg.max_ticks, k, [(s.robot_id, start_pose(cfg, s)) for s in cfg.robots])
+        pending: dict[str, m.TransitionMsg] = {}
+        while True:
+            asks: list[tuple[str, m.ObservationMsg | None]] = []
+            for rid in self.order:
+                if rollout.outcome(rid) is None and not rollout.settle_if_on_goal(rid):
+                    asks.append((rid, observation_msg(rollout.observe(rid))))
+                elif rid in pending:
+                    asks.append((rid, None))
+            if not asks:
+                return rollout
+            tick = rollout.ticks
+            for rid, obs in asks:
+                step = m.Step(round=k, tick=tick, observation=obs, previous=pending.pop(rid, None))
+                await self.bus.publish(keys.robot_step(self.run_id, rid), step)
+            chosen: dict[str, Action] = {}
+            expected = {rid for rid, _ in asks}
+            while expected:
+                sample = await self._next(actions, self.timeouts.step_s, f"round {k} tick {tick} actions from {sorted(expected)}")
+                msg = sample.message
+                rid = sample.key.split("/")[-2]
+                if not isinstance(msg, m.ActionMsg) or (msg.round, msg.tick) != (k, tick) or rid not in expected:
+                    continue
+                expected.discard(rid)
+                if msg.action is not None:
+                    chosen[rid] = Action(msg.action)
+            acted = [(rid, obs) for rid, obs in asks if obs is not None]
+            for rid, _ in acted:
+                if rid not in chosen:
+                    raise RunFailed(f"{rid} acknowledged round {k} tick {tick} without an action")
+                pending[rid] = transition_msg(rollout.step(rid, chosen[rid], self.policies[rid]))
+            if acted:
+                await self._progress(rollout, chosen)
+                rollout.advance_tick()
+
+    async def _progress(self, rollout: Rollout, chosen: dict[str, Action]) -> None:
+        robots = []
+        for rid in self.order:
+            obs = rollout.observe(rid)
+            action = chosen.get(rid)
+            robots.append(
+                m.RobotProgress(
+                    robot_id=rid, x=obs.pose.x, y=obs.pose.y, distance=obs.distance,
+                    action=action.value if action else None, done=rollout.outcome(rid) is not None,
+                )
+            )  # fmt: skip
+        await self.bus.publish(keys.telemetry_progress(self.run_id), m.TickProgress(round=rollout.round, tick=rollout.ticks, robots=robots))
+
+    async def run(self) -> None:
+        """The whole experiment; raises RunFailed with a clear message when it cannot finish."""
+        rid = self.run_id
+        served = [self.bus.serve(keys.world_config(rid), self._on_config), self.bus.serve(keys.world_claim(rid), self._on_claim)]
+        actions = self.bus.subscribe(f"{keys.prefix(rid)}/robot/*/action")
+        policies = self.bus.subscribe(f"{keys.prefix(rid)}/robot/*/policy")
+        boards = self.bus.subscribe(keys.board_round(rid))
+        self._waiting = [actions, policies, boards]
+        presence = asyncio.create_task(self._watch_presence())
+        try:
+            await self._wait_for_participants()
+            self.running = True
+            await self._status("running", 0, "initialisation boundary")
+            await self.bus.publish(keys.world_boundary(rid), m.BoundaryStart(policy_round=1))
+            await self._collect_policies(policies, 1)
+            for k in range(1, self.cfg.rounds + 1):
+                await self._status("running", k)
+                rollout = self._run_round(k, actions)
+                finished = await rollout
+                outcomes = []
+                for robot_id in self.order:
+                    outcome = finished.outcome(robot_id)
+                    assert outcome is not None
+                    outcomes.append(outcome_msg(outcome))
+                await self.bus.publish(keys.world_round_end(rid), m.RoundEnd(round=k, outcomes=outcomes))
+                await self._await_board(boards, k)
+                if k < self.cfg.rounds:
+                    await self._collect_policies(policies, k + 1)
+            self.running = False
+            await self._status("done", self.cfg.rounds, "all rounds complete")
+        except RunFailed as exc:
+            self.running = False
+            await self._status("failed", 0, str(exc))
+            raise
+        finally:
+            presence.cancel()
+            for sub in self._waiting:
+                sub.close()
+            for handle in served:
+                handle.close()
+
+    async def _wait_for_participants(self) -> None:
+        deadline = asyncio.get_running_loop().time() + self.timeouts.join_s
+        while not self._joined.is_set():
+            missing = sorted(k.rsplit("/alive/", 1)[-1] for k in self._required() - self.alive)
+            await self._status("waiting", 0, f"waiting for {', '.join(missing)}")
+            if asyncio.get_running_loop().time() > deadline:
+                raise RunFailed(f"participants missing after {self.timeouts.join_s:.0f} s: {', '.join(missing)}")
+            try:
+                await asyncio.wait_for(self._joined.wait(), 1.0)
+            except TimeoutError:
+                pass
+
+    async def _await_board(self, boards: Subscription, k: int) -> None:
+        while True:
+            sample = await self._next(boards, self.timeouts.board_s, f"board of round {k}")
+            if isinstance(sample.message, m.BoardMsg) and sample.message.round == k:
+                return

@@ -1,0 +1,144 @@
+"""Core objects <-> contract messages. Pure conversions; the round trips are exact.
+
+Floats travel as JSON numbers with round-trip precision, so a distributed run rebuilds exactly
+the objects (and prompts) an in-process run has.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict
+from typing import Any
+
+from contracts import messages as m
+
+from shared.board import BestRecord, Board, RoundSummary
+from shared.controllers import Choice
+from shared.policy import Action, Policy, policy_from_dict
+from shared.rollout import Observation, Outcome, Transition
+from shared.world import Pose
+
+
+def policy_msg(policy: Policy | Mapping[str, Any]) -> m.PolicyFields:
+    data = policy.as_dict() if isinstance(policy, Policy) else dict(policy)
+    return m.PolicyFields.model_validate(data)
+
+
+def policy_of(msg: m.PolicyFields) -> Policy:
+    return policy_from_dict(msg.model_dump(exclude={"schema_version"}))
+
+
+def _policy_dict(msg: m.PolicyFields) -> dict[str, Any]:
+    return msg.model_dump(exclude={"schema_version"})
+
+
+def observation_msg(obs: Observation) -> m.ObservationMsg:
+    p = obs.pose
+    return m.ObservationMsg(x=p.x, y=p.y, heading=p.heading, distance=obs.distance, angle_error=obs.angle_error)
+
+
+def observation_of(msg: m.ObservationMsg, robot_id: str, round_index: int, tick: int) -> Observation:
+    return Observation(robot_id, round_index, tick, Pose(msg.x, msg.y, msg.heading), msg.distance, msg.angle_error)
+
+
+def transition_msg(t: Transition) -> m.TransitionMsg:
+    return m.TransitionMsg(
+        action=t.action.value,
+        turn_deg=t.turn_deg,
+        forward=t.forward,
+        x_next=t.after.x,
+        y_next=t.after.y,
+        heading_next=t.after.heading,
+        distance_next=t.distance_next,
+        angle_error_next=t.angle_error_next,
+        on_goal_next=t.on_goal_next,
+        timeout_next=t.timeout_next,
+    )
+
+
+def transition_of(msg: m.TransitionMsg, before: Observation) -> Transition:
+    return Transition(
+        before=before,
+        action=Action(msg.action),
+        turn_deg=msg.turn_deg,
+        forward=msg.forward,
+        after=Pose(msg.x_next, msg.y_next, msg.heading_next),
+        distance_next=msg.distance_next,
+        angle_error_next=msg.angle_error_next,
+        on_goal_next=msg.on_goal_next,
+        timeout_next=msg.timeout_next,
+    )
+
+
+def action_msg(round_index: int, tick: int, choice: Choice | None) -> m.ActionMsg:
+    if choice is None:
+        return m.ActionMsg(round=round_index, tick=tick, action=None)
+    return m.ActionMsg(
+        round=round_index,
+        tick=tick,
+        action=choice.action.value,
+        llm_action=choice.llm_action.value,
+        epsilon=choice.epsilon,
+    )
+
+
+def choice_of(msg: m.ActionMsg) -> Choice:
+    if msg.action is None or msg.llm_action is None:
+        raise ValueError(f"round {msg.round} tick {msg.tick}: an acknowledgement carries no action")
+    return Choice(Action(msg.action), Action(msg.llm_action), msg.epsilon)
+
+
+def outcome_msg(o: Outcome) -> m.OutcomeMsg:
+    p = o.final_pose
+    return m.OutcomeMsg(
+        robot_id=o.robot_id,
+        success=o.success,
+        finish_tick=o.finish_tick,
+        final_x=p.x,
+        final_y=p.y,
+        final_heading=p.heading,
+        final_distance=o.final_distance,
+    )
+
+
+def outcome_of(msg: m.OutcomeMsg) -> Outcome:
+    pose = Pose(msg.final_x, msg.final_y, msg.final_heading)
+    return Outcome(msg.robot_id, msg.success, msg.finish_tick, pose, msg.final_distance)
+
+
+def best_msg(best: BestRecord | None) -> m.BestRecordMsg | None:
+    if best is None:
+        return None
+    return m.BestRecordMsg(
+        robot_id=best.robot_id, round=best.round, finish_tick=best.finish_tick, policy=policy_msg(best.policy)
+    )
+
+
+def best_of(msg: m.BestRecordMsg | None) -> BestRecord | None:
+    if msg is None:
+        return None
+    return BestRecord(msg.robot_id, msg.round, msg.finish_tick, _policy_dict(msg.policy))
+
+
+def summary_msg(slot: int, s: RoundSummary) -> m.RoundSummaryMsg:
+    data = asdict(s)
+    data["policy"] = policy_msg(s.policy)
+    data["best"] = best_msg(s.best)
+    return m.RoundSummaryMsg(slot=slot, **data)
+
+
+def summary_of(msg: m.RoundSummaryMsg) -> RoundSummary:
+    data = msg.model_dump(exclude={"schema_version", "slot", "policy", "best"})
+    return RoundSummary(**data, policy=_policy_dict(msg.policy), best=best_of(msg.best))
+
+
+def board_msg(board: Board, slots: Mapping[str, int]) -> m.BoardMsg:
+    return m.BoardMsg(
+        round=board.round,
+        entries=[summary_msg(slots[e.robot_id], e) for e in board.entries],
+        best_shared=best_msg(board.best_shared),
+    )
+
+
+def board_of(msg: m.BoardMsg) -> Board:
+    return Board(msg.round, tuple(summary_of(e) for e in msg.entries), best_of(msg.best_shared))
