@@ -12,7 +12,10 @@ from typing import Any
 import click
 import orjson
 
+from services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from services.launcher import LaunchFailed, launch_distributed
 from services.run_files import summary_document, write_run
+from services.serve import serve_board, serve_metrics, serve_robot, serve_router, serve_world, setup_logging
 from shared.board import RoundSummary
 from shared.config import (
     PAPER_CONFIGS,
@@ -94,7 +97,15 @@ _set_option = click.option(
 )
 @click.option("--run-id", help="Run id recorded in every export [<config>-s<seed>-<time>].")
 @click.option(
-    "--in-process", is_flag=True, help="Run every component in this process (currently the only mode)."
+    "--in-process", is_flag=True, help="Run everything in this process instead of as services over Zenoh."
+)
+@click.option(
+    "--robots",
+    type=click.IntRange(min=1, max=64),
+    help="N robots: starts at the paper's distance, models cycled.",
+)
+@click.option(
+    "--endpoint", default=DEFAULT_ENDPOINT, show_default=True, help="Zenoh router (started if none listens)."
 )
 @click.option("--stub-faults", help="Stub LLM fault mix, e.g. 'garbage=0.1,python_dict=0.2' or 'all=0.05'.")
 @_file_option
@@ -108,13 +119,22 @@ def run(
     out: Path | None,
     run_id: str | None,
     in_process: bool,
+    robots: int | None,
+    endpoint: str,
     stub_faults: str | None,
     config_file: Path | None,
     sets: tuple[str, ...],
     quiet: bool,
 ) -> None:
     """Run one configuration (or C1-C4 with --config all) and write its exports."""
-    flags = {"rounds": rounds, "max_ticks": max_ticks, "seed": seed, "llm.stub_faults": stub_faults}
+    flags: dict[str, Any] = {
+        "rounds": rounds,
+        "max_ticks": max_ticks,
+        "seed": seed,
+        "llm.stub_faults": stub_faults,
+    }
+    if robots is not None:
+        flags["roster"] = [slot.model_dump(mode="json") for slot in generated_roster(robots)]
     try:
         configs = build_configs(config, config_file, sets, flags)
         writers = [make_writer(cfg) for cfg in configs]
@@ -131,8 +151,15 @@ def run(
         rid = f"{base_id}-{cfg.config}" if several else base_id
         target = out_dir / cfg.config if several else out_dir
         started = time.perf_counter()
-        result = run_experiment(cfg, writer, rid, _progress_printer(cfg.config, cfg.rounds, quiet))
-        summaries[cfg.config] = write_run(target, result)
+        if in_process:
+            result = run_experiment(cfg, writer, rid, _progress_printer(cfg.config, cfg.rounds, quiet))
+            summaries[cfg.config] = write_run(target, result)
+        else:
+            try:
+                summaries[cfg.config] = launch_distributed(cfg, rid, target, endpoint)
+            except LaunchFailed as exc:
+                click.echo(f"crossllm: {cfg.config} failed: {exc}", err=True)
+                sys.exit(1)
         s = summaries[cfg.config]
         click.echo(
             f"{cfg.config}: {s['successes']}/{s['records']} successes, median {s['median']}, "
@@ -167,6 +194,115 @@ def show_config(config: str, config_file: Path | None, sets: tuple[str, ...]) ->
         data = cfg.model_dump(mode="json")
         data["roster"] = [slot.model_dump(mode="json") for slot in cfg.robots]
         click.echo(orjson.dumps(data, option=orjson.OPT_INDENT_2).decode())
+
+
+@main.group()
+def serve() -> None:
+    """Run one service alone (what docker compose and Kubernetes call)."""
+
+
+_run_id_option = click.option(
+    "--run-id", envvar="CROSSLLM_RUN_ID", required=True, help="Experiment id [CROSSLLM_RUN_ID]."
+)
+_connect_option = click.option(
+    "--connect", envvar="ZENOH_CONNECT", default=DEFAULT_ENDPOINT, show_default=True,
+    help="Zenoh router endpoint(s), comma-separated [ZENOH_CONNECT].",
+)  # fmt: skip
+_log_option = click.option("--log-level", envvar="CROSSLLM_LOG_LEVEL", default="INFO", show_default=True)
+
+
+def _endpoints(connect: str) -> list[str]:
+    return [e.strip() for e in connect.split(",") if e.strip()]
+
+
+@serve.command("world")
+@_run_id_option
+@_connect_option
+@_log_option
+@click.option("--config", "config", envvar="CROSSLLM_CONFIG", default=None, help="Preset [CROSSLLM_CONFIG].")
+@click.option("--config-file", envvar="CROSSLLM_CONFIG_FILE", type=click.Path(path_type=Path, dir_okay=False),
+              help="TOML/JSON configuration [CROSSLLM_CONFIG_FILE].")  # fmt: skip
+@_set_option
+@click.option("--join-timeout", envvar="CROSSLLM_JOIN_TIMEOUT", type=float, default=120.0, show_default=True)
+def serve_world_cmd(run_id: str, connect: str, log_level: str, config: str | None, config_file: Path | None,
+                    sets: tuple[str, ...], join_timeout: float) -> None:  # fmt: skip
+    """The world: owns poses, ticks and rounds; waits for its roster."""
+    setup_logging(log_level)
+    try:
+        file_values = load_config_file(config_file) if config_file else {}
+        cfg = resolve_config(
+            config, file_values, [parse_override(x) for x in sets], where=str(config_file or "command line")
+        )
+    except ConfigError as exc:
+        _fail(str(exc))
+        return
+    sys.exit(serve_world(cfg, run_id, _endpoints(connect), join_timeout))
+
+
+@serve.command("robot")
+@_run_id_option
+@_connect_option
+@_log_option
+@click.option("--slot", envvar="ROBOT_SLOT", type=click.IntRange(min=0), default=None,
+              help="Pin a roster slot [ROBOT_SLOT]; default: claim any free slot.")  # fmt: skip
+@click.option(
+    "--checkpoint-dir",
+    envvar="CHECKPOINT_DIR",
+    type=click.Path(path_type=Path, file_okay=False),
+    default=None,
+)
+@click.option(
+    "--stub-url",
+    envvar="LLM_STUB_URL",
+    default=None,
+    help="HTTP stub LLM base URL for the stub backend [LLM_STUB_URL].",
+)
+def serve_robot_cmd(run_id: str, connect: str, log_level: str, slot: int | None, checkpoint_dir: Path | None,
+                    stub_url: str | None) -> None:  # fmt: skip
+    """One robot: UCB1, its controller, its own LLM client."""
+    setup_logging(log_level)
+    sys.exit(serve_robot(run_id, _endpoints(connect), slot, checkpoint_dir, stub_url))
+
+
+@serve.command("board")
+@_run_id_option
+@_connect_option
+@_log_option
+def serve_board_cmd(run_id: str, connect: str, log_level: str) -> None:
+    """The shared board: collects round summaries, publishes B^k, answers history queries."""
+    setup_logging(log_level)
+    sys.exit(serve_board(run_id, _endpoints(connect)))
+
+
+@serve.command("metrics")
+@_run_id_option
+@_connect_option
+@_log_option
+@click.option(
+    "--out", envvar="CROSSLLM_OUT_DIR", type=click.Path(path_type=Path, file_okay=False), required=True
+)
+def serve_metrics_cmd(run_id: str, connect: str, log_level: str, out: Path) -> None:
+    """Metrics: stores every row in SQLite and writes the run directory."""
+    setup_logging(log_level)
+    sys.exit(serve_metrics(run_id, _endpoints(connect), out))
+
+
+@serve.command("router")
+@click.option("--listen", envvar="ZENOH_LISTEN", default=DEFAULT_ENDPOINT, show_default=True)
+@_log_option
+def serve_router_cmd(listen: str, log_level: str) -> None:
+    """A Zenoh router (a Python session in router mode)."""
+    setup_logging(log_level)
+    sys.exit(serve_router(_endpoints(listen)))
+
+
+@serve.command("llm-stub", context_settings={"ignore_unknown_options": True})
+@click.argument("args", nargs=-1, type=click.UNPROCESSED)
+def serve_llm_stub_cmd(args: tuple[str, ...]) -> None:
+    """The OpenAI-compatible HTTP stub LLM (settings from STUB_* variables or flags)."""
+    from services.llm_stub import main as stub_main
+
+    stub_main(list(args))
 
 
 @main.command()

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from shared.config import ExperimentConfig
 from shared.experiment import RunResult
 from shared.exports import RECORD_COLUMNS, TICK_COLUMNS, render_csv, render_json, render_jsonl
 
@@ -18,12 +19,12 @@ EXPORT_FILES = (
 )
 
 
-def resolved_config(result: RunResult) -> dict[str, Any]:
+def resolved_config_dict(cfg: ExperimentConfig, run_id: str | None = None) -> dict[str, Any]:
     """config.json: the fully resolved configuration, roster included even when defaulted."""
-    cfg = result.config
     data = cfg.model_dump(mode="json")
     data["roster"] = [slot.model_dump(mode="json") for slot in cfg.robots]
-    data["run_id"] = result.run_id
+    if run_id is not None:
+        data["run_id"] = run_id
     return data
 
 
@@ -42,5 +43,5 @@ def write_run(out_dir: Path, result: RunResult) -> dict[str, Any]:
     (out_dir / "llm_transcripts.jsonl").write_bytes(render_jsonl(result.transcripts))
     doc = summary_document(result.run_id, result.config.seed, {result.config.config: summary})
     (out_dir / "summary.json").write_bytes(render_json(doc))
-    (out_dir / "config.json").write_bytes(render_json(resolved_config(result)))
+    (out_dir / "config.json").write_bytes(render_json(resolved_config_dict(result.config, result.run_id)))
     return summary

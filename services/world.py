@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from contracts import keys
 from contracts import messages as m
 from contracts.messages import Message
-
 from services.bus import Bus, Sample, Subscription
 from shared.config import ExperimentConfig
 from shared.policy import Action, Policy
@@ -71,10 +70,14 @@ class WorldService:
         if request.slot is not None:
             if not 0 <= request.slot < len(self.order):
                 return m.SlotAssignment(
-                    instance_id=iid, granted=False, reason=f"slot {request.slot} is outside the roster 0..{len(self.order) - 1}"
+                    instance_id=iid,
+                    granted=False,
+                    reason=f"slot {request.slot} is outside the roster 0..{len(self.order) - 1}",
                 )
             if request.slot in taken:
-                return m.SlotAssignment(instance_id=iid, granted=False, reason=f"slot {request.slot} is taken")
+                return m.SlotAssignment(
+                    instance_id=iid, granted=False, reason=f"slot {request.slot} is taken"
+                )
             slot = request.slot
         else:
             free = [i for i in range(len(self.order)) if i not in taken]
@@ -121,13 +124,17 @@ class WorldService:
         return sample
 
     async def _status(self, phase: str, round_index: int = 0, message: str = "") -> None:
-        await self.bus.publish(keys.world_status(self.run_id), m.RunStatus(phase=phase, round=round_index, message=message))  # type: ignore[arg-type]
+        await self.bus.publish(
+            keys.world_status(self.run_id), m.RunStatus(phase=phase, round=round_index, message=message)
+        )  # type: ignore[arg-type]
 
     # -- protocol ---------------------------------------------------------------------------
     async def _collect_policies(self, sub: Subscription, round_index: int) -> None:
         waiting = set(self.order)
         while waiting:
-            sample = await self._next(sub, self.timeouts.boundary_s, f"policies for round {round_index} from {sorted(waiting)}")
+            sample = await self._next(
+                sub, self.timeouts.boundary_s, f"policies for round {round_index} from {sorted(waiting)}"
+            )
             msg = sample.message
             if isinstance(msg, m.PolicyReady) and msg.round == round_index and msg.robot_id in waiting:
                 self.policies[msg.robot_id] = policy_of(msg.policy)
@@ -135,7 +142,9 @@ class WorldService:
 
     async def _run_round(self, k: int, actions: Subscription) -> Rollout:
         cfg = self.cfg
-        rollout = Rollout(cfg.world_spec, cfg.goal, cfg.max_ticks, k, [(s.robot_id, start_pose(cfg, s)) for s in cfg.robots])
+        rollout = Rollout(
+            cfg.world_spec, cfg.goal, cfg.max_ticks, k, [(s.robot_id, start_pose(cfg, s)) for s in cfg.robots]
+        )
         pending: dict[str, m.TransitionMsg] = {}
         while True:
             asks: list[tuple[str, m.ObservationMsg | None]] = []
@@ -153,10 +162,16 @@ class WorldService:
             chosen: dict[str, Action] = {}
             expected = {rid for rid, _ in asks}
             while expected:
-                sample = await self._next(actions, self.timeouts.step_s, f"round {k} tick {tick} actions from {sorted(expected)}")
+                sample = await self._next(
+                    actions, self.timeouts.step_s, f"round {k} tick {tick} actions from {sorted(expected)}"
+                )
                 msg = sample.message
                 rid = sample.key.split("/")[-2]
-                if not isinstance(msg, m.ActionMsg) or (msg.round, msg.tick) != (k, tick) or rid not in expected:
+                if (
+                    not isinstance(msg, m.ActionMsg)
+                    or (msg.round, msg.tick) != (k, tick)
+                    or rid not in expected
+                ):
                     continue
                 expected.discard(rid)
                 if msg.action is not None:
@@ -181,12 +196,18 @@ class WorldService:
                     action=action.value if action else None, done=rollout.outcome(rid) is not None,
                 )
             )  # fmt: skip
-        await self.bus.publish(keys.telemetry_progress(self.run_id), m.TickProgress(round=rollout.round, tick=rollout.ticks, robots=robots))
+        await self.bus.publish(
+            keys.telemetry_progress(self.run_id),
+            m.TickProgress(round=rollout.round, tick=rollout.ticks, robots=robots),
+        )
 
     async def run(self) -> None:
         """The whole experiment; raises RunFailed with a clear message when it cannot finish."""
         rid = self.run_id
-        served = [self.bus.serve(keys.world_config(rid), self._on_config), self.bus.serve(keys.world_claim(rid), self._on_claim)]
+        served = [
+            self.bus.serve(keys.world_config(rid), self._on_config),
+            self.bus.serve(keys.world_claim(rid), self._on_claim),
+        ]
         actions = self.bus.subscribe(f"{keys.prefix(rid)}/robot/*/action")
         policies = self.bus.subscribe(f"{keys.prefix(rid)}/robot/*/policy")
         boards = self.bus.subscribe(keys.board_round(rid))
@@ -199,6 +220,7 @@ class WorldService:
             await self.bus.publish(keys.world_boundary(rid), m.BoundaryStart(policy_round=1))
             await self._collect_policies(policies, 1)
             for k in range(1, self.cfg.rounds + 1):
+                log.info("round %d starts", k)
                 await self._status("running", k)
                 rollout = self._run_round(k, actions)
                 finished = await rollout
@@ -207,8 +229,10 @@ class WorldService:
                     outcome = finished.outcome(robot_id)
                     assert outcome is not None
                     outcomes.append(outcome_msg(outcome))
+                log.info("round %d rollout done after %d ticks", k, finished.ticks)
                 await self.bus.publish(keys.world_round_end(rid), m.RoundEnd(round=k, outcomes=outcomes))
                 await self._await_board(boards, k)
+                log.info("board %d published", k)
                 if k < self.cfg.rounds:
                     await self._collect_policies(policies, k + 1)
             self.running = False
@@ -230,7 +254,9 @@ class WorldService:
             missing = sorted(k.rsplit("/alive/", 1)[-1] for k in self._required() - self.alive)
             await self._status("waiting", 0, f"waiting for {', '.join(missing)}")
             if asyncio.get_running_loop().time() > deadline:
-                raise RunFailed(f"participants missing after {self.timeouts.join_s:.0f} s: {', '.join(missing)}")
+                raise RunFailed(
+                    f"participants missing after {self.timeouts.join_s:.0f} s: {', '.join(missing)}"
+                )
             try:
                 await asyncio.wait_for(self._joined.wait(), 1.0)
             except TimeoutError:

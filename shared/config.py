@@ -188,6 +188,41 @@ def paper_roster() -> tuple[RobotSlot, ...]:
     )
 
 
+def generated_roster(
+    n: int,
+    goal: tuple[int, int] = PAPER_GOAL,
+    world: WorldConfig | None = None,
+    models: Sequence[str] = PAPER_MODELS,
+) -> tuple[RobotSlot, ...]:
+    """N robots at the paper's start distance around the goal, models cycled (N = 3: the paper's).
+
+    Starts are spread evenly, by arc length, over the part of the circle that lies inside the
+    world, so every robot has the paper's start distance and lower bound L.
+    """
+    if n < 1:
+        raise ConfigError(f"the roster needs at least one robot, got N = {n}")
+    if n == len(PAPER_STARTS) and goal == PAPER_GOAL and world is None:
+        return paper_roster()
+    w = world or WorldConfig()
+    radius = math.hypot(PAPER_STARTS[0][0] - PAPER_GOAL[0], PAPER_STARTS[0][1] - PAPER_GOAL[1])
+    steps = 36000
+    feasible = []
+    for i in range(steps):
+        theta = math.radians(i * 360.0 / steps)
+        x, y = goal[0] + radius * math.sin(theta), goal[1] + radius * math.cos(theta)
+        if w.min <= x <= w.max and w.min <= y <= w.max:
+            feasible.append((round(x, 3), round(y, 3)))
+    if len(feasible) < n:
+        raise ConfigError(
+            f"the world has no room for {n} starts at distance {radius:.2f} from goal {list(goal)}"
+        )
+    picks = [feasible[int((i + 0.5) * len(feasible) / n)] for i in range(n)]
+    return tuple(
+        RobotSlot(robot_id=f"r{i + 1}", start=start, model=models[i % len(models)])
+        for i, start in enumerate(picks)
+    )
+
+
 # SPEC section 6 / paper Table "Controller Configurations": each preset's factor values.
 PRESETS: Mapping[str, Mapping[str, Any]] = {
     "C1": dict(board=False, ucb=False, controller="dqn", state_dim=5, gamma=0.95, loss="mse",

@@ -8,7 +8,7 @@ closes rounds (UCB credit, next advice, best-so-far records, history).
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -18,7 +18,15 @@ from shared.config import ExperimentConfig, RobotSlot
 from shared.controllers import Choice, Controller, Learned, make_controller
 from shared.llm import LlmRequest, LlmResponse
 from shared.parsing import parse_policy_reply
-from shared.policy import ACTIONS, DEFAULT_POLICY, TEXT_FIELDS, Policy, SanitizeReport, sanitize_policy
+from shared.policy import (
+    ACTIONS,
+    DEFAULT_POLICY,
+    TEXT_FIELDS,
+    Policy,
+    SanitizeReport,
+    policy_from_dict,
+    sanitize_policy,
+)
 from shared.prompts import init_messages, refine_messages
 from shared.rollout import Observation, Outcome, Transition
 from shared.ucb import Arm, UcbState, lower_bound_ticks, ucb_credit
@@ -70,6 +78,37 @@ class RobotAgent:
         self.best: BestRecord | None = None
         self._round = 0
         self._actions: Counter[str] = Counter()
+
+    # ---- checkpoints ---------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that persists across rounds (SPEC 5): restoring it continues identically."""
+        return {
+            "robot_id": self.robot_id,
+            "round": self._round,
+            "policy": self.policy.as_dict(),
+            "policy_source": self.policy_source,
+            "texts": dict(self.texts),
+            "current_arm": self.current_arm.value if self.current_arm else None,
+            "next_arm": self.next_arm.value if self.next_arm else None,
+            "ucb": self.ucb.to_dict() if self.ucb else None,
+            "history": list(self.history),
+            "best": asdict(self.best) if self.best else None,
+            "controller": self.controller.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state["robot_id"] != self.robot_id:
+            raise ValueError(f"checkpoint of {state['robot_id']} cannot restore {self.robot_id}")
+        self._round = int(state["round"])
+        self.policy = policy_from_dict(state["policy"])
+        self.policy_source = state["policy_source"]
+        self.texts = dict(state["texts"])
+        self.current_arm = Arm(state["current_arm"]) if state["current_arm"] else None
+        self.next_arm = Arm(state["next_arm"]) if state["next_arm"] else None
+        self.ucb = UcbState.from_dict(state["ucb"]) if state["ucb"] else None
+        self.history = list(state["history"])
+        self.best = BestRecord(**state["best"]) if state["best"] else None
+        self.controller.load_state_dict(state["controller"])
 
     # ---- round-level path -------------------------------------------------------------
     def _common_prompt_args(self) -> dict[str, Any]:

@@ -11,7 +11,6 @@ from dataclasses import asdict
 from typing import Any
 
 from contracts import messages as m
-
 from shared.board import BestRecord, Board, RoundSummary
 from shared.controllers import Choice
 from shared.policy import Action, Policy, policy_from_dict
@@ -34,11 +33,15 @@ def _policy_dict(msg: m.PolicyFields) -> dict[str, Any]:
 
 def observation_msg(obs: Observation) -> m.ObservationMsg:
     p = obs.pose
-    return m.ObservationMsg(x=p.x, y=p.y, heading=p.heading, distance=obs.distance, angle_error=obs.angle_error)
+    return m.ObservationMsg(
+        x=p.x, y=p.y, heading=p.heading, distance=obs.distance, angle_error=obs.angle_error
+    )
 
 
 def observation_of(msg: m.ObservationMsg, robot_id: str, round_index: int, tick: int) -> Observation:
-    return Observation(robot_id, round_index, tick, Pose(msg.x, msg.y, msg.heading), msg.distance, msg.angle_error)
+    return Observation(
+        robot_id, round_index, tick, Pose(msg.x, msg.y, msg.heading), msg.distance, msg.angle_error
+    )
 
 
 def transition_msg(t: Transition) -> m.TransitionMsg:

@@ -49,7 +49,9 @@ class BusStats:
 class Subscription:
     """An async stream of validated samples for one key expression pattern."""
 
-    def __init__(self, patterns: tuple[str, ...], close: Callable[[], None], maxsize: int = QUEUE_SIZE) -> None:
+    def __init__(
+        self, patterns: tuple[str, ...], close: Callable[[], None], maxsize: int = QUEUE_SIZE
+    ) -> None:
         self.patterns = patterns
         self.queue: asyncio.Queue[Sample] = asyncio.Queue(maxsize)
         self._close = close
@@ -98,6 +100,7 @@ class Bus(Protocol):
     def subscribe(self, *patterns: str) -> Subscription:
         """One ordered stream of every sample matching any of the patterns."""
         ...
+
     def serve(self, pattern: str, handler: QueryHandler) -> Closeable: ...
     async def query(self, key: str, request: Message, timeout: float = 5.0) -> list[Message]: ...
     def token(self, key: str) -> Closeable: ...

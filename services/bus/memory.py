@@ -12,8 +12,16 @@ from dataclasses import dataclass, field
 from contracts.keys import matches
 from contracts.messages import Message
 from contracts.registry import InvalidMessage, decode, decode_as, encode, topic_for
-
-from services.bus import BusError, BusStats, Presence, PresenceWatch, QueryHandler, Sample, Subscription, count_invalid
+from services.bus import (
+    BusError,
+    BusStats,
+    Presence,
+    PresenceWatch,
+    QueryHandler,
+    Sample,
+    Subscription,
+    count_invalid,
+)
 
 
 @dataclass

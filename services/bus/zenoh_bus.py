@@ -22,8 +22,16 @@ import zenoh
 
 from contracts.messages import Message
 from contracts.registry import InvalidMessage, decode, decode_as, encode, topic_for
-
-from services.bus import BusError, BusStats, Presence, PresenceWatch, QueryHandler, Sample, Subscription, count_invalid
+from services.bus import (
+    BusError,
+    BusStats,
+    Presence,
+    PresenceWatch,
+    QueryHandler,
+    Sample,
+    Subscription,
+    count_invalid,
+)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -72,9 +80,20 @@ class ZenohBus:
         self._closed = False
 
     @classmethod
-    async def connect(cls, endpoints: Sequence[str] = (DEFAULT_ENDPOINT,), mode: str = "client") -> ZenohBus:
-        session = await asyncio.to_thread(open_session, mode, endpoints)
-        return cls(session, asyncio.get_running_loop())
+    async def connect(
+        cls, endpoints: Sequence[str] = (DEFAULT_ENDPOINT,), mode: str = "client", wait_s: float = 30.0
+    ) -> ZenohBus:
+        """Open a session, retrying while the router is not up yet (compose starts in parallel)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + wait_s
+        while True:
+            try:
+                session = await asyncio.to_thread(open_session, mode, endpoints)
+                return cls(session, loop)
+            except BusError:
+                if loop.time() > deadline:
+                    raise
+                await asyncio.sleep(0.25)
 
     # -- pub/sub ----------------------------------------------------------------------------
     def _publisher(self, key: str) -> zenoh.Publisher:
@@ -84,7 +103,9 @@ class ZenohBus:
             reliable = topic.reliable if topic else True
             pub = self.session.declare_publisher(
                 key,
-                congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
+                congestion_control=zenoh.CongestionControl.BLOCK
+                if reliable
+                else zenoh.CongestionControl.DROP,
                 reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
             )
             self._publishers[key] = pub
@@ -200,6 +221,16 @@ class ZenohBus:
             except zenoh.ZError:
                 pass
         await asyncio.to_thread(self.session.close)
+
+
+def router_reachable(endpoint: str) -> bool:
+    """True when a router already listens there (a client session opens at once, or fails)."""
+    try:
+        session = open_session("client", [endpoint])
+    except BusError:
+        return False
+    session.close()
+    return True
 
 
 def run_router(listen: Sequence[str] = (DEFAULT_ENDPOINT,), stop: threading.Event | None = None) -> None:

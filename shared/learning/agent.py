@@ -16,7 +16,6 @@ from numpy.typing import ArrayLike
 
 from shared.learning.fast import FastLearner
 from shared.learning.network import Array, Learner, LearnerState, init_params
-from shared.learning.reference import ReferenceLearner
 from shared.learning.replay import ReplayBuffer, ReplayState
 from shared.learning.spec import LearnerSpec
 
@@ -49,6 +48,8 @@ class DqnAgent:
         if spec.backend == "fast":
             self.learner = FastLearner(spec, params)
         else:
+            from shared.learning.reference import ReferenceLearner  # torch only when asked for
+
             self.learner = ReferenceLearner(spec, params)
         self.replay = ReplayBuffer(spec.buffer_capacity, spec.state_dim, spec.n_actions)
         self._epsilon = spec.epsilon_start

@@ -1,0 +1,73 @@
+"""The board service: collects the robots' round summaries and publishes B^k once all are in.
+
+It keeps every board of the run and answers `board/history` queries by round.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+from contracts import keys
+from contracts import messages as m
+from contracts.messages import Message
+from services.bus import Bus
+from shared.board import build_board
+from shared.config import ExperimentConfig
+from shared.wire import board_msg, summary_of
+
+log = logging.getLogger("crossllm.board")
+
+
+@dataclass
+class BoardService:
+    bus: Bus
+    run_id: str
+    cfg: ExperimentConfig
+    boards: dict[int, m.BoardMsg] = field(default_factory=dict)
+    _pending: dict[int, dict[str, m.RoundSummaryMsg]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.order = [slot.robot_id for slot in self.cfg.robots]
+
+    async def _on_history(self, key: str, request: Message) -> Message:
+        assert isinstance(request, m.BoardQuery)
+        if request.round is None:
+            return m.BoardHistory(boards=[self.boards[k] for k in sorted(self.boards)])
+        board = self.boards.get(request.round)
+        return m.BoardHistory(boards=[board] if board else [])
+
+    def add(self, summary: m.RoundSummaryMsg) -> m.BoardMsg | None:
+        """Store one summary; B^k once every robot of round k has reported (roster order)."""
+        if summary.robot_id not in self.order or summary.round in self.boards:
+            log.warning("ignored summary of %s for round %d", summary.robot_id, summary.round)
+            return None
+        pending = self._pending.setdefault(summary.round, {})
+        pending[summary.robot_id] = summary
+        if len(pending) < len(self.order):
+            return None
+        core = build_board(summary.round, [summary_of(pending[rid]) for rid in self.order])
+        board = board_msg(core, {rid: i for i, rid in enumerate(self.order)})
+        self.boards[summary.round] = board
+        del self._pending[summary.round]
+        return board
+
+    async def run(self) -> str:
+        rid = self.run_id
+        inbox = self.bus.subscribe(f"{keys.prefix(rid)}/board/summary/*", keys.world_status(rid))
+        served = self.bus.serve(keys.board_history(rid), self._on_history)
+        token = self.bus.token(keys.alive(rid, "board"))
+        try:
+            async for sample in inbox:
+                msg = sample.message
+                if isinstance(msg, m.RoundSummaryMsg):
+                    board = self.add(msg)
+                    if board is not None:
+                        await self.bus.publish(keys.board_round(rid), board)
+                elif isinstance(msg, m.RunStatus) and msg.phase in ("done", "failed"):
+                    return msg.phase
+            return "closed"
+        finally:
+            token.close()
+            served.close()
+            inbox.close()

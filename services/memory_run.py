@@ -1,0 +1,52 @@
+"""Every service of one experiment on one event loop over the in-memory bus.
+
+The same service classes as the distributed run, the same wire format, no network: the
+reference for "the bus changes nothing" and a fast integration harness.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+from services.board import BoardService
+from services.bus.memory import MemoryBus, MemoryHub
+from services.metrics import MetricsService
+from services.robot import RobotService, ThreadedStub
+from services.run_files import resolved_config_dict
+from services.world import WorldService
+from shared.config import ExperimentConfig
+from shared.llm import StubPolicyWriter
+from shared.stub_llm import StubFaults
+
+
+async def run_in_memory(cfg: ExperimentConfig, run_id: str, out_dir: Path) -> dict[str, Any]:
+    hub = MemoryHub()
+    buses: list[MemoryBus] = []
+
+    def bus() -> MemoryBus:
+        buses.append(MemoryBus(hub))
+        return buses[-1]
+
+    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
+    world = WorldService(bus(), cfg, run_id, config_doc=resolved_config_dict(cfg))
+    board = BoardService(bus(), run_id, cfg)
+    metrics = MetricsService(bus(), run_id, cfg, out_dir)
+    robots = [
+        RobotService(
+            bus(), run_id, cfg, i, ThreadedStub(StubPolicyWriter(cfg.seed, faults, cfg.llm.stub_latency_ms))
+        )
+        for i in range(len(cfg.robots))
+    ]
+    tasks = [asyncio.create_task(s.run()) for s in (board, metrics, *robots)]
+    try:
+        await world.run()
+        await asyncio.wait_for(tasks[1], 60.0)
+    finally:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        for b in buses:
+            await b.close()
+    return metrics.summary

@@ -1,0 +1,154 @@
+"""The metrics service: ingests every row the robots publish, stores it in SQLite, writes exports.
+
+Rows are keyed by (round, slot[, tick]) and written with INSERT OR REPLACE, so a replayed message
+never duplicates a record. When all N*K records, tick batches and LLM calls are in, it writes the
+run directory exactly as an in-process run does and announces it.
+"""
+
+from __future__ import annotations
+
+import logging
+import sqlite3
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import orjson
+
+from contracts import keys
+from contracts import messages as m
+from services.bus import Bus
+from services.run_files import write_run
+from shared.config import ExperimentConfig
+from shared.experiment import RunResult
+from shared.exports import LLM_CALL_FIELDS
+from shared.metrics import RoundOutcome
+
+log = logging.getLogger("crossllm.metrics")
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS records (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
+CREATE TABLE IF NOT EXISTS ticks (round INTEGER, tick INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, tick, slot));
+CREATE TABLE IF NOT EXISTS tick_batches (round INTEGER, slot INTEGER, PRIMARY KEY (round, slot));
+CREATE TABLE IF NOT EXISTS llm_calls (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
+"""
+_LLM_EXTRA = ("policy_source", "clamped", "defaulted")
+
+
+def _row(msg: m.Message) -> dict[str, Any]:
+    return msg.model_dump(exclude={"schema_version"})
+
+
+class MetricsStore:
+    """SQLite (the embedded default) holding one run's rows."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.db = sqlite3.connect(str(path))
+        self.db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        self.db.close()
+
+    def add_ticks(self, slot: int, batch: m.TickBatch) -> None:
+        rows = [(r.round, r.tick, slot, orjson.dumps(_row(r))) for r in batch.rows]
+        with self.db:
+            self.db.executemany("INSERT OR REPLACE INTO ticks VALUES (?, ?, ?, ?)", rows)
+            self.db.execute("INSERT OR REPLACE INTO tick_batches VALUES (?, ?)", (batch.round, slot))
+
+    def add_record(self, slot: int, record: m.RecordRow) -> None:
+        with self.db:
+            self.db.execute(
+                "INSERT OR REPLACE INTO records VALUES (?, ?, ?)",
+                (record.round, slot, orjson.dumps(_row(record))),
+            )
+
+    def add_llm_call(self, slot: int, call: m.LlmCallRow) -> None:
+        with self.db:
+            self.db.execute(
+                "INSERT OR REPLACE INTO llm_calls VALUES (?, ?, ?)",
+                (call.round, slot, orjson.dumps(_row(call))),
+            )
+
+    def counts(self) -> dict[str, int]:
+        return {
+            table: int(self.db.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
+            for table in ("records", "tick_batches", "llm_calls", "ticks")
+        }
+
+    def _rows(self, sql: str) -> list[dict[str, Any]]:
+        return [orjson.loads(blob) for (blob,) in self.db.execute(sql)]
+
+    def result(self, cfg: ExperimentConfig, run_id: str) -> RunResult:
+        """The run's rows in the in-process order: by round, then tick, then roster slot."""
+        result = RunResult(cfg, run_id)
+        result.records = self._rows("SELECT row FROM records ORDER BY round, slot")
+        result.ticks = self._rows("SELECT row FROM ticks ORDER BY round, tick, slot")
+        for call in self._rows("SELECT row FROM llm_calls ORDER BY round, slot"):
+            result.llm_calls.append({k: call[k] for k in (*LLM_CALL_FIELDS, *_LLM_EXTRA)})
+            result.transcripts.append(
+                {"robot_id": call["robot_id"], "round": call["round"], "stage": call["stage"],
+                 "messages": call["messages"], "reply": call["reply"]}
+            )  # fmt: skip
+        result.outcomes = [
+            RoundOutcome(r["robot_id"], r["round"], r["success"], r["finish_tick"], r["lower_bound"])
+            for r in result.records
+        ]
+        return result
+
+
+@dataclass
+class MetricsService:
+    bus: Bus
+    run_id: str
+    cfg: ExperimentConfig
+    out_dir: Path
+    db_path: Path | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.slots = {slot.robot_id: i for i, slot in enumerate(self.cfg.robots)}
+        self.expected = len(self.slots) * self.cfg.rounds
+
+    def _complete(self, store: MetricsStore) -> bool:
+        c = store.counts()
+        return c["records"] == c["tick_batches"] == c["llm_calls"] == self.expected
+
+    async def run(self) -> str:
+        rid = self.run_id
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        store = MetricsStore(self.db_path or self.out_dir / "metrics.sqlite")
+        inbox = self.bus.subscribe(f"{keys.prefix(rid)}/telemetry/ticks/*", f"{keys.prefix(rid)}/telemetry/record/*",
+                                   f"{keys.prefix(rid)}/telemetry/llm/*", keys.world_status(rid))  # fmt: skip
+        token = self.bus.token(keys.alive(rid, "metrics"))
+        try:
+            async for sample in inbox:
+                msg = sample.message
+                robot_id = sample.key.rsplit("/", 1)[-1]
+                slot = self.slots.get(robot_id)
+                if isinstance(msg, m.RunStatus):
+                    if msg.phase == "failed":
+                        return "failed"
+                    continue
+                if slot is None:
+                    log.warning("ignored %s from unknown robot %s", type(msg).__name__, robot_id)
+                    continue
+                if isinstance(msg, m.TickBatch):
+                    store.add_ticks(slot, msg)
+                elif isinstance(msg, m.RecordRow):
+                    store.add_record(slot, msg)
+                elif isinstance(msg, m.LlmCallRow):
+                    store.add_llm_call(slot, msg)
+                if self._complete(store):
+                    result = store.result(self.cfg, rid)
+                    self.summary = write_run(self.out_dir, result)
+                    done = m.ExportsWritten(
+                        out_dir=str(self.out_dir), records=len(result.records), ticks=len(result.ticks),
+                        llm_calls=len(result.llm_calls), summary=self.summary,
+                    )  # fmt: skip
+                    await self.bus.publish(keys.metrics_done(rid), done)
+                    return "done"
+            return "closed"
+        finally:
+            token.close()
+            inbox.close()
+            store.close()

@@ -1,0 +1,219 @@
+"""The robot service: one composite robot (UCB1, controller, its own LLM client) per process.
+
+It claims a roster slot from the world (a pinned one with ROBOT_SLOT, else any free one, so
+`docker compose up --scale robot=N` works), announces itself with a liveliness token, and then
+follows the world's lock-step: learn from the previous transition, act on the observation, reply.
+At round boundaries it publishes its summary (to the board) and its rows (to metrics), saves a
+checkpoint, and calls its LLM when the board of a non-final round arrives.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import socket
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from contracts import keys
+from contracts import messages as m
+from services.bus import Bus, BusError
+from services.checkpoint import save_checkpoint
+from shared.config import ConfigError, ExperimentConfig, LlmEndpoint, resolve_config
+from shared.controllers import Choice
+from shared.exports import llm_call_row, record_row, tick_row
+from shared.llm import LlmRequest, LlmResponse, StubPolicyWriter
+from shared.robot import RobotAgent
+from shared.rollout import Observation
+from shared.stub_llm import StubFaults
+from shared.wire import (
+    action_msg,
+    board_of,
+    observation_of,
+    outcome_of,
+    policy_msg,
+    summary_msg,
+    transition_of,
+)
+
+log = logging.getLogger("crossllm.robot")
+
+
+class AsyncWriter(Protocol):
+    async def complete(self, request: LlmRequest) -> LlmResponse: ...
+
+
+@dataclass
+class ThreadedStub:
+    """The pure stub behind the async interface (used when no HTTP stub is configured)."""
+
+    stub: StubPolicyWriter
+
+    async def complete(self, request: LlmRequest) -> LlmResponse:
+        return await asyncio.to_thread(self.stub.complete, request)
+
+
+def make_async_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | None) -> AsyncWriter:
+    """The robot's own LLM client: its slot's endpoint, the HTTP stub, or the in-process stub."""
+    from services.llm_client import HttpPolicyWriter
+
+    slot = cfg.robots[slot_index]
+    endpoint = cfg.endpoint_for(slot) if cfg.llm.backend == "http" else None
+    if endpoint is None and stub_url:
+        endpoint = LlmEndpoint(base_url=stub_url, response_format="none")
+    if endpoint is not None:
+        return HttpPolicyWriter(endpoint, cfg.seed)
+    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
+    return ThreadedStub(StubPolicyWriter(cfg.seed, faults, cfg.llm.stub_latency_ms))
+
+
+async def fetch_config(
+    bus: Bus, run_id: str, requester: str, timeout_s: float = 120.0
+) -> tuple[ExperimentConfig, dict[str, Any]]:
+    """Ask the world for the resolved configuration until it answers."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while True:
+        replies = await bus.query(keys.world_config(run_id), m.ConfigQuery(requester=requester), timeout=2.0)
+        for reply in replies:
+            if isinstance(reply, m.ConfigReply):
+                try:
+                    return resolve_config(file_values=reply.config, where="world configuration"), reply.config
+                except ConfigError as exc:
+                    raise BusError(str(exc)) from exc
+        if asyncio.get_running_loop().time() > deadline:
+            raise BusError(f"no world answered {keys.world_config(run_id)} within {timeout_s:.0f} s")
+        await asyncio.sleep(0.2)
+
+
+async def claim_slot(
+    bus: Bus, run_id: str, instance_id: str, pinned: int | None, timeout_s: float = 60.0
+) -> int:
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while True:
+        replies = await bus.query(
+            keys.world_claim(run_id), m.SlotClaim(instance_id=instance_id, slot=pinned), timeout=2.0
+        )
+        for reply in replies:
+            if isinstance(reply, m.SlotAssignment) and reply.instance_id == instance_id:
+                if not reply.granted or reply.slot is None:
+                    raise BusError(f"slot claim refused: {reply.reason}")
+                return reply.slot
+        if asyncio.get_running_loop().time() > deadline:
+            raise BusError(f"no slot assignment within {timeout_s:.0f} s")
+        await asyncio.sleep(0.2)
+
+
+def instance_name() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+@dataclass
+class RobotService:
+    bus: Bus
+    run_id: str
+    cfg: ExperimentConfig
+    slot: int
+    writer: AsyncWriter
+    checkpoint_dir: Path | None = None
+    agent: RobotAgent = field(init=False)
+    _rows: list[dict[str, Any]] = field(default_factory=list)
+    _last: tuple[Observation, Choice] | None = None
+    _round: int = 0
+
+    def __post_init__(self) -> None:
+        self.agent = RobotAgent(self.cfg, self.slot)
+        self.robot_id = self.agent.robot_id
+
+    async def _boundary(self, request: LlmRequest) -> None:
+        response = await self.writer.complete(request)
+        install = self.agent.install(request, response)
+        row = llm_call_row(install)
+        row["messages"] = list(request.messages)
+        row["reply"] = response.text
+        await self.bus.publish(keys.telemetry_llm(self.run_id, self.robot_id), m.LlmCallRow(**row))
+        ready = m.PolicyReady(
+            robot_id=self.robot_id,
+            round=request.policy_round,
+            policy=policy_msg(install.policy),
+            source=install.source,
+        )
+        await self.bus.publish(keys.robot_policy(self.run_id, self.robot_id), ready)
+        self._checkpoint(f"policy-{request.policy_round:04d}")
+
+    def _checkpoint(self, name: str) -> None:
+        if self.checkpoint_dir is not None:
+            save_checkpoint(
+                self.checkpoint_dir / self.run_id / self.robot_id / f"{name}.ckpt", self.agent.state_dict()
+            )
+
+    async def _step(self, step: m.Step) -> None:
+        if step.round != self._round:
+            self._round = step.round
+            self.agent.begin_round(step.round)
+        if step.previous is not None:
+            if self._last is None:
+                raise BusError(
+                    f"round {step.round} tick {step.tick}: a transition without a preceding action"
+                )
+            before, choice = self._last
+            transition = transition_of(step.previous, before)
+            learned = self.agent.learn(transition)
+            self._rows.append(tick_row(self.run_id, transition, choice, learned))
+            self._last = None
+        reply: Choice | None = None
+        if step.observation is not None:
+            obs = observation_of(step.observation, self.robot_id, step.round, step.tick)
+            reply = self.agent.act(obs)
+            self._last = (obs, reply)
+        await self.bus.publish(
+            keys.robot_action(self.run_id, self.robot_id), action_msg(step.round, step.tick, reply)
+        )
+
+    async def _round_end(self, end: m.RoundEnd) -> None:
+        mine = next(o for o in end.outcomes if o.robot_id == self.robot_id)
+        summary = self.agent.end_round(outcome_of(mine))
+        rid = self.run_id
+        rows = [m.TickRow(**row) for row in self._rows]
+        self._rows = []
+        await self.bus.publish(
+            keys.telemetry_ticks(rid, self.robot_id),
+            m.TickBatch(robot_id=self.robot_id, round=end.round, rows=rows),
+        )
+        await self.bus.publish(
+            keys.telemetry_record(rid, self.robot_id),
+            m.RecordRow(**record_row(self.cfg, rid, self.agent, summary)),
+        )
+        await self.bus.publish(keys.board_summary(rid, self.robot_id), summary_msg(self.slot, summary))
+        self._checkpoint(f"round-{end.round:04d}")
+
+    async def run(self) -> str:
+        """Serve the experiment until the world says it is done (or failed); returns the phase."""
+        rid = self.run_id
+        inbox = self.bus.subscribe(
+            keys.robot_step(rid, self.robot_id),
+            keys.world_boundary(rid),
+            keys.world_round_end(rid),
+            keys.board_round(rid),
+            keys.world_status(rid),
+        )
+        token = self.bus.token(keys.alive(rid, "robot", self.robot_id))
+        try:
+            async for sample in inbox:
+                msg = sample.message
+                if isinstance(msg, m.Step):
+                    await self._step(msg)
+                elif isinstance(msg, m.BoundaryStart):
+                    await self._boundary(self.agent.init_request())
+                elif isinstance(msg, m.RoundEnd):
+                    await self._round_end(msg)
+                elif isinstance(msg, m.BoardMsg) and msg.round < self.cfg.rounds:
+                    await self._boundary(self.agent.refine_request(board_of(msg)))
+                elif isinstance(msg, m.RunStatus) and msg.phase in ("done", "failed"):
+                    return msg.phase
+            return "closed"
+        finally:
+            token.close()
+            inbox.close()
