@@ -9,12 +9,13 @@ from __future__ import annotations
 import re
 
 ROOT = "crossllm"
-_CHUNK = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_CHUNK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 
 
 def check_chunk(value: str, what: str) -> str:
     """A run id or robot id must be one key chunk: no '/', '*', '$', '?', '#' or spaces."""
-    if not _CHUNK.match(value):
+    # fullmatch, not match with `$`: `$` also matches before a trailing newline
+    if not _CHUNK.fullmatch(value):
         raise ValueError(f"{what} {value!r} must be 1-64 characters of letters, digits, '_', '-', '.'")
     return value
 

@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Literal[1] = 1
 ActionName = Literal["FORWARD", "FORWARD_SMALL", "TURN_ONLY", "TURN_AND_FORWARD", "TURN_AND_FORWARD_SMALL"]
 ArmName = Literal["KEEP_CURRENT", "ADOPT_BEST_SHARED", "SMALL_MUTATION", "EXPLORE_NEW", "HYBRID_WITH_BEST"]
 
@@ -165,6 +165,8 @@ class PolicyReady(Message):
 
 # -- board ---------------------------------------------------------------------------------
 class BestRecordMsg(Message):
+    """A robot's best-so-far successful round (`best-tick`, `best-policy`); also the board's best shared."""
+
     robot_id: str
     round: int
     finish_tick: int
@@ -215,6 +217,8 @@ class BoardQuery(Message):
 
 
 class BoardHistory(Message):
+    """The board's reply to a BoardQuery: the requested boards, in round order."""
+
     boards: list[BoardMsg]
 
 
@@ -309,6 +313,8 @@ class LlmCallRow(Message):
 
 
 class RobotProgress(Message):
+    """One robot's position in a TickProgress snapshot."""
+
     robot_id: str
     x: float
     y: float

@@ -45,8 +45,8 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     arrays: dict[str, np.ndarray] = {}
     meta = _split(state, arrays, "")
     buffer = io.BytesIO()
-    np.savez(buffer, **{f"a{i}": a for i, a in enumerate(arrays.values())})
-    names = {p: f"a{i}" for i, p in enumerate(arrays)}
+    np.savez(buffer, *arrays.values())  # stored as arr_0, arr_1, ... in insertion order
+    names = {p: f"arr_{i}" for i, p in enumerate(arrays)}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:

@@ -22,6 +22,7 @@ from shared.config import (
     PRESETS,
     ConfigError,
     ExperimentConfig,
+    generated_roster,
     load_config_file,
     parse_override,
     resolve_config,
@@ -303,6 +304,18 @@ def serve_llm_stub_cmd(args: tuple[str, ...]) -> None:
     from services.llm_stub import main as stub_main
 
     stub_main(list(args))
+
+
+@main.command("watch")
+@click.option(
+    "--run-id", default=None, help="Only this run (default: every run on the network, until Ctrl-C)."
+)
+@_connect_option
+def watch_cmd(run_id: str | None, connect: str) -> None:
+    """Live per-robot progress of a run, from any machine that reaches the Zenoh router."""
+    from services.watch import run_watch
+
+    sys.exit(run_watch(_endpoints(connect), run_id, lambda line: click.echo(line)))
 
 
 @main.command()

@@ -96,8 +96,13 @@ class Launcher:
     def start_stub(self, seed: int, faults: str, latency_ms: float) -> str:
         """Start the HTTP stub LLM; robots only call it after everyone joined (and retry)."""
         port = free_port()
-        env = {"STUB_HOST": "127.0.0.1", "STUB_PORT": str(port), "STUB_SEED": str(seed), "STUB_FAULTS": faults,
-               "STUB_LATENCY_MS": str(latency_ms)}  # fmt: skip
+        env = {
+            "STUB_HOST": "127.0.0.1",
+            "STUB_PORT": str(port),
+            "STUB_SEED": str(seed),
+            "STUB_FAULTS": faults,
+            "STUB_LATENCY_MS": str(latency_ms),
+        }
         self.start("llm-stub", ["llm-stub"], env)
         return f"http://127.0.0.1:{port}/v1"
 

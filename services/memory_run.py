@@ -39,7 +39,8 @@ async def run_in_memory(cfg: ExperimentConfig, run_id: str, out_dir: Path) -> di
         )
         for i in range(len(cfg.robots))
     ]
-    tasks = [asyncio.create_task(s.run()) for s in (board, metrics, *robots)]
+    tasks: list[asyncio.Task[str]] = [asyncio.create_task(board.run()), asyncio.create_task(metrics.run())]
+    tasks += [asyncio.create_task(robot.run()) for robot in robots]
     try:
         await world.run()
         await asyncio.wait_for(tasks[1], 60.0)

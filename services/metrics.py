@@ -28,7 +28,8 @@ log = logging.getLogger("crossllm.metrics")
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS records (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
-CREATE TABLE IF NOT EXISTS ticks (round INTEGER, tick INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, tick, slot));
+CREATE TABLE IF NOT EXISTS ticks (round INTEGER, tick INTEGER, slot INTEGER, row BLOB,
+                                  PRIMARY KEY (round, tick, slot));
 CREATE TABLE IF NOT EXISTS tick_batches (round INTEGER, slot INTEGER, PRIMARY KEY (round, slot));
 CREATE TABLE IF NOT EXISTS llm_calls (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
 """
@@ -117,8 +118,10 @@ class MetricsService:
         rid = self.run_id
         self.out_dir.mkdir(parents=True, exist_ok=True)
         store = MetricsStore(self.db_path or self.out_dir / "metrics.sqlite")
-        inbox = self.bus.subscribe(f"{keys.prefix(rid)}/telemetry/ticks/*", f"{keys.prefix(rid)}/telemetry/record/*",
-                                   f"{keys.prefix(rid)}/telemetry/llm/*", keys.world_status(rid))  # fmt: skip
+        telemetry = f"{keys.prefix(rid)}/telemetry"
+        inbox = self.bus.subscribe(
+            f"{telemetry}/ticks/*", f"{telemetry}/record/*", f"{telemetry}/llm/*", keys.world_status(rid)
+        )
         token = self.bus.token(keys.alive(rid, "metrics"))
         try:
             async for sample in inbox:

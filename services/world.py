@@ -9,8 +9,10 @@ robot whose liveliness token disappears ends the run with a clear failure instea
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from dataclasses import dataclass, field
+from typing import Literal
 
 from contracts import keys
 from contracts import messages as m
@@ -23,6 +25,7 @@ from shared.rollout import Rollout
 from shared.wire import observation_msg, outcome_msg, policy_of, transition_msg
 
 log = logging.getLogger("crossllm.world")
+Phase = Literal["waiting", "running", "done", "failed"]
 LOST = "!lost"  # sentinel key pushed into the world's queues when a participant disappears
 
 
@@ -123,10 +126,9 @@ class WorldService:
             raise RunFailed(f"{sample.message.message} while waiting for {what}")
         return sample
 
-    async def _status(self, phase: str, round_index: int = 0, message: str = "") -> None:
-        await self.bus.publish(
-            keys.world_status(self.run_id), m.RunStatus(phase=phase, round=round_index, message=message)
-        )  # type: ignore[arg-type]
+    async def _status(self, phase: Phase, round_index: int = 0, message: str = "") -> None:
+        status = m.RunStatus(phase=phase, round=round_index, message=message)
+        await self.bus.publish(keys.world_status(self.run_id), status)
 
     # -- protocol ---------------------------------------------------------------------------
     async def _collect_policies(self, sub: Subscription, round_index: int) -> None:
@@ -257,10 +259,8 @@ class WorldService:
                 raise RunFailed(
                     f"participants missing after {self.timeouts.join_s:.0f} s: {', '.join(missing)}"
                 )
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._joined.wait(), 1.0)
-            except TimeoutError:
-                pass
 
     async def _await_board(self, boards: Subscription, k: int) -> None:
         while True:

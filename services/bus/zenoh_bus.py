@@ -11,9 +11,10 @@ keeps the process alive.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import threading
-from collections.abc import Sequence
+from collections.abc import Awaitable, Sequence
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from typing import Any
@@ -61,10 +62,12 @@ class _Declared:
     def close(self) -> None:
         entity, self.entity = self.entity, None
         if entity is not None:
-            try:
+            with contextlib.suppress(zenoh.ZError):  # the session may already be closed
                 entity.undeclare()
-            except zenoh.ZError:
-                pass  # the session is already closed
+
+
+async def _as_coroutine(awaitable: Awaitable[Message | None]) -> Message | None:
+    return await awaitable
 
 
 class ZenohBus:
@@ -126,7 +129,12 @@ class ZenohBus:
 
     def subscribe(self, *patterns: str) -> Subscription:
         declared = [_Declared(None) for _ in patterns]
-        sub = Subscription(patterns, lambda: [d.close() for d in declared] and None)
+
+        def close() -> None:
+            for handle in declared:
+                handle.close()
+
+        sub = Subscription(patterns, close)
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
@@ -155,7 +163,7 @@ class ZenohBus:
                     raise InvalidMessage(f"{key}: no query is registered for this key")
                 payload = query.payload.to_bytes() if query.payload is not None else b"{}"
                 request = decode_as(topic.model, payload, key)
-                future = asyncio.run_coroutine_threadsafe(handler(key, request), self.loop)
+                future = asyncio.run_coroutine_threadsafe(_as_coroutine(handler(key, request)), self.loop)
                 reply = future.result(timeout=10.0)
                 if reply is not None:
                     query.reply(key, encode(reply))
@@ -216,10 +224,8 @@ class ZenohBus:
         for declared in self._declared:
             declared.close()
         for pub in self._publishers.values():
-            try:
+            with contextlib.suppress(zenoh.ZError):
                 pub.undeclare()
-            except zenoh.ZError:
-                pass
         await asyncio.to_thread(self.session.close)
 
 

@@ -1,0 +1,59 @@
+# One image for every crossllm role: `docker run IMAGE serve world|robot|board|metrics|router|llm-stub`.
+# docker-compose.yml and deploy/k8s/ pick the role with the command and configure it with env vars.
+#
+#   docker build -t crossllm:latest .
+#
+# Two stages: the build stage installs into a virtualenv (dependencies first, in their own cached
+# layer, then the project without its dependencies); the runtime stage copies only that virtualenv.
+
+# The base image, pinned (bump it deliberately; both stages derive from it).
+FROM python:3.11.13-slim-bookworm AS base
+
+FROM base AS build
+
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PYTHONDONTWRITEBYTECODE=1
+
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+
+WORKDIR /src
+
+# Dependencies only change with pyproject.toml: read them from it (tomllib is in 3.11's stdlib) so a
+# source edit does not re-download torch. The CPU index provides torch==2.13.0 as the +cpu wheel
+# (no CUDA libraries); PyPI serves everything else.
+COPY pyproject.toml README.md ./
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
+        > /tmp/requirements.txt \
+    && pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu -r /tmp/requirements.txt
+
+COPY contracts ./contracts
+COPY shared ./shared
+COPY services ./services
+RUN pip install --no-cache-dir --no-deps . \
+    && crossllm --help > /dev/null
+
+
+FROM base AS runtime
+
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1
+
+# A fixed numeric uid/gid, so Kubernetes' runAsNonRoot can verify it and fsGroup can match it.
+# /data/* exist in the image owned by that user: an empty named volume mounted there inherits it.
+RUN groupadd --system --gid 10001 crossllm \
+    && useradd --system --uid 10001 --gid crossllm --home-dir /app --shell /usr/sbin/nologin crossllm \
+    && mkdir -p /app /data/checkpoints /data/results \
+    && chown -R crossllm:crossllm /app /data
+
+COPY --from=build /opt/venv /opt/venv
+
+USER 10001:10001
+WORKDIR /app
+
+# No HEALTHCHECK: what "healthy" means depends on the role; docker-compose.yml and the Kubernetes
+# manifests define a check per service.
+ENTRYPOINT ["crossllm"]
+CMD ["--help"]

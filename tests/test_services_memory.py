@@ -1,0 +1,151 @@
+"""The services over the in-memory bus: same classes, same wire format as over Zenoh.
+
+"The bus changes nothing": every configuration gives byte-identical exports to the in-process
+runner. Bad messages are counted and dropped; a robot that disappears fails the run clearly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import pytest
+
+from contracts import keys
+from contracts import messages as m
+from services.board import BoardService
+from services.bus.memory import MemoryBus, MemoryHub
+from services.memory_run import run_in_memory
+from services.metrics import MetricsService
+from services.robot import RobotService, ThreadedStub
+from services.run_files import resolved_config_dict, write_run
+from services.world import RunFailed, WorldService
+from shared.config import ExperimentConfig, resolve_config
+from shared.experiment import run_experiment
+from shared.llm import StubPolicyWriter
+from shared.stub_llm import StubFaults
+
+EXPORTS = (
+    "records.csv",
+    "ticks.csv",
+    "llm_calls.jsonl",
+    "llm_transcripts.jsonl",
+    "summary.json",
+    "config.json",
+)
+
+
+def _cfg(name: str, rounds: int = 5, **extra: object) -> ExperimentConfig:
+    return resolve_config(
+        name, overrides=[("rounds", rounds), ("max_ticks", 400), ("seed", 11), *extra.items()]
+    )
+
+
+@pytest.mark.parametrize("name", ["C1", "C2", "C3", "C4"])
+def test_services_on_memory_bus_equal_in_process(tmp_path: Path, name: str) -> None:
+    cfg = _cfg(name, llm={"stub_faults": "garbage=0.2,python_dict=0.2"})
+    summary = asyncio.run(run_in_memory(cfg, "mem", tmp_path / "bus"))
+    writer = StubPolicyWriter(cfg.seed, StubFaults.parse(cfg.llm.stub_faults))
+    write_run(tmp_path / "inproc", run_experiment(cfg, writer, "mem"))
+    for name_ in EXPORTS:
+        assert (tmp_path / "bus" / name_).read_bytes() == (tmp_path / "inproc" / name_).read_bytes(), name_
+    assert summary["records"] == 3 * 5
+
+
+def test_invalid_messages_are_counted_and_dropped_and_the_run_goes_on(tmp_path: Path) -> None:
+    cfg = _cfg("C4", rounds=2)
+
+    async def scenario() -> tuple[int, int]:
+        hub = MemoryHub()
+        noisy = MemoryBus(hub)
+        world_bus = MemoryBus(hub)
+        robot_buses = [MemoryBus(hub) for _ in cfg.robots]
+        world = WorldService(world_bus, cfg, "bad", config_doc=resolved_config_dict(cfg))
+        board = BoardService(MemoryBus(hub), "bad", cfg)
+        metrics = MetricsService(MemoryBus(hub), "bad", cfg, tmp_path)
+        robots = [
+            RobotService(b, "bad", cfg, i, ThreadedStub(StubPolicyWriter(cfg.seed)))
+            for i, b in enumerate(robot_buses)
+        ]
+        tasks = [asyncio.create_task(s.run()) for s in (board, metrics, *robots)]  # type: ignore[attr-defined]
+        world_task = asyncio.create_task(world.run())
+        await asyncio.sleep(0.05)
+        # garbage on keys the world and a robot listen to: not JSON, wrong model, extra field
+        noisy.publish_raw(keys.robot_action("bad", "r1"), b"\x00not json")
+        noisy.publish_raw(keys.robot_action("bad", "r1"), b'{"round": 1, "tick": 0, "action": "JUMP"}')
+        noisy.publish_raw(
+            keys.robot_step("bad", "r2"),
+            b'{"round": 1, "tick": 0, "observation": null, "previous": null, "x": 1}',
+        )
+        await world_task
+        await asyncio.wait_for(tasks[1], 30)
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return world_bus.stats.invalid, robot_buses[1].stats.invalid
+
+    world_invalid, robot_invalid = asyncio.run(scenario())
+    assert world_invalid == 2 and robot_invalid == 1
+    assert (tmp_path / "records.csv").read_text().count("\n") == 1 + 3 * 2
+
+
+def test_a_robot_that_disappears_fails_the_run_with_a_clear_message(tmp_path: Path) -> None:
+    cfg = _cfg("C4", rounds=3)
+
+    async def scenario() -> str:
+        hub = MemoryHub()
+        world = WorldService(MemoryBus(hub), cfg, "gone", config_doc=resolved_config_dict(cfg))
+        services = [
+            BoardService(MemoryBus(hub), "gone", cfg),
+            MetricsService(MemoryBus(hub), "gone", cfg, tmp_path),
+        ]
+        robots = [
+            RobotService(MemoryBus(hub), "gone", cfg, i, ThreadedStub(StubPolicyWriter(cfg.seed)))
+            for i in range(3)
+        ]
+        tasks = [asyncio.create_task(s.run()) for s in (*services, *robots)]  # type: ignore[attr-defined]
+        world_task = asyncio.create_task(world.run())
+        status = MemoryBus(hub).subscribe(keys.world_status("gone"))
+        while True:  # kill robot r2 once round 2 runs
+            sample = await asyncio.wait_for(status.get(), 30)
+            assert isinstance(sample.message, m.RunStatus)
+            if sample.message.phase == "running" and sample.message.round == 2:
+                tasks[3].cancel()  # r2's service task: its liveliness token goes away
+                break
+        with pytest.raises(RunFailed) as failure:
+            await asyncio.wait_for(world_task, 30)
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return str(failure.value)
+
+    message = asyncio.run(scenario())
+    assert "robot/r2 disappeared" in message
+
+
+def test_slot_claims_pinned_free_and_refused() -> None:
+    cfg = _cfg("C4")
+
+    async def scenario() -> list[m.SlotAssignment]:
+        world = WorldService(MemoryBus(MemoryHub()), cfg, "claims")
+        out = []
+        for claim in (
+            m.SlotClaim(instance_id="a", slot=2),
+            m.SlotClaim(instance_id="b"),
+            m.SlotClaim(instance_id="a", slot=2),  # a retry gets the same slot
+            m.SlotClaim(instance_id="c", slot=0),  # taken by b
+            m.SlotClaim(instance_id="d", slot=7),
+            m.SlotClaim(instance_id="e"),
+            m.SlotClaim(instance_id="f"),
+        ):
+            reply = await world._on_claim("k", claim)
+            assert isinstance(reply, m.SlotAssignment)
+            out.append(reply)
+        return out
+
+    a, b, again, taken, outside, e, full = asyncio.run(scenario())
+    assert (a.slot, a.robot_id, b.slot, again.slot) == (2, "r3", 0, 2)
+    assert not taken.granted and "taken" in taken.reason
+    assert not outside.granted and "outside the roster" in outside.reason
+    assert e.granted and e.slot == 1
+    assert not full.granted and "every roster slot is taken" in full.reason
