@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 OUT ?= runs/paper
 SEED ?= 0
 
-.PHONY: install install-bench run test lint bench clean
+.PHONY: install install-bench run test lint bench deploy-check image clean
 
 install: $(VENV)/.installed
 
@@ -37,6 +37,16 @@ lint: install
 
 bench: install-bench
 	$(PY) -m bench
+
+## Offline validation of the deployment files (no Docker engine needed).
+deploy-check: install
+	$(VENV)/bin/hadolint Dockerfile
+	$(VENV)/bin/docker-compose -f docker-compose.yml config --quiet
+	$(VENV)/bin/docker-compose -f docker-compose.yml --profile scale config --quiet
+	$(VENV)/bin/kubernetes-validate --strict --quiet deploy/k8s/*.yaml
+
+image:
+	docker build -t crossllm:latest .
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

@@ -28,6 +28,8 @@ x-crossllm: &crossllm
   build:
     context: .
   init: true
+  # SIGINT is the services' clean stop (KeyboardInterrupt: the Zenoh session is closed on the way out).
+  stop_signal: SIGINT
   restart: on-failure
   depends_on: &after-router
     zenoh:

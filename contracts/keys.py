@@ -6,6 +6,7 @@ network without crosstalk and the topic map (README) is generated from one place
 
 from __future__ import annotations
 
+import functools
 import re
 
 ROOT = "crossllm"
@@ -111,6 +112,7 @@ def everything(run_id: str | None = None) -> str:
     return f"{prefix(run_id)}/**" if run_id else f"{ROOT}/**"
 
 
+@functools.lru_cache(maxsize=4096)
 def matches(pattern: str, key: str) -> bool:
     """Zenoh-style matching: `*` is one chunk, `**` any number of chunks (including none)."""
     return _match(pattern.split("/"), key.split("/"))
@@ -123,4 +125,5 @@ def _match(p: list[str], k: list[str]) -> bool:
         return any(_match(p[1:], k[i:]) for i in range(len(k) + 1))
     if not k:
         return False
-    return (p[0] == "*" or p[0] == k[0]) and _match(p[1:], k[1:])
+    # a key chunk is never empty, so `*` does not match one (as in Zenoh)
+    return (p[0] == k[0] or (p[0] == "*" and k[0] != "")) and _match(p[1:], k[1:])

@@ -6,6 +6,7 @@ at the edge; the topic map in the README and the AsyncAPI document are generated
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Literal, TypeVar
 
@@ -67,6 +68,7 @@ class InvalidMessage(ValueError):
     """A sample that is not a valid message for its key; counted and dropped by the bus."""
 
 
+@functools.lru_cache(maxsize=4096)
 def topic_for(key: str) -> Topic | None:
     for topic in TOPICS:
         if matches(topic.pattern, key):

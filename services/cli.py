@@ -225,15 +225,26 @@ def _endpoints(connect: str) -> list[str]:
               help="TOML/JSON configuration [CROSSLLM_CONFIG_FILE].")  # fmt: skip
 @_set_option
 @click.option("--join-timeout", envvar="CROSSLLM_JOIN_TIMEOUT", type=float, default=120.0, show_default=True)
-def serve_world_cmd(run_id: str, connect: str, log_level: str, config: str | None, config_file: Path | None,
-                    sets: tuple[str, ...], join_timeout: float) -> None:  # fmt: skip
+@click.option("--robots", envvar="CROSSLLM_ROBOTS", type=click.IntRange(min=1, max=64), default=None,
+              help="Roster of N generated robots [CROSSLLM_ROBOTS].")  # fmt: skip
+def serve_world_cmd(
+    run_id: str,
+    connect: str,
+    log_level: str,
+    config: str | None,
+    config_file: Path | None,
+    sets: tuple[str, ...],
+    join_timeout: float,
+    robots: int | None,
+) -> None:
     """The world: owns poses, ticks and rounds; waits for its roster."""
     setup_logging(log_level)
     try:
         file_values = load_config_file(config_file) if config_file else {}
-        cfg = resolve_config(
-            config, file_values, [parse_override(x) for x in sets], where=str(config_file or "command line")
-        )
+        overrides = [parse_override(x) for x in sets]
+        if robots is not None:
+            overrides.append(("roster", [slot.model_dump(mode="json") for slot in generated_roster(robots)]))
+        cfg = resolve_config(config, file_values, overrides, where=str(config_file or "command line"))
     except ConfigError as exc:
         _fail(str(exc))
         return

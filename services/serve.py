@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import signal
 import threading
 from collections.abc import Awaitable, Callable, Sequence
@@ -39,6 +40,22 @@ async def _with_bus(endpoints: Sequence[str], body: Callable[[ZenohBus], Awaitab
 
 
 def _run(main: Awaitable[int]) -> int:
+    profile_dir = os.environ.get("CROSSLLM_PROFILE_DIR")  # developer aid: one cProfile dump per process
+    if profile_dir:
+        import cProfile
+
+        profiler = cProfile.Profile()
+        profiler.enable()
+        try:
+            return _run_plain(main)
+        finally:
+            profiler.disable()
+            Path(profile_dir).mkdir(parents=True, exist_ok=True)
+            profiler.dump_stats(str(Path(profile_dir) / f"{os.getpid()}.prof"))
+    return _run_plain(main)
+
+
+def _run_plain(main: Awaitable[int]) -> int:
     try:
         return asyncio.run(main)  # type: ignore[arg-type]
     except BusError as exc:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -47,6 +48,8 @@ class WorldService:
     cfg: ExperimentConfig
     run_id: str
     timeouts: WorldTimeouts = field(default_factory=WorldTimeouts)
+    progress_every_s: float = 0.1
+    boundary_ms: list[float] = field(default_factory=list)
     config_doc: dict[str, object] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -58,6 +61,8 @@ class WorldService:
         self.policies: dict[str, Policy] = {}
         self._waiting: list[Subscription] = []
         self._joined = asyncio.Event()
+        self._actions: dict[str, Subscription] = {}
+        self._last_actions: dict[str, Action] = {}
 
     # -- queries ----------------------------------------------------------------------------
     async def _on_config(self, key: str, request: Message) -> Message:
@@ -142,56 +147,68 @@ class WorldService:
                 self.policies[msg.robot_id] = policy_of(msg.policy)
                 waiting.discard(msg.robot_id)
 
-    async def _run_round(self, k: int, actions: Subscription) -> Rollout:
+    async def _run_round(self, k: int) -> Rollout:
+        """One round: every robot's lock-step loop runs concurrently (robots do not interact in
+        the world, SPEC 1), each one its own Step -> ActionMsg -> execute cycle per tick."""
         cfg = self.cfg
         rollout = Rollout(
             cfg.world_spec, cfg.goal, cfg.max_ticks, k, [(s.robot_id, start_pose(cfg, s)) for s in cfg.robots]
         )
-        pending: dict[str, m.TransitionMsg] = {}
+        self._last_actions = {}
+        progress = asyncio.create_task(self._progress_loop(rollout))
+        try:
+            async with asyncio.TaskGroup() as group:
+                for rid in self.order:
+                    group.create_task(self._robot_loop(rollout, rid))
+        except* RunFailed as failures:
+            raise failures.exceptions[0] from None
+        finally:
+            progress.cancel()
+        await self._progress(rollout)
+        return rollout
+
+    async def _robot_loop(self, rollout: Rollout, rid: str) -> None:
+        """Step (previous transition + observation) out, action back, execute; until terminal
+        and the terminal transition is acknowledged."""
+        k, inbox = rollout.round, self._actions[rid]
+        pending: m.TransitionMsg | None = None
         while True:
-            asks: list[tuple[str, m.ObservationMsg | None]] = []
-            for rid in self.order:
-                if rollout.outcome(rid) is None and not rollout.settle_if_on_goal(rid):
-                    asks.append((rid, observation_msg(rollout.observe(rid))))
-                elif rid in pending:
-                    asks.append((rid, None))
-            if not asks:
-                return rollout
-            tick = rollout.ticks
-            for rid, obs in asks:
-                step = m.Step(round=k, tick=tick, observation=obs, previous=pending.pop(rid, None))
-                await self.bus.publish(keys.robot_step(self.run_id, rid), step)
-            chosen: dict[str, Action] = {}
-            expected = {rid for rid, _ in asks}
-            while expected:
+            active = rollout.outcome(rid) is None and not rollout.settle_if_on_goal(rid)
+            if not active and pending is None:
+                return
+            tick = rollout.robot_ticks(rid)
+            obs = observation_msg(rollout.observe(rid)) if active else None
+            await self.bus.publish(
+                keys.robot_step(self.run_id, rid),
+                m.Step(round=k, tick=tick, observation=obs, previous=pending),
+            )
+            while True:
                 sample = await self._next(
-                    actions, self.timeouts.step_s, f"round {k} tick {tick} actions from {sorted(expected)}"
+                    inbox, self.timeouts.step_s, f"{rid}'s action for round {k} tick {tick}"
                 )
                 msg = sample.message
-                rid = sample.key.split("/")[-2]
-                if (
-                    not isinstance(msg, m.ActionMsg)
-                    or (msg.round, msg.tick) != (k, tick)
-                    or rid not in expected
-                ):
-                    continue
-                expected.discard(rid)
-                if msg.action is not None:
-                    chosen[rid] = Action(msg.action)
-            acted = [(rid, obs) for rid, obs in asks if obs is not None]
-            for rid, _ in acted:
-                if rid not in chosen:
-                    raise RunFailed(f"{rid} acknowledged round {k} tick {tick} without an action")
-                pending[rid] = transition_msg(rollout.step(rid, chosen[rid], self.policies[rid]))
-            if acted:
-                await self._progress(rollout, chosen)
-                rollout.advance_tick()
+                if isinstance(msg, m.ActionMsg) and (msg.round, msg.tick) == (k, tick):
+                    break
+            if obs is None:
+                return  # the terminal transition is acknowledged
+            if msg.action is None:
+                raise RunFailed(f"{rid} acknowledged round {k} tick {tick} without an action")
+            action = Action(msg.action)
+            self._last_actions[rid] = action
+            pending = transition_msg(rollout.step(rid, action, self.policies[rid]))
+            rollout.advance_robot(rid)
 
-    async def _progress(self, rollout: Rollout, chosen: dict[str, Action]) -> None:
+    async def _progress_loop(self, rollout: Rollout) -> None:
+        """Live positions at a bounded rate, whatever the tick rate (telemetry, droppable)."""
+        while True:
+            await asyncio.sleep(self.progress_every_s)
+            await self._progress(rollout)
+
+    async def _progress(self, rollout: Rollout) -> None:
         robots = []
         for rid in self.order:
             obs = rollout.observe(rid)
-            action = chosen.get(rid)
+            action = self._last_actions.get(rid)
             robots.append(
                 m.RobotProgress(
                     robot_id=rid, x=obs.pose.x, y=obs.pose.y, distance=obs.distance,
@@ -210,10 +227,10 @@ class WorldService:
             self.bus.serve(keys.world_config(rid), self._on_config),
             self.bus.serve(keys.world_claim(rid), self._on_claim),
         ]
-        actions = self.bus.subscribe(f"{keys.prefix(rid)}/robot/*/action")
+        self._actions = {robot: self.bus.subscribe(keys.robot_action(rid, robot)) for robot in self.order}
         policies = self.bus.subscribe(f"{keys.prefix(rid)}/robot/*/policy")
         boards = self.bus.subscribe(keys.board_round(rid))
-        self._waiting = [actions, policies, boards]
+        self._waiting = [*self._actions.values(), policies, boards]
         presence = asyncio.create_task(self._watch_presence())
         try:
             await self._wait_for_participants()
@@ -224,19 +241,22 @@ class WorldService:
             for k in range(1, self.cfg.rounds + 1):
                 log.info("round %d starts", k)
                 await self._status("running", k)
-                rollout = self._run_round(k, actions)
-                finished = await rollout
+                finished = await self._run_round(k)
                 outcomes = []
                 for robot_id in self.order:
                     outcome = finished.outcome(robot_id)
                     assert outcome is not None
                     outcomes.append(outcome_msg(outcome))
                 log.info("round %d rollout done after %d ticks", k, finished.ticks)
+                boundary_started = time.perf_counter()
                 await self.bus.publish(keys.world_round_end(rid), m.RoundEnd(round=k, outcomes=outcomes))
                 await self._await_board(boards, k)
                 log.info("board %d published", k)
                 if k < self.cfg.rounds:
                     await self._collect_policies(policies, k + 1)
+                    elapsed_ms = (time.perf_counter() - boundary_started) * 1000
+                    self.boundary_ms.append(elapsed_ms)
+                    log.info("boundary %d -> %d took %.1f ms", k, k + 1, elapsed_ms)
             self.running = False
             await self._status("done", self.cfg.rounds, "all rounds complete")
         except RunFailed as exc:

@@ -65,6 +65,7 @@ class _Turtle:
     robot_id: str
     pose: Pose
     outcome: Outcome | None = None
+    ticks: int = 0  # the global tick counter as this turtle sees it
 
 
 @dataclass
@@ -76,11 +77,18 @@ class Rollout:
     max_ticks: int
     round: int
     starts: Sequence[tuple[str, Pose]]
-    ticks: int = 0
     _turtles: dict[str, _Turtle] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._turtles = {rid: _Turtle(rid, pose) for rid, pose in self.starts}
+
+    @property
+    def ticks(self) -> int:
+        """The global tick counter (every turtle's counter advances with each full pass)."""
+        return max((t.ticks for t in self._turtles.values()), default=0)
+
+    def robot_ticks(self, robot_id: str) -> int:
+        return self._turtles[robot_id].ticks
 
     @property
     def robot_ids(self) -> list[str]:
@@ -101,12 +109,13 @@ class Rollout:
         return self._turtles[robot_id].pose
 
     def observe(self, robot_id: str) -> Observation:
-        pose = self._turtles[robot_id].pose
+        turtle = self._turtles[robot_id]
+        pose = turtle.pose
         gx, gy = self.goal
         return Observation(
             robot_id=robot_id,
             round=self.round,
-            tick=self.ticks,
+            tick=turtle.ticks,
             pose=pose,
             distance=distance_to(self.world, pose.x, pose.y, gx, gy),
             angle_error=angle_error(self.world, pose, gx, gy),
@@ -121,7 +130,7 @@ class Rollout:
         """Start of a turn: a turtle already on the goal patch executes nothing, T = ticks."""
         turtle = self._turtles[robot_id]
         if turtle.outcome is None and on_patch(turtle.pose, *self.goal):
-            self._finish(turtle, True, self.ticks)
+            self._finish(turtle, True, turtle.ticks)
             return True
         return turtle.outcome is not None
 
@@ -130,7 +139,7 @@ class Rollout:
         turtle = self._turtles[robot_id]
         if turtle.outcome is not None:
             raise ValueError(f"robot {robot_id} is terminal in round {self.round}")
-        if self.ticks >= self.max_ticks:
+        if turtle.ticks >= self.max_ticks:
             raise ValueError(f"round {self.round} is past T_max = {self.max_ticks}")
         before = self.observe(robot_id)
         motion = action_motion(action, policy, before.angle_error)
@@ -138,9 +147,9 @@ class Rollout:
         turtle.pose = after
         gx, gy = self.goal
         arrived = on_patch(after, gx, gy)
-        timeout = self.ticks + 1 >= self.max_ticks  # phi_{t+1} = 1[t + 1 >= T_max]
+        timeout = turtle.ticks + 1 >= self.max_ticks  # phi_{t+1} = 1[t + 1 >= T_max]
         if arrived:
-            self._finish(turtle, True, self.ticks + 1)
+            self._finish(turtle, True, turtle.ticks + 1)
         elif timeout:
             self._finish(turtle, False, self.max_ticks)
         return Transition(
@@ -156,5 +165,12 @@ class Rollout:
         )
 
     def advance_tick(self) -> None:
-        """NetLogo's `tick` after the action phase."""
-        self.ticks += 1
+        """NetLogo's `tick` after the action phase of every active robot."""
+        for turtle in self._turtles.values():
+            turtle.ticks += 1
+
+    def advance_robot(self, robot_id: str) -> None:
+        """One robot's share of `tick`. Robots do not interact in the world (SPEC 1), so the
+        world may run each robot's action phases on its own: its counter then equals the global
+        tick at every one of its actions, and the records are the same as in lock-step."""
+        self._turtles[robot_id].ticks += 1

@@ -160,7 +160,8 @@ def test_timeout_at_t_max_and_success_on_the_same_transition() -> None:
 
 def test_robot_already_on_goal_keeps_current_ticks() -> None:
     rollout = _one_robot(Pose(0.2, 10.3, 0.0))
-    rollout.ticks = 7
+    for _ in range(7):
+        rollout.advance_tick()
     assert rollout.settle_if_on_goal("r1")
     outcome = rollout.outcome("r1")
     assert outcome is not None and outcome.success and outcome.finish_tick == 7

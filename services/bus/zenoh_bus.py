@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import threading
 from collections.abc import Awaitable, Sequence
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -84,14 +85,26 @@ class ZenohBus:
 
     @classmethod
     async def connect(
-        cls, endpoints: Sequence[str] = (DEFAULT_ENDPOINT,), mode: str = "client", wait_s: float = 30.0
+        cls,
+        endpoints: Sequence[str] = (DEFAULT_ENDPOINT,),
+        mode: str | None = None,
+        wait_s: float = 30.0,
     ) -> ZenohBus:
-        """Open a session, retrying while the router is not up yet (compose starts in parallel)."""
+        """Open a session, retrying while the router is not up yet (compose starts in parallel).
+
+        Mode `client` (default) routes everything through the router; `peer` (ZENOH_MODE=peer,
+        listening on ZENOH_PEER_LISTEN, loopback by default) lets services talk directly, one
+        network hop instead of two, which the lock-step tick protocol feels.
+        """
+        mode = mode or os.environ.get("ZENOH_MODE", "client")
+        if mode not in ("client", "peer"):
+            raise BusError(f"ZENOH_MODE must be 'client' or 'peer', got {mode!r}")
+        listen = [os.environ.get("ZENOH_PEER_LISTEN", "tcp/127.0.0.1:0")] if mode == "peer" else []
         loop = asyncio.get_running_loop()
         deadline = loop.time() + wait_s
         while True:
             try:
-                session = await asyncio.to_thread(open_session, mode, endpoints)
+                session = await asyncio.to_thread(open_session, mode, endpoints, listen)
                 return cls(session, loop)
             except BusError:
                 if loop.time() > deadline:

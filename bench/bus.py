@@ -1,0 +1,122 @@
+"""Per-tick bus overhead: one Step out, one ActionMsg back, with no learning in between.
+
+A router and an echo "robot" run as separate processes on loopback; the "world" here measures
+the round trip of the lock-step messages through the real ZenohBus (asyncio bridge, pydantic
+validation, orjson), and through the in-memory bus for comparison.
+
+    python -m bench.bus [--n 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import statistics
+import subprocess
+import sys
+import time
+
+from contracts import keys
+from contracts import messages as m
+from services.bus.memory import MemoryBus, MemoryHub
+from services.bus.zenoh_bus import ZenohBus, router_reachable
+from services.launcher import free_port
+
+RUN = "bench-bus"
+OBS = m.ObservationMsg(x=1.0, y=2.0, heading=3.0, distance=4.0, angle_error=5.0)
+PREV = m.TransitionMsg(
+    action="FORWARD", turn_deg=0.0, forward=1.5, x_next=1.0, y_next=2.0, heading_next=3.0,
+    distance_next=4.0, angle_error_next=5.0, on_goal_next=False, timeout_next=False,
+)  # fmt: skip
+
+
+async def echo(bus: ZenohBus | MemoryBus, n: int) -> None:
+    sub = bus.subscribe(keys.robot_step(RUN, "r1"))
+    try:
+        for _ in range(n):
+            sample = await sub.get()
+            step = sample.message
+            assert isinstance(step, m.Step)
+            reply = m.ActionMsg(
+                round=step.round, tick=step.tick, action="FORWARD", llm_action="FORWARD", epsilon=0.1
+            )
+            await bus.publish(keys.robot_action(RUN, "r1"), reply)
+    finally:
+        sub.close()
+
+
+async def ping(bus: ZenohBus | MemoryBus, n: int) -> list[float]:
+    sub = bus.subscribe(keys.robot_action(RUN, "r1"))
+    lat = []
+    try:
+        await asyncio.sleep(0.5)
+        for i in range(n):
+            t = time.perf_counter()
+            await bus.publish(
+                keys.robot_step(RUN, "r1"), m.Step(round=1, tick=i, observation=OBS, previous=PREV)
+            )
+            await sub.get(10.0)
+            lat.append((time.perf_counter() - t) * 1e6)
+    finally:
+        sub.close()
+    return lat
+
+
+async def memory_round_trip(n: int) -> list[float]:
+    hub = MemoryHub()
+    world, robot = MemoryBus(hub), MemoryBus(hub)
+    task = asyncio.create_task(echo(robot, n))
+    lat = await ping(world, n)
+    await task
+    return lat
+
+
+async def _echo_process(endpoint: str, n: int) -> None:
+    bus = await ZenohBus.connect([endpoint])
+    try:
+        await echo(bus, n)
+    finally:
+        await bus.close()
+
+
+async def zenoh_round_trip(endpoint: str, n: int) -> list[float]:
+    bus = await ZenohBus.connect([endpoint])
+    child = subprocess.Popen([sys.executable, "-m", "bench.bus", "--echo", endpoint, "--n", str(n)])
+    try:
+        await asyncio.sleep(1.0)
+        return await ping(bus, n)
+    finally:
+        child.wait(30)
+        await bus.close()
+
+
+def pct(values: list[float], q: float) -> float:
+    return statistics.quantiles(values, n=100)[int(q) - 1]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--n", type=int, default=2000)
+    parser.add_argument("--echo", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.echo:
+        asyncio.run(_echo_process(args.echo, args.n))
+        return
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "services.cli", "serve", "router", "--listen", endpoint])
+    try:
+        while not router_reachable(endpoint):
+            time.sleep(0.1)
+        mem = asyncio.run(memory_round_trip(args.n))
+        zen = asyncio.run(zenoh_round_trip(endpoint, args.n))
+    finally:
+        router.terminate()
+        router.wait(10)
+    print(f"\nPer-tick bus overhead (Step -> ActionMsg round trip, {args.n} ticks, no learning):")
+    print(f"  {'bus':<28} {'p50 µs':>8} {'p90 µs':>8}")
+    print(f"  {'in-memory (same loop)':<28} {pct(mem, 50):8.0f} {pct(mem, 90):8.0f}")
+    print(f"  {'Zenoh via router, 2 procs':<28} {pct(zen, 50):8.0f} {pct(zen, 90):8.0f}")
+
+
+if __name__ == "__main__":
+    main()
