@@ -1,7 +1,9 @@
 """`make bench`: every benchmark side by side, printed as medians and ratios.
 
 1. the learner step, ours vs the torch reference vs Stable-Baselines3 (bench/learner.py);
-2. the wall time of one full in-process C4 run (K = 30, T_max = 1000, N = 3, stub LLM).
+2. the wall time of one full in-process C4 run (K = 30, T_max = 1000, N = 3, stub LLM);
+3. that run distributed over Zenoh vs in-process, and a round boundary at 500 ms stub latency;
+4. the per-tick bus overhead (p50 / p90 of a Step -> ActionMsg round trip).
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 import statistics
 import time
 
-from bench import learner
+from bench import bus, distributed, learner
 from shared.config import resolve_config
 from shared.experiment import run_experiment
 from shared.llm import StubPolicyWriter
@@ -25,9 +27,8 @@ def c4_wall_time(reps: int = 3) -> None:
         times.append(time.perf_counter() - started)
         steps = len(result.ticks)
     median = statistics.median(times)
-    print(
-        f"\nFull in-process C4 run (K = {cfg.rounds}, T_max = {cfg.max_ticks}, N = {len(cfg.robots)}, stub LLM):"
-    )
+    shape = f"K = {cfg.rounds}, T_max = {cfg.max_ticks}, N = {len(cfg.robots)}"
+    print(f"\nFull in-process C4 run ({shape}, stub LLM):")
     print(
         f"  wall time median {median:.2f} s over {reps} runs ({min(times):.2f}-{max(times):.2f} s), "
         f"{steps} robot steps, {steps / median:,.0f} steps/s"
@@ -37,6 +38,8 @@ def c4_wall_time(reps: int = 3) -> None:
 def main() -> None:
     learner.main([])
     c4_wall_time()
+    distributed.main([])
+    bus.main([])
 
 
 if __name__ == "__main__":

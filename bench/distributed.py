@@ -59,15 +59,13 @@ def compare_c4(rounds: int) -> None:
     result = run_experiment(cfg, StubPolicyWriter(cfg.seed), "bench-dist")
     inproc_wall = time.perf_counter() - started
     ticks = len({(r["round"], r["tick"]) for r in result.ticks})
+    ratio, joined_ratio = dist_wall / inproc_wall, joined_run / inproc_wall
+    per_tick = 1000 * tick_loop / max(ticks, 1)
     print(f"\nSeeded C4 run (K = {rounds}, T_max = 1000, N = 3), distributed vs in-process:")
     print(f"  in-process wall                  {inproc_wall:7.2f} s")
-    print(
-        f"  distributed wall (with start-up) {dist_wall:7.2f} s   ratio {dist_wall / inproc_wall:5.2f}x (target <= 1.2x)"
-    )
-    print(f"  distributed, robots joined->done {joined_run:7.2f} s   ratio {joined_run / inproc_wall:5.2f}x")
-    print(
-        f"  distributed tick loops only      {tick_loop:7.2f} s   {1000 * tick_loop / max(ticks, 1):.2f} ms per tick"
-    )
+    print(f"  distributed wall (with start-up) {dist_wall:7.2f} s   ratio {ratio:5.2f}x (target <= 1.2x)")
+    print(f"  distributed, robots joined->done {joined_run:7.2f} s   ratio {joined_ratio:5.2f}x")
+    print(f"  distributed tick loops only      {tick_loop:7.2f} s   {per_tick:.2f} ms per global tick")
 
 
 def boundary_latency(latency_ms: float = 500.0, rounds: int = 4) -> None:
@@ -76,11 +74,10 @@ def boundary_latency(latency_ms: float = 500.0, rounds: int = 4) -> None:
         launch_distributed(cfg, "bench-boundary", Path(tmp), timeout_s=600)
         _, _, boundaries = _world_log_times(Path(tmp) / "logs" / "world.log")
     median = statistics.median(boundaries)
-    print(
-        f"\nRound boundary, stub latency {latency_ms:.0f} ms, N = 3 (round end -> all next policies installed):"
-    )
-    print(f"  median {median:.0f} ms over {len(boundaries)} boundaries (min {min(boundaries):.0f}, max {max(boundaries):.0f});"
-          f" target <= 550 ms, sequential would be {3 * latency_ms:.0f} ms")  # fmt: skip
+    spread = f"min {min(boundaries):.0f}, max {max(boundaries):.0f}"
+    print(f"\nRound boundary, stub latency {latency_ms:.0f} ms, N = 3 (round end -> next policies in):")
+    print(f"  median {median:.0f} ms over {len(boundaries)} boundaries ({spread});")
+    print(f"  target <= 550 ms; sequential calls would take {3 * latency_ms:.0f} ms")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -18,7 +18,7 @@ ArmName = Literal["KEEP_CURRENT", "ADOPT_BEST_SHARED", "SMALL_MUTATION", "EXPLOR
 class Message(BaseModel):
     """Base of every wire message."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True, allow_inf_nan=False)
 
     schema_version: Literal[1] = SCHEMA_VERSION
     """Wire schema version; a receiver rejects versions it does not know."""

@@ -29,7 +29,7 @@ from shared.config import (
 )
 from shared.experiment import run_experiment
 from shared.exports import render_json
-from shared.llm import PolicyWriter, StubPolicyWriter
+from shared.llm import PolicyWriter, RoutedPolicyWriter, StubPolicyWriter
 from shared.stub_llm import StubFaults
 from shared.tables import table_ii, table_iii, table_iv
 
@@ -55,6 +55,16 @@ def build_configs(
 
 
 def make_writer(cfg: ExperimentConfig) -> PolicyWriter:
+    """In-process policy writers: the stub, or each robot's own HTTP endpoint."""
+    if cfg.llm.backend == "http":
+        from services.llm_client import SyncHttpPolicyWriter
+
+        writers: dict[str, PolicyWriter] = {}
+        for slot in cfg.robots:
+            endpoint = cfg.endpoint_for(slot)
+            assert endpoint is not None  # validated by ExperimentConfig
+            writers[slot.robot_id] = SyncHttpPolicyWriter(endpoint, cfg.seed)
+        return RoutedPolicyWriter(writers)
     faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
     return StubPolicyWriter(seed=cfg.seed, faults=faults, latency_ms=cfg.llm.stub_latency_ms)
 

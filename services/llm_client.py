@@ -43,7 +43,7 @@ _RETRYABLE_STATUS = frozenset({408, 429})  # plus every 5xx
 Clock = Callable[[], float]
 
 
-class LlmClientError(Exception):
+class LlmClientError(ValueError):
     """A client that cannot be built (configuration); transport failures are never raised."""
 
 

@@ -68,6 +68,16 @@ class StubPolicyWriter:
         )
 
 
+@dataclass(frozen=True)
+class RoutedPolicyWriter:
+    """One writer per robot (each robot owns its LLM): requests go to their robot's writer."""
+
+    writers: dict[str, PolicyWriter]
+
+    def complete(self, request: LlmRequest) -> LlmResponse:
+        return self.writers[request.robot_id].complete(request)
+
+
 def complete_all(writer: PolicyWriter, requests: Sequence[LlmRequest]) -> list[LlmResponse]:
     """The N calls of one boundary, issued concurrently (one worker thread per robot, as in the
     paper); results come back in request order whatever order they finish in."""

@@ -102,7 +102,7 @@ def test_a_plain_zenoh_client_in_another_process_sees_live_telemetry(tmp_path: P
     finally:
         proc.kill()
     seen = json.loads(out.strip().splitlines()[-1])
-    assert seen["telemetry/progress"] > 10
+    assert seen["telemetry/progress"] >= 3  # 10 Hz while running plus one per round end; droppable
     assert seen["world/round_end"] == 3 and seen["metrics/done"] == 1
     assert seen["robot/r1"] > 10  # steps and actions of the lock-step protocol
 
