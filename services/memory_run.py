@@ -7,13 +7,14 @@ reference for "the bus changes nothing" and a fast integration harness.
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from services.board import BoardService
 from services.bus.memory import MemoryBus, MemoryHub
 from services.metrics import MetricsService
-from services.robot import RobotService, ThreadedStub
+from services.robot import AsyncWriter, RobotService, ThreadedStub
 from services.run_files import resolved_config_dict
 from services.world import WorldService
 from shared.config import ExperimentConfig
@@ -21,7 +22,18 @@ from shared.llm import StubPolicyWriter
 from shared.stub_llm import StubFaults
 
 
-async def run_in_memory(cfg: ExperimentConfig, run_id: str, out_dir: Path) -> dict[str, Any]:
+WriterFactory = Callable[[ExperimentConfig, int], AsyncWriter]
+
+
+def stub_writer(cfg: ExperimentConfig, slot: int) -> AsyncWriter:
+    """The pure stub, as the in-process runner uses it."""
+    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
+    return ThreadedStub(StubPolicyWriter(cfg.seed, faults, cfg.llm.stub_latency_ms))
+
+
+async def run_in_memory(
+    cfg: ExperimentConfig, run_id: str, out_dir: Path, writer: WriterFactory = stub_writer
+) -> dict[str, Any]:
     hub = MemoryHub()
     buses: list[MemoryBus] = []
 
@@ -29,16 +41,10 @@ async def run_in_memory(cfg: ExperimentConfig, run_id: str, out_dir: Path) -> di
         buses.append(MemoryBus(hub))
         return buses[-1]
 
-    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
     world = WorldService(bus(), cfg, run_id, config_doc=resolved_config_dict(cfg))
     board = BoardService(bus(), run_id, cfg)
     metrics = MetricsService(bus(), run_id, cfg, out_dir)
-    robots = [
-        RobotService(
-            bus(), run_id, cfg, i, ThreadedStub(StubPolicyWriter(cfg.seed, faults, cfg.llm.stub_latency_ms))
-        )
-        for i in range(len(cfg.robots))
-    ]
+    robots = [RobotService(bus(), run_id, cfg, i, writer(cfg, i)) for i in range(len(cfg.robots))]
     tasks: list[asyncio.Task[str]] = [asyncio.create_task(board.run()), asyncio.create_task(metrics.run())]
     tasks += [asyncio.create_task(robot.run()) for robot in robots]
     try:

@@ -149,3 +149,73 @@ def test_slot_claims_pinned_free_and_refused() -> None:
     assert not outside.granted and "outside the roster" in outside.reason
     assert e.granted and e.slot == 1
     assert not full.granted and "every roster slot is taken" in full.reason
+
+
+def _http_writer(**settings: object):  # type: ignore[no-untyped-def]
+    """Robots whose LLM client talks HTTP to the real stub app (in-process ASGI transport)."""
+    import httpx
+
+    from services.llm_client import HttpPolicyWriter
+    from services.llm_stub import StubServerSettings, create_app
+    from shared.config import LlmEndpoint
+
+    retries = int(settings.pop("max_retries", 3))  # type: ignore[call-overload]
+    app = create_app(StubServerSettings(**settings))  # type: ignore[arg-type]
+
+    def factory(cfg: ExperimentConfig, slot: int) -> HttpPolicyWriter:
+        endpoint = LlmEndpoint(base_url="http://stub/v1", max_retries=retries, backoff_s=0.0, timeout_s=0.5)
+        return HttpPolicyWriter(endpoint, cfg.seed, transport=httpx.ASGITransport(app=app))
+
+    return factory
+
+
+def _calls(path: Path) -> list[dict[str, object]]:
+    import json
+
+    return [json.loads(line) for line in (path / "llm_calls.jsonl").read_text().splitlines()]
+
+
+def test_robots_over_http_to_the_stub_equal_in_process(tmp_path: Path) -> None:
+    cfg = _cfg("C4", rounds=3)
+    asyncio.run(run_in_memory(cfg, "http", tmp_path / "http", _http_writer(seed=cfg.seed)))
+    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), "http"))
+    for name in ("records.csv", "ticks.csv", "llm_transcripts.jsonl"):
+        assert (tmp_path / "http" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    assert all(c["http_status"] == 200 and c["retries"] == 0 for c in _calls(tmp_path / "http"))
+
+
+@pytest.mark.parametrize("fault", ["http_429", "http_500", "malformed", "timeout"])
+def test_transport_faults_are_retried_and_recorded(tmp_path: Path, fault: str) -> None:
+    """Over real HTTP to a stub server on 127.0.0.1 (timeouts need a real socket)."""
+    from services.llm_client import HttpPolicyWriter
+    from services.llm_stub import StubServerSettings, background_server
+    from shared.config import LlmEndpoint
+
+    cfg = _cfg("C3", rounds=3)
+    settings = StubServerSettings(seed=cfg.seed, port=0, timeout_sleep_s=1.0, **{fault: 0.5})  # type: ignore[arg-type]
+    with background_server(settings) as base_url:
+
+        def writer(cfg: ExperimentConfig, slot: int) -> HttpPolicyWriter:
+            endpoint = LlmEndpoint(base_url=base_url, max_retries=3, backoff_s=0.0, timeout_s=0.3)
+            return HttpPolicyWriter(endpoint, cfg.seed)
+
+        asyncio.run(run_in_memory(cfg, "faulty", tmp_path, writer))
+    calls = _calls(tmp_path)
+    assert len(calls) == 9
+    assert any(int(c["retries"]) > 0 for c in calls)  # type: ignore[call-overload]
+    for call in calls:  # a call either succeeded (perhaps after retries) or fell back
+        assert (call["fallback"] == "none") == (call["error"] is None)
+
+
+def test_an_llm_that_always_fails_falls_back_as_the_paper_says(tmp_path: Path) -> None:
+    cfg = _cfg("C4", rounds=3)
+    asyncio.run(
+        run_in_memory(cfg, "down", tmp_path, _http_writer(seed=cfg.seed, http_500=1.0, max_retries=1))
+    )
+    calls = _calls(tmp_path)
+    assert all(c["http_status"] == 500 and c["retries"] == 1 and c["parsed"] is False for c in calls)
+    assert [c["fallback"] for c in calls if c["stage"] == "init"] == ["default"] * 3
+    assert {c["fallback"] for c in calls if c["stage"] == "refine"} == {"previous"}
+    records = (tmp_path / "records.csv").read_text().splitlines()[1:]
+    sources = [line.split(",")[-4] for line in records]
+    assert sources == ["fallback_default"] * 3 + ["fallback_previous"] * 6
