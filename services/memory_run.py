@@ -21,7 +21,6 @@ from shared.config import ExperimentConfig
 from shared.llm import StubPolicyWriter
 from shared.stub_llm import StubFaults
 
-
 WriterFactory = Callable[[ExperimentConfig, int], AsyncWriter]
 
 
