@@ -86,6 +86,8 @@ class BoundaryStart(Message):
 
     policy_round: int = Field(ge=1)
     stage: Literal["init"] = "init"
+    tokens_spent: int = Field(default=0, ge=0)
+    """LLM tokens spent by every call so far (against `llm.token_budget`)."""
 
 
 class ObservationMsg(Message):
@@ -152,6 +154,8 @@ class RoundEnd(Message):
 
     round: int = Field(ge=1)
     outcomes: list[OutcomeMsg]
+    tokens_spent: int = Field(default=0, ge=0)
+    """LLM tokens spent by every call so far; the next boundary calls only below the budget."""
 
 
 class PolicyReady(Message):
@@ -161,6 +165,8 @@ class PolicyReady(Message):
     round: int = Field(ge=1)
     policy: PolicyFields
     source: Literal["llm", "default", "fallback_default", "fallback_previous"]
+    tokens: int = Field(default=0, ge=0)
+    """Prompt + completion tokens the call behind this policy spent."""
 
 
 # -- board ---------------------------------------------------------------------------------

@@ -18,13 +18,13 @@ from services.run_files import summary_document, write_run
 from services.serve import serve_board, serve_metrics, serve_robot, serve_router, serve_world, setup_logging
 from shared.board import RoundSummary
 from shared.config import (
-    PAPER_CONFIGS,
     PRESETS,
     ConfigError,
     ExperimentConfig,
     generated_roster,
     load_config_file,
     parse_override,
+    preset_names,
     resolve_config,
 )
 from shared.experiment import run_experiment
@@ -50,7 +50,7 @@ def build_configs(
     where = f"config file {config_file}" if config_file else "command line"
     overrides = [parse_override(item) for item in sets]
     overrides += [(key, value) for key, value in flags.items() if value is not None]
-    names = list(PAPER_CONFIGS) if config == "all" else [config]
+    names = preset_names(config)
     return [resolve_config(name, file_values, overrides, where=where) for name in names]
 
 
@@ -86,7 +86,7 @@ def main() -> None:
 
 _config_option = click.option(
     "--config", "config", default="C4", show_default=True,
-    help=f"Preset ({', '.join(PRESETS)}) or 'all' for C1-C4 side by side.",
+    help="Preset (`crossllm presets`), a comma list, 'all' (C1-C4) or 'ablations' (C4 variants, baselines).",
 )  # fmt: skip
 _file_option = click.option(
     "--config-file", type=click.Path(path_type=Path, dir_okay=False),
@@ -122,6 +122,10 @@ _set_option = click.option(
 @_file_option
 @_set_option
 @click.option("--quiet", "-q", is_flag=True, help="No per-round progress lines.")
+@click.option(
+    "--replay-llm", "replay_dir", type=click.Path(path_type=Path, file_okay=False, exists=True),
+    help="Re-execute a recorded run from its LLM transcripts, with no LLM, and compare its records.",
+)  # fmt: skip
 def run(
     config: str,
     rounds: int | None,
@@ -136,8 +140,12 @@ def run(
     config_file: Path | None,
     sets: tuple[str, ...],
     quiet: bool,
+    replay_dir: Path | None,
 ) -> None:
     """Run one configuration (or C1-C4 with --config all) and write its exports."""
+    if replay_dir is not None:
+        _replay(replay_dir, out)
+        return
     flags: dict[str, Any] = {
         "rounds": rounds,
         "max_ticks": max_ticks,
@@ -188,6 +196,37 @@ def run(
     click.echo("\nTable IV: successful completion-tick medians by robot\n")
     click.echo(table_iv(summaries, labels, reference=True))
     click.echo(f"\nOutputs: {out_dir.resolve()}")
+
+
+def _replay(replay_dir: Path, out: Path | None) -> None:
+    from services.replay_run import recorded_runs, replay
+    from shared.replay import ReplayMismatch
+
+    try:
+        sources = recorded_runs(replay_dir)
+    except FileNotFoundError as exc:
+        _fail(str(exc))
+        return
+    target_root = out or replay_dir / "replay"
+    ok = True
+    for source in sources:
+        target = target_root / source.name if len(sources) > 1 else target_root
+        try:
+            outcome = replay(source, target)
+        except (ReplayMismatch, FileNotFoundError, ConfigError) as exc:
+            click.echo(f"{source}: replay failed: {exc}", err=True)
+            ok = False
+            continue
+        same = all(outcome.identical.values())
+        ok = ok and same
+        verdict = (
+            "identical"
+            if same
+            else "DIFFERENT: " + ", ".join(k for k, v in outcome.identical.items() if not v)
+        )
+        replayed = f"{outcome.calls_replayed} LLM replies replayed"
+        click.echo(f"{source} -> {target}: {replayed}, records and ticks {verdict}")
+    sys.exit(0 if ok else 1)
 
 
 @main.command("config")

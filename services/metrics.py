@@ -109,10 +109,11 @@ class MetricsService:
     def __post_init__(self) -> None:
         self.slots = {slot.robot_id: i for i, slot in enumerate(self.cfg.robots)}
         self.expected = len(self.slots) * self.cfg.rounds
+        self.expected_calls = 0 if self.cfg.llm.backend == "none" else self.expected
 
     def _complete(self, store: MetricsStore) -> bool:
         c = store.counts()
-        return c["records"] == c["tick_batches"] == c["llm_calls"] == self.expected
+        return c["records"] == c["tick_batches"] == self.expected and c["llm_calls"] == self.expected_calls
 
     async def run(self) -> str:
         rid = self.run_id

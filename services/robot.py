@@ -25,7 +25,7 @@ from services.checkpoint import save_checkpoint
 from shared.config import ConfigError, ExperimentConfig, LlmEndpoint, resolve_config
 from shared.controllers import Choice
 from shared.exports import llm_call_row, record_row, tick_row
-from shared.llm import LlmRequest, LlmResponse, StubPolicyWriter
+from shared.llm import LlmRequest, LlmResponse, StubPolicyWriter, budget_refusal, calls_allowed, tokens_of
 from shared.robot import RobotAgent
 from shared.rollout import Observation
 from shared.stub_llm import StubFaults
@@ -127,18 +127,27 @@ class RobotService:
         self.agent = RobotAgent(self.cfg, self.slot)
         self.robot_id = self.agent.robot_id
 
-    async def _boundary(self, request: LlmRequest) -> None:
-        response = await self.writer.complete(request)
-        install = self.agent.install(request, response)
-        row = llm_call_row(install)
-        row["messages"] = list(request.messages)
-        row["reply"] = response.text
-        await self.bus.publish(keys.telemetry_llm(self.run_id, self.robot_id), m.LlmCallRow(**row))
+    async def _boundary(self, request: LlmRequest, tokens_spent: int) -> None:
+        """Write the policy of `request.policy_round`: call the LLM (unless there is none, or the
+        token budget is spent), install the sanitized reply, tell the world and metrics."""
+        budget, tokens = self.cfg.llm.token_budget, 0
+        if self.cfg.llm.backend == "none":  # RL-only baseline: no call at all
+            policy, source = self.agent.install_default(), self.agent.policy_source
+        else:
+            if calls_allowed(budget, tokens_spent):
+                response = await self.writer.complete(request)
+            else:
+                response = budget_refusal(budget, tokens_spent)
+            install = self.agent.install(request, response)
+            policy, source, tokens = install.policy, install.source, tokens_of(response)
+            row = {**llm_call_row(install), "messages": list(request.messages), "reply": response.text}
+            await self.bus.publish(keys.telemetry_llm(self.run_id, self.robot_id), m.LlmCallRow(**row))
         ready = m.PolicyReady(
             robot_id=self.robot_id,
             round=request.policy_round,
-            policy=policy_msg(install.policy),
-            source=install.source,
+            policy=policy_msg(policy),
+            source=source,
+            tokens=tokens,
         )
         await self.bus.publish(keys.robot_policy(self.run_id, self.robot_id), ready)
         self._checkpoint(f"policy-{request.policy_round:04d}")
@@ -200,17 +209,19 @@ class RobotService:
             keys.world_status(rid),
         )
         token = self.bus.token(keys.alive(rid, "robot", self.robot_id))
+        tokens_spent = 0
         try:
             async for sample in inbox:
                 msg = sample.message
                 if isinstance(msg, m.Step):
                     await self._step(msg)
                 elif isinstance(msg, m.BoundaryStart):
-                    await self._boundary(self.agent.init_request())
+                    await self._boundary(self.agent.init_request(), msg.tokens_spent)
                 elif isinstance(msg, m.RoundEnd):
                     await self._round_end(msg)
+                    tokens_spent = msg.tokens_spent
                 elif isinstance(msg, m.BoardMsg) and msg.round < self.cfg.rounds:
-                    await self._boundary(self.agent.refine_request(board_of(msg)))
+                    await self._boundary(self.agent.refine_request(board_of(msg)), tokens_spent)
                 elif isinstance(msg, m.RunStatus) and msg.phase in ("done", "failed"):
                     return msg.phase
             return "closed"

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from services.provenance import provenance
 from shared.config import ExperimentConfig
 from shared.experiment import RunResult
 from shared.exports import RECORD_COLUMNS, TICK_COLUMNS, render_csv, render_json, render_jsonl
@@ -43,5 +44,7 @@ def write_run(out_dir: Path, result: RunResult) -> dict[str, Any]:
     (out_dir / "llm_transcripts.jsonl").write_bytes(render_jsonl(result.transcripts))
     doc = summary_document(result.run_id, result.config.seed, {result.config.config: summary})
     (out_dir / "summary.json").write_bytes(render_json(doc))
-    (out_dir / "config.json").write_bytes(render_json(resolved_config_dict(result.config, result.run_id)))
+    config = resolved_config_dict(result.config, result.run_id)
+    config["provenance"] = provenance(result.config)
+    (out_dir / "config.json").write_bytes(render_json(config))
     return summary

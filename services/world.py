@@ -63,6 +63,7 @@ class WorldService:
         self._joined = asyncio.Event()
         self._actions: dict[str, Subscription] = {}
         self._last_actions: dict[str, Action] = {}
+        self.tokens_spent = 0
 
     # -- queries ----------------------------------------------------------------------------
     async def _on_config(self, key: str, request: Message) -> Message:
@@ -145,6 +146,7 @@ class WorldService:
             msg = sample.message
             if isinstance(msg, m.PolicyReady) and msg.round == round_index and msg.robot_id in waiting:
                 self.policies[msg.robot_id] = policy_of(msg.policy)
+                self.tokens_spent += msg.tokens
                 waiting.discard(msg.robot_id)
 
     async def _run_round(self, k: int) -> Rollout:
@@ -236,7 +238,7 @@ class WorldService:
             await self._wait_for_participants()
             self.running = True
             await self._status("running", 0, "initialisation boundary")
-            await self.bus.publish(keys.world_boundary(rid), m.BoundaryStart(policy_round=1))
+            await self.bus.publish(keys.world_boundary(rid), m.BoundaryStart(policy_round=1, tokens_spent=0))
             await self._collect_policies(policies, 1)
             for k in range(1, self.cfg.rounds + 1):
                 log.info("round %d starts", k)
@@ -249,7 +251,10 @@ class WorldService:
                     outcomes.append(outcome_msg(outcome))
                 log.info("round %d rollout done after %d ticks", k, finished.ticks)
                 boundary_started = time.perf_counter()
-                await self.bus.publish(keys.world_round_end(rid), m.RoundEnd(round=k, outcomes=outcomes))
+                await self.bus.publish(
+                    keys.world_round_end(rid),
+                    m.RoundEnd(round=k, outcomes=outcomes, tokens_spent=self.tokens_spent),
+                )
                 await self._await_board(boards, k)
                 log.info("board %d published", k)
                 if k < self.cfg.rounds:

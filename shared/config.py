@@ -6,6 +6,7 @@ JSON), then explicit overrides (CLI). Every factor is a field below with its pap
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import tomllib
@@ -87,14 +88,18 @@ class RobotSlot(_Frozen):
 class LlmConfig(_Frozen):
     """How policies are written. `stub` is the deterministic in-process policy writer."""
 
-    backend: Literal["stub", "http"] = "stub"
-    """`stub`: the deterministic stub in-process; `http`: an OpenAI-compatible endpoint."""
+    backend: Literal["stub", "http", "none"] = "stub"
+    """`stub`: the deterministic stub; `http`: an OpenAI-compatible endpoint; `none`: no LLM at
+    all, every robot runs DEFAULT_POLICY (the RL-only baseline)."""
     endpoint: LlmEndpoint | None = None
     """Default endpoint of every robot for the `http` backend (a slot's `llm` overrides it)."""
     stub_faults: str = ""
     """Stub fault mix, e.g. `garbage=0.1,python_dict=0.1` or `all=0.05`; empty = no faults."""
     stub_latency_ms: float = Field(default=0.0, ge=0.0)
     """Latency the stub reports (deterministic; not slept in-process)."""
+    token_budget: int | None = Field(default=None, ge=0)
+    """Per-run budget of prompt + completion tokens over all robots. A boundary's calls are made
+    only while the calls before it spent less; after that every robot falls back (SPEC 2)."""
 
 
 class ExperimentConfig(_Frozen):
@@ -224,15 +229,47 @@ def generated_roster(
 
 
 # SPEC section 6 / paper Table "Controller Configurations": each preset's factor values.
+_C4: dict[str, Any] = dict(board=True, ucb=True, controller="double_dqn", state_dim=15, gamma=0.99,
+                           loss="smooth_l1", epsilon_decay=0.997, reward="c4", beta=0.05)  # fmt: skip
 PRESETS: Mapping[str, Mapping[str, Any]] = {
     "C1": dict(board=False, ucb=False, controller="dqn", state_dim=5, gamma=0.95, loss="mse",
                epsilon_decay=0.9995, reward="progress", beta=0.0),
     "C2": dict(board=True, ucb=True, controller="dqn", state_dim=5, gamma=0.95, loss="mse",
                epsilon_decay=0.9995, reward="progress", beta=0.0),
     "C3": dict(board=True, ucb=True, controller="rule"),
-    "C4": dict(board=True, ucb=True, controller="double_dqn", state_dim=15, gamma=0.99,
-               loss="smooth_l1", epsilon_decay=0.997, reward="c4", beta=0.05),
+    "C4": _C4,
+    # Single-factor ablations of C4 (the paper's Future Work): exactly one factor differs.
+    "C4-no-board": {**_C4, "board": False},
+    "C4-no-ucb": {**_C4, "ucb": False},
+    "C4-state5": {**_C4, "state_dim": 5},
+    "C4-vanilla-dqn": {**_C4, "controller": "dqn"},
+    "C4-beta0": {**_C4, "beta": 0.0},
+    "C4-ucb-c0.5": {**_C4, "ucb_c": 0.5},
+    "C4-ucb-c1.4": {**_C4, "ucb_c": 1.4},
+    "C4-ucb-c2.8": {**_C4, "ucb_c": 2.8},
+    # Baselines: C4's Double DQN under a fixed DEFAULT_POLICY with no LLM call at all.
+    "RL-only": {**_C4, "board": False, "ucb": False, "llm": {"backend": "none"}},
 }  # fmt: skip
+ABLATIONS: tuple[str, ...] = tuple(name for name in PRESETS if name.startswith("C4-"))
+BASELINES: tuple[str, ...] = ("RL-only",)
+
+
+def preset_names(spec: str) -> list[str]:
+    """`all` = C1-C4, `ablations` = the C4 single-factor variants and the baselines, or a
+    comma-separated list of preset names."""
+    if spec == "all":
+        return list(PAPER_CONFIGS)
+    if spec == "ablations":
+        return ["C4", *ABLATIONS, *BASELINES]
+    names = [name.strip() for name in spec.split(",") if name.strip()]
+    unknown = [name for name in names if name not in PRESETS]
+    if not names or unknown:
+        raise ConfigError(
+            f"unknown configuration {', '.join(unknown) or spec!r}; presets are {', '.join(PRESETS)}"
+        )
+    return names
+
+
 PAPER_CONFIGS: tuple[str, ...] = ("C1", "C2", "C3", "C4")
 
 
@@ -302,7 +339,7 @@ def resolve_config(
     name = preset or file_preset or (label if label in PRESETS else None) or "C4"
     if name not in PRESETS:
         raise ConfigError(f"{where}: unknown preset {name!r}; presets are {', '.join(PRESETS)}")
-    layered: dict[str, Any] = {**PRESETS[name], "config": name}
+    layered: dict[str, Any] = {**copy.deepcopy(dict(PRESETS[name])), "config": name}
     for key, value in values.items():
         _set_dotted(layered, key, value)
     for key, value in overrides:

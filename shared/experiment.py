@@ -14,7 +14,7 @@ from typing import Any
 from shared.board import RoundSummary, build_board
 from shared.config import ExperimentConfig
 from shared.exports import llm_call_row, record_row, tick_row
-from shared.llm import LlmRequest, PolicyWriter, complete_all
+from shared.llm import LlmRequest, PolicyWriter, budget_refusal, calls_allowed, complete_all, tokens_of
 from shared.metrics import RoundOutcome, summarize
 from shared.robot import RobotAgent
 from shared.rollout import Rollout
@@ -31,6 +31,7 @@ class RunResult:
     llm_calls: list[dict[str, Any]] = field(default_factory=list)
     transcripts: list[dict[str, Any]] = field(default_factory=list)
     outcomes: list[RoundOutcome] = field(default_factory=list)
+    tokens_spent: int = 0
 
     def summary(self) -> dict[str, Any]:
         cfg = self.config
@@ -45,7 +46,16 @@ def _boundary(
     writer: PolicyWriter, robots: Sequence[RobotAgent], requests: Sequence[LlmRequest], result: RunResult
 ) -> None:
     """Query the N dedicated LLMs concurrently; each reply is loaded only by its own robot."""
-    responses = complete_all(writer, requests)
+    cfg = result.config
+    if cfg.llm.backend == "none":
+        for robot in robots:
+            robot.install_default()
+        return
+    if calls_allowed(cfg.llm.token_budget, result.tokens_spent):
+        responses = complete_all(writer, requests)
+    else:
+        responses = [budget_refusal(cfg.llm.token_budget, result.tokens_spent) for _ in requests]
+    result.tokens_spent += sum(tokens_of(r) for r in responses)
     installs = [
         robot.install(req, resp) for robot, req, resp in zip(robots, requests, responses, strict=True)
     ]

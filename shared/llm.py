@@ -43,6 +43,11 @@ class LlmResponse:
     extra: dict[str, str] = field(default_factory=dict)
 
 
+class WriterAbort(Exception):
+    """A writer failure that must stop the run instead of becoming a fallback (e.g. a replay
+    that no longer matches its recording)."""
+
+
 class PolicyWriter(Protocol):
     """Anything that answers an LlmRequest; must be safe to call from several threads at once."""
 
@@ -78,6 +83,24 @@ class RoutedPolicyWriter:
         return self.writers[request.robot_id].complete(request)
 
 
+BUDGET_ERROR = "token budget exhausted"
+
+
+def tokens_of(response: LlmResponse) -> int:
+    """Prompt + completion tokens a call spent (0 where the backend reported none)."""
+    return (response.prompt_tokens or 0) + (response.completion_tokens or 0)
+
+
+def calls_allowed(budget: int | None, spent: int) -> bool:
+    """A boundary's calls are made only while the calls before it spent less than the budget."""
+    return budget is None or spent < budget
+
+
+def budget_refusal(budget: int | None, spent: int) -> LlmResponse:
+    """What a robot 'receives' when the budget forbids its call: no reply, so it falls back."""
+    return LlmResponse(text=None, error=f"{BUDGET_ERROR}: {spent} of {budget} tokens spent")
+
+
 def complete_all(writer: PolicyWriter, requests: Sequence[LlmRequest]) -> list[LlmResponse]:
     """The N calls of one boundary, issued concurrently (one worker thread per robot, as in the
     paper); results come back in request order whatever order they finish in."""
@@ -85,6 +108,8 @@ def complete_all(writer: PolicyWriter, requests: Sequence[LlmRequest]) -> list[L
     def guarded(request: LlmRequest) -> LlmResponse:
         try:
             return writer.complete(request)
+        except WriterAbort:
+            raise
         except Exception as exc:  # a writer bug or outage is a failed call, never a crashed run
             return LlmResponse(text=None, error=f"{type(exc).__name__}: {exc}")
 

@@ -166,6 +166,13 @@ class RobotAgent:
         self.current_arm = Arm(request.mode) if request.mode else None
         return PolicyInstall(request, response, policy, source, raw is not None, fallback, report)
 
+    def install_default(self) -> Policy:
+        """No LLM at all (the RL-only baseline): DEFAULT_POLICY, source `default`, no call."""
+        self.policy, self.policy_source = DEFAULT_POLICY, "default"
+        self.texts = dict.fromkeys(TEXT_FIELDS, "")
+        self.current_arm = None
+        return self.policy
+
     # ---- tick-level loop ------------------------------------------------------------
     def begin_round(self, round_index: int) -> None:
         """Reset round-specific statistics; networks, replay, epsilon, UCB, history persist."""
