@@ -262,6 +262,8 @@ class TickBatch(Message):
     robot_id: str
     round: int
     rows: list[TickRow]
+    llm_calls: int = Field(default=0, ge=0)
+    """Tick-level LLM calls the robot made in this round (each sent as an LlmCallRow)."""
 
 
 class RecordRow(Message):
@@ -301,7 +303,8 @@ class LlmCallRow(Message):
     robot_id: str
     model: str
     round: int
-    stage: Literal["init", "refine"]
+    """Policy round a boundary call produces; the current round for a tick call."""
+    stage: Literal["init", "refine", "tick"]
     mode: str
     latency_ms: float
     prompt_tokens: int | None
@@ -309,13 +312,16 @@ class LlmCallRow(Message):
     http_status: int | None
     retries: int
     parsed: bool
-    fallback: Literal["none", "default", "previous"]
+    fallback: Literal["none", "default", "previous", "rule"]
+    """`rule`: a tick call without a usable action; the regional rule acted instead."""
     error: str | None
     policy_source: str
     clamped: list[str]
     defaulted: list[str]
     messages: list[dict[str, str]]
     reply: str | None
+    tick: int | None = None
+    """The tick of a tick-level call (per-tick-LLM baseline); None for boundary calls."""
 
 
 class RobotProgress(Message):

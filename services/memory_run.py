@@ -14,7 +14,7 @@ from typing import Any
 from services.board import BoardService
 from services.bus.memory import MemoryBus, MemoryHub
 from services.metrics import MetricsService
-from services.robot import AsyncWriter, RobotService, ThreadedStub
+from services.robot import AsyncWriter, RobotService, ThreadedStub, make_tick_writer
 from services.run_files import resolved_config_dict
 from services.world import WorldService
 from shared.config import ExperimentConfig
@@ -43,7 +43,10 @@ async def run_in_memory(
     world = WorldService(bus(), cfg, run_id, config_doc=resolved_config_dict(cfg))
     board = BoardService(bus(), run_id, cfg)
     metrics = MetricsService(bus(), run_id, cfg, out_dir)
-    robots = [RobotService(bus(), run_id, cfg, i, writer(cfg, i)) for i in range(len(cfg.robots))]
+    robots = [
+        RobotService(bus(), run_id, cfg, i, writer(cfg, i), tick_writer=make_tick_writer(cfg, i, None))
+        for i in range(len(cfg.robots))
+    ]
     tasks: list[asyncio.Task[str]] = [asyncio.create_task(board.run()), asyncio.create_task(metrics.run())]
     tasks += [asyncio.create_task(robot.run()) for robot in robots]
     try:

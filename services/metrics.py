@@ -30,8 +30,11 @@ SCHEMA = """
 CREATE TABLE IF NOT EXISTS records (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
 CREATE TABLE IF NOT EXISTS ticks (round INTEGER, tick INTEGER, slot INTEGER, row BLOB,
                                   PRIMARY KEY (round, tick, slot));
-CREATE TABLE IF NOT EXISTS tick_batches (round INTEGER, slot INTEGER, PRIMARY KEY (round, slot));
-CREATE TABLE IF NOT EXISTS llm_calls (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
+CREATE TABLE IF NOT EXISTS tick_batches (round INTEGER, slot INTEGER, llm_calls INTEGER,
+                                         PRIMARY KEY (round, slot));
+-- phase 0: the boundary call producing round `round`'s policy; phase 1: tick calls during it
+CREATE TABLE IF NOT EXISTS llm_calls (round INTEGER, phase INTEGER, tick INTEGER, slot INTEGER, row BLOB,
+                                      PRIMARY KEY (round, phase, tick, slot));
 """
 _LLM_EXTRA = ("policy_source", "clamped", "defaulted")
 
@@ -54,7 +57,9 @@ class MetricsStore:
         rows = [(r.round, r.tick, slot, orjson.dumps(_row(r))) for r in batch.rows]
         with self.db:
             self.db.executemany("INSERT OR REPLACE INTO ticks VALUES (?, ?, ?, ?)", rows)
-            self.db.execute("INSERT OR REPLACE INTO tick_batches VALUES (?, ?)", (batch.round, slot))
+            self.db.execute(
+                "INSERT OR REPLACE INTO tick_batches VALUES (?, ?, ?)", (batch.round, slot, batch.llm_calls)
+            )
 
     def add_record(self, slot: int, record: m.RecordRow) -> None:
         with self.db:
@@ -64,11 +69,18 @@ class MetricsStore:
             )
 
     def add_llm_call(self, slot: int, call: m.LlmCallRow) -> None:
+        row = _row(call)
+        if row["tick"] is None:
+            del row["tick"]  # boundary calls carry no tick, as in-process
+        phase, tick = (0, 0) if call.tick is None else (1, call.tick)
         with self.db:
             self.db.execute(
-                "INSERT OR REPLACE INTO llm_calls VALUES (?, ?, ?)",
-                (call.round, slot, orjson.dumps(_row(call))),
+                "INSERT OR REPLACE INTO llm_calls VALUES (?, ?, ?, ?, ?)",
+                (call.round, phase, tick, slot, orjson.dumps(row)),
             )
+
+    def tick_calls_announced(self) -> int:
+        return int(self.db.execute("SELECT COALESCE(SUM(llm_calls), 0) FROM tick_batches").fetchone()[0])
 
     def counts(self) -> dict[str, int]:
         return {
@@ -84,12 +96,13 @@ class MetricsStore:
         result = RunResult(cfg, run_id)
         result.records = self._rows("SELECT row FROM records ORDER BY round, slot")
         result.ticks = self._rows("SELECT row FROM ticks ORDER BY round, tick, slot")
-        for call in self._rows("SELECT row FROM llm_calls ORDER BY round, slot"):
-            result.llm_calls.append({k: call[k] for k in (*LLM_CALL_FIELDS, *_LLM_EXTRA)})
-            result.transcripts.append(
-                {"robot_id": call["robot_id"], "round": call["round"], "stage": call["stage"],
-                 "messages": call["messages"], "reply": call["reply"]}
-            )  # fmt: skip
+        for call in self._rows("SELECT row FROM llm_calls ORDER BY round, phase, tick, slot"):
+            extra = ("tick",) if "tick" in call else ()
+            result.llm_calls.append({k: call[k] for k in (*LLM_CALL_FIELDS, *_LLM_EXTRA, *extra)})
+            transcript = {"robot_id": call["robot_id"], "round": call["round"], "stage": call["stage"]}
+            if "tick" in call:
+                transcript["tick"] = call["tick"]
+            result.transcripts.append(transcript | {"messages": call["messages"], "reply": call["reply"]})
         result.outcomes = [
             RoundOutcome(r["robot_id"], r["round"], r["success"], r["finish_tick"], r["lower_bound"])
             for r in result.records
@@ -113,7 +126,8 @@ class MetricsService:
 
     def _complete(self, store: MetricsStore) -> bool:
         c = store.counts()
-        return c["records"] == c["tick_batches"] == self.expected and c["llm_calls"] == self.expected_calls
+        calls = self.expected_calls + store.tick_calls_announced()
+        return c["records"] == c["tick_batches"] == self.expected and c["llm_calls"] == calls
 
     async def run(self) -> str:
         rid = self.run_id

@@ -25,7 +25,15 @@ from services.checkpoint import save_checkpoint
 from shared.config import ConfigError, ExperimentConfig, LlmEndpoint, resolve_config
 from shared.controllers import Choice
 from shared.exports import llm_call_row, record_row, tick_row
-from shared.llm import LlmRequest, LlmResponse, StubPolicyWriter, budget_refusal, calls_allowed, tokens_of
+from shared.llm import (
+    LlmRequest,
+    LlmResponse,
+    PolicyWriter,
+    StubPolicyWriter,
+    budget_refusal,
+    calls_allowed,
+    tokens_of,
+)
 from shared.robot import RobotAgent
 from shared.rollout import Observation
 from shared.stub_llm import StubFaults
@@ -68,6 +76,20 @@ def make_async_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | No
         return HttpPolicyWriter(endpoint, cfg.seed)
     faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
     return ThreadedStub(StubPolicyWriter(cfg.seed, faults, cfg.llm.stub_latency_ms))
+
+
+def make_tick_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | None) -> PolicyWriter | None:
+    """The blocking writer the per-tick-LLM controller calls (from a worker thread)."""
+    if cfg.controller != "llm_tick":
+        return None
+    from services.llm_client import SyncHttpPolicyWriter
+
+    endpoint = cfg.endpoint_for(cfg.robots[slot_index]) if cfg.llm.backend == "http" else None
+    if endpoint is None and stub_url:
+        endpoint = LlmEndpoint(base_url=stub_url, response_format="none")
+    if endpoint is not None:
+        return SyncHttpPolicyWriter(endpoint, cfg.seed)
+    return StubPolicyWriter(cfg.seed, StubFaults.parse(cfg.llm.stub_faults), cfg.llm.stub_latency_ms)
 
 
 async def fetch_config(
@@ -122,9 +144,11 @@ class RobotService:
     _rows: list[dict[str, Any]] = field(default_factory=list)
     _last: tuple[Observation, Choice] | None = None
     _round: int = 0
+    _tick_calls: int = 0
+    tick_writer: PolicyWriter | None = None
 
     def __post_init__(self) -> None:
-        self.agent = RobotAgent(self.cfg, self.slot)
+        self.agent = RobotAgent(self.cfg, self.slot, tick_writer=self.tick_writer)
         self.robot_id = self.agent.robot_id
 
     async def _boundary(self, request: LlmRequest, tokens_spent: int) -> None:
@@ -172,14 +196,23 @@ class RobotService:
             learned = self.agent.learn(transition)
             self._rows.append(tick_row(self.run_id, transition, choice, learned))
             self._last = None
+            await self._publish_tick_calls()
         reply: Choice | None = None
         if step.observation is not None:
             obs = observation_of(step.observation, self.robot_id, step.round, step.tick)
-            reply = self.agent.act(obs)
+            if self.cfg.controller == "llm_tick":  # a blocking LLM call per tick: off the loop
+                reply = await asyncio.to_thread(self.agent.act, obs)
+            else:
+                reply = self.agent.act(obs)
             self._last = (obs, reply)
         await self.bus.publish(
             keys.robot_action(self.run_id, self.robot_id), action_msg(step.round, step.tick, reply)
         )
+
+    async def _publish_tick_calls(self) -> None:
+        for row in self.agent.drain_tick_calls():
+            self._tick_calls += 1
+            await self.bus.publish(keys.telemetry_llm(self.run_id, self.robot_id), m.LlmCallRow(**row))
 
     async def _round_end(self, end: m.RoundEnd) -> None:
         mine = next(o for o in end.outcomes if o.robot_id == self.robot_id)
@@ -187,9 +220,10 @@ class RobotService:
         rid = self.run_id
         rows = [m.TickRow(**row) for row in self._rows]
         self._rows = []
+        calls, self._tick_calls = self._tick_calls, 0
         await self.bus.publish(
             keys.telemetry_ticks(rid, self.robot_id),
-            m.TickBatch(robot_id=self.robot_id, round=end.round, rows=rows),
+            m.TickBatch(robot_id=self.robot_id, round=end.round, rows=rows, llm_calls=calls),
         )
         await self.bus.publish(
             keys.telemetry_record(rid, self.robot_id),

@@ -19,7 +19,14 @@ from services.board import BoardService
 from services.bus import BusError
 from services.bus.zenoh_bus import ZenohBus, run_router
 from services.metrics import MetricsService
-from services.robot import RobotService, claim_slot, fetch_config, instance_name, make_async_writer
+from services.robot import (
+    RobotService,
+    claim_slot,
+    fetch_config,
+    instance_name,
+    make_async_writer,
+    make_tick_writer,
+)
 from services.run_files import resolved_config_dict
 from services.world import RunFailed, WorldService
 from shared.config import ExperimentConfig
@@ -93,7 +100,8 @@ def serve_robot(
         cfg, _ = await fetch_config(bus, run_id, me)
         index = await claim_slot(bus, run_id, me, slot)
         writer = make_async_writer(cfg, index, stub_url)
-        service = RobotService(bus, run_id, cfg, index, writer, checkpoint_dir)
+        tick_writer = make_tick_writer(cfg, index, stub_url)
+        service = RobotService(bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick_writer)
         log.info(
             "robot %s (slot %d, %s) joined run %s", service.robot_id, index, cfg.robots[index].model, run_id
         )

@@ -97,6 +97,8 @@ class LlmConfig(_Frozen):
     """Stub fault mix, e.g. `garbage=0.1,python_dict=0.1` or `all=0.05`; empty = no faults."""
     stub_latency_ms: float = Field(default=0.0, ge=0.0)
     """Latency the stub reports (deterministic; not slept in-process)."""
+    tick_call_cap: int = Field(default=2000, ge=0)
+    """Per-robot cap on tick-level LLM calls (controller `llm_tick`); past it the regional rule acts."""
     token_budget: int | None = Field(default=None, ge=0)
     """Per-run budget of prompt + completion tokens over all robots. A boundary's calls are made
     only while the calls before it spent less; after that every robot falls back (SPEC 2)."""
@@ -124,8 +126,9 @@ class ExperimentConfig(_Frozen):
     """UCB1 refinement-mode advice on."""
     ucb_c: float = Field(default=1.4, ge=0.0)
     """UCB exploration coefficient c."""
-    controller: Literal["rule", "dqn", "double_dqn"] = "double_dqn"
-    """Tick-level control: regional rule (C3), vanilla DQN (C1/C2), Double DQN (C4)."""
+    controller: Literal["rule", "dqn", "double_dqn", "llm_tick"] = "double_dqn"
+    """Tick-level control: regional rule (C3), vanilla DQN (C1/C2), Double DQN (C4), or the LLM
+    itself at every tick (the per-tick-LLM baseline)."""
     state_dim: Literal[5, 15] = 15
     """DQN input: 5 = navigation only, 15 = navigation + policy + prior."""
     gamma: float = Field(default=0.99, gt=0.0, le=1.0)
@@ -249,9 +252,11 @@ PRESETS: Mapping[str, Mapping[str, Any]] = {
     "C4-ucb-c2.8": {**_C4, "ucb_c": 2.8},
     # Baselines: C4's Double DQN under a fixed DEFAULT_POLICY with no LLM call at all.
     "RL-only": {**_C4, "board": False, "ucb": False, "llm": {"backend": "none"}},
+    # C3 with the LLM instead of the regional rule at every tick: what the paper's design avoids.
+    "LLM-per-tick": {"board": True, "ucb": True, "controller": "llm_tick"},
 }  # fmt: skip
 ABLATIONS: tuple[str, ...] = tuple(name for name in PRESETS if name.startswith("C4-"))
-BASELINES: tuple[str, ...] = ("RL-only",)
+BASELINES: tuple[str, ...] = ("RL-only", "LLM-per-tick")
 
 
 def preset_names(spec: str) -> list[str]:

@@ -12,10 +12,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from shared.config import ExperimentConfig
+from shared.config import ExperimentConfig, RobotSlot
 from shared.encoding import encode_state, prior_one_hot
 from shared.learning.agent import DqnAgent
 from shared.learning.spec import LearnerSpec
+from shared.llm import PolicyWriter
 from shared.policy import ACTIONS, Action, Policy, regional_action
 from shared.rewards import c4_reward, progress_reward
 from shared.rollout import Observation, Transition
@@ -149,7 +150,18 @@ def learner_spec(cfg: ExperimentConfig) -> LearnerSpec:
     )
 
 
-def make_controller(cfg: ExperimentConfig, rng: np.random.Generator) -> Controller:
+def make_controller(
+    cfg: ExperimentConfig,
+    rng: np.random.Generator,
+    slot: RobotSlot | None = None,
+    tick_writer: PolicyWriter | None = None,
+) -> Controller:
     if cfg.controller == "rule":
         return RuleController()
+    if cfg.controller == "llm_tick":
+        from shared.tick_llm import LlmTickController  # it builds on this module's types
+
+        if slot is None or tick_writer is None:
+            raise ValueError("the llm_tick controller needs its robot's slot and an LLM writer")
+        return LlmTickController(tick_writer, slot.robot_id, slot.model, cfg.goal, cfg.llm.tick_call_cap)
     return DqnController(cfg, learner_spec(cfg), rng)

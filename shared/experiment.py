@@ -95,6 +95,14 @@ def run_rollout(
             transition = rollout.step(robot_id, choice.action, robot.policy)
             learned = robot.learn(transition)
             result.ticks.append(tick_row(result.run_id, transition, choice, learned))
+            for call in robot.drain_tick_calls():
+                keys = ("robot_id", "round", "stage", "tick")
+                transcript = {k: call[k] for k in keys} | {
+                    "messages": call.pop("messages"),
+                    "reply": call.pop("reply"),
+                }
+                result.transcripts.append(transcript)
+                result.llm_calls.append(call)
         rollout.advance_tick()
     return rollout
 
@@ -104,7 +112,7 @@ def run_experiment(
 ) -> RunResult:
     """Algorithm 1: initialise, then K rounds of rollout, round processing and refinement."""
     result = RunResult(cfg, run_id)
-    robots = [RobotAgent(cfg, i) for i in range(len(cfg.robots))]
+    robots = [RobotAgent(cfg, i, tick_writer=writer) for i in range(len(cfg.robots))]
     _boundary(writer, robots, [r.init_request() for r in robots], result)
     for k in range(1, cfg.rounds + 1):
         rollout = run_rollout(cfg, robots, k, result)

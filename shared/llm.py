@@ -14,7 +14,7 @@ from typing import Literal, Protocol
 
 from shared.stub_llm import NO_FAULTS, StubFaults, estimate_tokens, stub_reply
 
-Stage = Literal["init", "refine"]
+Stage = Literal["init", "refine", "tick"]
 
 
 @dataclass(frozen=True)
@@ -27,6 +27,7 @@ class LlmRequest:
     stage: Stage
     mode: str | None  # UCB advice z^{k+1}; None at init and wherever UCB is off
     messages: tuple[dict[str, str], ...]
+    tick: int | None = None  # tick-level calls only (per-tick-LLM baseline)
 
 
 @dataclass(frozen=True)

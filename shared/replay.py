@@ -14,7 +14,7 @@ from typing import Any
 
 from shared.llm import LlmRequest, LlmResponse, WriterAbort
 
-CallKey = tuple[str, int, str]  # robot_id, policy round, stage
+CallKey = tuple[str, int, str, int | None]  # robot_id, round, stage, tick (tick-level calls only)
 
 
 class ReplayMismatch(WriterAbort):
@@ -41,10 +41,10 @@ class ReplayPolicyWriter:
     def from_rows(
         cls, transcripts: Iterable[Mapping[str, Any]], llm_calls: Iterable[Mapping[str, Any]]
     ) -> ReplayPolicyWriter:
-        usage = {(c["robot_id"], int(c["round"]), c["stage"]): c for c in llm_calls}
+        usage = {(c["robot_id"], int(c["round"]), c["stage"], c.get("tick")): c for c in llm_calls}
         calls: dict[CallKey, RecordedCall] = {}
         for t in transcripts:
-            key = (t["robot_id"], int(t["round"]), t["stage"])
+            key = (t["robot_id"], int(t["round"]), t["stage"], t.get("tick"))
             u = usage.get(key, {})
             calls[key] = RecordedCall(
                 messages=tuple(dict(m) for m in t["messages"]),
@@ -56,7 +56,7 @@ class ReplayPolicyWriter:
         return cls(calls)
 
     def complete(self, request: LlmRequest) -> LlmResponse:
-        key = (request.robot_id, request.policy_round, request.stage)
+        key = (request.robot_id, request.policy_round, request.stage, request.tick)
         recorded = self.calls.get(key)
         if recorded is None:
             raise ReplayMismatch(f"{key}: the recorded run made no such call")

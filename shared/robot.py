@@ -16,7 +16,7 @@ import numpy as np
 from shared.board import BestRecord, Board, RoundSummary
 from shared.config import ExperimentConfig, RobotSlot
 from shared.controllers import Choice, Controller, Learned, make_controller
-from shared.llm import LlmRequest, LlmResponse
+from shared.llm import LlmRequest, LlmResponse, PolicyWriter
 from shared.parsing import parse_policy_reply
 from shared.policy import (
     ACTIONS,
@@ -59,7 +59,9 @@ def start_pose(cfg: ExperimentConfig, slot: RobotSlot) -> Pose:
 class RobotAgent:
     """Policy, UCB1 state, controller, history and best-so-far record of one robot."""
 
-    def __init__(self, cfg: ExperimentConfig, slot_index: int) -> None:
+    def __init__(
+        self, cfg: ExperimentConfig, slot_index: int, tick_writer: PolicyWriter | None = None
+    ) -> None:
         self.cfg = cfg
         self.slot = cfg.robots[slot_index]
         self.robot_id = self.slot.robot_id
@@ -67,7 +69,9 @@ class RobotAgent:
         self.start_distance = cfg.start_distance(self.slot)
         self.lower_bound = lower_bound_ticks(self.start_distance)
         seeds = np.random.SeedSequence([cfg.seed, slot_index]).spawn(1)
-        self.controller: Controller = make_controller(cfg, np.random.default_rng(seeds[0]))
+        self.controller: Controller = make_controller(
+            cfg, np.random.default_rng(seeds[0]), self.slot, tick_writer
+        )
         self.ucb = UcbState(c=cfg.ucb_c) if cfg.ucb else None
         self.policy: Policy = DEFAULT_POLICY
         self.policy_source: PolicySource = "default"
@@ -187,6 +191,18 @@ class RobotAgent:
 
     def learn(self, transition: Transition) -> Learned:
         return self.controller.learn(self.policy, transition)
+
+    def drain_tick_calls(self) -> list[dict[str, Any]]:
+        """llm_calls rows of the tick-level calls made since the last drain (llm_tick only)."""
+        from shared.tick_llm import LlmTickController, tick_call_row
+
+        if not isinstance(self.controller, LlmTickController):
+            return []
+        rows = []
+        for call in self.controller.drain():
+            reply = call.response.text if call.response else None
+            rows.append({**tick_call_row(call), "messages": list(call.request.messages), "reply": reply})
+        return rows
 
     def end_round(self, outcome: Outcome) -> RoundSummary:
         """Credit z^k, select z^{k+1}, update best-so-far, append to H (paper Algorithm 1)."""

@@ -123,3 +123,39 @@ def test_presets_are_not_mutated_by_overrides() -> None:
     before = json.dumps(PRESETS["RL-only"], sort_keys=True, default=str)
     resolve_config("RL-only", overrides=[("llm.stub_faults", "all=0.5")])
     assert json.dumps(PRESETS["RL-only"], sort_keys=True, default=str) == before
+
+
+@pytest.mark.parametrize(
+    ("text", "action"),
+    [('{"action": "TURN_ONLY"}', "TURN_ONLY"), ("```json\n{'action': 'forward_small'}\n```", "FORWARD_SMALL"),
+     ("I would go TURN_AND_FORWARD_SMALL here.", "TURN_AND_FORWARD_SMALL"), ("FORWARD", "FORWARD"),
+     ('{"action": "JUMP"}', None), ("no idea", None), ("", None), (None, None)],
+)  # fmt: skip
+def test_tick_replies_name_one_action(text: str | None, action: str | None) -> None:
+    from shared.tick_llm import parse_tick_reply
+
+    parsed = parse_tick_reply(text)
+    assert (parsed.value if parsed else None) == action
+
+
+def test_llm_per_tick_baseline_counts_and_caps_calls(tmp_path: Path) -> None:
+    cfg = resolve_config(
+        "LLM-per-tick", overrides=[("rounds", 3), ("max_ticks", 300), ("llm.tick_call_cap", 25)]
+    )
+    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), "tick"))
+    calls = _jsonl(tmp_path / "inproc" / "llm_calls.jsonl")
+    ticks = (tmp_path / "inproc" / "ticks.csv").read_text().splitlines()[1:]
+    tick_calls = [c for c in calls if c["stage"] == "tick"]
+    assert len([c for c in calls if c["stage"] != "tick"]) == 9  # still K boundary calls per robot
+    assert len(tick_calls) == len(ticks)  # one tick-level entry per executed action
+    for rid in ("r1", "r2", "r3"):
+        mine = [c for c in tick_calls if c["robot_id"] == rid]
+        made = [c for c in mine if c["error"] != "tick call cap reached"]
+        assert len(made) == min(25, len(mine))  # capped per robot
+        assert all(c["fallback"] == "rule" for c in mine[25:])
+    # the services and a replay without any LLM give the same run
+    asyncio.run(run_in_memory(cfg, "tick", tmp_path / "bus"))
+    for name in ("records.csv", "ticks.csv", "llm_calls.jsonl"):
+        assert (tmp_path / "bus" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    replayed = _cli("run", "--replay-llm", str(tmp_path / "inproc"), "--out", str(tmp_path / "again"))
+    assert replayed.returncode == 0 and "identical" in replayed.stdout, replayed.stderr

@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from shared.stub_llm.context import read_context
+from shared.policy import Action
+from shared.stub_llm.context import find_context, read_context
 from shared.stub_llm.faults import NO_FAULTS, StubFaults
 from shared.stub_llm.personality import personality_for
 from shared.stub_llm.render import (
@@ -53,6 +54,9 @@ def stub_reply(
     """The reply text `model` would give to `messages` (an init or refine prompt with a context
     block), optionally broken by one seeded fault."""
     canonical = _canonical(messages)
+    raw = find_context(canonical)
+    if raw is not None and raw.get("stage") == "tick":
+        return tick_reply(int(seed), model, canonical, raw)
     rng = stream("policy", [int(seed), model, canonical])
     ctx = read_context(canonical)
     persona = personality_for(model)
@@ -72,6 +76,20 @@ def stub_reply(
     body = python_body(obj) if kind == "python_dict" else json_body(obj, persona)
     text = styled(body, persona, ctx.stage, mode, rng)
     return with_prose(text, mode, fault_rng) if kind == "prose" else text
+
+
+TICK_DEVIATION = 0.1  # how often the stub's per-tick choice departs from its regional action
+
+
+def tick_reply(seed: int, model: str, canonical: list[dict[str, str]], context: Mapping[str, Any]) -> str:
+    """A per-tick action (the per-tick-LLM baseline): mostly the policy's regional action, now and
+    then another one, as a model reasoning tick by tick would."""
+    rng = stream("tick", [seed, model, canonical])
+    names = [a.value for a in Action]
+    action = str(context.get("regional_action") or "")
+    if action not in names or rng.random() < TICK_DEVIATION:
+        action = names[int(rng.integers(len(names)))]
+    return json.dumps({"action": action})
 
 
 def estimate_tokens(text: str) -> int:
