@@ -123,6 +123,9 @@ _set_option = click.option(
 @_set_option
 @click.option("--quiet", "-q", is_flag=True, help="No per-round progress lines.")
 @click.option(
+    "--report/--no-report", default=True, show_default=True, help="Write the report (tables, figures)."
+)
+@click.option(
     "--replay-llm", "replay_dir", type=click.Path(path_type=Path, file_okay=False, exists=True),
     help="Re-execute a recorded run from its LLM transcripts, with no LLM, and compare its records.",
 )  # fmt: skip
@@ -140,6 +143,7 @@ def run(
     config_file: Path | None,
     sets: tuple[str, ...],
     quiet: bool,
+    report: bool,
     replay_dir: Path | None,
 ) -> None:
     """Run one configuration (or C1-C4 with --config all) and write its exports."""
@@ -195,6 +199,8 @@ def run(
     click.echo(table_iii(summaries, reference=True))
     click.echo("\nTable IV: successful completion-tick medians by robot\n")
     click.echo(table_iv(summaries, labels, reference=True))
+    if report:
+        _report([out_dir], None)
     click.echo(f"\nOutputs: {out_dir.resolve()}")
 
 
@@ -227,6 +233,34 @@ def _replay(replay_dir: Path, out: Path | None) -> None:
         replayed = f"{outcome.calls_replayed} LLM replies replayed"
         click.echo(f"{source} -> {target}: {replayed}, records and ticks {verdict}")
     sys.exit(0 if ok else 1)
+
+
+@main.command("report")
+@click.argument(
+    "run_dirs", nargs=-1, required=True, type=click.Path(path_type=Path, file_okay=False, exists=True)
+)
+@click.option(
+    "--out", type=click.Path(path_type=Path, file_okay=False), help="Report directory [RUN_DIR/report]."
+)
+def report_cmd(run_dirs: tuple[Path, ...], out: Path | None) -> None:
+    """The paper's Tables II-IV, Figures 2-3 and an LLM section from one or more run directories."""
+    paths = _report(list(run_dirs), out)
+    if paths is None:
+        sys.exit(2)
+
+
+def _report(run_dirs: list[Path], out: Path | None) -> Any:
+    from services.report import ReportError, build_report, default_out_dir
+
+    try:
+        paths = build_report(run_dirs, out or default_out_dir(run_dirs))
+    except ReportError as exc:
+        click.echo(f"crossllm: error: {exc}", err=True)
+        return None
+    for warning in paths.warnings:
+        click.echo(f"warning: {warning}", err=True)
+    click.echo("Report: " + ", ".join(str(p.resolve()) for p in paths.files))
+    return paths
 
 
 @main.command("config")

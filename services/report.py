@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import logging
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -25,15 +24,16 @@ from typing import Any
 
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from shared.metrics import RoundOutcome, summarize
 from shared.report_data import (
-    PAPER_CONFIG_ORDER,
     PAPER_SCALE,
     LlmAccount,
     PiecewiseScale,
+    TracePoint,
     completion_box,
     describe_config,
     jitter_offsets,
@@ -49,12 +49,10 @@ from shared.report_data import (
 )
 from shared.tables import MISSING, PAPER_RESULTS, fmt_number, table_ii, table_iii, table_iv
 
-log = logging.getLogger(__name__)
-
 REPORT_MD = "report.md"
 FIG2_PNG = "fig2_trajectories.png"
 FIG3_PNG = "fig3_completion.png"
-PAPER_SHAPE = {"robots": 3, "rounds": 30, "max_ticks": 1000}
+PAPER_SHAPE = {"N": 3, "K": 30, "T_max": 1000}
 """The paper's N, K and T_max; the reference values are only like-for-like under them."""
 
 ROBOT_COLORS = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
@@ -65,6 +63,14 @@ CONFIG_COLORS = ("#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#937860
 
 class ReportError(ValueError):
     """A run directory cannot be read (no records.csv anywhere, unreadable files)."""
+
+
+@dataclass(frozen=True)
+class Finding:
+    """A warning of the report: one headline, optional detail lines."""
+
+    text: str
+    details: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -104,7 +110,7 @@ class RunData:
     """Column name in the tables: the configuration, disambiguated when it repeats."""
     checks: list[str] = field(default_factory=list)
     """Cross-checks that passed, e.g. "summary.json"."""
-    warnings: list[str] = field(default_factory=list)
+    warnings: list[Finding] = field(default_factory=list)
 
 
 # ---------------------------------------------------------------- loading
@@ -124,7 +130,7 @@ def _read_json(path: Path) -> Any:
         raise ReportError(f"{path}: cannot read JSON ({exc})") from exc
 
 
-def _read_jsonl(path: Path, warnings: list[str]) -> list[dict[str, Any]]:
+def _read_jsonl(path: Path, warnings: list[Finding]) -> list[dict[str, Any]]:
     rows = []
     for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
         if not line.strip():
@@ -132,12 +138,12 @@ def _read_jsonl(path: Path, warnings: list[str]) -> list[dict[str, Any]]:
         try:
             row = json.loads(line)
         except ValueError as exc:
-            warnings.append(f"{path.name} line {number} is not valid JSON ({exc}); skipped")
+            warnings.append(Finding(f"{path.name} line {number} is not valid JSON ({exc}); skipped"))
             continue
         if isinstance(row, dict):
             rows.append(row)
         else:
-            warnings.append(f"{path.name} line {number} is not a JSON object; skipped")
+            warnings.append(Finding(f"{path.name} line {number} is not a JSON object; skipped"))
     return rows
 
 
@@ -188,7 +194,8 @@ def expand_run_dirs(run_dirs: Sequence[Path]) -> list[tuple[Path, Path | None]]:
     names = [_config_name(run) for run, _ in found]
     order = order_configs(dict.fromkeys(names))
     return [
-        pair for _, _, pair in sorted(
+        pair
+        for _, _, pair in sorted(
             ((order.index(name), i, pair) for i, (name, pair) in enumerate(zip(names, found, strict=True))),
             key=lambda t: (t[0], t[1]),
         )
@@ -196,34 +203,41 @@ def expand_run_dirs(run_dirs: Sequence[Path]) -> list[tuple[Path, Path | None]]:
 
 
 def _stored_block(document: Any, config: str) -> Mapping[str, Any] | None:
+    """The `configurations[config]` block of a summary.json document, if there is one."""
     if isinstance(document, dict):
         configurations = document.get("configurations")
-        if isinstance(configurations, dict) and isinstance(configurations.get(config), dict):
-            return configurations[config]
+        if isinstance(configurations, dict):
+            block = configurations.get(config)
+            if isinstance(block, dict):
+                return block
     return None
 
 
 def load_run(path: Path, parent: Path | None = None) -> RunData:
     """Read one run directory, recompute its metrics and cross-check every summary.json found."""
-    warnings: list[str] = []
+    warnings: list[Finding] = []
     records_file = path / "records.csv"
     try:
         records = _read_csv(records_file)
-    except OSError as exc:
+        outcomes = outcomes_from_records(records)
+    except (OSError, csv.Error) as exc:
         raise ReportError(f"{records_file}: cannot read ({exc})") from exc
-    outcomes = outcomes_from_records(records)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise ReportError(f"{records_file}: not a records.csv export (bad or missing cell: {exc})") from exc
 
     factors: dict[str, Any] = {}
     if (path / "config.json").is_file():
         data = _read_json(path / "config.json")
         factors = data if isinstance(data, dict) else {}
     else:
-        warnings.append("config.json is missing: K, T_max and the roster are inferred from records.csv")
+        warnings.append(
+            Finding("config.json is missing: K, T_max and the roster are inferred from records.csv")
+        )
 
     configs_in_records = list(dict.fromkeys(r.get("config", "") for r in records))
     config = str(factors.get("config") or (configs_in_records[0] if configs_in_records else path.name))
     if len(configs_in_records) > 1:
-        warnings.append(f"records.csv mixes configurations {configs_in_records} (SPEC 9 forbids it)")
+        warnings.append(Finding(f"records.csv mixes configurations {configs_in_records} (SPEC 9 forbids it)"))
     run_ids = list(dict.fromkeys(r.get("run_id", "") for r in records))
     run_id = str(factors.get("run_id") or (run_ids[0] if run_ids else ""))
     seed_value = factors.get("seed", records[0].get("seed") if records else None)
@@ -232,12 +246,14 @@ def load_run(path: Path, parent: Path | None = None) -> RunData:
     rounds = factors.get("rounds")
     if not isinstance(rounds, int):
         rounds = max((o.round for o in outcomes), default=0)
-        warnings.append(f"rounds K not in config.json; using the largest round in records.csv ({rounds})")
+        warnings.append(
+            Finding(f"rounds K not in config.json; using the largest round in records.csv ({rounds})")
+        )
     max_ticks = factors.get("max_ticks")
     if not isinstance(max_ticks, int):
         timeouts = [o.finish_tick for o in outcomes if not o.success]
         max_ticks = max(timeouts or [o.finish_tick for o in outcomes] or [0])
-        warnings.append(f"max_ticks T_max not in config.json; inferred {max_ticks} from records.csv")
+        warnings.append(Finding(f"max_ticks T_max not in config.json; inferred {max_ticks} from records.csv"))
 
     roster: list[tuple[str, str]] = []
     for slot in factors.get("roster") or []:
@@ -250,8 +266,10 @@ def load_run(path: Path, parent: Path | None = None) -> RunData:
     expected = len(roster) * rounds
     if len(outcomes) != expected:
         warnings.append(
-            f"records.csv has {len(outcomes)} robot-round rows, expected N x K = {len(roster)} x {rounds}"
-            f" = {expected}"
+            Finding(
+                f"records.csv has {len(outcomes)} robot-round rows, expected N x K = {len(roster)} x {rounds}"
+                f" = {expected}"
+            )
         )
 
     summary = summarize(outcomes, rounds, max_ticks, [robot for robot, _ in roster])
@@ -261,15 +279,25 @@ def load_run(path: Path, parent: Path | None = None) -> RunData:
         sources.append((parent / "summary.json", f"{parent.name}/summary.json"))
     for file, name in sources:
         if not file.is_file():
-            warnings.append(f"{name} is missing: nothing to cross-check the recomputed metrics against")
+            warnings.append(
+                Finding(f"{name} is missing: nothing to cross-check the recomputed metrics against")
+            )
             continue
         stored = _stored_block(_read_json(file), config)
         if stored is None:
-            warnings.append(f"{name} has no block for configuration {config}")
+            warnings.append(Finding(f"{name} has no block for configuration {config}"))
             continue
         mismatches = summary_mismatches(summary, stored)
         if mismatches:
-            warnings += [f"{name} disagrees with records.csv on {line}" for line in mismatches]
+            keys = ", ".join(line.split(":")[0].split("[")[0] for line in mismatches)
+            warnings.append(
+                Finding(
+                    f"{name} disagrees with the metrics recomputed from records.csv on {len(mismatches)} "
+                    f"metric(s) ({keys}); the tables and figures use records.csv "
+                    "(details: summary.json value vs recomputed value)",
+                    tuple(mismatches),
+                )
+            )
         else:
             checks.append(name)
 
@@ -331,97 +359,192 @@ def _draw_axis_break(ax: Axes, position: float) -> None:
     """A gap with two slanted strokes on the left spine, and a faint guide line across the panel."""
     trans = ax.get_yaxis_transform()  # x in axes fraction, y in data
     ax.axhline(position, color="0.55", lw=0.6, ls=(0, (1, 2)), zorder=1)
-    ax.plot([-0.012, 0.012], [position - 0.012, position + 0.012], transform=trans, color="white",
-            lw=5.0, clip_on=False, zorder=5, solid_capstyle="butt")  # fmt: skip
+    ax.plot(
+        [-0.012, 0.012],
+        [position - 0.012, position + 0.012],
+        transform=trans,
+        color="white",
+        lw=5.0,
+        clip_on=False,
+        zorder=5,
+        solid_capstyle="butt",
+    )
     for offset in (-0.011, 0.011):
-        ax.plot([-0.014, 0.014], [position + offset - 0.010, position + offset + 0.010], transform=trans,
-                color="black", lw=0.9, clip_on=False, zorder=6)  # fmt: skip
+        ax.plot(
+            [-0.014, 0.014],
+            [position + offset - 0.010, position + offset + 0.010],
+            transform=trans,
+            color="black",
+            lw=0.9,
+            clip_on=False,
+            zorder=6,
+        )
+
+
+POOLED = "__pooled__"
+"""The stacking key of the pooled median's labels at the upper boundary."""
+LABEL_STEP = 0.045
+"""Vertical spacing (axis units, the scale's height being 1) of stacked labels above the boundary."""
+
+
+@dataclass
+class _Panel:
+    run: RunData
+    traces: dict[str, list[TracePoint]]
+    pooled: list[TracePoint]
+    levels: dict[tuple[int, str], int]
+    """(round, robot or POOLED) -> stacking level of its label above the upper boundary."""
+
+
+def _panel_data(run: RunData, scale: PiecewiseScale) -> _Panel:
+    traces = robot_traces(run.outcomes, [r for r, _ in run.roster], run.max_ticks, scale)
+    pooled = pooled_trace(run.outcomes, run.rounds, run.max_ticks, scale)
+    marks = [(p.round, robot) for robot, pts in traces.items() for p in pts if p.placement.label]
+    # The pooled median is labelled only where no robot shows the same label already (with N odd
+    # the median is one of the robots' values).
+    shown = {(p.round, p.placement.label) for pts in traces.values() for p in pts if p.placement.label}
+    marks += [
+        (p.round, POOLED) for p in pooled if p.placement.label and (p.round, p.placement.label) not in shown
+    ]
+    return _Panel(run, traces, pooled, stack_levels(marks))
+
+
+def _top_label(ax: Axes, x: int, top: float, level: int, text: str, color: str, bold: bool) -> None:
+    """A label stacked `level` rows above the upper boundary `top` of the scaled axis."""
+    ax.text(
+        x,
+        top + 0.012 + LABEL_STEP * level,
+        text,
+        color=color,
+        fontsize=6.5,
+        fontweight="bold" if bold else "normal",
+        ha="center",
+        va="bottom",
+        zorder=5,
+    )
+
+
+def _draw_panel(
+    ax: Axes,
+    panel: _Panel,
+    scale: PiecewiseScale,
+    ylim_top: float,
+    index: Mapping[str, int],
+    labels: Mapping[str, str],
+    handles: dict[str, Line2D],
+) -> None:
+    top = scale.top_position
+    ticks = scale.ticks()
+    ax.axhspan(top, ylim_top, color="0.93", lw=0, zorder=0)
+    ax.axhline(top, color="0.35", lw=0.8, zorder=1)
+    for tick in ticks:
+        ax.axhline(tick.position, color="0.88", lw=0.5, zorder=0)
+    for value in scale.break_values:
+        _draw_axis_break(ax, scale.forward(value))
+
+    for robot, points in panel.traces.items():
+        if not points:
+            continue
+        i = index.get(robot, len(index))
+        color = ROBOT_COLORS[i % len(ROBOT_COLORS)]
+        marker = ROBOT_MARKERS[i % len(ROBOT_MARKERS)]
+        label = labels.get(robot, robot)
+        (line,) = ax.plot(
+            [p.round for p in points],
+            [p.placement.position for p in points],
+            color=color,
+            marker=marker,
+            ms=3.4,
+            lw=1.1,
+            mec="white",
+            mew=0.4,
+            zorder=3,
+            label=label,
+        )
+        handles.setdefault(label, line)
+        for p in points:
+            if p.placement.label is None:
+                continue
+            ax.plot(
+                [p.round],
+                [top],
+                marker=marker if p.success else "x",
+                color=color,
+                ms=5,
+                mew=1.4,
+                zorder=4,
+                clip_on=False,
+            )
+            _top_label(ax, p.round, top, panel.levels[(p.round, robot)], p.placement.label, color, bold=True)
+    if panel.pooled:
+        (line,) = ax.plot(
+            [p.round for p in panel.pooled],
+            [p.placement.position for p in panel.pooled],
+            color="black",
+            ls="--",
+            lw=1.5,
+            zorder=4,
+            label="pooled median",
+        )
+        handles.setdefault("pooled median", line)
+        for p in panel.pooled:
+            level = panel.levels.get((p.round, POOLED))
+            if level is not None and p.placement.label is not None:
+                _top_label(ax, p.round, top, level, p.placement.label, "black", bold=False)
+
+    rounds = panel.run.rounds
+    ax.set_ylim(-0.02, ylim_top)
+    ax.set_yticks([t.position for t in ticks], labels=[t.label for t in ticks])
+    ax.set_xlim(0.5, rounds + 0.5)
+    step = 5 if rounds > 12 else 1
+    ax.set_xticks(sorted({1, *range(step, rounds + 1, step)}))
+    ax.tick_params(labelsize=8)
+    for side in ("top", "right"):
+        ax.spines[side].set_visible(False)
 
 
 def draw_trajectories(runs: Sequence[RunData], path: Path, scale: PiecewiseScale = PAPER_SCALE) -> None:
-    """Figure 2: completion ticks over rounds, one panel per configuration, one curve per robot."""
+    """Figure 2: completion ticks over rounds, one panel per configuration, one curve per robot.
+
+    The y axis is the paper's piecewise-linear scale (`shared.report_data.PAPER_SCALE`): data are
+    mapped to axis positions and the ticks carry the tick values; a shaded band above the upper
+    boundary holds the labels of clipped values and timeouts.
+    """
     index, labels = _robot_styles(runs)
     nrows, ncols = _grid(len(runs))
-    top = scale.top_position
-    label_step = 0.045
-
-    # Every panel shares one headroom above the upper boundary, enough for its stacked labels.
-    max_stack = 0
-    panels = []
-    for run in runs:
-        traces = robot_traces(run.outcomes, [r for r, _ in run.roster], run.max_ticks, scale)
-        pooled = pooled_trace(run.outcomes, run.rounds, run.max_ticks, scale)
-        marks = [(p.round, robot) for robot, pts in traces.items() for p in pts if p.placement.label]
-        marks += [(p.round, "__pooled__") for p in pooled if p.placement.label]
-        levels = stack_levels(marks)
-        max_stack = max([max_stack, *(lvl + 1 for lvl in levels.values())])
-        panels.append((run, traces, pooled, levels))
-    ylim_top = top + 0.03 + label_step * max(max_stack, 1)
+    panels = [_panel_data(run, scale) for run in runs]
+    max_stack = max([1, *(lvl + 1 for panel in panels for lvl in panel.levels.values())])
+    ylim_top = scale.top_position + 0.03 + LABEL_STEP * max_stack  # one headroom for every panel
 
     fig = Figure(figsize=(5.2 * ncols, 3.4 * nrows + 0.55), layout="constrained")
     axes = fig.subplots(nrows, ncols, squeeze=False)
     handles: dict[str, Line2D] = {}
-    ticks = scale.ticks()
-    for n, (run, traces, pooled, levels) in enumerate(panels):
+    for n, panel in enumerate(panels):
         ax: Axes = axes[n // ncols][n % ncols]
-        ax.axhspan(top, ylim_top, color="0.93", lw=0, zorder=0)
-        ax.axhline(top, color="0.35", lw=0.8, zorder=1)
-        for tick in ticks:
-            ax.axhline(tick.position, color="0.88", lw=0.5, zorder=0)
-        for value in scale.break_values:
-            _draw_axis_break(ax, scale.forward(value))
-
-        for robot, points in traces.items():
-            if not points:
-                continue
-            i = index.get(robot, len(index))
-            color = ROBOT_COLORS[i % len(ROBOT_COLORS)]
-            marker = ROBOT_MARKERS[i % len(ROBOT_MARKERS)]
-            (line,) = ax.plot(
-                [p.round for p in points], [p.placement.position for p in points],
-                color=color, marker=marker, ms=3.4, lw=1.1, mec="white", mew=0.4, zorder=3,
-                label=labels.get(robot, robot),
-            )  # fmt: skip
-            handles.setdefault(labels.get(robot, robot), line)
-            for p in points:
-                if p.placement.label is None:
-                    continue
-                level = levels[(p.round, robot)]
-                ax.plot([p.round], [top], marker="x" if not p.success else marker, color=color, ms=5,
-                        mew=1.4, zorder=4, clip_on=False)  # fmt: skip
-                ax.text(p.round, top + 0.012 + label_step * level, p.placement.label, color=color,
-                        fontsize=6.5, fontweight="bold", ha="center", va="bottom", zorder=5)  # fmt: skip
-        if pooled:
-            (line,) = ax.plot(
-                [p.round for p in pooled], [p.placement.position for p in pooled],
-                color="black", ls="--", lw=1.5, zorder=4, label="pooled median",
-            )  # fmt: skip
-            handles.setdefault("pooled median", line)
-            for p in pooled:
-                if p.placement.label is not None:
-                    level = levels[(p.round, "__pooled__")]
-                    ax.text(p.round, top + 0.012 + label_step * level, p.placement.label, color="black",
-                            fontsize=6.5, ha="center", va="bottom", zorder=5)  # fmt: skip
-
-        ax.set_ylim(-0.02, ylim_top)
-        ax.set_yticks([t.position for t in ticks], labels=[t.label for t in ticks])
-        ax.set_xlim(0.5, run.rounds + 0.5)
-        step = 5 if run.rounds > 12 else 1
-        ax.set_xticks(sorted({1, *range(step, run.rounds + 1, step)}))
-        ax.tick_params(labelsize=8)
-        for side in ("top", "right"):
-            ax.spines[side].set_visible(False)
-        ax.set_title(f"({chr(ord('a') + n)}) {run.label}: {describe_config(run.factors)}", fontsize=9.5)
+        _draw_panel(ax, panel, scale, ylim_top, index, labels, handles)
+        ax.set_title(
+            f"({chr(ord('a') + n)}) {panel.run.label}: {describe_config(panel.run.factors)}", fontsize=9.5
+        )
         if n % ncols == 0:
             ax.set_ylabel("Completion ticks", fontsize=9)
-        if n // ncols == nrows - 1 or n + ncols >= len(panels):
+        if n + ncols >= len(panels):  # the lowest panel of its column
             ax.set_xlabel("Round", fontsize=9)
     for n in range(len(panels), nrows * ncols):
         axes[n // ncols][n % ncols].set_visible(False)
 
+    if any(not o.success for run in runs for o in run.outcomes):
+        handles["timeout (TO), drawn at the top"] = Line2D(
+            [], [], color="0.3", marker="x", ls="none", ms=5, mew=1.4
+        )
     if handles:
-        fig.legend(list(handles.values()), list(handles), loc="outside lower center",
-                   ncol=min(len(handles), 4), fontsize=8.5, frameon=False)  # fmt: skip
+        fig.legend(
+            list(handles.values()),
+            list(handles),
+            loc="outside lower center",
+            ncol=min(len(handles), {1: 2, 2: 5}.get(ncols, 6)),  # what fits in the figure's width
+            fontsize=8.5,
+            frameon=False,
+        )
     _save(fig, path)
 
 
@@ -430,6 +553,7 @@ def draw_completion(runs: Sequence[RunData], path: Path) -> None:
     fig = Figure(figsize=(max(4.2, 1.35 * len(runs) + 1.8), 4.3), layout="constrained")
     ax = fig.subplots()
     stats: list[dict[str, Any]] = []
+    colors: list[str] = []
     positions: list[int] = []
     names: list[str] = []
     for n, run in enumerate(runs, start=1):
@@ -439,25 +563,61 @@ def draw_completion(runs: Sequence[RunData], path: Path) -> None:
         names.append(f"{run.label}\n{note}")
         color = CONFIG_COLORS[(n - 1) % len(CONFIG_COLORS)]
         if box is None:
-            ax.text(n, 0.5, "no successes", transform=ax.get_xaxis_transform(), ha="center", fontsize=8,
-                    color="0.4")  # fmt: skip
+            ax.text(
+                n,
+                0.5,
+                "no successes",
+                transform=ax.get_xaxis_transform(),
+                ha="center",
+                fontsize=8,
+                color="0.4",
+            )
             continue
-        stats.append({"med": box.median, "q1": box.p25, "q3": box.p75, "whislo": box.p5, "whishi": box.p95,
-                      "fliers": [], "label": run.label})  # fmt: skip
+        stats.append(
+            {
+                "med": box.median,
+                "q1": box.p25,
+                "q3": box.p75,
+                "whislo": box.p5,
+                "whishi": box.p95,
+                "fliers": [],
+                "label": run.label,
+            }
+        )
         positions.append(n)
+        colors.append(color)
         offsets = jitter_offsets(len(box.values), seed=n, half_width=0.17)
-        ax.scatter([n + dx for dx in offsets], box.values, s=10, color=color, alpha=0.5, lw=0, zorder=3)
+        ax.scatter([n + dx for dx in offsets], box.values, s=10, color=color, alpha=0.55, lw=0, zorder=2)
     if stats:
-        ax.bxp(
-            stats, positions=positions, widths=0.52, showfliers=False, patch_artist=True,
-            boxprops={"facecolor": "none", "edgecolor": "0.15", "linewidth": 1.1},
-            medianprops={"color": "black", "linewidth": 2.0},
+        artists = ax.bxp(
+            stats,
+            positions=positions,
+            widths=0.52,
+            showfliers=False,
+            patch_artist=True,
+            boxprops={"edgecolor": "0.15", "linewidth": 1.1},
+            medianprops={"color": "black", "linewidth": 2.0, "solid_capstyle": "butt"},
             whiskerprops={"color": "0.15", "linewidth": 1.0},
-            capprops={"color": "0.15", "linewidth": 1.0}, manage_ticks=False,
-        )  # fmt: skip
+            capprops={"color": "0.15", "linewidth": 1.0},
+            manage_ticks=False,
+            zorder=3,
+        )
+        for patch, color in zip(artists["boxes"], colors, strict=True):
+            patch.set_facecolor((*to_rgb(color), 0.18))
+            patch.set_zorder(1.5)  # the fill behind the points; median, whiskers and caps above them
+    ax.text(
+        0.99,
+        0.98,
+        "box: IQR, bar: median, whiskers: P5-P95\npoints: successful records (jittered); timeouts excluded",
+        transform=ax.transAxes,
+        ha="right",
+        va="top",
+        fontsize=7,
+        color="0.35",
+    )
     ax.set_xticks(range(1, len(runs) + 1), labels=names)
     ax.set_xlim(0.4, len(runs) + 0.6)
-    ax.set_ylim(bottom=0)
+    ax.set_ylim(0, None if stats else 100)
     ax.set_ylabel("Successful completion ticks", fontsize=9)
     ax.set_title("Successful completion ticks by configuration", fontsize=10)
     ax.grid(axis="y", color="0.9", lw=0.6)
@@ -475,8 +635,11 @@ def _cell(value: float | None, digits: int = 1) -> str:
     return fmt_number(value, digits) if value is not None else MISSING
 
 
-def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([":---", *(["---:"] * (len(header) - 1))]) + "|"]
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]], align: str = "") -> str:
+    """A pipe table; `align` has one letter per column, l or r (default: first left, rest right)."""
+    align = align or "l" + "r" * (len(header) - 1)
+    rule = "|" + "|".join(":---" if a == "l" else "---:" for a in align) + "|"
+    lines = ["| " + " | ".join(header) + " |", rule]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines) + "\n"
 
@@ -497,35 +660,52 @@ def _llm_section(run: RunData) -> list[str]:
 
     cost_rows = [
         [
-            name, str(acc.calls), stages(acc),
+            name,
+            str(acc.calls),
+            stages(acc),
             f"{_cell(acc.latency_p50_ms)} / {_cell(acc.latency_p90_ms)}",
             f"{acc.prompt_tokens} ({_cell(acc.prompt_tokens_mean)})",
             f"{acc.completion_tokens} ({_cell(acc.completion_tokens_mean)})",
         ]
         for name, acc in groups
-    ]  # fmt: skip
+    ]
     out.append(
         _md_table(
-            ["Robot (model)", "Calls", "Stages", "Latency p50 / p90 (ms)", "Prompt tokens sum (mean)",
-             "Completion tokens sum (mean)"],
+            [
+                "Robot (model)",
+                "Calls",
+                "Stages",
+                "Latency p50 / p90 (ms)",
+                "Prompt tokens sum (mean)",
+                "Completion tokens sum (mean)",
+            ],
             cost_rows,
-        )  # fmt: skip
+            "lrlrrr",
+        )
     )
     quality_rows = [
         [
-            name, f"{acc.parsed}/{acc.calls} ({_cell(acc.parsed_pct)} %)",
+            name,
+            f"{acc.parsed}/{acc.calls} ({_cell(acc.parsed_pct)} %)",
             f"{acc.fallback_default} / {acc.fallback_previous}",
-            f"{acc.clamped_fields} ({acc.clamped_calls})", f"{acc.defaulted_fields} ({acc.defaulted_calls})",
+            f"{acc.clamped_fields} ({acc.clamped_calls})",
+            f"{acc.defaulted_fields} ({acc.defaulted_calls})",
             str(acc.errors),
         ]
         for name, acc in groups
-    ]  # fmt: skip
+    ]
     out.append(
         _md_table(
-            ["Robot (model)", "Parsed (valid %)", "Fallbacks default / previous", "Clamped fields (calls)",
-             "Defaulted fields (calls)", "Errors"],
+            [
+                "Robot (model)",
+                "Parsed (valid %)",
+                "Fallbacks default / previous",
+                "Clamped fields (calls)",
+                "Defaulted fields (calls)",
+                "Errors",
+            ],
             quality_rows,
-        )  # fmt: skip
+        )
     )
     total = groups[-1][1]
     notes = []
@@ -551,7 +731,7 @@ def _shape_note(runs: Sequence[RunData]) -> str | None:
     for run in runs:
         if run.config not in PAPER_RESULTS:
             continue
-        shape = {"robots": len(run.roster), "rounds": run.rounds, "max_ticks": run.max_ticks}
+        shape = {"N": len(run.roster), "K": run.rounds, "T_max": run.max_ticks}
         diff = [f"{k} = {shape[k]}" for k in PAPER_SHAPE if shape[k] != PAPER_SHAPE[k]]
         if diff:
             differs.append(f"{run.label} ({', '.join(diff)})")
@@ -587,14 +767,22 @@ def render_markdown(runs: Sequence[RunData], fig2: str, fig3: str) -> str:
         faults = str(llm.get("stub_faults") or "") if llm else ""
         run_rows.append(
             [
-                run.label, f"`{run.run_id}`", str(run.seed) if run.seed is not None else MISSING,
-                describe_config(run.factors) if run.factors else MISSING, str(len(run.roster)), str(run.rounds),
-                str(run.max_ticks), backend + (f" (faults {faults})" if faults else ""), f"`{run.path}`",
+                run.label,
+                f"`{run.run_id}`",
+                str(run.seed) if run.seed is not None else MISSING,
+                describe_config(run.factors) if run.factors else MISSING,
+                str(len(run.roster)),
+                str(run.rounds),
+                str(run.max_ticks),
+                backend + (f" (faults {faults})" if faults else ""),
+                f"`{run.path}`",
             ]
-        )  # fmt: skip
+        )
     lines.append(
         _md_table(
-            ["Config.", "Run id", "Seed", "Factors", "N", "K", "T_max", "LLM backend", "Directory"], run_rows
+            ["Config.", "Run id", "Seed", "Factors", "N", "K", "T_max", "LLM backend", "Directory"],
+            run_rows,
+            "llrlrrrll",
         )
     )
     lines += ["## Checks", ""]
@@ -602,7 +790,9 @@ def render_markdown(runs: Sequence[RunData], fig2: str, fig3: str) -> str:
     for run in runs:
         if run.checks:
             lines.append(f"- OK {run.label}: recomputed metrics agree with {', '.join(run.checks)}.")
-    lines += [f"- **WARNING** {label}: {w}" for label, w in warnings]
+    for label, finding in warnings:
+        lines.append(f"- **WARNING** {label}: {finding.text}")
+        lines += [f"  - `{detail}`" for detail in finding.details]
     note = _shape_note(runs)
     if note:
         lines.append(f"- Note: {note}")
@@ -614,7 +804,7 @@ def render_markdown(runs: Sequence[RunData], fig2: str, fig3: str) -> str:
         "Completion-time statistics use successful records only (timeouts excluded); P90 is the 90th "
         "percentile of successful completion ticks; percentiles interpolate linearly. Early and late "
         "medians pool the successful records of the first and last min(5, K) rounds; "
-        "I_c = 100 (M_early - M_late) / M_early. \"–\" marks a metric without data.",
+        'I_c = 100 (M_early - M_late) / M_early. "–" marks a metric without data.',
         "",
         table_ii(summaries, reference=True, markdown=True),
         "## Table III: complementary efficiency and slow-tail summaries",
@@ -679,9 +869,7 @@ def build_report(run_dirs: Sequence[Path], out_dir: Path) -> ReportPaths:
     draw_trajectories(runs, paths.fig2)
     draw_completion(runs, paths.fig3)
     paths.markdown.write_text(render_markdown(runs, FIG2_PNG, FIG3_PNG), encoding="utf-8")
-    warnings = tuple(f"{run.label}: {w}" for run in runs for w in run.warnings)
-    for warning in warnings:
-        log.warning("report: %s", warning)
+    warnings = tuple(f"{run.label}: {w.text}" for run in runs for w in run.warnings)
     return ReportPaths(paths.out_dir, paths.markdown, paths.fig2, paths.fig3, warnings)
 
 
@@ -710,7 +898,6 @@ if __name__ == "__main__":
 __all__ = [
     "FIG2_PNG",
     "FIG3_PNG",
-    "PAPER_CONFIG_ORDER",
     "REPORT_MD",
     "ReportError",
     "ReportPaths",

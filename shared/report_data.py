@@ -441,21 +441,24 @@ def _short(value: Any, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
-def _difference(stored: Any, recomputed: Any, rel_tol: float) -> str:
-    """Where two values differ: the first differing element of a list or mapping, else both values."""
-    if isinstance(stored, list | tuple) and isinstance(recomputed, list | tuple) and len(stored) == len(
-        recomputed
+def _difference(stored: Any, recomputed: Any, rel_tol: float, first_index: int = 0) -> str:
+    """Where two values differ: "[i]: A vs B" for the first differing element of equal-length lists
+    (positions counted from `first_index`) or mappings, else "A vs B"."""
+    where: str | None = None
+    keys: list[Any] = []
+    if isinstance(stored, list | tuple) and isinstance(recomputed, list | tuple):
+        if len(stored) == len(recomputed):
+            keys = [j for j in range(len(stored)) if not _same(stored[j], recomputed[j], rel_tol)]
+            where = f"[{keys[0] + first_index}]" if keys else None
+    elif (
+        isinstance(stored, Mapping) and isinstance(recomputed, Mapping) and stored.keys() == recomputed.keys()
     ):
-        diffs = [
-            j for j, (a, b) in enumerate(zip(stored, recomputed, strict=True)) if not _same(a, b, rel_tol)
-        ]
-        more = f" (+{len(diffs) - 1} more)" if len(diffs) > 1 else ""
-        return f"[{diffs[0]}]: {_short(stored[diffs[0]])} vs {_short(recomputed[diffs[0]])}{more}"
-    if isinstance(stored, Mapping) and isinstance(recomputed, Mapping) and stored.keys() == recomputed.keys():
         keys = [k for k in stored if not _same(stored[k], recomputed[k], rel_tol)]
-        more = f" (+{len(keys) - 1} more)" if len(keys) > 1 else ""
-        return f"[{keys[0]!r}]: {_short(stored[keys[0]])} vs {_short(recomputed[keys[0]])}{more}"
-    return f"{_short(stored)} vs {_short(recomputed)}"
+        where = f"[{keys[0]!r}]" if keys else None
+    if where is None:
+        return f": {_short(stored)} vs {_short(recomputed)}"
+    more = f" (+{len(keys) - 1} more)" if len(keys) > 1 else ""
+    return f"{where}: {_short(stored[keys[0]])} vs {_short(recomputed[keys[0]])}{more}"
 
 
 def summary_mismatches(
@@ -463,8 +466,9 @@ def summary_mismatches(
 ) -> list[str]:
     """Every summary key where a stored summary.json block disagrees with the recomputation.
 
-    One line per key, "key: STORED vs RECOMPUTED" (for a list or mapping, its first differing
-    element); a key missing from the stored block is reported as such.
+    One line per key, "key: STORED vs RECOMPUTED"; for a list or mapping its first differing
+    element, e.g. "round_median[3]: 85.0 vs 644.0" (rounds counted from 1); a key missing from the
+    stored block is reported as such.
     """
     lines = []
     for key in SUMMARY_KEYS:
@@ -473,6 +477,6 @@ def summary_mismatches(
         if key not in stored:
             lines.append(f"{key}: missing (recomputed {_short(recomputed[key])})")
         elif not _same(recomputed[key], stored[key], rel_tol):
-            diff = _difference(stored[key], recomputed[key], rel_tol)
-            lines.append(f"{key}{diff}" if diff.startswith("[") else f"{key}: {diff}")
+            first = 1 if key == "round_median" else 0
+            lines.append(key + _difference(stored[key], recomputed[key], rel_tol, first))
     return lines
