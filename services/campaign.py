@@ -29,6 +29,7 @@ import time
 import traceback
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +60,10 @@ THREAD_ENV = {
 """One BLAS/OpenMP thread per worker: `jobs` workers already fill the cores."""
 
 ROUTER_START_S = 20.0
+SPAWN_HINT = (
+    " (a worker process died; when it happened at start-up, the main script probably lacks the"
+    " `if __name__ == '__main__':` guard that spawned workers need, or is not a file)"
+)
 
 
 # --------------------------------------------------------------------------------------------- spec
@@ -128,6 +133,8 @@ class CampaignSpec:
             raise ValueError("a campaign needs at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds listed twice: {list(self.seeds)}")
+        for config in self.configs:
+            _check_name("configuration", config)
         for variant in self.variants:
             _check_name("variant", variant)
         labels = [cell.label for cell in self.cells() if cell.seed == self.seeds[0]]
@@ -284,7 +291,8 @@ def completed_summary(run_dir: Path, cfg: ExperimentConfig, run_id: str) -> dict
     """The run's summary when `run_dir` holds a complete run of exactly this configuration, else None.
 
     Complete: every export present, summary.json with N*K records for the label, config.json equal
-    to the resolved configuration (so a changed factor, K or T_max reruns the cell).
+    to the resolved configuration (so a changed factor, K or T_max reruns the cell; its
+    `provenance` block, code commit and package versions, is not compared).
     """
     try:
         if not all((run_dir / name).is_file() for name in EXPORT_FILES):
@@ -296,6 +304,9 @@ def completed_summary(run_dir: Path, cfg: ExperimentConfig, run_id: str) -> dict
         return None
     if not isinstance(summary, dict) or summary.get("records") != len(cfg.robots) * cfg.rounds:
         return None
+    if not isinstance(stored_cfg, dict):
+        return None
+    stored_cfg.pop("provenance", None)  # code and package versions: not part of the configuration
     if stored_cfg != _normalized(resolved_config_dict(cfg, run_id)):
         return None
     return summary
@@ -492,9 +503,11 @@ def run_campaign(
 ) -> CampaignResult:
     """Run (or resume) a campaign and write its reports; see the module docstring.
 
-    `jobs` (default os.cpu_count()) cells run at once in spawned worker processes; `jobs = 1` runs
-    them one after another in this process. `distributed` runs each cell as services over Zenoh on
-    `endpoint` (a router is started for the campaign if none listens). `cell_runner` replaces
+    `jobs` (default os.cpu_count()) cells run at once in spawned worker processes (spawned, not
+    forked: the parent may hold Zenoh or tqdm threads; so a calling script needs the usual
+    `if __name__ == "__main__":` guard); `jobs = 1` runs them one after another in this process.
+    `distributed` runs each cell as services over Zenoh on `endpoint` (a router is started for the
+    campaign if none listens). `cell_runner` replaces
     `run_cell` (a picklable module-level function; a seam for tests). ConfigError / ValueError for
     a bad spec before anything runs. On KeyboardInterrupt the reports are written for the cells
     that finished (the others `interrupted`) and the KeyboardInterrupt is re-raised.
@@ -587,8 +600,15 @@ def _run_pool(
         while queue or running:
             while queue and len(running) < workers:
                 task = queue.popleft()
-                with _thread_env():
-                    running[pool.submit(runner, task)] = task
+                try:
+                    with _thread_env():
+                        running[pool.submit(runner, task)] = task
+                except BrokenProcessPool as exc:  # a worker died; nothing more can be submitted
+                    for lost in (task, *queue):
+                        record(lost, CellOutcome("failed", None, f"not started: {exc}{SPAWN_HINT}"))
+                    queue.clear()
+            if not running:
+                break
             bar.running([t.cell.key for t in running.values()])
             done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
             for fut in done:
@@ -611,7 +631,9 @@ def _outcome_of(fut: cf.Future[CellOutcome]) -> CellOutcome:
         return fut.result()
     except KeyboardInterrupt:
         return CellOutcome("interrupted")
-    except Exception as exc:  # a dead worker (BrokenProcessPool) or a failing custom runner
+    except BrokenProcessPool as exc:
+        return CellOutcome("failed", None, f"{type(exc).__name__}: {exc}{SPAWN_HINT}")
+    except Exception as exc:  # a failing custom runner, an unpicklable result
         return CellOutcome("failed", None, f"{type(exc).__name__}: {exc}")
 
 
@@ -725,6 +747,7 @@ def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
         "",
         f"Status: **{doc['status']}** — " + ", ".join(f"{n} {s}" for s, n in counts.items() if n),
     ]
+    lines.append("")
     if spec.overrides:
         lines.append("Overrides: " + ", ".join(f"`{k}={json.dumps(v)}`" for k, v in spec.overrides) + ".")
     for name, ovr in spec.variants.items():
@@ -782,13 +805,20 @@ def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
 
 
 PLOT_METRICS: tuple[tuple[str, str], ...] = (
-    ("success_rate", "success rate SR (higher is better)"),
-    ("median", "median completion ticks (lower is better)"),
-    ("p90", "P90 completion ticks (lower is better)"),
-    ("lbse", "LBSE (higher is better)"),
-    ("wdc_10", "WDC$_{0.10}$ ticks (lower is better)"),
-    ("improvement_pct", "early→late improvement I$_c$ % (higher is better)"),
+    ("success_rate", "success rate SR  (↑ better)"),
+    ("median", "median completion ticks  (↓ better)"),
+    ("p90", "P90 completion ticks  (↓ better)"),
+    ("lbse", "LBSE  (↑ better)"),
+    ("wdc_10", "WDC$_{0.10}$ worst-decile ticks  (↓ better)"),
+    ("improvement_pct", "early→late improvement I$_c$ %  (↑ better)"),
 )
+
+
+def _seed_text(seeds: Sequence[int]) -> str:
+    ordered = sorted(seeds)
+    if len(ordered) > 2 and ordered == list(range(ordered[0], ordered[-1] + 1)):
+        return f"seeds {ordered[0]}–{ordered[-1]}"
+    return "seed " + str(ordered[0]) if len(ordered) == 1 else "seeds " + ", ".join(map(str, ordered))
 
 
 def plot_campaign(result: CampaignResult, path: Path) -> None:
@@ -801,8 +831,8 @@ def plot_campaign(result: CampaignResult, path: Path) -> None:
     configs = list(dict.fromkeys(block["config"] for block in agg.values()))
     palette = ["#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#937860", "#DA8BC3", "#8C8C8C"]
     color_of = {c: palette[i % len(palette)] for i, c in enumerate(configs)}
-    width = max(10.0, 1.6 + 0.55 * len(labels) * 3)
-    fig = Figure(figsize=(min(width, 22.0), 7.2), dpi=110, layout="constrained")
+    crowded = len(labels) > 6
+    fig = Figure(figsize=(min(max(11.0, 0.75 * len(labels) * 3), 24.0), 7.6), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(2, 3, squeeze=False).ravel()
     xs = list(range(len(labels)))
@@ -812,35 +842,41 @@ def plot_campaign(result: CampaignResult, path: Path) -> None:
         ax.set_axisbelow(True)
         for spine in ("top", "right"):
             ax.spines[spine].set_visible(False)
+        ticks = []
         for x, label in zip(xs, labels, strict=True):
             block = agg[label]["metrics"][metric]
             color = color_of[agg[label]["config"]]
+            ticks.append(
+                label if block["n"] == block["n_total"] else f"{label}\n{block['n']}/{block['n_total']} seeds"
+            )
             pts = [v for v in block["values"] if v is not None]
-            if pts:
-                offsets = [0.18 * ((i % 5) - 2) / 2 for i in range(len(pts))]
-                ax.scatter([x + o for o in offsets], pts, s=16, color=color, alpha=0.35, linewidths=0,
+            if pts:  # a strip of seed dots left of the mean, deterministic jitter
+                offsets = [-0.17 + 0.05 * (((i * 7) % 5) - 2) / 2 for i in range(len(pts))]
+                ax.scatter([x + o for o in offsets], pts, s=18, color=color, alpha=0.45, linewidths=0,
                            zorder=2)  # fmt: skip
             if block["mean"] is None:
                 ax.text(x, 0.5, "n/a", transform=ax.get_xaxis_transform(), ha="center", fontsize=8,
                         color="0.5")  # fmt: skip
                 continue
             lo, hi = block["ci"]
-            ax.errorbar([x], [block["mean"]], yerr=[[block["mean"] - lo], [hi - block["mean"]]], fmt="o",
-                        color=color, ecolor=color, elinewidth=2.0, capsize=5, capthick=1.6, markersize=7,
+            mean = block["mean"]
+            ax.errorbar([x + 0.06], [mean], yerr=[[mean - lo], [hi - mean]], fmt="o", color=color,
+                        ecolor=color, elinewidth=2.0, capsize=5, capthick=1.6, markersize=7,
                         markeredgecolor="white", zorder=3)  # fmt: skip
         ax.set_xticks(xs)
-        crowded = len(labels) > 6
-        ax.set_xticklabels(
-            labels, rotation=30 if crowded else 0, ha="right" if crowded else "center", fontsize=9
-        )
+        ax.set_xticklabels(ticks, rotation=30 if crowded else 0, ha="right" if crowded else "center",
+                           fontsize=9)  # fmt: skip
         ax.set_xlim(-0.6, len(labels) - 0.4)
         ax.margins(y=0.12)
+        if metric == "success_rate":
+            low = min((v for b in agg.values() for v in b["metrics"][metric]["values"] if v is not None),
+                      default=0.0)  # fmt: skip
+            ax.set_ylim(max(0.0, min(low, 0.9) - 0.05), 1.02)
         if metric == "improvement_pct":
             ax.axhline(0.0, color="0.4", linewidth=0.8, linestyle="--", zorder=1)
-    seeds = ", ".join(map(str, result.spec.seeds))
     fig.suptitle(
-        f"Campaign {result.spec.name}: mean over seeds ({seeds}) with 95 % percentile-bootstrap CI; "
-        "dots = individual seeds",
+        f"Campaign {result.spec.name}: mean over {_seed_text(result.spec.seeds)} with 95 % "
+        "percentile-bootstrap CI (bars); dots = individual seeds",
         fontsize=11,
     )
     fig.savefig(path)

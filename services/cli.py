@@ -235,6 +235,75 @@ def _replay(replay_dir: Path, out: Path | None) -> None:
     sys.exit(0 if ok else 1)
 
 
+@main.command("campaign")
+@click.option("--config", "config", default="all", show_default=True,
+              help="Presets: a comma list, 'all' (C1-C4) or 'ablations'.")  # fmt: skip
+@click.option("--seeds", default="0-4", show_default=True, help="Seeds: '0-4', '0,2,5' or '3'.")
+@click.option("--variant", "variants", multiple=True, metavar="NAME:KEY=V[,KEY=V]",
+              help="A factor-override variant of every configuration, e.g. c2.8:ucb_c=2.8.")  # fmt: skip
+@click.option("--rounds", type=click.IntRange(min=1), help="K [30].")
+@click.option("--max-ticks", type=click.IntRange(min=1), help="T_max [1000].")
+@click.option("--name", default="campaign", show_default=True, help="Campaign name (prefix of every run id).")
+@click.option(
+    "--out", type=click.Path(path_type=Path, file_okay=False), required=True, help="Campaign directory."
+)
+@click.option("--jobs", type=click.IntRange(min=1), default=None, help="Experiments at once [cores].")
+@click.option(
+    "--in-process", is_flag=True, help="Each experiment in one process instead of services over Zenoh."
+)
+@click.option(
+    "--endpoint", default=DEFAULT_ENDPOINT, show_default=True, help="Zenoh router shared by all runs."
+)
+@_file_option
+@_set_option
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+def campaign_cmd(
+    config: str,
+    seeds: str,
+    variants: tuple[str, ...],
+    rounds: int | None,
+    max_ticks: int | None,
+    name: str,
+    out: Path,
+    jobs: int | None,
+    in_process: bool,
+    endpoint: str,
+    config_file: Path | None,
+    sets: tuple[str, ...],
+    quiet: bool,
+) -> None:
+    """Configurations x seeds (x variants) as independent runs, resumable, with 95 % bootstrap CIs."""
+    from services.campaign import CampaignSpec, parse_seeds, parse_variant, run_campaign
+
+    try:
+        overrides = [parse_override(item) for item in sets]
+        overrides += [(k, v) for k, v in (("rounds", rounds), ("max_ticks", max_ticks)) if v is not None]
+        spec = CampaignSpec(
+            name,
+            preset_names(config),
+            parse_seeds(seeds),
+            variants=dict(parse_variant(v) for v in variants),
+            overrides=overrides,
+            file_values=load_config_file(config_file) if config_file else {},
+        )
+        spec.validate()
+    except (ConfigError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    try:
+        result = run_campaign(
+            spec, out, jobs, distributed=not in_process, endpoint=endpoint, progress=not quiet
+        )
+    except KeyboardInterrupt:
+        click.echo(
+            "crossllm: campaign interrupted; finished runs are kept, rerun the same command to resume",
+            err=True,
+        )
+        sys.exit(130)
+    click.echo(f"Campaign: {', '.join(str(p) for p in result.files.values())} ({len(result.failed)} failed)")
+    sys.exit(0 if result.ok else 1)
+
+
 @main.command("report")
 @click.argument(
     "run_dirs", nargs=-1, required=True, type=click.Path(path_type=Path, file_okay=False, exists=True)
