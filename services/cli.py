@@ -40,7 +40,7 @@ def _fail(message: str) -> None:
 
 
 def build_configs(
-    config: str,
+    config: str | None,
     config_file: Path | None,
     sets: Sequence[str],
     flags: dict[str, Any],
@@ -50,7 +50,9 @@ def build_configs(
     where = f"config file {config_file}" if config_file else "command line"
     overrides = [parse_override(item) for item in sets]
     overrides += [(key, value) for key, value in flags.items() if value is not None]
-    names = preset_names(config)
+    names: list[str | None] = (
+        list(preset_names(config)) if config else [None]
+    )  # None: the file's preset, or C4
     return [resolve_config(name, file_values, overrides, where=where) for name in names]
 
 
@@ -85,8 +87,9 @@ def main() -> None:
 
 
 _config_option = click.option(
-    "--config", "config", default="C4", show_default=True,
-    help="Preset (`crossllm presets`), a comma list, 'all' (C1-C4) or 'ablations' (C4 variants, baselines).",
+    "--config", "config", default=None,
+    help="Preset (`crossllm presets`), a comma list, 'all' (C1-C4) or 'ablations' (C4 variants, baselines)"
+    " [the config file's preset, else C4].",
 )  # fmt: skip
 _file_option = click.option(
     "--config-file", type=click.Path(path_type=Path, dir_okay=False),
@@ -130,7 +133,7 @@ _set_option = click.option(
     help="Re-execute a recorded run from its LLM transcripts, with no LLM, and compare its records.",
 )  # fmt: skip
 def run(
-    config: str,
+    config: str | None,
     rounds: int | None,
     max_ticks: int | None,
     seed: int | None,
@@ -166,7 +169,7 @@ def run(
         return
     first = configs[0]
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
-    base_id = run_id or f"{config}-s{first.seed}-{stamp}"
+    base_id = run_id or f"{config or first.config}-s{first.seed}-{stamp}"
     out_dir = out or Path("runs") / base_id
     several = len(configs) > 1
     summaries: dict[str, dict[str, Any]] = {}
@@ -336,7 +339,7 @@ def _report(run_dirs: list[Path], out: Path | None) -> Any:
 @_config_option
 @_file_option
 @_set_option
-def show_config(config: str, config_file: Path | None, sets: tuple[str, ...]) -> None:
+def show_config(config: str | None, config_file: Path | None, sets: tuple[str, ...]) -> None:
     """Print the fully resolved configuration as JSON (nothing is run)."""
     try:
         configs = build_configs(config, config_file, sets, {})
