@@ -151,7 +151,7 @@ class ExperimentConfig(_Frozen):
                 f"goal {list(self.goal)} lies outside the world [{world.min_pcor}, {world.max_pcor}]"
             )
         if "roster" in self.model_fields_set and not self.roster:
-            raise ValueError("roster is empty (N = 0): give at least one robot, or omit roster for the paper's")
+            raise ValueError("roster is empty (N = 0): give at least one robot, or omit it for the paper's")
         ids = [slot.robot_id for slot in self.roster]
         if len(set(ids)) != len(ids):
             raise ValueError(f"roster robot_ids must be unique, got {ids}")
