@@ -15,7 +15,6 @@ from services.board import BoardService
 from services.bus.memory import MemoryBus, MemoryHub
 from services.metrics import MetricsService
 from services.robot import AsyncWriter, RobotService, ThreadedStub, make_tick_writer
-from services.run_files import resolved_config_dict
 from services.world import WorldService
 from shared.config import ExperimentConfig
 from shared.llm import StubPolicyWriter
@@ -40,7 +39,7 @@ async def run_in_memory(
         buses.append(MemoryBus(hub))
         return buses[-1]
 
-    world = WorldService(bus(), cfg, run_id, config_doc=resolved_config_dict(cfg))
+    world = WorldService(bus(), cfg, run_id)
     board = BoardService(bus(), run_id, cfg)
     metrics = MetricsService(bus(), run_id, cfg, out_dir)
     robots = [

@@ -27,7 +27,6 @@ from services.robot import (
     make_async_writer,
     make_tick_writer,
 )
-from services.run_files import resolved_config_dict
 from services.world import RunFailed, WorldService
 from shared.config import ExperimentConfig
 
@@ -79,7 +78,7 @@ def serve_world(
     cfg: ExperimentConfig, run_id: str, endpoints: Sequence[str], join_timeout_s: float = 120.0
 ) -> int:
     async def body(bus: ZenohBus) -> int:
-        world = WorldService(bus, cfg, run_id, config_doc=resolved_config_dict(cfg))
+        world = WorldService(bus, cfg, run_id)
         world.timeouts.join_s = join_timeout_s
         try:
             await world.run()

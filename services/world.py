@@ -19,6 +19,7 @@ from contracts import keys
 from contracts import messages as m
 from contracts.messages import Message
 from services.bus import Bus, Sample, Subscription
+from services.run_files import resolved_config_dict
 from shared.config import ExperimentConfig
 from shared.policy import Action, Policy
 from shared.robot import start_pose
@@ -54,7 +55,8 @@ class WorldService:
 
     def __post_init__(self) -> None:
         self.order = [slot.robot_id for slot in self.cfg.robots]
-        self.slots = {rid: i for i, rid in enumerate(self.order)}
+        if not self.config_doc:  # what robots, board and metrics resolve their configuration from
+            self.config_doc = resolved_config_dict(self.cfg)
         self.claims: dict[str, int] = {}  # instance id -> slot
         self.alive: set[str] = set()
         self.running = False

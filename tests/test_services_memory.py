@@ -18,7 +18,7 @@ from services.bus.memory import MemoryBus, MemoryHub
 from services.memory_run import run_in_memory
 from services.metrics import MetricsService
 from services.robot import RobotService, ThreadedStub
-from services.run_files import resolved_config_dict, write_run
+from services.run_files import write_run
 from services.world import RunFailed, WorldService
 from shared.config import ExperimentConfig, resolve_config
 from shared.experiment import run_experiment
@@ -60,7 +60,7 @@ def test_invalid_messages_are_counted_and_dropped_and_the_run_goes_on(tmp_path: 
         noisy = MemoryBus(hub)
         world_bus = MemoryBus(hub)
         robot_buses = [MemoryBus(hub) for _ in cfg.robots]
-        world = WorldService(world_bus, cfg, "bad", config_doc=resolved_config_dict(cfg))
+        world = WorldService(world_bus, cfg, "bad")
         board = BoardService(MemoryBus(hub), "bad", cfg)
         metrics = MetricsService(MemoryBus(hub), "bad", cfg, tmp_path)
         robots = [
@@ -94,7 +94,7 @@ def test_a_robot_that_disappears_fails_the_run_with_a_clear_message(tmp_path: Pa
 
     async def scenario() -> str:
         hub = MemoryHub()
-        world = WorldService(MemoryBus(hub), cfg, "gone", config_doc=resolved_config_dict(cfg))
+        world = WorldService(MemoryBus(hub), cfg, "gone")
         services = [
             BoardService(MemoryBus(hub), "gone", cfg),
             MetricsService(MemoryBus(hub), "gone", cfg, tmp_path),
