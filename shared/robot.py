@@ -194,10 +194,11 @@ class RobotAgent:
 
     def drain_tick_calls(self) -> list[dict[str, Any]]:
         """llm_calls rows of the tick-level calls made since the last drain (llm_tick only)."""
+        if self.cfg.controller != "llm_tick":  # the hot path of every other controller
+            return []
         from shared.tick_llm import LlmTickController, tick_call_row
 
-        if not isinstance(self.controller, LlmTickController):
-            return []
+        assert isinstance(self.controller, LlmTickController)
         rows = []
         for call in self.controller.drain():
             reply = call.response.text if call.response else None
