@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import json
 import sys
 import time
 from collections.abc import Sequence
@@ -126,6 +127,14 @@ _set_option = click.option(
 @_set_option
 @click.option("--quiet", "-q", is_flag=True, help="No per-round progress lines.")
 @click.option(
+    "--llm",
+    "llm",
+    type=click.Choice(["config", "stub", "local"]),
+    default="config",
+    show_default=True,
+    help="Policy writer: as configured, the deterministic stub, or a real local model (llama.cpp + SmolLM2).",
+)
+@click.option(
     "--report/--no-report", default=True, show_default=True, help="Write the report (tables, figures)."
 )
 @click.option(
@@ -146,6 +155,7 @@ def run(
     config_file: Path | None,
     sets: tuple[str, ...],
     quiet: bool,
+    llm: str,
     report: bool,
     replay_dir: Path | None,
 ) -> None:
@@ -153,6 +163,11 @@ def run(
     if replay_dir is not None:
         _replay(replay_dir, out)
         return
+    if llm == "local":
+        _run_with_local_llm(click.get_current_context())
+        return
+    if llm == "stub":
+        sets = (*sets, "llm.backend=stub")
     flags: dict[str, Any] = {
         "rounds": rounds,
         "max_ticks": max_ticks,
@@ -205,6 +220,32 @@ def run(
     if report:
         _report([out_dir], None)
     click.echo(f"\nOutputs: {out_dir.resolve()}")
+
+
+def _run_with_local_llm(ctx: click.Context) -> None:
+    """`--llm local`: start llama.cpp with the shipped SmolLM2 on loopback, point every robot at
+    it, run, stop it. A tiny model: this proves the real plumbing, not the paper's results."""
+    from services.local_llm import (
+        LocalLlmServer,
+        LocalLlmUnavailable,
+        local_llm_available,
+        local_llm_config_overrides,
+    )
+
+    missing = local_llm_available()
+    if missing:
+        _fail(missing)
+        return
+    try:
+        with LocalLlmServer() as server:
+            sets = list(ctx.params["sets"])
+            sets += [
+                f"{key}={json.dumps(value)}" for key, value in local_llm_config_overrides(server.base_url)
+            ]
+            click.echo(f"local LLM serving {server.base_url}", err=True)
+            ctx.invoke(run, **{**ctx.params, "llm": "config", "sets": tuple(sets)})
+    except LocalLlmUnavailable as exc:
+        _fail(str(exc))
 
 
 def _replay(replay_dir: Path, out: Path | None) -> None:
@@ -482,6 +523,15 @@ def watch_cmd(run_id: str | None, connect: str) -> None:
     from services.watch import run_watch
 
     sys.exit(run_watch(_endpoints(connect), run_id, lambda line: click.echo(line)))
+
+
+@serve.command("local-llm", context_settings={"ignore_unknown_options": True})
+@click.argument("args", nargs=-1, type=click.UNPROCESSED)
+def serve_local_llm_cmd(args: tuple[str, ...]) -> None:
+    """A real small LLM (llama.cpp + SmolLM2-135M) on an OpenAI-compatible endpoint (LOCAL_LLM_*)."""
+    from services.local_llm import main as local_main
+
+    local_main(list(args))
 
 
 @main.command()
