@@ -106,14 +106,6 @@ class Launcher:
         self.start("llm-stub", ["llm-stub"], env)
         return f"http://127.0.0.1:{port}/v1"
 
-    def _check_alive(self, allowed_done: Sequence[str] = ()) -> None:
-        for proc in self.procs:
-            code = proc.popen.poll()
-            if code is not None and (code != 0 or proc.name not in allowed_done):
-                raise LaunchFailed(
-                    f"{proc.name} exited with code {code} (log: {self.logs / (proc.name + '.log')})"
-                )
-
     def wait(self, names: Sequence[str], timeout_s: float) -> None:
         """Until every named process exited 0; any failure (of any process) ends the wait."""
         deadline = time.monotonic() + timeout_s

@@ -80,7 +80,6 @@ class ZenohBus:
         self.stats = BusStats()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[_Declared] = []
-        self._lock = threading.Lock()
         self._closed = False
 
     @classmethod
