@@ -238,10 +238,10 @@ def _run_with_local_llm(ctx: click.Context) -> None:
         return
     try:
         with LocalLlmServer() as server:
-            sets = list(ctx.params["sets"])
-            sets += [
+            local = [
                 f"{key}={json.dumps(value)}" for key, value in local_llm_config_overrides(server.base_url)
             ]
+            sets = [*local, *ctx.params["sets"]]  # the user's --set still wins (e.g. a longer timeout)
             click.echo(f"local LLM serving {server.base_url}", err=True)
             ctx.invoke(run, **{**ctx.params, "llm": "config", "sets": tuple(sets)})
     except LocalLlmUnavailable as exc:

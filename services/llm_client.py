@@ -19,7 +19,7 @@ import math
 import os
 import re
 import time
-from collections.abc import Awaitable, Callable, Generator, Mapping
+from collections.abc import Awaitable, Callable, Generator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
@@ -108,13 +108,14 @@ def read_api_key(endpoint: LlmEndpoint) -> str | None:
     return value
 
 
-def response_format_payload(mode: str) -> dict[str, Any] | None:
-    """SPEC section 2 [decision]: ask for structured output where the backend supports it."""
+def response_format_payload(
+    mode: str, integer_fields: Sequence[str] = (), text_max_chars: int = 600
+) -> dict[str, Any] | None:
+    """SPEC section 2 [decision]: ask for structured output where the backend supports it.
+    `integer_fields` are declared `integer` in the schema (see `policy_json_schema`)."""
     if mode == "json_schema":
-        return {
-            "type": "json_schema",
-            "json_schema": {"name": "policy", "strict": True, "schema": policy_json_schema()},
-        }
+        schema = policy_json_schema(integer_fields, text_max_chars)
+        return {"type": "json_schema", "json_schema": {"name": "policy", "strict": True, "schema": schema}}
     if mode == "json_object":
         return {"type": "json_object"}
     return None
@@ -196,6 +197,13 @@ class ChatCompletionsCall:
         self.endpoint = endpoint
         self.seed = seed
         self.url = endpoint.base_url.rstrip("/") + "/chat/completions"
+        self._integer_fields = tuple(endpoint.schema_integer_fields)
+        try:  # an unknown field name fails when the writer is built, not at the first call
+            response_format_payload(
+                endpoint.response_format, self._integer_fields, endpoint.schema_text_max_chars
+            )
+        except ValueError as exc:
+            raise LlmClientError(f"LLM endpoint {endpoint.base_url}: {exc}") from exc
         self._api_key = api_key
         self._clock = clock
 
@@ -213,7 +221,9 @@ class ChatCompletionsCall:
             body["temperature"] = self.endpoint.temperature
         if self.endpoint.max_tokens is not None:
             body["max_tokens"] = self.endpoint.max_tokens
-        response_format = response_format_payload(self.endpoint.response_format)
+        response_format = response_format_payload(
+            self.endpoint.response_format, self._integer_fields, self.endpoint.schema_text_max_chars
+        )
         if response_format is not None:
             body["response_format"] = response_format
         return body

@@ -14,12 +14,15 @@ an ExperimentConfig at it; `serve_local_llm()` is the blocking entry for a compo
 
 Such a tiny model writes poor policies; this path proves the real plumbing (HTTP, JSON schema
 response format, prefix caching, parser and sanitizer on a real model's output), not the paper's
-results. Sizes measured on a 2-core machine are in the module's tests and the issue notes.
+results. Measured on 2 cores, one thread: prompts are read at ~55-75 tokens/s and replies written
+at ~10-25 tokens/s, so a refinement call (3,400-3,900 prompt tokens for three robots) takes ~70 s
+alone and the N calls of a boundary queue behind one another.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
 import signal
 import threading
@@ -53,7 +56,16 @@ ENDPOINT_TIMEOUT_S = 600.0
 slot, and a refinement prompt of ~3,800 tokens (N = 3, round 2; ~200 more per round) takes about
 70 s to read on one thread, so the last of three robots waits several minutes."""
 ENDPOINT_MAX_RETRIES = 1
+"""A retry only helps against a connection error (a server still starting); a timed-out request
+would queue its whole prompt again."""
+ENDPOINT_TEXT_MAX_CHARS = 120
+"""The reply's text fields are capped at 120 characters in the schema: SmolLM2 loops inside free
+text and hits max_tokens mid-JSON otherwise (measured on C4, 3 rounds: 8/9 replies parsed with the
+cap, 5-6/9 without)."""
 ENDPOINT_MAX_TOKENS = 300
+"""A complete reply is 200-300 tokens. A reply cut off here is not recoverable JSON (=> fallback),
+but a larger cap buys little: with 800, the one looping reply of nine still ran out, and every
+call got slower (the free texts grow, and with them the board in the next prompts)."""
 ENDPOINT_TEMPERATURE = 0.2
 
 
@@ -127,8 +139,9 @@ class LocalLlmSettings(BaseSettings):
     port: int = Field(default=0, ge=0, le=65535)
     """TCP port; 0 = a free port picked by the OS (read back from the server)."""
     n_threads: int = Field(default=1, ge=1, le=256)
-    """CPU threads for prompt processing and generation. 1 on a small shared machine: two threads
-    on two busy cores were measured several times slower than one."""
+    """CPU threads for prompt processing and generation. 1 by default: with two threads on two
+    cores busy with other work generation collapsed to ~3 tokens/s; on quiet cores two threads
+    were ~1.8x faster than one (prompt 101 vs 54 tokens/s)."""
     n_ctx: int = Field(default=8192, ge=512)
     """Context window per slot, in tokens (SmolLM2 was trained with 8192). Prompts measured with
     SmolLM2's tokenizer: ~990 at initialisation; refinement ~3,750 for N = 3 with the board
@@ -276,8 +289,13 @@ def local_endpoint(
     max_tokens: int = ENDPOINT_MAX_TOKENS,
     temperature: float = ENDPOINT_TEMPERATURE,
     api_key_env: str | None = None,
+    integer_fields: Sequence[str] = INTEGER_LIKE_FIELDS,
 ) -> dict[str, Any]:
-    """The `llm.endpoint` table of a run against a local llama.cpp server."""
+    """The `llm.endpoint` table of a run against a local llama.cpp server.
+
+    `integer_fields` become the endpoint's `schema_integer_fields`: the client declares them
+    `integer` in the JSON schema, whose range llama.cpp's grammar then enforces (measured: no
+    clamps on them, and 30 / 10 / 10 instead of 1.0 everywhere)."""
     endpoint: dict[str, Any] = {
         "base_url": base_url,
         "response_format": "json_schema",
@@ -288,6 +306,9 @@ def local_endpoint(
     }
     if api_key_env:
         endpoint["api_key_env"] = api_key_env
+    if integer_fields:
+        endpoint["schema_integer_fields"] = list(integer_fields)
+    endpoint["schema_text_max_chars"] = ENDPOINT_TEXT_MAX_CHARS
     return endpoint
 
 
@@ -316,12 +337,11 @@ def serve_local_llm(settings: LocalLlmSettings | None = None) -> int:
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         with LocalLlmServer(settings) as server:
-            print(f"local LLM ({MODEL_NAME if settings.model_path is None else settings.model_path.name}) "
-                  f"serving {server.base_url}", flush=True)  # fmt: skip
+            name = MODEL_NAME if settings.model_path is None else settings.model_path.name
+            print(f"local LLM ({name}) serving {server.base_url}", flush=True)
+            endpoint = json.dumps(local_endpoint(server.base_url))
             print(
-                "point a run at it with: --set llm.backend=http "
-                f'--set \'llm.endpoint={{"base_url": "{server.base_url}"}}\'',
-                flush=True,
+                f"point a run at it with: --set llm.backend=http --set 'llm.endpoint={endpoint}'", flush=True
             )
             stop.wait()
     except LocalLlmUnavailable as exc:
@@ -336,6 +356,7 @@ def serve_local_llm(settings: LocalLlmSettings | None = None) -> int:
 def main(argv: Sequence[str] | None = None) -> None:
     """`python -m services.local_llm [--port 8000 --n_threads 1 ...]`; options also read LOCAL_LLM_*."""
     logging.basicConfig(level="INFO", format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # not one line per health probe
     cli_args: Any = list(argv) if argv is not None else True
     settings = LocalLlmSettings(_cli_parse_args=cli_args)  # type: ignore[call-arg]
     raise SystemExit(serve_local_llm(settings))

@@ -68,6 +68,8 @@ class LlmEndpoint(_Frozen):
     """First backoff delay; doubles per retry."""
     temperature: float | None = Field(default=None, ge=0.0, le=2.0)
     max_tokens: int | None = Field(default=800, ge=1)
+    schema_text_max_chars: int = Field(default=600, ge=1, le=600)
+    """maxLength of the reply's text fields in the JSON schema (600 = the sanitizer's own cap)."""
     schema_integer_fields: tuple[str, ...] = ()
     """Numeric policy fields declared `integer` in the JSON schema: llama.cpp's grammar enforces an
     integer's range but not a number's (the sanitizer clamps the rest either way)."""

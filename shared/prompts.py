@@ -12,6 +12,7 @@ cache helps. The state is given twice: as short prose and as a machine-readable 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -48,16 +49,30 @@ _FIELD_DOCS = {
 }
 
 
-def policy_json_schema() -> dict[str, Any]:
-    """JSON schema of the reply, for backends that accept a structured response format."""
+def policy_json_schema(integer_fields: Sequence[str] = (), text_max_chars: int = 600) -> dict[str, Any]:
+    """JSON schema of the reply, for backends that accept a structured response format.
+
+    `integer_fields` (numeric field names) are declared `integer` with whole-number bounds: some
+    constrained decoders (llama.cpp's) enforce the range of an integer but not of a number. The
+    default output declares every numeric field a `number`. `text_max_chars` caps the four text
+    fields: a small model that loops inside free text otherwise hits max_tokens mid-JSON."""
+    unknown = sorted(set(integer_fields) - set(NUMERIC_FIELDS))
+    if unknown:
+        raise ValueError(f"integer_fields {unknown} are not numeric policy fields {list(NUMERIC_FIELDS)}")
     props: dict[str, Any] = {}
     for name in NUMERIC_FIELDS:
         lo, hi = POLICY_RANGES[name]
+        if name in integer_fields:
+            props[name] = {
+                "type": "integer", "minimum": math.ceil(lo), "maximum": math.floor(hi),
+                "description": _FIELD_DOCS[name],
+            }  # fmt: skip
+            continue
         props[name] = {"type": "number", "minimum": lo, "maximum": hi, "description": _FIELD_DOCS[name]}
     for name in REGION_FIELDS:
         props[name] = {"type": "string", "enum": [a.value for a in ACTIONS], "description": _FIELD_DOCS[name]}
     for name in TEXT_FIELDS:
-        props[name] = {"type": "string", "maxLength": 600}
+        props[name] = {"type": "string", "maxLength": text_max_chars}
     return {
         "type": "object",
         "properties": props,

@@ -18,6 +18,7 @@ import httpx
 import pytest
 
 from services import local_llm
+from services.llm_client import ChatCompletionsCall, LlmClientError
 from services.local_llm import (
     INTEGER_LIKE_FIELDS,
     LocalLlmServer,
@@ -30,6 +31,7 @@ from services.local_llm import (
 from services.run_files import write_run
 from shared.config import LlmEndpoint, generated_roster, resolve_config
 from shared.experiment import run_experiment
+from shared.llm import LlmRequest
 from shared.policy import NUMERIC_FIELDS, POLICY_RANGES
 from shared.prompts import policy_json_schema
 
@@ -55,6 +57,8 @@ def test_overrides_point_every_robot_at_the_local_server() -> None:
         max_retries=local_llm.ENDPOINT_MAX_RETRIES,
         max_tokens=local_llm.ENDPOINT_MAX_TOKENS,
         temperature=local_llm.ENDPOINT_TEMPERATURE,
+        schema_integer_fields=INTEGER_LIKE_FIELDS,
+        schema_text_max_chars=local_llm.ENDPOINT_TEXT_MAX_CHARS,
     )
     assert cfg.llm.endpoint == expected
     assert len(cfg.robots) == 3
@@ -74,6 +78,8 @@ def test_overrides_replace_a_configured_endpoint_whole_and_take_keyword_changes(
     assert endpoint is not None
     assert (endpoint.base_url, endpoint.timeout_s, endpoint.max_tokens) == (URL, 30.0, 200)
     assert endpoint.api_key_env is None and endpoint.backoff_s == LlmEndpoint(base_url=URL).backoff_s
+    no_ints = resolve_config("C4", overrides=local_llm_config_overrides(URL, integer_fields=()))
+    assert no_ints.llm.endpoint is not None and no_ints.llm.endpoint.schema_integer_fields == ()
     assert cfg.rounds == 2 and cfg.controller == "rule"
 
 
@@ -114,6 +120,22 @@ def test_schema_integer_fields_have_whole_number_bounds() -> None:
 def test_schema_rejects_unknown_integer_fields() -> None:
     with pytest.raises(ValueError, match="far_aligned"):
         policy_json_schema(("far_aligned",))
+
+
+def test_client_declares_the_endpoints_integer_fields() -> None:
+    plain = ChatCompletionsCall(LlmEndpoint(base_url=URL), 0, None, time.perf_counter)
+    endpoint = LlmEndpoint(base_url=URL, schema_integer_fields=INTEGER_LIKE_FIELDS)
+    typed = ChatCompletionsCall(endpoint, 0, None, time.perf_counter)
+    request = LlmRequest("r1", "m", 1, "init", None, ({"role": "user", "content": "hi"},))
+    schema = typed.payload(request)["response_format"]["json_schema"]["schema"]
+    assert schema == policy_json_schema(INTEGER_LIKE_FIELDS)
+    assert plain.payload(request)["response_format"]["json_schema"]["schema"] == policy_json_schema()
+
+
+def test_client_rejects_unknown_integer_fields_when_built() -> None:
+    endpoint = LlmEndpoint(base_url=URL, schema_integer_fields=("step_sizes",))
+    with pytest.raises(LlmClientError, match="step_sizes"):
+        ChatCompletionsCall(endpoint, 0, None, time.perf_counter)
 
 
 # ---------------------------------------------------------------- installation checks (cheap)
