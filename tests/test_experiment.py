@@ -14,7 +14,7 @@ from typing import Any
 
 import pytest
 
-from services.run_files import write_run
+from services.run_files import EXPORT_FILES, write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment
 from shared.exports import LLM_CALL_FIELDS, RECORD_COLUMNS, TICK_COLUMNS
@@ -212,14 +212,7 @@ def test_summary_rederived_from_records(runs: dict[str, Path], name: str) -> Non
 
 def test_same_seed_gives_byte_identical_exports(tmp_path: Path) -> None:
     a, b = _run(tmp_path / "a", "C4"), _run(tmp_path / "b", "C4")
-    for name in (
-        "records.csv",
-        "ticks.csv",
-        "llm_calls.jsonl",
-        "llm_transcripts.jsonl",
-        "summary.json",
-        "config.json",
-    ):
+    for name in EXPORT_FILES:
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
     c = _run(tmp_path / "c", "C4", run_id="other")
     assert (a / "ticks.csv").read_text().replace("\nt,", "\nother,") == (c / "ticks.csv").read_text()

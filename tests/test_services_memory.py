@@ -18,21 +18,14 @@ from services.bus.memory import MemoryBus, MemoryHub
 from services.memory_run import run_in_memory
 from services.metrics import MetricsService
 from services.robot import RobotService, ThreadedStub
-from services.run_files import write_run
+from services.run_files import EXPORT_FILES, write_run
 from services.world import RunFailed, WorldService
 from shared.config import ExperimentConfig, resolve_config
 from shared.experiment import run_experiment
 from shared.llm import StubPolicyWriter
 from shared.stub_llm import StubFaults
 
-EXPORTS = (
-    "records.csv",
-    "ticks.csv",
-    "llm_calls.jsonl",
-    "llm_transcripts.jsonl",
-    "summary.json",
-    "config.json",
-)
+EXPORTS = EXPORT_FILES
 
 
 def _cfg(name: str, rounds: int = 5, **extra: object) -> ExperimentConfig:
