@@ -12,9 +12,9 @@ import statistics
 import time
 
 from bench import bus, distributed, learner
-from shared.config import resolve_config
-from shared.experiment import run_experiment
-from shared.llm import StubPolicyWriter
+from crossllm.shared.config import resolve_config
+from crossllm.shared.experiment import run_experiment
+from crossllm.shared.llm.writers import StubPolicyWriter
 
 
 def c4_wall_time(reps: int = 3) -> None:

@@ -16,11 +16,11 @@ import subprocess
 import sys
 import time
 
-from contracts import keys
-from contracts import messages as m
-from services.bus.memory import MemoryBus, MemoryHub
-from services.bus.zenoh_bus import ZenohBus, router_reachable
-from services.launcher import free_port
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
+from crossllm.launcher import free_port
+from crossllm.services.bus.memory import MemoryBus, MemoryHub
+from crossllm.services.bus.zenoh_bus import ZenohBus, router_reachable
 
 RUN = "bench-bus"
 OBS = m.ObservationMsg(x=1.0, y=2.0, heading=3.0, distance=4.0, angle_error=5.0)
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> None:
         asyncio.run(_echo_process(args.echo, args.n))
         return
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "services.cli", "serve", "router", "--listen", endpoint])
+    router = subprocess.Popen([sys.executable, "-m", "crossllm.services.router", "--listen", endpoint])
     try:
         while not router_reachable(endpoint):
             time.sleep(0.1)

@@ -19,10 +19,10 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-from services.launcher import launch_distributed
-from shared.config import resolve_config
-from shared.experiment import run_experiment
-from shared.llm import StubPolicyWriter
+from crossllm.launcher import launch_distributed
+from crossllm.shared.config import resolve_config
+from crossllm.shared.experiment import run_experiment
+from crossllm.shared.llm.writers import StubPolicyWriter
 
 _STAMP = "%Y-%m-%d %H:%M:%S,%f"
 

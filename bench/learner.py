@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from stable_baselines3 import DQN  # bench-only dependency
 
-from shared.learning import DqnAgent, double_dqn_spec
+from crossllm.shared.learning import DqnAgent, double_dqn_spec
 
 torch.set_num_threads(1)
 

@@ -13,8 +13,8 @@ from typing import Literal, TypeVar
 import orjson
 from pydantic import ValidationError
 
-from contracts import messages as m
-from contracts.keys import ROOT, matches
+from crossllm.contracts import messages as m
+from crossllm.contracts.keys import ROOT, matches
 
 M = TypeVar("M", bound=m.Message)
 

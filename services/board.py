@@ -6,15 +6,19 @@ It keeps every board of the run and answers `board/history` queries by round.
 from __future__ import annotations
 
 import logging
+import sys
 from dataclasses import dataclass, field
 
-from contracts import keys
-from contracts import messages as m
-from contracts.messages import Message
-from services.bus import Bus
-from shared.board import build_board
-from shared.config import ExperimentConfig
-from shared.wire import board_msg, summary_of
+import click
+
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
+from crossllm.contracts.messages import Message
+from crossllm.services import runtime
+from crossllm.services.bus import Bus
+from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.robot.board import build_board
+from crossllm.shared.wire import board_msg, summary_of
 
 log = logging.getLogger("crossllm.board")
 
@@ -71,3 +75,27 @@ class BoardService:
             token.close()
             served.close()
             inbox.close()
+
+
+# -- the process: `python -m crossllm.services.board` (what `crossllm serve board` executes) ----------
+def serve(run_id: str, connect: list[str]) -> int:
+    async def body(bus: Bus) -> int:
+        cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())
+        log.info("board of run %s up (%d robots)", run_id, len(cfg.robots))
+        return runtime.finished("board", run_id, await BoardService(bus, run_id, cfg).run())
+
+    return runtime.run_on_bus(connect, body)
+
+
+@click.command(context_settings=runtime.CONTEXT)
+@runtime.run_id_option
+@runtime.connect_option
+@runtime.log_option
+def main(run_id: str, connect: str, log_level: str) -> None:
+    """The shared board: collects round summaries, publishes B^k, answers history queries."""
+    runtime.setup_logging(log_level)
+    sys.exit(serve(run_id, runtime.endpoints(connect)))
+
+
+if __name__ == "__main__":
+    main()

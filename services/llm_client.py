@@ -27,9 +27,9 @@ from typing import Any
 import httpx
 import orjson
 
-from shared.config import LlmEndpoint
-from shared.llm import LlmRequest, LlmResponse
-from shared.prompts import policy_json_schema
+from crossllm.shared.config import LlmEndpoint
+from crossllm.shared.llm.writers import LlmRequest, LlmResponse
+from crossllm.shared.policy.prompts import policy_json_schema
 
 log = logging.getLogger(__name__)
 

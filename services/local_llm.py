@@ -354,7 +354,7 @@ def serve_local_llm(settings: LocalLlmSettings | None = None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """`python -m services.local_llm [--port 8000 --n_threads 1 ...]`; options also read LOCAL_LLM_*."""
+    """`python -m crossllm.services.local_llm [--port 8000 --n_threads 1 ...]`; also LOCAL_LLM_*."""
     logging.basicConfig(level="INFO", format="%(asctime)s %(name)s %(levelname)s %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # not one line per health probe
     cli_args: Any = list(argv) if argv is not None else True

@@ -9,20 +9,23 @@ from __future__ import annotations
 
 import logging
 import sqlite3
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import click
 import orjson
 
-from contracts import keys
-from contracts import messages as m
-from services.bus import Bus
-from services.run_files import write_run
-from shared.config import ExperimentConfig
-from shared.experiment import RunResult
-from shared.exports import LLM_CALL_FIELDS
-from shared.metrics import RoundOutcome
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
+from crossllm.services import runtime
+from crossllm.services.bus import Bus
+from crossllm.services.run_dir import write_run
+from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.experiment import RunResult
+from crossllm.shared.exports import LLM_CALL_FIELDS
+from crossllm.shared.metrics.summary import RoundOutcome
 
 log = logging.getLogger("crossllm.metrics")
 
@@ -170,3 +173,31 @@ class MetricsService:
             token.close()
             inbox.close()
             store.close()
+
+
+# -- the process: `python -m crossllm.services.metrics` (what `crossllm serve metrics` executes) ------
+def serve(run_id: str, connect: list[str], out_dir: Path) -> int:
+    async def body(bus: Bus) -> int:
+        cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())
+        service = MetricsService(bus, run_id, cfg, out_dir)
+        log.info("metrics of run %s up, writing to %s", run_id, out_dir)
+        return runtime.finished("metrics", run_id, await service.run())
+
+    return runtime.run_on_bus(connect, body)
+
+
+@click.command(context_settings=runtime.CONTEXT)
+@runtime.run_id_option
+@runtime.connect_option
+@runtime.log_option
+@click.option(
+    "--out", envvar="CROSSLLM_OUT_DIR", type=click.Path(path_type=Path, file_okay=False), required=True
+)
+def main(run_id: str, connect: str, log_level: str, out: Path) -> None:
+    """Metrics: stores every row in SQLite and writes the run directory."""
+    runtime.setup_logging(log_level)
+    sys.exit(serve(run_id, runtime.endpoints(connect), out))
+
+
+if __name__ == "__main__":
+    main()

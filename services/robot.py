@@ -11,21 +11,23 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
-import socket
-import uuid
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from contracts import keys
-from contracts import messages as m
-from services.bus import Bus, BusError
-from services.checkpoint import save_checkpoint
-from shared.config import ConfigError, ExperimentConfig, LlmEndpoint, resolve_config
-from shared.controllers import Choice
-from shared.exports import llm_call_row, record_row, tick_row
-from shared.llm import (
+import click
+
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
+from crossllm.services import runtime
+from crossllm.services.bus import Bus, BusError
+from crossllm.services.checkpoint import save_checkpoint
+from crossllm.shared.config import ExperimentConfig, LlmEndpoint
+from crossllm.shared.control.controllers import Choice
+from crossllm.shared.exports import llm_call_row, record_row, tick_row
+from crossllm.shared.llm.stub import StubFaults
+from crossllm.shared.llm.writers import (
     LlmRequest,
     LlmResponse,
     PolicyWriter,
@@ -34,10 +36,8 @@ from shared.llm import (
     calls_allowed,
     tokens_of,
 )
-from shared.robot import RobotAgent
-from shared.rollout import Observation
-from shared.stub_llm import StubFaults
-from shared.wire import (
+from crossllm.shared.robot.agent import RobotAgent
+from crossllm.shared.wire import (
     action_msg,
     board_of,
     observation_of,
@@ -46,6 +46,7 @@ from shared.wire import (
     summary_msg,
     transition_of,
 )
+from crossllm.shared.world.rollout import Observation
 
 log = logging.getLogger("crossllm.robot")
 
@@ -66,7 +67,7 @@ class ThreadedStub:
 
 def make_async_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | None) -> AsyncWriter:
     """The robot's own LLM client: its slot's endpoint, the HTTP stub, or the in-process stub."""
-    from services.llm_client import HttpPolicyWriter
+    from crossllm.services.llm_client import HttpPolicyWriter
 
     slot = cfg.robots[slot_index]
     endpoint = cfg.endpoint_for(slot) if cfg.llm.backend == "http" else None
@@ -82,7 +83,7 @@ def make_tick_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | Non
     """The blocking writer the per-tick-LLM controller calls (from a worker thread)."""
     if cfg.controller != "llm_tick":
         return None
-    from services.llm_client import SyncHttpPolicyWriter
+    from crossllm.services.llm_client import SyncHttpPolicyWriter
 
     endpoint = cfg.endpoint_for(cfg.robots[slot_index]) if cfg.llm.backend == "http" else None
     if endpoint is None and stub_url:
@@ -90,24 +91,6 @@ def make_tick_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | Non
     if endpoint is not None:
         return SyncHttpPolicyWriter(endpoint, cfg.seed)
     return StubPolicyWriter(cfg.seed, StubFaults.parse(cfg.llm.stub_faults), cfg.llm.stub_latency_ms)
-
-
-async def fetch_config(
-    bus: Bus, run_id: str, requester: str, timeout_s: float = 120.0
-) -> tuple[ExperimentConfig, dict[str, Any]]:
-    """Ask the world for the resolved configuration until it answers."""
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while True:
-        replies = await bus.query(keys.world_config(run_id), m.ConfigQuery(requester=requester), timeout=2.0)
-        for reply in replies:
-            if isinstance(reply, m.ConfigReply):
-                try:
-                    return resolve_config(file_values=reply.config, where="world configuration"), reply.config
-                except ConfigError as exc:
-                    raise BusError(str(exc)) from exc
-        if asyncio.get_running_loop().time() > deadline:
-            raise BusError(f"no world answered {keys.world_config(run_id)} within {timeout_s:.0f} s")
-        await asyncio.sleep(0.2)
 
 
 async def claim_slot(
@@ -126,10 +109,6 @@ async def claim_slot(
         if asyncio.get_running_loop().time() > deadline:
             raise BusError(f"no slot assignment within {timeout_s:.0f} s")
         await asyncio.sleep(0.2)
-
-
-def instance_name() -> str:
-    return f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
 
 
 @dataclass
@@ -262,3 +241,49 @@ class RobotService:
         finally:
             token.close()
             inbox.close()
+
+
+# -- the process: `python -m crossllm.services.robot` (what `crossllm serve robot` executes) ----------
+def serve(
+    run_id: str, connect: list[str], slot: int | None, checkpoint_dir: Path | None, stub_url: str | None
+) -> int:
+    async def body(bus: Bus) -> int:
+        me = runtime.instance_name()
+        cfg, _ = await runtime.fetch_config(bus, run_id, me)
+        index = await claim_slot(bus, run_id, me, slot)
+        writer = make_async_writer(cfg, index, stub_url)
+        tick_writer = make_tick_writer(cfg, index, stub_url)
+        service = RobotService(bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick_writer)
+        log.info(
+            "robot %s (slot %d, %s) joined run %s", service.robot_id, index, cfg.robots[index].model, run_id
+        )
+        try:
+            phase = await service.run()
+        finally:
+            close = getattr(writer, "aclose", None)
+            if close is not None:
+                await close()
+        return runtime.finished(f"robot {service.robot_id}", run_id, phase)
+
+    return runtime.run_on_bus(connect, body)
+
+
+@click.command(context_settings=runtime.CONTEXT)
+@runtime.run_id_option
+@runtime.connect_option
+@runtime.log_option
+@click.option("--slot", envvar="ROBOT_SLOT", type=click.IntRange(min=0), default=None,
+              help="Pin a roster slot [ROBOT_SLOT]; default: claim any free slot.")  # fmt: skip
+@click.option("--checkpoint-dir", envvar="CHECKPOINT_DIR", type=click.Path(path_type=Path, file_okay=False),
+              default=None, help="Where round-boundary checkpoints go [CHECKPOINT_DIR].")  # fmt: skip
+@click.option("--stub-url", envvar="LLM_STUB_URL", default=None,
+              help="HTTP stub LLM base URL for the stub backend [LLM_STUB_URL].")  # fmt: skip
+def main(run_id: str, connect: str, log_level: str, slot: int | None, checkpoint_dir: Path | None,
+         stub_url: str | None) -> None:  # fmt: skip
+    """One robot: UCB1, its controller, its own LLM client."""
+    runtime.setup_logging(log_level)
+    sys.exit(serve(run_id, runtime.endpoints(connect), slot, checkpoint_dir, stub_url))
+
+
+if __name__ == "__main__":
+    main()

@@ -11,20 +11,25 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
-from contracts import keys
-from contracts import messages as m
-from contracts.messages import Message
-from services.bus import Bus, Sample, Subscription
-from services.run_files import resolved_config_dict
-from shared.config import ExperimentConfig
-from shared.policy import Action, Policy
-from shared.robot import start_pose
-from shared.rollout import Rollout
-from shared.wire import observation_msg, outcome_msg, policy_of, transition_msg
+import click
+
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
+from crossllm.contracts.messages import Message
+from crossllm.services import runtime
+from crossllm.services.bus import Bus, Sample, Subscription
+from crossllm.services.run_dir import resolved_config_dict
+from crossllm.shared.config import ConfigError, ExperimentConfig
+from crossllm.shared.policy.schema import Action, Policy
+from crossllm.shared.robot.agent import start_pose
+from crossllm.shared.wire import observation_msg, outcome_msg, policy_of, transition_msg
+from crossllm.shared.world.rollout import Rollout
 
 log = logging.getLogger("crossllm.world")
 Phase = Literal["waiting", "running", "done", "failed"]
@@ -294,3 +299,45 @@ class WorldService:
             sample = await self._next(boards, self.timeouts.board_s, f"board of round {k}")
             if isinstance(sample.message, m.BoardMsg) and sample.message.round == k:
                 return
+
+
+# -- the process: `python -m crossllm.services.world` (what `crossllm serve world` executes) ----------
+def serve(cfg: ExperimentConfig, run_id: str, connect: list[str], join_timeout_s: float = 120.0) -> int:
+    async def body(bus: Bus) -> int:
+        world = WorldService(bus, cfg, run_id)
+        world.timeouts.join_s = join_timeout_s
+        try:
+            await world.run()
+        except RunFailed as exc:
+            log.error("run %s failed: %s", run_id, exc)
+            return runtime.EXIT_FAILED
+        log.info("run %s done", run_id)
+        return runtime.EXIT_DONE
+
+    return runtime.run_on_bus(connect, body)
+
+
+@click.command(context_settings=runtime.CONTEXT)
+@runtime.run_id_option
+@runtime.connect_option
+@runtime.log_option
+@click.option("--config", "config", envvar="CROSSLLM_CONFIG", default=None, help="Preset [CROSSLLM_CONFIG].")
+@click.option("--config-file", envvar="CROSSLLM_CONFIG_FILE", type=click.Path(path_type=Path, dir_okay=False),
+              help="TOML/JSON configuration [CROSSLLM_CONFIG_FILE].")  # fmt: skip
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override one factor.")
+@click.option("--join-timeout", envvar="CROSSLLM_JOIN_TIMEOUT", type=float, default=120.0, show_default=True)
+@click.option("--robots", envvar="CROSSLLM_ROBOTS", type=click.IntRange(min=1, max=64), default=None,
+              help="Roster of N generated robots [CROSSLLM_ROBOTS].")  # fmt: skip
+def main(run_id: str, connect: str, log_level: str, config: str | None, config_file: Path | None,
+         sets: tuple[str, ...], join_timeout: float, robots: int | None) -> None:  # fmt: skip
+    """The world: owns poses, ticks and rounds; waits for its roster."""
+    runtime.setup_logging(log_level)
+    try:
+        cfg = runtime.config_from_flags(config, config_file, sets, robots)
+    except ConfigError as exc:
+        runtime.fail_usage(str(exc))
+    sys.exit(serve(cfg, run_id, runtime.endpoints(connect), join_timeout))
+
+
+if __name__ == "__main__":
+    main()

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from shared.world import WorldSpec, distance_to, patch_of
+from crossllm.shared.world.geometry import WorldSpec, distance_to, patch_of
 
 PAPER_GOAL = (10, -5)
 PAPER_STARTS: tuple[tuple[int, int], ...] = ((49, 40), (-29, 40), (-29, -50))

@@ -11,13 +11,20 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from shared.board import RoundSummary, build_board
-from shared.config import ExperimentConfig
-from shared.exports import llm_call_row, record_row, tick_row
-from shared.llm import LlmRequest, PolicyWriter, budget_refusal, calls_allowed, complete_all, tokens_of
-from shared.metrics import RoundOutcome, summarize
-from shared.robot import RobotAgent
-from shared.rollout import Rollout
+from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.exports import llm_call_row, record_row, tick_row
+from crossllm.shared.llm.writers import (
+    LlmRequest,
+    PolicyWriter,
+    budget_refusal,
+    calls_allowed,
+    complete_all,
+    tokens_of,
+)
+from crossllm.shared.metrics.summary import RoundOutcome, summarize
+from crossllm.shared.robot.agent import RobotAgent
+from crossllm.shared.robot.board import RoundSummary, build_board
+from crossllm.shared.world.rollout import Rollout
 
 
 @dataclass

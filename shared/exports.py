@@ -13,14 +13,14 @@ from typing import TYPE_CHECKING, Any
 
 import orjson
 
-from shared.policy import POLICY_FIELDS
+from crossllm.shared.policy.schema import POLICY_FIELDS
 
 if TYPE_CHECKING:
-    from shared.board import RoundSummary
-    from shared.config import ExperimentConfig
-    from shared.controllers import Choice, Learned
-    from shared.robot import PolicyInstall, RobotAgent
-    from shared.rollout import Transition
+    from crossllm.shared.config import ExperimentConfig
+    from crossllm.shared.control.controllers import Choice, Learned
+    from crossllm.shared.robot.agent import PolicyInstall, RobotAgent
+    from crossllm.shared.robot.board import RoundSummary
+    from crossllm.shared.world.rollout import Transition
 
 RECORD_COLUMNS: tuple[str, ...] = (
     "run_id", "config", "seed", "robot_id", "model", "round", "success", "finish_tick",

@@ -10,12 +10,12 @@ from collections.abc import Mapping
 from dataclasses import asdict
 from typing import Any
 
-from contracts import messages as m
-from shared.board import BestRecord, Board, RoundSummary
-from shared.controllers import Choice
-from shared.policy import Action, Policy, policy_from_dict
-from shared.rollout import Observation, Outcome, Transition
-from shared.world import Pose
+from crossllm.contracts import messages as m
+from crossllm.shared.control.controllers import Choice
+from crossllm.shared.policy.schema import Action, Policy, policy_from_dict
+from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
+from crossllm.shared.world.geometry import Pose
+from crossllm.shared.world.rollout import Observation, Outcome, Transition
 
 
 def policy_msg(policy: Policy | Mapping[str, Any]) -> m.PolicyFields:

@@ -12,7 +12,7 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from contracts.messages import Message
+from crossllm.contracts.messages import Message
 
 log = logging.getLogger("crossllm.bus")
 

@@ -9,10 +9,10 @@ from __future__ import annotations
 import asyncio
 from dataclasses import dataclass, field
 
-from contracts.keys import matches
-from contracts.messages import Message
-from contracts.registry import InvalidMessage, decode, decode_as, encode, topic_for
-from services.bus import (
+from crossllm.contracts.keys import matches
+from crossllm.contracts.messages import Message
+from crossllm.contracts.registry import InvalidMessage, decode, decode_as, encode, topic_for
+from crossllm.services.bus import (
     BusError,
     BusStats,
     Presence,

@@ -22,9 +22,9 @@ from typing import Any
 
 import zenoh
 
-from contracts.messages import Message
-from contracts.registry import InvalidMessage, decode, decode_as, encode, topic_for
-from services.bus import (
+from crossllm.contracts.messages import Message
+from crossllm.contracts.registry import InvalidMessage, decode, decode_as, encode, topic_for
+from crossllm.services.bus import (
     BusError,
     BusStats,
     Presence,

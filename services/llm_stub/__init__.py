@@ -1,13 +1,19 @@
 """The HTTP stub LLM: an OpenAI-compatible chat-completions server answering with the deterministic
-stub (`shared.stub_llm.stub_reply`), with seeded content and transport fault injection.
+stub (`crossllm.shared.llm.stub.stub_reply`), with seeded content and transport fault injection.
 
-`python -m services.llm_stub` serves it; settings come from STUB_* environment variables.
+`python -m crossllm.services.llm_stub` serves it; settings come from STUB_* environment variables.
 """
 
-from services.llm_stub.app import ATTEMPT_HEADER, BadRequest, ChatRequest, create_app, parse_chat_request
-from services.llm_stub.server import background_server, main, serve
-from services.llm_stub.settings import StubServerSettings
-from services.llm_stub.transport import TRANSPORT_FAULTS, TransportFault, pick_transport_fault
+from crossllm.services.llm_stub.app import (
+    ATTEMPT_HEADER,
+    BadRequest,
+    ChatRequest,
+    create_app,
+    parse_chat_request,
+)
+from crossllm.services.llm_stub.server import background_server, main, serve
+from crossllm.services.llm_stub.settings import StubServerSettings
+from crossllm.services.llm_stub.transport import TRANSPORT_FAULTS, TransportFault, pick_transport_fault
 
 __all__ = [
     "ATTEMPT_HEADER",

@@ -1,3 +1,3 @@
-from services.llm_stub.server import main
+from crossllm.services.llm_stub.server import main
 
 main()

@@ -21,9 +21,9 @@ from starlette.requests import Request
 from starlette.responses import Response
 from starlette.routing import Route
 
-from services.llm_stub.settings import StubServerSettings
-from services.llm_stub.transport import TransportFault, malformed_variant, pick_transport_fault
-from shared.stub_llm import estimate_tokens, stub_reply
+from crossllm.services.llm_stub.settings import StubServerSettings
+from crossllm.services.llm_stub.transport import TransportFault, malformed_variant, pick_transport_fault
+from crossllm.shared.llm.stub import estimate_tokens, stub_reply
 
 ATTEMPT_HEADER = "x-crossllm-attempt"
 """Request header carrying the client's attempt number (0 = first try)."""

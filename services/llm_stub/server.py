@@ -1,4 +1,4 @@
-"""Running the stub server: `serve` (blocking, for the CLI and `python -m services.llm_stub`) and
+"""Running the stub server: `serve` (blocking, for the CLI and `python -m crossllm.services.llm_stub`) and
 `background_server` (a thread on a free loopback port, for tests and in-process distributed runs)."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from contextlib import contextmanager
 
 import uvicorn
 
-from services.llm_stub.app import create_app
-from services.llm_stub.settings import StubServerSettings
+from crossllm.services.llm_stub.app import create_app
+from crossllm.services.llm_stub.settings import StubServerSettings
 
 
 def _config(settings: StubServerSettings, graceful_s: int | None) -> uvicorn.Config:
@@ -59,7 +59,7 @@ def background_server(settings: StubServerSettings, *, start_timeout_s: float = 
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """`python -m services.llm_stub [--port 8001 --seed 3 --http_500 0.2 ...]`; every option
+    """`python -m crossllm.services.llm_stub [--port 8001 --seed 3 --http_500 0.2 ...]`; every option
     also reads from its STUB_* environment variable."""
     settings = StubServerSettings(_cli_parse_args=list(argv) if argv is not None else True)  # type: ignore[call-arg]
     print(f"stub LLM serving http://{settings.host}:{settings.port}/v1", flush=True)

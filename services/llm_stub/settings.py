@@ -8,8 +8,8 @@ from typing import Annotated, Any
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from shared.config import PAPER_MODELS
-from shared.stub_llm import StubFaults
+from crossllm.shared.config import PAPER_MODELS
+from crossllm.shared.llm.stub import StubFaults
 
 _Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 

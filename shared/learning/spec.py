@@ -27,7 +27,7 @@ class LearnerSpec:
     """Input width: 15 for the policy-conditioned C4 state, 5 for the C1/C2 navigation state."""
 
     n_actions: int = 5
-    """Output width: one Q-value per action category, in the order of `shared.policy.ACTIONS`."""
+    """Output width: one Q-value per action category, in the order of `policy.schema.ACTIONS`."""
 
     hidden: tuple[int, ...] = (64, 64)
     """Hidden ReLU layer widths; the paper uses 15 -> 64 ReLU -> 64 ReLU -> 5."""

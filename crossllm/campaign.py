@@ -1,0 +1,887 @@
+"""Campaigns: configurations x seeds (x factor variants), each cell an independent experiment.
+
+Every cell has its own run id (`<campaign>-<label>-s<seed>`, `<label>` = `<config>[-<variant>]`)
+and its own run directory `OUT/<label>/s<seed>/` with the usual exports (SPEC section 9). Cells run
+`jobs` at a time in worker processes: in-process experiments, or distributed ones (each worker
+drives `launch_distributed`, all sharing one Zenoh router that the campaign starts if none listens).
+
+A cell is written into `s<seed>.partial/` and renamed to `s<seed>/` only once complete, so an
+interrupted or failed campaign never leaves a half-written directory that looks finished. Rerunning
+the same campaign skips every cell whose directory holds a complete run of the same resolved
+configuration (summary.json with N*K records, identical config.json) and reruns the others from
+scratch. The campaign ends with `OUT/campaign.json`, `OUT/campaign.md` and `OUT/campaign_ci.png`:
+per-seed results and the across-seed mean with a 95 % bootstrap interval (`shared.aggregate`).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import math
+import multiprocessing
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any, Literal
+
+from crossllm.launcher import LaunchFailed, launch_distributed
+from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, router_reachable
+from crossllm.services.run_dir import EXPORT_FILES, resolved_config_dict, write_run
+from crossllm.shared.config import PRESETS, ConfigError, ExperimentConfig, resolve_config
+from crossllm.shared.experiment import run_experiment
+from crossllm.shared.exports import render_json
+from crossllm.shared.metrics.aggregate import (
+    BOOTSTRAP_RESAMPLES,
+    CONFIDENCE_LEVEL,
+    SCALAR_METRICS,
+    aggregate_groups,
+)
+
+SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+"""Campaign and variant names: safe in a Zenoh key chunk, a run id and a directory name."""
+
+CellStatus = Literal["done", "skipped (done)", "failed", "interrupted", "not run"]
+FINISHED: tuple[CellStatus, ...] = ("done", "skipped (done)")
+
+THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+}
+"""One BLAS/OpenMP thread per worker: `jobs` workers already fill the cores."""
+
+ROUTER_START_S = 20.0
+SPAWN_HINT = (
+    " (a worker process died; when it happened at start-up, the main script probably lacks the"
+    " `if __name__ == '__main__':` guard that spawned workers need, or is not a file)"
+)
+
+
+# --------------------------------------------------------------------------------------------- spec
+
+
+def _check_name(kind: str, name: str) -> None:
+    if not SAFE_NAME.match(name):
+        raise ValueError(
+            f"{kind} name {name!r} is not run-id safe: use 1-64 letters, digits, '_', '-' or '.', "
+            "starting with a letter or digit"
+        )
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One grid cell: a preset, an optional factor variant and a seed."""
+
+    config: str
+    variant: str | None
+    seed: int
+
+    @property
+    def label(self) -> str:
+        """The configuration label: `C4`, or `C4-c2.8` for a variant (the `config` in exports)."""
+        return self.config if self.variant is None else f"{self.config}-{self.variant}"
+
+    @property
+    def key(self) -> str:
+        """`C4-c2.8/s3`: the cell's name in progress lines and reports (its relative run dir)."""
+        return f"{self.label}/s{self.seed}"
+
+    def run_id(self, campaign: str) -> str:
+        return f"{campaign}-{self.label}-s{self.seed}"
+
+    def rel_dir(self) -> Path:
+        return Path(self.label) / f"s{self.seed}"
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    """configurations x seeds x variants, plus overrides shared by every cell.
+
+    `variants` maps a variant name to its factor overrides, e.g. `{"c2.8": [("ucb_c", 2.8)]}`;
+    empty = one plain cell per configuration and seed. With variants, `include_baseline` also runs
+    the plain configuration. `overrides` (e.g. `[("rounds", 5)]`) and `file_values` (a config
+    file's values) apply to every cell, under the variant's overrides; the seed and the label last.
+    """
+
+    name: str
+    configs: Sequence[str]
+    seeds: Sequence[int]
+    variants: Mapping[str, Sequence[tuple[str, Any]]] = field(default_factory=dict)
+    include_baseline: bool = False
+    overrides: Sequence[tuple[str, Any]] = ()
+    file_values: Mapping[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        _check_name("campaign", self.name)
+        if not self.configs:
+            raise ValueError("a campaign needs at least one configuration")
+        unknown = [c for c in self.configs if c not in PRESETS]
+        if unknown:
+            raise ValueError(f"unknown configuration(s) {unknown}; presets are {', '.join(PRESETS)}")
+        if len(set(self.configs)) != len(self.configs):
+            raise ValueError(f"configurations listed twice: {list(self.configs)}")
+        if not self.seeds:
+            raise ValueError("a campaign needs at least one seed")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds listed twice: {list(self.seeds)}")
+        for config in self.configs:
+            _check_name("configuration", config)
+        for variant in self.variants:
+            _check_name("variant", variant)
+        labels = [cell.label for cell in self.cells() if cell.seed == self.seeds[0]]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"configuration labels collide: {labels}")
+
+    def cells(self) -> list[Cell]:
+        """The grid in report order: configuration, then variant, then seed."""
+        names: list[str | None] = list(self.variants) or [None]
+        if self.variants and self.include_baseline:
+            names.insert(0, None)
+        return [Cell(c, v, s) for c in self.configs for v in names for s in self.seeds]
+
+    def resolve(self, cell: Cell) -> ExperimentConfig:
+        """The cell's full configuration: preset <- file <- overrides <- variant <- seed, label."""
+        layers = [*self.overrides, *(self.variants.get(cell.variant, ()) if cell.variant else ())]
+        layers += [("seed", cell.seed), ("config", cell.label)]
+        return resolve_config(cell.config, self.file_values, layers, where=f"campaign cell {cell.key}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "configs": list(self.configs),
+            "seeds": list(self.seeds),
+            "variants": {name: [list(kv) for kv in ovr] for name, ovr in self.variants.items()},
+            "include_baseline": self.include_baseline,
+            "overrides": [list(kv) for kv in self.overrides],
+            "file_values": dict(self.file_values),
+        }
+
+
+def parse_seeds(text: str) -> list[int]:
+    """`"0-4"` -> [0, 1, 2, 3, 4]; `"0,2,5"`; `"3"`; mixed `"0-2,7"`. Non-negative, no repeats."""
+    items = [item.strip() for item in text.split(",")]
+    if not text.strip() or any(not item for item in items):
+        raise ValueError(f"seeds {text!r}: expected e.g. '0-4', '0,2,5' or '3' (an empty item)")
+    seeds: list[int] = []
+    for item in items:
+        lo_text, dash, hi_text = item.partition("-")
+        try:
+            lo = int(lo_text)
+            hi = int(hi_text) if dash else lo
+        except ValueError:
+            raise ValueError(
+                f"seeds {text!r}: {item!r} is not a seed or a range like '0-4' (non-negative integers)"
+            ) from None
+        if lo < 0 or hi < 0:
+            raise ValueError(f"seeds {text!r}: seeds are non-negative, got {item!r}")
+        if hi < lo:
+            raise ValueError(f"seeds {text!r}: range {item!r} runs backwards (write '{hi}-{lo}')")
+        seeds.extend(range(lo, hi + 1))
+    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    if repeated:
+        raise ValueError(f"seeds {text!r}: seed(s) {repeated} listed more than once")
+    return seeds
+
+
+def _split_top_level(text: str) -> list[str]:
+    parts, depth, current = [], 0, ""
+    for ch in text:
+        depth += ch in "[{"
+        depth -= ch in "]}"
+        if ch == "," and depth == 0:
+            parts.append(current)
+            current = ""
+        else:
+            current += ch
+    parts.append(current)
+    return parts
+
+
+def parse_variant(text: str) -> tuple[str, list[tuple[str, Any]]]:
+    """`"c2.8:ucb_c=2.8"` or `"wide:ucb_c=2.8,beta=0.1"` -> (name, overrides); values as in `--set`."""
+    from crossllm.shared.config import parse_override
+
+    name, sep, body = text.partition(":")
+    name = name.strip()
+    if not sep or not body.strip():
+        raise ValueError(f"variant {text!r}: expected NAME:KEY=VALUE[,KEY=VALUE...] (e.g. c2.8:ucb_c=2.8)")
+    _check_name("variant", name)
+    try:
+        overrides = [parse_override(part.strip()) for part in _split_top_level(body)]
+    except ConfigError as exc:
+        raise ValueError(f"variant {text!r}: {exc}") from None
+    return name, overrides
+
+
+# -------------------------------------------------------------------------------------------- cells
+
+
+@dataclass(frozen=True)
+class CellTask:
+    """What a worker needs to run one cell (picklable)."""
+
+    cell: Cell
+    cfg: ExperimentConfig
+    run_id: str
+    run_dir: Path
+    distributed: bool
+    endpoint: str
+    timeout_s: float
+
+
+@dataclass(frozen=True)
+class CellOutcome:
+    status: CellStatus
+    summary: dict[str, Any] | None = None
+    error: str | None = None
+    wall_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class CellResult:
+    cell: Cell
+    run_id: str
+    run_dir: Path
+    outcome: CellOutcome
+
+    @property
+    def status(self) -> CellStatus:
+        return self.outcome.status
+
+    def to_dict(self, out_dir: Path) -> dict[str, Any]:
+        summary = self.outcome.summary
+        scalars = None
+        if summary is not None:
+            keep = ("successes", "records", "iqr", *SCALAR_METRICS)
+            scalars = {k: summary.get(k) for k in keep}
+        return {
+            "key": self.cell.key,
+            "label": self.cell.label,
+            "config": self.cell.config,
+            "variant": self.cell.variant,
+            "seed": self.cell.seed,
+            "run_id": self.run_id,
+            "run_dir": _relative(self.run_dir, out_dir),
+            "status": self.status,
+            "error": self.outcome.error,
+            "wall_s": round(self.outcome.wall_s, 3),
+            "summary": scalars,
+        }
+
+
+def partial_dir(run_dir: Path) -> Path:
+    """Where a cell is written before it is complete (renamed to `run_dir` at the end)."""
+    return run_dir.with_name(run_dir.name + ".partial")
+
+
+def _normalized(value: Any) -> Any:
+    return json.loads(json.dumps(value))
+
+
+def completed_summary(run_dir: Path, cfg: ExperimentConfig, run_id: str) -> dict[str, Any] | None:
+    """The run's summary when `run_dir` holds a complete run of exactly this configuration, else None.
+
+    Complete: every export present, summary.json with N*K records for the label, config.json equal
+    to the resolved configuration (so a changed factor, K or T_max reruns the cell; its
+    `provenance` block, code commit and package versions, is not compared).
+    """
+    try:
+        if not all((run_dir / name).is_file() for name in EXPORT_FILES):
+            return None
+        doc = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+        summary = doc["configurations"][cfg.config]
+        stored_cfg = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not isinstance(summary, dict) or summary.get("records") != len(cfg.robots) * cfg.rounds:
+        return None
+    if not isinstance(stored_cfg, dict):
+        return None
+    stored_cfg.pop("provenance", None)  # code and package versions: not part of the configuration
+    if stored_cfg != _normalized(resolved_config_dict(cfg, run_id)):
+        return None
+    return summary
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def run_cell(task: CellTask) -> CellOutcome:
+    """Run one cell from scratch into its partial directory, then rename it into place.
+
+    An error is caught and reported (traceback in `<run_dir>.partial/error.log`); KeyboardInterrupt
+    propagates (an interrupted cell leaves only its partial directory, removed on the next run).
+    """
+    started = time.perf_counter()
+    final, partial = task.run_dir, partial_dir(task.run_dir)
+    try:
+        _remove(partial)
+        _remove(final)
+        if task.distributed:
+            summary = launch_distributed(task.cfg, task.run_id, partial, task.endpoint, task.timeout_s)
+        else:
+            from crossllm.cli import make_writer  # lazily: the CLI imports this module
+
+            if task.cfg.learner_backend == "reference":
+                import torch
+
+                torch.set_num_threads(1)
+            result = run_experiment(task.cfg, make_writer(task.cfg), task.run_id)
+            summary = write_run(partial, result)
+        if completed_summary(partial, task.cfg, task.run_id) is None:
+            raise RuntimeError(f"the run finished but {partial} does not hold a complete run")
+        partial.rename(final)
+        return CellOutcome("done", summary, None, time.perf_counter() - started)
+    except Exception as exc:
+        try:
+            partial.mkdir(parents=True, exist_ok=True)
+            (partial / "error.log").write_text(traceback.format_exc(), encoding="utf-8")
+        except OSError:
+            pass
+        return CellOutcome("failed", None, f"{type(exc).__name__}: {exc}", time.perf_counter() - started)
+
+
+CellRunner = Callable[[CellTask], CellOutcome]
+
+
+def _worker_sigint(signum: int, frame: FrameType | None) -> None:
+    # The first SIGINT interrupts the cell; later ones (terminal + campaign) must not interrupt the
+    # cleanup that stops a distributed run's services.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    raise KeyboardInterrupt
+
+
+def _worker_init() -> None:
+    os.environ.update(THREAD_ENV)
+    signal.signal(signal.SIGINT, _worker_sigint)
+
+
+@contextmanager
+def _thread_env() -> Iterator[None]:
+    """Spawned workers read BLAS/OpenMP thread counts at import, so set them before they start."""
+    saved = {key: os.environ.get(key) for key in THREAD_ENV}
+    os.environ.update(THREAD_ENV)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+# ------------------------------------------------------------------------------------------- router
+
+
+class CampaignRouter:
+    """A Zenoh router for the whole campaign, started only if none listens on the endpoint."""
+
+    def __init__(self, endpoint: str, log_path: Path) -> None:
+        self.endpoint = endpoint
+        self.log_path = log_path
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def __enter__(self) -> CampaignRouter:
+        if router_reachable(self.endpoint):
+            return self
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with self.log_path.open("wb") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "crossllm.services.router", "--listen", self.endpoint],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        deadline = time.monotonic() + ROUTER_START_S
+        while not router_reachable(self.endpoint):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                raise LaunchFailed(f"the campaign's Zenoh router on {self.endpoint} did not come up "
+                                   f"(log: {self.log_path})")  # fmt: skip
+            time.sleep(0.1)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        proc, self.proc = self.proc, None
+        if proc is None or proc.poll() is not None:
+            return
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(10.0)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+# ----------------------------------------------------------------------------------------- campaign
+
+
+@dataclass
+class CampaignResult:
+    spec: CampaignSpec
+    out_dir: Path
+    cells: list[CellResult]
+    aggregate: dict[str, dict[str, Any]]
+    wall_s: float
+    interrupted: bool = False
+    files: dict[str, Path] = field(default_factory=dict)
+
+    def count(self, status: CellStatus) -> int:
+        return sum(1 for c in self.cells if c.status == status)
+
+    @property
+    def failed(self) -> list[CellResult]:
+        return [c for c in self.cells if c.status not in FINISHED]
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.interrupted
+
+
+class _Progress:
+    """A tqdm bar over cells naming the cells in flight (silent when disabled)."""
+
+    def __init__(self, total: int, name: str, enabled: bool) -> None:
+        self.enabled = enabled
+        self.bar: Any = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=name, unit="cell", file=sys.stderr, dynamic_ncols=True)
+
+    def running(self, keys: Sequence[str]) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str("running: " + (", ".join(keys) or "-"), refresh=True)
+
+    def finished(self, result: CellResult) -> None:
+        if self.bar is None:
+            return
+        o = result.outcome
+        if o.status == "done" and o.summary is not None:
+            s = o.summary
+            line = (f"{result.cell.key}: done in {o.wall_s:.1f} s, {s['successes']}/{s['records']} "
+                    f"successes, median {_fmt(s.get('median'), 1)}")  # fmt: skip
+        elif o.status == "failed":
+            line = f"{result.cell.key}: FAILED: {o.error}"
+        else:
+            line = f"{result.cell.key}: {o.status}"
+        self.bar.write(line, file=sys.stderr)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_campaign(
+    spec: CampaignSpec,
+    out_dir: Path,
+    jobs: int | None = None,
+    distributed: bool = False,
+    endpoint: str = DEFAULT_ENDPOINT,
+    progress: bool = True,
+    *,
+    timeout_s: float = 3600.0,
+    cell_runner: CellRunner | None = None,
+) -> CampaignResult:
+    """Run (or resume) a campaign and write its reports; see the module docstring.
+
+    `jobs` (default os.cpu_count()) cells run at once in spawned worker processes (spawned, not
+    forked: the parent may hold Zenoh or tqdm threads; so a calling script needs the usual
+    `if __name__ == "__main__":` guard); `jobs = 1` runs them one after another in this process.
+    `distributed` runs each cell as services over Zenoh on `endpoint` (a router is started for the
+    campaign if none listens). `cell_runner` replaces
+    `run_cell` (a picklable module-level function; a seam for tests). ConfigError / ValueError for
+    a bad spec before anything runs. On KeyboardInterrupt the reports are written for the cells
+    that finished (the others `interrupted`) and the KeyboardInterrupt is re-raised.
+    """
+    spec.validate()
+    jobs = (os.cpu_count() or 1) if jobs is None else jobs
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    started = time.perf_counter()
+    out_dir = Path(out_dir)
+    runner = cell_runner or run_cell
+    tasks: list[CellTask] = []
+    for cell in spec.cells():
+        cfg = spec.resolve(cell)
+        tasks.append(CellTask(cell, cfg, cell.run_id(spec.name), out_dir / cell.rel_dir(), distributed,
+                              endpoint, timeout_s))  # fmt: skip
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    results: dict[Cell, CellResult] = {}
+    bar = _Progress(len(tasks), spec.name, progress)
+
+    def record(task: CellTask, outcome: CellOutcome) -> None:
+        results[task.cell] = CellResult(task.cell, task.run_id, task.run_dir, outcome)
+        bar.finished(results[task.cell])
+
+    pending: list[CellTask] = []
+    for task in tasks:
+        summary = completed_summary(task.run_dir, task.cfg, task.run_id)
+        if summary is None:
+            pending.append(task)
+        else:
+            record(task, CellOutcome("skipped (done)", summary))
+
+    interrupted = False
+    try:
+        if pending:
+            router = CampaignRouter(endpoint, out_dir / "logs" / "router.log") if distributed else None
+            try:
+                if router is not None:
+                    router.__enter__()
+                if jobs == 1:
+                    _run_serial(pending, runner, record, bar)
+                else:
+                    _run_pool(pending, runner, min(jobs, len(pending)), record, bar)
+            finally:
+                if router is not None:
+                    router.stop()
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+    for task in tasks:
+        if task.cell not in results:
+            status: CellStatus = "interrupted" if interrupted else "not run"
+            results[task.cell] = CellResult(task.cell, task.run_id, task.run_dir, CellOutcome(status))
+    ordered = [results[task.cell] for task in tasks]
+    result = CampaignResult(spec, out_dir, ordered, aggregate_cells(ordered), 0.0, interrupted)
+    result.wall_s = time.perf_counter() - started
+    result.files = write_reports(result, distributed=distributed, jobs=jobs, endpoint=endpoint)
+    if interrupted:
+        raise KeyboardInterrupt
+    return result
+
+
+def _run_serial(
+    pending: Sequence[CellTask],
+    runner: CellRunner,
+    record: Callable[[CellTask, CellOutcome], None],
+    bar: _Progress,
+) -> None:
+    for task in pending:
+        bar.running([task.cell.key])
+        record(task, runner(task))
+
+
+def _run_pool(
+    pending: Sequence[CellTask],
+    runner: CellRunner,
+    workers: int,
+    record: Callable[[CellTask, CellOutcome], None],
+    bar: _Progress,
+) -> None:
+    """At most `workers` cells submitted at a time, so the bar names exactly the cells in flight."""
+    queue = deque(pending)
+    running: dict[cf.Future[CellOutcome], CellTask] = {}
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process holding threads
+    with _thread_env():
+        pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+    try:
+        while queue or running:
+            while queue and len(running) < workers:
+                task = queue.popleft()
+                try:
+                    with _thread_env():
+                        running[pool.submit(runner, task)] = task
+                except BrokenProcessPool as exc:  # a worker died; nothing more can be submitted
+                    for lost in (task, *queue):
+                        record(lost, CellOutcome("failed", None, f"not started: {exc}{SPAWN_HINT}"))
+                    queue.clear()
+            if not running:
+                break
+            bar.running([t.cell.key for t in running.values()])
+            done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                record(running.pop(fut), _outcome_of(fut))
+    except KeyboardInterrupt:
+        _interrupt_workers(pool)
+        pool.shutdown(wait=True, cancel_futures=True)
+        for fut, task in running.items():
+            if fut.done() and not fut.cancelled():
+                outcome = _outcome_of(fut)
+                if outcome.status == "done":
+                    record(task, outcome)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _outcome_of(fut: cf.Future[CellOutcome]) -> CellOutcome:
+    try:
+        return fut.result()
+    except KeyboardInterrupt:
+        return CellOutcome("interrupted")
+    except BrokenProcessPool as exc:
+        return CellOutcome("failed", None, f"{type(exc).__name__}: {exc}{SPAWN_HINT}")
+    except Exception as exc:  # a failing custom runner, an unpicklable result
+        return CellOutcome("failed", None, f"{type(exc).__name__}: {exc}")
+
+
+def _interrupt_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """SIGINT each live worker once (they ignore repeats), so distributed runs stop their services."""
+    procs: Mapping[int, Any] = getattr(pool, "_processes", None) or {}
+    for proc in list(procs.values()):
+        try:
+            if proc.is_alive():
+                os.kill(proc.pid, signal.SIGINT)
+        except (OSError, ValueError):
+            pass
+
+
+# ------------------------------------------------------------------------------------------ reports
+
+
+def aggregate_cells(
+    cells: Sequence[CellResult], resamples: int = BOOTSTRAP_RESAMPLES, level: float = CONFIDENCE_LEVEL
+) -> dict[str, dict[str, Any]]:
+    """Aggregate per configuration label over the cells that finished (done or skipped)."""
+    groups: dict[str, list[tuple[int, Mapping[str, Any]]]] = {}
+    meta: dict[str, Cell] = {}
+    for c in cells:
+        meta.setdefault(c.cell.label, c.cell)
+        groups.setdefault(c.cell.label, [])
+        if c.status in FINISHED and c.outcome.summary is not None:
+            groups[c.cell.label].append((c.cell.seed, c.outcome.summary))
+    agg = aggregate_groups(groups, SCALAR_METRICS, resamples, level)
+    for label, block in agg.items():
+        block["config"] = meta[label].config
+        block["variant"] = meta[label].variant
+    return agg
+
+
+def _relative(path: Path, base: Path) -> str:
+    try:
+        return str(path.relative_to(base))
+    except ValueError:
+        return str(path)
+
+
+def write_reports(result: CampaignResult, distributed: bool, jobs: int, endpoint: str) -> dict[str, Path]:
+    out = result.out_dir
+    status = "interrupted" if result.interrupted else ("complete" if not result.failed else "incomplete")
+    counts = {s: result.count(s) for s in ("done", "skipped (done)", "failed", "interrupted", "not run")}
+    doc = {
+        "campaign": result.spec.name,
+        "spec": result.spec.to_dict(),
+        "mode": "distributed" if distributed else "in-process",
+        "endpoint": endpoint if distributed else None,
+        "jobs": jobs,
+        "status": status,
+        "counts": counts,
+        "wall_s": round(result.wall_s, 3),
+        "cells": [c.to_dict(out) for c in result.cells],
+        "aggregate": result.aggregate,
+    }
+    files = {
+        "json": out / "campaign.json",
+        "markdown": out / "campaign.md",
+        "figure": out / "campaign_ci.png",
+    }
+    files["json"].write_bytes(render_json(doc))
+    files["markdown"].write_text(render_markdown(result, doc), encoding="utf-8")
+    plot_campaign(result, files["figure"])
+    return files
+
+
+METRIC_TITLES: dict[str, str] = {
+    "success_rate": "SR",
+    "median": "median",
+    "mean": "mean",
+    "p90": "P90",
+    "early_median": "early",
+    "late_median": "late",
+    "improvement_pct": "I_c %",
+    "lbse": "LBSE",
+    "wdc_10": "WDC_0.10",
+}
+METRIC_DIGITS: dict[str, int] = {"success_rate": 3, "lbse": 3, "improvement_pct": 1}
+
+
+def _fmt(value: Any, digits: int = 1) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "—"
+    return f"{float(value):.{digits}f}"
+
+
+def _fmt_agg(block: Mapping[str, Any], digits: int) -> str:
+    if block["mean"] is None:
+        return f"— (0/{block['n_total']})"
+    lo, hi = block["ci"]
+    text = f"{_fmt(block['mean'], digits)} [{_fmt(lo, digits)}, {_fmt(hi, digits)}]"
+    if block["single_seed"]:
+        text += " †"
+    if block["n"] < block["n_total"]:
+        text += f" ({block['n']}/{block['n_total']})"
+    return text
+
+
+def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
+    spec = result.spec
+    lines = [f"# Campaign `{spec.name}`", ""]
+    grid = f"configurations {', '.join(spec.configs)} × seeds {', '.join(map(str, spec.seeds))}"
+    if spec.variants:
+        grid += f" × variants {', '.join(spec.variants)}" + (" (+ baseline)" if spec.include_baseline else "")
+    counts = doc["counts"]
+    lines += [
+        f"{len(result.cells)} cells: {grid}; {doc['mode']}, jobs {doc['jobs']}; wall {result.wall_s:.1f} s.",
+        "",
+        f"Status: **{doc['status']}** — " + ", ".join(f"{n} {s}" for s, n in counts.items() if n),
+    ]
+    lines.append("")
+    if spec.overrides:
+        lines.append("Overrides: " + ", ".join(f"`{k}={json.dumps(v)}`" for k, v in spec.overrides) + ".")
+    for name, ovr in spec.variants.items():
+        lines.append(f"Variant `{name}`: " + ", ".join(f"`{k}={json.dumps(v)}`" for k, v in ovr) + ".")
+    lines += ["", "## Aggregate across seeds: mean [95 % CI]", ""]
+    agg = result.aggregate
+    any_block = next(iter(agg.values()), None)
+    resamples = any_block["resamples"] if any_block else BOOTSTRAP_RESAMPLES
+    header = ["configuration", "seeds", *(METRIC_TITLES[m] for m in SCALAR_METRICS)]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for label, block in agg.items():
+        row = [f"{label}", str(len(block["seeds"]))]
+        row += [_fmt_agg(block["metrics"][m], METRIC_DIGITS.get(m, 1)) for m in SCALAR_METRICS]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += [
+        "",
+        f"Percentile bootstrap over seeds (B = {resamples:,} resamples with replacement, fixed seed). "
+        "† one seed: the interval is degenerate. (n/m): the metric is defined for n of m seeds.",
+    ]
+    for label in agg:
+        lines += ["", f"## {label}: per seed", ""]
+        header = ["seed", "status", "SR", "median [IQR]", "mean", "P90", "early / late", "I_c %", "LBSE",
+                  "WDC_0.10", "run dir"]  # fmt: skip
+        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for c in result.cells:
+            if c.cell.label != label:
+                continue
+            s = c.outcome.summary
+            rel = _relative(c.run_dir, result.out_dir)
+            if s is None:
+                lines.append(f"| {c.cell.seed} | {c.status} |" + " — |" * 8 + f" {rel} |")
+                continue
+            iqr = s.get("iqr") or [None, None]
+            row = [
+                str(c.cell.seed),
+                c.status,
+                f"{s['successes']}/{s['records']}",
+                f"{_fmt(s.get('median'))} [{_fmt(iqr[0])}, {_fmt(iqr[1])}]",
+                _fmt(s.get("mean")),
+                _fmt(s.get("p90")),
+                f"{_fmt(s.get('early_median'))} / {_fmt(s.get('late_median'))}",
+                _fmt(s.get("improvement_pct")),
+                _fmt(s.get("lbse"), 3),
+                _fmt(s.get("wdc_10")),
+                rel,
+            ]
+            lines.append("| " + " | ".join(row) + " |")
+    failures = [c for c in result.cells if c.status == "failed"]
+    if failures:
+        lines += ["", "## Failures", ""]
+        for c in failures:
+            log = _relative(partial_dir(c.run_dir) / "error.log", result.out_dir)
+            lines.append(f"- `{c.cell.key}`: {c.outcome.error} (traceback: `{log}` when the cell wrote one)")
+    return "\n".join(lines) + "\n"
+
+
+PLOT_METRICS: tuple[tuple[str, str], ...] = (
+    ("success_rate", "success rate SR  (↑ better)"),
+    ("median", "median completion ticks  (↓ better)"),
+    ("p90", "P90 completion ticks  (↓ better)"),
+    ("lbse", "LBSE  (↑ better)"),
+    ("wdc_10", "WDC$_{0.10}$ worst-decile ticks  (↓ better)"),
+    ("improvement_pct", "early→late improvement I$_c$ %  (↑ better)"),
+)
+
+
+def _seed_text(seeds: Sequence[int]) -> str:
+    ordered = sorted(seeds)
+    if len(ordered) > 2 and ordered == list(range(ordered[0], ordered[-1] + 1)):
+        return f"seeds {ordered[0]}–{ordered[-1]}"
+    return "seed " + str(ordered[0]) if len(ordered) == 1 else "seeds " + ", ".join(map(str, ordered))
+
+
+def plot_campaign(result: CampaignResult, path: Path) -> None:
+    """Per metric panel: each configuration's across-seed mean with its 95 % CI, seeds as faint dots."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    agg = result.aggregate
+    labels = list(agg)
+    configs = list(dict.fromkeys(block["config"] for block in agg.values()))
+    palette = ["#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#937860", "#DA8BC3", "#8C8C8C"]
+    color_of = {c: palette[i % len(palette)] for i, c in enumerate(configs)}
+    crowded = len(labels) > 6
+    fig = Figure(figsize=(min(max(11.0, 0.75 * len(labels) * 3), 24.0), 7.6), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 3, squeeze=False).ravel()
+    xs = list(range(len(labels)))
+    for ax, (metric, title) in zip(axes, PLOT_METRICS, strict=True):
+        ax.set_title(title, fontsize=10)
+        ax.grid(axis="y", alpha=0.3, linewidth=0.6)
+        ax.set_axisbelow(True)
+        for spine in ("top", "right"):
+            ax.spines[spine].set_visible(False)
+        ticks = []
+        for x, label in zip(xs, labels, strict=True):
+            block = agg[label]["metrics"][metric]
+            color = color_of[agg[label]["config"]]
+            ticks.append(
+                label if block["n"] == block["n_total"] else f"{label}\n{block['n']}/{block['n_total']} seeds"
+            )
+            pts = [v for v in block["values"] if v is not None]
+            if pts:  # a strip of seed dots left of the mean, deterministic jitter
+                offsets = [-0.17 + 0.05 * (((i * 7) % 5) - 2) / 2 for i in range(len(pts))]
+                ax.scatter([x + o for o in offsets], pts, s=18, color=color, alpha=0.45, linewidths=0,
+                           zorder=2)  # fmt: skip
+            if block["mean"] is None:
+                ax.text(x, 0.5, "n/a", transform=ax.get_xaxis_transform(), ha="center", fontsize=8,
+                        color="0.5")  # fmt: skip
+                continue
+            lo, hi = block["ci"]
+            mean = block["mean"]
+            ax.errorbar([x + 0.06], [mean], yerr=[[mean - lo], [hi - mean]], fmt="o", color=color,
+                        ecolor=color, elinewidth=2.0, capsize=5, capthick=1.6, markersize=7,
+                        markeredgecolor="white", zorder=3)  # fmt: skip
+        ax.set_xticks(xs)
+        ax.set_xticklabels(ticks, rotation=30 if crowded else 0, ha="right" if crowded else "center",
+                           fontsize=9)  # fmt: skip
+        ax.set_xlim(-0.6, len(labels) - 0.4)
+        ax.margins(y=0.12)
+        if metric == "success_rate":
+            low = min((v for b in agg.values() for v in b["metrics"][metric]["values"] if v is not None),
+                      default=0.0)  # fmt: skip
+            ax.set_ylim(max(0.0, min(low, 0.9) - 0.05), 1.02)
+        if metric == "improvement_pct":
+            ax.axhline(0.0, color="0.4", linewidth=0.8, linestyle="--", zorder=1)
+    fig.suptitle(
+        f"Campaign {result.spec.name}: mean over {_seed_text(result.spec.seeds)} with 95 % "
+        "percentile-bootstrap CI (bars); dots = individual seeds",
+        fontsize=11,
+    )
+    fig.savefig(path)

@@ -1,0 +1,437 @@
+"""The `crossllm` command line: run configurations, show presets and resolved configurations."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import click
+import orjson
+
+from crossllm.launcher import SERVICE_MODULES, LaunchFailed, launch_distributed
+from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from crossllm.services.run_dir import summary_document, write_run
+from crossllm.services.runtime import connect_option, endpoints
+from crossllm.shared.config import (
+    PRESETS,
+    ConfigError,
+    ExperimentConfig,
+    generated_roster,
+    load_config_file,
+    parse_override,
+    preset_names,
+    resolve_config,
+)
+from crossllm.shared.experiment import run_experiment
+from crossllm.shared.exports import render_json
+from crossllm.shared.llm.stub import StubFaults
+from crossllm.shared.llm.writers import PolicyWriter, RoutedPolicyWriter, StubPolicyWriter
+from crossllm.shared.metrics.tables import table_ii, table_iii, table_iv
+from crossllm.shared.robot.board import RoundSummary
+
+
+def _fail(message: str) -> None:
+    click.echo(f"crossllm: error: {message}", err=True)
+    sys.exit(2)
+
+
+def build_configs(
+    config: str | None,
+    config_file: Path | None,
+    sets: Sequence[str],
+    flags: dict[str, Any],
+) -> list[ExperimentConfig]:
+    """The configurations one invocation asks for, each fully resolved and validated."""
+    file_values = load_config_file(config_file) if config_file else {}
+    where = f"config file {config_file}" if config_file else "command line"
+    overrides = [parse_override(item) for item in sets]
+    overrides += [(key, value) for key, value in flags.items() if value is not None]
+    names: list[str | None] = (
+        list(preset_names(config)) if config else [None]
+    )  # None: the file's preset, or C4
+    return [resolve_config(name, file_values, overrides, where=where) for name in names]
+
+
+def make_writer(cfg: ExperimentConfig) -> PolicyWriter:
+    """In-process policy writers: the stub, or each robot's own HTTP endpoint."""
+    if cfg.llm.backend == "http":
+        from crossllm.services.llm_client import SyncHttpPolicyWriter
+
+        writers: dict[str, PolicyWriter] = {}
+        for slot in cfg.robots:
+            endpoint = cfg.endpoint_for(slot)
+            assert endpoint is not None  # validated by ExperimentConfig
+            writers[slot.robot_id] = SyncHttpPolicyWriter(endpoint, cfg.seed)
+        return RoutedPolicyWriter(writers)
+    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
+    return StubPolicyWriter(seed=cfg.seed, faults=faults, latency_ms=cfg.llm.stub_latency_ms)
+
+
+def _progress_printer(name: str, rounds: int, quiet: bool) -> Any:
+    def report(k: int, summaries: Sequence[RoundSummary]) -> None:
+        if quiet:
+            return
+        parts = [f"{s.robot_id} {'ok' if s.success else 'TO'} {s.finish_tick:>4}" for s in summaries]
+        click.echo(f"  {name} round {k:>3}/{rounds}: " + "  ".join(parts), err=True)
+
+    return report
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def main() -> None:
+    """crossllm: one LLM per robot, UCB-guided refinement, a policy-conditioned Double DQN."""
+
+
+_config_option = click.option(
+    "--config", "config", default=None,
+    help="Preset (`crossllm presets`), a comma list, 'all' (C1-C4) or 'ablations' (C4 variants, baselines)"
+    " [the config file's preset, else C4].",
+)  # fmt: skip
+_file_option = click.option(
+    "--config-file", type=click.Path(path_type=Path, dir_okay=False),
+    help="TOML or JSON file of factor values (keys as in `crossllm config`).",
+)  # fmt: skip
+_set_option = click.option(
+    "--set", "sets", multiple=True, metavar="KEY=VALUE",
+    help="Override one factor, dotted keys allowed (e.g. --set ucb_c=2.8 --set world.topology=torus).",
+)  # fmt: skip
+
+
+@main.command()
+@_config_option
+@click.option("--rounds", type=click.IntRange(min=1), help="K, rounds per experiment [paper: 30].")
+@click.option("--max-ticks", type=click.IntRange(min=1), help="T_max, ticks per round [paper: 1000].")
+@click.option("--seed", type=int, help="Master seed [0].")
+@click.option(
+    "--out", type=click.Path(path_type=Path, file_okay=False), help="Run directory [runs/<run-id>]."
+)
+@click.option("--run-id", help="Run id recorded in every export [<config>-s<seed>-<time>].")
+@click.option(
+    "--in-process", is_flag=True, help="Run everything in this process instead of as services over Zenoh."
+)
+@click.option(
+    "--robots",
+    type=click.IntRange(min=1, max=64),
+    help="N robots: starts at the paper's distance, models cycled.",
+)
+@click.option(
+    "--endpoint", default=DEFAULT_ENDPOINT, show_default=True, help="Zenoh router (started if none listens)."
+)
+@click.option("--stub-faults", help="Stub LLM fault mix, e.g. 'garbage=0.1,python_dict=0.2' or 'all=0.05'.")
+@_file_option
+@_set_option
+@click.option("--quiet", "-q", is_flag=True, help="No per-round progress lines.")
+@click.option(
+    "--llm",
+    "llm",
+    type=click.Choice(["config", "stub", "local"]),
+    default="config",
+    show_default=True,
+    help="Policy writer: as configured, the deterministic stub, or a real local model (llama.cpp + SmolLM2).",
+)
+@click.option(
+    "--report/--no-report", default=True, show_default=True, help="Write the report (tables, figures)."
+)
+@click.option(
+    "--replay-llm", "replay_dir", type=click.Path(path_type=Path, file_okay=False, exists=True),
+    help="Re-execute a recorded run from its LLM transcripts, with no LLM, and compare its records.",
+)  # fmt: skip
+def run(
+    config: str | None,
+    rounds: int | None,
+    max_ticks: int | None,
+    seed: int | None,
+    out: Path | None,
+    run_id: str | None,
+    in_process: bool,
+    robots: int | None,
+    endpoint: str,
+    stub_faults: str | None,
+    config_file: Path | None,
+    sets: tuple[str, ...],
+    quiet: bool,
+    llm: str,
+    report: bool,
+    replay_dir: Path | None,
+) -> None:
+    """Run one configuration (or C1-C4 with --config all) and write its exports."""
+    if replay_dir is not None:
+        _replay(replay_dir, out)
+        return
+    if llm == "local":
+        _run_with_local_llm(click.get_current_context())
+        return
+    if llm == "stub":
+        sets = (*sets, "llm.backend=stub")
+    flags: dict[str, Any] = {
+        "rounds": rounds,
+        "max_ticks": max_ticks,
+        "seed": seed,
+        "llm.stub_faults": stub_faults,
+    }
+    if robots is not None:
+        flags["roster"] = [slot.model_dump(mode="json") for slot in generated_roster(robots)]
+    try:
+        configs = build_configs(config, config_file, sets, flags)
+        writers = [make_writer(cfg) for cfg in configs]
+    except (ConfigError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    first = configs[0]
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+    base_id = run_id or f"{config or first.config}-s{first.seed}-{stamp}"
+    out_dir = out or Path("runs") / base_id
+    several = len(configs) > 1
+    summaries: dict[str, dict[str, Any]] = {}
+    for cfg, writer in zip(configs, writers, strict=True):
+        rid = f"{base_id}-{cfg.config}" if several else base_id
+        target = out_dir / cfg.config if several else out_dir
+        started = time.perf_counter()
+        if in_process:
+            result = run_experiment(cfg, writer, rid, _progress_printer(cfg.config, cfg.rounds, quiet))
+            summaries[cfg.config] = write_run(target, result)
+        else:
+            try:
+                summaries[cfg.config] = launch_distributed(cfg, rid, target, endpoint)
+            except LaunchFailed as exc:
+                click.echo(f"crossllm: {cfg.config} failed: {exc}", err=True)
+                sys.exit(1)
+        s = summaries[cfg.config]
+        click.echo(
+            f"{cfg.config}: {s['successes']}/{s['records']} successes, median {s['median']}, "
+            f"{time.perf_counter() - started:.1f} s -> {target}",
+            err=True,
+        )
+    if several:
+        doc = summary_document(base_id, first.seed, summaries)
+        (out_dir / "summary.json").write_bytes(render_json(doc))
+    labels = {slot.robot_id: slot.model for slot in first.robots}
+    click.echo("\nTable II: overall performance (ours, with the paper's values beneath)\n")
+    click.echo(table_ii(summaries, reference=True))
+    click.echo("\nTable III: complementary efficiency and slow-tail summaries\n")
+    click.echo(table_iii(summaries, reference=True))
+    click.echo("\nTable IV: successful completion-tick medians by robot\n")
+    click.echo(table_iv(summaries, labels, reference=True))
+    if report:
+        _report([out_dir], None)
+    click.echo(f"\nOutputs: {out_dir.resolve()}")
+
+
+def _run_with_local_llm(ctx: click.Context) -> None:
+    """`--llm local`: start llama.cpp with the shipped SmolLM2 on loopback, point every robot at
+    it, run, stop it. A tiny model: this proves the real plumbing, not the paper's results."""
+    from crossllm.services.local_llm import (
+        LocalLlmServer,
+        LocalLlmUnavailable,
+        local_llm_available,
+        local_llm_config_overrides,
+    )
+
+    missing = local_llm_available()
+    if missing:
+        _fail(missing)
+        return
+    try:
+        with LocalLlmServer() as server:
+            local = [
+                f"{key}={json.dumps(value)}" for key, value in local_llm_config_overrides(server.base_url)
+            ]
+            sets = [*local, *ctx.params["sets"]]  # the user's --set still wins (e.g. a longer timeout)
+            click.echo(f"local LLM serving {server.base_url}", err=True)
+            ctx.invoke(run, **{**ctx.params, "llm": "config", "sets": tuple(sets)})
+    except LocalLlmUnavailable as exc:
+        _fail(str(exc))
+
+
+def _replay(replay_dir: Path, out: Path | None) -> None:
+    from crossllm.replay_llm import recorded_runs, replay
+    from crossllm.shared.llm.recorded import ReplayMismatch
+
+    try:
+        sources = recorded_runs(replay_dir)
+    except FileNotFoundError as exc:
+        _fail(str(exc))
+        return
+    target_root = out or replay_dir / "replay"
+    ok = True
+    for source in sources:
+        target = target_root / source.name if len(sources) > 1 else target_root
+        try:
+            outcome = replay(source, target)
+        except (ReplayMismatch, FileNotFoundError, ConfigError) as exc:
+            click.echo(f"{source}: replay failed: {exc}", err=True)
+            ok = False
+            continue
+        same = all(outcome.identical.values())
+        ok = ok and same
+        verdict = (
+            "identical"
+            if same
+            else "DIFFERENT: " + ", ".join(k for k, v in outcome.identical.items() if not v)
+        )
+        replayed = f"{outcome.calls_replayed} LLM replies replayed"
+        click.echo(f"{source} -> {target}: {replayed}, records and ticks {verdict}")
+    sys.exit(0 if ok else 1)
+
+
+@main.command("campaign")
+@click.option("--config", "config", default="all", show_default=True,
+              help="Presets: a comma list, 'all' (C1-C4) or 'ablations'.")  # fmt: skip
+@click.option("--seeds", default="0-4", show_default=True, help="Seeds: '0-4', '0,2,5' or '3'.")
+@click.option("--variant", "variants", multiple=True, metavar="NAME:KEY=V[,KEY=V]",
+              help="A factor-override variant of every configuration, e.g. c2.8:ucb_c=2.8.")  # fmt: skip
+@click.option("--rounds", type=click.IntRange(min=1), help="K [30].")
+@click.option("--max-ticks", type=click.IntRange(min=1), help="T_max [1000].")
+@click.option("--name", default="campaign", show_default=True, help="Campaign name (prefix of every run id).")
+@click.option(
+    "--out", type=click.Path(path_type=Path, file_okay=False), required=True, help="Campaign directory."
+)
+@click.option("--jobs", type=click.IntRange(min=1), default=None, help="Experiments at once [cores].")
+@click.option(
+    "--in-process", is_flag=True, help="Each experiment in one process instead of services over Zenoh."
+)
+@click.option(
+    "--endpoint", default=DEFAULT_ENDPOINT, show_default=True, help="Zenoh router shared by all runs."
+)
+@_file_option
+@_set_option
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+def campaign_cmd(
+    config: str,
+    seeds: str,
+    variants: tuple[str, ...],
+    rounds: int | None,
+    max_ticks: int | None,
+    name: str,
+    out: Path,
+    jobs: int | None,
+    in_process: bool,
+    endpoint: str,
+    config_file: Path | None,
+    sets: tuple[str, ...],
+    quiet: bool,
+) -> None:
+    """Configurations x seeds (x variants) as independent runs, resumable, with 95 % bootstrap CIs."""
+    from crossllm.campaign import CampaignSpec, parse_seeds, parse_variant, run_campaign
+
+    try:
+        overrides = [parse_override(item) for item in sets]
+        overrides += [(k, v) for k, v in (("rounds", rounds), ("max_ticks", max_ticks)) if v is not None]
+        spec = CampaignSpec(
+            name,
+            preset_names(config),
+            parse_seeds(seeds),
+            variants=dict(parse_variant(v) for v in variants),
+            overrides=overrides,
+            file_values=load_config_file(config_file) if config_file else {},
+        )
+        spec.validate()
+    except (ConfigError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    try:
+        result = run_campaign(
+            spec, out, jobs, distributed=not in_process, endpoint=endpoint, progress=not quiet
+        )
+    except KeyboardInterrupt:
+        click.echo(
+            "crossllm: campaign interrupted; finished runs are kept, rerun the same command to resume",
+            err=True,
+        )
+        sys.exit(130)
+    click.echo(f"Campaign: {', '.join(str(p) for p in result.files.values())} ({len(result.failed)} failed)")
+    sys.exit(0 if result.ok else 1)
+
+
+@main.command("report")
+@click.argument(
+    "run_dirs", nargs=-1, required=True, type=click.Path(path_type=Path, file_okay=False, exists=True)
+)
+@click.option(
+    "--out", type=click.Path(path_type=Path, file_okay=False), help="Report directory [RUN_DIR/report]."
+)
+def report_cmd(run_dirs: tuple[Path, ...], out: Path | None) -> None:
+    """The paper's Tables II-IV, Figures 2-3 and an LLM section from one or more run directories."""
+    paths = _report(list(run_dirs), out)
+    if paths is None:
+        sys.exit(2)
+
+
+def _report(run_dirs: list[Path], out: Path | None) -> Any:
+    from crossllm.report import ReportError, build_report, default_out_dir
+
+    try:
+        paths = build_report(run_dirs, out or default_out_dir(run_dirs))
+    except ReportError as exc:
+        click.echo(f"crossllm: error: {exc}", err=True)
+        return None
+    for warning in paths.warnings:
+        click.echo(f"warning: {warning}", err=True)
+    click.echo("Report: " + ", ".join(str(p.resolve()) for p in paths.files))
+    return paths
+
+
+@main.command("config")
+@_config_option
+@_file_option
+@_set_option
+def show_config(config: str | None, config_file: Path | None, sets: tuple[str, ...]) -> None:
+    """Print the fully resolved configuration as JSON (nothing is run)."""
+    try:
+        configs = build_configs(config, config_file, sets, {})
+    except (ConfigError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    for cfg in configs:
+        data = cfg.model_dump(mode="json")
+        data["roster"] = [slot.model_dump(mode="json") for slot in cfg.robots]
+        click.echo(orjson.dumps(data, option=orjson.OPT_INDENT_2).decode())
+
+
+SERVICES = SERVICE_MODULES  # role -> module; compose and Kubernetes run the same via `crossllm serve`
+
+
+@main.command(
+    "serve",
+    context_settings={"ignore_unknown_options": True, "allow_extra_args": True, "help_option_names": []},
+)
+@click.argument("role", type=click.Choice(sorted(SERVICES)), required=False)
+@click.argument("args", nargs=-1, type=click.UNPROCESSED)
+def serve_cmd(role: str | None, args: tuple[str, ...]) -> None:
+    """Run one service alone: `crossllm serve ROLE [FLAGS]` is `python -m crossllm.services.ROLE [FLAGS]`
+    (what docker compose and Kubernetes call; `crossllm serve ROLE --help` lists its flags)."""
+    if role is None or role in ("-h", "--help"):
+        click.echo(click.get_current_context().get_help())
+        click.echo("\nRoles: " + ", ".join(f"{r} ({mod})" for r, mod in SERVICES.items()))
+        return
+    argv = [sys.executable, "-m", SERVICES[role], *args]
+    os.execv(sys.executable, argv)  # the service replaces this process: signals and exit code are its own
+
+
+@main.command("watch")
+@click.option(
+    "--run-id", default=None, help="Only this run (default: every run on the network, until Ctrl-C)."
+)
+@connect_option
+def watch_cmd(run_id: str | None, connect: str) -> None:
+    """Live per-robot progress of a run, from any machine that reaches the Zenoh router."""
+    from crossllm.watch import run_watch
+
+    sys.exit(run_watch(endpoints(connect), run_id, lambda line: click.echo(line)))
+
+
+@main.command()
+def presets() -> None:
+    """List the named presets and their factor values."""
+    for name, factors in PRESETS.items():
+        click.echo(f"{name}: " + ", ".join(f"{k}={v}" for k, v in factors.items()))
+
+
+if __name__ == "__main__":
+    main()

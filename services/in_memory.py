@@ -1,0 +1,60 @@
+"""Every service of one experiment on one event loop over the in-memory bus.
+
+The same service classes as the distributed run, the same wire format, no network: the
+reference for "the bus changes nothing" and a fast integration harness.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from crossllm.services.board import BoardService
+from crossllm.services.bus.memory import MemoryBus, MemoryHub
+from crossllm.services.metrics import MetricsService
+from crossllm.services.robot import AsyncWriter, RobotService, ThreadedStub, make_tick_writer
+from crossllm.services.world import WorldService
+from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.llm.stub import StubFaults
+from crossllm.shared.llm.writers import StubPolicyWriter
+
+WriterFactory = Callable[[ExperimentConfig, int], AsyncWriter]
+
+
+def stub_writer(cfg: ExperimentConfig, slot: int) -> AsyncWriter:
+    """The pure stub, as the in-process runner uses it."""
+    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
+    return ThreadedStub(StubPolicyWriter(cfg.seed, faults, cfg.llm.stub_latency_ms))
+
+
+async def run_in_memory(
+    cfg: ExperimentConfig, run_id: str, out_dir: Path, writer: WriterFactory = stub_writer
+) -> dict[str, Any]:
+    hub = MemoryHub()
+    buses: list[MemoryBus] = []
+
+    def bus() -> MemoryBus:
+        buses.append(MemoryBus(hub))
+        return buses[-1]
+
+    world = WorldService(bus(), cfg, run_id)
+    board = BoardService(bus(), run_id, cfg)
+    metrics = MetricsService(bus(), run_id, cfg, out_dir)
+    robots = [
+        RobotService(bus(), run_id, cfg, i, writer(cfg, i), tick_writer=make_tick_writer(cfg, i, None))
+        for i in range(len(cfg.robots))
+    ]
+    tasks: list[asyncio.Task[str]] = [asyncio.create_task(board.run()), asyncio.create_task(metrics.run())]
+    tasks += [asyncio.create_task(robot.run()) for robot in robots]
+    try:
+        await world.run()
+        await asyncio.wait_for(tasks[1], 60.0)
+    finally:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        for b in buses:
+            await b.close()
+    return metrics.summary

@@ -1,0 +1,48 @@
+"""The router service: a Zenoh router for hosts without zenohd (a Python session in router mode is a
+real router). `python -m crossllm.services.router` (what `crossllm serve router` executes) runs it
+until SIGTERM or SIGINT and closes the session on the way out.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+import click
+
+from crossllm.services import runtime
+from crossllm.services.bus import BusError
+from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, run_router
+
+
+def serve(listen: Sequence[str]) -> int:
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        run_router(listen, stop)
+    except BusError as exc:
+        runtime.log.error("%s", exc)
+        return runtime.EXIT_FAILED
+    return runtime.EXIT_DONE
+
+
+@click.command(context_settings=runtime.CONTEXT)
+@click.option("--listen", envvar="ZENOH_LISTEN", default=DEFAULT_ENDPOINT, show_default=True,
+              help="Endpoint(s) to listen on, comma-separated [ZENOH_LISTEN].")  # fmt: skip
+@runtime.log_option
+def main(listen: str, log_level: str) -> None:
+    """A Zenoh router (a Python session in router mode)."""
+    runtime.setup_logging(log_level)
+    sys.exit(serve(runtime.endpoints(listen)))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+"""Writing one run's exports to its directory (SPEC section 9); the rows come from the core."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from crossllm.services.provenance import provenance
+from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.experiment import RunResult
+from crossllm.shared.exports import RECORD_COLUMNS, TICK_COLUMNS, render_csv, render_json, render_jsonl
+
+EXPORT_FILES = (
+    "records.csv",
+    "ticks.csv",
+    "llm_calls.jsonl",
+    "llm_transcripts.jsonl",
+    "summary.json",
+    "config.json",
+)
+
+
+def resolved_config_dict(cfg: ExperimentConfig, run_id: str | None = None) -> dict[str, Any]:
+    """config.json: the fully resolved configuration, roster included even when defaulted."""
+    data = cfg.model_dump(mode="json")
+    data["roster"] = [slot.model_dump(mode="json") for slot in cfg.robots]
+    if run_id is not None:
+        data["run_id"] = run_id
+    return data
+
+
+def summary_document(run_id: str, seed: int, summaries: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """summary.json: section 7 metrics per configuration, side by side."""
+    return {"run_id": run_id, "seed": seed, "configurations": summaries}
+
+
+def write_run(out_dir: Path, result: RunResult) -> dict[str, Any]:
+    """Write every export of one run; returns the run's summary metrics."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = result.summary()
+    (out_dir / "records.csv").write_text(render_csv(RECORD_COLUMNS, result.records), encoding="utf-8")
+    (out_dir / "ticks.csv").write_text(render_csv(TICK_COLUMNS, result.ticks), encoding="utf-8")
+    (out_dir / "llm_calls.jsonl").write_bytes(render_jsonl(result.llm_calls))
+    (out_dir / "llm_transcripts.jsonl").write_bytes(render_jsonl(result.transcripts))
+    doc = summary_document(result.run_id, result.config.seed, {result.config.config: summary})
+    (out_dir / "summary.json").write_bytes(render_json(doc))
+    config = resolved_config_dict(result.config, result.run_id)
+    config["provenance"] = provenance(result.config)
+    (out_dir / "config.json").write_bytes(render_json(config))
+    return summary

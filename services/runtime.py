@@ -1,0 +1,151 @@
+"""The one-service runner: what every `python -m crossllm.services.<name>` shares.
+
+A service's entry point parses its flags (each also read from an environment variable, as compose
+and Kubernetes set them), connects to Zenoh, runs the service until the experiment is over, closes
+the session on every exit path and exits with a code: 0 = done, 1 = failed, 2 = bad arguments or
+configuration, 130 = interrupted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import socket
+import sys
+import uuid
+from collections.abc import Awaitable, Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import click
+
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
+from crossllm.services.bus import Bus, BusError
+from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, ZenohBus
+from crossllm.shared.config import (
+    ConfigError,
+    ExperimentConfig,
+    generated_roster,
+    load_config_file,
+    parse_override,
+    resolve_config,
+)
+
+log = logging.getLogger("crossllm.serve")
+
+EXIT_DONE, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def setup_logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def fail_usage(message: str) -> NoReturn:
+    """A bad flag or configuration: say what and where, exit 2 (nothing was started)."""
+    click.echo(f"crossllm: error: {message}", err=True)
+    sys.exit(EXIT_USAGE)
+
+
+def endpoints(connect: str) -> list[str]:
+    """`tcp/a:7447,tcp/b:7447` -> the list of Zenoh endpoints."""
+    return [e.strip() for e in connect.split(",") if e.strip()]
+
+
+def instance_name() -> str:
+    """A name unique to this process, for slot claims and queries."""
+    return f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+def finished(service: str, run_id: str, phase: str) -> int:
+    """The exit code of a service that followed the run to `phase`."""
+    if phase == "done":
+        log.info("%s of run %s finished", service, run_id)
+        return EXIT_DONE
+    log.error("%s of run %s stopped: the run is %s", service, run_id, phase)
+    return EXIT_FAILED
+
+
+async def fetch_config(
+    bus: Bus, run_id: str, requester: str, timeout_s: float = 120.0
+) -> tuple[ExperimentConfig, dict[str, Any]]:
+    """Ask the world for the resolved configuration until it answers (or `timeout_s` passes)."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while True:
+        replies = await bus.query(keys.world_config(run_id), m.ConfigQuery(requester=requester), timeout=2.0)
+        for reply in replies:
+            if isinstance(reply, m.ConfigReply):
+                try:
+                    return resolve_config(file_values=reply.config, where="world configuration"), reply.config
+                except ConfigError as exc:
+                    raise BusError(str(exc)) from exc
+        if asyncio.get_running_loop().time() > deadline:
+            raise BusError(f"no world answered {keys.world_config(run_id)} within {timeout_s:.0f} s")
+        await asyncio.sleep(0.2)
+
+
+def config_from_flags(
+    config: str | None, config_file: Path | None, sets: Sequence[str], robots: int | None
+) -> ExperimentConfig:
+    """Preset -> config file -> --set -> --robots, validated (ConfigError says what and where)."""
+    file_values = load_config_file(config_file) if config_file else {}
+    overrides = [parse_override(x) for x in sets]
+    if robots is not None:
+        overrides.append(("roster", [slot.model_dump(mode="json") for slot in generated_roster(robots)]))
+    return resolve_config(config, file_values, overrides, where=str(config_file or "command line"))
+
+
+def run_on_bus(connect: Sequence[str], body: Callable[[ZenohBus], Awaitable[int]]) -> int:
+    """Connect to Zenoh, run `body`, close the session on every exit path; returns the exit code."""
+
+    async def main() -> int:
+        bus = await ZenohBus.connect(connect)
+        try:
+            return await body(bus)
+        finally:
+            await bus.close()
+
+    return run_main(main)
+
+
+def run_main(main: Callable[[], Awaitable[int]]) -> int:
+    """asyncio.run with the service exit codes (and a cProfile dump with CROSSLLM_PROFILE_DIR)."""
+    profile_dir = os.environ.get("CROSSLLM_PROFILE_DIR")  # developer aid: one cProfile dump per process
+    if not profile_dir:
+        return _run_plain(main)
+    import cProfile
+
+    profiler = cProfile.Profile()
+    profiler.enable()
+    try:
+        return _run_plain(main)
+    finally:
+        profiler.disable()
+        Path(profile_dir).mkdir(parents=True, exist_ok=True)
+        profiler.dump_stats(str(Path(profile_dir) / f"{os.getpid()}.prof"))
+
+
+def _run_plain(main: Callable[[], Awaitable[int]]) -> int:
+    try:
+        return asyncio.run(main())  # type: ignore[arg-type]
+    except BusError as exc:
+        log.error("%s", exc)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    except Exception:
+        log.exception("service crashed")
+        return EXIT_FAILED
+
+
+# -- the flags every service shares ----------------------------------------------------------
+run_id_option = click.option(
+    "--run-id", envvar="CROSSLLM_RUN_ID", required=True, help="Experiment id [CROSSLLM_RUN_ID]."
+)
+connect_option = click.option(
+    "--connect", envvar="ZENOH_CONNECT", default=DEFAULT_ENDPOINT, show_default=True,
+    help="Zenoh router endpoint(s), comma-separated [ZENOH_CONNECT].",
+)  # fmt: skip
+log_option = click.option("--log-level", envvar="CROSSLLM_LOG_LEVEL", default="INFO", show_default=True)
+CONTEXT = {"help_option_names": ["-h", "--help"]}

@@ -1,0 +1,117 @@
+"""Recover a policy dict from whatever an LLM replied (SPEC section 2, paper section III-B).
+
+A JSON object first, else a Python dict literal (`ast.literal_eval`, never `eval`), from anywhere in
+the text: bare, inside code fences, or with prose around it. [decision] When the text holds several
+objects, the first one that carries a policy field wins (models often echo an example first, but
+an example usually comes without the fields, and a reply that restates the old policy before the
+new one is rare); failing that, the first object.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import re
+from collections.abc import Iterator
+from typing import Any
+
+from crossllm.shared.policy.schema import POLICY_FIELDS
+
+MAX_REPLY_CHARS = 50_000  # longer replies are cut before parsing: literal_eval is not for megabytes
+MAX_SPANS = 64  # `{` positions tried at most, so brace-ridden garbage stays cheap
+_FENCE = re.compile(r"```[a-zA-Z0-9_-]*[ \t]*\n?(.*?)```", re.DOTALL)
+_TRAILING_COMMA = re.compile(r",\s*([}\]])")
+_NESTINGS = ("policy", "motion", "parameters", "regional_actions", "rho", "actions")
+
+
+def _loads_without_trailing_commas(text: str) -> Any:
+    return json.loads(_TRAILING_COMMA.sub(r"\1", text))
+
+
+def _load(candidate: str) -> dict[str, Any] | None:
+    """JSON, then a Python literal, then JSON with trailing commas removed."""
+    for attempt in (json.loads, ast.literal_eval, _loads_without_trailing_commas):
+        try:
+            value = attempt(candidate)
+        except (ValueError, SyntaxError, TypeError, RecursionError, MemoryError):
+            continue
+        if isinstance(value, dict):
+            return {str(k): v for k, v in value.items()}
+    return None
+
+
+def _span_end(text: str, open_at: int) -> int:
+    """Index of the `}` closing the `{` at open_at (braces inside strings skipped), or -1."""
+    depth, quote, escaped = 0, "", False
+    for i in range(open_at, len(text)):
+        ch = text[i]
+        if quote:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == quote:
+                quote = ""
+        elif ch in "\"'":
+            quote = ch
+        elif ch == "{":
+            depth += 1
+        elif ch == "}":
+            depth -= 1
+            if depth == 0:
+                return i
+    return -1
+
+
+def _objects_in(text: str) -> Iterator[dict[str, Any]]:
+    """Each parseable `{...}` span, left to right; an object that parses is skipped as a whole,
+    one that does not (truncated, prose inside) is searched for inner objects."""
+    start, tries = 0, 0
+    while (open_at := text.find("{", start)) != -1 and tries < MAX_SPANS:
+        tries += 1
+        close_at = _span_end(text, open_at)
+        obj = _load(text[open_at : close_at + 1]) if close_at != -1 else None
+        if obj is not None:
+            yield obj
+            start = close_at + 1
+        else:
+            start = open_at + 1
+
+
+def _carries_policy(obj: dict[str, Any]) -> bool:
+    keys = set(obj)
+    for nest in _NESTINGS:
+        inner = obj.get(nest)
+        if isinstance(inner, dict):
+            keys |= set(map(str, inner))
+    return bool(keys & set(POLICY_FIELDS))
+
+
+def recover_dicts(text: str) -> list[dict[str, Any]]:
+    """All dicts recoverable from the reply, in order of appearance (whole text, fences, spans)."""
+    text = text[:MAX_REPLY_CHARS]
+    found: list[dict[str, Any]] = []
+    whole = _load(text.strip())
+    if whole is not None:
+        return [whole]
+    for block in _FENCE.findall(text):
+        obj = _load(block.strip())
+        if obj is not None:
+            found.append(obj)
+    if found:
+        return found
+    found.extend(_objects_in(text))
+    return found
+
+
+def parse_policy_reply(text: str | None) -> dict[str, Any] | None:
+    """The dict the sanitizer should see, or None when no dict is recoverable (=> fallback)."""
+    if not text:
+        return None
+    candidates = recover_dicts(text)
+    if not candidates:
+        return None
+    for obj in candidates:
+        if _carries_policy(obj):
+            return obj
+    return candidates[0]

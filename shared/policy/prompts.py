@@ -1,0 +1,238 @@
+"""Prompts for the initialisation and refinement calls (SPEC section 3, paper section III-B).
+
+Initialisation: environment description, the robot's start state, goal, action vocabulary, output
+schema. Refinement: the robot's complete local history H_i^k, its current policy, the board B^k
+(absent in C1) and its next UCB advice z_i^{k+1} (absent when UCB is off).
+
+The static part (system message) comes first and the per-round state last, so a server's prefix
+cache helps. The state is given twice: as short prose and as a machine-readable JSON block between
+<context> tags that any model (and the deterministic stub) can read.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from crossllm.shared.policy.schema import (
+    ACTIONS,
+    NUMERIC_FIELDS,
+    POLICY_FIELDS,
+    POLICY_RANGES,
+    REGION_FIELDS,
+    TEXT_FIELDS,
+)
+from crossllm.shared.robot.board import BestRecord, Board
+from crossllm.shared.robot.ucb import Arm
+
+Message = dict[str, str]
+
+MODE_INSTRUCTIONS: Mapping[Arm | None, str] = {
+    Arm.KEEP_CURRENT: "KEEP_CURRENT: retain the current policy; change nothing unless a field is invalid.",
+    Arm.ADOPT_BEST_SHARED: (
+        "ADOPT_BEST_SHARED: adopt useful components from the best shared policy on the board."
+    ),
+    Arm.SMALL_MUTATION: "SMALL_MUTATION: apply a small numerical mutation to the current policy.",
+    Arm.EXPLORE_NEW: "EXPLORE_NEW: explore a substantially different policy.",
+    Arm.HYBRID_WITH_BEST: (
+        "HYBRID_WITH_BEST: combine stable components of the current policy with useful "
+        "components of the best shared policy."
+    ),
+    None: "Refine the current policy using your own history of completed rounds.",
+}
+
+_FIELD_DOCS = {
+    "step_size": "delta, forward distance of FORWARD and TURN_AND_FORWARD",
+    "near_step_size": "delta_near, forward distance of FORWARD_SMALL and TURN_AND_FORWARD_SMALL",
+    "max_turn_deg": "omega, largest rotation toward the goal per tick, degrees",
+    "align_threshold_deg": "alpha, |angle error| <= alpha counts as aligned, degrees",
+    "near_distance": "d_near, distance <= d_near counts as near",
+    "far_misaligned": "action when far and misaligned",
+    "far_aligned": "action when far and aligned",
+    "near_misaligned": "action when near and misaligned",
+    "near_aligned": "action when near and aligned",
+}
+
+
+def policy_json_schema(integer_fields: Sequence[str] = (), text_max_chars: int = 600) -> dict[str, Any]:
+    """JSON schema of the reply, for backends that accept a structured response format.
+
+    `integer_fields` (numeric field names) are declared `integer` with whole-number bounds: some
+    constrained decoders (llama.cpp's) enforce the range of an integer but not of a number. The
+    default output declares every numeric field a `number`. `text_max_chars` caps the four text
+    fields: a small model that loops inside free text otherwise hits max_tokens mid-JSON."""
+    unknown = sorted(set(integer_fields) - set(NUMERIC_FIELDS))
+    if unknown:
+        raise ValueError(f"integer_fields {unknown} are not numeric policy fields {list(NUMERIC_FIELDS)}")
+    props: dict[str, Any] = {}
+    for name in NUMERIC_FIELDS:
+        lo, hi = POLICY_RANGES[name]
+        if name in integer_fields:
+            props[name] = {
+                "type": "integer", "minimum": math.ceil(lo), "maximum": math.floor(hi),
+                "description": _FIELD_DOCS[name],
+            }  # fmt: skip
+            continue
+        props[name] = {"type": "number", "minimum": lo, "maximum": hi, "description": _FIELD_DOCS[name]}
+    for name in REGION_FIELDS:
+        props[name] = {"type": "string", "enum": [a.value for a in ACTIONS], "description": _FIELD_DOCS[name]}
+    for name in TEXT_FIELDS:
+        props[name] = {"type": "string", "maxLength": text_max_chars}
+    return {
+        "type": "object",
+        "properties": props,
+        "required": list(POLICY_FIELDS + TEXT_FIELDS),
+        "additionalProperties": False,
+    }
+
+
+def system_prompt(goal: tuple[int, int], world: Mapping[str, Any], max_ticks: int) -> str:
+    """The static part: task, motion rules, action vocabulary, ranges and output schema."""
+    ranges = "\n".join(
+        f"- {name} in [{POLICY_RANGES[name][0]}, {POLICY_RANGES[name][1]}]: {_FIELD_DOCS[name]}"
+        for name in NUMERIC_FIELDS
+    )
+    regions = "\n".join(f"- {name}: {_FIELD_DOCS[name]}" for name in REGION_FIELDS)
+    return (
+        "You write the navigation policy of one mobile robot in a 2-D grid world. "
+        f"The world spans patches {world['min']}..{world['max']} on x and y ({world['topology']} edges). "
+        f"The goal is the patch ({goal[0]}, {goal[1]}); a round succeeds when the robot's patch "
+        f"equals the goal patch and times out after {max_ticks} ticks. Headings are degrees, "
+        "0 = north (+y), 90 = east (+x), clockwise; the angle error e is the signed turn from the "
+        "heading to the goal direction, in (-180, 180].\n"
+        f"Actions (the local controller picks one per tick): {', '.join(a.value for a in ACTIONS)}. "
+        "FORWARD moves step_size; FORWARD_SMALL moves near_step_size; TURN_ONLY rotates toward the "
+        "goal by min(max_turn_deg, |e|); TURN_AND_FORWARD(_SMALL) rotates the same way, then moves.\n"
+        "Your policy recommends an action per region: near = distance <= near_distance, aligned = "
+        "|e| <= align_threshold_deg. A learned controller uses it as a prior and may deviate.\n"
+        f"Numeric fields (values outside the range are clamped):\n{ranges}\n"
+        f"Regional actions (one of the action names):\n{regions}\n"
+        "Also write four short texts for the other robots: mission, rationale, "
+        "expected_dqn_improvement, cross_llm_summary.\n"
+        "Reply with ONE JSON object with exactly these keys: "
+        f"{', '.join(POLICY_FIELDS + TEXT_FIELDS)}. No other text."
+    )
+
+
+def _context_block(context: Mapping[str, Any]) -> str:
+    return "<context>\n" + json.dumps(context, sort_keys=True, separators=(",", ":")) + "\n</context>"
+
+
+def init_messages(
+    *,
+    robot_id: str,
+    model: str,
+    rounds_total: int,
+    goal: tuple[int, int],
+    world: Mapping[str, Any],
+    max_ticks: int,
+    start: Mapping[str, float],
+) -> list[Message]:
+    """Before round 1: the environment, the robot's start state, goal, vocabulary, schema."""
+    context = {
+        "stage": "init",
+        "robot_id": robot_id,
+        "model": model,
+        "policy_round": 1,
+        "rounds_total": rounds_total,
+        "mode": None,
+        "goal": list(goal),
+        "start": dict(start),
+        "world": dict(world),
+        "ranges": {k: list(v) for k, v in POLICY_RANGES.items()},
+        "actions": [a.value for a in ACTIONS],
+        "current_policy": None,
+        "history": [],
+        "best_own": None,
+        "best_shared": None,
+        "board": None,
+    }
+    user = (
+        f"You are robot {robot_id}. Start: x={start['x']:.2f}, y={start['y']:.2f}, heading "
+        f"{start['heading']:.1f} deg, distance to goal {start['distance']:.2f}. "
+        f"Write the initial policy for round 1 of {rounds_total}.\n" + _context_block(context)
+    )
+    return [
+        {"role": "system", "content": system_prompt(goal, world, max_ticks)},
+        {"role": "user", "content": user},
+    ]
+
+
+def _board_lines(board: Board) -> str:
+    lines = []
+    for e in board.entries:
+        outcome = f"reached the goal at tick {e.finish_tick}" if e.success else f"timed out ({e.finish_tick})"
+        lines.append(
+            f"- {e.robot_id} ({e.model}): {outcome}; advice {e.current_arm or '-'} -> {e.next_arm or '-'}; "
+            f"mission: {e.mission or '-'}; summary: {e.cross_llm_summary or '-'}"
+        )
+    return "\n".join(lines)
+
+
+def refine_messages(
+    *,
+    robot_id: str,
+    model: str,
+    policy_round: int,
+    rounds_total: int,
+    goal: tuple[int, int],
+    world: Mapping[str, Any],
+    max_ticks: int,
+    start: Mapping[str, float],
+    current_policy: Mapping[str, Any],
+    history: Sequence[Mapping[str, Any]],
+    best_own: BestRecord | None,
+    board: Board | None,
+    mode: Arm | None,
+) -> list[Message]:
+    """theta^{k+1} = S[F_M(H^k, theta^k, B^k, z^{k+1})]: one robot's refinement prompt."""
+    last = history[-1] if history else None
+    context = {
+        "stage": "refine",
+        "robot_id": robot_id,
+        "model": model,
+        "policy_round": policy_round,
+        "rounds_total": rounds_total,
+        "mode": mode.value if mode else None,
+        "goal": list(goal),
+        "start": dict(start),
+        "world": dict(world),
+        "ranges": {k: list(v) for k, v in POLICY_RANGES.items()},
+        "actions": [a.value for a in ACTIONS],
+        "current_policy": dict(current_policy),
+        "history": [dict(h) for h in history],
+        "best_own": _best_dict(best_own),
+        "best_shared": _best_dict(board.best_shared) if board else None,
+        "board": board.as_dict()["entries"] if board else None,
+    }
+    parts = [f"You are robot {robot_id}. Write the policy for round {policy_round} of {rounds_total}."]
+    if last is not None:
+        result = f"reached the goal at tick {last['finish_tick']}" if last["success"] else "timed out"
+        parts.append(f"Last round ({last['round']}) you {result}.")
+    if best_own is not None:
+        parts.append(f"Your best so far: tick {best_own.finish_tick} in round {best_own.round}.")
+    if board is not None:
+        parts.append(f"Shared board after round {board.round}:\n{_board_lines(board)}")
+        if board.best_shared is not None:
+            parts.append(
+                f"Best shared policy: {board.best_shared.robot_id}, tick {board.best_shared.finish_tick}."
+            )
+    parts.append(f"Refinement advice: {MODE_INSTRUCTIONS[mode]}")
+    user = "\n".join(parts) + "\n" + _context_block(context)
+    return [
+        {"role": "system", "content": system_prompt(goal, world, max_ticks)},
+        {"role": "user", "content": user},
+    ]
+
+
+def _best_dict(best: BestRecord | None) -> dict[str, Any] | None:
+    if best is None:
+        return None
+    return {
+        "robot_id": best.robot_id,
+        "round": best.round,
+        "finish_tick": best.finish_tick,
+        "policy": dict(best.policy),
+    }

@@ -1,0 +1,84 @@
+"""The command line as a user meets it: clear errors (what and where, exit 2), presets, config."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def crossllm(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "crossllm.cli", *args], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["run", "--rounds", "0"], "--rounds"),
+        (["run", "--config", "C9"], "unknown configuration 'C9'"),
+        (["run", "--set", "rounds"], "must look like key=value"),
+        (["run", "--set", "gamma=7", "--in-process"], "gamma: Input should be less than or equal to 1"),
+        (["run", "--set", "warp_drive=1", "--in-process"], "warp_drive: Extra inputs are not permitted"),
+        (["run", "--set", "goal=[99,0]", "--in-process"], "goal [99, 0] lies outside the world"),
+        (["run", "--robots", "0"], "--robots"),
+        (["run", "--stub-faults", "garbage=2", "--in-process"], "garbage"),
+        (["config", "--set", "llm.backend=http"], "have no endpoint"),
+    ],
+)
+def test_bad_arguments_are_rejected_with_what_and_where(args: list[str], message: str) -> None:
+    result = crossllm(*args)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert message in result.stderr, result.stderr
+
+
+@pytest.mark.parametrize(
+    ("text", "suffix", "message"),
+    [
+        ("rounds = [", ".toml", "not valid toml"),
+        (
+            '[[roster]]\nrobot_id = "a"\nstart = [60, 0]\nmodel = "m"\n',
+            ".toml",
+            "roster[0] (a): start [60.0, 0.0] lies outside",
+        ),
+        ('[[roster]]\nrobot_id = "a"\nstart = [10, -5]\nmodel = "m"\n', ".toml", "is on the goal patch"),
+        ("roster = []\n", ".toml", "roster is empty (N = 0)"),
+        ('{"rounds": "many"}', ".json", "rounds: Input should be a valid integer"),
+        ('[[roster]]\nrobot_id = "a/b"\nstart = [0, 0]\nmodel = "m"\n', ".toml", "roster.0.robot_id"),
+    ],
+)
+def test_bad_config_files_name_the_file_and_the_field(
+    tmp_path: Path, text: str, suffix: str, message: str
+) -> None:
+    path = tmp_path / f"variant{suffix}"
+    path.write_text(text)
+    result = crossllm("config", "--config-file", str(path))
+    assert result.returncode == 2
+    assert str(path) in result.stderr and message in result.stderr, result.stderr
+
+
+def test_a_missing_config_file_is_an_error() -> None:
+    result = crossllm("config", "--config-file", "/nonexistent/x.toml")
+    assert result.returncode == 2 and "cannot read it" in result.stderr
+
+
+def test_config_resolves_presets_files_and_overrides(tmp_path: Path) -> None:
+    path = tmp_path / "v.toml"
+    path.write_text('preset = "C2"\nconfig = "C2-torus"\nrounds = 7\n[world]\ntopology = "torus"\n')
+    result = crossllm("config", "--config-file", str(path), "--set", "ucb_c=2.8")
+    assert result.returncode == 0, result.stderr
+    cfg = json.loads(result.stdout)
+    assert (cfg["config"], cfg["controller"], cfg["rounds"], cfg["ucb_c"]) == ("C2-torus", "dqn", 7, 2.8)
+    assert cfg["world"]["topology"] == "torus" and len(cfg["roster"]) == 3
+
+
+def test_presets_lists_every_preset() -> None:
+    result = crossllm("presets")
+    names = [line.split(":")[0] for line in result.stdout.splitlines()]
+    assert {"C1", "C2", "C3", "C4", "RL-only", "LLM-per-tick", "C4-no-board"} <= set(names)

@@ -1,0 +1,147 @@
+"""Real processes over real Zenoh on loopback (multicast scouting off, explicit endpoints).
+
+A router started as its own process, then the launcher's topology: stub LLM over HTTP, board,
+metrics, world and one robot process per slot. Every test is bounded in time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from crossllm.launcher import LaunchFailed, free_port, launch_distributed
+from crossllm.services.bus.zenoh_bus import router_reachable
+from crossllm.services.run_dir import write_run
+from crossllm.shared.config import generated_roster, resolve_config
+from crossllm.shared.experiment import run_experiment
+from crossllm.shared.llm.writers import StubPolicyWriter
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "crossllm.services.router", "--listen", endpoint], cwd=REPO
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while not router_reachable(endpoint):
+            assert proc.poll() is None, "router exited"
+            assert time.monotonic() < deadline, "router did not come up"
+            time.sleep(0.1)
+        yield endpoint
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_distributed_run_equals_in_process_record_for_record(tmp_path: Path, router: str) -> None:
+    cfg = resolve_config("C4", overrides=[("rounds", 4), ("max_ticks", 400), ("seed", 5)])
+    launch_distributed(cfg, "dist-eq", tmp_path / "dist", router, timeout_s=240)
+    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), "dist-eq"))
+    for name in ("records.csv", "ticks.csv", "summary.json", "config.json"):
+        assert (tmp_path / "dist" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    calls = [json.loads(line) for line in (tmp_path / "dist" / "llm_calls.jsonl").read_text().splitlines()]
+    assert len(calls) == 3 * 4 and all(c["http_status"] == 200 for c in calls)  # went over HTTP
+    assert list((tmp_path / "dist" / "checkpoints" / "dist-eq" / "r1").glob("round-0004.ckpt"))
+    assert not _pids_with_env("CROSSLLM_RUN_ID=dist-eq")
+
+
+def test_eight_robots_as_processes(tmp_path: Path, router: str) -> None:
+    roster = [slot.model_dump(mode="json") for slot in generated_roster(8)]
+    cfg = resolve_config("C4", overrides=[("rounds", 2), ("max_ticks", 300), ("roster", roster)])
+    summary = launch_distributed(cfg, "eight", tmp_path, router, timeout_s=300)
+    assert summary["records"] == 16
+    records = (tmp_path / "records.csv").read_text().splitlines()
+    assert len(records) == 1 + 16
+    assert {line.split(",")[3] for line in records[1:]} == {f"r{i}" for i in range(1, 9)}
+
+
+SUBSCRIBER = """
+import json, sys, threading, time, zenoh
+run_id, endpoint = sys.argv[1], sys.argv[2]
+conf = zenoh.Config.from_json5(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                                           "scouting": {"multicast": {"enabled": False}}}))
+session = zenoh.open(conf)
+seen, done = {}, threading.Event()
+def on_sample(sample):
+    kind = "/".join(str(sample.key_expr).split("/")[2:4])
+    seen[kind] = seen.get(kind, 0) + 1
+    if kind == "metrics/done":
+        done.set()
+sub = session.declare_subscriber(f"crossllm/{run_id}/**", on_sample)
+print("subscribed", flush=True)
+done.wait(180)
+sub.undeclare()
+session.close()
+print(json.dumps(seen), flush=True)
+"""
+
+
+def test_a_plain_zenoh_client_in_another_process_sees_live_telemetry(tmp_path: Path, router: str) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SUBSCRIBER, "live", router], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "subscribed"
+        cfg = resolve_config("C3", overrides=[("rounds", 3), ("max_ticks", 300)])
+        launch_distributed(cfg, "live", tmp_path, router, timeout_s=240)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    seen = json.loads(out.strip().splitlines()[-1])
+    assert seen["telemetry/progress"] >= 3  # 10 Hz while running plus one per round end; droppable
+    assert seen["world/round_end"] == 3 and seen["metrics/done"] == 1
+    assert seen["robot/r1"] > 10  # steps and actions of the lock-step protocol
+
+
+def _pids_with_env(*pairs: str) -> list[int]:
+    pids = []
+    for environ in Path("/proc").glob("[0-9]*/environ"):
+        try:
+            env = environ.read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if all(pair.encode() in env for pair in pairs):
+            pids.append(int(environ.parent.name))
+    return pids
+
+
+def test_a_killed_robot_fails_the_run_clearly_and_leaves_no_orphans(tmp_path: Path, router: str) -> None:
+    cfg = resolve_config("C4", overrides=[("rounds", 30), ("max_ticks", 1000)])
+    killed: list[int] = []
+
+    def kill_robot_in_round_2() -> None:
+        deadline = time.monotonic() + 120
+        log = tmp_path / "logs" / "world.log"
+        while time.monotonic() < deadline:
+            if log.exists() and "round 2 starts" in log.read_text():
+                for pid in _pids_with_env("CROSSLLM_RUN_ID=killed", "ROBOT_SLOT=1"):
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+                return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_robot_in_round_2, daemon=True)
+    killer.start()
+    started = time.monotonic()
+    with pytest.raises(LaunchFailed) as failure:
+        launch_distributed(cfg, "killed", tmp_path, router, timeout_s=240)
+    killer.join(10)
+    assert killed, "the robot process was not found"
+    assert time.monotonic() - started < 60  # noticed at once, not after a time-out
+    assert "exited with code" in str(failure.value)
+    assert "robot/r2 disappeared" in (tmp_path / "logs" / "world.log").read_text()
+    assert not _pids_with_env("CROSSLLM_RUN_ID=killed")  # nothing of the run is left running

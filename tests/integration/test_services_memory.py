@@ -1,0 +1,214 @@
+"""The services over the in-memory bus: same classes, same wire format as over Zenoh.
+
+"The bus changes nothing": every configuration gives byte-identical exports to the in-process
+runner. Bad messages are counted and dropped; a robot that disappears fails the run clearly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import pytest
+
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
+from crossllm.services.board import BoardService
+from crossllm.services.bus.memory import MemoryBus, MemoryHub
+from crossllm.services.in_memory import run_in_memory
+from crossllm.services.metrics import MetricsService
+from crossllm.services.robot import RobotService, ThreadedStub
+from crossllm.services.run_dir import EXPORT_FILES, write_run
+from crossllm.services.world import RunFailed, WorldService
+from crossllm.shared.config import ExperimentConfig, resolve_config
+from crossllm.shared.experiment import run_experiment
+from crossllm.shared.llm.stub import StubFaults
+from crossllm.shared.llm.writers import StubPolicyWriter
+
+EXPORTS = EXPORT_FILES
+
+
+def _cfg(name: str, rounds: int = 5, **extra: object) -> ExperimentConfig:
+    return resolve_config(
+        name, overrides=[("rounds", rounds), ("max_ticks", 400), ("seed", 11), *extra.items()]
+    )
+
+
+@pytest.mark.parametrize("name", ["C1", "C2", "C3", "C4"])
+def test_services_on_memory_bus_equal_in_process(tmp_path: Path, name: str) -> None:
+    cfg = _cfg(name, llm={"stub_faults": "garbage=0.2,python_dict=0.2"})
+    summary = asyncio.run(run_in_memory(cfg, "mem", tmp_path / "bus"))
+    writer = StubPolicyWriter(cfg.seed, StubFaults.parse(cfg.llm.stub_faults))
+    write_run(tmp_path / "inproc", run_experiment(cfg, writer, "mem"))
+    for name_ in EXPORTS:
+        assert (tmp_path / "bus" / name_).read_bytes() == (tmp_path / "inproc" / name_).read_bytes(), name_
+    assert summary["records"] == 3 * 5
+
+
+def test_invalid_messages_are_counted_and_dropped_and_the_run_goes_on(tmp_path: Path) -> None:
+    cfg = _cfg("C4", rounds=2)
+
+    async def scenario() -> tuple[int, int]:
+        hub = MemoryHub()
+        noisy = MemoryBus(hub)
+        world_bus = MemoryBus(hub)
+        robot_buses = [MemoryBus(hub) for _ in cfg.robots]
+        world = WorldService(world_bus, cfg, "bad")
+        board = BoardService(MemoryBus(hub), "bad", cfg)
+        metrics = MetricsService(MemoryBus(hub), "bad", cfg, tmp_path)
+        robots = [
+            RobotService(b, "bad", cfg, i, ThreadedStub(StubPolicyWriter(cfg.seed)))
+            for i, b in enumerate(robot_buses)
+        ]
+        tasks = [asyncio.create_task(s.run()) for s in (board, metrics, *robots)]  # type: ignore[attr-defined]
+        world_task = asyncio.create_task(world.run())
+        await asyncio.sleep(0.05)
+        # garbage on keys the world and a robot listen to: not JSON, wrong model, extra field
+        noisy.publish_raw(keys.robot_action("bad", "r1"), b"\x00not json")
+        noisy.publish_raw(keys.robot_action("bad", "r1"), b'{"round": 1, "tick": 0, "action": "JUMP"}')
+        noisy.publish_raw(
+            keys.robot_step("bad", "r2"),
+            b'{"round": 1, "tick": 0, "observation": null, "previous": null, "x": 1}',
+        )
+        await world_task
+        await asyncio.wait_for(tasks[1], 30)
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return world_bus.stats.invalid, robot_buses[1].stats.invalid
+
+    world_invalid, robot_invalid = asyncio.run(scenario())
+    assert world_invalid == 2 and robot_invalid == 1
+    assert (tmp_path / "records.csv").read_text().count("\n") == 1 + 3 * 2
+
+
+def test_a_robot_that_disappears_fails_the_run_with_a_clear_message(tmp_path: Path) -> None:
+    cfg = _cfg("C4", rounds=3)
+
+    async def scenario() -> str:
+        hub = MemoryHub()
+        world = WorldService(MemoryBus(hub), cfg, "gone")
+        services = [
+            BoardService(MemoryBus(hub), "gone", cfg),
+            MetricsService(MemoryBus(hub), "gone", cfg, tmp_path),
+        ]
+        robots = [
+            RobotService(MemoryBus(hub), "gone", cfg, i, ThreadedStub(StubPolicyWriter(cfg.seed)))
+            for i in range(3)
+        ]
+        tasks = [asyncio.create_task(s.run()) for s in (*services, *robots)]  # type: ignore[attr-defined]
+        world_task = asyncio.create_task(world.run())
+        status = MemoryBus(hub).subscribe(keys.world_status("gone"))
+        while True:  # kill robot r2 once round 2 runs
+            sample = await asyncio.wait_for(status.get(), 30)
+            assert isinstance(sample.message, m.RunStatus)
+            if sample.message.phase == "running" and sample.message.round == 2:
+                tasks[3].cancel()  # r2's service task: its liveliness token goes away
+                break
+        with pytest.raises(RunFailed) as failure:
+            await asyncio.wait_for(world_task, 30)
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return str(failure.value)
+
+    message = asyncio.run(scenario())
+    assert "robot/r2 disappeared" in message
+
+
+def test_slot_claims_pinned_free_and_refused() -> None:
+    cfg = _cfg("C4")
+
+    async def scenario() -> list[m.SlotAssignment]:
+        world = WorldService(MemoryBus(MemoryHub()), cfg, "claims")
+        out = []
+        for claim in (
+            m.SlotClaim(instance_id="a", slot=2),
+            m.SlotClaim(instance_id="b"),
+            m.SlotClaim(instance_id="a", slot=2),  # a retry gets the same slot
+            m.SlotClaim(instance_id="c", slot=0),  # taken by b
+            m.SlotClaim(instance_id="d", slot=7),
+            m.SlotClaim(instance_id="e"),
+            m.SlotClaim(instance_id="f"),
+        ):
+            reply = await world._on_claim("k", claim)
+            assert isinstance(reply, m.SlotAssignment)
+            out.append(reply)
+        return out
+
+    a, b, again, taken, outside, e, full = asyncio.run(scenario())
+    assert (a.slot, a.robot_id, b.slot, again.slot) == (2, "r3", 0, 2)
+    assert not taken.granted and "taken" in taken.reason
+    assert not outside.granted and "outside the roster" in outside.reason
+    assert e.granted and e.slot == 1
+    assert not full.granted and "every roster slot is taken" in full.reason
+
+
+def _http_writer(**settings: object):  # type: ignore[no-untyped-def]
+    """Robots whose LLM client talks HTTP to the real stub app (in-process ASGI transport)."""
+    import httpx
+
+    from crossllm.services.llm_client import HttpPolicyWriter
+    from crossllm.services.llm_stub import StubServerSettings, create_app
+    from crossllm.shared.config import LlmEndpoint
+
+    retries = int(settings.pop("max_retries", 3))  # type: ignore[call-overload]
+    app = create_app(StubServerSettings(**settings))  # type: ignore[arg-type]
+
+    def factory(cfg: ExperimentConfig, slot: int) -> HttpPolicyWriter:
+        endpoint = LlmEndpoint(base_url="http://stub/v1", max_retries=retries, backoff_s=0.0, timeout_s=0.5)
+        return HttpPolicyWriter(endpoint, cfg.seed, transport=httpx.ASGITransport(app=app))
+
+    return factory
+
+
+def _calls(path: Path) -> list[dict[str, object]]:
+    import json
+
+    return [json.loads(line) for line in (path / "llm_calls.jsonl").read_text().splitlines()]
+
+
+def test_robots_over_http_to_the_stub_equal_in_process(tmp_path: Path) -> None:
+    cfg = _cfg("C4", rounds=3)
+    asyncio.run(run_in_memory(cfg, "http", tmp_path / "http", _http_writer(seed=cfg.seed)))
+    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), "http"))
+    for name in ("records.csv", "ticks.csv", "llm_transcripts.jsonl"):
+        assert (tmp_path / "http" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    assert all(c["http_status"] == 200 and c["retries"] == 0 for c in _calls(tmp_path / "http"))
+
+
+@pytest.mark.parametrize("fault", ["http_429", "http_500", "malformed", "timeout"])
+def test_transport_faults_are_retried_and_recorded(tmp_path: Path, fault: str) -> None:
+    """Over real HTTP to a stub server on 127.0.0.1 (timeouts need a real socket)."""
+    from crossllm.services.llm_client import HttpPolicyWriter
+    from crossllm.services.llm_stub import StubServerSettings, background_server
+    from crossllm.shared.config import LlmEndpoint
+
+    cfg = _cfg("C3", rounds=3)
+    settings = StubServerSettings(seed=cfg.seed, port=0, timeout_sleep_s=1.0, **{fault: 0.5})  # type: ignore[arg-type]
+    with background_server(settings) as base_url:
+
+        def writer(cfg: ExperimentConfig, slot: int) -> HttpPolicyWriter:
+            endpoint = LlmEndpoint(base_url=base_url, max_retries=3, backoff_s=0.0, timeout_s=0.3)
+            return HttpPolicyWriter(endpoint, cfg.seed)
+
+        asyncio.run(run_in_memory(cfg, "faulty", tmp_path, writer))
+    calls = _calls(tmp_path)
+    assert len(calls) == 9
+    assert any(int(c["retries"]) > 0 for c in calls)  # type: ignore[call-overload]
+    for call in calls:  # a call either succeeded (perhaps after retries) or fell back
+        assert (call["fallback"] == "none") == (call["error"] is None)
+
+
+def test_an_llm_that_always_fails_falls_back_as_the_paper_says(tmp_path: Path) -> None:
+    cfg = _cfg("C4", rounds=3)
+    asyncio.run(
+        run_in_memory(cfg, "down", tmp_path, _http_writer(seed=cfg.seed, http_500=1.0, max_retries=1))
+    )
+    calls = _calls(tmp_path)
+    assert all(c["http_status"] == 500 and c["retries"] == 1 and c["parsed"] is False for c in calls)
+    assert [c["fallback"] for c in calls if c["stage"] == "init"] == ["default"] * 3
+    assert {c["fallback"] for c in calls if c["stage"] == "refine"} == {"previous"}
+    records = (tmp_path / "records.csv").read_text().splitlines()[1:]
+    sources = [line.split(",")[-4] for line in records]
+    assert sources == ["fallback_default"] * 3 + ["fallback_previous"] * 6

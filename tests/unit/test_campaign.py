@@ -1,0 +1,328 @@
+"""Campaigns: grid, worker processes, resume, failures, reports, and the across-seed aggregate."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from crossllm.campaign import (
+    CampaignResult,
+    CampaignSpec,
+    CellOutcome,
+    CellTask,
+    completed_summary,
+    parse_seeds,
+    parse_variant,
+    partial_dir,
+    run_campaign,
+    run_cell,
+)
+from crossllm.launcher import free_port
+from crossllm.services.bus.zenoh_bus import router_reachable
+from crossllm.shared.config import ConfigError
+from crossllm.shared.metrics.aggregate import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    SCALAR_METRICS,
+    aggregate_metric,
+    bootstrap_ci,
+)
+
+TINY = (("rounds", 3), ("max_ticks", 200))
+
+
+def _flaky_runner(task: CellTask) -> CellOutcome:
+    """Module level (picklable into spawned workers): C4 seed 1 crashes, the rest run normally."""
+    if task.cell.key == "C4/s1":
+        raise RuntimeError("simulated crash in C4/s1")
+    return run_cell(task)
+
+
+def _interrupting_runner(task: CellTask) -> CellOutcome:
+    if task.cell.seed == 1:
+        raise KeyboardInterrupt
+    return run_cell(task)
+
+
+def _summaries(out: Path, label: str) -> dict[int, dict[str, Any]]:
+    found = {}
+    for path in sorted((out / label).glob("s*/summary.json")):
+        found[int(path.parent.name[1:])] = json.loads(path.read_text())["configurations"][label]
+    return found
+
+
+# ------------------------------------------------------------------------------------------- seeds
+
+
+@pytest.mark.parametrize(
+    ("text", "seeds"),
+    [("0-4", [0, 1, 2, 3, 4]), ("0,2,5", [0, 2, 5]), ("3", [3]), (" 7 ", [7]), ("0-1,9", [0, 1, 9])],
+)
+def test_parse_seeds(text: str, seeds: list[int]) -> None:
+    assert parse_seeds(text) == seeds
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("", "empty item"),
+        ("1,,2", "empty item"),
+        ("a", "'a' is not a seed"),
+        ("1-x", "'1-x' is not a seed"),
+        ("4-0", "runs backwards"),
+        ("0-2,1", "[1] listed more than once"),
+        ("-1", "not a seed"),
+    ],
+)
+def test_parse_seeds_errors_say_what_is_wrong(text: str, message: str) -> None:
+    with pytest.raises(ValueError, match=None) as err:
+        parse_seeds(text)
+    assert message in str(err.value)
+
+
+def test_parse_variant() -> None:
+    assert parse_variant("c2.8:ucb_c=2.8") == ("c2.8", [("ucb_c", 2.8)])
+    assert parse_variant("w:beta=0.1,world.topology=torus") == (
+        "w",
+        [("beta", 0.1), ("world.topology", "torus")],
+    )
+    assert parse_variant("s:goal=[3,4]") == ("s", [("goal", [3, 4])])
+    with pytest.raises(ValueError, match="NAME:KEY=VALUE"):
+        parse_variant("ucb_c=2.8")
+    with pytest.raises(ValueError, match="not run-id safe"):
+        parse_variant("a/b:ucb_c=1")
+
+
+# --------------------------------------------------------------------------------------- aggregate
+
+
+def test_bootstrap_hand_cases() -> None:
+    agg = aggregate_metric([1.0, 2.0, 3.0])
+    assert agg.mean == 2.0 and agg.n == 3 and not agg.single_seed
+    assert agg.ci_low is not None and agg.ci_high is not None
+    assert 1.0 <= agg.ci_low <= 2.0 <= agg.ci_high <= 3.0
+    # P(resampled mean = 1) = 1/27 > 2.5 %: the percentile interval is the full range here.
+    assert (agg.ci_low, agg.ci_high) == (1.0, 3.0)
+    assert aggregate_metric([1.0, 2.0, 3.0]) == agg  # deterministic for the fixed seed
+    # Same algorithm by hand.
+    data = np.array([0.3, 1.7, 2.2, 3.9, 4.1, 5.6, 6.05, 7.3, 8.8, 9.45])
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    means = data[rng.integers(0, 10, size=(BOOTSTRAP_RESAMPLES, 10))].mean(axis=1)
+    expect = tuple(float(v) for v in np.percentile(means, [2.5, 97.5]))
+    got = bootstrap_ci([float(v) for v in data])
+    assert got == expect
+    assert 2.5 < got[0] < float(data.mean()) < got[1] < 7.5  # about mean +- 1.96 sd / sqrt(n)
+    assert bootstrap_ci([float(v) for v in data], seed=1) != got  # the seed is the only randomness
+
+
+def test_bootstrap_degenerate_cases() -> None:
+    same = aggregate_metric([0.1, 0.1, 0.1, 0.1])
+    assert (same.mean, same.ci_low, same.ci_high) == (0.1, 0.1, 0.1)
+    one = aggregate_metric([None, 42.0, None])
+    assert (one.mean, one.ci_low, one.ci_high, one.n, one.n_total) == (42.0, 42.0, 42.0, 1, 3)
+    assert one.single_seed and one.to_dict()["single_seed"]
+    assert one.to_dict()["values"] == [None, 42.0, None]
+    none = aggregate_metric([None, None])
+    assert none.mean is None and none.ci_low is None and none.n == 0 and none.to_dict()["ci"] is None
+    two = aggregate_metric([10, 20])
+    assert (two.mean, two.ci_low, two.ci_high) == (15.0, 10.0, 20.0)
+    with pytest.raises(ValueError, match="at least one"):
+        bootstrap_ci([])
+
+
+# ------------------------------------------------------------------------------------ spec checks
+
+
+def test_spec_errors_before_anything_runs(tmp_path: Path) -> None:
+    out = tmp_path / "never"
+    bad = [
+        (CampaignSpec("x", ["C9"], [0]), "unknown configuration"),
+        (CampaignSpec("x", ["C1"], []), "at least one seed"),
+        (CampaignSpec("x", ["C1"], [0, 0]), "seeds listed twice"),
+        (CampaignSpec("bad name", ["C1"], [0]), "not run-id safe"),
+        (CampaignSpec("x", ["C1"], [0], variants={"a*b": [("ucb_c", 1.0)]}), "not run-id safe"),
+        (
+            CampaignSpec("x", ["C4", "C4-no-board"], [0], variants={"no-board": []}, include_baseline=True),
+            "collide",
+        ),
+    ]
+    for spec, message in bad:
+        with pytest.raises(ValueError, match=message):
+            run_campaign(spec, out, jobs=1, progress=False)
+    with pytest.raises(ConfigError, match="rounds"):
+        run_campaign(CampaignSpec("x", ["C1"], [0], overrides=[("rounds", 0)]), out, jobs=1, progress=False)
+    assert not out.exists()
+
+
+def test_grid_names_and_variants() -> None:
+    spec = CampaignSpec("camp", ["C3"], [0, 5], variants={"c2.8": [("ucb_c", 2.8)]}, include_baseline=True)
+    cells = spec.cells()
+    assert [c.key for c in cells] == ["C3/s0", "C3/s5", "C3-c2.8/s0", "C3-c2.8/s5"]
+    assert [c.run_id("camp") for c in cells][2] == "camp-C3-c2.8-s0"
+    cfg = spec.resolve(cells[3])
+    assert (cfg.config, cfg.seed, cfg.ucb_c, cfg.controller) == ("C3-c2.8", 5, 2.8, "rule")
+    assert spec.resolve(cells[0]).ucb_c == 1.4
+    assert [c.label for c in CampaignSpec("c", ["C1"], [0], variants={"v": []}).cells()] == ["C1-v"]
+
+
+# ------------------------------------------------------------------------------------ tiny campaign
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[CampaignResult, Path]]:
+    out = tmp_path_factory.mktemp("campaign")
+    spec = CampaignSpec("tiny", ["C1", "C4"], [0, 1], overrides=TINY)
+    yield run_campaign(spec, out, jobs=2, progress=False), out
+
+
+def test_tiny_campaign_runs_every_cell_and_writes_the_reports(tiny: tuple[CampaignResult, Path]) -> None:
+    result, out = tiny
+    assert result.ok and [c.status for c in result.cells] == ["done"] * 4
+    for label in ("C1", "C4"):
+        for seed in (0, 1):
+            run_dir = out / label / f"s{seed}"
+            assert (run_dir / "records.csv").is_file() and not partial_dir(run_dir).exists()
+            cfg = json.loads((run_dir / "config.json").read_text())
+            assert (cfg["run_id"], cfg["config"], cfg["seed"]) == (f"tiny-{label}-s{seed}", label, seed)
+            assert cfg["rounds"] == 3 and cfg["max_ticks"] == 200
+    doc = json.loads((out / "campaign.json").read_text())
+    assert doc["status"] == "complete" and doc["counts"]["done"] == 4
+    assert [c["run_dir"] for c in doc["cells"]] == ["C1/s0", "C1/s1", "C4/s0", "C4/s1"]
+    assert doc["spec"]["overrides"] == [["rounds", 3], ["max_ticks", 200]]
+    md = (out / "campaign.md").read_text()
+    assert "## Aggregate across seeds: mean [95 % CI]" in md and "## C4: per seed" in md
+    png = (out / "campaign_ci.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+
+
+def test_aggregate_matches_a_hand_computation(tiny: tuple[CampaignResult, Path]) -> None:
+    _, out = tiny
+    aggregate = json.loads((out / "campaign.json").read_text())["aggregate"]
+    assert list(aggregate) == ["C1", "C4"]
+    for label in ("C1", "C4"):
+        per_seed = _summaries(out, label)
+        assert sorted(per_seed) == [0, 1] and aggregate[label]["seeds"] == [0, 1]
+        for metric in SCALAR_METRICS:
+            values = [per_seed[s][metric] for s in (0, 1)]
+            block = aggregate[label]["metrics"][metric]
+            assert block["values"] == values
+            kept = [v for v in values if v is not None]
+            assert block["n"] == len(kept) and block["n_total"] == 2
+            if not kept:
+                assert block["mean"] is None and block["ci"] is None
+                continue
+            assert math.isclose(block["mean"], sum(kept) / len(kept), rel_tol=0, abs_tol=1e-12)
+            # Two seeds a, b: resampled means are a, (a+b)/2, b with 1/4, 1/2, 1/4, so the 2.5 / 97.5
+            # percentiles of 10,000 resamples are exactly min and max.
+            assert block["ci"] == [min(kept), max(kept)]
+        assert f"| {label} | 2 |" in (out / "campaign.md").read_text()
+
+
+def test_resume_skips_finished_cells_and_reruns_a_broken_one_identically(
+    tiny: tuple[CampaignResult, Path], tmp_path: Path
+) -> None:
+    _, source = tiny
+    out = tmp_path / "copy"
+    shutil.copytree(source, out)  # leave the module fixture untouched
+    before = json.loads((out / "campaign.json").read_text())
+    spec = CampaignSpec("tiny", ["C1", "C4"], [0, 1], overrides=TINY)
+
+    again = run_campaign(spec, out, jobs=2, progress=False)
+    assert [c.status for c in again.cells] == ["skipped (done)"] * 4
+    after = json.loads((out / "campaign.json").read_text())
+    assert after["aggregate"] == before["aggregate"] and after["counts"]["skipped (done)"] == 4
+
+    records = (out / "C4" / "s1" / "records.csv").read_bytes()
+    ticks = (out / "C4" / "s1" / "ticks.csv").read_bytes()
+    (out / "C4" / "s1" / "summary.json").unlink()
+    (out / "C4" / "s1" / "stale.txt").write_text("from the broken run")
+    third = run_campaign(spec, out, jobs=2, progress=False)
+    assert {c.cell.key: c.status for c in third.cells} == {
+        "C1/s0": "skipped (done)",
+        "C1/s1": "skipped (done)",
+        "C4/s0": "skipped (done)",
+        "C4/s1": "done",
+    }
+    assert (out / "C4" / "s1" / "records.csv").read_bytes() == records  # determinism
+    assert (out / "C4" / "s1" / "ticks.csv").read_bytes() == ticks
+    assert not (out / "C4" / "s1" / "stale.txt").exists()  # rerun from scratch
+    assert json.loads((out / "campaign.json").read_text())["aggregate"] == before["aggregate"]
+
+    changed = CampaignSpec("tiny", ["C1"], [0], overrides=[("rounds", 3), ("max_ticks", 150)])
+    cfg = changed.resolve(changed.cells()[0])
+    assert completed_summary(out / "C1" / "s0", cfg, "tiny-C1-s0") is None  # other T_max: not done
+
+
+def test_a_failing_cell_is_reported_and_the_others_still_aggregate(tmp_path: Path) -> None:
+    spec = CampaignSpec("flaky", ["C4"], [0, 1, 2], overrides=[("rounds", 2), ("max_ticks", 150)])
+    result = run_campaign(spec, tmp_path, jobs=2, progress=False, cell_runner=_flaky_runner)
+    status = {c.cell.key: c.status for c in result.cells}
+    assert status == {"C4/s0": "done", "C4/s1": "failed", "C4/s2": "done"}
+    assert not result.ok and [c.cell.key for c in result.failed] == ["C4/s1"]
+    doc = json.loads((tmp_path / "campaign.json").read_text())
+    assert doc["status"] == "incomplete" and doc["counts"]["failed"] == 1
+    failed = next(c for c in doc["cells"] if c["key"] == "C4/s1")
+    assert "simulated crash in C4/s1" in failed["error"] and failed["summary"] is None
+    block = doc["aggregate"]["C4"]
+    assert block["seeds"] == [0, 2] and block["metrics"]["median"]["n"] == 2
+    assert "## Failures" in (tmp_path / "campaign.md").read_text()
+    assert (tmp_path / "C4" / "s0" / "summary.json").is_file()
+    assert not (tmp_path / "C4" / "s1").exists()
+
+    healed = run_campaign(spec, tmp_path, jobs=1, progress=False)
+    assert [c.status for c in healed.cells] == ["skipped (done)", "done", "skipped (done)"]
+    assert json.loads((tmp_path / "campaign.json").read_text())["aggregate"]["C4"]["seeds"] == [0, 1, 2]
+
+
+def test_an_interrupted_campaign_keeps_finished_cells_and_reports(tmp_path: Path) -> None:
+    spec = CampaignSpec("intr", ["C3"], [0, 1, 2], overrides=[("rounds", 2), ("max_ticks", 150)])
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(spec, tmp_path, jobs=1, progress=False, cell_runner=_interrupting_runner)
+    doc = json.loads((tmp_path / "campaign.json").read_text())
+    assert doc["status"] == "interrupted"
+    assert [c["status"] for c in doc["cells"]] == ["done", "interrupted", "interrupted"]
+    assert doc["aggregate"]["C3"]["metrics"]["median"]["single_seed"]
+    assert "†" in (tmp_path / "campaign.md").read_text()
+    assert completed_summary(tmp_path / "C3" / "s0", spec.resolve(spec.cells()[0]), "intr-C3-s0")
+
+
+def test_variants_get_their_own_label_run_id_and_directory(tmp_path: Path) -> None:
+    spec = CampaignSpec(
+        "var", ["C3"], [4], variants={"c2.8": [("ucb_c", 2.8)]}, include_baseline=True, overrides=TINY
+    )
+    result = run_campaign(spec, tmp_path, jobs=1, progress=False)
+    assert result.ok and list(result.aggregate) == ["C3", "C3-c2.8"]
+    cfg = json.loads((tmp_path / "C3-c2.8" / "s4" / "config.json").read_text())
+    assert (cfg["run_id"], cfg["config"], cfg["ucb_c"]) == ("var-C3-c2.8-s4", "C3-c2.8", 2.8)
+    summary = json.loads((tmp_path / "C3-c2.8" / "s4" / "summary.json").read_text())
+    assert list(summary["configurations"]) == ["C3-c2.8"]
+    assert result.aggregate["C3-c2.8"]["variant"] == "c2.8"
+    assert result.aggregate["C3"]["metrics"]["median"]["single_seed"]
+
+
+# ------------------------------------------------------------------------------------- distributed
+
+
+@pytest.mark.slow
+def test_a_distributed_cell_over_zenoh_equals_in_process(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    spec = CampaignSpec("dist", ["C3"], [0], overrides=[("rounds", 2), ("max_ticks", 200)])
+    result = run_campaign(spec, tmp_path / "d", jobs=2, distributed=True, endpoint=endpoint, progress=False)
+    assert result.ok, [c.outcome.error for c in result.cells]
+    assert not router_reachable(endpoint)  # the campaign's own router is stopped again
+    local = run_campaign(spec, tmp_path / "p", jobs=1, progress=False)
+    for name in ("records.csv", "ticks.csv"):
+        dist_bytes = (tmp_path / "d" / "C3" / "s0" / name).read_bytes()
+        assert dist_bytes == (tmp_path / "p" / "C3" / "s0" / name).read_bytes(), name
+    assert result.aggregate == local.aggregate
+    doc = json.loads((tmp_path / "d" / "campaign.json").read_text())
+    assert doc["mode"] == "distributed" and doc["endpoint"] == endpoint
+    again = run_campaign(spec, tmp_path / "d", jobs=2, distributed=True, endpoint=endpoint, progress=False)
+    assert [c.status for c in again.cells] == ["skipped (done)"]
