@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 OUT ?= runs/paper
 SEED ?= 0
 
-.PHONY: install install-bench install-local-llm run test lint bench deploy-check image clean
+.PHONY: install install-bench install-local-llm run test test-fast lint bench deploy-check image clean
 
 install: $(VENV)/.installed
 
@@ -40,8 +40,15 @@ test: install
 	if [ $$status -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; \
 	exit $$status
 
+## The quick loop: everything but the tests marked slow (real processes, servers, Zenoh, > ~2 s).
+test-fast: install
+	@$(PY) -m pytest -q -m "not slow"; status=$$?; \
+	if [ $$status -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; exit 1; fi; \
+	exit $$status
+
 lint: install
-	$(VENV)/bin/ruff check shared contracts services tests bench
+	$(VENV)/bin/ruff check crossllm shared contracts services tests bench
+	$(VENV)/bin/ruff format --check crossllm shared contracts services tests bench
 	$(VENV)/bin/mypy
 
 bench: install-bench

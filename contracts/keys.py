@@ -1,15 +1,21 @@
 """Key expressions of the bus, all under one experiment prefix `crossllm/<run_id>/...`.
 
-Services build keys only through these functions, so several experiments can share one Zenoh
-network without crosstalk and the topic map (README) is generated from one place.
+Services build keys only through these functions, and read the ids back out of a key only through
+the parsers at the end (`run_of`, `robot_of`, `alive_of`), so several experiments can share one
+Zenoh network without crosstalk and the topic map (README) is generated from one place. The
+`*_all` builders are subscription patterns: the same key of every robot of one run (`*` chunk);
+`every_run(builder)` widens a run-level key or pattern to every run on the network.
 """
 
 from __future__ import annotations
 
 import functools
 import re
+from collections.abc import Callable
+from typing import NamedTuple
 
 ROOT = "crossllm"
+ANY = "*"  # one key chunk, whatever it is (Zenoh wildcard)
 _CHUNK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 
 
@@ -61,9 +67,25 @@ def robot_policy(run_id: str, robot_id: str) -> str:
     return f"{prefix(run_id)}/robot/{check_chunk(robot_id, 'robot id')}/policy"
 
 
+def robot_step_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/robot/{ANY}/step"
+
+
+def robot_action_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/robot/{ANY}/action"
+
+
+def robot_policy_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/robot/{ANY}/policy"
+
+
 # -- board ---------------------------------------------------------------------------------
 def board_summary(run_id: str, robot_id: str) -> str:
     return f"{prefix(run_id)}/board/summary/{check_chunk(robot_id, 'robot id')}"
+
+
+def board_summary_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/board/summary/{ANY}"
 
 
 def board_round(run_id: str) -> str:
@@ -86,6 +108,18 @@ def telemetry_record(run_id: str, robot_id: str) -> str:
 
 def telemetry_llm(run_id: str, robot_id: str) -> str:
     return f"{prefix(run_id)}/telemetry/llm/{check_chunk(robot_id, 'robot id')}"
+
+
+def telemetry_ticks_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/telemetry/ticks/{ANY}"
+
+
+def telemetry_record_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/telemetry/record/{ANY}"
+
+
+def telemetry_llm_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/telemetry/llm/{ANY}"
 
 
 def telemetry_progress(run_id: str) -> str:
@@ -112,6 +146,19 @@ def everything(run_id: str | None = None) -> str:
     return f"{prefix(run_id)}/**" if run_id else f"{ROOT}/**"
 
 
+_PLACEHOLDER_RUN = "_"
+
+
+def every_run(builder: Callable[[str], str]) -> str:
+    """The pattern of a run-level key (or `*_all` pattern) across every run on the network:
+    `every_run(world_status)` is `crossllm/*/world/status`."""
+    one = prefix(_PLACEHOLDER_RUN)
+    key = builder(_PLACEHOLDER_RUN)
+    if not key.startswith(f"{one}/"):
+        raise ValueError(f"{builder.__name__} does not build a key under {one}/")
+    return f"{ROOT}/{ANY}{key[len(one) :]}"
+
+
 @functools.lru_cache(maxsize=4096)
 def matches(pattern: str, key: str) -> bool:
     """Zenoh-style matching: `*` is one chunk, `**` any number of chunks (including none)."""
@@ -127,3 +174,63 @@ def _match(p: list[str], k: list[str]) -> bool:
         return False
     # a key chunk is never empty, so `*` does not match one (as in Zenoh)
     return (p[0] == k[0] or (p[0] == "*" and k[0] != "")) and _match(p[1:], k[1:])
+
+
+# -- parsers -------------------------------------------------------------------------------
+# The per-robot keys after `crossllm/<run_id>/`; _ROBOT marks the robot id's chunk.
+_ROBOT = None
+_PER_ROBOT: tuple[tuple[str | None, ...], ...] = (
+    ("robot", _ROBOT, "step"),
+    ("robot", _ROBOT, "action"),
+    ("robot", _ROBOT, "policy"),
+    ("board", "summary", _ROBOT),
+    ("telemetry", "ticks", _ROBOT),
+    ("telemetry", "record", _ROBOT),
+    ("telemetry", "llm", _ROBOT),
+)
+
+
+def _run_chunks(key: str) -> tuple[str, list[str]]:
+    """The run id of a key under `crossllm/<run_id>/` and the chunks after it."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        raise ValueError(f"{key!r} is not a key under {ROOT}/<run_id>/")
+    return check_chunk(parts[1], f"run id in {key!r}:"), parts[2:]
+
+
+def run_of(key: str) -> str:
+    """The run id of any key of one experiment (`crossllm/<run_id>/...`)."""
+    return _run_chunks(key)[0]
+
+
+def robot_of(key: str) -> str:
+    """The robot id of a per-robot key (step, action, policy, summary, ticks, record, llm)."""
+    _, rest = _run_chunks(key)
+    for shape in _PER_ROBOT:
+        fits = len(rest) == len(shape) and all(w in (_ROBOT, c) for w, c in zip(shape, rest, strict=True))
+        if fits:
+            return check_chunk(rest[shape.index(_ROBOT)], f"robot id in {key!r}:")
+    raise ValueError(f"{key!r} is not a per-robot key")
+
+
+class Alive(NamedTuple):
+    """What a liveliness key says: whose token it is."""
+
+    run_id: str
+    role: str
+    name: str | None = None
+
+    @property
+    def who(self) -> str:
+        """`role` or `role/name`, as the key spells it (`robot/r2`, `board`)."""
+        return f"{self.role}/{self.name}" if self.name else self.role
+
+
+def alive_of(key: str) -> Alive:
+    """The run, role and name of a liveliness key built by `alive`."""
+    run_id, rest = _run_chunks(key)
+    if rest[0] != "alive" or len(rest) not in (2, 3):
+        raise ValueError(f"{key!r} is not a liveliness key ({ROOT}/<run_id>/alive/<role>[/<name>])")
+    role = check_chunk(rest[1], f"role in {key!r}:")
+    name = check_chunk(rest[2], f"name in {key!r}:") if len(rest) == 3 else None
+    return Alive(run_id, role, name)

@@ -36,8 +36,10 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Literal
 
-from crossllm.launcher import LaunchFailed, launch_distributed
+from crossllm.launcher import LaunchFailed, launch_distributed, service_command
+from crossllm.processes import spawn, stop_processes
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, router_reachable
+from crossllm.services.llm_writers import roster_writer
 from crossllm.services.run_dir import EXPORT_FILES, resolved_config_dict, write_run
 from crossllm.shared.config import PRESETS, ConfigError, ExperimentConfig, resolve_config
 from crossllm.shared.experiment import run_experiment
@@ -338,13 +340,11 @@ def run_cell(task: CellTask) -> CellOutcome:
         if task.distributed:
             summary = launch_distributed(task.cfg, task.run_id, partial, task.endpoint, task.timeout_s)
         else:
-            from crossllm.cli import make_writer  # lazily: the CLI imports this module
-
             if task.cfg.learner_backend == "reference":
                 import torch
 
                 torch.set_num_threads(1)
-            result = run_experiment(task.cfg, make_writer(task.cfg), task.run_id)
+            result = run_experiment(task.cfg, roster_writer(task.cfg), task.run_id)
             summary = write_run(partial, result)
         if completed_summary(partial, task.cfg, task.run_id) is None:
             raise RuntimeError(f"the run finished but {partial} does not hold a complete run")
@@ -405,12 +405,7 @@ class CampaignRouter:
             return self
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with self.log_path.open("wb") as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "crossllm.services.router", "--listen", self.endpoint],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
+            self.proc = spawn(service_command("router", "--listen", self.endpoint), os.environ, log)
         deadline = time.monotonic() + ROUTER_START_S
         while not router_reachable(self.endpoint):
             if self.proc.poll() is not None or time.monotonic() > deadline:
@@ -425,14 +420,8 @@ class CampaignRouter:
 
     def stop(self) -> None:
         proc, self.proc = self.proc, None
-        if proc is None or proc.poll() is not None:
-            return
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        if proc is not None:
+            stop_processes([proc], grace_s=10.0)
 
 
 # ----------------------------------------------------------------------------------------- campaign

@@ -14,8 +14,10 @@ from typing import Any
 import click
 import orjson
 
-from crossllm.launcher import SERVICE_MODULES, LaunchFailed, launch_distributed
+from crossllm.launcher import SERVICE_MODULES, LaunchFailed, LocalLlm, launch_distributed
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from crossllm.services.llm_writers import roster_writer
+from crossllm.services.local_model import local_llm_available, local_llm_config_overrides
 from crossllm.services.run_dir import summary_document, write_run
 from crossllm.services.runtime import connect_option, endpoints
 from crossllm.shared.config import (
@@ -30,8 +32,6 @@ from crossllm.shared.config import (
 )
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.exports import render_json
-from crossllm.shared.llm.stub import StubFaults
-from crossllm.shared.llm.writers import PolicyWriter, RoutedPolicyWriter, StubPolicyWriter
 from crossllm.shared.metrics.tables import table_ii, table_iii, table_iv
 from crossllm.shared.robot.board import RoundSummary
 
@@ -56,21 +56,6 @@ def build_configs(
         list(preset_names(config)) if config else [None]
     )  # None: the file's preset, or C4
     return [resolve_config(name, file_values, overrides, where=where) for name in names]
-
-
-def make_writer(cfg: ExperimentConfig) -> PolicyWriter:
-    """In-process policy writers: the stub, or each robot's own HTTP endpoint."""
-    if cfg.llm.backend == "http":
-        from crossllm.services.llm_client import SyncHttpPolicyWriter
-
-        writers: dict[str, PolicyWriter] = {}
-        for slot in cfg.robots:
-            endpoint = cfg.endpoint_for(slot)
-            assert endpoint is not None  # validated by ExperimentConfig
-            writers[slot.robot_id] = SyncHttpPolicyWriter(endpoint, cfg.seed)
-        return RoutedPolicyWriter(writers)
-    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
-    return StubPolicyWriter(seed=cfg.seed, faults=faults, latency_ms=cfg.llm.stub_latency_ms)
 
 
 def _progress_printer(name: str, rounds: int, quiet: bool) -> Any:
@@ -179,7 +164,7 @@ def run(
         flags["roster"] = [slot.model_dump(mode="json") for slot in generated_roster(robots)]
     try:
         configs = build_configs(config, config_file, sets, flags)
-        writers = [make_writer(cfg) for cfg in configs]
+        writers = [roster_writer(cfg) for cfg in configs]
     except (ConfigError, ValueError) as exc:
         _fail(str(exc))
         return
@@ -226,32 +211,26 @@ def run(
 def _run_with_local_llm(ctx: click.Context) -> None:
     """`--llm local`: start llama.cpp with the shipped SmolLM2 on loopback, point every robot at
     it, run, stop it. A tiny model: this proves the real plumbing, not the paper's results."""
-    from crossllm.services.local_llm import (
-        LocalLlmServer,
-        LocalLlmUnavailable,
-        local_llm_available,
-        local_llm_config_overrides,
-    )
-
     missing = local_llm_available()
     if missing:
         _fail(missing)
         return
+    out = ctx.params["out"] or Path("runs") / "local-llm"
     try:
-        with LocalLlmServer() as server:
+        with LocalLlm(out / "logs") as server:
             local = [
                 f"{key}={json.dumps(value)}" for key, value in local_llm_config_overrides(server.base_url)
             ]
             sets = [*local, *ctx.params["sets"]]  # the user's --set still wins (e.g. a longer timeout)
             click.echo(f"local LLM serving {server.base_url}", err=True)
             ctx.invoke(run, **{**ctx.params, "llm": "config", "sets": tuple(sets)})
-    except LocalLlmUnavailable as exc:
+    except LaunchFailed as exc:
         _fail(str(exc))
 
 
 def _replay(replay_dir: Path, out: Path | None) -> None:
     from crossllm.replay_llm import recorded_runs, replay
-    from crossllm.shared.llm.recorded import ReplayMismatch
+    from crossllm.shared.llm.recorded import RecordingMismatch
 
     try:
         sources = recorded_runs(replay_dir)
@@ -264,7 +243,7 @@ def _replay(replay_dir: Path, out: Path | None) -> None:
         target = target_root / source.name if len(sources) > 1 else target_root
         try:
             outcome = replay(source, target)
-        except (ReplayMismatch, FileNotFoundError, ConfigError) as exc:
+        except (RecordingMismatch, FileNotFoundError, ConfigError) as exc:
             click.echo(f"{source}: replay failed: {exc}", err=True)
             ok = False
             continue
@@ -401,7 +380,7 @@ SERVICES = SERVICE_MODULES  # role -> module; compose and Kubernetes run the sam
     "serve",
     context_settings={"ignore_unknown_options": True, "allow_extra_args": True, "help_option_names": []},
 )
-@click.argument("role", type=click.Choice(sorted(SERVICES)), required=False)
+@click.argument("role", required=False, metavar="ROLE")
 @click.argument("args", nargs=-1, type=click.UNPROCESSED)
 def serve_cmd(role: str | None, args: tuple[str, ...]) -> None:
     """Run one service alone: `crossllm serve ROLE [FLAGS]` is `python -m crossllm.services.ROLE [FLAGS]`
@@ -410,6 +389,8 @@ def serve_cmd(role: str | None, args: tuple[str, ...]) -> None:
         click.echo(click.get_current_context().get_help())
         click.echo("\nRoles: " + ", ".join(f"{r} ({mod})" for r, mod in SERVICES.items()))
         return
+    if role not in SERVICES:
+        _fail(f"no service {role!r}: choose one of {', '.join(sorted(SERVICES))}")
     argv = [sys.executable, "-m", SERVICES[role], *args]
     os.execv(sys.executable, argv)  # the service replaces this process: signals and exit code are its own
 

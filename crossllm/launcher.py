@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -19,6 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+import httpx
+
+from crossllm.processes import STOP_GRACE_S, spawn, stop_processes
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, router_reachable
 from crossllm.services.run_dir import resolved_config_dict
 from crossllm.shared.config import ExperimentConfig
@@ -94,9 +96,7 @@ class Launcher:
         self.logs.mkdir(parents=True, exist_ok=True)
         log = (self.logs / f"{name}.log").open("wb")
         full_env = {**os.environ, **env, "PYTHONUNBUFFERED": "1"}
-        popen = subprocess.Popen(
-            service_command(*args), env=full_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
-        )
+        popen = spawn(service_command(*args), full_env, log)
         proc = Process(name, popen, log)
         self.procs.append(proc)
         return proc
@@ -139,18 +139,9 @@ class Launcher:
                 )
             time.sleep(0.05)
 
-    def stop_all(self, grace_s: float = 5.0) -> None:
-        for proc in reversed(self.procs):
-            if proc.popen.poll() is None:
-                os.killpg(proc.popen.pid, signal.SIGTERM)
-        deadline = time.monotonic() + grace_s
+    def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
+        stop_processes([proc.popen for proc in self.procs], grace_s)
         for proc in self.procs:
-            remaining = max(0.0, deadline - time.monotonic())
-            try:
-                proc.popen.wait(remaining)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.popen.pid, signal.SIGKILL)
-                proc.popen.wait()
             proc.log.close()
 
 
@@ -183,3 +174,62 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
         launcher.stop_all()
     summary: dict[str, Any] = json.loads((out_dir / "summary.json").read_text())["configurations"][cfg.config]
     return summary
+
+
+class LocalLlm:
+    """`crossllm run --llm local`: the local-llm service as a child process on a free loopback port.
+
+        with LocalLlm(log_dir) as llm:
+            overrides = local_llm_config_overrides(llm.base_url)
+
+    Entering starts `python -m crossllm.services.local_llm` and waits (bounded) for its /health;
+    leaving stops it with the stop ladder. A child that exits early fails with its log's tail."""
+
+    def __init__(self, log_dir: Path, startup_timeout_s: float = 180.0) -> None:
+        self.log_path = log_dir / "local-llm.log"
+        self.startup_timeout_s = startup_timeout_s
+        self.base_url = ""
+        self._proc: subprocess.Popen[bytes] | None = None
+
+    def __enter__(self) -> LocalLlm:
+        port = free_port()
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        env = {
+            **os.environ,
+            "LOCAL_LLM_HOST": "127.0.0.1",
+            "LOCAL_LLM_PORT": str(port),
+            "PYTHONUNBUFFERED": "1",
+        }
+        with self.log_path.open("wb") as log:
+            self._proc = spawn(service_command("local-llm"), env, log)
+        address = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + self.startup_timeout_s
+        while not _healthy(address + "/health"):
+            if self._proc.poll() is not None:
+                self.stop()
+                raise LaunchFailed(
+                    f"the local LLM exited with code {self._proc.returncode}: {tail(self.log_path)}"
+                )
+            if time.monotonic() > deadline:
+                self.stop()
+                raise LaunchFailed(
+                    f"the local LLM on {address} did not answer /health within "
+                    f"{self.startup_timeout_s:.0f} s (log: {self.log_path})"
+                )
+            time.sleep(0.2)
+        self.base_url = address + "/v1"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        if self._proc is not None:
+            stop_processes([self._proc])
+
+
+def _healthy(url: str) -> bool:
+    try:
+        return httpx.get(url, timeout=2.0).status_code == 200
+    except httpx.HTTPError:
+        return False

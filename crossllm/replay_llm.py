@@ -10,7 +10,7 @@ from typing import Any
 from crossllm.services.run_dir import write_run
 from crossllm.shared.config import resolve_config
 from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.recorded import ReplayPolicyWriter
+from crossllm.shared.llm.recorded import RecordedPolicyWriter
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ def replay(source: Path, target: Path) -> ReplayOutcome:
     run_id = config.pop("run_id")
     config.pop("provenance", None)
     cfg = resolve_config(file_values=config, where=str(source / "config.json"))
-    writer = ReplayPolicyWriter.from_rows(
+    writer = RecordedPolicyWriter.from_rows(
         _jsonl(source / "llm_transcripts.jsonl"), _jsonl(source / "llm_calls.jsonl")
     )
     write_run(target, run_experiment(cfg, writer, run_id))

@@ -12,32 +12,45 @@ from collections.abc import Callable, Sequence
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
+from crossllm.services.bus import Dispatch
 from crossllm.services.bus.zenoh_bus import ZenohBus
 
 
-def _run_of(key: str) -> str:
-    return key.split("/")[1]
+def _run(key: str) -> str:
+    try:
+        return keys.run_of(key)
+    except ValueError:  # not one of ours: show it rather than stop watching
+        return key
 
 
-def describe(key: str, msg: m.Message) -> str | None:
-    """One line per event worth a line (progress is rendered separately, throttled)."""
-    run = _run_of(key)
-    if isinstance(msg, m.RunStatus):
-        return f"[{run}] {msg.phase} round {msg.round} {msg.message}".rstrip()
-    if isinstance(msg, m.RoundEnd):
-        parts = [f"{o.robot_id} {'ok' if o.success else 'TO'} {o.finish_tick}" for o in msg.outcomes]
-        return f"[{run}] round {msg.round} done: " + ", ".join(parts)
-    if isinstance(msg, m.ExportsWritten):
-        s = msg.summary
-        counts = f"{s.get('successes')}/{s.get('records')} successes, median {s.get('median')}"
-        return f"[{run}] exports written to {msg.out_dir}: {counts}"
-    if isinstance(msg, m.TickProgress):
-        robots = "  ".join(
-            f"{r.robot_id} d={r.distance:6.2f} {'done' if r.done else (r.action or '-'):<22}"
-            for r in msg.robots
-        )
-        return f"[{run}] round {msg.round:>3} tick {msg.tick:>4}  {robots}"
-    return None
+def status_line(key: str, msg: m.RunStatus) -> str:
+    return f"[{_run(key)}] {msg.phase} round {msg.round} {msg.message}".rstrip()
+
+
+def round_end_line(key: str, msg: m.RoundEnd) -> str:
+    parts = [f"{o.robot_id} {'ok' if o.success else 'TO'} {o.finish_tick}" for o in msg.outcomes]
+    return f"[{_run(key)}] round {msg.round} done: " + ", ".join(parts)
+
+
+def exports_line(key: str, msg: m.ExportsWritten) -> str:
+    s = msg.summary
+    counts = f"{s.get('successes')}/{s.get('records')} successes, median {s.get('median')}"
+    return f"[{_run(key)}] exports written to {msg.out_dir}: {counts}"
+
+
+def progress_line(key: str, msg: m.TickProgress) -> str:
+    robots = "  ".join(
+        f"{r.robot_id} d={r.distance:6.2f} {'done' if r.done else (r.action or '-'):<22}" for r in msg.robots
+    )
+    return f"[{_run(key)}] round {msg.round:>3} tick {msg.tick:>4}  {robots}"
+
+
+def patterns(run_id: str | None) -> tuple[str, ...]:
+    """What `watch` subscribes to: one run's keys, or the same keys of every run."""
+    builders = (keys.world_status, keys.world_round_end, keys.telemetry_progress, keys.metrics_done)
+    if run_id:
+        return tuple(build(run_id) for build in builders)
+    return tuple(keys.every_run(build) for build in builders)
 
 
 async def watch(
@@ -45,31 +58,38 @@ async def watch(
     until_done: bool = True,
 ) -> int:  # fmt: skip
     """Print events until the watched run's exports are written (or its world failed)."""
-    scope = keys.prefix(run_id) if run_id else f"{keys.ROOT}/*"
-    bus = await ZenohBus.connect(endpoints)
-    sub = bus.subscribe(
-        f"{scope}/world/status",
-        f"{scope}/world/round_end",
-        f"{scope}/telemetry/progress",
-        f"{scope}/metrics/done",
-    )
+    stop_at_end = until_done and bool(run_id)
     last_progress = 0.0
+
+    async def on_status(key: str, msg: m.RunStatus) -> int | None:
+        emit(status_line(key, msg))
+        return 1 if stop_at_end and msg.phase == "failed" else None
+
+    async def on_round_end(key: str, msg: m.RoundEnd) -> None:
+        emit(round_end_line(key, msg))
+
+    async def on_exports(key: str, msg: m.ExportsWritten) -> int | None:
+        emit(exports_line(key, msg))
+        return 0 if stop_at_end else None
+
+    async def on_progress(key: str, msg: m.TickProgress) -> None:
+        nonlocal last_progress
+        now = time.monotonic()
+        if now - last_progress >= progress_every_s:  # throttled: at most one line per interval
+            last_progress = now
+            emit(progress_line(key, msg))
+
+    dispatch = (
+        Dispatch[int]("watch")
+        .on(m.RunStatus, on_status)
+        .on(m.RoundEnd, on_round_end)
+        .on(m.ExportsWritten, on_exports)
+        .on(m.TickProgress, on_progress)
+    )
+    bus = await ZenohBus.connect(endpoints)
+    sub = bus.subscribe(*patterns(run_id))
     try:
-        async for sample in sub:
-            msg = sample.message
-            if isinstance(msg, m.TickProgress):
-                now = time.monotonic()
-                if now - last_progress < progress_every_s:
-                    continue
-                last_progress = now
-            line = describe(sample.key, msg)
-            if line:
-                emit(line)
-            if until_done and run_id and isinstance(msg, m.ExportsWritten):
-                return 0
-            if until_done and run_id and isinstance(msg, m.RunStatus) and msg.phase == "failed":
-                return 1
-        return 0
+        return await dispatch.run(sub)
     finally:
         sub.close()
         await bus.close()

@@ -15,7 +15,7 @@ from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.contracts.messages import Message
 from crossllm.services import runtime
-from crossllm.services.bus import Bus
+from crossllm.services.bus import Bus, Dispatch, query_handler
 from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.robot.board import build_board
 from crossllm.shared.wire import board_msg, summary_of
@@ -34,8 +34,7 @@ class BoardService:
     def __post_init__(self) -> None:
         self.order = [slot.robot_id for slot in self.cfg.robots]
 
-    async def _on_history(self, key: str, request: Message) -> Message:
-        assert isinstance(request, m.BoardQuery)
+    async def _on_history(self, key: str, request: m.BoardQuery) -> Message:
         if request.round is None:
             return m.BoardHistory(boards=[self.boards[k] for k in sorted(self.boards)])
         board = self.boards.get(request.round)
@@ -56,21 +55,24 @@ class BoardService:
         del self._pending[summary.round]
         return board
 
+    async def _on_summary(self, key: str, summary: m.RoundSummaryMsg) -> None:
+        board = self.add(summary)
+        if board is not None:
+            await self.bus.publish(keys.board_round(self.run_id), board)
+
+    async def _on_status(self, key: str, status: m.RunStatus) -> str | None:
+        return status.phase if status.phase in ("done", "failed") else None
+
     async def run(self) -> str:
+        """Serve until the world says the run is done (or failed); returns that phase."""
         rid = self.run_id
-        inbox = self.bus.subscribe(f"{keys.prefix(rid)}/board/summary/*", keys.world_status(rid))
-        served = self.bus.serve(keys.board_history(rid), self._on_history)
+        inbox = self.bus.subscribe(keys.board_summary_all(rid), keys.world_status(rid))
+        served = self.bus.serve(keys.board_history(rid), query_handler(m.BoardQuery, self._on_history))
         token = self.bus.token(keys.alive(rid, "board"))
+        dispatch = Dispatch[str]("board")
+        dispatch.on(m.RoundSummaryMsg, self._on_summary).on(m.RunStatus, self._on_status)
         try:
-            async for sample in inbox:
-                msg = sample.message
-                if isinstance(msg, m.RoundSummaryMsg):
-                    board = self.add(msg)
-                    if board is not None:
-                        await self.bus.publish(keys.board_round(rid), board)
-                elif isinstance(msg, m.RunStatus) and msg.phase in ("done", "failed"):
-                    return msg.phase
-            return "closed"
+            return await dispatch.run(inbox)
         finally:
             token.close()
             served.close()

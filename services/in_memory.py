@@ -13,24 +13,22 @@ from typing import Any
 
 from crossllm.services.board import BoardService
 from crossllm.services.bus.memory import MemoryBus, MemoryHub
+from crossllm.services.llm_writers import AsyncWriter, ThreadedStub, stub_writer, tick_writer
 from crossllm.services.metrics import MetricsService
-from crossllm.services.robot import AsyncWriter, RobotService, ThreadedStub, make_tick_writer
+from crossllm.services.robot import RobotService
 from crossllm.services.world import WorldService
 from crossllm.shared.config import ExperimentConfig
-from crossllm.shared.llm.stub import StubFaults
-from crossllm.shared.llm.writers import StubPolicyWriter
 
 WriterFactory = Callable[[ExperimentConfig, int], AsyncWriter]
 
 
-def stub_writer(cfg: ExperimentConfig, slot: int) -> AsyncWriter:
-    """The pure stub, as the in-process runner uses it."""
-    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
-    return ThreadedStub(StubPolicyWriter(cfg.seed, faults, cfg.llm.stub_latency_ms))
+def threaded_stub(cfg: ExperimentConfig, slot: int) -> AsyncWriter:
+    """The pure stub, as the in-process runner uses it (whatever the configured backend)."""
+    return ThreadedStub(stub_writer(cfg))
 
 
 async def run_in_memory(
-    cfg: ExperimentConfig, run_id: str, out_dir: Path, writer: WriterFactory = stub_writer
+    cfg: ExperimentConfig, run_id: str, out_dir: Path, writer: WriterFactory = threaded_stub
 ) -> dict[str, Any]:
     hub = MemoryHub()
     buses: list[MemoryBus] = []
@@ -43,7 +41,7 @@ async def run_in_memory(
     board = BoardService(bus(), run_id, cfg)
     metrics = MetricsService(bus(), run_id, cfg, out_dir)
     robots = [
-        RobotService(bus(), run_id, cfg, i, writer(cfg, i), tick_writer=make_tick_writer(cfg, i, None))
+        RobotService(bus(), run_id, cfg, i, writer(cfg, i), tick_writer=tick_writer(cfg, i))
         for i in range(len(cfg.robots))
     ]
     tasks: list[asyncio.Task[str]] = [asyncio.create_task(board.run()), asyncio.create_task(metrics.run())]

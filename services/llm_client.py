@@ -27,14 +27,13 @@ from typing import Any
 import httpx
 import orjson
 
+from crossllm.contracts.http import ATTEMPT_HEADER
 from crossllm.shared.config import LlmEndpoint
 from crossllm.shared.llm.writers import LlmRequest, LlmResponse
 from crossllm.shared.policy.prompts import policy_json_schema
 
 log = logging.getLogger(__name__)
 
-ATTEMPT_HEADER = "x-crossllm-attempt"
-"""Request header carrying the attempt number (0 = first try); the stub keys transport faults on it."""
 MAX_DELAY_S = 30.0
 """Cap on one wait between attempts, whether from backoff or from a server's Retry-After."""
 _DETAIL_CHARS = 200

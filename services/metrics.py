@@ -10,9 +10,10 @@ from __future__ import annotations
 import logging
 import sqlite3
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import click
 import orjson
@@ -20,14 +21,15 @@ import orjson
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.services import runtime
-from crossllm.services.bus import Bus
+from crossllm.services.bus import Bus, Dispatch, Handler
 from crossllm.services.run_dir import write_run
 from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.experiment import RunResult
-from crossllm.shared.exports import LLM_CALL_FIELDS
+from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
 from crossllm.shared.metrics.summary import RoundOutcome
 
 log = logging.getLogger("crossllm.metrics")
+Row = TypeVar("Row", m.TickBatch, m.RecordRow, m.LlmCallRow)
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS records (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
@@ -99,13 +101,11 @@ class MetricsStore:
         result = RunResult(cfg, run_id)
         result.records = self._rows("SELECT row FROM records ORDER BY round, slot")
         result.ticks = self._rows("SELECT row FROM ticks ORDER BY round, tick, slot")
-        for call in self._rows("SELECT row FROM llm_calls ORDER BY round, phase, tick, slot"):
+        for wire in self._rows("SELECT row FROM llm_calls ORDER BY round, phase, tick, slot"):
+            call, transcript = split_transcript(wire)
             extra = ("tick",) if "tick" in call else ()
             result.llm_calls.append({k: call[k] for k in (*LLM_CALL_FIELDS, *_LLM_EXTRA, *extra)})
-            transcript = {"robot_id": call["robot_id"], "round": call["round"], "stage": call["stage"]}
-            if "tick" in call:
-                transcript["tick"] = call["tick"]
-            result.transcripts.append(transcript | {"messages": call["messages"], "reply": call["reply"]})
+            result.transcripts.append(transcript)
         result.outcomes = [
             RoundOutcome(r["robot_id"], r["round"], r["success"], r["finish_tick"], r["lower_bound"])
             for r in result.records
@@ -132,43 +132,63 @@ class MetricsService:
         calls = self.expected_calls + store.tick_calls_announced()
         return c["records"] == c["tick_batches"] == self.expected and c["llm_calls"] == calls
 
+    def _slot_of(self, key: str, msg: m.Message) -> int | None:
+        """The roster slot of the robot whose per-robot key `key` is (None: not one of ours)."""
+        try:
+            robot_id = keys.robot_of(key)
+        except ValueError:
+            robot_id = key
+        slot = self.slots.get(robot_id)
+        if slot is None:
+            log.warning("ignored %s from unknown robot %s", type(msg).__name__, robot_id)
+        return slot
+
+    def _row_handler(self, store: MetricsStore, add: Callable[[int, Row], None]) -> Handler[Row, str]:
+        """Store a robot's row; when that completes the run, write the exports ("done")."""
+
+        async def handle(key: str, row: Row) -> str | None:
+            slot = self._slot_of(key, row)
+            if slot is None:
+                return None
+            add(slot, row)
+            if not self._complete(store):
+                return None
+            result = store.result(self.cfg, self.run_id)
+            self.summary = write_run(self.out_dir, result)
+            done = m.ExportsWritten(
+                out_dir=str(self.out_dir), records=len(result.records), ticks=len(result.ticks),
+                llm_calls=len(result.llm_calls), summary=self.summary,
+            )  # fmt: skip
+            await self.bus.publish(keys.metrics_done(self.run_id), done)
+            return "done"
+
+        return handle
+
+    @staticmethod
+    async def _on_status(key: str, status: m.RunStatus) -> str | None:
+        return "failed" if status.phase == "failed" else None
+
     async def run(self) -> str:
+        """Ingest until every row is in (exports written: "done") or the run failed ("failed")."""
         rid = self.run_id
         self.out_dir.mkdir(parents=True, exist_ok=True)
         store = MetricsStore(self.db_path or self.out_dir / "metrics.sqlite")
-        telemetry = f"{keys.prefix(rid)}/telemetry"
         inbox = self.bus.subscribe(
-            f"{telemetry}/ticks/*", f"{telemetry}/record/*", f"{telemetry}/llm/*", keys.world_status(rid)
+            keys.telemetry_ticks_all(rid),
+            keys.telemetry_record_all(rid),
+            keys.telemetry_llm_all(rid),
+            keys.world_status(rid),
         )
         token = self.bus.token(keys.alive(rid, "metrics"))
+        dispatch = (
+            Dispatch[str]("metrics")
+            .on(m.RunStatus, self._on_status)
+            .on(m.TickBatch, self._row_handler(store, store.add_ticks))
+            .on(m.RecordRow, self._row_handler(store, store.add_record))
+            .on(m.LlmCallRow, self._row_handler(store, store.add_llm_call))
+        )
         try:
-            async for sample in inbox:
-                msg = sample.message
-                robot_id = sample.key.rsplit("/", 1)[-1]
-                slot = self.slots.get(robot_id)
-                if isinstance(msg, m.RunStatus):
-                    if msg.phase == "failed":
-                        return "failed"
-                    continue
-                if slot is None:
-                    log.warning("ignored %s from unknown robot %s", type(msg).__name__, robot_id)
-                    continue
-                if isinstance(msg, m.TickBatch):
-                    store.add_ticks(slot, msg)
-                elif isinstance(msg, m.RecordRow):
-                    store.add_record(slot, msg)
-                elif isinstance(msg, m.LlmCallRow):
-                    store.add_llm_call(slot, msg)
-                if self._complete(store):
-                    result = store.result(self.cfg, rid)
-                    self.summary = write_run(self.out_dir, result)
-                    done = m.ExportsWritten(
-                        out_dir=str(self.out_dir), records=len(result.records), ticks=len(result.ticks),
-                        llm_calls=len(result.llm_calls), summary=self.summary,
-                    )  # fmt: skip
-                    await self.bus.publish(keys.metrics_done(rid), done)
-                    return "done"
-            return "closed"
+            return await dispatch.run(inbox)
         finally:
             token.close()
             inbox.close()

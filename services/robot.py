@@ -14,29 +14,22 @@ import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import click
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
-from crossllm.services import runtime
-from crossllm.services.bus import Bus, BusError
+from crossllm.services import llm_writers, runtime
+from crossllm.services.bus import Bus, BusError, Dispatch, query_typed
 from crossllm.services.checkpoint import save_checkpoint
-from crossllm.shared.config import ExperimentConfig, LlmEndpoint
-from crossllm.shared.control.controllers import Choice
-from crossllm.shared.exports import llm_call_row, record_row, tick_row
-from crossllm.shared.llm.stub import StubFaults
-from crossllm.shared.llm.writers import (
-    LlmRequest,
-    LlmResponse,
-    PolicyWriter,
-    StubPolicyWriter,
-    budget_refusal,
-    calls_allowed,
-    tokens_of,
-)
+from crossllm.services.llm_writers import AsyncWriter
+from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.control.types import Choice
+from crossllm.shared.exports import record_row, tick_row
+from crossllm.shared.llm.writers import LlmRequest, PolicyWriter
 from crossllm.shared.robot.agent import RobotAgent
+from crossllm.shared.robot.boundary import install_reply, plan_boundary
 from crossllm.shared.wire import (
     action_msg,
     board_of,
@@ -51,58 +44,14 @@ from crossllm.shared.world.rollout import Observation
 log = logging.getLogger("crossllm.robot")
 
 
-class AsyncWriter(Protocol):
-    async def complete(self, request: LlmRequest) -> LlmResponse: ...
-
-
-@dataclass
-class ThreadedStub:
-    """The pure stub behind the async interface (used when no HTTP stub is configured)."""
-
-    stub: StubPolicyWriter
-
-    async def complete(self, request: LlmRequest) -> LlmResponse:
-        return await asyncio.to_thread(self.stub.complete, request)
-
-
-def make_async_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | None) -> AsyncWriter:
-    """The robot's own LLM client: its slot's endpoint, the HTTP stub, or the in-process stub."""
-    from crossllm.services.llm_client import HttpPolicyWriter
-
-    slot = cfg.robots[slot_index]
-    endpoint = cfg.endpoint_for(slot) if cfg.llm.backend == "http" else None
-    if endpoint is None and stub_url:
-        endpoint = LlmEndpoint(base_url=stub_url, response_format="none")
-    if endpoint is not None:
-        return HttpPolicyWriter(endpoint, cfg.seed)
-    faults = StubFaults.parse(cfg.llm.stub_faults) if cfg.llm.stub_faults else StubFaults()
-    return ThreadedStub(StubPolicyWriter(cfg.seed, faults, cfg.llm.stub_latency_ms))
-
-
-def make_tick_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | None) -> PolicyWriter | None:
-    """The blocking writer the per-tick-LLM controller calls (from a worker thread)."""
-    if cfg.controller != "llm_tick":
-        return None
-    from crossllm.services.llm_client import SyncHttpPolicyWriter
-
-    endpoint = cfg.endpoint_for(cfg.robots[slot_index]) if cfg.llm.backend == "http" else None
-    if endpoint is None and stub_url:
-        endpoint = LlmEndpoint(base_url=stub_url, response_format="none")
-    if endpoint is not None:
-        return SyncHttpPolicyWriter(endpoint, cfg.seed)
-    return StubPolicyWriter(cfg.seed, StubFaults.parse(cfg.llm.stub_faults), cfg.llm.stub_latency_ms)
-
-
 async def claim_slot(
     bus: Bus, run_id: str, instance_id: str, pinned: int | None, timeout_s: float = 60.0
 ) -> int:
     deadline = asyncio.get_running_loop().time() + timeout_s
     while True:
-        replies = await bus.query(
-            keys.world_claim(run_id), m.SlotClaim(instance_id=instance_id, slot=pinned), timeout=2.0
-        )
-        for reply in replies:
-            if isinstance(reply, m.SlotAssignment) and reply.instance_id == instance_id:
+        claim = m.SlotClaim(instance_id=instance_id, slot=pinned)
+        for reply in await query_typed(bus, keys.world_claim(run_id), claim, m.SlotAssignment, timeout=2.0):
+            if reply.instance_id == instance_id:
                 if not reply.granted or reply.slot is None:
                     raise BusError(f"slot claim refused: {reply.reason}")
                 return reply.slot
@@ -133,18 +82,19 @@ class RobotService:
     async def _boundary(self, request: LlmRequest, tokens_spent: int) -> None:
         """Write the policy of `request.policy_round`: call the LLM (unless there is none, or the
         token budget is spent), install the sanitized reply, tell the world and metrics."""
-        budget, tokens = self.cfg.llm.token_budget, 0
-        if self.cfg.llm.backend == "none":  # RL-only baseline: no call at all
-            policy, source = self.agent.install_default(), self.agent.policy_source
+        plan = plan_boundary(self.cfg, tokens_spent)
+        if plan.kind == "default":  # RL-only baseline: no call at all
+            policy, source, tokens = self.agent.install_default(), self.agent.policy_source, 0
         else:
-            if calls_allowed(budget, tokens_spent):
+            if plan.refusal is None:
                 response = await self.writer.complete(request)
             else:
-                response = budget_refusal(budget, tokens_spent)
-            install = self.agent.install(request, response)
-            policy, source, tokens = install.policy, install.source, tokens_of(response)
-            row = {**llm_call_row(install), "messages": list(request.messages), "reply": response.text}
-            await self.bus.publish(keys.telemetry_llm(self.run_id, self.robot_id), m.LlmCallRow(**row))
+                response = plan.refusal
+            call = install_reply(self.agent, request, response)
+            policy, source, tokens = call.install.policy, call.install.source, call.tokens
+            await self.bus.publish(
+                keys.telemetry_llm(self.run_id, self.robot_id), m.LlmCallRow(**call.wire_row())
+            )
         ready = m.PolicyReady(
             robot_id=self.robot_id,
             round=request.policy_round,
@@ -179,7 +129,7 @@ class RobotService:
         reply: Choice | None = None
         if step.observation is not None:
             obs = observation_of(step.observation, self.robot_id, step.round, step.tick)
-            if self.cfg.controller == "llm_tick":  # a blocking LLM call per tick: off the loop
+            if self.agent.blocking:  # e.g. an LLM call per tick: off the loop
                 reply = await asyncio.to_thread(self.agent.act, obs)
             else:
                 reply = self.agent.act(obs)
@@ -223,21 +173,32 @@ class RobotService:
         )
         token = self.bus.token(keys.alive(rid, "robot", self.robot_id))
         tokens_spent = 0
+
+        async def on_boundary_start(key: str, start: m.BoundaryStart) -> None:
+            await self._boundary(self.agent.init_request(), start.tokens_spent)
+
+        async def on_round_end(key: str, end: m.RoundEnd) -> None:
+            nonlocal tokens_spent
+            await self._round_end(end)
+            tokens_spent = end.tokens_spent
+
+        async def on_board(key: str, board: m.BoardMsg) -> None:
+            if board.round < self.cfg.rounds:  # the final board refines nothing
+                await self._boundary(self.agent.refine_request(board_of(board)), tokens_spent)
+
+        async def on_status(key: str, status: m.RunStatus) -> str | None:
+            return status.phase if status.phase in ("done", "failed") else None
+
+        dispatch = (  # one sample at a time, in arrival order
+            Dispatch[str](f"robot {self.robot_id}")
+            .on(m.Step, lambda key, step: self._step(step))
+            .on(m.BoundaryStart, on_boundary_start)
+            .on(m.RoundEnd, on_round_end)
+            .on(m.BoardMsg, on_board)
+            .on(m.RunStatus, on_status)
+        )
         try:
-            async for sample in inbox:
-                msg = sample.message
-                if isinstance(msg, m.Step):
-                    await self._step(msg)
-                elif isinstance(msg, m.BoundaryStart):
-                    await self._boundary(self.agent.init_request(), msg.tokens_spent)
-                elif isinstance(msg, m.RoundEnd):
-                    await self._round_end(msg)
-                    tokens_spent = msg.tokens_spent
-                elif isinstance(msg, m.BoardMsg) and msg.round < self.cfg.rounds:
-                    await self._boundary(self.agent.refine_request(board_of(msg)), tokens_spent)
-                elif isinstance(msg, m.RunStatus) and msg.phase in ("done", "failed"):
-                    return msg.phase
-            return "closed"
+            return await dispatch.run(inbox)
         finally:
             token.close()
             inbox.close()
@@ -251,9 +212,9 @@ def serve(
         me = runtime.instance_name()
         cfg, _ = await runtime.fetch_config(bus, run_id, me)
         index = await claim_slot(bus, run_id, me, slot)
-        writer = make_async_writer(cfg, index, stub_url)
-        tick_writer = make_tick_writer(cfg, index, stub_url)
-        service = RobotService(bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick_writer)
+        writer = llm_writers.async_writer(cfg, index, stub_url)
+        tick = llm_writers.tick_writer(cfg, index, stub_url)
+        service = RobotService(bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick)
         log.info(
             "robot %s (slot %d, %s) joined run %s", service.robot_id, index, cfg.robots[index].model, run_id
         )

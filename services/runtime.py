@@ -22,7 +22,7 @@ import click
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
-from crossllm.services.bus import Bus, BusError
+from crossllm.services.bus import Bus, BusError, query_typed
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, ZenohBus
 from crossllm.shared.config import (
     ConfigError,
@@ -73,13 +73,12 @@ async def fetch_config(
     """Ask the world for the resolved configuration until it answers (or `timeout_s` passes)."""
     deadline = asyncio.get_running_loop().time() + timeout_s
     while True:
-        replies = await bus.query(keys.world_config(run_id), m.ConfigQuery(requester=requester), timeout=2.0)
-        for reply in replies:
-            if isinstance(reply, m.ConfigReply):
-                try:
-                    return resolve_config(file_values=reply.config, where="world configuration"), reply.config
-                except ConfigError as exc:
-                    raise BusError(str(exc)) from exc
+        request = m.ConfigQuery(requester=requester)
+        for reply in await query_typed(bus, keys.world_config(run_id), request, m.ConfigReply, timeout=2.0):
+            try:
+                return resolve_config(file_values=reply.config, where="world configuration"), reply.config
+            except ConfigError as exc:
+                raise BusError(str(exc)) from exc
         if asyncio.get_running_loop().time() > deadline:
             raise BusError(f"no world answered {keys.world_config(run_id)} within {timeout_s:.0f} s")
         await asyncio.sleep(0.2)

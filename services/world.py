@@ -15,7 +15,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypeVar
 
 import click
 
@@ -23,7 +23,7 @@ from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.contracts.messages import Message
 from crossllm.services import runtime
-from crossllm.services.bus import Bus, Sample, Subscription
+from crossllm.services.bus import Bus, Subscription, query_handler
 from crossllm.services.run_dir import resolved_config_dict
 from crossllm.shared.config import ConfigError, ExperimentConfig
 from crossllm.shared.policy.schema import Action, Policy
@@ -33,11 +33,15 @@ from crossllm.shared.world.rollout import Rollout
 
 log = logging.getLogger("crossllm.world")
 Phase = Literal["waiting", "running", "done", "failed"]
-LOST = "!lost"  # sentinel key pushed into the world's queues when a participant disappears
+M = TypeVar("M", bound=Message)
 
 
 class RunFailed(RuntimeError):
     """The run cannot go on (a participant vanished or stopped answering)."""
+
+
+class ParticipantLost(RuntimeError):
+    """What the world's subscriptions fail with when a required participant's token goes away."""
 
 
 @dataclass
@@ -73,11 +77,10 @@ class WorldService:
         self.tokens_spent = 0
 
     # -- queries ----------------------------------------------------------------------------
-    async def _on_config(self, key: str, request: Message) -> Message:
+    async def _on_config(self, key: str, request: m.ConfigQuery) -> Message:
         return m.ConfigReply(run_id=self.run_id, config=dict(self.config_doc))
 
-    async def _on_claim(self, key: str, request: Message) -> Message:
-        assert isinstance(request, m.SlotClaim)
+    async def _on_claim(self, key: str, request: m.SlotClaim) -> Message:
         iid = request.instance_id
         if iid in self.claims:
             slot = self.claims[iid]
@@ -122,22 +125,19 @@ class WorldService:
                     continue
                 self.alive.discard(change.key)
                 if self.running and change.key in required:
-                    who = change.key.rsplit("/alive/", 1)[-1]
-                    status = m.RunStatus(phase="failed", message=f"{who} disappeared")
+                    who = keys.alive_of(change.key).who
                     for sub in self._waiting:
-                        sub.queue.put_nowait(Sample(LOST, status))
+                        sub.fail(ParticipantLost(f"{who} disappeared"))
         finally:
             watch.close()
 
-    async def _next(self, sub: Subscription, timeout: float, what: str) -> Sample:
+    async def _next(self, sub: Subscription, model: type[M], timeout: float, what: str) -> M:
         try:
-            sample = await sub.get(timeout)
+            return await sub.receive(model, timeout)
         except TimeoutError:
             raise RunFailed(f"no {what} within {timeout:.0f} s") from None
-        if sample.key == LOST:
-            assert isinstance(sample.message, m.RunStatus)
-            raise RunFailed(f"{sample.message.message} while waiting for {what}")
-        return sample
+        except ParticipantLost as lost:
+            raise RunFailed(f"{lost} while waiting for {what}") from None
 
     async def _status(self, phase: Phase, round_index: int = 0, message: str = "") -> None:
         status = m.RunStatus(phase=phase, round=round_index, message=message)
@@ -147,11 +147,13 @@ class WorldService:
     async def _collect_policies(self, sub: Subscription, round_index: int) -> None:
         waiting = set(self.order)
         while waiting:
-            sample = await self._next(
-                sub, self.timeouts.boundary_s, f"policies for round {round_index} from {sorted(waiting)}"
+            msg = await self._next(
+                sub,
+                m.PolicyReady,
+                self.timeouts.boundary_s,
+                f"policies for round {round_index} from {sorted(waiting)}",
             )
-            msg = sample.message
-            if isinstance(msg, m.PolicyReady) and msg.round == round_index and msg.robot_id in waiting:
+            if msg.round == round_index and msg.robot_id in waiting:
                 self.policies[msg.robot_id] = policy_of(msg.policy)
                 self.tokens_spent += msg.tokens
                 waiting.discard(msg.robot_id)
@@ -192,11 +194,10 @@ class WorldService:
                 m.Step(round=k, tick=tick, observation=obs, previous=pending),
             )
             while True:
-                sample = await self._next(
-                    inbox, self.timeouts.step_s, f"{rid}'s action for round {k} tick {tick}"
+                msg = await self._next(
+                    inbox, m.ActionMsg, self.timeouts.step_s, f"{rid}'s action for round {k} tick {tick}"
                 )
-                msg = sample.message
-                if isinstance(msg, m.ActionMsg) and (msg.round, msg.tick) == (k, tick):
+                if (msg.round, msg.tick) == (k, tick):
                     break
             if obs is None:
                 return  # the terminal transition is acknowledged
@@ -233,11 +234,11 @@ class WorldService:
         """The whole experiment; raises RunFailed with a clear message when it cannot finish."""
         rid = self.run_id
         served = [
-            self.bus.serve(keys.world_config(rid), self._on_config),
-            self.bus.serve(keys.world_claim(rid), self._on_claim),
+            self.bus.serve(keys.world_config(rid), query_handler(m.ConfigQuery, self._on_config)),
+            self.bus.serve(keys.world_claim(rid), query_handler(m.SlotClaim, self._on_claim)),
         ]
         self._actions = {robot: self.bus.subscribe(keys.robot_action(rid, robot)) for robot in self.order}
-        policies = self.bus.subscribe(f"{keys.prefix(rid)}/robot/*/policy")
+        policies = self.bus.subscribe(keys.robot_policy_all(rid))
         boards = self.bus.subscribe(keys.board_round(rid))
         self._waiting = [*self._actions.values(), policies, boards]
         presence = asyncio.create_task(self._watch_presence())
@@ -285,7 +286,7 @@ class WorldService:
     async def _wait_for_participants(self) -> None:
         deadline = asyncio.get_running_loop().time() + self.timeouts.join_s
         while not self._joined.is_set():
-            missing = sorted(k.rsplit("/alive/", 1)[-1] for k in self._required() - self.alive)
+            missing = sorted(keys.alive_of(k).who for k in self._required() - self.alive)
             await self._status("waiting", 0, f"waiting for {', '.join(missing)}")
             if asyncio.get_running_loop().time() > deadline:
                 raise RunFailed(
@@ -296,8 +297,8 @@ class WorldService:
 
     async def _await_board(self, boards: Subscription, k: int) -> None:
         while True:
-            sample = await self._next(boards, self.timeouts.board_s, f"board of round {k}")
-            if isinstance(sample.message, m.BoardMsg) and sample.message.round == k:
+            board = await self._next(boards, m.BoardMsg, self.timeouts.board_s, f"board of round {k}")
+            if board.round == k:
                 return
 
 

@@ -12,18 +12,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from crossllm.shared.config import ExperimentConfig
-from crossllm.shared.exports import llm_call_row, record_row, tick_row
-from crossllm.shared.llm.writers import (
-    LlmRequest,
-    PolicyWriter,
-    budget_refusal,
-    calls_allowed,
-    complete_all,
-    tokens_of,
-)
+from crossllm.shared.exports import record_row, split_transcript, tick_row
+from crossllm.shared.llm.writers import LlmRequest, PolicyWriter, complete_all
 from crossllm.shared.metrics.summary import RoundOutcome, summarize
 from crossllm.shared.robot.agent import RobotAgent
 from crossllm.shared.robot.board import RoundSummary, build_board
+from crossllm.shared.robot.boundary import install_reply, plan_boundary
 from crossllm.shared.world.rollout import Rollout
 
 
@@ -53,30 +47,18 @@ def _boundary(
     writer: PolicyWriter, robots: Sequence[RobotAgent], requests: Sequence[LlmRequest], result: RunResult
 ) -> None:
     """Query the N dedicated LLMs concurrently; each reply is loaded only by its own robot."""
-    cfg = result.config
-    if cfg.llm.backend == "none":
+    plan = plan_boundary(result.config, result.tokens_spent)
+    if plan.kind == "default":
         for robot in robots:
             robot.install_default()
         return
-    if calls_allowed(cfg.llm.token_budget, result.tokens_spent):
-        responses = complete_all(writer, requests)
-    else:
-        responses = [budget_refusal(cfg.llm.token_budget, result.tokens_spent) for _ in requests]
-    result.tokens_spent += sum(tokens_of(r) for r in responses)
-    installs = [
-        robot.install(req, resp) for robot, req, resp in zip(robots, requests, responses, strict=True)
-    ]
-    for install in installs:
-        result.llm_calls.append(llm_call_row(install))
-        result.transcripts.append(
-            {
-                "robot_id": install.request.robot_id,
-                "round": install.request.policy_round,
-                "stage": install.request.stage,
-                "messages": list(install.request.messages),
-                "reply": install.response.text,
-            }
-        )
+    # plan.refusal: the budget is spent, every robot of the boundary is refused (and falls back)
+    responses = complete_all(writer, requests) if plan.refusal is None else [plan.refusal] * len(requests)
+    calls = [install_reply(r, req, resp) for r, req, resp in zip(robots, requests, responses, strict=True)]
+    result.tokens_spent += sum(call.tokens for call in calls)
+    for call in calls:
+        result.llm_calls.append(call.row)
+        result.transcripts.append(call.transcript)
 
 
 def run_rollout(
@@ -102,14 +84,10 @@ def run_rollout(
             transition = rollout.step(robot_id, choice.action, robot.policy)
             learned = robot.learn(transition)
             result.ticks.append(tick_row(result.run_id, transition, choice, learned))
-            for call in robot.drain_tick_calls():
-                keys = ("robot_id", "round", "stage", "tick")
-                transcript = {k: call[k] for k in keys} | {
-                    "messages": call.pop("messages"),
-                    "reply": call.pop("reply"),
-                }
+            for tick_call in robot.drain_tick_calls():
+                row, transcript = split_transcript(tick_call)
+                result.llm_calls.append(row)
                 result.transcripts.append(transcript)
-                result.llm_calls.append(call)
         rollout.advance_tick()
     return rollout
 

@@ -17,7 +17,7 @@ from crossllm.shared.policy.schema import POLICY_FIELDS
 
 if TYPE_CHECKING:
     from crossllm.shared.config import ExperimentConfig
-    from crossllm.shared.control.controllers import Choice, Learned
+    from crossllm.shared.control.types import Choice, LearnOutcome
     from crossllm.shared.robot.agent import PolicyInstall, RobotAgent
     from crossllm.shared.robot.board import RoundSummary
     from crossllm.shared.world.rollout import Transition
@@ -62,7 +62,7 @@ def record_row(cfg: ExperimentConfig, run_id: str, robot: RobotAgent, s: RoundSu
     }
 
 
-def tick_row(run_id: str, t: Transition, choice: Choice, learned: Learned) -> dict[str, Any]:
+def tick_row(run_id: str, t: Transition, choice: Choice, learned: LearnOutcome) -> dict[str, Any]:
     """One executed robot action of ticks.csv; `epsilon` is the value used to select it."""
     b = t.before
     return {
@@ -112,6 +112,21 @@ def llm_call_row(install: PolicyInstall) -> dict[str, Any]:
         "clamped": list(report.clamped) if report else [],
         "defaulted": list(report.defaulted) if report else [],
     }
+
+
+TRANSCRIPT_KEYS: tuple[str, ...] = ("robot_id", "round", "stage", "tick")
+"""What identifies a call in llm_transcripts.jsonl (`tick` only for tick-level calls)."""
+
+
+def split_transcript(row: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """An llm-call row carrying `messages` and `reply` -> (its llm_calls.jsonl line, its
+    llm_transcripts.jsonl line). The call keeps every other key in order; the transcript holds the
+    call's identity (TRANSCRIPT_KEYS present in the row), then the messages and the reply."""
+    call = {k: v for k, v in row.items() if k not in ("messages", "reply")}
+    transcript = {k: row[k] for k in TRANSCRIPT_KEYS if k in row}
+    transcript["messages"] = row["messages"]
+    transcript["reply"] = row["reply"]
+    return call, transcript
 
 
 def csv_cell(value: Any) -> str:

@@ -11,7 +11,7 @@ from dataclasses import asdict
 from typing import Any
 
 from crossllm.contracts import messages as m
-from crossllm.shared.control.controllers import Choice
+from crossllm.shared.control.types import Choice
 from crossllm.shared.policy.schema import Action, Policy, policy_from_dict
 from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
 from crossllm.shared.world.geometry import Pose

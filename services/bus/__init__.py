@@ -2,21 +2,30 @@
 
 Services talk only through a Bus. Bytes become validated contract models once, in the adapter
 (`contracts.registry.decode`); a sample that fails validation is counted, logged and dropped.
+Services route the models by type through `Dispatch` (streams), `Subscription.receive` (one
+awaited type), `query_handler` (queryables) and `query_typed` (replies), never with isinstance
+chains of their own. `Subscription.fail` ends a stream with an error (a participant vanished).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
+import math
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Generic, Protocol, TypeVar, cast
 
 from crossllm.contracts.messages import Message
 
 log = logging.getLogger("crossllm.bus")
 
+M = TypeVar("M", bound=Message)
+R = TypeVar("R")
 QueryHandler = Callable[[str, Message], Awaitable[Message | None]]
+UNEXPECTED_LOG_EVERY_S = 10.0  # at most one warning per this many seconds per dispatcher
 QUEUE_SIZE = 100_000  # per subscription; the lock-step protocol keeps far fewer in flight
 
 
@@ -46,29 +55,174 @@ class BusStats:
     by_key: dict[str, int] = field(default_factory=dict)
 
 
+class Unexpected:
+    """Counts messages of a type nobody handles, and logs them at a bounded rate."""
+
+    def __init__(self, where: str, every_s: float = UNEXPECTED_LOG_EVERY_S) -> None:
+        self.where = where
+        self.every_s = every_s
+        self.count = 0
+        self._logged_at = -math.inf
+
+    def note(self, key: str, message: Message) -> None:
+        self.count += 1
+        now = time.monotonic()
+        if now - self._logged_at >= self.every_s:
+            self._logged_at = now
+            kind = type(message).__name__
+            log.warning("%s: ignored unexpected %s on %s (%d so far)", self.where, kind, key, self.count)
+
+
 class Subscription:
-    """An async stream of validated samples for one key expression pattern."""
+    """An async stream of validated samples for one key expression pattern.
+
+    `fail(exc)` ends the stream with an error, in stream order: the samples that arrived before
+    it are still delivered, then a pending `get()` and every later one raise `exc`; a sample
+    arriving after it is dropped.
+    """
 
     def __init__(
         self, patterns: tuple[str, ...], close: Callable[[], None], maxsize: int = QUEUE_SIZE
     ) -> None:
         self.patterns = patterns
-        self.queue: asyncio.Queue[Sample] = asyncio.Queue(maxsize)
+        self.queue: asyncio.Queue[Sample | None] = asyncio.Queue(maxsize)  # None: the failure
         self._close = close
+        self._failure: BaseException | None = None
+        self.unexpected = Unexpected(f"subscription {', '.join(patterns)}")
+
+    def offer(self, sample: Sample) -> bool:
+        """Queue a sample from the bus; False when the queue is full (the sample is lost)."""
+        if self._failure is not None:
+            return True  # the stream has ended: nobody will read it
+        try:
+            self.queue.put_nowait(sample)
+        except asyncio.QueueFull:
+            return False
+        return True
 
     async def get(self, timeout: float | None = None) -> Sample:
+        if self._failure is not None and self.queue.empty():
+            raise self._failure.with_traceback(None)
         if timeout is None:
-            return await self.queue.get()
-        return await asyncio.wait_for(self.queue.get(), timeout)
+            sample = await self.queue.get()
+        else:
+            sample = await asyncio.wait_for(self.queue.get(), timeout)
+        if sample is None:
+            assert self._failure is not None, "only fail() queues None"
+            self._mark_end()  # for the next get, or another getter waiting too
+            raise self._failure.with_traceback(None)
+        return sample
+
+    async def receive(self, model: type[M], timeout: float | None = None) -> M:
+        """The next message of type `model` (each wait up to `timeout`); a message of another
+        type is counted in `unexpected`, logged at a bounded rate and skipped."""
+        while True:
+            sample = await self.get(timeout)
+            if isinstance(sample.message, model):
+                return sample.message
+            self.unexpected.note(sample.key, sample.message)
+
+    def fail(self, exc: BaseException) -> None:
+        """End the stream with `exc` after the samples already queued (the first failure wins)."""
+        if self._failure is None:
+            self._failure = exc
+            self._mark_end()
+
+    def _mark_end(self) -> None:
+        # a full queue has no getter waiting; `get` raises once it is drained
+        with contextlib.suppress(asyncio.QueueFull):
+            self.queue.put_nowait(None)
 
     def __aiter__(self) -> Subscription:
         return self
 
     async def __anext__(self) -> Sample:
-        return await self.queue.get()
+        return await self.get()
 
     def close(self) -> None:
         self._close()
+
+
+Handler = Callable[[str, M], Awaitable[R | None]]
+_AnyHandler = Callable[[str, Message], Awaitable[R | None]]
+
+
+class Dispatch(Generic[R]):
+    """A handler table `{message type: async handler(key, message)}` for one stream.
+
+    `await dispatch(sample)` runs the handler of the sample's type (the most derived registered
+    class) and returns what it returns; a sample of a type without a handler is counted in
+    `unexpected` and logged at a bounded rate instead of failing. `run(sub)` handles a
+    subscription's samples one at a time, in arrival order, until a handler returns non-None.
+    """
+
+    def __init__(self, where: str) -> None:
+        self.where = where
+        self._handlers: dict[type, _AnyHandler[R]] = {}
+        self.unexpected = Unexpected(where)
+
+    def on(self, model: type[M], handler: Handler[M, R]) -> Dispatch[R]:
+        """Register `handler` for messages of type `model` (returns self, to chain)."""
+        if model in self._handlers:
+            raise ValueError(f"{self.where}: two handlers for {model.__name__}")
+        # routed by type in `_handler_of`, so the handler only ever sees an `M`
+        self._handlers[model] = cast(_AnyHandler[R], handler)
+        return self
+
+    def _handler_of(self, kind: type) -> _AnyHandler[R] | None:
+        handler = self._handlers.get(kind)
+        if handler is None:
+            handler = next((self._handlers[b] for b in kind.__mro__[1:] if b in self._handlers), None)
+        return handler
+
+    async def __call__(self, sample: Sample) -> R | None:
+        handler = self._handler_of(type(sample.message))
+        if handler is None:
+            self.unexpected.note(sample.key, sample.message)
+            return None
+        return await handler(sample.key, sample.message)
+
+    async def run(self, sub: Subscription) -> R:
+        """Handle every sample of `sub` in order until a handler returns a result (returned)."""
+        while True:
+            result = await self(await sub.get())
+            if result is not None:
+                return result
+
+
+class TypedQuery(Generic[M]):
+    """A queryable handler that only sees requests of type `model`: any other request is counted
+    in `unexpected`, logged at a bounded rate and answered with None (no reply)."""
+
+    def __init__(self, model: type[M], handler: Callable[[str, M], Awaitable[Message | None]]) -> None:
+        self.model = model
+        self.handler = handler
+        self.unexpected = Unexpected(f"queryable of {model.__name__}")
+
+    async def __call__(self, key: str, request: Message) -> Message | None:
+        if not isinstance(request, self.model):
+            self.unexpected.note(key, request)
+            return None
+        return await self.handler(key, request)
+
+
+def query_handler(model: type[M], handler: Callable[[str, M], Awaitable[Message | None]]) -> QueryHandler:
+    """`bus.serve(key, query_handler(m.SlotClaim, self._on_claim))`: a typed query handler."""
+    return TypedQuery(model, handler)
+
+
+_unexpected_replies = Unexpected("query replies")
+
+
+async def query_typed(bus: Bus, key: str, request: Message, reply: type[M], timeout: float = 5.0) -> list[M]:
+    """`bus.query`, keeping the replies of type `reply` (any other is counted and logged)."""
+    out: list[M] = []
+    for message in await bus.query(key, request, timeout):
+        if isinstance(message, reply):
+            out.append(message)
+        else:
+            _unexpected_replies.note(key, message)
+    return out
 
 
 class PresenceWatch:

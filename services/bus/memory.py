@@ -55,9 +55,7 @@ class MemoryHub:
             except InvalidMessage as exc:
                 count_invalid(stats, key, exc)
                 continue
-            try:
-                sub.queue.put_nowait(Sample(key, message))
-            except asyncio.QueueFull:
+            if not sub.offer(Sample(key, message)):
                 stats.overflow += 1
 
     def set_token(self, key: str, delta: int) -> None:

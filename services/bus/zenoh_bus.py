@@ -133,10 +133,8 @@ class ZenohBus:
         """Put arbitrary bytes on a key (tests of the validation edge)."""
         self._publisher(key).put(payload)
 
-    def _enqueue(self, queue: asyncio.Queue[Any], item: Any) -> None:
-        try:
-            queue.put_nowait(item)
-        except asyncio.QueueFull:
+    def _offer(self, sub: Subscription, sample: Sample) -> None:
+        if not sub.offer(sample):
             self.stats.overflow += 1
 
     def subscribe(self, *patterns: str) -> Subscription:
@@ -156,7 +154,7 @@ class ZenohBus:
                 self.loop.call_soon_threadsafe(count_invalid, self.stats, key, exc)
                 return
             if not self.loop.is_closed():
-                self.loop.call_soon_threadsafe(self._enqueue, sub.queue, Sample(key, message))
+                self.loop.call_soon_threadsafe(self._offer, sub, Sample(key, message))
 
         for pattern, handle in zip(patterns, declared, strict=True):
             handle.entity = self.session.declare_subscriber(pattern, on_sample)

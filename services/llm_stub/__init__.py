@@ -4,8 +4,8 @@ stub (`crossllm.shared.llm.stub.stub_reply`), with seeded content and transport 
 `python -m crossllm.services.llm_stub` serves it; settings come from STUB_* environment variables.
 """
 
+from crossllm.contracts.http import ATTEMPT_HEADER
 from crossllm.services.llm_stub.app import (
-    ATTEMPT_HEADER,
     BadRequest,
     ChatRequest,
     create_app,

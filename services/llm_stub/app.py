@@ -21,12 +21,10 @@ from starlette.requests import Request
 from starlette.responses import Response
 from starlette.routing import Route
 
+from crossllm.contracts.http import ATTEMPT_HEADER
 from crossllm.services.llm_stub.settings import StubServerSettings
 from crossllm.services.llm_stub.transport import TransportFault, malformed_variant, pick_transport_fault
 from crossllm.shared.llm.stub import estimate_tokens, stub_reply
-
-ATTEMPT_HEADER = "x-crossllm-attempt"
-"""Request header carrying the client's attempt number (0 = first try)."""
 
 
 class BadRequest(ValueError):

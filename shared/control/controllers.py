@@ -7,56 +7,24 @@ at selection both distance entries hold d_t; the stored next state holds d_{t+1}
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from crossllm.shared.config import ExperimentConfig, RobotSlot
+from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.control.encoding import encode_state, prior_one_hot
 from crossllm.shared.control.rewards import c4_reward, progress_reward
+from crossllm.shared.control.types import Choice, LearnOutcome, RoundStats
 from crossllm.shared.learning.agent import DqnAgent
 from crossllm.shared.learning.spec import LearnerSpec
-from crossllm.shared.llm.writers import PolicyWriter
-from crossllm.shared.policy.schema import ACTIONS, Action, Policy, regional_action
+from crossllm.shared.policy.schema import ACTIONS, Policy, regional_action
 from crossllm.shared.world.rollout import Observation, Transition
-
-
-@dataclass(frozen=True)
-class Choice:
-    """The action to execute, the LLM's regional recommendation, and the epsilon used."""
-
-    action: Action
-    llm_action: Action
-    epsilon: float | None
-
-
-@dataclass(frozen=True)
-class Learned:
-    reward: float | None
-    loss: float | None
-
-
-@dataclass(frozen=True)
-class RoundStats:
-    """DQN round feedback for the board and records.csv; None without a learner."""
-
-    episode_reward: float | None
-    epsilon: float | None
-    mean_loss: float | None
-
-
-class Controller(Protocol):
-    def begin_round(self) -> None: ...
-    def choose(self, policy: Policy, obs: Observation) -> Choice: ...
-    def learn(self, policy: Policy, transition: Transition) -> Learned: ...
-    def round_stats(self) -> RoundStats: ...
-    def state_dict(self) -> Any: ...
-    def load_state_dict(self, state: Any) -> None: ...
 
 
 class RuleController:
     """C3: the current policy's regional action is executed directly; nothing is learned."""
+
+    blocking = False
 
     def begin_round(self) -> None:
         pass
@@ -65,11 +33,14 @@ class RuleController:
         action = regional_action(policy, obs.distance, obs.angle_error)
         return Choice(action, action, None)
 
-    def learn(self, policy: Policy, transition: Transition) -> Learned:
-        return Learned(None, None)
+    def learn(self, policy: Policy, transition: Transition) -> LearnOutcome:
+        return LearnOutcome(None, None)
 
     def round_stats(self) -> RoundStats:
         return RoundStats(None, None, None)
+
+    def drain_tick_calls(self) -> list[dict[str, Any]]:
+        return []
 
     def state_dict(self) -> dict[str, Any]:
         return {}
@@ -80,6 +51,8 @@ class RuleController:
 
 class DqnController:
     """C1/C2 vanilla DQN and C4 policy-conditioned Double DQN, per the learner spec."""
+
+    blocking = False
 
     def __init__(self, cfg: ExperimentConfig, spec: LearnerSpec, rng: np.random.Generator) -> None:
         self.state_dim = spec.state_dim
@@ -103,7 +76,7 @@ class DqnController:
         self._pending = (state, index)
         return Choice(ACTIONS[index], regional_action(policy, d, e), epsilon)
 
-    def learn(self, policy: Policy, transition: Transition) -> Learned:
+    def learn(self, policy: Policy, transition: Transition) -> LearnOutcome:
         if self._pending is None:
             raise RuntimeError("learn() called without a preceding choose()")
         state, index = self._pending
@@ -124,11 +97,14 @@ class DqnController:
         self._episode_reward += reward
         if loss is not None:
             self._losses.append(loss)
-        return Learned(reward, loss)
+        return LearnOutcome(reward, loss)
 
     def round_stats(self) -> RoundStats:
         mean_loss = float(np.mean(self._losses)) if self._losses else None
         return RoundStats(self._episode_reward, self.agent.epsilon, mean_loss)
+
+    def drain_tick_calls(self) -> list[dict[str, Any]]:
+        return []
 
     def state_dict(self) -> Any:
         return self.agent.state_dict()
@@ -148,20 +124,3 @@ def learner_spec(cfg: ExperimentConfig) -> LearnerSpec:
         epsilon_decay=cfg.epsilon_decay,
         backend=cfg.learner_backend,
     )
-
-
-def make_controller(
-    cfg: ExperimentConfig,
-    rng: np.random.Generator,
-    slot: RobotSlot | None = None,
-    tick_writer: PolicyWriter | None = None,
-) -> Controller:
-    if cfg.controller == "rule":
-        return RuleController()
-    if cfg.controller == "llm_tick":
-        from crossllm.shared.control.tick_llm import LlmTickController  # it builds on this module's types
-
-        if slot is None or tick_writer is None:
-            raise ValueError("the llm_tick controller needs its robot's slot and an LLM writer")
-        return LlmTickController(tick_writer, slot.robot_id, slot.model, cfg.goal, cfg.llm.tick_call_cap)
-    return DqnController(cfg, learner_spec(cfg), rng)

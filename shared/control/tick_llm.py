@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-from crossllm.shared.control.controllers import Choice, Learned, RoundStats
+from crossllm.shared.control.types import Choice, LearnOutcome, RoundStats
 from crossllm.shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter, WriterAbort
 from crossllm.shared.policy.parsing import parse_policy_reply
 from crossllm.shared.policy.schema import ACTIONS, Action, Policy, regional_action
@@ -93,6 +93,7 @@ class LlmTickController:
     cap: int
     calls_made: int = 0
     pending: list[TickCall] = field(default_factory=list)
+    blocking = True  # every choose() is an LLM call (not a dataclass field: no annotation)
 
     def begin_round(self) -> None:
         pass
@@ -116,8 +117,8 @@ class LlmTickController:
                                      "none" if action else "rule"))  # fmt: skip
         return Choice(action or rule, rule, None)
 
-    def learn(self, policy: Policy, transition: Transition) -> Learned:
-        return Learned(None, None)
+    def learn(self, policy: Policy, transition: Transition) -> LearnOutcome:
+        return LearnOutcome(None, None)
 
     def round_stats(self) -> RoundStats:
         return RoundStats(None, None, None)
@@ -125,6 +126,14 @@ class LlmTickController:
     def drain(self) -> list[TickCall]:
         calls, self.pending = self.pending, []
         return calls
+
+    def drain_tick_calls(self) -> list[dict[str, Any]]:
+        """The drained calls as llm_calls rows plus their transcript (`messages`, `reply`)."""
+        rows = []
+        for call in self.drain():
+            reply = call.response.text if call.response else None
+            rows.append({**tick_call_row(call), "messages": list(call.request.messages), "reply": reply})
+        return rows
 
     def state_dict(self) -> Any:
         return {"calls_made": self.calls_made}

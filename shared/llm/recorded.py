@@ -17,7 +17,7 @@ from crossllm.shared.llm.writers import LlmRequest, LlmResponse, WriterAbort
 CallKey = tuple[str, int, str, int | None]  # robot_id, round, stage, tick (tick-level calls only)
 
 
-class ReplayMismatch(WriterAbort):
+class RecordingMismatch(WriterAbort):
     """The replayed run asked something the recorded run did not."""
 
 
@@ -31,7 +31,7 @@ class RecordedCall:
 
 
 @dataclass
-class ReplayPolicyWriter:
+class RecordedPolicyWriter:
     """A PolicyWriter answering from a recorded run."""
 
     calls: Mapping[CallKey, RecordedCall]
@@ -40,7 +40,7 @@ class ReplayPolicyWriter:
     @classmethod
     def from_rows(
         cls, transcripts: Iterable[Mapping[str, Any]], llm_calls: Iterable[Mapping[str, Any]]
-    ) -> ReplayPolicyWriter:
+    ) -> RecordedPolicyWriter:
         usage = {(c["robot_id"], int(c["round"]), c["stage"], c.get("tick")): c for c in llm_calls}
         calls: dict[CallKey, RecordedCall] = {}
         for t in transcripts:
@@ -59,7 +59,7 @@ class ReplayPolicyWriter:
         key = (request.robot_id, request.policy_round, request.stage, request.tick)
         recorded = self.calls.get(key)
         if recorded is None:
-            raise ReplayMismatch(f"{key}: the recorded run made no such call")
+            raise RecordingMismatch(f"{key}: the recorded run made no such call")
         if recorded.messages != tuple(request.messages):
             index = next(
                 (
@@ -69,7 +69,7 @@ class ReplayPolicyWriter:
                 ),
                 min(len(recorded.messages), len(request.messages)),
             )
-            raise ReplayMismatch(
+            raise RecordingMismatch(
                 f"{key}: message {index} differs from the recorded prompt (code or config changed?)"
             )
         self.used.add(key)

@@ -14,7 +14,8 @@ from typing import Any, Literal
 import numpy as np
 
 from crossllm.shared.config import ExperimentConfig, RobotSlot
-from crossllm.shared.control.controllers import Choice, Controller, Learned, make_controller
+from crossllm.shared.control.factory import make_controller
+from crossllm.shared.control.types import Choice, Controller, LearnOutcome
 from crossllm.shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter
 from crossllm.shared.policy.parsing import parse_policy_reply
 from crossllm.shared.policy.prompts import init_messages, refine_messages
@@ -189,21 +190,17 @@ class RobotAgent:
         self._actions[choice.action.value] += 1
         return choice
 
-    def learn(self, transition: Transition) -> Learned:
+    def learn(self, transition: Transition) -> LearnOutcome:
         return self.controller.learn(self.policy, transition)
 
-    def drain_tick_calls(self) -> list[dict[str, Any]]:
-        """llm_calls rows of the tick-level calls made since the last drain (llm_tick only)."""
-        if self.cfg.controller != "llm_tick":  # the hot path of every other controller
-            return []
-        from crossllm.shared.control.tick_llm import LlmTickController, tick_call_row
+    @property
+    def blocking(self) -> bool:
+        """Whether act() may block on I/O (a tick-level LLM call): run it off an event loop."""
+        return self.controller.blocking
 
-        assert isinstance(self.controller, LlmTickController)
-        rows = []
-        for call in self.controller.drain():
-            reply = call.response.text if call.response else None
-            rows.append({**tick_call_row(call), "messages": list(call.request.messages), "reply": reply})
-        return rows
+    def drain_tick_calls(self) -> list[dict[str, Any]]:
+        """llm_calls rows (plus `messages`, `reply`) of the tick-level calls since the last drain."""
+        return self.controller.drain_tick_calls()
 
     def end_round(self, outcome: Outcome) -> RoundSummary:
         """Credit z^k, select z^{k+1}, update best-so-far, append to H (paper Algorithm 1)."""

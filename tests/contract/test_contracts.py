@@ -16,8 +16,8 @@ from crossllm.contracts.registry import TOPICS, InvalidMessage, Topic, decode, d
 from crossllm.shared import exports
 from crossllm.shared.policy import schema as policy
 from crossllm.shared.robot import ucb
+from tests.helpers import REPO
 
-REPO = Path(__file__).resolve().parents[2]
 RUN, ROBOT = "run-7.a", "r_1"
 
 
@@ -335,7 +335,9 @@ BUILT: dict[str, str] = {
     "telemetry_progress": keys.telemetry_progress(RUN),
     "metrics_done": keys.metrics_done(RUN),
 }
-NOT_TOPICS = {"check_chunk", "prefix", "alive", "alive_all", "everything", "matches"}
+NOT_TOPICS = {"check_chunk", "prefix", "alive", "alive_all", "everything", "matches", "every_run"}
+NOT_TOPICS |= {name for name in vars(keys) if name.endswith("_all")}  # patterns (tests/contract/test_keys.py)
+NOT_TOPICS |= {"run_of", "robot_of", "alive_of", "Alive"}  # parsers
 
 
 def test_every_key_builder_is_listed_here() -> None:

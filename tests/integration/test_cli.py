@@ -3,19 +3,13 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.helpers import run_cli as crossllm
 
-
-def crossllm(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "crossllm.cli", *args], cwd=REPO, capture_output=True, text=True, timeout=120
-    )
+pytestmark = pytest.mark.slow  # every test runs the CLI in a fresh interpreter
 
 
 @pytest.mark.parametrize(

@@ -13,56 +13,46 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from crossllm.launcher import LaunchFailed, free_port, launch_distributed
-from crossllm.services.bus.zenoh_bus import router_reachable
+from crossllm.launcher import LaunchFailed, launch_distributed
 from crossllm.services.run_dir import write_run
 from crossllm.shared.config import generated_roster, resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.writers import StubPolicyWriter
 
 pytestmark = pytest.mark.slow
-REPO = Path(__file__).resolve().parents[2]
+RunIds = Callable[[str], str]
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "crossllm.services.router", "--listen", endpoint], cwd=REPO
-    )
-    try:
-        deadline = time.monotonic() + 20
-        while not router_reachable(endpoint):
-            assert proc.poll() is None, "router exited"
-            assert time.monotonic() < deadline, "router did not come up"
-            time.sleep(0.1)
-        yield endpoint
-    finally:
-        proc.terminate()
-        proc.wait(10)
+@pytest.fixture
+def router(zenoh_router: str) -> str:
+    """The session's router process (tests/conftest.py)."""
+    return zenoh_router
 
 
-def test_distributed_run_equals_in_process_record_for_record(tmp_path: Path, router: str) -> None:
+def test_distributed_run_equals_in_process_record_for_record(
+    tmp_path: Path, router: str, unique_run_id: RunIds
+) -> None:
+    run_id = unique_run_id("dist-eq")
     cfg = resolve_config("C4", overrides=[("rounds", 4), ("max_ticks", 400), ("seed", 5)])
-    launch_distributed(cfg, "dist-eq", tmp_path / "dist", router, timeout_s=240)
-    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), "dist-eq"))
+    launch_distributed(cfg, run_id, tmp_path / "dist", router, timeout_s=240)
+    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), run_id))
     for name in ("records.csv", "ticks.csv", "summary.json", "config.json"):
         assert (tmp_path / "dist" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
     calls = [json.loads(line) for line in (tmp_path / "dist" / "llm_calls.jsonl").read_text().splitlines()]
     assert len(calls) == 3 * 4 and all(c["http_status"] == 200 for c in calls)  # went over HTTP
-    assert list((tmp_path / "dist" / "checkpoints" / "dist-eq" / "r1").glob("round-0004.ckpt"))
-    assert not _pids_with_env("CROSSLLM_RUN_ID=dist-eq")
+    assert list((tmp_path / "dist" / "checkpoints" / run_id / "r1").glob("round-0004.ckpt"))
+    assert not _pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
 
 
-def test_eight_robots_as_processes(tmp_path: Path, router: str) -> None:
+def test_eight_robots_as_processes(tmp_path: Path, router: str, unique_run_id: RunIds) -> None:
     roster = [slot.model_dump(mode="json") for slot in generated_roster(8)]
     cfg = resolve_config("C4", overrides=[("rounds", 2), ("max_ticks", 300), ("roster", roster)])
-    summary = launch_distributed(cfg, "eight", tmp_path, router, timeout_s=300)
+    summary = launch_distributed(cfg, unique_run_id("eight"), tmp_path, router, timeout_s=300)
     assert summary["records"] == 16
     records = (tmp_path / "records.csv").read_text().splitlines()
     assert len(records) == 1 + 16
@@ -90,14 +80,17 @@ print(json.dumps(seen), flush=True)
 """
 
 
-def test_a_plain_zenoh_client_in_another_process_sees_live_telemetry(tmp_path: Path, router: str) -> None:
+def test_a_plain_zenoh_client_in_another_process_sees_live_telemetry(
+    tmp_path: Path, router: str, unique_run_id: RunIds
+) -> None:
+    run_id = unique_run_id("live")
     proc = subprocess.Popen(
-        [sys.executable, "-c", SUBSCRIBER, "live", router], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", SUBSCRIBER, run_id, router], stdout=subprocess.PIPE, text=True
     )
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == "subscribed"
         cfg = resolve_config("C3", overrides=[("rounds", 3), ("max_ticks", 300)])
-        launch_distributed(cfg, "live", tmp_path, router, timeout_s=240)
+        launch_distributed(cfg, run_id, tmp_path, router, timeout_s=240)
         out, _ = proc.communicate(timeout=60)
     finally:
         proc.kill()
@@ -119,7 +112,10 @@ def _pids_with_env(*pairs: str) -> list[int]:
     return pids
 
 
-def test_a_killed_robot_fails_the_run_clearly_and_leaves_no_orphans(tmp_path: Path, router: str) -> None:
+def test_a_killed_robot_fails_the_run_clearly_and_leaves_no_orphans(
+    tmp_path: Path, router: str, unique_run_id: RunIds
+) -> None:
+    run_id = unique_run_id("killed")
     cfg = resolve_config("C4", overrides=[("rounds", 30), ("max_ticks", 1000)])
     killed: list[int] = []
 
@@ -128,7 +124,7 @@ def test_a_killed_robot_fails_the_run_clearly_and_leaves_no_orphans(tmp_path: Pa
         log = tmp_path / "logs" / "world.log"
         while time.monotonic() < deadline:
             if log.exists() and "round 2 starts" in log.read_text():
-                for pid in _pids_with_env("CROSSLLM_RUN_ID=killed", "ROBOT_SLOT=1"):
+                for pid in _pids_with_env(f"CROSSLLM_RUN_ID={run_id}", "ROBOT_SLOT=1"):
                     os.kill(pid, signal.SIGKILL)
                     killed.append(pid)
                 return
@@ -138,10 +134,10 @@ def test_a_killed_robot_fails_the_run_clearly_and_leaves_no_orphans(tmp_path: Pa
     killer.start()
     started = time.monotonic()
     with pytest.raises(LaunchFailed) as failure:
-        launch_distributed(cfg, "killed", tmp_path, router, timeout_s=240)
+        launch_distributed(cfg, run_id, tmp_path, router, timeout_s=240)
     killer.join(10)
     assert killed, "the robot process was not found"
     assert time.monotonic() - started < 60  # noticed at once, not after a time-out
     assert "exited with code" in str(failure.value)
     assert "robot/r2 disappeared" in (tmp_path / "logs" / "world.log").read_text()
-    assert not _pids_with_env("CROSSLLM_RUN_ID=killed")  # nothing of the run is left running
+    assert not _pids_with_env(f"CROSSLLM_RUN_ID={run_id}")  # nothing of the run is left running

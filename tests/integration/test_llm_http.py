@@ -7,12 +7,10 @@ import asyncio
 import itertools
 import logging
 import os
-import socket
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import httpx
@@ -36,8 +34,8 @@ from crossllm.shared.config import PAPER_MODELS, LlmEndpoint
 from crossllm.shared.llm.stub import StubFaults, estimate_tokens, stub_reply
 from crossllm.shared.llm.writers import LlmRequest, StubPolicyWriter, complete_all
 from crossllm.shared.policy.prompts import init_messages, policy_json_schema
+from tests.helpers import REPO, loopback_port
 
-ROOT = Path(__file__).resolve().parents[2]
 MESSAGES = [
     {"role": "system", "content": "You write robot policies."},
     {"role": "user", "content": "Write the initial policy for round 1 of 30."},
@@ -543,12 +541,14 @@ def live_stub() -> Iterator[Callable[..., Any]]:
     yield start
 
 
+@pytest.mark.slow
 def test_background_server_serves_models_and_health(live_stub: Callable[..., Any]) -> None:
     with live_stub(models=["m1"]) as base_url:
         assert httpx.get(f"{base_url}/models", timeout=5).json()["data"][0]["id"] == "m1"
         assert httpx.get(base_url.removesuffix("/v1") + "/health", timeout=5).json() == {"status": "ok"}
 
 
+@pytest.mark.slow
 async def test_async_and_sync_clients_over_http_with_server_errors(live_stub: Callable[..., Any]) -> None:
     requests = [llm_request(f"r{i}", model) for i, model in enumerate(PAPER_MODELS, start=1)]
     # A seed whose first request fails its first attempt, so retries happen end to end.
@@ -572,6 +572,7 @@ async def test_async_and_sync_clients_over_http_with_server_errors(live_stub: Ca
     assert [r.retries for r in async_responses] == [r.retries for r in sync_responses]  # deterministic
 
 
+@pytest.mark.slow
 def test_client_timeout_against_a_stalling_server(live_stub: Callable[..., Any]) -> None:
     with live_stub(timeout=1.0, timeout_sleep_s=1.0) as base_url:
         config = LlmEndpoint(base_url=base_url, max_retries=1, backoff_s=0.0, timeout_s=0.2)
@@ -582,9 +583,7 @@ def test_client_timeout_against_a_stalling_server(live_stub: Callable[..., Any])
 
 
 def test_unreachable_llm_is_a_failed_call() -> None:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
+    port = loopback_port()
     config = LlmEndpoint(base_url=f"http://127.0.0.1:{port}/v1", max_retries=2, backoff_s=0.0, timeout_s=2.0)
     with SyncHttpPolicyWriter(config, seed=0) as client:
         response = client.complete(llm_request())
@@ -592,14 +591,13 @@ def test_unreachable_llm_is_a_failed_call() -> None:
     assert response.error is not None and response.error.startswith("connection error after 2 retries")
 
 
+@pytest.mark.slow
 def test_python_dash_m_serves_the_stub() -> None:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
+    port = loopback_port()
     env = {**os.environ, "STUB_SEED": "2"}
     process = subprocess.Popen(
         [sys.executable, "-m", "crossllm.services.llm_stub", "--port", str(port)],
-        cwd=ROOT,
+        cwd=REPO,
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,

@@ -16,8 +16,9 @@ from crossllm.contracts import messages as m
 from crossllm.services.board import BoardService
 from crossllm.services.bus.memory import MemoryBus, MemoryHub
 from crossllm.services.in_memory import run_in_memory
+from crossllm.services.llm_writers import ThreadedStub
 from crossllm.services.metrics import MetricsService
-from crossllm.services.robot import RobotService, ThreadedStub
+from crossllm.services.robot import RobotService
 from crossllm.services.run_dir import EXPORT_FILES, write_run
 from crossllm.services.world import RunFailed, WorldService
 from crossllm.shared.config import ExperimentConfig, resolve_config
@@ -177,6 +178,7 @@ def test_robots_over_http_to_the_stub_equal_in_process(tmp_path: Path) -> None:
     assert all(c["http_status"] == 200 and c["retries"] == 0 for c in _calls(tmp_path / "http"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fault", ["http_429", "http_500", "malformed", "timeout"])
 def test_transport_faults_are_retried_and_recorded(tmp_path: Path, fault: str) -> None:
     """Over real HTTP to a stub server on 127.0.0.1 (timeouts need a real socket)."""

@@ -182,6 +182,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[CampaignRes
     yield run_campaign(spec, out, jobs=2, progress=False), out
 
 
+@pytest.mark.slow
 def test_tiny_campaign_runs_every_cell_and_writes_the_reports(tiny: tuple[CampaignResult, Path]) -> None:
     result, out = tiny
     assert result.ok and [c.status for c in result.cells] == ["done"] * 4
@@ -202,6 +203,7 @@ def test_tiny_campaign_runs_every_cell_and_writes_the_reports(tiny: tuple[Campai
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
 
 
+@pytest.mark.slow  # the module fixture `tiny` runs a campaign
 def test_aggregate_matches_a_hand_computation(tiny: tuple[CampaignResult, Path]) -> None:
     _, out = tiny
     aggregate = json.loads((out / "campaign.json").read_text())["aggregate"]
@@ -225,6 +227,7 @@ def test_aggregate_matches_a_hand_computation(tiny: tuple[CampaignResult, Path])
         assert f"| {label} | 2 |" in (out / "campaign.md").read_text()
 
 
+@pytest.mark.slow
 def test_resume_skips_finished_cells_and_reruns_a_broken_one_identically(
     tiny: tuple[CampaignResult, Path], tmp_path: Path
 ) -> None:
@@ -260,6 +263,7 @@ def test_resume_skips_finished_cells_and_reruns_a_broken_one_identically(
     assert completed_summary(out / "C1" / "s0", cfg, "tiny-C1-s0") is None  # other T_max: not done
 
 
+@pytest.mark.slow
 def test_a_failing_cell_is_reported_and_the_others_still_aggregate(tmp_path: Path) -> None:
     spec = CampaignSpec("flaky", ["C4"], [0, 1, 2], overrides=[("rounds", 2), ("max_ticks", 150)])
     result = run_campaign(spec, tmp_path, jobs=2, progress=False, cell_runner=_flaky_runner)

@@ -192,6 +192,7 @@ def test_same_inputs_same_text() -> None:
             assert write(7, model, ctx, faults) == write(7, model, ctx, faults)
 
 
+@pytest.mark.slow  # starts Python processes
 def test_same_text_across_processes() -> None:
     code = (
         "import json, sys\n"

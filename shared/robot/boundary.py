@@ -1,0 +1,66 @@
+"""One round-boundary step of one robot (SPEC sections 2-3), minus the call itself.
+
+At a boundary a robot either installs DEFAULT_POLICY without any call (no LLM: the RL-only
+baseline), "receives" a refusal because the token budget is spent, or calls its LLM; whatever
+came back is then installed and recorded as one llm_calls.jsonl line plus one transcript line.
+The in-process runner (N sync calls at once) and the robot service (one awaited call) both do
+exactly this; they differ only in how they make the call and where the rows go.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.exports import llm_call_row, split_transcript
+from crossllm.shared.llm.writers import LlmRequest, LlmResponse, budget_refusal, calls_allowed, tokens_of
+from crossllm.shared.robot.agent import PolicyInstall, RobotAgent
+
+BoundaryKind = Literal["default", "refuse", "call"]
+
+
+@dataclass(frozen=True)
+class BoundaryPlan:
+    """What a boundary does: `default` (install DEFAULT_POLICY, no call, no row), `refuse` (the
+    budget is spent: install `refusal` as the reply) or `call` (ask the LLM)."""
+
+    kind: BoundaryKind
+    refusal: LlmResponse | None = None  # set exactly when kind is `refuse`
+
+
+def plan_boundary(cfg: ExperimentConfig, tokens_spent: int) -> BoundaryPlan:
+    """The boundary's plan from the LLM backend and the tokens the calls before it spent."""
+    if cfg.llm.backend == "none":
+        return BoundaryPlan("default")
+    budget = cfg.llm.token_budget
+    if calls_allowed(budget, tokens_spent):
+        return BoundaryPlan("call")
+    return BoundaryPlan("refuse", budget_refusal(budget, tokens_spent))
+
+
+@dataclass(frozen=True)
+class BoundaryCall:
+    """One installed boundary reply: the install, its llm_calls.jsonl line and its transcript."""
+
+    install: PolicyInstall
+    row: dict[str, Any]
+    transcript: dict[str, Any]
+
+    @property
+    def tokens(self) -> int:
+        """Prompt + completion tokens the call spent (counted against the budget)."""
+        return tokens_of(self.install.response)
+
+    def wire_row(self) -> dict[str, Any]:
+        """The row with its transcript (`messages`, `reply`), as an LlmCallRow message carries it."""
+        return {**self.row, "messages": self.transcript["messages"], "reply": self.transcript["reply"]}
+
+
+def install_reply(agent: RobotAgent, request: LlmRequest, response: LlmResponse) -> BoundaryCall:
+    """Install `response` (sanitized, or the stage's fallback) as `agent`'s policy and record it."""
+    install = agent.install(request, response)
+    row, transcript = split_transcript(
+        {**llm_call_row(install), "messages": list(request.messages), "reply": response.text}
+    )
+    return BoundaryCall(install, row, transcript)

@@ -1,0 +1,57 @@
+"""Fixtures shared by every test, and the `unit` / `contract` / `integration` markers by folder.
+
+`pytest -m "not slow"` is the quick loop (`make test-fast`); `pytest -m unit` (or contract,
+integration) runs one kind. Plain helpers are in tests/helpers.py.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from crossllm.contracts import keys
+from tests import helpers
+
+TESTS = Path(__file__).resolve().parent
+KINDS = ("unit", "contract", "integration")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        try:
+            kind = item.path.resolve().relative_to(TESTS).parts[0]
+        except ValueError:
+            continue
+        if kind in KINDS:
+            item.add_marker(getattr(pytest.mark, kind))
+
+
+@pytest.fixture(scope="session")
+def repo() -> Path:
+    """The repository's root (the folder of pyproject.toml)."""
+    return helpers.REPO
+
+
+@pytest.fixture(scope="session")
+def zenoh_router() -> Iterator[str]:
+    """One Zenoh router process for the session, on a free loopback port; yields its endpoint."""
+    with helpers.zenoh_router() as endpoint:
+        yield endpoint
+
+
+_run_ids = itertools.count(1)
+
+
+@pytest.fixture
+def unique_run_id() -> Callable[[str], str]:
+    """`unique_run_id("killed")` -> `killed-<pid>-<n>`: a run id no other test or pytest session on
+    this machine uses, so that finding a run's processes by CROSSLLM_RUN_ID finds only ours."""
+
+    def make(base: str) -> str:
+        return keys.check_chunk(f"{base}-{os.getpid()}-{next(_run_ids)}", "run id")
+
+    return make

@@ -1,0 +1,57 @@
+"""Helpers shared by the tests (import them as `from tests.helpers import ...`).
+
+The fixtures built on them are in tests/conftest.py.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+"""The repository's root: pyproject.toml, docker-compose.yml, deploy/, the source folders."""
+
+
+def loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    """`python -m crossllm.cli ARGS` in a fresh interpreter from the repository root, output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "crossllm.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@contextmanager
+def zenoh_router(endpoint: str | None = None, timeout_s: float = 20) -> Iterator[str]:
+    """A Zenoh router as its own process (`python -m crossllm.services.router`) listening on a free
+    loopback port; yields its endpoint once a client can reach it, and stops it afterwards."""
+    from crossllm.services.bus.zenoh_bus import router_reachable
+
+    endpoint = endpoint or f"tcp/127.0.0.1:{loopback_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "crossllm.services.router", "--listen", endpoint], cwd=REPO
+    )
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not router_reachable(endpoint):
+            assert proc.poll() is None, "router exited"
+            assert time.monotonic() < deadline, "router did not come up"
+            time.sleep(0.1)
+        yield endpoint
+    finally:
+        proc.terminate()
+        proc.wait(10)

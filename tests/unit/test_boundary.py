@@ -1,0 +1,175 @@
+"""The round-boundary step (shared/robot/boundary.py), the transcript split and the controller
+protocol, checked against hand-computed rows."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+from crossllm.contracts import messages as m
+from crossllm.shared.config import ExperimentConfig, resolve_config
+from crossllm.shared.control.controllers import DqnController, RuleController
+from crossllm.shared.control.factory import calls_llm_per_tick, make_controller
+from crossllm.shared.control.tick_llm import LlmTickController
+from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
+from crossllm.shared.llm.writers import LlmResponse, StubPolicyWriter
+from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
+from crossllm.shared.robot.agent import RobotAgent
+from crossllm.shared.robot.boundary import BoundaryPlan, install_reply, plan_boundary
+from crossllm.shared.world.geometry import Pose
+from crossllm.shared.world.rollout import Observation
+
+
+def _cfg(preset: str = "C4", **over: Any) -> ExperimentConfig:
+    return resolve_config(preset, overrides=[("rounds", 3), ("max_ticks", 50), *over.items()])
+
+
+# ---- plan_boundary ---------------------------------------------------------------------
+def test_no_llm_installs_the_default_without_a_call() -> None:
+    cfg = _cfg(**{"llm.backend": "none", "llm.token_budget": 10})
+    assert plan_boundary(cfg, 0) == BoundaryPlan("default")
+    assert plan_boundary(cfg, 10**6) == BoundaryPlan("default")  # the budget is irrelevant
+
+
+def test_calls_are_made_while_the_spent_tokens_are_below_the_budget() -> None:
+    assert plan_boundary(_cfg(), 10**9) == BoundaryPlan("call")  # no budget: always call
+    cfg = _cfg(**{"llm.token_budget": 100})
+    assert plan_boundary(cfg, 0) == BoundaryPlan("call")
+    assert plan_boundary(cfg, 99) == BoundaryPlan("call")
+
+
+def test_a_spent_budget_refuses_with_no_reply() -> None:
+    cfg = _cfg(**{"llm.token_budget": 100})
+    plan = plan_boundary(cfg, 100)
+    assert plan.kind == "refuse"
+    assert plan.refusal == LlmResponse(text=None, error="token budget exhausted: 100 of 100 tokens spent")
+    assert plan_boundary(cfg, 250).refusal == LlmResponse(
+        text=None, error="token budget exhausted: 250 of 100 tokens spent"
+    )
+
+
+# ---- install_reply ---------------------------------------------------------------------
+def _refusal() -> LlmResponse:
+    return LlmResponse(text=None, error="token budget exhausted: 100 of 100 tokens spent")
+
+
+def test_refused_init_falls_back_to_the_default_and_records_it() -> None:
+    agent = RobotAgent(_cfg(), 0)
+    request = agent.init_request()
+    call = install_reply(agent, request, _refusal())
+    assert agent.policy == DEFAULT_POLICY and agent.policy_source == "fallback_default"
+    assert call.tokens == 0
+    assert call.row == {
+        "robot_id": "r1",
+        "model": agent.slot.model,
+        "round": 1,
+        "stage": "init",
+        "mode": "",
+        "latency_ms": 0.0,
+        "prompt_tokens": None,
+        "completion_tokens": None,
+        "http_status": None,
+        "retries": 0,
+        "parsed": False,
+        "fallback": "default",
+        "error": "token budget exhausted: 100 of 100 tokens spent",
+        "policy_source": "fallback_default",
+        "clamped": [],
+        "defaulted": [],
+    }
+    assert list(call.row) == [*LLM_CALL_FIELDS, "policy_source", "clamped", "defaulted"]
+    assert call.transcript == {
+        "robot_id": "r1",
+        "round": 1,
+        "stage": "init",
+        "messages": list(request.messages),
+        "reply": None,
+    }
+    assert list(call.transcript) == ["robot_id", "round", "stage", "messages", "reply"]
+
+
+def test_a_valid_reply_is_installed_and_its_tokens_counted() -> None:
+    agent = RobotAgent(_cfg(), 0)
+    reply = {**DEFAULT_POLICY.as_dict(), "step_size": 9.0, "far_aligned": "TURN_ONLY", "mission": "go"}
+    response = LlmResponse(json.dumps(reply), latency_ms=12.5, prompt_tokens=40, completion_tokens=2)
+    call = install_reply(agent, agent.init_request(), response)
+    assert call.tokens == 42
+    assert agent.policy.step_size == 3.0  # clamped to the range's top
+    assert agent.policy.far_aligned is Action.TURN_ONLY
+    assert agent.texts["mission"] == "go" and agent.policy_source == "llm"
+    row = call.row
+    assert (row["parsed"], row["fallback"], row["policy_source"]) == (True, "none", "llm")
+    assert (row["clamped"], row["defaulted"], row["error"]) == (["step_size"], [], None)
+    assert (row["latency_ms"], row["prompt_tokens"], row["completion_tokens"]) == (12.5, 40, 2)
+    assert call.transcript["reply"] == json.dumps(reply)
+
+
+def test_a_failed_refine_keeps_the_previous_policy() -> None:
+    cfg = _cfg()
+    agent = RobotAgent(cfg, 1)
+    install_reply(agent, agent.init_request(), StubPolicyWriter(cfg.seed).complete(agent.init_request()))
+    before = agent.policy
+    agent.begin_round(1)
+    request = agent.refine_request(None)
+    call = install_reply(agent, request, LlmResponse(text="no json here", completion_tokens=3))
+    assert agent.policy == before and agent.policy_source == "fallback_previous"
+    assert (call.row["stage"], call.row["round"], call.row["fallback"]) == ("refine", 2, "previous")
+    assert (call.row["parsed"], call.row["policy_source"], call.tokens) == (False, "fallback_previous", 3)
+    assert call.transcript["reply"] == "no json here"
+
+
+def test_the_wire_row_is_a_valid_message_and_splits_back() -> None:
+    agent = RobotAgent(_cfg(), 0)
+    call = install_reply(agent, agent.init_request(), _refusal())
+    wire = call.wire_row()
+    row = m.LlmCallRow(**wire).model_dump(exclude={"schema_version"})
+    del row["tick"]  # boundary calls carry none, as the metrics service stores them
+    assert split_transcript(row) == (call.row, call.transcript)
+
+
+# ---- split_transcript ------------------------------------------------------------------
+def test_split_keeps_the_order_and_the_tick_of_tick_calls() -> None:
+    row = {"robot_id": "R2", "model": "x", "round": 4, "stage": "tick", "error": None,
+           "messages": [{"role": "user", "content": "hi"}], "reply": "FORWARD", "tick": 17}  # fmt: skip
+    call, transcript = split_transcript(row)
+    assert list(call.items()) == [
+        ("robot_id", "R2"), ("model", "x"), ("round", 4), ("stage", "tick"), ("error", None), ("tick", 17),
+    ]  # fmt: skip
+    assert list(transcript.items()) == [
+        ("robot_id", "R2"), ("round", 4), ("stage", "tick"), ("tick", 17),
+        ("messages", [{"role": "user", "content": "hi"}]), ("reply", "FORWARD"),
+    ]  # fmt: skip
+    assert "messages" in row and "reply" in row  # the input is left alone
+
+
+# ---- the controller protocol -------------------------------------------------------------
+def _obs() -> Observation:
+    return Observation("r1", 1, 0, Pose(0.0, 0.0, 0.0), 20.0, 45.0)
+
+
+def test_every_controller_drains_and_says_whether_it_blocks() -> None:
+    rng = np.random.default_rng(0)
+    rule, dqn = make_controller(_cfg("C3"), rng), make_controller(_cfg("C4"), rng)
+    assert isinstance(rule, RuleController) and isinstance(dqn, DqnController)
+    for controller in (rule, dqn):
+        controller.choose(DEFAULT_POLICY, _obs())
+        assert controller.blocking is False
+        assert controller.drain_tick_calls() == []
+    cfg = _cfg("LLM-per-tick")
+    assert calls_llm_per_tick(cfg) and not calls_llm_per_tick(_cfg("C4"))
+    tick = make_controller(cfg, rng, cfg.robots[0], StubPolicyWriter(cfg.seed))
+    assert isinstance(tick, LlmTickController) and tick.blocking is True
+    tick.choose(DEFAULT_POLICY, _obs())
+    (row,) = tick.drain_tick_calls()
+    assert (row["stage"], row["tick"], row["round"]) == ("tick", 0, 1)
+    assert row["messages"][0]["role"] == "system" and "reply" in row
+    assert tick.drain_tick_calls() == []
+
+
+def test_the_tick_llm_controller_needs_a_writer() -> None:
+    cfg = _cfg("LLM-per-tick")
+    with pytest.raises(ValueError, match="needs its robot's slot and an LLM writer"):
+        make_controller(cfg, np.random.default_rng(0), cfg.robots[0], None)
