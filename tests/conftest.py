@@ -1,7 +1,8 @@
 """Fixtures shared by every test, and the `unit` / `contract` / `integration` markers by folder.
 
 `pytest -m "not slow"` is the quick loop (`make test-fast`); `pytest -m unit` (or contract,
-integration) runs one kind. Plain helpers are in tests/helpers.py.
+integration) runs one kind. Plain helpers (REPO, run_cli, loopback_port, the router) are in
+tests/helpers.py.
 """
 
 from __future__ import annotations
@@ -28,12 +29,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             continue
         if kind in KINDS:
             item.add_marker(getattr(pytest.mark, kind))
-
-
-@pytest.fixture(scope="session")
-def repo() -> Path:
-    """The repository's root (the folder of pyproject.toml)."""
-    return helpers.REPO
 
 
 @pytest.fixture(scope="session")
