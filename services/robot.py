@@ -21,7 +21,7 @@ import click
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.services import llm_writers, runtime
-from crossllm.services.bus import Bus, BusError, Dispatch, query_typed
+from crossllm.services.bus import Bus, BusError, Dispatch, query_until
 from crossllm.services.checkpoint import save_checkpoint
 from crossllm.services.llm_writers import AsyncWriter
 from crossllm.shared.config import ExperimentConfig
@@ -47,17 +47,15 @@ log = logging.getLogger("crossllm.robot")
 async def claim_slot(
     bus: Bus, run_id: str, instance_id: str, pinned: int | None, timeout_s: float = 60.0
 ) -> int:
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while True:
-        claim = m.SlotClaim(instance_id=instance_id, slot=pinned)
-        for reply in await query_typed(bus, keys.world_claim(run_id), claim, m.SlotAssignment, timeout=2.0):
-            if reply.instance_id == instance_id:
-                if not reply.granted or reply.slot is None:
-                    raise BusError(f"slot claim refused: {reply.reason}")
-                return reply.slot
-        if asyncio.get_running_loop().time() > deadline:
-            raise BusError(f"no slot assignment within {timeout_s:.0f} s")
-        await asyncio.sleep(0.2)
+    """Claim a roster slot from the world (the pinned one, or any free one); BusError if refused."""
+    claim = m.SlotClaim(instance_id=instance_id, slot=pinned)
+    reply = await query_until(
+        bus, keys.world_claim(run_id), claim, m.SlotAssignment, timeout_s, "no slot assignment",
+        accept=lambda r: r.instance_id == instance_id,
+    )  # fmt: skip
+    if not reply.granted or reply.slot is None:
+        raise BusError(f"slot claim refused: {reply.reason}")
+    return reply.slot
 
 
 @dataclass

@@ -22,7 +22,7 @@ import click
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
-from crossllm.services.bus import Bus, BusError, query_typed
+from crossllm.services.bus import Bus, BusError, query_until
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, ZenohBus
 from crossllm.shared.config import (
     ConfigError,
@@ -71,17 +71,13 @@ async def fetch_config(
     bus: Bus, run_id: str, requester: str, timeout_s: float = 120.0
 ) -> tuple[ExperimentConfig, dict[str, Any]]:
     """Ask the world for the resolved configuration until it answers (or `timeout_s` passes)."""
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while True:
-        request = m.ConfigQuery(requester=requester)
-        for reply in await query_typed(bus, keys.world_config(run_id), request, m.ConfigReply, timeout=2.0):
-            try:
-                return resolve_config(file_values=reply.config, where="world configuration"), reply.config
-            except ConfigError as exc:
-                raise BusError(str(exc)) from exc
-        if asyncio.get_running_loop().time() > deadline:
-            raise BusError(f"no world answered {keys.world_config(run_id)} within {timeout_s:.0f} s")
-        await asyncio.sleep(0.2)
+    key = keys.world_config(run_id)
+    what = f"no world answered {key}"
+    reply = await query_until(bus, key, m.ConfigQuery(requester=requester), m.ConfigReply, timeout_s, what)
+    try:
+        return resolve_config(file_values=reply.config, where="world configuration"), reply.config
+    except ConfigError as exc:
+        raise BusError(str(exc)) from exc
 
 
 def config_from_flags(

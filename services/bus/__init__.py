@@ -225,6 +225,27 @@ async def query_typed(bus: Bus, key: str, request: Message, reply: type[M], time
     return out
 
 
+async def query_until(
+    bus: Bus,
+    key: str,
+    request: Message,
+    reply: type[M],
+    timeout_s: float,
+    what: str,
+    accept: Callable[[M], bool] = lambda _: True,
+) -> M:
+    """Query `key` until a reply of type `reply` that `accept`s comes back (2 s per try, 0.2 s
+    apart); after `timeout_s` a BusError says "`what` within N s"."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while True:
+        for message in await query_typed(bus, key, request, reply, timeout=2.0):
+            if accept(message):
+                return message
+        if asyncio.get_running_loop().time() > deadline:
+            raise BusError(f"{what} within {timeout_s:.0f} s")
+        await asyncio.sleep(0.2)
+
+
 class PresenceWatch:
     """An async stream of liveliness changes (current tokens are reported first as alive)."""
 

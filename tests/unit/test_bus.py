@@ -9,7 +9,15 @@ import pytest
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
-from crossllm.services.bus import Dispatch, Sample, Subscription, query_handler, query_typed
+from crossllm.services.bus import (
+    BusError,
+    Dispatch,
+    Sample,
+    Subscription,
+    query_handler,
+    query_typed,
+    query_until,
+)
 from crossllm.services.bus.memory import MemoryBus, MemoryHub
 
 RUN = "bus"
@@ -237,3 +245,31 @@ def test_query_typed_returns_the_replies_of_the_model() -> None:
 
     (reply,) = asyncio.run(scenario())
     assert (reply.instance_id, reply.slot, reply.robot_id) == ("me", 1, "r2")
+
+
+def test_query_until_retries_until_an_accepted_reply_and_names_what_it_waited_for() -> None:
+    answers = iter(["other", "other", "me"])  # two replies for someone else, then ours
+
+    async def on_claim(key: str, request: m.SlotClaim) -> m.Message:
+        return m.SlotAssignment(instance_id=next(answers), granted=True, slot=2, robot_id="r3")
+
+    async def scenario() -> m.SlotAssignment:
+        hub = MemoryHub()
+        MemoryBus(hub).serve(keys.world_claim(RUN), query_handler(m.SlotClaim, on_claim))
+        return await query_until(
+            MemoryBus(hub), keys.world_claim(RUN), m.SlotClaim(instance_id="me"), m.SlotAssignment, 10.0,
+            "no slot assignment", accept=lambda r: r.instance_id == "me",
+        )  # fmt: skip
+
+    reply = asyncio.run(scenario())
+    assert (reply.instance_id, reply.slot) == ("me", 2)
+    assert next(answers, None) is None  # exactly three queries were made
+
+    async def nobody() -> m.SlotAssignment:
+        claim = m.SlotClaim(instance_id="me")
+        return await query_until(
+            MemoryBus(MemoryHub()), keys.world_claim(RUN), claim, m.SlotAssignment, 0.0, "no slot assignment"
+        )
+
+    with pytest.raises(BusError, match=r"^no slot assignment within 0 s$"):
+        asyncio.run(nobody())
