@@ -19,8 +19,9 @@ import time
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.launcher import free_port
+from crossllm.processes import Router
 from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.bus.zenoh_bus import ZenohBus, router_reachable
+from crossllm.services.bus.zenoh_bus import ZenohBus
 
 RUN = "bench-bus"
 OBS = m.ObservationMsg(x=1.0, y=2.0, heading=3.0, distance=4.0, angle_error=5.0)
@@ -103,15 +104,9 @@ def main(argv: list[str] | None = None) -> None:
         asyncio.run(_echo_process(args.echo, args.n))
         return
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "crossllm.services.router", "--listen", endpoint])
-    try:
-        while not router_reachable(endpoint):
-            time.sleep(0.1)
+    with Router(endpoint):
         mem = asyncio.run(memory_round_trip(args.n))
         zen = asyncio.run(zenoh_round_trip(endpoint, args.n))
-    finally:
-        router.terminate()
-        router.wait(10)
     print(f"\nPer-tick bus overhead (Step -> ActionMsg round trip, {args.n} ticks, no learning):")
     print(f"  {'bus':<28} {'p50 µs':>8} {'p90 µs':>8}")
     print(f"  {'in-memory (same loop)':<28} {pct(mem, 50):8.0f} {pct(mem, 90):8.0f}")

@@ -23,7 +23,6 @@ import os
 import re
 import shutil
 import signal
-import subprocess
 import sys
 import time
 import traceback
@@ -36,9 +35,9 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Literal
 
-from crossllm.launcher import LaunchFailed, launch_distributed, service_command
-from crossllm.processes import spawn, stop_processes
-from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, router_reachable
+from crossllm.launcher import launch_distributed
+from crossllm.processes import Router
+from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT
 from crossllm.services.llm_writers import roster_writer
 from crossllm.services.run_dir import EXPORT_FILES, resolved_config_dict, write_run
 from crossllm.shared.config import PRESETS, ConfigError, ExperimentConfig, resolve_config
@@ -66,7 +65,6 @@ THREAD_ENV = {
 }
 """One BLAS/OpenMP thread per worker: `jobs` workers already fill the cores."""
 
-ROUTER_START_S = 20.0
 SPAWN_HINT = (
     " (a worker process died; when it happened at start-up, the main script probably lacks the"
     " `if __name__ == '__main__':` guard that spawned workers need, or is not a file)"
@@ -392,41 +390,6 @@ def _thread_env() -> Iterator[None]:
 # ------------------------------------------------------------------------------------------- router
 
 
-class CampaignRouter:
-    """A Zenoh router for the whole campaign, started only if none listens on the endpoint."""
-
-    def __init__(self, endpoint: str, log_path: Path) -> None:
-        self.endpoint = endpoint
-        self.log_path = log_path
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def __enter__(self) -> CampaignRouter:
-        if router_reachable(self.endpoint):
-            return self
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        with self.log_path.open("wb") as log:
-            self.proc = spawn(service_command("router", "--listen", self.endpoint), os.environ, log)
-        deadline = time.monotonic() + ROUTER_START_S
-        while not router_reachable(self.endpoint):
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise LaunchFailed(f"the campaign's Zenoh router on {self.endpoint} did not come up "
-                                   f"(log: {self.log_path})")  # fmt: skip
-            time.sleep(0.1)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def stop(self) -> None:
-        proc, self.proc = self.proc, None
-        if proc is not None:
-            stop_processes([proc], grace_s=10.0)
-
-
-# ----------------------------------------------------------------------------------------- campaign
-
-
 @dataclass
 class CampaignResult:
     spec: CampaignSpec
@@ -538,7 +501,7 @@ def run_campaign(
     interrupted = False
     try:
         if pending:
-            router = CampaignRouter(endpoint, out_dir / "logs" / "router.log") if distributed else None
+            router = Router(endpoint, out_dir / "logs" / "router.log") if distributed else None
             try:
                 if router is not None:
                     router.__enter__()

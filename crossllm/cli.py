@@ -14,7 +14,8 @@ from typing import Any
 import click
 import orjson
 
-from crossllm.launcher import SERVICE_MODULES, LaunchFailed, LocalLlm, launch_distributed
+from crossllm.launcher import LocalLlm, launch_distributed
+from crossllm.processes import SERVICE_MODULES, LaunchFailed
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT
 from crossllm.services.llm_writers import roster_writer
 from crossllm.services.local_model import local_llm_available, local_llm_config_overrides
@@ -373,9 +374,6 @@ def show_config(config: str | None, config_file: Path | None, sets: tuple[str, .
         click.echo(orjson.dumps(data, option=orjson.OPT_INDENT_2).decode())
 
 
-SERVICES = SERVICE_MODULES  # role -> module; compose and Kubernetes run the same via `crossllm serve`
-
-
 @main.command(
     "serve",
     context_settings={"ignore_unknown_options": True, "allow_extra_args": True, "help_option_names": []},
@@ -387,11 +385,11 @@ def serve_cmd(role: str | None, args: tuple[str, ...]) -> None:
     (what docker compose and Kubernetes call; `crossllm serve ROLE --help` lists its flags)."""
     if role is None or role in ("-h", "--help"):
         click.echo(click.get_current_context().get_help())
-        click.echo("\nRoles: " + ", ".join(f"{r} ({mod})" for r, mod in SERVICES.items()))
+        click.echo("\nRoles: " + ", ".join(f"{r} ({mod})" for r, mod in SERVICE_MODULES.items()))
         return
-    if role not in SERVICES:
-        _fail(f"no service {role!r}: choose one of {', '.join(sorted(SERVICES))}")
-    argv = [sys.executable, "-m", SERVICES[role], *args]
+    if role not in SERVICE_MODULES:
+        _fail(f"no service {role!r}: choose one of {', '.join(sorted(SERVICE_MODULES))}")
+    argv = [sys.executable, "-m", SERVICE_MODULES[role], *args]
     os.execv(sys.executable, argv)  # the service replaces this process: signals and exit code are its own
 
 

@@ -11,7 +11,6 @@ import json
 import os
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -20,29 +19,17 @@ from typing import IO, Any
 
 import httpx
 
-from crossllm.processes import STOP_GRACE_S, spawn, stop_processes
+from crossllm.processes import SERVICE_MODULES as SERVICE_MODULES
+from crossllm.processes import (
+    STOP_GRACE_S,
+    LaunchFailed,
+    service_command,
+    spawn,
+    stop_processes,
+)
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, router_reachable
 from crossllm.services.run_dir import resolved_config_dict
 from crossllm.shared.config import ExperimentConfig
-
-SERVICE_MODULES = {  # role -> the module `python -m` runs (as `crossllm serve ROLE` does)
-    "world": "crossllm.services.world",
-    "robot": "crossllm.services.robot",
-    "board": "crossllm.services.board",
-    "metrics": "crossllm.services.metrics",
-    "router": "crossllm.services.router",
-    "llm-stub": "crossllm.services.llm_stub",
-    "local-llm": "crossllm.services.local_llm",
-}
-
-
-def service_command(role: str, *args: str) -> list[str]:
-    """The command line of one service process."""
-    return [sys.executable, "-m", SERVICE_MODULES[role], *args]
-
-
-class LaunchFailed(RuntimeError):
-    """A service exited with an error or the run did not finish in time."""
 
 
 def free_port() -> int:

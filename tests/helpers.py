@@ -8,7 +8,6 @@ from __future__ import annotations
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -37,21 +36,11 @@ def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str
 
 @contextmanager
 def zenoh_router(endpoint: str | None = None, timeout_s: float = 20) -> Iterator[str]:
-    """A Zenoh router as its own process (`python -m crossllm.services.router`) listening on a free
-    loopback port; yields its endpoint once a client can reach it, and stops it afterwards."""
-    from crossllm.services.bus.zenoh_bus import router_reachable
+    """A Zenoh router as its own process (`python -m crossllm.services.router`, started by the tool's
+    `Router`) listening on a free loopback port; yields its endpoint once a client can reach it, and
+    stops it afterwards."""
+    from crossllm.processes import Router
 
     endpoint = endpoint or f"tcp/127.0.0.1:{loopback_port()}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "crossllm.services.router", "--listen", endpoint], cwd=REPO
-    )
-    try:
-        deadline = time.monotonic() + timeout_s
-        while not router_reachable(endpoint):
-            assert proc.poll() is None, "router exited"
-            assert time.monotonic() < deadline, "router did not come up"
-            time.sleep(0.1)
+    with Router(endpoint, start_timeout_s=timeout_s):
         yield endpoint
-    finally:
-        proc.terminate()
-        proc.wait(10)
