@@ -17,9 +17,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-import httpx
-
-from crossllm.processes import SERVICE_MODULES as SERVICE_MODULES
 from crossllm.processes import (
     STOP_GRACE_S,
     LaunchFailed,
@@ -28,6 +25,7 @@ from crossllm.processes import (
     stop_processes,
 )
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, router_reachable
+from crossllm.services.local_model import LocalLlmUnavailable, wait_healthy
 from crossllm.services.run_dir import resolved_config_dict
 from crossllm.shared.config import ExperimentConfig
 
@@ -190,20 +188,15 @@ class LocalLlm:
         with self.log_path.open("wb") as log:
             self._proc = spawn(service_command("local-llm"), env, log)
         address = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + self.startup_timeout_s
-        while not _healthy(address + "/health"):
-            if self._proc.poll() is not None:
-                self.stop()
-                raise LaunchFailed(
-                    f"the local LLM exited with code {self._proc.returncode}: {tail(self.log_path)}"
-                )
-            if time.monotonic() > deadline:
-                self.stop()
-                raise LaunchFailed(
-                    f"the local LLM on {address} did not answer /health within "
-                    f"{self.startup_timeout_s:.0f} s (log: {self.log_path})"
-                )
-            time.sleep(0.2)
+        proc = self._proc
+        try:
+            wait_healthy(address, self.startup_timeout_s, running=lambda: proc.poll() is None)
+        except LocalLlmUnavailable as exc:
+            code = proc.poll()  # before the stop ladder: did it exit by itself?
+            self.stop()
+            if code is not None:
+                raise LaunchFailed(f"the local LLM exited with code {code}: {tail(self.log_path)}") from None
+            raise LaunchFailed(f"{exc} (log: {self.log_path})") from None
         self.base_url = address + "/v1"
         return self
 
@@ -213,10 +206,3 @@ class LocalLlm:
     def stop(self) -> None:
         if self._proc is not None:
             stop_processes([self._proc])
-
-
-def _healthy(url: str) -> bool:
-    try:
-        return httpx.get(url, timeout=2.0).status_code == 200
-    except httpx.HTTPError:
-        return False

@@ -33,7 +33,6 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-import httpx
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -43,6 +42,7 @@ from crossllm.services.local_model import (
     LocalLlmUnavailable,
     find_model,
     local_endpoint,
+    wait_healthy,
 )
 
 log = logging.getLogger("crossllm.local_llm")
@@ -171,7 +171,7 @@ class LocalLlmServer:
             raise LocalLlmUnavailable(f"llama.cpp server did not start with {model.name}: {exc}") from exc
         address = str(self._server.listening_address).rstrip("/")
         try:
-            self._wait_healthy(address)
+            wait_healthy(address, self.settings.startup_timeout_s)
         except BaseException:
             self._server = None  # the destructor stops llama.cpp's threads
             raise
@@ -182,25 +182,6 @@ class LocalLlmServer:
             self.settings.n_ctx, time.perf_counter() - started,
         )  # fmt: skip
         return self
-
-    def _wait_healthy(self, address: str) -> None:
-        url = address.replace("://0.0.0.0:", "://127.0.0.1:") + "/health"
-        deadline = time.monotonic() + self.settings.startup_timeout_s
-        last = "no answer"
-        while True:
-            try:
-                response = httpx.get(url, timeout=2.0)
-                if response.status_code == 200:
-                    return
-                last = f"HTTP {response.status_code}"
-            except httpx.HTTPError as exc:
-                last = type(exc).__name__
-            if time.monotonic() > deadline:
-                raise LocalLlmUnavailable(
-                    f"local LLM server at {address} not healthy within "
-                    f"{self.settings.startup_timeout_s:g} s (last: {last})"
-                )
-            time.sleep(0.1)
 
     def stop(self) -> None:
         """Stop the server (llama.cpp's destructor finishes its loop and frees the model)."""

@@ -16,7 +16,8 @@ from typing import Any
 
 import pytest
 
-from crossllm.launcher import SERVICE_MODULES, Launcher, ServiceSpec, topology
+from crossllm.launcher import Launcher, ServiceSpec, topology
+from crossllm.processes import SERVICE_MODULES
 from crossllm.shared.config import ExperimentConfig, load_config_file, paper_roster, resolve_config
 from tests.helpers import REPO
 

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -33,6 +36,7 @@ from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.writers import LlmRequest
 from crossllm.shared.policy.prompts import policy_json_schema
 from crossllm.shared.policy.schema import NUMERIC_FIELDS, POLICY_RANGES
+from tests.helpers import REPO
 
 URL = "http://127.0.0.1:5999/v1"
 
@@ -194,6 +198,26 @@ def test_server_starts_on_a_free_loopback_port_and_stops() -> None:
         httpx.get(address + "/health", timeout=2)
     with LocalLlmServer() as again:  # a second server in the same process
         assert httpx.get(again.address + "/health", timeout=5).status_code == 200
+
+
+@needs_local_llm
+@pytest.mark.slow
+def test_cli_local_llm_that_cannot_start_fails_fast_with_its_reason(tmp_path: Path) -> None:
+    """`crossllm run --llm local` starts the local-llm service as a child; when that child exits
+    (here: a model file that does not exist) the run fails at once with the child's own reason."""
+    env = {**os.environ, "LOCAL_LLM_MODEL_PATH": str(tmp_path / "missing.gguf")}
+    started = time.monotonic()
+    done = subprocess.run(
+        [sys.executable, "-m", "crossllm.cli", "run", "--llm", "local", "--rounds", "1", "--in-process",
+         "--out", str(tmp_path / "run")],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert "the local LLM exited with code 1" in done.stderr
+    assert "missing.gguf does not exist" in done.stderr
+    assert time.monotonic() - started < 60  # it did not wait out the 180 s health deadline
+    assert (tmp_path / "run" / "logs" / "local-llm.log").is_file()
+    assert not (tmp_path / "run" / "records.csv").exists()
 
 
 SMOKE_ROBOTS = 2

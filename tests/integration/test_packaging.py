@@ -7,6 +7,7 @@ so that a user's own `shared` or `services` package is never shadowed.
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -21,10 +22,18 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The wheel, built from a copy of what the Dockerfile copies (a build inside the checkout
+    would leave build/ behind, and a stale build/lib would leak removed modules into the wheel)."""
+    src = tmp_path_factory.mktemp("src")
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(REPO / name, src / name)
+    for name in ("crossllm", "contracts", "shared", "services"):
+        ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+        shutil.copytree(REPO / name, src / name, symlinks=True, ignore=ignore)
     out = tmp_path_factory.mktemp("wheel")
     subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out),
-         str(REPO)],
+         str(src)],
         check=True, capture_output=True, timeout=300,
     )  # fmt: skip
     (path,) = out.glob("crossllm-*.whl")
