@@ -184,7 +184,9 @@ def run(
             summaries[cfg.config] = write_run(target, result)
         else:
             try:
-                summaries[cfg.config] = launch_distributed(cfg, rid, target, endpoint)
+                summaries[cfg.config] = launch_distributed(
+                    cfg, rid, target, endpoint, notify=lambda line: click.echo(f"crossllm: {line}", err=True)
+                )
             except LaunchFailed as exc:
                 click.echo(f"crossllm: {cfg.config} failed: {exc}", err=True)
                 sys.exit(1)

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -26,7 +27,7 @@ from crossllm.processes import (
 )
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, router_reachable
 from crossllm.services.local_model import LocalLlmUnavailable, wait_healthy
-from crossllm.services.run_dir import resolved_config_dict
+from crossllm.services.run_dir import EXPORT_FILES, STORE_FILES, resolved_config_dict
 from crossllm.shared.config import ExperimentConfig
 
 
@@ -137,9 +138,35 @@ def tail(path: Path, lines: int = 5) -> str:
         return "(no log)"
 
 
+def clear_previous_run(out_dir: Path) -> list[str]:
+    """Remove what an earlier run left in `out_dir` that the new one would otherwise read or leave
+    behind as if it were its own: the metrics store (whose rows would count as this run's), the
+    exports and the checkpoints. Logs are overwritten service by service. Returns what was removed."""
+    removed = []
+    for name in (*EXPORT_FILES, *STORE_FILES, "checkpoints"):
+        path = out_dir / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+        else:
+            continue
+        removed.append(name)
+    return removed
+
+
 def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoint: str = DEFAULT_ENDPOINT,
-                       timeout_s: float = 3600.0) -> dict[str, Any]:  # fmt: skip
-    """Run one configuration as processes; returns the summary the metrics service wrote."""
+                       timeout_s: float = 3600.0, notify: Callable[[str], None] = lambda _: None,
+                       ) -> dict[str, Any]:  # fmt: skip
+    """Run one configuration as processes; returns the summary the metrics service wrote.
+
+    A run directory belongs to one run: an earlier run's outputs in `out_dir` are replaced (and
+    `notify` says so), never mixed into this one."""
+    removed = clear_previous_run(out_dir)
+    if removed:
+        finished = "summary.json" in removed
+        what = "a finished run" if finished else "an unfinished run"
+        notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
     out_dir.mkdir(parents=True, exist_ok=True)
     launcher = Launcher(out_dir, endpoint)
     config_file = out_dir / "logs" / "world-config.json"

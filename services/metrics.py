@@ -22,7 +22,7 @@ from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.services import runtime
 from crossllm.services.bus import Bus, Dispatch, Handler
-from crossllm.services.run_dir import write_run
+from crossllm.services.run_dir import STORE_FILE, write_run
 from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.experiment import RunResult
 from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
@@ -172,7 +172,7 @@ class MetricsService:
         """Ingest until every row is in (exports written: "done") or the run failed ("failed")."""
         rid = self.run_id
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        store = MetricsStore(self.db_path or self.out_dir / "metrics.sqlite")
+        store = MetricsStore(self.db_path or self.out_dir / STORE_FILE)
         inbox = self.bus.subscribe(
             keys.telemetry_ticks_all(rid),
             keys.telemetry_record_all(rid),

@@ -18,6 +18,9 @@ EXPORT_FILES = (
     "summary.json",
     "config.json",
 )
+STORE_FILE = "metrics.sqlite"
+"""The metrics service's SQLite store of the run's rows, in the run directory."""
+STORE_FILES = (STORE_FILE, f"{STORE_FILE}-journal", f"{STORE_FILE}-wal", f"{STORE_FILE}-shm")
 
 
 def resolved_config_dict(cfg: ExperimentConfig, run_id: str | None = None) -> dict[str, Any]:

@@ -49,6 +49,28 @@ def test_distributed_run_equals_in_process_record_for_record(
     assert not _pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
 
 
+def test_the_same_run_twice_into_one_directory_replaces_the_first(
+    tmp_path: Path, router: str, unique_run_id: RunIds
+) -> None:
+    """`make run` twice: the second run must not count the first run's stored rows as its own."""
+    run_id = unique_run_id("twice")  # the same run id both times, as `make run` uses
+    cfg = resolve_config("C4", overrides=[("rounds", 2), ("max_ticks", 200), ("seed", 3)])
+    out = tmp_path / "run"
+    first = launch_distributed(cfg, run_id, out, router, timeout_s=240)
+    records = (out / "records.csv").read_bytes()
+    ticks = (out / "ticks.csv").read_bytes()
+    (out / "checkpoints" / "stale.ckpt").write_bytes(b"from an earlier run")
+    notices: list[str] = []
+    second = launch_distributed(cfg, run_id, out, router, timeout_s=240, notify=notices.append)
+    assert second == first
+    assert (out / "records.csv").read_bytes() == records and (out / "ticks.csv").read_bytes() == ticks
+    assert not (out / "checkpoints" / "stale.ckpt").exists()
+    (notice,) = notices
+    assert notice.startswith(f"{out} held a finished run: replaced (")
+    assert "metrics.sqlite" in notice and "summary.json" in notice and "checkpoints" in notice
+    assert not _pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
+
+
 def test_eight_robots_as_processes(tmp_path: Path, router: str, unique_run_id: RunIds) -> None:
     roster = [slot.model_dump(mode="json") for slot in generated_roster(8)]
     cfg = resolve_config("C4", overrides=[("rounds", 2), ("max_ticks", 300), ("roster", roster)])
