@@ -387,8 +387,10 @@ def serve_cmd(role: str | None, args: tuple[str, ...]) -> None:
     (what docker compose and Kubernetes call; `crossllm serve ROLE --help` lists its flags)."""
     if role is None or role in ("-h", "--help"):
         click.echo(click.get_current_context().get_help())
-        click.echo("\nRoles: " + ", ".join(f"{r} ({mod})" for r, mod in SERVICE_MODULES.items()))
-        return
+        click.echo(
+            "\nRoles:\n" + "\n".join(f"  {r:<10} python -m {mod}" for r, mod in SERVICE_MODULES.items())
+        )
+        sys.exit(0 if role else 2)  # no role at all is a usage error
     if role not in SERVICE_MODULES:
         _fail(f"no service {role!r}: choose one of {', '.join(sorted(SERVICE_MODULES))}")
     argv = [sys.executable, "-m", SERVICE_MODULES[role], *args]

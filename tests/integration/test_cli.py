@@ -76,3 +76,20 @@ def test_presets_lists_every_preset() -> None:
     result = crossllm("presets")
     names = [line.split(":")[0] for line in result.stdout.splitlines()]
     assert {"C1", "C2", "C3", "C4", "RL-only", "LLM-per-tick", "C4-no-board"} <= set(names)
+
+
+def test_serve_runs_the_module_of_each_role() -> None:
+    listing = crossllm("serve", "--help")
+    assert listing.returncode == 0
+    for role, module in [("world", "crossllm.services.world"), ("llm-stub", "crossllm.services.llm_stub")]:
+        assert f"{role}" in listing.stdout and f"python -m {module}" in listing.stdout
+    board = crossllm("serve", "board", "--help")  # the service's own flags, from its own module
+    assert board.returncode == 0
+    assert "Usage: python -m crossllm.services.board" in board.stdout and "CROSSLLM_RUN_ID" in board.stdout
+    missing = crossllm("serve")
+    assert missing.returncode == 2 and "Roles:" in missing.stdout
+    unknown = crossllm("serve", "warp-core")
+    assert unknown.returncode == 2
+    assert "no service 'warp-core': choose one of board, llm-stub, local-llm" in unknown.stderr
+    no_run_id = crossllm("serve", "metrics", "--out", "/tmp/unused")
+    assert no_run_id.returncode == 2 and "--run-id" in no_run_id.stderr
