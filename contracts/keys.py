@@ -54,6 +54,16 @@ def world_round_end(run_id: str) -> str:
     return f"{prefix(run_id)}/world/round_end"
 
 
+def world_restore(run_id: str) -> str:
+    """The world's restore point: robots load the latest checkpoint not past it (world restart, resume)."""
+    return f"{prefix(run_id)}/world/restore"
+
+
+def world_stop(run_id: str) -> str:
+    """Queryable: stop the run cleanly at the next round commit (`crossllm stop`, Ctrl-C)."""
+    return f"{prefix(run_id)}/world/stop"
+
+
 # -- per robot -----------------------------------------------------------------------------
 def robot_step(run_id: str, robot_id: str) -> str:
     return f"{prefix(run_id)}/robot/{check_chunk(robot_id, 'robot id')}/step"
@@ -65,6 +75,14 @@ def robot_action(run_id: str, robot_id: str) -> str:
 
 def robot_policy(run_id: str, robot_id: str) -> str:
     return f"{prefix(run_id)}/robot/{check_chunk(robot_id, 'robot id')}/policy"
+
+
+def robot_joined(run_id: str, robot_id: str) -> str:
+    return f"{prefix(run_id)}/robot/{check_chunk(robot_id, 'robot id')}/joined"
+
+
+def robot_joined_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/robot/{ANY}/joined"
 
 
 def robot_step_all(run_id: str) -> str:
@@ -128,6 +146,30 @@ def telemetry_progress(run_id: str) -> str:
 
 def metrics_done(run_id: str) -> str:
     return f"{prefix(run_id)}/metrics/done"
+
+
+def metrics_ack(run_id: str, robot_id: str) -> str:
+    """Metrics acknowledges a robot's rows once they are committed to its store."""
+    return f"{prefix(run_id)}/metrics/ack/{check_chunk(robot_id, 'robot id')}"
+
+
+def metrics_ack_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/metrics/ack/{ANY}"
+
+
+def metrics_committed(run_id: str) -> str:
+    """Round k committed: metrics holds every row of rounds 1..k."""
+    return f"{prefix(run_id)}/metrics/committed"
+
+
+def metrics_state(run_id: str) -> str:
+    """Queryable: the last committed round, what is missing, whether the exports are written."""
+    return f"{prefix(run_id)}/metrics/state"
+
+
+def metrics_summaries(run_id: str) -> str:
+    """Queryable: the stored round summaries (the board rebuilds its history from them)."""
+    return f"{prefix(run_id)}/metrics/summaries"
 
 
 # -- presence ------------------------------------------------------------------------------

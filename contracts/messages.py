@@ -71,23 +71,65 @@ class SlotAssignment(Message):
     robot_id: str | None = None
     reason: str = ""
     """Why a claim was refused (slot taken, out of range, roster full)."""
+    restore: Restore | None = None
+    """The checkpoint the robot restores before it joins (None: start fresh)."""
+
+
+Stage = Literal["fresh", "policy", "round"]
 
 
 class RunStatus(Message):
-    """The world's phase, for people and for the launcher."""
+    """The world's phase, for people and for the launcher (`stopped`: on request, at a commit;
+    resumable with `crossllm run --resume`)."""
 
-    phase: Literal["waiting", "running", "done", "failed"]
+    phase: Literal["waiting", "running", "done", "failed", "stopped"]
     round: int = 0
     message: str = ""
 
 
 class BoundaryStart(Message):
-    """Round-level boundary before round 1: every robot makes its initialisation call."""
+    """A boundary writing the policy of `policy_round`: round 1's starts every robot's
+    initialisation call; the world repeats it while it waits, and a robot that already
+    installed that policy answers again with its PolicyReady (idempotent)."""
 
     policy_round: int = Field(ge=1)
-    stage: Literal["init"] = "init"
+    stage: Literal["init", "refine"] = "init"
     tokens_spent: int = Field(default=0, ge=0)
     """LLM tokens spent by every call so far (against `llm.token_budget`)."""
+
+
+class Restore(Message):
+    """The world's restore point: every robot loads its latest checkpoint not past
+    (`stage`, `round`) in the order fresh < policy-1 < round-1 < policy-2 < ... and drops
+    anything newer (the rounds after it are replayed exactly)."""
+
+    stage: Literal["policy", "round"]
+    round: int = Field(ge=1)
+    epoch: int = Field(ge=0)
+    """Increases with every world start; a robot applies each epoch once."""
+
+
+class RobotJoined(Message):
+    """A robot process (re)joined: the checkpoint stage it restored, so the world replays what
+    it lost (a robot restored to `policy` k mid-round k runs round k again)."""
+
+    robot_id: str
+    instance_id: str
+    stage: Stage
+    round: int = Field(ge=0)
+    """The round of the stage (0 with `fresh`)."""
+
+
+class StopRequest(Message):
+    """Ask the world to stop the run cleanly at the next round commit."""
+
+    requester: str
+    reason: str = ""
+
+
+class StopReply(Message):
+    accepted: bool
+    message: str
 
 
 class ObservationMsg(Message):
@@ -341,6 +383,46 @@ class TickProgress(Message):
     round: int
     tick: int
     robots: list[RobotProgress]
+
+
+# -- delivery ------------------------------------------------------------------------------
+class RowsAck(Message):
+    """Metrics committed these rows of `robot_id` (ids from `contracts.rows.row_id`): the
+    robot stops re-sending them."""
+
+    robot_id: str
+    ids: list[str]
+
+
+class RoundCommitted(Message):
+    """Metrics holds every row of rounds 1..`round`."""
+
+    round: int = Field(ge=0)
+
+
+class MetricsStateQuery(Message):
+    requester: str
+
+
+class MetricsState(Message):
+    """Where the metrics store stands: the world's commit check and its recovery point."""
+
+    run_id: str
+    committed: int = Field(ge=0)
+    """The last round r such that rounds 1..r are complete in the store."""
+    tokens_through_committed: int = Field(ge=0)
+    """Tokens of the boundary calls producing policies 1..committed (the world's budget count)."""
+    missing: list[str]
+    """What round committed+1 still lacks, e.g. `r2: ticks, record` (empty once complete)."""
+    exports_written: bool
+
+
+class SummariesQuery(Message):
+    requester: str
+
+
+class SummariesReply(Message):
+    summaries: list[RoundSummaryMsg]
 
 
 class ExportsWritten(Message):
