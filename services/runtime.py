@@ -3,7 +3,7 @@
 A service's entry point parses its flags (each also read from an environment variable, as compose
 and Kubernetes set them), connects to Zenoh, runs the service until the experiment is over, closes
 the session on every exit path and exits with a code: 0 = done, 1 = failed, 2 = bad arguments or
-configuration, 130 = interrupted.
+configuration, 3 = stopped on request at a round commit (resumable), 130 = interrupted.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from crossllm.shared.config import (
 
 log = logging.getLogger("crossllm.serve")
 
-EXIT_DONE, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_DONE, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 def setup_logging(level: str = "INFO") -> None:
@@ -63,6 +63,9 @@ def finished(service: str, run_id: str, phase: str) -> int:
     if phase == "done":
         log.info("%s of run %s finished", service, run_id)
         return EXIT_DONE
+    if phase == "stopped":
+        log.info("%s of run %s stopped on request (resumable)", service, run_id)
+        return EXIT_STOPPED
     log.error("%s of run %s stopped: the run is %s", service, run_id, phase)
     return EXIT_FAILED
 
