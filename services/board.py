@@ -1,6 +1,8 @@
 """The board service: collects the robots' round summaries and publishes B^k once all are in.
 
-It keeps every board of the run and answers `board/history` queries by round.
+It keeps every board of the run and answers `board/history` queries by round. Summaries are rows
+the metrics service stores, so a restarted board rebuilds its history from metrics (and robots
+re-send what metrics has not acknowledged yet): B^k is the same whichever board instance builds it.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.contracts.messages import Message
 from crossllm.services import runtime
-from crossllm.services.bus import Bus, Dispatch, query_handler
+from crossllm.services.bus import Bus, BusError, Dispatch, query_handler, query_until
 from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.robot.board import build_board
 from crossllm.shared.wire import board_msg, summary_of
@@ -42,8 +44,10 @@ class BoardService:
 
     def add(self, summary: m.RoundSummaryMsg) -> m.BoardMsg | None:
         """Store one summary; B^k once every robot of round k has reported (roster order)."""
-        if summary.robot_id not in self.order or summary.round in self.boards:
-            log.warning("ignored summary of %s for round %d", summary.robot_id, summary.round)
+        if summary.robot_id not in self.order:
+            log.warning("ignored summary of unknown robot %s", summary.robot_id)
+            return None
+        if summary.round in self.boards:  # a re-sent summary: the board is built already
             return None
         pending = self._pending.setdefault(summary.round, {})
         pending[summary.robot_id] = summary
@@ -61,7 +65,27 @@ class BoardService:
             await self.bus.publish(keys.board_round(self.run_id), board)
 
     async def _on_status(self, key: str, status: m.RunStatus) -> str | None:
-        return status.phase if status.phase in ("done", "failed") else None
+        return status.phase if status.phase in ("done", "failed", "stopped") else None
+
+    async def rebuild(self, timeout_s: float = 5.0) -> int:
+        """Rebuild the boards from the summaries metrics holds; returns the last round rebuilt
+        (0: none, or no metrics answered within `timeout_s`, as at a fresh start). The last
+        rebuilt board is published again (the world or a robot may be waiting for it)."""
+        try:
+            reply = await query_until(
+                self.bus, keys.metrics_summaries(self.run_id), m.SummariesQuery(requester="board"),
+                m.SummariesReply, timeout_s, "no metrics answered",
+            )  # fmt: skip
+        except BusError:
+            return 0
+        last = None
+        for summary in reply.summaries:
+            last = self.add(summary) or last
+        if last is None:
+            return 0
+        log.info("rebuilt boards 1..%d from the stored summaries", last.round)
+        await self.bus.publish(keys.board_round(self.run_id), last)
+        return last.round
 
     async def run(self) -> str:
         """Serve until the world says the run is done (or failed); returns that phase."""
@@ -72,6 +96,7 @@ class BoardService:
         dispatch = Dispatch[str]("board")
         dispatch.on(m.RoundSummaryMsg, self._on_summary).on(m.RunStatus, self._on_status)
         try:
+            await self.rebuild()
             return await dispatch.run(inbox)
         finally:
             token.close()
@@ -84,7 +109,8 @@ def serve(run_id: str, connect: list[str]) -> int:
     async def body(bus: Bus) -> int:
         cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())
         log.info("board of run %s up (%d robots)", run_id, len(cfg.robots))
-        return runtime.finished("board", run_id, await BoardService(bus, run_id, cfg).run())
+        phase = await runtime.until_world_gone(bus, run_id, "board", BoardService(bus, run_id, cfg).run())
+        return runtime.finished("board", run_id, phase)
 
     return runtime.run_on_bus(connect, body)
 

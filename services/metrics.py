@@ -1,8 +1,10 @@
 """The metrics service: ingests every row the robots publish, stores it in SQLite, writes exports.
 
-Rows are keyed by (round, slot[, tick]) and written with INSERT OR REPLACE, so a replayed message
-never duplicates a record. When all N*K records, tick batches and LLM calls are in, it writes the
-run directory exactly as an in-process run does and announces it.
+Rows are keyed by (round, slot[, tick]) and written with INSERT OR REPLACE, so a re-sent message
+never duplicates a record; each row is acknowledged to its robot once committed, and the robot
+re-sends what is not acknowledged. Round k commits when the store holds every row of rounds
+1..k (the world starts round k+1 only then). After round K it writes the run directory exactly
+as an in-process run does and announces it. Restarted, it reopens its store and carries on.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import logging
 import sqlite3
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,8 +23,9 @@ import orjson
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
+from crossllm.contracts.rows import row_id
 from crossllm.services import runtime
-from crossllm.services.bus import Bus, Dispatch, Handler
+from crossllm.services.bus import Bus, Dispatch, Handler, query_handler
 from crossllm.services.run_dir import STORE_FILE, write_run
 from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.experiment import RunResult
@@ -29,9 +33,10 @@ from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
 from crossllm.shared.metrics.summary import RoundOutcome
 
 log = logging.getLogger("crossllm.metrics")
-Row = TypeVar("Row", m.TickBatch, m.RecordRow, m.LlmCallRow)
+Row = TypeVar("Row", m.TickBatch, m.RecordRow, m.LlmCallRow, m.RoundSummaryMsg)
 
 SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT);
 CREATE TABLE IF NOT EXISTS records (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
 CREATE TABLE IF NOT EXISTS ticks (round INTEGER, tick INTEGER, slot INTEGER, row BLOB,
                                   PRIMARY KEY (round, tick, slot));
@@ -40,6 +45,7 @@ CREATE TABLE IF NOT EXISTS tick_batches (round INTEGER, slot INTEGER, llm_calls 
 -- phase 0: the boundary call producing round `round`'s policy; phase 1: tick calls during it
 CREATE TABLE IF NOT EXISTS llm_calls (round INTEGER, phase INTEGER, tick INTEGER, slot INTEGER, row BLOB,
                                       PRIMARY KEY (round, phase, tick, slot));
+CREATE TABLE IF NOT EXISTS summaries (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
 """
 _LLM_EXTRA = ("policy_source", "clamped", "defaulted")
 
@@ -48,12 +54,25 @@ def _row(msg: m.Message) -> dict[str, Any]:
     return msg.model_dump(exclude={"schema_version"})
 
 
-class MetricsStore:
-    """SQLite (the embedded default) holding one run's rows."""
+class StoreOfAnotherRun(RuntimeError):
+    """The store at a path holds another run's rows."""
 
-    def __init__(self, path: Path | str) -> None:
+
+class MetricsStore:
+    """SQLite (the embedded default) holding one run's rows, keyed by its run id: opening the
+    store of another run raises StoreOfAnotherRun (the service moves it aside)."""
+
+    def __init__(self, path: Path | str, run_id: str) -> None:
         self.db = sqlite3.connect(str(path))
         self.db.executescript(SCHEMA)
+        found = self.db.execute("SELECT value FROM meta WHERE key = 'run_id'").fetchone()
+        if found is None:
+            with self.db:
+                self.db.execute("INSERT INTO meta VALUES ('run_id', ?)", (run_id,))
+        elif found[0] != run_id:
+            self.db.close()
+            raise StoreOfAnotherRun(f"{path} holds the rows of run {found[0]!r}, not {run_id!r}")
+        self.run_id = run_id
 
     def close(self) -> None:
         self.db.close()
@@ -61,6 +80,7 @@ class MetricsStore:
     def add_ticks(self, slot: int, batch: m.TickBatch) -> None:
         rows = [(r.round, r.tick, slot, orjson.dumps(_row(r))) for r in batch.rows]
         with self.db:
+            self.db.execute("DELETE FROM ticks WHERE round = ? AND slot = ?", (batch.round, slot))
             self.db.executemany("INSERT OR REPLACE INTO ticks VALUES (?, ?, ?, ?)", rows)
             self.db.execute(
                 "INSERT OR REPLACE INTO tick_batches VALUES (?, ?, ?)", (batch.round, slot, batch.llm_calls)
@@ -71,6 +91,13 @@ class MetricsStore:
             self.db.execute(
                 "INSERT OR REPLACE INTO records VALUES (?, ?, ?)",
                 (record.round, slot, orjson.dumps(_row(record))),
+            )
+
+    def add_summary(self, slot: int, summary: m.RoundSummaryMsg) -> None:
+        with self.db:
+            self.db.execute(
+                "INSERT OR REPLACE INTO summaries VALUES (?, ?, ?)",
+                (summary.round, slot, orjson.dumps(summary.model_dump(mode="json"))),
             )
 
     def add_llm_call(self, slot: int, call: m.LlmCallRow) -> None:
@@ -84,14 +111,50 @@ class MetricsStore:
                 (call.round, phase, tick, slot, orjson.dumps(row)),
             )
 
-    def tick_calls_announced(self) -> int:
-        return int(self.db.execute("SELECT COALESCE(SUM(llm_calls), 0) FROM tick_batches").fetchone()[0])
+    def _per_slot(self, sql: str, round_index: int) -> dict[int, int]:
+        return {int(slot): int(n) for slot, n in self.db.execute(sql, (round_index,))}
 
-    def counts(self) -> dict[str, int]:
-        return {
-            table: int(self.db.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
-            for table in ("records", "tick_batches", "llm_calls", "ticks")
+    def missing(self, round_index: int, n_slots: int, boundary_calls: bool) -> dict[int, list[str]]:
+        """What round `round_index` still lacks, per roster slot (empty: the round is complete)."""
+        count = "SELECT slot, COUNT(*) FROM {} WHERE round = ? GROUP BY slot"
+        have = {
+            kind: self._per_slot(count.format(table), round_index)
+            for kind, table in (("record", "records"), ("ticks", "tick_batches"), ("summary", "summaries"))
         }
+        boundary = self._per_slot(
+            "SELECT slot, COUNT(*) FROM llm_calls WHERE round = ? AND phase = 0 GROUP BY slot", round_index
+        )
+        announced = self._per_slot("SELECT slot, llm_calls FROM tick_batches WHERE round = ?", round_index)
+        tick_calls = self._per_slot(
+            "SELECT slot, COUNT(*) FROM llm_calls WHERE round = ? AND phase = 1 GROUP BY slot", round_index
+        )
+        out: dict[int, list[str]] = {}
+        for slot in range(n_slots):
+            lacks = [kind for kind, counts in have.items() if not counts.get(slot)]
+            if boundary_calls and not boundary.get(slot):
+                lacks.append("boundary llm call")
+            short = announced.get(slot, 0) - tick_calls.get(slot, 0)
+            if short > 0:
+                lacks.append(f"{short} tick llm call(s)")
+            if lacks:
+                out[slot] = lacks
+        return out
+
+    def boundary_tokens(self, through_round: int) -> int:
+        """Prompt + completion tokens of the boundary calls producing policies 1..through_round."""
+        total = 0
+        for (blob,) in self.db.execute(
+            "SELECT row FROM llm_calls WHERE phase = 0 AND round <= ?", (through_round,)
+        ):
+            row = orjson.loads(blob)
+            total += (row["prompt_tokens"] or 0) + (row["completion_tokens"] or 0)
+        return total
+
+    def summaries(self) -> list[m.RoundSummaryMsg]:
+        return [
+            m.RoundSummaryMsg.model_validate(orjson.loads(blob))
+            for (blob,) in self.db.execute("SELECT row FROM summaries ORDER BY round, slot")
+        ]
 
     def _rows(self, sql: str) -> list[dict[str, Any]]:
         return [orjson.loads(blob) for (blob,) in self.db.execute(sql)]
@@ -113,24 +176,37 @@ class MetricsStore:
         return result
 
 
+def open_store(path: Path, run_id: str) -> MetricsStore:
+    """The run's store at `path`; another run's store found there is moved aside (and logged)."""
+    try:
+        return MetricsStore(path, run_id)
+    except StoreOfAnotherRun as exc:
+        aside = path.with_name(f"{path.stem}.previous-{int(time.time())}{path.suffix}")
+        path.rename(aside)
+        log.warning("%s; moved it to %s and started a new store", exc, aside.name)
+        return MetricsStore(path, run_id)
+
+
 @dataclass
 class MetricsService:
+    """Stores every row, acknowledges it once committed, and commits rounds in order: round k
+    commits when the store holds every row of rounds 1..k. After round K it writes the exports
+    and stays up (answering the world's state queries) until the world ends the run."""
+
     bus: Bus
     run_id: str
     cfg: ExperimentConfig
     out_dir: Path
     db_path: Path | None = None
     summary: dict[str, Any] = field(default_factory=dict)
+    committed: int = 0
+    exports_written: bool = False
 
     def __post_init__(self) -> None:
         self.slots = {slot.robot_id: i for i, slot in enumerate(self.cfg.robots)}
-        self.expected = len(self.slots) * self.cfg.rounds
-        self.expected_calls = 0 if self.cfg.llm.backend == "none" else self.expected
-
-    def _complete(self, store: MetricsStore) -> bool:
-        c = store.counts()
-        calls = self.expected_calls + store.tick_calls_announced()
-        return c["records"] == c["tick_batches"] == self.expected and c["llm_calls"] == calls
+        self.order = [slot.robot_id for slot in self.cfg.robots]
+        self.boundary_calls = self.cfg.llm.backend != "none"
+        self.store: MetricsStore | None = None
 
     def _slot_of(self, key: str, msg: m.Message) -> int | None:
         """The roster slot of the robot whose per-robot key `key` is (None: not one of ours)."""
@@ -143,56 +219,104 @@ class MetricsService:
             log.warning("ignored %s from unknown robot %s", type(msg).__name__, robot_id)
         return slot
 
-    def _row_handler(self, store: MetricsStore, add: Callable[[int, Row], None]) -> Handler[Row, str]:
-        """Store a robot's row; when that completes the run, write the exports ("done")."""
+    def _missing(self, round_index: int) -> list[str]:
+        assert self.store is not None
+        lacks = self.store.missing(round_index, len(self.order), self.boundary_calls)
+        return [f"{self.order[slot]}: {', '.join(kinds)}" for slot, kinds in sorted(lacks.items())]
 
-        async def handle(key: str, row: Row) -> str | None:
-            slot = self._slot_of(key, row)
-            if slot is None:
-                return None
-            add(slot, row)
-            if not self._complete(store):
-                return None
-            result = store.result(self.cfg, self.run_id)
+    async def _advance(self) -> None:
+        """Commit every complete round after the last committed one; write the exports after K."""
+        assert self.store is not None
+        advanced = False
+        while self.committed < self.cfg.rounds and not self._missing(self.committed + 1):
+            self.committed += 1
+            advanced = True
+            log.info("round %d committed", self.committed)
+        if advanced:
+            await self.bus.publish(
+                keys.metrics_committed(self.run_id), m.RoundCommitted(round=self.committed)
+            )
+        if self.committed == self.cfg.rounds and not self.exports_written:
+            result = self.store.result(self.cfg, self.run_id)
             self.summary = write_run(self.out_dir, result)
+            self.exports_written = True
             done = m.ExportsWritten(
                 out_dir=str(self.out_dir), records=len(result.records), ticks=len(result.ticks),
                 llm_calls=len(result.llm_calls), summary=self.summary,
             )  # fmt: skip
+            log.info("exports written to %s", self.out_dir)
             await self.bus.publish(keys.metrics_done(self.run_id), done)
-            return "done"
+
+    def _row_handler(self, add: Callable[[MetricsStore, int, Row], None]) -> Handler[Row, str]:
+        """Store a robot's row (a duplicate replaces itself), acknowledge it, commit rounds."""
+
+        async def handle(key: str, row: Row) -> str | None:
+            slot = self._slot_of(key, row)
+            if slot is None or self.store is None:
+                return None
+            add(self.store, slot, row)
+            ack = m.RowsAck(robot_id=self.order[slot], ids=[row_id(row)])
+            await self.bus.publish(keys.metrics_ack(self.run_id, self.order[slot]), ack)
+            if row.round == self.committed + 1:
+                await self._advance()
+            return None
 
         return handle
 
+    async def _on_state(self, key: str, request: m.MetricsStateQuery) -> m.Message:
+        assert self.store is not None
+        nxt = self.committed + 1
+        return m.MetricsState(
+            run_id=self.run_id, committed=self.committed,
+            tokens_through_committed=self.store.boundary_tokens(self.committed),
+            missing=self._missing(nxt) if nxt <= self.cfg.rounds else [],
+            exports_written=self.exports_written,
+        )  # fmt: skip
+
+    async def _on_summaries(self, key: str, request: m.SummariesQuery) -> m.Message:
+        assert self.store is not None
+        return m.SummariesReply(summaries=self.store.summaries())
+
     @staticmethod
     async def _on_status(key: str, status: m.RunStatus) -> str | None:
-        return "failed" if status.phase == "failed" else None
+        return status.phase if status.phase in ("done", "failed", "stopped") else None
 
     async def run(self) -> str:
-        """Ingest until every row is in (exports written: "done") or the run failed ("failed")."""
+        """Ingest, acknowledge and commit until the world ends the run; returns its last phase."""
         rid = self.run_id
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        store = MetricsStore(self.db_path or self.out_dir / STORE_FILE)
+        self.store = open_store(self.db_path or self.out_dir / STORE_FILE, rid)
         inbox = self.bus.subscribe(
             keys.telemetry_ticks_all(rid),
             keys.telemetry_record_all(rid),
             keys.telemetry_llm_all(rid),
+            keys.board_summary_all(rid),
             keys.world_status(rid),
         )
+        served = [
+            self.bus.serve(keys.metrics_state(rid), query_handler(m.MetricsStateQuery, self._on_state)),
+            self.bus.serve(keys.metrics_summaries(rid), query_handler(m.SummariesQuery, self._on_summaries)),
+        ]
         token = self.bus.token(keys.alive(rid, "metrics"))
         dispatch = (
             Dispatch[str]("metrics")
             .on(m.RunStatus, self._on_status)
-            .on(m.TickBatch, self._row_handler(store, store.add_ticks))
-            .on(m.RecordRow, self._row_handler(store, store.add_record))
-            .on(m.LlmCallRow, self._row_handler(store, store.add_llm_call))
+            .on(m.TickBatch, self._row_handler(MetricsStore.add_ticks))
+            .on(m.RecordRow, self._row_handler(MetricsStore.add_record))
+            .on(m.LlmCallRow, self._row_handler(MetricsStore.add_llm_call))
+            .on(m.RoundSummaryMsg, self._row_handler(MetricsStore.add_summary))
         )
         try:
+            await self._advance()  # a reopened store may already hold committed rounds
+            if self.committed:
+                log.info("reopened the store of run %s: rounds 1..%d committed", rid, self.committed)
             return await dispatch.run(inbox)
         finally:
             token.close()
+            for handle in served:
+                handle.close()
             inbox.close()
-            store.close()
+            self.store.close()
 
 
 # -- the process: `python -m crossllm.services.metrics` (what `crossllm serve metrics` executes) ------
@@ -201,7 +325,8 @@ def serve(run_id: str, connect: list[str], out_dir: Path) -> int:
         cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())
         service = MetricsService(bus, run_id, cfg, out_dir)
         log.info("metrics of run %s up, writing to %s", run_id, out_dir)
-        return runtime.finished("metrics", run_id, await service.run())
+        phase = await runtime.until_world_gone(bus, run_id, "metrics", service.run())
+        return runtime.finished("metrics", run_id, phase)
 
     return runtime.run_on_bus(connect, body)
 

@@ -3,15 +3,20 @@
 It claims a roster slot from the world (a pinned one with ROBOT_SLOT, else any free one, so
 `docker compose up --scale robot=N` works), announces itself with a liveliness token, and then
 follows the world's lock-step: learn from the previous transition, act on the observation, reply.
-At round boundaries it publishes its summary (to the board) and its rows (to metrics), saves a
-checkpoint, and calls its LLM when the board of a non-final round arrives.
+At round boundaries it saves a checkpoint, then publishes its summary (to the board) and its rows
+(to metrics), re-sending every row until metrics acknowledges it, and calls its LLM (through its
+journal: a reply received once is never requested again) when the board of a non-final round
+arrives. Restarted, it restores the newest checkpoint the world's restore point allows and tells
+the world which, so the world replays exactly what it lost.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import re
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,9 +25,12 @@ import click
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
+from crossllm.contracts.registry import decode, encode
+from crossllm.contracts.rows import RowMessage, row_id
 from crossllm.services import llm_writers, runtime
-from crossllm.services.bus import Bus, BusError, Dispatch, query_until
-from crossllm.services.checkpoint import save_checkpoint
+from crossllm.services.bus import Bus, BusError, Dispatch, Subscription, query_until
+from crossllm.services.checkpoint import load_checkpoint, save_checkpoint
+from crossllm.services.llm_journal import JOURNAL_FILE, JournaledAsync, JournaledSync, LlmJournal
 from crossllm.services.llm_writers import AsyncWriter
 from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.control.types import Choice
@@ -42,45 +50,208 @@ from crossllm.shared.wire import (
 from crossllm.shared.world.rollout import Observation
 
 log = logging.getLogger("crossllm.robot")
+RESEND_S = 2.0  # a row metrics has not acknowledged after this long is sent again
+KEEP_CHECKPOINTS = 6  # the world's restore point is at most a few stages behind the newest
+_CKPT = re.compile(r"(policy|round)-(\d{4,})\.ckpt")
+
+
+def stage_index(stage: str, round_index: int) -> int:
+    """fresh < policy-1 < round-1 < policy-2 < round-2 < ... as 0, 1, 2, 3, 4, ..."""
+    if stage == "fresh":
+        return 0
+    return 2 * round_index - 1 if stage == "policy" else 2 * round_index
 
 
 async def claim_slot(
     bus: Bus, run_id: str, instance_id: str, pinned: int | None, timeout_s: float = 60.0
-) -> int:
-    """Claim a roster slot from the world (the pinned one, or any free one); BusError if refused."""
+) -> m.SlotAssignment:
+    """Claim a roster slot from the world (the pinned one, or any free one); BusError if refused.
+
+    A pinned slot still held by a vanished instance (its liveliness lease not yet expired) is
+    claimed again until `timeout_s` passes."""
     claim = m.SlotClaim(instance_id=instance_id, slot=pinned)
-    reply = await query_until(
-        bus, keys.world_claim(run_id), claim, m.SlotAssignment, timeout_s, "no slot assignment",
-        accept=lambda r: r.instance_id == instance_id,
-    )  # fmt: skip
-    if not reply.granted or reply.slot is None:
-        raise BusError(f"slot claim refused: {reply.reason}")
-    return reply.slot
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while True:
+        reply = await query_until(
+            bus, keys.world_claim(run_id), claim, m.SlotAssignment, timeout_s, "no slot assignment",
+            accept=lambda r: r.instance_id == instance_id,
+        )  # fmt: skip
+        if reply.granted and reply.slot is not None:
+            return reply
+        if pinned is None or "taken" not in reply.reason or asyncio.get_running_loop().time() > deadline:
+            raise BusError(f"slot claim refused: {reply.reason}")
+        await asyncio.sleep(1.0)
+
+
+@dataclass
+class Outbox:
+    """Rows sent but not yet acknowledged by metrics, by row id; re-sent until acknowledged."""
+
+    entries: dict[str, tuple[str, m.Message]] = field(default_factory=dict)
+    sent_at: dict[str, float] = field(default_factory=dict)
+
+    def add(self, key: str, msg: RowMessage) -> str:
+        rid = row_id(msg)
+        self.entries[rid] = (key, msg)
+        self.sent_at[rid] = time.monotonic()
+        return rid
+
+    def ack(self, ids: list[str]) -> None:
+        for rid in ids:
+            self.entries.pop(rid, None)
+            self.sent_at.pop(rid, None)
+
+    def due(self, older_than_s: float) -> list[tuple[str, m.Message]]:
+        now = time.monotonic()
+        out = []
+        for rid, entry in self.entries.items():
+            if now - self.sent_at.get(rid, 0.0) >= older_than_s:
+                self.sent_at[rid] = now
+                out.append(entry)
+        return out
+
+    def dump(self) -> list[dict[str, str]]:
+        return [{"key": key, "payload": encode(msg).decode()} for key, msg in self.entries.values()]
+
+    @classmethod
+    def load(cls, docs: list[dict[str, str]]) -> Outbox:
+        box = cls()
+        for doc in docs:
+            msg = decode(doc["key"], doc["payload"].encode())
+            assert isinstance(msg, m.TickBatch | m.RecordRow | m.LlmCallRow | m.RoundSummaryMsg)
+            box.add(doc["key"], msg)
+            box.sent_at[row_id(msg)] = 0.0  # due at once
+        return box
 
 
 @dataclass
 class RobotService:
+    """One robot as an idempotent state machine over the world's messages.
+
+    `installed` is the policy round installed, `ended` the last round ended (ended <= installed
+    <= ended + 1). A message that repeats one already handled (a re-sent Step, BoundaryStart or
+    RoundEnd) is answered from what was sent before, never handled twice: the learner never
+    learns a transition twice. Checkpoints are written ahead of what they make public (after a
+    boundary: `policy-p`; at a round's end: `round-k`), with the unacknowledged rows in them."""
+
     bus: Bus
     run_id: str
     cfg: ExperimentConfig
     slot: int
     writer: AsyncWriter
     checkpoint_dir: Path | None = None
+    tick_writer: PolicyWriter | None = None
+    instance_id: str = "robot"
+    resend_s: float = RESEND_S
     agent: RobotAgent = field(init=False)
+    installed: int = 0
+    ended: int = 0
+    tokens_spent: int = 0
+    ready: m.PolicyReady | None = None
+    outbox: Outbox = field(default_factory=Outbox)
+    _board: m.BoardMsg | None = None
     _rows: list[dict[str, Any]] = field(default_factory=list)
     _last: tuple[Observation, Choice] | None = None
-    _round: int = 0
+    _begun: int = 0  # the round whose tick loop has begun here
+    _expected_tick: int = 0
+    _rolled: int = 0  # the round whose terminal transition arrived
+    _replay: int = 0  # a round this robot lost mid-way (restored before it): the world replays it
+    _answered: tuple[int, int, m.ActionMsg] | None = None
     _tick_calls: int = 0
-    tick_writer: PolicyWriter | None = None
+    _epoch: int = -1
+    stage: tuple[m.Stage, int] = ("fresh", 0)
 
     def __post_init__(self) -> None:
         self.agent = RobotAgent(self.cfg, self.slot, tick_writer=self.tick_writer)
         self.robot_id = self.agent.robot_id
 
+    # -- checkpoints -------------------------------------------------------------------------
+    @property
+    def _ckpt_dir(self) -> Path | None:
+        if self.checkpoint_dir is None:
+            return None
+        return self.checkpoint_dir / self.run_id / self.robot_id
+
+    def _checkpoint(self, stage: m.Stage, round_index: int) -> None:
+        self.stage = (stage, round_index)
+        where = self._ckpt_dir
+        if where is None:
+            return
+        service = {
+            "installed": self.installed,
+            "ended": self.ended,
+            "tokens_spent": self.tokens_spent,
+            "ready": encode(self.ready).decode() if self.ready else None,
+            "outbox": self.outbox.dump(),
+        }
+        save_checkpoint(
+            where / f"{stage}-{round_index:04d}.ckpt", {"agent": self.agent.state_dict(), "service": service}
+        )
+        found = sorted(self._checkpoints(), key=lambda c: c[0])
+        for _, path in found[:-KEEP_CHECKPOINTS]:
+            path.unlink(missing_ok=True)
+
+    def _checkpoints(self) -> list[tuple[int, Path]]:
+        where = self._ckpt_dir
+        if where is None or not where.is_dir():
+            return []
+        out = []
+        for path in where.iterdir():
+            match = _CKPT.fullmatch(path.name)
+            if match:
+                out.append((stage_index(match[1], int(match[2])), path))
+        return out
+
+    def restore(self, point: m.Restore | None) -> tuple[m.Stage, int]:
+        """Load the newest checkpoint not past `point` (fresh state when there is none) and drop
+        anything of the rounds after it; returns the stage restored."""
+        if point is not None:
+            self._epoch = max(self._epoch, point.epoch)
+        limit = stage_index(point.stage, point.round) if point else 0
+        usable = [c for c in self._checkpoints() if c[0] <= limit]
+        self._rows, self._last, self._answered, self._board = [], None, None, None
+        self._begun = self._rolled = self._expected_tick = 0
+        if not usable:
+            self.agent = RobotAgent(self.cfg, self.slot, tick_writer=self.tick_writer)
+            self.installed = self.ended = self.tokens_spent = 0
+            self.ready, self.outbox = None, Outbox()
+            self.stage = ("fresh", 0)
+            return self.stage
+        index, path = max(usable, key=lambda c: c[0])
+        state = load_checkpoint(path)
+        self.agent.load_state_dict(state["agent"])
+        service = state["service"]
+        self.installed, self.ended = int(service["installed"]), int(service["ended"])
+        self.tokens_spent = int(service["tokens_spent"])
+        ready = service["ready"]
+        self.ready = m.PolicyReady.model_validate_json(ready) if ready else None
+        self.outbox = Outbox.load(service["outbox"])
+        stage: m.Stage = "policy" if index % 2 else "round"
+        self.stage = (stage, (index + 1) // 2)
+        if stage == "policy":
+            self._replay = self.installed  # its rows of that round (if any) are gone: replayed
+        log.info("%s restored %s (policy %d installed, round %d ended, %d rows to re-send)",
+                 self.robot_id, path.name, self.installed, self.ended, len(self.outbox.entries))  # fmt: skip
+        return self.stage
+
+    async def _announce(self) -> None:
+        """Tell the world the stage this process restored; re-send what it had not confirmed."""
+        stage, round_index = self.stage
+        joined = m.RobotJoined(
+            robot_id=self.robot_id, instance_id=self.instance_id, stage=stage, round=round_index
+        )
+        await self.bus.publish(keys.robot_joined(self.run_id, self.robot_id), joined)
+        for key, msg in self.outbox.due(0.0):
+            await self.bus.publish(key, msg)
+        if self.ready is not None and self.installed > self.ended:
+            await self.bus.publish(keys.robot_policy(self.run_id, self.robot_id), self.ready)
+
+    # -- boundaries --------------------------------------------------------------------------
     async def _boundary(self, request: LlmRequest, tokens_spent: int) -> None:
         """Write the policy of `request.policy_round`: call the LLM (unless there is none, or the
         token budget is spent), install the sanitized reply, tell the world and metrics."""
         plan = plan_boundary(self.cfg, tokens_spent)
+        call_key: str | None = None
         if plan.kind == "default":  # RL-only baseline: no call at all
             policy, source, tokens = self.agent.install_default(), self.agent.policy_source, 0
         else:
@@ -90,34 +261,90 @@ class RobotService:
                 response = plan.refusal
             call = install_reply(self.agent, request, response)
             policy, source, tokens = call.install.policy, call.install.source, call.tokens
-            await self.bus.publish(
-                keys.telemetry_llm(self.run_id, self.robot_id), m.LlmCallRow(**call.wire_row())
-            )
-        ready = m.PolicyReady(
+            call_key = keys.telemetry_llm(self.run_id, self.robot_id)
+            self.outbox.add(call_key, m.LlmCallRow(**call.wire_row()))
+        self.installed = request.policy_round
+        self.ready = m.PolicyReady(
             robot_id=self.robot_id,
             round=request.policy_round,
             policy=policy_msg(policy),
             source=source,
             tokens=tokens,
         )
-        await self.bus.publish(keys.robot_policy(self.run_id, self.robot_id), ready)
-        self._checkpoint(f"policy-{request.policy_round:04d}")
+        self._checkpoint("policy", request.policy_round)  # ahead of what it makes public
+        if call_key is not None:
+            await self._send(f"llm/{request.policy_round}/boundary")
+        await self.bus.publish(keys.robot_policy(self.run_id, self.robot_id), self.ready)
 
-    def _checkpoint(self, name: str) -> None:
-        if self.checkpoint_dir is not None:
-            save_checkpoint(
-                self.checkpoint_dir / self.run_id / self.robot_id / f"{name}.ckpt", self.agent.state_dict()
-            )
+    async def _send(self, rid: str) -> None:
+        entry = self.outbox.entries.get(rid)
+        if entry is not None:
+            await self.bus.publish(*entry)
 
+    async def _fetch_board(self, round_index: int, timeout_s: float = 5.0) -> m.BoardMsg | None:
+        query = m.BoardQuery(round=round_index)
+        try:
+            reply = await query_until(
+                self.bus, keys.board_history(self.run_id), query, m.BoardHistory, timeout_s,
+                f"no board of round {round_index}", accept=lambda h: bool(h.boards),
+            )  # fmt: skip
+        except BusError as exc:
+            log.info("%s: %s yet (the world asks again)", self.robot_id, exc)
+            return None
+        return reply.boards[0]
+
+    async def _refine(self) -> None:
+        assert self._board is not None
+        await self._boundary(self.agent.refine_request(board_of(self._board)), self.tokens_spent)
+
+    async def _on_boundary_start(self, start: m.BoundaryStart) -> None:
+        p = start.policy_round
+        if self.installed >= p:
+            if self.ready is not None and self.ready.round == p:  # a repeat: answer again
+                await self.bus.publish(keys.robot_policy(self.run_id, self.robot_id), self.ready)
+            return
+        if p == 1:
+            await self._boundary(self.agent.init_request(), start.tokens_spent)
+        elif p == self.ended + 1 and self.installed == self.ended and p <= self.cfg.rounds:
+            if self._board is None or self._board.round != self.ended:
+                self._board = await self._fetch_board(self.ended)
+            if self._board is not None:
+                await self._refine()
+
+    async def _on_board(self, board: m.BoardMsg) -> None:
+        if board.round != self.ended:
+            return
+        self._board = board
+        if board.round < self.cfg.rounds and self.installed == self.ended:  # the final board refines nothing
+            await self._refine()
+
+    # -- ticks -------------------------------------------------------------------------------
     async def _step(self, step: m.Step) -> None:
-        if step.round != self._round:
-            self._round = step.round
-            self.agent.begin_round(step.round)
+        k, t = step.round, step.tick
+        if self._answered is not None and self._answered[:2] == (k, t):
+            await self.bus.publish(keys.robot_action(self.run_id, self.robot_id), self._answered[2])
+            return  # a re-sent Step: the same answer, nothing learned twice
+        if k != self.installed or self.ended >= k:
+            log.debug(
+                "%s: ignored Step %d/%d (policy %d, ended %d)",
+                self.robot_id,
+                k,
+                t,
+                self.installed,
+                self.ended,
+            )
+            return
+        if self._begun != k:
+            if t != 0:
+                return  # the world replays this round from tick 0
+            self._begun, self._expected_tick, self._replay = k, 0, 0
+            self._rows, self._last = [], None
+            self.agent.begin_round(k)
+        if t != self._expected_tick:
+            return
         if step.previous is not None:
             if self._last is None:
-                raise BusError(
-                    f"round {step.round} tick {step.tick}: a transition without a preceding action"
-                )
+                raise BusError(f"round {k} tick {t}: a transition without a preceding action")
             before, choice = self._last
             transition = transition_of(step.previous, before)
             learned = self.agent.learn(transition)
@@ -126,80 +353,123 @@ class RobotService:
             await self._publish_tick_calls()
         reply: Choice | None = None
         if step.observation is not None:
-            obs = observation_of(step.observation, self.robot_id, step.round, step.tick)
+            obs = observation_of(step.observation, self.robot_id, k, t)
             if self.agent.blocking:  # e.g. an LLM call per tick: off the loop
                 reply = await asyncio.to_thread(self.agent.act, obs)
             else:
                 reply = self.agent.act(obs)
             self._last = (obs, reply)
-        await self.bus.publish(
-            keys.robot_action(self.run_id, self.robot_id), action_msg(step.round, step.tick, reply)
-        )
+            self._expected_tick = t + 1
+        else:
+            self._rolled = k
+        action = action_msg(k, t, reply)
+        self._answered = (k, t, action)
+        await self.bus.publish(keys.robot_action(self.run_id, self.robot_id), action)
 
     async def _publish_tick_calls(self) -> None:
+        key = keys.telemetry_llm(self.run_id, self.robot_id)
         for row in self.agent.drain_tick_calls():
             self._tick_calls += 1
-            await self.bus.publish(keys.telemetry_llm(self.run_id, self.robot_id), m.LlmCallRow(**row))
+            msg = m.LlmCallRow(**row)
+            self.outbox.add(key, msg)
+            await self.bus.publish(key, msg)
 
     async def _round_end(self, end: m.RoundEnd) -> None:
+        k = end.round
+        if self.ended >= k or self.installed != k:
+            return  # a repeat (the rows are in the outbox until acknowledged), or not ours yet
+        if self._rolled != k:
+            if self._begun == k or self._replay == k:
+                return  # this process lost part of the round: the world replays it for us
+            self._begun = k  # no Step at all: the robot started on the goal patch
+            self.agent.begin_round(k)
         mine = next(o for o in end.outcomes if o.robot_id == self.robot_id)
         summary = self.agent.end_round(outcome_of(mine))
         rid = self.run_id
         rows = [m.TickRow(**row) for row in self._rows]
         self._rows = []
         calls, self._tick_calls = self._tick_calls, 0
-        await self.bus.publish(
-            keys.telemetry_ticks(rid, self.robot_id),
-            m.TickBatch(robot_id=self.robot_id, round=end.round, rows=rows, llm_calls=calls),
-        )
-        await self.bus.publish(
-            keys.telemetry_record(rid, self.robot_id),
-            m.RecordRow(**record_row(self.cfg, rid, self.agent, summary)),
-        )
-        await self.bus.publish(keys.board_summary(rid, self.robot_id), summary_msg(self.slot, summary))
-        self._checkpoint(f"round-{end.round:04d}")
+        batch = m.TickBatch(robot_id=self.robot_id, round=k, rows=rows, llm_calls=calls)
+        record = m.RecordRow(**record_row(self.cfg, rid, self.agent, summary))
+        ids = [
+            self.outbox.add(keys.telemetry_ticks(rid, self.robot_id), batch),
+            self.outbox.add(keys.telemetry_record(rid, self.robot_id), record),
+            self.outbox.add(keys.board_summary(rid, self.robot_id), summary_msg(self.slot, summary)),
+        ]
+        self.ended, self.tokens_spent = k, end.tokens_spent
+        self._checkpoint("round", k)  # ahead of what it makes public
+        for row in ids:
+            await self._send(row)
+
+    # -- delivery ----------------------------------------------------------------------------
+    async def _acks(self, sub: Subscription) -> None:
+        while True:
+            ack = await sub.receive(m.RowsAck)
+            self.outbox.ack(ack.ids)
+
+    async def _resend(self) -> None:
+        while True:
+            await asyncio.sleep(self.resend_s / 2)
+            for key, msg in self.outbox.due(self.resend_s):
+                log.info("%s: re-sending %s (not acknowledged)", self.robot_id, row_id(msg))  # type: ignore[arg-type]
+                await self.bus.publish(key, msg)
+
+    async def _on_restore(self, point: m.Restore) -> None:
+        if point.epoch <= self._epoch:
+            return
+        log.info("%s: the world restores the run to %s %d", self.robot_id, point.stage, point.round)
+        self.restore(point)
+        await self._announce()
 
     async def run(self) -> str:
-        """Serve the experiment until the world says it is done (or failed); returns the phase."""
+        """Serve the experiment until the world says it is done (or failed, or stopped)."""
         rid = self.run_id
         inbox = self.bus.subscribe(
             keys.robot_step(rid, self.robot_id),
             keys.world_boundary(rid),
             keys.world_round_end(rid),
+            keys.world_restore(rid),
             keys.board_round(rid),
             keys.world_status(rid),
         )
+        acks = self.bus.subscribe(keys.metrics_ack(rid, self.robot_id))
         token = self.bus.token(keys.alive(rid, "robot", self.robot_id))
-        tokens_spent = 0
-
-        async def on_boundary_start(key: str, start: m.BoundaryStart) -> None:
-            await self._boundary(self.agent.init_request(), start.tokens_spent)
-
-        async def on_round_end(key: str, end: m.RoundEnd) -> None:
-            nonlocal tokens_spent
-            await self._round_end(end)
-            tokens_spent = end.tokens_spent
-
-        async def on_board(key: str, board: m.BoardMsg) -> None:
-            if board.round < self.cfg.rounds:  # the final board refines nothing
-                await self._boundary(self.agent.refine_request(board_of(board)), tokens_spent)
 
         async def on_status(key: str, status: m.RunStatus) -> str | None:
-            return status.phase if status.phase in ("done", "failed") else None
+            return status.phase if status.phase in ("done", "failed", "stopped") else None
 
         dispatch = (  # one sample at a time, in arrival order
             Dispatch[str](f"robot {self.robot_id}")
             .on(m.Step, lambda key, step: self._step(step))
-            .on(m.BoundaryStart, on_boundary_start)
-            .on(m.RoundEnd, on_round_end)
-            .on(m.BoardMsg, on_board)
+            .on(m.BoundaryStart, lambda key, start: self._on_boundary_start(start))
+            .on(m.RoundEnd, lambda key, end: self._round_end(end))
+            .on(m.BoardMsg, lambda key, board: self._on_board(board))
+            .on(m.Restore, lambda key, point: self._on_restore(point))
             .on(m.RunStatus, on_status)
         )
+        helpers = [asyncio.create_task(self._acks(acks)), asyncio.create_task(self._resend())]
         try:
+            await self._announce()
             return await dispatch.run(inbox)
         finally:
+            for task in helpers:
+                task.cancel()
+            await asyncio.gather(*helpers, return_exceptions=True)
             token.close()
+            acks.close()
             inbox.close()
+
+
+def journaled(
+    cfg: ExperimentConfig, index: int, stub_url: str | None, where: Path | None
+) -> tuple[AsyncWriter, PolicyWriter | None, LlmJournal | None]:
+    """The robot's writers, behind its LLM journal when it has a checkpoint directory."""
+    writer = llm_writers.async_writer(cfg, index, stub_url)
+    tick = llm_writers.tick_writer(cfg, index, stub_url)
+    if where is None:
+        return writer, tick, None
+    journal = LlmJournal(where / JOURNAL_FILE)
+    return JournaledAsync(writer, journal), JournaledSync(tick, journal) if tick else None, journal
 
 
 # -- the process: `python -m crossllm.services.robot` (what `crossllm serve robot` executes) ----------
@@ -209,19 +479,25 @@ def serve(
     async def body(bus: Bus) -> int:
         me = runtime.instance_name()
         cfg, _ = await runtime.fetch_config(bus, run_id, me)
-        index = await claim_slot(bus, run_id, me, slot)
-        writer = llm_writers.async_writer(cfg, index, stub_url)
-        tick = llm_writers.tick_writer(cfg, index, stub_url)
-        service = RobotService(bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick)
-        log.info(
-            "robot %s (slot %d, %s) joined run %s", service.robot_id, index, cfg.robots[index].model, run_id
+        assignment = await claim_slot(bus, run_id, me, slot)
+        assert assignment.slot is not None and assignment.robot_id is not None
+        index = assignment.slot
+        where = checkpoint_dir / run_id / assignment.robot_id if checkpoint_dir else None
+        writer, tick, journal = journaled(cfg, index, stub_url, where)
+        service = RobotService(
+            bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick, instance_id=me
         )
+        stage, round_index = service.restore(assignment.restore)
+        log.info("robot %s (slot %d, %s) joined run %s at %s %d", service.robot_id, index,
+                 cfg.robots[index].model, run_id, stage, round_index)  # fmt: skip
         try:
-            phase = await service.run()
+            phase = await runtime.until_world_gone(bus, run_id, f"robot {service.robot_id}", service.run())
         finally:
             close = getattr(writer, "aclose", None)
             if close is not None:
                 await close()
+            if journal is not None:
+                journal.close()
         return runtime.finished(f"robot {service.robot_id}", run_id, phase)
 
     return runtime.run_on_bus(connect, body)

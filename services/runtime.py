@@ -83,6 +83,48 @@ async def fetch_config(
         raise BusError(str(exc)) from exc
 
 
+WORLD_GRACE_S = 120.0  # how long a service waits for a vanished world to come back
+
+
+async def world_watchdog(bus: Bus, run_id: str, grace_s: float = WORLD_GRACE_S) -> None:
+    """Return (so the caller stops) once the world's liveliness token has been absent for
+    `grace_s` (never seen, or gone): no service outlives its experiment by more than that."""
+    watch = bus.watch_presence(keys.alive(run_id, "world"))
+    loop = asyncio.get_running_loop()
+    alive, absent_since = False, loop.time()
+    try:
+        while True:
+            timeout = None if alive else max(0.0, absent_since + grace_s - loop.time())
+            try:
+                change = await watch.get(timeout)
+            except TimeoutError:
+                return
+            alive = change.alive
+            if not alive:
+                absent_since = loop.time()
+    finally:
+        watch.close()
+
+
+async def until_world_gone(
+    bus: Bus, run_id: str, what: str, work: Awaitable[str], grace_s: float = WORLD_GRACE_S
+) -> str:
+    """Run `work` (a service's main loop, returning its final phase) unless the world stays gone
+    for `grace_s`: then `work` is cancelled and the phase is "failed" (logged with `what`)."""
+    main = asyncio.ensure_future(work)
+    guard = asyncio.ensure_future(world_watchdog(bus, run_id, grace_s))
+    try:
+        done, _ = await asyncio.wait({main, guard}, return_when=asyncio.FIRST_COMPLETED)
+        if main in done:
+            return main.result()
+        log.error("%s: the world of run %s has been gone for %.0f s; giving up", what, run_id, grace_s)
+        return "failed"
+    finally:
+        for task in (main, guard):
+            task.cancel()
+        await asyncio.gather(main, guard, return_exceptions=True)
+
+
 def config_from_flags(
     config: str | None, config_file: Path | None, sets: Sequence[str], robots: int | None
 ) -> ExperimentConfig:

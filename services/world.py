@@ -2,8 +2,10 @@
 
 Per tick it sends every robot that needs one a Step (its previous transition, and its next
 observation while it is active), waits for every reply, then executes the actions in roster order.
-Robots are independent in the world, so this equals the in-process loop action for action. A
-robot whose liveliness token disappears ends the run with a clear failure instead of a hang.
+Robots are independent in the world, so this equals the in-process loop action for action.
+Rounds are transactions: round k+1 starts only once metrics committed round k. A participant
+that disappears is waited for (bounded); a restarted robot has the round it lost replayed; a
+restarted world resumes after the last committed round, from what metrics holds.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.contracts.messages import Message
 from crossllm.services import runtime
-from crossllm.services.bus import Bus, Subscription, query_handler
+from crossllm.services.bus import Bus, Subscription, query_handler, query_typed
 from crossllm.services.run_dir import resolved_config_dict
 from crossllm.shared.config import ConfigError, ExperimentConfig
 from crossllm.shared.policy.schema import Action, Policy
@@ -32,28 +34,41 @@ from crossllm.shared.wire import observation_msg, outcome_msg, policy_of, transi
 from crossllm.shared.world.rollout import Rollout
 
 log = logging.getLogger("crossllm.world")
-Phase = Literal["waiting", "running", "done", "failed"]
+Phase = Literal["waiting", "running", "done", "failed", "stopped"]
 M = TypeVar("M", bound=Message)
 
 
 class RunFailed(RuntimeError):
-    """The run cannot go on (a participant vanished or stopped answering)."""
+    """The run cannot go on (a participant vanished and did not come back, or stopped answering)."""
 
 
-class ParticipantLost(RuntimeError):
-    """What the world's subscriptions fail with when a required participant's token goes away."""
+class Rejoined(Exception):
+    """A robot process came back with the stage it restored: the world replays what it lost."""
+
+    def __init__(self, joined: m.RobotJoined) -> None:
+        super().__init__(f"{joined.robot_id} rejoined at {joined.stage} {joined.round}")
+        self.joined = joined
 
 
 @dataclass
 class WorldTimeouts:
     join_s: float = 120.0  # robots, board and metrics to appear
-    step_s: float = 60.0  # one tick's replies
+    step_s: float = 60.0  # one tick's reply (re-sent every resend_s meanwhile)
     boundary_s: float = 1800.0  # one LLM boundary (real models can be slow)
-    board_s: float = 60.0
+    board_s: float = 60.0  # a round's board and commit after its end
+    recover_s: float = 60.0  # a vanished participant to come back (restarted or reconnected)
+    exports_s: float = 120.0  # metrics to write the exports after the last commit
+    resend_s: float = 2.0  # re-send an unanswered Step
+    retrigger_s: float = 5.0  # repeat a BoundaryStart while policies are missing
 
 
 @dataclass
 class WorldService:
+    """The coordinator: runs rounds as transactions. Round k+1 starts only after metrics
+    committed round k (holds every row of it) and its board is out; the run is done only after
+    the exports are written. A participant that vanishes is waited for (`recover_s`): a robot
+    that comes back restored to the start of the round it lost has that round replayed."""
+
     bus: Bus
     cfg: ExperimentConfig
     run_id: str
@@ -68,13 +83,27 @@ class WorldService:
             self.config_doc = resolved_config_dict(self.cfg)
         self.claims: dict[str, int] = {}  # instance id -> slot
         self.alive: set[str] = set()
+        self.lost_since: dict[str, float] = {}
         self.running = False
         self.policies: dict[str, Policy] = {}
-        self._waiting: list[Subscription] = []
         self._joined = asyncio.Event()
-        self._actions: dict[str, Subscription] = {}
+        self._inbox: dict[str, Subscription] = {}
         self._last_actions: dict[str, Action] = {}
+        self._handled: set[tuple[str, str, int]] = set()
         self.tokens_spent = 0
+        self.committed = 0
+        self.epoch = int(time.time() * 1000)
+        self.restore_point: tuple[Literal["policy", "round"], int] = ("policy", 1)
+        self.stop_requested = ""
+        self.replays = 0
+        self._missing: list[str] = []
+
+    def _now(self) -> float:
+        return asyncio.get_running_loop().time()
+
+    def _restore_msg(self) -> m.Restore:
+        stage, round_index = self.restore_point
+        return m.Restore(stage=stage, round=round_index, epoch=self.epoch)
 
     # -- queries ----------------------------------------------------------------------------
     async def _on_config(self, key: str, request: m.ConfigQuery) -> Message:
@@ -84,8 +113,11 @@ class WorldService:
         iid = request.instance_id
         if iid in self.claims:
             slot = self.claims[iid]
-            return m.SlotAssignment(instance_id=iid, granted=True, slot=slot, robot_id=self.order[slot])
-        taken = set(self.claims.values())
+            return m.SlotAssignment(instance_id=iid, granted=True, slot=slot, robot_id=self.order[slot],
+                                    restore=self._restore_msg())  # fmt: skip
+        taken = set(self.claims.values()) | {
+            i for i, rid in enumerate(self.order) if keys.alive(self.run_id, "robot", rid) in self.alive
+        }  # a live robot holds its slot even when this world did not grant it (a world restart)
         if request.slot is not None:
             if not 0 <= request.slot < len(self.order):
                 return m.SlotAssignment(
@@ -105,7 +137,15 @@ class WorldService:
             slot = free[0]
         self.claims[iid] = slot
         log.info("slot %d (%s) claimed by %s", slot, self.order[slot], iid)
-        return m.SlotAssignment(instance_id=iid, granted=True, slot=slot, robot_id=self.order[slot])
+        return m.SlotAssignment(instance_id=iid, granted=True, slot=slot, robot_id=self.order[slot],
+                                restore=self._restore_msg())  # fmt: skip
+
+    async def _on_stop(self, key: str, request: m.StopRequest) -> Message:
+        if not self.running:
+            return m.StopReply(accepted=False, message=f"run {self.run_id} is not running")
+        self.stop_requested = request.reason or f"requested by {request.requester}"
+        log.warning("stop requested (%s): the run stops after the next round commit", self.stop_requested)
+        return m.StopReply(accepted=True, message=f"run {self.run_id} stops after the next round commit")
 
     # -- presence ---------------------------------------------------------------------------
     def _required(self) -> set[str]:
@@ -120,43 +160,89 @@ class WorldService:
                 change = await watch.get()
                 if change.alive:
                     self.alive.add(change.key)
+                    if self.lost_since.pop(change.key, None) is not None:
+                        log.info("%s is back", keys.alive_of(change.key).who)
                     if required <= self.alive:
                         self._joined.set()
                     continue
                 self.alive.discard(change.key)
-                if self.running and change.key in required:
-                    who = keys.alive_of(change.key).who
-                    for sub in self._waiting:
-                        sub.fail(ParticipantLost(f"{who} disappeared"))
+                if change.key in required:
+                    who = keys.alive_of(change.key)
+                    self.lost_since.setdefault(change.key, self._now())
+                    if who.role == "robot":  # its slot may be claimed again (a restarted robot)
+                        slot = self.order.index(who.name) if who.name in self.order else -1
+                        self.claims = {i: s for i, s in self.claims.items() if s != slot}
+                    if self.running:
+                        log.warning("%s disappeared; waiting up to %.0f s for it to come back",
+                                    who.who, self.timeouts.recover_s)  # fmt: skip
         finally:
             watch.close()
 
-    async def _next(self, sub: Subscription, model: type[M], timeout: float, what: str) -> M:
-        try:
-            return await sub.receive(model, timeout)
-        except TimeoutError:
-            raise RunFailed(f"no {what} within {timeout:.0f} s") from None
-        except ParticipantLost as lost:
-            raise RunFailed(f"{lost} while waiting for {what}") from None
+    def _check_lost(self, who: list[str] | None = None) -> float:
+        """RunFailed when a required participant (of `who`, default all) has been gone longer
+        than `recover_s`; returns the extra time to allow the current wait (recover_s if anyone
+        is gone now)."""
+        now, extra = self._now(), 0.0
+        for key in self._required() if who is None else set(who):
+            since = self.lost_since.get(key)
+            if since is None:
+                continue
+            extra = self.timeouts.recover_s
+            if now - since > self.timeouts.recover_s:
+                name = keys.alive_of(key).who
+                raise RunFailed(f"{name} disappeared {now - since:.0f} s ago and did not come back")
+        return extra
+
+    def _new_join(self, msg: Message) -> m.RobotJoined | None:
+        """A RobotJoined not handled before (each process announces each stage once)."""
+        if not isinstance(msg, m.RobotJoined) or msg.robot_id not in self.order:
+            return None
+        ident = (msg.instance_id, msg.stage, msg.round)
+        if ident in self._handled:
+            return None
+        self._handled.add(ident)
+        if self.running:
+            log.warning(
+                "%s rejoined (%s) restored to %s %d", msg.robot_id, msg.instance_id, msg.stage, msg.round
+            )
+        return msg
 
     async def _status(self, phase: Phase, round_index: int = 0, message: str = "") -> None:
         status = m.RunStatus(phase=phase, round=round_index, message=message)
         await self.bus.publish(keys.world_status(self.run_id), status)
 
     # -- protocol ---------------------------------------------------------------------------
-    async def _collect_policies(self, sub: Subscription, round_index: int) -> None:
-        waiting = set(self.order)
+    async def _collect_policies(self, sub: Subscription, p: int, announce: bool) -> None:
+        """Every robot's PolicyReady for round `p`. BoundaryStart goes out at once with `announce`
+        (round 1's boundary, or a resumed run; otherwise the board is the trigger) and is repeated
+        while any policy is missing: a robot that lost its boundary does it again, one that has it
+        answers again."""
+        stage: Literal["init", "refine"] = "init" if p == 1 else "refine"
+        trigger = m.BoundaryStart(policy_round=p, stage=stage, tokens_spent=self.tokens_spent)
+        if announce:
+            await self.bus.publish(keys.world_boundary(self.run_id), trigger)
+        waiting, started = set(self.order), self._now()
+        robots = [keys.alive(self.run_id, "robot", rid) for rid in self.order]
         while waiting:
-            msg = await self._next(
-                sub,
-                m.PolicyReady,
-                self.timeouts.boundary_s,
-                f"policies for round {round_index} from {sorted(waiting)}",
-            )
-            if msg.round == round_index and msg.robot_id in waiting:
-                self.policies[msg.robot_id] = policy_of(msg.policy)
-                self.tokens_spent += msg.tokens
-                waiting.discard(msg.robot_id)
+            try:
+                sample = await sub.get(self.timeouts.retrigger_s)
+            except TimeoutError:
+                extra = self._check_lost(robots)
+                if self._now() - started > self.timeouts.boundary_s + extra:
+                    raise RunFailed(
+                        f"no policies for round {p} from {sorted(waiting)} within "
+                        f"{self.timeouts.boundary_s + extra:.0f} s"
+                    ) from None
+                await self.bus.publish(keys.world_boundary(self.run_id), trigger)
+                continue
+            msg = sample.message
+            if isinstance(msg, m.PolicyReady):
+                if msg.round == p and msg.robot_id in waiting:
+                    self.policies[msg.robot_id] = policy_of(msg.policy)
+                    self.tokens_spent += msg.tokens
+                    waiting.discard(msg.robot_id)
+            elif self._new_join(msg) is not None:
+                await self.bus.publish(keys.world_boundary(self.run_id), trigger)
 
     async def _run_round(self, k: int) -> Rollout:
         """One round: every robot's lock-step loop runs concurrently (robots do not interact in
@@ -179,9 +265,26 @@ class WorldService:
         return rollout
 
     async def _robot_loop(self, rollout: Rollout, rid: str) -> None:
+        """The robot's round; replayed from tick 0 when it comes back restored to the round's start."""
+        k = rollout.round
+        while True:
+            try:
+                return await self._robot_ticks(rollout, rid)
+            except Rejoined as back:
+                joined = back.joined
+                if (joined.stage, joined.round) != ("policy", k):
+                    raise RunFailed(
+                        f"{rid} came back restored to {joined.stage} {joined.round}, not to the start of "
+                        f"round {k} (are its checkpoints on a volume that survives restarts?)"
+                    ) from None
+                self.replays += 1
+                log.warning("%s lost round %d mid-way: replaying its round from tick 0", rid, k)
+                rollout.restart_robot(rid)
+
+    async def _robot_ticks(self, rollout: Rollout, rid: str) -> None:
         """Step (previous transition + observation) out, action back, execute; until terminal
         and the terminal transition is acknowledged."""
-        k, inbox = rollout.round, self._actions[rid]
+        k = rollout.round
         pending: m.TransitionMsg | None = None
         while True:
             active = rollout.outcome(rid) is None and not rollout.settle_if_on_goal(rid)
@@ -189,16 +292,8 @@ class WorldService:
                 return
             tick = rollout.robot_ticks(rid)
             obs = observation_msg(rollout.observe(rid)) if active else None
-            await self.bus.publish(
-                keys.robot_step(self.run_id, rid),
-                m.Step(round=k, tick=tick, observation=obs, previous=pending),
-            )
-            while True:
-                msg = await self._next(
-                    inbox, m.ActionMsg, self.timeouts.step_s, f"{rid}'s action for round {k} tick {tick}"
-                )
-                if (msg.round, msg.tick) == (k, tick):
-                    break
+            step = m.Step(round=k, tick=tick, observation=obs, previous=pending)
+            msg = await self._await_action(rid, step)
             if obs is None:
                 return  # the terminal transition is acknowledged
             if msg.action is None:
@@ -207,6 +302,118 @@ class WorldService:
             self._last_actions[rid] = action
             pending = transition_msg(rollout.step(rid, action, self.policies[rid]))
             rollout.advance_robot(rid)
+
+    async def _await_action(self, rid: str, step: m.Step) -> m.ActionMsg:
+        """Send `step` and wait for its action, re-sending it every `resend_s` (a robot answers a
+        repeat from its cache); Rejoined when the robot process restarted meanwhile."""
+        key, sub = keys.robot_step(self.run_id, rid), self._inbox[rid]
+        token = keys.alive(self.run_id, "robot", rid)
+        await self.bus.publish(key, step)
+        started = self._now()
+        while True:
+            try:
+                sample = await sub.get(self.timeouts.resend_s)
+            except TimeoutError:
+                extra = self._check_lost([token])
+                if self._now() - started > self.timeouts.step_s + extra:
+                    raise RunFailed(
+                        f"no action from {rid} for round {step.round} tick {step.tick} within "
+                        f"{self.timeouts.step_s + extra:.0f} s"
+                    ) from None
+                await self.bus.publish(key, step)
+                continue
+            msg = sample.message
+            if isinstance(msg, m.ActionMsg):
+                if (msg.round, msg.tick) == (step.round, step.tick):
+                    return msg
+                continue
+            joined = self._new_join(msg)
+            if joined is not None:
+                raise Rejoined(joined)
+
+    async def _await_commit(self, sub: Subscription, rollout: Rollout, end: m.RoundEnd) -> None:
+        """Until metrics committed round k and the board B^k is out. A robot that comes back
+        restored to the round's start (it lost its rows) has its round replayed and the RoundEnd
+        repeated; every wait re-asks metrics and the board, and the failure names what is missing."""
+        k = end.round
+        have_board = False
+        started, polled = self._now(), self._now()
+        while not (have_board and self.committed >= k):
+            try:
+                sample = await sub.get(1.0)
+            except TimeoutError:
+                sample = None
+            if sample is not None:
+                msg = sample.message
+                if isinstance(msg, m.BoardMsg):
+                    have_board = have_board or msg.round == k
+                elif isinstance(msg, m.RoundCommitted):
+                    self.committed = max(self.committed, msg.round)
+                elif (joined := self._new_join(msg)) is not None:
+                    if (joined.stage, joined.round) == ("policy", k):
+                        self.replays += 1
+                        log.warning("%s lost its rows of round %d: replaying its round", joined.robot_id, k)
+                        rollout.restart_robot(joined.robot_id)
+                        await self._robot_loop(rollout, joined.robot_id)
+                        await self.bus.publish(keys.world_round_end(self.run_id), end)
+                    elif (joined.stage, joined.round) != ("round", k):
+                        raise RunFailed(f"{joined.robot_id} came back restored to {joined.stage} "
+                                        f"{joined.round}, not to round {k}")  # fmt: skip
+            if self._now() - polled >= 1.0:
+                polled = self._now()
+                await self._poll_metrics()
+                if not have_board:
+                    have_board = await self._board_exists(k)
+            extra = self._check_lost()
+            if self._now() - started > self.timeouts.board_s + extra:
+                lacks = []
+                if self.committed < k:
+                    lacks.append(
+                        f"metrics lacks {'; '.join(self._missing) or 'rows (metrics did not answer)'}"
+                    )
+                if not have_board:
+                    lacks.append(f"no board of round {k}")
+                raise RunFailed(f"round {k} not committed within {self.timeouts.board_s + extra:.0f} s: "
+                                + " and ".join(lacks))  # fmt: skip
+
+    async def _poll_metrics(self) -> m.MetricsState | None:
+        replies = await query_typed(
+            self.bus,
+            keys.metrics_state(self.run_id),
+            m.MetricsStateQuery(requester="world"),
+            m.MetricsState,
+            2.0,
+        )
+        if not replies:
+            return None
+        state = replies[0]
+        self.committed = max(self.committed, state.committed)
+        self._missing = state.missing
+        return state
+
+    async def _board_exists(self, k: int) -> bool:
+        replies = await query_typed(
+            self.bus, keys.board_history(self.run_id), m.BoardQuery(round=k), m.BoardHistory, 2.0
+        )
+        return any(reply.boards for reply in replies)
+
+    async def _await_exports(self, sub: Subscription) -> None:
+        started, polled = self._now(), self._now()
+        while True:
+            try:
+                sample = await sub.get(1.0)
+                if isinstance(sample.message, m.ExportsWritten):
+                    return
+            except TimeoutError:
+                pass
+            if self._now() - polled >= 1.0:
+                polled = self._now()
+                state = await self._poll_metrics()
+                if state is not None and state.exports_written:
+                    return
+            extra = self._check_lost([keys.alive(self.run_id, "metrics")])
+            if self._now() - started > self.timeouts.exports_s + extra:
+                raise RunFailed(f"metrics wrote no exports within {self.timeouts.exports_s + extra:.0f} s")
 
     async def _progress_loop(self, rollout: Rollout) -> None:
         """Live positions at a bounded rate, whatever the tick rate (telemetry, droppable)."""
@@ -230,26 +437,59 @@ class WorldService:
             m.TickProgress(round=rollout.round, tick=rollout.ticks, robots=robots),
         )
 
-    async def run(self) -> None:
-        """The whole experiment; raises RunFailed with a clear message when it cannot finish."""
-        rid = self.run_id
+    async def _recovery_point(self) -> int:
+        """The last committed round, from metrics (0 on a fresh run): where this world starts."""
+        deadline = self._now() + self.timeouts.join_s
+        while True:
+            state = await self._poll_metrics()
+            if state is not None:
+                self.committed = state.committed
+                self.tokens_spent = state.tokens_through_committed
+                return state.committed
+            if self._now() > deadline:
+                raise RunFailed(f"metrics did not answer {keys.metrics_state(self.run_id)} "
+                                f"within {self.timeouts.join_s:.0f} s")  # fmt: skip
+            await self._status("waiting", 0, "waiting for metrics")
+            await asyncio.sleep(0.2)
+
+    async def run(self) -> Phase:
+        """The whole experiment ("done", or "stopped" on request at a commit); raises RunFailed
+        with a clear message when it cannot finish."""
+        rid, rounds = self.run_id, self.cfg.rounds
         served = [
             self.bus.serve(keys.world_config(rid), query_handler(m.ConfigQuery, self._on_config)),
-            self.bus.serve(keys.world_claim(rid), query_handler(m.SlotClaim, self._on_claim)),
+            self.bus.serve(keys.world_stop(rid), query_handler(m.StopRequest, self._on_stop)),
         ]
-        self._actions = {robot: self.bus.subscribe(keys.robot_action(rid, robot)) for robot in self.order}
-        policies = self.bus.subscribe(keys.robot_policy_all(rid))
-        boards = self.bus.subscribe(keys.board_round(rid))
-        self._waiting = [*self._actions.values(), policies, boards]
+        token = self.bus.token(keys.alive(rid, "world"))
+        self._inbox = {
+            robot: self.bus.subscribe(keys.robot_action(rid, robot), keys.robot_joined(rid, robot))
+            for robot in self.order
+        }
+        policies = self.bus.subscribe(keys.robot_policy_all(rid), keys.robot_joined_all(rid))
+        after = self.bus.subscribe(
+            keys.board_round(rid),
+            keys.metrics_committed(rid),
+            keys.metrics_done(rid),
+            keys.robot_joined_all(rid),
+        )
+        subs = [*self._inbox.values(), policies, after]
         presence = asyncio.create_task(self._watch_presence())
         try:
+            first = await self._recovery_point() + 1
+            self.restore_point = ("policy", min(first, rounds))
+            if first > 1:
+                log.warning("resuming run %s: rounds 1..%d committed, %d tokens spent", rid, first - 1,
+                            self.tokens_spent)  # fmt: skip
+            served.append(self.bus.serve(keys.world_claim(rid), query_handler(m.SlotClaim, self._on_claim)))
             await self._wait_for_participants()
             self.running = True
-            await self._status("running", 0, "initialisation boundary")
-            await self.bus.publish(keys.world_boundary(rid), m.BoundaryStart(policy_round=1, tokens_spent=0))
-            await self._collect_policies(policies, 1)
-            for k in range(1, self.cfg.rounds + 1):
+            await self.bus.publish(keys.world_restore(rid), self._restore_msg())
+            if first <= rounds:
+                await self._status("running", first - 1, f"boundary writing the policy of round {first}")
+                await self._collect_policies(policies, first, announce=True)
+            for k in range(first, rounds + 1):
                 log.info("round %d starts", k)
+                self.restore_point = ("policy", k)
                 await self._status("running", k)
                 finished = await self._run_round(k)
                 outcomes = []
@@ -259,47 +499,49 @@ class WorldService:
                     outcomes.append(outcome_msg(outcome))
                 log.info("round %d rollout done after %d ticks", k, finished.ticks)
                 boundary_started = time.perf_counter()
-                await self.bus.publish(
-                    keys.world_round_end(rid),
-                    m.RoundEnd(round=k, outcomes=outcomes, tokens_spent=self.tokens_spent),
-                )
-                await self._await_board(boards, k)
-                log.info("board %d published", k)
-                if k < self.cfg.rounds:
-                    await self._collect_policies(policies, k + 1)
+                self.restore_point = ("round", k)
+                end = m.RoundEnd(round=k, outcomes=outcomes, tokens_spent=self.tokens_spent)
+                await self.bus.publish(keys.world_round_end(rid), end)
+                await self._await_commit(after, finished, end)
+                log.info("round %d committed, board %d published", k, k)
+                if self.stop_requested and k < rounds:
+                    self.running = False
+                    message = f"stopped after round {k} committed ({self.stop_requested}); resumable"
+                    await self._status("stopped", k, message)
+                    return "stopped"
+                if k < rounds:
+                    self.restore_point = ("policy", k + 1)
+                    await self._collect_policies(policies, k + 1, announce=False)
                     elapsed_ms = (time.perf_counter() - boundary_started) * 1000
                     self.boundary_ms.append(elapsed_ms)
                     log.info("boundary %d -> %d took %.1f ms", k, k + 1, elapsed_ms)
+            await self._await_exports(after)
             self.running = False
-            await self._status("done", self.cfg.rounds, "all rounds complete")
+            await self._status("done", rounds, "all rounds complete, exports written")
+            return "done"
         except RunFailed as exc:
             self.running = False
             await self._status("failed", 0, str(exc))
             raise
         finally:
             presence.cancel()
-            for sub in self._waiting:
+            for sub in subs:
                 sub.close()
             for handle in served:
                 handle.close()
+            token.close()
 
     async def _wait_for_participants(self) -> None:
-        deadline = asyncio.get_running_loop().time() + self.timeouts.join_s
+        deadline = self._now() + self.timeouts.join_s
         while not self._joined.is_set():
             missing = sorted(keys.alive_of(k).who for k in self._required() - self.alive)
             await self._status("waiting", 0, f"waiting for {', '.join(missing)}")
-            if asyncio.get_running_loop().time() > deadline:
+            if self._now() > deadline:
                 raise RunFailed(
                     f"participants missing after {self.timeouts.join_s:.0f} s: {', '.join(missing)}"
                 )
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._joined.wait(), 1.0)
-
-    async def _await_board(self, boards: Subscription, k: int) -> None:
-        while True:
-            board = await self._next(boards, m.BoardMsg, self.timeouts.board_s, f"board of round {k}")
-            if board.round == k:
-                return
 
 
 # -- the process: `python -m crossllm.services.world` (what `crossllm serve world` executes) ----------
@@ -308,12 +550,11 @@ def serve(cfg: ExperimentConfig, run_id: str, connect: list[str], join_timeout_s
         world = WorldService(bus, cfg, run_id)
         world.timeouts.join_s = join_timeout_s
         try:
-            await world.run()
+            phase = await world.run()
         except RunFailed as exc:
             log.error("run %s failed: %s", run_id, exc)
             return runtime.EXIT_FAILED
-        log.info("run %s done", run_id)
-        return runtime.EXIT_DONE
+        return runtime.finished("world", run_id, phase)
 
     return runtime.run_on_bus(connect, body)
 

@@ -177,6 +177,11 @@ class Rollout:
         for turtle in self._turtles.values():
             turtle.ticks += 1
 
+    def restart_robot(self, robot_id: str) -> None:
+        """Put one robot back at its start, as at tick 0 of the round (its round is replayed)."""
+        start = dict(self.starts)[robot_id]
+        self._turtles[robot_id] = _Turtle(robot_id, start)
+
     def advance_robot(self, robot_id: str) -> None:
         """One robot's share of `tick`. Robots do not interact in the world (SPEC 1), so the
         world may run each robot's action phases on its own: its counter then equals the global

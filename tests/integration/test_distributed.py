@@ -134,32 +134,47 @@ def _pids_with_env(*pairs: str) -> list[int]:
     return pids
 
 
-def test_a_killed_robot_fails_the_run_clearly_and_leaves_no_orphans(
+def _llm_calls_without_latency(path: Path) -> list[dict[str, object]]:
+    calls = [json.loads(line) for line in path.read_text().splitlines()]
+    for call in calls:
+        call.pop("latency_ms")
+    return calls
+
+
+def test_a_robot_killed_mid_round_is_restarted_and_the_run_ends_with_the_same_records(
     tmp_path: Path, router: str, unique_run_id: RunIds
 ) -> None:
+    """kill -9 of a robot in round 2: the launcher restarts it, it restores its checkpoint of the
+    round's start, the world replays its round; the exports equal an uninterrupted run's."""
     run_id = unique_run_id("killed")
-    cfg = resolve_config("C4", overrides=[("rounds", 30), ("max_ticks", 1000)])
+    cfg = resolve_config("C4", overrides=[("rounds", 4), ("max_ticks", 300), ("seed", 2)])
     killed: list[int] = []
 
     def kill_robot_in_round_2() -> None:
         deadline = time.monotonic() + 120
-        log = tmp_path / "logs" / "world.log"
+        log = tmp_path / "dist" / "logs" / "world.log"
         while time.monotonic() < deadline:
             if log.exists() and "round 2 starts" in log.read_text():
+                time.sleep(0.3)  # mid-round
                 for pid in _pids_with_env(f"CROSSLLM_RUN_ID={run_id}", "ROBOT_SLOT=1"):
                     os.kill(pid, signal.SIGKILL)
                     killed.append(pid)
                 return
-            time.sleep(0.05)
+            time.sleep(0.02)
 
     killer = threading.Thread(target=kill_robot_in_round_2, daemon=True)
     killer.start()
-    started = time.monotonic()
-    with pytest.raises(LaunchFailed) as failure:
-        launch_distributed(cfg, run_id, tmp_path, router, timeout_s=240)
+    launch_distributed(cfg, run_id, tmp_path / "dist", router, timeout_s=240)
     killer.join(10)
     assert killed, "the robot process was not found"
-    assert time.monotonic() - started < 60  # noticed at once, not after a time-out
-    assert "exited with code" in str(failure.value)
-    assert "robot/r2 disappeared" in (tmp_path / "logs" / "world.log").read_text()
+    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), run_id))
+    for name in ("records.csv", "ticks.csv"):
+        assert (tmp_path / "dist" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    dist_calls = _llm_calls_without_latency(tmp_path / "dist" / "llm_calls.jsonl")
+    inproc_calls = _llm_calls_without_latency(tmp_path / "inproc" / "llm_calls.jsonl")
+    for call in (*dist_calls, *inproc_calls):  # the stub over HTTP vs the in-process stub
+        call.pop("http_status")
+    assert dist_calls == inproc_calls
+    world_log = (tmp_path / "dist" / "logs" / "world.log").read_text()
+    assert "robot/r2 disappeared" in world_log and "replaying" in world_log
     assert not _pids_with_env(f"CROSSLLM_RUN_ID={run_id}")  # nothing of the run is left running

@@ -83,12 +83,13 @@ def test_invalid_messages_are_counted_and_dropped_and_the_run_goes_on(tmp_path: 
     assert (tmp_path / "records.csv").read_text().count("\n") == 1 + 3 * 2
 
 
-def test_a_robot_that_disappears_fails_the_run_with_a_clear_message(tmp_path: Path) -> None:
+def test_a_robot_that_disappears_and_does_not_come_back_fails_the_run_clearly(tmp_path: Path) -> None:
     cfg = _cfg("C4", rounds=3)
 
     async def scenario() -> str:
         hub = MemoryHub()
         world = WorldService(MemoryBus(hub), cfg, "gone")
+        world.timeouts.recover_s = 1.0
         services = [
             BoardService(MemoryBus(hub), "gone", cfg),
             MetricsService(MemoryBus(hub), "gone", cfg, tmp_path),
@@ -114,7 +115,7 @@ def test_a_robot_that_disappears_fails_the_run_with_a_clear_message(tmp_path: Pa
         return str(failure.value)
 
     message = asyncio.run(scenario())
-    assert "robot/r2 disappeared" in message
+    assert "robot/r2 disappeared" in message and "did not come back" in message
 
 
 def test_slot_claims_pinned_free_and_refused() -> None:
