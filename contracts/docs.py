@@ -33,6 +33,7 @@ REGENERATE = "python -m crossllm.contracts.docs"
 _WILDCARD_AFTER: dict[str, str] = {
     ROOT: "run_id",
     "robot": "robot_id",
+    "ack": "robot_id",
     "summary": "robot_id",
     "ticks": "robot_id",
     "record": "robot_id",

@@ -225,7 +225,9 @@ _PER_ROBOT: tuple[tuple[str | None, ...], ...] = (
     ("robot", _ROBOT, "step"),
     ("robot", _ROBOT, "action"),
     ("robot", _ROBOT, "policy"),
+    ("robot", _ROBOT, "joined"),
     ("board", "summary", _ROBOT),
+    ("metrics", "ack", _ROBOT),
     ("telemetry", "ticks", _ROBOT),
     ("telemetry", "record", _ROBOT),
     ("telemetry", "llm", _ROBOT),
@@ -246,7 +248,7 @@ def run_of(key: str) -> str:
 
 
 def robot_of(key: str) -> str:
-    """The robot id of a per-robot key (step, action, policy, summary, ticks, record, llm)."""
+    """The robot id of a per-robot key (step, action, policy, joined, summary, ack, ticks, record, llm)."""
     _, rest = _run_chunks(key)
     for shape in _PER_ROBOT:
         fits = len(rest) == len(shape) and all(w in (_ROBOT, c) for w, c in zip(shape, rest, strict=True))

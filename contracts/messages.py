@@ -128,6 +128,8 @@ class StopRequest(Message):
 
 
 class StopReply(Message):
+    """The world's answer to a StopRequest (refused when the run is not running)."""
+
     accepted: bool
     message: str
 
@@ -401,6 +403,8 @@ class RoundCommitted(Message):
 
 
 class MetricsStateQuery(Message):
+    """Ask metrics where its store stands (the world's commit check and recovery point)."""
+
     requester: str
 
 
@@ -418,10 +422,14 @@ class MetricsState(Message):
 
 
 class SummariesQuery(Message):
+    """Ask metrics for every round summary it stores (a restarted board rebuilds from them)."""
+
     requester: str
 
 
 class SummariesReply(Message):
+    """The stored round summaries, by round then roster slot."""
+
     summaries: list[RoundSummaryMsg]
 
 

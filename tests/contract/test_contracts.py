@@ -143,6 +143,24 @@ EXAMPLES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.RoundSummaryMsg: _summary,
     m.BoardMsg: _board,
     m.BoardQuery: lambda: m.BoardQuery(round=4),
+    m.Restore: lambda: m.Restore(stage="policy", round=3, epoch=1_797_000_000_000),
+    m.RobotJoined: lambda: m.RobotJoined(
+        robot_id="r2", instance_id="host-42-1234-ab12cd", stage="round", round=2
+    ),
+    m.StopRequest: lambda: m.StopRequest(requester="crossllm stop", reason="Ctrl-C"),
+    m.StopReply: lambda: m.StopReply(accepted=True, message="run paper-s0 stops after the next round commit"),
+    m.RowsAck: lambda: m.RowsAck(robot_id="r1", ids=["ticks/3", "record/3", "llm/4/boundary"]),
+    m.RoundCommitted: lambda: m.RoundCommitted(round=3),
+    m.MetricsStateQuery: lambda: m.MetricsStateQuery(requester="world"),
+    m.MetricsState: lambda: m.MetricsState(
+        run_id=RUN,
+        committed=2,
+        tokens_through_committed=1234,
+        missing=["r2: ticks, record"],
+        exports_written=False,
+    ),
+    m.SummariesQuery: lambda: m.SummariesQuery(requester="board"),
+    m.SummariesReply: lambda: m.SummariesReply(summaries=[_summary()]),
     m.BoardHistory: lambda: m.BoardHistory(
         boards=[_board(), m.BoardMsg(round=5, entries=[], best_shared=None)]
     ),
@@ -323,6 +341,9 @@ BUILT: dict[str, str] = {
     "world_status": keys.world_status(RUN),
     "world_boundary": keys.world_boundary(RUN),
     "world_round_end": keys.world_round_end(RUN),
+    "world_restore": keys.world_restore(RUN),
+    "world_stop": keys.world_stop(RUN),
+    "robot_joined": keys.robot_joined(RUN, ROBOT),
     "robot_step": keys.robot_step(RUN, ROBOT),
     "robot_action": keys.robot_action(RUN, ROBOT),
     "robot_policy": keys.robot_policy(RUN, ROBOT),
@@ -334,6 +355,10 @@ BUILT: dict[str, str] = {
     "telemetry_llm": keys.telemetry_llm(RUN, ROBOT),
     "telemetry_progress": keys.telemetry_progress(RUN),
     "metrics_done": keys.metrics_done(RUN),
+    "metrics_ack": keys.metrics_ack(RUN, ROBOT),
+    "metrics_committed": keys.metrics_committed(RUN),
+    "metrics_state": keys.metrics_state(RUN),
+    "metrics_summaries": keys.metrics_summaries(RUN),
 }
 NOT_TOPICS = {"check_chunk", "prefix", "alive", "alive_all", "everything", "matches", "every_run"}
 NOT_TOPICS |= {name for name in vars(keys) if name.endswith("_all")}  # patterns (tests/contract/test_keys.py)

@@ -15,6 +15,8 @@ PER_ROBOT: dict[str, tuple[Callable[[str, str], str], Callable[[str], str]]] = {
     "robot_step": (keys.robot_step, keys.robot_step_all),
     "robot_action": (keys.robot_action, keys.robot_action_all),
     "robot_policy": (keys.robot_policy, keys.robot_policy_all),
+    "robot_joined": (keys.robot_joined, keys.robot_joined_all),
+    "metrics_ack": (keys.metrics_ack, keys.metrics_ack_all),
     "board_summary": (keys.board_summary, keys.board_summary_all),
     "telemetry_ticks": (keys.telemetry_ticks, keys.telemetry_ticks_all),
     "telemetry_record": (keys.telemetry_record, keys.telemetry_record_all),
