@@ -37,13 +37,20 @@ x-crossllm: &crossllm
   init: true
   # SIGINT is the services' clean stop (KeyboardInterrupt: the Zenoh session is closed on the way out).
   stop_signal: SIGINT
-  restart: on-failure
+  # Like the launcher (crossllm/processes.py RestartPolicy) and deploy/k8s: a service that fails is
+  # restarted, at most 5 times (the engine waits 100 ms, doubling, between restarts). A restarted
+  # service recovers from the committed rounds (metrics' store in `results`, the robots'
+  # checkpoints in `checkpoints`). Compose cannot exempt an exit code, so exit 2 (bad
+  # configuration) is retried too; a run stopped at a round commit (`crossllm stop`) exits 0 here
+  # (CROSSLLM_STOPPED_EXIT_CODE) and stays stopped; `docker compose up` again resumes it.
+  restart: on-failure:5
   depends_on: &after-router
     zenoh:
       condition: service_started
 
 x-env: &env
   CROSSLLM_RUN_ID: ${CROSSLLM_RUN_ID:-paper}
+  CROSSLLM_STOPPED_EXIT_CODE: "0"
   ZENOH_CONNECT: tcp/zenoh:7447
   CROSSLLM_LOG_LEVEL: ${CROSSLLM_LOG_LEVEL:-INFO}
 
@@ -52,6 +59,8 @@ x-robot: &robot
   <<: *crossllm
   command: ["serve", "robot"]
   volumes:
+    # CHECKPOINT_DIR: every robot's checkpoints and LLM journal, per run id and robot id, so that a
+    # restarted (or rescheduled) robot restores its last committed round
     - checkpoints:/data/checkpoints
   depends_on:
     <<: *after-router
@@ -85,7 +94,7 @@ services:
   llm-stub:
     <<: *crossllm
     command: ["serve", "llm-stub"]
-    restart: unless-stopped
+    # on-failure:5 like the rest (stateless: the robots' HTTP clients retry while it restarts)
     depends_on: {}
     environment:
       STUB_HOST: 0.0.0.0

@@ -240,7 +240,7 @@ class CellTask:
     run_dir: Path
     distributed: bool
     endpoint: str
-    timeout_s: float
+    timeout_s: float | None  # None: sized from the run (launcher.run_deadline_s)
 
 
 @dataclass(frozen=True)
@@ -455,7 +455,7 @@ def run_campaign(
     endpoint: str = DEFAULT_ENDPOINT,
     progress: bool = True,
     *,
-    timeout_s: float = 3600.0,
+    timeout_s: float | None = None,
     cell_runner: CellRunner | None = None,
 ) -> CampaignResult:
     """Run (or resume) a campaign and write its reports; see the module docstring.

@@ -9,12 +9,19 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import click
 import orjson
 
-from crossllm.launcher import LocalLlm, launch_distributed
+from crossllm.launcher import (
+    LocalLlm,
+    ResumeError,
+    RunInterrupted,
+    RunStopped,
+    launch_distributed,
+    read_run_identity,
+)
 from crossllm.processes import SERVICE_MODULES, LaunchFailed
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT
 from crossllm.services.llm_writers import roster_writer
@@ -37,7 +44,7 @@ from crossllm.shared.metrics.tables import table_ii, table_iii, table_iv
 from crossllm.shared.robot.board import RoundSummary
 
 
-def _fail(message: str) -> None:
+def _fail(message: str) -> NoReturn:
     click.echo(f"crossllm: error: {message}", err=True)
     sys.exit(2)
 
@@ -128,6 +135,16 @@ _set_option = click.option(
     "--replay-llm", "replay_dir", type=click.Path(path_type=Path, file_okay=False, exists=True),
     help="Re-execute a recorded run from its LLM transcripts, with no LLM, and compare its records.",
 )  # fmt: skip
+@click.option(
+    "--resume", "resume_dir", type=click.Path(path_type=Path, file_okay=False), metavar="RUN_DIR",
+    help="Continue the stopped or interrupted distributed run in RUN_DIR (its run.json names the run"
+    " id and configuration; nothing there is removed).",
+)  # fmt: skip
+@click.option(
+    "--run-timeout", type=click.FloatRange(min=1.0), metavar="SECONDS",
+    help="Give up on a distributed run after this long [sized from the run: rounds x ticks x 0.5 s"
+    " + per-boundary bound + join and margin].",
+)  # fmt: skip
 def run(
     config: str | None,
     rounds: int | None,
@@ -145,8 +162,17 @@ def run(
     llm: str,
     report: bool,
     replay_dir: Path | None,
+    resume_dir: Path | None,
+    run_timeout: float | None,
 ) -> None:
-    """Run one configuration (or C1-C4 with --config all) and write its exports."""
+    """Run one configuration (or C1-C4 with --config all) and write its exports.
+
+    As services (the default) `crossllm run` supervises them: a crashed service is restarted (at
+    most 5 times, with backoff); Ctrl-C stops the run at the next round commit (exit 3, resumable
+    with --resume), a second Ctrl-C (exit 130), SIGTERM (143) or SIGHUP (129) stop it at once."""
+    if resume_dir is not None:
+        _resume(click.get_current_context(), resume_dir, endpoint, report, run_timeout)
+        return
     if replay_dir is not None:
         _replay(replay_dir, out)
         return
@@ -183,13 +209,7 @@ def run(
             result = run_experiment(cfg, writer, rid, _progress_printer(cfg.config, cfg.rounds, quiet))
             summaries[cfg.config] = write_run(target, result)
         else:
-            try:
-                summaries[cfg.config] = launch_distributed(
-                    cfg, rid, target, endpoint, notify=lambda line: click.echo(f"crossllm: {line}", err=True)
-                )
-            except LaunchFailed as exc:
-                click.echo(f"crossllm: {cfg.config} failed: {exc}", err=True)
-                sys.exit(1)
+            summaries[cfg.config] = _launch(cfg, rid, target, endpoint, run_timeout, resume=False)
         s = summaries[cfg.config]
         click.echo(
             f"{cfg.config}: {s['successes']}/{s['records']} successes, median {s['median']}, "
@@ -199,6 +219,68 @@ def run(
     if several:
         doc = summary_document(base_id, first.seed, summaries)
         (out_dir / "summary.json").write_bytes(render_json(doc))
+    _print_results(summaries, first, out_dir, report)
+
+
+def _launch(
+    cfg: ExperimentConfig, run_id: str, target: Path, endpoint: str, run_timeout: float | None, resume: bool
+) -> dict[str, Any]:
+    """One distributed run, its outcome turned into the command's exit code when it did not finish:
+    1 failed, 2 nothing to resume, 3 stopped at a commit (resumable), 128 + signal interrupted."""
+    try:
+        return launch_distributed(
+            cfg, run_id, target, endpoint, run_timeout,
+            notify=lambda line: click.echo(f"crossllm: {line}", err=True),
+            resume=resume, handle_signals=True,
+        )  # fmt: skip
+    except RunStopped:
+        sys.exit(3)  # the launcher already said how to resume
+    except RunInterrupted as exc:
+        click.echo(f"crossllm: {cfg.config} {exc}", err=True)
+        sys.exit(exc.exit_code)
+    except ResumeError as exc:
+        _fail(str(exc))
+    except LaunchFailed as exc:
+        click.echo(f"crossllm: {cfg.config} failed: {exc}", err=True)
+        sys.exit(1)
+
+
+# What --resume takes from RUN_DIR/run.json instead: giving one of these with it is a usage error.
+_RUN_SHAPING = ("config", "rounds", "max_ticks", "seed", "out", "run_id", "in_process", "robots",
+                "stub_faults", "config_file", "sets", "llm", "replay_dir")  # fmt: skip
+_UNSET = (None, click.core.ParameterSource.DEFAULT)
+
+
+def _resume(
+    ctx: click.Context, run_dir: Path, endpoint: str, report: bool, run_timeout: float | None
+) -> None:
+    """`crossllm run --resume RUN_DIR`: the same run id, configuration and directory, services
+    started again; the metrics store and the checkpoints carry the run on from its last commit."""
+    flags = {param.name: param.opts[0] for param in ctx.command.params}
+    given = [flags[name] for name in _RUN_SHAPING if ctx.get_parameter_source(name) not in _UNSET]
+    if given:
+        _fail(
+            f"--resume takes the run id, configuration and directory from {run_dir / 'run.json'}; "
+            f"drop {', '.join(given)}"
+        )
+    try:
+        identity = read_run_identity(run_dir)
+    except ResumeError as exc:
+        _fail(str(exc))
+    cfg = identity.config
+    started = time.perf_counter()
+    summary = _launch(cfg, identity.run_id, run_dir, endpoint, run_timeout, resume=True)
+    click.echo(
+        f"{cfg.config}: {summary['successes']}/{summary['records']} successes, median {summary['median']}, "
+        f"{time.perf_counter() - started:.1f} s (resumed) -> {run_dir}",
+        err=True,
+    )
+    _print_results({cfg.config: summary}, cfg, run_dir, report)
+
+
+def _print_results(
+    summaries: dict[str, dict[str, Any]], first: ExperimentConfig, out_dir: Path, report: bool
+) -> None:
     labels = {slot.robot_id: slot.model for slot in first.robots}
     click.echo("\nTable II: overall performance (ours, with the paper's values beneath)\n")
     click.echo(table_ii(summaries, reference=True))
@@ -407,6 +489,36 @@ def watch_cmd(run_id: str | None, connect: str) -> None:
     from crossllm.watch import run_watch
 
     sys.exit(run_watch(endpoints(connect), run_id, lambda line: click.echo(line)))
+
+
+@main.command("stop")
+@click.option("--run-id", required=True, help="The run to stop (its id, as in `crossllm watch`).")
+@connect_option
+@click.option(
+    "--timeout", type=click.FloatRange(min=0.1), default=10.0, show_default=True, metavar="SECONDS",
+    help="How long to wait for the world's answer.",
+)  # fmt: skip
+@click.option("--reason", default="crossllm stop", show_default=True, help="Recorded by the world.")
+def stop_cmd(run_id: str, connect: str, timeout: float, reason: str) -> None:
+    """Ask a run's world to stop cleanly at the next round commit (resume it later with
+    `crossllm run --resume RUN_DIR`). Exit 0 accepted, 1 refused or no answer, 2 bad run id."""
+    from crossllm.contracts import keys
+    from crossllm.launcher import request_stop
+    from crossllm.services.runtime import instance_name
+
+    try:
+        key = keys.world_stop(run_id)
+    except ValueError as exc:
+        _fail(str(exc))
+        return
+    reply = request_stop(endpoints(connect), run_id, f"crossllm-stop-{instance_name()}", reason, timeout)
+    if reply is None:
+        click.echo(f"crossllm: no world answered {key} within {timeout:g} s (via {connect})", err=True)
+        sys.exit(1)
+    if not reply.accepted:
+        click.echo(f"crossllm: the world of run {run_id} refused to stop: {reply.message}", err=True)
+        sys.exit(1)
+    click.echo(reply.message or f"run {run_id} stops at the next round commit")
 
 
 @main.command()

@@ -1,34 +1,83 @@
 """Start one experiment as separate OS processes over Zenoh on loopback, the compose topology.
 
 A router (unless one already listens), the HTTP stub LLM (for the stub backend), board, metrics,
-world and one robot per roster slot; each process logs to RUN_DIR/logs/. The launcher waits for
-the world and metrics, then stops everything it started: no orphan processes on any exit path.
+world and one robot per roster slot; each process logs to RUN_DIR/logs/<name>.log and
+RUN_DIR/logs/services.json lists their pids, restarts and exit codes. The launcher supervises
+them (a failed service is restarted, processes.RestartPolicy) until the world finished (exit 0) or
+stopped at a round commit (exit 3), waits bounded for the others, then stops everything it
+started: no orphan on any exit path (SIGKILL included: processes.spawn).
+
+A run directory belongs to one run, named by RUN_DIR/run.json (run id, resolved configuration,
+start time): a fresh run replaces what an earlier one left there; `resume=True` continues the
+run of run.json in place (the metrics store and the checkpoints are kept).
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import datetime as dt
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
+import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
 from crossllm.processes import (
+    EXIT_DONE,
+    EXIT_STOPPED,
+    ON_FAILURE_5,
     STOP_GRACE_S,
+    Child,
     LaunchFailed,
+    RestartPolicy,
+    Supervisor,
+    describe_exit,
     service_command,
     spawn,
     stop_processes,
+    tail,
 )
-from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, router_reachable
+from crossllm.services.bus import BusError, query_typed
+from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, ZenohBus, router_reachable
+from crossllm.services.llm_client import MAX_DELAY_S
 from crossllm.services.local_model import LocalLlmUnavailable, wait_healthy
 from crossllm.services.run_dir import EXPORT_FILES, STORE_FILES, resolved_config_dict
-from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.config import ExperimentConfig, LlmEndpoint, resolve_config
+
+RUN_FILE = "run.json"
+"""The run identity file: {"run_id", "config" (resolved), "started", "resumed": [...]}."""
+STATUS_FILE = "services.json"
+"""In RUN_DIR/logs/: {name: {"pid", "restarts", "exit_codes", "state"}}, for fault injectors."""
+SERVERS = frozenset({"router", "llm-stub"})
+"""Children that serve until stopped; every other one is a participant that ends with the run."""
+FINISH_GRACE_S = 120.0
+"""How long the participants may take to exit once the world finished."""
+POLL_S = 0.05
+STOP_QUERY_S = 10.0
+"""How long Ctrl-C's stop request waits for the world's answer."""
+
+# run_deadline_s: the launcher's overall bound, sized from the run (SPEC section 8, issue 8)
+JOIN_ALLOWANCE_S = 120.0
+"""Every service up, connected and joined (the world's default join wait)."""
+TICK_BOUND_S = 0.5
+"""One lock-step tick of every robot, on a loaded machine (measured: a few ms)."""
+BOUNDARY_BOUND_S = 120.0
+"""One boundary without a remote LLM (board, stub or no LLM, checkpoints, commit)."""
+DEADLINE_MARGIN_S = 120.0
+"""Exports and shutdown."""
+
+HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 def free_port() -> int:
@@ -37,13 +86,31 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@dataclass
-class Process:
-    name: str
-    popen: subprocess.Popen[bytes]
-    log: IO[bytes]
+class RunStopped(Exception):
+    """The world stopped the run on request at a round commit (exit 3): resumable."""
+
+    def __init__(self, run_id: str, out_dir: Path) -> None:
+        super().__init__(
+            f"run {run_id} stopped at a round commit; resume with: crossllm run --resume {out_dir}"
+        )
+        self.run_id = run_id
+        self.out_dir = out_dir
 
 
+class RunInterrupted(Exception):
+    """`crossllm run` got SIGTERM, SIGHUP or a second SIGINT: every service was stopped at once."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        self.exit_code = 128 + signum  # the shell's convention: 143, 129, 130
+        super().__init__(f"interrupted by {signal.Signals(signum).name}: every service was stopped")
+
+
+class ResumeError(ValueError):
+    """`--resume RUN_DIR` names no resumable run (a usage error: exit 2)."""
+
+
+# -- the topology ----------------------------------------------------------------------------
 @dataclass
 class ServiceSpec:
     """One service of the topology: what compose and the launcher both start."""
@@ -71,24 +138,74 @@ def topology(
     return specs
 
 
+# -- the deadline ----------------------------------------------------------------------------
+def llm_call_bound_s(endpoint: LlmEndpoint) -> float:
+    """The longest one LLM call can take: every attempt timing out, every backoff waited."""
+    waits = sum(min(MAX_DELAY_S, endpoint.backoff_s * 2.0**i) for i in range(endpoint.max_retries))
+    return endpoint.timeout_s * (endpoint.max_retries + 1) + waits
+
+
+def run_deadline_s(cfg: ExperimentConfig) -> float:
+    """How long a healthy run may take before the launcher gives up on it:
+    join + K x (T_max x per-tick bound + per-boundary bound) + margin, where a boundary with a
+    remote LLM (`http`) adds its slowest robot's worst call (robots call in parallel), and the
+    per-tick-LLM controller adds its capped tick calls."""
+    boundary = BOUNDARY_BOUND_S
+    tick_calls = 0.0
+    if cfg.llm.backend == "http":
+        call = max(llm_call_bound_s(ep) for ep in (cfg.endpoint_for(s) for s in cfg.robots) if ep)
+        boundary += call
+        if cfg.controller == "llm_tick":
+            tick_calls = min(cfg.rounds * cfg.max_ticks, cfg.llm.tick_call_cap) * call
+    rounds = cfg.rounds * (cfg.max_ticks * TICK_BOUND_S + boundary)
+    return JOIN_ALLOWANCE_S + rounds + tick_calls + DEADLINE_MARGIN_S
+
+
+# -- the launcher ----------------------------------------------------------------------------
 class Launcher:
-    def __init__(self, out_dir: Path, endpoint: str = DEFAULT_ENDPOINT) -> None:
+    """The processes of one run under a Supervisor, and the run's end: `run()` supervises until
+    the world finished, then waits for the other participants.
+
+    `start(name, role_args, env)` starts `python -m crossllm.services.<role>`; `start_command`
+    takes any command line (tests inject tiny fake services). Every child gets the run id in
+    CROSSLLM_RUN_ID (so that a test or fault injector finds all of a run's processes in /proc).
+    `on_signal` is a signal handler (see `handling_signals`): SIGINT asks the world to stop at
+    the next round commit, a second SIGINT, SIGTERM or SIGHUP stop everything at once."""
+
+    def __init__(
+        self,
+        out_dir: Path,
+        endpoint: str = DEFAULT_ENDPOINT,
+        notify: Callable[[str], None] = lambda _: None,
+        policy: RestartPolicy = ON_FAILURE_5,
+        run_id: str | None = None,
+        append_logs: bool = False,
+    ) -> None:
         self.out_dir = out_dir
         self.endpoint = endpoint
+        self.notify = notify
+        self.run_id = run_id
+        self.append_logs = append_logs
         self.logs = out_dir / "logs"
-        self.procs: list[Process] = []
+        self.supervisor = Supervisor(self.logs, policy, notify, self.logs / STATUS_FILE)
+        self.finish_grace_s = FINISH_GRACE_S
+        self._signals: list[int] = []
+        self._stop_requested = False
+        self._helpers: list[subprocess.Popen[bytes]] = []
 
-    def start(self, name: str, args: Sequence[str], env: dict[str, str]) -> Process:
-        self.logs.mkdir(parents=True, exist_ok=True)
-        log = (self.logs / f"{name}.log").open("wb")
+    # starting
+    def start(self, name: str, args: Sequence[str], env: dict[str, str]) -> Child:
+        return self.start_command(name, service_command(*args), env)
+
+    def start_command(self, name: str, argv: Sequence[str], env: dict[str, str]) -> Child:
         full_env = {**os.environ, **env, "PYTHONUNBUFFERED": "1"}
-        popen = spawn(service_command(*args), full_env, log)
-        proc = Process(name, popen, log)
-        self.procs.append(proc)
-        return proc
+        if self.run_id is not None:
+            full_env.setdefault("CROSSLLM_RUN_ID", self.run_id)
+        return self.supervisor.start(name, argv, full_env, append=self.append_logs)
 
     def ensure_router(self) -> None:
-        """Start a router unless one listens; the services retry until it is up."""
+        """Start a router unless one listens (a router found is shared and left alone; one
+        started here is supervised and dies with the launcher); the services retry until it is up."""
         if not router_reachable(self.endpoint):
             self.start("router", ["router", "--listen", self.endpoint], {})
 
@@ -105,37 +222,182 @@ class Launcher:
         self.start("llm-stub", ["llm-stub"], env)
         return f"http://127.0.0.1:{port}/v1"
 
-    def wait(self, names: Sequence[str], timeout_s: float) -> None:
-        """Until every named process exited 0; any failure (of any process) ends the wait."""
+    # running
+    def participants(self) -> list[Child]:
+        return [c for c in self.supervisor.children.values() if c.name not in SERVERS]
+
+    def run(self, timeout_s: float, primary: str = "world") -> int:
+        """Supervise until `primary` exited 0 (done) or 3 (stopped), then freeze (no restart after
+        that) and wait up to `finish_grace_s` for every other participant to exit cleanly (0; 0 or
+        3 after a stop). Returns the primary's exit code; LaunchFailed names what went wrong."""
+        sup = self.supervisor
+        main = sup.children[primary]
         deadline = time.monotonic() + timeout_s
-        finished: set[str] = set()
-        while set(names) - finished:
-            for proc in self.procs:
-                code = proc.popen.poll()
-                if code is None:
-                    continue
-                if code != 0:
-                    raise LaunchFailed(
-                        f"{proc.name} exited with code {code}: {tail(self.logs / (proc.name + '.log'))}"
-                    )
-                finished.add(proc.name)
+        while main.exit_code is None:
+            self._handle_signals()
+            sup.poll()
+            if main.exit_code is not None:
+                break
             if time.monotonic() > deadline:
                 raise LaunchFailed(
-                    f"run not finished after {timeout_s:.0f} s (waiting for {sorted(set(names) - finished)})"
+                    f"run not finished after {timeout_s:.0f} s (its deadline; --run-timeout sets it): "
+                    f"still running: {self._describe_running()}; {primary} log: {tail(main.log_path)}"
                 )
-            time.sleep(0.05)
+            time.sleep(POLL_S)
+        code = main.exit_code
+        sup.freeze()
+        self._await_participants(primary, code)
+        return code
+
+    def _await_participants(self, primary: str, code: int) -> None:
+        allowed = {EXIT_DONE} if code == EXIT_DONE else {EXIT_DONE, EXIT_STOPPED}
+        deadline = time.monotonic() + self.finish_grace_s
+        while True:
+            self._handle_signals()
+            self.supervisor.poll()
+            waiting = []
+            for child in self.participants():
+                if child.exit_code is None:
+                    waiting.append(child.name)
+                elif child.exit_code not in allowed:
+                    raise LaunchFailed(
+                        f"{child.name} exited with {describe_exit(child.exit_code)} after {primary} "
+                        f"exited {code}: {tail(child.log_path)}"
+                    )
+            if not waiting:
+                return
+            if time.monotonic() > deadline:
+                raise LaunchFailed(
+                    f"{', '.join(waiting)} still running {self.finish_grace_s:.0f} s after {primary} "
+                    f"exited {code}"
+                )
+            time.sleep(POLL_S)
+
+    def _describe_running(self) -> str:
+        parts = []
+        for child in self.supervisor.children.values():
+            if child.state == "running":
+                parts.append(f"{child.name} (pid {child.popen.pid})")
+            elif child.state == "backoff":
+                parts.append(f"{child.name} (restarting)")
+        return ", ".join(parts) or "nothing"
+
+    # signals: the handler only records; the supervision loop acts (never inside the handler)
+    def on_signal(self, signum: int, frame: object = None) -> None:
+        self._signals.append(signum)
+
+    def _handle_signals(self) -> None:
+        while self._signals:
+            signum = self._signals.pop(0)
+            if signum == signal.SIGINT and not self._stop_requested and self.run_id is not None:
+                self._stop_requested = True
+                self.notify("stopping at the next round commit; Ctrl-C again to stop now")
+                self._ask_world_to_stop()
+                continue
+            raise RunInterrupted(signum)
+
+    def _ask_world_to_stop(self) -> None:
+        """`crossllm stop` as a helper process: no Zenoh session in the supervising process, and
+        the loop goes on supervising while it waits for the world's answer (printed by it)."""
+        assert self.run_id is not None
+        argv = [sys.executable, "-m", "crossllm", "stop", "--run-id", self.run_id,
+                "--connect", self.endpoint, "--timeout", str(STOP_QUERY_S)]  # fmt: skip
+        try:
+            out: int | None = sys.stderr.fileno()  # its answer beside the launcher's own lines
+        except (AttributeError, OSError, ValueError):  # stderr replaced by something without a file
+            out = None
+        self._helpers.append(spawn(argv, {**os.environ, "PYTHONUNBUFFERED": "1"}, out))
 
     def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
-        stop_processes([proc.popen for proc in self.procs], grace_s)
-        for proc in self.procs:
-            proc.log.close()
+        self.supervisor.stop_all(grace_s)
+        stop_processes(self._helpers, grace_s=1.0)
 
 
-def tail(path: Path, lines: int = 5) -> str:
+@contextlib.contextmanager
+def handling_signals(launcher: Launcher) -> Iterator[None]:
+    """SIGINT, SIGTERM and SIGHUP go to `launcher.on_signal` for as long as the context lasts
+    (main thread only: elsewhere Python cannot set handlers, and the defaults stay)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, launcher.on_signal) for sig in HANDLED_SIGNALS}
     try:
-        return " | ".join(path.read_text(errors="replace").strip().splitlines()[-lines:])
-    except OSError:
-        return "(no log)"
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+# -- the run directory -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class RunIdentity:
+    """RUN_DIR/run.json: which run a directory belongs to."""
+
+    run_id: str
+    config: ExperimentConfig
+    started: str
+    resumed: tuple[str, ...] = ()
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+
+
+def write_run_identity(out_dir: Path, identity: RunIdentity) -> None:
+    doc = {
+        "run_id": identity.run_id,
+        "config": resolved_config_dict(identity.config),
+        "started": identity.started,
+        "resumed": list(identity.resumed),
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    temp = out_dir / f".{RUN_FILE}.tmp"
+    temp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    os.replace(temp, out_dir / RUN_FILE)
+
+
+def read_run_identity(run_dir: Path) -> RunIdentity:
+    """The run of `run_dir` that `--resume` continues; ResumeError says why there is none."""
+    path = run_dir / RUN_FILE
+    if not run_dir.is_dir():
+        raise ResumeError(f"--resume {run_dir}: no such directory")
+    if not path.is_file():
+        nested = sorted(p.parent.name for p in run_dir.glob(f"*/{RUN_FILE}"))
+        hint = f" (its sub-directories {', '.join(nested)} have one: resume each)" if nested else ""
+        raise ResumeError(
+            f"--resume {run_dir}: no {RUN_FILE} there{hint}; only a distributed run (crossllm run "
+            "without --in-process) writes one, so this directory holds no run to resume"
+        )
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        cfg = resolve_config(file_values=doc["config"], where=str(path))
+        identity = RunIdentity(
+            keys.check_chunk(str(doc["run_id"]), "run id"), cfg, str(doc["started"]),
+            tuple(doc.get("resumed", ())),
+        )  # fmt: skip
+    except (OSError, ValueError, KeyError, TypeError) as exc:  # ConfigError is a ValueError
+        raise ResumeError(f"--resume {run_dir}: {path} is not a run identity file: {exc}") from exc
+    records = _finished_records(run_dir, identity)
+    if records is not None:
+        raise ResumeError(
+            f"--resume {run_dir}: run {identity.run_id} already finished ({run_dir / 'summary.json'}: "
+            f"{records} records); nothing to resume (run it afresh with crossllm run --out {run_dir})"
+        )
+    return identity
+
+
+def _finished_records(run_dir: Path, identity: RunIdentity) -> int | None:
+    """The record count when summary.json shows the run complete (K x N records), else None."""
+    try:
+        doc = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+        summary = doc["configurations"][identity.config.config]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    records = summary.get("records") if isinstance(summary, dict) else None
+    expected = identity.config.rounds * len(identity.config.robots)
+    if isinstance(records, int) and records < expected:
+        return None  # a partial summary (written at a stop): resumable
+    return records if isinstance(records, int) else expected
 
 
 def clear_previous_run(out_dir: Path) -> list[str]:
@@ -155,36 +417,93 @@ def clear_previous_run(out_dir: Path) -> list[str]:
     return removed
 
 
-def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoint: str = DEFAULT_ENDPOINT,
-                       timeout_s: float = 3600.0, notify: Callable[[str], None] = lambda _: None,
-                       ) -> dict[str, Any]:  # fmt: skip
-    """Run one configuration as processes; returns the summary the metrics service wrote.
+# -- stopping a run from outside -------------------------------------------------------------
+async def ask_world_to_stop(
+    endpoints: Sequence[str], run_id: str, requester: str, reason: str, timeout_s: float
+) -> m.StopReply | None:
+    """Send StopRequest on `keys.world_stop(run_id)` until the world answers (an accepting reply
+    preferred) or `timeout_s` passes (None: no world answered)."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    key = keys.world_stop(run_id)
+    request = m.StopRequest(requester=requester, reason=reason)
+    try:
+        bus = await ZenohBus.connect(endpoints, wait_s=timeout_s)
+    except BusError:
+        return None
+    try:
+        while (remaining := deadline - loop.time()) > 0:
+            replies = await query_typed(bus, key, request, m.StopReply, timeout=min(2.0, remaining))
+            if replies:
+                return next((r for r in replies if r.accepted), replies[0])
+            await asyncio.sleep(min(0.2, max(0.0, deadline - loop.time())))
+        return None
+    finally:
+        await bus.close()
 
-    A run directory belongs to one run: an earlier run's outputs in `out_dir` are replaced (and
-    `notify` says so), never mixed into this one."""
-    removed = clear_previous_run(out_dir)
-    if removed:
-        finished = "summary.json" in removed
-        what = "a finished run" if finished else "an unfinished run"
-        notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    launcher = Launcher(out_dir, endpoint)
+
+def request_stop(
+    endpoints: Sequence[str], run_id: str, requester: str, reason: str = "", timeout_s: float = 10.0
+) -> m.StopReply | None:
+    """`crossllm stop`: `ask_world_to_stop` from synchronous code."""
+    return asyncio.run(ask_world_to_stop(endpoints, run_id, requester, reason, timeout_s))
+
+
+# -- one run ---------------------------------------------------------------------------------
+def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoint: str = DEFAULT_ENDPOINT,
+                       timeout_s: float | None = None, notify: Callable[[str], None] = lambda _: None,
+                       *, resume: bool = False, handle_signals: bool = False,
+                       policy: RestartPolicy = ON_FAILURE_5) -> dict[str, Any]:  # fmt: skip
+    """Run one configuration as supervised processes; returns the summary the metrics service wrote.
+
+    A run directory belongs to one run: a fresh run replaces an earlier run's outputs in `out_dir`
+    (and `notify` says so) and writes run.json; with `resume` nothing is removed and the run of
+    run.json goes on (same run id, same configuration). `timeout_s` defaults to
+    `run_deadline_s(cfg)`. With `handle_signals` (the CLI, main thread) SIGINT asks the world to
+    stop at the next commit and SIGTERM, SIGHUP or a second SIGINT raise RunInterrupted. A world
+    that stopped on request (exit 3) raises RunStopped; any failure raises LaunchFailed."""
+    if resume:
+        previous = read_run_identity(out_dir)
+        if previous.run_id != run_id:
+            raise ResumeError(f"{out_dir} belongs to run {previous.run_id}, not {run_id}")
+        if resolved_config_dict(previous.config) != resolved_config_dict(cfg):
+            raise ResumeError(f"run {run_id} was started with another configuration ({out_dir / RUN_FILE})")
+        identity = RunIdentity(run_id, previous.config, previous.started, (*previous.resumed, _now()))
+        notify(f"resuming run {run_id} in {out_dir} ({len(identity.resumed)}. resumption)")
+    else:
+        removed = clear_previous_run(out_dir)
+        if removed:
+            finished = "summary.json" in removed
+            what = "a finished run" if finished else "an unfinished run"
+            notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
+        identity = RunIdentity(run_id, cfg, _now())
+    write_run_identity(out_dir, identity)
+    launcher = Launcher(out_dir, endpoint, notify, policy, run_id=run_id, append_logs=resume)
     config_file = out_dir / "logs" / "world-config.json"
     config_file.parent.mkdir(parents=True, exist_ok=True)
     config_file.write_text(json.dumps(resolved_config_dict(cfg)), encoding="utf-8")
+    deadline = run_deadline_s(cfg) if timeout_s is None else timeout_s
+    with handling_signals(launcher) if handle_signals else contextlib.nullcontext():
+        try:
+            launcher.ensure_router()
+            stub_url = None
+            if cfg.llm.backend == "stub":
+                stub_url = launcher.start_stub(cfg.seed, cfg.llm.stub_faults, cfg.llm.stub_latency_ms)
+            for spec in topology(cfg, run_id, config_file, out_dir, endpoint, stub_url):
+                launcher.start(spec.name, spec.args, spec.env)
+            code = launcher.run(deadline)
+        finally:
+            launcher.stop_all()
+    if code == EXIT_STOPPED:
+        stopped = RunStopped(run_id, out_dir)
+        notify(str(stopped))
+        raise stopped
     try:
-        launcher.ensure_router()
-        stub_url = None
-        if cfg.llm.backend == "stub":
-            stub_url = launcher.start_stub(cfg.seed, cfg.llm.stub_faults, cfg.llm.stub_latency_ms)
-        for spec in topology(cfg, run_id, config_file, out_dir, endpoint, stub_url):
-            launcher.start(spec.name, spec.args, spec.env)
-        launcher.wait(["world", "metrics"], timeout_s)
-        robots = [p.name for p in launcher.procs if p.name.startswith("robot-")]
-        launcher.wait([*robots, "board"], 30.0)
-    finally:
-        launcher.stop_all()
-    summary: dict[str, Any] = json.loads((out_dir / "summary.json").read_text())["configurations"][cfg.config]
+        doc = json.loads((out_dir / "summary.json").read_text())
+        summary: dict[str, Any] = doc["configurations"][cfg.config]
+    except (OSError, ValueError, KeyError) as exc:
+        where = out_dir / "summary.json"
+        raise LaunchFailed(f"the run finished but {where} is missing or incomplete: {exc}") from exc
     return summary
 
 

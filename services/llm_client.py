@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 MAX_DELAY_S = 30.0
 """Cap on one wait between attempts, whether from backoff or from a server's Retry-After."""
+UNREACHABLE_MIN_DELAY_S = 1.0
+"""Least wait between the extra attempts at a server that is not listening (see unreachable_s)."""
 _DETAIL_CHARS = 200
 _RETRYABLE_STATUS = frozenset({408, 429})  # plus every 5xx
 
@@ -270,7 +272,7 @@ class ChatCompletionsCall:
         The driver answers each Send with its Outcome and each Sleep with None."""
         payload = orjson.dumps(self.payload(request))
         start = self._clock()
-        retries = 0
+        retries, slept = 0, 0.0
         while True:
             outcome = yield Send(retries, payload, self.headers(retries))
             assert outcome is not None, "a Send step must be answered with its outcome"
@@ -285,7 +287,10 @@ class ChatCompletionsCall:
                     retries=retries,
                     extra=result.extra,
                 )
-            if not result.retryable or retries >= self.endpoint.max_retries:
+            # nothing listening (a server restarting): retried past max_retries while the backoff
+            # slept so far is below unreachable_s (counted in scheduled delays: deterministic)
+            waiting = result.summary == "connection error" and slept < self.endpoint.unreachable_s
+            if not result.retryable or (retries >= self.endpoint.max_retries and not waiting):
                 error = self._error(result, retries)
                 log.warning("LLM call for %s (%s) failed: %s", request.robot_id, request.model, error)
                 return LlmResponse(
@@ -296,6 +301,9 @@ class ChatCompletionsCall:
                     error=error,
                 )
             delay = self.delay_s(retries, result.retry_after_s)
+            if retries >= self.endpoint.max_retries:
+                delay = max(delay, UNREACHABLE_MIN_DELAY_S)
+            slept += delay
             log.info(
                 "LLM call for %s (%s) attempt %d failed: %s; retrying in %.3g s",
                 request.robot_id, request.model, retries, self._error(result, 0), delay,

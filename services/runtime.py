@@ -65,7 +65,8 @@ def finished(service: str, run_id: str, phase: str) -> int:
         return EXIT_DONE
     if phase == "stopped":
         log.info("%s of run %s stopped on request (resumable)", service, run_id)
-        return EXIT_STOPPED
+        # compose's on-failure policy cannot exempt exit 3: it sets CROSSLLM_STOPPED_EXIT_CODE=0
+        return int(os.environ.get("CROSSLLM_STOPPED_EXIT_CODE", EXIT_STOPPED))
     log.error("%s of run %s stopped: the run is %s", service, run_id, phase)
     return EXIT_FAILED
 

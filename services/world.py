@@ -476,7 +476,8 @@ class WorldService:
         presence = asyncio.create_task(self._watch_presence())
         try:
             first = await self._recovery_point() + 1
-            self.restore_point = ("policy", min(first, rounds))
+            # every round committed (a world restarted after the last commit): nothing to roll back
+            self.restore_point = ("policy", first) if first <= rounds else ("round", rounds)
             if first > 1:
                 log.warning("resuming run %s: rounds 1..%d committed, %d tokens spent", rid, first - 1,
                             self.tokens_spent)  # fmt: skip

@@ -66,6 +66,9 @@ class LlmEndpoint(_Frozen):
     """Retries on 429, 5xx, timeouts and connection errors, with exponential backoff."""
     backoff_s: float = Field(default=0.5, ge=0.0)
     """First backoff delay; doubles per retry."""
+    unreachable_s: float = Field(default=60.0, ge=0.0)
+    """Connection errors (nothing listening: a server restarting) are retried past `max_retries`
+    until this long after the call's first attempt, so a restarted LLM server costs no fallback."""
     temperature: float | None = Field(default=None, ge=0.0, le=2.0)
     max_tokens: int | None = Field(default=800, ge=1)
     schema_text_max_chars: int = Field(default=600, ge=1, le=600)

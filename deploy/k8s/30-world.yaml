@@ -9,13 +9,28 @@ metadata:
     app.kubernetes.io/part-of: crossllm
 spec:
   backoffLimit: 5
+  # Like the launcher (crossllm/processes.py RestartPolicy) and compose's on-failure:5: a failed
+  # container gets a new pod (restartPolicy Never: the pod failure policy needs it), at most 5
+  # times, with the Job controller's backoff (10 s doubling); exit 2 (bad arguments or
+  # configuration) and 3 (stopped at a round commit by `crossllm stop`: resumable) end the Job
+  # instead; an eviction (drain, preemption) does not count.
+  podFailurePolicy:
+    rules:
+      - action: FailJob
+        onExitCodes:
+          containerName: world
+          operator: In
+          values: [2, 3]
+      - action: Ignore
+        onPodConditions:
+          - type: DisruptionTarget
   template:
     metadata:
       labels:
         app.kubernetes.io/name: world
         app.kubernetes.io/part-of: crossllm
     spec:
-      restartPolicy: OnFailure
+      restartPolicy: Never
       automountServiceAccountToken: false
       securityContext:
         runAsNonRoot: true
@@ -38,7 +53,7 @@ spec:
             - name: CROSSLLM_JOIN_TIMEOUT
               value: "300"
           # No probes: a run-to-completion process with no port; the world notices a robot that
-          # is gone (liveliness tokens) and a failed container is restarted in place.
+          # is gone (liveliness tokens) and a failed container is replaced (podFailurePolicy).
           resources:
             requests:
               cpu: 250m

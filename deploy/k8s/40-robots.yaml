@@ -15,14 +15,29 @@ spec:
   completionMode: Indexed
   completions: 3
   parallelism: 3
-  backoffLimit: 10
+  # Like the launcher: each robot (index) is replaced at most 5 times when it fails
+  # (backoffLimitPerIndex), and the run fails when one robot used them up (maxFailedIndexes 0);
+  # a replacement claims the freed slot and restores its checkpoint from the PVC. Exit 2 (bad
+  # configuration) and 3 (stopped at a round commit: resumable) end the Job; evictions do not count.
+  backoffLimitPerIndex: 5
+  maxFailedIndexes: 0
+  podFailurePolicy:
+    rules:
+      - action: FailJob
+        onExitCodes:
+          containerName: robot
+          operator: In
+          values: [2, 3]
+      - action: Ignore
+        onPodConditions:
+          - type: DisruptionTarget
   template:
     metadata:
       labels:
         app.kubernetes.io/name: robot
         app.kubernetes.io/part-of: crossllm
     spec:
-      restartPolicy: OnFailure
+      restartPolicy: Never
       automountServiceAccountToken: false
       securityContext:
         runAsNonRoot: true
@@ -45,7 +60,7 @@ spec:
             - name: LLM_STUB_URL
               value: http://llm-stub:8000/v1
           # No probes: a run-to-completion process with no port; the world notices a robot that
-          # is gone (liveliness tokens) and a failed container is restarted in place.
+          # is gone (liveliness tokens) and a failed robot is replaced (podFailurePolicy).
           resources:
             requests:
               cpu: 500m

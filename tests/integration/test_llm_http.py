@@ -439,9 +439,29 @@ async def test_timeouts_and_connection_errors_give_up_without_a_status() -> None
     assert (response.text, response.http_status, response.retries) == (None, None, 2)
     assert response.error == "timeout after 2 retries: no response within 60.0 s (ReadTimeout)"
     handler = Scripted(connect_error())
-    async with writer(handler, sleeps, max_retries=0) as client:
+    async with writer(handler, sleeps, max_retries=0, unreachable_s=0.0) as client:
         response = await client.complete(llm_request())
     assert response.error == "connection error: ConnectError: refused" and response.retries == 0
+
+
+async def test_a_server_not_listening_is_waited_for_past_max_retries() -> None:
+    """A restarting LLM server (connection refused) is retried until `unreachable_s` of backoff:
+    a stub or model server restarted by its supervisor costs no fallback policy."""
+    back = Scripted(connect_error(), connect_error(), connect_error(), connect_error(), ok("back again"))
+    sleeps = Sleeps()
+    async with writer(back, sleeps, max_retries=1, backoff_s=0.5, unreachable_s=60.0) as client:
+        response = await client.complete(llm_request())
+    assert (response.text, response.retries, response.error) == ("back again", 4, None)
+    assert sleeps.calls == [0.5, 1.0, 2.0, 4.0]
+    gone, sleeps = Scripted(connect_error()), Sleeps()
+    async with writer(gone, sleeps, max_retries=1, backoff_s=0.5, unreachable_s=5.0) as client:
+        response = await client.complete(llm_request())
+    assert response.retries == 4 and sleeps.calls == [0.5, 1.0, 2.0, 4.0]  # slept 7.5 >= 5: given up
+    assert response.error == "connection error after 4 retries: ConnectError: refused"
+    busy, sleeps = Scripted(error(503)), Sleeps()  # a server that answers is not waited for
+    async with writer(busy, sleeps, max_retries=1, backoff_s=0.5, unreachable_s=60.0) as client:
+        response = await client.complete(llm_request())
+    assert response.retries == 1 and sleeps.calls == [0.5]
 
 
 async def test_malformed_final_failure_says_why() -> None:
@@ -584,7 +604,9 @@ def test_client_timeout_against_a_stalling_server(live_stub: Callable[..., Any])
 
 def test_unreachable_llm_is_a_failed_call() -> None:
     port = loopback_port()
-    config = LlmEndpoint(base_url=f"http://127.0.0.1:{port}/v1", max_retries=2, backoff_s=0.0, timeout_s=2.0)
+    config = LlmEndpoint(
+        base_url=f"http://127.0.0.1:{port}/v1", max_retries=2, backoff_s=0.0, timeout_s=2.0, unreachable_s=0.0
+    )
     with SyncHttpPolicyWriter(config, seed=0) as client:
         response = client.complete(llm_request())
     assert response.text is None and response.retries == 2

@@ -1,0 +1,662 @@
+"""The nemesis suite (issue #8, item 7): Jepsen's workload + fault injector + checker, for crossllm.
+
+    python -m crossllm.nemesis --faults 50 --seed 0 --out runs/nemesis
+
+Workload: one short distributed run on the stub LLM (`crossllm run --distributed` in a subprocess,
+C4, 4 rounds of T_max = 40, 3 robots, its own Zenoh port and run id), once uninterrupted (the
+reference) and once per fault. Every run uses the same workload seed, so one reference serves all.
+
+Nemesis: one fault per run, drawn from `random.Random(seed)` (`fault_schedule`): `kill9:<role>`
+(SIGKILL of the robot, world, board, metrics, llm-stub or router process), `sigstop:robot` (SIGSTOP
+for `SIGSTOP_HOLD_S`, past the Zenoh lease of 10 s, then SIGCONT) and `restart:router` (the harness
+owns that run's router: SIGKILL and start it again on the same endpoint). For `kill9:router` the
+launcher owns the router, so restarting it is the supervisor's job. Timing: `tick` fires a random
+delay after world.log says "round k starts" (mid-rollout); `boundary` fires as soon as it says
+"round k rollout done" (round end, board, LLM calls, commit).
+
+Checker (`check_run`): records.csv, ticks.csv and llm_calls.jsonl against the reference, row by row
+by key, `latency_ms` ignored and the run id column mapped to the reference's. A row of llm_calls
+that differs only in `retries` / `http_status` is a "retried call" (the stub was down and the robot
+retried; the reply is the same), counted in its own column, not as a differing row.
+
+Recover time: from the end of the fault (the SIGKILL; the SIGCONT; the restarted router reachable)
+to the world's next progress, the first later world.log line "round N starts" or "run ID done"
+(by the line's own timestamp), or the run's successful exit. It bounds the stall from above: it
+includes the rest of the rollout or boundary that was in progress (`reference_round_s` is an
+uninterrupted round, for scale).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import datetime as dt
+import itertools
+import json
+import os
+import random
+import re
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import click
+
+from crossllm.launcher import free_port
+from crossllm.processes import SERVICE_MODULES, service_command, spawn, stop_processes
+from crossllm.services.bus.zenoh_bus import router_reachable
+
+ROLES = ("robot", "world", "board", "metrics", "llm-stub", "router")
+KINDS = (*(f"kill9:{role}" for role in ROLES), "sigstop:robot", "restart:router")
+TIMINGS = ("tick", "boundary")
+SIGSTOP_HOLD_S = 12.0  # > the Zenoh lease (10 s): the stopped robot's liveliness token expires
+TICK_DELAY_S = 0.2  # `tick` timing: a uniform delay in [0, this] after the round starts (< a rollout)
+POLL_S = 0.02
+ROUTER_START_S = 20.0
+ORPHAN_GRACE_S = 3.0
+FIND_S = 2.0  # how long the nemesis looks for its target once the trigger fired
+
+LATENCY_FIELDS = frozenset({"latency_ms"})
+RETRY_FIELDS = frozenset({"retries", "http_status"})
+KEY_FIELDS = {  # how the checker matches rows: these fields, then the occurrence among equal keys
+    "records.csv": ("robot_id", "round"),
+    "ticks.csv": ("robot_id", "round", "tick"),
+    "llm_calls.jsonl": ("robot_id", "round", "stage"),
+}
+ROUND_STARTS = re.compile(r"\bround (\d+) starts\b")
+ROLLOUT_DONE = re.compile(r"\bround (\d+) rollout done\b")
+RUN_DONE = re.compile(r"\brun \S+ done\b")
+
+Row = dict[str, Any]
+
+
+# -- the workload and the fault schedule ------------------------------------------------------------
+@dataclass(frozen=True)
+class Workload:
+    """One short distributed run on the stub LLM; the same for the reference and every fault."""
+
+    config: str = "C4"
+    rounds: int = 4
+    max_ticks: int = 40
+    seed: int = 0
+    robot_ids: tuple[str, ...] = ("r1", "r2", "r3")  # C4's roster: slot i runs robot_ids[i]
+
+    def argv(self, run_id: str, out: Path, endpoint: str) -> list[str]:
+        return [
+            sys.executable, "-m", "crossllm.cli", "run", "--config", self.config,
+            "--rounds", str(self.rounds), "--max-ticks", str(self.max_ticks), "--seed", str(self.seed),
+            "--run-id", run_id, "--out", str(out), "--endpoint", endpoint, "--llm", "stub",
+            "--no-report", "--quiet",
+        ]  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault: what, when (`timing` in round `round`, after `delay_s`), which robot."""
+
+    index: int
+    kind: str
+    timing: str
+    round: int
+    delay_s: float = 0.0
+    slot: int = 0
+
+    @property
+    def action(self) -> str:
+        return self.kind.split(":")[0]
+
+    @property
+    def role(self) -> str:
+        return self.kind.split(":")[1]
+
+    def label(self, workload: Workload) -> str:
+        who = f" {workload.robot_ids[self.slot]}" if self.role == "robot" else ""
+        when = f"+{self.delay_s:.2f} s into round {self.round}" if self.timing == "tick" else ""
+        return f"{self.kind}{who} at " + (when or f"the boundary after round {self.round}")
+
+
+def parse_kinds(text: str) -> tuple[str, ...]:
+    """`robot,world,sigstop,restart:router` -> full kinds; a bare role means `kill9:<role>`."""
+    aliases = {"sigstop": "sigstop:robot", "restart": "restart:router", "restart-router": "restart:router"}
+    kinds = []
+    for item in (part.strip() for part in text.split(",")):
+        if not item:
+            continue
+        kind = aliases.get(item, item if ":" in item else f"kill9:{item}")
+        if kind not in KINDS:
+            raise ValueError(f"no fault kind {item!r}: choose from {', '.join(KINDS)} (or a bare role)")
+        kinds.append(kind)
+    return tuple(dict.fromkeys(kinds))
+
+
+def fault_schedule(count: int, seed: int, kinds: Sequence[str], workload: Workload) -> list[Fault]:
+    """`count` faults, deterministic for `seed`: the kinds in shuffled cycles (each kind as often as
+    the others, give or take one), then a timing, a round, a delay and a robot for each."""
+    rng = random.Random(seed)
+    order: list[str] = []
+    while len(order) < count:
+        cycle = list(kinds)
+        rng.shuffle(cycle)
+        order += cycle
+    faults = []
+    for index, kind in enumerate(order[:count]):
+        timing = rng.choice(TIMINGS)
+        round_k = rng.randint(1, workload.rounds)
+        delay = round(rng.uniform(0.0, TICK_DELAY_S), 3) if timing == "tick" else 0.0
+        faults.append(Fault(index, kind, timing, round_k, delay, rng.randrange(len(workload.robot_ids))))
+    return faults
+
+
+# -- the checker ------------------------------------------------------------------------------------
+@dataclass
+class FileDiff:
+    """One export file against the reference: rows matched by key (`KEY_FIELDS`)."""
+
+    name: str
+    present: bool
+    reference_rows: int
+    rows: int
+    differing: int = 0
+    missing: int = 0
+    extra: int = 0
+    retried: int = 0
+    examples: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.present and self.differing == self.missing == self.extra == 0
+
+
+def read_rows(path: Path) -> list[Row]:
+    if path.suffix == ".jsonl":
+        return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    with path.open(newline="", encoding="utf-8") as handle:
+        return list(csv.DictReader(handle))
+
+
+def _keyed(rows: Iterable[Row], key_fields: Sequence[str]) -> dict[tuple[Any, ...], Row]:
+    seen: dict[tuple[Any, ...], int] = {}
+    out = {}
+    for row in rows:
+        base = tuple(str(row.get(f)) for f in key_fields)
+        seen[base] = seen.get(base, -1) + 1
+        out[(*base, seen[base])] = row
+    return out
+
+
+def compare_rows(
+    name: str, reference: list[Row], rows: list[Row], *, run_ids: tuple[str, str] | None = None,
+    tolerate_retries: bool = False,
+) -> FileDiff:  # fmt: skip
+    """Rows differing (latency aside), missing and extra; `run_ids` = (run's, reference's) id."""
+    diff = FileDiff(name, True, len(reference), len(rows))
+    if run_ids is not None:
+        rows = [{**r, "run_id": run_ids[1]} if r.get("run_id") == run_ids[0] else r for r in rows]
+    key_fields = KEY_FIELDS.get(name, ())
+    want, got = _keyed(reference, key_fields), _keyed(rows, key_fields)
+    diff.missing = len(want.keys() - got.keys())
+    diff.extra = len(got.keys() - want.keys())
+    for key in sorted(want.keys() & got.keys(), key=str):
+        a, b = want[key], got[key]
+        fields = sorted({f for f in a.keys() | b.keys() if a.get(f) != b.get(f)} - LATENCY_FIELDS)
+        if not fields:
+            continue
+        if tolerate_retries and set(fields) <= RETRY_FIELDS:
+            diff.retried += 1
+            continue
+        diff.differing += 1
+        if len(diff.examples) < 5:
+            changes = ", ".join(f"{f} {a.get(f)!r} -> {b.get(f)!r}" for f in fields[:3])
+            diff.examples.append(f"{name} {'/'.join(map(str, key[:-1]))}: {changes}")
+    for label, keys in (("missing", want.keys() - got.keys()), ("extra", got.keys() - want.keys())):
+        for key in sorted(keys, key=str)[: max(0, 5 - len(diff.examples))]:
+            diff.examples.append(f"{name} {'/'.join(map(str, key[:-1]))}: {label}")
+    return diff
+
+
+def compare_file(
+    name: str, reference_dir: Path, run_dir: Path, *, run_ids: tuple[str, str] | None = None,
+    tolerate_retries: bool = False,
+) -> FileDiff:  # fmt: skip
+    reference = read_rows(reference_dir / name)
+    if not (run_dir / name).exists():
+        return FileDiff(name, False, len(reference), 0, missing=len(reference), examples=[f"{name}: absent"])
+    rows = read_rows(run_dir / name)
+    return compare_rows(name, reference, rows, run_ids=run_ids, tolerate_retries=tolerate_retries)
+
+
+def check_run(
+    reference_dir: Path, run_dir: Path, *, run_ids: tuple[str, str] | None = None,
+    tolerate_retries: bool = False,
+) -> list[FileDiff]:  # fmt: skip
+    """Every compared export (`KEY_FIELDS`) of `run_dir` against `reference_dir`."""
+    return [
+        compare_file(name, reference_dir, run_dir, run_ids=run_ids, tolerate_retries=tolerate_retries)
+        for name in KEY_FIELDS
+    ]
+
+
+# -- finding a run's processes ----------------------------------------------------------------------
+def _proc_strings(pid: int, what: str) -> list[str] | None:
+    try:
+        data = Path(f"/proc/{pid}/{what}").read_bytes()
+    except OSError:
+        return None
+    return [part.decode(errors="replace") for part in data.split(b"\0") if part]
+
+
+def pids_of_run(run_id: str) -> list[int]:
+    """Every live process whose environment carries CROSSLLM_RUN_ID=run_id (zombies have none)."""
+    marker = f"CROSSLLM_RUN_ID={run_id}"
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and marker in (_proc_strings(int(entry.name), "environ") or []):
+            pids.append(int(entry.name))
+    return sorted(pids)
+
+
+def _is_service(pid: int, run_id: str, role: str, slot: int | None) -> bool:
+    env = _proc_strings(pid, "environ") or []
+    if f"CROSSLLM_RUN_ID={run_id}" not in env:
+        return False
+    if slot is not None and f"ROBOT_SLOT={slot}" not in env:
+        return False
+    return SERVICE_MODULES[role] in (_proc_strings(pid, "cmdline") or [])
+
+
+def service_pids(run_dir: Path, run_id: str, name: str, role: str, slot: int | None = None) -> list[int]:
+    """The pid of one service: from the launcher's RUN_DIR/logs/services.json ({name: {"pid": ...}})
+    when it names a live process of that run and role, else by scanning /proc for the run id, the
+    module in the command line and, for a robot, its ROBOT_SLOT."""
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        pid = int(json.loads((run_dir / "logs" / "services.json").read_text())[name]["pid"])
+        if _is_service(pid, run_id, role, slot):
+            return [pid]
+    return [pid for pid in pids_of_run(run_id) if _is_service(pid, run_id, role, slot)]
+
+
+def _signal(pids: Iterable[int], sig: signal.Signals) -> None:
+    for pid in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, sig)
+
+
+# -- watching the world's log -----------------------------------------------------------------------
+def line_time(line: str, default: float) -> float:
+    """The wall time a log line was written (logging's asctime), else `default`."""
+    try:
+        return dt.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    except ValueError:
+        return default
+
+
+@dataclass
+class LogTail:
+    """The lines of a log file as they come, across truncation or replacement (a restarted service
+    may reopen its log): (wall time written, line)."""
+
+    path: Path
+    lines: list[tuple[float, str]] = field(default_factory=list)
+    _offset: int = 0
+    _inode: int = -1
+    _partial: bytes = b""
+
+    def poll(self) -> None:
+        try:
+            stat = self.path.stat()
+        except FileNotFoundError:
+            return
+        if stat.st_ino != self._inode or stat.st_size < self._offset:
+            self._inode, self._offset, self._partial = stat.st_ino, 0, b""
+        if stat.st_size == self._offset:
+            return
+        with self.path.open("rb") as handle:
+            handle.seek(self._offset)
+            data = self._partial + handle.read()
+        self._offset += len(data) - len(self._partial)
+        *complete, self._partial = data.split(b"\n")
+        now = time.time()
+        texts = [c.decode(errors="replace") for c in complete]
+        self.lines += [(line_time(text, now), text) for text in texts]
+
+    def first(self, pattern: re.Pattern[str], after: float = 0.0, group: str | None = None) -> float | None:
+        for written, text in self.lines:
+            found = pattern.search(text)
+            if found and written >= after and (group is None or found.group(1) == group):
+                return written
+        return None
+
+    def where(self) -> str:
+        """Where the world is, from its last progress line."""
+        for _, text in reversed(self.lines):
+            if found := ROUND_STARTS.search(text):
+                return f"round {found.group(1)} rollout"
+            if found := ROLLOUT_DONE.search(text):
+                return f"boundary after round {found.group(1)}"
+            if RUN_DONE.search(text):
+                return "after the world finished"
+        return "before round 1"
+
+
+def progress_after(tail: LogTail, after: float) -> float | None:
+    """The world's next progress after `after`: a round start or the run's end (see the module doc)."""
+    found = [t for t in (tail.first(ROUND_STARTS, after), tail.first(RUN_DONE, after)) if t is not None]
+    return min(found) if found else None
+
+
+# -- one run ----------------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    """One workload run (the reference when `fault` is None): outcome, fault, check, recovery."""
+
+    run_id: str
+    run_dir: str
+    fault: Fault | None
+    label: str = "uninterrupted"
+    exit_code: int | None = None
+    completed: bool = False
+    timed_out: bool = False
+    injected: bool = False
+    landed: str = ""
+    targets: list[int] = field(default_factory=list)
+    recover_s: float | None = None
+    wall_s: float = 0.0
+    orphans: list[int] = field(default_factory=list)
+    files: list[FileDiff] = field(default_factory=list)
+    note: str = ""
+
+    def count(self, what: str) -> int:
+        return sum(getattr(f, what) for f in self.files)
+
+    @property
+    def ok(self) -> bool:
+        return self.completed and not self.orphans and all(f.ok for f in self.files)
+
+
+class HarnessRouter:
+    """The router of a `restart:router` run: started before the run (the launcher then reuses it and
+    leaves it alone), killed and restarted on the same endpoint by the nemesis."""
+
+    def __init__(self, endpoint: str, log_path: Path, env: dict[str, str]) -> None:
+        self.endpoint, self.log_path, self.env = endpoint, log_path, env
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        with self.log_path.open("ab") as log:
+            self.proc = spawn(service_command("router", "--listen", self.endpoint), self.env, log)
+        deadline = time.monotonic() + ROUTER_START_S
+        while not router_reachable(self.endpoint):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the harness router on {self.endpoint} did not come up")
+            time.sleep(0.1)
+
+    def kill(self) -> None:
+        if self.proc is not None:
+            _signal([self.proc.pid], signal.SIGKILL)
+            self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            stop_processes([self.proc], grace_s=5.0)
+
+
+class Injector:
+    """The nemesis of one run, stepped by the run's poll loop: waits for its trigger in world.log,
+    fires, (for SIGSTOP) holds and resumes, then notes when the world progressed again."""
+
+    def __init__(self, fault: Fault, workload: Workload, run_id: str, run_dir: Path,
+                 router: HarnessRouter | None, result: RunResult) -> None:  # fmt: skip
+        self.fault, self.run_id, self.run_dir = fault, run_id, run_dir
+        self.router, self.result = router, result
+        self.name = f"robot-{workload.robot_ids[fault.slot]}" if fault.role == "robot" else fault.role
+        self.fire_at: float | None = None  # wall time
+        self.resume_at: float | None = None
+        self.ended_at: float | None = None  # the end of the fault, where recovery is measured from
+
+    def step(self, tail: LogTail) -> None:
+        now = time.time()
+        if self.fire_at is None:
+            pattern = ROUND_STARTS if self.fault.timing == "tick" else ROLLOUT_DONE
+            seen = tail.first(pattern, group=str(self.fault.round))
+            if seen is not None:
+                self.fire_at = seen + self.fault.delay_s
+        elif not self.result.injected and not self.result.note and now >= self.fire_at:
+            self._fire(tail)
+        elif self.resume_at is not None and now >= self.resume_at:
+            _signal(self.result.targets, signal.SIGCONT)
+            self.resume_at, self.ended_at = None, time.time()
+        elif self.ended_at is not None and self.result.recover_s is None:
+            progressed = progress_after(tail, self.ended_at)
+            if progressed is not None:
+                self.result.recover_s = round(max(0.0, progressed - self.ended_at), 3)
+
+    def _fire(self, tail: LogTail) -> None:
+        tail.poll()
+        self.result.landed = tail.where()
+        role, slot = self.fault.role, self.fault.slot if self.fault.role == "robot" else None
+        pids = service_pids(self.run_dir, self.run_id, self.name, role, slot)
+        if self.fault.kind == "restart:router" and self.router is not None and self.router.proc is not None:
+            pids = [self.router.proc.pid]
+        if not pids:  # between a crash and its restart, say: look again for a while
+            if self.fire_at is not None and time.time() > self.fire_at + FIND_S:
+                self.result.note = f"no {self.name} process found at {self.result.landed}"
+            return
+        self.result.targets, self.result.injected = pids, True
+        if self.fault.action == "sigstop":
+            _signal(pids, signal.SIGSTOP)
+            self.resume_at = time.time() + SIGSTOP_HOLD_S
+        elif self.fault.kind == "restart:router" and self.router is not None:
+            self.router.kill()
+            self.router.start()
+            self.ended_at = time.time()
+        else:
+            _signal(pids, signal.SIGKILL)
+            self.ended_at = time.time()
+
+    def finish(self, exit_code: int | None) -> None:
+        if self.resume_at is not None:  # never leave a stopped process behind
+            _signal(self.result.targets, signal.SIGCONT)
+        if self.ended_at is not None and self.result.recover_s is None and exit_code == 0:
+            self.result.recover_s = round(max(0.0, time.time() - self.ended_at), 3)
+
+
+def _reap(run_id: str) -> list[int]:
+    """SIGKILL whatever of the run is still alive (SIGCONT too: nothing stays stopped); its pids."""
+    left = pids_of_run(run_id)
+    _signal(left, signal.SIGCONT)
+    _signal(left, signal.SIGKILL)
+    return left
+
+
+def run_workload(workload: Workload, run_id: str, run_dir: Path, fault: Fault | None = None,
+                 deadline_s: float = 90.0) -> RunResult:  # fmt: skip
+    """The workload once, with `fault` (or none), bounded by `deadline_s`; everything of the run id
+    is gone when it returns (what outlived the launcher is reported in `orphans`, then killed)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    result = RunResult(run_id, str(run_dir), fault, fault.label(workload) if fault else "uninterrupted")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "CROSSLLM_RUN_ID": run_id, "PYTHONUNBUFFERED": "1"}  # marks every child
+    router = None
+    if fault is not None and fault.kind == "restart:router":
+        router = HarnessRouter(endpoint, run_dir / "harness-router.log", env)
+        router.start()
+    injector = Injector(fault, workload, run_id, run_dir, router, result) if fault else None
+    tail = LogTail(run_dir / "logs" / "world.log")
+    started = time.monotonic()
+    if fault is not None and fault.action == "sigstop":
+        deadline_s += SIGSTOP_HOLD_S
+    proc = None
+    try:
+        with (run_dir / "crossllm-run.log").open("wb") as log:
+            proc = spawn(workload.argv(run_id, run_dir, endpoint), env, log)
+        while proc.poll() is None and time.monotonic() - started < deadline_s:
+            tail.poll()
+            if injector is not None:
+                injector.step(tail)
+            time.sleep(POLL_S)
+        if proc.poll() is None:
+            result.timed_out = True
+            result.note = f"not finished after {deadline_s:.0f} s: stopped"
+        else:
+            result.exit_code = proc.returncode
+        tail.poll()
+        if injector is not None:
+            injector.step(tail)
+            injector.finish(result.exit_code)
+    finally:
+        if proc is not None and proc.poll() is None:
+            _signal(pids_of_run(run_id), signal.SIGCONT)  # a stopped service cannot take the SIGTERM
+            stop_processes([proc], grace_s=10.0)  # the launcher's own stop ladder first
+        if router is not None:
+            router.stop()
+        deadline = time.monotonic() + ORPHAN_GRACE_S
+        while pids_of_run(run_id) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        result.orphans = _reap(run_id)
+    result.wall_s = round(time.monotonic() - started, 2)
+    result.completed = result.exit_code == 0 and (run_dir / "summary.json").exists()
+    return result
+
+
+def check_against(result: RunResult, reference: RunResult) -> RunResult:
+    """Fill `result.files` from the checker. Retried calls are counted apart in every run, not only
+    under kill9:llm-stub: any restart of the stub (the launcher's supervision restarts it whatever
+    killed it) makes the robots retry, with the same replies."""
+    result.files = check_run(
+        Path(reference.run_dir), Path(result.run_dir), run_ids=(result.run_id, reference.run_id),
+        tolerate_retries=True,
+    )  # fmt: skip
+    return result
+
+
+def round_period_s(run_dir: Path) -> float | None:
+    """The median time between round starts of a run, from its world.log (for scale)."""
+    tail = LogTail(run_dir / "logs" / "world.log")
+    tail.poll()
+    starts = [t for t, text in tail.lines if ROUND_STARTS.search(text)]
+    gaps = [b - a for a, b in itertools.pairwise(starts)]
+    return round(statistics.median(gaps), 3) if gaps else None
+
+
+# -- the suite and its table ------------------------------------------------------------------------
+def run_suite(workload: Workload, faults: Sequence[Fault], out: Path, *, jobs: int = 1,
+              deadline_s: float = 90.0, emit: Callable[[str], None] = lambda _: None,
+              ) -> tuple[RunResult, list[RunResult]]:  # fmt: skip
+    """The reference, then one run per fault (`jobs` at once), each checked against the reference."""
+    stem = f"nemesis-s{workload.seed}-{os.getpid()}"
+    reference = run_workload(workload, f"{stem}-ref", out / "reference", None, deadline_s)
+    verdict = "completed" if reference.completed else f"FAILED (exit {reference.exit_code}) {reference.note}"
+    emit(f"reference: {verdict.strip()} in {reference.wall_s} s -> {reference.run_dir}")
+    if not reference.completed:
+        return reference, []
+
+    def one(fault: Fault) -> RunResult:
+        run_dir = out / "runs" / f"{fault.index:03d}-{fault.kind.replace(':', '-')}-{fault.timing}"
+        result = check_against(
+            run_workload(workload, f"{stem}-f{fault.index:03d}", run_dir, fault, deadline_s), reference
+        )
+        (run_dir / "nemesis.json").write_text(json.dumps(asdict(result), indent=1), encoding="utf-8")
+        emit(run_line(result))
+        return result
+
+    # a spawned child dies with the thread that spawned it (PR_SET_PDEATHSIG, crossllm.processes):
+    # the pool's threads live until every run is done
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        results = list(pool.map(one, faults))
+    return reference, results
+
+
+def run_line(r: RunResult) -> str:
+    verdict = "ok" if r.ok else "FAILED"
+    recover = f"recovered in {r.recover_s} s" if r.recover_s is not None else "no recovery seen"
+    injected = f"hit {r.landed}" if r.injected else f"NOT INJECTED ({r.note})"
+    rows = f"{r.count('differing')} differing, {r.count('missing')} missing, {r.count('extra')} extra"
+    rows += f", {r.count('retried')} retried calls" if r.count("retried") else ""
+    tail = f", orphans {r.orphans}" if r.orphans else ""
+    code = f"exit {r.exit_code}" + (", timed out" if r.timed_out else "")
+    return f"[{verdict}] {r.label}: {injected}, {code}, {rows}, {recover}{tail}"
+
+
+TABLE_COLUMNS = ("fault kind", "faults", "injected", "runs completed", "rows differing", "missing",
+                 "extra", "retried calls", "orphans", "median recover s")  # fmt: skip
+
+
+def table(results: Sequence[RunResult], round_s: float | None = None) -> str:
+    """The nemesis table, one line per fault kind plus a total, and its legend."""
+    lines = [" | ".join(TABLE_COLUMNS), " | ".join("-" * len(c) for c in TABLE_COLUMNS)]
+    groups = {kind: [r for r in results if r.fault and r.fault.kind == kind] for kind in KINDS}
+    groups["total"] = list(results)
+    for kind, group in groups.items():
+        if not group:
+            continue
+        recovered = [r.recover_s for r in group if r.recover_s is not None]
+        cells = [
+            kind, len(group), sum(r.injected for r in group), sum(r.completed for r in group),
+            sum(r.count("differing") for r in group), sum(r.count("missing") for r in group),
+            sum(r.count("extra") for r in group), sum(r.count("retried") for r in group),
+            sum(len(r.orphans) for r in group),
+            f"{statistics.median(recovered):.2f}" if recovered else "-",
+        ]  # fmt: skip
+        lines.append(" | ".join(str(c) for c in cells))
+    scale = f" (an uninterrupted round takes {round_s:.2f} s here)" if round_s else ""
+    lines += [
+        "",
+        "rows differing: rows of records.csv, ticks.csv and llm_calls.jsonl matched by key whose values",
+        "differ from the uninterrupted reference (latency_ms ignored; must be 0). missing / extra: rows",
+        "the reference has and the run lacks, and the reverse. retried calls: llm_calls rows differing in",
+        "nothing but retries / http_status, a retried HTTP call after the stub went down (expected under",
+        "kill9:llm-stub; not counted as differing). orphans: processes of the run id alive after the",
+        "launcher exited.",
+        "recover s: from the end of the fault (the SIGKILL, the SIGCONT, the restarted router reachable)",
+        f"to the world's next round start or end of run{scale}.",
+    ]
+    return "\n".join(lines)
+
+
+def suite_ok(reference: RunResult, results: Sequence[RunResult]) -> bool:
+    return reference.completed and all(r.ok for r in results)
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--faults", "count", type=click.IntRange(min=1), default=50, show_default=True,
+              help="Faults to inject, one per run.")  # fmt: skip
+@click.option("--seed", type=int, default=0, show_default=True, help="Seeds the schedule and the workload.")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Suite directory [runs/nemesis-s<seed>].")  # fmt: skip
+@click.option("--kinds", default=",".join(KINDS), show_default=True,
+              help="Fault kinds, comma-separated; a bare role means kill9:<role>.")  # fmt: skip
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Runs at once.")
+@click.option("--rounds", type=click.IntRange(min=2), default=4, show_default=True)
+@click.option("--max-ticks", type=click.IntRange(min=10), default=40, show_default=True)
+@click.option("--deadline", "deadline_s", type=float, default=90.0, show_default=True,
+              help="Seconds a run may take (plus the SIGSTOP hold); then all of it is killed.")  # fmt: skip
+def main(count: int, seed: int, out: Path | None, kinds: str, jobs: int, rounds: int, max_ticks: int,
+         deadline_s: float) -> None:  # fmt: skip
+    """Kill -9, SIGSTOP and restart services of short distributed runs; compare with an uninterrupted
+    run; print the table. Exits 1 when a run did not complete, differs or left orphans."""
+    try:
+        chosen = parse_kinds(kinds)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--kinds") from None
+    workload = Workload(rounds=rounds, max_ticks=max_ticks, seed=seed)
+    out = out or Path("runs") / f"nemesis-s{seed}"
+    faults = fault_schedule(count, seed, chosen, workload)
+    reference, results = run_suite(workload, faults, out, jobs=jobs, deadline_s=deadline_s,
+                                   emit=lambda line: click.echo(line, err=True))  # fmt: skip
+    text = table(results, round_period_s(Path(reference.run_dir)))
+    doc = {"reference": asdict(reference), "runs": [asdict(r) for r in results]}
+    (out / "nemesis.json").write_text(json.dumps(doc, indent=1), encoding="utf-8")
+    (out / "table.txt").write_text(text + "\n", encoding="utf-8")
+    click.echo(text)
+    sys.exit(0 if suite_ok(reference, results) else 1)
+
+
+if __name__ == "__main__":
+    main()

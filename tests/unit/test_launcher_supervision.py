@@ -1,0 +1,306 @@
+"""The launcher's supervision loop, run on tiny fake services (`python -c ...`): restarts on
+failure with backoff, exit 2 and exit 3 are final, the restart budget, the end of a run, the
+deadline, signals; and the run identity file and the deadline sized from the run."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from crossllm.launcher import (
+    Launcher,
+    ResumeError,
+    RunIdentity,
+    RunInterrupted,
+    launch_distributed,
+    llm_call_bound_s,
+    read_run_identity,
+    run_deadline_s,
+    write_run_identity,
+)
+from crossllm.processes import LaunchFailed, RestartPolicy, describe_exit
+from crossllm.services.run_dir import resolved_config_dict
+from crossllm.shared.config import LlmEndpoint, resolve_config
+
+FAST = RestartPolicy(max_restarts=3, first_backoff_s=0.05, max_backoff_s=0.1)
+
+# exits 1 on its first `fails` starts, then `final`; counts its starts in a file
+FLAKY = """
+import pathlib, sys
+counter, fails, final = pathlib.Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+n = int(counter.read_text()) if counter.exists() else 0
+counter.write_text(str(n + 1))
+print(f"start {n + 1}", flush=True)
+sys.exit(1 if n < fails else final)
+"""
+
+
+def py(code: str, *args: object) -> list[str]:
+    return [sys.executable, "-c", code, *map(str, args)]
+
+
+def exits(code: int, after_s: float = 0.0) -> list[str]:
+    return py(f"import sys, time; print('running', flush=True); time.sleep({after_s}); sys.exit({code})")
+
+
+def launcher(tmp_path: Path, notes: list[str] | None = None, **kwargs: object) -> Launcher:
+    sink = notes.append if notes is not None else (lambda _: None)
+    return Launcher(tmp_path, "tcp/127.0.0.1:1", sink, FAST, **kwargs)  # type: ignore[arg-type]
+
+
+def status(tmp_path: Path) -> dict[str, dict[str, object]]:
+    doc: dict[str, dict[str, object]] = json.loads((tmp_path / "logs" / "services.json").read_text())
+    return doc
+
+
+def test_backoff_doubles_from_half_a_second_to_eight() -> None:
+    assert [RestartPolicy().backoff_s(n) for n in range(1, 8)] == [0.5, 1, 2, 4, 8, 8, 8]
+
+
+def test_describe_exit_names_the_signal() -> None:
+    assert describe_exit(1) == "code 1"
+    assert describe_exit(-9) == "code -9 (SIGKILL)"
+
+
+def test_a_failed_service_is_restarted_with_its_log_kept(tmp_path: Path) -> None:
+    notes: list[str] = []
+    run = launcher(tmp_path, notes)
+    run.start_command("world", py(FLAKY, tmp_path / "n", 2, 0), {"MARK": "x"})
+    try:
+        assert run.run(timeout_s=30) == 0
+    finally:
+        run.stop_all()
+    world = status(tmp_path)["world"]
+    assert world["restarts"] == 2 and world["exit_codes"] == [1, 1, 0] and world["state"] == "exited"
+    log = (tmp_path / "logs" / "world.log").read_text()
+    assert [line for line in log.splitlines() if line.startswith("start")] == [
+        "start 1",
+        "start 2",
+        "start 3",
+    ]
+    assert "--- crossllm: restart 1/3 of world, which exited with code 1 ---" in log
+    assert "--- crossllm: restart 2/3 of world, which exited with code 1 ---" in log
+    assert notes == [
+        "world exited with code 1: restart 1/3 in 0.1 s",
+        "world exited with code 1: restart 2/3 in 0.1 s",
+    ]
+    assert not list((tmp_path / "logs").glob(".*.tmp"))  # the status file is replaced atomically
+
+
+def test_exit_2_is_never_restarted_and_fails_the_run_with_the_log_tail(tmp_path: Path) -> None:
+    run = launcher(tmp_path)
+    run.start_command("world", exits(0, after_s=30), {})
+    run.start_command("metrics", py("import sys; print('bad flag --x'); sys.exit(2)"), {})
+    started = time.monotonic()
+    try:
+        with pytest.raises(LaunchFailed, match=r"metrics exited with code 2 .*not restarted.*bad flag --x"):
+            run.run(timeout_s=30)
+    finally:
+        run.stop_all()
+    assert time.monotonic() - started < 5
+    assert status(tmp_path)["metrics"]["restarts"] == 0
+
+
+def test_a_service_that_used_up_its_restarts_fails_the_run_naming_it(tmp_path: Path) -> None:
+    run = launcher(tmp_path)
+    run.start_command("world", exits(0, after_s=30), {})
+    run.start_command("robot-r2", py(FLAKY, tmp_path / "n", 99, 0), {})
+    try:
+        with pytest.raises(LaunchFailed) as failure:
+            run.run(timeout_s=30)
+    finally:
+        run.stop_all()
+    message = str(failure.value)
+    assert message.startswith("robot-r2 exited with code 1 after 3 restarts, its limit: ")
+    assert "start 4" in message  # the log's tail
+    robot = status(tmp_path)["robot-r2"]
+    assert robot["restarts"] == 3 and robot["exit_codes"] == [1, 1, 1, 1]
+
+
+def test_no_restarts_at_all_fails_at_the_first_failure(tmp_path: Path) -> None:
+    run = Launcher(tmp_path, "tcp/127.0.0.1:1", policy=RestartPolicy(max_restarts=0))
+    run.start_command("world", exits(0, after_s=30), {})
+    run.start_command("robot-r1", py("import os, signal; os.kill(os.getpid(), signal.SIGKILL)"), {})
+    try:
+        with pytest.raises(LaunchFailed, match=r"^robot-r1 exited with code -9 \(SIGKILL\) after 0 restarts"):
+            run.run(timeout_s=30)
+    finally:
+        run.stop_all()
+
+
+def test_the_run_ends_with_the_world_and_waits_for_the_others(tmp_path: Path) -> None:
+    run = launcher(tmp_path)
+    run.start_command("world", exits(0, after_s=0.3), {})
+    run.start_command("metrics", exits(0, after_s=1.0), {})
+    run.start_command("llm-stub", exits(0, after_s=60), {})  # a server: stopped, not waited for
+    try:
+        assert run.run(timeout_s=30) == 0
+    finally:
+        run.stop_all()
+    doc = status(tmp_path)
+    assert doc["metrics"]["exit_codes"] == [0]
+    assert doc["llm-stub"]["exit_codes"] == [-signal.SIGTERM]
+
+
+def test_nothing_restarts_after_the_world_finished(tmp_path: Path) -> None:
+    run = launcher(tmp_path)
+    run.start_command("world", exits(0, after_s=0.2), {})
+    run.start_command("board", exits(1, after_s=0.8), {})
+    try:
+        with pytest.raises(LaunchFailed, match=r"board exited with code 1 after world exited 0"):
+            run.run(timeout_s=30)
+    finally:
+        run.stop_all()
+    assert status(tmp_path)["board"]["restarts"] == 0
+
+
+def test_a_stopped_world_ends_the_run_with_exit_3(tmp_path: Path) -> None:
+    run = launcher(tmp_path)
+    run.start_command("world", exits(3, after_s=0.2), {})
+    run.start_command("robot-r1", exits(3, after_s=0.4), {})
+    try:
+        assert run.run(timeout_s=30) == 3
+    finally:
+        run.stop_all()
+    assert status(tmp_path)["world"]["restarts"] == 0
+
+
+def test_the_deadline_names_what_still_runs(tmp_path: Path) -> None:
+    run = launcher(tmp_path)
+    world = run.start_command("world", exits(0, after_s=60), {})
+    run.start_command("robot-r1", exits(0, after_s=60), {})
+    try:
+        with pytest.raises(LaunchFailed) as failure:
+            run.run(timeout_s=0.5)
+    finally:
+        run.stop_all()
+    message = str(failure.value)
+    assert message.startswith("run not finished after 0 s (its deadline; --run-timeout sets it)")
+    assert f"still running: world (pid {world.popen.pid}), robot-r1 (pid " in message
+    assert "world log: running" in message
+
+
+def test_participants_that_do_not_exit_after_the_world_are_named(tmp_path: Path) -> None:
+    run = launcher(tmp_path)
+    run.finish_grace_s = 0.5
+    run.start_command("world", exits(0), {})
+    run.start_command("metrics", exits(0, after_s=60), {})
+    try:
+        with pytest.raises(LaunchFailed, match=r"^metrics still running 0 s after world exited 0$"):
+            run.run(timeout_s=30)
+    finally:
+        run.stop_all()
+
+
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_sigterm_and_sighup_stop_everything_at_once(tmp_path: Path, signum: int, code: int) -> None:
+    run = launcher(tmp_path, run_id="t-run")
+    world = run.start_command("world", exits(0, after_s=60), {})
+    run.on_signal(signum)
+    try:
+        with pytest.raises(RunInterrupted) as interrupted:
+            run.run(timeout_s=30)
+    finally:
+        run.stop_all()
+    assert interrupted.value.exit_code == code
+    assert world.popen.poll() is not None
+
+
+def test_children_carry_the_run_id(tmp_path: Path) -> None:
+    run = launcher(tmp_path, run_id="t-run")
+    child = run.start_command("world", py("import os; print(os.environ['CROSSLLM_RUN_ID'])"), {})
+    child.popen.wait(10)
+    run.stop_all()
+    assert (tmp_path / "logs" / "world.log").read_text().strip() == "t-run"
+
+
+def test_a_first_sigint_asks_the_world_to_stop_and_a_second_stops_now(tmp_path: Path) -> None:
+    notes: list[str] = []
+    run = launcher(tmp_path, notes, run_id="t-run")
+    run.start_command("world", exits(0, after_s=60), {})
+    run.on_signal(signal.SIGINT)
+    run._handle_signals()  # the loop's first pass
+    assert notes == ["stopping at the next round commit; Ctrl-C again to stop now"]
+    run.on_signal(signal.SIGINT)
+    try:
+        with pytest.raises(RunInterrupted) as interrupted:
+            run.run(timeout_s=30)
+    finally:
+        run.stop_all()
+    assert interrupted.value.exit_code == 130
+
+
+# ---------------------------------------------------------------- the deadline sized from the run
+
+
+def test_run_deadline_with_the_stub() -> None:
+    cfg = resolve_config("C4", overrides=[("rounds", 3), ("max_ticks", 40)])
+    assert run_deadline_s(cfg) == 120 + 3 * (40 * 0.5 + 120) + 120
+
+
+def test_run_deadline_with_a_remote_llm_adds_its_worst_call() -> None:
+    endpoint = {"base_url": "http://127.0.0.1:1/v1", "timeout_s": 10.0, "max_retries": 2, "backoff_s": 1.0}
+    cfg = resolve_config("C4", overrides=[("rounds", 2), ("max_ticks", 100), ("llm.backend", "http"),
+                                          ("llm.endpoint", endpoint)])  # fmt: skip
+    call = llm_call_bound_s(LlmEndpoint.model_validate(endpoint))
+    assert call == 10 * 3 + 1 + 2
+    assert run_deadline_s(cfg) == 120 + 2 * (100 * 0.5 + 120 + call) + 120
+
+
+# ---------------------------------------------------------------- run.json and --resume
+
+
+def test_run_identity_round_trips(tmp_path: Path) -> None:
+    cfg = resolve_config("C2", overrides=[("rounds", 4), ("seed", 7)])
+    write_run_identity(tmp_path, RunIdentity("t-7", cfg, "2025-01-01T00:00:00+00:00"))
+    doc = json.loads((tmp_path / "run.json").read_text())
+    assert doc["run_id"] == "t-7" and doc["config"] == resolved_config_dict(cfg)
+    identity = read_run_identity(tmp_path)
+    assert identity.run_id == "t-7" and identity.config.robots == cfg.robots
+    assert resolved_config_dict(identity.config) == resolved_config_dict(cfg)
+
+
+def test_resume_needs_a_run_json(tmp_path: Path) -> None:
+    with pytest.raises(ResumeError, match=r"no run\.json there"):
+        read_run_identity(tmp_path)
+    with pytest.raises(ResumeError, match="no such directory"):
+        read_run_identity(tmp_path / "missing")
+    (tmp_path / "run.json").write_text("{not json")
+    with pytest.raises(ResumeError, match="is not a run identity file"):
+        read_run_identity(tmp_path)
+
+
+def test_resume_points_at_the_runs_of_a_several_config_directory(tmp_path: Path) -> None:
+    cfg = resolve_config("C1")
+    write_run_identity(tmp_path / "C1", RunIdentity("t-C1", cfg, "now"))
+    with pytest.raises(ResumeError, match="its sub-directories C1 have one"):
+        read_run_identity(tmp_path)
+
+
+def test_a_finished_run_is_not_resumable_but_a_partial_summary_is(tmp_path: Path) -> None:
+    cfg = resolve_config("C4", overrides=[("rounds", 2)])
+    write_run_identity(tmp_path, RunIdentity("t-done", cfg, "now"))
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps({"run_id": "t-done", "configurations": {"C4": {"records": 3}}}))
+    assert read_run_identity(tmp_path).run_id == "t-done"  # 3 of 2 x 3 records: stopped mid-run
+    summary.write_text(json.dumps({"run_id": "t-done", "configurations": {"C4": {"records": 6}}}))
+    with pytest.raises(ResumeError, match=r"run t-done already finished .*6 records"):
+        read_run_identity(tmp_path)
+
+
+def test_resume_refuses_another_runs_directory(tmp_path: Path) -> None:
+    cfg = resolve_config("C4")
+    write_run_identity(tmp_path, RunIdentity("t-a", cfg, "now"))
+    with pytest.raises(ResumeError, match="belongs to run t-a, not t-b"):
+        launch_distributed(cfg, "t-b", tmp_path, "tcp/127.0.0.1:1", resume=True)
+
+
+def test_resume_refuses_another_configuration(tmp_path: Path) -> None:
+    write_run_identity(tmp_path, RunIdentity("t-a", resolve_config("C4"), "now"))
+    with pytest.raises(ResumeError, match="was started with another configuration"):
+        launch_distributed(resolve_config("C3"), "t-a", tmp_path, "tcp/127.0.0.1:1", resume=True)
