@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 OUT ?= runs/paper
 SEED ?= 0
 
-.PHONY: install install-bench install-local-llm run test test-fast lint bench deploy-check image clean
+.PHONY: install install-bench install-local-llm run test test-fast lint bench chaos deploy-check image clean
 
 install: $(VENV)/.installed
 
@@ -53,6 +53,13 @@ lint: install
 
 bench: install-bench
 	$(PY) -m bench
+
+FAULTS ?= 56
+
+## The nemesis (issue #8): seeded kill -9 of every service, SIGSTOP of a robot past the Zenoh lease and
+## router restarts against short distributed runs; prints the table, fails on any lost or differing row.
+chaos: install
+	$(PY) -m crossllm.nemesis --faults $(FAULTS) --seed $(SEED) --out runs/nemesis-s$(SEED)
 
 ## Offline validation of the deployment files (no Docker engine needed).
 deploy-check: install
