@@ -70,7 +70,7 @@ TOPICS: tuple[Topic, ...] = (
           "the run directory is written"),
     Topic(f"{_R}/metrics/ack/*", m.RowsAck, "pub", "metrics", "robot",
           "rows committed to the store: the robot stops re-sending them"),
-    Topic(f"{_R}/metrics/committed", m.RoundCommitted, "pub", "metrics", "world, watch",
+    Topic(f"{_R}/metrics/committed", m.RoundCommitted, "pub", "metrics", "world, board, watch",
           "every row of rounds 1..k is stored"),
     Topic(f"{_R}/metrics/state", m.MetricsStateQuery, "query", "metrics", "world",
           "last committed round, what is missing, exports written", reply=m.MetricsState),

@@ -64,6 +64,12 @@ class BoardService:
         if board is not None:
             await self.bus.publish(keys.board_round(self.run_id), board)
 
+    async def _on_committed(self, key: str, committed: m.RoundCommitted) -> None:
+        """A committed round's summaries are all in metrics: a board that missed some of them
+        (it restarted while they were in flight) rebuilds from there."""
+        if committed.round and committed.round not in self.boards:
+            await self.rebuild()
+
     async def _on_status(self, key: str, status: m.RunStatus) -> str | None:
         return status.phase if status.phase in ("done", "failed", "stopped") else None
 
@@ -90,11 +96,14 @@ class BoardService:
     async def run(self) -> str:
         """Serve until the world says the run is done (or failed); returns that phase."""
         rid = self.run_id
-        inbox = self.bus.subscribe(keys.board_summary_all(rid), keys.world_status(rid))
+        inbox = self.bus.subscribe(
+            keys.board_summary_all(rid), keys.metrics_committed(rid), keys.world_status(rid)
+        )
         served = self.bus.serve(keys.board_history(rid), query_handler(m.BoardQuery, self._on_history))
         token = self.bus.token(keys.alive(rid, "board"))
         dispatch = Dispatch[str]("board")
         dispatch.on(m.RoundSummaryMsg, self._on_summary).on(m.RunStatus, self._on_status)
+        dispatch.on(m.RoundCommitted, self._on_committed)
         try:
             await self.rebuild()
             return await dispatch.run(inbox)

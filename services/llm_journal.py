@@ -36,7 +36,12 @@ class LlmJournal:
         self.replies: dict[str, LlmResponse] = {}
         self.hits = 0
         if path.exists():
-            for line in path.read_bytes().splitlines():
+            data = path.read_bytes()
+            if data and not data.endswith(b"\n"):  # torn by a crash mid-write: cut it off, so the
+                with path.open("r+b") as torn:  # next reply does not land on the same line
+                    torn.truncate(data.rfind(b"\n") + 1)
+                log.warning("%s: cut off a torn last line", path)
+            for line in data.splitlines():
                 try:
                     doc = orjson.loads(line)
                     self.replies[doc["key"]] = LlmResponse(**doc["response"])

@@ -181,7 +181,12 @@ def open_store(path: Path, run_id: str) -> MetricsStore:
     try:
         return MetricsStore(path, run_id)
     except StoreOfAnotherRun as exc:
-        aside = path.with_name(f"{path.stem}.previous-{int(time.time())}{path.suffix}")
+        stamp = time.strftime("%Y%m%dT%H%M%S")
+        aside = path.with_name(f"{path.stem}.previous-{stamp}{path.suffix}")
+        n = 1
+        while aside.exists():  # never replace an earlier one
+            n += 1
+            aside = path.with_name(f"{path.stem}.previous-{stamp}-{n}{path.suffix}")
         path.rename(aside)
         log.warning("%s; moved it to %s and started a new store", exc, aside.name)
         return MetricsStore(path, run_id)

@@ -210,7 +210,8 @@ class RobotService:
         limit = stage_index(point.stage, point.round) if point else 0
         usable = [c for c in self._checkpoints() if c[0] <= limit]
         self._rows, self._last, self._answered, self._board = [], None, None, None
-        self._begun = self._rolled = self._expected_tick = 0
+        self._begun = self._rolled = self._expected_tick = self._tick_calls = 0
+        self.agent.drain_tick_calls()  # tick calls of a round being rolled back are replayed
         if not usable:
             self.agent = RobotAgent(self.cfg, self.slot, tick_writer=self.tick_writer)
             self.installed = self.ended = self.tokens_spent = 0

@@ -89,7 +89,7 @@ class WorldService:
         self._joined = asyncio.Event()
         self._inbox: dict[str, Subscription] = {}
         self._last_actions: dict[str, Action] = {}
-        self._handled: set[tuple[str, str, int]] = set()
+        self._handled: set[tuple[str, str, str, int]] = set()
         self.tokens_spent = 0
         self.committed = 0
         self.epoch = int(time.time() * 1000)
@@ -197,7 +197,7 @@ class WorldService:
         """A RobotJoined not handled before (each process announces each stage once)."""
         if not isinstance(msg, m.RobotJoined) or msg.robot_id not in self.order:
             return None
-        ident = (msg.instance_id, msg.stage, msg.round)
+        ident = (msg.robot_id, msg.instance_id, msg.stage, msg.round)
         if ident in self._handled:
             return None
         self._handled.add(ident)

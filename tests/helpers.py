@@ -11,6 +11,7 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 """The repository's root: pyproject.toml, docker-compose.yml, deploy/, the source folders."""
@@ -44,3 +45,13 @@ def zenoh_router(endpoint: str | None = None, timeout_s: float = 20) -> Iterator
     endpoint = endpoint or f"tcp/127.0.0.1:{loopback_port()}"
     with Router(endpoint, start_timeout_s=timeout_s):
         yield endpoint
+
+
+def queued(sub: Any) -> list[Any]:
+    """The messages a bus Subscription holds now, without waiting."""
+    out = []
+    while not sub.queue.empty():
+        sample = sub.queue.get_nowait()
+        assert sample is not None
+        out.append(sample.message)
+    return out

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.launcher import LaunchFailed, launch_distributed
+from crossllm.launcher import launch_distributed
 from crossllm.services.run_dir import write_run
 from crossllm.shared.config import generated_roster, resolve_config
 from crossllm.shared.experiment import run_experiment
