@@ -57,13 +57,16 @@ async def watch(
     endpoints: Sequence[str], run_id: str | None, emit: Callable[[str], None], progress_every_s: float = 0.5,
     until_done: bool = True,
 ) -> int:  # fmt: skip
-    """Print events until the watched run's exports are written (or its world failed)."""
+    """Print events until the watched run's exports are written (0), its world failed (1) or it
+    was stopped at a round commit (3, resumable)."""
     stop_at_end = until_done and bool(run_id)
     last_progress = 0.0
 
     async def on_status(key: str, msg: m.RunStatus) -> int | None:
         emit(status_line(key, msg))
-        return 1 if stop_at_end and msg.phase == "failed" else None
+        if not stop_at_end:
+            return None
+        return {"failed": 1, "stopped": 3}.get(msg.phase)
 
     async def on_round_end(key: str, msg: m.RoundEnd) -> None:
         emit(round_end_line(key, msg))
