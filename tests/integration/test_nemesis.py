@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.nemesis import Fault, RunResult, Workload, check_against, check_run, run_line, run_workload
+from crossllm.nemesis import Fault, RunResult, Workload, check_against, run_line, run_workload
+from crossllm.nemesis.checker import check_run
 from crossllm.services.run_dir import write_run
 from crossllm.shared.config import resolve_config
 from crossllm.shared.experiment import run_experiment

@@ -20,13 +20,13 @@ from crossllm.nemesis import (
     LogTail,
     RunResult,
     Workload,
-    check_run,
     fault_schedule,
     parse_kinds,
     progress_after,
     service_pids,
     table,
 )
+from crossllm.nemesis.checker import FileDiff, check_run
 
 TICK_HEADER = "run_id,robot_id,round,tick,x,reward\n"
 RECORD_HEADER = "run_id,robot_id,round,success,finish_tick\n"
@@ -55,7 +55,7 @@ def write_exports(
     return out
 
 
-def _by_name(diffs: list[nemesis.FileDiff]) -> dict[str, nemesis.FileDiff]:
+def _by_name(diffs: list[FileDiff]) -> dict[str, FileDiff]:
     return {d.name: d for d in diffs}
 
 

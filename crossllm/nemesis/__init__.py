@@ -29,7 +29,6 @@ uninterrupted round, for scale).
 from __future__ import annotations
 
 import contextlib
-import csv
 import datetime as dt
 import itertools
 import json
@@ -45,11 +44,11 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import click
 
 from crossllm.launcher import free_port
+from crossllm.nemesis.checker import FileDiff, check_run
 from crossllm.processes import SERVICE_MODULES, service_command, spawn, stop_processes
 from crossllm.services.bus.zenoh_bus import router_reachable
 
@@ -63,18 +62,9 @@ ROUTER_START_S = 20.0
 ORPHAN_GRACE_S = 3.0
 FIND_S = 2.0  # how long the nemesis looks for its target once the trigger fired
 
-LATENCY_FIELDS = frozenset({"latency_ms"})
-RETRY_FIELDS = frozenset({"retries", "http_status"})
-KEY_FIELDS = {  # how the checker matches rows: these fields, then the occurrence among equal keys
-    "records.csv": ("robot_id", "round"),
-    "ticks.csv": ("robot_id", "round", "tick"),
-    "llm_calls.jsonl": ("robot_id", "round", "stage"),
-}
 ROUND_STARTS = re.compile(r"\bround (\d+) starts\b")
 ROLLOUT_DONE = re.compile(r"\bround (\d+) rollout done\b")
 RUN_DONE = re.compile(r"\brun \S+ done\b")
-
-Row = dict[str, Any]
 
 
 # -- the workload and the fault schedule ------------------------------------------------------------
@@ -152,95 +142,6 @@ def fault_schedule(count: int, seed: int, kinds: Sequence[str], workload: Worklo
         delay = round(rng.uniform(0.0, TICK_DELAY_S), 3) if timing == "tick" else 0.0
         faults.append(Fault(index, kind, timing, round_k, delay, rng.randrange(len(workload.robot_ids))))
     return faults
-
-
-# -- the checker ------------------------------------------------------------------------------------
-@dataclass
-class FileDiff:
-    """One export file against the reference: rows matched by key (`KEY_FIELDS`)."""
-
-    name: str
-    present: bool
-    reference_rows: int
-    rows: int
-    differing: int = 0
-    missing: int = 0
-    extra: int = 0
-    retried: int = 0
-    examples: list[str] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return self.present and self.differing == self.missing == self.extra == 0
-
-
-def read_rows(path: Path) -> list[Row]:
-    if path.suffix == ".jsonl":
-        return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
-    with path.open(newline="", encoding="utf-8") as handle:
-        return list(csv.DictReader(handle))
-
-
-def _keyed(rows: Iterable[Row], key_fields: Sequence[str]) -> dict[tuple[Any, ...], Row]:
-    seen: dict[tuple[Any, ...], int] = {}
-    out = {}
-    for row in rows:
-        base = tuple(str(row.get(f)) for f in key_fields)
-        seen[base] = seen.get(base, -1) + 1
-        out[(*base, seen[base])] = row
-    return out
-
-
-def compare_rows(
-    name: str, reference: list[Row], rows: list[Row], *, run_ids: tuple[str, str] | None = None,
-    tolerate_retries: bool = False,
-) -> FileDiff:  # fmt: skip
-    """Rows differing (latency aside), missing and extra; `run_ids` = (run's, reference's) id."""
-    diff = FileDiff(name, True, len(reference), len(rows))
-    if run_ids is not None:
-        rows = [{**r, "run_id": run_ids[1]} if r.get("run_id") == run_ids[0] else r for r in rows]
-    key_fields = KEY_FIELDS.get(name, ())
-    want, got = _keyed(reference, key_fields), _keyed(rows, key_fields)
-    diff.missing = len(want.keys() - got.keys())
-    diff.extra = len(got.keys() - want.keys())
-    for key in sorted(want.keys() & got.keys(), key=str):
-        a, b = want[key], got[key]
-        fields = sorted({f for f in a.keys() | b.keys() if a.get(f) != b.get(f)} - LATENCY_FIELDS)
-        if not fields:
-            continue
-        if tolerate_retries and set(fields) <= RETRY_FIELDS:
-            diff.retried += 1
-            continue
-        diff.differing += 1
-        if len(diff.examples) < 5:
-            changes = ", ".join(f"{f} {a.get(f)!r} -> {b.get(f)!r}" for f in fields[:3])
-            diff.examples.append(f"{name} {'/'.join(map(str, key[:-1]))}: {changes}")
-    for label, keys in (("missing", want.keys() - got.keys()), ("extra", got.keys() - want.keys())):
-        for key in sorted(keys, key=str)[: max(0, 5 - len(diff.examples))]:
-            diff.examples.append(f"{name} {'/'.join(map(str, key[:-1]))}: {label}")
-    return diff
-
-
-def compare_file(
-    name: str, reference_dir: Path, run_dir: Path, *, run_ids: tuple[str, str] | None = None,
-    tolerate_retries: bool = False,
-) -> FileDiff:  # fmt: skip
-    reference = read_rows(reference_dir / name)
-    if not (run_dir / name).exists():
-        return FileDiff(name, False, len(reference), 0, missing=len(reference), examples=[f"{name}: absent"])
-    rows = read_rows(run_dir / name)
-    return compare_rows(name, reference, rows, run_ids=run_ids, tolerate_retries=tolerate_retries)
-
-
-def check_run(
-    reference_dir: Path, run_dir: Path, *, run_ids: tuple[str, str] | None = None,
-    tolerate_retries: bool = False,
-) -> list[FileDiff]:  # fmt: skip
-    """Every compared export (`KEY_FIELDS`) of `run_dir` against `reference_dir`."""
-    return [
-        compare_file(name, reference_dir, run_dir, run_ids=run_ids, tolerate_retries=tolerate_retries)
-        for name in KEY_FIELDS
-    ]
 
 
 # -- finding a run's processes ----------------------------------------------------------------------
@@ -657,6 +558,3 @@ def main(count: int, seed: int, out: Path | None, kinds: str, jobs: int, rounds:
     click.echo(text)
     sys.exit(0 if suite_ok(reference, results) else 1)
 
-
-if __name__ == "__main__":
-    main()

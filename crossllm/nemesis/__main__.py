@@ -1,0 +1,5 @@
+"""`python -m crossllm.nemesis`: see the package docstring."""
+
+from crossllm.nemesis import main
+
+main()
