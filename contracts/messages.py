@@ -78,6 +78,13 @@ class SlotAssignment(Message):
 Stage = Literal["fresh", "policy", "round"]
 
 
+def stage_index(stage: str, round_index: int) -> int:
+    """The order of checkpoint stages: fresh < policy-1 < round-1 < policy-2 < ... as 0, 1, 2, 3, ..."""
+    if stage == "fresh":
+        return 0
+    return 2 * round_index - 1 if stage == "policy" else 2 * round_index
+
+
 class RunStatus(Message):
     """The world's phase, for people and for the launcher (`stopped`: on request, at a commit;
     resumable with `crossllm run --resume`)."""

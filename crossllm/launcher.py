@@ -250,8 +250,13 @@ class Launcher:
         return code
 
     def _await_participants(self, primary: str, code: int) -> None:
+        """Wait up to `finish_grace_s` for the others to exit. The world said done (or stopped)
+        only after the exports were written (or the round committed), so a participant that
+        exits otherwise, was restarting when the world finished, or does not exit in time loses
+        nothing: it is named (and stopped by the caller), not a failure of the run."""
         allowed = {EXIT_DONE} if code == EXIT_DONE else {EXIT_DONE, EXIT_STOPPED}
         deadline = time.monotonic() + self.finish_grace_s
+        named: set[str] = set()
         while True:
             self._handle_signals()
             self.supervisor.poll()
@@ -259,18 +264,20 @@ class Launcher:
             for child in self.participants():
                 if child.exit_code is None:
                     waiting.append(child.name)
-                elif child.exit_code not in allowed:
-                    raise LaunchFailed(
+                elif child.exit_code not in allowed and child.name not in named:
+                    named.add(child.name)
+                    self.notify(
                         f"{child.name} exited with {describe_exit(child.exit_code)} after {primary} "
-                        f"exited {code}: {tail(child.log_path)}"
+                        f"exited {code}; the run's outputs were complete: {tail(child.log_path)}"
                     )
             if not waiting:
                 return
             if time.monotonic() > deadline:
-                raise LaunchFailed(
+                self.notify(
                     f"{', '.join(waiting)} still running {self.finish_grace_s:.0f} s after {primary} "
-                    f"exited {code}"
+                    f"exited {code}: stopped"
                 )
+                return
             time.sleep(POLL_S)
 
     def _describe_running(self) -> str:

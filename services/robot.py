@@ -25,6 +25,7 @@ import click
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
+from crossllm.contracts.messages import stage_index
 from crossllm.contracts.registry import decode, encode
 from crossllm.contracts.rows import RowMessage, row_id
 from crossllm.services import llm_writers, runtime
@@ -53,13 +54,6 @@ log = logging.getLogger("crossllm.robot")
 RESEND_S = 2.0  # a row metrics has not acknowledged after this long is sent again
 KEEP_CHECKPOINTS = 6  # the world's restore point is at most a few stages behind the newest
 _CKPT = re.compile(r"(policy|round)-(\d{4,})\.ckpt")
-
-
-def stage_index(stage: str, round_index: int) -> int:
-    """fresh < policy-1 < round-1 < policy-2 < round-2 < ... as 0, 1, 2, 3, 4, ..."""
-    if stage == "fresh":
-        return 0
-    return 2 * round_index - 1 if stage == "policy" else 2 * round_index
 
 
 async def claim_slot(
@@ -159,6 +153,7 @@ class RobotService:
     _answered: tuple[int, int, m.ActionMsg] | None = None
     _tick_calls: int = 0
     _epoch: int = -1
+    _announced_at: float = 0.0
     stage: tuple[m.Stage, int] = ("fresh", 0)
 
     def __post_init__(self) -> None:
@@ -206,7 +201,7 @@ class RobotService:
         """Load the newest checkpoint not past `point` (fresh state when there is none) and drop
         anything of the rounds after it; returns the stage restored."""
         if point is not None:
-            self._epoch = max(self._epoch, point.epoch)
+            self._epoch = point.epoch
         limit = stage_index(point.stage, point.round) if point else 0
         usable = [c for c in self._checkpoints() if c[0] <= limit]
         self._rows, self._last, self._answered, self._board = [], None, None, None
@@ -337,11 +332,13 @@ class RobotService:
             return
         if self._begun != k:
             if t != 0:
+                await self._reannounce()  # the world may have missed that this process restarted
                 return  # the world replays this round from tick 0
             self._begun, self._expected_tick, self._replay = k, 0, 0
             self._rows, self._last = [], None
             self.agent.begin_round(k)
         if t != self._expected_tick:
+            await self._reannounce()
             return
         if step.previous is not None:
             if self._last is None:
@@ -366,6 +363,14 @@ class RobotService:
         action = action_msg(k, t, reply)
         self._answered = (k, t, action)
         await self.bus.publish(keys.robot_action(self.run_id, self.robot_id), action)
+
+    async def _reannounce(self) -> None:
+        """A Step out of sequence: say again which stage this process restored (at most every
+        `resend_s`; the world handles each announcement once)."""
+        now = time.monotonic()
+        if now - self._announced_at >= self.resend_s:
+            self._announced_at = now
+            await self._announce()
 
     async def _publish_tick_calls(self) -> None:
         key = keys.telemetry_llm(self.run_id, self.robot_id)
@@ -416,8 +421,8 @@ class RobotService:
                 await self.bus.publish(key, msg)
 
     async def _on_restore(self, point: m.Restore) -> None:
-        if point.epoch <= self._epoch:
-            return
+        if point.epoch == self._epoch:  # each world start's restore point is applied once (repeats
+            return  # and the copy in the slot assignment are the same); any other epoch is a new world
         log.info("%s: the world restores the run to %s %d", self.robot_id, point.stage, point.round)
         self.restore(point)
         await self._announce()

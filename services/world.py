@@ -28,6 +28,7 @@ from crossllm.services import runtime
 from crossllm.services.bus import Bus, Subscription, query_handler, query_typed
 from crossllm.services.run_dir import resolved_config_dict
 from crossllm.shared.config import ConfigError, ExperimentConfig
+from crossllm.shared.control.factory import calls_llm_per_tick
 from crossllm.shared.policy.schema import Action, Policy
 from crossllm.shared.robot.agent import start_pose
 from crossllm.shared.wire import observation_msg, outcome_msg, policy_of, transition_msg
@@ -79,6 +80,8 @@ class WorldService:
 
     def __post_init__(self) -> None:
         self.order = [slot.robot_id for slot in self.cfg.robots]
+        if calls_llm_per_tick(self.cfg):  # a Step's answer waits for an LLM call
+            self.timeouts.step_s = max(self.timeouts.step_s, self.timeouts.boundary_s)
         if not self.config_doc:  # what robots, board and metrics resolve their configuration from
             self.config_doc = resolved_config_dict(self.cfg)
         self.claims: dict[str, int] = {}  # instance id -> slot
@@ -233,6 +236,7 @@ class WorldService:
                         f"no policies for round {p} from {sorted(waiting)} within "
                         f"{self.timeouts.boundary_s + extra:.0f} s"
                     ) from None
+                await self.bus.publish(keys.world_restore(self.run_id), self._restore_msg())  # if lost
                 await self.bus.publish(keys.world_boundary(self.run_id), trigger)
                 continue
             msg = sample.message
@@ -241,7 +245,12 @@ class WorldService:
                     self.policies[msg.robot_id] = policy_of(msg.policy)
                     self.tokens_spent += msg.tokens
                     waiting.discard(msg.robot_id)
-            elif self._new_join(msg) is not None:
+            elif (joined := self._new_join(msg)) is not None:
+                if p > 1 and m.stage_index(joined.stage, joined.round) < m.stage_index("round", p - 1):
+                    raise RunFailed(
+                        f"{joined.robot_id} came back restored to {joined.stage} {joined.round}, not to "
+                        f"round {p - 1}'s end (are its checkpoints on a volume that survives restarts?)"
+                    )
                 await self.bus.publish(keys.world_boundary(self.run_id), trigger)
 
     async def _run_round(self, k: int) -> Rollout:
@@ -337,7 +346,7 @@ class WorldService:
         repeated; every wait re-asks metrics and the board, and the failure names what is missing."""
         k = end.round
         have_board = False
-        started, polled = self._now(), self._now()
+        started = polled = repeated = self._now()
         while not (have_board and self.committed >= k):
             try:
                 sample = await sub.get(1.0)
@@ -353,9 +362,12 @@ class WorldService:
                     if (joined.stage, joined.round) == ("policy", k):
                         self.replays += 1
                         log.warning("%s lost its rows of round %d: replaying its round", joined.robot_id, k)
+                        self.restore_point = ("policy", k)  # while the round replays
                         rollout.restart_robot(joined.robot_id)
                         await self._robot_loop(rollout, joined.robot_id)
+                        self.restore_point = ("round", k)
                         await self.bus.publish(keys.world_round_end(self.run_id), end)
+                        started = self._now()  # the commit deadline counts from the replay's end
                     elif (joined.stage, joined.round) != ("round", k):
                         raise RunFailed(f"{joined.robot_id} came back restored to {joined.stage} "
                                         f"{joined.round}, not to round {k}")  # fmt: skip
@@ -364,6 +376,9 @@ class WorldService:
                 await self._poll_metrics()
                 if not have_board:
                     have_board = await self._board_exists(k)
+            if self._now() - repeated >= self.timeouts.retrigger_s:  # a robot that missed it ends
+                repeated = self._now()  # its round now (a repeat is a no-op for the others)
+                await self.bus.publish(keys.world_round_end(self.run_id), end)
             extra = self._check_lost()
             if self._now() - started > self.timeouts.board_s + extra:
                 lacks = []
@@ -505,17 +520,17 @@ class WorldService:
                 await self.bus.publish(keys.world_round_end(rid), end)
                 await self._await_commit(after, finished, end)
                 log.info("round %d committed, board %d published", k, k)
-                if self.stop_requested and k < rounds:
-                    self.running = False
-                    message = f"stopped after round {k} committed ({self.stop_requested}); resumable"
-                    await self._status("stopped", k, message)
-                    return "stopped"
                 if k < rounds:
                     self.restore_point = ("policy", k + 1)
                     await self._collect_policies(policies, k + 1, announce=False)
                     elapsed_ms = (time.perf_counter() - boundary_started) * 1000
                     self.boundary_ms.append(elapsed_ms)
                     log.info("boundary %d -> %d took %.1f ms", k, k + 1, elapsed_ms)
+                if self.stop_requested and k < rounds:  # after the boundary the commit started:
+                    self.running = False  # its LLM replies (paid for) are in the checkpoints
+                    message = f"stopped after round {k} committed ({self.stop_requested}); resumable"
+                    await self._status("stopped", k, message)
+                    return "stopped"
             await self._await_exports(after)
             self.running = False
             await self._status("done", rounds, "all rounds complete, exports written")

@@ -557,4 +557,3 @@ def main(count: int, seed: int, out: Path | None, kinds: str, jobs: int, rounds:
     (out / "table.txt").write_text(text + "\n", encoding="utf-8")
     click.echo(text)
     sys.exit(0 if suite_ok(reference, results) else 1)
-

@@ -147,16 +147,17 @@ def test_the_run_ends_with_the_world_and_waits_for_the_others(tmp_path: Path) ->
     assert doc["llm-stub"]["exit_codes"] == [-signal.SIGTERM]
 
 
-def test_nothing_restarts_after_the_world_finished(tmp_path: Path) -> None:
-    run = launcher(tmp_path)
+def test_nothing_restarts_after_the_world_finished_and_a_late_failure_is_named(tmp_path: Path) -> None:
+    lines: list[str] = []
+    run = launcher(tmp_path, lines)
     run.start_command("world", exits(0, after_s=0.2), {})
     run.start_command("board", exits(1, after_s=0.8), {})
     try:
-        with pytest.raises(LaunchFailed, match=r"board exited with code 1 after world exited 0"):
-            run.run(timeout_s=30)
+        assert run.run(timeout_s=30) == 0  # the world said done: the exports are complete
     finally:
         run.stop_all()
     assert status(tmp_path)["board"]["restarts"] == 0
+    assert any(line.startswith("board exited with code 1 after world exited 0;") for line in lines), lines
 
 
 def test_a_stopped_world_ends_the_run_with_exit_3(tmp_path: Path) -> None:
@@ -185,16 +186,18 @@ def test_the_deadline_names_what_still_runs(tmp_path: Path) -> None:
     assert "world log: running" in message
 
 
-def test_participants_that_do_not_exit_after_the_world_are_named(tmp_path: Path) -> None:
-    run = launcher(tmp_path)
+def test_participants_that_do_not_exit_after_the_world_are_named_and_stopped(tmp_path: Path) -> None:
+    lines: list[str] = []
+    run = launcher(tmp_path, lines)
     run.finish_grace_s = 0.5
     run.start_command("world", exits(0), {})
     run.start_command("metrics", exits(0, after_s=60), {})
     try:
-        with pytest.raises(LaunchFailed, match=r"^metrics still running 0 s after world exited 0$"):
-            run.run(timeout_s=30)
+        assert run.run(timeout_s=30) == 0
     finally:
         run.stop_all()
+    assert "metrics still running 0 s after world exited 0: stopped" in lines
+    assert status(tmp_path)["metrics"]["exit_codes"] == [-signal.SIGTERM]
 
 
 @pytest.mark.parametrize(("signum", "code"), [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
