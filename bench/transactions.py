@@ -26,7 +26,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from crossllm.launcher import free_port
-from crossllm.processes import Router, stop_processes
+from crossllm.processes import Router, spawn, stop_processes
 from crossllm.services.run_dir import write_run
 from crossllm.shared.config import resolve_config
 from crossllm.shared.experiment import run_experiment
@@ -115,8 +115,12 @@ def load(tmp: Path) -> Iterator[None]:
         "import os, sys\np = sys.argv[1]\nb = os.urandom(1 << 20)\n"
         "while True:\n    f = open(p, 'wb'); f.write(b); f.flush(); os.fsync(f.fileno()); f.close()"
     )
-    procs = [subprocess.Popen([sys.executable, "-c", busy]) for _ in range(2)]
-    procs += [subprocess.Popen([sys.executable, "-c", disk, str(tmp / f"load-{i}.bin")]) for i in range(2)]
+    env = dict(os.environ)
+    procs = [spawn([sys.executable, "-c", busy], env, subprocess.DEVNULL) for _ in range(2)]
+    procs += [
+        spawn([sys.executable, "-c", disk, str(tmp / f"load-{i}.bin")], env, subprocess.DEVNULL)
+        for i in range(2)
+    ]
     try:
         yield
     finally:
