@@ -55,3 +55,22 @@ def queued(sub: Any) -> list[Any]:
         assert sample is not None
         out.append(sample.message)
     return out
+
+
+def pids_with_env(*pairs: str) -> list[int]:
+    """Live processes whose environment holds every `KEY=value` of `pairs` (zombies have none)."""
+    wanted = [pair.encode() for pair in pairs]
+    pids = []
+    for environ in Path("/proc").glob("[0-9]*/environ"):
+        try:
+            env = environ.read_bytes().split(b"\0")
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        if all(pair in env for pair in wanted):
+            pids.append(int(environ.parent.name))
+    return pids
+
+
+def pids_of_run(run_id: str) -> list[int]:
+    """Every live process of one run (the launcher gives each child CROSSLLM_RUN_ID)."""
+    return pids_with_env(f"CROSSLLM_RUN_ID={run_id}")

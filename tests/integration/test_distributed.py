@@ -23,6 +23,7 @@ from crossllm.services.run_dir import write_run
 from crossllm.shared.config import generated_roster, resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.writers import StubPolicyWriter
+from tests.helpers import pids_with_env
 
 pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
@@ -46,7 +47,7 @@ def test_distributed_run_equals_in_process_record_for_record(
     calls = [json.loads(line) for line in (tmp_path / "dist" / "llm_calls.jsonl").read_text().splitlines()]
     assert len(calls) == 3 * 4 and all(c["http_status"] == 200 for c in calls)  # went over HTTP
     assert list((tmp_path / "dist" / "checkpoints" / run_id / "r1").glob("round-0004.ckpt"))
-    assert not _pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
+    assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
 
 
 def test_the_same_run_twice_into_one_directory_replaces_the_first(
@@ -68,7 +69,7 @@ def test_the_same_run_twice_into_one_directory_replaces_the_first(
     (notice,) = notices
     assert notice.startswith(f"{out} held a finished run: replaced (")
     assert "metrics.sqlite" in notice and "summary.json" in notice and "checkpoints" in notice
-    assert not _pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
+    assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
 
 
 def test_eight_robots_as_processes(tmp_path: Path, router: str, unique_run_id: RunIds) -> None:
@@ -122,18 +123,6 @@ def test_a_plain_zenoh_client_in_another_process_sees_live_telemetry(
     assert seen["robot/r1"] > 10  # steps and actions of the lock-step protocol
 
 
-def _pids_with_env(*pairs: str) -> list[int]:
-    pids = []
-    for environ in Path("/proc").glob("[0-9]*/environ"):
-        try:
-            env = environ.read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if all(pair.encode() in env for pair in pairs):
-            pids.append(int(environ.parent.name))
-    return pids
-
-
 def _llm_calls_without_latency(path: Path) -> list[dict[str, object]]:
     calls = [json.loads(line) for line in path.read_text().splitlines()]
     for call in calls:
@@ -156,7 +145,7 @@ def test_a_robot_killed_mid_round_is_restarted_and_the_run_ends_with_the_same_re
         while time.monotonic() < deadline:
             if log.exists() and "round 2 starts" in log.read_text():
                 time.sleep(0.3)  # mid-round
-                for pid in _pids_with_env(f"CROSSLLM_RUN_ID={run_id}", "ROBOT_SLOT=1"):
+                for pid in pids_with_env(f"CROSSLLM_RUN_ID={run_id}", "ROBOT_SLOT=1"):
                     os.kill(pid, signal.SIGKILL)
                     killed.append(pid)
                 return
@@ -177,4 +166,4 @@ def test_a_robot_killed_mid_round_is_restarted_and_the_run_ends_with_the_same_re
     assert dist_calls == inproc_calls
     world_log = (tmp_path / "dist" / "logs" / "world.log").read_text()
     assert "robot/r2 disappeared" in world_log and "replaying" in world_log
-    assert not _pids_with_env(f"CROSSLLM_RUN_ID={run_id}")  # nothing of the run is left running
+    assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")  # nothing of the run is left running

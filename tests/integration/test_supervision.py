@@ -28,7 +28,7 @@ from crossllm.services.run_dir import write_run
 from crossllm.shared.config import resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.writers import StubPolicyWriter
-from tests.helpers import REPO, loopback_port, run_cli
+from tests.helpers import REPO, loopback_port, pids_of_run, run_cli
 
 pytestmark = pytest.mark.slow  # real runs, and fresh interpreters that import zenoh
 RunIds = Callable[[str], str]
@@ -41,19 +41,6 @@ def router(zenoh_router: str) -> str:
 
 
 # ---------------------------------------------------------------- helpers
-
-
-def pids_of_run(run_id: str) -> list[int]:
-    """Live processes whose environment holds CROSSLLM_RUN_ID=run_id (every child of the launcher)."""
-    marker = f"CROSSLLM_RUN_ID={run_id}".encode()
-    pids = []
-    for environ in Path("/proc").glob("[0-9]*/environ"):
-        try:
-            if marker in environ.read_bytes().split(b"\0"):
-                pids.append(int(environ.parent.name))
-        except OSError:  # gone meanwhile, or not ours to read
-            continue
-    return pids
 
 
 def wait_for(condition: Callable[[], bool], timeout_s: float, what: str) -> float:
