@@ -111,6 +111,12 @@ class MetricsStore:
                 (call.round, phase, tick, slot, orjson.dumps(row)),
             )
 
+    def has_batch(self, round_index: int, slot: int) -> bool:
+        found = self.db.execute(
+            "SELECT 1 FROM tick_batches WHERE round = ? AND slot = ?", (round_index, slot)
+        )
+        return found.fetchone() is not None
+
     def _per_slot(self, sql: str, round_index: int) -> dict[int, int]:
         return {int(slot): int(n) for slot, n in self.db.execute(sql, (round_index,))}
 
@@ -262,7 +268,12 @@ class MetricsService:
             add(self.store, slot, row)
             ack = m.RowsAck(robot_id=self.order[slot], ids=[row_id(row)])
             await self.bus.publish(keys.metrics_ack(self.run_id, self.order[slot]), ack)
-            if row.round == self.committed + 1:
+            # a tick call completes its round only once the TickBatch announcing it is in (the
+            # per-tick LLM sends thousands of them a round: no full round check for each)
+            tick_call = isinstance(row, m.LlmCallRow) and row.tick is not None
+            if row.round == self.committed + 1 and not (
+                tick_call and not self.store.has_batch(row.round, slot)
+            ):
                 await self._advance()
             return None
 
