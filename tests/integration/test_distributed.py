@@ -140,12 +140,16 @@ def test_a_robot_killed_mid_round_is_restarted_and_the_run_ends_with_the_same_re
     killed: list[int] = []
 
     def kill_robot_in_round_2() -> None:
+        # The robot's pid is found while round 1 runs, so the kill follows the world's "round 2
+        # starts" within one poll (20 ms), well inside the round (~0.5 s) even on a loaded machine.
         deadline = time.monotonic() + 120
         log = tmp_path / "dist" / "logs" / "world.log"
+        pids: list[int] = []
         while time.monotonic() < deadline:
-            if log.exists() and "round 2 starts" in log.read_text():
-                time.sleep(0.3)  # mid-round
-                for pid in pids_with_env(f"CROSSLLM_RUN_ID={run_id}", "ROBOT_SLOT=1"):
+            if not pids:
+                pids = pids_with_env(f"CROSSLLM_RUN_ID={run_id}", "ROBOT_SLOT=1")
+            elif log.exists() and "round 2 starts" in log.read_text():
+                for pid in pids:
                     os.kill(pid, signal.SIGKILL)
                     killed.append(pid)
                 return
