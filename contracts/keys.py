@@ -144,6 +144,15 @@ def telemetry_progress(run_id: str) -> str:
     return f"{prefix(run_id)}/telemetry/progress"
 
 
+def telemetry_rejections(run_id: str, service: str) -> str:
+    """A service's rejection counts (`service`: world, board, metrics, robot.<id>)."""
+    return f"{prefix(run_id)}/telemetry/rejections/{check_chunk(service, 'service')}"
+
+
+def telemetry_rejections_all(run_id: str) -> str:
+    return f"{prefix(run_id)}/telemetry/rejections/{ANY}"
+
+
 def metrics_done(run_id: str) -> str:
     return f"{prefix(run_id)}/metrics/done"
 

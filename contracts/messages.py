@@ -395,6 +395,25 @@ class TickProgress(Message):
 
 
 # -- delivery ------------------------------------------------------------------------------
+class RejectionCount(Message):
+    """How many messages on one key pattern a service rejected for one reason."""
+
+    key: str
+    """The topic pattern after `crossllm/<run_id>/`, e.g. `robot/*/step` (or `(unregistered)`)."""
+    reason: str
+    count: int = Field(ge=0)
+
+
+class RejectionReport(Message):
+    """A service's rejected messages so far: invalid at the edge (too_large, not_json, too_deep,
+    schema_version, invalid, unregistered_key) or out of protocol (stale, future, duplicate, ...)."""
+
+    service: str
+    """`world`, `board`, `metrics` or `robot.<robot id>`."""
+    total: int = Field(ge=0)
+    counts: list[RejectionCount]
+
+
 class RowsAck(Message):
     """Metrics committed these rows of `robot_id` (ids from `contracts.rows.row_id`): the
     robot stops re-sending them."""

@@ -121,7 +121,7 @@ def serve(run_id: str, connect: list[str]) -> int:
         phase = await runtime.until_world_gone(bus, run_id, "board", BoardService(bus, run_id, cfg).run())
         return runtime.finished("board", run_id, phase)
 
-    return runtime.run_on_bus(connect, body)
+    return runtime.run_on_bus(connect, body, run_id, "board")
 
 
 @click.command(context_settings=runtime.CONTEXT)

@@ -344,7 +344,7 @@ def serve(run_id: str, connect: list[str], out_dir: Path) -> int:
         phase = await runtime.until_world_gone(bus, run_id, "metrics", service.run())
         return runtime.finished("metrics", run_id, phase)
 
-    return runtime.run_on_bus(connect, body)
+    return runtime.run_on_bus(connect, body, run_id, "metrics")
 
 
 @click.command(context_settings=runtime.CONTEXT)

@@ -488,6 +488,7 @@ def serve(
         assignment = await claim_slot(bus, run_id, me, slot)
         assert assignment.slot is not None and assignment.robot_id is not None
         index = assignment.slot
+        bus.stats.rejections.where = f"robot.{assignment.robot_id}"
         where = checkpoint_dir / run_id / assignment.robot_id if checkpoint_dir else None
         writer, tick, journal = journaled(cfg, index, stub_url, where)
         service = RobotService(
@@ -506,7 +507,7 @@ def serve(
                 journal.close()
         return runtime.finished(f"robot {service.robot_id}", run_id, phase)
 
-    return runtime.run_on_bus(connect, body)
+    return runtime.run_on_bus(connect, body, run_id, "robot")
 
 
 @click.command(context_settings=runtime.CONTEXT)

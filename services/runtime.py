@@ -9,6 +9,7 @@ configuration, 3 = stopped on request at a round commit (resumable), 130 = inter
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import os
 import socket
@@ -22,7 +23,7 @@ import click
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
-from crossllm.services.bus import Bus, BusError, query_until
+from crossllm.services.bus import Bus, BusError, Rejections, query_until
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, ZenohBus
 from crossllm.shared.config import (
     ConfigError,
@@ -137,14 +138,61 @@ def config_from_flags(
     return resolve_config(config, file_values, overrides, where=str(config_file or "command line"))
 
 
-def run_on_bus(connect: Sequence[str], body: Callable[[ZenohBus], Awaitable[int]]) -> int:
-    """Connect to Zenoh, run `body`, close the session on every exit path; returns the exit code."""
+REPORT_EVERY_S = 2.0  # a service's rejection counts go out at most this often (when they changed)
+
+
+def rejection_report(service: str, rejections: Rejections) -> m.RejectionReport:
+    counts = [m.RejectionCount(key=key, reason=reason, count=n) for key, reason, n in rejections.snapshot()]
+    return m.RejectionReport(service=service, total=rejections.total, counts=counts)
+
+
+async def report_rejections(bus: Bus, run_id: str, service: str, every_s: float = REPORT_EVERY_S) -> None:
+    """Publish `service`'s rejection counts whenever they changed, at most every `every_s`, and
+    write the summary line of the last window to the log (until cancelled)."""
+    rejections = bus.stats.rejections
+    sent = 0
+    while True:
+        await asyncio.sleep(every_s)
+        if rejections.version != sent:
+            sent = rejections.version
+            report = rejection_report(service, rejections)
+            await bus.publish(keys.telemetry_rejections(run_id, service), report)
+
+
+def run_on_bus(
+    connect: Sequence[str], body: Callable[[ZenohBus], Awaitable[int]], run_id: str, service: str
+) -> int:
+    """Connect to Zenoh, run `body`, close the session on every exit path; returns the exit code.
+
+    Meanwhile the service's rejection counts go out on `telemetry/rejections/<service>` (`service`
+    is `world`, `board`, `metrics`, or `robot` until the robot knows its id: `bus.stats.rejections
+    .where` then names it); at exit the totals go to the log and out once more."""
 
     async def main() -> int:
         bus = await ZenohBus.connect(connect)
+
+        async def report() -> None:
+            while bus.stats.rejections.where == "robot":  # its id comes with the slot assignment
+                await asyncio.sleep(0.2)
+            await report_rejections(bus, run_id, bus.stats.rejections.where)
+
+        bus.stats.rejections.where = service
+        reporter = asyncio.create_task(report())
         try:
             return await body(bus)
         finally:
+            reporter.cancel()
+            await asyncio.gather(reporter, return_exceptions=True)
+            rejections = bus.stats.rejections
+            rejections.flush()
+            if rejections.total and rejections.where != "robot":
+                with contextlib.suppress(Exception):  # best effort: the router may be gone
+                    await asyncio.wait_for(
+                        bus.publish(keys.telemetry_rejections(run_id, rejections.where),
+                                    rejection_report(rejections.where, rejections)), 2.0,
+                    )  # fmt: skip
+                log.info("%s rejected %d message(s) in all: %s", rejections.where, rejections.total,
+                         ", ".join(f"{k} {r} x{n}" for k, r, n in rejections.snapshot()))  # fmt: skip
             await bus.close()
 
     return run_main(main)

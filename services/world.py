@@ -572,7 +572,7 @@ def serve(cfg: ExperimentConfig, run_id: str, connect: list[str], join_timeout_s
             return runtime.EXIT_FAILED
         return runtime.finished("world", run_id, phase)
 
-    return runtime.run_on_bus(connect, body)
+    return runtime.run_on_bus(connect, body, run_id, "world")
 
 
 @click.command(context_settings=runtime.CONTEXT)

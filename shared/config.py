@@ -121,8 +121,9 @@ class ExperimentConfig(_Frozen):
     """Master seed; every robot's generator derives from (seed, slot index)."""
     rounds: int = Field(default=30, ge=1)
     """K: rounds per experiment (= LLM calls per robot)."""
-    max_ticks: int = Field(default=1000, ge=1)
-    """T_max: control ticks per round before a timeout."""
+    max_ticks: int = Field(default=1000, ge=1, le=40_000)
+    """T_max: control ticks per round before a timeout (at most 40,000: a round's ticks travel
+    as one message, held to the bus's 32 MiB cap)."""
     goal: tuple[int, int] = PAPER_GOAL
     """Goal patch (x, y)."""
     world: WorldConfig = WorldConfig()

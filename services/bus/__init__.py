@@ -1,7 +1,9 @@
 """The transport seam: one small `Bus` interface, an in-memory and a Zenoh implementation.
 
 Services talk only through a Bus. Bytes become validated contract models once, in the adapter
-(`contracts.registry.decode`); a sample that fails validation is counted, logged and dropped.
+(`contracts.registry.decode`); a sample that fails validation is dropped and counted in the bus's
+`Rejections` (per key pattern and reason, with one summary log line at most every 10 s), where
+the services count what they reject on protocol grounds too (a stale tick, a duplicate).
 Services route the models by type through `Dispatch` (streams), `Subscription.receive` (one
 awaited type), `query_handler` (queryables) and `query_typed` (replies), never with isinstance
 chains of their own. `Subscription.fail` ends a stream with an error (a participant vanished).
@@ -19,13 +21,14 @@ from dataclasses import dataclass, field
 from typing import Generic, Protocol, TypeVar, cast
 
 from crossllm.contracts.messages import Message
+from crossllm.contracts.registry import short_pattern
 
 log = logging.getLogger("crossllm.bus")
 
 M = TypeVar("M", bound=Message)
 R = TypeVar("R")
 QueryHandler = Callable[[str, Message], Awaitable[Message | None]]
-UNEXPECTED_LOG_EVERY_S = 10.0  # at most one warning per this many seconds per dispatcher
+REJECT_LOG_EVERY_S = 10.0  # at most one summary line of rejections per this many seconds
 QUEUE_SIZE = 100_000  # per subscription; the lock-step protocol keeps far fewer in flight
 
 
@@ -47,30 +50,80 @@ class Presence:
     alive: bool
 
 
+class Rejections:
+    """Messages not acted on, counted per (key pattern, reason): invalid at the edge (`too_large`,
+    `not_json`, `too_deep`, `schema_version`, `invalid`, `unregistered_key`) or out of protocol in a
+    service (`stale`, `future`, `duplicate`, `conflict`, `unknown_robot`, `wrong_sender`, ...).
+
+    Memory is bounded (patterns come from the topic map) and so is the log: the first rejection
+    is logged at once, later ones as one summary line at most every `every_s` (`flush` writes the
+    rest, e.g. at exit)."""
+
+    def __init__(self, where: str = "bus", every_s: float = REJECT_LOG_EVERY_S) -> None:
+        self.where = where
+        self.every_s = every_s
+        self.counts: dict[tuple[str, str], int] = {}
+        self.total = 0
+        self.version = 0  # bumped by every rejection (reporters publish when it changed)
+        self._window: dict[tuple[str, str], int] = {}
+        self._example = ""
+        self._logged_at = -math.inf
+
+    def note(self, key: str, reason: str, detail: str = "") -> None:
+        ident = (short_pattern(key), reason)
+        self.counts[ident] = self.counts.get(ident, 0) + 1
+        self._window[ident] = self._window.get(ident, 0) + 1
+        self.total += 1
+        self.version += 1
+        if detail:
+            self._example = detail if len(detail) <= 300 else f"{detail[:300]}..."
+        now = time.monotonic()
+        if now - self._logged_at >= self.every_s:
+            self.flush(now)
+
+    def flush(self, now: float | None = None) -> None:
+        """Log what was rejected since the last summary line (nothing when nothing was)."""
+        if not self._window:
+            return
+        self._logged_at = time.monotonic() if now is None else now
+        window, self._window = self._window, {}
+        parts = ", ".join(f"{pattern} {reason} x{n}" for (pattern, reason), n in sorted(window.items()))
+        log.warning("%s: rejected %d message(s) since the last summary (%s); latest: %s; %d in all",
+                    self.where, sum(window.values()), parts, self._example or "-", self.total)  # fmt: skip
+
+    def snapshot(self) -> list[tuple[str, str, int]]:
+        return [(pattern, reason, n) for (pattern, reason), n in sorted(self.counts.items())]
+
+
 @dataclass
 class BusStats:
-    invalid: int = 0  # samples dropped because they failed validation
     overflow: int = 0  # samples dropped because a subscriber queue was full
-    last_error: str = ""
-    by_key: dict[str, int] = field(default_factory=dict)
+    rejections: Rejections = field(default_factory=Rejections)
+
+    @property
+    def invalid(self) -> int:
+        """Samples dropped at the edge because they failed validation."""
+        return sum(n for (_, reason), n in self.rejections.counts.items() if reason in EDGE_REASONS)
+
+
+EDGE_REASONS = frozenset(
+    {"too_large", "not_json", "too_deep", "schema_version", "invalid", "unregistered_key"}
+)
 
 
 class Unexpected:
-    """Counts messages of a type nobody handles, and logs them at a bounded rate."""
+    """Counts messages of a type nobody handles (reason `unexpected_type`) in `rejections`."""
 
-    def __init__(self, where: str, every_s: float = UNEXPECTED_LOG_EVERY_S) -> None:
+    def __init__(self, where: str, rejections: Rejections | None = None) -> None:
         self.where = where
-        self.every_s = every_s
-        self.count = 0
-        self._logged_at = -math.inf
+        self.rejections = rejections if rejections is not None else Rejections(where)
+
+    @property
+    def count(self) -> int:
+        return sum(n for (_, reason), n in self.rejections.counts.items() if reason == "unexpected_type")
 
     def note(self, key: str, message: Message) -> None:
-        self.count += 1
-        now = time.monotonic()
-        if now - self._logged_at >= self.every_s:
-            self._logged_at = now
-            kind = type(message).__name__
-            log.warning("%s: ignored unexpected %s on %s (%d so far)", self.where, kind, key, self.count)
+        self.rejections.note(key, "unexpected_type", f"{self.where}: {type(message).__name__} on {key}")
 
 
 class Subscription:
@@ -82,13 +135,17 @@ class Subscription:
     """
 
     def __init__(
-        self, patterns: tuple[str, ...], close: Callable[[], None], maxsize: int = QUEUE_SIZE
+        self,
+        patterns: tuple[str, ...],
+        close: Callable[[], None],
+        maxsize: int = QUEUE_SIZE,
+        rejections: Rejections | None = None,
     ) -> None:
         self.patterns = patterns
         self.queue: asyncio.Queue[Sample | None] = asyncio.Queue(maxsize)  # None: the failure
         self._close = close
         self._failure: BaseException | None = None
-        self.unexpected = Unexpected(f"subscription {', '.join(patterns)}")
+        self.unexpected = Unexpected(f"subscription {', '.join(patterns)}", rejections)
 
     def offer(self, sample: Sample) -> bool:
         """Queue a sample from the bus; False when the queue is full (the sample is lost)."""
@@ -156,10 +213,10 @@ class Dispatch(Generic[R]):
     subscription's samples one at a time, in arrival order, until a handler returns non-None.
     """
 
-    def __init__(self, where: str) -> None:
+    def __init__(self, where: str, rejections: Rejections | None = None) -> None:
         self.where = where
         self._handlers: dict[type, _AnyHandler[R]] = {}
-        self.unexpected = Unexpected(where)
+        self.unexpected = Unexpected(where, rejections)
 
     def on(self, model: type[M], handler: Handler[M, R]) -> Dispatch[R]:
         """Register `handler` for messages of type `model` (returns self, to chain)."""
@@ -284,7 +341,5 @@ class Bus(Protocol):
 
 
 def count_invalid(stats: BusStats, key: str, error: Exception) -> None:
-    stats.invalid += 1
-    stats.by_key[key] = stats.by_key.get(key, 0) + 1
-    stats.last_error = str(error)
-    log.warning("dropped invalid message: %s", error)
+    """A sample that failed validation at the edge: counted under its reason (never one log line each)."""
+    stats.rejections.note(key, getattr(error, "reason", "invalid"), str(error))

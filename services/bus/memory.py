@@ -11,7 +11,14 @@ from dataclasses import dataclass, field
 
 from crossllm.contracts.keys import matches
 from crossllm.contracts.messages import Message
-from crossllm.contracts.registry import InvalidMessage, decode, decode_as, encode, topic_for
+from crossllm.contracts.registry import (
+    InvalidMessage,
+    decode,
+    decode_reply,
+    decode_request,
+    encode,
+    topic_for,
+)
 from crossllm.services.bus import (
     BusError,
     BusStats,
@@ -40,7 +47,7 @@ class MemoryHub:
     """The shared 'network' of in-memory buses."""
 
     subscribers: list[tuple[str, Subscription, BusStats]] = field(default_factory=list)
-    queryables: list[tuple[str, QueryHandler]] = field(default_factory=list)
+    queryables: list[tuple[str, QueryHandler, BusStats]] = field(default_factory=list)
     tokens: dict[str, int] = field(default_factory=dict)
     watchers: list[tuple[str, PresenceWatch]] = field(default_factory=list)
 
@@ -91,13 +98,13 @@ class MemoryBus:
                 if entry in self.hub.subscribers:
                     self.hub.subscribers.remove(entry)
 
-        sub = Subscription(patterns, release)
+        sub = Subscription(patterns, release, rejections=self.stats.rejections)
         entries.extend((pattern, sub, self.stats) for pattern in patterns)
         self.hub.subscribers.extend(entries)
         return sub
 
     def serve(self, pattern: str, handler: QueryHandler) -> _Handle:
-        entry = (pattern, handler)
+        entry = (pattern, handler, self.stats)
         self.hub.queryables.append(entry)
         handle = _Handle(lambda: self.hub.queryables.remove(entry))
         self._handles.append(handle)
@@ -107,18 +114,21 @@ class MemoryBus:
         topic = topic_for(key)
         if topic is None or topic.reply is None:
             raise BusError(f"{key}: no query is registered for this key")
-        replies: list[Message] = []
-        payload = encode(request)
-        for pattern, handler in list(self.hub.queryables):
+        return [decode_reply(key, reply) for reply in await self.query_raw(key, encode(request), timeout)]
+
+    async def query_raw(self, key: str, payload: bytes, timeout: float = 5.0) -> list[bytes]:
+        """A query with arbitrary request bytes; the queryable's bus counts what it rejects."""
+        replies: list[bytes] = []
+        for pattern, handler, stats in list(self.hub.queryables):
             if matches(pattern, key):
                 try:
-                    incoming = decode_as(topic.model, payload, key)
+                    incoming = decode_request(key, payload)
                 except InvalidMessage as exc:
-                    count_invalid(self.stats, key, exc)
+                    count_invalid(stats, key, exc)
                     continue
                 reply = await asyncio.wait_for(handler(key, incoming), timeout)
                 if reply is not None:
-                    replies.append(decode_as(topic.reply, encode(reply), key))
+                    replies.append(encode(reply))
         return replies
 
     def token(self, key: str) -> _Handle:

@@ -23,7 +23,14 @@ from typing import Any
 import zenoh
 
 from crossllm.contracts.messages import Message
-from crossllm.contracts.registry import InvalidMessage, decode, decode_as, encode, topic_for
+from crossllm.contracts.registry import (
+    InvalidMessage,
+    decode,
+    decode_reply,
+    decode_request,
+    encode,
+    topic_for,
+)
 from crossllm.services.bus import (
     BusError,
     BusStats,
@@ -144,7 +151,7 @@ class ZenohBus:
             for handle in declared:
                 handle.close()
 
-        sub = Subscription(patterns, close)
+        sub = Subscription(patterns, close, rejections=self.stats.rejections)
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
@@ -167,12 +174,9 @@ class ZenohBus:
 
         def on_query(query: zenoh.Query) -> None:
             key = str(query.key_expr)
-            topic = topic_for(key)
             try:
-                if topic is None or topic.reply is None:
-                    raise InvalidMessage(f"{key}: no query is registered for this key")
                 payload = query.payload.to_bytes() if query.payload is not None else b"{}"
-                request = decode_as(topic.model, payload, key)
+                request = decode_request(key, payload)
                 future = asyncio.run_coroutine_threadsafe(_as_coroutine(handler(key, request)), self.loop)
                 reply = future.result(timeout=10.0)
                 if reply is not None:
@@ -193,7 +197,6 @@ class ZenohBus:
         topic = topic_for(key)
         if topic is None or topic.reply is None:
             raise BusError(f"{key}: no query is registered for this key")
-        reply_model = topic.reply
 
         def run() -> list[Message]:
             out: list[Message] = []
@@ -201,10 +204,22 @@ class ZenohBus:
                 if reply.ok is None:
                     continue
                 try:
-                    out.append(decode_as(reply_model, reply.ok.payload.to_bytes(), key))
+                    out.append(decode_reply(key, reply.ok.payload.to_bytes()))
                 except InvalidMessage as exc:
                     self.loop.call_soon_threadsafe(count_invalid, self.stats, key, exc)
             return out
+
+        return await asyncio.to_thread(run)
+
+    async def query_raw(self, key: str, payload: bytes, timeout: float = 5.0) -> list[bytes]:
+        """A query with arbitrary request bytes (tests of the validation edge): the ok replies."""
+
+        def run() -> list[bytes]:
+            return [
+                reply.ok.payload.to_bytes()
+                for reply in self.session.get(key, payload=payload, timeout=timeout)
+                if reply.ok is not None
+            ]
 
         return await asyncio.to_thread(run)
 
