@@ -38,6 +38,7 @@ _WILDCARD_AFTER: dict[str, str] = {
     "ticks": "robot_id",
     "record": "robot_id",
     "llm": "robot_id",
+    "rejections": "service",
 }
 _PARAMETERS: dict[str, str] = {
     "run_id": "The experiment's run id: one key chunk (letters, digits, '_', '-', '.'; 1-64).",

@@ -149,7 +149,7 @@ def telemetry_rejections(run_id: str, service: str) -> str:
     return f"{prefix(run_id)}/telemetry/rejections/{check_chunk(service, 'service')}"
 
 
-def telemetry_rejections_all(run_id: str) -> str:
+def telemetry_rejections_any(run_id: str) -> str:
     return f"{prefix(run_id)}/telemetry/rejections/{ANY}"
 
 

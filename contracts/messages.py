@@ -51,6 +51,9 @@ class ConfigReply(Message):
 
     run_id: str
     config: dict[str, Any]
+    epoch: int | None = None
+    """The answering world's epoch (it grows with every world start): a robot checks a new
+    Restore against it before rolling back."""
 
 
 class SlotClaim(Message):

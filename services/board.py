@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import time
 from dataclasses import dataclass, field
 
 import click
@@ -32,6 +33,7 @@ class BoardService:
     cfg: ExperimentConfig
     boards: dict[int, m.BoardMsg] = field(default_factory=dict)
     _pending: dict[int, dict[str, m.RoundSummaryMsg]] = field(default_factory=dict)
+    _rebuilt_at: float = -1e9
 
     def __post_init__(self) -> None:
         self.order = [slot.robot_id for slot in self.cfg.robots]
@@ -42,14 +44,36 @@ class BoardService:
         board = self.boards.get(request.round)
         return m.BoardHistory(boards=[board] if board else [])
 
-    def add(self, summary: m.RoundSummaryMsg) -> m.BoardMsg | None:
-        """Store one summary; B^k once every robot of round k has reported (roster order)."""
+    def add(self, summary: m.RoundSummaryMsg, key: str | None = None) -> m.BoardMsg | None:
+        """Store one summary; B^k once every robot of round k has reported (roster order).
+
+        From the bus (`key` given) a summary counts only if it fits: its robot's own key, its
+        roster slot, the round after the last board (a restarted board rebuilds first), and the
+        first summary of a robot-round wins (a re-sent one is identical; a different one is a
+        forgery or a fault, counted as a conflict)."""
         if summary.robot_id not in self.order:
-            log.warning("ignored summary of unknown robot %s", summary.robot_id)
+            self._reject(key, "unknown_robot", f"summary of {summary.robot_id}")
+            return None
+        if key is not None and keys.robot_of(key) != summary.robot_id:
+            self._reject(key, "wrong_sender", f"summary of {summary.robot_id} on another robot's key")
+            return None
+        if self.order.index(summary.robot_id) != summary.slot or summary.round > self.cfg.rounds:
+            what = f"summary of {summary.robot_id} (slot {summary.slot}) round {summary.round}"
+            self._reject(key, "invalid", what)
             return None
         if summary.round in self.boards:  # a re-sent summary: the board is built already
             return None
+        last = max(self.boards, default=0)
+        if key is not None and summary.round > last + 1:
+            self._reject(key, "future", f"summary of round {summary.round} (last board {last})")
+            return None
         pending = self._pending.setdefault(summary.round, {})
+        first = pending.get(summary.robot_id)
+        if first is not None:
+            if first != summary:
+                what = f"a second, different summary of {summary.robot_id} round {summary.round}"
+                self._reject(key, "conflict", what)
+            return None
         pending[summary.robot_id] = summary
         if len(pending) < len(self.order):
             return None
@@ -59,19 +83,27 @@ class BoardService:
         del self._pending[summary.round]
         return board
 
+    def _reject(self, key: str | None, reason: str, detail: str) -> None:
+        if key is None:  # a stored summary from metrics (a rebuild): logged, not counted
+            log.warning("rebuild: ignored %s", detail)
+        else:
+            self.bus.stats.rejections.note(key, reason, f"board: {detail}")
+
     async def _on_summary(self, key: str, summary: m.RoundSummaryMsg) -> None:
-        board = self.add(summary)
+        board = self.add(summary, key)
         if board is not None:
             await self.bus.publish(keys.board_round(self.run_id), board)
 
     async def _on_committed(self, key: str, committed: m.RoundCommitted) -> None:
         """A committed round's summaries are all in metrics: a board that missed some of them
-        (it restarted while they were in flight) rebuilds from there."""
-        if committed.round and committed.round not in self.boards:
+        (it restarted while they were in flight) rebuilds from there (at most once a second)."""
+        if committed.round > self.cfg.rounds:
+            self._reject(key, "invalid", f"RoundCommitted {committed.round} (K = {self.cfg.rounds})")
+            return
+        now = time.monotonic()
+        if committed.round and committed.round not in self.boards and now - self._rebuilt_at >= 1.0:
+            self._rebuilt_at = now
             await self.rebuild()
-
-    async def _on_status(self, key: str, status: m.RunStatus) -> str | None:
-        return status.phase if status.phase in ("done", "failed", "stopped") else None
 
     async def rebuild(self, timeout_s: float = 5.0) -> int:
         """Rebuild the boards from the summaries metrics holds; returns the last round rebuilt
@@ -101,12 +133,13 @@ class BoardService:
         )
         served = self.bus.serve(keys.board_history(rid), query_handler(m.BoardQuery, self._on_history))
         token = self.bus.token(keys.alive(rid, "board"))
-        dispatch = Dispatch[str]("board")
-        dispatch.on(m.RoundSummaryMsg, self._on_summary).on(m.RunStatus, self._on_status)
+        end = runtime.WorldEnd(self.bus, rid)
+        dispatch = Dispatch[str]("board", self.bus.stats.rejections)
+        dispatch.on(m.RoundSummaryMsg, self._on_summary).on(m.RunStatus, end.status)
         dispatch.on(m.RoundCommitted, self._on_committed)
         try:
             await self.rebuild()
-            return await dispatch.run(inbox)
+            return await runtime.serve_until_end(dispatch.run(inbox), end)
         finally:
             token.close()
             served.close()

@@ -9,6 +9,7 @@ as an in-process run does and announces it. Restarted, it reopens its store and 
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import sqlite3
 import sys
@@ -16,7 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import click
 import orjson
@@ -33,6 +34,7 @@ from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
 from crossllm.shared.metrics.summary import RoundOutcome
 
 log = logging.getLogger("crossllm.metrics")
+REJECTIONS_FILE = "rejections.json"  # what every service rejected (written only when any did)
 Row = TypeVar("Row", m.TickBatch, m.RecordRow, m.LlmCallRow, m.RoundSummaryMsg)
 
 SCHEMA = """
@@ -40,7 +42,7 @@ CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT);
 CREATE TABLE IF NOT EXISTS records (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
 CREATE TABLE IF NOT EXISTS ticks (round INTEGER, tick INTEGER, slot INTEGER, row BLOB,
                                   PRIMARY KEY (round, tick, slot));
-CREATE TABLE IF NOT EXISTS tick_batches (round INTEGER, slot INTEGER, llm_calls INTEGER,
+CREATE TABLE IF NOT EXISTS tick_batches (round INTEGER, slot INTEGER, llm_calls INTEGER, digest TEXT,
                                          PRIMARY KEY (round, slot));
 -- phase 0: the boundary call producing round `round`'s policy; phase 1: tick calls during it
 CREATE TABLE IF NOT EXISTS llm_calls (round INTEGER, phase INTEGER, tick INTEGER, slot INTEGER, row BLOB,
@@ -54,6 +56,11 @@ def _row(msg: m.Message) -> dict[str, Any]:
     return msg.model_dump(exclude={"schema_version"})
 
 
+Stored = Literal["new", "same", "conflict"]
+"""What storing a row did: stored it, found the identical row (a re-send), or found a different
+row under the same key (kept: the first row of a key wins)."""
+
+
 class StoreOfAnotherRun(RuntimeError):
     """The store at a path holds another run's rows."""
 
@@ -65,6 +72,9 @@ class MetricsStore:
     def __init__(self, path: Path | str, run_id: str) -> None:
         self.db = sqlite3.connect(str(path))
         self.db.executescript(SCHEMA)
+        columns = {row[1] for row in self.db.execute("PRAGMA table_info(tick_batches)")}
+        if "digest" not in columns:  # a store written before batches were fingerprinted
+            self.db.execute("ALTER TABLE tick_batches ADD COLUMN digest TEXT")
         found = self.db.execute("SELECT value FROM meta WHERE key = 'run_id'").fetchone()
         if found is None:
             with self.db:
@@ -77,39 +87,57 @@ class MetricsStore:
     def close(self) -> None:
         self.db.close()
 
-    def add_ticks(self, slot: int, batch: m.TickBatch) -> None:
+    def _existing(self, sql: str, args: tuple[Any, ...], blob: bytes | str) -> Stored | None:
+        found = self.db.execute(sql, args).fetchone()
+        if found is None:
+            return None
+        return "same" if found[0] == blob else "conflict"
+
+    def add_ticks(self, slot: int, batch: m.TickBatch) -> Stored:
         rows = [(r.round, r.tick, slot, orjson.dumps(_row(r))) for r in batch.rows]
+        digest = hashlib.sha256(b"".join(row[3] for row in rows) + str(batch.llm_calls).encode()).hexdigest()
+        sql = "SELECT digest FROM tick_batches WHERE round = ? AND slot = ?"
+        if (seen := self._existing(sql, (batch.round, slot), digest)) is not None:
+            return seen
         with self.db:
             self.db.execute("DELETE FROM ticks WHERE round = ? AND slot = ?", (batch.round, slot))
-            self.db.executemany("INSERT OR REPLACE INTO ticks VALUES (?, ?, ?, ?)", rows)
+            self.db.executemany("INSERT INTO ticks VALUES (?, ?, ?, ?)", rows)
             self.db.execute(
-                "INSERT OR REPLACE INTO tick_batches VALUES (?, ?, ?)", (batch.round, slot, batch.llm_calls)
+                "INSERT INTO tick_batches VALUES (?, ?, ?, ?)", (batch.round, slot, batch.llm_calls, digest)
             )
+        return "new"
 
-    def add_record(self, slot: int, record: m.RecordRow) -> None:
+    def add_record(self, slot: int, record: m.RecordRow) -> Stored:
+        blob = orjson.dumps(_row(record))
+        sql = "SELECT row FROM records WHERE round = ? AND slot = ?"
+        if (seen := self._existing(sql, (record.round, slot), blob)) is not None:
+            return seen
         with self.db:
-            self.db.execute(
-                "INSERT OR REPLACE INTO records VALUES (?, ?, ?)",
-                (record.round, slot, orjson.dumps(_row(record))),
-            )
+            self.db.execute("INSERT INTO records VALUES (?, ?, ?)", (record.round, slot, blob))
+        return "new"
 
-    def add_summary(self, slot: int, summary: m.RoundSummaryMsg) -> None:
+    def add_summary(self, slot: int, summary: m.RoundSummaryMsg) -> Stored:
+        blob = orjson.dumps(summary.model_dump(mode="json"))
+        sql = "SELECT row FROM summaries WHERE round = ? AND slot = ?"
+        if (seen := self._existing(sql, (summary.round, slot), blob)) is not None:
+            return seen
         with self.db:
-            self.db.execute(
-                "INSERT OR REPLACE INTO summaries VALUES (?, ?, ?)",
-                (summary.round, slot, orjson.dumps(summary.model_dump(mode="json"))),
-            )
+            self.db.execute("INSERT INTO summaries VALUES (?, ?, ?)", (summary.round, slot, blob))
+        return "new"
 
-    def add_llm_call(self, slot: int, call: m.LlmCallRow) -> None:
+    def add_llm_call(self, slot: int, call: m.LlmCallRow) -> Stored:
         row = _row(call)
         if row["tick"] is None:
             del row["tick"]  # boundary calls carry no tick, as in-process
         phase, tick = (0, 0) if call.tick is None else (1, call.tick)
+        blob = orjson.dumps(row)
+        sql = "SELECT row FROM llm_calls WHERE round = ? AND phase = ? AND tick = ? AND slot = ?"
+        if (seen := self._existing(sql, (call.round, phase, tick, slot), blob)) is not None:
+            return seen
         with self.db:
-            self.db.execute(
-                "INSERT OR REPLACE INTO llm_calls VALUES (?, ?, ?, ?, ?)",
-                (call.round, phase, tick, slot, orjson.dumps(row)),
-            )
+            self.db.execute("INSERT INTO llm_calls VALUES (?, ?, ?, ?, ?)", (call.round, phase, tick, slot,
+                                                                            blob))  # fmt: skip
+        return "new"
 
     def has_batch(self, round_index: int, slot: int) -> bool:
         found = self.db.execute(
@@ -212,6 +240,7 @@ class MetricsService:
     summary: dict[str, Any] = field(default_factory=dict)
     committed: int = 0
     exports_written: bool = False
+    reports: dict[str, m.RejectionReport] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.slots = {slot.robot_id: i for i, slot in enumerate(self.cfg.robots)}
@@ -219,16 +248,54 @@ class MetricsService:
         self.boundary_calls = self.cfg.llm.backend != "none"
         self.store: MetricsStore | None = None
 
-    def _slot_of(self, key: str, msg: m.Message) -> int | None:
-        """The roster slot of the robot whose per-robot key `key` is (None: not one of ours)."""
-        try:
-            robot_id = keys.robot_of(key)
-        except ValueError:
-            robot_id = key
+    def _reject(self, key: str, reason: str, detail: str) -> None:
+        self.bus.stats.rejections.note(key, reason, f"metrics: {detail}")
+
+    def _slot_of(self, key: str, row: Row) -> int | None:
+        """The roster slot of a row that fits the protocol (None, counted, when it does not): the
+        robot's own key, this run, a round not past the next one to commit (a boundary call may
+        run one ahead: it writes the next round's policy), ticks in order within T_max."""
+        robot_id = keys.robot_of(key)
         slot = self.slots.get(robot_id)
+        kind = type(row).__name__
         if slot is None:
-            log.warning("ignored %s from unknown robot %s", type(msg).__name__, robot_id)
+            self._reject(key, "unknown_robot", f"{kind} from {robot_id}")
+            return None
+        if row.robot_id != robot_id:
+            self._reject(key, "wrong_sender", f"{kind} of {row.robot_id} on {robot_id}'s key")
+            return None
+        ahead = 2 if isinstance(row, m.LlmCallRow) and row.tick is None else 1
+        if not 1 <= row.round <= self.cfg.rounds:
+            self._reject(key, "invalid", f"{kind} of round {row.round} (K = {self.cfg.rounds})")
+            return None
+        if row.round > self.committed + ahead:
+            self._reject(key, "future", f"{kind} of round {row.round} (round {self.committed} committed)")
+            return None
+        problem = self._inconsistent(row, slot)
+        if problem:
+            self._reject(key, "invalid", f"{kind} of {robot_id} round {row.round}: {problem}")
+            return None
         return slot
+
+    def _inconsistent(self, row: Row, slot: int) -> str:
+        """What in a row contradicts its own robot, round or this run ('' when nothing does)."""
+        cfg = self.cfg
+        if isinstance(row, m.TickBatch):
+            ticks = [r.tick for r in row.rows]
+            if ticks != list(range(len(ticks))) or len(ticks) > cfg.max_ticks:
+                return f"ticks are not 0..n-1 within T_max = {cfg.max_ticks}"
+            own = (self.run_id, row.robot_id, row.round)
+            if any((r.run_id, r.robot_id, r.round) != own for r in row.rows):
+                return "a tick row of another run, robot or round"
+        elif isinstance(row, m.RecordRow):
+            if (row.run_id, row.config, row.seed) != (self.run_id, cfg.config, cfg.seed):
+                return f"run {row.run_id} / {row.config} / seed {row.seed}"
+        elif isinstance(row, m.LlmCallRow):
+            if row.tick is not None and not 0 <= row.tick < cfg.max_ticks:
+                return f"tick {row.tick} outside 0..{cfg.max_ticks - 1}"
+        elif row.slot != slot:
+            return f"slot {row.slot}, not {slot}"
+        return ""
 
     def _missing(self, round_index: int) -> list[str]:
         assert self.store is not None
@@ -258,14 +325,17 @@ class MetricsService:
             log.info("exports written to %s", self.out_dir)
             await self.bus.publish(keys.metrics_done(self.run_id), done)
 
-    def _row_handler(self, add: Callable[[MetricsStore, int, Row], None]) -> Handler[Row, str]:
-        """Store a robot's row (a duplicate replaces itself), acknowledge it, commit rounds."""
+    def _row_handler(self, add: Callable[[MetricsStore, int, Row], Stored]) -> Handler[Row, str]:
+        """Store a robot's row (a re-sent one is a no-op), acknowledge it, commit rounds."""
 
         async def handle(key: str, row: Row) -> str | None:
             slot = self._slot_of(key, row)
             if slot is None or self.store is None:
                 return None
-            add(self.store, slot, row)
+            stored = add(self.store, slot, row)
+            if stored == "conflict":  # still acknowledged: a row of that id is stored
+                what = f"a different {type(row).__name__} {row_id(row)}: the first is kept"
+                self._reject(key, "conflict", what)
             ack = m.RowsAck(robot_id=self.order[slot], ids=[row_id(row)])
             await self.bus.publish(keys.metrics_ack(self.run_id, self.order[slot]), ack)
             # a tick call completes its round only once the TickBatch announcing it is in (the
@@ -293,9 +363,31 @@ class MetricsService:
         assert self.store is not None
         return m.SummariesReply(summaries=self.store.summaries())
 
-    @staticmethod
-    async def _on_status(key: str, status: m.RunStatus) -> str | None:
-        return status.phase if status.phase in ("done", "failed", "stopped") else None
+    async def _on_rejections(self, key: str, report: m.RejectionReport) -> None:
+        """Keep each service's latest rejection counts; `rejections.json` in the run directory
+        holds them (with this service's own), rewritten as they change."""
+        services = {"world", "board", *(f"robot.{rid}" for rid in self.order)}
+        if report.service not in services or key != keys.telemetry_rejections(self.run_id, report.service):
+            self._reject(key, "unknown_service", f"RejectionReport of {report.service!r}")
+            return
+        self.reports[report.service] = report
+        self.write_rejections()
+
+    def write_rejections(self) -> None:
+        own = runtime.rejection_report("metrics", self.bus.stats.rejections)
+        reports = {**self.reports, "metrics": own}
+        if not any(r.total for r in reports.values()):
+            return
+        doc = {
+            "run_id": self.run_id,
+            "total": sum(r.total for r in reports.values()),
+            "services": {name: r.model_dump(exclude={"schema_version", "service"})
+                         for name, r in sorted(reports.items())},
+        }  # fmt: skip
+        path = self.out_dir / REJECTIONS_FILE
+        tmp = path.with_suffix(".tmp")
+        tmp.write_bytes(orjson.dumps(doc, option=orjson.OPT_INDENT_2))
+        tmp.replace(path)
 
     async def run(self) -> str:
         """Ingest, acknowledge and commit until the world ends the run; returns its last phase."""
@@ -308,15 +400,18 @@ class MetricsService:
             keys.telemetry_llm_all(rid),
             keys.board_summary_all(rid),
             keys.world_status(rid),
+            keys.telemetry_rejections_any(rid),
         )
         served = [
             self.bus.serve(keys.metrics_state(rid), query_handler(m.MetricsStateQuery, self._on_state)),
             self.bus.serve(keys.metrics_summaries(rid), query_handler(m.SummariesQuery, self._on_summaries)),
         ]
         token = self.bus.token(keys.alive(rid, "metrics"))
+        end = runtime.WorldEnd(self.bus, rid)
         dispatch = (
-            Dispatch[str]("metrics")
-            .on(m.RunStatus, self._on_status)
+            Dispatch[str]("metrics", self.bus.stats.rejections)
+            .on(m.RunStatus, end.status)
+            .on(m.RejectionReport, self._on_rejections)
             .on(m.TickBatch, self._row_handler(MetricsStore.add_ticks))
             .on(m.RecordRow, self._row_handler(MetricsStore.add_record))
             .on(m.LlmCallRow, self._row_handler(MetricsStore.add_llm_call))
@@ -326,8 +421,9 @@ class MetricsService:
             await self._advance()  # a reopened store may already hold committed rounds
             if self.committed:
                 log.info("reopened the store of run %s: rounds 1..%d committed", rid, self.committed)
-            return await dispatch.run(inbox)
+            return await runtime.serve_until_end(dispatch.run(inbox), end)
         finally:
+            self.write_rejections()
             token.close()
             for handle in served:
                 handle.close()

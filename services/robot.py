@@ -29,7 +29,7 @@ from crossllm.contracts.messages import stage_index
 from crossllm.contracts.registry import decode, encode
 from crossllm.contracts.rows import RowMessage, row_id
 from crossllm.services import llm_writers, runtime
-from crossllm.services.bus import Bus, BusError, Dispatch, Subscription, query_until
+from crossllm.services.bus import Bus, BusError, Dispatch, Subscription, query_typed, query_until
 from crossllm.services.checkpoint import load_checkpoint, save_checkpoint
 from crossllm.services.llm_journal import JOURNAL_FILE, JournaledAsync, JournaledSync, LlmJournal
 from crossllm.services.llm_writers import AsyncWriter
@@ -52,6 +52,7 @@ from crossllm.shared.world.rollout import Observation
 
 log = logging.getLogger("crossllm.robot")
 RESEND_S = 2.0  # a row metrics has not acknowledged after this long is sent again
+VERIFY_EVERY_S = 1.0  # at most one check of a new restore point with the world per this long
 KEEP_CHECKPOINTS = 6  # the world's restore point is at most a few stages behind the newest
 _CKPT = re.compile(r"(policy|round)-(\d{4,})\.ckpt")
 
@@ -154,11 +155,17 @@ class RobotService:
     _tick_calls: int = 0
     _epoch: int = -1
     _announced_at: float = 0.0
+    _verified_at: float = -1e9
     stage: tuple[m.Stage, int] = ("fresh", 0)
 
     def __post_init__(self) -> None:
         self.agent = RobotAgent(self.cfg, self.slot, tick_writer=self.tick_writer)
         self.robot_id = self.agent.robot_id
+        self.rejections = self.bus.stats.rejections
+
+    def _reject(self, key: str, reason: str, detail: str) -> None:
+        """A message that does not fit this robot's protocol state: ignored, counted, no side effect."""
+        self.rejections.note(key, reason, f"{self.robot_id}: {detail}")
 
     # -- checkpoints -------------------------------------------------------------------------
     @property
@@ -293,8 +300,11 @@ class RobotService:
         assert self._board is not None
         await self._boundary(self.agent.refine_request(board_of(self._board)), self.tokens_spent)
 
-    async def _on_boundary_start(self, start: m.BoundaryStart) -> None:
+    async def _on_boundary_start(self, key: str, start: m.BoundaryStart) -> None:
         p = start.policy_round
+        if p > self.cfg.rounds or p > self.ended + 1:
+            self._reject(key, "future", f"BoundaryStart of policy {p} (round {self.ended} ended)")
+            return
         if self.installed >= p:
             if self.ready is not None and self.ready.round == p:  # a repeat: answer again
                 await self.bus.publish(keys.robot_policy(self.run_id, self.robot_id), self.ready)
@@ -307,42 +317,56 @@ class RobotService:
             if self._board is not None:
                 await self._refine()
 
-    async def _on_board(self, board: m.BoardMsg) -> None:
+    async def _on_board(self, key: str, board: m.BoardMsg) -> None:
         if board.round != self.ended:
+            if board.round > self.ended:
+                self._reject(key, "future", f"board of round {board.round} (round {self.ended} ended)")
+            return  # an earlier board (a repeat, or one published again by a restarted board)
+        if self._board is not None and self._board.round == board.round:
+            if board != self._board:
+                self._reject(key, "conflict", f"a second, different board of round {board.round}")
+            return  # the first board of a round is the one this robot refines from
+        if [e.robot_id for e in board.entries] != [s.robot_id for s in self.cfg.robots]:
+            self._reject(key, "invalid", f"board of round {board.round} does not list the roster in order")
             return
         self._board = board
         if board.round < self.cfg.rounds and self.installed == self.ended:  # the final board refines nothing
             await self._refine()
 
     # -- ticks -------------------------------------------------------------------------------
-    async def _step(self, step: m.Step) -> None:
+    async def _step(self, key: str, step: m.Step) -> None:
+        """Act on the Step of exactly the next tick of the round being run; answer a repeat of
+        the last one from cache (the world re-sends an unanswered Step); reject anything else
+        without touching the learner."""
         k, t = step.round, step.tick
         if self._answered is not None and self._answered[:2] == (k, t):
             await self.bus.publish(keys.robot_action(self.run_id, self.robot_id), self._answered[2])
             return  # a re-sent Step: the same answer, nothing learned twice
         if k != self.installed or self.ended >= k:
-            log.debug(
-                "%s: ignored Step %d/%d (policy %d, ended %d)",
-                self.robot_id,
-                k,
-                t,
-                self.installed,
-                self.ended,
-            )
+            reason = "future" if k > self.installed else "stale"
+            self._reject(key, reason, f"Step {k}/{t} (policy {self.installed}, round {self.ended} ended)")
             return
         if self._begun != k:
             if t != 0:
+                self._reject(key, "out_of_sequence", f"Step {k}/{t} before this process began round {k}")
                 await self._reannounce()  # the world may have missed that this process restarted
                 return  # the world replays this round from tick 0
+            if step.previous is not None:
+                self._reject(key, "invalid", f"Step {k}/0 carries a previous transition")
+                return
             self._begun, self._expected_tick, self._replay = k, 0, 0
             self._rows, self._last = [], None
             self.agent.begin_round(k)
-        if t != self._expected_tick:
-            await self._reannounce()
+        if t != self._expected_tick or self._rolled == k:
+            reason = "future" if t > self._expected_tick else "stale"
+            self._reject(key, reason, f"Step {k}/{t} (expected tick {self._expected_tick})")
+            return
+        if (step.previous is None) != (self._last is None):
+            what = "without the transition of" if step.previous is None else "with a transition but no"
+            self._reject(key, "out_of_sequence", f"Step {k}/{t} {what} a preceding action")
             return
         if step.previous is not None:
-            if self._last is None:
-                raise BusError(f"round {k} tick {t}: a transition without a preceding action")
+            assert self._last is not None
             before, choice = self._last
             transition = transition_of(step.previous, before)
             learned = self.agent.learn(transition)
@@ -380,17 +404,22 @@ class RobotService:
             self.outbox.add(key, msg)
             await self.bus.publish(key, msg)
 
-    async def _round_end(self, end: m.RoundEnd) -> None:
+    async def _round_end(self, key: str, end: m.RoundEnd) -> None:
         k = end.round
         if self.ended >= k or self.installed != k:
+            if k > self.installed:
+                self._reject(key, "future", f"RoundEnd {k} (policy {self.installed} installed)")
             return  # a repeat (the rows are in the outbox until acknowledged), or not ours yet
+        mine = [o for o in end.outcomes if o.robot_id == self.robot_id]
+        if [o.robot_id for o in end.outcomes] != [s.robot_id for s in self.cfg.robots]:
+            self._reject(key, "invalid", f"RoundEnd {k} does not list the roster's outcomes in order")
+            return
         if self._rolled != k:
             if self._begun == k or self._replay == k:
                 return  # this process lost part of the round: the world replays it for us
             self._begun = k  # no Step at all: the robot started on the goal patch
             self.agent.begin_round(k)
-        mine = next(o for o in end.outcomes if o.robot_id == self.robot_id)
-        summary = self.agent.end_round(outcome_of(mine))
+        summary = self.agent.end_round(outcome_of(mine[0]))
         rid = self.run_id
         rows = [m.TickRow(**row) for row in self._rows]
         self._rows = []
@@ -411,6 +440,10 @@ class RobotService:
     async def _acks(self, sub: Subscription) -> None:
         while True:
             ack = await sub.receive(m.RowsAck)
+            if ack.robot_id != self.robot_id:
+                self._reject(keys.metrics_ack(self.run_id, self.robot_id), "wrong_sender",
+                             f"RowsAck for {ack.robot_id} on this robot's key")  # fmt: skip
+                continue
             self.outbox.ack(ack.ids)
 
     async def _resend(self) -> None:
@@ -420,9 +453,27 @@ class RobotService:
                 log.info("%s: re-sending %s (not acknowledged)", self.robot_id, row_id(msg))  # type: ignore[arg-type]
                 await self.bus.publish(key, msg)
 
-    async def _on_restore(self, point: m.Restore) -> None:
+    async def _on_restore(self, key: str, point: m.Restore) -> None:
+        """A new world's restore point (a new epoch), checked with the world itself: its config
+        reply carries its epoch. A Restore the world does not confirm is ignored (it would roll
+        this robot back); the world repeats its own while it waits."""
         if point.epoch == self._epoch:  # each world start's restore point is applied once (repeats
             return  # and the copy in the slot assignment are the same); any other epoch is a new world
+        if point.round > self.cfg.rounds:
+            self._reject(key, "invalid", f"Restore to {point.stage} {point.round} (K = {self.cfg.rounds})")
+            return
+        now = time.monotonic()
+        if now - self._verified_at < VERIFY_EVERY_S:
+            ago = now - self._verified_at
+            self._reject(key, "unverified", f"Restore epoch {point.epoch}: checked one {ago:.1f} s ago")
+            return
+        self._verified_at = now
+        ask = m.ConfigQuery(requester=self.instance_id)
+        replies = await query_typed(self.bus, keys.world_config(self.run_id), ask, m.ConfigReply, 2.0)
+        if not any(reply.epoch == point.epoch for reply in replies):
+            self._reject(key, "unverified", f"Restore epoch {point.epoch}: the world's epoch is "
+                         f"{[r.epoch for r in replies] or 'unknown (no answer)'}")  # fmt: skip
+            return
         log.info("%s: the world restores the run to %s %d", self.robot_id, point.stage, point.round)
         self.restore(point)
         await self._announce()
@@ -441,22 +492,20 @@ class RobotService:
         acks = self.bus.subscribe(keys.metrics_ack(rid, self.robot_id))
         token = self.bus.token(keys.alive(rid, "robot", self.robot_id))
 
-        async def on_status(key: str, status: m.RunStatus) -> str | None:
-            return status.phase if status.phase in ("done", "failed", "stopped") else None
-
+        end = runtime.WorldEnd(self.bus, rid)
         dispatch = (  # one sample at a time, in arrival order
-            Dispatch[str](f"robot {self.robot_id}")
-            .on(m.Step, lambda key, step: self._step(step))
-            .on(m.BoundaryStart, lambda key, start: self._on_boundary_start(start))
-            .on(m.RoundEnd, lambda key, end: self._round_end(end))
-            .on(m.BoardMsg, lambda key, board: self._on_board(board))
-            .on(m.Restore, lambda key, point: self._on_restore(point))
-            .on(m.RunStatus, on_status)
+            Dispatch[str](f"robot {self.robot_id}", self.rejections)
+            .on(m.Step, self._step)
+            .on(m.BoundaryStart, self._on_boundary_start)
+            .on(m.RoundEnd, self._round_end)
+            .on(m.BoardMsg, self._on_board)
+            .on(m.Restore, self._on_restore)
+            .on(m.RunStatus, end.status)
         )
         helpers = [asyncio.create_task(self._acks(acks)), asyncio.create_task(self._resend())]
         try:
             await self._announce()
-            return await dispatch.run(inbox)
+            return await runtime.serve_until_end(dispatch.run(inbox), end)
         finally:
             for task in helpers:
                 task.cancel()

@@ -108,6 +108,79 @@ async def world_watchdog(bus: Bus, run_id: str, grace_s: float = WORLD_GRACE_S) 
         watch.close()
 
 
+TERMINAL = ("done", "failed", "stopped")
+END_CONFIRM_S = 10.0  # a terminal RunStatus is believed once the world's token goes within this
+
+
+class WorldEnd:
+    """Believes a terminal RunStatus only when the world ends with it.
+
+    The world drops its liveliness token right after it publishes `done`, `failed` or `stopped`
+    (a forged status leaves the token up). `status(key, msg)` is a Dispatch handler: it returns
+    the phase at once when the world's token is already gone, and otherwise remembers it;
+    `confirmed` resolves with the phase when the token goes within `confirm_s`. A terminal
+    status the world does not end with is counted as rejected (`unverified`)."""
+
+    def __init__(self, bus: Bus, run_id: str, confirm_s: float = END_CONFIRM_S) -> None:
+        self.bus = bus
+        self.run_id = run_id
+        self.confirm_s = confirm_s
+        self.alive = False
+        self.confirmed: asyncio.Future[str] = asyncio.get_running_loop().create_future()
+        self._candidate: tuple[str, float, str] | None = None  # phase, when, key
+        self._task = asyncio.create_task(self._track())
+
+    async def _track(self) -> None:
+        watch = self.bus.watch_presence(keys.alive(self.run_id, "world"))
+        loop = asyncio.get_running_loop()
+        try:
+            while True:
+                timeout = None
+                if self._candidate is not None:
+                    timeout = max(0.0, self._candidate[1] + self.confirm_s - loop.time())
+                try:
+                    change = await watch.get(timeout)
+                except TimeoutError:
+                    assert self._candidate is not None
+                    phase, _, key = self._candidate
+                    self._candidate = None
+                    self.bus.stats.rejections.note(
+                        key, "unverified", f"a {phase!r} status while the world stayed up: ignored"
+                    )
+                    continue
+                self.alive = change.alive
+                if not change.alive and self._candidate is not None and not self.confirmed.done():
+                    self.confirmed.set_result(self._candidate[0])
+        finally:
+            watch.close()
+
+    async def status(self, key: str, status: m.RunStatus) -> str | None:
+        if status.phase not in TERMINAL:
+            return None
+        if not self.alive:
+            return status.phase
+        if self._candidate is None:
+            self._candidate = (status.phase, asyncio.get_running_loop().time(), key)
+        return None
+
+    async def close(self) -> None:
+        self._task.cancel()
+        await asyncio.gather(self._task, return_exceptions=True)
+
+
+async def serve_until_end(work: Awaitable[str], end: WorldEnd) -> str:
+    """`work` (a service's Dispatch loop returning a phase) until it returns or `end` confirms
+    the world's terminal status; the other is cancelled and `end` closed."""
+    main = asyncio.ensure_future(work)
+    try:
+        done, _ = await asyncio.wait({main, end.confirmed}, return_when=asyncio.FIRST_COMPLETED)
+        return main.result() if main in done else end.confirmed.result()
+    finally:
+        main.cancel()
+        await asyncio.gather(main, return_exceptions=True)
+        await end.close()
+
+
 async def until_world_gone(
     bus: Bus, run_id: str, what: str, work: Awaitable[str], grace_s: float = WORLD_GRACE_S
 ) -> str:

@@ -85,6 +85,10 @@ class WorldService:
         if not self.config_doc:  # what robots, board and metrics resolve their configuration from
             self.config_doc = resolved_config_dict(self.cfg)
         self.claims: dict[str, int] = {}  # instance id -> slot
+        self.instance_of: dict[str, str] = {}  # robot id -> the instance that holds its slot
+        self._announced: set[str] = set()  # instances whose RobotJoined this world handled
+        self.rejections = self.bus.stats.rejections
+        self._hinted_at = -1e9
         self.alive: set[str] = set()
         self.lost_since: dict[str, float] = {}
         self.running = False
@@ -110,7 +114,7 @@ class WorldService:
 
     # -- queries ----------------------------------------------------------------------------
     async def _on_config(self, key: str, request: m.ConfigQuery) -> Message:
-        return m.ConfigReply(run_id=self.run_id, config=dict(self.config_doc))
+        return m.ConfigReply(run_id=self.run_id, config=dict(self.config_doc), epoch=self.epoch)
 
     async def _on_claim(self, key: str, request: m.SlotClaim) -> Message:
         iid = request.instance_id
@@ -139,6 +143,7 @@ class WorldService:
                 return m.SlotAssignment(instance_id=iid, granted=False, reason="every roster slot is taken")
             slot = free[0]
         self.claims[iid] = slot
+        self.instance_of[self.order[slot]] = iid
         log.info("slot %d (%s) claimed by %s", slot, self.order[slot], iid)
         return m.SlotAssignment(instance_id=iid, granted=True, slot=slot, robot_id=self.order[slot],
                                 restore=self._restore_msg())  # fmt: skip
@@ -196,18 +201,34 @@ class WorldService:
                 raise RunFailed(f"{name} disappeared {now - since:.0f} s ago and did not come back")
         return extra
 
-    def _new_join(self, msg: Message) -> m.RobotJoined | None:
-        """A RobotJoined not handled before (each process announces each stage once)."""
-        if not isinstance(msg, m.RobotJoined) or msg.robot_id not in self.order:
+    def _reject(self, key: str, reason: str, detail: str) -> None:
+        self.rejections.note(key, reason, f"world: {detail}")
+
+    def _new_join(self, key: str, msg: Message) -> m.RobotJoined | None:
+        """A RobotJoined this world acts on: the first announcement of the instance that holds
+        the robot's slot (it claimed it from this world, or, after a world restart, the first
+        instance to announce for a robot nobody claimed). Any other is counted and ignored: a
+        repeat, an instance that holds no slot, a robot speaking on another's key."""
+        if not isinstance(msg, m.RobotJoined):
             return None
-        ident = (msg.robot_id, msg.instance_id, msg.stage, msg.round)
-        if ident in self._handled:
+        rid, iid = msg.robot_id, msg.instance_id
+        if keys.robot_of(key) != rid:
+            self._reject(key, "wrong_sender", f"RobotJoined of {rid} on {keys.robot_of(key)}'s key")
             return None
-        self._handled.add(ident)
+        if rid not in self.order:
+            self._reject(key, "unknown_robot", f"RobotJoined of {rid}")
+            return None
+        if iid in self._announced:
+            return None  # a repeat (a robot says it again when a Step comes out of sequence)
+        holder = self.instance_of.get(rid)
+        if holder is None:  # this world restarted: the robots of the run are already up
+            self.instance_of[rid] = holder = iid
+        if iid != holder:
+            self._reject(key, "unknown_instance", f"RobotJoined of {rid} from {iid}, not {holder}")
+            return None
+        self._announced.add(iid)
         if self.running:
-            log.warning(
-                "%s rejoined (%s) restored to %s %d", msg.robot_id, msg.instance_id, msg.stage, msg.round
-            )
+            log.warning("%s rejoined (%s) restored to %s %d", rid, iid, msg.stage, msg.round)
         return msg
 
     async def _status(self, phase: Phase, round_index: int = 0, message: str = "") -> None:
@@ -241,11 +262,15 @@ class WorldService:
                 continue
             msg = sample.message
             if isinstance(msg, m.PolicyReady):
-                if msg.round == p and msg.robot_id in waiting:
+                if keys.robot_of(sample.key) != msg.robot_id:
+                    self._reject(sample.key, "wrong_sender", f"PolicyReady of {msg.robot_id}")
+                elif msg.round > p:
+                    self._reject(sample.key, "future", f"PolicyReady of round {msg.round} (boundary {p})")
+                elif msg.round == p and msg.robot_id in waiting:
                     self.policies[msg.robot_id] = policy_of(msg.policy)
                     self.tokens_spent += msg.tokens
                     waiting.discard(msg.robot_id)
-            elif (joined := self._new_join(msg)) is not None:
+            elif (joined := self._new_join(sample.key, msg)) is not None:
                 if p > 1 and m.stage_index(joined.stage, joined.round) < m.stage_index("round", p - 1):
                     raise RunFailed(
                         f"{joined.robot_id} came back restored to {joined.stage} {joined.round}, not to "
@@ -335,8 +360,11 @@ class WorldService:
             if isinstance(msg, m.ActionMsg):
                 if (msg.round, msg.tick) == (step.round, step.tick):
                     return msg
+                late = (msg.round, msg.tick) < (step.round, step.tick)
+                what = f"action {msg.round}/{msg.tick} while waiting for {step.round}/{step.tick}"
+                self._reject(sample.key, "stale" if late else "future", what)
                 continue
-            joined = self._new_join(msg)
+            joined = self._new_join(sample.key, msg)
             if joined is not None:
                 raise Rejoined(joined)
 
@@ -355,10 +383,12 @@ class WorldService:
             if sample is not None:
                 msg = sample.message
                 if isinstance(msg, m.BoardMsg):
+                    if msg.round > k:
+                        self._reject(sample.key, "future", f"board of round {msg.round} (round {k} ended)")
                     have_board = have_board or msg.round == k
                 elif isinstance(msg, m.RoundCommitted):
-                    self.committed = max(self.committed, msg.round)
-                elif (joined := self._new_join(msg)) is not None:
+                    await self._commit_hint(sample.key, msg, k)
+                elif (joined := self._new_join(sample.key, msg)) is not None:
                     if (joined.stage, joined.round) == ("policy", k):
                         self.replays += 1
                         log.warning("%s lost its rows of round %d: replaying its round", joined.robot_id, k)
@@ -391,6 +421,16 @@ class WorldService:
                 raise RunFailed(f"round {k} not committed within {self.timeouts.board_s + extra:.0f} s: "
                                 + " and ".join(lacks))  # fmt: skip
 
+    async def _commit_hint(self, key: str, msg: m.RoundCommitted, k: int) -> None:
+        """A RoundCommitted is a hint: the commit itself is read from metrics' state queryable
+        (at most every 0.2 s), so a forged one cannot start the next round early."""
+        if msg.round > k:
+            self._reject(key, "future", f"RoundCommitted {msg.round} while round {k} commits")
+            return
+        if msg.round == k and self.committed < k and self._now() - self._hinted_at >= 0.2:
+            self._hinted_at = self._now()
+            await self._poll_metrics()
+
     async def _poll_metrics(self) -> m.MetricsState | None:
         replies = await query_typed(
             self.bus,
@@ -417,8 +457,11 @@ class WorldService:
         while True:
             try:
                 sample = await sub.get(1.0)
-                if isinstance(sample.message, m.ExportsWritten):
-                    return
+                if isinstance(sample.message, m.ExportsWritten) and self._now() - self._hinted_at >= 0.2:
+                    self._hinted_at = self._now()  # a hint: metrics' state says whether it is so
+                    state = await self._poll_metrics()
+                    if state is not None and state.exports_written:
+                        return
             except TimeoutError:
                 pass
             if self._now() - polled >= 1.0:

@@ -150,6 +150,12 @@ EXAMPLES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.StopRequest: lambda: m.StopRequest(requester="crossllm stop", reason="Ctrl-C"),
     m.StopReply: lambda: m.StopReply(accepted=True, message="run paper-s0 stops after the next round commit"),
     m.RowsAck: lambda: m.RowsAck(robot_id="r1", ids=["ticks/3", "record/3", "llm/4/boundary"]),
+    m.RejectionCount: lambda: m.RejectionCount(key="robot/*/step", reason="future", count=12),
+    m.RejectionReport: lambda: m.RejectionReport(
+        service="robot.r1", total=13,
+        counts=[m.RejectionCount(key="robot/*/step", reason="future", count=12),
+                m.RejectionCount(key="(unregistered)", reason="unregistered_key", count=1)],
+    ),
     m.RoundCommitted: lambda: m.RoundCommitted(round=3),
     m.MetricsStateQuery: lambda: m.MetricsStateQuery(requester="world"),
     m.MetricsState: lambda: m.MetricsState(
@@ -354,6 +360,7 @@ BUILT: dict[str, str] = {
     "telemetry_record": keys.telemetry_record(RUN, ROBOT),
     "telemetry_llm": keys.telemetry_llm(RUN, ROBOT),
     "telemetry_progress": keys.telemetry_progress(RUN),
+    "telemetry_rejections": keys.telemetry_rejections(RUN, "robot.r1"),
     "metrics_done": keys.metrics_done(RUN),
     "metrics_ack": keys.metrics_ack(RUN, ROBOT),
     "metrics_committed": keys.metrics_committed(RUN),
@@ -361,6 +368,7 @@ BUILT: dict[str, str] = {
     "metrics_summaries": keys.metrics_summaries(RUN),
 }
 NOT_TOPICS = {"check_chunk", "prefix", "alive", "alive_all", "everything", "matches", "every_run"}
+NOT_TOPICS |= {"telemetry_rejections_any"}  # the pattern of every service's rejection counts
 NOT_TOPICS |= {name for name in vars(keys) if name.endswith("_all")}  # patterns (tests/contract/test_keys.py)
 NOT_TOPICS |= {"run_of", "robot_of", "alive_of", "Alive"}  # parsers
 

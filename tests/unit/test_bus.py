@@ -191,8 +191,10 @@ def test_dispatch_routes_by_type_in_arrival_order_until_a_result(caplog: pytest.
     assert result == "done"
     assert seen == ["boundary 1", "status running", "boundary 2", "status done"]
     assert unexpected == 3
-    warnings = [r for r in caplog.records if "unexpected RoundEnd" in r.getMessage()]
-    assert len(warnings) == 1 and "(1 so far)" in warnings[0].getMessage()
+    warnings = [r for r in caplog.records if "RoundEnd" in r.getMessage()]
+    assert len(warnings) == 1  # the first at once; the other two wait for the next summary line
+    assert "rejected 1 message(s)" in warnings[0].getMessage()
+    assert "world/round_end unexpected_type x1" in warnings[0].getMessage()
 
 
 def test_dispatch_refuses_two_handlers_for_one_type() -> None:

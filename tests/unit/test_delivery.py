@@ -243,20 +243,40 @@ def test_a_row_stored_twice_is_one_row(tmp_path: Path) -> None:
     store.close()
 
 
-def test_a_resent_tick_batch_replaces_the_rounds_ticks_of_that_slot_only(tmp_path: Path) -> None:
+def test_the_first_tick_batch_of_a_robot_round_wins_and_a_resent_one_is_a_no_op(tmp_path: Path) -> None:
     store = MetricsStore(tmp_path / "m.sqlite", RUN)
-    store.add_ticks(0, _batch("r1", 1, 3, llm_calls=2))
-    store.add_ticks(1, _batch("r2", 1, 4))
-    store.add_ticks(0, _batch("r1", 2, 5))
-    store.add_ticks(0, _batch("r1", 1, 2, llm_calls=1))  # the same round again, replayed shorter
+    assert store.add_ticks(0, _batch("r1", 1, 3, llm_calls=2)) == "new"
+    assert store.add_ticks(1, _batch("r2", 1, 4)) == "new"
+    assert store.add_ticks(0, _batch("r1", 2, 5)) == "new"
+    assert store.add_ticks(0, _batch("r1", 1, 3, llm_calls=2)) == "same"  # a re-send
+    assert store.add_ticks(0, _batch("r1", 1, 2, llm_calls=1)) == "conflict"  # another one: kept out
+    assert store.add_ticks(0, _batch("r1", 1, 3, llm_calls=1)) == "conflict"  # the call count counts
     rows = store.db.execute("SELECT round, slot, tick FROM ticks ORDER BY round, slot, tick").fetchall()
     assert rows == [
-        (1, 0, 0), (1, 0, 1),
+        (1, 0, 0), (1, 0, 1), (1, 0, 2),
         (1, 1, 0), (1, 1, 1), (1, 1, 2), (1, 1, 3),
         (2, 0, 0), (2, 0, 1), (2, 0, 2), (2, 0, 3), (2, 0, 4),
     ]  # fmt: skip
     batches = store.db.execute("SELECT round, slot, llm_calls FROM tick_batches ORDER BY round, slot")
-    assert batches.fetchall() == [(1, 0, 1), (1, 1, 0), (2, 0, 0)]
+    assert batches.fetchall() == [(1, 0, 2), (1, 1, 0), (2, 0, 0)]
+    store.close()
+
+
+def test_the_first_record_summary_and_call_of_a_key_win(tmp_path: Path) -> None:
+    store = MetricsStore(tmp_path / "m.sqlite", RUN)
+    assert store.add_record(0, _record("r1", 1)) == "new"
+    assert store.add_record(0, _record("r1", 1)) == "same"
+    changed = _record("r1", 1).model_copy(update={"finish_tick": 999})
+    assert store.add_record(0, changed) == "conflict"
+    assert store.add_summary(0, _summary(0, "r1", 1)) == "new"
+    assert store.add_summary(0, _summary(0, "r1", 1).model_copy(update={"rationale": "forged"})) == "conflict"
+    call = _call("r1", 2, prompt_tokens=5, completion_tokens=6)
+    assert store.add_llm_call(0, call) == "new"
+    assert store.add_llm_call(0, call) == "same"
+    assert store.add_llm_call(0, call.model_copy(update={"reply": "forged"})) == "conflict"
+    (kept,) = store.db.execute("SELECT row FROM records").fetchone()
+    assert b'"finish_tick":999' not in kept
+    assert len(store.summaries()) == 1 and store.summaries()[0].rationale != "forged"
     store.close()
 
 
@@ -305,7 +325,7 @@ def _acked(acks: list[m.Message]) -> list[tuple[str, list[str]]]:
 
 
 def test_metrics_acknowledges_every_row_and_commits_rounds_in_order(tmp_path: Path) -> None:
-    cfg = resolve_config("C4", overrides=[("rounds", 2)])
+    cfg = resolve_config("C4", overrides=[("rounds", 2), ("seed", 7)])
     assert tuple(slot.robot_id for slot in cfg.robots) == ROBOTS
 
     async def scenario() -> None:
@@ -319,13 +339,15 @@ def test_metrics_acknowledges_every_row_and_commits_rounds_in_order(tmp_path: Pa
         assert (state.committed, state.exports_written) == (0, False)
         assert state.missing == [f"{r}: record, ticks, summary, boundary llm call" for r in ROBOTS]
 
-        await _publish_round(bus, 2, (40, 2))  # round 2 complete first: nothing commits
-        assert _acked(await _take(acks, 12)) == [
-            (robot, [row])
-            for robot in ROBOTS
-            for row in ("ticks/2", "record/2", "summary/2", "llm/2/boundary")
-        ]
+        # round 2 first: only its boundary calls fit (a boundary writes the next round's policy
+        # and may run one round ahead of the commits); its other rows are rejected as future
+        await _publish_round(bus, 2, (40, 2))
+        assert _acked(await _take(acks, 3)) == [(robot, ["llm/2/boundary"]) for robot in ROBOTS]
         assert queued(commits) == []
+        assert service.bus.stats.rejections.counts == {
+            ("telemetry/ticks/*", "future"): 3, ("telemetry/record/*", "future"): 3,
+            ("board/summary/*", "future"): 3,
+        }  # fmt: skip
 
         await bus.publish(keys.telemetry_ticks(RUN, "r9"), _batch("r9", 1, 2))  # not in the roster
         await bus.publish(keys.telemetry_record(RUN, "r2"), _record("r2", 1))
@@ -341,8 +363,11 @@ def test_metrics_acknowledges_every_row_and_commits_rounds_in_order(tmp_path: Pa
 
         await _publish_round(bus, 1, (100, None))
         assert len(await _take(acks, 12)) == 12
+        assert await _take(commits, 1) == [m.RoundCommitted(round=1)]
+        await _publish_round(bus, 2, (40, 2))  # re-sent (not acknowledged): now they fit
+        assert len(await _take(acks, 12)) == 12
         done = await _take(commits, 2)
-        assert done[0] == m.RoundCommitted(round=2)  # 1 and 2 at once: one announcement
+        assert done[0] == m.RoundCommitted(round=2)
         assert isinstance(done[1], m.ExportsWritten) and (done[1].records, done[1].ticks) == (6, 12)
         assert queued(commits) == []
         state = await _state(bus)
@@ -362,7 +387,7 @@ def test_metrics_acknowledges_every_row_and_commits_rounds_in_order(tmp_path: Pa
 
 
 def test_a_restarted_metrics_reopens_its_store_with_the_committed_rounds(tmp_path: Path) -> None:
-    cfg = resolve_config("C4", overrides=[("rounds", 3)])
+    cfg = resolve_config("C4", overrides=[("rounds", 3), ("seed", 7)])
 
     async def scenario() -> tuple[m.MetricsState, m.MetricsState]:
         hub = MemoryHub()
