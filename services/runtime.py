@@ -159,8 +159,9 @@ class WorldEnd:
             return None
         if not self.alive:
             return status.phase
-        if self._candidate is None:
-            self._candidate = (status.phase, asyncio.get_running_loop().time(), key)
+        if self._candidate is not None:  # the newest terminal status is the world's last word
+            self.bus.stats.rejections.note(key, "unverified", f"a {self._candidate[0]!r} status superseded")
+        self._candidate = (status.phase, asyncio.get_running_loop().time(), key)
         return None
 
     async def close(self) -> None:
