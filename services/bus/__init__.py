@@ -30,6 +30,7 @@ R = TypeVar("R")
 QueryHandler = Callable[[str, Message], Awaitable[Message | None]]
 REJECT_LOG_EVERY_S = 10.0  # at most one summary line of rejections per this many seconds
 QUEUE_SIZE = 100_000  # per subscription; the lock-step protocol keeps far fewer in flight
+QUEUE_BYTES = 512 * 1024 * 1024  # per subscription: a flood of large messages cannot exhaust memory
 
 
 class BusError(RuntimeError):
@@ -40,6 +41,7 @@ class BusError(RuntimeError):
 class Sample:
     key: str
     message: Message
+    size: int = 0  # payload bytes (a subscription's queue is bounded in bytes too)
 
 
 @dataclass
@@ -143,6 +145,8 @@ class Subscription:
     ) -> None:
         self.patterns = patterns
         self.queue: asyncio.Queue[Sample | None] = asyncio.Queue(maxsize)  # None: the failure
+        self.queued_bytes = 0
+        self.max_bytes = QUEUE_BYTES
         self._close = close
         self._failure: BaseException | None = None
         self.unexpected = Unexpected(f"subscription {', '.join(patterns)}", rejections)
@@ -151,10 +155,13 @@ class Subscription:
         """Queue a sample from the bus; False when the queue is full (the sample is lost)."""
         if self._failure is not None:
             return True  # the stream has ended: nobody will read it
+        if self.queued_bytes + sample.size > self.max_bytes:
+            return False
         try:
             self.queue.put_nowait(sample)
         except asyncio.QueueFull:
             return False
+        self.queued_bytes += sample.size
         return True
 
     async def get(self, timeout: float | None = None) -> Sample:
@@ -168,6 +175,7 @@ class Subscription:
             assert self._failure is not None, "only fail() queues None"
             self._mark_end()  # for the next get, or another getter waiting too
             raise self._failure.with_traceback(None)
+        self.queued_bytes -= sample.size
         return sample
 
     async def receive(self, model: type[M], timeout: float | None = None) -> M:

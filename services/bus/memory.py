@@ -62,7 +62,7 @@ class MemoryHub:
             except InvalidMessage as exc:
                 count_invalid(stats, key, exc)
                 continue
-            if not sub.offer(Sample(key, message)):
+            if not sub.offer(Sample(key, message, len(payload))):
                 stats.overflow += 1
 
     def set_token(self, key: str, delta: int) -> None:
