@@ -1,7 +1,8 @@
 """`crossllm watch`: live per-robot progress from outside, over Zenoh.
 
-Subscribes to the world's status, the round ends, the per-tick progress and the metrics' done
-message of one run (or of every run on the network) and prints them as they come.
+Subscribes to the world's status, the round ends, the per-tick progress, the services' rejection
+counts and the metrics' done message of one run (or of every run on the network) and prints them
+as they come.
 """
 
 from __future__ import annotations
@@ -45,9 +46,17 @@ def progress_line(key: str, msg: m.TickProgress) -> str:
     return f"[{_run(key)}] round {msg.round:>3} tick {msg.tick:>4}  {robots}"
 
 
+def rejections_line(key: str, msg: m.RejectionReport) -> str:
+    top = sorted(msg.counts, key=lambda c: -c.count)[:4]
+    parts = ", ".join(f"{c.key} {c.reason} x{c.count}" for c in top)
+    more = f" (+{len(msg.counts) - len(top)} more)" if len(msg.counts) > len(top) else ""
+    return f"[{_run(key)}] {msg.service} rejected {msg.total} message(s): {parts}{more}"
+
+
 def patterns(run_id: str | None) -> tuple[str, ...]:
     """What `watch` subscribes to: one run's keys, or the same keys of every run."""
-    builders = (keys.world_status, keys.world_round_end, keys.telemetry_progress, keys.metrics_done)
+    builders = (keys.world_status, keys.world_round_end, keys.telemetry_progress, keys.metrics_done,
+                keys.telemetry_rejections_any)  # fmt: skip
     if run_id:
         return tuple(build(run_id) for build in builders)
     return tuple(keys.every_run(build) for build in builders)
@@ -82,8 +91,12 @@ async def watch(
             last_progress = now
             emit(progress_line(key, msg))
 
+    async def on_rejections(key: str, msg: m.RejectionReport) -> None:
+        emit(rejections_line(key, msg))  # each service reports at most every 2 s, when it changed
+
     dispatch = (
         Dispatch[int]("watch")
+        .on(m.RejectionReport, on_rejections)
         .on(m.RunStatus, on_status)
         .on(m.RoundEnd, on_round_end)
         .on(m.ExportsWritten, on_exports)
