@@ -267,7 +267,12 @@ class WorldService:
                 elif msg.round > p:
                     self._reject(sample.key, "future", f"PolicyReady of round {msg.round} (boundary {p})")
                 elif msg.round == p and msg.robot_id in waiting:
-                    self.policies[msg.robot_id] = policy_of(msg.policy)
+                    try:  # a robot sends a sanitized policy: anything out of range is not its
+                        policy = policy_of(msg.policy)
+                    except ValueError as exc:
+                        self._reject(sample.key, "invalid", f"PolicyReady of {msg.robot_id}: {exc}")
+                        continue
+                    self.policies[msg.robot_id] = policy
                     self.tokens_spent += msg.tokens
                     waiting.discard(msg.robot_id)
             elif (joined := self._new_join(sample.key, msg)) is not None:
