@@ -80,10 +80,15 @@ async def claim_slot(
 
 @dataclass
 class Outbox:
-    """Rows sent but not yet acknowledged by metrics, by row id; re-sent until acknowledged."""
+    """Rows sent but not yet acknowledged by metrics, by row id; re-sent until acknowledged.
+
+    An acknowledged row is kept in `delivered` until its round is known committed (the world ran
+    the next round): an acknowledgement on the bus could be forged, and while the world waits
+    for a commit it repeats the round's end, which re-sends them (`redeliver`)."""
 
     entries: dict[str, tuple[str, m.Message]] = field(default_factory=dict)
     sent_at: dict[str, float] = field(default_factory=dict)
+    delivered: dict[str, tuple[str, m.Message]] = field(default_factory=dict)
 
     def add(self, key: str, msg: RowMessage) -> str:
         rid = row_id(msg)
@@ -93,8 +98,20 @@ class Outbox:
 
     def ack(self, ids: list[str]) -> None:
         for rid in ids:
-            self.entries.pop(rid, None)
+            entry = self.entries.pop(rid, None)
             self.sent_at.pop(rid, None)
+            if entry is not None:
+                self.delivered[rid] = entry
+
+    def committed(self, through_round: int) -> None:
+        """Forget the delivered rows of rounds 1..through_round (the world committed them)."""
+        self.delivered = {
+            rid: entry for rid, entry in self.delivered.items() if _round_of(entry[1]) > through_round
+        }
+
+    def redeliver(self, round_index: int) -> list[tuple[str, m.Message]]:
+        """The delivered rows of rounds up to `round_index` (sent again while it is not committed)."""
+        return [entry for entry in self.delivered.values() if _round_of(entry[1]) <= round_index]
 
     def due(self, older_than_s: float) -> list[tuple[str, m.Message]]:
         now = time.monotonic()
@@ -117,6 +134,10 @@ class Outbox:
             box.add(doc["key"], msg)
             box.sent_at[row_id(msg)] = 0.0  # due at once
         return box
+
+
+def _round_of(msg: m.Message) -> int:
+    return int(getattr(msg, "round", 0))
 
 
 @dataclass
@@ -357,6 +378,7 @@ class RobotService:
             self._begun, self._expected_tick, self._replay = k, 0, 0
             self._rows, self._last = [], None
             self.agent.begin_round(k)
+            self.outbox.committed(k - 1)  # the world starts round k only after round k-1 committed
         if t != self._expected_tick or self._rolled == k:
             reason = "future" if t > self._expected_tick else "stale"
             self._reject(key, reason, f"Step {k}/{t} (expected tick {self._expected_tick})")
@@ -409,6 +431,9 @@ class RobotService:
         if self.ended >= k or self.installed != k:
             if k > self.installed:
                 self._reject(key, "future", f"RoundEnd {k} (policy {self.installed} installed)")
+            elif k == self.ended:  # the world repeats it while round k is not committed
+                for entry in self.outbox.redeliver(k):
+                    await self.bus.publish(*entry)
             return  # a repeat (the rows are in the outbox until acknowledged), or not ours yet
         mine = [o for o in end.outcomes if o.robot_id == self.robot_id]
         if [o.robot_id for o in end.outcomes] != [s.robot_id for s in self.cfg.robots]:

@@ -21,6 +21,7 @@ import pytest
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
+from crossllm.services.bus.memory import MemoryBus, MemoryHub
 from tests.integration.test_recovery_memory import (
     RUN,
     Harness,
@@ -190,3 +191,40 @@ def test_rows_of_other_keys_future_rounds_or_second_versions_change_no_export(
     assert counts[("board/summary/*", "future")] == 2
     assert counts[("board/summary/*", "conflict")] >= 1  # metrics; the board has built B^1 or holds it
     assert counts[("telemetry/ticks/*", "conflict")] + counts[("telemetry/ticks/*", "invalid")] == 1
+
+
+class ForgedAck(MemoryBus):
+    """r2's bus: its first TickBatch is lost, and at that moment a forger acknowledges it."""
+
+    def __init__(self, hub: MemoryHub) -> None:
+        super().__init__(hub)
+        self.lost = 0
+
+    async def publish(self, key: str, message: m.Message) -> None:
+        if isinstance(message, m.TickBatch) and message.round == 1 and not self.lost:
+            self.lost += 1
+            forged = m.RowsAck(robot_id="r2", ids=["ticks/1"])
+            await super().publish(keys.metrics_ack(RUN, "r2"), forged)
+            return
+        await super().publish(key, message)
+
+
+def test_a_forged_acknowledgement_loses_no_row(tmp_path: Path, reference: Path) -> None:  # noqa: F811
+    """An acknowledgement on the bus can be forged (the row ids are predictable): the robot keeps
+    acknowledged rows until the world runs the next round, and re-sends them each time the world
+    repeats the round's end while the commit waits."""
+    bus: list[ForgedAck] = []
+
+    async def body(h: Harness) -> None:
+        h.start_metrics()
+        h.start_board()
+        h.start_world()  # repeats a round's end every second while its commit waits
+        for slot in range(3):
+            if slot == 1:
+                bus.append(ForgedAck(h.hub))
+            await h.start_robot(slot, bus=bus[0] if slot == 1 else None)
+        assert await h.finish() == "done"
+
+    h = run_scenario(tmp_path, body)
+    assert bus[0].lost == 1
+    assert_same_exports(h.out_dir, reference)
