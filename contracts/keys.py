@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 ROOT = "crossllm"
 ANY = "*"  # one key chunk, whatever it is (Zenoh wildcard)
-_CHUNK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+_CHUNK = ID_CHUNK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 
 
 def check_chunk(value: str, what: str) -> str:

@@ -20,6 +20,7 @@ import orjson
 from pydantic import ValidationError
 
 from crossllm.contracts import messages as m
+from crossllm.contracts.keys import ID_CHUNK as _ID
 from crossllm.contracts.keys import ROOT, matches
 
 M = TypeVar("M", bound=m.Message)
@@ -113,6 +114,10 @@ class InvalidMessage(ValueError):
 
 @functools.lru_cache(maxsize=4096)
 def topic_for(key: str) -> Topic | None:
+    """The topic of a concrete key; None when none matches or a chunk is not a valid id (the
+    services parse run and robot ids out of keys)."""
+    if not all(_ID.fullmatch(chunk) for chunk in key.split("/")):
+        return None
     for topic in TOPICS:
         if matches(topic.pattern, key):
             return topic

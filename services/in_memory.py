@@ -15,7 +15,7 @@ from crossllm.services.board import BoardService
 from crossllm.services.bus.memory import MemoryBus, MemoryHub
 from crossllm.services.llm_writers import AsyncWriter, ThreadedStub, stub_writer, tick_writer
 from crossllm.services.metrics import MetricsService
-from crossllm.services.robot import RobotService
+from crossllm.services.robot import RobotService, claim_slot
 from crossllm.services.world import WorldService
 from crossllm.shared.config import ExperimentConfig
 
@@ -40,19 +40,22 @@ async def run_in_memory(
     world = WorldService(bus(), cfg, run_id)
     board = BoardService(bus(), run_id, cfg)
     metrics = MetricsService(bus(), run_id, cfg, out_dir)
-    robots = [
-        RobotService(bus(), run_id, cfg, i, writer(cfg, i), tick_writer=tick_writer(cfg, i))
-        for i in range(len(cfg.robots))
-    ]
     tasks: list[asyncio.Task[str]] = [asyncio.create_task(board.run()), asyncio.create_task(metrics.run())]
-    tasks += [asyncio.create_task(robot.run()) for robot in robots]
+    running = asyncio.create_task(world.run())
     try:
-        await world.run()
+        for i in range(len(cfg.robots)):  # as a robot process does: claim the slot, then run
+            robot_bus, me = bus(), f"in-memory-robot-{i}"
+            assignment = await claim_slot(robot_bus, run_id, me, i)
+            robot = RobotService(robot_bus, run_id, cfg, i, writer(cfg, i), tick_writer=tick_writer(cfg, i),
+                                 instance_id=me)  # fmt: skip
+            robot.restore(assignment.restore)
+            tasks.append(asyncio.create_task(robot.run()))
+        await running
         await asyncio.wait_for(tasks[1], 60.0)
     finally:
-        for task in tasks:
+        for task in (*tasks, running):
             task.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+        await asyncio.gather(*tasks, running, return_exceptions=True)
         for b in buses:
             await b.close()
     return metrics.summary
