@@ -93,7 +93,8 @@ class LocalLlmSettings(BaseSettings):
     otherwise loops inside the free-text fields ("_SMALL_SMALL_SMALL...") until max_tokens cuts
     the JSON off."""
     api_key: str | None = None
-    """Require this bearer key (the client reads it from its endpoint's api_key_env); None = open."""
+    """Require this bearer key (the client reads it from its endpoint's api_key_env); None = open.
+    From LOCAL_LLM_API_KEY only: `main` refuses it on the command line."""
     verbosity: int = Field(default=2, ge=0, le=4)
     """llama.cpp log level on stderr: 1 errors, 2 warnings, 3 info (per-request timings)."""
     startup_timeout_s: float = Field(default=60.0, gt=0.0)
@@ -236,6 +237,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     logging.getLogger("httpx").setLevel(logging.WARNING)  # not one line per health probe
     cli_args: Any = list(argv) if argv is not None else True
     settings = LocalLlmSettings(_cli_parse_args=cli_args)  # type: ignore[call-arg]
+    if settings.api_key != LocalLlmSettings().api_key:  # other users can read a process's argv
+        raise SystemExit("local-llm: the API key is never given on the command line: set LOCAL_LLM_API_KEY")
     raise SystemExit(serve_local_llm(settings))
 
 

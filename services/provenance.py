@@ -2,7 +2,7 @@
 
 Recorded in config.json under `provenance`. Nothing here varies between two runs of the same
 checkout and configuration on the same machine, so exports stay byte-identical; API keys are
-never recorded, only the name of the variable that holds one.
+never recorded, only the name of the variable or the path of the file that holds one.
 """
 
 from __future__ import annotations
@@ -63,6 +63,7 @@ def endpoint_of(cfg: ExperimentConfig, robot_index: int) -> dict[str, Any]:
         "backend": "http",
         "base_url": endpoint.base_url,
         "api_key_env": endpoint.api_key_env,
+        "api_key_file": endpoint.api_key_file,
         "response_format": endpoint.response_format,
     }
 

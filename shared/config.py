@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -21,6 +22,13 @@ from crossllm.shared.world.geometry import WorldSpec, distance_to, patch_of
 PAPER_GOAL = (10, -5)
 PAPER_STARTS: tuple[tuple[int, int], ...] = ((49, 40), (-29, 40), (-29, -50))
 PAPER_MODELS: tuple[str, ...] = ("Llama-3.3-70B-Instruct", "Phi-4", "Llama-3.1-70B-Instruct")
+
+
+MAX_BACKOFF_S = 30.0
+"""Longest wait between two attempts of an LLM call (the launcher's run deadline assumes it)."""
+_KEY_FIELD_NAMES = frozenset({"api_key", "apikey", "key", "token", "bearer", "secret", "password"})
+_ENV_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_USERINFO = re.compile(r"^https?://[^/?#]*@")
 
 
 class ConfigError(ValueError):
@@ -52,20 +60,32 @@ class WorldConfig(_Frozen):
 
 
 class LlmEndpoint(_Frozen):
-    """An OpenAI-compatible chat-completions endpoint (a real LLM server or the HTTP stub)."""
+    """An OpenAI-compatible chat-completions endpoint (a real LLM server or the HTTP stub).
+
+    The API key itself is never part of a configuration: it comes from an environment variable
+    (`api_key_env`) or a file (`api_key_file`), read when the client is built."""
 
     base_url: str = Field(pattern=r"^https?://")
     """Base URL including the API prefix, e.g. http://127.0.0.1:8000/v1."""
     api_key_env: str | None = None
     """Name of the environment variable holding the API key (the key itself is never stored)."""
+    api_key_file: str | None = None
+    """Path of a file holding the API key (e.g. a Docker secret under /run/secrets); only the
+    path is stored. At most one of api_key_env and api_key_file."""
     response_format: Literal["json_schema", "json_object", "none"] = "json_schema"
     """Structured output request: the policy JSON schema, plain JSON mode, or nothing."""
     timeout_s: float = Field(default=60.0, gt=0.0)
-    """Per-attempt request timeout."""
+    """Per-attempt time cap on the whole exchange (connect, send, headers and body together: a
+    server dribbling bytes is cut off at it), and httpx's per-operation timeout."""
+    max_response_bytes: int = Field(default=1 << 20, ge=1024)
+    """Cap on one response body (after decompression): a longer one is cut off unread (1 MiB)."""
     max_retries: int = Field(default=3, ge=0, le=10)
     """Retries on 429, 5xx, timeouts and connection errors, with exponential backoff."""
     backoff_s: float = Field(default=0.5, ge=0.0)
     """First backoff delay; doubles per retry."""
+    max_backoff_s: float = Field(default=MAX_BACKOFF_S, ge=0.0, le=MAX_BACKOFF_S)
+    """Cap on one wait between attempts, whether from the backoff or from a server's Retry-After
+    (seconds or an HTTP date, honoured on 429 and 503). At most 30 s."""
     unreachable_s: float = Field(default=60.0, ge=0.0)
     """Connection errors (nothing listening: a server restarting) are retried past `max_retries`
     until this long after the call's first attempt, so a restarted LLM server costs no fallback."""
@@ -76,6 +96,36 @@ class LlmEndpoint(_Frozen):
     schema_integer_fields: tuple[str, ...] = ()
     """Numeric policy fields declared `integer` in the JSON schema: llama.cpp's grammar enforces an
     integer's range but not a number's (the sanitizer clamps the rest either way)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_key_in_config(cls, data: Any) -> Any:
+        # Raised as a value error, so the message never echoes the value (see _format_validation).
+        if isinstance(data, Mapping):
+            for name in data:
+                if str(name).lower().replace("-", "_") in _KEY_FIELD_NAMES:
+                    raise ValueError(
+                        f"{name!r} is not a field: an API key never goes into a configuration; "
+                        "name its environment variable (api_key_env) or its file (api_key_file)"
+                    )
+        return data
+
+    @model_validator(mode="after")
+    def _check_key_source(self) -> LlmEndpoint:
+        if self.api_key_env is not None and not _ENV_NAME.fullmatch(self.api_key_env):
+            raise ValueError(
+                "api_key_env must be the name of an environment variable (letters, digits, '_'), "
+                "not the key itself"
+            )
+        if self.api_key_env and self.api_key_file:
+            raise ValueError("give api_key_env or api_key_file, not both")
+        if self.api_key_file is not None and not self.api_key_file.strip():
+            raise ValueError("api_key_file is empty: give the path of the file that holds the key")
+        if _USERINFO.match(self.base_url):
+            raise ValueError(
+                "base_url carries credentials (user:password@): put the key in api_key_env or api_key_file"
+            )
+        return self
 
 
 class RobotSlot(_Frozen):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import hmac
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -121,6 +122,14 @@ def completion_body(request: ChatRequest, seed: int, content: str) -> dict[str, 
     }
 
 
+def authorized(header: str | None, key: str) -> bool:
+    """Whether an Authorization header carries `Bearer <key>` (compared in constant time)."""
+    scheme, _, presented = (header or "").partition(" ")
+    if scheme.lower() != "bearer":
+        return False
+    return hmac.compare_digest(presented.strip().encode(), key.encode())
+
+
 def create_app(settings: StubServerSettings) -> Starlette:
     """The stub server's ASGI app (serve it with uvicorn, or test it with httpx.ASGITransport)."""
     faults = settings.stub_faults
@@ -131,7 +140,15 @@ def create_app(settings: StubServerSettings) -> Starlette:
         "malformed": settings.malformed,
     }
 
+    required_key = settings.required_key()
+
     async def chat_completions(request: Request) -> Response:
+        presented = request.headers.get("authorization")
+        if required_key is not None and not authorized(presented, required_key):
+            # [decision] the worst case on purpose: the presented key echoed in full (OpenAI echoes
+            # a masked hint), so the tests prove the client scrubs whatever a server sends back
+            shown = (presented or "").partition(" ")[2].strip() or "none"
+            return _error(401, f"Incorrect API key provided: {shown}", "invalid_request_error")
         try:
             chat = parse_chat_request(await request.body())
             attempt = parse_attempt(request.headers.get(ATTEMPT_HEADER))

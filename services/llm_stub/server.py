@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import socket
+import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -61,6 +62,12 @@ def background_server(settings: StubServerSettings, *, start_timeout_s: float = 
 def main(argv: Sequence[str] | None = None) -> None:
     """`python -m crossllm.services.llm_stub [--port 8001 --seed 3 --http_500 0.2 ...]`; every option
     also reads from its STUB_* environment variable."""
-    settings = StubServerSettings(_cli_parse_args=list(argv) if argv is not None else True)  # type: ignore[call-arg]
+    args = list(argv) if argv is not None else sys.argv[1:]
+    settings = StubServerSettings(_cli_parse_args=args)  # type: ignore[call-arg]
+    if settings.api_key != StubServerSettings().api_key:
+        raise SystemExit(
+            "llm-stub: an API key is never given on the command line (other users can read it there): "
+            "set STUB_API_KEY or --api_key_file"
+        )
     print(f"stub LLM serving http://{settings.host}:{settings.port}/v1", flush=True)
     serve(settings)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Annotated, Any
 
 from pydantic import Field, field_validator
@@ -42,6 +43,11 @@ class StubServerSettings(BaseSettings):
     """Probability of a 200 whose body is not JSON, or JSON without `choices`."""
     timeout_sleep_s: float = Field(default=30.0, ge=0.0)
     """How long a `timeout` fault stalls the answer."""
+    api_key: str | None = Field(default=None, repr=False)
+    """Require this bearer key (`Authorization: Bearer <key>`), else answer 401; None = open.
+    From STUB_API_KEY only: `main` refuses it on the command line."""
+    api_key_file: str | None = None
+    """Read the required bearer key from this file instead (e.g. a Docker secret)."""
     models: Annotated[list[str], NoDecode] = Field(default_factory=lambda: list(PAPER_MODELS))
     """Model ids listed by GET /v1/models (comma-separated or a JSON list in the environment);
     any requested model name is served regardless."""
@@ -65,3 +71,11 @@ class StubServerSettings(BaseSettings):
     @property
     def stub_faults(self) -> StubFaults:
         return StubFaults.parse(self.faults)
+
+    def required_key(self) -> str | None:
+        """The bearer key clients must send (api_key, else the api_key_file's stripped text)."""
+        if self.api_key:
+            return self.api_key
+        if self.api_key_file:
+            return Path(self.api_key_file).expanduser().read_text(encoding="utf-8").strip() or None
+        return None

@@ -24,16 +24,29 @@ _TRAILING_COMMA = re.compile(r",\s*([}\]])")
 _NESTINGS = ("policy", "motion", "parameters", "regional_actions", "rho", "actions")
 
 
+def _int_or_float(digits: str) -> int | float:
+    """A JSON integer; one past Python's int-string limit (4300 digits) becomes a float (+-inf), so
+    the object still parses and the sanitizer finds the field invalid (not finite)."""
+    try:
+        return int(digits)
+    except ValueError:
+        return float(digits)
+
+
+def _json_loads(text: str) -> Any:
+    return json.loads(text, parse_int=_int_or_float)
+
+
 def _loads_without_trailing_commas(text: str) -> Any:
-    return json.loads(_TRAILING_COMMA.sub(r"\1", text))
+    return _json_loads(_TRAILING_COMMA.sub(r"\1", text))
 
 
 def _load(candidate: str) -> dict[str, Any] | None:
     """JSON, then a Python literal, then JSON with trailing commas removed."""
-    for attempt in (json.loads, ast.literal_eval, _loads_without_trailing_commas):
+    for attempt in (_json_loads, ast.literal_eval, _loads_without_trailing_commas):
         try:
             value = attempt(candidate)
-        except (ValueError, SyntaxError, TypeError, RecursionError, MemoryError):
+        except (ValueError, SyntaxError, TypeError, RecursionError, MemoryError, OverflowError):
             continue
         if isinstance(value, dict):
             return {str(k): v for k, v in value.items()}
@@ -115,3 +128,57 @@ def parse_policy_reply(text: str | None) -> dict[str, Any] | None:
         if _carries_policy(obj):
             return obj
     return candidates[0]
+
+
+MAX_NESTING_SHOWN = 100
+"""Bracket nesting past which an unparseable reply is described as too deep."""
+
+
+def _nesting_depth(text: str) -> int:
+    """Deepest bracket nesting outside string literals (an iterative scan: no recursion)."""
+    depth = deepest = 0
+    quote, escaped = "", False
+    for ch in text:
+        if quote:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == quote:
+                quote = ""
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{(":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]})":
+            depth = max(0, depth - 1)
+    return deepest
+
+
+def unparseable_reason(text: str | None) -> str:
+    """Why no dict could be recovered from `text` (for the `error` of an llm_calls.jsonl line);
+    call it only when parse_policy_reply(text) is None. Deterministic: no positions of chance."""
+    if text is None:
+        return "no reply"
+    if not text.strip():
+        return "unparseable reply: empty"
+    size = f"{len(text)} chars"
+    if len(text) > MAX_REPLY_CHARS:
+        size += f", parsed only the first {MAX_REPLY_CHARS}"
+    head = text[:MAX_REPLY_CHARS]
+    try:
+        whole = _json_loads(head.strip())
+    except RecursionError:
+        return f"unparseable reply: nested too deeply ({size})"
+    except (ValueError, TypeError, MemoryError, OverflowError):
+        pass
+    else:
+        kind = "null" if whole is None else type(whole).__name__
+        return f"unparseable reply: valid JSON but a {kind}, not an object ({size})"
+    depth = _nesting_depth(head)
+    if depth > MAX_NESTING_SHOWN:
+        return f"unparseable reply: brackets nested {depth} deep ({size})"
+    if "{" not in head:
+        return f"unparseable reply: no JSON object or Python dict in it ({size})"
+    return f"unparseable reply: no JSON object or Python dict could be read ({size})"

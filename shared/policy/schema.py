@@ -111,11 +111,15 @@ class SanitizeReport:
 
 
 def _as_number(value: Any) -> float | None:
-    """A finite number from an int/float or a numeric string; bools and the rest are invalid."""
+    """A finite number from an int/float or a numeric string; bools and the rest are invalid.
+    [decision] An integer beyond the double range is invalid like 1e999 (not finite as a double)."""
     if isinstance(value, bool):
         return None
     if isinstance(value, int | float):
-        number = float(value)
+        try:
+            number = float(value)
+        except OverflowError:
+            return None
     elif isinstance(value, str):
         try:
             number = float(value.strip())
@@ -136,12 +140,23 @@ def _as_action(value: Any) -> Action | None:
         return None
 
 
+_DROPPED_CATEGORIES = frozenset({"Cc", "Cs"})  # control characters, lone surrogates (not UTF-8)
+
+
 def clean_text(value: Any, limit: int = TEXT_FIELD_MAX_CHARS) -> str | None:
-    """SPEC section 2 [decision]: strip control characters and cap a text field before any prompt."""
+    """SPEC section 2 [decision]: strip control characters and cap a text field before any prompt.
+    Lone surrogates (a JSON `\\ud800` escape) go too: they cannot be written as UTF-8. A value that
+    is not a string is written as its str(), capped first; one too deep to print is empty."""
     if value is None:
         return None
-    text = value if isinstance(value, str) else str(value)
-    text = "".join(" " if unicodedata.category(ch) == "Cc" else ch for ch in text)
+    if isinstance(value, str):
+        text = value
+    else:
+        try:
+            text = str(value)[: limit * 4]
+        except (RecursionError, ValueError, MemoryError):  # a 900-deep list; an int past 4300 digits
+            text = ""
+    text = "".join(" " if unicodedata.category(ch) in _DROPPED_CATEGORIES else ch for ch in text)
     text = " ".join(text.split())
     return text[:limit]
 

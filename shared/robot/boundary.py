@@ -15,6 +15,7 @@ from typing import Any, Literal
 from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.exports import llm_call_row, split_transcript
 from crossllm.shared.llm.writers import LlmRequest, LlmResponse, budget_refusal, calls_allowed, tokens_of
+from crossllm.shared.policy.parsing import unparseable_reason
 from crossllm.shared.robot.agent import PolicyInstall, RobotAgent
 
 BoundaryKind = Literal["default", "refuse", "call"]
@@ -58,9 +59,13 @@ class BoundaryCall:
 
 
 def install_reply(agent: RobotAgent, request: LlmRequest, response: LlmResponse) -> BoundaryCall:
-    """Install `response` (sanitized, or the stage's fallback) as `agent`'s policy and record it."""
+    """Install `response` (sanitized, or the stage's fallback) as `agent`'s policy and record it.
+    A reply that came back but held no recoverable dict gets an `error` saying why (a failed call
+    already has its own)."""
     install = agent.install(request, response)
-    row, transcript = split_transcript(
-        {**llm_call_row(install), "messages": list(request.messages), "reply": response.text}
-    )
+    call_row = llm_call_row(install)
+    if not install.parsed and call_row["error"] is None:
+        call_row["error"] = unparseable_reason(response.text)
+    transcribed = {**call_row, "messages": list(request.messages), "reply": response.text}
+    row, transcript = split_transcript(transcribed)
     return BoundaryCall(install, row, transcript)
