@@ -152,9 +152,12 @@ EXAMPLES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.RowsAck: lambda: m.RowsAck(robot_id="r1", ids=["ticks/3", "record/3", "llm/4/boundary"]),
     m.RejectionCount: lambda: m.RejectionCount(key="robot/*/step", reason="future", count=12),
     m.RejectionReport: lambda: m.RejectionReport(
-        service="robot.r1", total=13,
-        counts=[m.RejectionCount(key="robot/*/step", reason="future", count=12),
-                m.RejectionCount(key="(unregistered)", reason="unregistered_key", count=1)],
+        service="robot.r1",
+        total=13,
+        counts=[
+            m.RejectionCount(key="robot/*/step", reason="future", count=12),
+            m.RejectionCount(key="(unregistered)", reason="unregistered_key", count=1),
+        ],
     ),
     m.RoundCommitted: lambda: m.RoundCommitted(round=3),
     m.MetricsStateQuery: lambda: m.MetricsStateQuery(requester="world"),
