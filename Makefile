@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 OUT ?= runs/paper
 SEED ?= 0
 
-.PHONY: install install-bench install-local-llm run test test-fast lint bench chaos deploy-check image clean
+.PHONY: install install-bench install-local-llm run test test-fast lint bench chaos llm-faults deploy-check image clean
 
 install: $(VENV)/.installed
 
@@ -60,6 +60,13 @@ FAULTS ?= 56
 ## router restarts against short distributed runs; prints the table, fails on any lost or differing row.
 chaos: install
 	$(PY) -m crossllm.nemesis --faults $(FAULTS) --seed $(SEED) --out runs/nemesis-s$(SEED)
+
+LLM_FAULTS ?= 1000
+
+## Hostile LLM replies at volume (issue #9): >= 1,000 seeded faults of 12 kinds against in-process runs;
+## prints the table, fails on any crash or mismatch.
+llm-faults: install
+	$(PY) -m crossllm.nemesis.llm_faults --faults $(LLM_FAULTS) --seed $(SEED) --out runs/llm-faults-s$(SEED)
 
 ## Offline validation of the deployment files (no Docker engine needed).
 deploy-check: install
