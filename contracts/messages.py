@@ -51,9 +51,9 @@ class ConfigReply(Message):
 
     run_id: str
     config: dict[str, Any]
-    epoch: int | None = None
-    """The answering world's epoch (it grows with every world start): a robot checks a new
-    Restore against it before rolling back."""
+    restore: Restore | None = None
+    """The answering world's restore point (its epoch grows with every world start): a robot
+    rolls back only to what the world itself says here, never to a Restore message alone."""
 
 
 class SlotClaim(Message):

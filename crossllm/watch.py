@@ -25,7 +25,7 @@ def _run(key: str) -> str:
 
 
 def status_line(key: str, msg: m.RunStatus) -> str:
-    return f"[{_run(key)}] {msg.phase} round {msg.round} {msg.message}".rstrip()
+    return _printable(f"[{_run(key)}] {msg.phase} round {msg.round} {msg.message}".rstrip())
 
 
 def round_end_line(key: str, msg: m.RoundEnd) -> str:
@@ -46,11 +46,16 @@ def progress_line(key: str, msg: m.TickProgress) -> str:
     return f"[{_run(key)}] round {msg.round:>3} tick {msg.tick:>4}  {robots}"
 
 
+def _printable(text: str) -> str:
+    """Remote text without control characters (no terminal escapes from the bus)."""
+    return "".join(c if c.isprintable() else "?" for c in text)
+
+
 def rejections_line(key: str, msg: m.RejectionReport) -> str:
     top = sorted(msg.counts, key=lambda c: -c.count)[:4]
     parts = ", ".join(f"{c.key} {c.reason} x{c.count}" for c in top)
     more = f" (+{len(msg.counts) - len(top)} more)" if len(msg.counts) > len(top) else ""
-    return f"[{_run(key)}] {msg.service} rejected {msg.total} message(s): {parts}{more}"
+    return _printable(f"[{_run(key)}] {msg.service} rejected {msg.total} message(s): {parts}{more}")
 
 
 def patterns(run_id: str | None) -> tuple[str, ...]:

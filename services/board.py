@@ -34,6 +34,7 @@ class BoardService:
     boards: dict[int, m.BoardMsg] = field(default_factory=dict)
     _pending: dict[int, dict[str, m.RoundSummaryMsg]] = field(default_factory=dict)
     _rebuilt_at: float = -1e9
+    _rebuild_soon: bool = False
 
     def __post_init__(self) -> None:
         self.order = [slot.robot_id for slot in self.cfg.robots]
@@ -66,6 +67,7 @@ class BoardService:
         last = max(self.boards, default=0)
         if key is not None and summary.round > last + 1:
             self._reject(key, "future", f"summary of round {summary.round} (last board {last})")
+            self._rebuild_soon = True  # or this board missed boards (metrics did not answer at its start)
             return None
         pending = self._pending.setdefault(summary.round, {})
         first = pending.get(summary.robot_id)
@@ -93,6 +95,10 @@ class BoardService:
         board = self.add(summary, key)
         if board is not None:
             await self.bus.publish(keys.board_round(self.run_id), board)
+        if self._rebuild_soon and time.monotonic() - self._rebuilt_at >= 1.0:
+            self._rebuild_soon = False
+            self._rebuilt_at = time.monotonic()
+            await self.rebuild(timeout_s=2.0)
 
     async def _on_committed(self, key: str, committed: m.RoundCommitted) -> None:
         """A committed round's summaries are all in metrics: a board that missed some of them

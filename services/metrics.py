@@ -29,6 +29,7 @@ from crossllm.services import runtime
 from crossllm.services.bus import Bus, Dispatch, Handler, query_handler
 from crossllm.services.run_dir import STORE_FILE, write_run
 from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.control.factory import calls_llm_per_tick
 from crossllm.shared.experiment import RunResult
 from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
 from crossllm.shared.metrics.summary import RoundOutcome
@@ -246,6 +247,7 @@ class MetricsService:
         self.slots = {slot.robot_id: i for i, slot in enumerate(self.cfg.robots)}
         self.order = [slot.robot_id for slot in self.cfg.robots]
         self.boundary_calls = self.cfg.llm.backend != "none"
+        self.tick_calls = calls_llm_per_tick(self.cfg)
         self.store: MetricsStore | None = None
 
     def _reject(self, key: str, reason: str, detail: str) -> None:
@@ -291,8 +293,14 @@ class MetricsService:
             if (row.run_id, row.config, row.seed) != (self.run_id, cfg.config, cfg.seed):
                 return f"run {row.run_id} / {row.config} / seed {row.seed}"
         elif isinstance(row, m.LlmCallRow):
-            if row.tick is not None and not 0 <= row.tick < cfg.max_ticks:
-                return f"tick {row.tick} outside 0..{cfg.max_ticks - 1}"
+            if (row.stage == "tick") != (row.tick is not None):
+                return f"a {row.stage} call with tick {row.tick}"
+            if row.tick is not None and not (self.tick_calls and 0 <= row.tick < cfg.max_ticks):
+                return f"tick call at {row.tick} (tick-level calls: {self.tick_calls}, T_max {cfg.max_ticks})"
+            if row.tick is None and not self.boundary_calls:
+                return "a boundary call in a configuration without an LLM"
+            if row.model != cfg.robots[slot].model:
+                return f"model {row.model!r}, not {cfg.robots[slot].model!r}"
         elif row.slot != slot:
             return f"slot {row.slot}, not {slot}"
         return ""
@@ -341,8 +349,10 @@ class MetricsService:
             # a tick call completes its round only once the TickBatch announcing it is in (the
             # per-tick LLM sends thousands of them a round: no full round check for each)
             tick_call = isinstance(row, m.LlmCallRow) and row.tick is not None
-            if row.round == self.committed + 1 and not (
-                tick_call and not self.store.has_batch(row.round, slot)
+            if (
+                stored == "new"
+                and row.round == self.committed + 1
+                and not (tick_call and not self.store.has_batch(row.round, slot))
             ):
                 await self._advance()
             return None

@@ -37,7 +37,7 @@ from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.control.types import Choice
 from crossllm.shared.exports import record_row, tick_row
 from crossllm.shared.llm.writers import LlmRequest, PolicyWriter
-from crossllm.shared.robot.agent import RobotAgent
+from crossllm.shared.robot.agent import RobotAgent, start_pose
 from crossllm.shared.robot.boundary import install_reply, plan_boundary
 from crossllm.shared.wire import (
     action_msg,
@@ -48,6 +48,7 @@ from crossllm.shared.wire import (
     summary_msg,
     transition_of,
 )
+from crossllm.shared.world.geometry import on_patch
 from crossllm.shared.world.rollout import Observation
 
 log = logging.getLogger("crossllm.robot")
@@ -177,6 +178,7 @@ class RobotService:
     _epoch: int = -1
     _announced_at: float = 0.0
     _verified_at: float = -1e9
+    _redelivered_at: float = -1e9
     stage: tuple[m.Stage, int] = ("fresh", 0)
 
     def __post_init__(self) -> None:
@@ -366,6 +368,8 @@ class RobotService:
         if k != self.installed or self.ended >= k:
             reason = "future" if k > self.installed else "stale"
             self._reject(key, reason, f"Step {k}/{t} (policy {self.installed}, round {self.ended} ended)")
+            if t == 0 and k <= self.installed:  # the world replays a round: did it restart unseen?
+                await self._sync_with_world()
             return
         if self._begun != k:
             if t != 0:
@@ -382,6 +386,8 @@ class RobotService:
         if t != self._expected_tick or self._rolled == k:
             reason = "future" if t > self._expected_tick else "stale"
             self._reject(key, reason, f"Step {k}/{t} (expected tick {self._expected_tick})")
+            if t == 0:  # the world replays this round: did it restart unseen?
+                await self._sync_with_world()
             return
         if (step.previous is None) != (self._last is None):
             what = "without the transition of" if step.previous is None else "with a transition but no"
@@ -431,8 +437,9 @@ class RobotService:
         if self.ended >= k or self.installed != k:
             if k > self.installed:
                 self._reject(key, "future", f"RoundEnd {k} (policy {self.installed} installed)")
-            elif k == self.ended:  # the world repeats it while round k is not committed
-                for entry in self.outbox.redeliver(k):
+            elif k == self.ended and time.monotonic() - self._redelivered_at >= self.resend_s:
+                self._redelivered_at = time.monotonic()  # the world repeats it while round k waits
+                for entry in self.outbox.redeliver(k):  # for its commit (at most every resend_s)
                     await self.bus.publish(*entry)
             return  # a repeat (the rows are in the outbox until acknowledged), or not ours yet
         mine = [o for o in end.outcomes if o.robot_id == self.robot_id]
@@ -442,6 +449,9 @@ class RobotService:
         if self._rolled != k:
             if self._begun == k or self._replay == k:
                 return  # this process lost part of the round: the world replays it for us
+            if not on_patch(start_pose(self.cfg, self.cfg.robots[self.slot]), *self.cfg.goal):
+                self._reject(key, "out_of_sequence", f"RoundEnd {k} before any Step of the round")
+                return
             self._begun = k  # no Step at all: the robot started on the goal patch
             self.agent.begin_round(k)
         summary = self.agent.end_round(outcome_of(mine[0]))
@@ -474,34 +484,45 @@ class RobotService:
     async def _resend(self) -> None:
         while True:
             await asyncio.sleep(self.resend_s / 2)
-            for key, msg in self.outbox.due(self.resend_s):
-                log.info("%s: re-sending %s (not acknowledged)", self.robot_id, row_id(msg))  # type: ignore[arg-type]
+            due = self.outbox.due(self.resend_s)
+            if due:  # one line per re-send, not per row (a per-tick LLM run has thousands)
+                ids = [row_id(msg) for _, msg in due]  # type: ignore[arg-type]
+                log.info("%s: re-sending %d row(s) not acknowledged: %s%s", self.robot_id, len(ids),
+                         ", ".join(ids[:5]), ", ..." if len(ids) > 5 else "")  # fmt: skip
+            for key, msg in due:
                 await self.bus.publish(key, msg)
 
     async def _on_restore(self, key: str, point: m.Restore) -> None:
-        """A new world's restore point (a new epoch), checked with the world itself: its config
-        reply carries its epoch. A Restore the world does not confirm is ignored (it would roll
-        this robot back); the world repeats its own while it waits."""
+        """A restore point of another epoch (a new world) is a hint: the robot asks the world
+        (`world/config` carries its restore point) and rolls back to what it answers, never to
+        the message alone (a forged Restore would roll this robot back)."""
         if point.epoch == self._epoch:  # each world start's restore point is applied once (repeats
             return  # and the copy in the slot assignment are the same); any other epoch is a new world
         if point.round > self.cfg.rounds:
             self._reject(key, "invalid", f"Restore to {point.stage} {point.round} (K = {self.cfg.rounds})")
             return
+        await self._sync_with_world()
+        if point.epoch != self._epoch:
+            self._reject(key, "unverified", f"Restore epoch {point.epoch}: not the world's ({self._epoch})")
+
+    async def _sync_with_world(self) -> bool:
+        """Ask the world for its restore point (at most every VERIFY_EVERY_S once it answered) and
+        apply it if it is of a new epoch; True when this robot is at the world's epoch."""
         now = time.monotonic()
-        if now - self._verified_at < VERIFY_EVERY_S:
-            ago = now - self._verified_at
-            self._reject(key, "unverified", f"Restore epoch {point.epoch}: checked one {ago:.1f} s ago")
-            return
-        self._verified_at = now
-        ask = m.ConfigQuery(requester=self.instance_id)
-        replies = await query_typed(self.bus, keys.world_config(self.run_id), ask, m.ConfigReply, 2.0)
-        if not any(reply.epoch == point.epoch for reply in replies):
-            self._reject(key, "unverified", f"Restore epoch {point.epoch}: the world's epoch is "
-                         f"{[r.epoch for r in replies] or 'unknown (no answer)'}")  # fmt: skip
-            return
-        log.info("%s: the world restores the run to %s %d", self.robot_id, point.stage, point.round)
-        self.restore(point)
-        await self._announce()
+        if now - self._verified_at >= VERIFY_EVERY_S:
+            ask = m.ConfigQuery(requester=self.instance_id)
+            replies = await query_typed(self.bus, keys.world_config(self.run_id), ask, m.ConfigReply, 2.0)
+            points = [reply.restore for reply in replies if reply.restore is not None]
+            if points:
+                self._verified_at = now
+                point = max(points, key=lambda p: p.epoch)
+                if point.epoch != self._epoch:
+                    log.info("%s: the world restores the run to %s %d", self.robot_id, point.stage,
+                             point.round)  # fmt: skip
+                    self.restore(point)
+                    await self._announce()
+                return True
+        return False
 
     async def run(self) -> str:
         """Serve the experiment until the world says it is done (or failed, or stopped)."""

@@ -117,51 +117,69 @@ class WorldEnd:
 
     The world drops its liveliness token right after it publishes `done`, `failed` or `stopped`
     (a forged status leaves the token up). `status(key, msg)` is a Dispatch handler: it returns
-    the phase at once when the world's token is already gone, and otherwise remembers it;
-    `confirmed` resolves with the phase when the token goes within `confirm_s`. A terminal
-    status the world does not end with is counted as rejected (`unverified`)."""
+    the phase at once when the world's token went away within the last `recent_s`, and otherwise
+    remembers it (the newest one); `confirmed` resolves with that phase when the token goes within
+    `confirm_s`, or once `confirm_s` passed with no world seen at all. A terminal status the world
+    does not end with is counted as rejected (`unverified`)."""
 
-    def __init__(self, bus: Bus, run_id: str, confirm_s: float = END_CONFIRM_S) -> None:
+    def __init__(
+        self, bus: Bus, run_id: str, confirm_s: float = END_CONFIRM_S, recent_s: float = 5.0
+    ) -> None:
         self.bus = bus
         self.run_id = run_id
         self.confirm_s = confirm_s
+        self.recent_s = recent_s
         self.alive = False
+        self.gone_at: float | None = None  # when the world's token last went away
         self.confirmed: asyncio.Future[str] = asyncio.get_running_loop().create_future()
         self._candidate: tuple[str, float, str] | None = None  # phase, when, key
         self._task = asyncio.create_task(self._track())
 
+    def _now(self) -> float:
+        return asyncio.get_running_loop().time()
+
+    def _confirm(self, phase: str) -> None:
+        if not self.confirmed.done():
+            self.confirmed.set_result(phase)
+
     async def _track(self) -> None:
         watch = self.bus.watch_presence(keys.alive(self.run_id, "world"))
-        loop = asyncio.get_running_loop()
         try:
             while True:
                 timeout = None
                 if self._candidate is not None:
-                    timeout = max(0.0, self._candidate[1] + self.confirm_s - loop.time())
+                    timeout = max(0.0, self._candidate[1] + self.confirm_s - self._now())
                 try:
                     change = await watch.get(timeout)
                 except TimeoutError:
-                    assert self._candidate is not None
-                    phase, _, key = self._candidate
+                    candidate = self._candidate
+                    if candidate is None or self._now() < candidate[1] + self.confirm_s:
+                        continue  # superseded by a newer status meanwhile: its own deadline
+                    phase, _, key = candidate
                     self._candidate = None
+                    if self.gone_at is None and not self.alive:  # no world seen at all: it is over
+                        self._confirm(phase)
+                        continue
                     self.bus.stats.rejections.note(
                         key, "unverified", f"a {phase!r} status while the world stayed up: ignored"
                     )
                     continue
                 self.alive = change.alive
-                if not change.alive and self._candidate is not None and not self.confirmed.done():
-                    self.confirmed.set_result(self._candidate[0])
+                if not change.alive:
+                    self.gone_at = self._now()
+                    if self._candidate is not None:
+                        self._confirm(self._candidate[0])
         finally:
             watch.close()
 
     async def status(self, key: str, status: m.RunStatus) -> str | None:
         if status.phase not in TERMINAL:
             return None
-        if not self.alive:
-            return status.phase
+        if not self.alive and self.gone_at is not None and self._now() - self.gone_at <= self.recent_s:
+            return status.phase  # the world's token went with it
         if self._candidate is not None:  # the newest terminal status is the world's last word
             self.bus.stats.rejections.note(key, "unverified", f"a {self._candidate[0]!r} status superseded")
-        self._candidate = (status.phase, asyncio.get_running_loop().time(), key)
+        self._candidate = (status.phase, self._now(), key)
         return None
 
     async def close(self) -> None:
@@ -221,8 +239,8 @@ def rejection_report(service: str, rejections: Rejections) -> m.RejectionReport:
 
 
 async def report_rejections(bus: Bus, run_id: str, service: str, every_s: float = REPORT_EVERY_S) -> None:
-    """Publish `service`'s rejection counts whenever they changed, at most every `every_s`, and
-    write the summary line of the last window to the log (until cancelled)."""
+    """Publish `service`'s rejection counts whenever they changed, at most every `every_s`
+    (until cancelled)."""
     rejections = bus.stats.rejections
     sent = 0
     while True:

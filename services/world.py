@@ -114,7 +114,7 @@ class WorldService:
 
     # -- queries ----------------------------------------------------------------------------
     async def _on_config(self, key: str, request: m.ConfigQuery) -> Message:
-        return m.ConfigReply(run_id=self.run_id, config=dict(self.config_doc), epoch=self.epoch)
+        return m.ConfigReply(run_id=self.run_id, config=dict(self.config_doc), restore=self._restore_msg())
 
     async def _on_claim(self, key: str, request: m.SlotClaim) -> Message:
         iid = request.instance_id
@@ -246,11 +246,14 @@ class WorldService:
         if announce:
             await self.bus.publish(keys.world_boundary(self.run_id), trigger)
         waiting, started = set(self.order), self._now()
+        triggered = started
         robots = [keys.alive(self.run_id, "robot", rid) for rid in self.order]
-        while waiting:
+        while waiting:  # the deadlines are checked whatever arrives (a trickle cannot suspend them)
             try:
-                sample = await sub.get(self.timeouts.retrigger_s)
+                sample = await sub.get(max(0.0, triggered + self.timeouts.retrigger_s - self._now()))
             except TimeoutError:
+                sample = None
+            if self._now() - triggered >= self.timeouts.retrigger_s:
                 extra = self._check_lost(robots)
                 if self._now() - started > self.timeouts.boundary_s + extra:
                     raise RunFailed(
@@ -259,6 +262,8 @@ class WorldService:
                     ) from None
                 await self.bus.publish(keys.world_restore(self.run_id), self._restore_msg())  # if lost
                 await self.bus.publish(keys.world_boundary(self.run_id), trigger)
+                triggered = self._now()
+            if sample is None:
                 continue
             msg = sample.message
             if isinstance(msg, m.PolicyReady):
@@ -348,11 +353,13 @@ class WorldService:
         key, sub = keys.robot_step(self.run_id, rid), self._inbox[rid]
         token = keys.alive(self.run_id, "robot", rid)
         await self.bus.publish(key, step)
-        started = self._now()
-        while True:
+        started = sent = self._now()
+        while True:  # the deadlines are checked whatever arrives (a trickle cannot suspend them)
             try:
-                sample = await sub.get(self.timeouts.resend_s)
+                sample = await sub.get(max(0.0, sent + self.timeouts.resend_s - self._now()))
             except TimeoutError:
+                sample = None
+            if self._now() - sent >= self.timeouts.resend_s:
                 extra = self._check_lost([token])
                 if self._now() - started > self.timeouts.step_s + extra:
                     raise RunFailed(
@@ -360,6 +367,8 @@ class WorldService:
                         f"{self.timeouts.step_s + extra:.0f} s"
                     ) from None
                 await self.bus.publish(key, step)
+                sent = self._now()
+            if sample is None:
                 continue
             msg = sample.message
             if isinstance(msg, m.ActionMsg):
@@ -367,7 +376,8 @@ class WorldService:
                     return msg
                 late = (msg.round, msg.tick) < (step.round, step.tick)
                 what = f"action {msg.round}/{msg.tick} while waiting for {step.round}/{step.tick}"
-                self._reject(sample.key, "stale" if late else "future", what)
+                # a late repeat is what at-least-once delivery produces (a robot answering a re-sent Step)
+                self._reject(sample.key, "duplicate" if late else "future", what)
                 continue
             joined = self._new_join(sample.key, msg)
             if joined is not None:

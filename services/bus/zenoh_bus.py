@@ -15,9 +15,10 @@ import contextlib
 import json
 import os
 import threading
-from collections.abc import Awaitable, Sequence
+from collections.abc import Awaitable, Mapping, Sequence
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -43,24 +44,176 @@ from crossllm.services.bus import (
 )
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+INFLIGHT_BYTES = 256 * 1024 * 1024  # decoded but not yet on the service's loop
+
+# -- the secure profile (`crossllm secure init`, crossllm/secure.py) ------------------------------
+SECURE_DIR_ENV = "CROSSLLM_SECURE_DIR"
+"""The profile directory, or one identity's directory of it (what a container mounts)."""
+IDENTITY_ENV = "CROSSLLM_IDENTITY"
+"""Which identity of the profile this process is (world, board, metrics, launcher, r1, ...)."""
+TLS_ENV = {"root_ca": "ZENOH_TLS_ROOT_CA", "cert": "ZENOH_TLS_CERT", "key": "ZENOH_TLS_KEY"}
+"""Explicit files instead of (or over) the profile directory's; with ZENOH_USER and
+ZENOH_PASSWORD_FILE (or ZENOH_PASSWORD). Passwords are read from files or the environment only."""
 
 
-def session_config(mode: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Config:
-    """Explicit endpoints, multicast scouting off: nothing is discovered behind our back."""
+class SecureConfigError(BusError):
+    """The secure profile's settings are missing or wrong (a configuration error, not a fault)."""
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """One identity of the secure profile: its mTLS files and its usrpwd user and password."""
+
+    identity: str
+    root_ca: str
+    cert: str
+    key: str
+    user: str
+    password: str = field(repr=False)
+    role: str | None = None
+    slot: int | None = None  # a robot identity's roster slot (it must pin it: ROBOT_SLOT)
+
+    @classmethod
+    def load(cls, directory: str | Path, identity: str | None = None) -> Credentials:
+        """The identity's files in a profile (`directory/identity/`) or in its own directory."""
+        base = Path(directory)
+        if identity and (base / identity / "cert.pem").is_file():
+            base = base / identity
+        elif not (base / "cert.pem").is_file():
+            what = f"no identity {identity!r} in it" if identity else f"set {IDENTITY_ENV}"
+            raise SecureConfigError(f"{SECURE_DIR_ENV}={directory}: not a secure profile directory ({what})")
+        meta: dict[str, Any] = {}
+        with contextlib.suppress(OSError, ValueError):
+            meta = json.loads((base / "identity.json").read_text(encoding="utf-8"))
+        name = str(meta.get("name") or identity or base.name)
+        if identity and name != identity:
+            raise SecureConfigError(f"{base} holds identity {name!r}, not {identity!r}")
+        user = _read_secret(base / "user", "user") if (base / "user").is_file() else name
+        slot = meta.get("slot")
+        return cls(name, str(base / "ca.pem"), str(base / "cert.pem"), str(base / "key.pem"), user,
+                   _read_secret(base / "password", "password"), meta.get("role"),
+                   int(slot) if slot is not None else None)  # fmt: skip
+
+    def transport(self) -> dict[str, Any]:
+        """The `transport` section of a client session: TLS with a client certificate, usrpwd."""
+        for what, path in (("CA certificate", self.root_ca), ("certificate", self.cert), ("key", self.key)):
+            if not Path(path).is_file():
+                raise SecureConfigError(f"secure profile of {self.identity}: no {what} at {path}")
+        tls = {"root_ca_certificate": self.root_ca, "connect_certificate": self.cert,
+               "connect_private_key": self.key, "enable_mtls": True,
+               "verify_name_on_connect": True}  # fmt: skip
+        return {"link": {"tls": tls}, "auth": {"usrpwd": {"user": self.user, "password": self.password}}}
+
+
+def _read_secret(path: Path, what: str) -> str:
+    try:
+        value = path.read_text(encoding="utf-8").strip()
+    except OSError as exc:
+        raise SecureConfigError(f"cannot read the {what} file {path}: {exc}") from exc
+    if not value:
+        raise SecureConfigError(f"the {what} file {path} is empty")
+    return value
+
+
+def credentials_from_env(env: Mapping[str, str] | None = None) -> Credentials | None:
+    """This process's identity: CROSSLLM_SECURE_DIR (+ CROSSLLM_IDENTITY), each file overridable
+    by ZENOH_TLS_ROOT_CA / ZENOH_TLS_CERT / ZENOH_TLS_KEY / ZENOH_USER / ZENOH_PASSWORD_FILE /
+    ZENOH_PASSWORD; None when none of them is set (the plain profile)."""
+    env = os.environ if env is None else env
+    directory, identity = env.get(SECURE_DIR_ENV), env.get(IDENTITY_ENV) or None
+    explicit = {name: env[var] for name, var in TLS_ENV.items() if env.get(var)}
+    if not directory and not explicit:
+        return None
+    if directory:
+        base = Credentials.load(directory, identity)
+    else:
+        missing = [var for name, var in TLS_ENV.items() if name not in explicit]
+        if missing:
+            raise SecureConfigError(f"TLS needs {', '.join(missing)} too (or {SECURE_DIR_ENV})")
+        if env.get("ZENOH_PASSWORD_FILE"):
+            password = _read_secret(Path(env["ZENOH_PASSWORD_FILE"]), "password")
+        elif env.get("ZENOH_PASSWORD"):
+            password = env["ZENOH_PASSWORD"]
+        else:
+            raise SecureConfigError("the secure profile needs ZENOH_PASSWORD_FILE (or ZENOH_PASSWORD)")
+        user = env.get("ZENOH_USER") or identity
+        if not user:
+            raise SecureConfigError(f"the secure profile needs ZENOH_USER (or {IDENTITY_ENV})")
+        return Credentials(user, explicit["root_ca"], explicit["cert"], explicit["key"], user, password)
+    password = base.password
+    if env.get("ZENOH_PASSWORD_FILE"):
+        password = _read_secret(Path(env["ZENOH_PASSWORD_FILE"]), "password")
+    elif env.get("ZENOH_PASSWORD"):
+        password = env["ZENOH_PASSWORD"]
+    return Credentials(
+        base.identity, explicit.get("root_ca", base.root_ca), explicit.get("cert", base.cert),
+        explicit.get("key", base.key), env.get("ZENOH_USER") or base.user, password, base.role, base.slot,
+    )  # fmt: skip
+
+
+def _require_tls(endpoints: Sequence[str], who: str) -> None:
+    plain = [e for e in endpoints if not e.startswith("tls/")]
+    if plain:
+        raise SecureConfigError(
+            f"{who}: the secure profile talks TLS only; use tls/HOST:PORT endpoints, not {', '.join(plain)}"
+        )
+
+
+def session_config(
+    mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (), secure: Credentials | None = None
+) -> zenoh.Config:
+    """Explicit endpoints, multicast scouting off: nothing is discovered behind our back. With
+    `secure`, TLS with the identity's client certificate (mTLS) and its usrpwd credentials."""
     conf: dict[str, Any] = {"mode": mode, "scouting": {"multicast": {"enabled": False}}}
     if connect:
         conf["connect"] = {"endpoints": list(connect)}
     if listen:
         conf["listen"] = {"endpoints": list(listen)}
+    if secure is not None:
+        if mode != "client":
+            raise SecureConfigError(f"the secure profile runs every service as a Zenoh client, not {mode}")
+        _require_tls(connect, f"identity {secure.identity}")
+        conf["transport"] = secure.transport()
     return zenoh.Config.from_json5(json.dumps(conf))
 
 
-def open_session(mode: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Session:
+def open_session(
+    mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (), secure: Credentials | None = None,
+    *, from_env: bool = True,
+) -> zenoh.Session:  # fmt: skip
+    """A session; a client takes its identity from the environment (credentials_from_env) unless
+    `secure` names one or `from_env` is False."""
+    if secure is None and from_env and mode != "router":
+        secure = credentials_from_env()
     try:
-        return zenoh.open(session_config(mode, connect, listen))
+        return zenoh.open(session_config(mode, connect, listen, secure))
     except zenoh.ZError as exc:
         where = ", ".join(connect or listen) or "(no endpoint)"
-        raise BusError(f"cannot open a Zenoh {mode} session at {where}: {exc}") from exc
+        who = f" as {secure.identity}" if secure is not None else ""
+        raise BusError(f"cannot open a Zenoh {mode} session at {where}{who}: {exc}") from exc
+
+
+def _open_as(
+    mode: str, connect: Sequence[str], listen: Sequence[str], secure: Credentials | None
+) -> zenoh.Session:
+    return open_session(mode, connect, listen, secure, from_env=False)
+
+
+def check_robot_pin(secure: Credentials | None, env: Mapping[str, str] | None = None) -> None:
+    """A robot identity is one robot id: its process must pin that robot's slot (ROBOT_SLOT)."""
+    if secure is None or secure.role != "robot":
+        return
+    env = os.environ if env is None else env
+    pinned = env.get("ROBOT_SLOT", "").strip()
+    if not pinned:
+        raise SecureConfigError(
+            f"the secure profile's identity {secure.identity} belongs to one robot: pin its slot with "
+            f"ROBOT_SLOT={secure.slot} (a robot that claims any free slot would need every robot's identity)"
+        )
+    if secure.slot is not None and pinned != str(secure.slot):
+        raise SecureConfigError(
+            f"identity {secure.identity} is roster slot {secure.slot}, but ROBOT_SLOT={pinned}"
+        )
 
 
 @dataclass
@@ -88,6 +241,8 @@ class ZenohBus:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[_Declared] = []
         self._closed = False
+        self._inflight = 0  # bytes decoded on Zenoh's threads, not yet queued on the loop
+        self._inflight_lock = threading.Lock()
 
     @classmethod
     async def connect(
@@ -95,23 +250,35 @@ class ZenohBus:
         endpoints: Sequence[str] = (DEFAULT_ENDPOINT,),
         mode: str | None = None,
         wait_s: float = 30.0,
+        secure: Credentials | None = None,
     ) -> ZenohBus:
         """Open a session, retrying while the router is not up yet (compose starts in parallel).
 
         Mode `client` (default) routes everything through the router; `peer` (ZENOH_MODE=peer,
         listening on ZENOH_PEER_LISTEN, loopback by default) lets services talk directly, one
         network hop instead of two, which the lock-step tick protocol feels.
+
+        `secure` (default: the environment's identity, credentials_from_env) connects over mTLS
+        with usrpwd; a settings error (SecureConfigError) is raised at once, not retried, and a
+        robot identity must pin its slot (check_robot_pin).
         """
         mode = mode or os.environ.get("ZENOH_MODE", "client")
         if mode not in ("client", "peer"):
             raise BusError(f"ZENOH_MODE must be 'client' or 'peer', got {mode!r}")
+        if secure is None:
+            secure = credentials_from_env()
+            check_robot_pin(secure)
+        if secure is not None:
+            session_config(mode, endpoints, (), secure)  # settings errors now, not after wait_s
         listen = [os.environ.get("ZENOH_PEER_LISTEN", "tcp/127.0.0.1:0")] if mode == "peer" else []
         loop = asyncio.get_running_loop()
         deadline = loop.time() + wait_s
         while True:
             try:
-                session = await asyncio.to_thread(open_session, mode, endpoints, listen)
+                session = await asyncio.to_thread(_open_as, mode, endpoints, listen, secure)
                 return cls(session, loop)
+            except SecureConfigError:
+                raise
             except BusError:
                 if loop.time() > deadline:
                     raise
@@ -136,13 +303,27 @@ class ZenohBus:
     async def publish(self, key: str, message: Message) -> None:
         self._publisher(key).put(encode(message))
 
+    def _overflowed(self) -> None:
+        self.stats.overflow += 1
+
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Put arbitrary bytes on a key (tests of the validation edge)."""
         self._publisher(key).put(payload)
 
     def _offer(self, sub: Subscription, sample: Sample) -> None:
+        with self._inflight_lock:
+            self._inflight -= sample.size
         if not sub.offer(sample):
             self.stats.overflow += 1
+
+    def _admit(self, size: int) -> bool:
+        """Room for `size` more bytes between Zenoh's threads and the loop (a flood faster than the
+        service cannot queue up memory without bound: past INFLIGHT_BYTES samples are dropped)."""
+        with self._inflight_lock:
+            if self._inflight + size > INFLIGHT_BYTES:
+                return False
+            self._inflight += size
+            return True
 
     def subscribe(self, *patterns: str) -> Subscription:
         declared = [_Declared(None) for _ in patterns]
@@ -155,13 +336,20 @@ class ZenohBus:
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            if self.loop.is_closed():
+                return
+            if not self._admit(len(payload)):
+                self.loop.call_soon_threadsafe(self._overflowed)
+                return
             try:
-                message = decode(key, sample.payload.to_bytes())
+                message = decode(key, payload)
             except InvalidMessage as exc:
+                with self._inflight_lock:
+                    self._inflight -= len(payload)
                 self.loop.call_soon_threadsafe(count_invalid, self.stats, key, exc)
                 return
-            if not self.loop.is_closed():
-                self.loop.call_soon_threadsafe(self._offer, sub, Sample(key, message))
+            self.loop.call_soon_threadsafe(self._offer, sub, Sample(key, message, len(payload)))
 
         for pattern, handle in zip(patterns, declared, strict=True):
             handle.entity = self.session.declare_subscriber(pattern, on_sample)
@@ -254,19 +442,65 @@ class ZenohBus:
         await asyncio.to_thread(self.session.close)
 
 
-def router_reachable(endpoint: str) -> bool:
-    """True when a router already listens there (a client session opens at once, or fails)."""
+def router_reachable(endpoint: str, secure: Credentials | None = None) -> bool:
+    """True when a router already listens there (a client session opens at once, or fails);
+    as `secure` (default: the environment's identity, if any) on a tls/ endpoint."""
+    if secure is None and endpoint.startswith("tls/"):
+        secure = credentials_from_env()
     try:
-        session = open_session("client", [endpoint])
+        session = open_session("client", [endpoint], secure=secure, from_env=False)
     except BusError:
         return False
     session.close()
     return True
 
 
-def run_router(listen: Sequence[str] = (DEFAULT_ENDPOINT,), stop: threading.Event | None = None) -> None:
-    """A Zenoh router (no zenohd exists here: a Python session in router mode is a real one)."""
-    session = open_session("router", listen=listen)
+def secure_router_config(directory: str | Path, listen: Sequence[str] = ()) -> zenoh.Config:
+    """The router's configuration of a secure profile (DIR/router/router.json5, or router.json5 in
+    the router's own mounted directory), its files re-pointed to where the profile is now and its
+    listen endpoints (tls/ only) replaced by `listen` when given."""
+    base = Path(directory)
+    if (base / "router" / "router.json5").is_file():
+        base = base / "router"
+    path = base / "router.json5"
+    if not path.is_file():
+        raise SecureConfigError(f"{SECURE_DIR_ENV}={directory}: no router.json5 (crossllm secure init DIR)")
+    if listen:
+        _require_tls(listen, "the router")
+    try:
+        conf = zenoh.Config.from_file(str(path))
+        files = {"root_ca_certificate": "ca.pem", "listen_certificate": "cert.pem",
+                 "listen_private_key": "key.pem"}  # fmt: skip
+        for option, name in files.items():
+            conf.insert_json5(f"transport/link/tls/{option}", json.dumps(str(base / name)))
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(base / "users.txt")))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    except zenoh.ZError as exc:
+        raise SecureConfigError(f"{path}: not a valid router configuration: {exc}") from exc
+    return conf
+
+
+def run_router(
+    listen: Sequence[str] = (DEFAULT_ENDPOINT,),
+    stop: threading.Event | None = None,
+    secure_dir: str | Path | None = None,
+) -> None:
+    """A Zenoh router (no zenohd exists here: a Python session in router mode is a real one).
+    With `secure_dir` (default: CROSSLLM_SECURE_DIR) the secure profile's router: mTLS, usrpwd,
+    access control. RUST_LOG (e.g. `zenoh::net::routing::interceptor::access_control=trace`, the
+    ACL's denials) turns on Zenoh's own log."""
+    zenoh.try_init_log_from_env()
+    secure_dir = secure_dir or os.environ.get(SECURE_DIR_ENV) or None
+    if secure_dir is None:
+        session = open_session("router", listen=listen, from_env=False)
+    else:
+        conf = secure_router_config(secure_dir, listen)
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            where = ", ".join(listen) or "(its configured endpoints)"
+            raise BusError(f"cannot open the secure Zenoh router at {where}: {exc}") from exc
     try:
         (stop or threading.Event()).wait()
     finally:

@@ -85,7 +85,7 @@ def _call(
     if tick is not None:
         stage = "tick"
     return m.LlmCallRow(
-        robot_id=robot, model="stub-model", round=round_index, stage=stage, mode="init", latency_ms=1.5,
+        robot_id=robot, model=MODELS[robot], round=round_index, stage=stage, mode="init", latency_ms=1.5,
         prompt_tokens=prompt_tokens, completion_tokens=completion_tokens, http_status=200, retries=0,
         parsed=True, fallback="none", error=None, policy_source="llm", clamped=[], defaulted=[],
         messages=[{"role": "user", "content": "write a policy"}], reply="{}", tick=tick,
@@ -294,6 +294,7 @@ def test_boundary_tokens_sum_the_boundary_calls_up_to_a_round(tmp_path: Path) ->
 
 # -- the metrics service: acknowledgements and commits -------------------------------------
 ROBOTS = ("r1", "r2", "r3")
+MODELS = {slot.robot_id: slot.model for slot in resolve_config("C4").robots}  # metrics checks a call's model
 
 
 async def _publish_round(bus: MemoryBus, round_index: int, tokens: tuple[int | None, int | None]) -> None:
@@ -333,6 +334,7 @@ def test_metrics_acknowledges_every_row_and_commits_rounds_in_order(tmp_path: Pa
         bus = MemoryBus(hub)
         acks = bus.subscribe(keys.metrics_ack_all(RUN))
         commits = bus.subscribe(keys.metrics_committed(RUN), keys.metrics_done(RUN))
+        world = bus.token(keys.alive(RUN, "world"))  # metrics believes the world's "done" as it goes
         service = MetricsService(MemoryBus(hub), RUN, cfg, tmp_path)
         task = asyncio.create_task(service.run())
         state = await _state(bus)
@@ -379,6 +381,9 @@ def test_metrics_acknowledges_every_row_and_commits_rounds_in_order(tmp_path: Pa
         assert queued(commits) == []
 
         await bus.publish(keys.world_status(RUN), m.RunStatus(phase="done", round=2))
+        await asyncio.sleep(0.05)
+        assert not task.done()  # not while the world is up: anyone could have said it
+        world.close()
         assert await asyncio.wait_for(task, 5) == "done"
 
     asyncio.run(scenario())
