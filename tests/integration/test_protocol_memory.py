@@ -228,3 +228,23 @@ def test_a_forged_acknowledgement_loses_no_row(tmp_path: Path, reference: Path) 
     h = run_scenario(tmp_path, body)
     assert bus[0].lost == 1
     assert_same_exports(h.out_dir, reference)
+
+
+def test_a_forged_restore_just_before_a_world_restart_does_not_stop_the_rollback(
+    tmp_path: Path,
+    reference: Path,  # noqa: F811
+) -> None:
+    """The review's case: a Restore of another epoch arrives while the world is down; the real
+    one follows within a second. Each robot asks the world and rolls back to what it answers."""
+
+    async def body(h: Harness) -> None:
+        await h.start_all_until_action("r1", 2, 12)
+        await h.kill("world")
+        forger = h.bus()
+        await forger.publish(keys.world_restore(RUN), m.Restore(stage="policy", round=1, epoch=7))
+        h.start_world()
+        assert await h.finish() == "done"
+
+    h = run_scenario(tmp_path, body)
+    assert_same_exports(h.out_dir, reference)
+    assert rejected(h)[("world/restore", "unverified")] == 3  # no world answered: each robot kept its state
