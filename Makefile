@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 OUT ?= runs/paper
 SEED ?= 0
 
-.PHONY: install install-bench install-local-llm run test test-fast lint bench chaos llm-faults deploy-check image clean
+.PHONY: install install-bench install-local-llm run test test-fast lint bench chaos llm-faults secure-init deploy-check image clean
 
 install: $(VENV)/.installed
 
@@ -68,12 +68,20 @@ LLM_FAULTS ?= 1000
 llm-faults: install
 	$(PY) -m crossllm.nemesis.llm_faults --faults $(LLM_FAULTS) --seed $(SEED) --out runs/llm-faults-s$(SEED)
 
+SECURE_DIR ?= secure
+ROBOTS ?= 3
+
+## The secure profile (issue #9): a CA, mTLS certificates, a password per service and the router's ACL.
+secure-init: install
+	$(VENV)/bin/crossllm secure init $(SECURE_DIR) --robots $(ROBOTS)
+
 ## Offline validation of the deployment files (no Docker engine needed).
 deploy-check: install
 	$(VENV)/bin/hadolint Dockerfile
 	$(VENV)/bin/docker-compose -f docker-compose.yml config --quiet
 	$(VENV)/bin/docker-compose -f docker-compose.yml --profile scale config --quiet
-	$(VENV)/bin/kubernetes-validate --strict --quiet deploy/k8s/*.yaml
+	$(VENV)/bin/docker-compose -f docker-compose.yml --profile secure config --quiet
+	$(VENV)/bin/kubernetes-validate --strict --quiet deploy/k8s/*.yaml deploy/k8s/secure/*.yaml
 
 image:
 	docker build -t crossllm:latest .

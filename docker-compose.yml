@@ -27,6 +27,20 @@
 # Profile `local-llm`: a real (tiny) LLM for the robots instead of the stub, the service `local-llm`
 # (llama.cpp's OpenAI-compatible server with SmolLM2-135M-Instruct, services/local_llm.py); see the
 # service's comment below for pointing the world's configuration at it.
+#
+# Profile `secure` (issue #9): the same run with mutual TLS, a password per service and the router's
+# access control (crossllm/secure.py). Generate the profile on the host, let the containers' user
+# read it, then start the secure services by name (a profile only adds services: a bare
+# `--profile secure up` would start the plain ones too):
+#   crossllm secure init ./secure --robots 3 [--run-id paper]     # CA, certificates, passwords, ACL
+#   sudo chown -R 10001:10001 ./secure        # or CROSSLLM_UID=$(id -u) CROSSLLM_GID=$(id -g) below
+#   docker compose --profile secure up -d secure-robot-1 secure-robot-2 secure-robot-3
+#   docker compose wait secure-metrics
+# `router` is `crossllm serve router` with the profile's router/ directory (our image: zenohd's
+# would need the profile's absolute paths); every other secure service mounts only its own
+# identity's directory (CROSSLLM_SECURE_PROFILE/<identity>, default ./secure/<identity>) read-only
+# at /secure and connects to tls/router:7447 (the name in the router certificate). The robots pin
+# their slots: an identity is one robot id.
 
 name: crossllm
 
@@ -75,6 +89,42 @@ x-robot: &robot
 
 x-robot-env: &robot-env
   <<: *env
+  CHECKPOINT_DIR: /data/checkpoints
+  LLM_STUB_URL: http://llm-stub:8000/v1
+
+# What every service of profile `secure` shares: the secure router instead of zenoh, its identity's
+# directory mounted read-only at /secure (each service adds its own), a uid that can read it.
+x-secure: &secure
+  <<: *crossllm
+  profiles: ["secure"]
+  user: "${CROSSLLM_UID:-10001}:${CROSSLLM_GID:-10001}"
+  depends_on: &after-secure-router
+    router:
+      condition: service_started
+
+x-secure-env: &secure-env
+  CROSSLLM_RUN_ID: ${CROSSLLM_RUN_ID:-paper}
+  CROSSLLM_STOPPED_EXIT_CODE: "0"
+  ZENOH_CONNECT: tls/router:7447
+  CROSSLLM_SECURE_DIR: /secure
+  CROSSLLM_LOG_LEVEL: ${CROSSLLM_LOG_LEVEL:-INFO}
+
+x-secure-robot: &secure-robot
+  <<: *secure
+  command: ["serve", "robot"]
+  depends_on:
+    <<: *after-secure-router
+    llm-stub:
+      condition: service_healthy
+    secure-world:
+      condition: service_started
+    secure-board:
+      condition: service_started
+    secure-metrics:
+      condition: service_started
+
+x-secure-robot-env: &secure-robot-env
+  <<: *secure-env
   CHECKPOINT_DIR: /data/checkpoints
   LLM_STUB_URL: http://llm-stub:8000/v1
 
@@ -212,6 +262,86 @@ services:
       timeout: 3s
       retries: 12
       start_period: 20s
+
+  # ---- profile `secure`: mTLS, usrpwd and the ACL of `crossllm secure init` (see the top comment).
+  router:
+    <<: *crossllm
+    command: ["serve", "router"]
+    profiles: ["secure"]
+    restart: unless-stopped
+    depends_on: {}
+    user: "${CROSSLLM_UID:-10001}:${CROSSLLM_GID:-10001}"
+    environment:
+      ZENOH_LISTEN: tls/0.0.0.0:7447
+      CROSSLLM_SECURE_DIR: /secure
+      CROSSLLM_LOG_LEVEL: ${CROSSLLM_LOG_LEVEL:-INFO}
+    volumes:
+      - ${CROSSLLM_SECURE_PROFILE:-./secure}/router:/secure:ro
+    expose:
+      - "7447"
+
+  secure-world:
+    <<: *secure
+    command: ["serve", "world"]
+    environment:
+      <<: *secure-env
+      CROSSLLM_IDENTITY: world
+      CROSSLLM_CONFIG: ${CROSSLLM_CONFIG:-}
+      CROSSLLM_CONFIG_FILE: ${CROSSLLM_CONFIG_FILE:-}
+      CROSSLLM_JOIN_TIMEOUT: ${CROSSLLM_JOIN_TIMEOUT:-300}
+    volumes:
+      - ./deploy/config:/config:ro
+      - ${CROSSLLM_SECURE_PROFILE:-./secure}/world:/secure:ro
+
+  secure-board:
+    <<: *secure
+    command: ["serve", "board"]
+    environment:
+      <<: *secure-env
+      CROSSLLM_IDENTITY: board
+    volumes:
+      - ${CROSSLLM_SECURE_PROFILE:-./secure}/board:/secure:ro
+
+  secure-metrics:
+    <<: *secure
+    command: ["serve", "metrics"]
+    environment:
+      <<: *secure-env
+      CROSSLLM_IDENTITY: metrics
+      CROSSLLM_OUT_DIR: /data/results/${CROSSLLM_RUN_ID:-paper}
+    volumes:
+      - results:/data/results
+      - ${CROSSLLM_SECURE_PROFILE:-./secure}/metrics:/secure:ro
+
+  secure-robot-1:
+    <<: *secure-robot
+    environment:
+      <<: *secure-robot-env
+      CROSSLLM_IDENTITY: r1
+      ROBOT_SLOT: "0"
+    volumes:
+      - checkpoints:/data/checkpoints
+      - ${CROSSLLM_SECURE_PROFILE:-./secure}/r1:/secure:ro
+
+  secure-robot-2:
+    <<: *secure-robot
+    environment:
+      <<: *secure-robot-env
+      CROSSLLM_IDENTITY: r2
+      ROBOT_SLOT: "1"
+    volumes:
+      - checkpoints:/data/checkpoints
+      - ${CROSSLLM_SECURE_PROFILE:-./secure}/r2:/secure:ro
+
+  secure-robot-3:
+    <<: *secure-robot
+    environment:
+      <<: *secure-robot-env
+      CROSSLLM_IDENTITY: r3
+      ROBOT_SLOT: "2"
+    volumes:
+      - checkpoints:/data/checkpoints
+      - ${CROSSLLM_SECURE_PROFILE:-./secure}/r3:/secure:ro
 
 volumes:
   checkpoints:

@@ -3,7 +3,8 @@
 1. the learner step, ours vs the torch reference vs Stable-Baselines3 (bench/learner.py);
 2. the wall time of one full in-process C4 run (K = 30, T_max = 1000, N = 3, stub LLM);
 3. that run distributed over Zenoh vs in-process, and a round boundary at 500 ms stub latency;
-4. the per-tick bus overhead (p50 / p90 of a Step -> ActionMsg round trip).
+4. the per-tick bus overhead (p50 / p90 of a Step -> ActionMsg round trip);
+5. the secure profile's cost: that round trip and a small distributed C4 run, TCP vs mTLS (bench/tls.py).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import statistics
 import time
 
-from bench import bus, distributed, learner
+from bench import bus, distributed, learner, tls
 from crossllm.shared.config import resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.writers import StubPolicyWriter
@@ -40,6 +41,7 @@ def main() -> None:
     c4_wall_time()
     distributed.main([])
     bus.main([])
+    tls.main([])
 
 
 if __name__ == "__main__":

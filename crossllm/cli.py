@@ -15,15 +15,17 @@ import click
 import orjson
 
 from crossllm.launcher import (
+    LAUNCHER_IDENTITY,
     LocalLlm,
     ResumeError,
     RunInterrupted,
     RunStopped,
+    SecureProfileError,
     launch_distributed,
     read_run_identity,
 )
 from crossllm.processes import SERVICE_MODULES, LaunchFailed
-from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, IDENTITY_ENV, SECURE_DIR_ENV
 from crossllm.services.llm_writers import roster_writer
 from crossllm.services.local_model import local_llm_available, local_llm_config_overrides
 from crossllm.services.run_dir import summary_document, write_run
@@ -42,6 +44,8 @@ from crossllm.shared.experiment import run_experiment
 from crossllm.shared.exports import render_json
 from crossllm.shared.metrics.tables import table_ii, table_iii, table_iv
 from crossllm.shared.robot.board import RoundSummary
+
+SECURE_ENDPOINT = "tls/127.0.0.1:7447"
 
 
 def _fail(message: str) -> NoReturn:
@@ -114,8 +118,14 @@ _set_option = click.option(
     help="N robots: starts at the paper's distance, models cycled.",
 )
 @click.option(
-    "--endpoint", default=DEFAULT_ENDPOINT, show_default=True, help="Zenoh router (started if none listens)."
-)
+    "--endpoint", default=None,
+    help=f"Zenoh router (started if none listens) [{DEFAULT_ENDPOINT}; with --secure {SECURE_ENDPOINT}].",
+)  # fmt: skip
+@click.option(
+    "--secure", "secure_dir", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="DIR",
+    help="Run under the secure profile in DIR (`crossllm secure init`): mTLS, a password per service, the"
+    " router's ACL; the endpoint is tls/.",
+)  # fmt: skip
 @click.option("--stub-faults", help="Stub LLM fault mix, e.g. 'garbage=0.1,python_dict=0.2' or 'all=0.05'.")
 @_file_option
 @_set_option
@@ -154,7 +164,8 @@ def run(
     run_id: str | None,
     in_process: bool,
     robots: int | None,
-    endpoint: str,
+    endpoint: str | None,
+    secure_dir: Path | None,
     stub_faults: str | None,
     config_file: Path | None,
     sets: tuple[str, ...],
@@ -169,9 +180,15 @@ def run(
 
     As services (the default) `crossllm run` supervises them: a crashed service is restarted (at
     most 5 times, with backoff); Ctrl-C stops the run at the next round commit (exit 3, resumable
-    with --resume), a second Ctrl-C (exit 130), SIGTERM (143) or SIGHUP (129) stop it at once."""
+    with --resume), a second Ctrl-C (exit 130), SIGTERM (143) or SIGHUP (129) stop it at once.
+
+    With --secure DIR every service connects over mutual TLS with its own certificate and password,
+    and the router's access control lets each publish and subscribe only what the topic map gives it."""
+    endpoint = endpoint or (SECURE_ENDPOINT if secure_dir else DEFAULT_ENDPOINT)
+    if secure_dir is not None and in_process:
+        _fail("--secure secures the services' Zenoh traffic; --in-process has none")
     if resume_dir is not None:
-        _resume(click.get_current_context(), resume_dir, endpoint, report, run_timeout)
+        _resume(click.get_current_context(), resume_dir, endpoint, report, run_timeout, secure_dir)
         return
     if replay_dir is not None:
         _replay(replay_dir, out)
@@ -209,7 +226,7 @@ def run(
             result = run_experiment(cfg, writer, rid, _progress_printer(cfg.config, cfg.rounds, quiet))
             summaries[cfg.config] = write_run(target, result)
         else:
-            summaries[cfg.config] = _launch(cfg, rid, target, endpoint, run_timeout, resume=False)
+            summaries[cfg.config] = _launch(cfg, rid, target, endpoint, run_timeout, False, secure_dir)
         s = summaries[cfg.config]
         click.echo(
             f"{cfg.config}: {s['successes']}/{s['records']} successes, median {s['median']}, "
@@ -223,22 +240,23 @@ def run(
 
 
 def _launch(
-    cfg: ExperimentConfig, run_id: str, target: Path, endpoint: str, run_timeout: float | None, resume: bool
-) -> dict[str, Any]:
+    cfg: ExperimentConfig, run_id: str, target: Path, endpoint: str, run_timeout: float | None, resume: bool,
+    secure_dir: Path | None = None,
+) -> dict[str, Any]:  # fmt: skip
     """One distributed run, its outcome turned into the command's exit code when it did not finish:
     1 failed, 2 nothing to resume, 3 stopped at a commit (resumable), 128 + signal interrupted."""
     try:
         return launch_distributed(
             cfg, run_id, target, endpoint, run_timeout,
             notify=lambda line: click.echo(f"crossllm: {line}", err=True),
-            resume=resume, handle_signals=True,
+            resume=resume, handle_signals=True, secure_dir=secure_dir,
         )  # fmt: skip
     except RunStopped:
         sys.exit(3)  # the launcher already said how to resume
     except RunInterrupted as exc:
         click.echo(f"crossllm: {cfg.config} {exc}", err=True)
         sys.exit(exc.exit_code)
-    except ResumeError as exc:
+    except (ResumeError, SecureProfileError) as exc:
         _fail(str(exc))
     except LaunchFailed as exc:
         click.echo(f"crossllm: {cfg.config} failed: {exc}", err=True)
@@ -252,8 +270,9 @@ _UNSET = (None, click.core.ParameterSource.DEFAULT)
 
 
 def _resume(
-    ctx: click.Context, run_dir: Path, endpoint: str, report: bool, run_timeout: float | None
-) -> None:
+    ctx: click.Context, run_dir: Path, endpoint: str, report: bool, run_timeout: float | None,
+    secure_dir: Path | None = None,
+) -> None:  # fmt: skip
     """`crossllm run --resume RUN_DIR`: the same run id, configuration and directory, services
     started again; the metrics store and the checkpoints carry the run on from its last commit."""
     flags = {param.name: param.opts[0] for param in ctx.command.params}
@@ -269,7 +288,7 @@ def _resume(
         _fail(str(exc))
     cfg = identity.config
     started = time.perf_counter()
-    summary = _launch(cfg, identity.run_id, run_dir, endpoint, run_timeout, resume=True)
+    summary = _launch(cfg, identity.run_id, run_dir, endpoint, run_timeout, True, secure_dir)
     click.echo(
         f"{cfg.config}: {summary['successes']}/{summary['records']} successes, median {summary['median']}, "
         f"{time.perf_counter() - started:.1f} s (resumed) -> {run_dir}",
@@ -479,15 +498,71 @@ def serve_cmd(role: str | None, args: tuple[str, ...]) -> None:
     os.execv(sys.executable, argv)  # the service replaces this process: signals and exit code are its own
 
 
+_secure_option = click.option(
+    "--secure", "secure_dir", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="DIR",
+    help=f"Connect as the secure profile's {LAUNCHER_IDENTITY!r} identity (a profile directory, or"
+    f" its {LAUNCHER_IDENTITY}/; else {SECURE_DIR_ENV} and {IDENTITY_ENV}, if set); --connect tls/HOST:PORT.",
+)  # fmt: skip
+
+
+def _as_launcher(secure_dir: Path | None) -> None:
+    """This process connects as the launcher identity (read-only watcher, world/stop querier)."""
+    if secure_dir is not None:
+        os.environ[SECURE_DIR_ENV] = str(secure_dir)
+        os.environ[IDENTITY_ENV] = LAUNCHER_IDENTITY
+
+
+@main.group("secure")
+def secure_group() -> None:
+    """The secure deployment profile: mutual TLS, a password per service, the router's ACL."""
+
+
+@secure_group.command("init")
+@click.argument("directory", type=click.Path(path_type=Path, file_okay=False))
+@click.option("--robots", type=click.IntRange(min=1, max=64), default=3, show_default=True,
+              help="Roster size N: identities r1..rN (robot rK pins slot K-1).")  # fmt: skip
+@click.option("--run-id", default=None, help="Scope the ACL to this run's keys [any run: crossllm/*/...].")
+@click.option("--days", type=click.IntRange(min=1), default=365, show_default=True,
+              help="Validity of the CA and the certificates.")  # fmt: skip
+@click.option("--listen", default="tls/127.0.0.1:7447", show_default=True,
+              help="The router's listen endpoint(s) in router/router.json5 (comma-separated).")  # fmt: skip
+@click.option("--force", is_flag=True, help="Replace a profile already in DIRECTORY.")
+def secure_init(
+    directory: Path, robots: int, run_id: str | None, days: int, listen: str, force: bool
+) -> None:
+    """Generate a secure profile into DIRECTORY (0700; every file 0600): a CA, the router's certificate
+    (SAN 127.0.0.1, localhost, router, zenoh), a client certificate, key and random password per
+    identity (world, board, metrics, launcher, r1..rN), the router's usrpwd dictionary and its
+    Zenoh configuration with access control derived from the topic map.
+
+    Run with it: `crossllm run --secure DIRECTORY`, or per service `CROSSLLM_SECURE_DIR=DIRECTORY
+    CROSSLLM_IDENTITY=world crossllm serve world --connect tls/127.0.0.1:7447` (the router:
+    `CROSSLLM_SECURE_DIR=DIRECTORY crossllm serve router --listen tls/127.0.0.1:7447`)."""
+    from crossllm.secure import SecureError, init_profile
+
+    try:
+        profile = init_profile(directory, robots, run_id, days, endpoints(listen), force)
+    except (SecureError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    names = ", ".join(i.name for i in profile.identities)
+    scope = f"run {run_id}" if run_id else "any run"
+    rules = len(profile.acl["rules"])
+    click.echo(f"secure profile for {scope} in {directory.resolve()}: identities {names}; "
+               f"{rules} ACL rules in {directory / 'router' / 'router.json5'}")  # fmt: skip
+
+
 @main.command("watch")
 @click.option(
     "--run-id", default=None, help="Only this run (default: every run on the network, until Ctrl-C)."
 )
 @connect_option
-def watch_cmd(run_id: str | None, connect: str) -> None:
+@_secure_option
+def watch_cmd(run_id: str | None, connect: str, secure_dir: Path | None) -> None:
     """Live per-robot progress of a run, from any machine that reaches the Zenoh router."""
     from crossllm.watch import run_watch
 
+    _as_launcher(secure_dir)
     sys.exit(run_watch(endpoints(connect), run_id, lambda line: click.echo(line)))
 
 
@@ -499,7 +574,8 @@ def watch_cmd(run_id: str | None, connect: str) -> None:
     help="How long to wait for the world's answer.",
 )  # fmt: skip
 @click.option("--reason", default="crossllm stop", show_default=True, help="Recorded by the world.")
-def stop_cmd(run_id: str, connect: str, timeout: float, reason: str) -> None:
+@_secure_option
+def stop_cmd(run_id: str, connect: str, timeout: float, reason: str, secure_dir: Path | None) -> None:
     """Ask a run's world to stop cleanly at the next round commit (resume it later with
     `crossllm run --resume RUN_DIR`). Exit 0 accepted, 1 refused or no answer, 2 bad run id."""
     from crossllm.contracts import keys
@@ -511,6 +587,7 @@ def stop_cmd(run_id: str, connect: str, timeout: float, reason: str) -> None:
     except ValueError as exc:
         _fail(str(exc))
         return
+    _as_launcher(secure_dir)
     reply = request_stop(endpoints(connect), run_id, f"crossllm-stop-{instance_name()}", reason, timeout)
     if reply is None:
         click.echo(f"crossllm: no world answered {key} within {timeout:g} s (via {connect})", err=True)

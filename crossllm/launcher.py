@@ -49,7 +49,14 @@ from crossllm.processes import (
     tail,
 )
 from crossllm.services.bus import BusError, query_typed
-from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, ZenohBus, router_reachable
+from crossllm.services.bus.zenoh_bus import (
+    DEFAULT_ENDPOINT,
+    IDENTITY_ENV,
+    SECURE_DIR_ENV,
+    Credentials,
+    ZenohBus,
+    router_reachable,
+)
 from crossllm.services.llm_client import MAX_DELAY_S
 from crossllm.services.local_model import LocalLlmUnavailable, wait_healthy
 from crossllm.services.run_dir import EXPORT_FILES, STORE_FILES, resolved_config_dict
@@ -121,21 +128,37 @@ class ServiceSpec:
 
 
 def topology(
-    cfg: ExperimentConfig, run_id: str, config_file: Path, out_dir: Path, endpoint: str, stub_url: str | None
-) -> list[ServiceSpec]:
-    """The services of one run, in start order (robots pin their slots here)."""
+    cfg: ExperimentConfig, run_id: str, config_file: Path, out_dir: Path, endpoint: str, stub_url: str | None,
+    secure_dir: Path | None = None,
+) -> list[ServiceSpec]:  # fmt: skip
+    """The services of one run, in start order (robots pin their slots here). With `secure_dir`
+    (a profile of `crossllm secure init`) each service is its own identity: world, board,
+    metrics, and every robot its robot id."""
     common = {"CROSSLLM_RUN_ID": run_id, "ZENOH_CONNECT": endpoint}
+
+    def who(identity: str) -> dict[str, str]:
+        return secure_env(secure_dir, identity) if secure_dir else {}
+
     specs = [
-        ServiceSpec("board", ["board"], dict(common)),
-        ServiceSpec("metrics", ["metrics"], {**common, "CROSSLLM_OUT_DIR": str(out_dir)}),
-        ServiceSpec("world", ["world"], {**common, "CROSSLLM_CONFIG_FILE": str(config_file)}),
+        ServiceSpec("board", ["board"], {**common, **who("board")}),
+        ServiceSpec("metrics", ["metrics"], {**common, "CROSSLLM_OUT_DIR": str(out_dir), **who("metrics")}),
+        ServiceSpec("world", ["world"], {**common, "CROSSLLM_CONFIG_FILE": str(config_file), **who("world")}),
     ]
     for i, slot in enumerate(cfg.robots):
         env = {**common, "ROBOT_SLOT": str(i), "CHECKPOINT_DIR": str(out_dir / "checkpoints")}
         if stub_url:
             env["LLM_STUB_URL"] = stub_url
-        specs.append(ServiceSpec(f"robot-{slot.robot_id}", ["robot"], env))
+        specs.append(ServiceSpec(f"robot-{slot.robot_id}", ["robot"], {**env, **who(slot.robot_id)}))
     return specs
+
+
+def secure_env(secure_dir: Path, identity: str) -> dict[str, str]:
+    """The environment that makes a service `identity` of the secure profile in `secure_dir`."""
+    return {SECURE_DIR_ENV: str(secure_dir.resolve()), IDENTITY_ENV: identity}
+
+
+LAUNCHER_IDENTITY = "launcher"
+"""The launcher's (and `crossllm watch` / `crossllm stop`'s) identity in a secure profile."""
 
 
 # -- the deadline ----------------------------------------------------------------------------
@@ -180,9 +203,12 @@ class Launcher:
         policy: RestartPolicy = ON_FAILURE_5,
         run_id: str | None = None,
         append_logs: bool = False,
+        secure_dir: Path | None = None,
     ) -> None:
         self.out_dir = out_dir
         self.endpoint = endpoint
+        self.secure_dir = secure_dir
+        self.credentials = Credentials.load(secure_dir, LAUNCHER_IDENTITY) if secure_dir else None
         self.notify = notify
         self.run_id = run_id
         self.append_logs = append_logs
@@ -206,8 +232,9 @@ class Launcher:
     def ensure_router(self) -> None:
         """Start a router unless one listens (a router found is shared and left alone; one
         started here is supervised and dies with the launcher); the services retry until it is up."""
-        if not router_reachable(self.endpoint):
-            self.start("router", ["router", "--listen", self.endpoint], {})
+        if not router_reachable(self.endpoint, self.credentials):
+            env = {SECURE_DIR_ENV: str(self.secure_dir.resolve())} if self.secure_dir else {}
+            self.start("router", ["router", "--listen", self.endpoint], env)
 
     def start_stub(self, seed: int, faults: str, latency_ms: float) -> str:
         """Start the HTTP stub LLM; robots only call it after everyone joined (and retry)."""
@@ -313,7 +340,8 @@ class Launcher:
             out: int | None = sys.stderr.fileno()  # its answer beside the launcher's own lines
         except (AttributeError, OSError, ValueError):  # stderr replaced by something without a file
             out = None
-        self._helpers.append(spawn(argv, {**os.environ, "PYTHONUNBUFFERED": "1"}, out))
+        who = secure_env(self.secure_dir, LAUNCHER_IDENTITY) if self.secure_dir else {}
+        self._helpers.append(spawn(argv, {**os.environ, **who, "PYTHONUNBUFFERED": "1"}, out))
 
     def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
         self.supervisor.stop_all(grace_s)
@@ -426,8 +454,9 @@ def clear_previous_run(out_dir: Path) -> list[str]:
 
 # -- stopping a run from outside -------------------------------------------------------------
 async def ask_world_to_stop(
-    endpoints: Sequence[str], run_id: str, requester: str, reason: str, timeout_s: float
-) -> m.StopReply | None:
+    endpoints: Sequence[str], run_id: str, requester: str, reason: str, timeout_s: float,
+    secure: Credentials | None = None,
+) -> m.StopReply | None:  # fmt: skip
     """Send StopRequest on `keys.world_stop(run_id)` until the world answers (an accepting reply
     preferred) or `timeout_s` passes (None: no world answered)."""
     loop = asyncio.get_running_loop()
@@ -435,7 +464,7 @@ async def ask_world_to_stop(
     key = keys.world_stop(run_id)
     request = m.StopRequest(requester=requester, reason=reason)
     try:
-        bus = await ZenohBus.connect(endpoints, wait_s=timeout_s)
+        bus = await ZenohBus.connect(endpoints, wait_s=timeout_s, secure=secure)
     except BusError:
         return None
     try:
@@ -460,7 +489,8 @@ def request_stop(
 def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoint: str = DEFAULT_ENDPOINT,
                        timeout_s: float | None = None, notify: Callable[[str], None] = lambda _: None,
                        *, resume: bool = False, handle_signals: bool = False,
-                       policy: RestartPolicy = ON_FAILURE_5) -> dict[str, Any]:  # fmt: skip
+                       policy: RestartPolicy = ON_FAILURE_5, secure_dir: Path | None = None,
+                       ) -> dict[str, Any]:  # fmt: skip
     """Run one configuration as supervised processes; returns the summary the metrics service wrote.
 
     A run directory belongs to one run: a fresh run replaces an earlier run's outputs in `out_dir`
@@ -468,7 +498,13 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
     run.json goes on (same run id, same configuration). `timeout_s` defaults to
     `run_deadline_s(cfg)`. With `handle_signals` (the CLI, main thread) SIGINT asks the world to
     stop at the next commit and SIGTERM, SIGHUP or a second SIGINT raise RunInterrupted. A world
-    that stopped on request (exit 3) raises RunStopped; any failure raises LaunchFailed."""
+    that stopped on request (exit 3) raises RunStopped; any failure raises LaunchFailed.
+
+    With `secure_dir` (`crossllm secure init`) the router is the profile's (mTLS, usrpwd, ACL), the
+    endpoint must be tls/, and every service runs as its own identity (SecureProfileError when the
+    profile does not fit the run: another run id, a robot without an identity)."""
+    if secure_dir is not None:
+        check_secure(secure_dir, cfg, run_id, endpoint)
     if resume:
         previous = read_run_identity(out_dir)
         if previous.run_id != run_id:
@@ -485,7 +521,8 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
             notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
         identity = RunIdentity(run_id, cfg, _now())
     write_run_identity(out_dir, identity)
-    launcher = Launcher(out_dir, endpoint, notify, policy, run_id=run_id, append_logs=resume)
+    launcher = Launcher(out_dir, endpoint, notify, policy, run_id=run_id, append_logs=resume,
+                        secure_dir=secure_dir)  # fmt: skip
     config_file = out_dir / "logs" / "world-config.json"
     config_file.parent.mkdir(parents=True, exist_ok=True)
     config_file.write_text(json.dumps(resolved_config_dict(cfg)), encoding="utf-8")
@@ -496,7 +533,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
             stub_url = None
             if cfg.llm.backend == "stub":
                 stub_url = launcher.start_stub(cfg.seed, cfg.llm.stub_faults, cfg.llm.stub_latency_ms)
-            for spec in topology(cfg, run_id, config_file, out_dir, endpoint, stub_url):
+            for spec in topology(cfg, run_id, config_file, out_dir, endpoint, stub_url, secure_dir):
                 launcher.start(spec.name, spec.args, spec.env)
             code = launcher.run(deadline)
         finally:
@@ -512,6 +549,23 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
         where = out_dir / "summary.json"
         raise LaunchFailed(f"the run finished but {where} is missing or incomplete: {exc}") from exc
     return summary
+
+
+class SecureProfileError(ValueError):
+    """`--secure DIR` does not fit the run (a usage error: exit 2)."""
+
+
+def check_secure(secure_dir: Path, cfg: ExperimentConfig, run_id: str, endpoint: str) -> None:
+    """The profile in `secure_dir` serves this run: its scope, an identity per robot at its slot,
+    a tls/ endpoint."""
+    from crossllm.secure import SecureError, check_profile
+
+    if not endpoint.startswith("tls/"):
+        raise SecureProfileError(f"--secure needs a tls/ endpoint (e.g. tls/127.0.0.1:7447), not {endpoint}")
+    try:
+        check_profile(secure_dir, run_id, [slot.robot_id for slot in cfg.robots])
+    except SecureError as exc:
+        raise SecureProfileError(str(exc)) from exc
 
 
 class LocalLlm:

@@ -24,7 +24,7 @@ import click
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.services.bus import Bus, BusError, Rejections, query_until
-from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, ZenohBus
+from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
 from crossllm.shared.config import (
     ConfigError,
     ExperimentConfig,
@@ -310,6 +310,9 @@ def run_main(main: Callable[[], Awaitable[int]]) -> int:
 def _run_plain(main: Callable[[], Awaitable[int]]) -> int:
     try:
         return asyncio.run(main())  # type: ignore[arg-type]
+    except SecureConfigError as exc:  # a settings error: restarting it would not help
+        log.error("%s", exc)
+        return EXIT_USAGE
     except BusError as exc:
         log.error("%s", exc)
         return EXIT_FAILED

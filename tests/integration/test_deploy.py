@@ -46,9 +46,15 @@ def _compose() -> dict[str, Any]:
     return doc
 
 
+SECURE_PROFILE = "secure"
+"""Compose profile of the secure deployment (its own router and identities): it mirrors the launcher's
+`--secure` topology, not the plain one; tests/integration/test_secure.py checks it."""
+
+
 def _services() -> dict[str, dict[str, Any]]:
+    """The plain profile's services (and the optional ones), without the secure profile's."""
     services: dict[str, dict[str, Any]] = _compose()["services"]
-    return services
+    return {name: s for name, s in services.items() if SECURE_PROFILE not in s.get("profiles", [])}
 
 
 def _paper_topology(tmp: Path) -> list[ServiceSpec]:
