@@ -528,7 +528,16 @@ def problems_text(report: Report, limit: int = 20) -> str:
 # -- the campaign -------------------------------------------------------------------------------
 def run_campaign(campaign: Campaign, out: Path, emit: Callable[[str], None] = lambda _: None) -> Report:
     """Experiments against one hostile server until it injected `campaign.faults` faults."""
-    logging.getLogger("crossllm.services.llm_client").setLevel(logging.ERROR)  # thousands of warnings
+    client_log = logging.getLogger("crossllm.services.llm_client")
+    level = client_log.level
+    client_log.setLevel(logging.ERROR)  # thousands of warnings; restored after (a caller's logs)
+    try:
+        return _run_campaign(campaign, out, emit)
+    finally:
+        client_log.setLevel(level)
+
+
+def _run_campaign(campaign: Campaign, out: Path, emit: Callable[[str], None]) -> Report:
     out.mkdir(parents=True, exist_ok=True)
     outcomes: list[ExperimentOutcome] = []
     start = time.monotonic()
