@@ -61,6 +61,7 @@ class WorldTimeouts:
     exports_s: float = 120.0  # metrics to write the exports after the last commit
     resend_s: float = 2.0  # re-send an unanswered Step
     retrigger_s: float = 5.0  # repeat a BoundaryStart while policies are missing
+    claim_s: float = 30.0  # a granted slot whose robot shows no liveliness token by then is free again
 
 
 @dataclass
@@ -85,6 +86,7 @@ class WorldService:
         if not self.config_doc:  # what robots, board and metrics resolve their configuration from
             self.config_doc = resolved_config_dict(self.cfg)
         self.claims: dict[str, int] = {}  # instance id -> slot
+        self._claimed_at: dict[str, float] = {}
         self.instance_of: dict[str, str] = {}  # robot id -> the instance that holds its slot
         self._announced: set[str] = set()  # instances whose RobotJoined this world handled
         self.rejections = self.bus.stats.rejections
@@ -122,9 +124,16 @@ class WorldService:
             slot = self.claims[iid]
             return m.SlotAssignment(instance_id=iid, granted=True, slot=slot, robot_id=self.order[slot],
                                     restore=self._restore_msg())  # fmt: skip
-        taken = set(self.claims.values()) | {
-            i for i, rid in enumerate(self.order) if keys.alive(self.run_id, "robot", rid) in self.alive
-        }  # a live robot holds its slot even when this world did not grant it (a world restart)
+        now = self._now()
+        live = {i for i, rid in enumerate(self.order) if keys.alive(self.run_id, "robot", rid) in self.alive}
+        # a claim whose robot never came up (no liveliness token within claim_s) holds nothing:
+        # a client that claims and never runs cannot keep a restarting robot out of its slot
+        self.claims = {
+            i: slot for i, slot in self.claims.items()
+            if slot in live or now - self._claimed_at.get(i, now) < self.timeouts.claim_s
+        }  # fmt: skip
+        taken = set(self.claims.values()) | live  # a live robot holds its slot even when this
+        # world did not grant it (a world restart)
         if request.slot is not None:
             if not 0 <= request.slot < len(self.order):
                 return m.SlotAssignment(
@@ -143,6 +152,7 @@ class WorldService:
                 return m.SlotAssignment(instance_id=iid, granted=False, reason="every roster slot is taken")
             slot = free[0]
         self.claims[iid] = slot
+        self._claimed_at[iid] = self._now()
         self.instance_of[self.order[slot]] = iid
         log.info("slot %d (%s) claimed by %s", slot, self.order[slot], iid)
         return m.SlotAssignment(instance_id=iid, granted=True, slot=slot, robot_id=self.order[slot],

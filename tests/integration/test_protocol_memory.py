@@ -248,3 +248,31 @@ def test_a_forged_restore_just_before_a_world_restart_does_not_stop_the_rollback
     h = run_scenario(tmp_path, body)
     assert_same_exports(h.out_dir, reference)
     assert rejected(h)[("world/restore", "unverified")] == 3  # no world answered: each robot kept its state
+
+
+def test_a_slot_claimed_by_a_client_that_never_runs_is_free_again(tmp_path: Path, reference: Path) -> None:  # noqa: F811
+    """While r2 restarts, another client claims its slot and never comes up: the claim lapses
+    after `claim_s` without a liveliness token, and the restarted r2 gets its slot back."""
+
+    async def body(h: Harness) -> None:
+        status = h.spy(keys.world_status(RUN))
+        h.start_metrics()
+        h.start_board()
+        h.start_world(claim_s=2.0)
+        for slot in range(3):
+            await h.start_robot(slot)
+        await until(status, running(2))
+        await h.kill("r2")
+        squatter = h.bus()
+        while True:  # the slot is free once the world saw r2's token go
+            replies = await squatter.query(keys.world_claim(RUN), m.SlotClaim(instance_id="squatter", slot=1))
+            if replies and isinstance(replies[0], m.SlotAssignment) and replies[0].granted:
+                break
+            await asyncio.sleep(0.01)
+        started = asyncio.get_running_loop().time()
+        await h.start_robot(1)  # refused while the squatter's claim holds, then granted
+        assert asyncio.get_running_loop().time() - started >= 1.0
+        assert await h.finish() == "done"
+
+    h = run_scenario(tmp_path, body)
+    assert_same_exports(h.out_dir, reference)
