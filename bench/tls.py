@@ -24,7 +24,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from bench.bus import echo, pct, ping
+from bench.bus import pct, ping
 from bench.distributed import _world_log_times
 from crossllm.launcher import free_port, launch_distributed
 from crossllm.processes import Router, service_command, spawn, stop_processes
@@ -70,21 +70,14 @@ async def round_trips(endpoint: str, n: int, profile: Profile | None) -> list[fl
     creds = Credentials.load(profile.directory, "world") if profile else None
     bus = await ZenohBus.connect([endpoint], secure=creds) if creds else await ZenohBus.connect([endpoint])
     env = {**os.environ, **_identity_env(profile, "r1")}
-    argv = [sys.executable, "-m", "bench.tls", "--echo", endpoint, "--n", str(n)]
+    # bench/bus.py's echo robot; its bus takes the identity from the environment
+    argv = [sys.executable, "-m", "bench.bus", "--echo", endpoint, "--n", str(n)]
     child = subprocess.Popen(argv, env=env)
     try:
         await asyncio.sleep(1.0)
         return await ping(bus, n)
     finally:
         child.wait(60)
-        await bus.close()
-
-
-async def _echo_process(endpoint: str, n: int) -> None:
-    bus = await ZenohBus.connect([endpoint])  # its identity, if any, from the environment
-    try:
-        await echo(bus, n)
-    finally:
         await bus.close()
 
 
@@ -123,11 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--reps", type=int, default=5, help="alternating round-trip repetitions")
     parser.add_argument("--runs", type=int, default=2, help="alternating C4 runs")
     parser.add_argument("--rounds", type=int, default=3, help="K of the C4 run")
-    parser.add_argument("--echo", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.echo:
-        asyncio.run(_echo_process(args.echo, args.n))
-        return
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         profile = init_profile(Path(tmp) / "profile", robots=3)  # any run: bench-bus and bench-tls

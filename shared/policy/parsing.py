@@ -53,10 +53,11 @@ def _load(candidate: str) -> dict[str, Any] | None:
     return None
 
 
-def _span_end(text: str, open_at: int) -> int:
-    """Index of the `}` closing the `{` at open_at (braces inside strings skipped), or -1."""
-    depth, quote, escaped = 0, "", False
-    for i in range(open_at, len(text)):
+def _outside_strings(text: str, start: int = 0) -> Iterator[tuple[int, str]]:
+    """(index, character) of `text` from `start` that lie outside '...' and "..." literals
+    (backslash escapes honoured; the quotes themselves are not yielded)."""
+    quote, escaped = "", False
+    for i in range(start, len(text)):
         ch = text[i]
         if quote:
             if escaped:
@@ -67,7 +68,15 @@ def _span_end(text: str, open_at: int) -> int:
                 quote = ""
         elif ch in "\"'":
             quote = ch
-        elif ch == "{":
+        else:
+            yield i, ch
+
+
+def _span_end(text: str, open_at: int) -> int:
+    """Index of the `}` closing the `{` at open_at (braces inside strings skipped), or -1."""
+    depth = 0
+    for i, ch in _outside_strings(text, open_at):
+        if ch == "{":
             depth += 1
         elif ch == "}":
             depth -= 1
@@ -137,18 +146,8 @@ MAX_NESTING_SHOWN = 100
 def _nesting_depth(text: str) -> int:
     """Deepest bracket nesting outside string literals (an iterative scan: no recursion)."""
     depth = deepest = 0
-    quote, escaped = "", False
-    for ch in text:
-        if quote:
-            if escaped:
-                escaped = False
-            elif ch == "\\":
-                escaped = True
-            elif ch == quote:
-                quote = ""
-        elif ch in "\"'":
-            quote = ch
-        elif ch in "[{(":
+    for _, ch in _outside_strings(text):
+        if ch in "[{(":
             depth += 1
             deepest = max(deepest, depth)
         elif ch in "]})":

@@ -46,6 +46,7 @@ from crossllm.shared.policy.schema import Action
 from crossllm.shared.robot.agent import start_pose
 from crossllm.shared.wire import observation_msg, policy_of, transition_msg
 from crossllm.shared.world.rollout import Rollout
+from tests.helpers import queued
 
 RUN = "fuzz"
 EXPORTS = ("records.csv", "ticks.csv")
@@ -301,20 +302,10 @@ class RobotRig:
         return self.loop.run_until_complete(coro)
 
     def drain(self) -> list[m.Message]:
-        out = []
-        while not self.actions.queue.empty():
-            sample = self.actions.queue.get_nowait()
-            assert sample is not None
-            out.append(sample.message)
-        return out
+        return queued(self.actions)
 
     def drain_others(self) -> list[m.Message]:
-        out = []
-        while not self.others.queue.empty():
-            sample = self.others.queue.get_nowait()
-            assert sample is not None
-            out.append(sample.message)
-        return out
+        return queued(self.others)
 
 
 @pytest.fixture(scope="module")
