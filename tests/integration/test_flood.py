@@ -52,7 +52,11 @@ def _flooder(run_id: str, router: str, out: Path) -> subprocess.Popen[str]:
 def test_a_flooded_distributed_run_ends_with_the_undisturbed_exports(
     tmp_path: Path, zenoh_router: str, unique_run_id: RunIds
 ) -> None:
-    cfg = resolve_config("C4", overrides=[("rounds", 6), ("max_ticks", 300), ("seed", 3)])  # long enough
+    # The run must outlast the flood (~9 s of sending from round 1 on, CPU-bound): each boundary's
+    # stub reply takes 1.5 s (wall time that no CPU load shortens), about 10 s over 7 boundaries.
+    # The latency shows only in llm_calls.csv, not in the records and ticks compared below.
+    overrides = [("rounds", 6), ("max_ticks", 300), ("seed", 3), ("llm.stub_latency_ms", 1500.0)]
+    cfg = resolve_config("C4", overrides=overrides)
     calm_id = unique_run_id("calm")
     started = time.monotonic()
     launch_distributed(cfg, calm_id, tmp_path / "calm", zenoh_router, timeout_s=300)
