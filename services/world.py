@@ -147,10 +147,12 @@ class WorldService:
                 )
             slot = request.slot
         else:
+            # an unpinned robot takes the highest free slot: pinned robots hold the low slots
+            # (compose's robot-1..3 pin 0..2), so scaled robots racing them never take theirs
             free = [i for i in range(len(self.order)) if i not in taken]
             if not free:
                 return m.SlotAssignment(instance_id=iid, granted=False, reason="every roster slot is taken")
-            slot = free[0]
+            slot = free[-1]
         self.claims[iid] = slot
         self._claimed_at[iid] = self._now()
         self.instance_of[self.order[slot]] = iid

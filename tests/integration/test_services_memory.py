@@ -21,7 +21,7 @@ from crossllm.services.metrics import MetricsService
 from crossllm.services.robot import RobotService
 from crossllm.services.run_dir import EXPORT_FILES, write_run
 from crossllm.services.world import RunFailed, WorldService
-from crossllm.shared.config import ExperimentConfig, resolve_config
+from crossllm.shared.config import ExperimentConfig, generated_roster, resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.stub import StubFaults
 from crossllm.shared.llm.writers import StubPolicyWriter
@@ -126,11 +126,11 @@ def test_slot_claims_pinned_free_and_refused() -> None:
         out = []
         for claim in (
             m.SlotClaim(instance_id="a", slot=2),
-            m.SlotClaim(instance_id="b"),
+            m.SlotClaim(instance_id="b"),  # unpinned: the highest free slot, 1
             m.SlotClaim(instance_id="a", slot=2),  # a retry gets the same slot
-            m.SlotClaim(instance_id="c", slot=0),  # taken by b
+            m.SlotClaim(instance_id="c", slot=1),  # taken by b
             m.SlotClaim(instance_id="d", slot=7),
-            m.SlotClaim(instance_id="e"),
+            m.SlotClaim(instance_id="e"),  # the last free slot, 0
             m.SlotClaim(instance_id="f"),
         ):
             reply = await world._on_claim("k", claim)
@@ -139,11 +139,43 @@ def test_slot_claims_pinned_free_and_refused() -> None:
         return out
 
     a, b, again, taken, outside, e, full = asyncio.run(scenario())
-    assert (a.slot, a.robot_id, b.slot, again.slot) == (2, "r3", 0, 2)
-    assert not taken.granted and "taken" in taken.reason
-    assert not outside.granted and "outside the roster" in outside.reason
-    assert e.granted and e.slot == 1
+    assert (a.slot, a.robot_id, b.slot, b.robot_id, again.slot) == (2, "r3", 1, "r2", 2)
+    assert not taken.granted and "slot 1 is taken" in taken.reason
+    assert not outside.granted and "outside the roster 0..2" in outside.reason
+    assert e.granted and (e.slot, e.robot_id) == (0, "r1")
     assert not full.granted and "every roster slot is taken" in full.reason
+
+
+@pytest.mark.parametrize(
+    "order",
+    [
+        ["s1", "s2", 0, 1, 2],  # the scaled robots come up first (compose's race)
+        [0, "s1", 1, "s2", 2],
+        [2, 1, 0, "s2", "s1"],
+    ],
+)
+def test_scaled_robots_never_take_a_pinned_slot(order: list[object]) -> None:
+    """compose --scale: robot-1..3 pin slots 0..2 and two scaled robots claim any slot of a roster
+    of 5; in whatever order they come, every claim is granted and the scaled ones get 4 and 3."""
+    roster = [slot.model_dump(mode="json") for slot in generated_roster(5)]
+    cfg = resolve_config("C4", overrides=[("roster", roster)])
+
+    async def scenario() -> dict[object, m.SlotAssignment]:
+        world = WorldService(MemoryBus(MemoryHub()), cfg, "scale")
+        replies = {}
+        for who in order:
+            claim = m.SlotClaim(instance_id=f"i-{who}", slot=who if isinstance(who, int) else None)
+            reply = await world._on_claim("k", claim)
+            assert isinstance(reply, m.SlotAssignment)
+            replies[who] = reply
+        return replies
+
+    replies = asyncio.run(scenario())
+    assert all(r.granted for r in replies.values()), {w: r.reason for w, r in replies.items()}
+    assert [replies[p].slot for p in (0, 1, 2)] == [0, 1, 2]
+    first, second = (w for w in order if isinstance(w, str))
+    assert (replies[first].slot, replies[second].slot) == (4, 3)
+    assert replies[first].robot_id == "r5"
 
 
 def _http_writer(**settings: object):  # type: ignore[no-untyped-def]
