@@ -25,6 +25,7 @@ from crossllm.launcher import (
     read_run_identity,
 )
 from crossllm.processes import SERVICE_MODULES, LaunchFailed
+from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, IDENTITY_ENV, SECURE_DIR_ENV
 from crossllm.services.llm_writers import roster_writer
 from crossllm.services.local_model import local_llm_available, local_llm_config_overrides
@@ -43,7 +44,6 @@ from crossllm.shared.config import (
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.exports import render_json
 from crossllm.shared.metrics.tables import table_ii, table_iii, table_iv
-from crossllm.shared.robot.board import RoundSummary
 
 SECURE_ENDPOINT = "tls/127.0.0.1:7447"
 
@@ -70,14 +70,10 @@ def build_configs(
     return [resolve_config(name, file_values, overrides, where=where) for name in names]
 
 
-def _progress_printer(name: str, rounds: int, quiet: bool) -> Any:
-    def report(k: int, summaries: Sequence[RoundSummary]) -> None:
-        if quiet:
-            return
-        parts = [f"{s.robot_id} {'ok' if s.success else 'TO'} {s.finish_tick:>4}" for s in summaries]
-        click.echo(f"  {name} round {k:>3}/{rounds}: " + "  ".join(parts), err=True)
-
-    return report
+def _display(cfg: ExperimentConfig, quiet: bool) -> ProgressDisplay:
+    """One configuration's live progress: a bar on a terminal, a line per round elsewhere."""
+    progress = RunProgress(cfg.config, cfg.rounds, [slot.robot_id for slot in cfg.robots])
+    return ProgressDisplay(progress, choose_mode(quiet))
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -129,7 +125,11 @@ _set_option = click.option(
 @click.option("--stub-faults", help="Stub LLM fault mix, e.g. 'garbage=0.1,python_dict=0.2' or 'all=0.05'.")
 @_file_option
 @_set_option
-@click.option("--quiet", "-q", is_flag=True, help="No per-round progress lines.")
+@click.option(
+    "--quiet", "-q", is_flag=True,
+    help="No live progress (a bar per configuration on a terminal: round k/K, pending LLM calls,"
+    " elapsed, ETA; one line per round elsewhere).",
+)  # fmt: skip
 @click.option(
     "--llm",
     "llm",
@@ -188,7 +188,7 @@ def run(
     if secure_dir is not None and in_process:
         _fail("--secure secures the services' Zenoh traffic; --in-process has none")
     if resume_dir is not None:
-        _resume(click.get_current_context(), resume_dir, endpoint, report, run_timeout, secure_dir)
+        _resume(click.get_current_context(), resume_dir, endpoint, report, run_timeout, secure_dir, quiet)
         return
     if replay_dir is not None:
         _replay(replay_dir, out)
@@ -222,11 +222,16 @@ def run(
         rid = f"{base_id}-{cfg.config}" if several else base_id
         target = out_dir / cfg.config if several else out_dir
         started = time.perf_counter()
-        if in_process:
-            result = run_experiment(cfg, writer, rid, _progress_printer(cfg.config, cfg.rounds, quiet))
-            summaries[cfg.config] = write_run(target, result)
-        else:
-            summaries[cfg.config] = _launch(cfg, rid, target, endpoint, run_timeout, False, secure_dir)
+        display = _display(cfg, quiet)
+        try:
+            if in_process:
+                result = run_experiment(cfg, writer, rid, display.on_round)
+                summaries[cfg.config] = write_run(target, result)
+            else:
+                summaries[cfg.config] = _launch(cfg, rid, target, endpoint, run_timeout, False, secure_dir,
+                                                display)  # fmt: skip
+        finally:
+            display.close()
         s = summaries[cfg.config]
         click.echo(
             f"{cfg.config}: {s['successes']}/{s['records']} successes, median {s['median']}, "
@@ -241,15 +246,21 @@ def run(
 
 def _launch(
     cfg: ExperimentConfig, run_id: str, target: Path, endpoint: str, run_timeout: float | None, resume: bool,
-    secure_dir: Path | None = None,
+    secure_dir: Path | None = None, display: ProgressDisplay | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """One distributed run, its outcome turned into the command's exit code when it did not finish:
     1 failed, 2 nothing to resume, 3 stopped at a commit (resumable), 128 + signal interrupted."""
+
+    def notify(line: str) -> None:
+        if display is not None:
+            display.write(f"crossllm: {line}")
+        else:
+            click.echo(f"crossllm: {line}", err=True)
+
     try:
         return launch_distributed(
-            cfg, run_id, target, endpoint, run_timeout,
-            notify=lambda line: click.echo(f"crossllm: {line}", err=True),
-            resume=resume, handle_signals=True, secure_dir=secure_dir,
+            cfg, run_id, target, endpoint, run_timeout, notify=notify,
+            resume=resume, handle_signals=True, secure_dir=secure_dir, progress=display,
         )  # fmt: skip
     except RunStopped:
         sys.exit(3)  # the launcher already said how to resume
@@ -271,7 +282,7 @@ _UNSET = (None, click.core.ParameterSource.DEFAULT)
 
 def _resume(
     ctx: click.Context, run_dir: Path, endpoint: str, report: bool, run_timeout: float | None,
-    secure_dir: Path | None = None,
+    secure_dir: Path | None = None, quiet: bool = False,
 ) -> None:  # fmt: skip
     """`crossllm run --resume RUN_DIR`: the same run id, configuration and directory, services
     started again; the metrics store and the checkpoints carry the run on from its last commit."""
@@ -288,7 +299,11 @@ def _resume(
         _fail(str(exc))
     cfg = identity.config
     started = time.perf_counter()
-    summary = _launch(cfg, identity.run_id, run_dir, endpoint, run_timeout, True, secure_dir)
+    display = _display(cfg, quiet)
+    try:
+        summary = _launch(cfg, identity.run_id, run_dir, endpoint, run_timeout, True, secure_dir, display)
+    finally:
+        display.close()
     click.echo(
         f"{cfg.config}: {summary['successes']}/{summary['records']} successes, median {summary['median']}, "
         f"{time.perf_counter() - started:.1f} s (resumed) -> {run_dir}",

@@ -48,6 +48,7 @@ from crossllm.processes import (
     stop_processes,
     tail,
 )
+from crossllm.progress import ProgressDisplay, RunFollower
 from crossllm.services.bus import BusError, query_typed
 from crossllm.services.bus.zenoh_bus import (
     DEFAULT_ENDPOINT,
@@ -490,6 +491,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                        timeout_s: float | None = None, notify: Callable[[str], None] = lambda _: None,
                        *, resume: bool = False, handle_signals: bool = False,
                        policy: RestartPolicy = ON_FAILURE_5, secure_dir: Path | None = None,
+                       progress: ProgressDisplay | None = None,
                        ) -> dict[str, Any]:  # fmt: skip
     """Run one configuration as supervised processes; returns the summary the metrics service wrote.
 
@@ -502,7 +504,9 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
 
     With `secure_dir` (`crossllm secure init`) the router is the profile's (mTLS, usrpwd, ACL), the
     endpoint must be tls/, and every service runs as its own identity (SecureProfileError when the
-    profile does not fit the run: another run id, a robot without an identity)."""
+    profile does not fit the run: another run id, a robot without an identity).
+
+    With `progress` the run's Zenoh traffic feeds that display live (a bar, or a line per round)."""
     if secure_dir is not None:
         check_secure(secure_dir, cfg, run_id, endpoint)
     if resume:
@@ -535,7 +539,13 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                 stub_url = launcher.start_stub(cfg.seed, cfg.llm.stub_faults, cfg.llm.stub_latency_ms)
             for spec in topology(cfg, run_id, config_file, out_dir, endpoint, stub_url, secure_dir):
                 launcher.start(spec.name, spec.args, spec.env)
-            code = launcher.run(deadline)
+            following = (
+                RunFollower(endpoint, run_id, progress.progress, progress, launcher.credentials)
+                if progress is not None and progress.mode != "quiet"
+                else contextlib.nullcontext()
+            )
+            with following:
+                code = launcher.run(deadline)
         finally:
             launcher.stop_all()
     if code == EXIT_STOPPED:

@@ -1,0 +1,337 @@
+"""Progress of a long run, as `crossllm run` shows it (issue #10, item 5).
+
+`RunProgress` is the state, fed by events (the world's status, boundary starts, each robot's
+PolicyReady, round ends) and read by a display:
+
+- on a terminal a live tqdm bar per configuration: rounds done of K, the phase ("round 3/30",
+  "boundary 4: 2 LLM calls pending"), elapsed and ETA;
+- elsewhere (a log file, CI) one plain line per round, with elapsed and ETA;
+- nothing with `--quiet`.
+
+A distributed run feeds it from Zenoh (`RunFollower`, a thread with its own asyncio loop and
+session, subscribed to the run's world/status, world/boundary, world/round_end and robot/*/policy);
+an in-process run from `run_experiment`'s per-round callback. The display never decides anything
+about the run: a follower that cannot connect leaves the bar at its last state, and the launcher
+carries on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import logging
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import IO, Any, Literal
+
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
+
+log = logging.getLogger("crossllm.progress")
+
+Mode = Literal["bar", "lines", "quiet"]
+
+
+def choose_mode(quiet: bool, stream: IO[str] | None = None) -> Mode:
+    """quiet wins; a terminal gets the bar; anything else one line per round."""
+    if quiet:
+        return "quiet"
+    stream = stream if stream is not None else sys.stderr
+    isatty = getattr(stream, "isatty", None)
+    return "bar" if callable(isatty) and isatty() else "lines"
+
+
+def format_duration(seconds: float | None) -> str:
+    """`42 s`, `3m07s`, `1h02m`; `?` while unknown."""
+    if seconds is None or seconds != seconds or seconds < 0:
+        return "?"
+    s = round(seconds)
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{(s % 3600) // 60:02d}m"
+
+
+@dataclass
+class Outcome:
+    robot_id: str
+    success: bool
+    finish_tick: int
+
+
+@dataclass
+class RunProgress:
+    """One configuration's progress: K rounds of N robots."""
+
+    name: str
+    rounds: int
+    robots: Sequence[str]
+    clock: Callable[[], float] = time.monotonic
+    phase: str = "starting"
+    round: int = 0
+    rounds_done: int = 0
+    boundary_round: int | None = None
+    pending: set[str] = field(default_factory=set)
+    started: float | None = None
+    last_outcomes: list[Outcome] = field(default_factory=list)
+    counted_from: int | None = None
+    """The round before the first round end seen (0 in a fresh run, k - 1 when resumed at k): the
+    ETA's pace counts only the rounds this process watched."""
+
+    def __post_init__(self) -> None:
+        self.started = self.clock()
+
+    # -- events ---------------------------------------------------------------------------
+    def on_status(self, phase: str, round_index: int) -> bool:
+        changed = (phase, round_index) != (self.phase, self.round)
+        self.phase = phase
+        self.round = max(self.round, round_index)
+        return changed
+
+    def on_boundary(self, policy_round: int) -> bool:
+        """A boundary starts every robot's LLM call for `policy_round` (the world repeats it while
+        it waits: a repeat changes nothing)."""
+        if self.boundary_round == policy_round or policy_round <= self.rounds_done:
+            return False
+        self.boundary_round = policy_round
+        self.pending = set(self.robots)
+        return True
+
+    def on_policy_ready(self, robot_id: str, round_index: int) -> bool:
+        if round_index != self.boundary_round or robot_id not in self.pending:
+            return False
+        self.pending.discard(robot_id)
+        return True
+
+    def on_round_end(self, round_index: int, outcomes: Sequence[Outcome]) -> bool:
+        """True the first time round `round_index` is reported (a re-sent RoundEnd is ignored)."""
+        if round_index <= self.rounds_done:
+            return False
+        if self.counted_from is None:
+            self.counted_from = round_index - 1
+        self.rounds_done = round_index
+        self.round = max(self.round, round_index)
+        self.last_outcomes = list(outcomes)
+        if self.boundary_round is not None and self.boundary_round <= round_index:
+            self.boundary_round, self.pending = None, set()
+        return True
+
+    # -- reading --------------------------------------------------------------------------
+    def elapsed_s(self) -> float:
+        return self.clock() - (self.started if self.started is not None else self.clock())
+
+    def eta_s(self) -> float | None:
+        """Remaining time at the mean pace of the rounds done (None before the first)."""
+        watched = self.rounds_done - (self.counted_from or 0)
+        if watched <= 0:
+            return None
+        return self.elapsed_s() / watched * (self.rounds - self.rounds_done)
+
+    def status_text(self) -> str:
+        """What the run is doing now: `boundary 4: 2 of 3 LLM calls pending`, `round 3/30`."""
+        if self.phase in ("done", "failed", "stopped"):
+            return self.phase
+        if self.boundary_round is not None and self.pending:
+            n = len(self.pending)
+            return (
+                f"boundary {self.boundary_round}: {n} of {len(self.robots)} LLM "
+                f"call{'s' if n != 1 else ''} pending"
+            )
+        if self.phase == "running" and self.round:
+            return f"round {self.round}/{self.rounds}"
+        return self.phase
+
+    def round_line(self) -> str:
+        """The plain line after round `rounds_done` ended."""
+        parts = [f"{o.robot_id} {'ok' if o.success else 'TO'} {o.finish_tick:>4}" for o in self.last_outcomes]
+        return (
+            f"  {self.name} round {self.rounds_done:>3}/{self.rounds}: {'  '.join(parts)}"
+            f"  [{format_duration(self.elapsed_s())} elapsed, ETA {format_duration(self.eta_s())}]"
+        )
+
+
+def _terminal_columns(stream: IO[str]) -> int:
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except (OSError, ValueError, AttributeError, io.UnsupportedOperation):
+        return 0
+
+
+class ProgressDisplay:
+    """Shows a RunProgress: a tqdm bar (mode `bar`), plain round lines (`lines`) or nothing.
+    Thread-safe: the follower's thread and the main thread may both call it."""
+
+    def __init__(self, progress: RunProgress, mode: Mode, stream: IO[str] | None = None) -> None:
+        self.progress = progress
+        self.mode = mode
+        self.stream = stream if stream is not None else sys.stderr
+        self._lock = threading.Lock()
+        self._bar: Any = None
+        if mode == "bar":
+            from tqdm import tqdm
+
+            sized = _terminal_columns(self.stream) > 0  # a terminal of no size (a bare pty): 100 columns
+            self._bar = tqdm(
+                total=progress.rounds, desc=progress.name, unit="round", file=self.stream,
+                dynamic_ncols=sized, ncols=None if sized else 100, leave=True,
+                bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} rounds "
+                "[{elapsed}<{remaining}]{postfix}",
+            )  # fmt: skip
+            self._bar.set_postfix_str(progress.status_text(), refresh=True)
+
+    def changed(self, round_ended: bool = False) -> None:
+        """Redraw after an event (`round_ended`: a new round finished)."""
+        with self._lock:
+            if self.mode == "bar" and self._bar is not None:
+                self._bar.n = self.progress.rounds_done
+                self._bar.set_postfix_str(self.progress.status_text(), refresh=True)
+            elif self.mode == "lines" and round_ended:
+                print(self.progress.round_line(), file=self.stream, flush=True)
+
+    def write(self, line: str) -> None:
+        """A message line (the launcher's notes) that does not tear the bar."""
+        with self._lock:
+            if self._bar is not None:
+                self._bar.write(line, file=self.stream)
+            else:
+                print(line, file=self.stream, flush=True)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._bar is not None:
+                self._bar.n = self.progress.rounds_done
+                self._bar.set_postfix_str(self.progress.status_text(), refresh=False)
+                self._bar.close()
+                self._bar = None
+
+    # the in-process runner's per-round callback: run_experiment(..., progress=display.on_round)
+    def on_round(self, k: int, summaries: Sequence[Any]) -> None:
+        outcomes = [Outcome(s.robot_id, bool(s.success), int(s.finish_tick)) for s in summaries]
+        with self._lock:
+            self.progress.on_status("running", k)
+            ended = self.progress.on_round_end(k, outcomes)
+        self.changed(round_ended=ended)
+
+
+def feed(progress: RunProgress, display: ProgressDisplay, msg: m.Message) -> None:
+    """Apply one of the run's messages (of any kind: others are ignored) and redraw."""
+    ended = False
+    if isinstance(msg, m.RunStatus):
+        changed = progress.on_status(msg.phase, msg.round)
+    elif isinstance(msg, m.BoundaryStart):
+        changed = progress.on_boundary(msg.policy_round)
+    elif isinstance(msg, m.PolicyReady):
+        changed = progress.on_policy_ready(msg.robot_id, msg.round)
+    elif isinstance(msg, m.RoundEnd):
+        outcomes = [Outcome(o.robot_id, o.success, o.finish_tick) for o in msg.outcomes]
+        changed = ended = progress.on_round_end(msg.round, outcomes)
+    else:
+        return
+    if changed:
+        display.changed(round_ended=ended)
+
+
+def follow_patterns(run_id: str) -> tuple[str, ...]:
+    return (
+        keys.world_status(run_id),
+        keys.world_boundary(run_id),
+        keys.world_round_end(run_id),
+        keys.robot_policy_all(run_id),
+    )
+
+
+class RunFollower:
+    """Feeds a display from the run's Zenoh traffic, in a thread with its own asyncio loop.
+
+        with RunFollower(endpoint, run_id, progress, display, credentials):
+            launcher.run(...)
+
+    Leaving stops the thread (bounded: `stop_timeout_s`) and closes its session. A follower that
+    cannot connect within `connect_s` logs why and stops: the run goes on without a live bar."""
+
+    def __init__(
+        self, endpoint: str, run_id: str, progress: RunProgress, display: ProgressDisplay,
+        credentials: Any = None, connect_s: float = 30.0, stop_timeout_s: float = 10.0,
+    ) -> None:  # fmt: skip
+        self.endpoint = endpoint
+        self.run_id = run_id
+        self.progress = progress
+        self.display = display
+        self.credentials = credentials
+        self.connect_s = connect_s
+        self.stop_timeout_s = stop_timeout_s
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._main, name=f"progress-{run_id}", daemon=True)
+        self.error: str | None = None
+
+    def __enter__(self) -> RunFollower:
+        self._thread.start()
+        self._ready.wait(5.0)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        loop, stop = self._loop, self._stop
+        if loop is not None and stop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # the loop already ended
+                loop.call_soon_threadsafe(stop.set)
+        self._thread.join(self.stop_timeout_s)
+        if self._thread.is_alive():
+            log.warning(
+                "the progress follower of %s did not stop within %.0f s", self.run_id, self.stop_timeout_s
+            )
+
+    def _main(self) -> None:
+        try:
+            asyncio.run(self._follow())
+        except Exception as exc:  # the bar is a view: its failure never fails the run
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.warning("live progress of %s stopped: %s", self.run_id, self.error)
+        finally:
+            self._ready.set()
+
+    async def _follow(self) -> None:
+        from crossllm.services.bus import Dispatch
+        from crossllm.services.bus.zenoh_bus import ZenohBus
+
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        self._ready.set()
+        connecting = asyncio.ensure_future(
+            ZenohBus.connect([self.endpoint], wait_s=self.connect_s, secure=self.credentials)
+        )
+        stopping = asyncio.ensure_future(self._stop.wait())
+        await asyncio.wait({connecting, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        if not connecting.done():
+            connecting.cancel()
+            await asyncio.gather(connecting, return_exceptions=True)
+            return
+        stopping_task = stopping
+        bus = connecting.result()
+        sub = bus.subscribe(*follow_patterns(self.run_id))
+
+        async def apply(key: str, msg: Any) -> None:
+            feed(self.progress, self.display, msg)
+
+        dispatch = (
+            Dispatch[None]("progress")
+            .on(m.RunStatus, apply)
+            .on(m.BoundaryStart, apply)
+            .on(m.PolicyReady, apply)
+            .on(m.RoundEnd, apply)
+        )
+        try:
+            running = asyncio.ensure_future(dispatch.run(sub))
+            await asyncio.wait({running, stopping_task}, return_when=asyncio.FIRST_COMPLETED)
+            running.cancel()
+            await asyncio.gather(running, return_exceptions=True)
+        finally:
+            sub.close()
+            await bus.close()

@@ -1,0 +1,133 @@
+"""The live progress of `crossllm run` (issue #10, item 5): state, texts and the three modes."""
+
+from __future__ import annotations
+
+import io
+
+from crossllm.contracts import messages as m
+from crossllm.progress import (
+    Outcome,
+    ProgressDisplay,
+    RunProgress,
+    choose_mode,
+    feed,
+    format_duration,
+)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def _progress(rounds: int = 4) -> tuple[RunProgress, Clock]:
+    clock = Clock()
+    return RunProgress("C4", rounds, ["r1", "r2", "r3"], clock=clock), clock
+
+
+def test_modes_quiet_wins_a_terminal_gets_the_bar_anything_else_lines() -> None:
+    assert choose_mode(True, Tty()) == "quiet"
+    assert choose_mode(False, Tty()) == "bar"
+    assert choose_mode(False, io.StringIO()) == "lines"
+
+
+def test_durations() -> None:
+    assert [format_duration(s) for s in (None, -1.0, 0.4, 42.0, 187.0, 3720.0)] == [
+        "?", "?", "0 s", "42 s", "3m07s", "1h02m",
+    ]  # fmt: skip
+
+
+def test_a_boundary_counts_its_pending_calls_down() -> None:
+    p, _ = _progress()
+    assert p.on_status("running", 0)
+    assert p.on_boundary(1)
+    assert p.status_text() == "boundary 1: 3 of 3 LLM calls pending"
+    assert not p.on_boundary(1), "the world repeats a boundary while it waits: nothing changes"
+    assert p.on_policy_ready("r2", 1)
+    assert not p.on_policy_ready("r2", 1), "a repeated PolicyReady"
+    assert not p.on_policy_ready("r1", 2), "another boundary's"
+    assert not p.on_policy_ready("r9", 1), "not in the roster"
+    assert p.status_text() == "boundary 1: 2 of 3 LLM calls pending"
+    p.on_policy_ready("r1", 1)
+    assert p.status_text() == "boundary 1: 1 of 3 LLM call pending"
+    p.on_policy_ready("r3", 1)
+    p.on_status("running", 1)
+    assert p.status_text() == "round 1/4"
+
+
+def test_eta_is_the_mean_pace_of_the_rounds_watched() -> None:
+    p, clock = _progress(rounds=4)
+    assert p.eta_s() is None
+    clock.now = 130.0  # 30 s in, round 1 ends
+    assert p.on_round_end(1, [Outcome("r1", True, 41), Outcome("r2", False, 1000), Outcome("r3", True, 7)])
+    assert p.eta_s() == 90.0  # 3 rounds left at 30 s each
+    clock.now = 150.0
+    assert p.on_round_end(2, [])
+    assert p.eta_s() == 50.0  # 25 s per round, 2 left
+    assert not p.on_round_end(2, []), "a re-sent RoundEnd"
+    assert p.rounds_done == 2
+
+
+def test_a_resumed_run_counts_its_pace_from_the_first_round_it_saw() -> None:
+    p, clock = _progress(rounds=10)
+    clock.now = 110.0
+    p.on_round_end(7, [])  # resumed after round 6: one round watched in 10 s
+    assert p.eta_s() == 30.0
+
+
+def test_a_round_end_closes_the_boundary_it_followed() -> None:
+    p, _ = _progress()
+    p.on_boundary(2)
+    p.on_status("running", 1)
+    p.on_round_end(2, [])
+    assert p.pending == set() and p.boundary_round is None
+    assert not p.on_boundary(2), "a boundary of a round already done"
+
+
+def test_lines_mode_prints_one_line_per_round_with_elapsed_and_eta() -> None:
+    p, clock = _progress(rounds=3)
+    out = io.StringIO()
+    display = ProgressDisplay(p, "lines", out)
+    feed(p, display, m.RunStatus(phase="running", round=1))
+    feed(p, display, m.BoundaryStart(policy_round=2, stage="refine"))
+    clock.now = 112.0
+    outcomes = [
+        m.OutcomeMsg(robot_id="r1", success=True, finish_tick=41, final_x=0, final_y=0, final_heading=0,
+                     final_distance=0),
+        m.OutcomeMsg(robot_id="r2", success=False, finish_tick=1000, final_x=1, final_y=1, final_heading=0,
+                     final_distance=2),
+    ]  # fmt: skip
+    feed(p, display, m.RoundEnd(round=1, outcomes=outcomes))
+    feed(p, display, m.RoundEnd(round=1, outcomes=outcomes))  # re-sent: no second line
+    display.close()
+    assert out.getvalue() == "  C4 round   1/3: r1 ok   41  r2 TO 1000  [12 s elapsed, ETA 24 s]\n"
+
+
+def test_quiet_prints_nothing_and_the_bar_shows_the_phase() -> None:
+    p, _ = _progress()
+    quiet = io.StringIO()
+    d = ProgressDisplay(p, "quiet", quiet)
+    feed(p, d, m.BoundaryStart(policy_round=1))
+    d.on_round(1, [])
+    d.close()
+    assert quiet.getvalue() == ""
+
+    p, _ = _progress()
+    tty = Tty()
+    bar = ProgressDisplay(p, "bar", tty)
+    feed(p, bar, m.BoundaryStart(policy_round=1))
+    screen = tty.getvalue()
+    assert "C4" in screen and "0/4 rounds" in screen and "boundary 1: 3 of 3 LLM calls pending" in screen
+    bar.write("crossllm: a note")
+    bar.on_round(1, [])
+    bar.close()
+    screen = tty.getvalue()
+    assert "crossllm: a note\n" in screen and "1/4 rounds" in screen
