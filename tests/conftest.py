@@ -16,6 +16,7 @@ import pytest
 
 from crossllm.contracts import keys
 from tests import helpers
+from tests.no_skips import pytest_sessionfinish  # noqa: F401  (the CROSSLLM_NO_SKIPS=1 hook)
 
 TESTS = Path(__file__).resolve().parent
 KINDS = ("unit", "contract", "integration")
