@@ -96,14 +96,27 @@ def test_ucb_untried_first_then_formula() -> None:
         chosen.append(arm)
         ucb.credit(arm, reward)
     assert chosen == list(ARMS)  # untried arms first, in the fixed order
-    # all n = 1, n_total = 5: score = R + 1.4 sqrt(ln 6) = R + 1.87289...; KEEP (0.5) wins
-    bonus = 1.4 * math.sqrt(math.log(6))
-    assert ucb.scores()[Arm.KEEP_CURRENT] == pytest.approx(0.5 + bonus)
-    assert ucb.select() is Arm.KEEP_CURRENT
+    # all n = 1, n_total = 5: score = R + 1.4 sqrt(ln 6) = R + 1.4 x 1.338566 = R + 1.873993
+    assert ucb.scores() == {
+        Arm.KEEP_CURRENT: pytest.approx(2.373993, abs=1e-6),
+        Arm.ADOPT_BEST_SHARED: pytest.approx(2.123993, abs=1e-6),
+        Arm.SMALL_MUTATION: pytest.approx(2.273993, abs=1e-6),
+        Arm.EXPLORE_NEW: pytest.approx(1.973993, abs=1e-6),
+        Arm.HYBRID_WITH_BEST: pytest.approx(2.173993, abs=1e-6),
+    }
+    assert ucb.select() is Arm.KEEP_CURRENT  # the highest, 0.5 + 1.873993
     ucb.credit(Arm.KEEP_CURRENT, 0.0)  # KEEP: n = 2, mean 0.25; n_total = 6
-    # KEEP 0.25 + 1.4 sqrt(ln7/2) = 1.2257; SMALL 0.4 + 1.4 sqrt(ln7) = 2.3334 -> SMALL
+    # ln 7 = 1.945910: KEEP 0.25 + 1.4 sqrt(1.945910 / 2) = 0.25 + 1.4 x 0.986384 = 1.630939;
+    # the others (n = 1) R + 1.4 sqrt(1.945910) = R + 1.4 x 1.394959 = R + 1.952942
     assert ucb.means[Arm.KEEP_CURRENT] == pytest.approx(0.25)
-    assert ucb.select() is Arm.SMALL_MUTATION
+    assert ucb.scores() == {
+        Arm.KEEP_CURRENT: pytest.approx(1.630939, abs=1e-6),
+        Arm.ADOPT_BEST_SHARED: pytest.approx(2.202942, abs=1e-6),
+        Arm.SMALL_MUTATION: pytest.approx(2.352942, abs=1e-6),
+        Arm.EXPLORE_NEW: pytest.approx(2.052942, abs=1e-6),
+        Arm.HYBRID_WITH_BEST: pytest.approx(2.252942, abs=1e-6),
+    }
+    assert ucb.select() is Arm.SMALL_MUTATION  # 0.4 + 1.952942
 
 
 def test_ucb_ties_within_1e12_go_to_the_earlier_arm() -> None:
