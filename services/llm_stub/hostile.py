@@ -285,6 +285,11 @@ class HostileServer:
             self.log.count("bad_requests")
             await self._send(writer, 400, _error_body(str(exc), "invalid_request_error"))
             return
+        if chat.stream:  # its faults break whole bodies; a stream would need faults of its own
+            self.log.count("bad_requests")
+            message = "'stream' must be false: the hostile server answers whole bodies only"
+            await self._send(writer, 400, _error_body(message, "invalid_request_error"))
+            return
         seed = self.stub_seed if chat.seed is None else chat.seed
         key = request_key(chat.seed, chat.model, chat.messages)
         picked = self.plan.pick(key, attempt)

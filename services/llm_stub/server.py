@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import logging
 import socket
 import sys
 import threading
@@ -14,10 +15,19 @@ import uvicorn
 
 from crossllm.services.llm_stub.app import create_app
 from crossllm.services.llm_stub.settings import StubServerSettings
+from crossllm.services.llm_stub.streaming import StreamCut
+
+
+class _QuietStreamCuts(logging.Filter):
+    """Drop uvicorn's traceback for a stream the stub cut on purpose (a `malformed` fault): the
+    connection drop is the fault, not a failure of the server."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.exc_info and isinstance(record.exc_info[1], StreamCut))
 
 
 def _config(settings: StubServerSettings, graceful_s: int | None) -> uvicorn.Config:
-    return uvicorn.Config(
+    config = uvicorn.Config(
         create_app(settings),
         host=settings.host,
         port=settings.port,
@@ -25,6 +35,10 @@ def _config(settings: StubServerSettings, graceful_s: int | None) -> uvicorn.Con
         lifespan="off",
         timeout_graceful_shutdown=graceful_s,
     )
+    errors = logging.getLogger("uvicorn.error")  # configured by uvicorn.Config just above
+    if not any(isinstance(f, _QuietStreamCuts) for f in errors.filters):
+        errors.addFilter(_QuietStreamCuts())
+    return config
 
 
 def serve(settings: StubServerSettings) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -50,7 +50,13 @@ class StubServerSettings(BaseSettings):
     """Read the required bearer key from this file instead (e.g. a Docker secret)."""
     models: Annotated[list[str], NoDecode] = Field(default_factory=lambda: list(PAPER_MODELS))
     """Model ids listed by GET /v1/models (comma-separated or a JSON list in the environment);
-    any requested model name is served regardless."""
+    any requested model name is served regardless unless `strict_models`."""
+    strict_models: bool = False
+    """Answer a chat completion for a model not in `models` with OpenAI's 404 model_not_found
+    (GET /v1/models/{id} always does); off by default: the stub derives a personality for any name."""
+    response_format: Literal["honour", "ignore"] = "honour"
+    """Whether a request's response_format (json_object, json_schema) gets pure JSON: `honour` for
+    every client, `ignore` for none (the habitual reply, as before). See `llm_stub.formats`."""
 
     @field_validator("faults")
     @classmethod

@@ -95,8 +95,9 @@ async def test_completion_has_the_openai_shape_and_the_stub_reply() -> None:
     assert response.status_code == 200
     assert response.headers["content-type"] == "application/json"
     body = response.json()
-    assert set(body) == {"id", "object", "created", "model", "choices", "usage"}
+    assert set(body) == {"id", "object", "created", "model", "system_fingerprint", "choices", "usage"}
     assert body["object"] == "chat.completion" and body["model"] == "Phi-4"
+    assert body["system_fingerprint"] == "fp_crossllm_stub"
     assert isinstance(body["created"], int) and body["id"].startswith("chatcmpl-")
     (choice,) = body["choices"]
     assert choice["index"] == 0 and choice["finish_reason"] == "stop"
@@ -134,7 +135,8 @@ async def test_unknown_fields_and_extra_message_keys_are_ignored() -> None:
         "messages": named,
         "seed": 1,
         "n": 1,
-        "response_format": {"type": "json_object"},
+        "user": "robot-1",
+        "logit_bias": {"50256": -100},
     }
     async with stub_client() as client:
         response = await chat(client, body)
@@ -536,7 +538,10 @@ async def test_writer_through_the_stub_app_matches_the_in_process_stub() -> None
     """The transport changes nothing: same seed => the same reply as StubPolicyWriter."""
     transport = httpx.ASGITransport(app=create_app(StubServerSettings(http_500=0.5)))
     async with HttpPolicyWriter(
-        endpoint(max_retries=10, backoff_s=0.0), seed=9, transport=transport, sleep=Sleeps()
+        endpoint(max_retries=10, backoff_s=0.0, response_format="none"),
+        seed=9,
+        transport=transport,
+        sleep=Sleeps(),
     ) as client:
         requests = [llm_request(f"r{i}", model) for i, model in enumerate(PAPER_MODELS, start=1)]
         responses = await asyncio.gather(*(client.complete(r) for r in requests))
@@ -578,7 +583,10 @@ async def test_async_and_sync_clients_over_http_with_server_errors(live_stub: Ca
         if pick_transport_fault({"http_500": 0.5}, s, "Llama-3.3-70B-Instruct", requests[0].messages, 0)
     )
     with live_stub(http_500=0.5) as base_url:
-        config = LlmEndpoint(base_url=base_url, max_retries=10, backoff_s=0.0, timeout_s=5.0)
+        # as a run's robots talk to the stub: no response_format, the habitual replies
+        config = LlmEndpoint(
+            base_url=base_url, max_retries=10, backoff_s=0.0, timeout_s=5.0, response_format="none"
+        )
         async with HttpPolicyWriter(config, seed=seed) as client:
             async_responses = await asyncio.gather(*(client.complete(r) for r in requests))
         with SyncHttpPolicyWriter(config, seed=seed) as sync_client:

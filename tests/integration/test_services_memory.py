@@ -190,7 +190,8 @@ def _http_writer(**settings: object):  # type: ignore[no-untyped-def]
     app = create_app(StubServerSettings(**settings))  # type: ignore[arg-type]
 
     def factory(cfg: ExperimentConfig, slot: int) -> HttpPolicyWriter:
-        endpoint = LlmEndpoint(base_url="http://stub/v1", max_retries=retries, backoff_s=0.0, timeout_s=0.5)
+        endpoint = LlmEndpoint(base_url="http://stub/v1", max_retries=retries, backoff_s=0.0, timeout_s=0.5,
+                               response_format="none")  # as a run's robots call the stub  # fmt: skip
         return HttpPolicyWriter(endpoint, cfg.seed, transport=httpx.ASGITransport(app=app))
 
     return factory
