@@ -214,15 +214,18 @@ class ExperimentConfig(_Frozen):
         ids = [slot.robot_id for slot in self.roster]
         if len(set(ids)) != len(ids):
             raise ValueError(f"roster robot_ids must be unique, got {ids}")
-        for i, slot in enumerate(self.roster):
+        # no roster given: the paper's starts must fit this world and goal too
+        where = "roster[{i}]" if self.roster else "the paper's roster (no roster given), robot {i}"
+        for i, slot in enumerate(self.robots):
             x, y = slot.start
             if not (math.isfinite(x) and math.isfinite(y)) or not world.contains(x, y):
                 raise ValueError(
-                    f"roster[{i}] ({slot.robot_id}): start {list(slot.start)} lies outside the world"
+                    f"{where.format(i=i)} ({slot.robot_id}): start {list(slot.start)} lies outside the world"
+                    f" [{world.min_pcor}, {world.max_pcor}]"
                 )
             if (patch_of(x), patch_of(y)) == (gx, gy):
                 raise ValueError(
-                    f"roster[{i}] ({slot.robot_id}): start {list(slot.start)} is on the goal patch"
+                    f"{where.format(i=i)} ({slot.robot_id}): start {list(slot.start)} is on the goal patch"
                 )
         if self.llm.backend == "http":
             missing = [slot.robot_id for slot in self.robots if self.endpoint_for(slot) is None]

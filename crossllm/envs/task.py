@@ -16,8 +16,10 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+from pydantic import ValidationError
 
 from crossllm.shared.config import (
+    PAPER_GOAL,
     PAPER_MODELS,
     ConfigError,
     ExperimentConfig,
@@ -151,24 +153,28 @@ def resolve_task_config(
         if value is not None:
             values[key] = value
     where = "crossllm.envs"
-    base = resolve_config(preset, values, where=where)
     if n_robots is not None:
         if isinstance(n_robots, bool) or not isinstance(n_robots, int) or n_robots < 1:
             raise ConfigError(f"n_robots: expected a whole number >= 1, got {n_robots!r}")
         if starts is not None and len(starts) != n_robots:
             raise ConfigError(f"n_robots = {n_robots} but {len(starts)} starts were given")
+    # the roster goes in with the world and goal, validated together in one resolve
     if starts is not None:
-        roster: list[dict[str, Any]] = _start_slots(starts, PAPER_MODELS)
+        values["roster"] = _start_slots(starts, PAPER_MODELS)
     elif n_robots is not None:
-        world_part = None if base.world == WorldConfig() else base.world  # N = 3: the paper's starts
-        roster = [s.model_dump() for s in generated_roster(n_robots, base.goal, world_part)]
-    else:
-        if not base.roster:  # ExperimentConfig checks an explicit roster only; the paper's must fit too
-            paper = [slot.model_dump() for slot in base.robots]
-            hint = f"{where} (the paper's starts; give starts= or n_robots= for this world and goal)"
-            resolve_config(None, {**base.model_dump(), "roster": paper}, where=hint)
-        return base
-    return resolve_config(None, {**base.model_dump(), "roster": roster}, where=where)
+        try:
+            world_cfg = WorldConfig.model_validate(values.get("world") or {})
+        except ValidationError as exc:
+            raise ConfigError(f"{where}: world: {exc.errors()[0]['msg']}") from exc
+        goal_xy = values.get("goal", PAPER_GOAL)
+        if not (isinstance(goal_xy, Sequence) and len(goal_xy) == 2):
+            raise ConfigError(f"{where}: goal: expected [x, y], got {goal_xy!r}")
+        world_part = None if world_cfg == WorldConfig() else world_cfg  # N = 3: the paper's starts
+        generated = generated_roster(n_robots, (int(goal_xy[0]), int(goal_xy[1])), world_part)
+        values["roster"] = [slot.model_dump() for slot in generated]
+    elif not values.get("roster"):
+        where = f"{where} (the paper's starts; give starts= or n_robots= for this world and goal)"
+    return resolve_config(preset, values, where=where)
 
 
 TASK_OPTIONS = frozenset(

@@ -21,6 +21,14 @@ pytestmark = pytest.mark.slow  # every test runs the CLI in a fresh interpreter
         (["run", "--set", "gamma=7", "--in-process"], "gamma: Input should be less than or equal to 1"),
         (["run", "--set", "warp_drive=1", "--in-process"], "warp_drive: Extra inputs are not permitted"),
         (["run", "--set", "goal=[99,0]", "--in-process"], "goal [99, 0] lies outside the world"),
+        (
+            ["run", "--set", "world.max=45", "--in-process"],  # r1 starts at (49, 40)
+            "the paper's roster (no roster given), robot 0 (r1): start [49.0, 40.0] lies outside the world",
+        ),
+        (
+            ["run", "--set", "goal=[-29,40]", "--in-process"],  # r2 starts at (-29, 40)
+            "robot 1 (r2): start [-29.0, 40.0] is on the goal patch",
+        ),
         (["run", "--robots", "0"], "--robots"),
         (["run", "--stub-faults", "garbage=2", "--in-process"], "garbage"),
         (["config", "--set", "llm.backend=http"], "have no endpoint"),
