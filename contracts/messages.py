@@ -387,6 +387,8 @@ class RobotProgress(Message):
     distance: float
     action: ActionName | None
     done: bool
+    heading: float | None = None
+    """Heading in degrees (0 = north, clockwise), for live views; None from older worlds."""
 
 
 class TickProgress(Message):

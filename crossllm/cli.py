@@ -44,6 +44,7 @@ from crossllm.shared.config import (
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.exports import render_json
 from crossllm.shared.metrics.tables import table_ii, table_iii, table_iv
+from crossllm.view.cli import view
 
 SECURE_ENDPOINT = "tls/127.0.0.1:7447"
 
@@ -619,6 +620,8 @@ def presets() -> None:
     for name, factors in PRESETS.items():
         click.echo(f"{name}: " + ", ".join(f"{k}={v}" for k, v in factors.items()))
 
+
+main.add_command(view)  # `crossllm view`: the live page of a run (crossllm/view/)
 
 if __name__ == "__main__":
     main()

@@ -513,7 +513,7 @@ class WorldService:
             action = self._last_actions.get(rid)
             robots.append(
                 m.RobotProgress(
-                    robot_id=rid, x=obs.pose.x, y=obs.pose.y, distance=obs.distance,
+                    robot_id=rid, x=obs.pose.x, y=obs.pose.y, heading=obs.pose.heading, distance=obs.distance,
                     action=action.value if action else None, done=rollout.outcome(rid) is not None,
                 )
             )  # fmt: skip

@@ -1,0 +1,438 @@
+"""`crossllm view` as a real process against real distributed runs, looked at in headless Chromium.
+
+A Zenoh router, the view (`python -m crossllm.view`, started before the run), Debian's
+`/usr/bin/chromium` driven by Playwright, and distributed runs of the launcher's topology (stub
+LLM over HTTP, board, metrics, world, one process per robot). While a run goes on the page must
+draw the robots (the canvas holds each robot's colour where the page says it drew it, and the
+robots move) and its "round k · tick t" text must advance; after the run it must show the final
+table, which must equal the run's records.csv; a second run under the same run id must replace
+it. Hostile bytes on the run's keys are counted, not shown, and the view keeps serving; a browser
+that stops reading gets coalesced updates and costs the view no memory.
+
+Screenshots go to the test's tmp_path; with CROSSLLM_VIEW_DOCS=1 also to docs/view-*.png.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from crossllm.contracts import keys
+from crossllm.contracts import messages as m
+from crossllm.launcher import launch_distributed
+from crossllm.shared.config import generated_roster, resolve_config
+from tests.helpers import REPO, loopback_port
+
+pytestmark = pytest.mark.slow
+RunIds = Callable[[str], str]
+CHROMIUM = "/usr/bin/chromium"
+ROUND_TICK = re.compile(r"^round (\d+) · tick (\d+)$")
+ROBOTS = 5
+ROUNDS = 6
+BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
+
+
+def _get(url: str, timeout: float = 2.0) -> tuple[int, Any]:
+    with urllib.request.urlopen(url, timeout=timeout) as response:
+        return response.status, json.loads(response.read())
+
+
+@contextmanager
+def view_process(run_id: str, router: str, log: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """`python -m crossllm.view` on a free port; yields its base URL once /health answers."""
+    port = loopback_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "crossllm.view", "--run-id", run_id, "--port", str(port), "--connect", router],
+        cwd=REPO, stdout=log.open("wb"), stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                status, health = _get(f"{url}/health", 1.0)
+                if status == 200 and health["zenoh"] == "connected":
+                    break
+            except OSError:
+                pass
+            assert proc.poll() is None, f"the view exited with {proc.returncode}: {log.read_text()}"
+            assert time.monotonic() < deadline, (
+                f"the view did not serve /health within 30 s: {log.read_text()}"
+            )
+            time.sleep(0.2)
+        yield url, proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    assert Path(CHROMIUM).exists(), f"{CHROMIUM} is missing: apt-get install -y chromium"
+    with sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+def _records(run_dir: Path) -> dict[tuple[int, str], str]:
+    """(round, robot) -> what the final table must show: the finish tick, or TO."""
+    with (run_dir / "records.csv").open() as f:
+        return {
+            (int(r["round"]), r["robot_id"]): (
+                r["finish_tick"] if r["success"] in ("1", "True", "true") else "TO"
+            )
+            for r in csv.DictReader(f)
+        }
+
+
+def _table(page: Any) -> dict[tuple[int, str], str]:
+    """What the page's rounds table shows: (round, robot) -> the cell's first text (tick or TO)."""
+    cells = page.evaluate(
+        """() => [...document.querySelectorAll('#rounds tbody tr')].flatMap((tr) => {
+             const round = Number(tr.querySelector('td.round').textContent);
+             return [...tr.querySelectorAll('td[data-robot]')].map((td) =>
+               [round, td.dataset.robot, td.firstChild ? td.firstChild.textContent : '']);
+           })"""
+    )
+    return {(int(k), rid): shown for k, rid, shown in cells}
+
+
+def _sample(page: Any) -> dict[str, Any]:
+    """One look at the page (one round trip): the round/tick text, the phase, each robot the page
+    says it drew with the canvas's colour at that point, and the LLM calls shown in flight."""
+    result: dict[str, Any] = page.evaluate(
+        """() => {
+             const canvas = document.getElementById('world');
+             const ctx = canvas.getContext('2d');
+             const dpr = canvas.width / canvas.clientWidth;
+             const robots = window.crossllmView.frame.robots.map((r) => {
+               const d = ctx.getImageData(Math.round(r.px * dpr), Math.round(r.py * dpr), 1, 1).data;
+               return {...r, rgb: [d[0], d[1], d[2]]};
+             });
+             const calls = [...document.querySelectorAll('#inflight .call')].map((n) =>
+               [n.children[0].textContent, n.children[2].textContent]);
+             return {shown: document.getElementById('roundtick').textContent,
+                     phase: document.getElementById('phase').textContent, robots, calls};
+           }"""
+    )
+    return result
+
+
+def _rgb(color: str) -> tuple[int, int, int]:
+    return int(color[1:3], 16), int(color[3:5], 16), int(color[5:7], 16)
+
+
+def _save(page: Any, path: Path, name: str) -> None:
+    page.screenshot(path=str(path / name), full_page=True)
+    if os.environ.get("CROSSLLM_VIEW_DOCS") == "1":
+        (REPO / "docs").mkdir(exist_ok=True)
+        shutil.copy(path / name, REPO / "docs" / name)
+
+
+def _asyncio_run(main: Callable[[], Any]) -> None:
+    """asyncio.run(main()) in a thread of its own (Playwright's sync API keeps a loop in this one)."""
+    import asyncio
+
+    failure: list[BaseException] = []
+
+    def body() -> None:
+        try:
+            asyncio.run(main())
+        except BaseException as exc:  # re-raised below
+            failure.append(exc)
+
+    thread = threading.Thread(target=body)
+    thread.start()
+    thread.join(120)
+    assert not thread.is_alive(), "the publisher did not finish within 120 s"
+    if failure:
+        raise failure[0]
+
+
+def _run_in_thread(cfg: Any, run_id: str, out: Path, router: str) -> tuple[threading.Thread, dict[str, Any]]:
+    result: dict[str, Any] = {}
+
+    def body() -> None:
+        try:
+            result["summary"] = launch_distributed(cfg, run_id, out, router, timeout_s=300)
+        except BaseException as exc:  # reported by the test
+            result["error"] = exc
+
+    thread = threading.Thread(target=body, daemon=True)
+    thread.start()
+    return thread, result
+
+
+def test_the_page_follows_runs_live_and_keeps_their_final_tables(
+    tmp_path: Path, zenoh_router: str, unique_run_id: RunIds, browser: Any
+) -> None:
+    run_id = unique_run_id("view")
+    # C4 with five robot processes (a round lasts long enough to be watched on two cores); each
+    # boundary's stub reply takes 0.8 s, so the calls in flight can be seen too
+    roster = [slot.model_dump(mode="json") for slot in generated_roster(ROBOTS)]
+    overrides = [("rounds", ROUNDS), ("max_ticks", 400), ("seed", 1), ("roster", roster),
+                 ("llm.stub_latency_ms", 800.0)]  # fmt: skip
+    cfg = resolve_config("C4", overrides=overrides)
+    ids = {f"r{i}" for i in range(1, ROBOTS + 1)}
+    with view_process(run_id, zenoh_router, tmp_path / "view.log") as (url, proc):
+        page = browser.new_page(viewport={"width": 1600, "height": 1000})
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(url)
+        page.wait_for_function("() => window.crossllmView && window.crossllmView.state.run !== null",
+                               timeout=10_000)  # fmt: skip
+        assert page.text_content("#roundtick") == "round 0 · tick 0"
+        assert page.text_content("#phase") == "waiting for the run"
+
+        thread, result = _run_in_thread(cfg, run_id, tmp_path / "run1", zenoh_router)
+        seen: list[tuple[int, int]] = []  # (round, tick) shown while the phase is `running`
+        phases: set[str] = set()
+        drawn: list[list[dict[str, Any]]] = []
+        inflight_seen: list[list[str]] = []
+        shot = False
+        deadline = time.monotonic() + 300
+        while thread.is_alive():
+            assert time.monotonic() < deadline, "the run did not end within 300 s"
+            look = _sample(page)
+            shown, phase = look["shown"], look["phase"]
+            match = ROUND_TICK.match(shown or "")
+            assert match, f"round/tick text {shown!r}"
+            phases.add(phase)
+            if phase == "running":
+                pair = (int(match[1]), int(match[2]))
+                if not seen or seen[-1] != pair:
+                    seen.append(pair)
+                robots = look["robots"]
+                if robots:
+                    drawn.append(robots)
+                moving = sum(not r["done"] for r in robots)
+                if not shot and pair[1] >= 5 and len(robots) == ROBOTS and moving >= 3:
+                    # the page's pause (Space) holds the picture while the screenshot is taken
+                    assert page.evaluate("window.crossllmView.pause(true)") is True
+                    shot = _sample(page)["phase"] == "running"
+                    if shot:
+                        _save(page, tmp_path, "view-running.png")
+                    assert page.evaluate("window.crossllmView.pause(false)") is False
+            inflight_seen.extend(look["calls"])
+            time.sleep(0.02)
+        thread.join()
+        assert "error" not in result, result.get("error")
+
+        # while it ran: the round/tick text advanced, never backwards, through several rounds
+        assert len(seen) >= 4, seen
+        assert seen == sorted(seen), seen
+        assert len({k for k, _ in seen}) >= 2 and max(t for _, t in seen) > 0, seen
+        assert {"joining", "boundary", "running"} <= phases, phases
+        assert shot, f"no mid-run screenshot taken: {seen}"
+        # the robots were drawn where the page says, in their colours, and they moved
+        assert drawn and all(len(frame) == ROBOTS for frame in drawn)
+        assert {r["id"] for r in drawn[-1]} == ids
+        checked = 0
+        for frame in drawn:
+            for r in frame:
+                alone = all(abs(o["px"] - r["px"]) + abs(o["py"] - r["py"]) > 30 for o in frame if o is not r)
+                if alone:
+                    assert max(abs(a - b) for a, b in zip(r["rgb"], _rgb(r["color"]), strict=True)) <= 40, r
+                    checked += 1
+        assert checked >= ROBOTS, drawn
+        r1_positions = {(round(f[0]["px"]), round(f[0]["py"])) for f in drawn if f[0]["id"] == "r1"}
+        assert len(r1_positions) >= 3, r1_positions
+        # LLM calls were seen in flight, with their elapsed time
+        assert inflight_seen, "no LLM call was shown in flight"
+        for label, elapsed in inflight_seen:
+            assert re.fullmatch(r"r[1-5] (init|refine) → p[1-6]", label), label
+            assert re.fullmatch(r"\d+ ms|\d+(\.\d)? s", elapsed), elapsed
+
+        # after the run: phase done, the final table equals records.csv, the exports are named
+        page.wait_for_function(
+            "() => document.getElementById('phase').textContent === 'done'", timeout=20_000
+        )
+        expected = _records(tmp_path / "run1")
+        assert len(expected) == ROUNDS * ROBOTS
+        filled = f"() => document.querySelectorAll('#rounds td[data-tick]').length === {len(expected)}"
+        page.wait_for_function(filled, timeout=10_000)
+        assert _table(page) == expected
+        assert str(tmp_path / "run1") in (page.text_content("#exports") or "")
+        arms = page.eval_on_selector_all(
+            "#robots tbody tr", "(rows) => rows.map((r) => r.cells[4].textContent)"
+        )
+        assert len(arms) == ROBOTS and all("→" in a for a in arms), arms  # each robot's UCB arm -> next arm
+        sources = page.eval_on_selector_all(
+            "#robots tbody tr", "(rows) => rows.map((r) => r.cells[3].textContent)"
+        )
+        assert all(s.startswith(f"p{ROUNDS} · ") for s in sources), sources  # the last policy, its source
+        time.sleep(0.5)
+        _save(page, tmp_path, "view-final.png")
+        status, health = _get(f"{url}/health")
+        assert (
+            status == 200 and health["phase"] == "done" and health["round"] == ROUNDS and health["runs"] == 1
+        )
+        assert health["rejected"] == 0, health
+        assert errors == []
+
+        # a second run under the same run id: the page starts over and ends with that run's table
+        cfg2 = resolve_config("C4", overrides=[("rounds", 2), ("max_ticks", 300), ("seed", 2)])
+        thread, result = _run_in_thread(cfg2, run_id, tmp_path / "run2", zenoh_router)
+        thread.join(300)
+        assert not thread.is_alive() and "error" not in result, result.get("error")
+        expected2 = _records(tmp_path / "run2")
+        assert len(expected2) == 6
+        page.wait_for_function(
+            f"() => document.getElementById('phase').textContent === 'done' && "
+            f"document.querySelectorAll('#rounds td[data-tick]').length === {len(expected2)}",
+            timeout=20_000,
+        )
+        assert _table(page) == expected2
+        assert "run 2 under this id" in (page.text_content("#meta") or "")
+        status, health = _get(f"{url}/health")
+        assert health["runs"] == 2 and health["round"] == 2
+        assert errors == []
+        page.close()
+        assert proc.poll() is None
+
+
+def test_a_flood_of_bad_messages_is_counted_and_the_view_keeps_serving(
+    tmp_path: Path, zenoh_router: str, unique_run_id: RunIds
+) -> None:
+    import asyncio
+
+    from crossllm.services.bus.zenoh_bus import ZenohBus
+
+    run_id = unique_run_id("viewflood")
+    garbage = [b"", b"\xff\xfe", b"not json", b"[" * 5000, b'{"schema_version": 2}', b"NaN",
+               b'{"round": 1, "tick": "x", "robots": []}', b"{" + b'"a":1,' * 20000 + b'"b":1}']  # fmt: skip
+    # reliable keys only (progress is best effort: the router may drop some of a burst)
+    targets = [keys.world_status(run_id), keys.world_round_end(run_id), keys.robot_policy(run_id, "r1"),
+               keys.telemetry_ticks(run_id, "r2"), keys.board_round(run_id),
+               keys.telemetry_llm(run_id, "r3")]  # fmt: skip
+    sent = 2400
+
+    async def flood(endpoint: str) -> None:
+        bus = await ZenohBus.connect([endpoint])
+        try:
+            for i in range(sent):
+                bus.publish_raw(targets[i % len(targets)], garbage[i % len(garbage)])
+                if i % 200 == 0:
+                    await asyncio.sleep(0.01)
+            # then a valid status: the view still follows the run
+            await bus.publish(
+                keys.world_status(run_id), m.RunStatus(phase="waiting", message="waiting for robot/r1")
+            )
+            await asyncio.sleep(0.5)
+        finally:
+            await bus.close()
+
+    with view_process(run_id, zenoh_router, tmp_path / "view.log") as (url, proc):
+        _asyncio_run(lambda: flood(zenoh_router))
+        deadline = time.monotonic() + 15
+        while True:
+            status, health = _get(f"{url}/health")
+            if health["rejected"] >= sent or time.monotonic() > deadline:
+                break
+            time.sleep(0.3)
+        assert status == 200
+        assert health["rejected"] == sent, health  # every one counted once (a rejection each)
+        assert health["phase"] == "joining", health
+        _, state = _get(f"{url}/state")
+        reasons = state["run"]["rejected"]["by_reason"]
+        assert (
+            set(reasons) <= {"not_json", "too_deep", "schema_version", "invalid"}
+            and sum(reasons.values()) == sent
+        )
+        assert state["run"]["message"] == "waiting for robot/r1"
+        assert proc.poll() is None
+        log = (tmp_path / "view.log").read_text()
+        assert len(log.splitlines()) < 40, log  # rejections are logged at a bounded rate, not one line each
+
+
+def test_a_browser_that_stops_reading_gets_coalesced_updates(
+    tmp_path: Path, zenoh_router: str, unique_run_id: RunIds
+) -> None:
+    import asyncio
+
+    from crossllm.services.bus.zenoh_bus import ZenohBus
+
+    run_id = unique_run_id("viewslow")
+    updates = 3000
+    robots = [f"r{i}" for i in range(1, 4)]
+
+    def rss_kib(pid: int) -> int:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+        raise AssertionError("no VmRSS")
+
+    async def publish(endpoint: str) -> None:
+        bus = await ZenohBus.connect([endpoint])
+        try:
+            await bus.publish(keys.world_status(run_id), m.RunStatus(phase="running", round=1))
+            for t in range(1, updates + 1):
+                progress = m.TickProgress(round=1, tick=t, robots=[
+                    m.RobotProgress(robot_id=rid, x=float(t % 50), y=float(i), distance=1.0, action="FORWARD",
+                                    done=False) for i, rid in enumerate(robots)])  # fmt: skip
+                await bus.publish(keys.telemetry_progress(run_id), progress)
+                if t % 100 == 0:
+                    await asyncio.sleep(0.05)
+            await asyncio.sleep(0.5)
+        finally:
+            await bus.close()
+
+    with view_process(run_id, zenoh_router, tmp_path / "view.log") as (url, proc):
+        port = int(url.rsplit(":", 1)[1])
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a small window: the server must wait
+        sock.settimeout(5)
+        sock.connect(("127.0.0.1", port))
+        sock.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\nAccept: text/event-stream\r\n\r\n")
+        head = sock.recv(1024)
+        assert head.startswith(b"HTTP/1.1 200"), head
+        before = rss_kib(proc.pid)
+        started = time.monotonic()
+        _asyncio_run(lambda: publish(zenoh_router))  # meanwhile the client reads nothing
+        elapsed = time.monotonic() - started
+        grown = rss_kib(proc.pid) - before
+        _, health = _get(f"{url}/health")
+        assert health["tick"] == updates and health["clients"] == 1, health
+        # now read what the stream holds: a bounded number of events, the last with the last tick
+        sock.settimeout(1.0)
+        data = b""
+        while True:
+            try:
+                chunk = sock.recv(1 << 16)
+            except TimeoutError:
+                break
+            if not chunk:
+                break
+            data += chunk
+        sock.close()
+        events = [json.loads(line[6:]) for line in data.split(b"\n") if line.startswith(b"data: ")]
+        ticks = [e["run"]["tick"] for e in events if "run" in e]
+        print(f"\n{updates} updates in {elapsed:.1f} s: {len(events)} events read, RSS +{grown} KiB")
+        assert ticks and ticks[-1] == updates, ticks[-5:]
+        assert len(events) <= elapsed * 10 + 20, len(events)  # at most 10 a second, everything coalesced
+        assert grown < 30_000, grown
