@@ -78,6 +78,8 @@ class RunProgress:
     rounds_done: int = 0
     boundary_round: int | None = None
     pending: set[str] = field(default_factory=set)
+    early: set[tuple[str, int]] = field(default_factory=set)
+    """PolicyReady heard before its boundary opened here (messages of two publishers may cross)."""
     started: float | None = None
     last_outcomes: list[Outcome] = field(default_factory=list)
     counted_from: int | None = None
@@ -95,19 +97,25 @@ class RunProgress:
         return changed
 
     def on_boundary(self, policy_round: int) -> bool:
-        """A boundary starts every robot's LLM call for `policy_round` (the world repeats it while
-        it waits: a repeat changes nothing)."""
+        """The world's BoundaryStart: round 1's initialisation (and a repeat while the world waits,
+        which changes nothing). Refinement boundaries open at the round end before them."""
         if self.boundary_round == policy_round or policy_round <= self.rounds_done:
             return False
-        self.boundary_round = policy_round
-        self.pending = set(self.robots)
+        self._open(policy_round)
         return True
 
+    def _open(self, policy_round: int) -> None:
+        self.boundary_round = policy_round
+        self.pending = {r for r in self.robots if (r, policy_round) not in self.early}
+        self.early = {(r, k) for r, k in self.early if k > policy_round}
+
     def on_policy_ready(self, robot_id: str, round_index: int) -> bool:
-        if round_index != self.boundary_round or robot_id not in self.pending:
-            return False
-        self.pending.discard(robot_id)
-        return True
+        if round_index == self.boundary_round and robot_id in self.pending:
+            self.pending.discard(robot_id)
+            return True
+        if round_index > (self.boundary_round or self.rounds_done) and robot_id in self.robots:
+            self.early.add((robot_id, round_index))
+        return False
 
     def on_round_end(self, round_index: int, outcomes: Sequence[Outcome]) -> bool:
         """True the first time round `round_index` is reported (a re-sent RoundEnd is ignored)."""
@@ -120,6 +128,8 @@ class RunProgress:
         self.last_outcomes = list(outcomes)
         if self.boundary_round is not None and self.boundary_round <= round_index:
             self.boundary_round, self.pending = None, set()
+        if round_index < self.rounds:  # every robot now writes its policy of the next round
+            self._open(round_index + 1)
         return True
 
     # -- reading --------------------------------------------------------------------------
@@ -216,6 +226,8 @@ class ProgressDisplay:
         with self._lock:
             self.progress.on_status("running", k)
             ended = self.progress.on_round_end(k, outcomes)
+            # in one process nothing reports a boundary's calls: show none pending
+            self.progress.boundary_round, self.progress.pending = None, set()
         self.changed(round_ended=ended)
 
 

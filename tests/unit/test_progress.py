@@ -83,12 +83,25 @@ def test_a_resumed_run_counts_its_pace_from_the_first_round_it_saw() -> None:
     assert p.eta_s() == 30.0
 
 
-def test_a_round_end_closes_the_boundary_it_followed() -> None:
-    p, _ = _progress()
-    p.on_boundary(2)
+def test_a_round_end_opens_the_next_refinement_boundary() -> None:
+    """After round k every robot writes its policy of round k + 1 (the world sends BoundaryStart
+    only for round 1): the round end opens boundary k + 1; after the last round none opens."""
+    p, _ = _progress(rounds=2)
+    p.on_boundary(1)
+    for rid in ("r1", "r2", "r3"):
+        p.on_policy_ready(rid, 1)
     p.on_status("running", 1)
-    p.on_round_end(2, [])
-    assert p.pending == set() and p.boundary_round is None
+    p.on_policy_ready("r3", 2)  # heard before the round end that opens its boundary
+    assert p.on_round_end(1, [])
+    assert (p.boundary_round, p.pending) == (2, {"r1", "r2"})
+    assert p.status_text() == "boundary 2: 2 of 3 LLM calls pending"
+    assert not p.on_boundary(2), "a repeat of a boundary already open"
+    p.on_policy_ready("r1", 2)
+    p.on_policy_ready("r2", 2)
+    assert p.pending == set() and p.status_text() == "round 1/2"
+    p.on_status("running", 2)
+    assert p.on_round_end(2, [])
+    assert p.boundary_round is None and p.pending == set()
     assert not p.on_boundary(2), "a boundary of a round already done"
 
 
