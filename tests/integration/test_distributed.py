@@ -24,6 +24,7 @@ from crossllm.shared.config import generated_roster, resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.writers import StubPolicyWriter
 from tests.helpers import pids_with_env
+from tests.oracle import check_run
 
 pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
@@ -44,6 +45,8 @@ def test_distributed_run_equals_in_process_record_for_record(
     write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), run_id))
     for name in ("records.csv", "ticks.csv", "summary.json", "config.json"):
         assert (tmp_path / "dist" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    verdict = check_run(tmp_path / "dist")  # equal bytes from one bug twice would pass the above
+    assert not verdict.problems, verdict.text()
     calls = [json.loads(line) for line in (tmp_path / "dist" / "llm_calls.jsonl").read_text().splitlines()]
     assert len(calls) == 3 * 4 and all(c["http_status"] == 200 for c in calls)  # went over HTTP
     assert list((tmp_path / "dist" / "checkpoints" / run_id / "r1").glob("round-0004.ckpt"))
@@ -163,6 +166,8 @@ def test_a_robot_killed_mid_round_is_restarted_and_the_run_ends_with_the_same_re
     write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), run_id))
     for name in ("records.csv", "ticks.csv"):
         assert (tmp_path / "dist" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    verdict = check_run(tmp_path / "dist")
+    assert not verdict.problems, verdict.text()
     dist_calls = _llm_calls_without_latency(tmp_path / "dist" / "llm_calls.jsonl")
     inproc_calls = _llm_calls_without_latency(tmp_path / "inproc" / "llm_calls.jsonl")
     for call in (*dist_calls, *inproc_calls):  # the stub over HTTP vs the in-process stub

@@ -27,6 +27,7 @@ from crossllm.shared.config import resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.writers import StubPolicyWriter
 from tests.helpers import REPO, pids_with_env
+from tests.oracle import check_run
 
 pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
@@ -104,6 +105,8 @@ def test_a_flooded_distributed_run_ends_with_the_undisturbed_exports(
     # the run completed, with the undisturbed exports, and nothing of it is left running
     for name in ("records.csv", "ticks.csv"):
         assert (dist / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    verdict = check_run(dist)  # and the undisturbed exports follow the paper's rules
+    assert not verdict.problems, verdict.text()
     assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
     # the flood ran during the run: every message sent between its start and its end
     assert report["sent"] == MESSAGES
