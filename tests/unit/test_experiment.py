@@ -1,14 +1,14 @@
 """End-to-end runs of every configuration, checked against the paper's rules from the exports alone.
 
-Each test re-derives motion, rewards, UCB choices and metrics from the written files by hand and
-compares them with what the run recorded.
+Motion, rewards, epsilon, UCB choices and credits, the LLM schedule and the metrics are re-derived
+from the written files by the independent oracle (tests/oracle, which imports none of the project's
+rules), so a wrong rule is caught rather than reproduced; the other tests check columns and cases.
 """
 
 from __future__ import annotations
 
 import csv
 import json
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -16,15 +16,12 @@ import pytest
 
 from crossllm.services.run_dir import EXPORT_FILES, write_run
 from crossllm.shared.config import resolve_config
-from crossllm.shared.control.rewards import c4_reward, progress_reward
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.exports import LLM_CALL_FIELDS, RECORD_COLUMNS, TICK_COLUMNS
 from crossllm.shared.llm.stub import StubFaults
 from crossllm.shared.llm.writers import StubPolicyWriter
-from crossllm.shared.metrics.summary import RoundOutcome, summarize
-from crossllm.shared.policy.schema import POLICY_FIELDS, Action, policy_from_dict, regional_action
-from crossllm.shared.robot.ucb import ARMS, Arm, UcbState, ucb_credit
-from crossllm.shared.world.geometry import Pose, WorldSpec, action_motion, execute
+from crossllm.shared.policy.schema import POLICY_FIELDS, policy_from_dict
+from tests.oracle import check_run
 
 ROUNDS = 7
 MAX_TICKS = 300
@@ -89,39 +86,13 @@ def test_exports_carry_every_column_and_the_llm_schedule(runs: dict[str, Path], 
 
 
 @pytest.mark.parametrize("name", ["C1", "C2", "C3", "C4"])
-def test_motion_and_tick_accounting_rederived_from_ticks(runs: dict[str, Path], name: str) -> None:
-    out = runs[name]
-    records, ticks = _csv(out / "records.csv"), _csv(out / "ticks.csv")
-    policies = _policies(records)
-    world = WorldSpec()
-    per_round: dict[tuple[str, int], list[dict[str, str]]] = defaultdict(list)
-    for row in ticks:
-        key = (row["robot_id"], int(row["round"]))
-        per_round[key].append(row)
-        policy = policies[key]
-        pose = Pose(float(row["x"]), float(row["y"]), float(row["heading"]))
-        motion = action_motion(Action(row["action"]), policy, float(row["angle_error"]))
-        after = execute(world, pose, motion)
-        assert (after.x, after.y, after.heading) == (
-            float(row["x_next"]),
-            float(row["y_next"]),
-            float(row["heading_next"]),
-        )
-        assert (motion.turn_deg, motion.forward) == (float(row["turn_deg"]), float(row["forward"]))
-        assert (
-            row["llm_action"]
-            == regional_action(policy, float(row["distance"]), float(row["angle_error"])).value
-        )
-        assert row["timeout_next"] == ("1" if int(row["tick"]) + 1 >= MAX_TICKS else "0")
-    for rec in records:
-        rows = per_round[(rec["robot_id"], int(rec["round"]))]
-        assert [int(r["tick"]) for r in rows] == list(range(len(rows)))  # one action per tick
-        last = rows[-1]
-        if rec["success"] == "1":
-            assert last["on_goal_next"] == "1" and int(rec["finish_tick"]) == int(last["tick"]) + 1
-        else:
-            assert int(rec["finish_tick"]) == MAX_TICKS and last["timeout_next"] == "1"
-        assert all(r["on_goal_next"] == "0" for r in rows[:-1])
+def test_every_row_and_metric_rederived_by_the_independent_oracle(runs: dict[str, Path], name: str) -> None:
+    """Motion and tick accounting, rewards and epsilon, UCB credits and choices, the LLM schedule
+    and the summary, each re-derived from SPEC by tests/oracle (which imports none of the code it
+    checks) from this run's exports."""
+    verdict = check_run(runs[name])
+    assert not verdict.problems, verdict.text()
+    assert verdict.checked["tick rows"] > 0 and verdict.checked["records"] > 0, verdict.checked
 
 
 def test_c3_executes_the_regional_rule_and_has_no_learner(runs: dict[str, Path]) -> None:
@@ -138,76 +109,6 @@ def test_c1_carries_no_ucb_arms(runs: dict[str, Path]) -> None:
     transcripts = _jsonl(runs["C1"] / "llm_transcripts.jsonl")
     refine = [t for t in transcripts if t["stage"] == "refine"]
     assert refine and all('"board":null' in t["messages"][-1]["content"] for t in refine)
-
-
-@pytest.mark.parametrize("name", ["C1", "C2", "C4"])
-def test_rewards_and_epsilon_rederived(runs: dict[str, Path], name: str) -> None:
-    out = runs[name]
-    records, ticks = _csv(out / "records.csv"), _csv(out / "ticks.csv")
-    policies = _policies(records)
-    episode: dict[tuple[str, int], float] = defaultdict(float)
-    last_eps: dict[str, float] = {}
-    for row in ticks:
-        key = (row["robot_id"], int(row["round"]))
-        args = (
-            float(row["distance"]),
-            float(row["distance_next"]),
-            row["on_goal_next"] == "1",
-            row["timeout_next"] == "1",
-        )
-        if name == "C4":
-            r = c4_reward(policies[key], Action(row["action"]), args[0], float(row["angle_error"]), args[1],
-                          float(row["angle_error_next"]), args[2], args[3])  # fmt: skip
-        else:
-            r = progress_reward(*args)
-        assert float(row["reward"]) == r
-        episode[key] += r
-        eps = float(row["epsilon"])
-        assert eps <= last_eps.get(row["robot_id"], 1.0)  # epsilon never grows
-        last_eps[row["robot_id"]] = eps
-    for rec in records:
-        assert float(rec["episode_reward"]) == pytest.approx(
-            episode[(rec["robot_id"], int(rec["round"]))], abs=1e-9
-        )
-    first = [t for t in ticks if t["round"] == "1" and t["tick"] == "0"]
-    assert all(float(t["epsilon"]) == 1.0 for t in first)
-
-
-@pytest.mark.parametrize("name", ["C2", "C3", "C4"])
-def test_ucb_credit_and_choices_rederived(runs: dict[str, Path], name: str) -> None:
-    records = _csv(runs[name] / "records.csv")
-    calls = _jsonl(runs[name] / "llm_calls.jsonl")
-    for rid in ("r1", "r2", "r3"):
-        mine = sorted((r for r in records if r["robot_id"] == rid), key=lambda r: int(r["round"]))
-        ucb = UcbState()
-        for rec in mine:
-            k = int(rec["round"])
-            assert rec["ucb_arm"] == ("" if k == 1 else mine[k - 2]["next_arm"])
-            if k == 1:
-                assert rec["ucb_credit"] == ""
-            else:
-                credit = ucb_credit(rec["success"] == "1", int(rec["finish_tick"]), int(rec["lower_bound"]))
-                assert float(rec["ucb_credit"]) == credit
-                ucb.credit(Arm(rec["ucb_arm"]), credit)
-            assert rec["next_arm"] == ucb.select().value
-        # the first five advices are the untried arms in the fixed order
-        assert [r["ucb_arm"] for r in mine[1:6]] == [a.value for a in ARMS]
-        modes = [c["mode"] for c in calls if c["robot_id"] == rid and c["stage"] == "refine"]
-        assert modes == [r["next_arm"] for r in mine[:-1]]
-
-
-@pytest.mark.parametrize("name", ["C1", "C4"])
-def test_summary_rederived_from_records(runs: dict[str, Path], name: str) -> None:
-    records = _csv(runs[name] / "records.csv")
-    outcomes = [
-        RoundOutcome(
-            r["robot_id"], int(r["round"]), r["success"] == "1", int(r["finish_tick"]), int(r["lower_bound"])
-        )
-        for r in records
-    ]
-    expected = summarize(outcomes, ROUNDS, MAX_TICKS, ["r1", "r2", "r3"])
-    doc = json.loads((runs[name] / "summary.json").read_text())
-    assert doc["configurations"][name] == json.loads(json.dumps(expected))
 
 
 @pytest.mark.slow
