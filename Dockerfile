@@ -21,12 +21,20 @@ ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /src
 
 # Dependencies only change with pyproject.toml: read them from it (tomllib is in 3.11's stdlib) so a
-# source edit does not re-download torch. The CPU index provides torch==2.13.0 as the +cpu wheel
-# (no CUDA libraries); PyPI serves everything else.
+# source edit does not re-download torch. The CPU index (TORCH_INDEX_URL) provides torch==2.13.0 as
+# the +cpu wheel (no CUDA libraries); PyPI serves everything else. deploy/compose/wheels/ is a
+# find-links directory for hosts that cannot reach the CPU index: put the torch +cpu wheel there (it
+# sorts above PyPI's CUDA build of the same version) and build with --build-arg TORCH_INDEX_URL=
+# (empty: no CPU index, whose every lookup pip would retry); `make compose-e2e` does both. In a
+# plain clone the directory holds no wheel.
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 COPY pyproject.toml README.md ./
+COPY deploy/compose/wheels/ /tmp/wheels/
 RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
         > /tmp/requirements.txt \
-    && pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu -r /tmp/requirements.txt
+    && pip install --no-cache-dir --find-links /tmp/wheels \
+        ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -r /tmp/requirements.txt \
+    && rm -rf /tmp/wheels
 
 COPY crossllm ./crossllm
 COPY contracts ./contracts

@@ -32,6 +32,7 @@ from crossllm.shared.metrics.report_data import (
     summary_mismatches,
 )
 from crossllm.shared.metrics.summary import RoundOutcome
+from tests.oracle import check_run, report_problems
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 T_MAX = 1000
@@ -270,6 +271,9 @@ def test_single_run_report(campaign: Path, tmp_path: Path) -> None:
     md = paths.markdown.read_text()
     assert paths.warnings == ()
     assert "OK C1: recomputed metrics agree with summary.json." in md
+    oracle = check_run(run)  # the tables against metrics re-derived independently of the code
+    assert not oracle.problems, oracle.text()
+    assert report_problems(md, {"C1": oracle.summary}) == []
     table2 = _table(md, "## Table II")
     assert table2[0] == "| Metric | C1 |"
     labels = [line.split("|")[1].strip() for line in table2[2:]]
@@ -299,6 +303,9 @@ def test_parent_dir_expands_in_config_order_and_accounts_llm_faults(campaign: Pa
     paths = build_report([campaign, campaign / "a-C4"], tmp_path / "rep")  # the repeat is dropped
     md = paths.markdown.read_text()
     assert paths.warnings == ()
+    oracles = {name: check_run(campaign / f"{prefix}-{name}") for prefix, name in (("z", "C1"), ("a", "C4"))}
+    assert all(not v.problems for v in oracles.values()), [v.text() for v in oracles.values()]
+    assert report_problems(md, {name: v.summary for name, v in oracles.items()}) == []
     assert _table(md, "## Table II")[0] == "| Metric | C1 | C4 |"
     assert [line.split("|")[1].strip() for line in _table(md, "## Table IV")[2:]] == [
         "C1", "*paper*", "C4", "*paper*",
