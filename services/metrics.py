@@ -1,8 +1,9 @@
 """The metrics service: ingests every row the robots publish, stores it in SQLite, writes exports.
 
 Rows are keyed by (round, slot[, tick]) and the first row of a key wins (a re-sent identical row
-is a no-op, a different one a counted conflict), so a re-sent message never duplicates a record; each row is acknowledged to its robot once committed, and the robot
-re-sends what is not acknowledged. Round k commits when the store holds every row of rounds
+is a no-op, a different one a counted conflict), so a re-sent message never duplicates a record;
+each row is acknowledged to its robot once committed, and the robot re-sends what is not
+acknowledged. Round k commits when the store holds every row of rounds
 1..k (the world starts round k+1 only then). After round K it writes the run directory exactly
 as an in-process run does and announces it. Restarted, it reopens its store and carries on.
 """

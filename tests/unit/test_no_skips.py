@@ -24,14 +24,14 @@ def test_needs_chromium():
 """
 
 
-MODULE_SKIP = '''
+MODULE_SKIP = """
 import pytest
 
 playwright = pytest.importorskip("crossllm_no_such_module", reason="no such module here")
 
 def test_never_collected():
     pass
-'''
+"""
 
 
 def _pytest(tmp_path: Path, flag: str | None) -> subprocess.CompletedProcess[str]:
