@@ -6,8 +6,10 @@ import asyncio
 import contextlib
 import logging
 import os
+import signal as signals
 import socket
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import click
@@ -26,6 +28,38 @@ def _run_id(ctx: click.Context, param: click.Parameter, value: str) -> str:
         return keys.check_chunk(value, "run id")
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from exc
+
+
+def _server_class() -> type:
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        """uvicorn's server, except that SIGINT and SIGTERM only ask it to exit: uvicorn's own
+        capture re-raises the signal after its shutdown, which killed the view (143) before the
+        bridge closed its Zenoh session. A second signal forces the exit."""
+
+        @contextlib.contextmanager
+        def capture_signals(self) -> Iterator[None]:
+            loop = asyncio.get_running_loop()
+            installed = []
+            for sig in (signals.SIGINT, signals.SIGTERM):
+                try:
+                    loop.add_signal_handler(sig, self._ask_exit)
+                    installed.append(sig)
+                except (NotImplementedError, RuntimeError, ValueError):  # not the main thread
+                    pass
+            try:
+                yield
+            finally:
+                for sig in installed:
+                    loop.remove_signal_handler(sig)
+
+        def _ask_exit(self) -> None:
+            if self.should_exit:
+                self.force_exit = True
+            self.should_exit = True
+
+    return Server
 
 
 async def serve_view(run_id: str, connect: list[str], host: str, port: int, log_level: str) -> int:
@@ -51,7 +85,7 @@ async def serve_view(run_id: str, connect: list[str], host: str, port: int, log_
     bridge = Bridge(run_id, connect, state, signal)
     config = uvicorn.Config(create_app(state, signal), host=host, port=port, log_level=log_level.lower(),
                             access_log=False, lifespan="off", timeout_graceful_shutdown=2)  # fmt: skip
-    server = uvicorn.Server(config)
+    server = _server_class()(config)
     following = asyncio.create_task(bridge.run())
     serving = asyncio.create_task(server.serve(sockets=[sock]))
     done, _ = await asyncio.wait({following, serving}, return_when=asyncio.FIRST_COMPLETED)

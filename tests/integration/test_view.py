@@ -79,11 +79,15 @@ def view_process(run_id: str, router: str, log: Path) -> Iterator[tuple[str, sub
         yield url, proc
     finally:
         proc.terminate()
+        code: int | None
         try:
-            proc.wait(10)
+            code = proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(10)
+            code = None
+        # SIGTERM (kubernetes, systemd) ends the view cleanly: its Zenoh session closed, exit 0
+        assert code == 0, f"after SIGTERM the view exited with {code}: {log.read_text()[-2000:]}"
 
 
 @pytest.fixture(scope="module")
