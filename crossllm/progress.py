@@ -128,7 +128,9 @@ class RunProgress:
         self.last_outcomes = list(outcomes)
         if self.boundary_round is not None and self.boundary_round <= round_index:
             self.boundary_round, self.pending = None, set()
-        if round_index < self.rounds:  # every robot now writes its policy of the next round
+        # every robot now writes its policy of the next round (unless a repeated BoundaryStart of
+        # that round, heard first, already opened it: its PolicyReadies are counted there)
+        if round_index < self.rounds and self.boundary_round != round_index + 1:
             self._open(round_index + 1)
         return True
 
@@ -191,16 +193,21 @@ class ProgressDisplay:
                 total=progress.rounds, desc=progress.name, unit="round", file=self.stream,
                 dynamic_ncols=sized, ncols=None if sized else 100, leave=True,
                 bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} rounds "
-                "[{elapsed}<{remaining}]{postfix}",
+                "[{elapsed}{postfix}]",
             )  # fmt: skip
-            self._bar.set_postfix_str(progress.status_text(), refresh=True)
+            self._bar.set_postfix_str(self._postfix(), refresh=True)
+
+    def _postfix(self) -> str:
+        """`ETA 3m44s, boundary 11: 2 of 3 LLM calls pending`: the ETA at the pace of the rounds
+        watched (tqdm's own would count a resumed run's earlier rounds as done in no time)."""
+        return f"ETA {format_duration(self.progress.eta_s())}, {self.progress.status_text()}"
 
     def changed(self, round_ended: bool = False) -> None:
         """Redraw after an event (`round_ended`: a new round finished)."""
         with self._lock:
             if self.mode == "bar" and self._bar is not None:
                 self._bar.n = self.progress.rounds_done
-                self._bar.set_postfix_str(self.progress.status_text(), refresh=True)
+                self._bar.set_postfix_str(self._postfix(), refresh=True)
             elif self.mode == "lines" and round_ended:
                 print(self.progress.round_line(), file=self.stream, flush=True)
 
@@ -216,7 +223,7 @@ class ProgressDisplay:
         with self._lock:
             if self._bar is not None:
                 self._bar.n = self.progress.rounds_done
-                self._bar.set_postfix_str(self.progress.status_text(), refresh=False)
+                self._bar.set_postfix_str(self._postfix(), refresh=False)
                 self._bar.close()
                 self._bar = None
 

@@ -89,6 +89,7 @@ def test_on_a_terminal_a_live_bar_with_the_pending_calls(
     assert "LLM calls pending" in text or "LLM call pending" in text, text[-3000:]
     assert re.search(r"boundary 1: [123] of 3 LLM call", text), text[-3000:]  # the initialisation
     assert re.search(r"boundary [23]: [123] of 3 LLM call", text), text[-3000:]  # a refinement
-    assert re.search(r"C4 +\d+%\|.*\| 3/3 rounds \[\d\d:\d\d<\d\d:\d\d\]", text), text[-3000:]
+    final_bar = r"C4 +\d+%\|.*\| 3/3 rounds \[\d\d:\d\d, ETA \d+ s, (?:round 3/3|done)\]"
+    assert re.search(final_bar, text), text[-3000:]
     assert re.search(r"round [123]/3", text), text[-3000:]
     assert not ROUND_LINE.search(text), "no plain round lines on a terminal"

@@ -100,6 +100,15 @@ def test_a_round_end_opens_the_next_refinement_boundary() -> None:
     p.on_policy_ready("r2", 2)
     assert p.pending == set() and p.status_text() == "round 1/2"
     p.on_status("running", 2)
+    # a (repeated) BoundaryStart of round 2 heard before round 1's end: the round end keeps it
+    p3, _ = _progress(rounds=3)
+    p3.on_boundary(1)
+    for rid in ("r1", "r2", "r3"):
+        p3.on_policy_ready(rid, 1)
+    assert p3.on_boundary(2)
+    p3.on_policy_ready("r1", 2)
+    assert p3.on_round_end(1, [])
+    assert (p3.boundary_round, p3.pending) == (2, {"r2", "r3"})
     assert p.on_round_end(2, [])
     assert p.boundary_round is None and p.pending == set()
     assert not p.on_boundary(2), "a boundary of a round already done"
