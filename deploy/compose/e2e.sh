@@ -73,8 +73,10 @@ timed() {  # timed LABEL CMD...: run CMD, remember how long it took
     TIMINGS+=("$(printf '%-34s %4ss' "$label" "$((SECONDS - t0))")")
 }
 
-compose() { "$COMPOSE" -f "$REPO/docker-compose.yml" -p "$PROJECT" "$@"; }
-ours() { podman ps -aq --filter "label=com.docker.compose.project=$PROJECT"; }
+# every call bounded: a stuck engine fails the run with a message instead of hanging it (a build
+# takes 5-7 min here; anything else seconds)
+compose() { timeout "${CROSSLLM_E2E_CALL_TIMEOUT_S:-1200}" "$COMPOSE" -f "$REPO/docker-compose.yml" -p "$PROJECT" "$@"; }
+ours() { timeout 60 podman ps -aq --filter "label=com.docker.compose.project=$PROJECT"; }
 
 # ---------------------------------------------------------------- teardown (always)
 
@@ -326,7 +328,7 @@ states() {  # one line per container of the project: name service status exit-co
     local -a ids
     mapfile -t ids < <(ours)
     ((${#ids[@]})) || return 0
-    podman inspect --format '{{.Name}} {{index .Config.Labels "com.docker.compose.service"}} {{.State.Status}} {{.State.ExitCode}} {{.RestartCount}}' "${ids[@]}"
+    timeout 60 podman inspect --format '{{.Name}} {{index .Config.Labels "com.docker.compose.service"}} {{.State.Status}} {{.State.ExitCode}} {{.RestartCount}}' "${ids[@]}"
 }
 
 fail_with_logs() {  # fail_with_logs MESSAGE [SERVICE...]: the states and the services' logs' tail
