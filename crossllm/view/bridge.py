@@ -87,7 +87,11 @@ def dispatch_for(
 
     def route(handler: Callable[[str, M, float], None]) -> Callable[[str, M], Awaitable[None]]:
         async def handle(key: str, msg: M) -> None:
-            handler(key, msg, clock())
+            try:
+                handler(key, msg, clock())
+            except Exception as exc:  # a valid message the state cannot place: counted (and logged
+                # at the rejections' bounded rate), never fatal to the view
+                state.reject(key, "unplaceable", f"{type(msg).__name__}: {type(exc).__name__}: {exc}")
 
         return handle
 

@@ -277,3 +277,22 @@ def test_the_state_of_every_robot_round_and_service_is_bounded() -> None:
         report = m.RejectionReport(service=f"svc{i}", total=i, counts=[])
         state.on_rejections(keys.telemetry_rejections(RUN, f"svc{i}"), report, 1.0)
     assert len(state.services) == 64
+
+
+def test_a_message_the_state_cannot_place_is_counted_and_the_view_goes_on() -> None:
+    import asyncio
+
+    from crossllm.services.bus import Sample
+    from crossllm.view.bridge import dispatch_for
+
+    state = ViewState("run-x")
+
+    def broken(key: str, msg: m.RunStatus, now: float) -> None:
+        raise KeyError("r9")
+
+    state.on_status = broken  # type: ignore[method-assign]
+    dispatch = dispatch_for(state)
+    key = keys.world_status("run-x")
+    for _ in range(3):
+        assert asyncio.run(dispatch(Sample(key, m.RunStatus(phase="running", round=1)))) is None
+    assert state.local_rejections == {"unplaceable": 3}
