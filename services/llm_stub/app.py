@@ -69,6 +69,25 @@ def error_payload(
     return {"error": {"message": message, "type": kind, "param": param, "code": code}}
 
 
+MAX_BODY_BYTES = 16 * 2**20
+"""A chat request larger than this is refused (413) before it is read whole: the longest prompt
+of a K = 30 run is a few tens of kB."""
+
+
+async def _bounded_body(request: Request, limit: int) -> bytes | None:
+    """The request body, or None once it grows past `limit` bytes (the rest is not read)."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        return None
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            return None
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
 def _error(
     status: int,
     message: str,
@@ -302,8 +321,12 @@ def create_app(settings: StubServerSettings) -> Starlette:
             # a masked hint), so the tests prove the client scrubs whatever a server sends back
             shown = (presented or "").partition(" ")[2].strip() or "none"
             return _error(401, f"Incorrect API key provided: {shown}", "invalid_request_error")
+        raw = await _bounded_body(request, MAX_BODY_BYTES)
+        if raw is None:
+            return _error(413, f"request body exceeds {MAX_BODY_BYTES} bytes", "invalid_request_error",
+                          code="request_too_large")  # fmt: skip
         try:
-            chat = parse_chat_request(await request.body())
+            chat = parse_chat_request(raw)
             attempt = parse_attempt(request.headers.get(ATTEMPT_HEADER))
         except BadRequest as exc:
             return _error(400, str(exc), "invalid_request_error", param=exc.param, code=exc.code)

@@ -448,3 +448,16 @@ async def test_strict_models_and_the_ignore_mode() -> None:
         "code": "model_not_found",
     }
     assert served.json()["choices"][0]["message"]["content"] == stub_reply(0, FENCED, messages)
+
+
+def test_a_body_past_the_limit_is_refused_with_413_and_the_stub_goes_on(stub_url: str) -> None:
+    from crossllm.services.llm_stub.app import MAX_BODY_BYTES
+
+    huge = b'{"model": "Phi-4", "messages": [{"role": "user", "content": "' + b"x" * MAX_BODY_BYTES + b'"}]}'
+    refused = httpx.post(f"{stub_url}/chat/completions", content=huge, timeout=30.0,
+                         headers={"content-type": "application/json"})  # fmt: skip
+    assert refused.status_code == 413, refused.text
+    assert refused.json()["error"]["code"] == "request_too_large"
+    fine = httpx.post(f"{stub_url}/chat/completions", json={"model": "Phi-4", "messages": [
+        {"role": "user", "content": "policy?"}]}, timeout=30.0)  # fmt: skip
+    assert fine.status_code == 200, fine.text
