@@ -28,12 +28,11 @@ from crossllm.launcher import free_port
 from crossllm.services.bus.zenoh_bus import router_reachable
 from crossllm.shared.config import ConfigError
 from crossllm.shared.metrics.aggregate import (
-    BOOTSTRAP_RESAMPLES,
-    BOOTSTRAP_SEED,
     SCALAR_METRICS,
     aggregate_metric,
     bootstrap_ci,
 )
+from tests.oracle import check_run
 
 TINY = (("rounds", 3), ("max_ticks", 200))
 
@@ -111,13 +110,10 @@ def test_bootstrap_hand_cases() -> None:
     # P(resampled mean = 1) = 1/27 > 2.5 %: the percentile interval is the full range here.
     assert (agg.ci_low, agg.ci_high) == (1.0, 3.0)
     assert aggregate_metric([1.0, 2.0, 3.0]) == agg  # deterministic for the fixed seed
-    # Same algorithm by hand.
+    # The interval against the exact bootstrap distribution (not a copy of the code):
+    # tests/unit/test_oracle_metrics.py::test_the_campaign_bootstrap_interval_matches_the_exact_bootstrap
     data = np.array([0.3, 1.7, 2.2, 3.9, 4.1, 5.6, 6.05, 7.3, 8.8, 9.45])
-    rng = np.random.default_rng(BOOTSTRAP_SEED)
-    means = data[rng.integers(0, 10, size=(BOOTSTRAP_RESAMPLES, 10))].mean(axis=1)
-    expect = tuple(float(v) for v in np.percentile(means, [2.5, 97.5]))
     got = bootstrap_ci([float(v) for v in data])
-    assert got == expect
     assert 2.5 < got[0] < float(data.mean()) < got[1] < 7.5  # about mean +- 1.96 sd / sqrt(n)
     assert bootstrap_ci([float(v) for v in data], seed=1) != got  # the seed is the only randomness
 
@@ -209,12 +205,20 @@ def test_aggregate_matches_a_hand_computation(tiny: tuple[CampaignResult, Path])
     aggregate = json.loads((out / "campaign.json").read_text())["aggregate"]
     assert list(aggregate) == ["C1", "C4"]
     for label in ("C1", "C4"):
-        per_seed = _summaries(out, label)
-        assert sorted(per_seed) == [0, 1] and aggregate[label]["seeds"] == [0, 1]
+        assert sorted(_summaries(out, label)) == [0, 1] and aggregate[label]["seeds"] == [0, 1]
+        # each seed's metrics re-derived from its exports by the independent oracle, not read
+        # from the summary.json the same code wrote
+        verdicts = {s: check_run(out / label / f"s{s}") for s in (0, 1)}
+        assert all(not v.problems for v in verdicts.values()), [v.text() for v in verdicts.values()]
         for metric in SCALAR_METRICS:
-            values = [per_seed[s][metric] for s in (0, 1)]
+            values = [verdicts[s].summary[metric] for s in (0, 1)]
             block = aggregate[label]["metrics"][metric]
-            assert block["values"] == values
+            assert [v is None for v in block["values"]] == [v is None for v in values], metric
+            assert all(
+                math.isclose(got, want, rel_tol=1e-12, abs_tol=1e-12)
+                for got, want in zip(block["values"], values, strict=True)
+                if want is not None
+            ), (metric, block["values"], values)
             kept = [v for v in values if v is not None]
             assert block["n"] == len(kept) and block["n_total"] == 2
             if not kept:
