@@ -17,6 +17,23 @@ REPO = Path(__file__).resolve().parents[1]
 """The repository's root: pyproject.toml, docker-compose.yml, deploy/, the source folders."""
 
 
+def paper_messages(model: str = "Phi-4", robot_id: str = "r1") -> list[dict[str, str]]:
+    """The initialisation prompt of a paper robot (r1's start, the paper's goal, K = 30)."""
+    from crossllm.shared.policy.prompts import init_messages
+
+    world = {"min": -50, "max": 50, "topology": "box"}
+    start = {"x": 49.0, "y": 40.0, "heading": 225.0, "distance": 58.0}
+    return init_messages(
+        robot_id=robot_id,
+        model=model,
+        rounds_total=30,
+        goal=(10, -5),
+        world=world,
+        max_ticks=1000,
+        start=start,
+    )
+
+
 def loopback_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket() as sock:

@@ -28,8 +28,8 @@ from crossllm.shared.config import PAPER_MODELS, LlmEndpoint
 from crossllm.shared.llm.stub import stub_reply
 from crossllm.shared.llm.writers import LlmRequest, StubPolicyWriter
 from crossllm.shared.policy.parsing import parse_policy_reply
-from crossllm.shared.policy.prompts import init_messages, policy_json_schema
-from tests.helpers import REPO, loopback_port
+from crossllm.shared.policy.prompts import policy_json_schema
+from tests.helpers import REPO, loopback_port, paper_messages
 
 pytestmark = pytest.mark.slow
 
@@ -41,20 +41,6 @@ JSON_SCHEMA_FORMAT: Any = {
     "type": "json_schema",
     "json_schema": {"name": "policy", "strict": True, "schema": SCHEMA},
 }
-
-
-def paper_messages(model: str, robot_id: str = "r1") -> list[dict[str, str]]:
-    world = {"min": -50, "max": 50, "topology": "box"}
-    start = {"x": 49.0, "y": 40.0, "heading": 225.0, "distance": 58.0}
-    return init_messages(
-        robot_id=robot_id,
-        model=model,
-        rounds_total=30,
-        goal=(10, -5),
-        world=world,
-        max_ticks=1000,
-        start=start,
-    )
 
 
 def tokens(text: str) -> int:

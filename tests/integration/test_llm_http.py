@@ -33,8 +33,8 @@ from crossllm.services.llm_stub import (
 from crossllm.shared.config import PAPER_MODELS, LlmEndpoint
 from crossllm.shared.llm.stub import StubFaults, estimate_tokens, stub_reply
 from crossllm.shared.llm.writers import LlmRequest, StubPolicyWriter, complete_all
-from crossllm.shared.policy.prompts import init_messages, policy_json_schema
-from tests.helpers import REPO, loopback_port
+from crossllm.shared.policy.prompts import policy_json_schema
+from tests.helpers import REPO, loopback_port, paper_messages
 
 MESSAGES = [
     {"role": "system", "content": "You write robot policies."},
@@ -49,20 +49,6 @@ def _clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
             monkeypatch.delenv(name)
 
 
-def paper_messages(robot_id: str = "r1", model: str = "Phi-4") -> list[dict[str, str]]:
-    world = {"min": -50, "max": 50, "topology": "box"}
-    start = {"x": 49.0, "y": 40.0, "heading": 225.0, "distance": 58.0}
-    return init_messages(
-        robot_id=robot_id,
-        model=model,
-        rounds_total=30,
-        goal=(10, -5),
-        world=world,
-        max_ticks=1000,
-        start=start,
-    )
-
-
 def llm_request(robot_id: str = "r1", model: str = "Phi-4") -> LlmRequest:
     return LlmRequest(
         robot_id=robot_id,
@@ -70,7 +56,7 @@ def llm_request(robot_id: str = "r1", model: str = "Phi-4") -> LlmRequest:
         policy_round=1,
         stage="init",
         mode=None,
-        messages=tuple(paper_messages(robot_id, model)),
+        messages=tuple(paper_messages(model, robot_id)),
     )
 
 
