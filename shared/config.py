@@ -39,8 +39,26 @@ class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
+class Obstacle(_Frozen):
+    """A rectangle of patches, inclusive on both axes: patches (px, py) with x0 <= px <= x1 and
+    y0 <= py <= y1 are blocked (issue #11; semantics of a move into one: see the README)."""
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+
+    @model_validator(mode="after")
+    def _check_corners(self) -> Obstacle:
+        if self.x1 < self.x0 or self.y1 < self.y0:
+            raise ValueError(
+                f"obstacle [{self.x0}, {self.y0}]..[{self.x1}, {self.y1}]: x1 must be >= x0 and y1 >= y0"
+            )
+        return self
+
+
 class WorldConfig(_Frozen):
-    """The patch span and edge rule of the world."""
+    """The patch span and edge rule of the world, and its obstacles."""
 
     min: int = -50
     """Lowest patch coordinate on both axes."""
@@ -48,6 +66,8 @@ class WorldConfig(_Frozen):
     """Highest patch coordinate on both axes."""
     topology: Literal["box", "torus"] = "box"
     """`box` stops at the edge with NetLogo `fd` semantics; `torus` wraps both axes."""
+    obstacles: tuple[Obstacle, ...] = ()
+    """Blocked rectangles of patches; empty = the paper's open world."""
 
     @model_validator(mode="after")
     def _check_span(self) -> WorldConfig:
@@ -128,6 +148,21 @@ class LlmEndpoint(_Frozen):
         return self
 
 
+class Platform(_Frozen):
+    """A robot's physical limits (issue #11, heterogeneous platforms). The sanitizer clamps the
+    robot's policy to them and its prompts state them; the noise is drawn by the world from its
+    own seeded stream. The defaults are the paper's platform: the policy ranges, no noise."""
+
+    max_step: float = Field(default=3.0, gt=0.0, le=3.0)
+    """Largest translation per tick (caps step_size and near_step_size)."""
+    max_turn_deg: float = Field(default=60.0, gt=0.0, le=60.0)
+    """Largest rotation per tick (caps max_turn_deg)."""
+    step_noise: float = Field(default=0.0, ge=0.0, le=1.0)
+    """Standard deviation of the executed translation, relative to the commanded one."""
+    turn_noise_deg: float = Field(default=0.0, ge=0.0, le=45.0)
+    """Standard deviation, in degrees, of the executed rotation around the commanded one."""
+
+
 class RobotSlot(_Frozen):
     """One roster slot: the robot's identity, start pose and LLM backend."""
 
@@ -141,6 +176,8 @@ class RobotSlot(_Frozen):
     """Initial heading in degrees (0 = north, clockwise); None = facing the goal."""
     llm: LlmEndpoint | None = None
     """This robot's own endpoint when `llm.backend = "http"`; None = `llm.endpoint`."""
+    platform: Platform | None = None
+    """This robot's physical limits; None = the paper's platform."""
 
 
 class LlmConfig(_Frozen):
@@ -160,6 +197,23 @@ class LlmConfig(_Frozen):
     token_budget: int | None = Field(default=None, ge=0)
     """Per-run budget of prompt + completion tokens over all robots. A boundary's calls are made
     only while the calls before it spent less; after that every robot falls back (SPEC 2)."""
+
+
+class BoardDelivery(_Frozen):
+    """How the board reaches each robot (issue #11, communication quality). Every robot draws from
+    its own seeded stream, so robots see different boards; the UCB credit and the best-shared rule
+    use what the robot received. The defaults are the paper's perfect board."""
+
+    loss: float = Field(default=0.0, ge=0.0, lt=1.0)
+    """Probability that one entry of the board (another robot's summary) is lost for this robot."""
+    delay_rounds: int = Field(default=0, ge=0)
+    """The board a robot reads after round k is B^(k - delay_rounds) (none while k <= delay)."""
+    tick_noise: float = Field(default=0.0, ge=0.0)
+    """Standard deviation, in ticks, of Gaussian noise on the finish ticks of received entries."""
+
+    @property
+    def perfect(self) -> bool:
+        return self.loss == 0.0 and self.delay_rounds == 0 and self.tick_noise == 0.0
 
 
 class ExperimentConfig(_Frozen):
@@ -200,6 +254,12 @@ class ExperimentConfig(_Frozen):
     learner_backend: Literal["fast", "reference"] = "fast"
     """`fast` = hand-written numpy MLP; `reference` = plain torch autograd (same updates)."""
     llm: LlmConfig = LlmConfig()
+    board_delivery: BoardDelivery = BoardDelivery()
+    """Communication quality of the board; the default is the paper's lossless, timely board."""
+    eval_every: int = Field(default=0, ge=0)
+    """E: after every E-th round each robot runs greedy evaluation episodes (0 = none)."""
+    eval_episodes: int = Field(default=1, ge=1, le=100)
+    """Evaluation episodes per evaluation point and robot."""
 
     @model_validator(mode="after")
     def _check_task(self) -> ExperimentConfig:
@@ -319,15 +379,20 @@ PRESETS: Mapping[str, Mapping[str, Any]] = {
     # C3 with the LLM instead of the regional rule at every tick: what the paper's design avoids.
     "LLM-per-tick": {"board": True, "ucb": True, "controller": "llm_tick"},
 }  # fmt: skip
-ABLATIONS: tuple[str, ...] = tuple(name for name in PRESETS if name.startswith("C4-"))
+VARIANTS: tuple[str, ...] = ("C4-obstacles", "C4-lossy-board", "C4-hetero")
+"""The Future Work's task variants (issue #11): C4 on a changed task, not a changed method."""
+ABLATIONS: tuple[str, ...] = tuple(n for n in PRESETS if n.startswith("C4-") and n not in VARIANTS)
 BASELINES: tuple[str, ...] = ("RL-only", "LLM-per-tick")
 
 
 def preset_names(spec: str) -> list[str]:
-    """`all` = C1-C4, `ablations` = the C4 single-factor variants and the baselines, or a
+    """`all` = C1-C4, `ablations` = the C4 single-factor variants and the baselines, `variants` =
+    C4 and its task variants (obstacles, lossy board, heterogeneous platforms), or a
     comma-separated list of preset names."""
     if spec == "all":
         return list(PAPER_CONFIGS)
+    if spec == "variants":
+        return ["C4", *VARIANTS]
     if spec == "ablations":
         return ["C4", *ABLATIONS, *BASELINES]
     names = [name.strip() for name in spec.split(",") if name.strip()]

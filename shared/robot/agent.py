@@ -123,7 +123,8 @@ class RobotAgent:
             "model": self.slot.model,
             "rounds_total": cfg.rounds,
             "goal": cfg.goal,
-            "world": cfg.world.model_dump(),
+            # the paper's open world reads as before; obstacles only when there are some
+            "world": cfg.world.model_dump(exclude={"obstacles"} if not cfg.world.obstacles else None),
             "max_ticks": cfg.max_ticks,
             "start": {
                 "x": self.start.x,

@@ -81,7 +81,12 @@ def test_exports_carry_every_column_and_the_llm_schedule(runs: dict[str, Path], 
         assert all(c["mode"] == "" for c in mine if c["stage"] == "init")
     config = json.loads((out / "config.json").read_text())
     assert config["config"] == name and config["rounds"] == ROUNDS and config["max_ticks"] == MAX_TICKS
-    assert config["goal"] == [10, -5] and config["world"] == {"min": -50, "max": 50, "topology": "box"}
+    assert config["goal"] == [10, -5] and config["world"] == {
+        "min": -50,
+        "max": 50,
+        "topology": "box",
+        "obstacles": [],
+    }
     assert [s["robot_id"] for s in config["roster"]] == ["r1", "r2", "r3"]
 
 
