@@ -37,6 +37,7 @@ from crossllm.processes import (
     EXIT_DONE,
     EXIT_STOPPED,
     ON_FAILURE_5,
+    ROUTER_START_S,
     STOP_GRACE_S,
     Child,
     LaunchFailed,
@@ -60,6 +61,7 @@ from crossllm.services.bus.zenoh_bus import (
 )
 from crossllm.services.llm_client import MAX_DELAY_S
 from crossllm.services.local_model import LocalLlmUnavailable, wait_healthy
+from crossllm.services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 from crossllm.services.run_dir import EXPORT_FILES, STORE_FILES, resolved_config_dict
 from crossllm.shared.config import ExperimentConfig, LlmEndpoint, resolve_config
 
@@ -86,6 +88,12 @@ DEADLINE_MARGIN_S = 120.0
 """Exports and shutdown."""
 
 HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+STUB_START_S = 60.0
+"""The stub LLM binding its port, on a loaded machine (measured: about a second)."""
+PENDING_STUB_URL = "http://llm-stub.pending/v1"
+"""Stands in for the stub's URL in `topology` until the stub reported the port it bound."""
 
 
 def free_port() -> int:
@@ -232,23 +240,55 @@ class Launcher:
 
     def ensure_router(self) -> None:
         """Start a router unless one listens (a router found is shared and left alone; one
-        started here is supervised and dies with the launcher); the services retry until it is up."""
-        if not router_reachable(self.endpoint, self.credentials):
+        started here is supervised and dies with the launcher); the services retry until it is up.
+        An endpoint with port 0 (`tcp/127.0.0.1:0`) is a router of this run's own on a port it
+        binds itself: `endpoint` becomes the one it reports, pinned for its restarts."""
+        any_port = self.endpoint.rpartition(":")[2] == "0"
+        if any_port or not router_reachable(self.endpoint, self.credentials):
             env = {SECURE_DIR_ENV: str(self.secure_dir.resolve())} if self.secure_dir else {}
-            self.start("router", ["router", "--listen", self.endpoint], env)
+            ready = self.logs / "router.ready.json"
+            if any_port:
+                ready.unlink(missing_ok=True)
+                env[READY_FILE_ENV] = str(ready)
+            child = self.start("router", ["router", "--listen", self.endpoint], env)
+            if any_port:
+                try:
+                    info = wait_ready_file(
+                        ready, "the Zenoh router", ROUTER_START_S, lambda: child.popen.poll() is None
+                    )
+                    self.endpoint = str(info["endpoints"][0])
+                except (NotReady, KeyError, IndexError) as exc:
+                    raise LaunchFailed(f"{exc} (log: {child.log_path})") from exc
+                child.argv[child.argv.index("--listen") + 1] = self.endpoint
 
-    def start_stub(self, seed: int, faults: str, latency_ms: float) -> str:
-        """Start the HTTP stub LLM; robots only call it after everyone joined (and retry)."""
-        port = free_port()
+    def start_stub(self, seed: int, faults: str, latency_ms: float) -> Callable[[], str]:
+        """Start the HTTP stub LLM on a port it binds itself (port 0); the returned function waits
+        (bounded) for the port it reports and pins it, so a restarted stub serves the same URL.
+        Call it just before the robots start: the other services start meanwhile."""
+        ready = self.logs / "llm-stub.ready.json"
+        ready.unlink(missing_ok=True)  # a resumed run's, from the stub before
         env = {
             "STUB_HOST": "127.0.0.1",
-            "STUB_PORT": str(port),
+            "STUB_PORT": "0",
             "STUB_SEED": str(seed),
             "STUB_FAULTS": faults,
             "STUB_LATENCY_MS": str(latency_ms),
+            READY_FILE_ENV: str(ready),
         }
-        self.start("llm-stub", ["llm-stub"], env)
-        return f"http://127.0.0.1:{port}/v1"
+        child = self.start("llm-stub", ["llm-stub"], env)
+
+        def url() -> str:
+            try:
+                info = wait_ready_file(
+                    ready, "the stub LLM", STUB_START_S, lambda: child.popen.poll() is None
+                )
+                address = str(info["url"])
+            except (NotReady, KeyError) as exc:
+                raise LaunchFailed(f"{exc} (log: {child.log_path})") from exc
+            child.env["STUB_PORT"] = address.rsplit(":", 1)[1].removesuffix("/v1")
+            return address
+
+        return url
 
     # running
     def participants(self) -> list[Child]:
@@ -534,11 +574,18 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
     with handling_signals(launcher) if handle_signals else contextlib.nullcontext():
         try:
             launcher.ensure_router()
+            endpoint = launcher.endpoint  # resolved, when it had port 0
             stub_url = None
             if cfg.llm.backend == "stub":
                 stub_url = launcher.start_stub(cfg.seed, cfg.llm.stub_faults, cfg.llm.stub_latency_ms)
-            for spec in topology(cfg, run_id, config_file, out_dir, endpoint, stub_url, secure_dir):
-                launcher.start(spec.name, spec.args, spec.env)
+            address = None  # the stub's URL, waited for when the first robot starts
+            placeholder = PENDING_STUB_URL if stub_url else None
+            for spec in topology(cfg, run_id, config_file, out_dir, endpoint, placeholder, secure_dir):
+                env = spec.env
+                if stub_url is not None and env.get("LLM_STUB_URL") == PENDING_STUB_URL:
+                    address = address or stub_url()
+                    env = {**env, "LLM_STUB_URL": address}
+                launcher.start(spec.name, spec.args, env)
             following = (
                 RunFollower(endpoint, run_id, progress.progress, progress, launcher.credentials)
                 if progress is not None and progress.mode != "quiet"

@@ -22,6 +22,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -29,9 +30,11 @@ from pathlib import Path
 from typing import IO, Any, Literal
 
 from crossllm.services.bus.zenoh_bus import router_reachable
+from crossllm.services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 
 STOP_GRACE_S = 5.0
-ROUTER_START_S = 20.0
+ROUTER_START_S = 60.0
+"""A router process binding its port, on a loaded machine (measured: about a second)."""
 
 SERVICE_MODULES = {  # role -> the module `python -m` runs (what `crossllm serve ROLE` executes)
     "world": "crossllm.services.world",
@@ -320,33 +323,56 @@ class Supervisor:
 
 # -- the router ------------------------------------------------------------------------------
 class Router:
-    """A Zenoh router on `endpoint` for as long as the context lasts, started only if none listens
-    there yet (then it is shared, and left alone on exit). Entering waits, bounded, until a client
-    can connect; a router that exits or does not come up raises LaunchFailed."""
+    """A Zenoh router on `endpoint` for as long as the context lasts. With a fixed port it is
+    started only if none listens there yet (then it is shared, and left alone on exit). With port
+    0 (`tcp/127.0.0.1:0`, the default) the router binds a free port itself and reports it in a
+    ready file: `endpoint` is then the resolved one, and nobody else's. Entering waits, bounded,
+    until a client can connect; a router that exits or does not come up raises LaunchFailed."""
 
     def __init__(
-        self, endpoint: str, log_path: Path | None = None, start_timeout_s: float = ROUTER_START_S
-    ) -> None:
+        self, endpoint: str = "tcp/127.0.0.1:0", log_path: Path | None = None,
+        start_timeout_s: float = ROUTER_START_S,
+    ) -> None:  # fmt: skip
         self.endpoint = endpoint
         self.log_path = log_path
         self.start_timeout_s = start_timeout_s
         self.proc: subprocess.Popen[bytes] | None = None
 
     def __enter__(self) -> Router:
-        if router_reachable(self.endpoint):
+        any_port = self.endpoint.rpartition(":")[2] == "0"
+        if not any_port and router_reachable(self.endpoint):
             return self
-        argv = service_command("router", "--listen", self.endpoint)
-        if self.log_path is None:
-            self.proc = spawn(argv, os.environ, subprocess.DEVNULL)
-        else:
-            self.log_path.parent.mkdir(parents=True, exist_ok=True)
-            with self.log_path.open("wb") as log:
-                self.proc = spawn(argv, os.environ, log)
-        deadline = time.monotonic() + self.start_timeout_s
+        with contextlib.ExitStack() as scratch:
+            argv = service_command("router", "--listen", self.endpoint)
+            env = dict(os.environ)
+            env.pop(READY_FILE_ENV, None)
+            ready = None
+            if any_port:
+                ready = Path(scratch.enter_context(tempfile.TemporaryDirectory(prefix="crossllm-router-")))
+                ready = ready / "ready.json"
+                env[READY_FILE_ENV] = str(ready)
+            if self.log_path is None:
+                self.proc = spawn(argv, env, subprocess.DEVNULL)
+            else:
+                self.log_path.parent.mkdir(parents=True, exist_ok=True)
+                with self.log_path.open("wb") as log:
+                    self.proc = spawn(argv, env, log)
+            proc = self.proc
+            where = f" (log: {self.log_path})" if self.log_path else ""
+            deadline = time.monotonic() + self.start_timeout_s
+            if ready is not None:
+                try:
+                    info = wait_ready_file(
+                        ready, f"the Zenoh router on {self.endpoint}", self.start_timeout_s,
+                        running=lambda: proc.poll() is None,
+                    )  # fmt: skip
+                    self.endpoint = str(info["endpoints"][0])
+                except (NotReady, KeyError, IndexError, TypeError) as exc:
+                    self.stop()
+                    raise LaunchFailed(f"the Zenoh router did not come up: {exc}{where}") from exc
         while not router_reachable(self.endpoint):
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 self.stop()
-                where = f" (log: {self.log_path})" if self.log_path else ""
                 raise LaunchFailed(f"the Zenoh router on {self.endpoint} did not come up{where}")
             time.sleep(0.1)
         return self

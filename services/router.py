@@ -22,9 +22,10 @@ import click
 from crossllm.services import runtime
 from crossllm.services.bus import BusError
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, SECURE_DIR_ENV, run_router
+from crossllm.services.ready import READY_FILE_ENV, write_ready_file
 
 
-def serve(listen: Sequence[str], secure_dir: Path | None = None) -> int:
+def serve(listen: Sequence[str], secure_dir: Path | None = None, ready_file: Path | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -33,7 +34,7 @@ def serve(listen: Sequence[str], secure_dir: Path | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        run_router(listen, stop, secure_dir)
+        run_router(listen, stop, secure_dir, lambda bound: write_ready_file(ready_file, endpoints=bound))
     except BusError as exc:
         runtime.log.error("%s", exc)
         return runtime.EXIT_FAILED
@@ -46,11 +47,15 @@ def serve(listen: Sequence[str], secure_dir: Path | None = None) -> int:
 @click.option("--secure", "secure_dir", envvar=SECURE_DIR_ENV, default=None,
               type=click.Path(path_type=Path, file_okay=False, exists=True),
               help=f"The secure profile's router: TLS, passwords, ACL [{SECURE_DIR_ENV}].")  # fmt: skip
+@click.option("--ready-file", envvar=READY_FILE_ENV, default=None,
+              type=click.Path(path_type=Path, dir_okay=False),
+              help="Once listening, write the endpoints (ports resolved: port 0 = any free one) "
+              f"to this JSON file [{READY_FILE_ENV}].")  # fmt: skip
 @runtime.log_option
-def main(listen: str, secure_dir: Path | None, log_level: str) -> None:
+def main(listen: str, secure_dir: Path | None, ready_file: Path | None, log_level: str) -> None:
     """A Zenoh router (a Python session in router mode)."""
     runtime.setup_logging(log_level)
-    sys.exit(serve(runtime.endpoints(listen), secure_dir))
+    sys.exit(serve(runtime.endpoints(listen), secure_dir, ready_file))
 
 
 if __name__ == "__main__":

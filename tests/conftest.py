@@ -32,9 +32,10 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(getattr(pytest.mark, kind))
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def zenoh_router() -> Iterator[str]:
-    """One Zenoh router process for the session, on a free loopback port; yields its endpoint."""
+    """A Zenoh router process of this test's own (no test sees another's traffic or failures), on
+    the loopback port it bound itself; yields its endpoint."""
     with helpers.zenoh_router() as endpoint:
         yield endpoint
 

@@ -5,9 +5,11 @@ The fixtures built on them are in tests/conftest.py.
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -35,10 +37,24 @@ def paper_messages(model: str = "Phi-4", robot_id: str = "r1") -> list[dict[str,
 
 
 def loopback_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    """A TCP port on 127.0.0.1 that was free a moment ago (only for what cannot bind port 0 itself
+    and report it: a server under test gets port 0 and a ready file, see `ready_info`)."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+def ready_info(path: Path, proc: subprocess.Popen[Any], what: str, timeout_s: float = 60) -> dict[str, Any]:
+    """The JSON object a server started with CROSSLLM_READY_FILE=path wrote there once it listened
+    (the server bound port 0 itself); fails naming `what` when it exits first or takes too long."""
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        assert proc.poll() is None, f"{what} exited with {proc.returncode} before writing {path}"
+        assert time.monotonic() < deadline, f"{what} did not write its ready file {path} in {timeout_s} s"
+        time.sleep(0.05)
+    info = json.loads(path.read_text(encoding="utf-8"))
+    assert isinstance(info, dict), f"{what}: ready file {path} holds {info!r}"
+    return info
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
@@ -53,15 +69,14 @@ def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str
 
 
 @contextmanager
-def zenoh_router(endpoint: str | None = None, timeout_s: float = 20) -> Iterator[str]:
+def zenoh_router(endpoint: str = "tcp/127.0.0.1:0", timeout_s: float = 60) -> Iterator[str]:
     """A Zenoh router as its own process (`python -m crossllm.services.router`, started by the tool's
-    `Router`) listening on a free loopback port; yields its endpoint once a client can reach it, and
-    stops it afterwards."""
+    `Router`); by default it binds a free loopback port itself and reports it. Yields its endpoint
+    once a client can reach it, and stops it afterwards."""
     from crossllm.processes import Router
 
-    endpoint = endpoint or f"tcp/127.0.0.1:{loopback_port()}"
-    with Router(endpoint, start_timeout_s=timeout_s):
-        yield endpoint
+    with Router(endpoint, start_timeout_s=timeout_s) as router:
+        yield router.endpoint
 
 
 def queued(sub: Any) -> list[Any]:

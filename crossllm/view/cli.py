@@ -17,6 +17,7 @@ import click
 from crossllm.contracts import keys
 from crossllm.services.bus import BusError
 from crossllm.services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV, SecureConfigError
+from crossllm.services.ready import READY_FILE_ENV, write_ready_file
 from crossllm.services.runtime import connect_option, endpoints, setup_logging
 
 log = logging.getLogger("crossllm.view")
@@ -78,9 +79,9 @@ async def serve_view(run_id: str, connect: list[str], host: str, port: int, log_
         log.error("view: cannot listen on %s port %d: %s", host, port, exc.strerror or exc)
         return 1
     bound = sock.getsockname()[1]
-    click.echo(
-        f"crossllm view: run {run_id} on http://{host}:{bound}/ (Zenoh {', '.join(connect)})", err=True
-    )
+    url = f"http://{host}:{bound}/"
+    click.echo(f"crossllm view: run {run_id} on {url} (Zenoh {', '.join(connect)})", err=True)
+    write_ready_file(os.environ.get(READY_FILE_ENV), url=url)  # where a starter that passed port 0 finds it
     state, signal = ViewState(run_id), Signal()
     bridge = Bridge(run_id, connect, state, signal)
     config = uvicorn.Config(create_app(state, signal), host=host, port=port, log_level=log_level.lower(),

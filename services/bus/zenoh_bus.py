@@ -15,7 +15,7 @@ import contextlib
 import json
 import os
 import threading
-from collections.abc import Awaitable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -481,27 +481,54 @@ def secure_router_config(directory: str | Path, listen: Sequence[str] = ()) -> z
     return conf
 
 
+def _any_port(endpoint: str) -> bool:
+    """`tcp/127.0.0.1:0` (the kernel picks the port) rather than a fixed one."""
+    address = endpoint.split("/", 1)[-1].split("#", 1)[0].split("?", 1)[0]
+    return address.rpartition(":")[2] == "0"
+
+
+def bound_endpoints(session: zenoh.Session, timeout_s: float = 5.0) -> list[str]:
+    """Where a router session listens, ports resolved (its admin space's `locators`)."""
+    for reply in session.get(f"@/{session.zid()}/router", timeout=timeout_s):
+        if reply.ok is not None:
+            locators = json.loads(reply.ok.payload.to_bytes()).get("locators")
+            if isinstance(locators, list) and locators:
+                return [str(locator) for locator in locators]
+    raise BusError("the router did not report its listen endpoints (admin space @/<zid>/router)")
+
+
 def run_router(
     listen: Sequence[str] = (DEFAULT_ENDPOINT,),
     stop: threading.Event | None = None,
     secure_dir: str | Path | None = None,
+    on_ready: Callable[[list[str]], None] | None = None,
 ) -> None:
     """A Zenoh router (no zenohd exists here: a Python session in router mode is a real one).
     With `secure_dir` (default: CROSSLLM_SECURE_DIR) the secure profile's router: mTLS, usrpwd,
     access control. RUST_LOG (e.g. `zenoh::net::routing::interceptor::access_control=trace`, the
-    ACL's denials) turns on Zenoh's own log."""
+    ACL's denials) turns on Zenoh's own log. `on_ready` gets the endpoints it listens on once it
+    does, ports resolved: an endpoint with port 0 (the kernel picks one) is read back from the
+    router's admin space, which is switched on (read-only) only for such an endpoint."""
     zenoh.try_init_log_from_env()
     secure_dir = secure_dir or os.environ.get(SECURE_DIR_ENV) or None
+    any_port = any(_any_port(e) for e in listen)
     if secure_dir is None:
-        session = open_session("router", listen=listen, from_env=False)
+        conf = session_config("router", listen=listen)
     else:
         conf = secure_router_config(secure_dir, listen)
-        try:
-            session = zenoh.open(conf)
-        except zenoh.ZError as exc:
-            where = ", ".join(listen) or "(its configured endpoints)"
-            raise BusError(f"cannot open the secure Zenoh router at {where}: {exc}") from exc
+    if any_port:
+        conf.insert_json5(
+            "adminspace", json.dumps({"enabled": True, "permissions": {"read": True, "write": False}})
+        )
     try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        where = ", ".join(listen) or "(its configured endpoints)"
+        kind = "secure Zenoh router" if secure_dir else "Zenoh router"
+        raise BusError(f"cannot open the {kind} at {where}: {exc}") from exc
+    try:
+        if on_ready is not None:
+            on_ready(bound_endpoints(session) if any_port else list(listen))
         (stop or threading.Event()).wait()
     finally:
         session.close()

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import sys
 import threading
@@ -16,6 +17,7 @@ import uvicorn
 from crossllm.services.llm_stub.app import create_app
 from crossllm.services.llm_stub.settings import StubServerSettings
 from crossllm.services.llm_stub.streaming import StreamCut
+from crossllm.services.ready import READY_FILE_ENV, write_ready_file
 
 
 class _QuietStreamCuts(logging.Filter):
@@ -41,9 +43,30 @@ def _config(settings: StubServerSettings, graceful_s: int | None) -> uvicorn.Con
     return config
 
 
-def serve(settings: StubServerSettings) -> None:
-    """Serve the stub on settings.host:settings.port until interrupted (Ctrl-C / SIGTERM)."""
-    uvicorn.Server(_config(settings, graceful_s=5)).run()
+def _listen(settings: StubServerSettings) -> socket.socket:
+    """The listening socket on settings.host:settings.port (port 0: a free one, picked here)."""
+    family = socket.AF_INET6 if ":" in settings.host else socket.AF_INET
+    try:
+        return socket.create_server((settings.host, settings.port), family=family)
+    except OSError as exc:
+        raise SystemExit(
+            f"llm-stub: cannot listen on {settings.host} port {settings.port}: {exc.strerror or exc}"
+        ) from exc
+
+
+def serve(settings: StubServerSettings, ready_file: str | None = None) -> None:
+    """Serve the stub on settings.host:settings.port until interrupted (Ctrl-C / SIGTERM). The
+    socket is bound (and listening) before the URL is printed and written to `ready_file`
+    (CROSSLLM_READY_FILE), so a starter that passed port 0 learns the port the kernel picked."""
+    sock = _listen(settings)
+    host, port = sock.getsockname()[:2]
+    url = f"http://{host}:{port}/v1"
+    print(f"stub LLM serving {url}", flush=True)
+    write_ready_file(ready_file, url=url)
+    try:
+        uvicorn.Server(_config(settings, graceful_s=5)).run(sockets=[sock])
+    finally:
+        sock.close()
 
 
 @contextmanager
@@ -83,5 +106,4 @@ def main(argv: Sequence[str] | None = None) -> None:
             "llm-stub: an API key is never given on the command line (other users can read it there): "
             "set STUB_API_KEY or --api_key_file"
         )
-    print(f"stub LLM serving http://{settings.host}:{settings.port}/v1", flush=True)
-    serve(settings)
+    serve(settings, os.environ.get(READY_FILE_ENV))

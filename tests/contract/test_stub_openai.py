@@ -11,10 +11,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -29,7 +32,7 @@ from crossllm.shared.llm.stub import stub_reply
 from crossllm.shared.llm.writers import LlmRequest, StubPolicyWriter
 from crossllm.shared.policy.parsing import parse_policy_reply
 from crossllm.shared.policy.prompts import policy_json_schema
-from tests.helpers import REPO, loopback_port, paper_messages
+from tests.helpers import REPO, paper_messages, ready_info
 
 pytestmark = pytest.mark.slow
 
@@ -50,18 +53,18 @@ def tokens(text: str) -> int:
 
 # ------------------------------------------------------------------------------------ the servers
 def _start(env: dict[str, str]) -> Iterator[str]:
-    port = loopback_port()
     clean = {k: v for k, v in os.environ.items() if not k.startswith("STUB_")}
+    ready = Path(tempfile.mkdtemp(prefix="stub-ready-")) / "ready.json"
     process = subprocess.Popen(
-        [sys.executable, "-m", "crossllm.services.llm_stub", "--port", str(port)],
+        [sys.executable, "-m", "crossllm.services.llm_stub", "--port", "0"],
         cwd=REPO,
-        env={**clean, **env},
+        env={**clean, **env, "CROSSLLM_READY_FILE": str(ready)},
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
-    base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 20.0
+        base = ready_info(ready, process, "the stub server")["url"].removesuffix("/v1")
+        deadline = time.monotonic() + 60.0
         while True:
             try:
                 if httpx.get(f"{base}/health", timeout=1.0).status_code == 200:
@@ -69,7 +72,7 @@ def _start(env: dict[str, str]) -> Iterator[str]:
             except httpx.TransportError:
                 pass
             assert process.poll() is None, process.stderr.read().decode() if process.stderr else ""
-            assert time.monotonic() < deadline, "the stub server did not come up within 20 s"
+            assert time.monotonic() < deadline, "the stub server did not come up within 60 s"
             time.sleep(0.05)
         yield f"{base}/v1"
     finally:
@@ -81,6 +84,7 @@ def _start(env: dict[str, str]) -> Iterator[str]:
             process.wait(timeout=10)
         if process.stderr is not None:
             process.stderr.close()
+        shutil.rmtree(ready.parent, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")

@@ -155,7 +155,9 @@ def test_compose_llm_stub_mirrors_the_launchers_stub(tmp_path: Path, monkeypatch
     service = _services()[stub.name]
     assert service["command"] == ["serve", *stub.args]
     env = _env(service)
-    assert set(stub.env) <= set(env)
+    # the launcher's stub binds port 0 and reports it in a ready file; compose's has a fixed port
+    assert stub.env["STUB_PORT"] == "0" and "CROSSLLM_READY_FILE" in stub.env
+    assert set(stub.env) - {"CROSSLLM_READY_FILE"} <= set(env)
     assert env["STUB_HOST"] == "0.0.0.0"
     assert env["STUB_PORT"] == "8000"
     test = " ".join(service["healthcheck"]["test"])

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -34,7 +35,7 @@ from crossllm.shared.config import PAPER_MODELS, LlmEndpoint
 from crossllm.shared.llm.stub import StubFaults, estimate_tokens, stub_reply
 from crossllm.shared.llm.writers import LlmRequest, StubPolicyWriter, complete_all
 from crossllm.shared.policy.prompts import policy_json_schema
-from tests.helpers import REPO, loopback_port, paper_messages
+from tests.helpers import REPO, loopback_port, paper_messages, ready_info
 
 MESSAGES = [
     {"role": "system", "content": "You write robot policies."},
@@ -608,17 +609,19 @@ def test_unreachable_llm_is_a_failed_call() -> None:
 
 
 @pytest.mark.slow
-def test_python_dash_m_serves_the_stub() -> None:
-    port = loopback_port()
-    env = {**os.environ, "STUB_SEED": "2"}
+def test_python_dash_m_serves_the_stub(tmp_path: Path) -> None:
+    ready = tmp_path / "stub.ready.json"
+    env = {**os.environ, "STUB_SEED": "2", "CROSSLLM_READY_FILE": str(ready)}
     process = subprocess.Popen(
-        [sys.executable, "-m", "crossllm.services.llm_stub", "--port", str(port)],
+        [sys.executable, "-m", "crossllm.services.llm_stub", "--port", "0"],
         cwd=REPO,
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
     try:
+        url = ready_info(ready, process, "the stub server")["url"]
+        port = int(url.rsplit(":", 1)[1].removesuffix("/v1"))
         deadline = time.monotonic() + 15
         for _ in itertools.count():
             try:

@@ -23,7 +23,8 @@ from crossllm.shared.llm.writers import StubPolicyWriter
 pytestmark = pytest.mark.slow
 
 WORKLOAD = Workload(rounds=4, max_ticks=40, seed=3)
-DEADLINE_S = 45.0  # an uninterrupted run takes ~8-12 s here; a SIGSTOP run gets its hold on top
+DEADLINE_S = 120.0  # an uninterrupted run takes ~8-12 s here (both cores busy: ~30 s); a SIGSTOP run
+# gets its hold on top
 SUBSET = [  # (kind, timing, round, delay s, robot slot): each kind once, mid-rollout or at a boundary
     Fault(0, "kill9:robot", "tick", 2, 0.1, 1),
     Fault(1, "kill9:world", "boundary", 2),

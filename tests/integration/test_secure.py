@@ -32,7 +32,7 @@ from crossllm.processes import service_command, spawn, stop_processes
 from crossllm.services.bus import BusError
 from crossllm.services.bus.zenoh_bus import Credentials, open_session, router_reachable
 from crossllm.shared.config import resolve_config
-from tests.helpers import REPO, loopback_port
+from tests.helpers import REPO, ready_info
 
 pytestmark = pytest.mark.slow
 
@@ -98,14 +98,16 @@ class SecureRouter:
 
 @contextlib.contextmanager
 def secure_router(profile: secure.Profile, log: Path) -> Iterator[SecureRouter]:
-    endpoint = f"tls/127.0.0.1:{loopback_port()}"
-    argv = service_command("router", "--listen", endpoint, "--secure", str(profile.directory))
-    env = {**os.environ, "RUST_LOG": ACL_TRACE, "PYTHONUNBUFFERED": "1"}
+    argv = service_command("router", "--listen", "tls/127.0.0.1:0", "--secure", str(profile.directory))
+    ready = log.with_name(f"{log.stem}.ready.json")
+    env = {**os.environ, "RUST_LOG": ACL_TRACE, "PYTHONUNBUFFERED": "1", "CROSSLLM_READY_FILE": str(ready)}
     for var in ("CROSSLLM_SECURE_DIR", "CROSSLLM_IDENTITY"):
         env.pop(var, None)
     with log.open("wb") as out:
         proc = spawn(argv, env, out)  # its own process group: the stop ladder reaches it
     try:
+        [endpoint] = ready_info(ready, proc, "the secure router")["endpoints"]
+        assert endpoint.startswith("tls/127.0.0.1:") and not endpoint.endswith(":0"), endpoint
         launcher = Credentials.load(profile.directory, "launcher")
         deadline = time.monotonic() + 30
         while not router_reachable(endpoint, launcher):
@@ -370,7 +372,7 @@ def test_the_distributed_run_under_the_profile_equals_the_plain_one(
     cfg = resolve_config("C4", overrides=[("rounds", 3), ("max_ticks", 200), ("seed", 4)])
     profile = secure.init_profile(tmp_path / "profile", robots=3, run_id=run_id)
     monkeypatch.setenv("RUST_LOG", ACL_TRACE)  # inherited by the launcher's router
-    endpoint = f"tls/127.0.0.1:{loopback_port()}"
+    endpoint = "tls/127.0.0.1:0"  # the launcher's own router, on the port it binds itself
     safe = launch_distributed(cfg, run_id, tmp_path / "secure", endpoint, timeout_s=240,
                               secure_dir=profile.directory)  # fmt: skip
     monkeypatch.delenv("RUST_LOG")

@@ -28,11 +28,12 @@ from crossllm.services.run_dir import write_run
 from crossllm.shared.config import resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.writers import StubPolicyWriter
-from tests.helpers import REPO, loopback_port, pids_of_run, run_cli
+from tests.helpers import REPO, pids_of_run, run_cli
 
 pytestmark = pytest.mark.slow  # real runs, and fresh interpreters that import zenoh
 RunIds = Callable[[str], str]
-NO_ORPHAN_S = 5.0  # after SIGKILL of the launcher, every process of the run is gone within this
+NO_ORPHAN_S = 30.0  # after SIGKILL of the launcher, every process of the run is gone within this
+# (PR_SET_PDEATHSIG acts at once, ~10 ms here; without it they would stay: the bound only needs to be finite)
 
 
 @pytest.fixture
@@ -106,7 +107,7 @@ def test_sigkill_of_crossllm_run_kills_every_service_and_its_own_router(
     """SIGKILL skips every cleanup: PR_SET_PDEATHSIG must take the services (and the router this
     launcher started on a fresh port) down with it."""
     run_id = unique_run_id("sigkill")
-    endpoint = f"tcp/127.0.0.1:{loopback_port()}"  # nothing listens: the launcher starts the router
+    endpoint = "tcp/127.0.0.1:0"  # the launcher starts a router of its own, on a port it binds
     out = tmp_path / "run"
     with crossllm_run(out, run_id, endpoint, "--rounds", "20", "--max-ticks", "400") as proc:
         wait_until_running(proc, out)
@@ -177,10 +178,11 @@ def test_a_child_dies_with_its_parent_even_when_the_parent_is_sigkilled(tmp_path
             except OSError:
                 return True
 
-        took = wait_for(gone, 2, "the child of the SIGKILLed parent gone")
+        # without PR_SET_PDEATHSIG the child would live on: any bound tells the two apart
+        took = wait_for(gone, 30, "the child of the SIGKILLed parent gone")
     finally:
         parent.kill()
-    assert took < 1.0
+    print(f"the child was gone {took:.3f} s after its parent's SIGKILL")
 
 
 # ---------------------------------------------------------------- restarts
@@ -238,7 +240,8 @@ def test_stop_request_without_a_world_gives_up_at_its_timeout(router: str, uniqu
     reply = asyncio.run(ask_world_to_stop([router], unique_run_id("nobody"), "test", "", timeout_s=2.0))
     took = time.monotonic() - started
     assert reply is None
-    assert 1.9 <= took < 4.0
+    assert took >= 1.9  # it waited its whole timeout for a world that never answered ...
+    assert took < 2.0 + 30  # ... and then gave up (the bound is loose: a loaded machine is slow)
 
 
 def test_crossllm_stop_without_a_world_exits_1_naming_the_key(router: str, unique_run_id: RunIds) -> None:

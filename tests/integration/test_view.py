@@ -36,7 +36,7 @@ from crossllm.contracts import keys
 from crossllm.contracts import messages as m
 from crossllm.launcher import launch_distributed
 from crossllm.shared.config import generated_roster, resolve_config
-from tests.helpers import REPO, loopback_port
+from tests.helpers import REPO, ready_info
 
 pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
@@ -55,15 +55,17 @@ def _get(url: str, timeout: float = 2.0) -> tuple[int, Any]:
 
 @contextmanager
 def view_process(run_id: str, router: str, log: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
-    """`python -m crossllm.view` on a free port; yields its base URL once /health answers."""
-    port = loopback_port()
+    """`python -m crossllm.view --port 0` (it binds a free port and reports it in its ready file);
+    yields its base URL once /health answers."""
+    ready = log.with_name(f"{log.stem}.ready.json")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "crossllm.view", "--run-id", run_id, "--port", str(port), "--connect", router],
+        [sys.executable, "-m", "crossllm.view", "--run-id", run_id, "--port", "0", "--connect", router],
         cwd=REPO, stdout=log.open("wb"), stderr=subprocess.STDOUT,
+        env={**os.environ, "CROSSLLM_READY_FILE": str(ready)},
     )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
+    url = ready_info(ready, proc, "the view")["url"].rstrip("/")
     try:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 60
         while True:
             try:
                 status, health = _get(f"{url}/health", 1.0)
@@ -73,7 +75,7 @@ def view_process(run_id: str, router: str, log: Path) -> Iterator[tuple[str, sub
                 pass
             assert proc.poll() is None, f"the view exited with {proc.returncode}: {log.read_text()}"
             assert time.monotonic() < deadline, (
-                f"the view did not serve /health within 30 s: {log.read_text()}"
+                f"the view did not serve /health within 60 s: {log.read_text()}"
             )
             time.sleep(0.2)
         yield url, proc

@@ -27,7 +27,7 @@ from typing import Any
 import pytest
 
 from crossllm.services import world
-from tests.helpers import REPO, loopback_port
+from tests.helpers import REPO, ready_info
 
 yaml = pytest.importorskip("yaml", reason="PyYAML is not installed (it belongs in the test extra)")
 
@@ -116,13 +116,14 @@ def _stub_healthcheck(port: int) -> str:
 
 
 @pytest.fixture
-def stub_server() -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
-    port = loopback_port()
-    env = {**os.environ, "STUB_HOST": "127.0.0.1", "STUB_PORT": str(port)}
+def stub_server(tmp_path: Path) -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
+    ready = tmp_path / "stub.ready.json"
+    env = {**os.environ, "STUB_HOST": "127.0.0.1", "STUB_PORT": "0", "CROSSLLM_READY_FILE": str(ready)}
     proc = subprocess.Popen([sys.executable, "-m", "crossllm.services.llm_stub"], cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     try:
-        yield port, proc
+        url = ready_info(ready, proc, "the stub server")["url"]
+        yield int(url.rsplit(":", 1)[1].removesuffix("/v1")), proc
     finally:
         proc.kill()
         proc.wait(10)
@@ -134,10 +135,10 @@ def test_the_stub_healthcheck_passes_on_a_live_stub_and_fails_without(
 ) -> None:
     port, proc = stub_server
     check = _stub_healthcheck(port)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 60
     while subprocess.run(["/bin/sh", "-c", check], capture_output=True, timeout=10).returncode != 0:
         assert proc.poll() is None, f"the stub exited {proc.returncode}"
-        assert time.monotonic() < deadline, f"the stub on 127.0.0.1:{port} never passed `{check}` within 30 s"
+        assert time.monotonic() < deadline, f"the stub on 127.0.0.1:{port} never passed `{check}` within 60 s"
         time.sleep(0.3)
     proc.kill()
     proc.wait(10)

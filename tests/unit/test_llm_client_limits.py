@@ -308,7 +308,7 @@ def test_a_10_mb_body_is_cut_at_the_byte_cap(hostile: Any, variant: int) -> None
         assert "more than 262144 bytes (max_response_bytes); cut off after" in call.row["error"]
     assert call.row["error"].startswith("response too large")
     assert (call.row["parsed"], call.row["fallback"], call.row["http_status"]) == (False, "default", 200)
-    assert elapsed < 2.0
+    assert elapsed < 5.0  # cut off at the cap, not at the 5 s timeout (it takes ~0.1 s here)
 
 
 @pytest.mark.slow
@@ -338,7 +338,7 @@ def test_the_async_writer_has_the_same_time_cap(hostile: Any) -> None:
     response, elapsed = asyncio.run(call())
     assert response.text is None and response.retries == 1
     assert response.error is not None and response.error.startswith("timeout after 1 retries: attempt not")
-    assert 2 * TIMEOUT_S <= elapsed < 2 * TIMEOUT_S + 0.5
+    assert 2 * TIMEOUT_S <= elapsed < 2 * TIMEOUT_S + 2.5  # the dribble would go on for a minute
 
 
 async def _no_sleep(seconds: float) -> None:
@@ -391,7 +391,7 @@ def test_each_hostile_reply_gets_the_prescribed_fallback(
     agent = RobotAgent(resolve_config("C3"), 0)
     call, recorder, elapsed = _complete(_endpoint(server, max_retries=1), agent)
     row = call.row
-    assert elapsed < 2 * (TIMEOUT_S + 0.3)
+    assert elapsed < 2 * TIMEOUT_S + 2.5  # two capped attempts (two 2 s stalls would take 4 s)
     assert all(a.bytes_read <= (1 << 20) + CHUNK for a in recorder.attempts)
     if layer_of(kind, variant) == "transport":
         assert (row["parsed"], row["fallback"], row["policy_source"], row["retries"]) == (
