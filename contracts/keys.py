@@ -59,6 +59,11 @@ def world_restore(run_id: str) -> str:
     return f"{prefix(run_id)}/world/restore"
 
 
+def world_evals(run_id: str) -> str:
+    """The evaluation episodes after a round (part of that round's transaction: metrics stores them)."""
+    return f"{prefix(run_id)}/world/evals"
+
+
 def world_stop(run_id: str) -> str:
     """Queryable: stop the run cleanly at the next round commit (`crossllm stop`, Ctrl-C)."""
     return f"{prefix(run_id)}/world/stop"
@@ -75,6 +80,15 @@ def robot_action(run_id: str, robot_id: str) -> str:
 
 def robot_policy(run_id: str, robot_id: str) -> str:
     return f"{prefix(run_id)}/robot/{check_chunk(robot_id, 'robot id')}/policy"
+
+
+def robot_eval_step(run_id: str, robot_id: str) -> str:
+    """An evaluation episode's tick: the robot answers greedily (issue #11 item 1)."""
+    return f"{prefix(run_id)}/robot/{check_chunk(robot_id, 'robot id')}/eval_step"
+
+
+def robot_eval_action(run_id: str, robot_id: str) -> str:
+    return f"{prefix(run_id)}/robot/{check_chunk(robot_id, 'robot id')}/eval_action"
 
 
 def robot_joined(run_id: str, robot_id: str) -> str:
@@ -235,6 +249,8 @@ _PER_ROBOT: tuple[tuple[str | None, ...], ...] = (
     ("robot", _ROBOT, "action"),
     ("robot", _ROBOT, "policy"),
     ("robot", _ROBOT, "joined"),
+    ("robot", _ROBOT, "eval_step"),
+    ("robot", _ROBOT, "eval_action"),
     ("board", "summary", _ROBOT),
     ("metrics", "ack", _ROBOT),
     ("telemetry", "ticks", _ROBOT),

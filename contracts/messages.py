@@ -212,6 +212,51 @@ class RoundEnd(Message):
     """LLM tokens spent by every call so far; the next boundary calls only below the budget."""
 
 
+class EvalStep(Message):
+    """An evaluation episode's tick (issue #11 item 1): act greedily on `observation` with the
+    policy and learner state at the end of round `round` (epsilon = 0, nothing learned, no LLM).
+    The answer is a pure function of the observation: a re-sent EvalStep gets the same one."""
+
+    round: int = Field(ge=1)
+    """The round the evaluation follows (evals.csv `after_round`)."""
+    episode: int = Field(ge=1)
+    tick: int = Field(ge=0)
+    observation: ObservationMsg
+
+
+class EvalAction(Message):
+    """A robot's greedy action for an EvalStep."""
+
+    round: int = Field(ge=1)
+    episode: int = Field(ge=1)
+    tick: int = Field(ge=0)
+    action: ActionName
+
+
+class EvalRow(Message):
+    """One row of evals.csv: one robot's evaluation episode."""
+
+    run_id: str
+    config: str
+    seed: int
+    robot_id: str
+    after_round: int = Field(ge=1)
+    episode: int = Field(ge=1)
+    success: bool
+    finish_tick: int = Field(ge=0)
+    start_distance: float
+    lower_bound: int = Field(ge=1)
+
+
+class EvalBatch(Message):
+    """Every evaluation episode after round `round`, by episode then roster slot: the world sends
+    it before the round's RoundEnd (and repeats it with it); metrics commits round `round` only
+    once it holds it (the first batch of a round is kept)."""
+
+    round: int = Field(ge=1)
+    rows: list[EvalRow]
+
+
 class PolicyReady(Message):
     """A robot installed the sanitized policy it will run in `round`."""
 

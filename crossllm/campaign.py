@@ -11,11 +11,17 @@ the same campaign skips every cell whose directory holds a complete run of the s
 configuration (summary.json with N*K records, identical config.json) and reruns the others from
 scratch. The campaign ends with `OUT/campaign.json`, `OUT/campaign.md` and `OUT/campaign_ci.png`:
 per-seed results and the across-seed mean with a 95 % bootstrap interval (`shared.aggregate`).
+
+With `assignments` (`--assignments all|K`, issue #11 item 5) every configuration also runs one cell
+per LLM-to-start assignment (label `<config>-a<perm>`, e.g. `C4-a102`), and the reports add a model x
+start table (mean completion ticks and success rate per model on each start, with bootstrap CIs).
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import csv
+import itertools
 import json
 import math
 import multiprocessing
@@ -35,11 +41,13 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Literal
 
+import numpy as np
+
 from crossllm.launcher import launch_distributed
 from crossllm.processes import Router
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT
 from crossllm.services.llm_writers import roster_writer
-from crossllm.services.run_dir import EXPORT_FILES, resolved_config_dict, write_run
+from crossllm.services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run
 from crossllm.shared.config import PRESETS, ConfigError, ExperimentConfig, resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.exports import render_json
@@ -84,16 +92,22 @@ def _check_name(kind: str, name: str) -> None:
 
 @dataclass(frozen=True)
 class Cell:
-    """One grid cell: a preset, an optional factor variant and a seed."""
+    """One grid cell: a preset, an optional factor variant, an optional LLM-to-start assignment
+    and a seed."""
 
     config: str
     variant: str | None
     seed: int
+    assignment: tuple[int, ...] | None = None  # slot i runs the model of roster slot assignment[i]
 
     @property
     def label(self) -> str:
-        """The configuration label: `C4`, or `C4-c2.8` for a variant (the `config` in exports)."""
-        return self.config if self.variant is None else f"{self.config}-{self.variant}"
+        """The configuration label: `C4`, `C4-c2.8` for a variant, `C4-a102` for an assignment
+        (the `config` in exports)."""
+        label = self.config if self.variant is None else f"{self.config}-{self.variant}"
+        if self.assignment is not None:
+            label += f"-a{assignment_text(self.assignment)}"
+        return label
 
     @property
     def key(self) -> str:
@@ -124,6 +138,9 @@ class CampaignSpec:
     include_baseline: bool = False
     overrides: Sequence[tuple[str, Any]] = ()
     file_values: Mapping[str, Any] = field(default_factory=dict)
+    assignments: str | int | None = None
+    """None: the roster as configured; `"all"`: one cell per permutation of the roster's models
+    over its starts; K: the identity plus a seeded sample of K-1 other distinct permutations."""
 
     def validate(self) -> None:
         _check_name("campaign", self.name)
@@ -151,13 +168,31 @@ class CampaignSpec:
         names: list[str | None] = list(self.variants) or [None]
         if self.variants and self.include_baseline:
             names.insert(0, None)
-        return [Cell(c, v, s) for c in self.configs for v in names for s in self.seeds]
+        cells = []
+        for c in self.configs:
+            for v in names:
+                perms: list[tuple[int, ...] | None] = [None]
+                if self.assignments is not None:
+                    n = len(self._resolve(Cell(c, v, self.seeds[0])).robots)
+                    perms = list(assignment_list(n, self.assignments))
+                cells += [Cell(c, v, s, a) for a in perms for s in self.seeds]
+        return cells
 
-    def resolve(self, cell: Cell) -> ExperimentConfig:
-        """The cell's full configuration: preset <- file <- overrides <- variant <- seed, label."""
+    def _resolve(self, cell: Cell) -> ExperimentConfig:
         layers = [*self.overrides, *(self.variants.get(cell.variant, ()) if cell.variant else ())]
         layers += [("seed", cell.seed), ("config", cell.label)]
         return resolve_config(cell.config, self.file_values, layers, where=f"campaign cell {cell.key}")
+
+    def resolve(self, cell: Cell) -> ExperimentConfig:
+        """The cell's full configuration: preset <- file <- overrides <- variant <- seed, label;
+        then its assignment moves the models (with their endpoints) over the fixed starts."""
+        cfg = self._resolve(cell)
+        if cell.assignment is None:
+            return cfg
+        try:
+            return assign_models(cfg, cell.assignment)
+        except ValueError as exc:
+            raise ConfigError(f"campaign cell {cell.key}: {exc}") from None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -168,7 +203,73 @@ class CampaignSpec:
             "include_baseline": self.include_baseline,
             "overrides": [list(kv) for kv in self.overrides],
             "file_values": dict(self.file_values),
+            "assignments": self.assignments,
         }
+
+
+# -------------------------------------------------------------------------------------- assignments
+#
+# [decision] An assignment is a permutation a of the roster's slots: slot i keeps its robot id,
+# start, heading and platform (the robot's body) and runs the model of slot a[i], together with
+# that slot's own LLM endpoint if it has one (the endpoint serves the model). `all` lists the N!
+# permutations in lexicographic order (identity first); a count K lists the identity and then the
+# first K-1 distinct non-identity permutations drawn by
+# default_rng([ASSIGNMENTS_STREAM, N]).permutation(N), so the sample of K is a prefix of the sample
+# of K+1 and does not depend on the seeds or configurations of the campaign.
+
+ASSIGNMENTS_STREAM = 1201
+
+
+def parse_assignments(text: str) -> str | int:
+    """`--assignments`: `all`, or a positive count K."""
+    value = text.strip().lower()
+    if value == "all":
+        return "all"
+    if not value.isdigit() or int(value) < 1:
+        raise ValueError(f"--assignments {text!r}: expected 'all' or a positive count K (e.g. 5)")
+    return int(value)
+
+
+def assignment_text(perm: Sequence[int]) -> str:
+    """`(1, 0, 2)` -> `102` (N <= 10), else dot-separated (`10.0.1...`)."""
+    return "".join(map(str, perm)) if len(perm) <= 10 else ".".join(map(str, perm))
+
+
+def assignment_list(n: int, how: str | int) -> list[tuple[int, ...]]:
+    """The permutations a campaign runs for a roster of N: every one (`all`), or K of them."""
+    if n < 1:
+        raise ValueError(f"a roster of {n} robots has no assignments")
+    identity = tuple(range(n))
+    if how == "all":
+        if n > 8:
+            raise ValueError(f"--assignments all for N = {n} is {math.factorial(n):,} cells: give a count K")
+        return list(itertools.permutations(identity))
+    if isinstance(how, bool) or not isinstance(how, int) or how < 1:
+        raise ValueError(f"assignments must be 'all' or a positive count, got {how!r}")
+    total = math.factorial(n)
+    if how > total:
+        raise ValueError(f"{how} assignments asked for, but a roster of {n} has only {total}")
+    rng = np.random.default_rng([ASSIGNMENTS_STREAM, n])
+    out, seen = [identity], {identity}
+    while len(out) < how:
+        perm = tuple(int(i) for i in rng.permutation(n))
+        if perm not in seen:
+            seen.add(perm)
+            out.append(perm)
+    return out
+
+
+def assign_models(cfg: ExperimentConfig, perm: Sequence[int]) -> ExperimentConfig:
+    """`cfg` with slot i running the model (and per-slot endpoint) of slot perm[i]."""
+    robots = cfg.robots
+    if sorted(perm) != list(range(len(robots))):
+        raise ValueError(f"assignment {list(perm)} is not a permutation of the {len(robots)} roster slots")
+    roster = []
+    for slot, j in zip(robots, perm, strict=True):
+        endpoint = robots[j].llm
+        moved = {"model": robots[j].model, "llm": endpoint.model_dump(mode="json") if endpoint else None}
+        roster.append({**slot.model_dump(mode="json"), **moved})
+    return ExperimentConfig.model_validate({**cfg.model_dump(mode="json"), "roster": roster})
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -301,6 +402,9 @@ def completed_summary(run_dir: Path, cfg: ExperimentConfig, run_id: str) -> dict
     """
     try:
         if not all((run_dir / name).is_file() for name in EXPORT_FILES):
+            return None
+        lossy = cfg.board and not cfg.board_delivery.perfect and cfg.rounds > 1
+        if lossy and not (run_dir / BOARD_VIEWS_FILE).is_file():  # a lossy / late board's views
             return None
         doc = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
         summary = doc["configurations"][cfg.config]
@@ -626,6 +730,69 @@ def aggregate_cells(
     return agg
 
 
+ASSIGNMENT_METRICS: tuple[str, ...] = ("success_rate", "mean")
+
+
+def _robot_values(run_dir: Path) -> dict[str, tuple[str, dict[str, float | None]]]:
+    """records.csv of one run -> robot_id: (model, {success_rate, mean completion of successes})."""
+    rows: dict[str, list[dict[str, str]]] = {}
+    with (run_dir / "records.csv").open(encoding="utf-8", newline="") as fh:
+        for row in csv.DictReader(fh):
+            rows.setdefault(row["robot_id"], []).append(row)
+    out: dict[str, tuple[str, dict[str, float | None]]] = {}
+    for rid, mine in rows.items():
+        ticks = [int(r["finish_tick"]) for r in mine if r["success"] == "1"]
+        mean = math.fsum(ticks) / len(ticks) if ticks else None
+        out[rid] = (mine[0]["model"], {"success_rate": len(ticks) / len(mine), "mean": mean})
+    return out
+
+
+def aggregate_assignments(
+    cells: Sequence[CellResult], resamples: int = BOOTSTRAP_RESAMPLES, level: float = CONFIDENCE_LEVEL
+) -> dict[str, dict[str, Any]]:
+    """Per base configuration (label without the assignment): each model on each start, each model
+    over all starts and each start over all models, as the across-cell mean of the robot's success
+    rate and mean completion ticks (successful rounds) with a percentile-bootstrap CI; one value
+    per finished cell (a seed x assignment run) in which that model ran on that start."""
+    out: dict[str, dict[str, Any]] = {}
+    for base in dict.fromkeys(
+        (c.cell.config if c.cell.variant is None else f"{c.cell.config}-{c.cell.variant}")
+        for c in cells
+        if c.cell.assignment is not None
+    ):
+        pairs: dict[str, list[tuple[int, dict[str, float | None]]]] = {}
+        models: dict[str, list[tuple[int, dict[str, float | None]]]] = {}
+        starts: dict[str, list[tuple[int, dict[str, float | None]]]] = {}
+        model_order: list[str] = []
+        start_order: list[str] = []
+        positions: dict[str, list[float]] = {}
+        n_cells = 0
+        for index, c in enumerate(cells):
+            name = c.cell.config if c.cell.variant is None else f"{c.cell.config}-{c.cell.variant}"
+            if c.cell.assignment is None or name != base or c.status not in FINISHED:
+                continue
+            n_cells += 1
+            if not positions:
+                roster = json.loads((c.run_dir / "config.json").read_text(encoding="utf-8"))["roster"]
+                positions = {slot["robot_id"]: list(slot["start"]) for slot in roster}
+            for rid, (model, values) in _robot_values(c.run_dir).items():
+                model_order += [model] if model not in model_order else []
+                start_order += [rid] if rid not in start_order else []
+                pairs.setdefault(f"{model}|{rid}", []).append((index, values))
+                models.setdefault(model, []).append((index, values))
+                starts.setdefault(rid, []).append((index, values))
+        out[base] = {
+            "cells": n_cells,
+            "models": model_order,
+            "starts": start_order,
+            "start_positions": positions,
+            "pairs": aggregate_groups(pairs, ASSIGNMENT_METRICS, resamples, level),
+            "by_model": aggregate_groups(models, ASSIGNMENT_METRICS, resamples, level),
+            "by_start": aggregate_groups(starts, ASSIGNMENT_METRICS, resamples, level),
+        }
+    return out
+
+
 def _relative(path: Path, base: Path) -> str:
     try:
         return str(path.relative_to(base))
@@ -649,6 +816,8 @@ def write_reports(result: CampaignResult, distributed: bool, jobs: int, endpoint
         "cells": [c.to_dict(out) for c in result.cells],
         "aggregate": result.aggregate,
     }
+    if result.spec.assignments is not None:
+        doc["assignments"] = aggregate_assignments(result.cells)
     files = {
         "json": out / "campaign.json",
         "markdown": out / "campaign.md",
@@ -698,6 +867,8 @@ def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
     grid = f"configurations {', '.join(spec.configs)} × seeds {', '.join(map(str, spec.seeds))}"
     if spec.variants:
         grid += f" × variants {', '.join(spec.variants)}" + (" (+ baseline)" if spec.include_baseline else "")
+    if spec.assignments is not None:
+        grid += f" × LLM-to-start assignments ({spec.assignments})"
     counts = doc["counts"]
     lines += [
         f"{len(result.cells)} cells: {grid}; {doc['mode']}, jobs {doc['jobs']}; wall {result.wall_s:.1f} s.",
@@ -752,6 +923,8 @@ def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
                 rel,
             ]
             lines.append("| " + " | ".join(row) + " |")
+    for base, block in doc.get("assignments", {}).items():
+        lines += _assignment_lines(base, block)
     failures = [c for c in result.cells if c.status == "failed"]
     if failures:
         lines += ["", "## Failures", ""]
@@ -759,6 +932,38 @@ def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
             log = _relative(partial_dir(c.run_dir) / "error.log", result.out_dir)
             lines.append(f"- `{c.cell.key}`: {c.outcome.error} (traceback: `{log}` when the cell wrote one)")
     return "\n".join(lines) + "\n"
+
+
+def _assignment_lines(base: str, block: Mapping[str, Any]) -> list[str]:
+    """Model x start table: mean completion ticks [95 % CI] and success rate [95 % CI]."""
+
+    def text(agg: Mapping[str, Any] | None) -> str:
+        if agg is None:
+            return "—"
+        mean, sr = agg["metrics"]["mean"], agg["metrics"]["success_rate"]
+        return f"{_fmt_agg(mean, 1)}; SR {_fmt_agg(sr, 3)}"
+
+    lines = [
+        "",
+        f"## LLM-to-start assignments: {base}",
+        "",
+        f"{block['cells']} finished cells (seeds x assignments). Each entry: mean completion ticks of the"
+        " robot's successful rounds [95 % CI]; SR = its success rate [95 % CI]; one value per cell in which"
+        " that model ran on that start (rows: models; columns: starts, i.e. robot slots); † one cell: the"
+        " interval is degenerate.",
+        "",
+    ]
+    where = block.get("start_positions", {})
+    header = ["model", *(f"{rid} {tuple(where[rid])}" if rid in where else rid for rid in block["starts"])]
+    header.append("all starts")
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for model in block["models"]:
+        row = [model, *(text(block["pairs"].get(f"{model}|{rid}")) for rid in block["starts"])]
+        row.append(text(block["by_model"].get(model)))
+        lines.append("| " + " | ".join(row) + " |")
+    last = ["all models", *(text(block["by_start"].get(rid)) for rid in block["starts"]), ""]
+    lines.append("| " + " | ".join(last) + " |")
+    return lines
 
 
 PLOT_METRICS: tuple[tuple[str, str], ...] = (

@@ -387,6 +387,9 @@ def _replay(replay_dir: Path, out: Path | None) -> None:
               help="A factor-override variant of every configuration, e.g. c2.8:ucb_c=2.8.")  # fmt: skip
 @click.option("--rounds", type=click.IntRange(min=1), help="K [30].")
 @click.option("--max-ticks", type=click.IntRange(min=1), help="T_max [1000].")
+@click.option("--assignments", default=None, metavar="all|K",
+              help="LLM-to-start assignments: every permutation of the models over the starts ('all'),"
+                   " or the identity plus K-1 seeded others.")  # fmt: skip
 @click.option("--name", default="campaign", show_default=True, help="Campaign name (prefix of every run id).")
 @click.option(
     "--out", type=click.Path(path_type=Path, file_okay=False), required=True, help="Campaign directory."
@@ -407,6 +410,7 @@ def campaign_cmd(
     variants: tuple[str, ...],
     rounds: int | None,
     max_ticks: int | None,
+    assignments: str | None,
     name: str,
     out: Path,
     jobs: int | None,
@@ -417,7 +421,7 @@ def campaign_cmd(
     quiet: bool,
 ) -> None:
     """Configurations x seeds (x variants) as independent runs, resumable, with 95 % bootstrap CIs."""
-    from crossllm.campaign import CampaignSpec, parse_seeds, parse_variant, run_campaign
+    from crossllm.campaign import CampaignSpec, parse_assignments, parse_seeds, parse_variant, run_campaign
 
     try:
         overrides = [parse_override(item) for item in sets]
@@ -429,6 +433,7 @@ def campaign_cmd(
             variants=dict(parse_variant(v) for v in variants),
             overrides=overrides,
             file_values=load_config_file(config_file) if config_file else {},
+            assignments=parse_assignments(assignments) if assignments is not None else None,
         )
         spec.validate()
     except (ConfigError, ValueError) as exc:

@@ -62,8 +62,9 @@ from crossllm.services.bus.zenoh_bus import (
 from crossllm.services.llm_client import MAX_DELAY_S
 from crossllm.services.local_model import LocalLlmUnavailable, wait_healthy
 from crossllm.services.ready import READY_FILE_ENV, NotReady, wait_ready_file
-from crossllm.services.run_dir import EXPORT_FILES, STORE_FILES, resolved_config_dict
+from crossllm.services.run_dir import EVALS_FILE, EXPORT_FILES, STORE_FILES, resolved_config_dict
 from crossllm.shared.config import ExperimentConfig, LlmEndpoint, resolve_config
+from crossllm.shared.evaluation import check_eval_config, eval_rounds
 
 RUN_FILE = "run.json"
 """The run identity file: {"run_id", "config" (resolved), "started", "resumed": [...]}."""
@@ -181,7 +182,7 @@ def run_deadline_s(cfg: ExperimentConfig) -> float:
     """How long a healthy run may take before the launcher gives up on it:
     join + K x (T_max x per-tick bound + per-boundary bound) + margin, where a boundary with a
     remote LLM (`http`) adds its slowest robot's worst call (robots call in parallel), and the
-    per-tick-LLM controller adds its capped tick calls."""
+    per-tick-LLM controller adds its capped tick calls; evaluation rollouts add their episodes' ticks."""
     boundary = BOUNDARY_BOUND_S
     tick_calls = 0.0
     if cfg.llm.backend == "http":
@@ -190,7 +191,8 @@ def run_deadline_s(cfg: ExperimentConfig) -> float:
         if cfg.controller == "llm_tick":
             tick_calls = min(cfg.rounds * cfg.max_ticks, cfg.llm.tick_call_cap) * call
     rounds = cfg.rounds * (cfg.max_ticks * TICK_BOUND_S + boundary)
-    return JOIN_ALLOWANCE_S + rounds + tick_calls + DEADLINE_MARGIN_S
+    evals = len(eval_rounds(cfg)) * cfg.eval_episodes * cfg.max_ticks * TICK_BOUND_S
+    return JOIN_ALLOWANCE_S + rounds + tick_calls + evals + DEADLINE_MARGIN_S
 
 
 # -- the launcher ----------------------------------------------------------------------------
@@ -481,7 +483,7 @@ def clear_previous_run(out_dir: Path) -> list[str]:
     behind as if it were its own: the metrics store (whose rows would count as this run's), the
     exports and the checkpoints. Logs are overwritten service by service. Returns what was removed."""
     removed = []
-    for name in (*EXPORT_FILES, *STORE_FILES, "checkpoints"):
+    for name in (*EXPORT_FILES, EVALS_FILE, *STORE_FILES, "checkpoints"):
         path = out_dir / name
         if path.is_dir():
             shutil.rmtree(path)
@@ -547,6 +549,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
     profile does not fit the run: another run id, a robot without an identity).
 
     With `progress` the run's Zenoh traffic feeds that display live (a bar, or a line per round)."""
+    check_eval_config(cfg)  # the world would refuse it only once its process is up
     if secure_dir is not None:
         check_secure(secure_dir, cfg, run_id, endpoint)
     if resume:

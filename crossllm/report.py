@@ -28,6 +28,8 @@ from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from crossllm.report_eval import EVAL_PNG, draw_eval_vs_training, eval_markdown, load_evals
+from crossllm.report_world import PATHS_PNG, draw_world_paths, world_markdown
 from crossllm.shared.metrics.report_data import (
     PAPER_SCALE,
     LlmAccount,
@@ -82,10 +84,15 @@ class ReportPaths:
     fig2: Path
     fig3: Path
     warnings: tuple[str, ...] = ()
+    fig_eval: Path | None = None
+    """The evaluation-vs-training figure, when a run has evals.csv (issue #11 item 1)."""
+    fig_world: Path | None = None
+    """The paths-in-the-world figure, when a run has obstacles (issue #11 item 2)."""
 
     @property
-    def files(self) -> tuple[Path, Path, Path]:
-        return (self.markdown, self.fig2, self.fig3)
+    def files(self) -> tuple[Path, ...]:
+        extra = tuple(p for p in (self.fig_eval, self.fig_world) if p)
+        return (self.markdown, self.fig2, self.fig3, *extra)
 
 
 @dataclass
@@ -111,6 +118,10 @@ class RunData:
     checks: list[str] = field(default_factory=list)
     """Cross-checks that passed, e.g. "summary.json"."""
     warnings: list[Finding] = field(default_factory=list)
+    evals: list[RoundOutcome] | None = None
+    """The evaluation episodes of evals.csv (round = the round each followed); None without."""
+    eval_summary: dict[str, Any] | None = None
+    """Section 7's metrics over the evaluation episodes."""
 
 
 # ---------------------------------------------------------------- loading
@@ -303,7 +314,7 @@ def load_run(path: Path, parent: Path | None = None) -> RunData:
 
     llm_file = path / "llm_calls.jsonl"
     llm_calls = _read_jsonl(llm_file, warnings) if llm_file.is_file() else None
-    return RunData(
+    run = RunData(
         path=path,
         config=config,
         run_id=run_id,
@@ -318,6 +329,10 @@ def load_run(path: Path, parent: Path | None = None) -> RunData:
         checks=checks,
         warnings=warnings,
     )
+    problem = load_evals(run)
+    if problem:
+        run.warnings.append(Finding(problem))
+    return run
 
 
 def _assign_labels(runs: Sequence[RunData]) -> None:
@@ -743,7 +758,7 @@ def _shape_note(runs: Sequence[RunData]) -> str | None:
     )
 
 
-def render_markdown(runs: Sequence[RunData], fig2: str, fig3: str) -> str:
+def render_markdown(runs: Sequence[RunData], fig2: str, fig3: str, fig_eval: str = EVAL_PNG) -> str:
     summaries = {run.label: run.summary for run in runs}
     _, labels = _robot_styles(runs)
     paper_configs = [run.label for run in runs if run.label in PAPER_RESULTS]
@@ -839,6 +854,7 @@ def render_markdown(runs: Sequence[RunData], fig2: str, fig3: str) -> str:
         "fixed seed. Timeouts are excluded here (their count is under each label) and retained in "
         "Table II's success rate and Table III's WDC_0.10. Linear vertical scale.*",
         "",
+        *eval_markdown(runs, fig_eval),
         "## LLM calls",
         "",
         "Per configuration and robot, from `llm_calls.jsonl`: latency percentiles interpolate linearly; "
@@ -868,9 +884,16 @@ def build_report(run_dirs: Sequence[Path], out_dir: Path) -> ReportPaths:
     paths = ReportPaths(out_dir, out_dir / REPORT_MD, out_dir / FIG2_PNG, out_dir / FIG3_PNG)
     draw_trajectories(runs, paths.fig2)
     draw_completion(runs, paths.fig3)
-    paths.markdown.write_text(render_markdown(runs, FIG2_PNG, FIG3_PNG), encoding="utf-8")
+    fig_eval = out_dir / EVAL_PNG if any(run.evals for run in runs) else None
+    if fig_eval is not None:
+        draw_eval_vs_training(runs, fig_eval, _robot_styles(runs), ROBOT_COLORS, _draw_axis_break)
+    fig_world = out_dir / PATHS_PNG if draw_world_paths(runs, out_dir / PATHS_PNG, ROBOT_COLORS) else None
+    markdown = render_markdown(runs, FIG2_PNG, FIG3_PNG)
+    if fig_world is not None:
+        markdown = markdown.rstrip("\n") + "\n\n" + "\n".join(world_markdown(runs, PATHS_PNG))
+    paths.markdown.write_text(markdown, encoding="utf-8")
     warnings = tuple(f"{run.label}: {w.text}" for run in runs for w in run.warnings)
-    return ReportPaths(paths.out_dir, paths.markdown, paths.fig2, paths.fig3, warnings)
+    return ReportPaths(paths.out_dir, paths.markdown, paths.fig2, paths.fig3, warnings, fig_eval, fig_world)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -31,9 +31,13 @@ from crossllm.services.bus import Bus, Dispatch, Handler, query_handler
 from crossllm.services.run_dir import STORE_FILE, write_run
 from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.control.factory import calls_llm_per_tick
+from crossllm.shared.evaluation import evaluates_after
 from crossllm.shared.experiment import RunResult
 from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
 from crossllm.shared.metrics.summary import RoundOutcome
+from crossllm.shared.robot.board import board_view_rows, build_board
+from crossllm.shared.robot.ucb import lower_bound_ticks
+from crossllm.shared.wire import summary_of
 
 log = logging.getLogger("crossllm.metrics")
 REJECTIONS_FILE = "rejections.json"  # what every service rejected (written only when any did)
@@ -50,6 +54,8 @@ CREATE TABLE IF NOT EXISTS tick_batches (round INTEGER, slot INTEGER, llm_calls 
 CREATE TABLE IF NOT EXISTS llm_calls (round INTEGER, phase INTEGER, tick INTEGER, slot INTEGER, row BLOB,
                                       PRIMARY KEY (round, phase, tick, slot));
 CREATE TABLE IF NOT EXISTS summaries (round INTEGER, slot INTEGER, row BLOB, PRIMARY KEY (round, slot));
+-- the evaluation episodes after round `round` (issue #11 item 1): the world's EvalBatch rows
+CREATE TABLE IF NOT EXISTS evals (round INTEGER PRIMARY KEY, rows BLOB);
 """
 _LLM_EXTRA = ("policy_source", "clamped", "defaulted")
 
@@ -141,6 +147,19 @@ class MetricsStore:
                                                                             blob))  # fmt: skip
         return "new"
 
+    def add_evals(self, batch: m.EvalBatch) -> Stored:
+        """The evaluation episodes after a round; the first batch of a round is kept."""
+        blob = orjson.dumps([_row(r) for r in batch.rows])
+        sql = "SELECT rows FROM evals WHERE round = ?"
+        if (seen := self._existing(sql, (batch.round,), blob)) is not None:
+            return seen
+        with self.db:
+            self.db.execute("INSERT INTO evals VALUES (?, ?)", (batch.round, blob))
+        return "new"
+
+    def has_evals(self, round_index: int) -> bool:
+        return self.db.execute("SELECT 1 FROM evals WHERE round = ?", (round_index,)).fetchone() is not None
+
     def has_batch(self, round_index: int, slot: int) -> bool:
         found = self.db.execute(
             "SELECT 1 FROM tick_batches WHERE round = ? AND slot = ?", (round_index, slot)
@@ -200,6 +219,8 @@ class MetricsStore:
         result = RunResult(cfg, run_id)
         result.records = self._rows("SELECT row FROM records ORDER BY round, slot")
         result.ticks = self._rows("SELECT row FROM ticks ORDER BY round, tick, slot")
+        batches = self.db.execute("SELECT rows FROM evals ORDER BY round")
+        result.evals = [row for (blob,) in batches for row in orjson.loads(blob)]
         for wire in self._rows("SELECT row FROM llm_calls ORDER BY round, phase, tick, slot"):
             call, transcript = split_transcript(wire)
             extra = ("tick",) if "tick" in call else ()
@@ -209,6 +230,17 @@ class MetricsStore:
             RoundOutcome(r["robot_id"], r["round"], r["success"], r["finish_tick"], r["lower_bound"])
             for r in result.records
         ]
+        if cfg.board and not cfg.board_delivery.perfect and cfg.rounds > 1:
+            # board_views.jsonl: the views are a pure function of the true boards (the robots
+            # computed theirs the same way from the board history), rebuilt here from the summaries
+            by_round: dict[int, list[m.RoundSummaryMsg]] = {}
+            for msg in self.summaries():
+                by_round.setdefault(msg.round, []).append(msg)
+            boards = {k: build_board(k, [summary_of(s) for s in sorted(msgs, key=lambda s: s.slot)])
+                      for k, msgs in by_round.items() if k < cfg.rounds}  # fmt: skip
+            ids = [slot.robot_id for slot in cfg.robots]
+            result.board_views = board_view_rows(run_id, boards, len(ids), cfg.rounds, cfg.board_delivery,
+                                                 cfg.seed, cfg.max_ticks, ids)  # fmt: skip
         return result
 
 
@@ -309,7 +341,47 @@ class MetricsService:
     def _missing(self, round_index: int) -> list[str]:
         assert self.store is not None
         lacks = self.store.missing(round_index, len(self.order), self.boundary_calls)
-        return [f"{self.order[slot]}: {', '.join(kinds)}" for slot, kinds in sorted(lacks.items())]
+        out = [f"{self.order[slot]}: {', '.join(kinds)}" for slot, kinds in sorted(lacks.items())]
+        if evaluates_after(self.cfg, round_index) and not self.store.has_evals(round_index):
+            out.append("world: evaluation episodes")
+        return out
+
+    def _eval_problem(self, batch: m.EvalBatch) -> str:
+        """What in an EvalBatch contradicts this run ('' when nothing does)."""
+        cfg, k = self.cfg, batch.round
+        if not evaluates_after(cfg, k):
+            return f"no evaluation follows round {k} (eval_every = {cfg.eval_every}, K = {cfg.rounds})"
+        want = [(e, rid) for e in range(1, cfg.eval_episodes + 1) for rid in self.order]
+        if [(r.episode, r.robot_id) for r in batch.rows] != want:
+            return f"rows are not episodes 1..{cfg.eval_episodes} x the roster, by episode then slot"
+        for r in batch.rows:
+            slot = cfg.robots[self.slots[r.robot_id]]
+            d0 = cfg.start_distance(slot)
+            if (r.run_id, r.config, r.seed, r.after_round) != (self.run_id, cfg.config, cfg.seed, k):
+                return f"a row of run {r.run_id} / {r.config} / seed {r.seed} / after round {r.after_round}"
+            if r.start_distance != d0 or r.lower_bound != lower_bound_ticks(d0):
+                return f"{r.robot_id}: start distance {r.start_distance} / L {r.lower_bound} (want {d0!r})"
+            if r.finish_tick > cfg.max_ticks or (not r.success and r.finish_tick != cfg.max_ticks):
+                return f"{r.robot_id}/{r.episode}: finish tick {r.finish_tick} (T_max {cfg.max_ticks})"
+        return ""
+
+    async def _on_evals(self, key: str, batch: m.EvalBatch) -> None:
+        """Store the evaluation episodes after a round (a repeat is a no-op), commit rounds."""
+        if self.store is None:
+            return
+        if batch.round > self.committed + 1:
+            what = f"EvalBatch of round {batch.round} (round {self.committed} committed)"
+            self._reject(key, "future", what)
+            return
+        problem = self._eval_problem(batch)
+        if problem:
+            self._reject(key, "invalid", f"EvalBatch of round {batch.round}: {problem}")
+            return
+        stored = self.store.add_evals(batch)
+        if stored == "conflict":
+            self._reject(key, "conflict", f"a different EvalBatch of round {batch.round}: the first is kept")
+        if stored == "new" and batch.round == self.committed + 1:
+            await self._advance()
 
     async def _advance(self) -> None:
         """Commit every complete round after the last committed one; write the exports after K."""
@@ -410,6 +482,7 @@ class MetricsService:
             keys.telemetry_record_all(rid),
             keys.telemetry_llm_all(rid),
             keys.board_summary_all(rid),
+            keys.world_evals(rid),
             keys.world_status(rid),
             keys.telemetry_rejections_any(rid),
         )
@@ -427,6 +500,7 @@ class MetricsService:
             .on(m.RecordRow, self._row_handler(MetricsStore.add_record))
             .on(m.LlmCallRow, self._row_handler(MetricsStore.add_llm_call))
             .on(m.RoundSummaryMsg, self._row_handler(MetricsStore.add_summary))
+            .on(m.EvalBatch, self._on_evals)
         )
         try:
             await self._advance()  # a reopened store may already hold committed rounds

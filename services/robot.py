@@ -35,9 +35,11 @@ from crossllm.services.llm_journal import JOURNAL_FILE, JournaledAsync, Journale
 from crossllm.services.llm_writers import AsyncWriter
 from crossllm.shared.config import ExperimentConfig
 from crossllm.shared.control.types import Choice
+from crossllm.shared.evaluation import evaluates_after, greedy_action
 from crossllm.shared.exports import record_row, tick_row
 from crossllm.shared.llm.writers import LlmRequest, PolicyWriter
 from crossllm.shared.robot.agent import RobotAgent, start_pose
+from crossllm.shared.robot.board import Board, deliver, source_round
 from crossllm.shared.robot.boundary import install_reply, plan_boundary
 from crossllm.shared.wire import (
     action_msg,
@@ -321,7 +323,21 @@ class RobotService:
 
     async def _refine(self) -> None:
         assert self._board is not None
-        await self._boundary(self.agent.refine_request(board_of(self._board)), self.tokens_spent)
+        board: Board | None = board_of(self._board)
+        delivery = self.cfg.board_delivery
+        if not delivery.perfect:  # issue #11: the board as this robot receives it, B^(k-d) with losses
+            k = self._board.round  # and noise; recomputed from the board history (restart-safe)
+            source = source_round(k, delivery.delay_rounds)
+            true: Board | None = board
+            if source is None:
+                true = None
+            elif source != k:
+                found = await self._fetch_board(source)
+                if found is None:
+                    return  # the world sends BoundaryStart again
+                true = board_of(found)
+            board, _ = deliver(true, self.slot, k, delivery, self.cfg.seed, self.cfg.max_ticks)
+        await self._boundary(self.agent.refine_request(board), self.tokens_spent)
 
     async def _on_boundary_start(self, key: str, start: m.BoundaryStart) -> None:
         p = start.policy_round
@@ -415,6 +431,21 @@ class RobotService:
         action = action_msg(k, t, reply)
         self._answered = (k, t, action)
         await self.bus.publish(keys.robot_action(self.run_id, self.robot_id), action)
+
+    async def _eval_step(self, key: str, step: m.EvalStep) -> None:
+        """An evaluation tick after round k (issue #11 item 1), between round k's last tick and its
+        RoundEnd: the greedy action with theta^k and the learner as round k left it. Nothing is
+        learned, stored or drawn, so a re-sent EvalStep gets the same answer."""
+        k = step.round
+        if not evaluates_after(self.cfg, k) or (self.installed, self.ended, self._rolled) != (k, k - 1, k):
+            where = f"policy {self.installed}, round {self.ended} ended, round {self._rolled} rolled out"
+            self._reject(key, "out_of_sequence", f"EvalStep {k}/{step.episode}/{step.tick} ({where})")
+            await self._reannounce()  # a restarted robot lost round k: the world replays it first
+            return
+        obs = observation_of(step.observation, self.robot_id, k, step.tick)
+        action = greedy_action(self.agent.controller, self.agent.policy, obs)
+        reply = m.EvalAction(round=k, episode=step.episode, tick=step.tick, action=action.value)
+        await self.bus.publish(keys.robot_eval_action(self.run_id, self.robot_id), reply)
 
     async def _reannounce(self) -> None:
         """A Step out of sequence: say again which stage this process restored (at most every
@@ -529,6 +560,7 @@ class RobotService:
         rid = self.run_id
         inbox = self.bus.subscribe(
             keys.robot_step(rid, self.robot_id),
+            keys.robot_eval_step(rid, self.robot_id),
             keys.world_boundary(rid),
             keys.world_round_end(rid),
             keys.world_restore(rid),
@@ -542,6 +574,7 @@ class RobotService:
         dispatch = (  # one sample at a time, in arrival order
             Dispatch[str](f"robot {self.robot_id}", self.rejections)
             .on(m.Step, self._step)
+            .on(m.EvalStep, self._eval_step)
             .on(m.BoundaryStart, self._on_boundary_start)
             .on(m.RoundEnd, self._round_end)
             .on(m.BoardMsg, self._on_board)

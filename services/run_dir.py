@@ -7,6 +7,7 @@ from typing import Any
 
 from crossllm.services.provenance import provenance
 from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.evaluation import EVAL_COLUMNS
 from crossllm.shared.experiment import RunResult
 from crossllm.shared.exports import RECORD_COLUMNS, TICK_COLUMNS, render_csv, render_json, render_jsonl
 
@@ -18,6 +19,10 @@ EXPORT_FILES = (
     "summary.json",
     "config.json",
 )
+BOARD_VIEWS_FILE = "board_views.jsonl"
+"""Written only when the board's delivery is not perfect (config board_delivery)."""
+EVALS_FILE = "evals.csv"
+"""The evaluation episodes (issue #11 item 1): written only when eval_every > 0."""
 STORE_FILE = "metrics.sqlite"
 """The metrics service's SQLite store of the run's rows, in the run directory."""
 STORE_FILES = (STORE_FILE, f"{STORE_FILE}-journal", f"{STORE_FILE}-wal", f"{STORE_FILE}-shm")
@@ -43,8 +48,16 @@ def write_run(out_dir: Path, result: RunResult) -> dict[str, Any]:
     summary = result.summary()
     (out_dir / "records.csv").write_text(render_csv(RECORD_COLUMNS, result.records), encoding="utf-8")
     (out_dir / "ticks.csv").write_text(render_csv(TICK_COLUMNS, result.ticks), encoding="utf-8")
+    if result.config.eval_every > 0:  # evaluation rollouts (issue #11 item 1): only when asked for
+        (out_dir / EVALS_FILE).write_text(render_csv(EVAL_COLUMNS, result.evals), encoding="utf-8")
+    else:  # a run without evaluation leaves no earlier run's evals.csv behind as its own
+        (out_dir / EVALS_FILE).unlink(missing_ok=True)
     (out_dir / "llm_calls.jsonl").write_bytes(render_jsonl(result.llm_calls))
     (out_dir / "llm_transcripts.jsonl").write_bytes(render_jsonl(result.transcripts))
+    if result.board_views:  # issue #11: what each robot received of a lossy or late board
+        (out_dir / BOARD_VIEWS_FILE).write_bytes(render_jsonl(result.board_views))
+    else:  # a perfect board leaves no earlier run's board_views.jsonl behind as its own
+        (out_dir / BOARD_VIEWS_FILE).unlink(missing_ok=True)
     doc = summary_document(result.run_id, result.config.seed, {result.config.config: summary})
     (out_dir / "summary.json").write_bytes(render_json(doc))
     config = resolved_config_dict(result.config, result.run_id)

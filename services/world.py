@@ -27,8 +27,10 @@ from crossllm.contracts.messages import Message
 from crossllm.services import runtime
 from crossllm.services.bus import Bus, Subscription, query_handler, query_typed
 from crossllm.services.run_dir import resolved_config_dict
+from crossllm.services.world_eval import EvalFailed, run_evals
 from crossllm.shared.config import ConfigError, ExperimentConfig
 from crossllm.shared.control.factory import calls_llm_per_tick
+from crossllm.shared.evaluation import check_eval_config, evaluates_after
 from crossllm.shared.policy.schema import Action, Policy
 from crossllm.shared.robot.agent import start_pose
 from crossllm.shared.wire import observation_msg, outcome_msg, policy_of, transition_msg
@@ -81,6 +83,8 @@ class WorldService:
 
     def __post_init__(self) -> None:
         self.order = [slot.robot_id for slot in self.cfg.robots]
+        check_eval_config(self.cfg)
+        self._evals: m.EvalBatch | None = None  # the evaluation episodes of the round committing
         if calls_llm_per_tick(self.cfg):  # a Step's answer waits for an LLM call
             self.timeouts.step_s = max(self.timeouts.step_s, self.timeouts.boundary_s)
         if not self.config_doc:  # what robots, board and metrics resolve their configuration from
@@ -436,6 +440,8 @@ class WorldService:
             if self._now() - repeated >= self.timeouts.retrigger_s:  # a robot that missed it ends
                 repeated = self._now()  # its round now (a repeat is a no-op for the others)
                 await self.bus.publish(keys.world_round_end(self.run_id), end)
+                if self._evals is not None and self._evals.round == k:  # metrics may have missed it
+                    await self.bus.publish(keys.world_evals(self.run_id), self._evals)
             extra = self._check_lost()
             if self._now() - started > self.timeouts.board_s + extra:
                 lacks = []
@@ -547,7 +553,11 @@ class WorldService:
         ]
         token = self.bus.token(keys.alive(rid, "world"))
         self._inbox = {
-            robot: self.bus.subscribe(keys.robot_action(rid, robot), keys.robot_joined(rid, robot))
+            robot: self.bus.subscribe(
+                keys.robot_action(rid, robot),
+                keys.robot_eval_action(rid, robot),
+                keys.robot_joined(rid, robot),
+            )
             for robot in self.order
         }
         policies = self.bus.subscribe(keys.robot_policy_all(rid), keys.robot_joined_all(rid))
@@ -578,6 +588,12 @@ class WorldService:
                 self.restore_point = ("policy", k)
                 await self._status("running", k)
                 finished = await self._run_round(k)
+                if evaluates_after(self.cfg, k):  # greedy episodes with theta^k, part of round k
+                    try:
+                        self._evals = await run_evals(self, finished, k)
+                    except EvalFailed as exc:
+                        raise RunFailed(str(exc)) from None
+                    await self.bus.publish(keys.world_evals(rid), self._evals)
                 outcomes = []
                 for robot_id in self.order:
                     outcome = finished.outcome(robot_id)

@@ -12,12 +12,13 @@ import math
 import re
 import tomllib
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from crossllm.shared.world.geometry import WorldSpec, distance_to, patch_of
+from crossllm.shared.world.geometry import Actuator, Block, WorldSpec, distance_to, patch_of
 
 PAPER_GOAL = (10, -5)
 PAPER_STARTS: tuple[tuple[int, int], ...] = ((49, 40), (-29, 40), (-29, -50))
@@ -73,10 +74,24 @@ class WorldConfig(_Frozen):
     def _check_span(self) -> WorldConfig:
         if self.max < self.min:
             raise ValueError(f"world.max ({self.max}) is below world.min ({self.min})")
+        for i, o in enumerate(self.obstacles):
+            if not (self.min <= o.x0 and o.x1 <= self.max and self.min <= o.y0 and o.y1 <= self.max):
+                raise ValueError(
+                    f"world.obstacles[{i}] [{o.x0}, {o.y0}]..[{o.x1}, {o.y1}] reaches outside the world "
+                    f"[{self.min}, {self.max}]"
+                )
         return self
 
+    def obstacle_at(self, px: int, py: int) -> int | None:
+        """The index of the first obstacle holding patch (px, py), or None."""
+        for i, o in enumerate(self.obstacles):
+            if o.x0 <= px <= o.x1 and o.y0 <= py <= o.y1:
+                return i
+        return None
+
     def spec(self) -> WorldSpec:
-        return WorldSpec(self.min, self.max, self.topology)
+        blocks = tuple(Block(o.x0, o.y0, o.x1, o.y1) for o in self.obstacles)
+        return WorldSpec(self.min, self.max, self.topology, blocks)
 
 
 class LlmEndpoint(_Frozen):
@@ -153,14 +168,19 @@ class Platform(_Frozen):
     robot's policy to them and its prompts state them; the noise is drawn by the world from its
     own seeded stream. The defaults are the paper's platform: the policy ranges, no noise."""
 
-    max_step: float = Field(default=3.0, gt=0.0, le=3.0)
-    """Largest translation per tick (caps step_size and near_step_size)."""
-    max_turn_deg: float = Field(default=60.0, gt=0.0, le=60.0)
-    """Largest rotation per tick (caps max_turn_deg)."""
+    max_step: float = Field(default=3.0, ge=0.5, le=3.0)
+    """Largest translation per tick (caps step_size and near_step_size; at least the schema's
+    smallest step_size, 0.5)."""
+    max_turn_deg: float = Field(default=60.0, ge=3.0, le=60.0)
+    """Largest rotation per tick (caps max_turn_deg; at least the schema's smallest, 3)."""
     step_noise: float = Field(default=0.0, ge=0.0, le=1.0)
     """Standard deviation of the executed translation, relative to the commanded one."""
     turn_noise_deg: float = Field(default=0.0, ge=0.0, le=45.0)
     """Standard deviation, in degrees, of the executed rotation around the commanded one."""
+
+    def actuator(self, slot: int) -> Actuator:
+        """This platform as the world executes it for roster slot `slot`."""
+        return Actuator(slot, self.max_step, self.max_turn_deg, self.step_noise, self.turn_noise_deg)
 
 
 class RobotSlot(_Frozen):
@@ -251,8 +271,9 @@ class ExperimentConfig(_Frozen):
     """Tick reward: paper Table I (`c4`) or the C1/C2 distance-progress reward."""
     beta: float = Field(default=0.05, ge=0.0)
     """Additive LLM-prior bias in action selection and in the Double DQN target's argmax."""
-    learner_backend: Literal["fast", "reference"] = "fast"
-    """`fast` = hand-written numpy MLP; `reference` = plain torch autograd (same updates)."""
+    learner_backend: Literal["fast", "reference", "torch"] = "fast"
+    """`fast` = hand-written numpy MLP; `reference` = plain torch autograd; `torch` = hand-written
+    backward and Adam in torch ops, the reference's updates bit for bit (same updates)."""
     llm: LlmConfig = LlmConfig()
     board_delivery: BoardDelivery = BoardDelivery()
     """Communication quality of the board; the default is the paper's lossless, timely board."""
@@ -263,11 +284,24 @@ class ExperimentConfig(_Frozen):
 
     @model_validator(mode="after")
     def _check_task(self) -> ExperimentConfig:
+        if self.eval_every > 0 and self.controller == "llm_tick":
+            raise ValueError(
+                f"eval_every = {self.eval_every}: evaluation rollouts need a controller that acts greedily "
+                "without an LLM (rule, dqn, double_dqn); controller 'llm_tick' calls its LLM every tick "
+                "and an evaluation makes no LLM call (set eval_every = 0)"
+            )
         world = self.world.spec()
         gx, gy = self.goal
         if not world.contains_patch(gx, gy):
             raise ValueError(
                 f"goal {list(self.goal)} lies outside the world [{world.min_pcor}, {world.max_pcor}]"
+            )
+        blocked = self.world.obstacle_at(gx, gy)
+        if blocked is not None:
+            o = self.world.obstacles[blocked]
+            raise ValueError(
+                f"goal {list(self.goal)} lies inside world.obstacles[{blocked}] "
+                f"[{o.x0}, {o.y0}]..[{o.x1}, {o.y1}]"
             )
         if "roster" in self.model_fields_set and not self.roster:
             raise ValueError("roster is empty (N = 0): give at least one robot, or omit it for the paper's")
@@ -287,6 +321,13 @@ class ExperimentConfig(_Frozen):
                 raise ValueError(
                     f"{where.format(i=i)} ({slot.robot_id}): start {list(slot.start)} is on the goal patch"
                 )
+            blocked = self.world.obstacle_at(patch_of(x), patch_of(y))
+            if blocked is not None:
+                o = self.world.obstacles[blocked]
+                raise ValueError(
+                    f"{where.format(i=i)} ({slot.robot_id}): start {list(slot.start)} lies inside "
+                    f"world.obstacles[{blocked}] [{o.x0}, {o.y0}]..[{o.x1}, {o.y1}]"
+                )
         if self.llm.backend == "http":
             missing = [slot.robot_id for slot in self.robots if self.endpoint_for(slot) is None]
             if missing:
@@ -302,7 +343,15 @@ class ExperimentConfig(_Frozen):
 
     @property
     def world_spec(self) -> WorldSpec:
-        return self.world.spec()
+        """The world as it executes motion: its obstacles, and the platforms of the robots that
+        have one (with the seed of their actuation noise); the paper's world has neither."""
+        spec = self.world.spec()
+        actuators = tuple(
+            (slot.robot_id, slot.platform.actuator(i))
+            for i, slot in enumerate(self.robots)
+            if slot.platform is not None
+        )
+        return replace(spec, actuators=actuators, seed=self.seed) if actuators else spec
 
     @property
     def robots(self) -> tuple[RobotSlot, ...]:
@@ -378,6 +427,26 @@ PRESETS: Mapping[str, Mapping[str, Any]] = {
     "RL-only": {**_C4, "board": False, "ucb": False, "llm": {"backend": "none"}},
     # C3 with the LLM instead of the regional rule at every tick: what the paper's design avoids.
     "LLM-per-tick": {"board": True, "ucb": True, "controller": "llm_tick"},
+    # Issue #11 communication quality: C4 with each robot's board lossy (30 % of the other robots'
+    # entries lost), one round late and with noisy finish ticks (sd 25 ticks).
+    "C4-lossy-board": {**_C4, "board_delivery": {"loss": 0.3, "delay_rounds": 1, "tick_noise": 25.0}},
+    # Issue #11 obstacles: a 5 x 5 block 8 patches along each paper robot's straight line to the
+    # goal, and each robot starting 90 deg clockwise of the goal direction (facing the goal, the
+    # paper's goal-seeking actions walk the blocked line and stay stuck: only a curved path passes).
+    "C4-obstacles": {**_C4, "world": {"obstacles": [
+        {"x0": 42, "y0": 32, "x1": 46, "y1": 36}, {"x0": -26, "y0": 32, "x1": -22, "y1": 36},
+        {"x0": -26, "y0": -46, "x1": -22, "y1": -42}]},
+        "roster": [{"robot_id": f"r{i + 1}", "start": list(xy), "model": model, "heading": h}
+                   for i, (xy, model, h) in enumerate(
+                       zip(PAPER_STARTS, PAPER_MODELS, (310.9, 229.1, 130.9), strict=True))]},
+    # Issue #11 heterogeneous platforms: the paper's robots on three platforms (r1 the paper's
+    # unconstrained one, stated; r2 slow and stiff; r3 noisy actuation).
+    "C4-hetero": {**_C4, "roster": [
+        {"robot_id": f"r{i + 1}", "start": list(xy), "model": model, "platform": platform}
+        for i, (xy, model, platform) in enumerate(zip(PAPER_STARTS, PAPER_MODELS, (
+            {"max_step": 3.0, "max_turn_deg": 60.0},
+            {"max_step": 1.0, "max_turn_deg": 30.0},
+            {"step_noise": 0.1, "turn_noise_deg": 5.0}), strict=True))]},
 }  # fmt: skip
 VARIANTS: tuple[str, ...] = ("C4-obstacles", "C4-lossy-board", "C4-hetero")
 """The Future Work's task variants (issue #11): C4 on a changed task, not a changed method."""

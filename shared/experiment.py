@@ -12,11 +12,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from crossllm.shared.config import ExperimentConfig
+from crossllm.shared.evaluation import check_eval_config, evaluates_after, run_eval_phase
 from crossllm.shared.exports import record_row, split_transcript, tick_row
 from crossllm.shared.llm.writers import LlmRequest, PolicyWriter, complete_all
 from crossllm.shared.metrics.summary import RoundOutcome, summarize
 from crossllm.shared.robot.agent import RobotAgent
-from crossllm.shared.robot.board import RoundSummary, build_board
+from crossllm.shared.robot.board import Board, RoundSummary, board_view_rows, build_board, received_board
 from crossllm.shared.robot.boundary import install_reply, plan_boundary
 from crossllm.shared.world.rollout import Rollout
 
@@ -31,7 +32,10 @@ class RunResult:
     ticks: list[dict[str, Any]] = field(default_factory=list)
     llm_calls: list[dict[str, Any]] = field(default_factory=list)
     transcripts: list[dict[str, Any]] = field(default_factory=list)
+    evals: list[dict[str, Any]] = field(default_factory=list)
+    """evals.csv rows (evaluation episodes, issue #11 item 1); empty when eval_every = 0."""
     outcomes: list[RoundOutcome] = field(default_factory=list)
+    board_views: list[dict[str, Any]] = field(default_factory=list)  # only with a lossy/late board
     tokens_spent: int = 0
 
     def summary(self) -> dict[str, Any]:
@@ -96,11 +100,15 @@ def run_experiment(
     cfg: ExperimentConfig, writer: PolicyWriter, run_id: str, progress: ProgressFn | None = None
 ) -> RunResult:
     """Algorithm 1: initialise, then K rounds of rollout, round processing and refinement."""
+    check_eval_config(cfg)
     result = RunResult(cfg, run_id)
     robots = [RobotAgent(cfg, i, tick_writer=writer) for i in range(len(cfg.robots))]
     _boundary(writer, robots, [r.init_request() for r in robots], result)
+    boards: dict[int, Board] = {}  # the true boards, kept for a delayed delivery
     for k in range(1, cfg.rounds + 1):
         rollout = run_rollout(cfg, robots, k, result)
+        if evaluates_after(cfg, k):  # greedy episodes with theta^k, before round k closes
+            result.evals.extend(run_eval_phase(cfg, run_id, robots, k))
         summaries = []
         for robot in robots:
             outcome = rollout.outcome(robot.robot_id)
@@ -116,5 +124,16 @@ def run_experiment(
             progress(k, summaries)
         if k < cfg.rounds:
             board = build_board(k, summaries) if cfg.board else None
-            _boundary(writer, robots, [r.refine_request(board) for r in robots], result)
+            if board is not None and not cfg.board_delivery.perfect:  # issue #11: what each robot received
+                boards[k] = board
+                views = [received_board(boards, i, k, cfg.board_delivery, cfg.seed, cfg.max_ticks)[0]
+                         for i in range(len(robots))]  # fmt: skip
+                requests = [r.refine_request(view) for r, view in zip(robots, views, strict=True)]
+            else:
+                requests = [r.refine_request(board) for r in robots]
+            _boundary(writer, robots, requests, result)
+    if boards:
+        ids = [slot.robot_id for slot in cfg.robots]
+        result.board_views = board_view_rows(run_id, boards, len(robots), cfg.rounds, cfg.board_delivery,
+                                             cfg.seed, cfg.max_ticks, ids)  # fmt: skip
     return result

@@ -693,7 +693,10 @@ class ViewState:
             config = {
                 "config": text(cfg.config, 80), "seed": cfg.seed, "rounds": cfg.rounds,
                 "max_ticks": cfg.max_ticks, "goal": list(cfg.goal),
-                "world": {"min": spec.min_pcor, "max": spec.max_pcor, "topology": spec.topology},
+                "world": {"min": spec.min_pcor, "max": spec.max_pcor, "topology": spec.topology,
+                          # issue #11: drawn by the page; absent for the paper's open world
+                          **({"obstacles": [[b.x0, b.y0, b.x1, b.y1] for b in spec.obstacles]}
+                             if spec.obstacles else {})},
                 "controller": cfg.controller, "board": cfg.board, "ucb": cfg.ucb, "llm": cfg.llm.backend,
             }  # fmt: skip
         return {

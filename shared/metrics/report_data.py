@@ -480,3 +480,45 @@ def summary_mismatches(
             first = 1 if key == "round_median" else 0
             lines.append(key + _difference(stored[key], recomputed[key], rel_tol, first))
     return lines
+
+
+# ---------------------------------------------------------------- evaluation episodes (issue #11)
+
+
+@dataclass(frozen=True)
+class EvalPoint:
+    """One robot's evaluation episodes after one round, as the evaluation figure draws them."""
+
+    round: int
+    """The round the evaluation followed (evals.csv `after_round`)."""
+    median: float
+    """Median tick cost over the episodes (a timeout counted as T_max, as SPEC 7's trace)."""
+    low: float
+    high: float
+    successes: int
+    episodes: int
+    placement: Placement
+
+
+def eval_points(
+    outcomes: Sequence[RoundOutcome],
+    order: Sequence[str],
+    max_ticks: int,
+    scale: PiecewiseScale = PAPER_SCALE,
+) -> dict[str, list[EvalPoint]]:
+    """Per robot (in `order`, then any other), its evaluation points sorted by round; `outcomes`
+    are the evaluation episodes with `round` = the round each followed."""
+    grouped: dict[str, dict[int, list[RoundOutcome]]] = {robot: {} for robot in robot_order(order, outcomes)}
+    for o in outcomes:
+        grouped[o.robot_id].setdefault(o.round, []).append(o)
+    points: dict[str, list[EvalPoint]] = {}
+    for robot, by_round in grouped.items():
+        points[robot] = []
+        for k in sorted(by_round):
+            costs = [float(tick_cost(o, max_ticks)) for o in by_round[k]]
+            median = float(np.median(costs))
+            successes = sum(1 for o in by_round[k] if o.success)
+            timeout = median >= max_ticks
+            place = scale.place(median, timeout)
+            points[robot].append(EvalPoint(k, median, min(costs), max(costs), successes, len(costs), place))
+    return points

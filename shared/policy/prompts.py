@@ -23,6 +23,7 @@ from crossllm.shared.policy.schema import (
     POLICY_RANGES,
     REGION_FIELDS,
     TEXT_FIELDS,
+    PlatformCaps,
 )
 from crossllm.shared.robot.board import BestRecord, Board
 from crossllm.shared.robot.ucb import Arm
@@ -88,11 +89,54 @@ def policy_json_schema(integer_fields: Sequence[str] = (), text_max_chars: int =
     }
 
 
-def system_prompt(goal: tuple[int, int], world: Mapping[str, Any], max_ticks: int) -> str:
-    """The static part: task, motion rules, action vocabulary, ranges and output schema."""
+def effective_ranges(platform: Mapping[str, Any] | None) -> dict[str, tuple[float, float]]:
+    """The numeric ranges this robot may run: the schema's, capped by its platform if it has one."""
+    if platform is None:
+        return dict(POLICY_RANGES)
+    return PlatformCaps(float(platform["max_step"]), float(platform["max_turn_deg"])).ranges()
+
+
+def _obstacle_text(world: Mapping[str, Any]) -> str:
+    obstacles = world.get("obstacles") or ()
+    if not obstacles:
+        return ""
+    rects = "; ".join(f"x {o['x0']}..{o['x1']}, y {o['y0']}..{o['y1']}" for o in obstacles)
+    return (
+        f"Obstacles (rectangles of patches, inclusive): {rects}. A move stops before a unit step that "
+        "would end on an obstacle patch, as it stops at the world's edge, and the robot keeps its "
+        "heading: a robot facing an obstacle that lies toward the goal stays stuck until the "
+        "controller moves it on a heading off the goal direction (FORWARD while misaligned).\n"
+    )
+
+
+def _platform_text(platform: Mapping[str, Any] | None) -> str:
+    if platform is None:
+        return ""
+    noise = ""
+    if platform.get("step_noise") or platform.get("turn_noise_deg"):
+        noise = (
+            f" Actuation is noisy: the executed step deviates by a relative sd of {platform['step_noise']}, "
+            f"the executed turn by an sd of {platform['turn_noise_deg']} deg."
+        )
+    return (
+        f"Your robot's platform moves at most {platform['max_step']} per tick and turns at most "
+        f"{platform['max_turn_deg']} deg per tick: step_size and near_step_size above "
+        f"{platform['max_step']}, and max_turn_deg above {platform['max_turn_deg']}, are clamped to "
+        f"them.{noise}\n"
+    )
+
+
+def system_prompt(
+    goal: tuple[int, int],
+    world: Mapping[str, Any],
+    max_ticks: int,
+    platform: Mapping[str, Any] | None = None,
+) -> str:
+    """The static part: task, motion rules, action vocabulary, ranges and output schema; the world's
+    obstacles and the robot's platform limits only when there are some (the paper's text otherwise)."""
+    bounds = effective_ranges(platform)
     ranges = "\n".join(
-        f"- {name} in [{POLICY_RANGES[name][0]}, {POLICY_RANGES[name][1]}]: {_FIELD_DOCS[name]}"
-        for name in NUMERIC_FIELDS
+        f"- {name} in [{bounds[name][0]}, {bounds[name][1]}]: {_FIELD_DOCS[name]}" for name in NUMERIC_FIELDS
     )
     regions = "\n".join(f"- {name}: {_FIELD_DOCS[name]}" for name in REGION_FIELDS)
     return (
@@ -107,6 +151,7 @@ def system_prompt(goal: tuple[int, int], world: Mapping[str, Any], max_ticks: in
         "goal by min(max_turn_deg, |e|); TURN_AND_FORWARD(_SMALL) rotates the same way, then moves.\n"
         "Your policy recommends an action per region: near = distance <= near_distance, aligned = "
         "|e| <= align_threshold_deg. A learned controller uses it as a prior and may deviate.\n"
+        f"{_obstacle_text(world)}{_platform_text(platform)}"
         f"Numeric fields (values outside the range are clamped):\n{ranges}\n"
         f"Regional actions (one of the action names):\n{regions}\n"
         "Also write four short texts for the other robots: mission, rationale, "
@@ -129,6 +174,7 @@ def init_messages(
     world: Mapping[str, Any],
     max_ticks: int,
     start: Mapping[str, float],
+    platform: Mapping[str, Any] | None = None,
 ) -> list[Message]:
     """Before round 1: the environment, the robot's start state, goal, vocabulary, schema."""
     context = {
@@ -141,13 +187,14 @@ def init_messages(
         "goal": list(goal),
         "start": dict(start),
         "world": dict(world),
-        "ranges": {k: list(v) for k, v in POLICY_RANGES.items()},
+        "ranges": {k: list(v) for k, v in effective_ranges(platform).items()},
         "actions": [a.value for a in ACTIONS],
         "current_policy": None,
         "history": [],
         "best_own": None,
         "best_shared": None,
         "board": None,
+        **({"platform": dict(platform)} if platform is not None else {}),
     }
     user = (
         f"You are robot {robot_id}. Start: x={start['x']:.2f}, y={start['y']:.2f}, heading "
@@ -155,7 +202,7 @@ def init_messages(
         f"Write the initial policy for round 1 of {rounds_total}.\n" + _context_block(context)
     )
     return [
-        {"role": "system", "content": system_prompt(goal, world, max_ticks)},
+        {"role": "system", "content": system_prompt(goal, world, max_ticks, platform)},
         {"role": "user", "content": user},
     ]
 
@@ -186,6 +233,7 @@ def refine_messages(
     best_own: BestRecord | None,
     board: Board | None,
     mode: Arm | None,
+    platform: Mapping[str, Any] | None = None,
 ) -> list[Message]:
     """theta^{k+1} = S[F_M(H^k, theta^k, B^k, z^{k+1})]: one robot's refinement prompt."""
     last = history[-1] if history else None
@@ -199,13 +247,14 @@ def refine_messages(
         "goal": list(goal),
         "start": dict(start),
         "world": dict(world),
-        "ranges": {k: list(v) for k, v in POLICY_RANGES.items()},
+        "ranges": {k: list(v) for k, v in effective_ranges(platform).items()},
         "actions": [a.value for a in ACTIONS],
         "current_policy": dict(current_policy),
         "history": [dict(h) for h in history],
         "best_own": _best_dict(best_own),
         "best_shared": _best_dict(board.best_shared) if board else None,
         "board": board.as_dict()["entries"] if board else None,
+        **({"platform": dict(platform)} if platform is not None else {}),
     }
     parts = [f"You are robot {robot_id}. Write the policy for round {policy_round} of {rounds_total}."]
     if last is not None:
@@ -222,7 +271,7 @@ def refine_messages(
     parts.append(f"Refinement advice: {MODE_INSTRUCTIONS[mode]}")
     user = "\n".join(parts) + "\n" + _context_block(context)
     return [
-        {"role": "system", "content": system_prompt(goal, world, max_ticks)},
+        {"role": "system", "content": system_prompt(goal, world, max_ticks, platform)},
         {"role": "user", "content": user},
     ]
 

@@ -172,10 +172,14 @@ def _flatten(raw: Mapping[str, Any]) -> dict[str, Any]:
     return flat
 
 
-def sanitize_policy(raw: Mapping[str, Any], base: Policy = DEFAULT_POLICY) -> tuple[Policy, SanitizeReport]:
+def sanitize_policy(
+    raw: Mapping[str, Any], base: Policy = DEFAULT_POLICY, caps: PlatformCaps | None = None
+) -> tuple[Policy, SanitizeReport]:
     """S[.] of eq. (refinement): start from `base` (DEFAULT_POLICY), overwrite fields that validate.
 
-    Numbers out of range are clamped (and reported); missing or invalid fields keep `base`.
+    Numbers out of range are clamped (and reported); missing or invalid fields keep `base`. With a
+    platform (`caps`), the result is then clamped to it as well: a field it moves is reported as
+    clamped too (a defaulted field the platform caps is in both lists).
     """
     flat = _flatten(raw)
     values: dict[str, Any] = {}
@@ -198,7 +202,52 @@ def sanitize_policy(raw: Mapping[str, Any], base: Policy = DEFAULT_POLICY) -> tu
             continue
         values[name] = action
     text = {name: t for name in TEXT_FIELDS if (t := clean_text(flat.get(name))) is not None}
-    return replace(base, **values), SanitizeReport(tuple(clamped), tuple(defaulted), text)
+    policy, capped = clamp_to_platform(replace(base, **values), caps)
+    clamped += [name for name in capped if name not in clamped]
+    return policy, SanitizeReport(tuple(clamped), tuple(defaulted), text)
+
+
+@dataclass(frozen=True)
+class PlatformCaps:
+    """A robot platform's limits on its policy (issue #11): step_size and near_step_size at most
+    max_step, max_turn_deg at most max_turn_deg. The defaults are the schema's own upper bounds."""
+
+    max_step: float = POLICY_RANGES["step_size"][1]
+    max_turn_deg: float = POLICY_RANGES["max_turn_deg"][1]
+
+    def __post_init__(self) -> None:
+        if not POLICY_RANGES["step_size"][0] <= self.max_step <= POLICY_RANGES["step_size"][1]:
+            raise ValueError(f"platform max_step {self.max_step} is outside {POLICY_RANGES['step_size']}")
+        if not POLICY_RANGES["max_turn_deg"][0] <= self.max_turn_deg <= POLICY_RANGES["max_turn_deg"][1]:
+            raise ValueError(
+                f"platform max_turn_deg {self.max_turn_deg} is outside {POLICY_RANGES['max_turn_deg']}"
+            )
+
+    def ranges(self) -> dict[str, tuple[float, float]]:
+        """POLICY_RANGES intersected with the platform: what this robot may run."""
+        out = dict(POLICY_RANGES)
+        for name in ("step_size", "near_step_size"):
+            lo, hi = POLICY_RANGES[name]
+            out[name] = (lo, min(hi, self.max_step))
+        lo, hi = POLICY_RANGES["max_turn_deg"]
+        out["max_turn_deg"] = (lo, min(hi, self.max_turn_deg))
+        return out
+
+
+def clamp_to_platform(policy: Policy, caps: PlatformCaps | None) -> tuple[Policy, tuple[str, ...]]:
+    """The policy within its platform's limits, and the names of the fields that moved. None = the
+    paper's platform: the policy itself, nothing moved."""
+    if caps is None:
+        return policy, ()
+    values: dict[str, Any] = {}
+    for name, hi in (
+        ("step_size", caps.max_step),
+        ("near_step_size", caps.max_step),
+        ("max_turn_deg", caps.max_turn_deg),
+    ):
+        if getattr(policy, name) > hi:
+            values[name] = hi
+    return (replace(policy, **values) if values else policy), tuple(values)
 
 
 def policy_from_dict(raw: Mapping[str, Any]) -> Policy:

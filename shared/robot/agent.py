@@ -23,8 +23,10 @@ from crossllm.shared.policy.schema import (
     ACTIONS,
     DEFAULT_POLICY,
     TEXT_FIELDS,
+    PlatformCaps,
     Policy,
     SanitizeReport,
+    clamp_to_platform,
     policy_from_dict,
     sanitize_policy,
 )
@@ -68,13 +70,21 @@ class RobotAgent:
         self.robot_id = self.slot.robot_id
         self.start = start_pose(cfg, self.slot)
         self.start_distance = cfg.start_distance(self.slot)
-        self.lower_bound = lower_bound_ticks(self.start_distance)
+        platform = self.slot.platform
+        # issue #11: a platform caps the policy (sanitizer, defaults, fallbacks) and delta_max of L
+        self.caps = PlatformCaps(platform.max_step, platform.max_turn_deg) if platform else None
+        self.default_policy = clamp_to_platform(DEFAULT_POLICY, self.caps)[0]
+        self.lower_bound = (
+            lower_bound_ticks(self.start_distance, platform.max_step)
+            if platform
+            else lower_bound_ticks(self.start_distance)
+        )
         seeds = np.random.SeedSequence([cfg.seed, slot_index]).spawn(1)
         self.controller: Controller = make_controller(
             cfg, np.random.default_rng(seeds[0]), self.slot, tick_writer
         )
         self.ucb = UcbState(c=cfg.ucb_c) if cfg.ucb else None
-        self.policy: Policy = DEFAULT_POLICY
+        self.policy: Policy = self.default_policy
         self.policy_source: PolicySource = "default"
         self.texts: dict[str, str] = dict.fromkeys(TEXT_FIELDS, "")
         self.current_arm: Arm | None = None  # z^k: the advice that produced the active policy
@@ -126,6 +136,8 @@ class RobotAgent:
             # the paper's open world reads as before; obstacles only when there are some
             "world": cfg.world.model_dump(exclude={"obstacles"} if not cfg.world.obstacles else None),
             "max_ticks": cfg.max_ticks,
+            # a robot with a platform reads its limits; the paper's robots read as before
+            **({"platform": self.slot.platform.model_dump()} if self.slot.platform else {}),
             "start": {
                 "x": self.start.x,
                 "y": self.start.y,
@@ -159,11 +171,11 @@ class RobotAgent:
         report: SanitizeReport | None = None
         fallback: Fallback = "none"
         if raw is not None:
-            policy, report = sanitize_policy(raw)
+            policy, report = sanitize_policy(raw, caps=self.caps)
             source: PolicySource = "llm"
             self.texts = {name: report.text.get(name, "") for name in TEXT_FIELDS}
         elif request.stage == "init":
-            policy, source, fallback = DEFAULT_POLICY, "fallback_default", "default"
+            policy, source, fallback = self.default_policy, "fallback_default", "default"
             self.texts = dict.fromkeys(TEXT_FIELDS, "")
         else:
             policy, source, fallback = self.policy, "fallback_previous", "previous"
@@ -174,7 +186,7 @@ class RobotAgent:
 
     def install_default(self) -> Policy:
         """No LLM at all (the RL-only baseline): DEFAULT_POLICY, source `default`, no call."""
-        self.policy, self.policy_source = DEFAULT_POLICY, "default"
+        self.policy, self.policy_source = self.default_policy, "default"
         self.texts = dict.fromkeys(TEXT_FIELDS, "")
         self.current_arm = None
         return self.policy

@@ -6,6 +6,14 @@ detected after an executed action is recorded as `ticks + 1`; a turtle already o
 the start of its turn executes nothing and is recorded with the current `ticks`. Timeout:
 phi_{t+1} = 1[t + 1 >= T_max], y = 0, T = T_max. [decision] When arrival and timeout coincide, the
 turtle is on the goal patch, so the record is a success at T = T_max (the DQN still sees both flags).
+
+Platforms (issue #11): a robot with an Actuator in the WorldSpec has its commanded motion capped at
+the platform's limits (a no-op for a policy the sanitizer already clamped), and, on a noisy
+platform, the executed move perturbed by two standard-normal draws (z_turn, z_step) from
+`numpy.random.default_rng([seed, slot, round, *noise_tag, tick])`: stateless, so a replayed round or
+another process draws the same. The Transition keeps the commanded turn_deg / forward (SPEC 10);
+its `after` pose is where the executed move took the robot. A robot without a noisy platform draws
+nothing (the paper's runs are unchanged).
 """
 
 from __future__ import annotations
@@ -13,16 +21,33 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from crossllm.shared.policy.schema import Action, Policy
 from crossllm.shared.world.geometry import (
+    Actuator,
+    Motion,
     Pose,
     WorldSpec,
     action_motion,
     angle_error,
+    cap_motion,
     distance_to,
     execute,
+    noisy_motion,
     on_patch,
 )
+
+NOISE_TAG_TRAIN = 1101
+"""Stream tag of the actuation noise of training rounds."""
+NOISE_TAG_EVAL = 1102
+"""Stream tag for evaluation rollouts (pass `noise_tag=(NOISE_TAG_EVAL, episode)`)."""
+
+
+def noise_draws(seed: int, slot: int, round_index: int, tag: Sequence[int], tick: int) -> tuple[float, float]:
+    """(z_turn, z_step): the two standard-normal draws of one executed action on a noisy platform."""
+    z = np.random.default_rng([seed, slot, round_index, *tag, tick]).standard_normal(2)
+    return float(z[0]), float(z[1])
 
 
 @dataclass(frozen=True)
@@ -85,10 +110,15 @@ class Rollout:
     max_ticks: int
     round: int
     starts: Sequence[tuple[str, Pose]]
+    noise_tag: int | tuple[int, ...] = NOISE_TAG_TRAIN
+    """Actuation-noise stream tag(s): training rounds use NOISE_TAG_TRAIN; an evaluation rollout
+    passes its own (e.g. (NOISE_TAG_EVAL, episode)) so it never draws the training stream."""
     _turtles: dict[str, _Turtle] = field(default_factory=dict)
+    _actuators: dict[str, Actuator] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._turtles = {rid: _Turtle(rid, pose) for rid, pose in self.starts}
+        self._actuators = dict(self.world.actuators)
 
     @property
     def ticks(self) -> int:
@@ -151,7 +181,13 @@ class Rollout:
             raise ValueError(f"round {self.round} is past T_max = {self.max_ticks}")
         before = self.observe(robot_id)
         motion = action_motion(action, policy, before.angle_error)
-        after = execute(self.world, before.pose, motion)
+        executed = motion
+        actuator = self._actuators.get(robot_id)
+        if actuator is not None:
+            motion = executed = cap_motion(motion, actuator)
+            if actuator.noisy:
+                executed = self._noisy(actuator, motion, turtle.ticks)
+        after = execute(self.world, before.pose, executed)
         turtle.pose = after
         gx, gy = self.goal
         arrived = on_patch(after, gx, gy)
@@ -171,6 +207,11 @@ class Rollout:
             on_goal_next=arrived,
             timeout_next=timeout,
         )
+
+    def _noisy(self, actuator: Actuator, motion: Motion, tick: int) -> Motion:
+        tag = (self.noise_tag,) if isinstance(self.noise_tag, int) else tuple(self.noise_tag)
+        z_turn, z_step = noise_draws(self.world.seed, actuator.slot, self.round, tag, tick)
+        return noisy_motion(motion, actuator, z_turn, z_step)
 
     def advance_tick(self) -> None:
         """NetLogo's `tick` after the action phase of every active robot."""

@@ -111,6 +111,11 @@ def _llm_call() -> m.LlmCallRow:
     )  # fmt: skip
 
 
+def _eval_row() -> m.EvalRow:
+    return m.EvalRow(run_id="run-1", config="C4", seed=3, robot_id="r1", after_round=5, episode=2,
+                     success=True, finish_tick=41, start_distance=59.548, lower_bound=20)  # fmt: skip
+
+
 EXAMPLES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.PolicyFields: _policy,
     m.ConfigQuery: lambda: m.ConfigQuery(requester="robot@host-42"),
@@ -136,6 +141,10 @@ EXAMPLES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.ActionMsg: lambda: m.ActionMsg(round=2, tick=5, action="FORWARD", llm_action="TURN_ONLY", epsilon=0.25),
     m.OutcomeMsg: _outcome,
     m.RoundEnd: lambda: m.RoundEnd(round=2, outcomes=[_outcome(), _outcome()]),
+    m.EvalStep: lambda: m.EvalStep(round=5, episode=2, tick=7, observation=_observation()),
+    m.EvalAction: lambda: m.EvalAction(round=5, episode=2, tick=7, action="FORWARD_SMALL"),
+    m.EvalRow: lambda: _eval_row(),
+    m.EvalBatch: lambda: m.EvalBatch(round=5, rows=[_eval_row(), _eval_row()]),
     m.PolicyReady: lambda: m.PolicyReady(
         robot_id=ROBOT, round=2, policy=_policy(), source="fallback_default"
     ),
@@ -352,6 +361,9 @@ BUILT: dict[str, str] = {
     "world_round_end": keys.world_round_end(RUN),
     "world_restore": keys.world_restore(RUN),
     "world_stop": keys.world_stop(RUN),
+    "world_evals": keys.world_evals(RUN),
+    "robot_eval_step": keys.robot_eval_step(RUN, ROBOT),
+    "robot_eval_action": keys.robot_eval_action(RUN, ROBOT),
     "robot_joined": keys.robot_joined(RUN, ROBOT),
     "robot_step": keys.robot_step(RUN, ROBOT),
     "robot_action": keys.robot_action(RUN, ROBOT),

@@ -14,12 +14,17 @@ the row before).
 
 from __future__ import annotations
 
+import csv
+import dataclasses
+import json
 import math
 from collections import Counter, defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from tests.oracle import metrics, netlogo, rules
 from tests.oracle.exports import OracleInputError, RunFiles, read_run
@@ -90,7 +95,17 @@ class RunOracle:
             self.max_ticks = int(cfg["max_ticks"])
             self.goal = (int(cfg["goal"][0]), int(cfg["goal"][1]))
             world = cfg["world"]
-            self.grid = netlogo.Grid(int(world["min"]), int(world["max"]), world["topology"] == "torus")
+            blocks = tuple(
+                (int(o["x0"]), int(o["y0"]), int(o["x1"]), int(o["y1"])) for o in world.get("obstacles") or ()
+            )  # issue #11: obstacles (absent or empty in the paper's world)
+            self.grid = netlogo.Grid(
+                int(world["min"]), int(world["max"]), world["topology"] == "torus", blocks
+            )
+            self.platforms = {
+                str(s["robot_id"]): netlogo.Platform(i, **{k: float(v) for k, v in s["platform"].items()})
+                for i, s in enumerate(cfg["roster"])
+                if s.get("platform")
+            }  # issue #11: robots with their own platform
             self.slots = [
                 Slot(str(s["robot_id"]), str(s["model"]), float(s["start"][0]), float(s["start"][1]),
                      None if s.get("heading") is None else float(s["heading"]))
@@ -154,7 +169,8 @@ class RunOracle:
             d0 = netlogo.distance(self.grid, slot.x, slot.y, *self.goal)
             if not near(_f(row["start_distance"]), d0):
                 self.bad(f"{where}: start_distance = {row['start_distance']}, oracle {d0!r}")
-            bound = rules.lower_bound(d0)
+            platform = self.platforms.get(rid)
+            bound = rules.lower_bound(d0) if platform is None else max(1, math.ceil(d0 / platform.max_step))
             if row["lower_bound"] != str(bound):
                 self.bad(f"{where}: lower_bound = {row['lower_bound']}, oracle L = {bound}")
             self.v.checked["records"] += 1
@@ -166,7 +182,17 @@ class RunOracle:
             policy, source = self.policies[(rid, k)], row["policy_source"]
             if self.backend == "none" and source != "default":
                 self.bad(f"{where}: policy_source {source!r} without an LLM (expected 'default')")
-            if source in ("default", "fallback_default") and policy != rules.DEFAULT:
+            platform = self.platforms.get(rid)
+            if platform is not None:  # issue #11: every policy lies within the robot's platform
+                for name, cap in (("step_size", platform.max_step), ("near_step_size", platform.max_step),
+                                  ("max_turn_deg", platform.max_turn_deg)):  # fmt: skip
+                    if getattr(policy, name) > cap:
+                        self.bad(f"{where}: {name} = {getattr(policy, name)} beyond its platform's {cap}")
+            default = rules.DEFAULT if platform is None else dataclasses.replace(
+                rules.DEFAULT, step_size=min(rules.DEFAULT.step_size, platform.max_step),
+                near_step_size=min(rules.DEFAULT.near_step_size, platform.max_step),
+                max_turn_deg=min(rules.DEFAULT.max_turn_deg, platform.max_turn_deg))  # fmt: skip
+            if source in ("default", "fallback_default") and policy != default:
                 self.bad(f"{where}: policy_source {source} but the policy is not DEFAULT_POLICY")
             elif source == "fallback_previous":
                 before = self.policies.get((rid, k - 1))
@@ -254,9 +280,14 @@ class RunOracle:
             self.bad(f"{where}: llm_action = {row['llm_action']}, the regional rule gives {rule}")
         if self.controller == "rule" and action != rule:
             self.bad(f"{where}: the rule controller executed {action}, the regional rule gives {rule}")
+        platform = self.platforms.get(row["robot_id"])
+        z = None  # issue #11: a noisy platform's draws for this row
+        if platform is not None and (platform.step_noise > 0.0 or platform.turn_noise_deg > 0.0):
+            z = netlogo.noise(self.seed, platform.slot, int(row["round"]), int(row["tick"]))
         move = netlogo.execute(
-            g, rx, ry, rh, e, action, policy.step_size, policy.near_step_size, policy.max_turn_deg
-        )
+            g, rx, ry, rh, e, action, policy.step_size, policy.near_step_size, policy.max_turn_deg,
+            platform, z,
+        )  # fmt: skip
         if not near(_f(row["turn_deg"]), move.turn_deg):
             self.bad(f"{where}: turn_deg = {row['turn_deg']}, oracle {move.turn_deg!r} ({action}, e = {e})")
         if _f(row["forward"]) != move.forward:
@@ -538,6 +569,119 @@ class RunOracle:
         self.v.problems += metrics.summary_problems(ours, block, "summary.json")
         self.v.checked["metrics"] += len(ours)
 
+    def check_board_views(self) -> None:
+        """Issue #11: board_views.jsonl re-derived from records.csv and the delivery settings (own
+        re-implementation of the rules in the README: loss / delay / tick noise streams, the own
+        entry exact, the best shared recomputed from the received best records)."""
+        cfg = self.files.config
+        delivery = cfg.get("board_delivery") or {}
+        loss, delay = float(delivery.get("loss", 0.0)), int(delivery.get("delay_rounds", 0))
+        sd = float(delivery.get("tick_noise", 0.0))
+        path = self.files.path / "board_views.jsonl"
+        wanted = bool(cfg.get("board")) and (loss, delay, sd) != (0.0, 0, 0.0) and self.rounds > 1
+        if not wanted:
+            if path.exists():
+                self.bad("board_views.jsonl: written for a perfect board (or none)")
+            return
+        try:
+            got = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
+        except (OSError, ValueError) as exc:
+            self.bad(f"board_views.jsonl: cannot read ({exc})")
+            return
+        want = [
+            board_view(self.records, self.ids, i, k, loss, delay, sd, self.seed, self.max_ticks, self.run_id)
+            for k in range(1, self.rounds) for i in range(len(self.ids))
+        ]  # fmt: skip
+        if len(got) != len(want):
+            self.bad(f"board_views.jsonl: {len(got)} lines, the rules give {len(want)}")
+        for n, (g, w) in enumerate(zip(got, want, strict=False), start=1):
+            if g != w:
+                self.bad(f"board_views.jsonl line {n}: {g}, the rules give {w}")
+        self.v.checked["board views"] += len(want)
+
+    # ------------------------------------------------------------------ evals.csv (issue #11 item 1)
+
+    EVAL_COLUMNS = ("run_id", "config", "seed", "robot_id", "after_round", "episode", "success",
+                    "finish_tick", "start_distance", "lower_bound")  # fmt: skip
+
+    def open_world(self) -> bool:
+        """No obstacle and no actuation noise: an evaluation episode is then deterministic."""
+        cfg = self.files.config
+        noisy = any(
+            float((s.get("platform") or {}).get(k) or 0.0) != 0.0
+            for s in cfg["roster"] for k in ("step_noise", "turn_noise_deg")
+        )  # fmt: skip
+        return not cfg["world"].get("obstacles") and not noisy
+
+    def rule_episode(self, slot: Slot, policy: rules.Policy) -> tuple[bool, int]:
+        """SPEC 1-2 re-derived: the rule controller's greedy episode from the start (its outcome)."""
+        g, (gx, gy) = self.grid, self.goal
+        x, y, h = slot.x, slot.y, self.start_heading(slot)
+        for tick in range(self.max_ticks):
+            if netlogo.patch(x) == gx and netlogo.patch(y) == gy:
+                return True, tick
+            d, e = netlogo.distance(g, x, y, gx, gy), netlogo.angle_error(g, x, y, h, gx, gy)
+            action = rules.regional_action(policy, d, e)
+            move = netlogo.execute(g, x, y, h, e, action, policy.step_size, policy.near_step_size,
+                                   policy.max_turn_deg)  # fmt: skip
+            x, y, h = move.x, move.y, move.heading
+            if netlogo.patch(x) == gx and netlogo.patch(y) == gy:
+                return True, tick + 1
+        return False, self.max_ticks
+
+    def check_evals(self) -> None:
+        """The row set, identity, start distance, L and outcome range of every evaluation episode;
+        in an open world every episode of one evaluation is the same (greedy, nothing random), and
+        the rule controller's episodes are re-derived from the round's policy in records.csv."""
+        cfg, path = self.files.config, self.files.path / "evals.csv"
+        every, episodes = int(cfg.get("eval_every", 0)), int(cfg.get("eval_episodes", 1))
+        if every == 0:
+            if path.exists():
+                self.bad("evals.csv exists although eval_every = 0")
+            return
+        if not path.is_file():
+            self.bad(f"evals.csv is missing (eval_every = {every})")
+            return
+        with path.open(newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            if tuple(reader.fieldnames or ()) != self.EVAL_COLUMNS:
+                self.bad(f"evals.csv: columns {reader.fieldnames}, SPEC/issue #11 gives {self.EVAL_COLUMNS}")
+                return
+            rows = list(reader)
+        want = [(s.robot_id, k, e) for k in range(every, self.rounds + 1, every)
+                for e in range(1, episodes + 1) for s in self.slots]  # fmt: skip
+        got = [(r["robot_id"], int(r["after_round"]), int(r["episode"])) for r in rows]
+        if got != want:
+            expected = f"k = {every}, {2 * every}, ... <= {self.rounds} x episodes 1..{episodes} x the roster"
+            self.bad(f"evals.csv: rows {got[:6]}... are not {expected} ({len(want)} rows, in that order)")
+            return
+        by_id = {s.robot_id: s for s in self.slots}
+        deterministic = self.open_world()
+        first: dict[tuple[str, int], tuple[str, str]] = {}
+        for i, row in enumerate(rows, start=2):
+            rid, k = row["robot_id"], int(row["after_round"])
+            slot, where = by_id[rid], f"evals.csv line {i} ({rid} after round {k} episode {row['episode']})"
+            for col, value in {"config": self.name, "seed": str(self.seed), "run_id": self.run_id}.items():
+                if value and row[col] != value:
+                    self.bad(f"{where}: {col} = {row[col]!r}, expected {value!r}")
+            d0 = netlogo.distance(self.grid, slot.x, slot.y, *self.goal)
+            if not near(_f(row["start_distance"]), d0):
+                self.bad(f"{where}: start_distance = {row['start_distance']}, oracle {d0!r}")
+            if row["lower_bound"] != str(rules.lower_bound(d0)):
+                self.bad(f"{where}: lower_bound = {row['lower_bound']}, oracle L = {rules.lower_bound(d0)}")
+            success, tick = _flag(row["success"], where), int(row["finish_tick"])
+            if not (0 <= tick <= self.max_ticks) or (not success and tick != self.max_ticks):
+                self.bad(f"{where}: finish_tick {tick} with success {int(success)} (T_max {self.max_ticks})")
+            outcome = (row["success"], row["finish_tick"])
+            if deterministic and first.setdefault((rid, k), outcome) != outcome:
+                self.bad(f"{where}: {outcome}, but episode 1 of this evaluation gave {first[(rid, k)]}")
+            if deterministic and self.controller == "rule" and (rid, k) in self.policies:
+                derived = self.rule_episode(slot, self.policies[(rid, k)])
+                if (success, tick) != derived:
+                    self.bad(f"{where}: ({int(success)}, {tick}), the rule re-derived gives {derived}")
+                self.v.checked["eval episodes re-derived"] += 1
+            self.v.checked["eval episodes"] += 1
+
     def run(self) -> Verdict:
         self.index_records()
         self.check_record_identity()
@@ -546,7 +690,64 @@ class RunOracle:
         self.check_ucb()
         self.check_llm_calls()
         self.check_summary()
+        self.check_board_views()
+        self.check_evals()
         return self.v
+
+
+def board_view(
+    records: Mapping[tuple[str, int], Mapping[str, str]], ids: Sequence[str], reader: int, k: int,
+    loss: float, delay: int, sd: float, seed: int, max_ticks: int, run_id: str,
+) -> dict[str, Any]:  # fmt: skip
+    """What robot `reader` receives after round k: B^(k-delay) with each other robot's entry lost
+    when default_rng([seed, reader, k, 2101]).random(N)[j] < loss, and each received other robot's
+    successful tick (z[j, 0]) and best tick (z[j, 1], or the entry's when the best is of that
+    round) moved by sd * z, z = default_rng([seed, reader, k, 2102]).standard_normal((N, 2)),
+    rounded half to even and clamped to [1, T_max]."""
+    source = k - delay
+    view: dict[str, Any] = {"run_id": run_id, "robot_id": ids[reader], "after_round": k,
+                            "source_round": source if source >= 1 else None, "received": [], "lost": [],
+                            "finish_ticks": {}, "best_ticks": {}, "best_shared": None}  # fmt: skip
+    if source < 1:
+        return view
+    n = len(ids)
+    u = np.random.default_rng([seed, reader, k, 2101]).random(n)
+    z = np.random.default_rng([seed, reader, k, 2102]).standard_normal((n, 2))
+
+    def moved(tick: int, noise: float) -> int:
+        return min(max(round(tick + sd * noise), 1), max_ticks)
+
+    best_shared: tuple[int, int, str, int] | None = None  # (tick, slot, robot, round)
+    for j, rid in enumerate(ids):
+        if j != reader and u[j] < loss:
+            view["lost"].append(rid)
+            continue
+        view["received"].append(rid)
+        row = records[(rid, source)]
+        success, tick = row["success"] == "1", int(row["finish_tick"])
+        shown = tick if j == reader or not success else moved(tick, float(z[j, 0]))
+        if success:
+            view["finish_ticks"][rid] = [tick, shown]
+        best: tuple[int, int] | None = None  # (tick, round): strictly lower ticks replace it
+        for r in range(1, source + 1):
+            rr = records[(rid, r)]
+            if rr["success"] == "1" and (best is None or int(rr["finish_tick"]) < best[0]):
+                best = (int(rr["finish_tick"]), r)
+        if best is None:
+            continue
+        if j == reader:
+            best_shown = best[0]
+        elif best[1] == source and success:
+            best_shown = shown
+        else:
+            best_shown = moved(best[0], float(z[j, 1]))
+        view["best_ticks"][rid] = [best[0], best_shown]
+        if best_shared is None or best_shown < best_shared[0]:
+            best_shared = (best_shown, j, rid, best[1])
+    if best_shared is not None:
+        tick, _, rid, rnd = best_shared
+        view["best_shared"] = {"robot_id": rid, "round": rnd, "finish_tick": tick}
+    return view
 
 
 def check_run(path: Path) -> Verdict:

@@ -3,12 +3,26 @@
 Coordinates are continuous; a turtle's patch is (floor(x + 0.5), floor(y + 0.5)); headings are
 degrees, 0 = north (+y), 90 = east (+x), clockwise, in [0, 360). The box world's edge is half a
 patch outside the outermost patch centres, inside = [lo, hi) on both axes; a torus wraps both axes.
+
+Issue #11 (the README's obstacle and platform rules, re-implemented here from their text):
+- obstacles are inclusive patch rectangles; `fd` with obstacles walks unit steps while the end
+  point of each (wrapped first on a torus) is inside and on no obstacle patch; a blocked unit
+  step ends the move; after all unit steps the fractional remainder is tried once as a jump.
+- a platform caps the commanded |turn| at max_turn_deg and the forward distance at max_step; a
+  noisy one executes turn + turn_noise_deg * z1 (only if the turn is non-zero) and
+  forward * (1 + step_noise * z2) floored at 0 (only if the forward is non-zero), where (z1, z2) is
+  `numpy.random.default_rng([seed, slot, round, 1101, tick]).standard_normal(2)`.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy
+
+NOISE_TAG = 1101
+"""The stream tag of the training rounds' actuation noise (the README)."""
 
 TURNING = ("TURN_ONLY", "TURN_AND_FORWARD", "TURN_AND_FORWARD_SMALL")
 FULL_STEP = ("FORWARD", "TURN_AND_FORWARD")
@@ -22,6 +36,8 @@ class Grid:
     min_pcor: int = -50
     max_pcor: int = 50
     torus: bool = False
+    blocks: tuple[tuple[int, int, int, int], ...] = ()
+    """Obstacles (x0, y0, x1, y1), inclusive patch rectangles."""
 
     @property
     def lo(self) -> float:
@@ -37,6 +53,10 @@ class Grid:
 
     def inside(self, x: float, y: float) -> bool:
         return self.lo <= x < self.hi and self.lo <= y < self.hi
+
+    def on_obstacle(self, x: float, y: float) -> bool:
+        px, py = patch(x), patch(y)
+        return any(x0 <= px <= x1 and y0 <= py <= y1 for x0, y0, x1, y1 in self.blocks)
 
 
 def patch(v: float) -> int:
@@ -97,6 +117,8 @@ def fd(grid: Grid, x: float, y: float, heading: float, dist: float) -> tuple[flo
     """
     sx = math.sin(math.radians(heading))
     sy = math.cos(math.radians(heading))
+    if grid.blocks:
+        return _fd_obstacles(grid, x, y, sx, sy, dist)
     if grid.torus:
         nx = (x + dist * sx - grid.lo) % grid.size + grid.lo
         ny = (y + dist * sy - grid.lo) % grid.size + grid.lo
@@ -111,6 +133,54 @@ def fd(grid: Grid, x: float, y: float, heading: float, dist: float) -> tuple[flo
     if rest > 0.0 and grid.inside(x + rest * sx, y + rest * sy):
         x, y = x + rest * sx, y + rest * sy
     return x, y
+
+
+def _wrap(grid: Grid, v: float) -> float:
+    out = (v - grid.lo) % grid.size + grid.lo
+    return grid.lo if out >= grid.hi else out
+
+
+def _fd_obstacles(grid: Grid, x: float, y: float, sx: float, sy: float, dist: float) -> tuple[float, float]:
+    """Issue #11's `fd`: a unit step or the final jump is taken only onto a free end point."""
+
+    def target(length: float) -> tuple[float, float] | None:
+        nx, ny = x + length * sx, y + length * sy
+        if grid.torus:
+            nx, ny = _wrap(grid, nx), _wrap(grid, ny)
+        elif not grid.inside(nx, ny):
+            return None
+        return None if grid.on_obstacle(nx, ny) else (nx, ny)
+
+    units = 0
+    while dist - units >= 1.0:
+        step = target(1.0)
+        if step is None:
+            return x, y  # a blocked unit step ends the move: no jump is tried
+        x, y = step
+        units += 1
+    rest = dist - units
+    if rest > 0.0:
+        jump = target(rest)
+        if jump is not None:
+            x, y = jump
+    return x, y
+
+
+@dataclass(frozen=True)
+class Platform:
+    """A robot's platform: the caps of a commanded move and its actuation noise."""
+
+    slot: int
+    max_step: float = 3.0
+    max_turn_deg: float = 60.0
+    step_noise: float = 0.0
+    turn_noise_deg: float = 0.0
+
+
+def noise(seed: int, slot: int, round_index: int, tick: int) -> tuple[float, float]:
+    """(z1, z2) of one executed action on a noisy platform (the README's stream)."""
+    z = numpy.random.default_rng([seed, slot, round_index, NOISE_TAG, tick]).standard_normal(2)
+    return float(z[0]), float(z[1])
 
 
 @dataclass(frozen=True)
@@ -135,6 +205,8 @@ def execute(
     step: float,
     near_step: float,
     max_turn: float,
+    platform: Platform | None = None,
+    z: tuple[float, float] | None = None,
 ) -> Move:
     """SPEC 2 motion: TURN_* rotate toward the goal by min(omega, |e|), right when e > 0 (e = 180
     turns right), then FORWARD / TURN_AND_FORWARD go fd delta, the *_SMALL ones fd delta_near."""
@@ -144,6 +216,17 @@ def execute(
     if action in TURNING and error != 0.0:
         turn = min(max_turn, abs(error)) * (1.0 if error > 0.0 else -1.0)
     forward = step if action in FULL_STEP else near_step if action in SMALL_STEP else 0.0
-    new_heading = heading_mod(heading + turn)
-    nx, ny = (x, y) if forward == 0.0 else fd(grid, x, y, new_heading, forward)
+    done_turn, done_forward = turn, forward
+    if platform is not None:
+        if abs(turn) > platform.max_turn_deg:
+            turn = platform.max_turn_deg if turn > 0.0 else -platform.max_turn_deg
+        forward = min(forward, platform.max_step)
+        done_turn, done_forward = turn, forward
+        if z is not None:
+            if turn != 0.0:
+                done_turn = turn + platform.turn_noise_deg * z[0]
+            if forward != 0.0:
+                done_forward = max(0.0, forward * (1.0 + platform.step_noise * z[1]))
+    new_heading = heading_mod(heading + done_turn)
+    nx, ny = (x, y) if done_forward == 0.0 else fd(grid, x, y, new_heading, done_forward)
     return Move(turn, forward, nx, ny, new_heading)

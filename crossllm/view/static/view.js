@@ -192,7 +192,15 @@
     }
     ctx.strokeStyle = "#3a4660"; ctx.lineWidth = 1.5; ctx.strokeRect(ox, oy, side, side);
     const cell = side / size;
-    const frame = {robots: [], goal: null, side, origin: [ox, oy], cell};
+    const frame = {robots: [], goal: null, side, origin: [ox, oy], cell, obstacles: 0};
+    // obstacles (issue #11): inclusive patch rectangles [x0, y0, x1, y1]
+    const obstacles = (S.run && S.run.config && S.run.config.world.obstacles) || [];
+    for (const [x0, y0, x1, y1] of obstacles) {
+      ctx.fillStyle = "#5b6478"; ctx.strokeStyle = "#8a93a8"; ctx.lineWidth = 1;
+      ctx.fillRect(X(x0 - 0.5), Y(y1 + 0.5), (x1 - x0 + 1) * cell, (y1 - y0 + 1) * cell);
+      ctx.strokeRect(X(x0 - 0.5), Y(y1 + 0.5), (x1 - x0 + 1) * cell, (y1 - y0 + 1) * cell);
+      frame.obstacles += 1;
+    }
     // goal patch with a halo
     if (b.goal) {
       const [gx, gy] = b.goal;
