@@ -1,12 +1,13 @@
-"""Learner step rate: our fast backend vs our reference backend vs Stable-Baselines3 DQN.
+"""Learner step rate: our fast, torch and reference backends vs Stable-Baselines3 DQN.
 
 One step = select an action for one 15-D state, step a trivial environment, store the
 transition, one mini-batch update (batch 32, 15 -> 64 -> 64 -> 5, Adam 1e-3, buffer 5000,
-learning starts 32, target sync every 100). All three run single-threaded on the same env.
-Reports the median steps/s over repetitions; repetitions of the three sides are interleaved so
-that noise from the shared machine hits them alike.
+learning starts 32, target sync every 100). All sides run single-threaded on the same env.
+Reports the median steps/s over repetitions; repetitions of the sides are interleaved so that
+noise from the shared machine hits them alike. Each rep also gives per-rep ratios (a side's rate
+over SB3's in the same round); the "vs SB3" column is the median of those, "vs fast" likewise.
 
-    python -m bench.learner [--steps 2000] [--reps 3] [--warmup 1000]
+    python -m bench.learner [--steps 2000] [--reps 3] [--warmup 1000] [--sides fast,torch,...]
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import torch
 from stable_baselines3 import DQN  # bench-only dependency
 
 from crossllm.shared.learning import DqnAgent, double_dqn_spec
+from crossllm.shared.learning.spec import BACKENDS, BackendName
 
 torch.set_num_threads(1)
 
@@ -69,8 +71,10 @@ class SyntheticNavEnv(gym.Env[np.ndarray, Any]):
 class OursRunner:
     """Drives a DqnAgent on the env; `run(n)` takes n learner steps."""
 
-    def __init__(self, backend: str, seed: int) -> None:
-        spec = double_dqn_spec("fast" if backend == "fast" else "reference")
+    def __init__(self, backend: BackendName, seed: int) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown learner backend {backend!r}; expected one of {BACKENDS}")
+        spec = double_dqn_spec(backend)
         self.agent = DqnAgent(spec, seed)
         self.env = SyntheticNavEnv(seed)
         self.obs, _ = self.env.reset()
@@ -114,19 +118,37 @@ class Sb3Runner:
         self._started = True
 
 
+SIDES: dict[str, str] = {
+    "fast": "ours (fast)",
+    "torch": "ours (torch)",
+    "reference": "reference (torch)",
+    "sb3": "SB3 DQN",
+}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--steps", type=int, default=2000, help="timed steps per repetition")
     parser.add_argument("--reps", type=int, default=3, help="timed repetitions per side")
     parser.add_argument("--warmup", type=int, default=1000, help="untimed steps first")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--sides",
+        default=",".join(SIDES),
+        help=f"comma-separated subset of {','.join(SIDES)} (sb3 is always included: the anchor)",
+    )
     args = parser.parse_args(argv)
+    wanted = [s.strip() for s in args.sides.split(",") if s.strip()]
+    unknown = [s for s in wanted if s not in SIDES]
+    if unknown:
+        parser.error(f"--sides: unknown side(s) {unknown}; choose from {list(SIDES)}")
+    if "sb3" not in wanted:
+        wanted.append("sb3")
 
-    runners: dict[str, OursRunner | Sb3Runner] = {
-        "ours (fast)": OursRunner("fast", args.seed),
-        "reference (torch)": OursRunner("reference", args.seed),
-        "SB3 DQN": Sb3Runner(args.seed),
-    }
+    runners: dict[str, OursRunner | Sb3Runner] = {}
+    for side in SIDES:  # a fixed order, whatever order --sides names them in
+        if side in wanted:
+            runners[SIDES[side]] = Sb3Runner(args.seed) if side == "sb3" else OursRunner(side, args.seed)  # type: ignore[arg-type]
     for runner in runners.values():
         runner.run(args.warmup)  # fills past learning_starts; epsilon decays to ~0.05
     rates: dict[str, list[float]] = {name: [] for name in runners}
@@ -136,16 +158,25 @@ def main(argv: list[str] | None = None) -> None:
             runner.run(args.steps)
             rates[name].append(args.steps / (time.perf_counter() - t0))
 
-    medians = {name: statistics.median(r) for name, r in rates.items()}
-    sb3 = medians["SB3 DQN"]
+    sb3_name, fast_name = SIDES["sb3"], SIDES["fast"]
+
+    def ratio(name: str, anchor: str) -> str:
+        if anchor not in rates:
+            return "-"
+        per_rep = [r / a for r, a in zip(rates[name], rates[anchor], strict=True)]
+        return f"{statistics.median(per_rep):.2f}x"
+
     print(
         f"learner step rate: {args.reps} x {args.steps} steps after {args.warmup} warmup, "
         f"1 torch thread, torch {torch.__version__}"
     )
-    print(f"{'side':<20} {'median steps/s':>15} {'vs SB3':>8}   per-rep steps/s")
-    for name, median in medians.items():
-        reps = ", ".join(f"{r:.0f}" for r in rates[name])
-        print(f"{name:<20} {median:>15.0f} {median / sb3:>7.2f}x   {reps}")
+    print(f"{'side':<20} {'median steps/s':>15} {'vs SB3':>8} {'vs fast':>8}   per-rep steps/s")
+    for name, r in rates.items():
+        reps = ", ".join(f"{x:.0f}" for x in r)
+        print(
+            f"{name:<20} {statistics.median(r):>15.0f} {ratio(name, sb3_name):>8} "
+            f"{ratio(name, fast_name):>8}   {reps}"
+        )
 
 
 if __name__ == "__main__":

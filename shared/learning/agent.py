@@ -47,6 +47,10 @@ class DqnAgent:
         self.learner: Learner
         if spec.backend == "fast":
             self.learner = FastLearner(spec, params)
+        elif spec.backend == "torch":
+            from crossllm.shared.learning.torch_fast import TorchLearner  # torch only when asked for
+
+            self.learner = TorchLearner(spec, params)
         else:
             from crossllm.shared.learning.reference import ReferenceLearner  # torch only when asked for
 

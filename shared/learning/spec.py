@@ -11,11 +11,11 @@ from dataclasses import dataclass
 from typing import Literal
 
 LossName = Literal["smooth_l1", "mse"]
-BackendName = Literal["fast", "reference"]
+BackendName = Literal["fast", "reference", "torch"]
 DtypeName = Literal["float32", "float64"]
 
 LOSSES: tuple[LossName, ...] = ("smooth_l1", "mse")
-BACKENDS: tuple[BackendName, ...] = ("fast", "reference")
+BACKENDS: tuple[BackendName, ...] = ("fast", "reference", "torch")
 DTYPES: tuple[DtypeName, ...] = ("float32", "float64")
 
 
@@ -71,8 +71,9 @@ class LearnerSpec:
     """Multiplicative epsilon decay after each update: 0.997 in C4, 0.9995 in C1/C2."""
 
     backend: BackendName = "fast"
-    """Implementation: "fast" (hand-written numpy MLP and Adam) or "reference" (torch autograd).
-    Both compute the same math; the equivalence tests hold them to each other."""
+    """Implementation: "fast" (hand-written numpy MLP and Adam), "reference" (torch autograd) or
+    "torch" (hand-written forward, backward and Adam in torch ops; the reference's updates bit for
+    bit). All compute the same math; the equivalence tests hold them to each other."""
 
     dtype: DtypeName = "float32"
     """Arithmetic precision of the networks and Adam. float32 is the production setting.
