@@ -15,6 +15,11 @@ per-seed results and the across-seed mean with a 95 % bootstrap interval (`share
 With `assignments` (`--assignments all|K`, issue #11 item 5) every configuration also runs one cell
 per LLM-to-start assignment (label `<config>-a<perm>`, e.g. `C4-a102`), and the reports add a model x
 start table (mean completion ticks and success rate per model on each start, with bootstrap CIs).
+
+Past one machine (issue #12 item 4): a cell is a pure, idempotent function of its index
+(`run_cell_index`), so cells can run on Ray (`executor="ray"`, `_run_ray`), as a Kubernetes Indexed
+Job (crossllm/campaign_k8s.py) or one by one anywhere; every run writes OUT/campaign.spec.json and
+`collect_campaign` builds the reports from whatever cells OUT holds, listing the missing ones.
 """
 
 from __future__ import annotations
@@ -36,10 +41,10 @@ from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -61,7 +66,7 @@ from crossllm.shared.metrics.aggregate import (
 SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 """Campaign and variant names: safe in a Zenoh key chunk, a run id and a directory name."""
 
-CellStatus = Literal["done", "skipped (done)", "failed", "interrupted", "not run"]
+CellStatus = Literal["done", "skipped (done)", "failed", "interrupted", "not run", "missing"]
 FINISHED: tuple[CellStatus, ...] = ("done", "skipped (done)")
 
 THREAD_ENV = {
@@ -205,6 +210,67 @@ class CampaignSpec:
             "file_values": dict(self.file_values),
             "assignments": self.assignments,
         }
+
+    @classmethod
+    def from_dict(cls, doc: Any, where: str = "campaign spec") -> CampaignSpec:
+        """The inverse of `to_dict` (e.g. a `campaign.spec.json`), checked field by field; the
+        grid itself is then checked by `validate`. ValueError names the field and `where`."""
+
+        def bad(key: str, expected: str) -> ValueError:
+            got = doc.get(key) if isinstance(doc, dict) else doc
+            return ValueError(f"{where}: {key!r} must be {expected}, got {got!r}")
+
+        def pairs(value: Any, key: str) -> list[tuple[str, Any]]:
+            if not isinstance(value, list) or not all(
+                isinstance(kv, list) and len(kv) == 2 and isinstance(kv[0], str) for kv in value
+            ):
+                raise bad(key, "a list of [KEY, VALUE] pairs")
+            return [(kv[0], kv[1]) for kv in value]
+
+        if not isinstance(doc, dict):
+            raise ValueError(f"{where}: expected a JSON object, got {type(doc).__name__}")
+        unknown = sorted(set(doc) - SPEC_KEYS)
+        if unknown:
+            raise ValueError(f"{where}: unknown field(s) {unknown}; a spec has {sorted(SPEC_KEYS)}")
+        missing = sorted({"name", "configs", "seeds"} - set(doc))
+        if missing:
+            raise ValueError(f"{where}: missing field(s) {missing}")
+        if not isinstance(doc["name"], str):
+            raise bad("name", "a string")
+        configs, seeds = doc["configs"], doc["seeds"]
+        if not isinstance(configs, list) or not all(isinstance(c, str) for c in configs):
+            raise bad("configs", "a list of preset names")
+        if not isinstance(seeds, list) or not all(type(s) is int and s >= 0 for s in seeds):
+            raise bad("seeds", "a list of non-negative integers")
+        variants = doc.get("variants", {})
+        if not isinstance(variants, dict):
+            raise bad("variants", "an object NAME: [[KEY, VALUE], ...]")
+        baseline = doc.get("include_baseline", False)
+        if not isinstance(baseline, bool):
+            raise bad("include_baseline", "true or false")
+        file_values = doc.get("file_values", {})
+        if not isinstance(file_values, dict):
+            raise bad("file_values", "an object")
+        assignments = doc.get("assignments")
+        if not (
+            assignments is None or assignments == "all" or (type(assignments) is int and assignments >= 1)
+        ):
+            raise bad("assignments", "null, 'all' or a positive count")
+        return cls(
+            doc["name"],
+            configs,
+            seeds,
+            variants={str(k): pairs(v, f"variants.{k}") for k, v in variants.items()},
+            include_baseline=baseline,
+            overrides=pairs(doc.get("overrides", []), "overrides"),
+            file_values=file_values,
+            assignments=assignments,
+        )
+
+
+SPEC_KEYS = frozenset(
+    ("name", "configs", "seeds", "variants", "include_baseline", "overrides", "file_values", "assignments")
+)
 
 
 # -------------------------------------------------------------------------------------- assignments
@@ -442,7 +508,7 @@ def run_cell(task: CellTask) -> CellOutcome:
         if task.distributed:
             summary = launch_distributed(task.cfg, task.run_id, partial, task.endpoint, task.timeout_s)
         else:
-            if task.cfg.learner_backend == "reference":
+            if task.cfg.learner_backend in ("reference", "torch"):
                 import torch
 
                 torch.set_num_threads(1)
@@ -489,6 +555,243 @@ def _thread_env() -> Iterator[None]:
                 os.environ.pop(key, None)
             else:
                 os.environ[key] = value
+
+
+# ------------------------------------------------------------------------------ cells by index
+#
+# [decision] A cell is a pure function of (spec, index): `spec.cells()[index]` fixes its
+# configuration, seed, run id and run directory, and `run_cell_index` is a no-op when that
+# directory already holds a complete run of it. Any executor (the local pool, Ray, a Kubernetes
+# Indexed Job, a shell loop) can therefore run any subset of the indices in any order, any number
+# of times, into one shared out dir; `collect_campaign` then builds the reports from what is there.
+# The spec travels as OUT/campaign.spec.json (written by every campaign run, every `--cell-index`
+# run and `--emit`), so `--collect` needs nothing but the directory.
+
+SPEC_FILE = "campaign.spec.json"
+SPEC_FORMAT = 1
+
+
+def spec_document(spec: CampaignSpec) -> bytes:
+    """campaign.spec.json: the spec and, for a reader's convenience, its cells by index."""
+    doc = {
+        "format": SPEC_FORMAT,
+        "spec": spec.to_dict(),
+        "cells": [{"index": i, "key": c.key} for i, c in enumerate(spec.cells())],
+    }
+    return render_json(doc)
+
+
+def write_spec(spec: CampaignSpec, out_dir: Path) -> Path:
+    """Write OUT/campaign.spec.json atomically (concurrent cells write the same bytes)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / SPEC_FILE
+    data = spec_document(spec)
+    try:
+        if path.read_bytes() == data:
+            return path
+    except OSError:
+        pass
+    scratch = out_dir / f".{SPEC_FILE}.{os.getpid()}.tmp"
+    scratch.write_bytes(data)
+    os.replace(scratch, path)
+    return path
+
+
+def load_spec(path: Path) -> CampaignSpec:
+    """A campaign spec from campaign.spec.json (or a directory holding one); ValueError otherwise."""
+    path = Path(path)
+    file = path / SPEC_FILE if path.is_dir() else path
+    try:
+        doc = json.loads(file.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(
+            f"{file} does not exist: every `crossllm campaign` run, `--cell-index` run and `--emit` "
+            f"writes {SPEC_FILE} into its out dir"
+        ) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{file}: not a readable campaign spec ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != SPEC_FORMAT or "spec" not in doc:
+        raise ValueError(f"{file}: not a campaign spec (expected format {SPEC_FORMAT} with a 'spec' object)")
+    spec = CampaignSpec.from_dict(doc["spec"], where=str(file))
+    try:
+        spec.validate()
+    except (ConfigError, ValueError) as exc:
+        raise ValueError(f"{file}: {exc}") from None
+    return spec
+
+
+def cell_task(
+    spec: CampaignSpec,
+    out_dir: Path,
+    cell: Cell,
+    distributed: bool = False,
+    endpoint: str = DEFAULT_ENDPOINT,
+    timeout_s: float | None = None,
+) -> CellTask:
+    """Everything that defines one cell's run (its configuration, run id and directory)."""
+    cfg = spec.resolve(cell)
+    return CellTask(cell, cfg, cell.run_id(spec.name), Path(out_dir) / cell.rel_dir(), distributed, endpoint,
+                    timeout_s)  # fmt: skip
+
+
+def run_cell_index(
+    spec: CampaignSpec,
+    out_dir: Path,
+    index: int,
+    *,
+    distributed: bool = False,
+    endpoint: str = DEFAULT_ENDPOINT,
+    timeout_s: float | None = None,
+    cell_runner: CellRunner | None = None,
+) -> CellResult:
+    """Run cell `spec.cells()[index]` into `out_dir` (no reports), in this process; a no-op
+    (`skipped (done)`) when its run directory already holds a complete run of it. Writes
+    OUT/campaign.spec.json. ValueError for an index outside 0..len(cells)-1 or a bad spec."""
+    spec.validate()
+    cells = spec.cells()
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(cells):
+        raise ValueError(
+            f"cell index {index!r} is out of range: campaign {spec.name!r} has {len(cells)} cells "
+            f"(indices 0-{len(cells) - 1})"
+        )
+    out_dir = Path(out_dir)
+    task = cell_task(spec, out_dir, cells[index], distributed, endpoint, timeout_s)
+    write_spec(spec, out_dir)
+    summary = completed_summary(task.run_dir, task.cfg, task.run_id)
+    if summary is not None:
+        return CellResult(task.cell, task.run_id, task.run_dir, CellOutcome("skipped (done)", summary))
+    runner = cell_runner or run_cell
+    if not distributed:
+        return CellResult(task.cell, task.run_id, task.run_dir, runner(task))
+    with Router(endpoint, out_dir / "logs" / f"router-cell{index}.log") as router:
+        task = replace(task, endpoint=router.endpoint)
+        return CellResult(task.cell, task.run_id, task.run_dir, runner(task))
+
+
+def _error_line(run_dir: Path) -> str | None:
+    """The last line of a failed cell's traceback (`<run_dir>.partial/error.log`), if it has one."""
+    try:
+        text = (partial_dir(run_dir) / "error.log").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return None
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[-1] if lines else "failed (empty error.log)"
+
+
+def collect_campaign(out_dir: Path, progress: bool = False) -> CampaignResult:
+    """The campaign report (campaign.json/md/png) from the cells already in `out_dir`, whatever
+    ran them; runs nothing. The spec is OUT/campaign.spec.json. A complete cell is `done`; one
+    with a traceback in its partial dir `failed`; any other `missing` (listed in the reports and
+    counted, never dropped). ValueError when `out_dir` holds no spec."""
+    started = time.perf_counter()
+    out_dir = Path(out_dir)
+    spec = load_spec(out_dir)
+    cells: list[CellResult] = []
+    for cell in spec.cells():
+        task = cell_task(spec, out_dir, cell)
+        summary = completed_summary(task.run_dir, task.cfg, task.run_id)
+        error = None if summary is not None else _error_line(task.run_dir)
+        if summary is not None:
+            outcome = CellOutcome("done", summary)
+        elif error is not None:
+            outcome = CellOutcome("failed", None, error)
+        else:
+            outcome = CellOutcome("missing")
+        cells.append(CellResult(task.cell, task.run_id, task.run_dir, outcome))
+    result = CampaignResult(spec, out_dir, cells, aggregate_cells(cells), 0.0)
+    result.wall_s = time.perf_counter() - started
+    result.files = write_reports(result, distributed=False, jobs=None, endpoint="", mode="collected")
+    return result
+
+
+# ------------------------------------------------------------------------------------- executors
+
+EXECUTORS: tuple[str, ...] = ("local", "ray")
+RAY_INSTALL_HINT = "pip install 'crossllm[ray]'"
+RAY_OBJECT_STORE_BYTES = 100 * 1024 * 1024
+"""A local Ray instance's object store: cells pass only small configurations and summaries."""
+
+
+class ExecutorUnavailable(RuntimeError):
+    """The executor asked for cannot run here (Ray not installed, or its cluster unreachable)."""
+
+
+def _import_ray() -> Any:
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError as exc:
+        raise ExecutorUnavailable(
+            f"--executor ray needs Ray, which is not installed ({exc}): {RAY_INSTALL_HINT}"
+        ) from None
+    return ray
+
+
+def check_executor(executor: str) -> None:
+    """Raise ValueError for an unknown executor and ExecutorUnavailable when it cannot run here."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor {executor!r}: expected one of {', '.join(EXECUTORS)}")
+    if executor == "ray":
+        _import_ray()
+
+
+def _ray_cell(runner: CellRunner, task: CellTask) -> CellOutcome:
+    """One cell in a Ray worker (module level: Ray pickles it by reference)."""
+    os.environ.update(THREAD_ENV)
+    return runner(task)
+
+
+def _run_ray(
+    pending: Sequence[CellTask],
+    runner: CellRunner,
+    jobs: int | None,
+    record: Callable[[CellTask, CellOutcome], None],
+    bar: _Progress,
+) -> None:
+    """The cells as Ray tasks (one CPU each, no retries: a failed cell is reported, and rerunning
+    the campaign resumes it). Connects to the cluster in RAY_ADDRESS when set (jobs None: as many
+    cells at once as it has CPUs), else starts a small local instance of `jobs` CPUs. Run dirs are
+    absolute paths: on a cluster the out dir must be a filesystem shared at the same path."""
+    ray = _import_ray()
+    started_here = not ray.is_initialized()
+    if started_here:
+        common: dict[str, Any] = {"runtime_env": {"env_vars": dict(THREAD_ENV)}, "log_to_driver": False}
+        try:
+            if os.environ.get("RAY_ADDRESS"):
+                ray.init(address=os.environ["RAY_ADDRESS"], **common)
+            else:
+                ray.init(num_cpus=jobs or os.cpu_count() or 1, include_dashboard=False,
+                         object_store_memory=RAY_OBJECT_STORE_BYTES, **common)  # fmt: skip
+        except Exception as exc:  # an unreachable cluster, a local instance that cannot start
+            raise ExecutorUnavailable(f"Ray could not start or connect: {type(exc).__name__}: {exc}") from exc
+    try:
+        if jobs is None:
+            jobs = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        remote = ray.remote(num_cpus=1, max_retries=0)(_ray_cell)
+        queue = deque(pending)
+        running: dict[Any, CellTask] = {}
+        try:
+            while queue or running:
+                while queue and len(running) < jobs:
+                    task = queue.popleft()
+                    absolute = replace(task, run_dir=task.run_dir.resolve())
+                    running[remote.remote(runner, absolute)] = task
+                bar.running([t.cell.key for t in running.values()])
+                done, _ = ray.wait(list(running), num_returns=1)
+                for ref in done:
+                    task = running.pop(ref)
+                    try:
+                        outcome = ray.get(ref)
+                    except Exception as exc:  # the worker died, the runner raised
+                        outcome = CellOutcome("failed", None, f"{type(exc).__name__}: {exc}")
+                    record(task, outcome)
+        except KeyboardInterrupt:
+            for ref in running:
+                ray.cancel(ref)  # a KeyboardInterrupt in the worker: distributed runs stop their services
+            raise
+    finally:
+        if started_here:
+            ray.shutdown()
 
 
 # ------------------------------------------------------------------------------------------- router
@@ -561,6 +864,7 @@ def run_campaign(
     *,
     timeout_s: float | None = None,
     cell_runner: CellRunner | None = None,
+    executor: str = "local",
 ) -> CampaignResult:
     """Run (or resume) a campaign and write its reports; see the module docstring.
 
@@ -572,20 +876,23 @@ def run_campaign(
     `run_cell` (a picklable module-level function; a seam for tests). ConfigError / ValueError for
     a bad spec before anything runs. On KeyboardInterrupt the reports are written for the cells
     that finished (the others `interrupted`) and the KeyboardInterrupt is re-raised.
+
+    `executor` `"ray"` runs the pending cells as Ray tasks instead of the local pool (`_run_ray`;
+    ExecutorUnavailable before anything runs when Ray is not installed); the cells, and so their
+    exports, are the same. OUT/campaign.spec.json is written first (see `collect_campaign`).
     """
     spec.validate()
+    check_executor(executor)
+    ray_cluster = executor == "ray" and bool(os.environ.get("RAY_ADDRESS"))
+    asked_jobs = jobs
     jobs = (os.cpu_count() or 1) if jobs is None else jobs
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     started = time.perf_counter()
     out_dir = Path(out_dir)
     runner = cell_runner or run_cell
-    tasks: list[CellTask] = []
-    for cell in spec.cells():
-        cfg = spec.resolve(cell)
-        tasks.append(CellTask(cell, cfg, cell.run_id(spec.name), out_dir / cell.rel_dir(), distributed,
-                              endpoint, timeout_s))  # fmt: skip
-    out_dir.mkdir(parents=True, exist_ok=True)
+    tasks = [cell_task(spec, out_dir, cell, distributed, endpoint, timeout_s) for cell in spec.cells()]
+    write_spec(spec, out_dir)
 
     results: dict[Cell, CellResult] = {}
     bar = _Progress(len(tasks), spec.name, progress)
@@ -609,7 +916,11 @@ def run_campaign(
             try:
                 if router is not None:
                     router.__enter__()
-                if jobs == 1:
+                    if router.endpoint != endpoint:  # port 0: the router picked its own
+                        pending = [replace(t, endpoint=router.endpoint) for t in pending]
+                if executor == "ray":
+                    _run_ray(pending, runner, asked_jobs if ray_cluster else jobs, record, bar)
+                elif jobs == 1:
                     _run_serial(pending, runner, record, bar)
                 else:
                     _run_pool(pending, runner, min(jobs, len(pending)), record, bar)
@@ -627,7 +938,8 @@ def run_campaign(
     ordered = [results[task.cell] for task in tasks]
     result = CampaignResult(spec, out_dir, ordered, aggregate_cells(ordered), 0.0, interrupted)
     result.wall_s = time.perf_counter() - started
-    result.files = write_reports(result, distributed=distributed, jobs=jobs, endpoint=endpoint)
+    result.files = write_reports(result, distributed=distributed, jobs=jobs, endpoint=endpoint,
+                                 executor=executor)  # fmt: skip
     if interrupted:
         raise KeyboardInterrupt
     return result
@@ -800,14 +1112,26 @@ def _relative(path: Path, base: Path) -> str:
         return str(path)
 
 
-def write_reports(result: CampaignResult, distributed: bool, jobs: int, endpoint: str) -> dict[str, Path]:
+def write_reports(
+    result: CampaignResult,
+    distributed: bool,
+    jobs: int | None,
+    endpoint: str,
+    executor: str = "local",
+    mode: str | None = None,
+) -> dict[str, Path]:
+    """campaign.json/md/png. `mode` None: `distributed` or `in-process` from `distributed`;
+    `collected` for a report built by `collect_campaign` (no executor, no jobs)."""
     out = result.out_dir
     status = "interrupted" if result.interrupted else ("complete" if not result.failed else "incomplete")
-    counts = {s: result.count(s) for s in ("done", "skipped (done)", "failed", "interrupted", "not run")}
+    statuses: tuple[CellStatus, ...] = get_args(CellStatus)  # done, skipped (done), ..., missing
+    counts = {s: result.count(s) for s in statuses}
+    mode = mode or ("distributed" if distributed else "in-process")
     doc = {
         "campaign": result.spec.name,
         "spec": result.spec.to_dict(),
-        "mode": "distributed" if distributed else "in-process",
+        "mode": mode,
+        "executor": None if mode == "collected" else executor,
         "endpoint": endpoint if distributed else None,
         "jobs": jobs,
         "status": status,
@@ -870,8 +1194,11 @@ def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
     if spec.assignments is not None:
         grid += f" × LLM-to-start assignments ({spec.assignments})"
     counts = doc["counts"]
+    how = f"{doc['mode']}, jobs {doc['jobs']}" if doc["mode"] != "collected" else "collected from the out dir"
+    if doc.get("executor") not in (None, "local"):
+        how += f", executor {doc['executor']}"
     lines += [
-        f"{len(result.cells)} cells: {grid}; {doc['mode']}, jobs {doc['jobs']}; wall {result.wall_s:.1f} s.",
+        f"{len(result.cells)} cells: {grid}; {how}; wall {result.wall_s:.1f} s.",
         "",
         f"Status: **{doc['status']}** — " + ", ".join(f"{n} {s}" for s, n in counts.items() if n),
     ]
@@ -925,6 +1252,16 @@ def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
             lines.append("| " + " | ".join(row) + " |")
     for base, block in doc.get("assignments", {}).items():
         lines += _assignment_lines(base, block)
+    missing = [c for c in result.cells if c.status == "missing"]
+    if missing:
+        lines += ["", f"## Missing cells ({len(missing)} of {len(result.cells)})", ""]
+        lines += ["Not (completely) in the out dir yet; the aggregates above leave them out.", ""]
+        index = {c.key: i for i, c in enumerate(spec.cells())}
+        for c in missing:
+            where = _relative(c.run_dir, result.out_dir)
+            lines.append(
+                f"- `{c.cell.key}` (cell index {index.get(c.cell.key, '?')}): no complete run in `{where}`"
+            )
     failures = [c for c in result.cells if c.status == "failed"]
     if failures:
         lines += ["", "## Failures", ""]
