@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 OUT ?= runs/paper
 SEED ?= 0
 
-.PHONY: install install-bench install-local-llm run test test-fast lint bench chaos llm-faults secure-init deploy-check compose-e2e install-browser image clean
+.PHONY: install install-bench install-local-llm install-ray run test test-fast lint bench chaos llm-faults secure-init deploy-check compose-e2e install-browser image clean mutation mutation-sample
 
 install: $(VENV)/.installed
 
@@ -19,6 +19,13 @@ install-bench: $(VENV)/.installed-bench
 
 $(VENV)/.installed-bench: $(VENV)/.installed
 	$(PY) -m pip install --quiet -e '.[test,dev,bench]'
+	touch $@
+
+## Ray, for `crossllm campaign --executor ray` (an optional extra, ~80 MB; CI installs it).
+install-ray: $(VENV)/.installed-ray
+
+$(VENV)/.installed-ray: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e '.[test,dev,ray]'
 	touch $@
 
 ## Debian's chromium for the live view's browser tests (Playwright drives it; no browser download).
@@ -53,8 +60,8 @@ test-fast: install
 	exit $$status
 
 lint: install
-	$(VENV)/bin/ruff check crossllm shared contracts services tests bench examples
-	$(VENV)/bin/ruff format --check crossllm shared contracts services tests bench examples
+	$(VENV)/bin/ruff check crossllm shared contracts services tests bench examples tools
+	$(VENV)/bin/ruff format --check crossllm shared contracts services tests bench examples tools
 	$(VENV)/bin/mypy
 
 bench: install-bench
@@ -90,6 +97,9 @@ deploy-check: install
 	$(VENV)/bin/docker-compose -f docker-compose.yml --profile view config --quiet
 	bash -n deploy/compose/e2e.sh
 	$(VENV)/bin/kubernetes-validate --strict --quiet deploy/k8s/*.yaml deploy/k8s/secure/*.yaml
+	$(VENV)/bin/crossllm campaign --config all --seeds 0-4 --assignments 2 --in-process --out /results \
+	  --jobs 4 --emit k8s-job --emit-out $${TMPDIR:-/tmp}/crossllm-campaign-job.yaml
+	$(VENV)/bin/kubernetes-validate --strict --quiet $${TMPDIR:-/tmp}/crossllm-campaign-job.yaml
 
 ## docker-compose.yml for real (issue #10): as root on Debian 12 without Docker, installs rootful podman,
 ## drives it with the real Compose binary, runs the default and the two scaled stacks to the end and
@@ -97,6 +107,22 @@ deploy-check: install
 ## view; tears everything down. CROSSLLM_E2E_RUNS picks stacks (deploy/compose/e2e.sh's header).
 compose-e2e: install
 	deploy/compose/e2e.sh
+
+MUTATION_MODULES ?= control,ucb,learning,metrics,world,policy
+MUTATION_SAMPLE ?= 40
+MUTATION_MIN_SCORE ?= 75
+
+## Mutation testing of the pure core (issue #13): mutmut on a snapshot in $TMPDIR (not the work tree),
+## the fast unit tests of each module, one worker at nice 19; prints the score per module and every
+## surviving mutant. All 4,855 mutants take about two hours here; MUTATION_MODULES=control,ucb 5 min.
+mutation: install
+	nice -n 19 $(PY) tools/mutation.py --modules $(MUTATION_MODULES)
+
+## A seeded sample of MUTATION_SAMPLE mutants plus one canary per module (a few minutes, fit for CI);
+## fails when the sampled score is below MUTATION_MIN_SCORE % or a canary survives.
+mutation-sample: install
+	nice -n 19 $(PY) tools/mutation.py --modules $(MUTATION_MODULES) --sample $(MUTATION_SAMPLE) \
+	  --seed $(SEED) --min-score $(MUTATION_MIN_SCORE)
 
 image:
 	docker build -t crossllm:latest .

@@ -1,0 +1,359 @@
+"""Mutation testing of the pure core with mutmut (issue #13 item 3): `make mutation`, `make mutation-sample`.
+
+mutmut runs inside a *snapshot* of the work tree, outside the repository (default
+$TMPDIR/crossllm-mutation), for two reasons:
+
+* the package reaches shared/ through the symlink crossllm/shared -> ../shared; mutmut walks its
+  source path without following symlinks, so run in the repository it would find nothing to mutate
+  under crossllm/shared. The snapshot makes crossllm/shared, crossllm/contracts and
+  crossllm/services real directories, so the mutated files are imported as the tests import them
+  (`crossllm.shared.control.rewards`);
+* other engineers edit the tree meanwhile: a snapshot is mutated, never the work tree, and mutmut's
+  ./mutants folder lives in the snapshot.
+
+The tests are the FAST unit tests (`-m "not slow"`) that exercise each module (MODULES below);
+within them mutmut 3 runs, per mutant, only the tests that called the mutated function during its
+stats run. One worker, `nice -n 19`, a CPU-time limit per mutant (mutmut's timeout settings in
+[tool.mutmut] of pyproject.toml) and a wall-clock budget for the whole run.
+
+Guards against the "no tests ran" trap (a mutant that survives because the tests import other code):
+mutmut's own forced-fail run (every trampoline raises: the tests must fail), a CANARY per module (a
+named mutant that the tests must kill, found by its diff), and "no tests" mutants count as not
+killed in the score.
+
+    python tools/mutation.py                       # every module, every mutant
+    python tools/mutation.py --modules control,ucb # some modules
+    python tools/mutation.py --sample 40 --seed 0 --min-score 80   # the seeded sample (CI)
+
+Exit status: 0, or 1 if the score is below --min-score, a canary survived, or mutmut failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import os
+import random
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+LINKED = ("shared", "contracts", "services")  # crossllm/<name> -> ../<name> in the repository
+
+
+@dataclass(frozen=True)
+class Module:
+    files: tuple[str, ...]  # paths under the snapshot, crossllm/shared/...
+    tests: tuple[str, ...]  # fast unit tests that exercise them, plus tests/unit/test_mutants_<name>*.py
+    canary: tuple[str, str]  # (function, regex on the mutant's added line): a mutant the tests must kill
+
+
+MODULES: dict[str, Module] = {
+    "control": Module(
+        files=tuple(
+            f"crossllm/shared/control/{f}.py" for f in ("encoding", "rewards", "controllers", "tick_llm")
+        ),
+        tests=(
+            "test_rules",
+            "test_glue_controllers",
+            "test_hand_cases",
+            "test_boundary",
+            "test_glue_boundary",
+        ),
+        canary=("x_c4_reward", r"r \+= -1\.02"),
+    ),
+    "ucb": Module(
+        files=("crossllm/shared/robot/ucb.py",),
+        tests=("test_rules", "test_glue_boundary", "test_boundary"),
+        canary=("xǁUcbStateǁcredit", r"counts\[arm\] \+= 2"),
+    ),
+    "learning": Module(
+        files=tuple(
+            f"crossllm/shared/learning/{f}.py"
+            for f in ("__init__", "agent", "buffer", "fast", "network", "reference", "spec")
+        ),
+        tests=("test_learning",),
+        canary=("xǁReplayBufferǁadd", r"."),
+    ),
+    "metrics": Module(
+        files=tuple(
+            f"crossllm/shared/metrics/{f}.py" for f in ("aggregate", "report_data", "summary", "tables")
+        ),
+        tests=("test_metrics", "test_report", "test_campaign", "test_oracle_metrics"),
+        canary=("x_success_rate", r"."),
+    ),
+    "world": Module(
+        files=("crossllm/shared/world/geometry.py", "crossllm/shared/world/rollout.py"),
+        tests=("test_world", "test_hand_cases", "test_glue_controllers", "test_glue_boundary"),
+        canary=("x_patch_of", r"."),
+    ),
+    "policy": Module(
+        files=tuple(f"crossllm/shared/policy/{f}.py" for f in ("schema", "parsing", "prompts")),
+        tests=("test_policy", "test_stub_llm", "test_llm_client_limits", "test_glue_boundary"),
+        canary=("x_parse_policy_reply", r"."),
+    ),
+}
+ORDER = ("control", "ucb", "learning", "metrics", "world", "policy")  # nobody else edits the first four
+
+
+def log(msg: str) -> None:
+    print(f"[mutation {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def make_snapshot(work: Path) -> Path:
+    """Copy the work tree's tracked and untracked-not-ignored files; the symlinked dirs become real."""
+    snap = work / "snapshot"
+    if snap.exists():
+        shutil.rmtree(snap)
+    snap.mkdir(parents=True)
+    listed = subprocess.run(
+        ["git", "-C", str(REPO), "ls-files", "-co", "--exclude-standard", "-z"],
+        check=True,
+        capture_output=True,
+    ).stdout.decode()
+    for rel in filter(None, listed.split("\0")):
+        src = REPO / rel
+        if rel.startswith("mutants/") or not (src.is_file() or src.is_symlink()):
+            continue  # deleted in the work tree, or mutmut's own folder
+        dst = snap / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_symlink() and rel in {f"crossllm/{n}" for n in LINKED}:
+            continue  # materialised below
+        shutil.copy2(src, dst, follow_symlinks=False)
+    for name in LINKED:
+        link = snap / "crossllm" / name
+        if link.is_symlink() or link.exists():
+            link.unlink()
+        shutil.copytree(snap / name, link)
+    return snap
+
+
+def toml_value(v: object) -> str:
+    return json.dumps(v, ensure_ascii=False)  # strings, numbers, booleans and lists: valid TOML as JSON
+
+
+def write_config(snap: Path, names: list[str], baseline: bool = False) -> list[str]:
+    """The snapshot's [tool.mutmut]: the repository's settings plus the selected modules' files/tests."""
+    text = (snap / "pyproject.toml").read_text()
+    base = dict(tomllib.loads(text).get("tool", {}).get("mutmut", {}))
+    files = [f for n in names for f in MODULES[n].files if (snap / f).exists()]
+    tests: list[str] = []
+    for n in names:
+        for t in (
+            *MODULES[n].tests,
+            *(
+                ()
+                if baseline
+                else sorted(p.stem for p in (snap / "tests/unit").glob(f"test_mutants_{n}*.py"))
+            ),
+        ):
+            path = f"tests/unit/{t}.py"
+            if (snap / path).exists() and path not in tests:
+                tests.append(path)
+    base.update(source_paths=["crossllm"], only_mutate=files, pytest_add_cli_args_test_selection=tests)
+    body = "\n".join(f"{k} = {toml_value(v)}" for k, v in base.items())
+    text = re.sub(r"(?ms)^\[tool\.mutmut\]\n.*?(?=^\[|\Z)", "", text)
+    (snap / "pyproject.toml").write_text(f"{text.rstrip()}\n\n[tool.mutmut]\n{body}\n")
+    return files
+
+
+def list_mutants(snap: Path, files: list[str]) -> dict[str, tuple[str, str]]:
+    """mutant name -> (file, diff), generated the way `mutmut run` generates them (same mutmut API)."""
+    from mutmut.mutation.data import LineSpan
+    from mutmut.mutation.file_mutation import mutate_file_contents
+    from mutmut.utils.format_utils import get_mutant_name
+
+    out: dict[str, tuple[str, str]] = {}
+    for f in files:
+        mutated = mutate_file_contents(f, (snap / f).read_text())
+        lines = mutated.code.splitlines()
+        spans = mutated.line_span_by_function_name
+
+        def body(fn: str, lines: list[str] = lines, spans: Mapping[str, LineSpan] = spans) -> list[str]:
+            span = spans[fn]
+            return [ln.replace(fn, "") for ln in lines[span.start - 1 : span.end]]
+
+        for m in mutated.mutant_names:
+            orig = m.partition("__mutmut_")[0] + "__mutmut_orig"
+            diff = difflib.unified_diff(body(orig), body(m), f, f, lineterm="", n=1)
+            out[get_mutant_name(Path(f), m)] = (f, "\n".join(diff))
+    return out
+
+
+def module_of(file: str) -> str:
+    return next(n for n, m in MODULES.items() if file in m.files)
+
+
+def find_canary(name: str, mutants: dict[str, tuple[str, str]]) -> str:
+    func, pattern = MODULES[name].canary
+    for mutant, (_, diff) in sorted(mutants.items(), key=lambda kv: natural(kv[0])):
+        added = [ln[1:] for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
+        if f".{func}__mutmut_" in mutant and any(re.search(pattern, ln) for ln in added):
+            return mutant
+    raise SystemExit(f"mutation: no canary mutant for module {name!r} ({func}, /{pattern}/): update MODULES")
+
+
+def natural(s: str) -> tuple[str, int]:
+    head, _, num = s.rpartition("__mutmut_")
+    return head, int(num) if num.isdigit() else 0
+
+
+def read_results(snap: Path, files: list[str]) -> dict[str, str]:
+    from mutmut.stats import status_by_exit_code
+
+    status: dict[str, str] = {}
+    for f in files:
+        meta = snap / "mutants" / (f + ".meta")
+        if meta.exists():
+            for k, code in json.loads(meta.read_text())["exit_code_by_key"].items():
+                status[k] = status_by_exit_code[code]
+    return status
+
+
+def run_mutmut(snap: Path, names: list[str], budget: float) -> int:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONHASHSEED="0")
+    env.pop("CROSSLLM_NO_SKIPS", None)
+    cmd = ["nice", "-n", "19", sys.executable, "-m", "mutmut", "run", "--max-children", "1", *names]
+    log(f"mutmut run in {snap} ({len(names) or 'all'} mutants named), budget {budget:.0f} s")
+    with (snap / "mutmut.log").open("w") as out:
+        proc = subprocess.Popen(
+            cmd, cwd=snap, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+        )
+        try:
+            return proc.wait(timeout=budget)
+        except subprocess.TimeoutExpired:
+            log("budget used up: stopping mutmut; the mutants not yet tried count as not checked")
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+            return -1
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--modules", default=",".join(ORDER), help=f"comma-separated, of {', '.join(ORDER)}")
+    ap.add_argument("--sample", type=int, default=0, help="test a seeded random sample of N mutants (0: all)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--min-score", type=float, default=0.0, help="exit 1 below this percentage killed")
+    ap.add_argument("--budget", type=float, default=4 * 3600.0, help="wall-clock seconds for mutmut")
+    ap.add_argument(
+        "--workdir", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "crossllm-mutation"
+    )
+    ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--baseline", action="store_true", help="leave out tests/unit/test_mutants_*.py")
+    ap.add_argument("--list", action="store_true", help="only list the mutants per module and the canaries")
+    args = ap.parse_args(argv)
+    names = [n.strip() for n in args.modules.split(",") if n.strip()]
+    unknown = [n for n in names if n not in MODULES]
+    if unknown:
+        ap.error(f"--modules: unknown module(s) {unknown}; known: {', '.join(ORDER)}")
+
+    t0 = time.monotonic()
+    snap = make_snapshot(args.workdir.resolve())
+    files = write_config(snap, names, args.baseline)
+    os.chdir(snap)
+    mutants = list_mutants(snap, files)
+    canaries = {n: find_canary(n, mutants) for n in names}
+    log(f"snapshot ready; {len(mutants)} mutants in {len(files)} files; canaries {sorted(canaries.values())}")
+
+    if args.list:
+        for n in names:
+            print(n, sum(1 for f, _ in mutants.values() if module_of(f) == n), "mutants; canary", canaries[n])
+            print(mutants[canaries[n]][1])
+        return 0
+    chosen: list[str] = []
+    if args.sample:
+        pool = sorted(set(mutants) - set(canaries.values()), key=natural)
+        chosen = sorted(random.Random(args.seed).sample(pool, min(args.sample, len(pool))), key=natural)
+        chosen += sorted(canaries.values())
+    rc = run_mutmut(snap, chosen, args.budget)
+    elapsed = time.monotonic() - t0
+
+    status = read_results(snap, files)
+    tried = chosen or sorted(status, key=natural)
+    counted = {
+        m: status.get(m, "not checked") for m in tried if m not in canaries.values() or not args.sample
+    }
+    ok = True
+    print()
+    print(
+        f"{'module':<10} {'mutants':>7} {'killed':>6} {'timeout':>7} {'survived':>8} {'no tests':>8} "
+        f"{'unchecked':>9} {'score':>7}"
+    )
+    rows = {}
+    for n in names:
+        c = Counter(s for m, s in counted.items() if module_of(mutants[m][0]) == n)
+        checked = sum(c.values()) - c["not checked"] - c["skipped"]
+        killed = c["killed"] + c["timeout"] + c["caught by type check"]
+        score = 100.0 * killed / checked if checked else 0.0
+        rows[n] = {"status": dict(c), "score": round(score, 1)}
+        print(
+            f"{n:<10} {sum(c.values()):>7} {c['killed']:>6} {c['timeout']:>7} {c['survived']:>8} "
+            f"{c['no tests']:>8} {c['not checked']:>9} {score:>6.1f}%"
+        )
+    c = Counter(counted.values())
+    checked = sum(c.values()) - c["not checked"] - c["skipped"]
+    killed = c["killed"] + c["timeout"] + c["caught by type check"]
+    score = 100.0 * killed / checked if checked else 0.0
+    print(
+        f"{'total':<10} {sum(c.values()):>7} {c['killed']:>6} {c['timeout']:>7} {c['survived']:>8} "
+        f"{c['no tests']:>8} {c['not checked']:>9} {score:>6.1f}%   ({elapsed:.0f} s)"
+    )
+
+    for n, canary in canaries.items():
+        s = status.get(canary, "not checked")
+        if s not in ("killed", "not checked"):
+            print(f"CANARY {canary} ({n}) was {s}, not killed: the tests do not exercise the mutated code")
+            ok = False
+        elif s == "not checked" and rc != -1:
+            print(f"CANARY {canary} ({n}) was not checked")
+            ok = False
+    if rc not in (0, -1):
+        print(f"mutmut exited {rc}; see {snap / 'mutmut.log'}")
+        ok = False
+    if checked == 0:
+        print("no mutant was checked")
+        ok = False
+
+    survivors = [m for m, s in counted.items() if s not in ("killed", "timeout", "not checked", "skipped")]
+    if survivors:
+        print(f"\n{len(survivors)} surviving mutants (status, name, diff):")
+        for m in survivors:
+            print(f"\n--- {counted[m]}: {m}")
+            print("\n".join(ln for ln in mutants[m][1].splitlines()[2:]))
+    if args.json:
+        args.json.write_text(
+            json.dumps(
+                {
+                    "modules": rows,
+                    "score": round(score, 1),
+                    "elapsed_s": round(elapsed),
+                    "status": counted,
+                    "seed": args.seed,
+                    "sample": args.sample,
+                },
+                indent=1,
+            )
+        )
+    if score < args.min_score:
+        print(f"\nscore {score:.1f}% is below --min-score {args.min_score}%")
+        ok = False
+    print(f"\nmutation: {'OK' if ok else 'FAILED'}; snapshot and mutmut.log in {snap}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
