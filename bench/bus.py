@@ -24,6 +24,7 @@ from crossllm.services.bus.memory import MemoryBus, MemoryHub
 from crossllm.services.bus.zenoh_bus import ZenohBus
 
 RUN = "bench-bus"
+STOP_ROUND = 2  # the Step that ends the echo
 OBS = m.ObservationMsg(x=1.0, y=2.0, heading=3.0, distance=4.0, angle_error=5.0)
 PREV = m.TransitionMsg(
     action="FORWARD", turn_deg=0.0, forward=1.5, x_next=1.0, y_next=2.0, heading_next=3.0,
@@ -34,14 +35,16 @@ PREV = m.TransitionMsg(
 async def echo(bus: ZenohBus | MemoryBus, n: int) -> None:
     sub = bus.subscribe(keys.robot_step(RUN, "r1"))
     try:
-        for _ in range(n):
-            sample = await sub.get()
+        while True:  # until the stop Step (round STOP_ROUND), at most n + warm-up Steps and a bound
+            sample = await sub.get(60.0)
             step = sample.message
             assert isinstance(step, m.Step)
             reply = m.ActionMsg(
                 round=step.round, tick=step.tick, action="FORWARD", llm_action="FORWARD", epsilon=0.1
             )
             await bus.publish(keys.robot_action(RUN, "r1"), reply)
+            if step.round == STOP_ROUND:
+                return
     finally:
         sub.close()
 
@@ -50,7 +53,20 @@ async def ping(bus: ZenohBus | MemoryBus, n: int) -> list[float]:
     sub = bus.subscribe(keys.robot_action(RUN, "r1"))
     lat = []
     try:
+        deadline = time.monotonic() + 60.0
+        while True:  # warm-up: Step 1/0 until the echo (a process starting on a loaded host) answers
+            await bus.publish(
+                keys.robot_step(RUN, "r1"), m.Step(round=1, tick=0, observation=OBS, previous=PREV)
+            )
+            try:
+                await sub.get(0.3)
+                break
+            except TimeoutError:
+                if time.monotonic() > deadline:
+                    raise
         await asyncio.sleep(0.5)
+        while not sub.queue.empty():  # answers to the warm-up's repeats
+            await sub.get()
         for i in range(n):
             t = time.perf_counter()
             await bus.publish(
@@ -58,6 +74,10 @@ async def ping(bus: ZenohBus | MemoryBus, n: int) -> list[float]:
             )
             await sub.get(10.0)
             lat.append((time.perf_counter() - t) * 1e6)
+        await bus.publish(
+            keys.robot_step(RUN, "r1"), m.Step(round=STOP_ROUND, tick=0, observation=None, previous=None)
+        )
+        await sub.get(10.0)
     finally:
         sub.close()
     return lat
@@ -84,7 +104,6 @@ async def zenoh_round_trip(endpoint: str, n: int) -> list[float]:
     bus = await ZenohBus.connect([endpoint])
     child = subprocess.Popen([sys.executable, "-m", "bench.bus", "--echo", endpoint, "--n", str(n)])
     try:
-        await asyncio.sleep(1.0)
         return await ping(bus, n)
     finally:
         child.wait(30)

@@ -79,6 +79,11 @@ class MetricsStore:
 
     def __init__(self, path: Path | str, run_id: str) -> None:
         self.db = sqlite3.connect(str(path))
+        # WAL + NORMAL: a commit survives the process being killed (the failure rounds-as-transactions
+        # recover from); only an OS crash can lose the last commits, which the robots' outboxes
+        # re-send until acknowledged. One fsync per checkpoint instead of one per row (issue #12).
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=NORMAL")
         self.db.executescript(SCHEMA)
         columns = {row[1] for row in self.db.execute("PRAGMA table_info(tick_batches)")}
         if "digest" not in columns:  # a store written before batches were fingerprinted

@@ -167,7 +167,9 @@ class Subscription:
     async def get(self, timeout: float | None = None) -> Sample:
         if self._failure is not None and self.queue.empty():
             raise self._failure.with_traceback(None)
-        if timeout is None:
+        if not self.queue.empty():  # already here: no timer, no task (the lock-step hot path)
+            sample = self.queue.get_nowait()
+        elif timeout is None:
             sample = await self.queue.get()
         else:
             sample = await asyncio.wait_for(self.queue.get(), timeout)

@@ -2,7 +2,9 @@
 
 zenoh-python is synchronous and runs callbacks on its own threads. Each callback decodes and
 validates the sample there, then hands it to the service's event loop with
-`loop.call_soon_threadsafe` into a bounded asyncio queue. Messages the lock-step protocol cannot
+`loop.call_soon_threadsafe` into a bounded asyncio queue: the hand-overs wait in one list, and
+one scheduled drain runs all that arrived before it (one wake-up of the loop for a burst, not one
+per sample; arrival order kept). Messages the lock-step protocol cannot
 lose go out with reliable delivery and BLOCK congestion control (DROP lost up to a third of a
 burst in our measurements). Every session is closed on every exit path: an unclosed session
 keeps the process alive.
@@ -243,6 +245,9 @@ class ZenohBus:
         self._closed = False
         self._inflight = 0  # bytes decoded on Zenoh's threads, not yet queued on the loop
         self._inflight_lock = threading.Lock()
+        self._handovers: list[tuple[Callable[..., None], tuple[Any, ...]]] = []  # for the next drain
+        self._drain_scheduled = False
+        self._handover_lock = threading.Lock()
 
     @classmethod
     async def connect(
@@ -283,6 +288,32 @@ class ZenohBus:
                 if loop.time() > deadline:
                     raise
                 await asyncio.sleep(0.25)
+
+    # -- the Zenoh -> asyncio hand-over -----------------------------------------------------
+    def _hand_over(self, fn: Callable[..., None], *args: Any) -> None:
+        """Run `fn(*args)` on the loop (from any thread), after every hand-over queued before it."""
+        with self._handover_lock:
+            self._handovers.append((fn, args))
+            if self._drain_scheduled:
+                return  # the drain already scheduled runs this one too
+            self._drain_scheduled = True
+        try:
+            self.loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop closed meanwhile: nobody will read it
+            with self._handover_lock:
+                self._drain_scheduled = False
+
+    def _drain(self) -> None:
+        with self._handover_lock:
+            batch, self._handovers = self._handovers, []
+            self._drain_scheduled = False
+        for fn, args in batch:
+            try:
+                fn(*args)
+            except Exception as exc:  # as call_soon would: reported, the rest still run
+                self.loop.call_exception_handler(
+                    {"message": f"bus hand-over {fn!r} failed", "exception": exc}
+                )
 
     # -- pub/sub ----------------------------------------------------------------------------
     def _publisher(self, key: str) -> zenoh.Publisher:
@@ -340,16 +371,16 @@ class ZenohBus:
             if self.loop.is_closed():
                 return
             if not self._admit(len(payload)):
-                self.loop.call_soon_threadsafe(self._overflowed)
+                self._hand_over(self._overflowed)
                 return
             try:
                 message = decode(key, payload)
             except InvalidMessage as exc:
                 with self._inflight_lock:
                     self._inflight -= len(payload)
-                self.loop.call_soon_threadsafe(count_invalid, self.stats, key, exc)
+                self._hand_over(count_invalid, self.stats, key, exc)
                 return
-            self.loop.call_soon_threadsafe(self._offer, sub, Sample(key, message, len(payload)))
+            self._hand_over(self._offer, sub, Sample(key, message, len(payload)))
 
         for pattern, handle in zip(patterns, declared, strict=True):
             handle.entity = self.session.declare_subscriber(pattern, on_sample)
