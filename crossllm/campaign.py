@@ -35,6 +35,7 @@ import re
 import shutil
 import signal
 import sys
+import tempfile
 import time
 import traceback
 from collections import deque
@@ -591,9 +592,15 @@ def write_spec(spec: CampaignSpec, out_dir: Path) -> Path:
             return path
     except OSError:
         pass
-    scratch = out_dir / f".{SPEC_FILE}.{os.getpid()}.tmp"
-    scratch.write_bytes(data)
-    os.replace(scratch, path)
+    # a unique scratch name: pods on a shared volume all run as pid 1
+    fd, scratch = tempfile.mkstemp(prefix=f".{SPEC_FILE}.", suffix=".tmp", dir=out_dir)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+        os.replace(scratch, path)
+    except BaseException:
+        Path(scratch).unlink(missing_ok=True)
+        raise
     return path
 
 
@@ -884,6 +891,11 @@ def run_campaign(
     spec.validate()
     check_executor(executor)
     ray_cluster = executor == "ray" and bool(os.environ.get("RAY_ADDRESS"))
+    if ray_cluster and distributed:
+        raise ExecutorUnavailable(
+            "distributed cells on a Ray cluster (RAY_ADDRESS) would all use the driver's loopback Zenoh "
+            f"router ({endpoint}), which other nodes cannot reach: add --in-process (one process per cell)"
+        )
     asked_jobs = jobs
     jobs = (os.cpu_count() or 1) if jobs is None else jobs
     if jobs < 1:

@@ -62,7 +62,13 @@ from crossllm.services.bus.zenoh_bus import (
 from crossllm.services.llm_client import MAX_DELAY_S
 from crossllm.services.local_model import LocalLlmUnavailable, wait_healthy
 from crossllm.services.ready import READY_FILE_ENV, NotReady, wait_ready_file
-from crossllm.services.run_dir import EVALS_FILE, EXPORT_FILES, STORE_FILES, resolved_config_dict
+from crossllm.services.run_dir import (
+    BOARD_VIEWS_FILE,
+    EVALS_FILE,
+    EXPORT_FILES,
+    STORE_FILES,
+    resolved_config_dict,
+)
 from crossllm.shared.config import ExperimentConfig, LlmEndpoint, resolve_config
 from crossllm.shared.evaluation import check_eval_config, eval_rounds
 
@@ -483,7 +489,7 @@ def clear_previous_run(out_dir: Path) -> list[str]:
     behind as if it were its own: the metrics store (whose rows would count as this run's), the
     exports and the checkpoints. Logs are overwritten service by service. Returns what was removed."""
     removed = []
-    for name in (*EXPORT_FILES, EVALS_FILE, *STORE_FILES, "checkpoints"):
+    for name in (*EXPORT_FILES, EVALS_FILE, BOARD_VIEWS_FILE, *STORE_FILES, "checkpoints"):
         path = out_dir / name
         if path.is_dir():
             shutil.rmtree(path)

@@ -36,7 +36,7 @@ from crossllm.shared.experiment import RunResult
 from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
 from crossllm.shared.metrics.summary import RoundOutcome
 from crossllm.shared.robot.board import board_view_rows, build_board
-from crossllm.shared.robot.ucb import lower_bound_ticks
+from crossllm.shared.robot.ucb import platform_lower_bound
 from crossllm.shared.wire import summary_of
 
 log = logging.getLogger("crossllm.metrics")
@@ -364,7 +364,8 @@ class MetricsService:
             d0 = cfg.start_distance(slot)
             if (r.run_id, r.config, r.seed, r.after_round) != (self.run_id, cfg.config, cfg.seed, k):
                 return f"a row of run {r.run_id} / {r.config} / seed {r.seed} / after round {r.after_round}"
-            if r.start_distance != d0 or r.lower_bound != lower_bound_ticks(d0):
+            bound = platform_lower_bound(d0, slot.platform.max_step if slot.platform else None)
+            if r.start_distance != d0 or r.lower_bound != bound:
                 return f"{r.robot_id}: start distance {r.start_distance} / L {r.lower_bound} (want {d0!r})"
             if r.finish_tick > cfg.max_ticks or (not r.success and r.finish_tick != cfg.max_ticks):
                 return f"{r.robot_id}/{r.episode}: finish tick {r.finish_tick} (T_max {cfg.max_ticks})"

@@ -221,8 +221,9 @@ class LlmConfig(_Frozen):
 
 class BoardDelivery(_Frozen):
     """How the board reaches each robot (issue #11, communication quality). Every robot draws from
-    its own seeded stream, so robots see different boards; the UCB credit and the best-shared rule
-    use what the robot received. The defaults are the paper's perfect board."""
+    its own seeded stream, so robots see different boards; the refinement prompt and the
+    best-shared rule use what the robot received (the UCB credit is the robot's own outcome, which
+    it always knows). The defaults are the paper's perfect board."""
 
     loss: float = Field(default=0.0, ge=0.0, lt=1.0)
     """Probability that one entry of the board (another robot's summary) is lost for this robot."""

@@ -32,7 +32,7 @@ from crossllm.shared.control.controllers import DqnController, RuleController
 from crossllm.shared.control.encoding import encode_state, prior_one_hot
 from crossllm.shared.metrics.summary import RoundOutcome
 from crossllm.shared.policy.schema import ACTIONS, Action, Policy, regional_action
-from crossllm.shared.robot.ucb import lower_bound_ticks
+from crossllm.shared.robot.ucb import platform_lower_bound
 from crossllm.shared.world.rollout import NOISE_TAG_EVAL, Observation, Outcome, Rollout
 
 if TYPE_CHECKING:
@@ -104,6 +104,7 @@ def eval_row(
 ) -> dict[str, Any]:
     """One row of evals.csv."""
     d0 = cfg.start_distance(cfg.robots[slot])
+    platform = cfg.robots[slot].platform
     return {
         "run_id": run_id,
         "config": cfg.config,
@@ -114,7 +115,7 @@ def eval_row(
         "success": outcome.success,
         "finish_tick": outcome.finish_tick,
         "start_distance": d0,
-        "lower_bound": lower_bound_ticks(d0),
+        "lower_bound": platform_lower_bound(d0, platform.max_step if platform else None),
     }
 
 

@@ -324,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     if rc not in (0, -1):
         print(f"mutmut exited {rc}; see {snap / 'mutmut.log'}")
         ok = False
+    if rc == -1 and args.sample:  # a gate must judge the whole sample and every canary, not a part
+        print(f"the {args.budget:g} s budget ran out before the sample was done: the gate cannot pass")
+        ok = False
     if checked == 0:
         print("no mutant was checked")
         ok = False

@@ -31,7 +31,7 @@ from crossllm.shared.policy.schema import (
     sanitize_policy,
 )
 from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
-from crossllm.shared.robot.ucb import Arm, UcbState, lower_bound_ticks, ucb_credit
+from crossllm.shared.robot.ucb import Arm, UcbState, platform_lower_bound, ucb_credit
 from crossllm.shared.world.geometry import Pose, towards
 from crossllm.shared.world.rollout import Observation, Outcome, Transition
 
@@ -74,11 +74,7 @@ class RobotAgent:
         # issue #11: a platform caps the policy (sanitizer, defaults, fallbacks) and delta_max of L
         self.caps = PlatformCaps(platform.max_step, platform.max_turn_deg) if platform else None
         self.default_policy = clamp_to_platform(DEFAULT_POLICY, self.caps)[0]
-        self.lower_bound = (
-            lower_bound_ticks(self.start_distance, platform.max_step)
-            if platform
-            else lower_bound_ticks(self.start_distance)
-        )
+        self.lower_bound = platform_lower_bound(self.start_distance, platform.max_step if platform else None)
         seeds = np.random.SeedSequence([cfg.seed, slot_index]).spawn(1)
         self.controller: Controller = make_controller(
             cfg, np.random.default_rng(seeds[0]), self.slot, tick_writer

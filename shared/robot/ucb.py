@@ -32,6 +32,12 @@ def lower_bound_ticks(start_distance: float, step_max: float = STEP_SIZE_MAX) ->
     return max(1, math.ceil(start_distance / step_max))
 
 
+def platform_lower_bound(start_distance: float, max_step: float | None) -> int:
+    """L of a robot on its platform (issue #11): delta_max = the platform's max_step; None = the
+    paper's platform (3.0, L = 20 for the paper's starts). Records, evaluations and the UCB credit."""
+    return lower_bound_ticks(start_distance, STEP_SIZE_MAX if max_step is None else max_step)
+
+
 def ucb_credit(success: bool, finish_tick: int, lower_bound: int) -> float:
     """eq. (UCB credit): round6(0 if failed else min(1, L / max(T, 1)))."""
     return round(min(1.0, lower_bound / max(finish_tick, 1)) if success else 0.0, 6)

@@ -667,8 +667,10 @@ class RunOracle:
             d0 = netlogo.distance(self.grid, slot.x, slot.y, *self.goal)
             if not near(_f(row["start_distance"]), d0):
                 self.bad(f"{where}: start_distance = {row['start_distance']}, oracle {d0!r}")
-            if row["lower_bound"] != str(rules.lower_bound(d0)):
-                self.bad(f"{where}: lower_bound = {row['lower_bound']}, oracle L = {rules.lower_bound(d0)}")
+            platform = self.platforms.get(rid)  # L on the robot's platform, as in records.csv
+            bound = rules.lower_bound(d0) if platform is None else max(1, math.ceil(d0 / platform.max_step))
+            if row["lower_bound"] != str(bound):
+                self.bad(f"{where}: lower_bound = {row['lower_bound']}, oracle L = {bound}")
             success, tick = _flag(row["success"], where), int(row["finish_tick"])
             if not (0 <= tick <= self.max_ticks) or (not success and tick != self.max_ticks):
                 self.bad(f"{where}: finish_tick {tick} with success {int(success)} (T_max {self.max_ticks})")

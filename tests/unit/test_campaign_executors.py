@@ -318,3 +318,31 @@ def test_campaign_cli_mode_errors(tmp_path: Path) -> None:
     spec_and_grid = run_cli("campaign", "--spec", str(tmp_path / "s" / SPEC_FILE), "--seeds", "1", "--set",
                             "ucb_c=1", "--out", str(tmp_path / "o"))  # fmt: skip
     assert spec_and_grid.returncode == 2 and "defines the grid: drop --seeds, --set" in spec_and_grid.stderr
+
+
+def test_distributed_cells_on_a_ray_cluster_are_refused_before_anything_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every cell would get the driver's loopback router, which other nodes cannot reach."""
+    pytest.importorskip("ray", reason="Ray is not installed: make install-ray")
+    from crossllm.campaign import ExecutorUnavailable
+
+    monkeypatch.setenv("RAY_ADDRESS", "ray://head.invalid:10001")
+    spec = CampaignSpec("cluster", ["C4"], [0], overrides=TINY)
+    with pytest.raises(ExecutorUnavailable, match=r"Ray cluster \(RAY_ADDRESS\).*--in-process"):
+        run_campaign(spec, tmp_path / "c", jobs=1, progress=False, executor="ray", distributed=True)
+    assert not (tmp_path / "c").exists()  # nothing written, nothing started
+
+
+def test_the_spec_file_is_written_whole_by_concurrent_writers(tmp_path: Path) -> None:
+    """Pods on a shared volume all run as pid 1: each write must use its own scratch file."""
+    spec = CampaignSpec("w", ["C4"], [0, 1], overrides=TINY)
+    import threading
+
+    threads = [threading.Thread(target=write_spec, args=(spec, tmp_path)) for _ in range(8)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(30)
+    assert (tmp_path / SPEC_FILE).read_bytes() == spec_document(spec)
+    assert [p.name for p in tmp_path.iterdir()] == [SPEC_FILE]  # no scratch file left

@@ -343,3 +343,16 @@ def test_the_run_deadline_allows_for_the_evaluation_ticks() -> None:
     # join 120 + K (T_max x 0.5 s + boundary 120 s) + margin 120; + 3 evaluations x 2 episodes x 40 x 0.5 s
     assert run_deadline_s(plain) == 120 + 3 * (40 * 0.5 + 120) + 120
     assert run_deadline_s(evaluated) == run_deadline_s(plain) + 3 * 2 * 40 * 0.5
+
+
+def test_an_evaluation_row_has_the_robots_platform_lower_bound(tmp_path: Path) -> None:
+    """C4-hetero's r2 has max_step 1.0: L = ceil(59.548 / 1.0) = 60 in records.csv and evals.csv alike
+    (r1 and r3 keep the paper's L = ceil(59.548 / 3) = 20); the metrics check and the oracle agree."""
+    cfg = resolve_config("C4-hetero", overrides=[("rounds", 2), ("max_ticks", 60), ("eval_every", 1)])
+    result = run_experiment(cfg, StubPolicyWriter(0), "hetero-eval")
+    assert {(r["robot_id"], r["lower_bound"]) for r in result.evals} == {("r1", 20), ("r2", 60), ("r3", 20)}
+    assert {(r["robot_id"], r["lower_bound"]) for r in result.records} == {("r1", 20), ("r2", 60), ("r3", 20)}
+    write_run(tmp_path, result)
+    verdict = check_run(tmp_path)
+    assert not verdict.problems, verdict.text()
+    assert verdict.checked["eval episodes"] == 6
