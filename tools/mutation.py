@@ -80,9 +80,9 @@ MODULES: dict[str, Module] = {
     "learning": Module(
         files=tuple(
             f"crossllm/shared/learning/{f}.py"
-            for f in ("__init__", "agent", "buffer", "fast", "network", "reference", "spec")
+            for f in ("__init__", "agent", "buffer", "fast", "network", "reference", "spec", "torch_fast")
         ),
-        tests=("test_learning",),
+        tests=("test_learning", "test_learning_torch"),
         canary=("xǁReplayBufferǁadd", r"."),
     ),
     "metrics": Module(
@@ -94,12 +94,27 @@ MODULES: dict[str, Module] = {
     ),
     "world": Module(
         files=("crossllm/shared/world/geometry.py", "crossllm/shared/world/rollout.py"),
-        tests=("test_world", "test_hand_cases", "test_glue_controllers", "test_glue_boundary"),
+        tests=(
+            "test_world",
+            "test_hand_cases",
+            "test_glue_controllers",
+            "test_glue_boundary",
+            "test_obstacles",  # issue #11: obstacle motion, platforms and their noise, evaluation streams
+            "test_platform",
+            "test_eval",
+        ),
         canary=("x_patch_of", r"."),
     ),
     "policy": Module(
         files=tuple(f"crossllm/shared/policy/{f}.py" for f in ("schema", "parsing", "prompts")),
-        tests=("test_policy", "test_stub_llm", "test_llm_client_limits", "test_glue_boundary"),
+        tests=(
+            "test_policy",
+            "test_stub_llm",
+            "test_llm_client_limits",
+            "test_glue_boundary",
+            "test_platform",  # issue #11: platform caps, obstacle and platform prompt text
+            "test_obstacles",
+        ),
         canary=("x_parse_policy_reply", r"."),
     ),
 }
