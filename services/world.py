@@ -15,6 +15,7 @@ import contextlib
 import logging
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, TypeVar
@@ -364,11 +365,43 @@ class WorldService:
             rollout.advance_robot(rid)
 
     async def _await_action(self, rid: str, step: m.Step) -> m.ActionMsg:
-        """Send `step` and wait for its action, re-sending it every `resend_s` (a robot answers a
-        repeat from its cache); Rejoined when the robot process restarted meanwhile."""
-        key, sub = keys.robot_step(self.run_id, rid), self._inbox[rid]
+        """Send `step` and wait for its action (`_await_reply`); Rejoined when the robot process
+        restarted meanwhile."""
+
+        def timed_out(bound: float) -> Exception:
+            return RunFailed(
+                f"no action from {rid} for round {step.round} tick {step.tick} within {bound:.0f} s"
+            )
+
+        return await self._await_reply(
+            rid, keys.robot_step(self.run_id, rid), step, m.ActionMsg, (step.round, step.tick),
+            lambda msg: (msg.round, msg.tick),
+            lambda got, want: f"action {got[0]}/{got[1]} while waiting for {want[0]}/{want[1]}",
+            timed_out, Rejoined,
+        )  # fmt: skip
+
+    async def _await_reply(
+        self,
+        rid: str,
+        key: str,
+        request: Message,
+        reply: type[M],
+        want: tuple[int, ...],
+        position: Callable[[M], tuple[int, ...]],
+        describe: Callable[[tuple[int, ...], tuple[int, ...]], str],
+        timed_out: Callable[[float], Exception],
+        rejoined: Callable[[m.RobotJoined], Exception],
+        ignore: tuple[type[Message], ...] = (),
+    ) -> M:
+        """Publish `request` to robot `rid` and wait for the `reply` at position `want`, re-sending
+        the request every `resend_s` (a robot answers a repeat from its cache). An earlier reply is a
+        counted duplicate (at-least-once delivery), a later one a counted future; `ignore` types are
+        dropped silently. `timed_out(bound)` is raised past step_s (plus the lost robot's grace),
+        `rejoined(joined)` when the robot process restarted meanwhile. The lock-step of rounds
+        (`_await_action`) and of evaluation episodes (services/world_eval.py) both wait here."""
+        sub = self._inbox[rid]
         token = keys.alive(self.run_id, "robot", rid)
-        await self.bus.publish(key, step)
+        await self.bus.publish(key, request)
         started = sent = self._now()
         while True:  # the deadlines are checked whatever arrives (a trickle cannot suspend them)
             try:
@@ -378,26 +411,23 @@ class WorldService:
             if self._now() - sent >= self.timeouts.resend_s:
                 extra = self._check_lost([token])
                 if self._now() - started > self.timeouts.step_s + extra:
-                    raise RunFailed(
-                        f"no action from {rid} for round {step.round} tick {step.tick} within "
-                        f"{self.timeouts.step_s + extra:.0f} s"
-                    ) from None
-                await self.bus.publish(key, step)
+                    raise timed_out(self.timeouts.step_s + extra) from None
+                await self.bus.publish(key, request)
                 sent = self._now()
             if sample is None:
                 continue
             msg = sample.message
-            if isinstance(msg, m.ActionMsg):
-                if (msg.round, msg.tick) == (step.round, step.tick):
+            if isinstance(msg, reply):
+                got = position(msg)
+                if got == want:
                     return msg
-                late = (msg.round, msg.tick) < (step.round, step.tick)
-                what = f"action {msg.round}/{msg.tick} while waiting for {step.round}/{step.tick}"
-                # a late repeat is what at-least-once delivery produces (a robot answering a re-sent Step)
-                self._reject(sample.key, "duplicate" if late else "future", what)
+                self._reject(sample.key, "duplicate" if got < want else "future", describe(got, want))
+                continue
+            if isinstance(msg, ignore):
                 continue
             joined = self._new_join(sample.key, msg)
             if joined is not None:
-                raise Rejoined(joined)
+                raise rejoined(joined)
 
     async def _await_commit(self, sub: Subscription, rollout: Rollout, end: m.RoundEnd) -> None:
         """Until metrics committed round k and the board B^k is out. A robot that comes back

@@ -96,39 +96,19 @@ async def _eval_ticks(world: WorldService, rollout: Rollout, rid: str, k: int, e
 
 
 async def _await_eval_action(world: WorldService, rid: str, step: m.EvalStep) -> m.EvalAction:
-    """Send `step`, wait for its EvalAction (re-sending every `resend_s`); EvalRejoined when the robot
-    process restarted meanwhile, EvalFailed past the step timeout."""
-    key, sub = keys.robot_eval_step(world.run_id, rid), world._inbox[rid]
-    token = keys.alive(world.run_id, "robot", rid)
-    want = (step.round, step.episode, step.tick)
-    await world.bus.publish(key, step)
-    started = sent = world._now()
-    while True:
-        try:
-            sample = await sub.get(max(0.0, sent + world.timeouts.resend_s - world._now()))
-        except TimeoutError:
-            sample = None
-        if world._now() - sent >= world.timeouts.resend_s:
-            extra = world._check_lost([token])
-            if world._now() - started > world.timeouts.step_s + extra:
-                raise EvalFailed(
-                    f"no evaluation action from {rid} for round {step.round} episode {step.episode} tick "
-                    f"{step.tick} within {world.timeouts.step_s + extra:.0f} s"
-                ) from None
-            await world.bus.publish(key, step)
-            sent = world._now()
-        if sample is None:
-            continue
-        msg = sample.message
-        if isinstance(msg, m.EvalAction):
-            got = (msg.round, msg.episode, msg.tick)
-            if got == want:
-                return msg
-            reason = "duplicate" if got < want else "future"  # a late repeat: at-least-once delivery
-            world._reject(sample.key, reason, f"evaluation action {got} while waiting for {want}")
-            continue
-        if isinstance(msg, m.ActionMsg):
-            continue  # a late repeat of the round's last answer (the round is over)
-        joined = world._new_join(sample.key, msg)
-        if joined is not None:
-            raise EvalRejoined(joined)
+    """Send `step`, wait for its EvalAction (the world's `_await_reply`, re-sending every
+    `resend_s`); EvalRejoined when the robot process restarted meanwhile, EvalFailed past the step
+    timeout. A late repeat of the round's last ActionMsg is dropped (the round is over)."""
+
+    def timed_out(bound: float) -> Exception:
+        return EvalFailed(
+            f"no evaluation action from {rid} for round {step.round} episode {step.episode} tick "
+            f"{step.tick} within {bound:.0f} s"
+        )
+
+    return await world._await_reply(
+        rid, keys.robot_eval_step(world.run_id, rid), step, m.EvalAction,
+        (step.round, step.episode, step.tick), lambda msg: (msg.round, msg.episode, msg.tick),
+        lambda got, want: f"evaluation action {got} while waiting for {want}",
+        timed_out, EvalRejoined, ignore=(m.ActionMsg,),
+    )  # fmt: skip
