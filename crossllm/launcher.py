@@ -57,6 +57,7 @@ from crossllm.services.bus.zenoh_bus import (
     SECURE_DIR_ENV,
     Credentials,
     ZenohBus,
+    any_port,
     router_reachable,
 )
 from crossllm.services.llm_client import MAX_DELAY_S
@@ -251,15 +252,15 @@ class Launcher:
         started here is supervised and dies with the launcher); the services retry until it is up.
         An endpoint with port 0 (`tcp/127.0.0.1:0`) is a router of this run's own on a port it
         binds itself: `endpoint` becomes the one it reports, pinned for its restarts."""
-        any_port = self.endpoint.rpartition(":")[2] == "0"
-        if any_port or not router_reachable(self.endpoint, self.credentials):
+        port_zero = any_port(self.endpoint)
+        if port_zero or not router_reachable(self.endpoint, self.credentials):
             env = {SECURE_DIR_ENV: str(self.secure_dir.resolve())} if self.secure_dir else {}
             ready = self.logs / "router.ready.json"
-            if any_port:
+            if port_zero:
                 ready.unlink(missing_ok=True)
                 env[READY_FILE_ENV] = str(ready)
             child = self.start("router", ["router", "--listen", self.endpoint], env)
-            if any_port:
+            if port_zero:
                 try:
                     info = wait_ready_file(
                         ready, "the Zenoh router", ROUTER_START_S, lambda: child.popen.poll() is None

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Literal
 
-from crossllm.services.bus.zenoh_bus import router_reachable
+from crossllm.services.bus.zenoh_bus import any_port, router_reachable
 from crossllm.services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 
 STOP_GRACE_S = 5.0
@@ -339,15 +339,15 @@ class Router:
         self.proc: subprocess.Popen[bytes] | None = None
 
     def __enter__(self) -> Router:
-        any_port = self.endpoint.rpartition(":")[2] == "0"
-        if not any_port and router_reachable(self.endpoint):
+        port_zero = any_port(self.endpoint)
+        if not port_zero and router_reachable(self.endpoint):
             return self
         with contextlib.ExitStack() as scratch:
             argv = service_command("router", "--listen", self.endpoint)
             env = dict(os.environ)
             env.pop(READY_FILE_ENV, None)
             ready = None
-            if any_port:
+            if port_zero:
                 ready = Path(scratch.enter_context(tempfile.TemporaryDirectory(prefix="crossllm-router-")))
                 ready = ready / "ready.json"
                 env[READY_FILE_ENV] = str(ready)

@@ -512,7 +512,7 @@ def secure_router_config(directory: str | Path, listen: Sequence[str] = ()) -> z
     return conf
 
 
-def _any_port(endpoint: str) -> bool:
+def any_port(endpoint: str) -> bool:
     """`tcp/127.0.0.1:0` (the kernel picks the port) rather than a fixed one."""
     address = endpoint.split("/", 1)[-1].split("#", 1)[0].split("?", 1)[0]
     return address.rpartition(":")[2] == "0"
@@ -542,12 +542,12 @@ def run_router(
     router's admin space, which is switched on (read-only) only for such an endpoint."""
     zenoh.try_init_log_from_env()
     secure_dir = secure_dir or os.environ.get(SECURE_DIR_ENV) or None
-    any_port = any(_any_port(e) for e in listen)
+    port_zero = any(any_port(e) for e in listen)
     if secure_dir is None:
         conf = session_config("router", listen=listen)
     else:
         conf = secure_router_config(secure_dir, listen)
-    if any_port:
+    if port_zero:
         conf.insert_json5(
             "adminspace", json.dumps({"enabled": True, "permissions": {"read": True, "write": False}})
         )
@@ -559,7 +559,7 @@ def run_router(
         raise BusError(f"cannot open the {kind} at {where}: {exc}") from exc
     try:
         if on_ready is not None:
-            on_ready(bound_endpoints(session) if any_port else list(listen))
+            on_ready(bound_endpoints(session) if port_zero else list(listen))
         (stop or threading.Event()).wait()
     finally:
         session.close()
