@@ -41,9 +41,20 @@ pytestmark = pytest.mark.slow  # each scenario is a whole (small) run, a few sec
 RUN = "recov"
 CFG = resolve_config("C4", overrides=[("rounds", 3), ("max_ticks", 60), ("seed", 11)])
 """Every robot runs all 60 ticks of round 2; in round 3 r2 reaches the goal at tick 36, r3 runs 60."""
-BUDGET = CFG.model_copy(update={"llm": CFG.llm.model_copy(update={"token_budget": 9905})})
-"""Policies 1 and 2 spend (686+240 + 682+193 + 687+211) + (2282+204 + 2182+165 + 2191+182) = 2699 +
-7206 = 9905 tokens: every call for policy 3 is refused by the budget."""
+
+
+def _with_budget(cfg: ExperimentConfig, tokens: int) -> ExperimentConfig:
+    return cfg.model_copy(update={"llm": cfg.llm.model_copy(update={"token_budget": tokens})})
+
+
+def _tokens_of_policies_1_and_2(reference: Path) -> int:
+    """What the uninterrupted run spends on policies 1 and 2, e.g. (686+240 + 682+193 + 687+211) +
+    (2282+202 + 2182+165 + 2191+182) = 2699 + 7204 = 9903 tokens with numpy 2.4.6. It is read from the
+    reference, not written in: the DQN's float sums follow the BLAS build, so which tick r1 reaches the
+    goal at (and the stub's reply about it, and its length) can move with the numpy wheel."""
+    return sum(c["prompt_tokens"] + c["completion_tokens"] for c in _calls(reference) if c["round"] <= 2)
+
+
 PER_TICK = resolve_config("LLM-per-tick", overrides=[("rounds", 3), ("max_ticks", 40), ("seed", 11)])
 """One LLM call per tick; in round 2 r2 and r3 run all 40 ticks."""
 ROBOTS = ("r1", "r2", "r3")
@@ -604,11 +615,15 @@ def test_every_service_killed_mid_round_and_restarted_finishes_the_run(
 ) -> None:
     """Everything dies in round 2; restarted from the store and the checkpoints, the world resumes
     round 2 with the tokens metrics counted (with a budget, policy 3's refusals name them)."""
-    cfg = BUDGET if budget else CFG
+    cfg = CFG
+    if budget:  # exactly policies 1 and 2: every call for policy 3 is refused by the budget
+        spent = _tokens_of_policies_1_and_2(references(CFG))
+        cfg = _with_budget(CFG, spent)
     reference = references(cfg)
     if budget:
         errors = [c["error"] for c in _calls(reference) if c["round"] == 3]
-        assert errors == [errors[0]] * 3 and "9905 of 9905 tokens spent" in errors[0]
+        assert errors == [errors[0]] * 3 and f"{spent} of {spent} tokens spent" in errors[0]
+        assert all(c["error"] is None for c in _calls(reference) if c["round"] <= 2)
 
     async def crash(h: Harness) -> None:
         await h.start_all_until_action("r3", 2, 12)
