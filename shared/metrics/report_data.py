@@ -207,8 +207,8 @@ class PiecewiseScale:
         values: list[float] = []
         for j, step in enumerate(self.tick_steps):
             lo, hi = self.breakpoints[j], self.breakpoints[j + 1]
-            count = math.floor((hi - lo) / step + 1e-9)
-            values += [lo + i * step for i in range(count + 1)]
+            below = math.ceil((hi - lo) / step - 1e-9)  # steps strictly below hi; hi comes once, after
+            values += [lo + i * step for i in range(below)]
             values.append(hi)
         unique = sorted(set(values))
         return [ScaleTick(v, self.forward(v), _fmt_value(v)) for v in unique]
