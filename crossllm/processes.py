@@ -364,7 +364,7 @@ class Router:
                 try:
                     info = wait_ready_file(
                         ready, f"the Zenoh router on {self.endpoint}", self.start_timeout_s,
-                        running=lambda: proc.poll() is None,
+                        running=lambda: proc.poll() is None, pid=proc.pid,
                     )  # fmt: skip
                     self.endpoint = str(info["endpoints"][0])
                 except (NotReady, KeyError, IndexError, TypeError) as exc:

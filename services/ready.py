@@ -35,11 +35,17 @@ def write_ready_file(path: str | Path | None, **info: Any) -> None:
 
 
 def wait_ready_file(
-    path: Path, what: str, timeout_s: float, running: Callable[[], bool] = lambda: True
+    path: Path,
+    what: str,
+    timeout_s: float,
+    running: Callable[[], bool] = lambda: True,
+    pid: int | None = None,
 ) -> dict[str, Any]:
     """The object a server wrote at `path`, waited for at most `timeout_s`; NotReady names `what`
-    when the server exited before writing it or the time ran out."""
+    when the server exited before writing it or the time ran out. With `pid` (the child's), a file
+    another process wrote (a server before it, left behind) is not its report: the wait goes on."""
     deadline = time.monotonic() + timeout_s
+    stale: object = None
     while True:
         try:
             info = json.loads(path.read_text(encoding="utf-8"))
@@ -48,13 +54,16 @@ def wait_ready_file(
         except (OSError, ValueError) as exc:  # renamed into place whole, so this is not a race
             raise NotReady(f"{what}: its ready file {path} is unreadable ({exc})") from exc
         if isinstance(info, dict):
-            return info
+            if pid is None or info.get("pid") == pid:
+                return info
+            stale, info = info.get("pid"), None
         if info is not None:
             raise NotReady(f"{what}: its ready file {path} holds {type(info).__name__}, not an object")
         if not running():
             raise NotReady(f"{what} exited before it reported where it listens (ready file {path})")
         if time.monotonic() > deadline:
+            other = f"; it holds the report of pid {stale}, not of pid {pid}" if stale is not None else ""
             raise NotReady(
-                f"{what} did not report where it listens within {timeout_s:g} s (ready file {path})"
+                f"{what} did not report where it listens within {timeout_s:g} s (ready file {path}{other})"
             )
         time.sleep(0.02)

@@ -58,3 +58,24 @@ def test_a_bad_file_is_an_error_not_a_hang(tmp_path: Path, text: str, why: str) 
     path.write_text(text)
     with pytest.raises(NotReady, match=why):
         wait_ready_file(path, "the router", timeout_s=30)
+
+
+def test_a_file_left_by_another_process_is_not_the_childs_report(tmp_path: Path) -> None:
+    """A server before it (same path) wrote pid 1's report: the wait for pid 4242 goes on until the
+    file holds 4242's, and a wait that runs out says whose report it found instead."""
+    path = tmp_path / "ready.json"
+    path.write_text(json.dumps({"pid": 1, "url": "http://127.0.0.1:1111/v1"}))
+    with pytest.raises(
+        NotReady, match=r"within 0.2 s \(ready file .*; it holds the report of pid 1, not of pid 4242\)$"
+    ):
+        wait_ready_file(path, "the stub LLM", timeout_s=0.2, pid=4242)
+
+    fresh = {"pid": 4242, "url": "http://127.0.0.1:2222/v1"}
+    writer = threading.Timer(0.3, lambda: path.write_text(json.dumps(fresh)))
+    writer.start()
+    try:
+        info = wait_ready_file(path, "the stub LLM", timeout_s=30, pid=4242)
+    finally:
+        writer.cancel()
+    assert info == fresh
+    assert wait_ready_file(path, "the stub LLM", timeout_s=30) == fresh  # no pid: any report
