@@ -502,4 +502,40 @@ def check_profile(directory: Path, run_id: str, robot_ids: Sequence[str]) -> dic
         if people[rid].get("slot") != slot:
             raise SecureError(f"robot {rid} is slot {slot} of the roster but slot {people[rid].get('slot')} "
                               f"in the secure profile {directory}")  # fmt: skip
+    _check_rules(directory, [Identity(n, p["role"], p.get("slot")) for n, p in people.items()], scope)
     return doc
+
+
+def _check_rules(directory: Path, people: Sequence[Identity], run_id: str | None) -> None:
+    """The router's access rules must be the ones this version writes: a profile made before a topic
+    was added (the evaluation topics of issue #11, say) would deny it, and the run would stall on a
+    silently dropped message instead of failing here with the remedy."""
+    path = directory / ROUTER / ROUTER_CONFIG
+    try:
+        stored = json.loads(path.read_text(encoding="utf-8"))["access_control"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SecureError(f"the secure profile {directory}: {path} is unreadable ({exc!r})") from exc
+    current = acl_config(people, run_id)
+    if stored == current:
+        return
+
+    def grants_of(acl: Any) -> set[tuple[str, str, str, str]]:  # (rule owner, flow, message, key)
+        out = set()
+        for rule in acl.get("rules", []) if isinstance(acl, dict) else []:
+            owner = str(rule.get("id", "")).rsplit("-", 2)[0]
+            for flow in rule.get("flows", []):
+                for message in rule.get("messages", []):
+                    out.update((owner, flow, message, k) for k in rule.get("key_exprs", []))
+        return out
+
+    lacking = sorted(grants_of(current) - grants_of(stored))
+    what = (
+        f"lack {len(lacking)} grant(s) this version needs, e.g. "
+        + "; ".join(f"{o} {m} {f} {k}" for o, f, m, k in lacking[:3])
+        if lacking
+        else "differ from the ones this version writes"
+    )
+    raise SecureError(
+        f"the secure profile {directory} is out of date: its router's access rules ({path}) {what}. "
+        f"Make it again with `crossllm secure init` (new keys and passwords), then redeploy its Secrets"
+    )

@@ -282,6 +282,32 @@ def test_check_profile(profile: secure.Profile) -> None:
         secure.check_profile(profile.directory, RUN, ["r2"])
 
 
+def test_a_profile_whose_rules_predate_the_evaluation_topics_is_refused_with_the_remedy(
+    tmp_path: Path,
+) -> None:
+    """A profile made before issue #11 has no grants on robot/*/eval_step and eval_action: the router
+    would drop those messages and the run would stall. check_profile says so and what to do."""
+    old = secure.init_profile(tmp_path / "profile", robots=2, run_id=RUN)
+    config_path = old.directory / "router" / "router.json5"
+    config = json.loads(config_path.read_text())
+    rules = config["access_control"]["rules"]
+    for rule in rules:
+        rule["key_exprs"] = [k for k in rule["key_exprs"] if not k.endswith(("/eval_step", "/eval_action"))]
+    config["access_control"]["rules"] = [r for r in rules if r["key_exprs"]]
+    config_path.write_text(json.dumps(config))
+    with pytest.raises(secure.SecureError) as refused:
+        secure.check_profile(old.directory, RUN, ["r1", "r2"])
+    text = str(refused.value)
+    assert text.startswith(f"the secure profile {old.directory} is out of date: its router's access rules")
+    assert "grant(s) this version needs, e.g. " in text and "/eval_" in text
+    assert text.endswith(
+        "Make it again with `crossllm secure init` (new keys and passwords), then redeploy its Secrets"
+    )
+    config_path.write_text("{not json")
+    with pytest.raises(secure.SecureError, match=r"router.json5 is unreadable"):
+        secure.check_profile(old.directory, RUN, ["r1", "r2"])
+
+
 # ---------------------------------------------------------------- the bus side
 
 
