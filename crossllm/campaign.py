@@ -8,8 +8,8 @@ drives `launch_distributed`, all sharing one Zenoh router that the campaign star
 A cell is written into `s<seed>.partial/` and renamed to `s<seed>/` only once complete, so an
 interrupted or failed campaign never leaves a half-written directory that looks finished. Rerunning
 the same campaign skips every cell whose directory holds a complete run of the same resolved
-configuration (summary.json with N*K records, identical config.json) and reruns the others from
-scratch. The campaign ends with `OUT/campaign.json`, `OUT/campaign.md` and `OUT/campaign_ci.png`:
+configuration (summary.json with N*K records, the same config.json, keys added by a later version
+counted at their defaults) and reruns the others from scratch. The campaign ends with `OUT/campaign.json`, `OUT/campaign.md` and `OUT/campaign_ci.png`:
 per-seed results and the across-seed mean with a 95 % bootstrap interval (`shared.aggregate`).
 
 With `assignments` (`--assignments all|K`, issue #11 item 5) every configuration also runs one cell
@@ -483,9 +483,26 @@ def completed_summary(run_dir: Path, cfg: ExperimentConfig, run_id: str) -> dict
     if not isinstance(stored_cfg, dict):
         return None
     stored_cfg.pop("provenance", None)  # code and package versions: not part of the configuration
-    if stored_cfg != _normalized(resolved_config_dict(cfg, run_id)):
+    if stored_cfg != _normalized(resolved_config_dict(cfg, run_id)) and not _same_but_older(
+        stored_cfg, cfg, run_id
+    ):
         return None
     return summary
+
+
+def _same_but_older(stored: dict[str, Any], cfg: ExperimentConfig, run_id: str) -> bool:
+    """Whether `stored` is `cfg` as an older version wrote it: without the keys added since, each of
+    which defaults to what that version did (issue #11's factors are off by default, say). Read
+    through the configuration model, the missing keys take those defaults; a key it no longer knows,
+    or any value that differs, means another configuration."""
+    doc = dict(stored)
+    if doc.pop("run_id", None) != run_id:
+        return False
+    try:
+        older = ExperimentConfig.model_validate(doc)
+    except (ValueError, TypeError):  # pydantic's ValidationError is a ValueError
+        return False
+    return _normalized(resolved_config_dict(older, run_id)) == _normalized(resolved_config_dict(cfg, run_id))
 
 
 def _remove(path: Path) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -265,6 +265,39 @@ def test_resume_skips_finished_cells_and_reruns_a_broken_one_identically(
     changed = CampaignSpec("tiny", ["C1"], [0], overrides=[("rounds", 3), ("max_ticks", 150)])
     cfg = changed.resolve(changed.cells()[0])
     assert completed_summary(out / "C1" / "s0", cfg, "tiny-C1-s0") is None  # other T_max: not done
+
+
+def test_a_cell_written_by_an_older_version_without_the_newer_keys_is_still_done(
+    tiny: tuple[CampaignResult, Path], tmp_path: Path
+) -> None:
+    """config.json of a version before issue #11 had no eval_every / eval_episodes / obstacles and no
+    platform per robot: those keys at their defaults are the same configuration; any other value, or
+    a key this version does not know, is not."""
+    _, source = tiny
+    cell = tmp_path / "s0"
+    shutil.copytree(source / "C1" / "s0", cell)
+    spec = CampaignSpec("tiny", ["C1"], [0], overrides=TINY)
+    cfg = spec.resolve(spec.cells()[0])
+    path = cell / "config.json"
+    doc = json.loads(path.read_text())
+    assert doc["eval_every"] == 0 and doc["world"]["obstacles"] == [] and "platform" in doc["roster"][0]
+
+    def stored_as(change: Callable[[dict[str, Any]], None]) -> dict[str, Any] | None:
+        older = json.loads(json.dumps(doc))
+        change(older)
+        path.write_text(json.dumps(older))
+        return completed_summary(cell, cfg, "tiny-C1-s0")
+
+    def drop_new_keys(d: dict[str, Any]) -> None:
+        del d["eval_every"], d["eval_episodes"], d["world"]["obstacles"]
+        for slot in d["roster"]:
+            del slot["platform"]
+
+    assert stored_as(drop_new_keys) is not None
+    assert stored_as(lambda d: d.update(eval_every=5)) is None  # a value that differs
+    assert stored_as(lambda d: d.update(future_key=1)) is None  # a key this version does not know
+    assert stored_as(lambda d: d.update(run_id="another")) is None
+    assert stored_as(lambda d: d.pop("max_ticks")) is None  # its default (1000) is not this cell's 200
 
 
 @pytest.mark.slow
