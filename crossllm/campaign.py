@@ -502,7 +502,9 @@ def _same_but_older(stored: dict[str, Any], cfg: ExperimentConfig, run_id: str) 
         older = ExperimentConfig.model_validate(doc)
     except (ValueError, TypeError):  # pydantic's ValidationError is a ValueError
         return False
-    return _normalized(resolved_config_dict(older, run_id)) == _normalized(resolved_config_dict(cfg, run_id))
+    return bool(
+        _normalized(resolved_config_dict(older, run_id)) == _normalized(resolved_config_dict(cfg, run_id))
+    )
 
 
 def _remove(path: Path) -> None:

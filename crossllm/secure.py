@@ -520,7 +520,7 @@ def _check_rules(directory: Path, people: Sequence[Identity], run_id: str | None
         return
 
     def grants_of(acl: Any) -> set[tuple[str, str, str, str]]:  # (rule owner, flow, message, key)
-        out = set()
+        out: set[tuple[str, str, str, str]] = set()
         for rule in acl.get("rules", []) if isinstance(acl, dict) else []:
             owner = str(rule.get("id", "")).rsplit("-", 2)[0]
             for flow in rule.get("flows", []):
