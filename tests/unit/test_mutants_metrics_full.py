@@ -78,6 +78,11 @@ def test_a_paper_row_is_built_from_its_numbers() -> None:
     }
     with pytest.raises(TypeError):  # read-only, like the published numbers
         row["median"] = 1.0  # type: ignore[index]
+    with pytest.raises(ValueError, match="shorter than argument 1"):  # one median per paper model
+        _paper(
+            successes=45, median=69.0, iqr=(49.3, 87.8), mean=91.5, p90=105.8, early=98, late=60,
+            improvement=38.8, lbse=0.31, wdc=330.0, per_robot=(57.5, 80.0),  # type: ignore[arg-type]
+        )  # fmt: skip
 
 
 # ---------------------------------------------------------------- aggregate
@@ -110,11 +115,11 @@ def test_bootstrap_takes_huge_integers_as_floats() -> None:
 
 @pytest.mark.parametrize(("level", "seed"), [(0.8, 3), (0.5, 11)])
 def test_bootstrap_interval_is_the_percentiles_of_the_seeded_resample_means(level: float, seed: int) -> None:
-    values = [0.0, 10.0, 20.0, 30.0, 70.0]
-    expected = _interval(values, 64, level, seed)
-    assert bootstrap_ci(values, resamples=64, level=level, seed=seed) == expected
-    assert expected[0] > 0.0 and expected[1] < 70.0  # not the clipped bounds: the percentiles count
-    assert bootstrap_ci(values, resamples=64, level=level, seed=seed + 1) != expected  # the seed counts
+    values = [0.0, 1.0, 3.0, 7.0, 15.0, 31.0, 63.0]  # powers of two minus one: few tied means
+    expected = _interval(values, 200, level, seed)
+    assert bootstrap_ci(values, resamples=200, level=level, seed=seed) == expected
+    assert expected[0] > 0.0 and expected[1] < 63.0  # not the clipped bounds: the percentiles count
+    assert bootstrap_ci(values, resamples=200, level=level, seed=seed + 1) != expected  # the seed counts
 
 
 def test_the_seed_reaches_the_bootstrap_through_every_layer() -> None:
