@@ -64,8 +64,13 @@ lint: install
 	$(VENV)/bin/ruff format --check crossllm shared contracts services tests bench examples tools
 	$(VENV)/bin/mypy
 
+BENCH_ARGS ?=
+
+## Every benchmark in one run (learners vs SB3; C4 in-process vs distributed vs the bare Zenoh
+## lock-step; boundary vs L; N = 3, 8, 24, 48; bus; mTLS), then one table of medians and ratios,
+## printed and written to runs/bench/latest.md + latest.json (~6 min here). BENCH_ARGS=--quick: a smoke run.
 bench: install-bench
-	$(PY) -m bench
+	$(PY) -m bench $(BENCH_ARGS)
 
 FAULTS ?= 56
 

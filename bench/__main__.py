@@ -1,47 +1,37 @@
-"""`make bench`: every benchmark side by side, printed as medians and ratios.
+"""`make bench`: every benchmark side by side in one run, then one table of medians and ratios.
 
 1. the learner step, ours vs the torch reference vs Stable-Baselines3 (bench/learner.py);
 2. the wall time of one full in-process C4 run (K = 30, T_max = 1000, N = 3, stub LLM);
-3. that run distributed over Zenoh vs in-process, and a round boundary at 500 ms stub latency;
+3. that run in-process, distributed over Zenoh and as the bare Zenoh lock-step of its own messages
+   (no compute: the physical limit, bench/lockstep.py), interleaved; a round boundary at 500 ms
+   stub latency; N-scaling (N = 3, 8, 24, 48) (bench/distributed.py);
 4. the per-tick bus overhead (p50 / p90 of a Step -> ActionMsg round trip);
-5. the secure profile's cost: that round trip and a small distributed C4 run, TCP vs mTLS (bench/tls.py).
+5. the secure profile's cost: that round trip and a small distributed C4 run, TCP vs mTLS (bench/tls.py);
+6. the table (bench/table.py): printed as Markdown and written to runs/bench/latest.md + latest.json.
+
+    python -m bench [--quick] [--out runs/bench]     # --quick: fewer reps, K = 10, N = 3, 8
 """
 
 from __future__ import annotations
 
-import statistics
-import time
+import argparse
+from pathlib import Path
 
-from bench import bus, distributed, learner, tls
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from bench import table
+from bench.distributed import c4_wall_time
 
-
-def c4_wall_time(reps: int = 3) -> None:
-    cfg = resolve_config("C4")
-    times = []
-    steps = 0
-    for _ in range(reps):
-        started = time.perf_counter()
-        result = run_experiment(cfg, StubPolicyWriter(seed=cfg.seed), "bench")
-        times.append(time.perf_counter() - started)
-        steps = len(result.ticks)
-    median = statistics.median(times)
-    shape = f"K = {cfg.rounds}, T_max = {cfg.max_ticks}, N = {len(cfg.robots)}"
-    print(f"\nFull in-process C4 run ({shape}, stub LLM):")
-    print(
-        f"  wall time median {median:.2f} s over {reps} runs ({min(times):.2f}-{max(times):.2f} s), "
-        f"{steps} robot steps, {steps / median:,.0f} steps/s"
-    )
+__all__ = ["c4_wall_time", "main"]
 
 
-def main() -> None:
-    learner.main([])
-    c4_wall_time()
-    distributed.main([])
-    bus.main([])
-    tls.main([])
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m bench")
+    parser.add_argument("--quick", action="store_true", help="a smoke run: fewer reps, K = 10, N = 3, 8")
+    parser.add_argument("--out", type=Path, default=Path("runs/bench"), help="where latest.md/.json go")
+    args = parser.parse_args(argv)
+    results = table.collect(table.QUICK if args.quick else table.FULL)
+    md, js = table.write(results, args.out)
+    print("\n" + table.render(results))
+    print(f"(written to {md} and {js})")
 
 
 if __name__ == "__main__":

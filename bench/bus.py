@@ -114,14 +114,15 @@ def pct(values: list[float], q: float) -> float:
     return statistics.quantiles(values, n=100)[int(q) - 1]
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    """Prints the section; returns the p50 / p90 (µs) of both buses."""
     parser = argparse.ArgumentParser()
     parser.add_argument("--n", type=int, default=2000)
     parser.add_argument("--echo", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.echo:
         asyncio.run(_echo_process(args.echo, args.n))
-        return
+        return {}
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with Router(endpoint):
         mem = asyncio.run(memory_round_trip(args.n))
@@ -130,6 +131,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  {'bus':<28} {'p50 µs':>8} {'p90 µs':>8}")
     print(f"  {'in-memory (same loop)':<28} {pct(mem, 50):8.0f} {pct(mem, 90):8.0f}")
     print(f"  {'Zenoh via router, 2 procs':<28} {pct(zen, 50):8.0f} {pct(zen, 90):8.0f}")
+    return {"n": args.n, "memory_p50_us": pct(mem, 50), "memory_p90_us": pct(mem, 90),
+            "zenoh_p50_us": pct(zen, 50), "zenoh_p90_us": pct(zen, 90)}  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -2,14 +2,15 @@
 
 1. A seeded C4 run (K = 30, T_max = 1000, N = 3) as separate processes over Zenoh against the
    same run in one process: wall times and their ratio (start-up included, and the tick loop
-   alone, read from the world's log).
+   alone, read from the world's log); with --bare also the bare Zenoh lock-step of the run's own
+   messages (bench/lockstep.py, no compute: the physical limit), interleaved rep by rep.
 2. A round boundary with stub LLM latency 500 ms and N = 3: the N calls run concurrently across
    robot processes, so a boundary should cost ~one call (sequential would be 1,500 ms).
 3. N-scaling with a zero-latency stub (bench/timeline.py): per N, the boundary time (RoundEnd ->
    next round, from the world's log) and its stages, the aggregate and per-robot step rates inside
    rollouts, and the peak RSS per robot process.
 
-    python -m bench.distributed [--rounds 30] [--robots 3,8,24]
+    python -m bench.distributed [--rounds 30] [--robots 3,8,24] [--reps 1] [--bare]
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ import tempfile
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
-from bench import timeline
+from bench import lockstep, timeline
 from crossllm.launcher import free_port, launch_distributed
 from crossllm.shared.config import resolve_config
 from crossllm.shared.experiment import run_experiment
@@ -52,28 +54,84 @@ def _world_log_times(log: Path) -> tuple[float, float, list[float]]:
     return rollout, (at(lines[-1]) - claims[0]).total_seconds(), boundaries
 
 
-def compare_c4(rounds: int) -> None:
-    cfg = resolve_config("C4", overrides=[("rounds", rounds)])
-    with tempfile.TemporaryDirectory() as tmp:
+def c4_wall_time(reps: int = 3, rounds: int = 30, max_ticks: int | None = None) -> list[float]:
+    """The in-process C4 run alone (`make bench`'s second section); returns every rep's wall."""
+    cfg = lockstep.c4_config(rounds, max_ticks)
+    times = []
+    steps = 0
+    for _ in range(reps):
         started = time.perf_counter()
-        endpoint = f"tcp/127.0.0.1:{free_port()}"  # a router of its own: no other run's traffic
-        launch_distributed(cfg, "bench-dist", Path(tmp) / "dist", endpoint=endpoint, timeout_s=1800)
-        dist_wall = time.perf_counter() - started
-        tick_loop, joined_run, _ = _world_log_times(Path(tmp) / "dist" / "logs" / "world.log")
-    started = time.perf_counter()
-    result = run_experiment(cfg, StubPolicyWriter(cfg.seed), "bench-dist")
-    inproc_wall = time.perf_counter() - started
-    ticks = len({(r["round"], r["tick"]) for r in result.ticks})
-    ratio, joined_ratio = dist_wall / inproc_wall, joined_run / inproc_wall
-    per_tick = 1000 * tick_loop / max(ticks, 1)
-    print(f"\nSeeded C4 run (K = {rounds}, T_max = 1000, N = 3), distributed vs in-process:")
-    print(f"  in-process wall                  {inproc_wall:7.2f} s")
-    print(f"  distributed wall (with start-up) {dist_wall:7.2f} s   ratio {ratio:5.2f}x (target <= 1.5x)")
-    print(f"  distributed, robots joined->done {joined_run:7.2f} s   ratio {joined_ratio:5.2f}x")
-    print(f"  distributed tick loops only      {tick_loop:7.2f} s   {per_tick:.2f} ms per global tick")
+        result = run_experiment(cfg, StubPolicyWriter(seed=cfg.seed), "bench")
+        times.append(time.perf_counter() - started)
+        steps = len(result.ticks)
+    median = statistics.median(times)
+    shape = f"K = {cfg.rounds}, T_max = {cfg.max_ticks}, N = {len(cfg.robots)}"
+    print(f"\nFull in-process C4 run ({shape}, stub LLM):")
+    print(
+        f"  wall time median {median:.2f} s over {reps} runs ({min(times):.2f}-{max(times):.2f} s), "
+        f"{steps} robot steps, {steps / median:,.0f} steps/s"
+    )
+    return times
 
 
-def boundary_latency(latency_ms: float = 500.0, rounds: int = 4) -> None:
+def compare_c4(
+    rounds: int, reps: int = 1, max_ticks: int | None = None, bare: bool = False
+) -> dict[str, Any]:
+    """The seeded C4 run in-process, distributed and (with `bare`) as the bare Zenoh lock-step of
+    its own messages (bench/lockstep.py), interleaved rep by rep; prints the section and returns
+    every rep's numbers (lists) plus the trace's shape."""
+    cfg = lockstep.c4_config(rounds, max_ticks)
+    out: dict[str, Any] = {k: [] for k in ("inproc_s", "dist_s", "dist_joined_s", "dist_tick_loop_s")}
+    out |= {"bare_s": [], "bare_tick_loop_s": [], "bare_resends": 0, "trace": None, "ticks": 0}
+    with tempfile.TemporaryDirectory() as tmp:
+        trace = Path(tmp) / "trace.json"
+        if bare:
+            out["trace"] = lockstep.record_trace(cfg, trace)
+        for rep in range(reps):
+            started = time.perf_counter()
+            result = run_experiment(cfg, StubPolicyWriter(cfg.seed), "bench-dist")
+            out["inproc_s"].append(time.perf_counter() - started)
+            out["ticks"] = len({(r["round"], r["tick"]) for r in result.ticks})
+            where = Path(tmp) / f"dist-{rep}"
+            started = time.perf_counter()
+            endpoint = f"tcp/127.0.0.1:{free_port()}"  # a router of its own: no other run's traffic
+            launch_distributed(cfg, "bench-dist", where, endpoint=endpoint, timeout_s=1800)
+            out["dist_s"].append(time.perf_counter() - started)
+            tick_loop, joined_run, _ = _world_log_times(where / "logs" / "world.log")
+            out["dist_joined_s"].append(joined_run)
+            out["dist_tick_loop_s"].append(tick_loop)
+            if bare:
+                got = lockstep.run_bare(trace, [slot.robot_id for slot in cfg.robots])
+                out["bare_s"].append(got["wall_s"])
+                out["bare_tick_loop_s"].append(got["tick_loop_s"])
+                out["bare_resends"] += got["resends"]
+    med = {k: statistics.median(v) for k, v in out.items() if isinstance(v, list) and v}
+    inproc, dist = med["inproc_s"], med["dist_s"]
+    per_tick = 1000 * med["dist_tick_loop_s"] / max(out["ticks"], 1)
+    shape = f"K = {rounds}, T_max = {cfg.max_ticks}, N = {len(cfg.robots)}"
+    what = "distributed vs in-process vs the bare lock-step" if bare else "distributed vs in-process"
+    print(f"\nSeeded C4 run ({shape}), {what}, medians of {reps} interleaved reps:")
+    print(f"  in-process wall                  {inproc:7.2f} s")
+    print(f"  distributed wall (with start-up) {dist:7.2f} s   ratio {dist / inproc:5.2f}x (target <= 1.5x)")
+    joined = med["dist_joined_s"]
+    print(f"  distributed, robots joined->done {joined:7.2f} s   ratio {joined / inproc:5.2f}x")
+    loop = med["dist_tick_loop_s"]
+    print(f"  distributed tick loops only      {loop:7.2f} s   {per_tick:.2f} ms per global tick")
+    if bare:
+        b, bl = med["bare_s"], med["bare_tick_loop_s"]
+        print(f"  bare lock-step wall (start-up)   {b:7.2f} s   distributed / bare {dist / b:5.2f}x, "
+              f"bare / in-process {b / inproc:5.2f}x")  # fmt: skip
+        bare_tick = 1000 * bl / max(out["ticks"], 1)
+        print(f"  bare lock-step tick loops only   {bl:7.2f} s   {bare_tick:.2f} ms per "
+              f"global tick; distributed / bare {loop / bl:5.2f}x "
+              f"({out['bare_resends']} re-sent Steps)")  # fmt: skip
+        shape_ = out["trace"]
+        print(f"  (bare: {shape_['messages_per_direction']} Steps + as many ActionMsgs per run, recorded "
+              f"from the run over the in-memory bus, {shape_['in_memory_wall_s']:.2f} s)")  # fmt: skip
+    return out
+
+
+def boundary_latency(latency_ms: float = 500.0, rounds: int = 4) -> dict[str, Any]:
     cfg = resolve_config("C3", overrides=[("rounds", rounds), ("llm.stub_latency_ms", latency_ms)])
     with tempfile.TemporaryDirectory() as tmp:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -84,14 +142,21 @@ def boundary_latency(latency_ms: float = 500.0, rounds: int = 4) -> None:
     print(f"\nRound boundary, stub latency {latency_ms:.0f} ms, N = 3 (round end -> next policies in):")
     print(f"  median {median:.0f} ms over {len(boundaries)} boundaries ({spread});")
     print(f"  target <= 550 ms; sequential calls would take {3 * latency_ms:.0f} ms")
+    return {"latency_ms": latency_ms, "boundary_ms": boundaries}
 
 
-def scaling(robots: list[int], rounds: int = 4) -> None:
+def scaling(robots: list[int], rounds: int = 4, timeout_s: float = 1800) -> list[dict[str, Any]]:
     print(f"\nN-scaling, zero-latency stub, {rounds} rounds (boundary = RoundEnd -> next round, medians):")
     head = f"  {'N':>3} {'boundary ms':>12} {'policies in':>12} {'committed':>10} {'agg steps/s':>12}"
     print(f"{head} {'per robot':>10} {'RSS MiB/robot':>14}")
+    rows: list[dict[str, Any]] = []
     for n in robots:
-        r = timeline.run(n, rounds)
+        try:
+            r = timeline.run(n, rounds, timeout_s)
+        except Exception as exc:  # e.g. N = 48 out of memory or time on this machine: the others stand
+            print(f"  {n:>3} failed: {type(exc).__name__}: {str(exc)[:300]}")
+            rows.append({"n": n, "error": f"{type(exc).__name__}: {str(exc)[:300]}"})
+            continue
         marks: list[dict[str, float]] = r["stages"]  # type: ignore[assignment]
         bounds: list[float] = r["boundary_ms"]  # type: ignore[assignment]
         rss: list[float] = r["rss_mib"]  # type: ignore[assignment]
@@ -104,14 +169,20 @@ def scaling(robots: list[int], rounds: int = 4) -> None:
             f"  {n:>3} {boundary:12.0f} {policies:12.0f} {committed:10.0f} {rate:12.0f} {rate / n:10.1f}"
             f" {peak:14.0f}"
         )
+        rows.append({"n": n, "boundary_ms": boundary, "boundaries": bounds, "policies_in_ms": policies,
+                     "committed_ms": committed, "agg_steps_per_s": rate, "per_robot_steps_per_s": rate / n,
+                     "rss_mib_per_robot": peak, "wall_s": float(r["wall_s"])})  # type: ignore[arg-type]  # fmt: skip
+    return rows
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--rounds", type=int, default=30)
     parser.add_argument("--robots", default="3,8,24", help="N values of the scaling table ('' = none)")
+    parser.add_argument("--reps", type=int, default=1, help="interleaved reps of the C4 comparison")
+    parser.add_argument("--bare", action="store_true", help="and the bare lock-step (bench/lockstep.py)")
     args = parser.parse_args(argv)
-    compare_c4(args.rounds)
+    compare_c4(args.rounds, args.reps, bare=args.bare)
     boundary_latency()
     if args.robots:
         scaling([int(n) for n in args.robots.split(",")])

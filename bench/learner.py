@@ -126,7 +126,8 @@ SIDES: dict[str, str] = {
 }
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> dict[str, list[float]]:
+    """Prints the section; returns the per-rep steps/s of each side, by side key (fast, torch, ...)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--steps", type=int, default=2000, help="timed steps per repetition")
     parser.add_argument("--reps", type=int, default=3, help="timed repetitions per side")
@@ -177,6 +178,7 @@ def main(argv: list[str] | None = None) -> None:
             f"{name:<20} {statistics.median(r):>15.0f} {ratio(name, sb3_name):>8} "
             f"{ratio(name, fast_name):>8}   {reps}"
         )
+    return {side: rates[SIDES[side]] for side in SIDES if SIDES[side] in rates}
 
 
 if __name__ == "__main__":

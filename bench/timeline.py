@@ -125,7 +125,7 @@ def boundary_stages(events: list[tuple[float, str]], n: int) -> list[dict[str, f
     return out
 
 
-def run(robots: int, rounds: int) -> dict[str, object]:
+def run(robots: int, rounds: int, timeout_s: float = 1800) -> dict[str, object]:
     roster = [slot.model_dump(mode="json") for slot in generated_roster(robots)]
     cfg = resolve_config("C4", overrides=[("rounds", rounds), ("roster", roster)])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -163,13 +163,15 @@ def run(robots: int, rounds: int) -> dict[str, object]:
     for thread in threads:
         thread.start()
     started = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        launch_distributed(cfg, "bench-timeline", Path(tmp), endpoint=endpoint, timeout_s=1800)
-        world = (Path(tmp) / "logs" / "world.log").read_text()
-    wall = time.perf_counter() - started
-    stop.set()
-    for thread in threads:
-        thread.join(10)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            launch_distributed(cfg, "bench-timeline", Path(tmp), endpoint=endpoint, timeout_s=timeout_s)
+            world = (Path(tmp) / "logs" / "world.log").read_text()
+        wall = time.perf_counter() - started
+    finally:  # a failed run stops its spy and sampler too
+        stop.set()
+        for thread in threads:
+            thread.join(10)
     boundary = [float(x) for x in re.findall(r"took ([\d.]+) ms", world)]
     with lock:
         ordered = sorted(events)

@@ -110,7 +110,8 @@ def compare_runs(plain: str, tls: str, profile: Profile, runs: int, rounds: int)
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    """Prints the section; returns the medians (round trips in µs, walls in s, ticks in ms)."""
     parser = argparse.ArgumentParser()
     parser.add_argument("--n", type=int, default=500, help="ticks per round-trip repetition")
     parser.add_argument("--reps", type=int, default=5, help="alternating round-trip repetitions")
@@ -143,6 +144,7 @@ def main(argv: list[str] | None = None) -> None:
     a, b = med["tcp tick"], med["tls tick"]
     print(f"  {'world tick loop per global tick (ms)':<44} {a:9.2f} {b:9.2f} {b / a:7.2f}x")
     print(f"  (in-process wall {inproc:.2f} s; bench took {time.perf_counter() - started:.0f} s)")
+    return {**med, "reps": args.reps, "runs": args.runs, "n": args.n, "rounds": args.rounds}
 
 
 if __name__ == "__main__":

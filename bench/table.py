@@ -1,0 +1,268 @@
+"""One benchmark table: every section of `make bench` in one run, every ratio against its anchor.
+
+`collect(config)` runs the sections (each still prints its own output), `rows(results)` turns
+their numbers into the table's rows, `render(results)` prints them as Markdown and `write` puts
+that and a JSON twin (every rep's raw numbers) in runs/bench/. A ratio in the table is always the
+quotient of the two medians printed beside it; the learner section's own "vs SB3" column is the
+median of per-rep ratios, so the two can differ slightly.
+
+    python -m bench [--quick] [--out runs/bench]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    name: str = "full"
+    learner_steps: int = 2000
+    learner_reps: int = 5
+    learner_warmup: int = 1000
+    inproc_reps: int = 3  # the in-process C4 section (K = 30)
+    c4_rounds: int = 30
+    c4_max_ticks: int | None = None  # None: C4's T_max (1000)
+    c4_reps: int = 5  # interleaved in-process / distributed / bare reps
+    boundary_latency_ms: float = 500.0
+    boundary_rounds: int = 4
+    scaling_robots: tuple[int, ...] = (3, 8, 24, 48)
+    scaling_rounds: int = 4
+    scaling_timeout_s: float = 1800.0
+    bus_n: int = 2000
+    tls: bool = True
+    tls_args: tuple[str, ...] = ()
+
+
+FULL = BenchConfig()
+QUICK = BenchConfig(
+    name="quick", learner_steps=500, learner_reps=1, learner_warmup=300, inproc_reps=1, c4_rounds=10,
+    c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_rounds=3, bus_n=500,
+    tls_args=("--n", "200", "--reps", "1", "--runs", "1"),
+)  # fmt: skip
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _mem_gib() -> float:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _git(*args: str) -> str:
+    try:
+        out = subprocess.run(["git", "--no-optional-locks", "-C", str(REPO), *args],
+                             capture_output=True, text=True, timeout=30)  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired):
+        return ""
+    return out.stdout.strip() if out.returncode == 0 else ""
+
+
+def host() -> dict[str, Any]:
+    import torch  # the learner's version is part of the setting
+
+    dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
+    return {
+        "cpu": _cpu_model(),
+        "cores": os.cpu_count(),
+        "mem_gib": round(_mem_gib(), 1),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "commit": _git("rev-parse", "--short=12", "HEAD") or "unknown",
+        "dirty": dirty,
+    }
+
+
+def collect(config: BenchConfig) -> dict[str, Any]:
+    """Run every section once, in the order of `make bench`; return their numbers."""
+    from bench import bus, distributed, learner, tls
+
+    started = time.time()
+    meta: dict[str, Any] = {
+        "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "config": config.name,
+        "load_start": list(os.getloadavg()),
+        **host(),
+    }
+    res: dict[str, Any] = {"meta": meta, "settings": dataclasses.asdict(config)}
+    argv = ["--steps", str(config.learner_steps), "--reps", str(config.learner_reps),
+            "--warmup", str(config.learner_warmup)]  # fmt: skip
+    res["learner"] = learner.main(argv)
+    res["inproc"] = distributed.c4_wall_time(config.inproc_reps, config.c4_rounds, config.c4_max_ticks)
+    res["c4"] = distributed.compare_c4(config.c4_rounds, config.c4_reps, config.c4_max_ticks, bare=True)
+    res["boundary"] = distributed.boundary_latency(config.boundary_latency_ms, config.boundary_rounds)
+    res["scaling"] = (
+        distributed.scaling(list(config.scaling_robots), config.scaling_rounds, config.scaling_timeout_s)
+        if config.scaling_robots
+        else []
+    )
+    res["bus"] = bus.main(["--n", str(config.bus_n)])
+    res["tls"] = tls.main(list(config.tls_args)) if config.tls else None
+    meta["load_end"] = list(os.getloadavg())
+    meta["took_s"] = time.time() - started
+    return res
+
+
+# -- the table ---------------------------------------------------------------------------------
+@dataclass
+class Row:
+    what: str
+    unit: str
+    value: float
+    anchor: str
+    anchor_value: float
+    reps: int
+
+    @property
+    def ratio(self) -> float:
+        return self.value / self.anchor_value if self.anchor_value else float("nan")
+
+
+def num(x: float) -> str:
+    """At least 4 significant digits, no exponent, no separators (the table is parsed back)."""
+    if x != x:  # NaN
+        return "n/a"
+    if x == 0:
+        return "0"
+    return f"{x:.{max(0, 3 - math.floor(math.log10(abs(x))))}f}"
+
+
+def _med(values: list[float]) -> float:
+    return statistics.median(values) if values else float("nan")
+
+
+def rows(res: dict[str, Any]) -> list[Row]:
+    out: list[Row] = []
+    rates: dict[str, list[float]] = res["learner"]
+    sb3 = rates["sb3"]
+    names = {"fast": "learner step, ours (fast)", "torch": "learner step, ours (torch)",
+             "reference": "learner step, reference (torch autograd)"}  # fmt: skip
+    for side, what in names.items():
+        if side in rates:
+            out.append(Row(what, "steps/s", _med(rates[side]), "SB3 DQN", _med(sb3), len(sb3)))
+    c4 = res["c4"]
+    s = res["settings"]
+    k, reps = s["c4_rounds"], len(c4["inproc_s"])
+    shape = f"C4 K = {k}"
+    inproc, dist, bare = _med(c4["inproc_s"]), _med(c4["dist_s"]), _med(c4["bare_s"])
+    inproc_name = f"{shape} in-process wall"
+    bare_name = f"{shape} bare Zenoh lock-step wall"
+    joined, loop, bare_loop = (_med(c4[k]) for k in ("dist_joined_s", "dist_tick_loop_s", "bare_tick_loop_s"))
+    out += [
+        Row(f"{shape} distributed wall (start-up included)", "s", dist, inproc_name, inproc, reps),
+        Row(f"{shape} distributed, robots joined -> done", "s", joined, inproc_name, inproc, reps),
+        Row(f"{bare_name} (start-up included)", "s", bare, inproc_name, inproc, reps),
+        Row(f"{shape} distributed wall", "s", dist, bare_name, bare, reps),
+        Row(f"{shape} distributed tick loops", "s", loop, "bare lock-step tick loops", bare_loop, reps),
+    ]  # fmt: skip
+    if c4.get("trace"):
+        mem = c4["trace"]["in_memory_wall_s"]
+        out.append(Row(f"{shape} all services on one loop, in-memory bus", "s", mem, inproc_name, inproc, 1))
+    b = res["boundary"]
+    lat = b["latency_ms"]
+    out.append(Row(f"round boundary at stub latency {lat:.0f} ms, N = 3", "ms", _med(b["boundary_ms"]),
+                   "L (one LLM call)", lat, len(b["boundary_ms"])))  # fmt: skip
+    bus = res["bus"]
+    out.append(Row("Step -> ActionMsg round trip p50, Zenoh via router", "µs", bus["zenoh_p50_us"],
+                   "in-memory bus p50", bus["memory_p50_us"], bus["n"]))  # fmt: skip
+    tls = res.get("tls")
+    if tls:
+        rtt, runs, k_tls = tls["reps"], tls["runs"], tls["rounds"]
+        out += [
+            Row("Step -> ActionMsg round trip p50, mTLS + ACL", "µs", tls["tls p50"], "TCP p50",
+                tls["tcp p50"], rtt),
+            Row(f"C4 K = {k_tls} distributed wall, mTLS + ACL", "s", tls["tls"], "TCP", tls["tcp"], runs),
+        ]  # fmt: skip
+    return out
+
+
+def scaling_rows(res: dict[str, Any]) -> tuple[int | None, list[dict[str, Any]]]:
+    ok = [r for r in res["scaling"] if "error" not in r]
+    anchor = next((r for r in ok if r["n"] == 3), ok[0] if ok else None)
+    return (anchor["n"] if anchor else None), res["scaling"]
+
+
+def _ratio(a: float, b: float) -> str:
+    return "n/a" if not b or a != a or b != b else f"{a / b:.2f}×"
+
+
+def render(res: dict[str, Any]) -> str:
+    meta, s = res["meta"], res["settings"]
+    dirty = " + uncommitted changes" if meta["dirty"] else ""
+    ls, le = meta["load_start"], meta.get("load_end", [float("nan")] * 3)
+    lines = [
+        f"Benchmark table (`python -m bench`, {meta['config']}), {meta['date']}; "
+        f"took {meta.get('took_s', 0) / 60:.0f} min",
+        f"host: {meta['cpu']}, {meta['cores']} cores, {meta['mem_gib']} GiB; python {meta['python']}, "
+        f"torch {meta['torch']}; commit {meta['commit']}{dirty}",
+        f"load average (1/5/15 min) at start {ls[0]:.2f} / {ls[1]:.2f} / {ls[2]:.2f}, "
+        f"at end {le[0]:.2f} / {le[1]:.2f} / {le[2]:.2f}",
+        f"medians of n reps (n round trips for the bus rows); ratio = value / anchor value; learner "
+        f"{s['learner_reps']} x {s['learner_steps']} steps; C4 in-process / distributed / bare interleaved",
+        "",
+        "| measurement | unit | value | anchor | anchor value | ratio | n |",
+        "|---|---|---:|---|---:|---:|---:|",
+    ]  # fmt: skip
+    for row in rows(res):
+        value, anchor_value = num(row.value), num(row.anchor_value)
+        ratio = _ratio(row.value, row.anchor_value)
+        lines.append(f"| {row.what} | {row.unit} | {value} | {row.anchor} | {anchor_value} | {ratio} | "
+                     f"{row.reps or '-'} |")  # fmt: skip
+    anchor, scaling = scaling_rows(res)
+    if scaling:
+        lines += [
+            "",
+            f"N-scaling (C4, zero-latency stub, {s['scaling_rounds']} rounds; boundary = RoundEnd -> next "
+            f"round, median; RSS = peak VmHWM of the largest robot process; ratios vs N = {anchor})",
+            "",
+            f"| N | boundary ms | boundary vs N = {anchor} | aggregate steps/s | per-robot steps/s | "
+            f"per-robot vs N = {anchor} | RSS MiB per robot | wall s |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]  # fmt: skip
+        base = next((r for r in scaling if r["n"] == anchor), None)
+        for r in scaling:
+            if "error" in r or base is None:
+                lines.append(f"| {r['n']} | failed: {r.get('error', '')} | | | | | | |")
+                continue
+            lines.append(
+                f"| {r['n']} | {num(r['boundary_ms'])} | {_ratio(r['boundary_ms'], base['boundary_ms'])} | "
+                f"{num(r['agg_steps_per_s'])} | {num(r['per_robot_steps_per_s'])} | "
+                f"{_ratio(r['per_robot_steps_per_s'], base['per_robot_steps_per_s'])} | "
+                f"{num(r['rss_mib_per_robot'])} | {num(r['wall_s'])} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def write(res: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md, js = out_dir / "latest.md", out_dir / "latest.json"
+    md.write_text(render(res), encoding="utf-8")
+    doc = {**res, "rows": [{**dataclasses.asdict(r), "ratio": r.ratio} for r in rows(res)]}
+    js.write_text(json.dumps(doc, indent=1, default=str), encoding="utf-8")
+    return md, js

@@ -1,0 +1,98 @@
+"""`make bench`'s table on a tiny configuration: every section runs for real (learner, in-process,
+distributed and bare lock-step C4, a boundary at 500 ms stub latency, N-scaling at N = 2, the bus
+round trip; not the secure profile), then the table's structure is checked and every ratio it
+prints is checked against the quotient of the two values printed beside it."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("stable_baselines3", reason="the bench extra is not installed: make install-bench")
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+ROW_HEAD = "| measurement | unit | value | anchor | anchor value | ratio | n |"
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def _number(text: str) -> float:
+    return float(text.rstrip("×"))
+
+
+def _close(printed_ratio: str, a: str, b: str) -> bool:
+    """The printed ratio (2 decimals) equals a / b of the printed values (>= 4 significant digits)."""
+    quotient = _number(a) / _number(b)
+    return abs(_number(printed_ratio) - quotient) <= 0.0051 + 0.002 * quotient
+
+
+def test_close_is_strict_enough() -> None:
+    assert _close("2.00×", "1000", "500.0")
+    assert not _close("2.02×", "1000", "500.0")
+    assert not _close("0.50×", "1000", "500.0")
+
+
+def test_tiny_table(tmp_path: Path) -> None:
+    from bench import table
+
+    tiny = table.BenchConfig(
+        name="tiny", learner_steps=40, learner_reps=1, learner_warmup=40, inproc_reps=1, c4_rounds=1,
+        c4_max_ticks=60, c4_reps=1, boundary_rounds=2, scaling_robots=(2,), scaling_rounds=2,
+        scaling_timeout_s=300, bus_n=50, tls=False,
+    )  # fmt: skip
+    results = table.collect(tiny)
+    md, js = table.write(results, tmp_path)
+    text = md.read_text(encoding="utf-8")
+    lines = text.splitlines()
+
+    # the header: date, host, load at start and end, commit
+    assert re.match(r"Benchmark table .*tiny.*\d{4}-\d\d-\d\d \d\d:\d\d UTC", lines[0])
+    assert re.match(r"host: .+, \d+ cores, [\d.]+ GiB; python [\d.]+, torch .+; commit \w+", lines[1])
+    assert re.match(r"load average \(1/5/15 min\) at start [\d.]+ / [\d.]+ / [\d.]+, at end [\d.]+", lines[2])
+
+    # the ratio table: every row, every ratio = value / anchor value as printed
+    start = lines.index(ROW_HEAD)
+    body = []
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        body.append(_cells(line))
+    names = [row[0] for row in body]
+    for wanted in ("learner step, ours (fast)", "learner step, ours (torch)", "learner step, reference",
+                   "distributed wall (start-up included)", "bare Zenoh lock-step wall (start-up included)",
+                   "distributed tick loops", "round boundary at stub latency 500 ms",
+                   "Step -> ActionMsg round trip p50, Zenoh"):  # fmt: skip
+        assert any(wanted in name for name in names), (wanted, names)
+    anchors = {row[0]: row[3] for row in body}
+    assert anchors["learner step, ours (fast)"] == "SB3 DQN"
+    assert anchors["C4 K = 1 distributed wall"] == "C4 K = 1 bare Zenoh lock-step wall"
+    assert anchors["round boundary at stub latency 500 ms, N = 3"] == "L (one LLM call)"
+    for what, _unit, value, _anchor, anchor_value, ratio, _reps in body:
+        assert _number(value) > 0 and _number(anchor_value) > 0, what
+        assert ratio.endswith("×") and _close(ratio, value, anchor_value), (what, value, anchor_value, ratio)
+    boundary = next(row for row in body if row[0].startswith("round boundary"))
+    assert boundary[4] == "500.0"
+
+    # the N-scaling table: ratios vs the first N, aggregate = N x per-robot
+    head = next(i for i, line in enumerate(lines) if line.startswith("| N | boundary ms"))
+    scaling = [_cells(line) for line in lines[head + 2 :] if line.startswith("|")]
+    assert [row[0] for row in scaling] == ["2"]
+    _n, bound, bound_ratio, agg, per_robot, per_ratio, rss, wall = scaling[0]
+    assert bound_ratio == "1.00×" and per_ratio == "1.00×"
+    assert abs(_number(agg) / 2 - _number(per_robot)) <= 0.002 * _number(per_robot) + 0.06
+    assert 20 < _number(rss) < 2000 and _number(wall) > 0 and _number(bound) > 0
+
+    # the JSON twin holds the same rows, and the ratio as the quotient of the unrounded medians
+    doc = json.loads(js.read_text(encoding="utf-8"))
+    assert [r["what"] for r in doc["rows"]] == names
+    for r in doc["rows"]:
+        assert r["ratio"] == pytest.approx(r["value"] / r["anchor_value"])
+    assert doc["c4"]["bare_resends"] == 0
+    steps = doc["c4"]["trace"]["messages_per_direction"]
+    assert steps > 3  # N = 3 robots, each at least one Step and its acknowledgement
