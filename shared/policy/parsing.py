@@ -20,7 +20,8 @@ from crossllm.shared.policy.schema import POLICY_FIELDS
 MAX_REPLY_CHARS = 50_000  # longer replies are cut before parsing: literal_eval is not for megabytes
 MAX_SPANS = 64  # `{` positions tried at most, so brace-ridden garbage stays cheap
 _FENCE = re.compile(r"```[a-zA-Z0-9_-]*[ \t]*\n?(.*?)```", re.DOTALL)
-_TRAILING_COMMA = re.compile(r",\s*([}\]])")
+# a JSON string literal (group 1, kept whole) or a comma before a closing bracket (group 2, the bracket)
+_TRAILING_COMMA = re.compile(r'("(?:[^"\\]|\\.)*")|,\s*([}\]])')
 _NESTINGS = ("policy", "motion", "parameters", "regional_actions", "rho", "actions")
 
 
@@ -38,7 +39,8 @@ def _json_loads(text: str) -> Any:
 
 
 def _loads_without_trailing_commas(text: str) -> Any:
-    return _json_loads(_TRAILING_COMMA.sub(r"\1", text))
+    """JSON with every comma before a closing bracket dropped; one inside a string literal is kept."""
+    return _json_loads(_TRAILING_COMMA.sub(lambda m: m[1] or m[2], text))
 
 
 def _load(candidate: str) -> dict[str, Any] | None:
