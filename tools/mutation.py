@@ -114,6 +114,7 @@ MODULES: dict[str, Module] = {
             "test_glue_boundary",
             "test_platform",  # issue #11: platform caps, obstacle and platform prompt text
             "test_obstacles",
+            "test_prompt_history",  # issue #12: the compact (table) history of a refinement prompt
         ),
         canary=("x_parse_policy_reply", r"."),
     ),
