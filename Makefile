@@ -115,7 +115,7 @@ compose-e2e: install
 
 MUTATION_MODULES ?= control,ucb,learning,metrics,world,policy
 MUTATION_SAMPLE ?= 40
-MUTATION_MIN_SCORE ?= 75
+MUTATION_MIN_SCORE ?= 85
 
 ## Mutation testing of the pure core (issue #13): mutmut on a snapshot in $TMPDIR (not the work tree),
 ## the fast unit tests of each module, one worker at nice 19; prints the score per module and every
