@@ -268,10 +268,11 @@ services:
   # The world's configuration points every robot at it, e.g. a file deploy/config/local-llm.toml:
   #   [llm]
   #   backend = "http"
+  #   prompt_history = "table"   # the compact history: a K = 30 prompt fits 8,192 tokens
   #   [llm.endpoint]
   #   base_url = "http://local-llm:8000/v1"
   #   response_format = "json_schema"
-  #   timeout_s = 600.0      # includes the wait in the server's queue (one slot, N robots)
+  #   timeout_s = 600.0      # a call on a busy CPU, its slot shared by continuous batching
   #   max_retries = 1
   #   max_tokens = 300
   #   temperature = 0.2
@@ -298,7 +299,8 @@ services:
       LOCAL_LLM_PORT: "8000"
       # One thread by default: two threads on two cores busy with other work were far slower.
       LOCAL_LLM_N_THREADS: ${LOCAL_LLM_N_THREADS:-1}
-      LOCAL_LLM_N_PARALLEL: ${LOCAL_LLM_N_PARALLEL:-1}
+      # One slot per robot (the paper's N = 3): a boundary's calls are batched, not queued.
+      LOCAL_LLM_N_PARALLEL: ${LOCAL_LLM_N_PARALLEL:-3}
       LOCAL_LLM_N_CTX: ${LOCAL_LLM_N_CTX:-8192}
       LOCAL_LLM_VERBOSITY: ${LOCAL_LLM_VERBOSITY:-2}
     expose:

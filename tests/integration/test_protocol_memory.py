@@ -153,17 +153,56 @@ def test_commits_and_exports_metrics_never_announced_do_not_move_the_world(
     assert rejected(h)[("metrics/committed", "future")] >= 1
 
 
+class HoldRound(MemoryBus):
+    """r3's bus: its rows and summary of round `k` wait for `release`, so neither can metrics
+    commit round k nor the board build B^k before the test lets them."""
+
+    def __init__(self, hub: MemoryHub, k: int) -> None:
+        super().__init__(hub)
+        self.k = k
+        self.release = asyncio.Event()
+
+    async def publish(self, key: str, message: m.Message) -> None:
+        if isinstance(message, m.RecordRow | m.RoundSummaryMsg | m.TickBatch) and message.round == self.k:
+            await self.release.wait()
+        await super().publish(key, message)
+
+
+async def until_counted(h: Harness, expected: dict[tuple[str, str], int], timeout_s: float = 30.0) -> None:
+    """Until the services have rejected at least `expected` (bounded; the failure names them)."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while any(rejected(h)[what] < n for what, n in expected.items()):
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError(
+                f"not rejected within {timeout_s:g} s: {expected}, counted {dict(rejected(h))}"
+            )
+        await asyncio.sleep(0.01)
+
+
 def test_rows_of_other_keys_future_rounds_or_second_versions_change_no_export(
     tmp_path: Path,
     reference: Path,  # noqa: F811
 ) -> None:
+    """Forged rows and summaries reach metrics and the board while round 2 runs. r3's round-2 rows
+    are held until every forgery is handled, so round 3 is still the future for both, whatever the
+    machine's speed (run free, a loaded machine once let metrics commit round 2 first and keep the
+    forged round-3 row)."""
+
     async def body(h: Harness) -> None:
         rows = h.spy(keys.telemetry_record_all(RUN), keys.board_summary_all(RUN))
-        await started_round(h, 1)
+        status = h.spy(keys.world_status(RUN))
+        held = HoldRound(h.hub, 2)
+        h.start_metrics()
+        h.start_board()
+        h.start_world()
+        for slot in range(2):
+            await h.start_robot(slot)
+        await h.start_robot(2, bus=held)
+        await until(status, running(1))
         first = await until(rows, lambda r: isinstance(r, m.RecordRow) and r.robot_id == "r1")
         summary = await until(rows, lambda r: isinstance(r, m.RoundSummaryMsg) and r.robot_id == "r1")
         assert isinstance(first, m.RecordRow) and isinstance(summary, m.RoundSummaryMsg)
-        await asyncio.sleep(0.05)  # stored by metrics and the board by now
+        # the real row and summary are queued at metrics and the board ahead of every forgery (FIFO)
         forger = h.bus()
         changed = first.model_copy(update={"finish_tick": 1, "success": not first.success})
         await forger.publish(keys.telemetry_record(RUN, "r1"), changed)  # a second version: kept out
@@ -177,6 +216,8 @@ def test_rows_of_other_keys_future_rounds_or_second_versions_change_no_export(
         await forger.publish(keys.board_summary(RUN, "r1"), summary.model_copy(update={"round": 3}))
         batch = m.TickBatch(robot_id="r1", round=1, rows=[], llm_calls=0)
         await forger.publish(keys.telemetry_ticks(RUN, "r1"), batch)  # another r1 round 1 (or too early)
+        await until_counted(h, {("telemetry/record/*", "future"): 1, ("board/summary/*", "future"): 2})
+        held.release.set()
         assert await h.finish() == "done"
 
     h = run_scenario(tmp_path, body)

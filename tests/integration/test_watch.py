@@ -22,14 +22,21 @@ async def _watch_while_publishing(
     watcher = asyncio.create_task(watch([endpoint], run_id, lines.append))
     bus = await ZenohBus.connect([endpoint])
     try:
-        await asyncio.sleep(1.0)  # the watcher's subscription is declared
+        # the watcher's subscription is declared once a probe comes through (no fixed sleep)
+        probe = f"[{run_id}] running round 0"
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + 30.0
+        while probe not in lines:
+            assert loop.time() < deadline, f"the watcher of {run_id} printed no probe within 30 s"
+            await bus.publish(keys.world_status(run_id), m.RunStatus(phase="running", round=0))
+            await asyncio.sleep(0.2)
         for key, message in events:
             await bus.publish(key, message)
         code = await asyncio.wait_for(watcher, 10.0)
     finally:
         watcher.cancel()
         await bus.close()
-    return code, lines
+    return code, [line for line in lines if line != probe]
 
 
 @pytest.mark.parametrize(

@@ -12,7 +12,7 @@ import pytest
 
 from crossllm.contracts import keys
 from crossllm.contracts import messages as m
-from crossllm.services.bus import Sample
+from crossllm.services.bus import Sample, Subscription
 from crossllm.services.bus.zenoh_bus import ZenohBus
 
 pytestmark = pytest.mark.slow
@@ -22,6 +22,23 @@ OBS = m.ObservationMsg(x=1.0, y=2.0, heading=3.0, distance=4.0, angle_error=5.0)
 
 def _step(tick: int) -> m.Step:
     return m.Step(round=1, tick=tick, observation=OBS, previous=None)
+
+
+async def until_routed(sender: ZenohBus, sub: Subscription, key: str, timeout_s: float = 30.0) -> None:
+    """Publish probes (round 99) until one arrives: the subscription has reached the router. No fixed
+    sleep, which a loaded machine can outlast."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while True:
+        await sender.publish(key, m.Step(round=99, tick=0, observation=OBS, previous=None))
+        try:
+            await sub.get(0.2)
+            return
+        except TimeoutError:
+            if loop.time() > deadline:
+                raise AssertionError(
+                    f"no probe on {key} came through the router within {timeout_s:g} s"
+                ) from None
 
 
 def test_a_burst_arrives_complete_and_in_order_with_fewer_wakeups(
@@ -45,16 +62,18 @@ def test_a_burst_arrives_complete_and_in_order_with_fewer_wakeups(
         receiver._drain = counted  # type: ignore[method-assign]
         sub = receiver.subscribe(key)
         try:
-            await asyncio.sleep(0.5)  # the subscription reaches the router
+            await until_routed(sender, sub, key)
+            drains = 0
             for tick in range(n):
                 await sender.publish(key, _step(tick))
                 if tick == n // 2:
                     sender.publish_raw(key, b'{"round": 0}')  # invalid: counted, not queued
             ticks = []
-            for _ in range(n):
+            while len(ticks) < n:
                 sample = await sub.get(10.0)
                 assert isinstance(sample.message, m.Step)
-                ticks.append(sample.message.tick)
+                if sample.message.round != 99:  # a late probe
+                    ticks.append(sample.message.tick)
             await asyncio.sleep(0.2)
             return ticks, drains, receiver.stats.invalid
         finally:
