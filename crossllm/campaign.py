@@ -10,7 +10,8 @@ interrupted or failed campaign never leaves a half-written directory that looks 
 the same campaign skips every cell whose directory holds a complete run of the same resolved
 configuration (summary.json with N*K records, the same config.json, keys added by a later version
 counted at their defaults) and reruns the others from scratch. The campaign ends with
-`OUT/campaign.json`, `OUT/campaign.md` and `OUT/campaign_ci.png`: per-seed results and the across-seed mean with a 95 % bootstrap interval (`shared.aggregate`).
+`OUT/campaign.json`, `OUT/campaign.md` and `OUT/campaign_ci.png`: per-seed results and the
+across-seed mean with a 95 % bootstrap interval (`shared.aggregate`).
 
 With `assignments` (`--assignments all|K`, issue #11 item 5) every configuration also runs one cell
 per LLM-to-start assignment (label `<config>-a<perm>`, e.g. `C4-a102`), and the reports add a model x
