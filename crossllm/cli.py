@@ -28,7 +28,11 @@ from crossllm.processes import SERVICE_MODULES, LaunchFailed
 from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
 from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, IDENTITY_ENV, SECURE_DIR_ENV
 from crossllm.services.llm_writers import roster_writer
-from crossllm.services.local_model import local_llm_available, local_llm_config_overrides
+from crossllm.services.local_model import (
+    LOCAL_PROMPT_HISTORY,
+    local_llm_available,
+    local_llm_config_overrides,
+)
 from crossllm.services.run_dir import summary_document, write_run
 from crossllm.services.runtime import connect_option, endpoints
 from crossllm.shared.config import (
@@ -336,16 +340,33 @@ def _run_with_local_llm(ctx: click.Context) -> None:
         _fail(missing)
         return
     out = ctx.params["out"] or Path("runs") / "local-llm"
+    p = ctx.params
+    flags = (
+        {"roster": [s.model_dump(mode="json") for s in generated_roster(p["robots"])]} if p["robots"] else {}
+    )
+    try:  # a slot per robot the server answers (not one with its own endpoint), most over the configs
+        configs = build_configs(
+            p["config"], p["config_file"], _local_sets("http://127.0.0.1:1/v1", p["sets"]), flags
+        )
+    except (ConfigError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    slots = max(max(1, sum(slot.llm is None for slot in cfg.robots)) for cfg in configs)
     try:
-        with LocalLlm(out / "logs") as server:
-            local = [
-                f"{key}={json.dumps(value)}" for key, value in local_llm_config_overrides(server.base_url)
-            ]
-            sets = [*local, *ctx.params["sets"]]  # the user's --set still wins (e.g. a longer timeout)
-            click.echo(f"local LLM serving {server.base_url}", err=True)
+        with LocalLlm(out / "logs", n_parallel=slots) as server:
+            sets = _local_sets(server.base_url, p["sets"])
+            click.echo(f"local LLM serving {server.base_url} ({slots} slot(s))", err=True)
             ctx.invoke(run, **{**ctx.params, "llm": "config", "sets": tuple(sets)})
     except LaunchFailed as exc:
         _fail(str(exc))
+
+
+def _local_sets(base_url: str, user_sets: Sequence[str]) -> list[str]:
+    """The --set items of a `--llm local` run: every robot at `base_url`, the history as a table
+    (a K = 30 prompt fits the slot and the prefix cache serves it); the user's --set still wins."""
+    local = [f"{key}={json.dumps(value)}" for key, value in local_llm_config_overrides(base_url)]
+    local.append(f"llm.prompt_history={LOCAL_PROMPT_HISTORY}")
+    return [*local, *user_sets]
 
 
 def _replay(replay_dir: Path, out: Path | None) -> None:

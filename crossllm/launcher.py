@@ -263,8 +263,9 @@ class Launcher:
             if port_zero:
                 try:
                     info = wait_ready_file(
-                        ready, "the Zenoh router", ROUTER_START_S, lambda: child.popen.poll() is None
-                    )
+                        ready, "the Zenoh router", ROUTER_START_S, lambda: child.popen.poll() is None,
+                        pid=child.popen.pid,
+                    )  # fmt: skip
                     self.endpoint = str(info["endpoints"][0])
                 except (NotReady, KeyError, IndexError) as exc:
                     raise LaunchFailed(f"{exc} (log: {child.log_path})") from exc
@@ -289,8 +290,9 @@ class Launcher:
         def url() -> str:
             try:
                 info = wait_ready_file(
-                    ready, "the stub LLM", STUB_START_S, lambda: child.popen.poll() is None
-                )
+                    ready, "the stub LLM", STUB_START_S, lambda: child.popen.poll() is None,
+                    pid=child.popen.pid,
+                )  # fmt: skip
                 address = str(info["url"])
             except (NotReady, KeyError) as exc:
                 raise LaunchFailed(f"{exc} (log: {child.log_path})") from exc
@@ -642,11 +644,18 @@ class LocalLlm:
             overrides = local_llm_config_overrides(llm.base_url)
 
     Entering starts `python -m crossllm.services.local_llm` and waits (bounded) for its /health;
-    leaving stops it with the stop ladder. A child that exits early fails with its log's tail."""
+    leaving stops it with the stop ladder. A child that exits early fails with its log's tail.
 
-    def __init__(self, log_dir: Path, startup_timeout_s: float = 180.0) -> None:
+    `n_parallel` is the server's slot count (LOCAL_LLM_N_PARALLEL; one slot per robot it serves, so
+    a boundary's N calls are batched together instead of queueing); a LOCAL_LLM_N_PARALLEL already
+    in the environment wins. Each slot keeps the service's n_ctx (8,192 tokens by default)."""
+
+    def __init__(
+        self, log_dir: Path, startup_timeout_s: float = 180.0, n_parallel: int | None = None
+    ) -> None:
         self.log_path = log_dir / "local-llm.log"
         self.startup_timeout_s = startup_timeout_s
+        self.n_parallel = n_parallel
         self.base_url = ""
         self._proc: subprocess.Popen[bytes] | None = None
 
@@ -659,6 +668,8 @@ class LocalLlm:
             "LOCAL_LLM_PORT": str(port),
             "PYTHONUNBUFFERED": "1",
         }
+        if self.n_parallel is not None:
+            env.setdefault("LOCAL_LLM_N_PARALLEL", str(self.n_parallel))
         with self.log_path.open("wb") as log:
             self._proc = spawn(service_command("local-llm"), env, log)
         address = f"http://127.0.0.1:{port}"

@@ -16,9 +16,11 @@ are in `crossllm.services.local_model`.
 
 Such a tiny model writes poor policies; this path proves the real plumbing (HTTP, JSON schema
 response format, prefix caching, parser and sanitizer on a real model's output), not the paper's
-results. Measured on 2 cores, one thread: prompts are read at ~55-75 tokens/s and replies written
-at ~10-25 tokens/s, so a refinement call (3,400-3,900 prompt tokens for three robots) takes ~70 s
-alone and the N calls of a boundary queue behind one another.
+results. Measured on 2 cores, one thread: prompts are read at ~55-110 tokens/s and replies written
+at ~10-25 tokens/s. `crossllm run --llm local` gives the server one slot per robot
+(`n_parallel`), so the N calls of a boundary are decoded as one batch instead of queueing, and
+writes the history as a table (`llm.prompt_history = "table"`), so a K = 30 prompt fits a slot's
+8,192 tokens and the prefix cache serves everything up to the newest history row.
 """
 
 from __future__ import annotations
@@ -78,12 +80,16 @@ class LocalLlmSettings(BaseSettings):
     cores busy with other work generation collapsed to ~3 tokens/s; on quiet cores two threads
     were ~1.8x faster than one (prompt 101 vs 54 tokens/s)."""
     n_ctx: int = Field(default=8192, ge=512)
-    """Context window per slot, in tokens (SmolLM2 was trained with 8192). Prompts measured with
-    SmolLM2's tokenizer: ~990 at initialisation; refinement ~3,750 for N = 3 with the board
-    (~2,300 for N = 1, ~1,400 in C1) at round 2, growing ~200 per round, so a K = 30 run with
-    three robots outgrows 8192 around round 20 (the call then fails: HTTP 400, previous policy kept)."""
+    """Context window per slot, in tokens (SmolLM2 was trained with 8192; the server gets
+    n_ctx x n_parallel). Prompts measured with SmolLM2's tokenizer (C4, N = 3, stub-written
+    policies): ~990 at initialisation; refinement ~3,900 at round 2, growing ~195 per round with
+    `llm.prompt_history = "full"` (9,440 at round 30: over 8192 from about round 23, the call then
+    fails with HTTP 400 and the previous policy is kept) and ~97 per round with "table" (6,883 at
+    round 30)."""
     n_parallel: int = Field(default=1, ge=1, le=64)
-    """Concurrent request slots (continuous batching). 1 = the N calls of a boundary queue."""
+    """Concurrent request slots (continuous batching); `crossllm run --llm local` sets one per
+    robot. 1 = the N calls of a boundary queue. Each slot's KV cache holds n_ctx tokens (SmolLM2:
+    ~23 KB a token, 189 MB a slot of 8192)."""
     cache_prompt: bool = True
     """Reuse the KV cache of the longest common prompt prefix (the static system prompt)."""
     cache_ram_mib: int = Field(default=512, ge=0)

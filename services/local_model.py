@@ -31,11 +31,17 @@ INTEGER_LIKE_FIELDS: tuple[str, ...] = ("max_turn_deg", "align_threshold_deg", "
 minimum/maximum of an `integer` but not of a `number`, so declaring these as integers in the JSON
 schema keeps a small model inside their ranges (the sanitizer clamps whatever is left)."""
 
+LOCAL_PROMPT_HISTORY = "table"
+"""The `llm.prompt_history` of `crossllm run --llm local`: the full form outgrows the 8,192-token
+slot of SmolLM2 around round 20 of a three-robot run (measured: 9,440 prompt tokens at round 30),
+the table form does not (6,883), and its static-first order lets the prefix cache serve the history."""
+
 # What the endpoint of a local run asks for (SPEC section 2 [decision]: structured output).
 ENDPOINT_TIMEOUT_S = 600.0
-"""Per attempt, and it includes the wait in the server's queue: the N calls of a boundary share one
-slot, and a refinement prompt of ~3,800 tokens (N = 3, round 2; ~200 more per round) takes about
-70 s to read on one thread, so the last of three robots waits several minutes."""
+"""Per attempt, and it includes any wait in the server's queue (a server with fewer slots than
+robots queues the rest; `crossllm run --llm local` gives it one slot per robot, and the slots'
+prompts are then read in turns on the same thread): a refinement prompt of ~4,000 tokens takes
+about 70 s to read on one thread without the prefix cache."""
 ENDPOINT_MAX_RETRIES = 1
 """A retry only helps against a connection error (a server still starting); a timed-out request
 would queue its whole prompt again."""

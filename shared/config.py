@@ -217,6 +217,14 @@ class LlmConfig(_Frozen):
     token_budget: int | None = Field(default=None, ge=0)
     """Per-run budget of prompt + completion tokens over all robots. A boundary's calls are made
     only while the calls before it spent less; after that every robot falls back (SPEC 2)."""
+    prompt_history: Literal["full", "table"] = "full"
+    """How a refinement prompt writes the robot's complete history H_i^k: `full` = one JSON object
+    per round (~195 SmolLM2 tokens a round), `table` = the same values, none rounded, as one
+    columnar table (policies flattened, action and advice names coded; ~97 a round) with the static
+    part of the prompt first and the per-round state last, so a K = 30 prompt of three robots fits
+    an 8,192-token context (6,881 tokens against 9,440) and a server's prefix cache serves all but
+    the newest row. Either form gives the stub the same prompt; `crossllm run --llm local` sets
+    `table`."""
 
 
 class BoardDelivery(_Frozen):

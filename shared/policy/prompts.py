@@ -7,14 +7,23 @@ schema. Refinement: the robot's complete local history H_i^k, its current policy
 The static part (system message) comes first and the per-round state last, so a server's prefix
 cache helps. The state is given twice: as short prose and as a machine-readable JSON block between
 <context> tags that any model (and the deterministic stub) can read.
+
+The history H_i^k takes one of two forms (`llm.prompt_history`). `full` (the default) writes one
+JSON object per round inside a sorted-key context block after the per-round prose. `table` writes
+the same values as a columnar table (`history_table`; `history_entries` reads it back to the very
+same entries) and orders the user message static -> history -> per-round: the robot's identity
+and the run's constants, then the history, whose rows only ever grow at the end, then the current
+policy, best records, board and advice. Consecutive prompts of one robot then share every token up
+to the newest row, which is what a server's prefix cache can reuse.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Literal
 
 from crossllm.shared.policy.schema import (
     ACTIONS,
@@ -29,6 +38,8 @@ from crossllm.shared.robot.board import BestRecord, Board
 from crossllm.shared.robot.ucb import Arm
 
 Message = dict[str, str]
+HistoryForm = Literal["full", "table"]
+HISTORY_FORMS: tuple[HistoryForm, ...] = ("full", "table")
 
 MODE_INSTRUCTIONS: Mapping[Arm | None, str] = {
     Arm.KEEP_CURRENT: "KEEP_CURRENT: retain the current policy; change nothing unless a field is invalid.",
@@ -165,6 +176,106 @@ def _context_block(context: Mapping[str, Any]) -> str:
     return "<context>\n" + json.dumps(context, sort_keys=True, separators=(",", ":")) + "\n</context>"
 
 
+def _ordered_context_block(context: Mapping[str, Any]) -> str:
+    """The context block with its top-level keys in the given order (static first) and every nested
+    object's keys sorted, as in `_context_block`."""
+    items = (
+        json.dumps(key) + ":" + json.dumps(value, sort_keys=True, separators=(",", ":"))
+        for key, value in context.items()
+    )
+    return "<context>\n{" + ",".join(items) + "}\n</context>"
+
+
+# ---- the history H_i^k as a table ------------------------------------------------------------
+HISTORY_COLUMNS: tuple[str, ...] = (
+    "round", "success", "finish_tick", "final_distance", "episode_reward", "source", "arm", "credit",
+)  # fmt: skip
+"""The leading columns of the table, in this order (the agent writes exactly these and `policy`);
+any other key of an entry follows them, sorted, and the policy's fields come last as `policy.*`."""
+POLICY_PREFIX = "policy."
+HISTORY_CODES: Mapping[str, str] = {
+    "F": "FORWARD",
+    "FS": "FORWARD_SMALL",
+    "T": "TURN_ONLY",
+    "TF": "TURN_AND_FORWARD",
+    "TFS": "TURN_AND_FORWARD_SMALL",
+    "KC": "KEEP_CURRENT",
+    "ABS": "ADOPT_BEST_SHARED",
+    "SM": "SMALL_MUTATION",
+    "EN": "EXPLORE_NEW",
+    "HWB": "HYBRID_WITH_BEST",
+}
+"""Short codes of the action and advice names (each 5-13 SmolLM2 tokens spelled out). No code is
+itself an action, advice, or policy-source name, so decoding is exact."""
+_ENCODE = {name: code for code, name in HISTORY_CODES.items()}
+_CODED_COLUMNS = frozenset({"arm", *(POLICY_PREFIX + name for name in REGION_FIELDS)})
+
+
+def _table_columns(history: Sequence[Mapping[str, Any]]) -> list[str]:
+    keys = {key for entry in history for key in entry if key != "policy"}
+    lead = [name for name in HISTORY_COLUMNS if name in keys]
+    extra = sorted(keys - set(lead))
+    policy_keys = {
+        key for entry in history if isinstance(entry.get("policy"), Mapping) for key in entry["policy"]
+    }
+    fields = [name for name in POLICY_FIELDS if name in policy_keys]
+    fields += sorted(policy_keys - set(fields))
+    return lead + extra + [POLICY_PREFIX + name for name in fields]
+
+
+def history_table(history: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """H_i^k as {"codes", "columns", "rows"}: one row per round, oldest first, every value of every
+    entry kept as it is stored (floats exactly as JSON writes them, nothing rounded); the policy is
+    flattened into `policy.<field>` columns and action and advice names are written as their
+    HISTORY_CODES. A missing key (or policy) reads as null, as the agent never omits one."""
+    columns = _table_columns(history)
+    rows = []
+    for entry in history:
+        policy = entry.get("policy")
+        row = []
+        for column in columns:
+            if column.startswith(POLICY_PREFIX):
+                value = policy.get(column[len(POLICY_PREFIX) :]) if isinstance(policy, Mapping) else None
+            else:
+                value = entry.get(column)
+            if column in _CODED_COLUMNS and isinstance(value, str):
+                value = _ENCODE.get(value, value)
+            row.append(value)
+        rows.append(row)
+    return {"codes": dict(HISTORY_CODES), "columns": columns, "rows": rows}
+
+
+def history_entries(table: Any) -> list[dict[str, Any]]:
+    """The entries of a `history_table` again (its exact inverse on the agent's entries); a row whose
+    policy cells are all null gets `policy: None`. Read defensively: a malformed table gives [] and a
+    malformed row is skipped, so the deterministic stub can read whatever a prompt carries."""
+    if not isinstance(table, Mapping):
+        return []
+    columns, rows, codes = table.get("columns"), table.get("rows"), table.get("codes")
+    if not isinstance(columns, list) or not all(isinstance(c, str) for c in columns):
+        return []
+    if not isinstance(rows, list):
+        return []
+    decode = dict(codes) if isinstance(codes, Mapping) else dict(HISTORY_CODES)
+    entries = []
+    for row in rows:
+        if not isinstance(row, list) or len(row) != len(columns):
+            continue
+        entry: dict[str, Any] = {}
+        policy: dict[str, Any] = {}
+        for column, value in zip(columns, row, strict=True):
+            if column in _CODED_COLUMNS and isinstance(value, str):
+                value = decode.get(value, value)
+            if column.startswith(POLICY_PREFIX):
+                policy[column[len(POLICY_PREFIX) :]] = value
+            else:
+                entry[column] = value
+        if policy:
+            entry["policy"] = policy if any(v is not None for v in policy.values()) else None
+        entries.append(entry)
+    return entries
+
+
 def init_messages(
     *,
     robot_id: str,
@@ -234,9 +345,22 @@ def refine_messages(
     board: Board | None,
     mode: Arm | None,
     platform: Mapping[str, Any] | None = None,
+    history_form: HistoryForm = "full",
 ) -> list[Message]:
-    """theta^{k+1} = S[F_M(H^k, theta^k, B^k, z^{k+1})]: one robot's refinement prompt."""
+    """theta^{k+1} = S[F_M(H^k, theta^k, B^k, z^{k+1})]: one robot's refinement prompt.
+
+    `history_form` (`llm.prompt_history`): `full` writes each round of H^k as an object in a
+    sorted-key context block after the prose; `table` writes H^k as `history_table` and puts the
+    static part first and the per-round state last (module docstring)."""
+    if history_form not in HISTORY_FORMS:
+        raise ValueError(f"history_form must be one of {list(HISTORY_FORMS)}, got {history_form!r}")
     last = history[-1] if history else None
+    if history_form == "table":
+        return _refine_table_messages(
+            robot_id=robot_id, model=model, policy_round=policy_round, rounds_total=rounds_total,
+            goal=goal, world=world, max_ticks=max_ticks, start=start, current_policy=current_policy,
+            history=history, best_own=best_own, board=board, mode=mode, platform=platform,
+        )  # fmt: skip
     context = {
         "stage": "refine",
         "robot_id": robot_id,
@@ -257,6 +381,19 @@ def refine_messages(
         **({"platform": dict(platform)} if platform is not None else {}),
     }
     parts = [f"You are robot {robot_id}. Write the policy for round {policy_round} of {rounds_total}."]
+    parts += _round_lines(last, best_own, board, mode)
+    user = "\n".join(parts) + "\n" + _context_block(context)
+    return [
+        {"role": "system", "content": system_prompt(goal, world, max_ticks, platform)},
+        {"role": "user", "content": user},
+    ]
+
+
+def _round_lines(
+    last: Mapping[str, Any] | None, best_own: BestRecord | None, board: Board | None, mode: Arm | None
+) -> list[str]:
+    """The per-round prose: the last outcome, the best so far, the board and the advice."""
+    parts = []
     if last is not None:
         result = f"reached the goal at tick {last['finish_tick']}" if last["success"] else "timed out"
         parts.append(f"Last round ({last['round']}) you {result}.")
@@ -269,7 +406,61 @@ def refine_messages(
                 f"Best shared policy: {board.best_shared.robot_id}, tick {board.best_shared.finish_tick}."
             )
     parts.append(f"Refinement advice: {MODE_INSTRUCTIONS[mode]}")
-    user = "\n".join(parts) + "\n" + _context_block(context)
+    return parts
+
+
+TABLE_PREAMBLE = (
+    'Your complete history so far is the table "history" in the context block below: one row '
+    'per completed round, oldest first; "columns" names each cell, policy.* is the policy that '
+    'ran in that round, arm the advice that produced it, and "codes" expands the short action '
+    "and advice names."
+)
+
+
+def _refine_table_messages(
+    *,
+    robot_id: str,
+    model: str,
+    policy_round: int,
+    rounds_total: int,
+    goal: tuple[int, int],
+    world: Mapping[str, Any],
+    max_ticks: int,
+    start: Mapping[str, float],
+    current_policy: Mapping[str, Any],
+    history: Sequence[Mapping[str, Any]],
+    best_own: BestRecord | None,
+    board: Board | None,
+    mode: Arm | None,
+    platform: Mapping[str, Any] | None,
+) -> list[Message]:
+    """The `table` form: static -> history -> per-round, in the prose and in the context block."""
+    context = {  # the same keys as the full form's; this order is the prompt's
+        "stage": "refine",
+        "robot_id": robot_id,
+        "model": model,
+        "rounds_total": rounds_total,
+        "goal": list(goal),
+        "start": dict(start),
+        "world": dict(world),
+        "ranges": {k: list(v) for k, v in effective_ranges(platform).items()},
+        "actions": [a.value for a in ACTIONS],
+        **({"platform": dict(platform)} if platform is not None else {}),
+        "history": history_table(history),
+        "policy_round": policy_round,
+        "mode": mode.value if mode else None,
+        "current_policy": dict(current_policy),
+        "best_own": _best_dict(best_own),
+        "best_shared": _best_dict(board.best_shared) if board else None,
+        "board": board.as_dict()["entries"] if board else None,
+    }
+    last = history[-1] if history else None
+    head = f"You are robot {robot_id}. {TABLE_PREAMBLE}"
+    tail = [
+        f"Write the policy for round {policy_round} of {rounds_total}.",
+        *_round_lines(last, best_own, board, mode),
+    ]
+    user = head + "\n" + _ordered_context_block(context) + "\n" + "\n".join(tail)
     return [
         {"role": "system", "content": system_prompt(goal, world, max_ticks, platform)},
         {"role": "user", "content": user},
@@ -285,3 +476,35 @@ def _best_dict(best: BestRecord | None) -> dict[str, Any] | None:
         "finish_tick": best.finish_tick,
         "policy": dict(best.policy),
     }
+
+
+_TABLE_USER = re.compile(
+    r"\AYou are robot (?P<robot>[^\n]*?)\. " + re.escape(TABLE_PREAMBLE)
+    + r"\n<context>\n(?P<block>[^\n]*)\n</context>\n(?P<tail>.*)\Z",
+    re.DOTALL,
+)  # fmt: skip
+
+
+def as_full_form(messages: Sequence[Mapping[str, str]]) -> list[dict[str, str]]:
+    """A `table`-form refinement prompt rewritten, byte for byte, as the `full` form of the same
+    prompt (any other prompt is returned as it is): the table read back with `history_entries`,
+    the context block sorted, the per-round prose first. The deterministic stub seeds itself from
+    this, so both forms of a prompt give the same reply."""
+    out = [dict(m) for m in messages]
+    for i in range(len(out) - 1, -1, -1):
+        if out[i].get("role") != "user":
+            continue
+        match = _TABLE_USER.match(str(out[i].get("content") or ""))
+        if match is None:
+            return out
+        try:
+            context = json.loads(match["block"])
+        except ValueError:
+            return out
+        if not isinstance(context, dict) or not isinstance(context.get("history"), Mapping):
+            return out
+        context["history"] = history_entries(context["history"])
+        full = f"You are robot {match['robot']}. {match['tail']}\n{_context_block(context)}"
+        out[i] = {**out[i], "content": full}
+        return out
+    return out

@@ -157,6 +157,7 @@ class RobotAgent:
             best_own=self.best,
             board=board if self.cfg.board else None,
             mode=self.next_arm,
+            history_form=self.cfg.llm.prompt_history,
         )
         mode = self.next_arm.value if self.next_arm else None
         return LlmRequest(self.robot_id, self.slot.model, policy_round, "refine", mode, tuple(messages))

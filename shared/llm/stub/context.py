@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from crossllm.shared.policy.prompts import history_entries
 from crossllm.shared.policy.schema import (
     ACTIONS,
     NUMERIC_FIELDS,
@@ -137,6 +138,10 @@ def _actions(raw: Any) -> tuple[Action, ...]:
 
 
 def _history(raw: Any) -> tuple[PastRound, ...]:
+    """H_i^k in either form of `llm.prompt_history`: a list of entries (`full`) or the columnar
+    table of `history_table` (`table`), which reads back to the same entries."""
+    if isinstance(raw, Mapping):
+        raw = history_entries(raw)
     if not isinstance(raw, Sequence) or isinstance(raw, str):
         return ()
     rounds = []

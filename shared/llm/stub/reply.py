@@ -4,7 +4,9 @@ Same (seed, model, messages, faults) => the same reply text, byte for byte, in a
 generators come from blake2b over a canonical JSON of the inputs, never from Python's hash().
 [decision] The policy and its text use one stream derived from (seed, model, messages) only, and the
 fault draw a second stream that also covers `faults`, so switching faults on changes how a reply
-is broken, never which policy the model meant to write.
+is broken, never which policy the model meant to write. A `table`-form refinement prompt is
+first rewritten as the `full` form of the same prompt (`as_full_form`), so the form of the history
+(`llm.prompt_history`) never changes a reply.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from crossllm.shared.llm.stub.render import (
 )
 from crossllm.shared.llm.stub.text import safe, text_fields
 from crossllm.shared.llm.stub.writer import write_policy
+from crossllm.shared.policy.prompts import as_full_form
 from crossllm.shared.policy.schema import Action
 
 
@@ -53,7 +56,7 @@ def stub_reply(
 ) -> str:
     """The reply text `model` would give to `messages` (an init or refine prompt with a context
     block), optionally broken by one seeded fault."""
-    canonical = _canonical(messages)
+    canonical = _canonical(as_full_form(messages))  # both history forms: one reply
     raw = find_context(canonical)
     if raw is not None and raw.get("stage") == "tick":
         return tick_reply(int(seed), model, canonical, raw)

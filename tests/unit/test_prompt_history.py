@@ -1,0 +1,212 @@
+"""`llm.prompt_history`: the robot's history H_i^k as one object a round (`full`) or as a columnar
+table (`table`), which reads back to the same entries, orders the prompt static -> history ->
+per-round, and gives the deterministic stub the very same prompt, hence the same policies.
+Expected values are written out by hand."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from crossllm.services.llm_writers import roster_writer
+from crossllm.services.run_dir import write_run
+from crossllm.shared.config import ConfigError, resolve_config
+from crossllm.shared.experiment import run_experiment
+from crossllm.shared.llm.stub import read_context, stub_reply
+from crossllm.shared.policy.prompts import as_full_form, history_entries, history_table, refine_messages
+from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
+from crossllm.shared.robot.ucb import Arm
+
+P1 = {"step_size": 2.5, "near_step_size": 0.4, "max_turn_deg": 30.0, "align_threshold_deg": 12.5,
+      "near_distance": 4.0, "far_misaligned": "TURN_AND_FORWARD", "far_aligned": "FORWARD",
+      "near_misaligned": "TURN_AND_FORWARD_SMALL", "near_aligned": "FORWARD_SMALL"}  # fmt: skip
+P2 = {**P1, "step_size": 2.75, "near_misaligned": "TURN_ONLY"}
+# Two rounds as RobotAgent.end_round writes them (its key order).
+HISTORY = [
+    {"round": 1, "policy": P1, "source": "llm", "arm": None, "success": True, "finish_tick": 68,
+     "credit": None, "episode_reward": -0.1050000000000002, "final_distance": 0.5021300203618541},
+    {"round": 2, "policy": P2, "source": "fallback_previous", "arm": "SMALL_MUTATION", "success": False,
+     "finish_tick": 1000, "credit": 0.0, "episode_reward": -12.5, "final_distance": 31.25},
+]  # fmt: skip
+CODES = {"F": "FORWARD", "FS": "FORWARD_SMALL", "T": "TURN_ONLY", "TF": "TURN_AND_FORWARD",
+         "TFS": "TURN_AND_FORWARD_SMALL", "KC": "KEEP_CURRENT", "ABS": "ADOPT_BEST_SHARED",
+         "SM": "SMALL_MUTATION", "EN": "EXPLORE_NEW", "HWB": "HYBRID_WITH_BEST"}  # fmt: skip
+TABLE = {
+    "codes": CODES,
+    "columns": ["round", "success", "finish_tick", "final_distance", "episode_reward", "source", "arm",
+                "credit", "policy.step_size", "policy.near_step_size", "policy.max_turn_deg",
+                "policy.align_threshold_deg", "policy.near_distance", "policy.far_misaligned",
+                "policy.far_aligned", "policy.near_misaligned", "policy.near_aligned"],
+    "rows": [
+        [1, True, 68, 0.5021300203618541, -0.1050000000000002, "llm", None, None,
+         2.5, 0.4, 30.0, 12.5, 4.0, "TF", "F", "TFS", "FS"],
+        [2, False, 1000, 31.25, -12.5, "fallback_previous", "SM", 0.0,
+         2.75, 0.4, 30.0, 12.5, 4.0, "TF", "F", "T", "FS"],
+    ],
+}  # fmt: skip
+WORLD = {"min": -50, "max": 50, "topology": "box"}
+START = {"x": 49.0, "y": 40.0, "heading": 225.0, "distance": 58.0}
+PREAMBLE = (
+    'You are robot r1. Your complete history so far is the table "history" in the context block below:'
+    ' one row per completed round, oldest first; "columns" names each cell, policy.* is the policy that'
+    ' ran in that round, arm the advice that produced it, and "codes" expands the short action and'
+    " advice names.\n<context>\n"
+)
+
+
+def test_a_two_round_history_as_a_table() -> None:
+    assert history_table(HISTORY) == TABLE
+    text = json.dumps(history_table(HISTORY)["rows"][0], separators=(",", ":"))
+    assert text == (
+        '[1,true,68,0.5021300203618541,-0.1050000000000002,"llm",null,null,2.5,0.4,30.0,12.5,4.0,'
+        '"TF","F","TFS","FS"]'
+    )  # every float as stored: nothing rounded
+
+
+def test_the_table_reads_back_to_the_same_entries() -> None:
+    assert history_entries(TABLE) == HISTORY
+    assert history_table([]) == {"codes": CODES, "columns": [], "rows": []}
+    assert history_entries(history_table([])) == []
+
+
+def test_the_column_order_does_not_depend_on_the_key_order_of_an_entry() -> None:
+    shuffled = [dict(sorted(entry.items())) for entry in HISTORY]
+    assert history_table(shuffled) == TABLE
+
+
+def test_an_extra_key_follows_the_known_columns_and_a_missing_one_reads_as_null() -> None:
+    table = history_table([{"round": 1, "zeta": 7, "alpha": "a"}, {"round": 2, "policy": {"step_size": 1.0}}])
+    assert table["columns"] == ["round", "alpha", "zeta", "policy.step_size"]
+    assert table["rows"] == [[1, "a", 7, None], [2, None, None, 1.0]]
+    assert history_entries(table) == [
+        {"round": 1, "alpha": "a", "zeta": 7, "policy": None},
+        {"round": 2, "alpha": None, "zeta": None, "policy": {"step_size": 1.0}},
+    ]
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [None, [], "rows", {"columns": "round", "rows": [[1]]}, {"columns": [1], "rows": [[1]]},
+     {"columns": ["round"], "rows": "x"}],
+)  # fmt: skip
+def test_a_malformed_table_reads_as_no_history(bad: Any) -> None:
+    assert history_entries(bad) == []
+
+
+def test_a_malformed_row_is_skipped() -> None:
+    table = {"columns": ["round", "success"], "rows": [[1, True], [2], "x", [3, False, 9], [4, False]]}
+    assert history_entries(table) == [{"round": 1, "success": True}, {"round": 4, "success": False}]
+
+
+def _summary(rid: str) -> RoundSummary:
+    return RoundSummary(
+        robot_id=rid, model="m", round=2, success=True, finish_tick=40, final_x=10.0, final_y=-5.0,
+        final_heading=90.0, final_distance=0.5, policy=P2, policy_source="llm", mission="go",
+        rationale="r", expected_dqn_improvement="e", cross_llm_summary="s", current_arm="SMALL_MUTATION",
+        next_arm="KEEP_CURRENT", ucb_credit=0.5, episode_reward=1.0, epsilon=0.9,
+        action_counts={"FORWARD": 40}, mean_loss=0.1, best=BestRecord(rid, 2, 40, P2),
+    )  # fmt: skip
+
+
+BOARD = Board(2, (_summary("r1"), _summary("r2")), BestRecord("r2", 2, 40, P2))
+PLATFORM = {"max_step": 1.0, "max_turn_deg": 30.0, "step_noise": 0.0, "turn_noise_deg": 5.0}
+
+
+def _refine(form: str, board: Board | None = BOARD, platform: dict[str, Any] | None = None) -> list[Any]:
+    return refine_messages(
+        robot_id="r1", model="Phi-4", policy_round=3, rounds_total=30, goal=(10, -5), world=WORLD,
+        max_ticks=1000, start=START, current_policy=P2, history=HISTORY,
+        best_own=BestRecord("r1", 1, 68, P1), board=board, mode=Arm.SMALL_MUTATION, platform=platform,
+        history_form=form,  # type: ignore[arg-type]
+    )  # fmt: skip
+
+
+def test_the_table_prompt_puts_the_static_part_first_and_the_round_last() -> None:
+    system, user = (m["content"] for m in _refine("table"))
+    assert system == _refine("full")[0]["content"]  # the system message is the same in both forms
+    assert user.startswith(PREAMBLE)
+    block = user[len(PREAMBLE) :].split("\n</context>\n", 1)[0]
+    keys = list(json.loads(block, object_pairs_hook=lambda pairs: [k for k, _ in pairs]))
+    assert keys == ["stage", "robot_id", "model", "rounds_total", "goal", "start", "world", "ranges",
+                    "actions", "history", "policy_round", "mode", "current_policy", "best_own",
+                    "best_shared", "board"]  # fmt: skip
+    assert block.startswith(
+        '{"stage":"refine","robot_id":"r1","model":"Phi-4","rounds_total":30,"goal":[10,-5],'
+    )
+    assert json.loads(block)["history"] == TABLE
+    tail = user.split("\n</context>\n", 1)[1]
+    assert tail.startswith(
+        "Write the policy for round 3 of 30.\nLast round (2) you timed out.\n"
+        "Your best so far: tick 68 in round 1.\nShared board after round 2:\n- r1 (m): reached the goal"
+    )
+    assert tail.endswith(
+        "Refinement advice: SMALL_MUTATION: apply a small numerical mutation to the current policy."
+    )
+
+
+def test_the_full_prompt_keeps_its_layout() -> None:
+    user = _refine("full")[1]["content"]
+    assert user.startswith(
+        "You are robot r1. Write the policy for round 3 of 30.\nLast round (2) you timed out.\n"
+    )
+    block = json.loads(user.split("<context>\n", 1)[1].split("\n</context>", 1)[0])
+    assert block["history"] == HISTORY and list(block) == sorted(block)
+
+
+def test_the_platform_is_static_and_comes_before_the_history() -> None:
+    user = _refine("table", platform=PLATFORM)[1]["content"]
+    block = user[len(PREAMBLE) :].split("\n</context>\n", 1)[0]
+    keys = list(json.loads(block, object_pairs_hook=lambda pairs: [k for k, _ in pairs]))
+    assert keys[keys.index("actions") + 1 : keys.index("history") + 1] == ["platform", "history"]
+
+
+@pytest.mark.parametrize(("board", "platform"), [(BOARD, None), (None, None), (BOARD, PLATFORM)])
+def test_a_table_prompt_rewritten_as_the_full_form_is_the_full_prompt(
+    board: Board | None, platform: dict[str, Any] | None
+) -> None:
+    assert as_full_form(_refine("table", board, platform)) == _refine("full", board, platform)
+    assert as_full_form(_refine("full", board, platform)) == _refine("full", board, platform)
+
+
+def test_the_stub_reads_both_forms_alike_and_replies_the_same() -> None:
+    full, table = _refine("full"), _refine("table")
+    ctx = read_context(table)
+    assert ctx == read_context(full)
+    assert [(r.round, r.success, r.finish_tick) for r in ctx.history] == [(1, True, 68), (2, False, 1000)]
+    assert ctx.history[1].policy is not None and ctx.history[1].policy.step_size == 2.75
+    assert ctx.history[1].policy.near_misaligned.value == "TURN_ONLY"
+    assert stub_reply(7, "Phi-4", table) == stub_reply(7, "Phi-4", full)
+
+
+def test_an_unknown_form_is_refused() -> None:
+    with pytest.raises(ValueError, match="history_form"):
+        _refine("rows")
+
+
+def test_the_config_key_defaults_to_full_and_is_validated() -> None:
+    assert resolve_config("C4").llm.prompt_history == "full"
+    assert resolve_config("C4", overrides=[("llm.prompt_history", "table")]).llm.prompt_history == "table"
+    with pytest.raises(ConfigError, match=r"llm\.prompt_history"):
+        resolve_config("C4", overrides=[("llm.prompt_history", "rows")])
+
+
+def _records(tmp_path: Path, preset: str, form: str) -> bytes:
+    cfg = resolve_config(
+        preset, overrides=[("rounds", 4), ("max_ticks", 150), ("seed", 3), ("llm.prompt_history", form)]
+    )
+    target = tmp_path / f"{preset}-{form}"
+    write_run(target, run_experiment(cfg, roster_writer(cfg), "history-form"))
+    return (target / "records.csv").read_bytes()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ["C4", "C1", "C4-hetero"])
+def test_the_same_stub_run_with_either_history_form_writes_the_same_records(
+    tmp_path: Path, preset: str
+) -> None:
+    full = _records(tmp_path, preset, "full")
+    assert full.count(b"\n") == 1 + 4 * 3  # a header and K x N rows
+    assert _records(tmp_path, preset, "table") == full
