@@ -491,17 +491,50 @@ def completed_summary(run_dir: Path, cfg: ExperimentConfig, run_id: str) -> dict
     return summary
 
 
+ADDED_KEYS_AT_NEUTRAL_DEFAULTS: frozenset[str] = frozenset(
+    {
+        "eval_every",  # issue #11: evaluation rollouts, off by default
+        "eval_episodes",
+        "board_delivery",  # issue #11: a perfect board by default
+        "world.obstacles",  # issue #11: an open world by default
+        "roster[].platform",  # issue #11: the paper's platform by default
+        "learner_backend",  # issue #12: the numpy learner, the only one before
+        "llm.prompt_history",  # issue #12: the full history, the only form before
+    }
+)
+"""Configuration keys added since the first campaigns whose default does exactly what a version
+without them did. A config.json that lacks one of these (and no other) is the same configuration."""
+
+
+def _missing_paths(stored: Any, current: Any, path: str = "") -> set[str]:
+    """Key paths of `current` absent from `stored` ("world.obstacles", "roster[].platform")."""
+    if isinstance(current, dict) and isinstance(stored, dict):
+        out: set[str] = set()
+        for key, value in current.items():
+            sub = f"{path}.{key}" if path else key
+            out |= {sub} if key not in stored else _missing_paths(stored[key], value, sub)
+        return out
+    if isinstance(current, list) and isinstance(stored, list):
+        return set().union(
+            *(_missing_paths(a, b, f"{path}[]") for a, b in zip(stored, current, strict=False))
+        )
+    return set()
+
+
 def _same_but_older(stored: dict[str, Any], cfg: ExperimentConfig, run_id: str) -> bool:
-    """Whether `stored` is `cfg` as an older version wrote it: without the keys added since, each of
-    which defaults to what that version did (issue #11's factors are off by default, say). Read
-    through the configuration model, the missing keys take those defaults; a key it no longer knows,
-    or any value that differs, means another configuration."""
+    """Whether `stored` is `cfg` as an older version wrote it: without some of the keys added since
+    whose defaults do what that version did (ADDED_KEYS_AT_NEUTRAL_DEFAULTS). Read through the
+    configuration model, the missing keys take those defaults; any other missing key (its default
+    may not be what that version did, e.g. an HTTP endpoint's newer retry caps), a key it no longer
+    knows, or any value that differs means another configuration."""
     doc = dict(stored)
     if doc.pop("run_id", None) != run_id:
         return False
+    if not _missing_paths(doc, _normalized(resolved_config_dict(cfg))) <= ADDED_KEYS_AT_NEUTRAL_DEFAULTS:
+        return False
     try:
         older = ExperimentConfig.model_validate(doc)
-    except (ValueError, TypeError):  # pydantic's ValidationError is a ValueError
+    except Exception:  # any unreadable stored configuration (an overflow, say): the cell is rerun
         return False
     return bool(
         _normalized(resolved_config_dict(older, run_id)) == _normalized(resolved_config_dict(cfg, run_id))

@@ -351,7 +351,11 @@ def _run_with_local_llm(ctx: click.Context) -> None:
     except (ConfigError, ValueError) as exc:
         _fail(str(exc))
         return
-    slots = max(max(1, sum(slot.llm is None for slot in cfg.robots)) for cfg in configs)
+    wanted = max(max(1, sum(slot.llm is None for slot in cfg.robots)) for cfg in configs)
+    slots = min(wanted, MAX_LOCAL_SLOTS)  # KV cache ~190 MB a slot: past the cap calls queue
+    from_env = os.environ.get("LOCAL_LLM_N_PARALLEL", "")
+    if from_env.isdigit():  # the environment wins (LocalLlm leaves it as it is): say what runs
+        slots = int(from_env)
     try:
         with LocalLlm(out / "logs", n_parallel=slots) as server:
             sets = _local_sets(server.base_url, p["sets"])
@@ -359,6 +363,11 @@ def _run_with_local_llm(ctx: click.Context) -> None:
             ctx.invoke(run, **{**ctx.params, "llm": "config", "sets": tuple(sets)})
     except LaunchFailed as exc:
         _fail(str(exc))
+
+
+MAX_LOCAL_SLOTS = 16
+"""At most this many llama.cpp slots for `--llm local` (each holds an 8,192-token KV cache, ~190 MB
+for SmolLM2); a roster of more robots shares them, its extra calls waiting in the server's queue."""
 
 
 def _local_sets(base_url: str, user_sets: Sequence[str]) -> list[str]:

@@ -502,7 +502,11 @@ def check_profile(directory: Path, run_id: str, robot_ids: Sequence[str]) -> dic
         if people[rid].get("slot") != slot:
             raise SecureError(f"robot {rid} is slot {slot} of the roster but slot {people[rid].get('slot')} "
                               f"in the secure profile {directory}")  # fmt: skip
-    _check_rules(directory, [Identity(n, p["role"], p.get("slot")) for n, p in people.items()], scope)
+    try:
+        people_now = [Identity(n, p["role"], p.get("slot")) for n, p in people.items()]
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise SecureError(f"the secure profile {directory} has a malformed manifest ({exc!r})") from exc
+    _check_rules(directory, people_now, scope)
     return doc
 
 
@@ -529,11 +533,10 @@ def _check_rules(directory: Path, people: Sequence[Identity], run_id: str | None
         return out
 
     lacking = sorted(grants_of(current) - grants_of(stored))
-    what = (
-        f"lack {len(lacking)} grant(s) this version needs, e.g. "
-        + "; ".join(f"{o} {m} {f} {k}" for o, f, m, k in lacking[:3])
-        if lacking
-        else "differ from the ones this version writes"
+    if not lacking:  # written another way, or granting more: nothing this version needs is denied
+        return
+    what = f"lack {len(lacking)} grant(s) this version needs, e.g. " + "; ".join(
+        f"{o} {m} {f} {k}" for o, f, m, k in lacking[:3]
     )
     raise SecureError(
         f"the secure profile {directory} is out of date: its router's access rules ({path}) {what}. "

@@ -83,8 +83,8 @@ class LocalLlmSettings(BaseSettings):
     """Context window per slot, in tokens (SmolLM2 was trained with 8192; the server gets
     n_ctx x n_parallel). Prompts measured with SmolLM2's tokenizer (C4, N = 3, stub-written
     policies): ~990 at initialisation; refinement ~3,900 at round 2, growing ~195 per round with
-    `llm.prompt_history = "full"` (9,440 at round 30: over 8192 from about round 23, the call then
-    fails with HTTP 400 and the previous policy is kept) and ~97 per round with "table" (6,883 at
+    `llm.prompt_history = "full"` (9,440 at round 30: over 8192 from about round 22, the call then
+    fails with HTTP 400 and the previous policy is kept) and ~97 per round with "table" (about 6,880 at
     round 30)."""
     n_parallel: int = Field(default=1, ge=1, le=64)
     """Concurrent request slots (continuous batching); `crossllm run --llm local` sets one per

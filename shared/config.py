@@ -222,9 +222,9 @@ class LlmConfig(_Frozen):
     per round (~195 SmolLM2 tokens a round), `table` = the same values, none rounded, as one
     columnar table (policies flattened, action and advice names coded; ~97 a round) with the static
     part of the prompt first and the per-round state last, so a K = 30 prompt of three robots fits
-    an 8,192-token context (6,881 tokens against 9,440) and a server's prefix cache serves all but
-    the newest row. Either form gives the stub the same prompt; `crossllm run --llm local` sets
-    `table`."""
+    an 8,192-token context (about 6,880 tokens against 9,440) and a server's prefix cache serves all but
+    the newest row. Either form gives the stub the same reply text (its token counts, and the HTTP
+    stub's injected faults, follow the prompt's own text); `crossllm run --llm local` sets `table`."""
 
 
 class BoardDelivery(_Frozen):

@@ -298,6 +298,8 @@ def test_a_cell_written_by_an_older_version_without_the_newer_keys_is_still_done
     assert stored_as(lambda d: d.update(future_key=1)) is None  # a key this version does not know
     assert stored_as(lambda d: d.update(run_id="another")) is None
     assert stored_as(lambda d: d.pop("max_ticks")) is None  # its default (1000) is not this cell's 200
+    assert stored_as(lambda d: d["llm"].pop("tick_call_cap")) is None  # not a key known to be neutral
+    assert stored_as(lambda d: d["world"].update(min=10**400)) is None  # unreadable: rerun, no crash
 
 
 @pytest.mark.slow

@@ -303,6 +303,10 @@ def test_a_profile_whose_rules_predate_the_evaluation_topics_is_refused_with_the
     assert text.endswith(
         "Make it again with `crossllm secure init` (new keys and passwords), then redeploy its Secrets"
     )
+    # every grant present, written in another order: accepted
+    config["access_control"]["rules"] = list(reversed(secure.acl_config(list(old.identities), RUN)["rules"]))
+    config_path.write_text(json.dumps(config))
+    assert secure.check_profile(old.directory, RUN, ["r1", "r2"])["run_id"] == RUN
     config_path.write_text("{not json")
     with pytest.raises(secure.SecureError, match=r"router.json5 is unreadable"):
         secure.check_profile(old.directory, RUN, ["r1", "r2"])
