@@ -21,11 +21,15 @@ def test_a_table_is_decoded_with_the_codes_it_carries_and_unknown_values_stay() 
     table = {
         "codes": {"Q": "FORWARD"},
         "columns": ["arm", "source", "policy.far_aligned"],
-        "rows": [["Q", "F", "Q"], ["ZZ", "T", "F"]],
+        "rows": [["Q", "F", "Q"], ["ZZ", "Q", "F"]],
     }
     assert history_entries(table) == [
-        {"arm": "FORWARD", "source": "F", "policy": {"far_aligned": "FORWARD"}},  # "source" is not coded
-        {"arm": "ZZ", "source": "T", "policy": {"far_aligned": "F"}},  # not in this table's codes: kept
+        {"arm": "FORWARD", "source": "F", "policy": {"far_aligned": "FORWARD"}},
+        {
+            "arm": "ZZ",
+            "source": "Q",
+            "policy": {"far_aligned": "F"},
+        },  # "source" is not coded; ZZ, F: no codes
     ]
 
 
