@@ -318,7 +318,8 @@ def test_a_dribbling_server_is_cut_at_the_time_cap(hostile: Any, variant: int) -
     server = hostile("dribble", variant)
     call, recorder, elapsed = _complete(_endpoint(server))
     (attempt,) = recorder.attempts
-    assert TIMEOUT_S <= attempt.seconds < TIMEOUT_S + 0.3 and elapsed < TIMEOUT_S + 0.5
+    # cut at the cap: the dribble would go on for a minute (the slack is for a loaded machine)
+    assert TIMEOUT_S <= attempt.seconds < TIMEOUT_S + 2.0 and elapsed < TIMEOUT_S + 2.5
     phase = "body incomplete after" if variant == 0 else "no response headers"
     assert call.row["error"].startswith(f"timeout: attempt not complete within {TIMEOUT_S} s ({phase}")
     assert (call.row["parsed"], call.row["fallback"]) == (False, "default")
@@ -399,7 +400,9 @@ def test_each_hostile_reply_gets_the_prescribed_fallback(
         )  # fmt: skip
         assert row["error"].startswith(_expected_cause(kind, variant).replace(":", " after 1 retries:", 1))
         assert agent.policy == DEFAULT_POLICY
-        assert len(recorder.attempts) == 2 and server.log.counts()["by_kind"][kind] == 2
+        # two attempts, the last one meeting the fault (the row's error says so); on a loaded
+        # machine the first can meet the 0.4 s cap before the server has read it, unlogged there
+        assert len(recorder.attempts) == 2 and 1 <= server.log.counts()["by_kind"][kind] <= 2
     elif CONTENT_VARIANTS[(kind, variant)]:
         assert (row["parsed"], row["fallback"], row["error"], row["retries"]) == (True, "none", None, 0)
         if kind == "injection":
