@@ -18,7 +18,7 @@
 #        scale-3+2   `CROSSLLM_ROBOTS=5 ... --profile scale up -d --scale robot=2`       5 x 30 = 150
 #        scale-5     `CROSSLLM_ROBOTS=5 ... --profile scale up -d --scale robot=5 robot` 5 x 30 = 150
 #      copying each run's exports out (the default one to runs/compose/) and comparing records.csv
-#      and ticks.csv byte for byte with an in-process run of the same configuration, seed and run id;
+#      and ticks.csv byte for byte with an in-process run of the same configuration, seed and run id (in a container of the same image);
 #      then a deliberate failure (gave-up: CROSSLLM_ROBOTS=5 with only the 3 pinned robots) that must
 #      be detected as the world's clear failure, with world, board and metrics not restarted; and
 #      the default run with the live view (profile view): healthy, on 127.0.0.1, following it to the end;
@@ -284,6 +284,7 @@ context_digest() {
 build_images() {
     local image zenoh digest stamp=$WORK/image.stamp id before
     image=$(compose config --format json | "$PYTHON" -c 'import json, sys; print(json.load(sys.stdin)["services"]["llm-stub"]["image"])')
+    REFERENCE_IMAGE=$image  # run_stack's in-process reference runs in it
     zenoh=$(compose config --format json | "$PYTHON" -c 'import json, sys; print(json.load(sys.stdin)["services"]["zenoh"]["image"])')
     digest=$(context_digest)
     id=$(podman image inspect --format '{{.Id}}' "$image" 2>/dev/null || true)
@@ -442,16 +443,21 @@ within ${UP_TIMEOUT_S} s (it waits for llm-stub to be healthy; log: $LOGS/$name-
     vols=$(podman volume ls -q --filter "label=com.docker.compose.project=$PROJECT")
     [[ -z $vols ]] || die "[$name] volumes left after \`docker compose down --volumes\`: $vols"
 
-    # the same configuration, seed and run id in one process: the exports must be byte-identical
+    # the same configuration, seed and run id in one process, in a container of the same image: the
+    # exports must be byte-identical. Same image, because byte identity holds on one software stack:
+    # the host's Python build and wheels may round the DQN's float32 arithmetic otherwise.
     rm -rf "$ref"
-    local flags=(--in-process --config C4 --seed 0 --run-id "$run_id" --out "$ref" --quiet --no-report)
+    mkdir -p "$ref"
+    chmod 0777 "$ref"  # the image runs as uid 10001
+    local flags=(--in-process --config C4 --seed 0 --run-id "$run_id" --out /ref --quiet --no-report)
     [[ -z ${CROSSLLM_ROBOTS:-} ]] || flags+=(--robots "$CROSSLLM_ROBOTS")
-    "$CROSSLLM" run "${flags[@]}" >"$LOGS/$name-inproc.log" 2>&1 \
-        || { tail -20 "$LOGS/$name-inproc.log" >&2; die "[$name] the in-process reference run failed"; }
+    timeout "$UP_TIMEOUT_S" podman run --rm --network none -v "$ref:/ref" "$REFERENCE_IMAGE" run "${flags[@]}" \
+        >"$LOGS/$name-inproc.log" 2>&1 \
+        || { tail -20 "$LOGS/$name-inproc.log" >&2; die "[$name] the in-process reference run (in $REFERENCE_IMAGE) failed"; }
     local f
     for f in records.csv ticks.csv; do
         cmp "$out/$f" "$ref/$f" >&2 \
-            || die "[$name] $out/$f differs from the in-process run's $ref/$f (crossllm run ${flags[*]})"
+            || die "[$name] $out/$f differs from the in-process run's $ref/$f (in $REFERENCE_IMAGE: crossllm run ${flags[*]})"
     done
     log "[$name] ok: records.csv and ticks.csv equal the in-process run's byte for byte ($out)"
     TIMINGS+=("$(printf '%-34s %4ss' "run $name (up .. compared)" "$((SECONDS - t0))")")
