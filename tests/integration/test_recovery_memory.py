@@ -49,9 +49,10 @@ def _with_budget(cfg: ExperimentConfig, tokens: int) -> ExperimentConfig:
 
 def _tokens_of_policies_1_and_2(reference: Path) -> int:
     """What the uninterrupted run spends on policies 1 and 2, e.g. (686+240 + 682+193 + 687+211) +
-    (2282+202 + 2182+165 + 2191+182) = 2699 + 7204 = 9903 tokens with numpy 2.4.6. It is read from the
-    reference, not written in: the DQN's float sums follow the BLAS build, so which tick r1 reaches the
-    goal at (and the stub's reply about it, and its length) can move with the numpy wheel."""
+    (2282+202 + 2182+165 + 2191+182) = 2699 + 7204 = 9903 tokens on this machine (9,905 on the one
+    before). It is read from the reference, not written in: the DQN's float arithmetic follows the
+    software stack (numpy, BLAS, Python builds), so a finish tick (and the stub's reply about it, and its
+    length) can move from one stack to another."""
     return sum(c["prompt_tokens"] + c["completion_tokens"] for c in _calls(reference) if c["round"] <= 2)
 
 
