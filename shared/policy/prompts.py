@@ -355,12 +355,6 @@ def refine_messages(
     if history_form not in HISTORY_FORMS:
         raise ValueError(f"history_form must be one of {list(HISTORY_FORMS)}, got {history_form!r}")
     last = history[-1] if history else None
-    if history_form == "table":
-        return _refine_table_messages(
-            robot_id=robot_id, model=model, policy_round=policy_round, rounds_total=rounds_total,
-            goal=goal, world=world, max_ticks=max_ticks, start=start, current_policy=current_policy,
-            history=history, best_own=best_own, board=board, mode=mode, platform=platform,
-        )  # fmt: skip
     context = {
         "stage": "refine",
         "robot_id": robot_id,
@@ -380,13 +374,27 @@ def refine_messages(
         "board": board.as_dict()["entries"] if board else None,
         **({"platform": dict(platform)} if platform is not None else {}),
     }
-    parts = [f"You are robot {robot_id}. Write the policy for round {policy_round} of {rounds_total}."]
-    parts += _round_lines(last, best_own, board, mode)
-    user = "\n".join(parts) + "\n" + _context_block(context)
+    task = f"Write the policy for round {policy_round} of {rounds_total}."
+    prose = [task, *_round_lines(last, best_own, board, mode)]
+    if history_form == "table":  # static -> history -> per-round, in the prose and in the block
+        ordered = {key: context[key] for key in _TABLE_ORDER if key in context}
+        ordered["history"] = history_table(history)
+        block = _ordered_context_block(ordered)
+        user = f"You are robot {robot_id}. {TABLE_PREAMBLE}\n{block}\n" + "\n".join(prose)
+    else:
+        user = f"You are robot {robot_id}. " + "\n".join(prose) + "\n" + _context_block(context)
     return [
         {"role": "system", "content": system_prompt(goal, world, max_ticks, platform)},
         {"role": "user", "content": user},
     ]
+
+
+_TABLE_ORDER = (
+    "stage", "robot_id", "model", "rounds_total", "goal", "start", "world", "ranges", "actions",
+    "platform", "history", "policy_round", "mode", "current_policy", "best_own", "best_shared", "board",
+)  # fmt: skip
+"""The table form's context keys: the run's constants, then the history (rows only grow at its
+end), then the per-round state; the full form's keys, in this order."""
 
 
 def _round_lines(
@@ -415,56 +423,6 @@ TABLE_PREAMBLE = (
     'ran in that round, arm the advice that produced it, and "codes" expands the short action '
     "and advice names."
 )
-
-
-def _refine_table_messages(
-    *,
-    robot_id: str,
-    model: str,
-    policy_round: int,
-    rounds_total: int,
-    goal: tuple[int, int],
-    world: Mapping[str, Any],
-    max_ticks: int,
-    start: Mapping[str, float],
-    current_policy: Mapping[str, Any],
-    history: Sequence[Mapping[str, Any]],
-    best_own: BestRecord | None,
-    board: Board | None,
-    mode: Arm | None,
-    platform: Mapping[str, Any] | None,
-) -> list[Message]:
-    """The `table` form: static -> history -> per-round, in the prose and in the context block."""
-    context = {  # the same keys as the full form's; this order is the prompt's
-        "stage": "refine",
-        "robot_id": robot_id,
-        "model": model,
-        "rounds_total": rounds_total,
-        "goal": list(goal),
-        "start": dict(start),
-        "world": dict(world),
-        "ranges": {k: list(v) for k, v in effective_ranges(platform).items()},
-        "actions": [a.value for a in ACTIONS],
-        **({"platform": dict(platform)} if platform is not None else {}),
-        "history": history_table(history),
-        "policy_round": policy_round,
-        "mode": mode.value if mode else None,
-        "current_policy": dict(current_policy),
-        "best_own": _best_dict(best_own),
-        "best_shared": _best_dict(board.best_shared) if board else None,
-        "board": board.as_dict()["entries"] if board else None,
-    }
-    last = history[-1] if history else None
-    head = f"You are robot {robot_id}. {TABLE_PREAMBLE}"
-    tail = [
-        f"Write the policy for round {policy_round} of {rounds_total}.",
-        *_round_lines(last, best_own, board, mode),
-    ]
-    user = head + "\n" + _ordered_context_block(context) + "\n" + "\n".join(tail)
-    return [
-        {"role": "system", "content": system_prompt(goal, world, max_ticks, platform)},
-        {"role": "user", "content": user},
-    ]
 
 
 def _best_dict(best: BestRecord | None) -> dict[str, Any] | None:
