@@ -17,14 +17,13 @@ import math
 import os
 import platform
 import statistics
-import subprocess
 import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parent.parent
+from crossllm.services.provenance import git_state
 
 
 @dataclass(frozen=True)
@@ -75,27 +74,18 @@ def _mem_gib() -> float:
     return float("nan")
 
 
-def _git(*args: str) -> str:
-    try:
-        out = subprocess.run(["git", "--no-optional-locks", "-C", str(REPO), *args],
-                             capture_output=True, text=True, timeout=30)  # fmt: skip
-    except (OSError, subprocess.TimeoutExpired):
-        return ""
-    return out.stdout.strip() if out.returncode == 0 else ""
-
-
 def host() -> dict[str, Any]:
     import torch  # the learner's version is part of the setting
 
-    dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
+    code = git_state()  # what config.json's provenance records too
     return {
         "cpu": _cpu_model(),
         "cores": os.cpu_count(),
         "mem_gib": round(_mem_gib(), 1),
         "python": platform.python_version(),
         "torch": torch.__version__,
-        "commit": _git("rev-parse", "--short=12", "HEAD") or "unknown",
-        "dirty": dirty,
+        "commit": (code["commit"] or "unknown")[:12],
+        "dirty": bool(code["dirty"]),
     }
 
 
