@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import os
@@ -17,6 +18,7 @@ import orjson
 from crossllm.launcher import (
     LAUNCHER_IDENTITY,
     LocalLlm,
+    LocalLlmRecord,
     ResumeError,
     RunInterrupted,
     RunStopped,
@@ -32,6 +34,7 @@ from crossllm.services.local_model import (
     LOCAL_PROMPT_HISTORY,
     local_llm_available,
     local_llm_config_overrides,
+    moved_local_endpoint,
 )
 from crossllm.services.run_dir import summary_document, write_run
 from crossllm.services.runtime import connect_option, endpoints
@@ -252,9 +255,13 @@ def run(
 def _launch(
     cfg: ExperimentConfig, run_id: str, target: Path, endpoint: str, run_timeout: float | None, resume: bool,
     secure_dir: Path | None = None, display: ProgressDisplay | None = None,
+    local_llm: LocalLlmRecord | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """One distributed run, its outcome turned into the command's exit code when it did not finish:
-    1 failed, 2 nothing to resume, 3 stopped at a commit (resumable), 128 + signal interrupted."""
+    1 failed, 2 nothing to resume, 3 stopped at a commit (resumable), 128 + signal interrupted.
+    `local_llm`: the server of a `--llm local` run (by default the one `--llm local` started)."""
+    if local_llm is None:
+        local_llm = click.get_current_context().meta.get(LOCAL_LLM_META)
 
     def notify(line: str) -> None:
         if display is not None:
@@ -266,6 +273,7 @@ def _launch(
         return launch_distributed(
             cfg, run_id, target, endpoint, run_timeout, notify=notify,
             resume=resume, handle_signals=True, secure_dir=secure_dir, progress=display,
+            local_llm=local_llm,
         )  # fmt: skip
     except RunStopped:
         sys.exit(3)  # the launcher already said how to resume
@@ -290,7 +298,8 @@ def _resume(
     secure_dir: Path | None = None, quiet: bool = False,
 ) -> None:  # fmt: skip
     """`crossllm run --resume RUN_DIR`: the same run id, configuration and directory, services
-    started again; the metrics store and the checkpoints carry the run on from its last commit."""
+    started again; the metrics store and the checkpoints carry the run on from its last commit.
+    A `--llm local` run gets a local LLM server again, with the slots it had, on a new port."""
     flags = {param.name: param.opts[0] for param in ctx.command.params}
     given = [flags[name] for name in _RUN_SHAPING if ctx.get_parameter_source(name) not in _UNSET]
     if given:
@@ -304,17 +313,40 @@ def _resume(
         _fail(str(exc))
     cfg = identity.config
     started = time.perf_counter()
-    display = _display(cfg, quiet)
-    try:
-        summary = _launch(cfg, identity.run_id, run_dir, endpoint, run_timeout, True, secure_dir, display)
-    finally:
-        display.close()
+    with contextlib.ExitStack() as stack:
+        local = None
+        if identity.local_llm is not None:
+            cfg, local = _restart_local_llm(stack, identity.local_llm, cfg, run_dir)
+        display = _display(cfg, quiet)
+        try:
+            summary = _launch(cfg, identity.run_id, run_dir, endpoint, run_timeout, True, secure_dir, display,
+                              local)  # fmt: skip
+        finally:
+            display.close()
     click.echo(
         f"{cfg.config}: {summary['successes']}/{summary['records']} successes, median {summary['median']}, "
         f"{time.perf_counter() - started:.1f} s (resumed) -> {run_dir}",
         err=True,
     )
     _print_results({cfg.config: summary}, cfg, run_dir, report)
+
+
+def _restart_local_llm(
+    stack: contextlib.ExitStack, previous: LocalLlmRecord, cfg: ExperimentConfig, run_dir: Path
+) -> tuple[ExperimentConfig, LocalLlmRecord]:
+    """The resumption of a `--llm local` run: its server again (the run's slot count, its log
+    appended), and the run's endpoint moved to the new server's port."""
+    missing = local_llm_available()
+    if missing:
+        _fail(f"run {run_dir} was run with --llm local; resuming it needs the local LLM: {missing}")
+    try:
+        server = LocalLlm(run_dir / "logs", n_parallel=previous.n_parallel, append_log=True)
+        stack.enter_context(server)
+    except LaunchFailed as exc:
+        _fail(str(exc))
+    click.echo(f"local LLM serving {server.base_url} ({previous.n_parallel} slot(s)), resuming", err=True)
+    moved = moved_local_endpoint(cfg, previous.base_url, server.base_url)
+    return moved, LocalLlmRecord(server.base_url, previous.n_parallel)
 
 
 def _print_results(
@@ -360,10 +392,14 @@ def _run_with_local_llm(ctx: click.Context) -> None:
         with LocalLlm(out / "logs", n_parallel=slots) as server:
             sets = _local_sets(server.base_url, p["sets"])
             click.echo(f"local LLM serving {server.base_url} ({slots} slot(s))", err=True)
+            ctx.meta[LOCAL_LLM_META] = LocalLlmRecord(server.base_url, slots)  # run.json keeps it
             ctx.invoke(run, **{**ctx.params, "llm": "config", "sets": tuple(sets)})
     except LaunchFailed as exc:
         _fail(str(exc))
 
+
+LOCAL_LLM_META = "crossllm.local_llm"
+"""ctx.meta key: the LocalLlmRecord of the server `--llm local` started, for the run's run.json."""
 
 MAX_LOCAL_SLOTS = 16
 """At most this many llama.cpp slots for `--llm local` (each holds an 8,192-token KV cache, ~190 MB

@@ -61,7 +61,7 @@ from crossllm.services.bus.zenoh_bus import (
     router_reachable,
 )
 from crossllm.services.llm_client import MAX_DELAY_S
-from crossllm.services.local_model import LocalLlmUnavailable, wait_healthy
+from crossllm.services.local_model import LocalLlmUnavailable, moved_local_endpoint, wait_healthy
 from crossllm.services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 from crossllm.services.run_dir import (
     BOARD_VIEWS_FILE,
@@ -74,7 +74,9 @@ from crossllm.shared.config import ExperimentConfig, LlmEndpoint, resolve_config
 from crossllm.shared.evaluation import check_eval_config, eval_rounds
 
 RUN_FILE = "run.json"
-"""The run identity file: {"run_id", "config" (resolved), "started", "resumed": [...]}."""
+"""The run identity file: {"run_id", "config" (resolved), "started", "resumed": [...]} and, for a
+run against a local LLM server that `crossllm run --llm local` started, "local_llm": {"base_url",
+"n_parallel"} (a resumption starts such a server again and moves the endpoint to it)."""
 STATUS_FILE = "services.json"
 """In RUN_DIR/logs/: {name: {"pid", "restarts", "exit_codes", "state"}}, for fault injectors."""
 SERVERS = frozenset({"router", "llm-stub"})
@@ -424,6 +426,16 @@ class RunIdentity:
     config: ExperimentConfig
     started: str
     resumed: tuple[str, ...] = ()
+    local_llm: LocalLlmRecord | None = None
+
+
+@dataclass(frozen=True)
+class LocalLlmRecord:
+    """The local LLM server a run talks to (`crossllm run --llm local` starts it; it dies with the
+    command): where it listened and how many slots it had, so a resumption can start its like."""
+
+    base_url: str
+    n_parallel: int
 
 
 def _now() -> str:
@@ -437,6 +449,9 @@ def write_run_identity(out_dir: Path, identity: RunIdentity) -> None:
         "started": identity.started,
         "resumed": list(identity.resumed),
     }
+    if identity.local_llm is not None:
+        local = identity.local_llm
+        doc["local_llm"] = {"base_url": local.base_url, "n_parallel": local.n_parallel}
     out_dir.mkdir(parents=True, exist_ok=True)
     temp = out_dir / f".{RUN_FILE}.tmp"
     temp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
@@ -458,9 +473,11 @@ def read_run_identity(run_dir: Path) -> RunIdentity:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
         cfg = resolve_config(file_values=doc["config"], where=str(path))
+        local = doc.get("local_llm")
         identity = RunIdentity(
             keys.check_chunk(str(doc["run_id"]), "run id"), cfg, str(doc["started"]),
             tuple(doc.get("resumed", ())),
+            None if local is None else LocalLlmRecord(str(local["base_url"]), _slots(local["n_parallel"])),
         )  # fmt: skip
     except (OSError, ValueError, KeyError, TypeError) as exc:  # ConfigError is a ValueError
         raise ResumeError(f"--resume {run_dir}: {path} is not a run identity file: {exc}") from exc
@@ -471,6 +488,12 @@ def read_run_identity(run_dir: Path) -> RunIdentity:
             f"{records} records); nothing to resume (run it afresh with crossllm run --out {run_dir})"
         )
     return identity
+
+
+def _slots(value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"local_llm.n_parallel must be a whole number >= 1, got {value!r}")
+    return value
 
 
 def _finished_records(run_dir: Path, identity: RunIdentity) -> int | None:
@@ -542,7 +565,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                        timeout_s: float | None = None, notify: Callable[[str], None] = lambda _: None,
                        *, resume: bool = False, handle_signals: bool = False,
                        policy: RestartPolicy = ON_FAILURE_5, secure_dir: Path | None = None,
-                       progress: ProgressDisplay | None = None,
+                       progress: ProgressDisplay | None = None, local_llm: LocalLlmRecord | None = None,
                        ) -> dict[str, Any]:  # fmt: skip
     """Run one configuration as supervised processes; returns the summary the metrics service wrote.
 
@@ -557,7 +580,11 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
     endpoint must be tls/, and every service runs as its own identity (SecureProfileError when the
     profile does not fit the run: another run id, a robot without an identity).
 
-    With `progress` the run's Zenoh traffic feeds that display live (a bar, or a line per round)."""
+    With `progress` the run's Zenoh traffic feeds that display live (a bar, or a line per round).
+
+    `local_llm` names the local LLM server that `cfg`'s endpoint points at (run.json keeps it).
+    Resuming such a run needs the server started for the resumption: `cfg` is then the recorded
+    configuration with its endpoint moved from the old server's URL to the new one."""
     check_eval_config(cfg)  # the world would refuse it only once its process is up
     if secure_dir is not None:
         check_secure(secure_dir, cfg, run_id, endpoint)
@@ -565,9 +592,17 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
         previous = read_run_identity(out_dir)
         if previous.run_id != run_id:
             raise ResumeError(f"{out_dir} belongs to run {previous.run_id}, not {run_id}")
-        if resolved_config_dict(previous.config) != resolved_config_dict(cfg):
+        expected = previous.config
+        if previous.local_llm is not None:
+            if local_llm is None:
+                raise ResumeError(
+                    f"run {run_id} talks to a local LLM server that is gone ({previous.local_llm.base_url}, "
+                    f"{out_dir / RUN_FILE}); resume it with crossllm run --resume {out_dir}, which starts one"
+                )
+            expected = moved_local_endpoint(expected, previous.local_llm.base_url, local_llm.base_url)
+        if resolved_config_dict(expected) != resolved_config_dict(cfg):
             raise ResumeError(f"run {run_id} was started with another configuration ({out_dir / RUN_FILE})")
-        identity = RunIdentity(run_id, previous.config, previous.started, (*previous.resumed, _now()))
+        identity = RunIdentity(run_id, cfg, previous.started, (*previous.resumed, _now()), local_llm)
         notify(f"resuming run {run_id} in {out_dir} ({len(identity.resumed)}. resumption)")
     else:
         removed = clear_previous_run(out_dir)
@@ -575,7 +610,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
             finished = "summary.json" in removed
             what = "a finished run" if finished else "an unfinished run"
             notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
-        identity = RunIdentity(run_id, cfg, _now())
+        identity = RunIdentity(run_id, cfg, _now(), local_llm=local_llm)
     write_run_identity(out_dir, identity)
     launcher = Launcher(out_dir, endpoint, notify, policy, run_id=run_id, append_logs=resume,
                         secure_dir=secure_dir)  # fmt: skip
@@ -648,14 +683,17 @@ class LocalLlm:
 
     `n_parallel` is the server's slot count (LOCAL_LLM_N_PARALLEL; one slot per robot it serves, so
     a boundary's N calls are batched together instead of queueing); a LOCAL_LLM_N_PARALLEL already
-    in the environment wins. Each slot keeps the service's n_ctx (8,192 tokens by default)."""
+    in the environment wins. Each slot keeps the service's n_ctx (8,192 tokens by default).
+    `append_log` (a resumption) adds to the log instead of replacing it."""
 
     def __init__(
-        self, log_dir: Path, startup_timeout_s: float = 180.0, n_parallel: int | None = None
-    ) -> None:
+        self, log_dir: Path, startup_timeout_s: float = 180.0, n_parallel: int | None = None,
+        append_log: bool = False,
+    ) -> None:  # fmt: skip
         self.log_path = log_dir / "local-llm.log"
         self.startup_timeout_s = startup_timeout_s
         self.n_parallel = n_parallel
+        self.append_log = append_log
         self.base_url = ""
         self._proc: subprocess.Popen[bytes] | None = None
 
@@ -670,7 +708,7 @@ class LocalLlm:
         }
         if self.n_parallel is not None:
             env.setdefault("LOCAL_LLM_N_PARALLEL", str(self.n_parallel))
-        with self.log_path.open("wb") as log:
+        with self.log_path.open("ab" if self.append_log else "wb") as log:
             self._proc = spawn(service_command("local-llm"), env, log)
         address = f"http://127.0.0.1:{port}"
         proc = self._proc

@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -265,3 +266,59 @@ def test_two_round_run_against_the_real_model(tmp_path: Path) -> None:
     # the quality floor: grammar-constrained json_schema decoding gave 4/4 parsed replies here
     # (2026-12-15); at most one of the four may fall back before this counts as a regression
     assert parsed >= len(calls) - 1, report
+
+
+@needs_local_llm
+@pytest.mark.slow
+def test_a_stopped_local_llm_run_resumes_on_a_new_server(tmp_path: Path) -> None:
+    """`crossllm run --llm local`, stopped by Ctrl-C at a round commit, then `crossllm run --resume`:
+    the resumption starts a server of its own (the run's slot count, on a new port), moves the
+    run's endpoint there and finishes the run, every call answered. Replies are capped at 40
+    tokens to keep the test short: most are cut and fall back, which is not what is tested."""
+    out, run_id, rounds = tmp_path / "run", f"local-resume-{os.getpid()}", 3
+    argv = [sys.executable, "-m", "crossllm", "run", "--llm", "local", "--config", "C3", "--robots", "2",
+            "--rounds", str(rounds), "--max-ticks", "300", "--set", "llm.endpoint.max_tokens=40",
+            "--out", str(out), "--run-id", run_id, "--endpoint", "tcp/127.0.0.1:0", "--no-report",
+            "--quiet"]  # fmt: skip
+    with (tmp_path / "first.err").open("w") as err:
+        proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        world_log = out / "logs" / "world.log"
+        deadline = time.monotonic() + 900
+        while "round 1 starts" not in (world_log.read_text() if world_log.is_file() else ""):
+            assert proc.poll() is None, (tmp_path / "first.err").read_text()
+            assert time.monotonic() < deadline, "round 1 of the local run never started (900 s)"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)  # stop at the next commit: round 1's, or round 2's at the latest
+        assert proc.wait(900) == 3, (tmp_path / "first.err").read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+    first = json.loads((out / "run.json").read_text())
+    assert first["local_llm"]["n_parallel"] == 2
+    old_url = first["local_llm"]["base_url"]
+    assert first["config"]["llm"]["endpoint"]["base_url"] == old_url
+    committed = world_log.read_text().count(" committed")
+    assert 1 <= committed < rounds, f"{committed} rounds committed before the stop"
+
+    resumed = subprocess.run(
+        [sys.executable, "-m", "crossllm", "run", "--resume", str(out), "--endpoint", "tcp/127.0.0.1:0",
+         "--no-report", "--quiet"],
+        cwd=REPO, capture_output=True, text=True, timeout=1200,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "slot(s)), resuming" in resumed.stderr
+    after = json.loads((out / "run.json").read_text())
+    new_url = after["local_llm"]["base_url"]
+    assert new_url != old_url and after["local_llm"]["n_parallel"] == 2
+    assert after["config"]["llm"]["endpoint"]["base_url"] == new_url
+    assert len(after["resumed"]) == 1
+    calls = [json.loads(line) for line in (out / "llm_calls.jsonl").read_text().splitlines()]
+    assert sorted((c["robot_id"], c["round"]) for c in calls) == [
+        (r, k) for r in ("r1", "r2") for k in range(1, rounds + 1)
+    ]
+    assert [c["http_status"] for c in calls] == [200] * len(calls), [c["error"] for c in calls]
+    assert len((out / "records.csv").read_text().splitlines()) == 1 + 2 * rounds
+    log = (out / "logs" / "local-llm.log").read_text(errors="replace")
+    assert log.count(") serving http://127.0.0.1:") == 2, log[-2000:]  # appended, not replaced

@@ -14,6 +14,7 @@ import pytest
 
 from crossllm.launcher import (
     Launcher,
+    LocalLlmRecord,
     ResumeError,
     RunIdentity,
     RunInterrupted,
@@ -24,8 +25,9 @@ from crossllm.launcher import (
     write_run_identity,
 )
 from crossllm.processes import LaunchFailed, RestartPolicy, describe_exit
+from crossllm.services.local_model import moved_local_endpoint
 from crossllm.services.run_dir import resolved_config_dict
-from crossllm.shared.config import LlmEndpoint, resolve_config
+from crossllm.shared.config import ExperimentConfig, LlmEndpoint, resolve_config
 
 FAST = RestartPolicy(max_restarts=3, first_backoff_s=0.05, max_backoff_s=0.1)
 
@@ -307,3 +309,64 @@ def test_resume_refuses_another_configuration(tmp_path: Path) -> None:
     write_run_identity(tmp_path, RunIdentity("t-a", resolve_config("C4"), "now"))
     with pytest.raises(ResumeError, match="was started with another configuration"):
         launch_distributed(resolve_config("C3"), "t-a", tmp_path, "tcp/127.0.0.1:1", resume=True)
+
+
+# ---------------------------------------------------------------- resuming a --llm local run
+
+OLD_URL, NEW_URL = "http://127.0.0.1:47151/v1", "http://127.0.0.1:40002/v1"
+
+
+def local_cfg(url: str, *more: tuple[str, object]) -> ExperimentConfig:
+    endpoint = {"base_url": url, "response_format": "json_schema", "timeout_s": 600.0, "max_tokens": 300}
+    return resolve_config("C4", overrides=[("llm.backend", "http"), ("llm.endpoint", endpoint), *more])
+
+
+def test_run_json_keeps_the_local_llm_server_of_a_run(tmp_path: Path) -> None:
+    cfg = local_cfg(OLD_URL)
+    write_run_identity(tmp_path, RunIdentity("t-l", cfg, "now", local_llm=LocalLlmRecord(OLD_URL, 3)))
+    doc = json.loads((tmp_path / "run.json").read_text())
+    assert doc["local_llm"] == {"base_url": "http://127.0.0.1:47151/v1", "n_parallel": 3}
+    assert read_run_identity(tmp_path).local_llm == LocalLlmRecord("http://127.0.0.1:47151/v1", 3)
+    write_run_identity(tmp_path, RunIdentity("t-l", cfg, "now"))  # any other run: no such key
+    assert "local_llm" not in json.loads((tmp_path / "run.json").read_text())
+    assert read_run_identity(tmp_path).local_llm is None
+
+
+@pytest.mark.parametrize("slots", [0, "3", True, None, 2.0])
+def test_a_run_json_with_a_bad_slot_count_is_refused(tmp_path: Path, slots: object) -> None:
+    write_run_identity(tmp_path, RunIdentity("t-l", local_cfg(OLD_URL), "now"))
+    doc = json.loads((tmp_path / "run.json").read_text())
+    doc["local_llm"] = {"base_url": OLD_URL, "n_parallel": slots}
+    (tmp_path / "run.json").write_text(json.dumps(doc))
+    with pytest.raises(ResumeError, match=r"not a run identity file: local_llm\.n_parallel must be"):
+        read_run_identity(tmp_path)
+
+
+def test_the_endpoint_moves_to_the_new_server_and_nothing_else_changes() -> None:
+    cfg = local_cfg(OLD_URL, ("rounds", 7))
+    moved = moved_local_endpoint(cfg, OLD_URL, NEW_URL)
+    assert moved.llm.endpoint is not None and moved.llm.endpoint.base_url == "http://127.0.0.1:40002/v1"
+    expected = resolved_config_dict(cfg)
+    expected["llm"]["endpoint"]["base_url"] = "http://127.0.0.1:40002/v1"
+    assert resolved_config_dict(moved) == expected
+    assert moved_local_endpoint(cfg, "http://127.0.0.1:1/v1", NEW_URL) is cfg  # not that server's
+    stub = resolve_config("C4")
+    assert moved_local_endpoint(stub, OLD_URL, NEW_URL) is stub  # no endpoint at all
+
+
+def test_resuming_a_local_llm_run_needs_its_new_server_and_the_same_configuration(tmp_path: Path) -> None:
+    write_run_identity(
+        tmp_path, RunIdentity("t-l", local_cfg(OLD_URL), "now", local_llm=LocalLlmRecord(OLD_URL, 3))
+    )
+    with pytest.raises(
+        ResumeError, match=r"talks to a local LLM server that is gone \(http://127\.0\.0\.1:47151/v1"
+    ):
+        launch_distributed(local_cfg(OLD_URL), "t-l", tmp_path, "tcp/127.0.0.1:1", resume=True)
+    new = LocalLlmRecord(NEW_URL, 3)
+    with pytest.raises(ResumeError, match="was started with another configuration"):  # not moved
+        launch_distributed(local_cfg(OLD_URL), "t-l", tmp_path, "tcp/127.0.0.1:1", resume=True, local_llm=new)
+    with pytest.raises(ResumeError, match="was started with another configuration"):  # moved, and more
+        launch_distributed(
+            local_cfg(NEW_URL, ("rounds", 29)), "t-l", tmp_path, "tcp/127.0.0.1:1", resume=True, local_llm=new
+        )
+    assert "local_llm" in json.loads((tmp_path / "run.json").read_text())  # a refusal rewrites nothing
