@@ -84,8 +84,8 @@ class LocalLlmSettings(BaseSettings):
     n_ctx x n_parallel). Prompts measured with SmolLM2's tokenizer (C4, N = 3, stub-written
     policies): ~990 at initialisation; refinement ~3,900 at round 2, growing ~195 per round with
     `llm.prompt_history = "full"` (9,440 at round 30: over 8192 from about round 22, the call then
-    fails with HTTP 400 and the previous policy is kept) and ~97 per round with "table" (about 6,880 at
-    round 30)."""
+    fails with HTTP 400 and the previous policy is kept) and ~97 per round with "table" (about 3,290
+    at round 2 and 6,036 at round 30, the board written once, as a table)."""
     n_parallel: int = Field(default=1, ge=1, le=64)
     """Concurrent request slots (continuous batching); `crossllm run --llm local` sets one per
     robot. 1 = the N calls of a boundary queue. Each slot's KV cache holds n_ctx tokens (SmolLM2:

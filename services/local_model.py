@@ -37,7 +37,8 @@ schema keeps a small model inside their ranges (the sanitizer clamps whatever is
 LOCAL_PROMPT_HISTORY = "table"
 """The `llm.prompt_history` of `crossllm run --llm local`: the full form outgrows the 8,192-token
 slot of SmolLM2 from about round 22 of a three-robot run (measured: 9,440 prompt tokens at round 30),
-the table form does not (about 6,880), and its static-first order lets the prefix cache serve the history."""
+the table form does not (6,036, its board written once as a table), and its static-first order lets
+the prefix cache serve the history."""
 
 # What the endpoint of a local run asks for (SPEC section 2 [decision]: structured output).
 ENDPOINT_TIMEOUT_S = 600.0

@@ -221,10 +221,12 @@ class LlmConfig(_Frozen):
     """How a refinement prompt writes the robot's complete history H_i^k: `full` = one JSON object
     per round (~195 SmolLM2 tokens a round), `table` = the same values, none rounded, as one
     columnar table (policies flattened, action and advice names coded; ~97 a round) with the static
-    part of the prompt first and the per-round state last, so a K = 30 prompt of three robots fits
-    an 8,192-token context (about 6,880 tokens against 9,440) and a server's prefix cache serves all but
-    the newest row. Either form gives the stub the same reply text (its token counts, and the HTTP
-    stub's injected faults, follow the prompt's own text); `crossllm run --llm local` sets `table`."""
+    part of the prompt first and the per-round state last, and the board B^k written once, as a
+    second such table (the full form writes it as prose and as JSON), so a K = 30 prompt of three
+    robots fits an 8,192-token context (6,036 tokens against 9,440), an eight-robot round-10 prompt
+    does too (6,272 against 9,720), and a server's prefix cache serves all but the newest row.
+    Either form gives the stub the same reply text (its token counts, and the HTTP stub's injected
+    faults, follow the prompt's own text); `crossllm run --llm local` sets `table`."""
 
 
 class BoardDelivery(_Frozen):

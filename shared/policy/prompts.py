@@ -14,7 +14,10 @@ the same values as a columnar table (`history_table`; `history_entries` reads it
 same entries) and orders the user message static -> history -> per-round: the robot's identity
 and the run's constants, then the history, whose rows only ever grow at the end, then the current
 policy, best records, board and advice. Consecutive prompts of one robot then share every token up
-to the newest row, which is what a server's prefix cache can reuse.
+to the newest row, which is what a server's prefix cache can reuse. The table form also writes the
+board B^k once, as a second table (`board_table`, read back by `board_entries`), where the full form
+writes it twice, as prose lines and as JSON; `as_full_form` turns a table prompt back into the full
+prompt, byte for byte.
 """
 
 from __future__ import annotations
@@ -276,6 +279,100 @@ def history_entries(table: Any) -> list[dict[str, Any]]:
     return entries
 
 
+# ---- the board B^k as a table (the `table` form) ---------------------------------------------
+BOARD_COLUMNS: tuple[str, ...] = ("robot_id", "model", "success", "finish_tick", "current_arm", "next_arm")
+"""The leading columns of the board table; every other key of a RoundSummary follows, sorted, a
+nested object (policy, action_counts, best, best.policy) flattened to dotted columns."""
+_BOARD_ARMS = frozenset({"current_arm", "next_arm"})
+_LEADS = frozenset((name,) for name in BOARD_COLUMNS)
+
+
+def _flatten(value: Mapping[str, Any], prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
+    out: dict[tuple[str, ...], Any] = {}
+    for key, item in value.items():
+        path = (*prefix, str(key))
+        if isinstance(item, Mapping):
+            out.update(_flatten(item, path))
+        else:
+            out[path] = item
+    return out
+
+
+def _board_coded(path: Sequence[str]) -> bool:
+    """An advice column, or a region field of a policy (the entry's own or its best's)."""
+    return (len(path) == 1 and path[0] in _BOARD_ARMS) or (
+        len(path) > 1 and path[-2] == "policy" and path[-1] in REGION_FIELDS
+    )
+
+
+def board_table(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any] | list[dict[str, Any]]:
+    """B^k's entries as {"columns", "rows"}: one row per robot in roster order, every value kept as
+    stored (nothing rounded); nested objects flattened to dotted columns (`policy.step_size`,
+    `action_counts.FORWARD`, `best.policy.step_size`), a null nested object (a robot with no best
+    yet) written as nulls; action and advice names as their HISTORY_CODES. Entries whose shape a
+    table cannot carry exactly (a key that is an object in one entry and a value in another, a
+    dotted key) are returned as they are, a list, which `board_entries` passes through."""
+    flat = [_flatten(entry) for entry in entries]
+    paths = {path for row in flat for path in row}
+    prefixes = {path[:i] for path in paths for i in range(1, len(path))}
+    if any(any("." in part for part in path) for path in paths) or any(
+        row.get(prefix) is not None for row in flat for prefix in prefixes & paths
+    ):
+        return [dict(entry) for entry in entries]
+    leaves = sorted(paths - prefixes, key=lambda p: (BOARD_COLUMNS.index(p[0]) if p in _LEADS else 99, p))
+    rows = []
+    for row in flat:
+        cells = []
+        for path in leaves:
+            value = row.get(path)
+            if _board_coded(path) and isinstance(value, str):
+                value = _ENCODE.get(value, value)
+            cells.append(value)
+        rows.append(cells)
+    return {"columns": [".".join(path) for path in leaves], "rows": rows}
+
+
+def _prune(value: dict[str, Any]) -> dict[str, Any] | None:
+    """A nested object read back from dotted columns: null cells dropped, nothing left -> null."""
+    kept = {}
+    for key, item in value.items():
+        item = _prune(item) if isinstance(item, dict) else item
+        if item is not None:
+            kept[key] = item
+    return kept or None
+
+
+def board_entries(table: Any) -> Any:
+    """The entries of a `board_table` again (its exact inverse on B^k's entries); a list (or
+    anything that is not a table) is returned as it is. Read defensively, like `history_entries`."""
+    if not isinstance(table, Mapping):
+        return table
+    columns, rows = table.get("columns"), table.get("rows")
+    if (
+        not isinstance(columns, list)
+        or not all(isinstance(c, str) for c in columns)
+        or not isinstance(rows, list)
+    ):
+        return []
+    decode = dict(HISTORY_CODES)
+    entries = []
+    for row in rows:
+        if not isinstance(row, list) or len(row) != len(columns):
+            continue
+        entry: dict[str, Any] = {}
+        for column, value in zip(columns, row, strict=True):
+            path = column.split(".")
+            if _board_coded(path) and isinstance(value, str):
+                value = decode.get(value, value)
+            node: Any = entry
+            for part in path[:-1]:
+                node = node.setdefault(part, {}) if isinstance(node, dict) else None
+            if isinstance(node, dict):  # else a column both a value and an object: not ours, skipped
+                node[path[-1]] = value
+        entries.append({k: _prune(v) if isinstance(v, dict) else v for k, v in entry.items()})
+    return entries
+
+
 def init_messages(
     *,
     robot_id: str,
@@ -318,15 +415,23 @@ def init_messages(
     ]
 
 
-def _board_lines(board: Board) -> str:
+def _board_lines(entries: Sequence[Mapping[str, Any]]) -> str:
+    """The board's entries as prose, one line each (the `full` form's; the `table` form points at
+    its table instead)."""
     lines = []
-    for e in board.entries:
-        outcome = f"reached the goal at tick {e.finish_tick}" if e.success else f"timed out ({e.finish_tick})"
+    for e in entries:
+        tick = e.get("finish_tick")
+        outcome = f"reached the goal at tick {tick}" if e.get("success") else f"timed out ({tick})"
         lines.append(
-            f"- {e.robot_id} ({e.model}): {outcome}; advice {e.current_arm or '-'} -> {e.next_arm or '-'}; "
-            f"mission: {e.mission or '-'}; summary: {e.cross_llm_summary or '-'}"
+            f"- {e.get('robot_id')} ({e.get('model')}): {outcome}; advice {e.get('current_arm') or '-'} -> "
+            f"{e.get('next_arm') or '-'}; mission: {e.get('mission') or '-'}; "
+            f"summary: {e.get('cross_llm_summary') or '-'}"
         )
     return "\n".join(lines)
+
+
+BOARD_POINTER = 'the table "board" at the end of the context block, one row per robot'
+"""What the `table` form writes after "Shared board after round k:" instead of the board's lines."""
 
 
 def refine_messages(
@@ -375,10 +480,13 @@ def refine_messages(
         **({"platform": dict(platform)} if platform is not None else {}),
     }
     task = f"Write the policy for round {policy_round} of {rounds_total}."
-    prose = [task, *_round_lines(last, best_own, board, mode)]
-    if history_form == "table":  # static -> history -> per-round, in the prose and in the block
+    table = history_form == "table"
+    prose = [task, *_round_lines(last, best_own, board, mode, board_lines=not table)]
+    if table:  # static -> history -> per-round, in the prose and in the block; the board once
         ordered = {key: context[key] for key in _TABLE_ORDER if key in context}
         ordered["history"] = history_table(history)
+        if board is not None:
+            ordered["board"] = board_table([e.as_dict() for e in board.entries])
         block = _ordered_context_block(ordered)
         user = f"You are robot {robot_id}. {TABLE_PREAMBLE}\n{block}\n" + "\n".join(prose)
     else:
@@ -398,9 +506,11 @@ end), then the per-round state; the full form's keys, in this order."""
 
 
 def _round_lines(
-    last: Mapping[str, Any] | None, best_own: BestRecord | None, board: Board | None, mode: Arm | None
-) -> list[str]:
-    """The per-round prose: the last outcome, the best so far, the board and the advice."""
+    last: Mapping[str, Any] | None, best_own: BestRecord | None, board: Board | None, mode: Arm | None,
+    *, board_lines: bool = True,
+) -> list[str]:  # fmt: skip
+    """The per-round prose: the last outcome, the best so far, the board (its lines, or with
+    `board_lines` off a pointer to its table) and the advice."""
     parts = []
     if last is not None:
         result = f"reached the goal at tick {last['finish_tick']}" if last["success"] else "timed out"
@@ -408,7 +518,9 @@ def _round_lines(
     if best_own is not None:
         parts.append(f"Your best so far: tick {best_own.finish_tick} in round {best_own.round}.")
     if board is not None:
-        parts.append(f"Shared board after round {board.round}:\n{_board_lines(board)}")
+        entries = [e.as_dict() for e in board.entries]
+        listed = f"\n{_board_lines(entries)}" if board_lines else f" {BOARD_POINTER}."
+        parts.append(f"Shared board after round {board.round}:{listed}")
         if board.best_shared is not None:
             parts.append(
                 f"Best shared policy: {board.best_shared.robot_id}, tick {board.best_shared.finish_tick}."
@@ -421,7 +533,8 @@ TABLE_PREAMBLE = (
     'Your complete history so far is the table "history" in the context block below: one row '
     'per completed round, oldest first; "columns" names each cell, policy.* is the policy that '
     'ran in that round, arm the advice that produced it, and "codes" expands the short action '
-    "and advice names."
+    'and advice names. The shared board, when there is one, is the table "board" written the '
+    "same way: one row per robot."
 )
 
 
@@ -443,6 +556,11 @@ _TABLE_USER = re.compile(
 )  # fmt: skip
 
 
+_BOARD_POINTER_LINE = re.compile(
+    r"^(Shared board after round \d+): " + re.escape(BOARD_POINTER) + r"\.$", re.M
+)
+
+
 def as_full_form(messages: Sequence[Mapping[str, str]]) -> list[dict[str, str]]:
     """A `table`-form refinement prompt rewritten, byte for byte, as the `full` form of the same
     prompt (any other prompt is returned as it is): the table read back with `history_entries`,
@@ -462,7 +580,15 @@ def as_full_form(messages: Sequence[Mapping[str, str]]) -> list[dict[str, str]]:
         if not isinstance(context, dict) or not isinstance(context.get("history"), Mapping):
             return out
         context["history"] = history_entries(context["history"])
-        full = f"You are robot {match['robot']}. {match['tail']}\n{_context_block(context)}"
+        tail = match["tail"]
+        if "board" in context:
+            context["board"] = board_entries(context["board"])
+            entries = context["board"] if isinstance(context["board"], list) else []
+            lines = _board_lines([e for e in entries if isinstance(e, Mapping)])
+            pointer = _BOARD_POINTER_LINE.search(tail)
+            if pointer is not None:
+                tail = f"{tail[: pointer.start()]}{pointer[1]}:\n{lines}{tail[pointer.end() :]}"
+        full = f"You are robot {match['robot']}. {tail}\n{_context_block(context)}"
         out[i] = {**out[i], "content": full}
         return out
     return out

@@ -16,7 +16,14 @@ from crossllm.services.run_dir import write_run
 from crossllm.shared.config import ConfigError, resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.stub import read_context, stub_reply
-from crossllm.shared.policy.prompts import as_full_form, history_entries, history_table, refine_messages
+from crossllm.shared.policy.prompts import (
+    as_full_form,
+    board_entries,
+    board_table,
+    history_entries,
+    history_table,
+    refine_messages,
+)
 from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
 from crossllm.shared.robot.ucb import Arm
 
@@ -53,7 +60,8 @@ PREAMBLE = (
     'You are robot r1. Your complete history so far is the table "history" in the context block below:'
     ' one row per completed round, oldest first; "columns" names each cell, policy.* is the policy that'
     ' ran in that round, arm the advice that produced it, and "codes" expands the short action and'
-    " advice names.\n<context>\n"
+    ' advice names. The shared board, when there is one, is the table "board" written the same way:'
+    " one row per robot.\n<context>\n"
 )
 
 
@@ -112,6 +120,22 @@ def _summary(rid: str) -> RoundSummary:
 
 
 BOARD = Board(2, (_summary("r1"), _summary("r2")), BestRecord("r2", 2, 40, P2))
+P2_SORTED = [12.5, "F", "TF", 30.0, "FS", 4.0, "T", 0.4, 2.75]  # P2's fields in name order, coded
+POLICY_COLUMNS = ["align_threshold_deg", "far_aligned", "far_misaligned", "max_turn_deg", "near_aligned",
+                  "near_distance", "near_misaligned", "near_step_size", "step_size"]  # fmt: skip
+BOARD_TABLE = {
+    "columns": ["robot_id", "model", "success", "finish_tick", "current_arm", "next_arm",
+                "action_counts.FORWARD", "best.finish_tick", *[f"best.policy.{c}" for c in POLICY_COLUMNS],
+                "best.robot_id", "best.round", "cross_llm_summary", "episode_reward", "epsilon",
+                "expected_dqn_improvement", "final_distance", "final_heading", "final_x", "final_y",
+                "mean_loss", "mission", *[f"policy.{c}" for c in POLICY_COLUMNS], "policy_source",
+                "rationale", "round", "ucb_credit"],
+    "rows": [
+        [rid, "m", True, 40, "SM", "KC", 40, 40, *P2_SORTED, rid, 2, "s", 1.0, 0.9, "e", 0.5, 90.0, 10.0,
+         -5.0, 0.1, "go", *P2_SORTED, "llm", "r", 2, 0.5]
+        for rid in ("r1", "r2")
+    ],
+}  # fmt: skip
 PLATFORM = {"max_step": 1.0, "max_turn_deg": 30.0, "step_noise": 0.0, "turn_noise_deg": 5.0}
 
 
@@ -140,8 +164,10 @@ def test_the_table_prompt_puts_the_static_part_first_and_the_round_last() -> Non
     tail = user.split("\n</context>\n", 1)[1]
     assert tail.startswith(
         "Write the policy for round 3 of 30.\nLast round (2) you timed out.\n"
-        "Your best so far: tick 68 in round 1.\nShared board after round 2:\n- r1 (m): reached the goal"
+        'Your best so far: tick 68 in round 1.\nShared board after round 2: the table "board" at the end'
+        " of the context block, one row per robot.\nBest shared policy: r2, tick 40.\nRefinement advice:"
     )
+    assert json.loads(block)["board"] == BOARD_TABLE
     assert tail.endswith(
         "Refinement advice: SMALL_MUTATION: apply a small numerical mutation to the current policy."
     )
@@ -210,3 +236,74 @@ def test_the_same_stub_run_with_either_history_form_writes_the_same_records(
     full = _records(tmp_path, preset, "full")
     assert full.count(b"\n") == 1 + 4 * 3  # a header and K x N rows
     assert _records(tmp_path, preset, "table") == full
+
+
+# ---------------------------------------------------------------- the board as a table
+
+
+def test_the_board_as_a_table_and_back() -> None:
+    entries = [e.as_dict() for e in BOARD.entries]
+    assert board_table(entries) == BOARD_TABLE
+    assert board_entries(BOARD_TABLE) == entries
+    assert board_table([]) == {"columns": [], "rows": []} and board_entries(board_table([])) == []
+
+
+def test_a_robot_with_no_best_and_fewer_action_kinds_reads_back_exactly() -> None:
+    first = {**_summary("r1").as_dict(), "best": None, "action_counts": {"TURN_ONLY": 3}}
+    second = {**_summary("r2").as_dict(), "action_counts": {"FORWARD": 39, "TURN_ONLY": 1}}
+    table = board_table([first, second])
+    assert isinstance(table, dict)
+    columns = table["columns"]
+    assert columns[6:8] == ["action_counts.FORWARD", "action_counts.TURN_ONLY"]
+    assert table["rows"][0][6:9] == [None, 3, None]  # no FORWARD count; best.finish_tick null
+    assert table["rows"][1][6:9] == [39, 1, 40]
+    assert board_entries(table) == [first, second]
+
+
+def test_a_board_a_table_cannot_carry_stays_a_list() -> None:
+    clash = [{"robot_id": "a", "best": 3}, {"robot_id": "b", "best": {"round": 1}}]
+    assert board_table(clash) == clash and board_entries(clash) == clash
+    dotted = [{"robot_id": "a", "x.y": 1}]
+    assert board_table(dotted) == dotted
+
+
+@pytest.mark.parametrize("bad", [{"columns": "x", "rows": []}, {"columns": ["a"], "rows": "x"}, {"rows": []}])
+def test_a_malformed_board_table_reads_as_no_entries(bad: Any) -> None:
+    assert board_entries(bad) == []
+    table = {"columns": ["robot_id", "best", "best.round"], "rows": [["a", 1, 2], ["b"], "x"]}
+    assert board_entries(table) == [{"robot_id": "a", "best": 1}]  # a clashing cell is dropped
+
+
+def test_the_table_form_writes_the_board_once() -> None:
+    full, table = _refine("full")[1]["content"], _refine("table")[1]["content"]
+    assert full.count("mission: go") == 2 and "mission: go" not in table
+    assert table.count('"go"') == 2 and full.count('"mission":"go"') == 2
+    assert len(table) < len(full)
+
+
+def test_every_board_of_a_stub_run_reads_back_exactly(tmp_path: Path) -> None:
+    """Five robots, eight rounds of C4 (stub-written text, real DQN numbers): every refinement
+    prompt's board table reads back to the very entries the full form writes."""
+    from crossllm.shared.config import generated_roster
+
+    roster = [slot.model_dump(mode="json") for slot in generated_roster(5)]
+    cfg = resolve_config("C4", overrides=[("rounds", 8), ("max_ticks", 200), ("roster", roster),
+                                          ("llm.prompt_history", "table")])  # fmt: skip
+    write_run(tmp_path, run_experiment(cfg, roster_writer(cfg), "boards"))
+    seen = 0
+    for line in (tmp_path / "llm_transcripts.jsonl").read_text().splitlines():
+        messages = json.loads(line)["messages"]
+        user = messages[-1]["content"]
+        block = json.loads(user.split("<context>\n", 1)[1].split("\n</context>", 1)[0])
+        if block["stage"] == "init":
+            assert block["board"] is None
+            continue
+        entries = board_entries(block["board"])
+        assert [e["robot_id"] for e in entries] == ["r1", "r2", "r3", "r4", "r5"]
+        assert board_table(entries) == block["board"]
+        full = as_full_form(messages)[-1]["content"]
+        full_block = json.loads(full.split("<context>\n", 1)[1].split("\n</context>", 1)[0])
+        assert full_block["board"] == entries
+        assert full.count("\n- r") == 5 and "mission: " in full
+        seen += 1
+    assert seen == 5 * 7
