@@ -23,6 +23,7 @@ from crossllm.shared.llm.stub import (
     read_context,
     stub_reply,
 )
+from crossllm.shared.llm.stub.context import find_context
 from crossllm.shared.policy.parsing import parse_policy_reply
 from crossllm.shared.policy.schema import (
     ACTIONS,
@@ -375,6 +376,22 @@ def test_context_is_read_from_the_last_user_message() -> None:
     msgs = messages(refine_context("KEEP_CURRENT"))
     msgs.insert(1, {"role": "user", "content": f"<context>{json.dumps(init_context())}</context>"})
     assert read_context(msgs).mode == "KEEP_CURRENT"
+
+
+def test_the_last_parseable_block_of_the_message_is_the_context() -> None:
+    """Blocks end at the first closing tag after their opening one; whitespace around a block's
+    JSON does not matter; an unclosed block is no block."""
+    say = lambda text: [{"role": "user", "content": text}]  # noqa: E731
+    assert find_context(
+        say('<context> \n{"stage":"init"}\t\n</context> and <context>{"stage":"refine"}')
+    ) == {"stage": "init"}
+    two = '<context>{"mode":"A"}</context> x <context>\n{"mode":"B"}\n</context> <context>{bad</context>'
+    assert find_context(say(two)) == {"mode": "B"}  # the last one that parses
+    nested = '<context><context>{"a":1}</context></context>'
+    assert find_context(say(nested)) is None  # "<context>{..." up to the first closing tag is not JSON
+    assert find_context(say('<context>[1, 2]</context><context>{"a":1}</context>')) == {"a": 1}
+    assert find_context(say('<context>{"a":1}</context><context>[1]</context>')) == {"a": 1}
+    assert find_context(say("no block at all")) is None and find_context([]) is None
 
 
 # --- faults --------------------------------------------------------------------------------------

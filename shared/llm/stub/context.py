@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,8 +22,6 @@ from crossllm.shared.policy.schema import (
     Policy,
     sanitize_policy,
 )
-
-_CONTEXT_BLOCK = re.compile(r"<context>\s*(.*?)\s*</context>", re.DOTALL)
 
 
 @dataclass(frozen=True)
@@ -80,9 +77,26 @@ def _last_user_text(messages: Sequence[Mapping[str, str]]) -> str:
     return str(messages[-1].get("content") or "") if messages else ""
 
 
+def _context_blocks(text: str) -> list[str]:
+    """Every `<context>...</context>` block of `text`, in order, by plain string search (a lazy
+    regex over a 48 kB prompt of 24 robots took ~2.6 ms): each block runs to the first closing
+    tag after its opening one, surrounding whitespace stripped."""
+    blocks, pos = [], 0
+    while (start := text.find(_OPEN, pos)) >= 0:
+        end = text.find(_CLOSE, start + len(_OPEN))
+        if end < 0:
+            break
+        blocks.append(text[start + len(_OPEN) : end].strip())
+        pos = end + len(_CLOSE)
+    return blocks
+
+
+_OPEN, _CLOSE = "<context>", "</context>"
+
+
 def find_context(messages: Sequence[Mapping[str, str]]) -> dict[str, Any] | None:
     """The JSON object of the last parseable `<context>` block of the last user message."""
-    for block in reversed(_CONTEXT_BLOCK.findall(_last_user_text(messages))):
+    for block in reversed(_context_blocks(_last_user_text(messages))):
         try:
             value = json.loads(block)
         except ValueError:
@@ -186,7 +200,11 @@ def _best_from_history(history: tuple[PastRound, ...]) -> BestPolicy | None:
 
 def read_context(messages: Sequence[Mapping[str, str]]) -> StubContext:
     """The prompt's context block as a StubContext (defaults when absent or malformed)."""
-    raw = find_context(messages)
+    return context_from(find_context(messages))
+
+
+def context_from(raw: Mapping[str, Any] | None) -> StubContext:
+    """A context block's object (`find_context`) as a StubContext (defaults when absent)."""
     if raw is None:
         return StubContext()
     current = _policy(raw.get("current_policy"))

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from crossllm.shared.llm.stub.context import find_context, read_context
+from crossllm.shared.llm.stub.context import context_from, find_context
 from crossllm.shared.llm.stub.faults import NO_FAULTS, StubFaults
 from crossllm.shared.llm.stub.personality import personality_for
 from crossllm.shared.llm.stub.render import (
@@ -61,7 +61,7 @@ def stub_reply(
     if raw is not None and raw.get("stage") == "tick":
         return tick_reply(int(seed), model, canonical, raw)
     rng = stream("policy", [int(seed), model, canonical])
-    ctx = read_context(canonical)
+    ctx = context_from(raw)  # the block parsed once
     persona = personality_for(model)
     draft = write_policy(ctx, persona, rng)
     obj: dict[str, Any] = dict(draft.policy.as_dict())
