@@ -309,16 +309,14 @@ def board_table(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any] | list[d
     """B^k's entries as {"columns", "rows"}: one row per robot in roster order, every value kept as
     stored (nothing rounded); nested objects flattened to dotted columns (`policy.step_size`,
     `action_counts.FORWARD`, `best.policy.step_size`), a null nested object (a robot with no best
-    yet) written as nulls; action and advice names as their HISTORY_CODES. Entries whose shape a
-    table cannot carry exactly (a key that is an object in one entry and a value in another, a
-    dotted key) are returned as they are, a list, which `board_entries` passes through."""
-    flat = [_flatten(entry) for entry in entries]
+    yet) written as nulls; action and advice names as their HISTORY_CODES. The table is checked
+    to read back (`board_entries`) to exactly `entries`; entries whose shape a table cannot carry
+    (a key that is an object in one entry and a value in another, an empty object, a dotted key)
+    are returned as they are, a list, which `board_entries` passes through."""
+    given = [dict(entry) for entry in entries]
+    flat = [_flatten(entry) for entry in given]
     paths = {path for row in flat for path in row}
     prefixes = {path[:i] for path in paths for i in range(1, len(path))}
-    if any(any("." in part for part in path) for path in paths) or any(
-        row.get(prefix) is not None for row in flat for prefix in prefixes & paths
-    ):
-        return [dict(entry) for entry in entries]
     leaves = sorted(paths - prefixes, key=lambda p: (BOARD_COLUMNS.index(p[0]) if p in _LEADS else 99, p))
     rows = []
     for row in flat:
@@ -329,7 +327,8 @@ def board_table(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any] | list[d
                 value = _ENCODE.get(value, value)
             cells.append(value)
         rows.append(cells)
-    return {"columns": [".".join(path) for path in leaves], "rows": rows}
+    table = {"columns": [".".join(path) for path in leaves], "rows": rows}
+    return table if board_entries(table) == given else given
 
 
 def _prune(value: dict[str, Any]) -> dict[str, Any] | None:
@@ -460,6 +459,7 @@ def refine_messages(
     if history_form not in HISTORY_FORMS:
         raise ValueError(f"history_form must be one of {list(HISTORY_FORMS)}, got {history_form!r}")
     last = history[-1] if history else None
+    entries = [e.as_dict() for e in board.entries] if board is not None else None
     context = {
         "stage": "refine",
         "robot_id": robot_id,
@@ -476,17 +476,17 @@ def refine_messages(
         "history": [dict(h) for h in history],
         "best_own": _best_dict(best_own),
         "best_shared": _best_dict(board.best_shared) if board else None,
-        "board": board.as_dict()["entries"] if board else None,
+        "board": entries,
         **({"platform": dict(platform)} if platform is not None else {}),
     }
     task = f"Write the policy for round {policy_round} of {rounds_total}."
     table = history_form == "table"
-    prose = [task, *_round_lines(last, best_own, board, mode, board_lines=not table)]
+    prose = [task, *_round_lines(last, best_own, board, entries, mode, board_lines=not table)]
     if table:  # static -> history -> per-round, in the prose and in the block; the board once
         ordered = {key: context[key] for key in _TABLE_ORDER if key in context}
         ordered["history"] = history_table(history)
-        if board is not None:
-            ordered["board"] = board_table([e.as_dict() for e in board.entries])
+        if entries is not None:
+            ordered["board"] = board_table(entries)
         block = _ordered_context_block(ordered)
         user = f"You are robot {robot_id}. {TABLE_PREAMBLE}\n{block}\n" + "\n".join(prose)
     else:
@@ -506,8 +506,8 @@ end), then the per-round state; the full form's keys, in this order."""
 
 
 def _round_lines(
-    last: Mapping[str, Any] | None, best_own: BestRecord | None, board: Board | None, mode: Arm | None,
-    *, board_lines: bool = True,
+    last: Mapping[str, Any] | None, best_own: BestRecord | None, board: Board | None,
+    entries: Sequence[Mapping[str, Any]] | None, mode: Arm | None, *, board_lines: bool = True,
 ) -> list[str]:  # fmt: skip
     """The per-round prose: the last outcome, the best so far, the board (its lines, or with
     `board_lines` off a pointer to its table) and the advice."""
@@ -518,8 +518,7 @@ def _round_lines(
     if best_own is not None:
         parts.append(f"Your best so far: tick {best_own.finish_tick} in round {best_own.round}.")
     if board is not None:
-        entries = [e.as_dict() for e in board.entries]
-        listed = f"\n{_board_lines(entries)}" if board_lines else f" {BOARD_POINTER}."
+        listed = f"\n{_board_lines(entries or ())}" if board_lines else f" {BOARD_POINTER}."
         parts.append(f"Shared board after round {board.round}:{listed}")
         if board.best_shared is not None:
             parts.append(

@@ -57,7 +57,23 @@ class RoundSummary:
     best: BestRecord | None  # this robot's best-so-far after this round
 
     def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """`dataclasses.asdict(self)`, written out: asdict's generic deep copy was half of a
+        24-robot refinement prompt's build time (24 entries a prompt)."""
+        best = self.best
+        return {
+            "robot_id": self.robot_id, "model": self.model, "round": self.round, "success": self.success,
+            "finish_tick": self.finish_tick, "final_x": self.final_x, "final_y": self.final_y,
+            "final_heading": self.final_heading, "final_distance": self.final_distance,
+            "policy": dict(self.policy), "policy_source": self.policy_source, "mission": self.mission,
+            "rationale": self.rationale, "expected_dqn_improvement": self.expected_dqn_improvement,
+            "cross_llm_summary": self.cross_llm_summary, "current_arm": self.current_arm,
+            "next_arm": self.next_arm, "ucb_credit": self.ucb_credit, "episode_reward": self.episode_reward,
+            "epsilon": self.epsilon, "action_counts": dict(self.action_counts), "mean_loss": self.mean_loss,
+            "best": None if best is None else {
+                "robot_id": best.robot_id, "round": best.round, "finish_tick": best.finish_tick,
+                "policy": dict(best.policy),
+            },
+        }  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -265,6 +265,10 @@ def test_a_board_a_table_cannot_carry_stays_a_list() -> None:
     assert board_table(clash) == clash and board_entries(clash) == clash
     dotted = [{"robot_id": "a", "x.y": 1}]
     assert board_table(dotted) == dotted
+    empty = [{"robot_id": "a", "action_counts": {}}, {"robot_id": "b", "action_counts": {"FORWARD": 2}}]
+    assert board_table(empty) == empty  # {} would read back as null
+    same_keys = [{"robot_id": "a", "best": None}, {"robot_id": "b", "best": {"round": 1}}]
+    assert board_table(same_keys) == {"columns": ["robot_id", "best.round"], "rows": [["a", None], ["b", 1]]}
 
 
 @pytest.mark.parametrize("bad", [{"columns": "x", "rows": []}, {"columns": ["a"], "rows": "x"}, {"rows": []}])

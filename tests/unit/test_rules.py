@@ -139,6 +139,27 @@ def _summary(robot_id: str, best: BestRecord | None) -> RoundSummary:
     )  # fmt: skip
 
 
+def test_a_summary_as_a_dict_is_a_deep_copy_of_every_field() -> None:
+    """RoundSummary.as_dict is written out by hand (for speed): it must stay dataclasses.asdict,
+    every field (a field added later included) in declaration order, nested objects copied."""
+    import dataclasses
+
+    for best in (None, BestRecord("r1", 2, 40, {"step_size": 1.0})):
+        summary = dataclasses.replace(_summary("r1", best), action_counts={"FORWARD": 3}, ucb_credit=0.5)
+        d = summary.as_dict()
+        assert d == dataclasses.asdict(summary)
+        assert list(d) == [f.name for f in dataclasses.fields(RoundSummary)]
+        assert d["policy"] is not summary.policy and d["action_counts"] is not summary.action_counts
+        if best is not None:
+            assert d["best"] == {
+                "robot_id": "r1",
+                "round": 2,
+                "finish_tick": 40,
+                "policy": {"step_size": 1.0},
+            }
+            assert d["best"]["policy"] is not best.policy
+
+
 def test_best_shared_policy_lowest_tick_ties_to_lowest_index() -> None:
     a = BestRecord("r1", 2, 40, {"step_size": 1.0})
     b = BestRecord("r2", 1, 38, {"step_size": 2.0})
