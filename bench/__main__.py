@@ -4,7 +4,8 @@
 2. the wall time of one full in-process C4 run (K = 30, T_max = 1000, N = 3, stub LLM);
 3. that run in-process, distributed over Zenoh and as the bare Zenoh lock-step of its own messages
    (no compute: the physical limit, bench/lockstep.py), interleaved; a round boundary at 500 ms
-   stub latency; N-scaling (N = 3, 8, 24, 48) (bench/distributed.py);
+   stub latency; N-scaling (N = 3, 8, 24, 48, and N = 24, 48 with 4 robots per process)
+   (bench/distributed.py);
 4. the per-tick bus overhead (p50 / p90 of a Step -> ActionMsg round trip);
 5. the secure profile's cost: that round trip and a small distributed C4 run, TCP vs mTLS (bench/tls.py);
 6. the table (bench/table.py): printed as Markdown and written to runs/bench/latest.md + latest.json.

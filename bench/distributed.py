@@ -20,6 +20,7 @@ import re
 import statistics
 import tempfile
 import time
+from collections.abc import Sequence
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -145,17 +146,21 @@ def boundary_latency(latency_ms: float = 500.0, rounds: int = 4) -> dict[str, An
     return {"latency_ms": latency_ms, "boundary_ms": boundaries}
 
 
-def scaling(robots: list[int], rounds: int = 4, timeout_s: float = 1800) -> list[dict[str, Any]]:
+def scaling(
+    robots: list[int], rounds: int = 4, timeout_s: float = 1800, grouped: Sequence[tuple[int, int]] = ()
+) -> list[dict[str, Any]]:
+    """N-scaling: one robot per process for each N of `robots`, then each (N, K) of `grouped` with
+    K robots per process. RSS: the robot processes' peak VmHWM, summed, and that sum over N."""
     print(f"\nN-scaling, zero-latency stub, {rounds} rounds (boundary = RoundEnd -> next round, medians):")
-    head = f"  {'N':>3} {'boundary ms':>12} {'policies in':>12} {'committed':>10} {'agg steps/s':>12}"
-    print(f"{head} {'per robot':>10} {'RSS MiB/robot':>14}")
+    head = f"  {'N':>3} {'K':>3} {'boundary ms':>12} {'policies in':>12} {'committed':>10}"
+    print(f"{head} {'agg steps/s':>12} {'per robot':>10} {'RSS MiB/robot':>14} {'RSS MiB all':>12}")
     rows: list[dict[str, Any]] = []
-    for n in robots:
+    for n, k in [*((n, 1) for n in robots), *grouped]:
         try:
-            r = timeline.run(n, rounds, timeout_s)
+            r = timeline.run(n, rounds, timeout_s, per_process=k)
         except Exception as exc:  # e.g. N = 48 out of memory or time on this machine: the others stand
-            print(f"  {n:>3} failed: {type(exc).__name__}: {str(exc)[:300]}")
-            rows.append({"n": n, "error": f"{type(exc).__name__}: {str(exc)[:300]}"})
+            print(f"  {n:>3} {k:>3} failed: {type(exc).__name__}: {str(exc)[:300]}")
+            rows.append({"n": n, "per_process": k, "error": f"{type(exc).__name__}: {str(exc)[:300]}"})
             continue
         marks: list[dict[str, float]] = r["stages"]  # type: ignore[assignment]
         bounds: list[float] = r["boundary_ms"]  # type: ignore[assignment]
@@ -164,14 +169,16 @@ def scaling(robots: list[int], rounds: int = 4, timeout_s: float = 1800) -> list
         policies = statistics.median(b["last policy"] for b in marks) if marks else float("nan")
         committed = statistics.median(b["committed"] for b in marks) if marks else float("nan")
         boundary = statistics.median(bounds) if bounds else float("nan")
-        peak = max(rss, default=float("nan"))
+        total = sum(rss) if rss else float("nan")
         print(
-            f"  {n:>3} {boundary:12.0f} {policies:12.0f} {committed:10.0f} {rate:12.0f} {rate / n:10.1f}"
-            f" {peak:14.0f}"
+            f"  {n:>3} {k:>3} {boundary:12.0f} {policies:12.0f} {committed:10.0f} {rate:12.0f}"
+            f" {rate / n:10.1f} {total / n:14.0f} {total:12.0f}"
         )
-        rows.append({"n": n, "boundary_ms": boundary, "boundaries": bounds, "policies_in_ms": policies,
-                     "committed_ms": committed, "agg_steps_per_s": rate, "per_robot_steps_per_s": rate / n,
-                     "rss_mib_per_robot": peak, "wall_s": float(r["wall_s"])})  # type: ignore[arg-type]  # fmt: skip
+        rows.append({"n": n, "per_process": k, "boundary_ms": boundary, "boundaries": bounds,
+                     "policies_in_ms": policies, "committed_ms": committed, "agg_steps_per_s": rate,
+                     "per_robot_steps_per_s": rate / n, "rss_mib_per_robot": total / n,
+                     "rss_mib_total": total, "robot_processes": len(rss),
+                     "wall_s": float(r["wall_s"])})  # type: ignore[arg-type]  # fmt: skip
     return rows
 
 

@@ -39,6 +39,7 @@ class BenchConfig:
     boundary_latency_ms: float = 500.0
     boundary_rounds: int = 4
     scaling_robots: tuple[int, ...] = (3, 8, 24, 48)
+    scaling_grouped: tuple[tuple[int, int], ...] = ((24, 4), (48, 4))  # (N, robots per process)
     scaling_rounds: int = 4
     scaling_timeout_s: float = 1800.0
     bus_n: int = 2000
@@ -49,7 +50,8 @@ class BenchConfig:
 FULL = BenchConfig()
 QUICK = BenchConfig(
     name="quick", learner_steps=500, learner_reps=1, learner_warmup=300, inproc_reps=1, c4_rounds=10,
-    c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_rounds=3, bus_n=500,
+    c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_grouped=((8, 4),), scaling_rounds=3,
+    bus_n=500,
     tls_args=("--n", "200", "--reps", "1", "--runs", "1"),
 )  # fmt: skip
 
@@ -108,8 +110,13 @@ def collect(config: BenchConfig) -> dict[str, Any]:
     res["c4"] = distributed.compare_c4(config.c4_rounds, config.c4_reps, config.c4_max_ticks, bare=True)
     res["boundary"] = distributed.boundary_latency(config.boundary_latency_ms, config.boundary_rounds)
     res["scaling"] = (
-        distributed.scaling(list(config.scaling_robots), config.scaling_rounds, config.scaling_timeout_s)
-        if config.scaling_robots
+        distributed.scaling(
+            list(config.scaling_robots),
+            config.scaling_rounds,
+            config.scaling_timeout_s,
+            config.scaling_grouped,
+        )
+        if config.scaling_robots or config.scaling_grouped
         else []
     )
     res["bus"] = bus.main(["--n", str(config.bus_n)])
@@ -193,7 +200,7 @@ def rows(res: dict[str, Any]) -> list[Row]:
 
 
 def scaling_rows(res: dict[str, Any]) -> tuple[int | None, list[dict[str, Any]]]:
-    ok = [r for r in res["scaling"] if "error" not in r]
+    ok = [r for r in res["scaling"] if "error" not in r and r.get("per_process", 1) == 1]
     anchor = next((r for r in ok if r["n"] == 3), ok[0] if ok else None)
     return (anchor["n"] if anchor else None), res["scaling"]
 
@@ -228,23 +235,27 @@ def render(res: dict[str, Any]) -> str:
     if scaling:
         lines += [
             "",
-            f"N-scaling (C4, zero-latency stub, {s['scaling_rounds']} rounds; boundary = RoundEnd -> next "
-            f"round, median; RSS = peak VmHWM of the largest robot process; ratios vs N = {anchor})",
+            f"N-scaling (C4, zero-latency stub, {s['scaling_rounds']} rounds; K = robots per process; "
+            f"boundary = RoundEnd -> next round, median; RSS = the robot processes' peak VmHWM summed; "
+            f"ratios vs N = {anchor}, K = 1)",
             "",
-            f"| N | boundary ms | boundary vs N = {anchor} | aggregate steps/s | per-robot steps/s | "
-            f"per-robot vs N = {anchor} | RSS MiB per robot | wall s |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|",
+            f"| N | K | boundary ms | boundary vs N = {anchor} | aggregate steps/s | per-robot steps/s | "
+            f"per-robot vs N = {anchor} | RSS MiB per robot | RSS MiB all robots | wall s |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]  # fmt: skip
-        base = next((r for r in scaling if r["n"] == anchor), None)
+        base = next((r for r in scaling if r["n"] == anchor and r.get("per_process", 1) == 1), None)
         for r in scaling:
+            k = r.get("per_process", 1)
             if "error" in r or base is None:
-                lines.append(f"| {r['n']} | failed: {r.get('error', '')} | | | | | | |")
+                lines.append(f"| {r['n']} | {k} | failed: {r.get('error', '')} | | | | | | | |")
                 continue
+            total = r.get("rss_mib_total", r["rss_mib_per_robot"] * r["n"])
+            bound_ratio = _ratio(r["boundary_ms"], base["boundary_ms"])
             lines.append(
-                f"| {r['n']} | {num(r['boundary_ms'])} | {_ratio(r['boundary_ms'], base['boundary_ms'])} | "
+                f"| {r['n']} | {k} | {num(r['boundary_ms'])} | {bound_ratio} | "
                 f"{num(r['agg_steps_per_s'])} | {num(r['per_robot_steps_per_s'])} | "
                 f"{_ratio(r['per_robot_steps_per_s'], base['per_robot_steps_per_s'])} | "
-                f"{num(r['rss_mib_per_robot'])} | {num(r['wall_s'])} |"
+                f"{num(r['rss_mib_per_robot'])} | {num(total)} | {num(r['wall_s'])} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -125,7 +125,8 @@ def boundary_stages(events: list[tuple[float, str]], n: int) -> list[dict[str, f
     return out
 
 
-def run(robots: int, rounds: int, timeout_s: float = 1800) -> dict[str, object]:
+def run(robots: int, rounds: int, timeout_s: float = 1800, per_process: int = 1) -> dict[str, object]:
+    """One distributed C4 run of `robots` robots (`per_process` to a robot process), timed."""
     roster = [slot.model_dump(mode="json") for slot in generated_roster(robots)]
     cfg = resolve_config("C4", overrides=[("rounds", rounds), ("roster", roster)])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -165,7 +166,8 @@ def run(robots: int, rounds: int, timeout_s: float = 1800) -> dict[str, object]:
     started = time.perf_counter()
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            launch_distributed(cfg, "bench-timeline", Path(tmp), endpoint=endpoint, timeout_s=timeout_s)
+            launch_distributed(cfg, "bench-timeline", Path(tmp), endpoint=endpoint, timeout_s=timeout_s,
+                               robots_per_process=per_process)  # fmt: skip
             world = (Path(tmp) / "logs" / "world.log").read_text()
         wall = time.perf_counter() - started
     finally:  # a failed run stops its spy and sampler too
@@ -178,6 +180,7 @@ def run(robots: int, rounds: int, timeout_s: float = 1800) -> dict[str, object]:
     rate = step_rate(ordered)
     return {
         "n": robots,
+        "per_process": per_process,
         "wall_s": wall,
         "boundary_ms": boundary,
         "stages": boundary_stages(ordered, robots),

@@ -163,6 +163,11 @@ _set_option = click.option(
     help="Give up on a distributed run after this long [sized from the run: rounds x ticks x 0.5 s"
     " + per-boundary bound + join and margin].",
 )  # fmt: skip
+@click.option(
+    "--robots-per-process", type=click.IntRange(min=1), default=1, show_default=True, metavar="K",
+    help="Run K robots in each robot process, on one Zenoh session (hosts with many robots; a"
+    " crashed process restarts its K robots from their checkpoints). Not with --secure.",
+)  # fmt: skip
 def run(
     config: str | None,
     rounds: int | None,
@@ -183,6 +188,7 @@ def run(
     replay_dir: Path | None,
     resume_dir: Path | None,
     run_timeout: float | None,
+    robots_per_process: int,
 ) -> None:
     """Run one configuration (or C1-C4 with --config all) and write its exports.
 
@@ -195,6 +201,12 @@ def run(
     endpoint = endpoint or (SECURE_ENDPOINT if secure_dir else DEFAULT_ENDPOINT)
     if secure_dir is not None and in_process:
         _fail("--secure secures the services' Zenoh traffic; --in-process has none")
+    if robots_per_process > 1 and in_process:
+        _fail("--robots-per-process groups robot processes; --in-process runs none")
+    if robots_per_process > 1 and secure_dir is not None:
+        _fail(
+            "--secure runs one robot per process (each robot is its own identity); drop --robots-per-process"
+        )
     if resume_dir is not None:
         _resume(click.get_current_context(), resume_dir, endpoint, report, run_timeout, secure_dir, quiet)
         return
@@ -260,8 +272,10 @@ def _launch(
     """One distributed run, its outcome turned into the command's exit code when it did not finish:
     1 failed, 2 nothing to resume, 3 stopped at a commit (resumable), 128 + signal interrupted.
     `local_llm`: the server of a `--llm local` run (by default the one `--llm local` started)."""
+    ctx = click.get_current_context()
     if local_llm is None:
-        local_llm = click.get_current_context().meta.get(LOCAL_LLM_META)
+        local_llm = ctx.meta.get(LOCAL_LLM_META)
+    per_process = int(ctx.params.get("robots_per_process") or 1)
 
     def notify(line: str) -> None:
         if display is not None:
@@ -273,7 +287,7 @@ def _launch(
         return launch_distributed(
             cfg, run_id, target, endpoint, run_timeout, notify=notify,
             resume=resume, handle_signals=True, secure_dir=secure_dir, progress=display,
-            local_llm=local_llm,
+            local_llm=local_llm, robots_per_process=per_process,
         )  # fmt: skip
     except RunStopped:
         sys.exit(3)  # the launcher already said how to resume

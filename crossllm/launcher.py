@@ -148,11 +148,14 @@ class ServiceSpec:
 
 def topology(
     cfg: ExperimentConfig, run_id: str, config_file: Path, out_dir: Path, endpoint: str, stub_url: str | None,
-    secure_dir: Path | None = None,
+    secure_dir: Path | None = None, robots_per_process: int = 1,
 ) -> list[ServiceSpec]:  # fmt: skip
     """The services of one run, in start order (robots pin their slots here). With `secure_dir`
     (a profile of `crossllm secure init`) each service is its own identity: world, board,
-    metrics, and every robot its robot id."""
+    metrics, and every robot its robot id. `robots_per_process` > 1 groups consecutive roster
+    slots into one robot process each (`robots-<first>-<last>`, sharing one Zenoh session);
+    a secure profile needs one process per robot, as each robot is its own identity."""
+    check_grouping(robots_per_process, secure_dir)
     common = {"CROSSLLM_RUN_ID": run_id, "ZENOH_CONNECT": endpoint}
 
     def who(identity: str) -> dict[str, str]:
@@ -163,12 +166,28 @@ def topology(
         ServiceSpec("metrics", ["metrics"], {**common, "CROSSLLM_OUT_DIR": str(out_dir), **who("metrics")}),
         ServiceSpec("world", ["world"], {**common, "CROSSLLM_CONFIG_FILE": str(config_file), **who("world")}),
     ]
-    for i, slot in enumerate(cfg.robots):
-        env = {**common, "ROBOT_SLOT": str(i), "CHECKPOINT_DIR": str(out_dir / "checkpoints")}
-        if stub_url:
-            env["LLM_STUB_URL"] = stub_url
-        specs.append(ServiceSpec(f"robot-{slot.robot_id}", ["robot"], {**env, **who(slot.robot_id)}))
+    robot_env = {**common, "CHECKPOINT_DIR": str(out_dir / "checkpoints")}
+    if stub_url:
+        robot_env["LLM_STUB_URL"] = stub_url
+    for first in range(0, len(cfg.robots), robots_per_process):
+        group = list(range(first, min(first + robots_per_process, len(cfg.robots))))
+        ids = [cfg.robots[i].robot_id for i in group]
+        if robots_per_process == 1:
+            env = {**robot_env, "ROBOT_SLOT": str(first), **who(ids[0])}
+            specs.append(ServiceSpec(f"robot-{ids[0]}", ["robot"], env))
+        else:
+            env = {**robot_env, "ROBOT_SLOTS": ",".join(map(str, group))}
+            name = f"robots-{ids[0]}-{ids[-1]}" if len(ids) > 1 else f"robots-{ids[0]}"
+            specs.append(ServiceSpec(name, ["robot"], env))
     return specs
+
+
+def check_grouping(robots_per_process: int, secure_dir: Path | None) -> None:
+    """ValueError unless `robots_per_process` is >= 1, and 1 under a secure profile."""
+    if robots_per_process < 1:
+        raise ValueError(f"robots per process must be >= 1, got {robots_per_process}")
+    if secure_dir is not None and robots_per_process > 1:
+        raise SecureProfileError("--secure runs one robot per process (each robot is its own identity)")
 
 
 def secure_env(secure_dir: Path, identity: str) -> dict[str, str]:
@@ -566,6 +585,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                        *, resume: bool = False, handle_signals: bool = False,
                        policy: RestartPolicy = ON_FAILURE_5, secure_dir: Path | None = None,
                        progress: ProgressDisplay | None = None, local_llm: LocalLlmRecord | None = None,
+                       robots_per_process: int = 1,
                        ) -> dict[str, Any]:  # fmt: skip
     """Run one configuration as supervised processes; returns the summary the metrics service wrote.
 
@@ -582,10 +602,13 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
 
     With `progress` the run's Zenoh traffic feeds that display live (a bar, or a line per round).
 
+    `robots_per_process` > 1 runs that many robots in each robot process (`topology`).
+
     `local_llm` names the local LLM server that `cfg`'s endpoint points at (run.json keeps it).
     Resuming such a run needs the server started for the resumption: `cfg` is then the recorded
     configuration with its endpoint moved from the old server's URL to the new one."""
     check_eval_config(cfg)  # the world would refuse it only once its process is up
+    check_grouping(robots_per_process, secure_dir)
     if secure_dir is not None:
         check_secure(secure_dir, cfg, run_id, endpoint)
     if resume:
@@ -627,7 +650,8 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                 stub_url = launcher.start_stub(cfg.seed, cfg.llm.stub_faults, cfg.llm.stub_latency_ms)
             address = None  # the stub's URL, waited for when the first robot starts
             placeholder = PENDING_STUB_URL if stub_url else None
-            for spec in topology(cfg, run_id, config_file, out_dir, endpoint, placeholder, secure_dir):
+            for spec in topology(cfg, run_id, config_file, out_dir, endpoint, placeholder, secure_dir,
+                                 robots_per_process):  # fmt: skip
                 env = spec.env
                 if stub_url is not None and env.get("LLM_STUB_URL") == PENDING_STUB_URL:
                     address = address or stub_url()

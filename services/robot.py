@@ -1,4 +1,6 @@
-"""The robot service: one composite robot (UCB1, controller, its own LLM client) per process.
+"""The robot service: one composite robot (UCB1, controller, its own LLM client) per process, or
+with `--slots` (`crossllm run --robots-per-process K`) several pinned ones in one process, each
+the same robot as alone, sharing the process's Zenoh session and event loop.
 
 It claims a roster slot from the world (a pinned one with ROBOT_SLOT, else any free one, so
 `docker compose up --scale robot=N` works), announces itself with a liveliness token, and then
@@ -17,6 +19,7 @@ import logging
 import re
 import sys
 import time
+from collections.abc import Coroutine, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -608,15 +611,18 @@ def journaled(
 
 # -- the process: `python -m crossllm.services.robot` (what `crossllm serve robot` executes) ----------
 def serve(
-    run_id: str, connect: list[str], slot: int | None, checkpoint_dir: Path | None, stub_url: str | None
-) -> int:
-    async def body(bus: Bus) -> int:
-        me = runtime.instance_name()
-        cfg, _ = await runtime.fetch_config(bus, run_id, me)
+    run_id: str, connect: list[str], slot: int | None, checkpoint_dir: Path | None, stub_url: str | None,
+    slots: Sequence[int] = (),
+) -> int:  # fmt: skip
+    """One robot (the pinned `slot`, or any free one), or with `slots` several pinned robots in
+    this process, sharing its Zenoh session and event loop (`crossllm run --robots-per-process`)."""
+
+    async def one(bus: Bus, cfg: ExperimentConfig, me: str, slot: int | None) -> int:
         assignment = await claim_slot(bus, run_id, me, slot)
         assert assignment.slot is not None and assignment.robot_id is not None
         index = assignment.slot
-        bus.stats.rejections.where = f"robot.{assignment.robot_id}"
+        if not slots:
+            bus.stats.rejections.where = f"robot.{assignment.robot_id}"
         where = checkpoint_dir / run_id / assignment.robot_id if checkpoint_dir else None
         writer, tick, journal = journaled(cfg, index, stub_url, where)
         service = RobotService(
@@ -635,7 +641,40 @@ def serve(
                 journal.close()
         return runtime.finished(f"robot {service.robot_id}", run_id, phase)
 
+    async def body(bus: Bus) -> int:
+        me = runtime.instance_name()
+        cfg, _ = await runtime.fetch_config(bus, run_id, me)
+        if not slots:
+            return await one(bus, cfg, me, slot)
+        outside = [i for i in slots if i >= len(cfg.robots)]
+        if outside:
+            raise BusError(f"slots {outside} are not in run {run_id}'s roster of {len(cfg.robots)} robots")
+        ids = [cfg.robots[i].robot_id for i in slots]
+        bus.stats.rejections.where = f"robots.{ids[0]}-{ids[-1]}"
+        return await several(one(bus, cfg, f"{me}-s{i}", i) for i in slots)
+
     return runtime.run_on_bus(connect, body, run_id, "robot")
+
+
+async def several(robots: Iterable[Coroutine[Any, Any, int]]) -> int:
+    """The robots of one process, concurrently; the process's exit code: failed if any failed,
+    else stopped if any stopped, else done. The first robot that raises cancels the others and
+    its error is the process's (the launcher then restarts them all from their checkpoints)."""
+    tasks: list[asyncio.Task[int]] = [asyncio.create_task(robot) for robot in robots]
+    try:
+        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_EXCEPTION)
+        for task in tasks:
+            error = task.exception() if task in done else None
+            if error is not None:
+                raise error
+        codes = [task.result() for task in tasks]
+    finally:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    if any(code not in (runtime.EXIT_DONE, runtime.stopped_exit_code()) for code in codes):
+        return runtime.EXIT_FAILED
+    return runtime.stopped_exit_code() if runtime.stopped_exit_code() in codes else runtime.EXIT_DONE
 
 
 @click.command(context_settings=runtime.CONTEXT)
@@ -644,15 +683,33 @@ def serve(
 @runtime.log_option
 @click.option("--slot", envvar="ROBOT_SLOT", type=click.IntRange(min=0), default=None,
               help="Pin a roster slot [ROBOT_SLOT]; default: claim any free slot.")  # fmt: skip
+@click.option("--slots", envvar="ROBOT_SLOTS", default=None, metavar="I,J,...",
+              help="Run these roster slots in one process, on one Zenoh session [ROBOT_SLOTS].")  # fmt: skip
 @click.option("--checkpoint-dir", envvar="CHECKPOINT_DIR", type=click.Path(path_type=Path, file_okay=False),
               default=None, help="Where round-boundary checkpoints go [CHECKPOINT_DIR].")  # fmt: skip
 @click.option("--stub-url", envvar="LLM_STUB_URL", default=None,
               help="HTTP stub LLM base URL for the stub backend [LLM_STUB_URL].")  # fmt: skip
-def main(run_id: str, connect: str, log_level: str, slot: int | None, checkpoint_dir: Path | None,
-         stub_url: str | None) -> None:  # fmt: skip
-    """One robot: UCB1, its controller, its own LLM client."""
+def main(run_id: str, connect: str, log_level: str, slot: int | None, slots: str | None,
+         checkpoint_dir: Path | None, stub_url: str | None) -> None:  # fmt: skip
+    """One robot: UCB1, its controller, its own LLM client (or several, with --slots)."""
     runtime.setup_logging(log_level)
-    sys.exit(serve(run_id, runtime.endpoints(connect), slot, checkpoint_dir, stub_url))
+    pinned = parse_slots(slots) if slots is not None else ()
+    if pinned and slot is not None:
+        raise click.UsageError("give --slot (ROBOT_SLOT) or --slots (ROBOT_SLOTS), not both")
+    sys.exit(serve(run_id, runtime.endpoints(connect), slot, checkpoint_dir, stub_url, pinned))
+
+
+def parse_slots(text: str) -> tuple[int, ...]:
+    """`--slots 0,1,2`: distinct roster slots, each a whole number >= 0 (click.BadParameter else)."""
+    parts = [part.strip() for part in text.split(",")]
+    if not all(part.isascii() and part.isdigit() for part in parts):
+        raise click.BadParameter(
+            f"{text!r} is not a comma-separated list of slot numbers", param_hint="--slots"
+        )
+    numbers = tuple(int(part) for part in parts)
+    if len(set(numbers)) != len(numbers):
+        raise click.BadParameter(f"{text!r} names a slot twice", param_hint="--slots")
+    return numbers
 
 
 if __name__ == "__main__":

@@ -67,9 +67,14 @@ def finished(service: str, run_id: str, phase: str) -> int:
     if phase == "stopped":
         log.info("%s of run %s stopped on request (resumable)", service, run_id)
         # compose's on-failure policy cannot exempt exit 3: it sets CROSSLLM_STOPPED_EXIT_CODE=0
-        return int(os.environ.get("CROSSLLM_STOPPED_EXIT_CODE", EXIT_STOPPED))
+        return stopped_exit_code()
     log.error("%s of run %s stopped: the run is %s", service, run_id, phase)
     return EXIT_FAILED
+
+
+def stopped_exit_code() -> int:
+    """The exit code of a service stopped on request: 3, or CROSSLLM_STOPPED_EXIT_CODE (compose)."""
+    return int(os.environ.get("CROSSLLM_STOPPED_EXIT_CODE", EXIT_STOPPED))
 
 
 async def fetch_config(

@@ -43,8 +43,8 @@ def test_tiny_table(tmp_path: Path) -> None:
 
     tiny = table.BenchConfig(
         name="tiny", learner_steps=40, learner_reps=1, learner_warmup=40, inproc_reps=1, c4_rounds=1,
-        c4_max_ticks=60, c4_reps=1, boundary_rounds=2, scaling_robots=(2,), scaling_rounds=2,
-        scaling_timeout_s=300, bus_n=50, tls=False,
+        c4_max_ticks=60, c4_reps=1, boundary_rounds=2, scaling_robots=(2,), scaling_grouped=((2, 2),),
+        scaling_rounds=2, scaling_timeout_s=300, bus_n=50, tls=False,
     )  # fmt: skip
     results = table.collect(tiny)
     md, js = table.write(results, tmp_path)
@@ -80,13 +80,17 @@ def test_tiny_table(tmp_path: Path) -> None:
     assert boundary[4] == "500.0"
 
     # the N-scaling table: ratios vs the first N, aggregate = N x per-robot
-    head = next(i for i, line in enumerate(lines) if line.startswith("| N | boundary ms"))
+    head = next(i for i, line in enumerate(lines) if line.startswith("| N | K | boundary ms"))
     scaling = [_cells(line) for line in lines[head + 2 :] if line.startswith("|")]
-    assert [row[0] for row in scaling] == ["2"]
-    _n, bound, bound_ratio, agg, per_robot, per_ratio, rss, wall = scaling[0]
-    assert bound_ratio == "1.00×" and per_ratio == "1.00×"
-    assert abs(_number(agg) / 2 - _number(per_robot)) <= 0.002 * _number(per_robot) + 0.06
-    assert 20 < _number(rss) < 2000 and _number(wall) > 0 and _number(bound) > 0
+    assert [row[:2] for row in scaling] == [["2", "1"], ["2", "2"]]  # then both robots in one process
+    for n, _k, bound, bound_ratio, agg, per_robot, per_ratio, rss, rss_all, wall in scaling:
+        assert abs(_number(agg) / 2 - _number(per_robot)) <= 0.002 * _number(per_robot) + 0.06
+        assert 20 < _number(rss) < 2000 and _number(wall) > 0 and _number(bound) > 0
+        assert abs(_number(rss_all) / int(n) - _number(rss)) <= 0.002 * _number(rss) + 0.06
+        assert _close(bound_ratio, bound, scaling[0][2]) and _close(per_ratio, per_robot, scaling[0][5])
+    assert scaling[0][3] == "1.00×" and scaling[0][6] == "1.00×"
+    grouped = next(r for r in json.loads(js.read_text(encoding="utf-8"))["scaling"] if r["per_process"] == 2)
+    assert grouped["robot_processes"] == 1  # two robots, one process
 
     # the JSON twin holds the same rows, and the ratio as the quotient of the unrounded medians
     doc = json.loads(js.read_text(encoding="utf-8"))

@@ -507,7 +507,7 @@ end), then the per-round state; the full form's keys, in this order."""
 
 def _round_lines(
     last: Mapping[str, Any] | None, best_own: BestRecord | None, board: Board | None,
-    entries: Sequence[Mapping[str, Any]] | None, mode: Arm | None, *, board_lines: bool = True,
+    entries: Sequence[Mapping[str, Any]] | None, mode: Arm | None, *, board_lines: bool,
 ) -> list[str]:  # fmt: skip
     """The per-round prose: the last outcome, the best so far, the board (its lines, or with
     `board_lines` off a pointer to its table) and the advice."""

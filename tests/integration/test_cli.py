@@ -32,6 +32,9 @@ pytestmark = pytest.mark.slow  # every test runs the CLI in a fresh interpreter
         (["run", "--robots", "0"], "--robots"),
         (["run", "--stub-faults", "garbage=2", "--in-process"], "garbage"),
         (["config", "--set", "llm.backend=http"], "have no endpoint"),
+        (["run", "--robots-per-process", "0"], "--robots-per-process"),
+        (["run", "--robots-per-process", "2", "--in-process"], "--in-process runs none"),
+        (["run", "--robots-per-process", "2", "--secure", "."], "drop --robots-per-process"),
     ],
 )
 def test_bad_arguments_are_rejected_with_what_and_where(args: list[str], message: str) -> None:

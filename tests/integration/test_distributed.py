@@ -176,3 +176,64 @@ def test_a_robot_killed_mid_round_is_restarted_and_the_run_ends_with_the_same_re
     world_log = (tmp_path / "dist" / "logs" / "world.log").read_text()
     assert "robot/r2 disappeared" in world_log and "replaying" in world_log
     assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")  # nothing of the run is left running
+
+
+# ---------------------------------------------------------------- several robots in one process
+
+
+def test_robots_grouped_in_processes_equal_the_in_process_run(
+    tmp_path: Path, router: str, unique_run_id: RunIds
+) -> None:
+    """`--robots-per-process 2` with five robots: three robot processes (r1+r2, r3+r4, r5), each on
+    one Zenoh session; the exports equal the in-process run's byte for byte."""
+    run_id = unique_run_id("grouped")
+    roster = [slot.model_dump(mode="json") for slot in generated_roster(5)]
+    cfg = resolve_config("C4", overrides=[("rounds", 3), ("max_ticks", 300), ("seed", 4), ("roster", roster)])
+    launch_distributed(cfg, run_id, tmp_path / "dist", router, timeout_s=300, robots_per_process=2)
+    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), run_id))
+    for name in ("records.csv", "ticks.csv", "summary.json"):
+        assert (tmp_path / "dist" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    status = json.loads((tmp_path / "dist" / "logs" / "services.json").read_text())
+    robots = sorted(name for name in status if name.startswith("robot"))
+    assert robots == ["robots-r1-r2", "robots-r3-r4", "robots-r5"]
+    log = (tmp_path / "dist" / "logs" / "robots-r1-r2.log").read_text()
+    assert "robot r1 (slot 0" in log and "robot r2 (slot 1" in log
+    assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
+
+
+def test_a_killed_process_of_two_robots_restarts_both_and_the_exports_stay_the_same(
+    tmp_path: Path, router: str, unique_run_id: RunIds
+) -> None:
+    """kill -9 of the process that runs r1 and r2, in round 2: both robots come back from their
+    checkpoints in the restarted process and the run ends with the uninterrupted run's exports."""
+    run_id = unique_run_id("grouped-kill")
+    cfg = resolve_config("C4", overrides=[("rounds", 4), ("max_ticks", 300), ("seed", 2)])
+    killed: list[int] = []
+
+    def kill_group_in_round_2() -> None:
+        deadline = time.monotonic() + 120
+        log = tmp_path / "dist" / "logs" / "world.log"
+        pids: list[int] = []
+        while time.monotonic() < deadline:
+            if not pids:
+                pids = pids_with_env(f"CROSSLLM_RUN_ID={run_id}", "ROBOT_SLOTS=0,1")
+            elif log.exists() and "round 2 starts" in log.read_text():
+                for pid in pids:
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+                return
+            time.sleep(0.02)
+
+    killer = threading.Thread(target=kill_group_in_round_2, daemon=True)
+    killer.start()
+    launch_distributed(cfg, run_id, tmp_path / "dist", router, timeout_s=240, robots_per_process=2)
+    killer.join(10)
+    assert killed, "the process of r1 and r2 was not found"
+    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), run_id))
+    for name in ("records.csv", "ticks.csv"):
+        assert (tmp_path / "dist" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    status = json.loads((tmp_path / "dist" / "logs" / "services.json").read_text())
+    assert status["robots-r1-r2"]["restarts"] == 1 and status["robots-r3"]["restarts"] == 0
+    world_log = (tmp_path / "dist" / "logs" / "world.log").read_text()
+    assert "robot/r1 disappeared" in world_log and "robot/r2 disappeared" in world_log
+    assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")

@@ -4,12 +4,14 @@ deadline, signals; and the run identity file and the deadline sized from the run
 
 from __future__ import annotations
 
+import asyncio
 import json
 import signal
 import sys
 import time
 from pathlib import Path
 
+import click
 import pytest
 
 from crossllm.launcher import (
@@ -18,16 +20,20 @@ from crossllm.launcher import (
     ResumeError,
     RunIdentity,
     RunInterrupted,
+    SecureProfileError,
     launch_distributed,
     llm_call_bound_s,
     read_run_identity,
     run_deadline_s,
+    topology,
     write_run_identity,
 )
 from crossllm.processes import LaunchFailed, RestartPolicy, describe_exit
+from crossllm.services.bus import BusError
 from crossllm.services.local_model import moved_local_endpoint
+from crossllm.services.robot import parse_slots, several
 from crossllm.services.run_dir import resolved_config_dict
-from crossllm.shared.config import ExperimentConfig, LlmEndpoint, resolve_config
+from crossllm.shared.config import ExperimentConfig, LlmEndpoint, generated_roster, resolve_config
 
 FAST = RestartPolicy(max_restarts=3, first_backoff_s=0.05, max_backoff_s=0.1)
 
@@ -370,3 +376,67 @@ def test_resuming_a_local_llm_run_needs_its_new_server_and_the_same_configuratio
             local_cfg(NEW_URL, ("rounds", 29)), "t-l", tmp_path, "tcp/127.0.0.1:1", resume=True, local_llm=new
         )
     assert "local_llm" in json.loads((tmp_path / "run.json").read_text())  # a refusal rewrites nothing
+
+
+# ---------------------------------------------------------------- several robots per process
+
+
+def _robot_specs(robots: int, per_process: int) -> list[tuple[str, str | None, str | None]]:
+    roster = [slot.model_dump(mode="json") for slot in generated_roster(robots)]
+    cfg = resolve_config("C4", overrides=[("roster", roster)])
+    specs = topology(cfg, "t-g", Path("w.json"), Path("out"), "tcp/127.0.0.1:1", None,
+                     robots_per_process=per_process)  # fmt: skip
+    return [(s.name, s.env.get("ROBOT_SLOT"), s.env.get("ROBOT_SLOTS")) for s in specs if s.args == ["robot"]]
+
+
+def test_robots_are_grouped_into_processes_of_consecutive_slots() -> None:
+    assert _robot_specs(3, 1) == [("robot-r1", "0", None), ("robot-r2", "1", None), ("robot-r3", "2", None)]
+    assert _robot_specs(5, 2) == [
+        ("robots-r1-r2", None, "0,1"), ("robots-r3-r4", None, "2,3"), ("robots-r5", None, "4"),
+    ]  # fmt: skip
+    assert _robot_specs(3, 8) == [("robots-r1-r3", None, "0,1,2")]
+
+
+def test_grouping_is_refused_under_a_secure_profile_and_below_one(tmp_path: Path) -> None:
+    cfg = resolve_config("C4")
+    with pytest.raises(SecureProfileError, match="one robot per process"):
+        topology(cfg, "t", Path("w"), Path("o"), "tls/127.0.0.1:1", None, tmp_path, robots_per_process=2)
+    with pytest.raises(ValueError, match="robots per process must be >= 1, got 0"):
+        topology(cfg, "t", Path("w"), Path("o"), "tcp/127.0.0.1:1", None, robots_per_process=0)
+
+
+@pytest.mark.parametrize(
+    ("text", "slots"), [("0", (0,)), ("0,1,2", (0, 1, 2)), (" 3, 1 ", (3, 1)), ("10,2", (10, 2))]
+)
+def test_the_slots_of_a_robot_process(text: str, slots: tuple[int, ...]) -> None:
+    assert parse_slots(text) == slots
+
+
+@pytest.mark.parametrize(
+    ("text", "why"),
+    [("", "not a comma-separated list"), ("1,,2", "not a comma-separated"), ("a", "not a comma"),
+     ("-1", "not a comma"), ("\u00b2", "not a comma"), ("1,1", "names a slot twice")],
+)  # fmt: skip
+def test_bad_slots_are_refused_with_the_reason(text: str, why: str) -> None:
+    with pytest.raises(click.BadParameter, match=why):
+        parse_slots(text)
+
+
+def test_several_robots_give_the_process_one_exit_code() -> None:
+    async def code(value: int, after_s: float = 0.0) -> int:
+        await asyncio.sleep(after_s)
+        return value
+
+    async def boom() -> int:
+        await asyncio.sleep(0.01)
+        raise BusError("robot r2: no slot assignment")
+
+    stopped = 3
+    assert asyncio.run(several([code(0), code(0)])) == 0
+    assert asyncio.run(several([code(0), code(stopped)])) == stopped
+    assert asyncio.run(several([code(stopped), code(1), code(0)])) == 1
+    sleeper = code(0, after_s=60)
+    started = time.monotonic()
+    with pytest.raises(BusError, match="robot r2"):
+        asyncio.run(several([sleeper, boom()]))
+    assert time.monotonic() - started < 10  # the other robot was cancelled, not waited for

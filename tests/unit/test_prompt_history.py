@@ -311,3 +311,46 @@ def test_every_board_of_a_stub_run_reads_back_exactly(tmp_path: Path) -> None:
         assert full.count("\n- r") == 5 and "mission: " in full
         seen += 1
     assert seen == 5 * 7
+
+
+def test_only_advice_and_policy_region_cells_are_coded() -> None:
+    """Free text that happens to spell an action or advice name (or its code) is left alone."""
+    entry = {"robot_id": "a", "mission": "FORWARD", "model": "F", "policy_source": "KEEP_CURRENT",
+             "current_arm": "KEEP_CURRENT", "next_arm": "WEIRD", "notes": {"far_aligned": "FORWARD"},
+             "policy": {"far_aligned": "FORWARD", "comment": "TURN_ONLY"}}  # fmt: skip
+    table = board_table([entry])
+    assert isinstance(table, dict)
+    cells = dict(zip(table["columns"], table["rows"][0], strict=True))
+    assert cells == {
+        "robot_id": "a", "model": "F", "current_arm": "KC", "next_arm": "WEIRD", "mission": "FORWARD",
+        "notes.far_aligned": "FORWARD", "policy.comment": "TURN_ONLY", "policy.far_aligned": "F",
+        "policy_source": "KEEP_CURRENT",
+    }  # fmt: skip
+    assert board_entries(table) == [entry]  # "F" as a model name is not decoded; WEIRD stays
+
+
+def test_a_malformed_row_before_good_ones_is_skipped_and_deep_clashes_too() -> None:
+    """A column that is both a value and an object (no table of ours has one): the value set first
+    stays, the deeper cells are dropped."""
+    columns = ["robot_id", "best", "best.policy.step_size"]
+    table = {"columns": columns, "rows": [["a"], ["b", 1, 2.0], ["c", None, 3.0]]}
+    assert board_entries(table) == [{"robot_id": "b", "best": 1}, {"robot_id": "c", "best": None}]
+
+
+def test_as_full_form_finds_the_last_user_message_and_leaves_odd_contexts_alone() -> None:
+    table = _refine("table")
+    full = _refine("full")
+    reply = {"role": "assistant", "content": "{}"}
+    assert as_full_form([*table, reply]) == [*full, reply]  # the user message is not the last one
+    assert as_full_form([table[1], reply]) == [full[1], reply]
+    user = table[1]["content"]
+    block = json.loads(user.split("<context>\n", 1)[1].split("\n</context>", 1)[0])
+    block["history"] = []  # a list, not a table: not a table prompt of ours
+    odd = (
+        user.split("<context>\n", 1)[0]
+        + "<context>\n"
+        + json.dumps(block)
+        + "\n</context>\n"
+        + user.split("\n</context>\n", 1)[1]
+    )
+    assert as_full_form([table[0], {"role": "user", "content": odd}])[1]["content"] == odd
