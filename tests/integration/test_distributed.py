@@ -133,6 +133,29 @@ def _llm_calls_without_latency(path: Path) -> list[dict[str, object]]:
     return calls
 
 
+def _kill_in_round_2(world_log: Path, run_id: str, env: str, killed: list[int]) -> threading.Thread:
+    """A thread that kill -9s the run's processes with `env` (e.g. ROBOT_SLOT=1) as round 2 starts.
+    Their pids are found while round 1 runs, so the kill follows the world's "round 2 starts"
+    within one poll (20 ms), well inside the round (~0.5 s) even on a loaded machine."""
+
+    def kill() -> None:
+        deadline = time.monotonic() + 120
+        pids: list[int] = []
+        while time.monotonic() < deadline:
+            if not pids:
+                pids = pids_with_env(f"CROSSLLM_RUN_ID={run_id}", env)
+            elif world_log.exists() and "round 2 starts" in world_log.read_text():
+                for pid in pids:
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+                return
+            time.sleep(0.02)
+
+    thread = threading.Thread(target=kill, daemon=True)
+    thread.start()
+    return thread
+
+
 def test_a_robot_killed_mid_round_is_restarted_and_the_run_ends_with_the_same_records(
     tmp_path: Path, router: str, unique_run_id: RunIds
 ) -> None:
@@ -141,25 +164,7 @@ def test_a_robot_killed_mid_round_is_restarted_and_the_run_ends_with_the_same_re
     run_id = unique_run_id("killed")
     cfg = resolve_config("C4", overrides=[("rounds", 4), ("max_ticks", 300), ("seed", 2)])
     killed: list[int] = []
-
-    def kill_robot_in_round_2() -> None:
-        # The robot's pid is found while round 1 runs, so the kill follows the world's "round 2
-        # starts" within one poll (20 ms), well inside the round (~0.5 s) even on a loaded machine.
-        deadline = time.monotonic() + 120
-        log = tmp_path / "dist" / "logs" / "world.log"
-        pids: list[int] = []
-        while time.monotonic() < deadline:
-            if not pids:
-                pids = pids_with_env(f"CROSSLLM_RUN_ID={run_id}", "ROBOT_SLOT=1")
-            elif log.exists() and "round 2 starts" in log.read_text():
-                for pid in pids:
-                    os.kill(pid, signal.SIGKILL)
-                    killed.append(pid)
-                return
-            time.sleep(0.02)
-
-    killer = threading.Thread(target=kill_robot_in_round_2, daemon=True)
-    killer.start()
+    killer = _kill_in_round_2(tmp_path / "dist" / "logs" / "world.log", run_id, "ROBOT_SLOT=1", killed)
     launch_distributed(cfg, run_id, tmp_path / "dist", router, timeout_s=240)
     killer.join(10)
     assert killed, "the robot process was not found"
@@ -209,23 +214,7 @@ def test_a_killed_process_of_two_robots_restarts_both_and_the_exports_stay_the_s
     run_id = unique_run_id("grouped-kill")
     cfg = resolve_config("C4", overrides=[("rounds", 4), ("max_ticks", 300), ("seed", 2)])
     killed: list[int] = []
-
-    def kill_group_in_round_2() -> None:
-        deadline = time.monotonic() + 120
-        log = tmp_path / "dist" / "logs" / "world.log"
-        pids: list[int] = []
-        while time.monotonic() < deadline:
-            if not pids:
-                pids = pids_with_env(f"CROSSLLM_RUN_ID={run_id}", "ROBOT_SLOTS=0,1")
-            elif log.exists() and "round 2 starts" in log.read_text():
-                for pid in pids:
-                    os.kill(pid, signal.SIGKILL)
-                    killed.append(pid)
-                return
-            time.sleep(0.02)
-
-    killer = threading.Thread(target=kill_group_in_round_2, daemon=True)
-    killer.start()
+    killer = _kill_in_round_2(tmp_path / "dist" / "logs" / "world.log", run_id, "ROBOT_SLOTS=0,1", killed)
     launch_distributed(cfg, run_id, tmp_path / "dist", router, timeout_s=240, robots_per_process=2)
     killer.join(10)
     assert killed, "the process of r1 and r2 was not found"
