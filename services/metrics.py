@@ -58,6 +58,14 @@ CREATE TABLE IF NOT EXISTS summaries (round INTEGER, slot INTEGER, row BLOB, PRI
 CREATE TABLE IF NOT EXISTS evals (round INTEGER PRIMARY KEY, rows BLOB);
 """
 _LLM_EXTRA = ("policy_source", "clamped", "defaulted")
+_COUNTS = (  # what a round needs of each slot, counted in one query (MetricsStore.missing)
+    ("record", "COUNT(*) FROM records WHERE {where} GROUP BY slot"),
+    ("ticks", "COUNT(*) FROM tick_batches WHERE {where} GROUP BY slot"),
+    ("summary", "COUNT(*) FROM summaries WHERE {where} GROUP BY slot"),
+    ("boundary", "COUNT(*) FROM llm_calls WHERE {where} AND phase = 0 GROUP BY slot"),
+    ("announced", "llm_calls FROM tick_batches WHERE {where}"),
+    ("tick_calls", "COUNT(*) FROM llm_calls WHERE {where} AND phase = 1 GROUP BY slot"),
+)
 
 
 def _row(msg: m.Message) -> dict[str, Any]:
@@ -171,33 +179,29 @@ class MetricsStore:
         )
         return found.fetchone() is not None
 
-    def _per_slot(self, sql: str, round_index: int) -> dict[int, int]:
-        return {int(slot): int(n) for slot, n in self.db.execute(sql, (round_index,))}
-
-    def missing(self, round_index: int, n_slots: int, boundary_calls: bool) -> dict[int, list[str]]:
-        """What round `round_index` still lacks, per roster slot (empty: the round is complete)."""
-        count = "SELECT slot, COUNT(*) FROM {} WHERE round = ? GROUP BY slot"
-        have = {
-            kind: self._per_slot(count.format(table), round_index)
-            for kind, table in (("record", "records"), ("ticks", "tick_batches"), ("summary", "summaries"))
-        }
-        boundary = self._per_slot(
-            "SELECT slot, COUNT(*) FROM llm_calls WHERE round = ? AND phase = 0 GROUP BY slot", round_index
+    def missing(
+        self, round_index: int, n_slots: int, boundary_calls: bool, slot: int | None = None
+    ) -> dict[int, list[str]]:
+        """What round `round_index` still lacks, per roster slot (empty: the round is complete);
+        with `slot`, what that one slot lacks (index lookups, not a scan of the round). One query."""
+        where = "round = ?" if slot is None else "round = ? AND slot = ?"
+        args = (round_index,) if slot is None else (round_index, slot)
+        counts: dict[str, dict[int, int]] = {kind: {} for kind, _ in _COUNTS}
+        sql = " UNION ALL ".join(
+            f"SELECT '{kind}', slot, {query}".format(where=where) for kind, query in _COUNTS
         )
-        announced = self._per_slot("SELECT slot, llm_calls FROM tick_batches WHERE round = ?", round_index)
-        tick_calls = self._per_slot(
-            "SELECT slot, COUNT(*) FROM llm_calls WHERE round = ? AND phase = 1 GROUP BY slot", round_index
-        )
+        for kind, i, n in self.db.execute(sql, args * len(_COUNTS)):
+            counts[kind][int(i)] = int(n)
         out: dict[int, list[str]] = {}
-        for slot in range(n_slots):
-            lacks = [kind for kind, counts in have.items() if not counts.get(slot)]
-            if boundary_calls and not boundary.get(slot):
+        for i in range(n_slots) if slot is None else (slot,):
+            lacks = [kind for kind in ("record", "ticks", "summary") if not counts[kind].get(i)]
+            if boundary_calls and not counts["boundary"].get(i):
                 lacks.append("boundary llm call")
-            short = announced.get(slot, 0) - tick_calls.get(slot, 0)
+            short = counts["announced"].get(i, 0) - counts["tick_calls"].get(i, 0)
             if short > 0:
                 lacks.append(f"{short} tick llm call(s)")
             if lacks:
-                out[slot] = lacks
+                out[i] = lacks
         return out
 
     def boundary_tokens(self, through_round: int) -> int:
@@ -287,6 +291,10 @@ class MetricsService:
         self.boundary_calls = self.cfg.llm.backend != "none"
         self.tick_calls = calls_llm_per_tick(self.cfg)
         self.store: MetricsStore | None = None
+        # the slots whose rows of round `_ready_round` (= committed + 1 when current) are all stored:
+        # a slot's completeness only grows, so a new row checks its own slot, not the whole round
+        self._ready: set[int] = set()
+        self._ready_round = 0
 
     def _reject(self, key: str, reason: str, detail: str) -> None:
         self.bus.stats.rejections.note(key, reason, f"metrics: {detail}")
@@ -389,6 +397,19 @@ class MetricsService:
         if stored == "new" and batch.round == self.committed + 1:
             await self._advance()
 
+    def _robots_ready(self, slot: int) -> bool:
+        """Whether every robot's rows of round committed + 1 are stored, now that `slot` stored a
+        new one: a round read in full from the store once (when it becomes the next to commit),
+        then one slot per new row; `_advance` checks the whole round again before committing."""
+        assert self.store is not None
+        nxt, n = self.committed + 1, len(self.order)
+        if self._ready_round != nxt:
+            self._ready = set(range(n)) - set(self.store.missing(nxt, n, self.boundary_calls))
+            self._ready_round = nxt
+        elif slot not in self._ready and not self.store.missing(nxt, n, self.boundary_calls, slot=slot):
+            self._ready.add(slot)
+        return len(self._ready) == n
+
     async def _advance(self) -> None:
         """Commit every complete round after the last committed one; write the exports after K."""
         assert self.store is not None
@@ -432,6 +453,7 @@ class MetricsService:
                 stored == "new"
                 and row.round == self.committed + 1
                 and not (tick_call and not self.store.has_batch(row.round, slot))
+                and self._robots_ready(slot)
             ):
                 await self._advance()
             return None

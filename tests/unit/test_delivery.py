@@ -221,6 +221,14 @@ def test_missing_names_exactly_what_each_slot_of_a_round_lacks(tmp_path: Path) -
         0: ["record", "ticks", "summary", "boundary llm call"],
         1: ["record", "ticks", "summary", "boundary llm call"],
     }
+    # one slot at a time (what a new row of that slot checks): the same answer for that slot
+    assert store.missing(2, 3, boundary_calls=True, slot=0) == {0: ["record", "ticks"]}
+    assert store.missing(2, 3, boundary_calls=True, slot=1) == {1: ["boundary llm call"]}
+    assert store.missing(2, 3, boundary_calls=False, slot=1) == {}
+    assert store.missing(2, 3, boundary_calls=True, slot=2) == {2: ["1 tick llm call(s)"]}
+    assert store.missing(3, 2, boundary_calls=True, slot=1) == {
+        1: ["record", "ticks", "summary", "boundary llm call"]
+    }
     store.add_ticks(0, _batch("r1", 2, 2))
     store.add_record(0, _record("r1", 2))
     store.add_llm_call(1, _call("r2", 2))
@@ -497,3 +505,65 @@ def test_journaled_writer_never_asks_twice_even_after_a_reopen(tmp_path: Path) -
     assert calls == [2] and calls_after_reopen == [3]
     one = LlmResponse(text="round 2 reply 1", prompt_tokens=3)
     assert replies == [one, one, one, LlmResponse(text="round 3 reply 1", prompt_tokens=3)]
+
+
+def _round_rows(round_index: int) -> list[tuple[str, m.Message]]:
+    """Every row round `round_index` of C4 (3 robots) needs, as (robot, row), in a mixed order."""
+    rows: list[tuple[str, m.Message]] = []
+    for slot, robot in enumerate(("r1", "r2", "r3")):
+        rows += [(robot, _call(robot, round_index)), (robot, _summary(slot, robot, round_index)),
+                 (robot, _batch(robot, round_index, 3)), (robot, _record(robot, round_index))]  # fmt: skip
+    return rows[1::2] + rows[::2]
+
+
+def _key(robot: str, row: m.Message) -> str:
+    if isinstance(row, m.TickBatch):
+        return keys.telemetry_ticks(RUN, robot)
+    if isinstance(row, m.RecordRow):
+        return keys.telemetry_record(RUN, robot)
+    if isinstance(row, m.LlmCallRow):
+        return keys.telemetry_llm(RUN, robot)
+    return keys.board_summary(RUN, robot)
+
+
+def _handlers(service: MetricsService) -> dict[type, Any]:
+    return {m.TickBatch: service._row_handler(MetricsStore.add_ticks),
+            m.RecordRow: service._row_handler(MetricsStore.add_record),
+            m.LlmCallRow: service._row_handler(MetricsStore.add_llm_call),
+            m.RoundSummaryMsg: service._row_handler(MetricsStore.add_summary)}  # fmt: skip
+
+
+def test_a_round_commits_at_its_last_row_in_any_order_and_after_a_restart(tmp_path: Path) -> None:
+    """Each new row checks only its own robot; the round commits exactly when the last of its 12
+    rows is stored, whatever the order, and a metrics restarted with most rows already stored
+    (re-sent ones are no news) commits at the one row it still lacks."""
+    cfg = resolve_config("C4", overrides=[("rounds", 3), ("seed", 7)])
+
+    async def scenario() -> list[int]:
+        service = MetricsService(MemoryBus(MemoryHub()), RUN, cfg, tmp_path)
+        service.store = MetricsStore(tmp_path / "m.sqlite", RUN)
+        handle = _handlers(service)
+        seen = []
+        for robot, row in _round_rows(1):
+            await handle[type(row)](_key(robot, row), row)
+            seen.append(service.committed)
+        rows2 = _round_rows(2)
+        for robot, row in rows2[:-1]:
+            await handle[type(row)](_key(robot, row), row)
+        seen.append(service.committed)
+        service.store.close()
+        again = MetricsService(MemoryBus(MemoryHub()), RUN, cfg, tmp_path)  # a restarted metrics
+        again.store = MetricsStore(tmp_path / "m.sqlite", RUN)
+        await again._advance()
+        seen.append(again.committed)
+        handle = _handlers(again)
+        for robot, row in rows2[:3]:  # re-sent after the restart: already stored
+            await handle[type(row)](_key(robot, row), row)
+        seen.append(again.committed)
+        robot, row = rows2[-1]
+        await handle[type(row)](_key(robot, row), row)
+        seen.append(again.committed)
+        again.store.close()
+        return seen
+
+    assert asyncio.run(scenario()) == [0] * 11 + [1, 1, 1, 1, 2]
