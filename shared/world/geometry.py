@@ -91,12 +91,6 @@ class WorldSpec:
         px, py = patch_of(x), patch_of(y)
         return not any(b.holds(px, py) for b in self.obstacles)
 
-    def actuator(self, robot_id: str) -> Actuator | None:
-        for rid, actuator in self.actuators:
-            if rid == robot_id:
-                return actuator
-        return None
-
     @property
     def lo(self) -> float:
         return self.min_pcor - 0.5

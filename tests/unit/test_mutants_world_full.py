@@ -72,15 +72,6 @@ def test_an_unknown_topology_is_refused_with_its_name() -> None:
         WorldSpec(topology="sphere")  # type: ignore[arg-type]
 
 
-def test_the_platform_of_a_robot_is_looked_up_by_its_id() -> None:
-    slow, fast = Actuator(slot=0, max_step=1.0), Actuator(slot=1, max_turn_deg=45.0)
-    world = WorldSpec(actuators=(("r1", slow), ("r2", fast)))
-    assert world.actuator("r2") is fast
-    assert world.actuator("r1") is slow
-    assert world.actuator("r3") is None
-    assert WorldSpec().actuator("r1") is None
-
-
 def _two_robots() -> Rollout:
     # r1 faces the goal (0, 2) from the origin: FORWARD 1.5 ends at y = 1.5, patch floor(2.0) = 2
     starts = [("r1", Pose(0.0, 0.0, 0.0)), ("r2", Pose(5.0, 0.0, 0.0))]
