@@ -143,9 +143,31 @@ class Inbox:
         with self._cond:
             return self._cond.wait_for(lambda: key in self.keys, timeout)
 
+    def clear(self) -> None:
+        with self._cond:
+            self.keys.clear()
 
-def _settle() -> None:
-    time.sleep(0.5)  # declarations reach the router and its other clients
+
+def _settled(probe: Callable[[], bool], what: str, timeout_s: float = 30.0) -> None:
+    """Until `probe` (an allowed put or query) succeeds: the declarations before it have reached
+    the router and its clients, so a denied message sent next had every chance to arrive."""
+    deadline = time.monotonic() + timeout_s
+    while not probe():
+        assert time.monotonic() < deadline, f"{what}: no probe got through in {timeout_s:.0f} s"
+
+
+def _delivered(session: zenoh.Session, key: str, inbox: Inbox) -> Callable[[], bool]:
+    """A probe: `session` puts on `key` until `inbox` has it; the inbox is then emptied."""
+
+    def probe() -> bool:
+        session.put(key, b"probe")
+        if not inbox.wait_for(key, 0.25):
+            return False
+        time.sleep(0.25)  # the probes still in flight land now, not among the test's samples
+        inbox.clear()
+        return True
+
+    return probe
 
 
 # ---------------------------------------------------------------- authentication
@@ -189,7 +211,7 @@ def test_r1_cannot_publish_on_r2s_action_key_but_on_its_own(router: SecureRouter
     inbox = Inbox()
     with router.session("world") as world, router.session("r1") as r1:
         sub = world.declare_subscriber(keys.robot_action_all(RUN), inbox)
-        _settle()
+        _settled(_delivered(r1, keys.robot_action(RUN, "r1"), inbox), "r1's own action")
         r1.put(keys.robot_action(RUN, "r2"), b"{}")  # forged: r2's key
         r1.put(keys.robot_action(RUN, "r1"), b"{}")  # the control: its own key, sent after
         assert inbox.wait_for(keys.robot_action(RUN, "r1")), "r1's own action was not delivered"
@@ -207,7 +229,8 @@ def test_r1_cannot_subscribe_to_r2s_steps(router: SecureRouter) -> None:
             r1.declare_subscriber(keys.robot_step(RUN, "r1"), mine),
             r2.declare_subscriber(keys.robot_step(RUN, "r2"), r2_inbox),
         ]
-        _settle()
+        _settled(_delivered(world, keys.robot_step(RUN, "r1"), mine), "r1's own step")
+        _settled(_delivered(world, keys.robot_step(RUN, "r2"), r2_inbox), "r2's own step")
         world.put(keys.robot_step(RUN, "r2"), b"{}")
         world.put(keys.robot_step(RUN, "r1"), b"{}")
         assert r2_inbox.wait_for(keys.robot_step(RUN, "r2")), "r2 did not get its own step"
@@ -223,15 +246,17 @@ def test_r1_cannot_subscribe_to_r2s_steps(router: SecureRouter) -> None:
 def test_a_robot_cannot_impersonate_the_world_or_read_everything(router: SecureRouter) -> None:
     robot_inbox, spy = Inbox(), Inbox()
     # r1 spies from a session of its own: a session delivers its own puts to itself, router or not
-    with router.session("r2") as r2, router.session("r1") as r1, router.session("r1") as r1_spy:
+    with (
+        router.session("r2") as r2, router.session("r1") as r1, router.session("r1") as r1_spy,
+        router.session("world") as world,
+    ):  # fmt: skip
         subs = [r2.declare_subscriber(keys.world_status(RUN), robot_inbox),
                 r1_spy.declare_subscriber(keys.everything(RUN), spy)]  # fmt: skip
-        _settle()
+        _settled(_delivered(world, keys.world_status(RUN), robot_inbox), "the world's status")
         r1.put(keys.world_status(RUN), b"{}")  # r1 is not the world
         r1.put(keys.telemetry_record(RUN, "r2"), b"{}")  # nor r2
-        with router.session("world") as world:
-            world.put(keys.world_status(RUN), b"{}")  # the control
-            assert robot_inbox.wait_for(keys.world_status(RUN))
+        world.put(keys.world_status(RUN), b"{}")  # the control
+        assert robot_inbox.wait_for(keys.world_status(RUN))
         time.sleep(1.0)
         for sub in subs:
             sub.undeclare()
@@ -248,9 +273,9 @@ def test_mixed_credentials_match_no_subject(router: SecureRouter) -> None:
     r2_password = (router.profile.directory / "r2" / "password").read_text().strip()
     mixed = dataclasses.replace(router.creds("r1"), user="r2", password=r2_password)
     inbox = Inbox()
-    with router.session("world") as world, router.session(mixed) as chimera:
+    with router.session("world") as world, router.session(mixed) as chimera, router.session("r1") as r1:
         sub = world.declare_subscriber(keys.robot_action_all(RUN), inbox)
-        _settle()
+        _settled(_delivered(r1, keys.robot_action(RUN, "r1"), inbox), "the real r1's action")
         chimera.put(keys.robot_action(RUN, "r1"), b"{}")
         chimera.put(keys.robot_action(RUN, "r2"), b"{}")
         time.sleep(1.5)
@@ -275,15 +300,17 @@ def test_queries_reach_the_server_only_from_who_may_ask(router: SecureRouter) ->
     with router.session("world") as world:
         served = [_serve(world, keys.world_stop(RUN), stop_calls)]
         with router.session("launcher") as launcher, router.session("r1") as r1:
-            _settle()
-            assert _ask(launcher, keys.world_stop(RUN)) == [b"{}"]  # the launcher may stop the run
+            # the launcher may stop the run (asked until the world's queryable is known)
+            _settled(lambda: _ask(launcher, keys.world_stop(RUN)) == [b"{}"], "the launcher's stop")
+            asked = len(stop_calls)
             assert _ask(r1, keys.world_stop(RUN)) == []  # a robot may not
+            assert len(stop_calls) == asked, "r1's query reached the world"
         for q in served:
             q.undeclare()
-    assert stop_calls == [keys.world_stop(RUN)], "only the launcher's query reached the world"
+    assert set(stop_calls) == {keys.world_stop(RUN)}
     with router.session("r1") as r1, router.session("board") as board:
         fake = r1.declare_queryable(keys.board_history(RUN), lambda q: q.reply(keys.board_history(RUN), b"x"))
-        _settle()
+        time.sleep(1.0)  # a denied declaration has no probe: the time an allowed one takes, many times over
         assert _ask(board, keys.board_history(RUN)) == [], "r1 cannot pose as the board's history"
         fake.undeclare()
     found = denials(router.log)
@@ -305,9 +332,10 @@ def test_crossllm_stop_connects_as_the_launcher_identity(router: SecureRouter) -
     argv = [sys.executable, "-m", "crossllm", "stop", "--run-id", RUN, "--connect", router.endpoint,
             "--timeout", "10", "--secure", str(router.profile.directory)]  # fmt: skip
     env = {k: v for k, v in os.environ.items() if k not in ("CROSSLLM_SECURE_DIR", "CROSSLLM_IDENTITY")}
-    with router.session("world") as world:
+    with router.session("world") as world, router.session("launcher") as launcher:
         served = world.declare_queryable(keys.world_stop(RUN), on_query)
-        _settle()
+        _settled(lambda: _ask(launcher, keys.world_stop(RUN)) != [], "the launcher's stop")
+        calls.clear()
         proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=60)
         plain = subprocess.run(argv[:-2], env=env, capture_output=True, text=True, timeout=60)
         served.undeclare()
