@@ -22,13 +22,20 @@ async def _watch_while_publishing(
     watcher = asyncio.create_task(watch([endpoint], run_id, lines.append))
     bus = await ZenohBus.connect([endpoint])
     try:
-        # the watcher's subscription is declared once a probe comes through (no fixed sleep)
-        probe = f"[{run_id}] running round 0"
+        # the watcher's subscriptions are declared once a probe on the first (world status) and one
+        # on the last (rejection reports) come through; they go to the router in order (no sleep)
+        status = m.RunStatus(phase="running", round=0)
+        report = m.RejectionReport(service="probe", total=0, counts=[])
+        probes = {
+            f"[{run_id}] running round 0": (keys.world_status(run_id), status),
+            f"[{run_id}] probe rejected 0 message(s): ": (keys.telemetry_rejections(run_id, "probe"), report),
+        }
         loop = asyncio.get_running_loop()
         deadline = loop.time() + 30.0
-        while probe not in lines:
-            assert loop.time() < deadline, f"the watcher of {run_id} printed no probe within 30 s"
-            await bus.publish(keys.world_status(run_id), m.RunStatus(phase="running", round=0))
+        while not all(any(line.startswith(p) for line in lines) for p in probes):
+            assert loop.time() < deadline, f"the watcher of {run_id} printed no probes within 30 s: {lines}"
+            for key, message in probes.values():
+                await bus.publish(key, message)
             await asyncio.sleep(0.2)
         for key, message in events:
             await bus.publish(key, message)
@@ -36,7 +43,7 @@ async def _watch_while_publishing(
     finally:
         watcher.cancel()
         await bus.close()
-    return code, [line for line in lines if line != probe]
+    return code, [line for line in lines if not any(line.startswith(p) for p in probes)]
 
 
 @pytest.mark.parametrize(
