@@ -82,7 +82,8 @@ def compare_c4(
     its own messages (bench/lockstep.py), interleaved rep by rep; prints the section and returns
     every rep's numbers (lists) plus the trace's shape."""
     cfg = lockstep.c4_config(rounds, max_ticks)
-    out: dict[str, Any] = {k: [] for k in ("inproc_s", "dist_s", "dist_joined_s", "dist_tick_loop_s")}
+    keys_ = ("inproc_s", "dist_s", "dist_joined_s", "dist_tick_loop_s", "dist_one_process_s")
+    out: dict[str, Any] = {k: [] for k in keys_}
     out |= {"bare_s": [], "bare_tick_loop_s": [], "bare_resends": 0, "trace": None, "ticks": 0}
     with tempfile.TemporaryDirectory() as tmp:
         trace = Path(tmp) / "trace.json"
@@ -101,6 +102,11 @@ def compare_c4(
             tick_loop, joined_run, _ = _world_log_times(where / "logs" / "world.log")
             out["dist_joined_s"].append(joined_run)
             out["dist_tick_loop_s"].append(tick_loop)
+            started = time.perf_counter()  # every robot in one process (--robots-per-process N)
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            launch_distributed(cfg, "bench-dist", Path(tmp) / f"grouped-{rep}", endpoint=endpoint,
+                               timeout_s=1800, robots_per_process=len(cfg.robots))  # fmt: skip
+            out["dist_one_process_s"].append(time.perf_counter() - started)
             if bare:
                 got = lockstep.run_bare(trace, [slot.robot_id for slot in cfg.robots])
                 out["bare_s"].append(got["wall_s"])
@@ -116,6 +122,8 @@ def compare_c4(
     print(f"  distributed wall (with start-up) {dist:7.2f} s   ratio {dist / inproc:5.2f}x (target <= 1.5x)")
     joined = med["dist_joined_s"]
     print(f"  distributed, robots joined->done {joined:7.2f} s   ratio {joined / inproc:5.2f}x")
+    one = med["dist_one_process_s"]
+    print(f"  distributed, robots in 1 process {one:7.2f} s   ratio {one / inproc:5.2f}x")
     loop = med["dist_tick_loop_s"]
     print(f"  distributed tick loops only      {loop:7.2f} s   {per_tick:.2f} ms per global tick")
     if bare:

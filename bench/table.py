@@ -174,6 +174,8 @@ def rows(res: dict[str, Any]) -> list[Row]:
     out += [
         Row(f"{shape} distributed wall (start-up included)", "s", dist, inproc_name, inproc, reps),
         Row(f"{shape} distributed, robots joined -> done", "s", joined, inproc_name, inproc, reps),
+        Row(f"{shape} distributed, all robots in one process", "s", _med(c4["dist_one_process_s"]),
+            inproc_name, inproc, reps),
         Row(f"{bare_name} (start-up included)", "s", bare, inproc_name, inproc, reps),
         Row(f"{shape} distributed wall", "s", dist, bare_name, bare, reps),
         Row(f"{shape} distributed tick loops", "s", loop, "bare lock-step tick loops", bare_loop, reps),

@@ -66,7 +66,8 @@ def test_tiny_table(tmp_path: Path) -> None:
     names = [row[0] for row in body]
     for wanted in ("learner step, ours (fast)", "learner step, ours (torch)", "learner step, reference",
                    "distributed wall (start-up included)", "bare Zenoh lock-step wall (start-up included)",
-                   "distributed tick loops", "round boundary at stub latency 500 ms",
+                   "distributed tick loops", "distributed, all robots in one process",
+                   "round boundary at stub latency 500 ms",
                    "Step -> ActionMsg round trip p50, Zenoh"):  # fmt: skip
         assert any(wanted in name for name in names), (wanted, names)
     anchors = {row[0]: row[3] for row in body}
