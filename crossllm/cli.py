@@ -275,6 +275,10 @@ def _launch(
     ctx = click.get_current_context()
     if local_llm is None:
         local_llm = ctx.meta.get(LOCAL_LLM_META)
+    if local_llm is not None and (
+        cfg.llm.endpoint is None or cfg.llm.endpoint.base_url != local_llm.base_url
+    ):
+        local_llm = None  # the user's --set moved the endpoint elsewhere: no local server to restart
     per_process = int(ctx.params.get("robots_per_process") or 1)
 
     def notify(line: str) -> None:
@@ -353,14 +357,22 @@ def _restart_local_llm(
     missing = local_llm_available()
     if missing:
         _fail(f"run {run_dir} was run with --llm local; resuming it needs the local LLM: {missing}")
+    slots = _slots_from_env(previous.n_parallel)
     try:
-        server = LocalLlm(run_dir / "logs", n_parallel=previous.n_parallel, append_log=True)
+        server = LocalLlm(run_dir / "logs", n_parallel=slots, append_log=True)
         stack.enter_context(server)
     except LaunchFailed as exc:
         _fail(str(exc))
-    click.echo(f"local LLM serving {server.base_url} ({previous.n_parallel} slot(s)), resuming", err=True)
+    click.echo(f"local LLM serving {server.base_url} ({slots} slot(s)), resuming", err=True)
     moved = moved_local_endpoint(cfg, previous.base_url, server.base_url)
-    return moved, LocalLlmRecord(server.base_url, previous.n_parallel)
+    return moved, LocalLlmRecord(server.base_url, slots)
+
+
+def _slots_from_env(slots: int) -> int:
+    """The slot count a local LLM server gets: a LOCAL_LLM_N_PARALLEL in the environment wins
+    (LocalLlm leaves it as it is), so say and record what runs."""
+    from_env = os.environ.get("LOCAL_LLM_N_PARALLEL", "")
+    return int(from_env) if from_env.isascii() and from_env.isdigit() and int(from_env) > 0 else slots
 
 
 def _print_results(
@@ -398,10 +410,7 @@ def _run_with_local_llm(ctx: click.Context) -> None:
         _fail(str(exc))
         return
     wanted = max(max(1, sum(slot.llm is None for slot in cfg.robots)) for cfg in configs)
-    slots = min(wanted, MAX_LOCAL_SLOTS)  # KV cache ~190 MB a slot: past the cap calls queue
-    from_env = os.environ.get("LOCAL_LLM_N_PARALLEL", "")
-    if from_env.isdigit():  # the environment wins (LocalLlm leaves it as it is): say what runs
-        slots = int(from_env)
+    slots = _slots_from_env(min(wanted, MAX_LOCAL_SLOTS))  # KV cache ~190 MB a slot: past the cap calls queue
     try:
         with LocalLlm(out / "logs", n_parallel=slots) as server:
             sets = _local_sets(server.base_url, p["sets"])

@@ -80,6 +80,9 @@ run against a local LLM server that `crossllm run --llm local` started, "local_l
 STATUS_FILE = "services.json"
 """In RUN_DIR/logs/: {name: {"pid", "restarts", "exit_codes", "state"}}, for fault injectors."""
 SERVERS = frozenset({"router", "llm-stub"})
+_ASSIGNED = frozenset({"ROBOT_SLOT", "ROBOT_SLOTS"})
+"""What the launcher assigns per service (`topology`): never taken from its own environment, where a
+user's ROBOT_SLOTS=0,1,2 (for `crossllm serve robot`) would pin every robot it starts."""
 """Children that serve until stopped; every other one is a participant that ends with the run."""
 FINISH_GRACE_S = 120.0
 """How long the participants may take to exit once the world finished."""
@@ -263,7 +266,8 @@ class Launcher:
         return self.start_command(name, service_command(*args), env)
 
     def start_command(self, name: str, argv: Sequence[str], env: dict[str, str]) -> Child:
-        full_env = {**os.environ, **env, "PYTHONUNBUFFERED": "1"}
+        inherited = {k: v for k, v in os.environ.items() if k not in _ASSIGNED}
+        full_env = {**inherited, **env, "PYTHONUNBUFFERED": "1"}
         if self.run_id is not None:
             full_env.setdefault("CROSSLLM_RUN_ID", self.run_id)
         return self.supervisor.start(name, argv, full_env, append=self.append_logs)

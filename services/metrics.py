@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import re
 import sqlite3
 import sys
 import time
@@ -58,6 +59,7 @@ CREATE TABLE IF NOT EXISTS summaries (round INTEGER, slot INTEGER, row BLOB, PRI
 CREATE TABLE IF NOT EXISTS evals (round INTEGER PRIMARY KEY, rows BLOB);
 """
 _LLM_EXTRA = ("policy_source", "clamped", "defaulted")
+_GROUP = re.compile(r"robots\.(\d{1,4})-(\d{1,4})")
 _COUNTS = (  # what a round needs of each slot, counted in one query (MetricsStore.missing)
     ("record", "COUNT(*) FROM records WHERE {where} GROUP BY slot"),
     ("ticks", "COUNT(*) FROM tick_batches WHERE {where} GROUP BY slot"),
@@ -478,7 +480,11 @@ class MetricsService:
         """Keep each service's latest rejection counts; `rejections.json` in the run directory
         holds them (with this service's own), rewritten as they change."""
         services = {"world", "board", *(f"robot.{rid}" for rid in self.order)}
-        if report.service not in services or key != keys.telemetry_rejections(self.run_id, report.service):
+        group = _GROUP.fullmatch(report.service)  # a process of several robots: robots.<slot>-<slot>
+        known = report.service in services or (
+            group is not None and int(group[1]) <= int(group[2]) < len(self.order)
+        )
+        if not known or key != keys.telemetry_rejections(self.run_id, report.service):
             self._reject(key, "unknown_service", f"RejectionReport of {report.service!r}")
             return
         self.reports[report.service] = report

@@ -649,8 +649,7 @@ def serve(
         outside = [i for i in slots if i >= len(cfg.robots)]
         if outside:
             raise BusError(f"slots {outside} are not in run {run_id}'s roster of {len(cfg.robots)} robots")
-        ids = [cfg.robots[i].robot_id for i in slots]
-        bus.stats.rejections.where = f"robots.{ids[0]}-{ids[-1]}"
+        bus.stats.rejections.where = f"robots.{min(slots)}-{max(slots)}"  # slot numbers: a short key chunk
         return await several(one(bus, cfg, f"{me}-s{i}", i) for i in slots)
 
     return runtime.run_on_bus(connect, body, run_id, "robot")

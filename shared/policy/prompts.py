@@ -481,12 +481,14 @@ def refine_messages(
     }
     task = f"Write the policy for round {policy_round} of {rounds_total}."
     table = history_form == "table"
-    prose = [task, *_round_lines(last, best_own, board, entries, mode, board_lines=not table)]
+    board_block = board_table(entries) if table and entries is not None else None
+    as_table = isinstance(board_block, dict)  # else (a shape no table carries) its lines stay in the prose
+    prose = [task, *_round_lines(last, best_own, board, entries, mode, board_lines=not as_table)]
     if table:  # static -> history -> per-round, in the prose and in the block; the board once
         ordered = {key: context[key] for key in _TABLE_ORDER if key in context}
         ordered["history"] = history_table(history)
-        if entries is not None:
-            ordered["board"] = board_table(entries)
+        if board_block is not None:
+            ordered["board"] = board_block
         block = _ordered_context_block(ordered)
         user = f"You are robot {robot_id}. {TABLE_PREAMBLE}\n{block}\n" + "\n".join(prose)
     else:

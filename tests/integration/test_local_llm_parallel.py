@@ -207,3 +207,50 @@ def test_a_k30_table_prompt_fits_a_slot_and_the_full_one_does_not(tmp_path: Path
     assert len(table) == len(full) == 3
     assert max(table) + ENDPOINT_MAX_TOKENS <= slot  # the prompt and the longest reply fit
     assert min(full) > slot  # the full form does not even fit without the reply
+
+
+@pytest.mark.parametrize(("env", "slots"), [(None, 3), ("5", 5), ("", 3), ("0", 3), ("x", 3), ("\u00b2", 3)])
+def test_a_slot_count_from_the_environment_is_what_runs_and_what_is_recorded(
+    monkeypatch: pytest.MonkeyPatch, env: str | None, slots: int
+) -> None:
+    if env is None:
+        monkeypatch.delenv("LOCAL_LLM_N_PARALLEL", raising=False)
+    else:
+        monkeypatch.setenv("LOCAL_LLM_N_PARALLEL", env)
+    assert cli._slots_from_env(3) == slots
+
+
+def _recorded_local_llm(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args: str) -> Any:
+    """What `crossllm run --llm local ...` hands the launcher as the run's local server."""
+    seen: list[Any] = []
+
+    class FakeLocalLlm:
+        def __init__(self, log_dir: Path, n_parallel: int | None = None) -> None:
+            self.base_url = "http://127.0.0.1:5/v1"
+
+        def __enter__(self) -> FakeLocalLlm:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            pass
+
+    def fake_launch(*a: Any, **kw: Any) -> dict[str, Any]:
+        seen.append(kw["local_llm"])
+        raise LaunchFailed("not launched in this test")
+
+    monkeypatch.setattr(cli, "LocalLlm", FakeLocalLlm)
+    monkeypatch.setattr(cli, "local_llm_available", lambda: None)
+    monkeypatch.setattr(cli, "launch_distributed", fake_launch)
+    argv = ["run", "--llm", "local", "--rounds", "1", "--out", str(tmp_path / "run"), *args]
+    result = CliRunner().invoke(cli.main, argv)
+    assert result.exit_code == 1, result.output
+    return seen[0]
+
+
+def test_the_run_records_the_local_server_only_when_it_points_at_it(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    record = _recorded_local_llm(monkeypatch, tmp_path)
+    assert record == launcher.LocalLlmRecord("http://127.0.0.1:5/v1", 3)
+    moved = _recorded_local_llm(monkeypatch, tmp_path, "--set", "llm.endpoint.base_url=http://10.0.0.9/v1")
+    assert moved is None  # the user sent every call elsewhere: nothing to restart on --resume

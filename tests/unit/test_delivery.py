@@ -567,3 +567,26 @@ def test_a_round_commits_at_its_last_row_in_any_order_and_after_a_restart(tmp_pa
         return seen
 
     assert asyncio.run(scenario()) == [0] * 11 + [1, 1, 1, 1, 2]
+
+
+@pytest.mark.parametrize(
+    ("service", "kept"),
+    [("world", True), ("robot.r2", True), ("robots.0-2", True), ("robots.1-1", True), ("robot.r9", False),
+     ("robots.0-3", False), ("robots.2-1", False), ("robots.a-b", False), ("launcher", False)],
+)  # fmt: skip
+def test_rejection_reports_are_kept_from_the_runs_services_and_robot_processes(
+    tmp_path: Path, service: str, kept: bool
+) -> None:
+    """A process of several robots (`--robots-per-process`) reports as robots.<first slot>-<last>;
+    only the three roster slots of C4 exist here."""
+    cfg = resolve_config("C4", overrides=[("rounds", 2)])
+
+    async def scenario() -> tuple[dict[str, m.RejectionReport], dict[tuple[str, str], int]]:
+        service_ = MetricsService(MemoryBus(MemoryHub()), RUN, cfg, tmp_path)
+        report = m.RejectionReport(service=service, total=2, counts=[])
+        await service_._on_rejections(keys.telemetry_rejections(RUN, service), report)
+        return service_.reports, dict(service_.bus.stats.rejections.counts)
+
+    reports, counts = asyncio.run(scenario())
+    assert (service in reports) is kept
+    assert (sum(n for (_, reason), n in counts.items() if reason == "unknown_service") == 0) is kept

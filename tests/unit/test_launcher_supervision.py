@@ -440,3 +440,24 @@ def test_several_robots_give_the_process_one_exit_code() -> None:
     with pytest.raises(BusError, match="robot r2"):
         asyncio.run(several([sleeper, boom()]))
     assert time.monotonic() - started < 10  # the other robot was cancelled, not waited for
+
+
+def test_a_users_robot_slot_variables_do_not_reach_the_services(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """ROBOT_SLOT / ROBOT_SLOTS in the launcher's own environment (left from `crossllm serve robot`,
+    say) would pin every robot it starts: the launcher sets them per service, or not at all."""
+    monkeypatch.setenv("ROBOT_SLOTS", "0,1,2")
+    monkeypatch.setenv("ROBOT_SLOT", "1")
+    monkeypatch.setenv("CROSSLLM_KEEP", "yes")  # everything else is passed on
+    names = "('ROBOT_SLOT', 'ROBOT_SLOTS', 'CROSSLLM_KEEP')"
+    show = f"import os; print('env', *(os.environ.get(k) for k in {names}))"
+    run = launcher(tmp_path)
+    run.start_command("world", py(show), {})
+    run.start_command("metrics", py(show), {"ROBOT_SLOTS": "4,5"})
+    try:
+        assert run.run(timeout_s=30) == 0
+    finally:
+        run.stop_all()
+    assert "env None None yes" in (tmp_path / "logs" / "world.log").read_text()
+    assert "env None 4,5 yes" in (tmp_path / "logs" / "metrics.log").read_text()

@@ -5,6 +5,7 @@ Expected values are written out by hand."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -285,32 +286,42 @@ def test_the_table_form_writes_the_board_once() -> None:
     assert len(table) < len(full)
 
 
-def test_every_board_of_a_stub_run_reads_back_exactly(tmp_path: Path) -> None:
-    """Five robots, eight rounds of C4 (stub-written text, real DQN numbers): every refinement
-    prompt's board table reads back to the very entries the full form writes."""
+def test_every_table_prompt_of_a_run_is_the_full_runs_prompt_rewritten(tmp_path: Path) -> None:
+    """Five robots, eight rounds of C4 (stub-written text, real DQN numbers), once in each form:
+    every table-form prompt, rewritten by as_full_form, is byte for byte the prompt the full-form
+    run sent for the same robot and round (the two runs are the same run: the stub answers both
+    alike), and its board went as a table with one row per robot."""
     from crossllm.shared.config import generated_roster
 
     roster = [slot.model_dump(mode="json") for slot in generated_roster(5)]
-    cfg = resolve_config("C4", overrides=[("rounds", 8), ("max_ticks", 200), ("roster", roster),
-                                          ("llm.prompt_history", "table")])  # fmt: skip
-    write_run(tmp_path, run_experiment(cfg, roster_writer(cfg), "boards"))
-    seen = 0
-    for line in (tmp_path / "llm_transcripts.jsonl").read_text().splitlines():
-        messages = json.loads(line)["messages"]
-        user = messages[-1]["content"]
-        block = json.loads(user.split("<context>\n", 1)[1].split("\n</context>", 1)[0])
-        if block["stage"] == "init":
-            assert block["board"] is None
-            continue
-        entries = board_entries(block["board"])
-        assert [e["robot_id"] for e in entries] == ["r1", "r2", "r3", "r4", "r5"]
-        assert board_table(entries) == block["board"]
-        full = as_full_form(messages)[-1]["content"]
-        full_block = json.loads(full.split("<context>\n", 1)[1].split("\n</context>", 1)[0])
-        assert full_block["board"] == entries
-        assert full.count("\n- r") == 5 and "mission: " in full
-        seen += 1
-    assert seen == 5 * 7
+    prompts = {}
+    for form in ("full", "table"):
+        cfg = resolve_config("C4", overrides=[("rounds", 8), ("max_ticks", 200), ("roster", roster),
+                                              ("llm.prompt_history", form)])  # fmt: skip
+        write_run(tmp_path / form, run_experiment(cfg, roster_writer(cfg), "boards"))
+        rows = [
+            json.loads(line) for line in (tmp_path / form / "llm_transcripts.jsonl").read_text().splitlines()
+        ]
+        prompts[form] = {(r["robot_id"], r["round"]): r["messages"] for r in rows}
+    assert prompts["full"].keys() == prompts["table"].keys() and len(prompts["full"]) == 5 * 8
+    tables = 0
+    for key, messages in prompts["table"].items():
+        assert as_full_form(messages) == prompts["full"][key], key
+        block = json.loads(messages[-1]["content"].split("<context>\n", 1)[1].split("\n</context>", 1)[0])
+        if block["stage"] == "refine":
+            assert list(block["board"]) == ["columns", "rows"] and len(block["board"]["rows"]) == 5
+            assert "- r1 (" not in messages[-1]["content"]  # the board's lines are not in the prose
+            tables += 1
+    assert tables == 5 * 7
+
+
+def test_a_board_no_table_carries_stays_a_list_with_its_lines_in_the_prose() -> None:
+    odd = Board(2, (dataclasses.replace(_summary("r1"), action_counts={}), _summary("r2")), None)
+    table = _refine("table", odd)[1]["content"]
+    assert "Shared board after round 2:\n- r1 (m): reached the goal" in table  # not the pointer
+    block = json.loads(table.split("<context>\n", 1)[1].split("\n</context>", 1)[0])
+    assert isinstance(block["board"], list) and block["board"][0]["action_counts"] == {}
+    assert as_full_form(_refine("table", odd)) == _refine("full", odd)
 
 
 def test_only_advice_and_policy_region_cells_are_coded() -> None:
