@@ -272,7 +272,15 @@ def test_a_board_a_table_cannot_carry_stays_a_list() -> None:
     assert board_table(same_keys) == {"columns": ["robot_id", "best.round"], "rows": [["a", None], ["b", 1]]}
 
 
-@pytest.mark.parametrize("bad", [{"columns": "x", "rows": []}, {"columns": ["a"], "rows": "x"}, {"rows": []}])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"columns": "x", "rows": []},
+        {"columns": ["a"], "rows": "x"},
+        {"columns": ["a"], "rows": 5},
+        {"rows": []},
+    ],
+)
 def test_a_malformed_board_table_reads_as_no_entries(bad: Any) -> None:
     assert board_entries(bad) == []
     table = {"columns": ["robot_id", "best", "best.round"], "rows": [["a", 1, 2], ["b"], "x"]}
