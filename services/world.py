@@ -95,7 +95,7 @@ class WorldService:
         self.instance_of: dict[str, str] = {}  # robot id -> the instance that holds its slot
         self._announced: set[str] = set()  # instances whose RobotJoined this world handled
         self.rejections = self.bus.stats.rejections
-        self._hinted_at = -1e9
+        self._hinted: tuple[object, float] = (None, -1e9)  # what the last hint was about, and when
         self.alive: set[str] = set()
         self.lost_since: dict[str, float] = {}
         self.running = False
@@ -490,9 +490,19 @@ class WorldService:
         if msg.round > k:
             self._reject(key, "future", f"RoundCommitted {msg.round} while round {k} commits")
             return
-        if msg.round == k and self.committed < k and self._now() - self._hinted_at >= 0.2:
-            self._hinted_at = self._now()
+        if msg.round == k and self.committed < k and self._hint_due(("round", k)):
             await self._poll_metrics()
+
+    def _hint_due(self, about: object) -> bool:
+        """Whether a hint (a RoundCommitted or ExportsWritten, which anyone could forge) may make
+        the world ask metrics now: the first hint of each round or of the exports at once, repeats
+        of it at most every 0.2 s. (One limit for all hints held a round's commit back to the next
+        1 s poll whenever the round before had committed less than 0.2 s earlier.)"""
+        last, at = self._hinted
+        if about == last and self._now() - at < 0.2:
+            return False
+        self._hinted = (about, self._now())
+        return True
 
     async def _poll_metrics(self) -> m.MetricsState | None:
         replies = await query_typed(
@@ -520,9 +530,8 @@ class WorldService:
         while True:
             try:
                 sample = await sub.get(1.0)
-                if isinstance(sample.message, m.ExportsWritten) and self._now() - self._hinted_at >= 0.2:
-                    self._hinted_at = self._now()  # a hint: metrics' state says whether it is so
-                    state = await self._poll_metrics()
+                if isinstance(sample.message, m.ExportsWritten) and self._hint_due("exports"):
+                    state = await self._poll_metrics()  # a hint: metrics' state says whether it is so
                     if state is not None and state.exports_written:
                         return
             except TimeoutError:

@@ -248,3 +248,20 @@ def test_an_llm_that_always_fails_falls_back_as_the_paper_says(tmp_path: Path) -
     records = (tmp_path / "records.csv").read_text().splitlines()[1:]
     sources = [line.split(",")[-4] for line in records]
     assert sources == ["fallback_default"] * 3 + ["fallback_previous"] * 6
+
+
+def test_each_rounds_first_commit_hint_asks_metrics_at_once_and_repeats_are_rate_limited() -> None:
+    """A RoundCommitted (or ExportsWritten) is a hint anyone could forge: repeats of one hint make
+    the world ask metrics at most every 0.2 s, but the first hint of the next round is never held
+    back by the round before (on a quiet machine rounds commit < 0.2 s apart: one shared limit
+    left every other commit to the world's 1 s poll, ~14 s of a 30-round run)."""
+    world = WorldService(MemoryBus(MemoryHub()), resolve_config("C4"), "hints")
+    clock = [100.0]
+    world._now = lambda: clock[0]  # type: ignore[method-assign]
+    asked = []
+    hints = [(0.0, ("round", 1)), (0.05, ("round", 1)), (0.08, ("round", 2)), (0.1, ("round", 2)),
+             (0.27, ("round", 2)), (0.29, ("round", 2)), (0.3, "exports"), (0.31, "exports")]  # fmt: skip
+    for t, about in hints:
+        clock[0] = 100.0 + t
+        asked.append(world._hint_due(about))
+    assert asked == [True, False, True, False, False, True, True, False]
