@@ -27,7 +27,7 @@ from typing import Any
 
 from bench import lockstep, timeline
 from crossllm.launcher import free_port, launch_distributed
-from crossllm.shared.config import resolve_config
+from crossllm.shared.config import ExperimentConfig, resolve_config
 from crossllm.shared.experiment import run_experiment
 from crossllm.shared.llm.writers import StubPolicyWriter
 
@@ -75,6 +75,15 @@ def c4_wall_time(reps: int = 3, rounds: int = 30, max_ticks: int | None = None) 
     return times
 
 
+def _timed_distributed(cfg: ExperimentConfig, where: Path, robots_per_process: int = 1) -> float:
+    """The wall time of one distributed run, on a router of its own (no other run's traffic)."""
+    started = time.perf_counter()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    launch_distributed(cfg, "bench-dist", where, endpoint=endpoint, timeout_s=1800,
+                       robots_per_process=robots_per_process)  # fmt: skip
+    return time.perf_counter() - started
+
+
 def compare_c4(
     rounds: int, reps: int = 1, max_ticks: int | None = None, bare: bool = False
 ) -> dict[str, Any]:
@@ -95,18 +104,12 @@ def compare_c4(
             out["inproc_s"].append(time.perf_counter() - started)
             out["ticks"] = len({(r["round"], r["tick"]) for r in result.ticks})
             where = Path(tmp) / f"dist-{rep}"
-            started = time.perf_counter()
-            endpoint = f"tcp/127.0.0.1:{free_port()}"  # a router of its own: no other run's traffic
-            launch_distributed(cfg, "bench-dist", where, endpoint=endpoint, timeout_s=1800)
-            out["dist_s"].append(time.perf_counter() - started)
+            out["dist_s"].append(_timed_distributed(cfg, where))
             tick_loop, joined_run, _ = _world_log_times(where / "logs" / "world.log")
             out["dist_joined_s"].append(joined_run)
             out["dist_tick_loop_s"].append(tick_loop)
-            started = time.perf_counter()  # every robot in one process (--robots-per-process N)
-            endpoint = f"tcp/127.0.0.1:{free_port()}"
-            launch_distributed(cfg, "bench-dist", Path(tmp) / f"grouped-{rep}", endpoint=endpoint,
-                               timeout_s=1800, robots_per_process=len(cfg.robots))  # fmt: skip
-            out["dist_one_process_s"].append(time.perf_counter() - started)
+            grouped = _timed_distributed(cfg, Path(tmp) / f"grouped-{rep}", len(cfg.robots))
+            out["dist_one_process_s"].append(grouped)  # every robot in one process
             if bare:
                 got = lockstep.run_bare(trace, [slot.robot_id for slot in cfg.robots])
                 out["bare_s"].append(got["wall_s"])

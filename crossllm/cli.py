@@ -23,6 +23,7 @@ from crossllm.launcher import (
     RunInterrupted,
     RunStopped,
     SecureProfileError,
+    check_grouping,
     launch_distributed,
     read_run_identity,
 )
@@ -203,10 +204,10 @@ def run(
         _fail("--secure secures the services' Zenoh traffic; --in-process has none")
     if robots_per_process > 1 and in_process:
         _fail("--robots-per-process groups robot processes; --in-process runs none")
-    if robots_per_process > 1 and secure_dir is not None:
-        _fail(
-            "--secure runs one robot per process (each robot is its own identity); drop --robots-per-process"
-        )
+    try:
+        check_grouping(robots_per_process, secure_dir)  # before a local LLM or a router is started
+    except ValueError as exc:
+        _fail(str(exc))
     if resume_dir is not None:
         _resume(click.get_current_context(), resume_dir, endpoint, report, run_timeout, secure_dir, quiet)
         return

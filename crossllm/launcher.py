@@ -190,7 +190,9 @@ def check_grouping(robots_per_process: int, secure_dir: Path | None) -> None:
     if robots_per_process < 1:
         raise ValueError(f"robots per process must be >= 1, got {robots_per_process}")
     if secure_dir is not None and robots_per_process > 1:
-        raise SecureProfileError("--secure runs one robot per process (each robot is its own identity)")
+        raise SecureProfileError(
+            "--secure runs one robot per process (each robot its own identity); drop --robots-per-process"
+        )
 
 
 def secure_env(secure_dir: Path, identity: str) -> dict[str, str]:

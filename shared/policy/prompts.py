@@ -353,7 +353,6 @@ def board_entries(table: Any) -> Any:
         or not isinstance(rows, list)
     ):
         return []
-    decode = dict(HISTORY_CODES)
     entries = []
     for row in rows:
         if not isinstance(row, list) or len(row) != len(columns):
@@ -362,7 +361,7 @@ def board_entries(table: Any) -> Any:
         for column, value in zip(columns, row, strict=True):
             path = column.split(".")
             if _board_coded(path) and isinstance(value, str):
-                value = decode.get(value, value)
+                value = HISTORY_CODES.get(value, value)
             node: Any = entry
             for part in path[:-1]:
                 node = node.setdefault(part, {}) if isinstance(node, dict) else None
