@@ -16,12 +16,12 @@ import subprocess
 import sys
 import time
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
+from contracts import keys
+from contracts import messages as m
 from crossllm.launcher import free_port
 from crossllm.processes import Router
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.bus.zenoh_bus import ZenohBus
+from services.bus.memory import MemoryBus, MemoryHub
+from services.bus.zenoh_bus import ZenohBus
 
 RUN = "bench-bus"
 STOP_ROUND = 2  # the Step that ends the echo

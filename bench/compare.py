@@ -22,9 +22,9 @@ C4 = """
 import json, resource, sys, time, tempfile
 from pathlib import Path
 from crossllm.launcher import free_port, launch_distributed
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 cfg = resolve_config("C4", overrides=[("rounds", int(sys.argv[1]))])
 def cpu(who):
     r = resource.getrusage(who)

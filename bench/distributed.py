@@ -27,9 +27,9 @@ from typing import Any
 
 from bench import lockstep, timeline
 from crossllm.launcher import free_port, launch_distributed
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from shared.config import ExperimentConfig, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 
 _STAMP = "%Y-%m-%d %H:%M:%S,%f"
 

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from stable_baselines3 import DQN  # bench-only dependency
 
-from crossllm.shared.learning import DqnAgent, double_dqn_spec
-from crossllm.shared.learning.spec import BACKENDS, BackendName
+from shared.learning import DqnAgent, double_dqn_spec
+from shared.learning.spec import BACKENDS, BackendName
 
 torch.set_num_threads(1)
 

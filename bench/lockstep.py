@@ -5,7 +5,7 @@ project's own bus (ZenohBus: orjson, pydantic validation on Zenoh's thread, the 
 event loop) and keys, exactly the Step / ActionMsg messages of a seeded C4 run, and nothing
 else: no rollout, no learning, no boundary (a round is a barrier, then its RoundEnd). The
 messages are the run's own bytes, recorded from the same configuration run over the in-memory bus
-(every service on one event loop, crossllm/services/in_memory.py), so sizes and encoding are the
+(every service on one event loop, services/in_memory.py), so sizes and encoding are the
 real ones. As in the world service, every robot's lock-step runs concurrently (one task per
 robot), an unanswered Step is re-sent after 2 s, and a round starts once every robot finished the
 previous one.
@@ -29,16 +29,16 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.registry import decode
+from contracts import keys
+from contracts import messages as m
+from contracts.registry import decode
 from crossllm.processes import Router, spawn, stop_processes
-from crossllm.services.bus import Subscription
-from crossllm.services.bus.memory import MemoryHub
-from crossllm.services.bus.zenoh_bus import ZenohBus
+from services.bus import Subscription
+from services.bus.memory import MemoryHub
+from services.bus.zenoh_bus import ZenohBus
 
 if TYPE_CHECKING:
-    from crossllm.shared.config import ExperimentConfig
+    from shared.config import ExperimentConfig
 
 RUN = "bench-bare"
 RESEND_S = 2.0  # the world's resend_s
@@ -46,7 +46,7 @@ STEP_TIMEOUT_S = 60.0
 
 
 def c4_config(rounds: int, max_ticks: int | None = None) -> ExperimentConfig:
-    from crossllm.shared.config import resolve_config  # not in the bare processes' start-up
+    from shared.config import resolve_config  # not in the bare processes' start-up
 
     overrides: list[tuple[str, object]] = [("rounds", rounds)]
     if max_ticks is not None:
@@ -62,7 +62,7 @@ def record_trace(cfg: ExperimentConfig, path: Path) -> dict[str, Any]:
     """Run `cfg` over the in-memory bus, keep every Step and ActionMsg payload as sent, in order
     per (round, robot), and every RoundEnd; write them to `path` (JSON). Returns the trace's shape
     and the in-memory run's wall time."""
-    from crossllm.services.in_memory import run_in_memory  # the services (torch): not in bare processes
+    from services.in_memory import run_in_memory  # the services (torch): not in bare processes
 
     recorded: list[tuple[str, bytes]] = []
     original = MemoryHub.deliver

@@ -23,7 +23,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from crossllm.services.provenance import git_state
+from services.provenance import git_state
 
 
 @dataclass(frozen=True)

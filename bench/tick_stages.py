@@ -18,17 +18,17 @@ import time
 import timeit
 from collections.abc import Callable
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.registry import decode, encode
-from crossllm.services.bus import Dispatch, Sample, Subscription
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.robot.agent import start_pose
-from crossllm.shared.wire import action_msg, observation_msg, transition_msg
-from crossllm.shared.world.rollout import Rollout
+from contracts import keys
+from contracts import messages as m
+from contracts.registry import decode, encode
+from services.bus import Dispatch, Sample, Subscription
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.robot.agent import start_pose
+from shared.wire import action_msg, observation_msg, transition_msg
+from shared.world.rollout import Rollout
 
 RUN = "bench-stages"
 

@@ -20,8 +20,8 @@ from pathlib import Path
 import zenoh
 
 from crossllm.launcher import free_port, launch_distributed
-from crossllm.services.bus.zenoh_bus import open_session
-from crossllm.shared.config import generated_roster, resolve_config
+from services.bus.zenoh_bus import open_session
+from shared.config import generated_roster, resolve_config
 
 STAGES = ("rows in (last robot)", "committed", "board out", "first policy", "last policy")
 
@@ -39,7 +39,7 @@ def _robot_pids() -> list[int]:
         except OSError:
             continue
         parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
-        if b"crossllm.services.robot" in cmd:
+        if b"services.robot" in cmd:
             robots.append(int(entry.name))
     me = os.getpid()
 

@@ -29,16 +29,16 @@ from bench.distributed import _world_log_times
 from crossllm.launcher import free_port, launch_distributed
 from crossllm.processes import Router, service_command, spawn, stop_processes
 from crossllm.secure import Profile, init_profile
-from crossllm.services.bus.zenoh_bus import (
+from services.bus.zenoh_bus import (
     IDENTITY_ENV,
     SECURE_DIR_ENV,
     Credentials,
     ZenohBus,
     router_reachable,
 )
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 
 
 @contextlib.contextmanager

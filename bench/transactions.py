@@ -27,10 +27,10 @@ from pathlib import Path
 
 from crossllm.launcher import free_port
 from crossllm.processes import Router, spawn, stop_processes
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from services.run_dir import write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 
 REPO = Path(__file__).resolve().parent.parent
 BEFORE = "49358ef"  # main before issue #8 (no acknowledgements, no commits)
@@ -39,7 +39,7 @@ _RUN = """
 import json, sys
 from pathlib import Path
 from crossllm.launcher import launch_distributed
-from crossllm.shared.config import resolve_config
+from shared.config import resolve_config
 cfg = resolve_config("C4", overrides=[("rounds", int(sys.argv[1])), ("max_ticks", int(sys.argv[2])),
                                       ("seed", int(sys.argv[3]))])
 launch_distributed(cfg, sys.argv[4], Path(sys.argv[5]), sys.argv[6], timeout_s=float(sys.argv[7]))

@@ -1,6 +1,6 @@
 """Documents generated from the contracts: JSON Schema, AsyncAPI 3.0 and the README's topic map.
 
-`python -m crossllm.contracts.docs` writes them into `contracts/schema/` (and the README section between
+`python -m contracts.docs` writes them into `contracts/schema/` (and the README section between
 the topic-map markers); `--check` exits 1 when a committed file differs from what would be
 generated, so the documents cannot drift from `messages.py` and `registry.py`.
 """
@@ -15,9 +15,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from crossllm.contracts import messages as m
-from crossllm.contracts.keys import ROOT
-from crossllm.contracts.registry import TOPICS, Topic
+from contracts import messages as m
+from contracts.keys import ROOT
+from contracts.registry import TOPICS, Topic
 
 SCHEMA_DIR = Path("contracts") / "schema"
 SCHEMA_FILE = SCHEMA_DIR / "messages.schema.json"
@@ -26,7 +26,7 @@ TOPICS_FILE = SCHEMA_DIR / "topics.md"
 README_FILE = Path("README.md")
 README_START = "<!-- topic-map:start -->"
 README_END = "<!-- topic-map:end -->"
-REGENERATE = "python -m crossllm.contracts.docs"
+REGENERATE = "python -m contracts.docs"
 
 # A `*` chunk is named by the chunk before it: the run id follows the root, a robot id follows
 # these. A new wildcard position must be named here before the documents can be generated.
@@ -314,7 +314,7 @@ def stale_files(root: Path) -> list[Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m crossllm.contracts.docs", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m contracts.docs", description=__doc__)
     parser.add_argument("--check", action="store_true", help="exit 1 if a generated file is stale")
     parser.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[1])
     args = parser.parse_args(argv)

@@ -19,9 +19,9 @@ from typing import Any, Literal, TypeVar
 import orjson
 from pydantic import ValidationError
 
-from crossllm.contracts import messages as m
-from crossllm.contracts.keys import ID_CHUNK as _ID
-from crossllm.contracts.keys import ROOT, matches
+from contracts import messages as m
+from contracts.keys import ID_CHUNK as _ID
+from contracts.keys import ROOT, matches
 
 M = TypeVar("M", bound=m.Message)
 

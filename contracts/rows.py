@@ -6,7 +6,7 @@ re-sent row has the id of the original and storing it twice is a no-op.
 
 from __future__ import annotations
 
-from crossllm.contracts import messages as m
+from contracts import messages as m
 
 RowMessage = m.TickBatch | m.RecordRow | m.LlmCallRow | m.RoundSummaryMsg
 

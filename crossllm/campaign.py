@@ -52,13 +52,13 @@ import numpy as np
 
 from crossllm.launcher import launch_distributed
 from crossllm.processes import Router
-from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT
-from crossllm.services.llm_writers import roster_writer
-from crossllm.services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run
-from crossllm.shared.config import PRESETS, ConfigError, ExperimentConfig, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.exports import render_json
-from crossllm.shared.metrics.aggregate import (
+from services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from services.llm_writers import roster_writer
+from services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run
+from shared.config import PRESETS, ConfigError, ExperimentConfig, resolve_config
+from shared.experiment import run_experiment
+from shared.exports import render_json
+from shared.metrics.aggregate import (
     BOOTSTRAP_RESAMPLES,
     CONFIDENCE_LEVEL,
     SCALAR_METRICS,
@@ -382,7 +382,7 @@ def _split_top_level(text: str) -> list[str]:
 
 def parse_variant(text: str) -> tuple[str, list[tuple[str, Any]]]:
     """`"c2.8:ucb_c=2.8"` or `"wide:ucb_c=2.8,beta=0.1"` -> (name, overrides); values as in `--set`."""
-    from crossllm.shared.config import parse_override
+    from shared.config import parse_override
 
     name, sep, body = text.partition(":")
     name = name.strip()

@@ -29,17 +29,18 @@ from crossllm.launcher import (
 )
 from crossllm.processes import SERVICE_MODULES, LaunchFailed
 from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
-from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, IDENTITY_ENV, SECURE_DIR_ENV
-from crossllm.services.llm_writers import roster_writer
-from crossllm.services.local_model import (
+from crossllm.view.cli import view
+from services.bus.zenoh_bus import DEFAULT_ENDPOINT, IDENTITY_ENV, SECURE_DIR_ENV
+from services.llm_writers import roster_writer
+from services.local_model import (
     LOCAL_PROMPT_HISTORY,
     local_llm_available,
     local_llm_config_overrides,
     moved_local_endpoint,
 )
-from crossllm.services.run_dir import summary_document, write_run
-from crossllm.services.runtime import connect_option, endpoints
-from crossllm.shared.config import (
+from services.run_dir import summary_document, write_run
+from services.runtime import connect_option, endpoints
+from shared.config import (
     PRESETS,
     ConfigError,
     ExperimentConfig,
@@ -49,10 +50,9 @@ from crossllm.shared.config import (
     preset_names,
     resolve_config,
 )
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.exports import render_json
-from crossllm.shared.metrics.tables import table_ii, table_iii, table_iv
-from crossllm.view.cli import view
+from shared.experiment import run_experiment
+from shared.exports import render_json
+from shared.metrics.tables import table_ii, table_iii, table_iv
 
 SECURE_ENDPOINT = "tls/127.0.0.1:7447"
 
@@ -440,7 +440,7 @@ def _local_sets(base_url: str, user_sets: Sequence[str]) -> list[str]:
 
 def _replay(replay_dir: Path, out: Path | None) -> None:
     from crossllm.replay_llm import recorded_runs, replay
-    from crossllm.shared.llm.recorded import RecordingMismatch
+    from shared.llm.recorded import RecordingMismatch
 
     try:
         sources = recorded_runs(replay_dir)
@@ -681,7 +681,7 @@ def show_config(config: str | None, config_file: Path | None, sets: tuple[str, .
 @click.argument("role", required=False, metavar="ROLE")
 @click.argument("args", nargs=-1, type=click.UNPROCESSED)
 def serve_cmd(role: str | None, args: tuple[str, ...]) -> None:
-    """Run one service alone: `crossllm serve ROLE [FLAGS]` is `python -m crossllm.services.ROLE [FLAGS]`
+    """Run one service alone: `crossllm serve ROLE [FLAGS]` is `python -m services.ROLE [FLAGS]`
     (what docker compose and Kubernetes call; `crossllm serve ROLE --help` lists its flags)."""
     if role is None or role in ("-h", "--help"):
         click.echo(click.get_current_context().get_help())
@@ -775,9 +775,9 @@ def watch_cmd(run_id: str | None, connect: str, secure_dir: Path | None) -> None
 def stop_cmd(run_id: str, connect: str, timeout: float, reason: str, secure_dir: Path | None) -> None:
     """Ask a run's world to stop cleanly at the next round commit (resume it later with
     `crossllm run --resume RUN_DIR`). Exit 0 accepted, 1 refused or no answer, 2 bad run id."""
-    from crossllm.contracts import keys
+    from contracts import keys
     from crossllm.launcher import request_stop
-    from crossllm.services.runtime import instance_name
+    from services.runtime import instance_name
 
     try:
         key = keys.world_stop(run_id)

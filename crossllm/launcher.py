@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
+from contracts import keys
+from contracts import messages as m
 from crossllm.processes import (
     EXIT_DONE,
     EXIT_STOPPED,
@@ -50,8 +50,8 @@ from crossllm.processes import (
     tail,
 )
 from crossllm.progress import ProgressDisplay, RunFollower
-from crossllm.services.bus import BusError, query_typed
-from crossllm.services.bus.zenoh_bus import (
+from services.bus import BusError, query_typed
+from services.bus.zenoh_bus import (
     DEFAULT_ENDPOINT,
     IDENTITY_ENV,
     SECURE_DIR_ENV,
@@ -60,18 +60,18 @@ from crossllm.services.bus.zenoh_bus import (
     any_port,
     router_reachable,
 )
-from crossllm.services.llm_client import MAX_DELAY_S
-from crossllm.services.local_model import LocalLlmUnavailable, moved_local_endpoint, wait_healthy
-from crossllm.services.ready import READY_FILE_ENV, NotReady, wait_ready_file
-from crossllm.services.run_dir import (
+from services.llm_client import MAX_DELAY_S
+from services.local_model import LocalLlmUnavailable, moved_local_endpoint, wait_healthy
+from services.ready import READY_FILE_ENV, NotReady, wait_ready_file
+from services.run_dir import (
     BOARD_VIEWS_FILE,
     EVALS_FILE,
     EXPORT_FILES,
     STORE_FILES,
     resolved_config_dict,
 )
-from crossllm.shared.config import ExperimentConfig, LlmEndpoint, resolve_config
-from crossllm.shared.evaluation import check_eval_config, eval_rounds
+from shared.config import ExperimentConfig, LlmEndpoint, resolve_config
+from shared.evaluation import check_eval_config, eval_rounds
 
 RUN_FILE = "run.json"
 """The run identity file: {"run_id", "config" (resolved), "started", "resumed": [...]} and, for a
@@ -233,7 +233,7 @@ class Launcher:
     """The processes of one run under a Supervisor, and the run's end: `run()` supervises until
     the world finished, then waits for the other participants.
 
-    `start(name, role_args, env)` starts `python -m crossllm.services.<role>`; `start_command`
+    `start(name, role_args, env)` starts `python -m services.<role>`; `start_command`
     takes any command line (tests inject tiny fake services). Every child gets the run id in
     CROSSLLM_RUN_ID (so that a test or fault injector finds all of a run's processes in /proc).
     `on_signal` is a signal handler (see `handling_signals`): SIGINT asks the world to stop at
@@ -708,7 +708,7 @@ class LocalLlm:
         with LocalLlm(log_dir) as llm:
             overrides = local_llm_config_overrides(llm.base_url)
 
-    Entering starts `python -m crossllm.services.local_llm` and waits (bounded) for its /health;
+    Entering starts `python -m services.local_llm` and waits (bounded) for its /health;
     leaving stops it with the stop ladder. A child that exits early fails with its log's tail.
 
     `n_parallel` is the server's slot count (LOCAL_LLM_N_PARALLEL; one slot per robot it serves, so

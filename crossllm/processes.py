@@ -1,7 +1,7 @@
 """Child processes of the `crossllm` tool: started one way, supervised one way, stopped by one ladder.
 
 Every service process the tool starts (the launcher's topology, a campaign's router, the local LLM)
-is `python -m crossllm.services.<role>` (`service_command`) started by `spawn`: in a new session, so
+is `python -m services.<role>` (`service_command`) started by `spawn`: in a new session, so
 that one signal reaches the service and anything it started, and with PR_SET_PDEATHSIG = SIGKILL on
 Linux, so that it dies with the tool even when the tool is SIGKILLed (no orphan on any exit path).
 `stop_processes` is the stop ladder: SIGTERM to every live group, a bounded grace period, SIGKILL.
@@ -29,21 +29,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Literal
 
-from crossllm.services.bus.zenoh_bus import any_port, router_reachable
-from crossllm.services.ready import READY_FILE_ENV, NotReady, wait_ready_file
+from services.bus.zenoh_bus import any_port, router_reachable
+from services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 
 STOP_GRACE_S = 5.0
 ROUTER_START_S = 60.0
 """A router process binding its port, on a loaded machine (measured: about a second)."""
 
 SERVICE_MODULES = {  # role -> the module `python -m` runs (what `crossllm serve ROLE` executes)
-    "world": "crossllm.services.world",
-    "robot": "crossllm.services.robot",
-    "board": "crossllm.services.board",
-    "metrics": "crossllm.services.metrics",
-    "router": "crossllm.services.router",
-    "llm-stub": "crossllm.services.llm_stub",
-    "local-llm": "crossllm.services.local_llm",
+    "world": "services.world",
+    "robot": "services.robot",
+    "board": "services.board",
+    "metrics": "services.metrics",
+    "router": "services.router",
+    "llm-stub": "services.llm_stub",
+    "local-llm": "services.local_llm",
 }
 
 EXIT_DONE, EXIT_USAGE, EXIT_STOPPED = 0, 2, 3  # services/runtime.py's codes that are never restarted

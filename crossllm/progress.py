@@ -29,8 +29,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import IO, Any, Literal
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
+from contracts import keys
+from contracts import messages as m
 
 log = logging.getLogger("crossllm.progress")
 
@@ -317,8 +317,8 @@ class RunFollower:
             self._ready.set()
 
     async def _follow(self) -> None:
-        from crossllm.services.bus import Dispatch
-        from crossllm.services.bus.zenoh_bus import ZenohBus
+        from services.bus import Dispatch
+        from services.bus.zenoh_bus import ZenohBus
 
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.recorded import RecordedPolicyWriter
+from services.run_dir import write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.recorded import RecordedPolicyWriter
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@ as PNGs, and an accounting of the LLM calls (SPEC section 9).
 
 `build_report(run_dirs, out_dir)` accepts single-configuration run directories and multi-
 configuration parent directories (`crossllm run --config all` writes DIR/C1 .. DIR/C4), recomputes
-every metric from records.csv with `crossllm.shared.metrics.summary.summarize` and cross-checks it against the
+every metric from records.csv with `shared.metrics.summary.summarize` and cross-checks it against the
 summary.json files it finds; a disagreement becomes a warning line in the report, never silence.
 Configurations are shown in the order C1..C4, then others alphabetically.
 
@@ -30,7 +30,7 @@ from matplotlib.lines import Line2D
 
 from crossllm.report_eval import EVAL_PNG, draw_eval_vs_training, eval_markdown, load_evals
 from crossllm.report_world import PATHS_PNG, draw_world_paths, world_markdown
-from crossllm.shared.metrics.report_data import (
+from shared.metrics.report_data import (
     PAPER_SCALE,
     LlmAccount,
     PiecewiseScale,
@@ -48,8 +48,8 @@ from crossllm.shared.metrics.report_data import (
     stack_levels,
     summary_mismatches,
 )
-from crossllm.shared.metrics.summary import RoundOutcome, summarize
-from crossllm.shared.metrics.tables import MISSING, PAPER_RESULTS, fmt_number, table_ii, table_iii, table_iv
+from shared.metrics.summary import RoundOutcome, summarize
+from shared.metrics.tables import MISSING, PAPER_RESULTS, fmt_number, table_ii, table_iii, table_iv
 
 REPORT_MD = "report.md"
 FIG2_PNG = "fig2_trajectories.png"

@@ -19,10 +19,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from crossllm.shared.evaluation import EVAL_COLUMNS, eval_outcomes
-from crossllm.shared.metrics.report_data import PAPER_SCALE, PiecewiseScale, eval_points, robot_traces
-from crossllm.shared.metrics.summary import summarize
-from crossllm.shared.metrics.tables import table_ii
+from shared.evaluation import EVAL_COLUMNS, eval_outcomes
+from shared.metrics.report_data import PAPER_SCALE, PiecewiseScale, eval_points, robot_traces
+from shared.metrics.summary import summarize
+from shared.metrics.tables import table_ii
 
 if TYPE_CHECKING:
     from crossllm.report import RunData

@@ -44,8 +44,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from crossllm.contracts import keys
-from crossllm.contracts.registry import TOPICS, Topic
+from contracts import keys
+from contracts.registry import TOPICS, Topic
 
 SERVICES = ("world", "board", "metrics", "launcher")
 """The non-robot identities; `launcher` is also `crossllm watch` and `crossllm stop`."""

@@ -11,10 +11,10 @@ import asyncio
 import time
 from collections.abc import Callable, Sequence
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.bus import Dispatch
-from crossllm.services.bus.zenoh_bus import ZenohBus
+from contracts import keys
+from contracts import messages as m
+from services.bus import Dispatch
+from services.bus.zenoh_bus import ZenohBus
 
 
 def _run(key: str) -> str:

@@ -14,14 +14,14 @@ from dataclasses import dataclass, field
 
 import click
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.messages import Message
-from crossllm.services import runtime
-from crossllm.services.bus import Bus, BusError, Dispatch, query_handler, query_until
-from crossllm.shared.config import ExperimentConfig
-from crossllm.shared.robot.board import build_board
-from crossllm.shared.wire import board_msg, summary_of
+from contracts import keys
+from contracts import messages as m
+from contracts.messages import Message
+from services import runtime
+from services.bus import Bus, BusError, Dispatch, query_handler, query_until
+from shared.config import ExperimentConfig
+from shared.robot.board import build_board
+from shared.wire import board_msg, summary_of
 
 log = logging.getLogger("crossllm.board")
 
@@ -152,7 +152,7 @@ class BoardService:
             inbox.close()
 
 
-# -- the process: `python -m crossllm.services.board` (what `crossllm serve board` executes) ----------
+# -- the process: `python -m services.board` (what `crossllm serve board` executes) ----------
 def serve(run_id: str, connect: list[str]) -> int:
     async def body(bus: Bus) -> int:
         cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())

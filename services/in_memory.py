@@ -11,13 +11,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from crossllm.services.board import BoardService
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.llm_writers import AsyncWriter, ThreadedStub, stub_writer, tick_writer
-from crossllm.services.metrics import MetricsService
-from crossllm.services.robot import RobotService, claim_slot
-from crossllm.services.world import WorldService
-from crossllm.shared.config import ExperimentConfig
+from services.board import BoardService
+from services.bus.memory import MemoryBus, MemoryHub
+from services.llm_writers import AsyncWriter, ThreadedStub, stub_writer, tick_writer
+from services.metrics import MetricsService
+from services.robot import RobotService, claim_slot
+from services.world import WorldService
+from shared.config import ExperimentConfig
 
 WriterFactory = Callable[[ExperimentConfig, int], AsyncWriter]
 

@@ -40,10 +40,10 @@ from typing import Any, TypeVar
 import httpx
 import orjson
 
-from crossllm.contracts.http import ATTEMPT_HEADER
-from crossllm.shared.config import MAX_BACKOFF_S, LlmEndpoint
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse
-from crossllm.shared.policy.prompts import policy_json_schema
+from contracts.http import ATTEMPT_HEADER
+from shared.config import MAX_BACKOFF_S, LlmEndpoint
+from shared.llm.writers import LlmRequest, LlmResponse
+from shared.policy.prompts import policy_json_schema
 
 log = logging.getLogger(__name__)
 

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import orjson
 
-from crossllm.services.llm_writers import AsyncWriter
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter
+from services.llm_writers import AsyncWriter
+from shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter
 
 log = logging.getLogger("crossllm.llm_journal")
 JOURNAL_FILE = "llm-journal.jsonl"

@@ -12,11 +12,11 @@ import asyncio
 from dataclasses import dataclass
 from typing import Protocol
 
-from crossllm.services.llm_client import HttpPolicyWriter, SyncHttpPolicyWriter
-from crossllm.shared.config import ExperimentConfig, LlmEndpoint
-from crossllm.shared.control.factory import calls_llm_per_tick
-from crossllm.shared.llm.stub import StubFaults
-from crossllm.shared.llm.writers import (
+from services.llm_client import HttpPolicyWriter, SyncHttpPolicyWriter
+from shared.config import ExperimentConfig, LlmEndpoint
+from shared.control.factory import calls_llm_per_tick
+from shared.llm.stub import StubFaults
+from shared.llm.writers import (
     LlmRequest,
     LlmResponse,
     PolicyWriter,

@@ -10,9 +10,9 @@ module does not use. Its Python module is never imported, only its data file is 
 
 `LocalLlmServer` starts the server in this process (llama.cpp runs its own threads) on a free
 loopback port and exposes `base_url`; `serve_local_llm()` is the blocking entry of the service
-(`python -m crossllm.services.local_llm`, the compose `local-llm` service, and what
+(`python -m services.local_llm`, the compose `local-llm` service, and what
 `crossllm run --llm local` starts). Finding the model and the endpoint settings of a run against it
-are in `crossllm.services.local_model`.
+are in `services.local_model`.
 
 Such a tiny model writes poor policies; this path proves the real plumbing (HTTP, JSON schema
 response format, prefix caching, parser and sanitizer on a real model's output), not the paper's
@@ -38,7 +38,7 @@ from typing import Any
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from crossllm.services.local_model import (
+from services.local_model import (
     MODEL_NAME,
     XLLAMACPP_VERSION,
     LocalLlmUnavailable,
@@ -238,7 +238,7 @@ def serve_local_llm(settings: LocalLlmSettings | None = None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """`python -m crossllm.services.local_llm [--port 8000 --n_threads 1 ...]`; also LOCAL_LLM_*."""
+    """`python -m services.local_llm [--port 8000 --n_threads 1 ...]`; also LOCAL_LLM_*."""
     logging.basicConfig(level="INFO", format="%(asctime)s %(name)s %(levelname)s %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # not one line per health probe
     cli_args: Any = list(argv) if argv is not None else True

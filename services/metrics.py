@@ -24,21 +24,21 @@ from typing import Any, Literal, TypeVar
 import click
 import orjson
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.rows import row_id
-from crossllm.services import runtime
-from crossllm.services.bus import Bus, Dispatch, Handler, query_handler
-from crossllm.services.run_dir import STORE_FILE, write_run
-from crossllm.shared.config import ExperimentConfig
-from crossllm.shared.control.factory import calls_llm_per_tick
-from crossllm.shared.evaluation import evaluates_after
-from crossllm.shared.experiment import RunResult
-from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
-from crossllm.shared.metrics.summary import RoundOutcome
-from crossllm.shared.robot.board import board_view_rows, build_board
-from crossllm.shared.robot.ucb import platform_lower_bound
-from crossllm.shared.wire import summary_of
+from contracts import keys
+from contracts import messages as m
+from contracts.rows import row_id
+from services import runtime
+from services.bus import Bus, Dispatch, Handler, query_handler
+from services.run_dir import STORE_FILE, write_run
+from shared.config import ExperimentConfig
+from shared.control.factory import calls_llm_per_tick
+from shared.evaluation import evaluates_after
+from shared.experiment import RunResult
+from shared.exports import LLM_CALL_FIELDS, split_transcript
+from shared.metrics.summary import RoundOutcome
+from shared.robot.board import board_view_rows, build_board
+from shared.robot.ucb import platform_lower_bound
+from shared.wire import summary_of
 
 log = logging.getLogger("crossllm.metrics")
 REJECTIONS_FILE = "rejections.json"  # what every service rejected (written only when any did)
@@ -550,7 +550,7 @@ class MetricsService:
             self.store.close()
 
 
-# -- the process: `python -m crossllm.services.metrics` (what `crossllm serve metrics` executes) ------
+# -- the process: `python -m services.metrics` (what `crossllm serve metrics` executes) ------
 def serve(run_id: str, connect: list[str], out_dir: Path) -> int:
     async def body(bus: Bus) -> int:
         cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())

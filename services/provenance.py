@@ -14,7 +14,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from crossllm.shared.config import ExperimentConfig
+from shared.config import ExperimentConfig
 
 PACKAGES = ("crossllm", "numpy", "torch", "pydantic", "orjson", "eclipse-zenoh", "httpx", "click")
 REPO = Path(__file__).resolve().parents[1]

@@ -26,25 +26,25 @@ from typing import Any
 
 import click
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.messages import stage_index
-from crossllm.contracts.registry import decode, encode
-from crossllm.contracts.rows import RowMessage, row_id
-from crossllm.services import llm_writers, runtime
-from crossllm.services.bus import Bus, BusError, Dispatch, Subscription, query_typed, query_until
-from crossllm.services.checkpoint import load_checkpoint, save_checkpoint
-from crossllm.services.llm_journal import JOURNAL_FILE, JournaledAsync, JournaledSync, LlmJournal
-from crossllm.services.llm_writers import AsyncWriter
-from crossllm.shared.config import ExperimentConfig
-from crossllm.shared.control.types import Choice
-from crossllm.shared.evaluation import evaluates_after, greedy_action
-from crossllm.shared.exports import record_row, tick_row
-from crossllm.shared.llm.writers import LlmRequest, PolicyWriter
-from crossllm.shared.robot.agent import RobotAgent, start_pose
-from crossllm.shared.robot.board import Board, deliver, source_round
-from crossllm.shared.robot.boundary import install_reply, plan_boundary
-from crossllm.shared.wire import (
+from contracts import keys
+from contracts import messages as m
+from contracts.messages import stage_index
+from contracts.registry import decode, encode
+from contracts.rows import RowMessage, row_id
+from services import llm_writers, runtime
+from services.bus import Bus, BusError, Dispatch, Subscription, query_typed, query_until
+from services.checkpoint import load_checkpoint, save_checkpoint
+from services.llm_journal import JOURNAL_FILE, JournaledAsync, JournaledSync, LlmJournal
+from services.llm_writers import AsyncWriter
+from shared.config import ExperimentConfig
+from shared.control.types import Choice
+from shared.evaluation import evaluates_after, greedy_action
+from shared.exports import record_row, tick_row
+from shared.llm.writers import LlmRequest, PolicyWriter
+from shared.robot.agent import RobotAgent, start_pose
+from shared.robot.board import Board, deliver, source_round
+from shared.robot.boundary import install_reply, plan_boundary
+from shared.wire import (
     action_msg,
     board_of,
     observation_of,
@@ -53,8 +53,8 @@ from crossllm.shared.wire import (
     summary_msg,
     transition_of,
 )
-from crossllm.shared.world.geometry import on_patch
-from crossllm.shared.world.rollout import Observation
+from shared.world.geometry import on_patch
+from shared.world.rollout import Observation
 
 log = logging.getLogger("crossllm.robot")
 RESEND_S = 2.0  # a row metrics has not acknowledged after this long is sent again
@@ -609,7 +609,7 @@ def journaled(
     return JournaledAsync(writer, journal), JournaledSync(tick, journal) if tick else None, journal
 
 
-# -- the process: `python -m crossllm.services.robot` (what `crossllm serve robot` executes) ----------
+# -- the process: `python -m services.robot` (what `crossllm serve robot` executes) ----------
 def serve(
     run_id: str, connect: list[str], slot: int | None, checkpoint_dir: Path | None, stub_url: str | None,
     slots: Sequence[int] = (),

@@ -1,5 +1,5 @@
 """The router service: a Zenoh router for hosts without zenohd (a Python session in router mode is a
-real router). `python -m crossllm.services.router` (what `crossllm serve router` executes) runs it
+real router). `python -m services.router` (what `crossllm serve router` executes) runs it
 until SIGTERM or SIGINT and closes the session on the way out.
 
 With `--secure DIR` (CROSSLLM_SECURE_DIR; a profile of `crossllm secure init`, or its router/
@@ -19,10 +19,10 @@ from typing import Any
 
 import click
 
-from crossllm.services import runtime
-from crossllm.services.bus import BusError
-from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, SECURE_DIR_ENV, run_router
-from crossllm.services.ready import READY_FILE_ENV, write_ready_file
+from services import runtime
+from services.bus import BusError
+from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SECURE_DIR_ENV, run_router
+from services.ready import READY_FILE_ENV, write_ready_file
 
 
 def serve(listen: Sequence[str], secure_dir: Path | None = None, ready_file: Path | None = None) -> int:

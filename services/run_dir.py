@@ -5,11 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from crossllm.services.provenance import provenance
-from crossllm.shared.config import ExperimentConfig
-from crossllm.shared.evaluation import EVAL_COLUMNS
-from crossllm.shared.experiment import RunResult
-from crossllm.shared.exports import RECORD_COLUMNS, TICK_COLUMNS, render_csv, render_json, render_jsonl
+from services.provenance import provenance
+from shared.config import ExperimentConfig
+from shared.evaluation import EVAL_COLUMNS
+from shared.experiment import RunResult
+from shared.exports import RECORD_COLUMNS, TICK_COLUMNS, render_csv, render_json, render_jsonl
 
 EXPORT_FILES = (
     "records.csv",

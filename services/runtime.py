@@ -1,4 +1,4 @@
-"""The one-service runner: what every `python -m crossllm.services.<name>` shares.
+"""The one-service runner: what every `python -m services.<name>` shares.
 
 A service's entry point parses its flags (each also read from an environment variable, as compose
 and Kubernetes set them), connects to Zenoh, runs the service until the experiment is over, closes
@@ -21,11 +21,11 @@ from typing import Any, NoReturn
 
 import click
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.bus import Bus, BusError, Rejections, query_until
-from crossllm.services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
-from crossllm.shared.config import (
+from contracts import keys
+from contracts import messages as m
+from services.bus import Bus, BusError, Rejections, query_until
+from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
+from shared.config import (
     ConfigError,
     ExperimentConfig,
     generated_roster,

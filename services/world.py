@@ -22,20 +22,20 @@ from typing import Literal, TypeVar
 
 import click
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.messages import Message
-from crossllm.services import runtime
-from crossllm.services.bus import Bus, Subscription, query_handler, query_typed
-from crossllm.services.run_dir import resolved_config_dict
-from crossllm.services.world_eval import EvalFailed, run_evals
-from crossllm.shared.config import ConfigError, ExperimentConfig
-from crossllm.shared.control.factory import calls_llm_per_tick
-from crossllm.shared.evaluation import check_eval_config, evaluates_after
-from crossllm.shared.policy.schema import Action, Policy
-from crossllm.shared.robot.agent import start_pose
-from crossllm.shared.wire import observation_msg, outcome_msg, policy_of, transition_msg
-from crossllm.shared.world.rollout import Rollout
+from contracts import keys
+from contracts import messages as m
+from contracts.messages import Message
+from services import runtime
+from services.bus import Bus, Subscription, query_handler, query_typed
+from services.run_dir import resolved_config_dict
+from services.world_eval import EvalFailed, run_evals
+from shared.config import ConfigError, ExperimentConfig
+from shared.control.factory import calls_llm_per_tick
+from shared.evaluation import check_eval_config, evaluates_after
+from shared.policy.schema import Action, Policy
+from shared.robot.agent import start_pose
+from shared.wire import observation_msg, outcome_msg, policy_of, transition_msg
+from shared.world.rollout import Rollout
 
 log = logging.getLogger("crossllm.world")
 Phase = Literal["waiting", "running", "done", "failed", "stopped"]
@@ -685,7 +685,7 @@ class WorldService:
                 await asyncio.wait_for(self._joined.wait(), 1.0)
 
 
-# -- the process: `python -m crossllm.services.world` (what `crossllm serve world` executes) ----------
+# -- the process: `python -m services.world` (what `crossllm serve world` executes) ----------
 def serve(cfg: ExperimentConfig, run_id: str, connect: list[str], join_timeout_s: float = 120.0) -> int:
     async def body(bus: Bus) -> int:
         world = WorldService(bus, cfg, run_id)

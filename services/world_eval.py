@@ -18,16 +18,16 @@ import asyncio
 import logging
 from typing import TYPE_CHECKING
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.shared.evaluation import eval_rollout, eval_row
-from crossllm.shared.policy.schema import Action
-from crossllm.shared.robot.agent import start_pose
-from crossllm.shared.wire import observation_msg
-from crossllm.shared.world.rollout import Rollout
+from contracts import keys
+from contracts import messages as m
+from shared.evaluation import eval_rollout, eval_row
+from shared.policy.schema import Action
+from shared.robot.agent import start_pose
+from shared.wire import observation_msg
+from shared.world.rollout import Rollout
 
 if TYPE_CHECKING:
-    from crossllm.services.world import WorldService
+    from services.world import WorldService
 
 log = logging.getLogger("crossllm.world")
 

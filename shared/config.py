@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from crossllm.shared.world.geometry import Actuator, Block, WorldSpec, distance_to, patch_of
+from shared.world.geometry import Actuator, Block, WorldSpec, distance_to, patch_of
 
 PAPER_GOAL = (10, -5)
 PAPER_STARTS: tuple[tuple[int, int], ...] = ((49, 40), (-29, 40), (-29, -50))

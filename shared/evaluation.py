@@ -27,17 +27,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from crossllm.shared.config import ConfigError, ExperimentConfig
-from crossllm.shared.control.controllers import DqnController, RuleController
-from crossllm.shared.control.encoding import encode_state, prior_one_hot
-from crossllm.shared.metrics.summary import RoundOutcome
-from crossllm.shared.policy.schema import ACTIONS, Action, Policy, regional_action
-from crossllm.shared.robot.ucb import platform_lower_bound
-from crossllm.shared.world.rollout import NOISE_TAG_EVAL, Observation, Outcome, Rollout
+from shared.config import ConfigError, ExperimentConfig
+from shared.control.controllers import DqnController, RuleController
+from shared.control.encoding import encode_state, prior_one_hot
+from shared.metrics.summary import RoundOutcome
+from shared.policy.schema import ACTIONS, Action, Policy, regional_action
+from shared.robot.ucb import platform_lower_bound
+from shared.world.rollout import NOISE_TAG_EVAL, Observation, Outcome, Rollout
 
 if TYPE_CHECKING:
-    from crossllm.shared.control.types import Controller
-    from crossllm.shared.robot.agent import RobotAgent
+    from shared.control.types import Controller
+    from shared.robot.agent import RobotAgent
 
 EVAL_COLUMNS: tuple[str, ...] = (
     "run_id", "config", "seed", "robot_id", "after_round", "episode", "success", "finish_tick",

@@ -11,15 +11,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from crossllm.shared.config import ExperimentConfig
-from crossllm.shared.evaluation import check_eval_config, evaluates_after, run_eval_phase
-from crossllm.shared.exports import record_row, split_transcript, tick_row
-from crossllm.shared.llm.writers import LlmRequest, PolicyWriter, complete_all
-from crossllm.shared.metrics.summary import RoundOutcome, summarize
-from crossllm.shared.robot.agent import RobotAgent
-from crossllm.shared.robot.board import Board, RoundSummary, board_view_rows, build_board, received_board
-from crossllm.shared.robot.boundary import install_reply, plan_boundary
-from crossllm.shared.world.rollout import Rollout
+from shared.config import ExperimentConfig
+from shared.evaluation import check_eval_config, evaluates_after, run_eval_phase
+from shared.exports import record_row, split_transcript, tick_row
+from shared.llm.writers import LlmRequest, PolicyWriter, complete_all
+from shared.metrics.summary import RoundOutcome, summarize
+from shared.robot.agent import RobotAgent
+from shared.robot.board import Board, RoundSummary, board_view_rows, build_board, received_board
+from shared.robot.boundary import install_reply, plan_boundary
+from shared.world.rollout import Rollout
 
 
 @dataclass

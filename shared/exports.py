@@ -13,14 +13,14 @@ from typing import TYPE_CHECKING, Any
 
 import orjson
 
-from crossllm.shared.policy.schema import POLICY_FIELDS
+from shared.policy.schema import POLICY_FIELDS
 
 if TYPE_CHECKING:
-    from crossllm.shared.config import ExperimentConfig
-    from crossllm.shared.control.types import Choice, LearnOutcome
-    from crossllm.shared.robot.agent import PolicyInstall, RobotAgent
-    from crossllm.shared.robot.board import RoundSummary
-    from crossllm.shared.world.rollout import Transition
+    from shared.config import ExperimentConfig
+    from shared.control.types import Choice, LearnOutcome
+    from shared.robot.agent import PolicyInstall, RobotAgent
+    from shared.robot.board import RoundSummary
+    from shared.world.rollout import Transition
 
 RECORD_COLUMNS: tuple[str, ...] = (
     "run_id", "config", "seed", "robot_id", "model", "round", "success", "finish_tick",

@@ -10,12 +10,12 @@ from collections.abc import Mapping
 from dataclasses import asdict
 from typing import Any
 
-from crossllm.contracts import messages as m
-from crossllm.shared.control.types import Choice
-from crossllm.shared.policy.schema import Action, Policy, policy_from_dict
-from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
-from crossllm.shared.world.geometry import Pose
-from crossllm.shared.world.rollout import Observation, Outcome, Transition
+from contracts import messages as m
+from shared.control.types import Choice
+from shared.policy.schema import Action, Policy, policy_from_dict
+from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.world.geometry import Pose
+from shared.world.rollout import Observation, Outcome, Transition
 
 
 def policy_msg(policy: Policy | Mapping[str, Any]) -> m.PolicyFields:

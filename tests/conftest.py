@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.contracts import keys
+from contracts import keys
 from tests import helpers
 from tests.no_skips import pytest_sessionfinish  # noqa: F401  (the CROSSLLM_NO_SKIPS=1 hook)
 

@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def paper_messages(model: str = "Phi-4", robot_id: str = "r1") -> list[dict[str, str]]:
     """The initialisation prompt of a paper robot (r1's start, the paper's goal, K = 30)."""
-    from crossllm.shared.policy.prompts import init_messages
+    from shared.policy.prompts import init_messages
 
     world = {"min": -50, "max": 50, "topology": "box"}
     start = {"x": 49.0, "y": 40.0, "heading": 225.0, "distance": 58.0}
@@ -70,7 +70,7 @@ def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str
 
 @contextmanager
 def zenoh_router(endpoint: str = "tcp/127.0.0.1:0", timeout_s: float = 60) -> Iterator[str]:
-    """A Zenoh router as its own process (`python -m crossllm.services.router`, started by the tool's
+    """A Zenoh router as its own process (`python -m services.router`, started by the tool's
     `Router`); by default it binds a free loopback port itself and reports it. Yields its endpoint
     once a client can reach it, and stops it afterwards."""
     from crossllm.processes import Router

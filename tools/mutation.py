@@ -1,15 +1,9 @@
 """Mutation testing of the pure core with mutmut (issue #13 item 3): `make mutation`, `make mutation-sample`.
 
 mutmut runs inside a *snapshot* of the work tree, outside the repository (default
-$TMPDIR/crossllm-mutation), for two reasons:
-
-* the package reaches shared/ through the symlink crossllm/shared -> ../shared; mutmut walks its
-  source path without following symlinks, so run in the repository it would find nothing to mutate
-  under crossllm/shared. The snapshot makes crossllm/shared, crossllm/contracts and
-  crossllm/services real directories, so the mutated files are imported as the tests import them
-  (`crossllm.shared.control.rewards`);
-* other engineers edit the tree meanwhile: a snapshot is mutated, never the work tree, and mutmut's
-  ./mutants folder lives in the snapshot.
+$TMPDIR/crossllm-mutation): mutmut reads its settings only from pyproject.toml, and the snapshot's
+copy names the selected modules' files and tests (`write_config`) without editing the repository's;
+other engineers edit the tree meanwhile, and mutmut's ./mutants folder lives in the snapshot.
 
 The tests are the FAST unit tests (`-m "not slow"`) that exercise each module (MODULES below);
 within them mutmut 3 runs, per mutant, only the tests that called the mutated function during its
@@ -48,21 +42,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-LINKED = ("shared", "contracts", "services")  # crossllm/<name> -> ../<name> in the repository
 
 
 @dataclass(frozen=True)
 class Module:
-    files: tuple[str, ...]  # paths under the snapshot, crossllm/shared/...
+    files: tuple[str, ...]  # paths under the snapshot, shared/...
     tests: tuple[str, ...]  # fast unit tests that exercise them, plus tests/unit/test_mutants_<name>*.py
     canary: tuple[str, str]  # (function, regex on the mutant's added line): a mutant the tests must kill
 
 
 MODULES: dict[str, Module] = {
     "control": Module(
-        files=tuple(
-            f"crossllm/shared/control/{f}.py" for f in ("encoding", "rewards", "controllers", "tick_llm")
-        ),
+        files=tuple(f"shared/control/{f}.py" for f in ("encoding", "rewards", "controllers", "tick_llm")),
         tests=(
             "test_rules",
             "test_glue_controllers",
@@ -73,27 +64,25 @@ MODULES: dict[str, Module] = {
         canary=("x_c4_reward", r"r \+= -1\.02"),
     ),
     "ucb": Module(
-        files=("crossllm/shared/robot/ucb.py",),
+        files=("shared/robot/ucb.py",),
         tests=("test_rules", "test_glue_boundary", "test_boundary"),
         canary=("xǁUcbStateǁcredit", r"counts\[arm\] \+= 2"),
     ),
     "learning": Module(
         files=tuple(
-            f"crossllm/shared/learning/{f}.py"
+            f"shared/learning/{f}.py"
             for f in ("__init__", "agent", "buffer", "fast", "network", "reference", "spec", "torch_fast")
         ),
         tests=("test_learning", "test_learning_torch"),
         canary=("xǁReplayBufferǁadd", r"."),
     ),
     "metrics": Module(
-        files=tuple(
-            f"crossllm/shared/metrics/{f}.py" for f in ("aggregate", "report_data", "summary", "tables")
-        ),
+        files=tuple(f"shared/metrics/{f}.py" for f in ("aggregate", "report_data", "summary", "tables")),
         tests=("test_metrics", "test_report", "test_campaign", "test_oracle_metrics"),
         canary=("x_success_rate", r"."),
     ),
     "world": Module(
-        files=("crossllm/shared/world/geometry.py", "crossllm/shared/world/rollout.py"),
+        files=("shared/world/geometry.py", "shared/world/rollout.py"),
         tests=(
             "test_world",
             "test_hand_cases",
@@ -106,7 +95,7 @@ MODULES: dict[str, Module] = {
         canary=("x_patch_of", r"."),
     ),
     "policy": Module(
-        files=tuple(f"crossllm/shared/policy/{f}.py" for f in ("schema", "parsing", "prompts")),
+        files=tuple(f"shared/policy/{f}.py" for f in ("schema", "parsing", "prompts")),
         tests=(
             "test_policy",
             "test_stub_llm",
@@ -127,7 +116,7 @@ def log(msg: str) -> None:
 
 
 def make_snapshot(work: Path) -> Path:
-    """Copy the work tree's tracked and untracked-not-ignored files; the symlinked dirs become real."""
+    """Copy the work tree's tracked and untracked-not-ignored files."""
     snap = work / "snapshot"
     if snap.exists():
         shutil.rmtree(snap)
@@ -139,18 +128,11 @@ def make_snapshot(work: Path) -> Path:
     ).stdout.decode()
     for rel in filter(None, listed.split("\0")):
         src = REPO / rel
-        if rel.startswith("mutants/") or not (src.is_file() or src.is_symlink()):
+        if rel.startswith("mutants/") or not src.is_file():
             continue  # deleted in the work tree, or mutmut's own folder
         dst = snap / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
-        if src.is_symlink() and rel in {f"crossllm/{n}" for n in LINKED}:
-            continue  # materialised below
-        shutil.copy2(src, dst, follow_symlinks=False)
-    for name in LINKED:
-        link = snap / "crossllm" / name
-        if link.is_symlink() or link.exists():
-            link.unlink()
-        shutil.copytree(snap / name, link)
+        shutil.copy2(src, dst)
     return snap
 
 
@@ -176,7 +158,7 @@ def write_config(snap: Path, names: list[str], baseline: bool = False) -> list[s
             path = f"tests/unit/{t}.py"
             if (snap / path).exists() and path not in tests:
                 tests.append(path)
-    base.update(source_paths=["crossllm"], only_mutate=files, pytest_add_cli_args_test_selection=tests)
+    base.update(source_paths=["shared"], only_mutate=files, pytest_add_cli_args_test_selection=tests)
     body = "\n".join(f"{k} = {toml_value(v)}" for k, v in base.items())
     text = re.sub(r"(?ms)^\[tool\.mutmut\]\n.*?(?=^\[|\Z)", "", text)
     (snap / "pyproject.toml").write_text(f"{text.rstrip()}\n\n[tool.mutmut]\n{body}\n")

@@ -5,7 +5,7 @@
 - `parallel_env(**kwargs)`: the N-robot task as a PettingZoo ParallelEnv (one step = one tick).
 - `GoalNavEnv(**kwargs)`: one robot of it as a Gymnasium Env.
 
-Both are thin adapters over the project's pure world core (`crossllm.shared.world`: NetLogo `fd`,
+Both are thin adapters over the project's pure world core (`shared.world`: NetLogo `fd`,
 turning, the goal patch, box or torus, tick accounting) and take the project's ExperimentConfig
 (or its WorldConfig, or plain keyword arguments). Spaces, reward and termination are documented on
 GoalNavEnv. They need the `envs` extra (`pip install 'crossllm[envs]'`); importing this package

@@ -17,8 +17,8 @@ from crossllm.envs.task import (
     make_task,
     resolve_policies,
 )
-from crossllm.shared.config import ConfigError, ExperimentConfig, WorldConfig
-from crossllm.shared.policy.schema import N_ACTIONS, Policy
+from shared.config import ConfigError, ExperimentConfig, WorldConfig
+from shared.policy.schema import N_ACTIONS, Policy
 
 try:
     import gymnasium as gym

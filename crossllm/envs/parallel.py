@@ -18,8 +18,8 @@ from crossllm.envs.task import (
     make_task,
     resolve_policies,
 )
-from crossllm.shared.config import ConfigError, ExperimentConfig, WorldConfig
-from crossllm.shared.policy.schema import N_ACTIONS, Policy
+from shared.config import ConfigError, ExperimentConfig, WorldConfig
+from shared.policy.schema import N_ACTIONS, Policy
 
 try:
     from gymnasium import spaces
@@ -40,7 +40,7 @@ class GoalNavParallelEnv(ParallelEnv):  # type: ignore[misc]  # pettingzoo ships
 
     Agents are the roster's robot_ids ("r1", "r2", ... ; the paper's three by default). Every live
     robot must get an action in each step; the robots act in roster order, then the tick advances
-    (NetLogo's `tick`), exactly as `crossllm.shared.experiment.run_rollout` does it. A robot that
+    (NetLogo's `tick`), exactly as `shared.experiment.run_rollout` does it. A robot that
     reaches the goal (terminated) or runs out of ticks (truncated, at T_max) leaves `agents`; the
     episode ends when none is left. Robots do not collide or block each other (SPEC 1).
 

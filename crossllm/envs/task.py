@@ -1,8 +1,8 @@
 """The task both env adapters share: a resolved configuration and one episode over the world core.
 
 Nothing here imports Gymnasium or PettingZoo. The world itself (NetLogo `fd`, turning, the goal
-patch test, box or torus, tick accounting) is `crossllm.shared.world`; the tick reward is
-`crossllm.shared.control.rewards` and the paper's DQN state is `crossllm.shared.control.encoding`.
+patch test, box or torus, tick accounting) is `shared.world`; the tick reward is
+`shared.control.rewards` and the paper's DQN state is `shared.control.encoding`.
 This module only resolves a configuration, keeps one `Rollout` and turns its transitions into
 (observation, reward, terminated, truncated, info).
 """
@@ -18,7 +18,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import ValidationError
 
-from crossllm.shared.config import (
+from shared.config import (
     PAPER_GOAL,
     PAPER_MODELS,
     ConfigError,
@@ -27,9 +27,9 @@ from crossllm.shared.config import (
     generated_roster,
     resolve_config,
 )
-from crossllm.shared.control.encoding import FULL_DIM, encode_state
-from crossllm.shared.control.rewards import RewardKind, c4_reward, progress_reward
-from crossllm.shared.policy.schema import (
+from shared.control.encoding import FULL_DIM, encode_state
+from shared.control.rewards import RewardKind, c4_reward, progress_reward
+from shared.policy.schema import (
     ACTIONS,
     DEFAULT_POLICY,
     N_ACTIONS,
@@ -39,9 +39,9 @@ from crossllm.shared.policy.schema import (
     regional_action,
     sanitize_policy,
 )
-from crossllm.shared.robot.agent import start_pose
-from crossllm.shared.world.geometry import Pose, WorldSpec, distance_to, patch_of, towards
-from crossllm.shared.world.rollout import Outcome, Rollout, Transition
+from shared.robot.agent import start_pose
+from shared.world.geometry import Pose, WorldSpec, distance_to, patch_of, towards
+from shared.world.rollout import Outcome, Rollout, Transition
 
 ObservationKind = Literal["state", "pose"]
 OBSERVATIONS: tuple[ObservationKind, ...] = ("state", "pose")

@@ -50,7 +50,7 @@ import click
 from crossllm.launcher import free_port
 from crossllm.nemesis.checker import FileDiff, check_run
 from crossllm.processes import SERVICE_MODULES, service_command, spawn, stop_processes
-from crossllm.services.bus.zenoh_bus import router_reachable
+from services.bus.zenoh_bus import router_reachable
 
 ROLES = ("robot", "world", "board", "metrics", "llm-stub", "router")
 KINDS = (*(f"kill9:{role}" for role in ROLES), "sigstop:robot", "restart:router")

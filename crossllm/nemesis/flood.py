@@ -50,10 +50,10 @@ from typing import Any
 import click
 import orjson
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.registry import TOPICS, InvalidMessage, Topic, decode, encode, topic_for
-from crossllm.services.bus import Bus, BusError, Subscription, query_typed
+from contracts import keys
+from contracts import messages as m
+from contracts.registry import TOPICS, InvalidMessage, Topic, decode, encode, topic_for
+from services.bus import Bus, BusError, Subscription, query_typed
 
 log = logging.getLogger("crossllm.nemesis.flood")
 
@@ -852,7 +852,7 @@ def _replace_robot(key: str, robot: str, other: str) -> str:
 # -- the command ----------------------------------------------------------------------------------------
 async def _main(run_id: str, connect: list[str], count: int, seed: int, rate: float, robots: int | None,
                 wait_s: float) -> FloodReport:  # fmt: skip
-    from crossllm.services.bus.zenoh_bus import ZenohBus
+    from services.bus.zenoh_bus import ZenohBus
 
     bus = await ZenohBus.connect(connect, mode="client", wait_s=10.0)
     try:

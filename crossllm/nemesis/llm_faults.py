@@ -3,7 +3,7 @@
     python -m crossllm.nemesis.llm_faults --faults 1000 --seed 0 --out runs/llm-faults-s0
 
 Workload: short in-process experiments (C3 by default: the board, UCB and the paper's LLM schedule,
-no DQN to wait for) whose every robot calls the hostile server (`crossllm.services.llm_stub.hostile`)
+no DQN to wait for) whose every robot calls the hostile server (`services.llm_stub.hostile`)
 over loopback HTTP through the real client (`SyncHttpPolicyWriter`), with small timeouts. Each
 experiment has its own seed, so its requests draw their own faults; experiments run until the
 server has injected `--faults` faults (or the experiment / time limit is reached).
@@ -46,11 +46,11 @@ import httpx
 
 from crossllm.launcher import free_port
 from crossllm.processes import spawn, stop_processes
-from crossllm.services.llm_client import AttemptRecord, SyncHttpPolicyWriter
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import ExperimentConfig, LlmEndpoint, generated_roster, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.hostile import (
+from services.llm_client import AttemptRecord, SyncHttpPolicyWriter
+from services.run_dir import write_run
+from shared.config import ExperimentConfig, LlmEndpoint, generated_roster, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.hostile import (
     CHUNK,
     HOSTILE_KINDS,
     STATUS_5XX,
@@ -59,7 +59,7 @@ from crossllm.shared.llm.hostile import (
     event_from_dict,
     request_key,
 )
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter, RoutedPolicyWriter
+from shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter, RoutedPolicyWriter
 
 SERVER_START_S = 30.0
 ATTEMPT_SLACK_S = 0.5
@@ -125,7 +125,7 @@ class Campaign:
 
 
 class HostileProcess:
-    """The hostile server as its own process (`python -m crossllm.services.llm_stub.hostile`) on a
+    """The hostile server as its own process (`python -m services.llm_stub.hostile`) on a
     free loopback port, its output in `log_path`; its counts and events read over HTTP."""
 
     def __init__(self, campaign: Campaign, log_path: Path) -> None:
@@ -133,7 +133,7 @@ class HostileProcess:
         self.port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}/v1"
         self.argv = [
-            sys.executable, "-m", "crossllm.services.llm_stub.hostile", "--faults", campaign.rates,
+            sys.executable, "-m", "services.llm_stub.hostile", "--faults", campaign.rates,
             "--seed", str(campaign.seed), "--stub-seed", str(campaign.seed), "--port", str(self.port),
             "--stall-s", str(campaign.stall_s), "--dribble-gap-s", str(campaign.dribble_gap_s),
         ]  # fmt: skip
@@ -528,7 +528,7 @@ def problems_text(report: Report, limit: int = 20) -> str:
 # -- the campaign -------------------------------------------------------------------------------
 def run_campaign(campaign: Campaign, out: Path, emit: Callable[[str], None] = lambda _: None) -> Report:
     """Experiments against one hostile server until it injected `campaign.faults` faults."""
-    client_log = logging.getLogger("crossllm.services.llm_client")
+    client_log = logging.getLogger("services.llm_client")
     level = client_log.level
     client_log.setLevel(logging.ERROR)  # thousands of warnings; restored after (a caller's logs)
     try:

@@ -21,9 +21,10 @@ import time
 from collections.abc import Awaitable, Callable, Sequence
 from typing import TypeVar
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.bus import (
+from contracts import keys
+from contracts import messages as m
+from crossllm.view.state import ViewState
+from services.bus import (
     Bus,
     BusError,
     Dispatch,
@@ -32,8 +33,7 @@ from crossllm.services.bus import (
     Subscription,
     query_typed,
 )
-from crossllm.services.bus.zenoh_bus import SecureConfigError, ZenohBus
-from crossllm.view.state import ViewState
+from services.bus.zenoh_bus import SecureConfigError, ZenohBus
 
 log = logging.getLogger("crossllm.view")
 

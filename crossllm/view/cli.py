@@ -14,11 +14,11 @@ from pathlib import Path
 
 import click
 
-from crossllm.contracts import keys
-from crossllm.services.bus import BusError
-from crossllm.services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV, SecureConfigError
-from crossllm.services.ready import READY_FILE_ENV, write_ready_file
-from crossllm.services.runtime import connect_option, endpoints, setup_logging
+from contracts import keys
+from services.bus import BusError
+from services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV, SecureConfigError
+from services.ready import READY_FILE_ENV, write_ready_file
+from services.runtime import connect_option, endpoints, setup_logging
 
 log = logging.getLogger("crossllm.view")
 LAUNCHER_IDENTITY = "launcher"  # the secure profile's read-only watcher (as `crossllm watch`)

@@ -27,10 +27,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.shared.config import ConfigError, ExperimentConfig, resolve_config
-from crossllm.shared.robot.agent import start_pose
+from contracts import keys
+from contracts import messages as m
+from shared.config import ConfigError, ExperimentConfig, resolve_config
+from shared.robot.agent import start_pose
 
 MAX_ROBOTS = 64  # as `crossllm run --robots`
 MAX_ROUNDS = 2000  # rounds kept for the table and the chart (the oldest go first)

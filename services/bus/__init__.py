@@ -20,8 +20,8 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Generic, Protocol, TypeVar, cast
 
-from crossllm.contracts.messages import Message
-from crossllm.contracts.registry import short_pattern
+from contracts.messages import Message
+from contracts.registry import short_pattern
 
 log = logging.getLogger("crossllm.bus")
 

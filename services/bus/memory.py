@@ -9,9 +9,9 @@ from __future__ import annotations
 import asyncio
 from dataclasses import dataclass, field
 
-from crossllm.contracts.keys import matches
-from crossllm.contracts.messages import Message
-from crossllm.contracts.registry import (
+from contracts.keys import matches
+from contracts.messages import Message
+from contracts.registry import (
     InvalidMessage,
     decode,
     decode_reply,
@@ -19,7 +19,7 @@ from crossllm.contracts.registry import (
     encode,
     topic_for,
 )
-from crossllm.services.bus import (
+from services.bus import (
     BusError,
     BusStats,
     Presence,

@@ -25,8 +25,8 @@ from typing import Any
 
 import zenoh
 
-from crossllm.contracts.messages import Message
-from crossllm.contracts.registry import (
+from contracts.messages import Message
+from contracts.registry import (
     InvalidMessage,
     decode,
     decode_reply,
@@ -34,7 +34,7 @@ from crossllm.contracts.registry import (
     encode,
     topic_for,
 )
-from crossllm.services.bus import (
+from services.bus import (
     BusError,
     BusStats,
     Presence,

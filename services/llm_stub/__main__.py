@@ -1,3 +1,3 @@
-from crossllm.services.llm_stub.server import main
+from services.llm_stub.server import main
 
 main()

@@ -25,12 +25,12 @@ from starlette.requests import Request
 from starlette.responses import Response, StreamingResponse
 from starlette.routing import Route
 
-from crossllm.contracts.http import ATTEMPT_HEADER
-from crossllm.services.llm_stub.formats import FORMAT_TYPES, ResponseFormat, honoured, json_content
-from crossllm.services.llm_stub.settings import StubServerSettings
-from crossllm.services.llm_stub.streaming import broken_events, chunk_events
-from crossllm.services.llm_stub.transport import TransportFault, malformed_variant, pick_transport_fault
-from crossllm.shared.llm.stub import estimate_tokens, stub_reply
+from contracts.http import ATTEMPT_HEADER
+from services.llm_stub.formats import FORMAT_TYPES, ResponseFormat, honoured, json_content
+from services.llm_stub.settings import StubServerSettings
+from services.llm_stub.streaming import broken_events, chunk_events
+from services.llm_stub.transport import TransportFault, malformed_variant, pick_transport_fault
+from shared.llm.stub import estimate_tokens, stub_reply
 
 SYSTEM_FINGERPRINT = "fp_crossllm_stub"
 """Every completion's system_fingerprint: one backend configuration, always."""

@@ -20,8 +20,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from crossllm.shared.llm.stub import personality_for
-from crossllm.shared.policy.parsing import parse_policy_reply
+from shared.llm.stub import personality_for
+from shared.policy.parsing import parse_policy_reply
 
 FormatType = Literal["text", "json_object", "json_schema"]
 FORMAT_TYPES: tuple[FormatType, ...] = ("text", "json_object", "json_schema")

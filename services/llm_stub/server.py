@@ -1,4 +1,4 @@
-"""Running the stub server: `serve` (blocking, for the CLI and `python -m crossllm.services.llm_stub`) and
+"""Running the stub server: `serve` (blocking, for the CLI and `python -m services.llm_stub`) and
 `background_server` (a thread on a free loopback port, for tests and in-process distributed runs)."""
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from contextlib import contextmanager
 
 import uvicorn
 
-from crossllm.services.llm_stub.app import create_app
-from crossllm.services.llm_stub.settings import StubServerSettings
-from crossllm.services.llm_stub.streaming import StreamCut
-from crossllm.services.ready import READY_FILE_ENV, write_ready_file
+from services.llm_stub.app import create_app
+from services.llm_stub.settings import StubServerSettings
+from services.llm_stub.streaming import StreamCut
+from services.ready import READY_FILE_ENV, write_ready_file
 
 
 class _QuietStreamCuts(logging.Filter):
@@ -97,7 +97,7 @@ def background_server(settings: StubServerSettings, *, start_timeout_s: float = 
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """`python -m crossllm.services.llm_stub [--port 8001 --seed 3 --http_500 0.2 ...]`; every option
+    """`python -m services.llm_stub [--port 8001 --seed 3 --http_500 0.2 ...]`; every option
     also reads from its STUB_* environment variable."""
     args = list(argv) if argv is not None else sys.argv[1:]
     settings = StubServerSettings(_cli_parse_args=args)  # type: ignore[call-arg]

@@ -9,8 +9,8 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from crossllm.shared.config import PAPER_MODELS
-from crossllm.shared.llm.stub import StubFaults
+from shared.config import PAPER_MODELS
+from shared.llm.stub import StubFaults
 
 _Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 

@@ -11,14 +11,14 @@ from typing import Any
 
 import numpy as np
 
-from crossllm.shared.config import ExperimentConfig
-from crossllm.shared.control.encoding import encode_state, prior_one_hot
-from crossllm.shared.control.rewards import c4_reward, progress_reward
-from crossllm.shared.control.types import Choice, LearnOutcome, RoundStats
-from crossllm.shared.learning.agent import DqnAgent
-from crossllm.shared.learning.spec import LearnerSpec
-from crossllm.shared.policy.schema import ACTIONS, Policy, regional_action
-from crossllm.shared.world.rollout import Observation, Transition
+from shared.config import ExperimentConfig
+from shared.control.encoding import encode_state, prior_one_hot
+from shared.control.rewards import c4_reward, progress_reward
+from shared.control.types import Choice, LearnOutcome, RoundStats
+from shared.learning.agent import DqnAgent
+from shared.learning.spec import LearnerSpec
+from shared.policy.schema import ACTIONS, Policy, regional_action
+from shared.world.rollout import Observation, Transition
 
 
 class RuleController:

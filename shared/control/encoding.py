@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from crossllm.shared.policy.schema import N_ACTIONS, Policy, regional_action
+from shared.policy.schema import N_ACTIONS, Policy, regional_action
 
 NAV_DIM = 5
 FULL_DIM = 15

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from crossllm.shared.config import ExperimentConfig, RobotSlot
-from crossllm.shared.control.controllers import DqnController, RuleController, learner_spec
-from crossllm.shared.control.tick_llm import LlmTickController
-from crossllm.shared.control.types import Controller
-from crossllm.shared.llm.writers import PolicyWriter
+from shared.config import ExperimentConfig, RobotSlot
+from shared.control.controllers import DqnController, RuleController, learner_spec
+from shared.control.tick_llm import LlmTickController
+from shared.control.types import Controller
+from shared.llm.writers import PolicyWriter
 
 
 def calls_llm_per_tick(cfg: ExperimentConfig) -> bool:

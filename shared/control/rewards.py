@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from crossllm.shared.policy.schema import Action, Policy
+from shared.policy.schema import Action, Policy
 
 RewardKind = Literal["c4", "progress"]
 EPS_D = 1e-6  # epsilon_d of Table I

@@ -13,11 +13,11 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-from crossllm.shared.control.types import Choice, LearnOutcome, RoundStats
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter, WriterAbort
-from crossllm.shared.policy.parsing import parse_policy_reply
-from crossllm.shared.policy.schema import ACTIONS, Action, Policy, regional_action
-from crossllm.shared.world.rollout import Observation, Transition
+from shared.control.types import Choice, LearnOutcome, RoundStats
+from shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter, WriterAbort
+from shared.policy.parsing import parse_policy_reply
+from shared.policy.schema import ACTIONS, Action, Policy, regional_action
+from shared.world.rollout import Observation, Transition
 
 _ACTION_WORD = re.compile(
     r"\b(" + "|".join(sorted((a.value for a in ACTIONS), key=len, reverse=True)) + r")\b"

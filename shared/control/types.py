@@ -9,8 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from crossllm.shared.policy.schema import Action, Policy
-from crossllm.shared.world.rollout import Observation, Transition
+from shared.policy.schema import Action, Policy
+from shared.world.rollout import Observation, Transition
 
 
 @dataclass(frozen=True)

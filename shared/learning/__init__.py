@@ -9,11 +9,11 @@ board, metrics) and fast-backend robots start without paying for it.
 
 from typing import Any
 
-from crossllm.shared.learning.agent import AgentState, DqnAgent
-from crossllm.shared.learning.buffer import Batch, ReplayBuffer, ReplayState
-from crossllm.shared.learning.fast import Adam, FastLearner, double_dqn_target, dqn_target
-from crossllm.shared.learning.network import Learner, LearnerState, init_params, param_shapes
-from crossllm.shared.learning.spec import LearnerSpec, double_dqn_spec, vanilla_dqn_spec
+from shared.learning.agent import AgentState, DqnAgent
+from shared.learning.buffer import Batch, ReplayBuffer, ReplayState
+from shared.learning.fast import Adam, FastLearner, double_dqn_target, dqn_target
+from shared.learning.network import Learner, LearnerState, init_params, param_shapes
+from shared.learning.spec import LearnerSpec, double_dqn_spec, vanilla_dqn_spec
 
 __all__ = [
     "Adam",
@@ -38,7 +38,7 @@ __all__ = [
 
 def __getattr__(name: str) -> Any:
     if name == "ReferenceLearner":
-        from crossllm.shared.learning.reference import ReferenceLearner
+        from shared.learning.reference import ReferenceLearner
 
         return ReferenceLearner
-    raise AttributeError(f"module 'crossllm.shared.learning' has no attribute {name!r}")
+    raise AttributeError(f"module 'shared.learning' has no attribute {name!r}")

@@ -14,10 +14,10 @@ from typing import Any, TypedDict
 import numpy as np
 from numpy.typing import ArrayLike
 
-from crossllm.shared.learning.buffer import ReplayBuffer, ReplayState
-from crossllm.shared.learning.fast import FastLearner
-from crossllm.shared.learning.network import Array, Learner, LearnerState, init_params
-from crossllm.shared.learning.spec import LearnerSpec
+from shared.learning.buffer import ReplayBuffer, ReplayState
+from shared.learning.fast import FastLearner
+from shared.learning.network import Array, Learner, LearnerState, init_params
+from shared.learning.spec import LearnerSpec
 
 
 class AgentState(TypedDict):
@@ -48,11 +48,11 @@ class DqnAgent:
         if spec.backend == "fast":
             self.learner = FastLearner(spec, params)
         elif spec.backend == "torch":
-            from crossllm.shared.learning.torch_fast import TorchLearner  # torch only when asked for
+            from shared.learning.torch_fast import TorchLearner  # torch only when asked for
 
             self.learner = TorchLearner(spec, params)
         else:
-            from crossllm.shared.learning.reference import ReferenceLearner  # torch only when asked for
+            from shared.learning.reference import ReferenceLearner  # torch only when asked for
 
             self.learner = ReferenceLearner(spec, params)
         self.replay = ReplayBuffer(spec.buffer_capacity, spec.state_dim, spec.n_actions)

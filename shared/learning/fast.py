@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from crossllm.shared.learning.buffer import Batch
-from crossllm.shared.learning.network import Array, LearnerState, check_params, param_shapes
-from crossllm.shared.learning.spec import LearnerSpec
+from shared.learning.buffer import Batch
+from shared.learning.network import Array, LearnerState, check_params, param_shapes
+from shared.learning.spec import LearnerSpec
 
 
 def dqn_target(q_next_target: Array, rewards: Array, dones: Array, gamma: float) -> Array:

@@ -15,8 +15,8 @@ from typing import Any, Protocol, TypedDict
 import numpy as np
 from numpy.typing import NDArray
 
-from crossllm.shared.learning.buffer import Batch
-from crossllm.shared.learning.spec import LearnerSpec
+from shared.learning.buffer import Batch
+from shared.learning.spec import LearnerSpec
 
 F32 = NDArray[np.float32]
 Array = NDArray[np.floating[Any]]

@@ -18,9 +18,9 @@ import torch.nn.functional as F
 from numpy.typing import ArrayLike
 from torch import nn
 
-from crossllm.shared.learning.buffer import Batch
-from crossllm.shared.learning.network import Array, LearnerState, check_params, layer_sizes
-from crossllm.shared.learning.spec import LearnerSpec
+from shared.learning.buffer import Batch
+from shared.learning.network import Array, LearnerState, check_params, layer_sizes
+from shared.learning.spec import LearnerSpec
 
 torch.set_num_threads(1)  # two shared cores; tiny matrices gain nothing from threads
 

@@ -24,9 +24,9 @@ from itertools import accumulate
 import numpy as np
 import torch
 
-from crossllm.shared.learning.buffer import Batch
-from crossllm.shared.learning.network import Array, LearnerState, check_params, param_shapes
-from crossllm.shared.learning.spec import LearnerSpec
+from shared.learning.buffer import Batch
+from shared.learning.network import Array, LearnerState, check_params, param_shapes
+from shared.learning.spec import LearnerSpec
 
 torch.set_num_threads(1)  # two shared cores; tiny matrices gain nothing from threads
 

@@ -1,5 +1,5 @@
 """What a hostile LLM server does, and what a correct client makes of it: the pure vocabulary of the
-hostile server (`crossllm.services.llm_stub.hostile`) and of the fault campaign that checks a run
+hostile server (`services.llm_stub.hostile`) and of the fault campaign that checks a run
 against it (`crossllm.nemesis.llm_faults`). No I/O here.
 
 [decision] As for the stub's own transport faults, the fault of one attempt is a pure function of
@@ -29,7 +29,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
-from crossllm.shared.policy.schema import DEFAULT_POLICY
+from shared.policy.schema import DEFAULT_POLICY
 
 HostileKind = Literal[
     "timeout", "reset", "http_5xx", "http_429", "truncated", "huge_body", "dribble",

@@ -12,7 +12,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse, WriterAbort
+from shared.llm.writers import LlmRequest, LlmResponse, WriterAbort
 
 CallKey = tuple[str, int, str, int | None]  # robot_id, round, stage, tick (tick-level calls only)
 

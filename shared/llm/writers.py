@@ -12,7 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
-from crossllm.shared.llm.stub import NO_FAULTS, StubFaults, estimate_tokens, stub_reply
+from shared.llm.stub import NO_FAULTS, StubFaults, estimate_tokens, stub_reply
 
 Stage = Literal["init", "refine", "tick"]
 

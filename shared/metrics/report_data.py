@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from crossllm.shared.metrics.summary import SUMMARY_KEYS, RoundOutcome, round_medians, tick_cost
+from shared.metrics.summary import SUMMARY_KEYS, RoundOutcome, round_medians, tick_cost
 
 PAPER_CONFIG_ORDER: tuple[str, ...] = ("C1", "C2", "C3", "C4")
 TIMEOUT_LABEL = "TO"

@@ -15,7 +15,7 @@ import re
 from collections.abc import Iterator
 from typing import Any
 
-from crossllm.shared.policy.schema import POLICY_FIELDS
+from shared.policy.schema import POLICY_FIELDS
 
 MAX_REPLY_CHARS = 50_000  # longer replies are cut before parsing: literal_eval is not for megabytes
 MAX_SPANS = 64  # `{` positions tried at most, so brace-ridden garbage stays cheap

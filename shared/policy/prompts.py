@@ -28,7 +28,7 @@ import re
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
-from crossllm.shared.policy.schema import (
+from shared.policy.schema import (
     ACTIONS,
     NUMERIC_FIELDS,
     POLICY_FIELDS,
@@ -37,8 +37,8 @@ from crossllm.shared.policy.schema import (
     TEXT_FIELDS,
     PlatformCaps,
 )
-from crossllm.shared.robot.board import BestRecord, Board
-from crossllm.shared.robot.ucb import Arm
+from shared.robot.board import BestRecord, Board
+from shared.robot.ucb import Arm
 
 Message = dict[str, str]
 HistoryForm = Literal["full", "table"]

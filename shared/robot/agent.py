@@ -13,13 +13,13 @@ from typing import Any, Literal
 
 import numpy as np
 
-from crossllm.shared.config import ExperimentConfig, RobotSlot
-from crossllm.shared.control.factory import make_controller
-from crossllm.shared.control.types import Choice, Controller, LearnOutcome
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter
-from crossllm.shared.policy.parsing import parse_policy_reply
-from crossllm.shared.policy.prompts import init_messages, refine_messages
-from crossllm.shared.policy.schema import (
+from shared.config import ExperimentConfig, RobotSlot
+from shared.control.factory import make_controller
+from shared.control.types import Choice, Controller, LearnOutcome
+from shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter
+from shared.policy.parsing import parse_policy_reply
+from shared.policy.prompts import init_messages, refine_messages
+from shared.policy.schema import (
     ACTIONS,
     DEFAULT_POLICY,
     TEXT_FIELDS,
@@ -30,10 +30,10 @@ from crossllm.shared.policy.schema import (
     policy_from_dict,
     sanitize_policy,
 )
-from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
-from crossllm.shared.robot.ucb import Arm, UcbState, platform_lower_bound, ucb_credit
-from crossllm.shared.world.geometry import Pose, towards
-from crossllm.shared.world.rollout import Observation, Outcome, Transition
+from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.robot.ucb import Arm, UcbState, platform_lower_bound, ucb_credit
+from shared.world.geometry import Pose, towards
+from shared.world.rollout import Observation, Outcome, Transition
 
 PolicySource = Literal["llm", "default", "fallback_default", "fallback_previous"]
 Fallback = Literal["none", "default", "previous"]

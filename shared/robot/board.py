@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from crossllm.shared.config import BoardDelivery
+    from shared.config import BoardDelivery
 
 
 @dataclass(frozen=True)

@@ -12,11 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from crossllm.shared.config import ExperimentConfig
-from crossllm.shared.exports import llm_call_row, split_transcript
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse, budget_refusal, calls_allowed, tokens_of
-from crossllm.shared.policy.parsing import unparseable_reason
-from crossllm.shared.robot.agent import PolicyInstall, RobotAgent
+from shared.config import ExperimentConfig
+from shared.exports import llm_call_row, split_transcript
+from shared.llm.writers import LlmRequest, LlmResponse, budget_refusal, calls_allowed, tokens_of
+from shared.policy.parsing import unparseable_reason
+from shared.robot.agent import PolicyInstall, RobotAgent
 
 BoundaryKind = Literal["default", "refuse", "call"]
 

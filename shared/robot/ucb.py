@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
-from crossllm.shared.policy.schema import STEP_SIZE_MAX
+from shared.policy.schema import STEP_SIZE_MAX
 
 TIE_TOLERANCE = 1e-12  # SPEC 10: scores within this are tied; the earlier arm wins
 DEFAULT_C = 1.4

@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from crossllm.shared.policy.schema import Action, Policy
+from shared.policy.schema import Action, Policy
 
 Topology = Literal["box", "torus"]
 

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crossllm.shared.policy.schema import Action, Policy
-from crossllm.shared.world.geometry import (
+from shared.policy.schema import Action, Policy
+from shared.world.geometry import (
     Actuator,
     Motion,
     Pose,

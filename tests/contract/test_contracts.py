@@ -10,12 +10,12 @@ import orjson
 import pytest
 from pydantic import ValidationError
 
-from crossllm.contracts import docs, keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.registry import TOPICS, InvalidMessage, Topic, decode, decode_as, encode, topic_for
-from crossllm.shared import exports
-from crossllm.shared.policy import schema as policy
-from crossllm.shared.robot import ucb
+from contracts import docs, keys
+from contracts import messages as m
+from contracts.registry import TOPICS, InvalidMessage, Topic, decode, decode_as, encode, topic_for
+from shared import exports
+from shared.policy import schema as policy
+from shared.robot import ucb
 from tests.helpers import REPO
 
 RUN, ROBOT = "run-7.a", "r_1"
@@ -479,7 +479,7 @@ def test_generated_documents_are_up_to_date() -> None:
     stale = docs.stale_files(REPO)
     assert not stale, (
         f"generated contract documents are stale: {[p.as_posix() for p in stale]}; "
-        "run `python -m crossllm.contracts.docs` and commit the result"
+        "run `python -m contracts.docs` and commit the result"
     )
 
 
@@ -488,7 +488,7 @@ def test_check_mode_reports_stale_files(tmp_path: Path, capsys: pytest.CaptureFi
     assert docs.main(["--check", "--root", str(tmp_path)]) == 1
     err = capsys.readouterr().err
     assert "contracts/schema/asyncapi.json" in err and "README.md" in err
-    assert "python -m crossllm.contracts.docs" in err
+    assert "python -m contracts.docs" in err
     assert docs.main(["--root", str(tmp_path)]) == 0
     assert docs.main(["--check", "--root", str(tmp_path)]) == 0
     readme = (tmp_path / "README.md").read_text()

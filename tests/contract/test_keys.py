@@ -6,8 +6,8 @@ from collections.abc import Callable
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts.registry import TOPICS, topic_for
+from contracts import keys
+from contracts.registry import TOPICS, topic_for
 
 RUN, ROBOT = "run-1", "r2"
 

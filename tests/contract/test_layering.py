@@ -3,19 +3,20 @@
     contracts/  the wire vocabulary: imports nothing of ours but itself; stdlib, pydantic, orjson
     shared/     the pure core: of ours only shared and contracts; no asyncio, Zenoh, HTTP or CLI
     services/   the processes and their plumbing: never the `crossllm` tool
-    crossllm/   the tool (its real files): the services' plumbing, never a service module
+    crossllm/   the tool: the services' plumbing, never a service module
 
 Every import counts: module-level, function-local, under `if TYPE_CHECKING:` and string imports
 (`importlib.import_module("x")`, `__import__("x")`). Only the cycle check leaves out imports under
-`if TYPE_CHECKING:`, which never run. Files are found by their real folders: `crossllm/shared`,
-`crossllm/services` and `crossllm/contracts` are links to the top-level folders and are not read
-twice.
+`if TYPE_CHECKING:`, which never run. Each folder is its own import package: a file's path in the
+tree is its module's name (`shared/robot/board.py` is `shared.robot.board`), and no link gives a
+file a second name.
 """
 
 from __future__ import annotations
 
 import ast
 import os
+import subprocess
 import sys
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -26,18 +27,18 @@ import pytest
 from tests.helpers import REPO
 
 PACKAGE = "crossllm"
-LAYERS = {"contracts": "crossllm.contracts", "shared": "crossllm.shared", "services": "crossllm.services"}
+OURS = {"crossllm", "contracts", "shared", "services"}
+LAYERS = {"contracts": "contracts", "shared": "shared", "services": "services"}
 TOOL_DIR = "crossllm"
 OUTSIDE = {"tests": "tests", "bench": "bench"}  # checked for bare imports only
 
 SERVICE_MODULES = tuple(
-    f"crossllm.services.{name}"
-    for name in ("world", "robot", "board", "metrics", "router", "llm_stub", "local_llm")
+    f"services.{name}" for name in ("world", "robot", "board", "metrics", "router", "llm_stub", "local_llm")
 )
 CONTRACTS_THIRD_PARTY = {"pydantic", "orjson"}
 SHARED_FORBIDDEN = {"asyncio", "zenoh", "httpx", "starlette", "uvicorn", "click"}
-ZENOH_HOME = "crossllm.services.bus.zenoh_bus"
-BARE = {"shared", "services", "contracts"}
+ZENOH_HOME = "services.bus.zenoh_bus"
+OLD_NAMES = ("crossllm.shared", "crossllm.services", "crossllm.contracts")  # when the folders were links
 
 
 # ---------------------------------------------------------------------------------------- the checker
@@ -108,10 +109,10 @@ def imports_of(tree: ast.AST, module: str = "m", is_package: bool = False) -> li
 
 
 def _python_files(root: Path) -> Iterator[Path]:
-    """The .py files below root, not following links (so crossllm/shared etc. are not read)."""
+    """The .py files below root."""
     for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
         here = Path(dirpath)
-        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__" and not (here / d).is_symlink())
+        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
         yield from (here / f for f in sorted(filenames) if f.endswith(".py"))
 
 
@@ -228,13 +229,28 @@ def test_every_layer_has_files() -> None:
     for folder, sources in LAYER_SOURCES.items():
         assert len(sources) > 3, folder
     assert {"crossllm.cli", "crossllm.launcher"} <= TOOL_MODULES
-    assert not any(_within(s.module, LAYERS.values()) for s in TOOL_SOURCES)  # the links were not followed
+
+
+def test_no_symlink_in_the_repository() -> None:
+    tracked = subprocess.run(
+        ["git", "-C", str(REPO), "ls-files", "-s"], check=True, capture_output=True, text=True
+    ).stdout
+    links = [line.split("\t", 1)[1] for line in tracked.splitlines() if line.startswith("120000 ")]
+    assert not links, f"symlinks in the repository: {links}"
+    on_disk = [
+        str(Path(d, n).relative_to(REPO))
+        for folder in [*LAYERS, TOOL_DIR]
+        for d, dirs, files in os.walk(REPO / folder)
+        for n in dirs + files
+        if Path(d, n).is_symlink()
+    ]
+    assert not on_disk, f"symlinks in the package folders: {on_disk}"
 
 
 def test_contracts_import_only_themselves_the_stdlib_pydantic_and_orjson() -> None:
     def bad(source: Source, module: str) -> bool:
-        if _top(module) == PACKAGE:
-            return not _within(module, ["crossllm.contracts"])
+        if _top(module) in OURS:
+            return not _within(module, ["contracts"])
         return _top(module) not in sys.stdlib_module_names | CONTRACTS_THIRD_PARTY
 
     violations = _violations(LAYER_SOURCES["contracts"], bad)
@@ -245,8 +261,8 @@ def test_contracts_import_only_themselves_the_stdlib_pydantic_and_orjson() -> No
 
 def test_shared_imports_only_shared_and_contracts_and_no_io_framework() -> None:
     def bad(source: Source, module: str) -> bool:
-        if _top(module) == PACKAGE:
-            return not _within(module, ["crossllm.shared", "crossllm.contracts"])
+        if _top(module) in OURS:
+            return not _within(module, ["shared", "contracts"])
         return _top(module) in SHARED_FORBIDDEN
 
     violations = _violations(LAYER_SOURCES["shared"], bad)
@@ -268,14 +284,16 @@ def test_the_tool_imports_services_plumbing_but_no_service() -> None:
     assert not violations, _report("the tool imports a service module", violations)
 
 
-def test_nothing_imports_shared_services_or_contracts_bare() -> None:
+def test_nothing_imports_the_layers_by_their_old_linked_names() -> None:
     violations = [
         f"{source.rel}:{imp.line}: imports {imp.target}"
         for source in ALL_SOURCES
         for imp in IMPORTS[source]
-        if _top(imp.target) in BARE
+        if _within(imp.target, OLD_NAMES)
     ]
-    assert not violations, _report("bare imports (use crossllm.<layer>)", violations)
+    assert not violations, _report(
+        "imports of crossllm.<layer> (the layers are top-level packages)", violations
+    )
 
 
 def test_no_import_cycles_counting_function_local_imports() -> None:
@@ -307,25 +325,25 @@ from . import sibling
 from ..up import thing
 
 if TYPE_CHECKING:
-    from crossllm.shared.config import ExperimentConfig
+    from shared.config import ExperimentConfig
 
 def late():
     import zenoh
-    from crossllm.services import world
+    from services import world
     return importlib.import_module("crossllm.cli"), __import__("shared.wire")
 """
 
 
 def test_the_checker_sees_every_kind_of_import() -> None:
-    found = {(imp.target, imp.type_only) for imp in imports_of(ast.parse(SAMPLE), "crossllm.services.bus.x")}
+    found = {(imp.target, imp.type_only) for imp in imports_of(ast.parse(SAMPLE), "services.bus.x")}
     assert found == {
         ("os", False),
         ("typing.TYPE_CHECKING", False),
-        ("crossllm.services.bus.sibling", False),
-        ("crossllm.services.up.thing", False),
-        ("crossllm.shared.config.ExperimentConfig", True),
+        ("services.bus.sibling", False),
+        ("services.up.thing", False),
+        ("shared.config.ExperimentConfig", True),
         ("zenoh", False),  # function-local
-        ("crossllm.services.world", False),
+        ("services.world", False),
         ("crossllm.cli", False),  # importlib.import_module("...")
         ("shared.wire", False),  # __import__("...")
     }

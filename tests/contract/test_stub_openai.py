@@ -1,5 +1,5 @@
 """The stub LLM as the official `openai` client sees it (issue #10 item 4): a real stub process
-(`python -m crossllm.services.llm_stub`) on 127.0.0.1, called with openai.OpenAI and
+(`python -m services.llm_stub`) on 127.0.0.1, called with openai.OpenAI and
 openai.AsyncOpenAI, plus raw httpx checks of the SSE framing.
 
 Expected values are written out (token counts from the stub's 4-characters-a-token rule, the
@@ -25,13 +25,13 @@ import jsonschema
 import openai
 import pytest
 
-from crossllm.services.llm_client import SyncHttpPolicyWriter
-from crossllm.services.llm_stub.transport import malformed_variant
-from crossllm.shared.config import PAPER_MODELS, LlmEndpoint
-from crossllm.shared.llm.stub import stub_reply
-from crossllm.shared.llm.writers import LlmRequest, StubPolicyWriter
-from crossllm.shared.policy.parsing import parse_policy_reply
-from crossllm.shared.policy.prompts import policy_json_schema
+from services.llm_client import SyncHttpPolicyWriter
+from services.llm_stub.transport import malformed_variant
+from shared.config import PAPER_MODELS, LlmEndpoint
+from shared.llm.stub import stub_reply
+from shared.llm.writers import LlmRequest, StubPolicyWriter
+from shared.policy.parsing import parse_policy_reply
+from shared.policy.prompts import policy_json_schema
 from tests.helpers import REPO, paper_messages, ready_info
 
 pytestmark = pytest.mark.slow
@@ -56,7 +56,7 @@ def _start(env: dict[str, str]) -> Iterator[str]:
     clean = {k: v for k, v in os.environ.items() if not k.startswith("STUB_")}
     ready = Path(tempfile.mkdtemp(prefix="stub-ready-")) / "ready.json"
     process = subprocess.Popen(
-        [sys.executable, "-m", "crossllm.services.llm_stub", "--port", "0"],
+        [sys.executable, "-m", "services.llm_stub", "--port", "0"],
         cwd=REPO,
         env={**clean, **env, "CROSSLLM_READY_FILE": str(ready)},
         stdout=subprocess.DEVNULL,
@@ -395,8 +395,8 @@ def test_injected_errors_reach_the_openai_client_before_the_stream() -> None:
 
 def test_the_hostile_server_refuses_streams_in_openai_shape() -> None:
     """Its faults break whole bodies; a stream request is a 400, not a body the SSE reader skips."""
-    from crossllm.services.llm_stub.hostile import hostile_server
-    from crossllm.shared.llm.hostile import FaultPlan
+    from services.llm_stub.hostile import hostile_server
+    from shared.llm.hostile import FaultPlan
 
     with hostile_server(FaultPlan.parse("")) as server:
         with openai.OpenAI(
@@ -420,7 +420,7 @@ def test_the_hostile_server_refuses_streams_in_openai_shape() -> None:
 async def test_strict_models_and_the_ignore_mode() -> None:
     """STUB_STRICT_MODELS: an unlisted model is OpenAI's 404; STUB_RESPONSE_FORMAT=ignore: the habit
     for everyone, response_format or not (in memory: the app itself, no process)."""
-    from crossllm.services.llm_stub import StubServerSettings, create_app
+    from services.llm_stub import StubServerSettings, create_app
 
     app = create_app(StubServerSettings(strict_models=True, response_format="ignore", models=[FENCED]))
     messages = paper_messages(FENCED)
@@ -441,7 +441,7 @@ async def test_strict_models_and_the_ignore_mode() -> None:
 
 
 def test_a_body_past_the_limit_is_refused_with_413_and_the_stub_goes_on(stub_url: str) -> None:
-    from crossllm.services.llm_stub.app import MAX_BODY_BYTES
+    from services.llm_stub.app import MAX_BODY_BYTES
 
     huge = b'{"model": "Phi-4", "messages": [{"role": "user", "content": "' + b"x" * MAX_BODY_BYTES + b'"}]}'
     refused = httpx.post(f"{stub_url}/chat/completions", content=huge, timeout=30.0,

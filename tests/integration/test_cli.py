@@ -92,11 +92,11 @@ def test_presets_lists_every_preset() -> None:
 def test_serve_runs_the_module_of_each_role() -> None:
     listing = crossllm("serve", "--help")
     assert listing.returncode == 0
-    for role, module in [("world", "crossllm.services.world"), ("llm-stub", "crossllm.services.llm_stub")]:
+    for role, module in [("world", "services.world"), ("llm-stub", "services.llm_stub")]:
         assert f"{role}" in listing.stdout and f"python -m {module}" in listing.stdout
     board = crossllm("serve", "board", "--help")  # the service's own flags, from its own module
     assert board.returncode == 0
-    assert "Usage: python -m crossllm.services.board" in board.stdout and "CROSSLLM_RUN_ID" in board.stdout
+    assert "Usage: python -m services.board" in board.stdout and "CROSSLLM_RUN_ID" in board.stdout
     missing = crossllm("serve")
     assert missing.returncode == 2 and "Roles:" in missing.stdout
     unknown = crossllm("serve", "warp-core")

@@ -18,7 +18,7 @@ import pytest
 
 from crossllm.launcher import Launcher, ServiceSpec, topology
 from crossllm.processes import SERVICE_MODULES
-from crossllm.shared.config import ExperimentConfig, load_config_file, paper_roster, resolve_config
+from shared.config import ExperimentConfig, load_config_file, paper_roster, resolve_config
 from tests.helpers import REPO
 
 yaml = pytest.importorskip("yaml", reason="PyYAML is not installed (it belongs in the test extra)")

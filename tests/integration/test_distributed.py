@@ -19,10 +19,10 @@ from pathlib import Path
 import pytest
 
 from crossllm.launcher import launch_distributed
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import generated_roster, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from services.run_dir import write_run
+from shared.config import generated_roster, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 from tests.helpers import pids_with_env
 from tests.oracle import check_run
 

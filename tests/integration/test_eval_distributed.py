@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 
 from crossllm.launcher import launch_distributed
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from services.run_dir import write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 from tests.helpers import pids_with_env
 from tests.helpers import run_cli as crossllm
 from tests.oracle import check_run

@@ -13,14 +13,14 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.bus.memory import MemoryBus
-from crossllm.services.in_memory import run_in_memory
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from contracts import keys
+from contracts import messages as m
+from services.bus.memory import MemoryBus
+from services.in_memory import run_in_memory
+from services.run_dir import write_run
+from shared.config import ExperimentConfig, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 from tests.integration.test_recovery_memory import RUN, Harness, run_scenario, running, until
 from tests.oracle import check_run
 

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from crossllm.nemesis.llm_faults import Campaign, Report, run_campaign, table
-from crossllm.shared.llm.hostile import CHUNK, HOSTILE_KINDS, FaultEvent, request_key
+from shared.llm.hostile import CHUNK, HOSTILE_KINDS, FaultEvent, request_key
 
 pytestmark = pytest.mark.slow
 

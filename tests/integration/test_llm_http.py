@@ -19,22 +19,22 @@ import orjson
 import pytest
 from pydantic import ValidationError
 
-from crossllm.services.llm_client import (
+from services.llm_client import (
     HttpPolicyWriter,
     MissingApiKey,
     SyncHttpPolicyWriter,
 )
-from crossllm.services.llm_stub import (
+from services.llm_stub import (
     StubServerSettings,
     TransportFault,
     background_server,
     create_app,
     pick_transport_fault,
 )
-from crossllm.shared.config import PAPER_MODELS, LlmEndpoint
-from crossllm.shared.llm.stub import StubFaults, estimate_tokens, stub_reply
-from crossllm.shared.llm.writers import LlmRequest, StubPolicyWriter, complete_all
-from crossllm.shared.policy.prompts import policy_json_schema
+from shared.config import PAPER_MODELS, LlmEndpoint
+from shared.llm.stub import StubFaults, estimate_tokens, stub_reply
+from shared.llm.writers import LlmRequest, StubPolicyWriter, complete_all
+from shared.policy.prompts import policy_json_schema
 from tests.helpers import REPO, loopback_port, paper_messages, ready_info
 
 MESSAGES = [
@@ -613,7 +613,7 @@ def test_python_dash_m_serves_the_stub(tmp_path: Path) -> None:
     ready = tmp_path / "stub.ready.json"
     env = {**os.environ, "STUB_SEED": "2", "CROSSLLM_READY_FILE": str(ready)}
     process = subprocess.Popen(
-        [sys.executable, "-m", "crossllm.services.llm_stub", "--port", "0"],
+        [sys.executable, "-m", "services.llm_stub", "--port", "0"],
         cwd=REPO,
         env=env,
         stdout=subprocess.DEVNULL,

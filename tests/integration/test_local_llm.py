@@ -21,22 +21,22 @@ from typing import Any
 import httpx
 import pytest
 
-from crossllm.services import local_model
-from crossllm.services.llm_client import ChatCompletionsCall, LlmClientError
-from crossllm.services.local_llm import LocalLlmServer, LocalLlmSettings
-from crossllm.services.local_model import (
+from services import local_model
+from services.llm_client import ChatCompletionsCall, LlmClientError
+from services.local_llm import LocalLlmServer, LocalLlmSettings
+from services.local_model import (
     INTEGER_LIKE_FIELDS,
     LocalLlmUnavailable,
     find_model,
     local_llm_available,
     local_llm_config_overrides,
 )
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import LlmEndpoint, generated_roster, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import LlmRequest
-from crossllm.shared.policy.prompts import policy_json_schema
-from crossllm.shared.policy.schema import NUMERIC_FIELDS, POLICY_RANGES
+from services.run_dir import write_run
+from shared.config import LlmEndpoint, generated_roster, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import LlmRequest
+from shared.policy.prompts import policy_json_schema
+from shared.policy.schema import NUMERIC_FIELDS, POLICY_RANGES
 from tests.helpers import REPO
 
 URL = "http://127.0.0.1:5999/v1"
@@ -229,7 +229,7 @@ SMOKE_ROBOTS = 2
 @pytest.mark.slow
 def test_two_round_run_against_the_real_model(tmp_path: Path) -> None:
     """C3, 2 rounds, max_ticks 300: 2 calls per robot, every one answered with HTTP 200."""
-    from crossllm.services.llm_writers import roster_writer
+    from services.llm_writers import roster_writer
 
     started = time.perf_counter()
     with LocalLlmServer() as llm:

@@ -23,12 +23,12 @@ from click.testing import CliRunner
 
 from crossllm import cli, launcher
 from crossllm.processes import LaunchFailed
-from crossllm.services.llm_writers import roster_writer
-from crossllm.services.local_llm import LocalLlmServer, LocalLlmSettings, _server_params
-from crossllm.services.local_model import ENDPOINT_MAX_TOKENS, local_llm_available
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import parse_override, resolve_config
-from crossllm.shared.experiment import run_experiment
+from services.llm_writers import roster_writer
+from services.local_llm import LocalLlmServer, LocalLlmSettings, _server_params
+from services.local_model import ENDPOINT_MAX_TOKENS, local_llm_available
+from services.run_dir import write_run
+from shared.config import parse_override, resolve_config
+from shared.experiment import run_experiment
 
 UNAVAILABLE = local_llm_available()
 needs_local_llm = pytest.mark.skipif(

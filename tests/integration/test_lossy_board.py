@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 
 from crossllm.launcher import launch_distributed
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from services.run_dir import write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 from tests.helpers import pids_of_run
 from tests.integration.test_supervision import crossllm_run, services, stderr_of, wait_until_running
 from tests.oracle import check_run

@@ -15,10 +15,10 @@ import pytest
 
 from crossllm.nemesis import Fault, RunResult, Workload, check_against, run_line, run_workload
 from crossllm.nemesis.checker import check_run
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from services.run_dir import write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 
 pytestmark = pytest.mark.slow
 

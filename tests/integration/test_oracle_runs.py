@@ -23,11 +23,11 @@ import pytest
 
 from crossllm.launcher import launch_distributed
 from crossllm.report import build_report
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.stub import StubFaults
-from crossllm.shared.llm.writers import StubPolicyWriter
+from services.run_dir import write_run
+from shared.config import ExperimentConfig, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.stub import StubFaults
+from shared.llm.writers import StubPolicyWriter
 from tests.helpers import pids_with_env, run_cli
 from tests.oracle import Verdict, check_run, report_problems
 

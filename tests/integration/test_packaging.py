@@ -1,8 +1,7 @@
-"""Packaging: the distribution installs one import package, `crossllm`, and nothing generic.
+"""Packaging: the wheel holds the design card's four import packages, one path per file.
 
-`contracts/`, `shared/` and `services/` are top-level folders of the source tree linked into
-`crossllm/`; a wheel must hold them as `crossllm.contracts`, `crossllm.shared`, `crossllm.services`
-so that a user's own `shared` or `services` package is never shadowed.
+`contracts/`, `shared/` and `services/` are top-level folders of the source tree and top-level import
+packages of the distribution, beside the tool, `crossllm/`; nothing else is installed.
 """
 
 from __future__ import annotations
@@ -29,7 +28,7 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
         shutil.copy2(REPO / name, src / name)
     for name in ("crossllm", "contracts", "shared", "services"):
         ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
-        shutil.copytree(REPO / name, src / name, symlinks=True, ignore=ignore)
+        shutil.copytree(REPO / name, src / name, ignore=ignore)
     out = tmp_path_factory.mktemp("wheel")
     subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out),
@@ -40,41 +39,48 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def test_the_wheel_installs_only_the_crossllm_package(wheel: Path) -> None:
+PACKAGES = {"crossllm", "contracts", "shared", "services"}
+
+
+def test_the_wheel_installs_exactly_the_four_packages(wheel: Path) -> None:
     names = zipfile.ZipFile(wheel).namelist()
     tops = {name.split("/")[0] for name in names if not name.split("/")[0].endswith(".dist-info")}
-    assert tops == {"crossllm"}
+    assert tops == PACKAGES
     top_level = next(n for n in names if n.endswith(".dist-info/top_level.txt"))
-    assert zipfile.ZipFile(wheel).read(top_level).decode().split() == ["crossllm"]
+    assert sorted(zipfile.ZipFile(wheel).read(top_level).decode().split()) == sorted(PACKAGES)
 
 
-def test_the_linked_layers_are_real_subpackages_in_the_wheel(wheel: Path) -> None:
+def test_every_module_sits_at_its_source_path_in_the_wheel(wheel: Path) -> None:
     names = set(zipfile.ZipFile(wheel).namelist())
-    for module in ("contracts/keys.py", "shared/world/geometry.py", "services/world.py", "cli.py"):
-        assert f"crossllm/{module}" in names, module
+    for module in (
+        "contracts/keys.py",
+        "shared/world/geometry.py",
+        "services/world.py",
+        "crossllm/__init__.py",
+    ):
+        assert module in names, module
+    assert "crossllm/view/static/index.html" in names  # the live view's page ships as package data
+    assert not any(
+        n.startswith(("crossllm/shared/", "crossllm/services/", "crossllm/contracts/")) for n in names
+    )
 
 
-def test_a_users_own_shared_package_is_not_shadowed(wheel: Path, tmp_path: Path) -> None:
-    """Install the wheel into a fresh target next to another project's `shared` and `services`."""
+def test_the_installed_wheel_imports_from_its_own_files(wheel: Path, tmp_path: Path) -> None:
+    """Install the wheel into a fresh target and import every layer from there, not from the tree."""
     target = tmp_path / "site"
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
         check=True, capture_output=True, timeout=300,
     )  # fmt: skip
-    other = tmp_path / "other"
-    for name in ("shared", "services", "contracts"):
-        (other / name).mkdir(parents=True)
-        (other / name / "__init__.py").write_text(f"WHO = 'the other project: {name}'\n")
     code = (
-        "import shared, services, contracts, crossllm.shared.world.geometry, crossllm.services.bus\n"
-        "print(shared.WHO, services.WHO, contracts.WHO, sep='|')\n"
-        "print(crossllm.shared.world.geometry.__file__)\n"
+        "import contracts.keys, shared.world.geometry, services.bus, crossllm\n"
+        "for m in (contracts.keys, shared.world.geometry, services.bus, crossllm):\n"
+        "    print(m.__file__)\n"
     )
-    env = {"PYTHONPATH": f"{other}:{target}", "PATH": "/usr/bin:/bin"}
+    env = {"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"}
     done = subprocess.run(
         [sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120
     )
     assert done.returncode == 0, done.stderr
-    first, second = done.stdout.splitlines()[:2]
-    assert first == "the other project: shared|the other project: services|the other project: contracts"
-    assert second.startswith(str(target))
+    files = done.stdout.splitlines()
+    assert len(files) == 4 and all(f.startswith(str(target)) for f in files), files

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
+from contracts import keys
+from contracts import messages as m
+from services.bus.memory import MemoryBus, MemoryHub
 from tests.integration.test_recovery_memory import (
     RUN,
     Harness,

@@ -19,21 +19,21 @@ from typing import Any
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.board import BoardService
-from crossllm.services.bus import Subscription
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.llm_journal import JOURNAL_FILE, JournaledAsync, JournaledSync, LlmJournal
-from crossllm.services.llm_writers import AsyncWriter, ThreadedStub
-from crossllm.services.metrics import MetricsService
-from crossllm.services.robot import RobotService, claim_slot
-from crossllm.services.run_dir import write_run
-from crossllm.services.world import RunFailed, WorldService, WorldTimeouts
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.control.factory import calls_llm_per_tick
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter, StubPolicyWriter
+from contracts import keys
+from contracts import messages as m
+from services.board import BoardService
+from services.bus import Subscription
+from services.bus.memory import MemoryBus, MemoryHub
+from services.llm_journal import JOURNAL_FILE, JournaledAsync, JournaledSync, LlmJournal
+from services.llm_writers import AsyncWriter, ThreadedStub
+from services.metrics import MetricsService
+from services.robot import RobotService, claim_slot
+from services.run_dir import write_run
+from services.world import RunFailed, WorldService, WorldTimeouts
+from shared.config import ExperimentConfig, resolve_config
+from shared.control.factory import calls_llm_per_tick
+from shared.experiment import run_experiment
+from shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter, StubPolicyWriter
 from tests.helpers import queued
 
 pytestmark = pytest.mark.slow  # each scenario is a whole (small) run, a few seconds

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.services.in_memory import run_in_memory
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import ABLATIONS, PRESETS, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import BUDGET_ERROR, StubPolicyWriter
+from services.in_memory import run_in_memory
+from services.run_dir import write_run
+from shared.config import ABLATIONS, PRESETS, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import BUDGET_ERROR, StubPolicyWriter
 from tests.helpers import run_cli
 
 
@@ -46,7 +46,7 @@ def test_config_json_records_provenance_without_secrets(
         overrides=[("llm.backend", "http"),
                    ("llm.endpoint", {"base_url": "http://127.0.0.1:9/v1", "api_key_env": "MY_SECRET_KEY"})],
     )  # fmt: skip
-    from crossllm.services.provenance import provenance
+    from services.provenance import provenance
 
     text = json.dumps(provenance(http))
     assert "MY_SECRET_KEY" in text and "sk-do-not-leak" not in text and "127.0.0.1:9" in text
@@ -132,7 +132,7 @@ def test_presets_are_not_mutated_by_overrides() -> None:
      ('{"action": "JUMP"}', None), ("no idea", None), ("", None), (None, None)],
 )  # fmt: skip
 def test_tick_replies_name_one_action(text: str | None, action: str | None) -> None:
-    from crossllm.shared.control.tick_llm import parse_tick_reply
+    from shared.control.tick_llm import parse_tick_reply
 
     parsed = parse_tick_reply(text)
     assert (parsed.value if parsed else None) == action

@@ -33,11 +33,11 @@ import click
 import pytest
 
 from crossllm.launcher import launch_distributed
-from crossllm.services.llm_stub import StubServerSettings, background_server
-from crossllm.services.llm_writers import roster_writer
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
+from services.llm_stub import StubServerSettings, background_server
+from services.llm_writers import roster_writer
+from services.run_dir import write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
 from tests.helpers import REPO, loopback_port, pids_with_env
 
 pytestmark = pytest.mark.slow
@@ -265,8 +265,8 @@ def _options(command: click.Command, path: str) -> Iterator[tuple[str, click.Par
 
 def test_no_command_line_option_takes_a_key() -> None:
     from crossllm import cli
-    from crossllm.services import board, metrics, robot, router, world
-    from crossllm.services.llm_stub import hostile
+    from services import board, metrics, robot, router, world
+    from services.llm_stub import hostile
 
     words = ("key", "token", "secret", "password", "passwd", "credential", "auth", "bearer")
     commands = [cli.main, board.main, metrics.main, robot.main, router.main, world.main, hostile.main]
@@ -281,7 +281,7 @@ def test_no_command_line_option_takes_a_key() -> None:
 
 @pytest.mark.parametrize(
     ("module", "prefix"),
-    [("crossllm.services.llm_stub", "STUB"), ("crossllm.services.local_llm", "LOCAL_LLM")],
+    [("services.llm_stub", "STUB"), ("services.local_llm", "LOCAL_LLM")],
 )
 def test_the_servers_refuse_a_key_on_their_command_line(module: str, prefix: str) -> None:
     """Both settings classes have an api_key field, which pydantic-settings would make a flag."""

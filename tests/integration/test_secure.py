@@ -25,13 +25,13 @@ from typing import Any
 import pytest
 import zenoh
 
+from contracts import keys
 from crossllm import secure
-from crossllm.contracts import keys
 from crossllm.launcher import ServiceSpec, launch_distributed, topology
 from crossllm.processes import service_command, spawn, stop_processes
-from crossllm.services.bus import BusError
-from crossllm.services.bus.zenoh_bus import Credentials, open_session, router_reachable
-from crossllm.shared.config import resolve_config
+from services.bus import BusError
+from services.bus.zenoh_bus import Credentials, open_session, router_reachable
+from shared.config import resolve_config
 from tests.helpers import REPO, ready_info
 
 pytestmark = pytest.mark.slow
@@ -319,8 +319,8 @@ def test_queries_reach_the_server_only_from_who_may_ask(router: SecureRouter) ->
 
 
 def test_crossllm_stop_connects_as_the_launcher_identity(router: SecureRouter) -> None:
-    from crossllm.contracts import messages as m
-    from crossllm.contracts.registry import encode
+    from contracts import messages as m
+    from contracts.registry import encode
 
     reply = encode(m.StopReply(accepted=True, message="stopping at the next commit (test)"))
     calls: list[str] = []
@@ -464,8 +464,8 @@ def test_compose_secure_profile_mirrors_the_launchers_secure_topology(tmp_path: 
 
 
 def test_the_http_servers_bind_loopback_unless_told() -> None:
-    from crossllm.services.llm_stub.settings import StubServerSettings
-    from crossllm.services.local_llm import LocalLlmSettings
+    from services.llm_stub.settings import StubServerSettings
+    from services.local_llm import LocalLlmSettings
 
     assert StubServerSettings.model_fields["host"].default == "127.0.0.1"
     assert LocalLlmSettings.model_fields["host"].default == "127.0.0.1"

@@ -11,20 +11,20 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.board import BoardService
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.in_memory import run_in_memory
-from crossllm.services.llm_writers import ThreadedStub
-from crossllm.services.metrics import MetricsService
-from crossllm.services.robot import RobotService
-from crossllm.services.run_dir import EXPORT_FILES, write_run
-from crossllm.services.world import RunFailed, WorldService
-from crossllm.shared.config import ExperimentConfig, generated_roster, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.stub import StubFaults
-from crossllm.shared.llm.writers import StubPolicyWriter
+from contracts import keys
+from contracts import messages as m
+from services.board import BoardService
+from services.bus.memory import MemoryBus, MemoryHub
+from services.in_memory import run_in_memory
+from services.llm_writers import ThreadedStub
+from services.metrics import MetricsService
+from services.robot import RobotService
+from services.run_dir import EXPORT_FILES, write_run
+from services.world import RunFailed, WorldService
+from shared.config import ExperimentConfig, generated_roster, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.stub import StubFaults
+from shared.llm.writers import StubPolicyWriter
 
 EXPORTS = EXPORT_FILES
 
@@ -182,9 +182,9 @@ def _http_writer(**settings: object):  # type: ignore[no-untyped-def]
     """Robots whose LLM client talks HTTP to the real stub app (in-process ASGI transport)."""
     import httpx
 
-    from crossllm.services.llm_client import HttpPolicyWriter
-    from crossllm.services.llm_stub import StubServerSettings, create_app
-    from crossllm.shared.config import LlmEndpoint
+    from services.llm_client import HttpPolicyWriter
+    from services.llm_stub import StubServerSettings, create_app
+    from shared.config import LlmEndpoint
 
     retries = int(settings.pop("max_retries", 3))  # type: ignore[call-overload]
     app = create_app(StubServerSettings(**settings))  # type: ignore[arg-type]
@@ -216,9 +216,9 @@ def test_robots_over_http_to_the_stub_equal_in_process(tmp_path: Path) -> None:
 @pytest.mark.parametrize("fault", ["http_429", "http_500", "malformed", "timeout"])
 def test_transport_faults_are_retried_and_recorded(tmp_path: Path, fault: str) -> None:
     """Over real HTTP to a stub server on 127.0.0.1 (timeouts need a real socket)."""
-    from crossllm.services.llm_client import HttpPolicyWriter
-    from crossllm.services.llm_stub import StubServerSettings, background_server
-    from crossllm.shared.config import LlmEndpoint
+    from services.llm_client import HttpPolicyWriter
+    from services.llm_stub import StubServerSettings, background_server
+    from shared.config import LlmEndpoint
 
     cfg = _cfg("C3", rounds=3)
     settings = StubServerSettings(seed=cfg.seed, port=0, timeout_sleep_s=1.0, **{fault: 0.5})  # type: ignore[arg-type]

@@ -24,10 +24,10 @@ import pytest
 
 from crossllm.launcher import Launcher, ask_world_to_stop
 from crossllm.processes import LaunchFailed
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from services.run_dir import write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 from tests.helpers import REPO, pids_of_run, run_cli
 
 pytestmark = pytest.mark.slow  # real runs, and fresh interpreters that import zenoh

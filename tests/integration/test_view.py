@@ -32,10 +32,10 @@ from typing import Any
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
+from contracts import keys
+from contracts import messages as m
 from crossllm.launcher import launch_distributed
-from crossllm.shared.config import generated_roster, resolve_config
+from shared.config import generated_roster, resolve_config
 from tests.helpers import REPO, ready_info
 
 pytestmark = pytest.mark.slow
@@ -327,7 +327,7 @@ def test_a_flood_of_bad_messages_is_counted_and_the_view_keeps_serving(
 ) -> None:
     import asyncio
 
-    from crossllm.services.bus.zenoh_bus import ZenohBus
+    from services.bus.zenoh_bus import ZenohBus
 
     run_id = unique_run_id("viewflood")
     garbage = [b"", b"\xff\xfe", b"not json", b"[" * 5000, b'{"schema_version": 2}', b"NaN",
@@ -381,7 +381,7 @@ def test_a_browser_that_stops_reading_gets_coalesced_updates(
 ) -> None:
     import asyncio
 
-    from crossllm.services.bus.zenoh_bus import ZenohBus
+    from services.bus.zenoh_bus import ZenohBus
 
     run_id = unique_run_id("viewslow")
     updates = 3000

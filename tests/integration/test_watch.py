@@ -7,10 +7,10 @@ from collections.abc import Callable
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.bus.zenoh_bus import ZenohBus
+from contracts import keys
+from contracts import messages as m
 from crossllm.watch import watch
+from services.bus.zenoh_bus import ZenohBus
 
 pytestmark = pytest.mark.slow
 

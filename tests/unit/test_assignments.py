@@ -20,7 +20,7 @@ from crossllm.campaign import (
     assignment_list,
     parse_assignments,
 )
-from crossllm.shared.config import PAPER_MODELS, ConfigError, resolve_config
+from shared.config import PAPER_MODELS, ConfigError, resolve_config
 
 
 def test_all_permutations_for_three_in_lexicographic_order() -> None:

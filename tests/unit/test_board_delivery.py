@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from crossllm.shared.config import BoardDelivery, resolve_config
-from crossllm.shared.robot.board import (
+from shared.config import BoardDelivery, resolve_config
+from shared.robot.board import (
     LOSS_STREAM,
     NOISE_STREAM,
     BestRecord,
@@ -180,7 +180,7 @@ def test_tick_noise_clamps_to_one_and_t_max() -> None:
 
 
 def test_rounding_is_python_round_half_to_even() -> None:
-    from crossllm.shared.robot import board as board_mod
+    from shared.robot import board as board_mod
 
     assert board_mod._noisy(10, 0.5, 100) == 10 and board_mod._noisy(11, 0.5, 100) == 12
     assert board_mod._noisy(3, -10.0, 100) == 1 and board_mod._noisy(99, 7.4, 100) == 100
@@ -257,9 +257,9 @@ def test_the_oracle_rederives_board_views_and_can_fail(tmp_path: Path) -> None:
     a received tick changed by one in board_views.jsonl is a problem it names."""
     import json
 
-    from crossllm.services.run_dir import write_run
-    from crossllm.shared.experiment import run_experiment
-    from crossllm.shared.llm.writers import StubPolicyWriter
+    from services.run_dir import write_run
+    from shared.experiment import run_experiment
+    from shared.llm.writers import StubPolicyWriter
     from tests.oracle import check_run
 
     cfg = resolve_config("C4-lossy-board", {}, [("rounds", 4), ("max_ticks", 300), ("seed", 1)], where="test")
@@ -282,9 +282,9 @@ def test_the_oracle_rederives_board_views_and_can_fail(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_perfect_board_runs_write_no_board_views(tmp_path: Path) -> None:
-    from crossllm.services.run_dir import write_run
-    from crossllm.shared.experiment import run_experiment
-    from crossllm.shared.llm.writers import StubPolicyWriter
+    from services.run_dir import write_run
+    from shared.experiment import run_experiment
+    from shared.llm.writers import StubPolicyWriter
     from tests.oracle import check_run
 
     cfg = resolve_config("C4", {}, [("rounds", 3), ("max_ticks", 200)], where="test")

@@ -9,18 +9,18 @@ from typing import Any
 import numpy as np
 import pytest
 
-from crossllm.contracts import messages as m
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.control.controllers import DqnController, RuleController
-from crossllm.shared.control.factory import calls_llm_per_tick, make_controller
-from crossllm.shared.control.tick_llm import LlmTickController
-from crossllm.shared.exports import LLM_CALL_FIELDS, split_transcript
-from crossllm.shared.llm.writers import LlmResponse, StubPolicyWriter
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.robot.agent import RobotAgent
-from crossllm.shared.robot.boundary import BoundaryPlan, install_reply, plan_boundary
-from crossllm.shared.world.geometry import Pose
-from crossllm.shared.world.rollout import Observation
+from contracts import messages as m
+from shared.config import ExperimentConfig, resolve_config
+from shared.control.controllers import DqnController, RuleController
+from shared.control.factory import calls_llm_per_tick, make_controller
+from shared.control.tick_llm import LlmTickController
+from shared.exports import LLM_CALL_FIELDS, split_transcript
+from shared.llm.writers import LlmResponse, StubPolicyWriter
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.robot.agent import RobotAgent
+from shared.robot.boundary import BoundaryPlan, install_reply, plan_boundary
+from shared.world.geometry import Pose
+from shared.world.rollout import Observation
 
 
 def _cfg(preset: str = "C4", **over: Any) -> ExperimentConfig:

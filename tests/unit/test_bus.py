@@ -7,9 +7,9 @@ import logging
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.bus import (
+from contracts import keys
+from contracts import messages as m
+from services.bus import (
     BusError,
     Dispatch,
     Sample,
@@ -18,7 +18,7 @@ from crossllm.services.bus import (
     query_typed,
     query_until,
 )
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
+from services.bus.memory import MemoryBus, MemoryHub
 
 RUN = "bus"
 
@@ -96,7 +96,7 @@ def test_fail_wakes_every_waiting_getter_and_leaves_other_subscriptions_alone() 
 
 def test_fail_on_the_zenoh_bus() -> None:
     """The same Subscription class behind a real (peer, loopback-only) Zenoh session."""
-    from crossllm.services.bus.zenoh_bus import ZenohBus, open_session
+    from services.bus.zenoh_bus import ZenohBus, open_session
 
     async def scenario() -> None:
         session = await asyncio.to_thread(open_session, "peer", (), ["tcp/127.0.0.1:0"])

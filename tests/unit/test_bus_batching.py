@@ -10,10 +10,10 @@ from collections.abc import Callable
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.bus import Sample, Subscription
-from crossllm.services.bus.zenoh_bus import ZenohBus
+from contracts import keys
+from contracts import messages as m
+from services.bus import Sample, Subscription
+from services.bus.zenoh_bus import ZenohBus
 
 pytestmark = pytest.mark.slow
 
@@ -116,7 +116,7 @@ def test_hand_overs_from_threads_run_in_order_and_survive_a_failing_one() -> Non
 
 def test_get_takes_a_queued_sample_without_waiting() -> None:
     async def scenario() -> int:
-        from crossllm.services.bus import Subscription
+        from services.bus import Subscription
 
         sub = Subscription(("k",), lambda: None)
         assert sub.offer(Sample("k", _step(7), 10))

@@ -25,9 +25,9 @@ from crossllm.campaign import (
     run_cell,
 )
 from crossllm.launcher import free_port
-from crossllm.services.bus.zenoh_bus import router_reachable
-from crossllm.shared.config import ConfigError
-from crossllm.shared.metrics.aggregate import (
+from services.bus.zenoh_bus import router_reachable
+from shared.config import ConfigError
+from shared.metrics.aggregate import (
     SCALAR_METRICS,
     aggregate_metric,
     bootstrap_ci,

@@ -26,7 +26,7 @@ from typing import Any
 
 import pytest
 
-from crossllm.services import world
+from services import world
 from tests.helpers import REPO, ready_info
 
 yaml = pytest.importorskip("yaml", reason="PyYAML is not installed (it belongs in the test extra)")
@@ -119,7 +119,7 @@ def _stub_healthcheck(port: int) -> str:
 def stub_server(tmp_path: Path) -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
     ready = tmp_path / "stub.ready.json"
     env = {**os.environ, "STUB_HOST": "127.0.0.1", "STUB_PORT": "0", "CROSSLLM_READY_FILE": str(ready)}
-    proc = subprocess.Popen([sys.executable, "-m", "crossllm.services.llm_stub"], cwd=REPO, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "services.llm_stub"], cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     try:
         url = ready_info(ready, proc, "the stub server")["url"]

@@ -16,17 +16,17 @@ from typing import Any, Literal
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.messages import stage_index
-from crossllm.contracts.rows import row_id, row_round
-from crossllm.services.bus import Subscription
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.llm_journal import JournaledAsync, LlmJournal
-from crossllm.services.metrics import MetricsService, MetricsStore, StoreOfAnotherRun, open_store
-from crossllm.services.robot import Outbox
-from crossllm.shared.config import resolve_config
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse
+from contracts import keys
+from contracts import messages as m
+from contracts.messages import stage_index
+from contracts.rows import row_id, row_round
+from services.bus import Subscription
+from services.bus.memory import MemoryBus, MemoryHub
+from services.llm_journal import JournaledAsync, LlmJournal
+from services.metrics import MetricsService, MetricsStore, StoreOfAnotherRun, open_store
+from services.robot import Outbox
+from shared.config import resolve_config
+from shared.llm.writers import LlmRequest, LlmResponse
 from tests.helpers import queued
 
 RUN = "deliv"

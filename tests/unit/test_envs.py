@@ -21,8 +21,8 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from crossllm.envs import GoalNavEnv, GoalNavParallelEnv, parallel_env
 from crossllm.envs.gym_env import ENV_ID
-from crossllm.shared.config import ConfigError, WorldConfig, generated_roster, resolve_config
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
+from shared.config import ConfigError, WorldConfig, generated_roster, resolve_config
+from shared.policy.schema import DEFAULT_POLICY, Action
 
 FWD, FWD_S, TURN, TURN_FWD, TURN_FWD_S = (a.position for a in Action)
 SMALL = {"world": {"min": -5, "max": 5}, "goal": (3, 0)}  # edges at -5.5 / +5.5

@@ -1,6 +1,6 @@
 """The envs and the project's own rollout give the same trajectory for the same actions.
 
-The project's rollout is `crossllm.shared.experiment.run_experiment` (its `run_rollout` tick loop,
+The project's rollout is `shared.experiment.run_experiment` (its `run_rollout` tick loop,
 its robots' controllers and the stub LLM writing a policy per robot and round). Its ticks.csv rows
 are replayed action by action into `parallel_env` and `GoalNavEnv` with the same configuration and
 each round's policies (from records.csv); every position, heading, tick, reward and terminal flag
@@ -15,10 +15,10 @@ from typing import Any
 import pytest
 
 from crossllm.envs import GoalNavEnv, parallel_env
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.experiment import RunResult, run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
-from crossllm.shared.policy.schema import POLICY_FIELDS, Action
+from shared.config import ExperimentConfig, resolve_config
+from shared.experiment import RunResult, run_experiment
+from shared.llm.writers import StubPolicyWriter
+from shared.policy.schema import POLICY_FIELDS, Action
 
 EDGE_ROBOT = {"robot_id": "edge", "start": [50.0, 0.0], "model": "Phi-4", "heading": 90.0}
 SCENARIOS: dict[str, tuple[str, list[tuple[str, Any]]]] = {

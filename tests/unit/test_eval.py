@@ -20,17 +20,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
+from contracts import keys
+from contracts import messages as m
 from crossllm.launcher import run_deadline_s
 from crossllm.report import build_report
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.metrics import MetricsService, MetricsStore
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import ConfigError, ExperimentConfig, resolve_config
-from crossllm.shared.control.controllers import DqnController, RuleController
-from crossllm.shared.control.factory import make_controller
-from crossllm.shared.evaluation import (
+from services.bus.memory import MemoryBus, MemoryHub
+from services.metrics import MetricsService, MetricsStore
+from services.run_dir import write_run
+from shared.config import ConfigError, ExperimentConfig, resolve_config
+from shared.control.controllers import DqnController, RuleController
+from shared.control.factory import make_controller
+from shared.evaluation import (
     EVAL_COLUMNS,
     check_eval_config,
     eval_outcomes,
@@ -39,12 +39,12 @@ from crossllm.shared.evaluation import (
     evaluates_after,
     greedy_action,
 )
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.robot.agent import start_pose
-from crossllm.shared.world.geometry import Pose
-from crossllm.shared.world.rollout import NOISE_TAG_EVAL, NOISE_TAG_TRAIN, Observation, Rollout
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.robot.agent import start_pose
+from shared.world.geometry import Pose
+from shared.world.rollout import NOISE_TAG_EVAL, NOISE_TAG_TRAIN, Observation, Rollout
 from tests.oracle import check_run
 
 D0 = math.sqrt(39**2 + 45**2)

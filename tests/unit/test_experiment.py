@@ -14,13 +14,13 @@ from typing import Any
 
 import pytest
 
-from crossllm.services.run_dir import EXPORT_FILES, write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.exports import LLM_CALL_FIELDS, RECORD_COLUMNS, TICK_COLUMNS
-from crossllm.shared.llm.stub import StubFaults
-from crossllm.shared.llm.writers import StubPolicyWriter
-from crossllm.shared.policy.schema import POLICY_FIELDS, policy_from_dict
+from services.run_dir import EXPORT_FILES, write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.exports import LLM_CALL_FIELDS, RECORD_COLUMNS, TICK_COLUMNS
+from shared.llm.stub import StubFaults
+from shared.llm.writers import StubPolicyWriter
+from shared.policy.schema import POLICY_FIELDS, policy_from_dict
 from tests.oracle import check_run
 
 ROUNDS = 7

@@ -17,8 +17,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from crossllm.contracts import messages as m
-from crossllm.contracts.registry import TOPICS, InvalidMessage, Topic, decode, decode_as, encode, topic_for
+from contracts import messages as m
+from contracts.registry import TOPICS, InvalidMessage, Topic, decode, decode_as, encode, topic_for
 from crossllm.nemesis import flood
 
 MB = 1024 * 1024
@@ -279,7 +279,7 @@ def test_a_free_form_field_nested_deeper_than_its_cap_is_rejected() -> None:
 
 @pytest.mark.parametrize("topic", REQUEST_TOPICS, ids=lambda t: flood.pattern_name(t))
 def test_query_requests_and_replies_are_held_to_the_same_rules(topic: Topic) -> None:
-    from crossllm.contracts import registry
+    from contracts import registry
 
     decode_request = getattr(registry, "decode_request", None)
     decode_reply = getattr(registry, "decode_reply", None)

@@ -26,26 +26,26 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.contracts.registry import TOPICS, InvalidMessage, decode, encode
+from contracts import keys
+from contracts import messages as m
+from contracts.registry import TOPICS, InvalidMessage, decode, encode
 from crossllm.nemesis.flood import INVALID_KINDS, Flooder, FloodReport, pattern_name
-from crossllm.services.board import BoardService
-from crossllm.services.bus import query_handler
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.in_memory import threaded_stub
-from crossllm.services.llm_writers import tick_writer
-from crossllm.services.metrics import MetricsService
-from crossllm.services.robot import RobotService, claim_slot
-from crossllm.services.run_dir import write_run
-from crossllm.services.world import WorldService
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
-from crossllm.shared.policy.schema import Action
-from crossllm.shared.robot.agent import start_pose
-from crossllm.shared.wire import observation_msg, policy_of, transition_msg
-from crossllm.shared.world.rollout import Rollout
+from services.board import BoardService
+from services.bus import query_handler
+from services.bus.memory import MemoryBus, MemoryHub
+from services.in_memory import threaded_stub
+from services.llm_writers import tick_writer
+from services.metrics import MetricsService
+from services.robot import RobotService, claim_slot
+from services.run_dir import write_run
+from services.world import WorldService
+from shared.config import ExperimentConfig, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
+from shared.policy.schema import Action
+from shared.robot.agent import start_pose
+from shared.wire import observation_msg, policy_of, transition_msg
+from shared.world.rollout import Rollout
 from tests.helpers import queued
 
 RUN = "fuzz"

@@ -18,18 +18,18 @@ from typing import Any
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.robot import RobotService
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse
-from crossllm.shared.policy.schema import Action
-from crossllm.shared.robot.agent import RobotAgent
-from crossllm.shared.robot.boundary import install_reply
-from crossllm.shared.world.geometry import Pose
-from crossllm.shared.world.rollout import Outcome
+from contracts import keys
+from contracts import messages as m
+from services.bus.memory import MemoryBus, MemoryHub
+from services.robot import RobotService
+from shared.config import ExperimentConfig, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import LlmRequest, LlmResponse
+from shared.policy.schema import Action
+from shared.robot.agent import RobotAgent
+from shared.robot.boundary import install_reply
+from shared.world.geometry import Pose
+from shared.world.rollout import Outcome
 from tests.helpers import queued
 
 # a valid reply, away from DEFAULT_POLICY in every field so a fallback to it would show

@@ -30,11 +30,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.control.controllers import DqnController, RuleController, learner_spec
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.world.geometry import Pose
-from crossllm.shared.world.rollout import Observation, Transition
+from shared.config import ExperimentConfig, resolve_config
+from shared.control.controllers import DqnController, RuleController, learner_spec
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.world.geometry import Pose
+from shared.world.rollout import Observation, Transition
 
 ATOL = 1e-6  # the buffer holds float32: 30/180 = 0.16666667 there
 

@@ -15,19 +15,19 @@ import json
 from pathlib import Path
 from typing import Any
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.board import BoardService
-from crossllm.services.bus import Subscription
-from crossllm.services.bus.memory import MemoryBus, MemoryHub
-from crossllm.services.metrics import MetricsService
-from crossllm.services.robot import Outbox, RobotService
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse
-from crossllm.shared.policy.schema import Action
-from crossllm.shared.robot.agent import start_pose
-from crossllm.shared.wire import observation_msg, outcome_msg, transition_msg
-from crossllm.shared.world.rollout import Rollout
+from contracts import keys
+from contracts import messages as m
+from services.board import BoardService
+from services.bus import Subscription
+from services.bus.memory import MemoryBus, MemoryHub
+from services.metrics import MetricsService
+from services.robot import Outbox, RobotService
+from shared.config import ExperimentConfig, resolve_config
+from shared.llm.writers import LlmRequest, LlmResponse
+from shared.policy.schema import Action
+from shared.robot.agent import start_pose
+from shared.wire import observation_msg, outcome_msg, transition_msg
+from shared.world.rollout import Rollout
 from tests.helpers import queued
 
 RUN = "glue-deliv"

@@ -17,15 +17,15 @@ import math
 import numpy as np
 import pytest
 
-from crossllm.shared.config import resolve_config
-from crossllm.shared.control.controllers import DqnController, learner_spec
-from crossllm.shared.control.rewards import c4_reward
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.exports import tick_row
-from crossllm.shared.llm.writers import StubPolicyWriter
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.world.geometry import Pose, WorldSpec, forward
-from crossllm.shared.world.rollout import Rollout
+from shared.config import resolve_config
+from shared.control.controllers import DqnController, learner_spec
+from shared.control.rewards import c4_reward
+from shared.experiment import run_experiment
+from shared.exports import tick_row
+from shared.llm.writers import StubPolicyWriter
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.world.geometry import Pose, WorldSpec, forward
+from shared.world.rollout import Rollout
 
 GOAL = (10, -5)
 BOX = WorldSpec()  # patches -50..50, edge at -50.5 / +50.5

@@ -29,11 +29,11 @@ from crossllm.launcher import (
     write_run_identity,
 )
 from crossllm.processes import LaunchFailed, RestartPolicy, describe_exit
-from crossllm.services.bus import BusError
-from crossllm.services.local_model import moved_local_endpoint
-from crossllm.services.robot import parse_slots, several
-from crossllm.services.run_dir import resolved_config_dict
-from crossllm.shared.config import ExperimentConfig, LlmEndpoint, generated_roster, resolve_config
+from services.bus import BusError
+from services.local_model import moved_local_endpoint
+from services.robot import parse_slots, several
+from services.run_dir import resolved_config_dict
+from shared.config import ExperimentConfig, LlmEndpoint, generated_roster, resolve_config
 
 FAST = RestartPolicy(max_restarts=3, first_backoff_s=0.05, max_backoff_s=0.1)
 

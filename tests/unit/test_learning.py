@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-import crossllm.shared.learning.fast as fast_module
-from crossllm.shared.learning import (
+import shared.learning.fast as fast_module
+from shared.learning import (
     Adam,
     Batch,
     DqnAgent,
@@ -31,8 +31,8 @@ from crossllm.shared.learning import (
     param_shapes,
     vanilla_dqn_spec,
 )
-from crossllm.shared.learning.network import Array, Learner
-from crossllm.shared.learning.spec import BackendName
+from shared.learning.network import Array, Learner
+from shared.learning.spec import BackendName
 
 BACKENDS: tuple[BackendName, ...] = ("fast", "reference")
 

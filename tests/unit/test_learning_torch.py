@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.control.controllers import learner_spec
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.learning import (
+from services.run_dir import write_run
+from shared.config import resolve_config
+from shared.control.controllers import learner_spec
+from shared.experiment import run_experiment
+from shared.learning import (
     Batch,
     DqnAgent,
     FastLearner,
@@ -34,10 +34,10 @@ from crossllm.shared.learning import (
     init_params,
     vanilla_dqn_spec,
 )
-from crossllm.shared.learning.network import Array, Learner
-from crossllm.shared.learning.spec import BackendName
-from crossllm.shared.learning.torch_fast import TorchLearner
-from crossllm.shared.llm.writers import StubPolicyWriter
+from shared.learning.network import Array, Learner
+from shared.learning.spec import BackendName
+from shared.learning.torch_fast import TorchLearner
+from shared.llm.writers import StubPolicyWriter
 from tests.unit.test_learning import Stream, drive, identity_params, make_batch, random_transition
 
 PRESETS: dict[str, Callable[..., LearnerSpec]] = {"double": double_dqn_spec, "vanilla": vanilla_dqn_spec}

@@ -2,7 +2,7 @@
 hostile server sends, and what each hostile reply becomes in llm_calls.jsonl.
 
 The pure parts are tested directly; the rest against the hostile server
-(`crossllm.services.llm_stub.hostile`) on 127.0.0.1, started in the test, with small timeouts.
+(`services.llm_stub.hostile`) on 127.0.0.1, started in the test, with small timeouts.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import httpx
 import orjson
 import pytest
 
-from crossllm.services.llm_client import (
+from services.llm_client import (
     ORJSON_MAX_DEPTH,
     AttemptRecord,
     ChatCompletionsCall,
@@ -31,9 +31,9 @@ from crossllm.services.llm_client import (
     read_api_key,
     scrub_secret,
 )
-from crossllm.services.llm_stub.hostile import HostileServer
-from crossllm.shared.config import ConfigError, LlmEndpoint, resolve_config
-from crossllm.shared.llm.hostile import (
+from services.llm_stub.hostile import HostileServer
+from shared.config import ConfigError, LlmEndpoint, resolve_config
+from shared.llm.hostile import (
     CHUNK,
     CONTENT_VARIANTS,
     HOSTILE_KINDS,
@@ -44,16 +44,16 @@ from crossllm.shared.llm.hostile import (
     layer_of,
     retry_after_variant,
 )
-from crossllm.shared.llm.writers import LlmResponse
-from crossllm.shared.policy.parsing import parse_policy_reply, unparseable_reason
-from crossllm.shared.policy.schema import (
+from shared.llm.writers import LlmResponse
+from shared.policy.parsing import parse_policy_reply, unparseable_reason
+from shared.policy.schema import (
     DEFAULT_POLICY,
     NUMERIC_FIELDS,
     TEXT_FIELD_MAX_CHARS,
     sanitize_policy,
 )
-from crossllm.shared.robot.agent import RobotAgent
-from crossllm.shared.robot.boundary import install_reply
+from shared.robot.agent import RobotAgent
+from shared.robot.boundary import install_reply
 
 NOW = 1_700_000_000.0  # a fixed wall clock for Retry-After dates
 TIMEOUT_S = 0.4

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from crossllm.services.llm_client import HttpPolicyWriter, SyncHttpPolicyWriter
-from crossllm.services.llm_writers import (
+from services.llm_client import HttpPolicyWriter, SyncHttpPolicyWriter
+from services.llm_writers import (
     ThreadedStub,
     async_writer,
     roster_writer,
@@ -14,9 +14,9 @@ from crossllm.services.llm_writers import (
     sync_writer,
     tick_writer,
 )
-from crossllm.shared.config import ExperimentConfig, resolve_config
-from crossllm.shared.llm.stub import StubFaults
-from crossllm.shared.llm.writers import RoutedPolicyWriter, StubPolicyWriter
+from shared.config import ExperimentConfig, resolve_config
+from shared.llm.stub import StubFaults
+from shared.llm.writers import RoutedPolicyWriter, StubPolicyWriter
 
 
 def _cfg(preset: str = "C4", **over: Any) -> ExperimentConfig:

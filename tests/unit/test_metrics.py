@@ -11,7 +11,7 @@ from typing import Any
 import orjson
 import pytest
 
-from crossllm.shared.metrics.summary import (
+from shared.metrics.summary import (
     SUMMARY_KEYS,
     RoundOutcome,
     completion_stats,
@@ -26,7 +26,7 @@ from crossllm.shared.metrics.summary import (
     worst_decile_cost,
     worst_decile_size,
 )
-from crossllm.shared.metrics.tables import (
+from shared.metrics.tables import (
     MISSING,
     PAPER_MODELS,
     PAPER_RESULTS,

@@ -12,20 +12,20 @@ import json
 import numpy as np
 import pytest
 
-from crossllm.shared.config import resolve_config
-from crossllm.shared.control.controllers import DqnController, learner_spec
-from crossllm.shared.control.encoding import encode_nav, encode_policy, encode_state, prior_one_hot
-from crossllm.shared.control.rewards import c4_reward, progress_reward
-from crossllm.shared.control.tick_llm import (
+from shared.config import resolve_config
+from shared.control.controllers import DqnController, learner_spec
+from shared.control.encoding import encode_nav, encode_policy, encode_state, prior_one_hot
+from shared.control.rewards import c4_reward, progress_reward
+from shared.control.tick_llm import (
     LlmTickController,
     parse_tick_reply,
     tick_messages,
 )
-from crossllm.shared.control.types import Choice, LearnOutcome, RoundStats
-from crossllm.shared.llm.writers import LlmRequest, LlmResponse, WriterAbort
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action, Policy
-from crossllm.shared.world.geometry import Pose
-from crossllm.shared.world.rollout import Observation, Transition
+from shared.control.types import Choice, LearnOutcome, RoundStats
+from shared.llm.writers import LlmRequest, LlmResponse, WriterAbort
+from shared.policy.schema import DEFAULT_POLICY, Action, Policy
+from shared.world.geometry import Pose
+from shared.world.rollout import Observation, Transition
 
 # far (12.5 > d_near 5) and misaligned (|-33.3| > alpha 10): DEFAULT_POLICY's far_misaligned
 OBS = Observation("r0", 2, 7, Pose(1.5, -2.25, 90.0), 12.5, -33.3)

@@ -10,8 +10,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from crossllm.shared import learning
-from crossllm.shared.learning import (
+from shared import learning
+from shared.learning import (
     Batch,
     DqnAgent,
     FastLearner,
@@ -22,14 +22,14 @@ from crossllm.shared.learning import (
     init_params,
     vanilla_dqn_spec,
 )
-from crossllm.shared.learning.network import check_params
+from shared.learning.network import check_params
 
 
 def test_reference_learner_is_loaded_on_demand_and_other_names_fail_by_name() -> None:
-    from crossllm.shared.learning.reference import ReferenceLearner
+    from shared.learning.reference import ReferenceLearner
 
     assert learning.ReferenceLearner is ReferenceLearner
-    with pytest.raises(AttributeError, match=r"^module 'crossllm.shared.learning' has no attribute 'Nope'$"):
+    with pytest.raises(AttributeError, match=r"^module 'shared.learning' has no attribute 'Nope'$"):
         _ = learning.Nope
     assert not hasattr(learning, "referencelearner")
     assert not hasattr(learning, "REFERENCELEARNER")

@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from crossllm.shared import learning
-from crossllm.shared.learning import (
+from shared import learning
+from shared.learning import (
     Adam,
     Batch,
     DqnAgent,
@@ -46,7 +46,7 @@ def _learner(spec: LearnerSpec, params: list[np.ndarray]) -> Learner:
     if spec.backend == "fast":
         return FastLearner(spec, params)
     if spec.backend == "torch":
-        from crossllm.shared.learning.torch_fast import TorchLearner
+        from shared.learning.torch_fast import TorchLearner
 
         return TorchLearner(spec, params)
     return learning.ReferenceLearner(spec, params)  # type: ignore[no-any-return]

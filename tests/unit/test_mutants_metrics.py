@@ -11,16 +11,16 @@ from typing import Any
 
 import pytest
 
-from crossllm.shared.metrics.aggregate import aggregate_metric, bootstrap_ci
-from crossllm.shared.metrics.report_data import (
+from shared.metrics.aggregate import aggregate_metric, bootstrap_ci
+from shared.metrics.report_data import (
     PAPER_SCALE,
     PiecewiseScale,
     account_llm_calls,
     outcomes_from_records,
     summary_mismatches,
 )
-from crossllm.shared.metrics.summary import RoundOutcome
-from crossllm.shared.metrics.tables import (
+from shared.metrics.summary import RoundOutcome
+from shared.metrics.tables import (
     PAPER_MODELS,
     PAPER_RESULTS,
     fmt_median_iqr,

@@ -16,13 +16,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from crossllm.shared.metrics.aggregate import (
+from shared.metrics.aggregate import (
     aggregate_groups,
     aggregate_metric,
     aggregate_summaries,
     bootstrap_ci,
 )
-from crossllm.shared.metrics.report_data import (
+from shared.metrics.report_data import (
     PAPER_SCALE,
     PiecewiseScale,
     account_llm_calls,
@@ -33,8 +33,8 @@ from crossllm.shared.metrics.report_data import (
     robot_labels,
     summary_mismatches,
 )
-from crossllm.shared.metrics.summary import RoundOutcome, early_late_windows
-from crossllm.shared.metrics.tables import PAPER_MODELS, _paper
+from shared.metrics.summary import RoundOutcome, early_late_windows
+from shared.metrics.tables import PAPER_MODELS, _paper
 
 
 def _interval(values: list[float], resamples: int, level: float, seed: int) -> tuple[float, float]:

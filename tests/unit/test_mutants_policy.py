@@ -10,9 +10,9 @@ from typing import Any
 
 import pytest
 
-from crossllm.shared.policy.parsing import parse_policy_reply, unparseable_reason
-from crossllm.shared.policy.prompts import init_messages, policy_json_schema, refine_messages
-from crossllm.shared.robot.ucb import Arm
+from shared.policy.parsing import parse_policy_reply, unparseable_reason
+from shared.policy.prompts import init_messages, policy_json_schema, refine_messages
+from shared.robot.ucb import Arm
 
 ACTION_ENUM = ["FORWARD", "FORWARD_SMALL", "TURN_ONLY", "TURN_AND_FORWARD", "TURN_AND_FORWARD_SMALL"]
 

@@ -15,9 +15,9 @@ from typing import Any
 
 import pytest
 
-from crossllm.shared.policy.parsing import parse_policy_reply, recover_dicts
-from crossllm.shared.policy.prompts import init_messages, refine_messages
-from crossllm.shared.policy.schema import (
+from shared.policy.parsing import parse_policy_reply, recover_dicts
+from shared.policy.prompts import init_messages, refine_messages
+from shared.policy.schema import (
     DEFAULT_POLICY,
     Action,
     PlatformCaps,
@@ -25,8 +25,8 @@ from crossllm.shared.policy.schema import (
     clean_text,
     sanitize_policy,
 )
-from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
-from crossllm.shared.robot.ucb import Arm
+from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.robot.ucb import Arm
 
 # ---- parsing ----------------------------------------------------------------------------------
 

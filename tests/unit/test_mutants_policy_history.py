@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from crossllm.shared.policy.prompts import history_entries, history_table, refine_messages
+from shared.policy.prompts import history_entries, history_table, refine_messages
 from tests.unit.test_prompt_history import HISTORY, P1, P2, START, WORLD
 
 THIRD = {"round": 3, "policy": P2, "source": "llm", "arm": "KEEP_CURRENT", "success": True,

@@ -7,11 +7,11 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from crossllm.shared.policy.parsing import _carries_policy, _nesting_depth
-from crossllm.shared.policy.prompts import refine_messages
-from crossllm.shared.policy.schema import clean_text
-from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
-from crossllm.shared.robot.ucb import Arm
+from shared.policy.parsing import _carries_policy, _nesting_depth
+from shared.policy.prompts import refine_messages
+from shared.policy.schema import clean_text
+from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.robot.ucb import Arm
 
 POLICY = {"step_size": 1.5, "near_step_size": 0.5, "max_turn_deg": 30.0, "align_threshold_deg": 10.0,
           "near_distance": 5.0, "far_misaligned": "TURN_AND_FORWARD", "far_aligned": "FORWARD",

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from crossllm.shared.robot.ucb import ARMS, Arm, UcbState, lower_bound_ticks, ucb_credit
+from shared.robot.ucb import ARMS, Arm, UcbState, lower_bound_ticks, ucb_credit
 
 
 def test_credit_divides_by_max_t_1() -> None:

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import pytest
 
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.world.geometry import Motion, Pose, WorldSpec, action_motion, forward
-from crossllm.shared.world.rollout import Rollout
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.world.geometry import Motion, Pose, WorldSpec, action_motion, forward
+from shared.world.rollout import Rollout
 
 
 def test_torus_wraps_on_an_asymmetric_world() -> None:

@@ -3,7 +3,7 @@ edge on the y axis (SPEC 10: a point is inside while lo <= v < hi, hi = max + 0.
 
 from __future__ import annotations
 
-from crossllm.shared.world.geometry import WorldSpec
+from shared.world.geometry import WorldSpec
 
 
 def test_the_box_is_half_open_at_its_upper_edge_on_both_axes() -> None:

@@ -13,8 +13,8 @@ import re
 
 import pytest
 
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.world.geometry import (
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.world.geometry import (
     Actuator,
     Motion,
     Pose,
@@ -24,7 +24,7 @@ from crossllm.shared.world.geometry import (
     noisy_motion,
     towards,
 )
-from crossllm.shared.world.rollout import Outcome, Rollout
+from shared.world.rollout import Outcome, Rollout
 
 TORUS = WorldSpec(-50, 50, "torus")  # edges -50.5 and 50.5: size 101
 

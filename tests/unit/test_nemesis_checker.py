@@ -195,9 +195,7 @@ def test_log_tail_reads_growing_and_replaced_logs_and_finds_progress(tmp_path: P
 def fake_robot() -> Iterator[subprocess.Popen[bytes]]:
     """A sleeping process that looks like slot 1's robot of run `fake-run` in /proc."""
     env = {**os.environ, "CROSSLLM_RUN_ID": "fake-run", "ROBOT_SLOT": "1"}
-    proc = subprocess.Popen(
-        [sys.executable, "-c", "import time; time.sleep(60)", "crossllm.services.robot"], env=env
-    )
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "services.robot"], env=env)
     deadline = time.monotonic() + 5
     while not nemesis.pids_of_run("fake-run") and time.monotonic() < deadline:
         time.sleep(0.02)  # until exec replaced the forked environment

@@ -11,11 +11,11 @@ import math
 
 import pytest
 
-from crossllm.shared.config import PAPER_GOAL, PAPER_STARTS, ConfigError, ExperimentConfig, resolve_config
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.robot.agent import RobotAgent
-from crossllm.shared.world.geometry import Block, Pose, WorldSpec, forward, towards
-from crossllm.shared.world.rollout import Rollout
+from shared.config import PAPER_GOAL, PAPER_STARTS, ConfigError, ExperimentConfig, resolve_config
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.robot.agent import RobotAgent
+from shared.world.geometry import Block, Pose, WorldSpec, forward, towards
+from shared.world.rollout import Rollout
 
 
 def box(*blocks: Block) -> WorldSpec:
@@ -273,10 +273,10 @@ def test_facing_the_goal_the_straight_line_is_a_trap() -> None:
 
 
 def test_the_view_carries_the_runs_obstacles_to_the_page_and_none_for_the_open_world() -> None:
-    from crossllm.contracts import keys
-    from crossllm.contracts import messages as m
-    from crossllm.services.run_dir import resolved_config_dict
+    from contracts import keys
+    from contracts import messages as m
     from crossllm.view.state import ViewState
+    from services.run_dir import resolved_config_dict
 
     def world_of(preset: str) -> dict[str, object]:
         state = ViewState("v-run")

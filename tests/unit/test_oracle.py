@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.writers import StubPolicyWriter
+from services.run_dir import write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.llm.writers import StubPolicyWriter
 from tests.oracle import OracleInputError, check_run, rules
 from tests.oracle import netlogo as nl
 
@@ -71,11 +71,11 @@ def test_the_oracle_imports_only_the_standard_library_numpy_and_itself() -> None
 def test_the_import_scan_sees_every_kind_of_import(tmp_path: Path) -> None:
     probe = tmp_path / "probe.py"
     probe.write_text(
-        "import os, crossllm.shared.world\nfrom crossllm.services import run_dir\nfrom . import x\n"
+        "import os, shared.world\nfrom services import run_dir\nfrom . import x\n"
         "import importlib\nimportlib.import_module('crossllm')\n__import__('crossllm')\n"
     )
     assert _imports(probe) == [
-        "os", "crossllm.shared.world", "crossllm.services", ".", "importlib",
+        "os", "shared.world", "services", ".", "importlib",
         "<dynamic import in probe.py>", "<dynamic import in probe.py>",
     ]  # fmt: skip
 

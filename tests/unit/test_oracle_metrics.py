@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from crossllm.shared.metrics.aggregate import bootstrap_ci
+from shared.metrics.aggregate import bootstrap_ci
 from tests.oracle import metrics as om
 from tests.oracle.metrics import Record
 

@@ -8,19 +8,19 @@ from typing import Any
 import numpy as np
 import pytest
 
-from crossllm.shared.config import ConfigError, resolve_config
-from crossllm.shared.llm.writers import LlmResponse
-from crossllm.shared.policy.schema import (
+from shared.config import ConfigError, resolve_config
+from shared.llm.writers import LlmResponse
+from shared.policy.schema import (
     DEFAULT_POLICY,
     Action,
     PlatformCaps,
     clamp_to_platform,
     sanitize_policy,
 )
-from crossllm.shared.robot.agent import RobotAgent
-from crossllm.shared.world import rollout as rollout_mod
-from crossllm.shared.world.geometry import Actuator, Pose, WorldSpec
-from crossllm.shared.world.rollout import NOISE_TAG_EVAL, NOISE_TAG_TRAIN, Rollout, noise_draws
+from shared.robot.agent import RobotAgent
+from shared.world import rollout as rollout_mod
+from shared.world.geometry import Actuator, Pose, WorldSpec
+from shared.world.rollout import NOISE_TAG_EVAL, NOISE_TAG_TRAIN, Rollout, noise_draws
 
 # ---------------------------------------------------------------- the sanitizer's clamps
 

@@ -2,8 +2,8 @@
 
 import pytest
 
-from crossllm.shared.policy.parsing import parse_policy_reply
-from crossllm.shared.policy.schema import (
+from shared.policy.parsing import parse_policy_reply
+from shared.policy.schema import (
     DEFAULT_POLICY,
     Action,
     clean_text,

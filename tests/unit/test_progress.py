@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from crossllm.contracts import messages as m
+from contracts import messages as m
 from crossllm.progress import (
     Outcome,
     ProgressDisplay,

@@ -12,12 +12,12 @@ from typing import Any
 
 import pytest
 
-from crossllm.services.llm_writers import roster_writer
-from crossllm.services.run_dir import write_run
-from crossllm.shared.config import ConfigError, resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.llm.stub import read_context, stub_reply
-from crossllm.shared.policy.prompts import (
+from services.llm_writers import roster_writer
+from services.run_dir import write_run
+from shared.config import ConfigError, resolve_config
+from shared.experiment import run_experiment
+from shared.llm.stub import read_context, stub_reply
+from shared.policy.prompts import (
     as_full_form,
     board_entries,
     board_table,
@@ -25,8 +25,8 @@ from crossllm.shared.policy.prompts import (
     history_table,
     refine_messages,
 )
-from crossllm.shared.robot.board import BestRecord, Board, RoundSummary
-from crossllm.shared.robot.ucb import Arm
+from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.robot.ucb import Arm
 
 P1 = {"step_size": 2.5, "near_step_size": 0.4, "max_turn_deg": 30.0, "align_threshold_deg": 12.5,
       "near_distance": 4.0, "far_misaligned": "TURN_AND_FORWARD", "far_aligned": "FORWARD",
@@ -299,7 +299,7 @@ def test_every_table_prompt_of_a_run_is_the_full_runs_prompt_rewritten(tmp_path:
     every table-form prompt, rewritten by as_full_form, is byte for byte the prompt the full-form
     run sent for the same robot and round (the two runs are the same run: the stub answers both
     alike), and its board went as a table with one row per robot."""
-    from crossllm.shared.config import generated_roster
+    from shared.config import generated_roster
 
     roster = [slot.model_dump(mode="json") for slot in generated_roster(5)]
     prompts = {}

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.services.ready import NotReady, wait_ready_file, write_ready_file
+from services.ready import NotReady, wait_ready_file, write_ready_file
 
 
 def test_the_file_holds_the_info_and_the_pid(tmp_path: Path) -> None:

@@ -9,13 +9,13 @@ from pathlib import Path
 import pytest
 
 from crossllm.report import ReportError, build_report, default_out_dir, expand_run_dirs
-from crossllm.services.run_dir import summary_document, write_run
-from crossllm.shared.config import resolve_config
-from crossllm.shared.experiment import run_experiment
-from crossllm.shared.exports import render_json
-from crossllm.shared.llm.stub import StubFaults
-from crossllm.shared.llm.writers import StubPolicyWriter
-from crossllm.shared.metrics.report_data import (
+from services.run_dir import summary_document, write_run
+from shared.config import resolve_config
+from shared.experiment import run_experiment
+from shared.exports import render_json
+from shared.llm.stub import StubFaults
+from shared.llm.writers import StubPolicyWriter
+from shared.metrics.report_data import (
     PAPER_SCALE,
     PiecewiseScale,
     account_llm_calls,
@@ -31,7 +31,7 @@ from crossllm.shared.metrics.report_data import (
     stack_levels,
     summary_mismatches,
 )
-from crossllm.shared.metrics.summary import RoundOutcome
+from shared.metrics.summary import RoundOutcome
 from tests.oracle import check_run, report_problems
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

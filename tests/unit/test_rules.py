@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from crossllm.shared.control.encoding import encode_state, prior_one_hot
-from crossllm.shared.control.rewards import c4_reward, progress_reward
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.robot.board import BestRecord, RoundSummary, best_shared_policy, build_board
-from crossllm.shared.robot.ucb import ARMS, Arm, UcbState, lower_bound_ticks, ucb_credit
+from shared.control.encoding import encode_state, prior_one_hot
+from shared.control.rewards import c4_reward, progress_reward
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.robot.board import BestRecord, RoundSummary, best_shared_policy, build_board
+from shared.robot.ucb import ARMS, Arm, UcbState, lower_bound_ticks, ucb_credit
 
 P = DEFAULT_POLICY  # delta 1.5, delta_near 0.5, omega 30, alpha 10, d_near 5
 

@@ -14,11 +14,11 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from contracts import keys
+from contracts.registry import TOPICS
 from crossllm import secure
 from crossllm.cli import main as cli
-from crossllm.contracts import keys
-from crossllm.contracts.registry import TOPICS
-from crossllm.services.bus.zenoh_bus import (
+from services.bus.zenoh_bus import (
     Credentials,
     SecureConfigError,
     check_robot_pin,

@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from crossllm.shared.llm.stub import (
+from shared.llm.stub import (
     FAULT_KINDS,
     NO_FAULTS,
     PAPER_PERSONALITIES,
@@ -23,9 +23,9 @@ from crossllm.shared.llm.stub import (
     read_context,
     stub_reply,
 )
-from crossllm.shared.llm.stub.context import find_context
-from crossllm.shared.policy.parsing import parse_policy_reply
-from crossllm.shared.policy.schema import (
+from shared.llm.stub.context import find_context
+from shared.policy.parsing import parse_policy_reply
+from shared.policy.schema import (
     ACTIONS,
     DEFAULT_POLICY,
     NUMERIC_FIELDS,
@@ -197,7 +197,7 @@ def test_same_inputs_same_text() -> None:
 def test_same_text_across_processes() -> None:
     code = (
         "import json, sys\n"
-        "from crossllm.shared.llm.stub import stub_reply, StubFaults\n"
+        "from shared.llm.stub import stub_reply, StubFaults\n"
         "msgs = json.loads(sys.argv[1])\n"
         "faults = StubFaults.parse('all=0.2')\n"
         "sys.stdout.write(stub_reply(11, 'Llama-3.3-70B-Instruct', msgs, faults))\n"

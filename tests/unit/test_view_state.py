@@ -8,11 +8,11 @@ from typing import Any
 
 import pytest
 
-from crossllm.contracts import keys
-from crossllm.contracts import messages as m
-from crossllm.services.run_dir import resolved_config_dict
-from crossllm.shared.config import resolve_config
+from contracts import keys
+from contracts import messages as m
 from crossllm.view.state import TRAIL_POINTS, Cursor, ViewState, decimate, heading_of, text
+from services.run_dir import resolved_config_dict
+from shared.config import resolve_config
 
 RUN = "unit-run"
 POLICY = m.PolicyFields(step_size=2.0, near_step_size=0.5, max_turn_deg=30.0, align_threshold_deg=10.0,
@@ -282,8 +282,8 @@ def test_the_state_of_every_robot_round_and_service_is_bounded() -> None:
 def test_a_message_the_state_cannot_place_is_counted_and_the_view_goes_on() -> None:
     import asyncio
 
-    from crossllm.services.bus import Sample
     from crossllm.view.bridge import dispatch_for
+    from services.bus import Sample
 
     state = ViewState("run-x")
 

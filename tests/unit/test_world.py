@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from crossllm.shared.policy.schema import DEFAULT_POLICY, Action
-from crossllm.shared.world.geometry import (
+from shared.policy.schema import DEFAULT_POLICY, Action
+from shared.world.geometry import (
     Motion,
     Pose,
     WorldSpec,
@@ -20,7 +20,7 @@ from crossllm.shared.world.geometry import (
     subtract_headings,
     towards,
 )
-from crossllm.shared.world.rollout import Rollout
+from shared.world.rollout import Rollout
 
 BOX = WorldSpec()
 TORUS = WorldSpec(topology="torus")

@@ -5,15 +5,15 @@ plausible policy in the model's personality for the requested stage and UCB mode
 as that model habitually does, optionally broken by one seeded fault (`StubFaults`).
 """
 
-from crossllm.shared.llm.stub.context import StubContext, read_context
-from crossllm.shared.llm.stub.faults import FAULT_KINDS, NO_FAULTS, FaultKind, StubFaults
-from crossllm.shared.llm.stub.personality import (
+from shared.llm.stub.context import StubContext, read_context
+from shared.llm.stub.faults import FAULT_KINDS, NO_FAULTS, FaultKind, StubFaults
+from shared.llm.stub.personality import (
     PAPER_PERSONALITIES,
     Personality,
     derived_personality,
     personality_for,
 )
-from crossllm.shared.llm.stub.reply import estimate_tokens, stub_reply
+from shared.llm.stub.reply import estimate_tokens, stub_reply
 
 __all__ = [
     "FAULT_KINDS",

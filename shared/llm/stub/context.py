@@ -12,8 +12,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from crossllm.shared.policy.prompts import history_entries
-from crossllm.shared.policy.schema import (
+from shared.policy.prompts import history_entries
+from shared.policy.schema import (
     ACTIONS,
     NUMERIC_FIELDS,
     POLICY_FIELDS,

@@ -15,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from crossllm.shared.policy.schema import Action, Policy
+from shared.policy.schema import Action, Policy
 
 OutputStyle = Literal["bare", "fenced", "prefixed"]
 OUTPUT_STYLES: tuple[OutputStyle, ...] = ("bare", "fenced", "prefixed")

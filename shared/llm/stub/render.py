@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from crossllm.shared.llm.stub.personality import Personality
-from crossllm.shared.policy.schema import NUMERIC_FIELDS, POLICY_FIELDS, POLICY_RANGES
+from shared.llm.stub.personality import Personality
+from shared.policy.schema import NUMERIC_FIELDS, POLICY_FIELDS, POLICY_RANGES
 
 _LEADS = (
     "Based on the {mode} advice, I updated the policy.",

@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from crossllm.shared.llm.stub.context import context_from, find_context
-from crossllm.shared.llm.stub.faults import NO_FAULTS, StubFaults
-from crossllm.shared.llm.stub.personality import personality_for
-from crossllm.shared.llm.stub.render import (
+from shared.llm.stub.context import context_from, find_context
+from shared.llm.stub.faults import NO_FAULTS, StubFaults
+from shared.llm.stub.personality import personality_for
+from shared.llm.stub.render import (
     drop_fields,
     garbage,
     json_body,
@@ -31,10 +31,10 @@ from crossllm.shared.llm.stub.render import (
     styled,
     with_prose,
 )
-from crossllm.shared.llm.stub.text import safe, text_fields
-from crossllm.shared.llm.stub.writer import write_policy
-from crossllm.shared.policy.prompts import as_full_form
-from crossllm.shared.policy.schema import Action
+from shared.llm.stub.text import safe, text_fields
+from shared.llm.stub.writer import write_policy
+from shared.policy.prompts import as_full_form
+from shared.policy.schema import Action
 
 
 def _canonical(messages: Sequence[Mapping[str, str]]) -> list[dict[str, str]]:

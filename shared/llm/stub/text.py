@@ -7,10 +7,10 @@ import re
 from collections.abc import Mapping
 from types import MappingProxyType
 
-from crossllm.shared.llm.stub.context import StubContext
-from crossllm.shared.llm.stub.personality import Personality
-from crossllm.shared.llm.stub.writer import Draft
-from crossllm.shared.policy.schema import NUMERIC_FIELDS, REGION_FIELDS, Policy
+from shared.llm.stub.context import StubContext
+from shared.llm.stub.personality import Personality
+from shared.llm.stub.writer import Draft
+from shared.policy.schema import NUMERIC_FIELDS, REGION_FIELDS, Policy
 
 TEXT_LIMIT = 280  # < 300 characters per field
 _UNSAFE = re.compile(r"[{}\[\]`<>\\]")  # no braces, fences or tags from the prompt in a reply

@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from crossllm.shared.llm.stub.context import StubContext
-from crossllm.shared.llm.stub.personality import Personality
-from crossllm.shared.policy.schema import (
+from shared.llm.stub.context import StubContext
+from shared.llm.stub.personality import Personality
+from shared.policy.schema import (
     DEFAULT_POLICY,
     NUMERIC_FIELDS,
     REGION_FIELDS,
