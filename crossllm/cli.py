@@ -583,7 +583,7 @@ def campaign_cmd(
             )
         spec.validate()
         if emit is not None:
-            from crossllm.campaign_k8s import k8s_job_yaml
+            from crossllm.campaign import k8s_job_yaml
 
             text = k8s_job_yaml(spec, out.as_posix(), parallelism=jobs or 1, pvc=pvc, image=image,
                                 namespace=namespace, in_process=in_process,

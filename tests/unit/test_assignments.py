@@ -138,7 +138,7 @@ def test_model_by_start_table_by_hand(tmp_path: Path) -> None:
     assert mean_sr(table["by_start"]["r1"]) == (62.5, 1.0)  # 45 and 80
     lo, hi = table["by_model"]["B"]["metrics"]["mean"]["ci"]
     assert 60.0 <= lo <= hi <= 80.0 and math.isfinite(lo)
-    from crossllm.campaign import _assignment_lines
+    from crossllm.campaign.reports import _assignment_lines
 
     md = _assignment_lines("C4", table)
     assert "| model | r1 (1.0, 2.0) | r2 (-3.0, 4.0) | all starts |" in md

@@ -25,7 +25,7 @@ from crossllm.campaign import (
     spec_document,
     write_spec,
 )
-from crossllm.campaign_k8s import job_name, k8s_job_documents, k8s_job_yaml
+from crossllm.campaign.k8s import job_name, k8s_job_documents, k8s_job_yaml
 from tests.helpers import REPO, run_cli
 
 TINY = (("rounds", 3), ("max_ticks", 200))

@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import PurePosixPath
 from typing import Any
 
-from crossllm.campaign import SPEC_FILE, CampaignSpec, spec_document
+from crossllm.campaign.spec import SPEC_FILE, CampaignSpec, spec_document
 
 DEFAULT_IMAGE = "crossllm:latest"
 """The image deploy/k8s/ uses (`docker build -t crossllm:latest .`)."""
