@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import json
 import math
 import shutil
@@ -32,6 +33,7 @@ from shared.metrics.aggregate import (
     aggregate_metric,
     bootstrap_ci,
 )
+from tests.helpers import REPO
 from tests.oracle import check_run
 
 TINY = (("rounds", 3), ("max_ticks", 200))
@@ -369,3 +371,41 @@ def test_a_distributed_cell_over_zenoh_equals_in_process(tmp_path: Path) -> None
     assert doc["mode"] == "distributed" and doc["endpoint"] == endpoint
     again = run_campaign(spec, tmp_path / "d", jobs=2, distributed=True, endpoint=endpoint, progress=False)
     assert [c.status for c in again.cells] == ["skipped (done)"]
+
+
+# ------------------------------------------------------------------------------------- the package
+
+CAMPAIGN_MODULES = ("assignments", "spec", "cells", "reports", "executors", "run")
+"""crossllm/campaign/ in the package docstring's order: each module imports only those before it."""
+
+
+def _campaign_imports(path: Path) -> set[str]:
+    """The modules of crossllm/campaign/ that `path` imports (`<package>`: the package itself)."""
+    found: set[str] = set()
+    modules = {*CAMPAIGN_MODULES, "k8s"}
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level:  # relative: .spec, . import spec
+            found |= {node.module.split(".")[0]} if node.module else {a.name for a in node.names}
+            continue
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+        else:
+            continue
+        for name in names:
+            parts = name.split(".")
+            if parts[:2] == ["crossllm", "campaign"]:
+                found.add(parts[2] if len(parts) > 2 and parts[2] in modules else "<package>")
+    return found
+
+
+def test_the_campaign_modules_import_only_the_ones_before_them() -> None:
+    folder = REPO / "crossllm" / "campaign"
+    allowed = {name: set(CAMPAIGN_MODULES[:i]) for i, name in enumerate(CAMPAIGN_MODULES)}
+    allowed["k8s"] = {"spec"}  # the Job emitter needs the spec and its file, nothing that runs cells
+    assert {p.stem for p in folder.glob("*.py")} == {*allowed, "__init__"}
+    for name, ok in allowed.items():
+        imported = _campaign_imports(folder / f"{name}.py")
+        assert imported <= ok, f"crossllm/campaign/{name}.py imports {sorted(imported - ok)}"
+    assert _campaign_imports(folder / "__init__.py") == {*allowed}  # it re-exports from every module
