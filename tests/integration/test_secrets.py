@@ -219,7 +219,7 @@ def test_in_process_run_with_debug_logs_and_a_rejected_key(
     assert all(c["error"] == "HTTP 401: Incorrect API key provided: ***" for c in calls)
     assert [c["fallback"] for c in calls] == ["default"] * 3 + ["previous"] * 6
     report = subprocess.run(
-        [sys.executable, "-m", "crossllm.report", str(tmp_path / "run")],
+        [sys.executable, "-m", "crossllm", "report", str(tmp_path / "run")],
         cwd=REPO, capture_output=True, text=True, timeout=180,
     )  # fmt: skip
     assert report.returncode == 0, report.stderr[-2000:]

@@ -5,65 +5,34 @@ the greedy evaluation episodes against the training rounds, per robot, and Table
 the evaluation episodes with SPEC section 7's definitions (every evaluation episode is one
 record; its round is the round it followed, so the early / late windows hold the evaluations
 after the first / last min(5, K) rounds), side by side with the training records' Table II.
+`crossllm.report.load.load_evals` reads evals.csv into `RunData.evals` and `RunData.eval_summary`.
 """
 
 from __future__ import annotations
 
-import csv
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from shared.evaluation import EVAL_COLUMNS, eval_outcomes
+from crossllm.report.figures import ROBOT_COLORS, draw_axis_break, robot_styles, save_png
+from crossllm.report.load import RunData
 from shared.metrics.report_data import PAPER_SCALE, PiecewiseScale, eval_points, robot_traces
-from shared.metrics.summary import summarize
 from shared.metrics.tables import table_ii
 
-if TYPE_CHECKING:
-    from crossllm.report import RunData
-
 EVAL_PNG = "fig_eval_vs_training.png"
-EVALS_CSV = "evals.csv"
 
 
-def load_evals(run: RunData) -> str | None:
-    """Read the run's evals.csv (if any) into `run.evals` and its Table II metrics into
-    `run.eval_summary`; a malformed file is left out and its problem returned (a report warning)."""
-    path = run.path / EVALS_CSV
-    if not path.is_file():
-        return None
-    try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            reader = csv.DictReader(fh)
-            if tuple(reader.fieldnames or ()) != EVAL_COLUMNS:
-                raise ValueError(f"columns {reader.fieldnames}, not {list(EVAL_COLUMNS)}")
-            outcomes = eval_outcomes(list(reader))
-    except (OSError, csv.Error, ValueError, KeyError) as exc:
-        return f"{EVALS_CSV} is not an evaluation export ({exc}); left out"
-    run.evals = outcomes
-    run.eval_summary = summarize(outcomes, run.rounds, run.max_ticks, [robot for robot, _ in run.roster])
-    return None
-
-
-def draw_eval_vs_training(
-    runs: Sequence[RunData],
-    path: Path,
-    styles: tuple[Mapping[str, int], Mapping[str, str]],
-    colors: Sequence[str],
-    draw_break: Callable[[Axes, float], None],
-    scale: PiecewiseScale = PAPER_SCALE,
-) -> None:
+def draw_eval_vs_training(runs: Sequence[RunData], path: Path, scale: PiecewiseScale = PAPER_SCALE) -> None:
     """One row per run with evaluations, one panel per robot: the training completion ticks per
     round (line) and the greedy evaluation episodes after every E-th round (diamonds at the median
-    over the episodes, a bar from the fastest to the slowest episode), on Figure 2's scale; the
-    report's robot `styles` (index, label), palette and axis-break drawer give Figure 2's look."""
+    over the episodes, a bar from the fastest to the slowest episode), on Figure 2's scale, robot
+    colours (over every run's roster, as in Figure 2) and axis break."""
     rows = [run for run in runs if run.evals]
-    index, labels = styles
+    index, labels = robot_styles(runs)
+    colors = ROBOT_COLORS
     ncols = max(len(run.roster) for run in rows)
     fig = Figure(figsize=(3.6 * ncols, 2.9 * len(rows) + 0.6), layout="constrained")
     axes = fig.subplots(len(rows), ncols, squeeze=False)
@@ -84,7 +53,7 @@ def draw_eval_vs_training(
             for tick in ticks:
                 ax.axhline(tick.position, color="0.88", lw=0.5, zorder=0)
             for value in scale.break_values:
-                draw_break(ax, scale.forward(value))
+                draw_axis_break(ax, scale.forward(value))
             pts = training.get(robot, [])
             ax.plot([p.round for p in pts], [p.placement.position for p in pts], color=color, lw=1.0,
                     marker="o", ms=2.6, alpha=0.55, zorder=2)  # fmt: skip
@@ -122,8 +91,7 @@ def draw_eval_vs_training(
             Line2D([], [], color="0.35", marker="x", ls="none", ms=5, mew=1.3, label="training timeout")
         )
     fig.legend(handles=legend, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=150, metadata={"Software": None})
+    save_png(fig, path)
 
 
 def eval_markdown(runs: Sequence[RunData], fig: str) -> list[str]:

@@ -11,22 +11,16 @@ from __future__ import annotations
 import csv
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from matplotlib.artist import Artist
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
+from crossllm.report.load import RunData
+
 PATHS_PNG = "fig_world_paths.png"
-
-
-class _Run(Protocol):
-    path: Path
-    label: str
-    factors: dict[str, Any]
-    roster: list[tuple[str, str]]
-    rounds: int
 
 
 def obstacles_of(factors: Mapping[str, Any]) -> list[tuple[int, int, int, int]]:
@@ -66,7 +60,7 @@ def read_paths(
     return paths, reached
 
 
-def draw_world_paths(runs: Sequence[_Run], path: Path, colors: Sequence[str]) -> bool:
+def draw_world_paths(runs: Sequence[RunData], path: Path, colors: Sequence[str]) -> bool:
     """Write the figure for the runs with obstacles; False (nothing written) when there are none."""
     chosen = [run for run in runs if obstacles_of(run.factors)]
     if not chosen:
@@ -119,7 +113,7 @@ def draw_world_paths(runs: Sequence[_Run], path: Path, colors: Sequence[str]) ->
     return True
 
 
-def world_markdown(runs: Sequence[_Run], fig: str) -> list[str]:
+def world_markdown(runs: Sequence[RunData], fig: str) -> list[str]:
     """The report's section on the world figure, when one was drawn."""
     chosen = [run for run in runs if obstacles_of(run.factors)]
     if not chosen:
