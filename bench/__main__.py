@@ -15,8 +15,9 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
+
+import click
 
 from bench import table
 from bench.distributed import c4_wall_time
@@ -24,13 +25,16 @@ from bench.distributed import c4_wall_time
 __all__ = ["c4_wall_time", "main"]
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench")
-    parser.add_argument("--quick", action="store_true", help="a smoke run: fewer reps, K = 10, N = 3, 8")
-    parser.add_argument("--out", type=Path, default=Path("runs/bench"), help="where latest.md/.json go")
-    args = parser.parse_args(argv)
-    results = table.collect(table.QUICK if args.quick else table.FULL)
-    md, js = table.write(results, args.out)
+@click.command()
+@click.option("--quick", is_flag=True, help="A smoke run: fewer reps, K = 10, N = 3, 8.")
+@click.option(
+    "--out", type=click.Path(path_type=Path), default=Path("runs/bench"), show_default=True,
+    help="Where latest.md/.json go.",
+)  # fmt: skip
+def main(quick: bool, out: Path) -> None:
+    """Every benchmark side by side in one run, then one table of medians and ratios."""
+    results = table.collect(table.QUICK if quick else table.FULL)
+    md, js = table.write(results, out)
     print("\n" + table.render(results))
     print(f"(written to {md} and {js})")
 

@@ -9,12 +9,13 @@ validation, orjson), and through the in-memory bus for comparison.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import statistics
 import subprocess
 import sys
 import time
+
+import click
 
 from contracts import keys
 from contracts import messages as m
@@ -114,24 +115,28 @@ def pct(values: list[float], q: float) -> float:
     return statistics.quantiles(values, n=100)[int(q) - 1]
 
 
-def main(argv: list[str] | None = None) -> dict[str, float]:
+@click.command()
+@click.option("--n", type=int, default=2000, show_default=True, help="Ticks (round trips) per bus.")
+@click.option("--echo", default=None, hidden=True, help="Be the echo process on this endpoint.")
+def main(n: int, echo: str | None) -> None:
+    """The per-tick bus overhead: a Step -> ActionMsg round trip, in memory and over Zenoh."""
+    if echo:
+        asyncio.run(_echo_process(echo, n))
+        return
+    round_trips(n)
+
+
+def round_trips(n: int) -> dict[str, float]:
     """Prints the section; returns the p50 / p90 (µs) of both buses."""
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--n", type=int, default=2000)
-    parser.add_argument("--echo", default=None, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.echo:
-        asyncio.run(_echo_process(args.echo, args.n))
-        return {}
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with Router(endpoint):
-        mem = asyncio.run(memory_round_trip(args.n))
-        zen = asyncio.run(zenoh_round_trip(endpoint, args.n))
-    print(f"\nPer-tick bus overhead (Step -> ActionMsg round trip, {args.n} ticks, no learning):")
+        mem = asyncio.run(memory_round_trip(n))
+        zen = asyncio.run(zenoh_round_trip(endpoint, n))
+    print(f"\nPer-tick bus overhead (Step -> ActionMsg round trip, {n} ticks, no learning):")
     print(f"  {'bus':<28} {'p50 µs':>8} {'p90 µs':>8}")
     print(f"  {'in-memory (same loop)':<28} {pct(mem, 50):8.0f} {pct(mem, 90):8.0f}")
     print(f"  {'Zenoh via router, 2 procs':<28} {pct(zen, 50):8.0f} {pct(zen, 90):8.0f}")
-    return {"n": args.n, "memory_p50_us": pct(mem, 50), "memory_p90_us": pct(mem, 90),
+    return {"n": n, "memory_p50_us": pct(mem, 50), "memory_p90_us": pct(mem, 90),
             "zenoh_p50_us": pct(zen, 50), "zenoh_p90_us": pct(zen, 90)}  # fmt: skip
 
 

@@ -9,13 +9,14 @@ process it starts runs that tree's code too.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
 import subprocess
 import sys
 from pathlib import Path
+
+import click
 
 HERE = Path(__file__).resolve().parent
 C4 = """
@@ -80,23 +81,23 @@ def _scaling(trees: dict[str, Path], robots: list[int], rounds: int) -> None:
             print(f"  {n:>3} {name:<7} {bnd:12.0f} {rate:12.0f} {rate / n:10.1f} {peak:14.0f}", flush=True)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--before", type=Path, required=True)
-    parser.add_argument("--after", type=Path, default=HERE.parent)
-    parser.add_argument("--reps", type=int, default=2, help="C4 runs per tree (0: none)")
-    parser.add_argument("--rounds", type=int, default=30)
-    parser.add_argument("--robots", default="3,8,24", help="N values of the scaling table ('' = none)")
-    parser.add_argument("--boundary-rounds", type=int, default=4)
-    args = parser.parse_args(argv)
-    trees = {"before": args.before, "after": args.after}
+@click.command()
+@click.option("--before", type=click.Path(path_type=Path), required=True, help="The old source tree.")
+@click.option("--after", type=click.Path(path_type=Path), default=HERE.parent, help="The new tree [here].")
+@click.option("--reps", type=int, default=2, show_default=True, help="C4 runs per tree (0: none).")
+@click.option("--rounds", type=int, default=30, show_default=True)
+@click.option("--robots", default="3,8,24", show_default=True, help="N of the scaling table ('': none).")
+@click.option("--boundary-rounds", type=int, default=4, show_default=True)
+def main(before: Path, after: Path, reps: int, rounds: int, robots: str, boundary_rounds: int) -> None:
+    """The C4 comparison and the N-scaling table from two source trees, alternated."""
+    trees = {"before": before, "after": after}
     c4: dict[str, list[dict[str, float]]] = {name: [] for name in trees}
-    for _ in range(args.reps):  # alternated: the machine's load hits both alike
+    for _ in range(reps):  # alternated: the machine's load hits both alike
         for name, tree in trees.items():
-            c4[name].append(_run(tree, ["-c", C4, str(args.rounds)]))  # type: ignore[arg-type]
-    if args.reps:
-        _print_c4(args.rounds, c4)
-    _scaling(trees, [int(x) for x in args.robots.split(",") if x], args.boundary_rounds)
+            c4[name].append(_run(tree, ["-c", C4, str(rounds)]))  # type: ignore[arg-type]
+    if reps:
+        _print_c4(rounds, c4)
+    _scaling(trees, [int(x) for x in robots.split(",") if x], boundary_rounds)
 
 
 if __name__ == "__main__":

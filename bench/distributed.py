@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import argparse
 import re
 import statistics
 import tempfile
@@ -24,6 +23,8 @@ from collections.abc import Sequence
 from datetime import datetime
 from pathlib import Path
 from typing import Any
+
+import click
 
 from bench import lockstep, timeline
 from crossllm.launcher import free_port, launch_distributed
@@ -193,17 +194,17 @@ def scaling(
     return rows
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--rounds", type=int, default=30)
-    parser.add_argument("--robots", default="3,8,24", help="N values of the scaling table ('' = none)")
-    parser.add_argument("--reps", type=int, default=1, help="interleaved reps of the C4 comparison")
-    parser.add_argument("--bare", action="store_true", help="and the bare lock-step (bench/lockstep.py)")
-    args = parser.parse_args(argv)
-    compare_c4(args.rounds, args.reps, bare=args.bare)
+@click.command()
+@click.option("--rounds", type=int, default=30, show_default=True)
+@click.option("--robots", default="3,8,24", show_default=True, help="N of the scaling table ('': none).")
+@click.option("--reps", type=int, default=1, show_default=True, help="Interleaved reps of the C4 comparison.")
+@click.option("--bare", is_flag=True, help="And the bare lock-step (bench/lockstep.py).")
+def main(rounds: int, robots: str, reps: int, bare: bool) -> None:
+    """C4 in-process vs distributed, a round boundary at stub latency, N-scaling."""
+    compare_c4(rounds, reps, bare=bare)
     boundary_latency()
-    if args.robots:
-        scaling([int(n) for n in args.robots.split(",")])
+    if robots:
+        scaling([int(n) for n in robots.split(",")])
 
 
 if __name__ == "__main__":

@@ -12,11 +12,12 @@ over SB3's in the same round); the "vs SB3" column is the median of those, "vs f
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
+from collections.abc import Sequence
 from typing import Any
 
+import click
 import gymnasium as gym
 import numpy as np
 import torch
@@ -126,38 +127,50 @@ SIDES: dict[str, str] = {
 }
 
 
-def main(argv: list[str] | None = None) -> dict[str, list[float]]:
-    """Prints the section; returns the per-rep steps/s of each side, by side key (fast, torch, ...)."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
-    parser.add_argument("--steps", type=int, default=2000, help="timed steps per repetition")
-    parser.add_argument("--reps", type=int, default=3, help="timed repetitions per side")
-    parser.add_argument("--warmup", type=int, default=1000, help="untimed steps first")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--sides",
-        default=",".join(SIDES),
-        help=f"comma-separated subset of {','.join(SIDES)} (sb3 is always included: the anchor)",
-    )
-    args = parser.parse_args(argv)
-    wanted = [s.strip() for s in args.sides.split(",") if s.strip()]
+def _sides(ctx: click.Context, param: click.Parameter, value: str) -> list[str]:
+    wanted = [s.strip() for s in value.split(",") if s.strip()]
     unknown = [s for s in wanted if s not in SIDES]
     if unknown:
-        parser.error(f"--sides: unknown side(s) {unknown}; choose from {list(SIDES)}")
+        raise click.BadParameter(f"unknown side(s) {unknown}; choose from {list(SIDES)}")
+    return wanted
+
+
+@click.command(help=__doc__.splitlines()[0] if __doc__ else None)
+@click.option("--steps", type=int, default=2000, show_default=True, help="Timed steps per repetition.")
+@click.option("--reps", type=int, default=3, show_default=True, help="Timed repetitions per side.")
+@click.option("--warmup", type=int, default=1000, show_default=True, help="Untimed steps first.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--sides",
+    default=",".join(SIDES),
+    show_default=True,
+    callback=_sides,
+    help=f"Comma-separated subset of {','.join(SIDES)} (sb3 is always included: the anchor).",
+)
+def main(steps: int, reps: int, warmup: int, seed: int, sides: list[str]) -> None:
+    step_rates(steps, reps, warmup, seed, sides)
+
+
+def step_rates(
+    steps: int = 2000, reps: int = 3, warmup: int = 1000, seed: int = 0, sides: Sequence[str] = tuple(SIDES)
+) -> dict[str, list[float]]:
+    """Prints the section; returns the per-rep steps/s of each side, by side key (fast, torch, ...)."""
+    wanted = list(sides)
     if "sb3" not in wanted:
         wanted.append("sb3")
 
     runners: dict[str, OursRunner | Sb3Runner] = {}
     for side in SIDES:  # a fixed order, whatever order --sides names them in
         if side in wanted:
-            runners[SIDES[side]] = Sb3Runner(args.seed) if side == "sb3" else OursRunner(side, args.seed)  # type: ignore[arg-type]
+            runners[SIDES[side]] = Sb3Runner(seed) if side == "sb3" else OursRunner(side, seed)  # type: ignore[arg-type]
     for runner in runners.values():
-        runner.run(args.warmup)  # fills past learning_starts; epsilon decays to ~0.05
+        runner.run(warmup)  # fills past learning_starts; epsilon decays to ~0.05
     rates: dict[str, list[float]] = {name: [] for name in runners}
-    for _ in range(args.reps):
+    for _ in range(reps):
         for name, runner in runners.items():
             t0 = time.perf_counter()
-            runner.run(args.steps)
-            rates[name].append(args.steps / (time.perf_counter() - t0))
+            runner.run(steps)
+            rates[name].append(steps / (time.perf_counter() - t0))
 
     sb3_name, fast_name = SIDES["sb3"], SIDES["fast"]
 
@@ -168,15 +181,15 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
         return f"{statistics.median(per_rep):.2f}x"
 
     print(
-        f"learner step rate: {args.reps} x {args.steps} steps after {args.warmup} warmup, "
+        f"learner step rate: {reps} x {steps} steps after {warmup} warmup, "
         f"1 torch thread, torch {torch.__version__}"
     )
     print(f"{'side':<20} {'median steps/s':>15} {'vs SB3':>8} {'vs fast':>8}   per-rep steps/s")
     for name, r in rates.items():
-        reps = ", ".join(f"{x:.0f}" for x in r)
+        each = ", ".join(f"{x:.0f}" for x in r)
         print(
             f"{name:<20} {statistics.median(r):>15.0f} {ratio(name, sb3_name):>8} "
-            f"{ratio(name, fast_name):>8}   {reps}"
+            f"{ratio(name, fast_name):>8}   {each}"
         )
     return {side: rates[SIDES[side]] for side in SIDES if SIDES[side] in rates}
 

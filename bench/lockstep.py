@@ -15,7 +15,6 @@ previous one.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import base64
 import json
@@ -28,6 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+import click
 
 from contracts import keys
 from contracts import messages as m
@@ -284,28 +285,37 @@ def run_bare(trace: Path, robots: list[str], timeout_s: float = 900.0) -> dict[s
     return result
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--rounds", type=int, default=30)
-    parser.add_argument("--max-ticks", type=int, default=None)
-    parser.add_argument("--reps", type=int, default=1)
-    parser.add_argument("--robot", default=None, help=argparse.SUPPRESS)
-    parser.add_argument("--world", default=None, help=argparse.SUPPRESS)
-    parser.add_argument("--endpoint", default=None, help=argparse.SUPPRESS)
-    parser.add_argument("--trace", default=None, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.robot:
-        asyncio.run(_robot(args.endpoint, Path(args.trace), args.robot))
+@click.command()
+@click.option("--rounds", type=int, default=30, show_default=True)
+@click.option("--max-ticks", type=int, default=None, help="T_max [C4's].")
+@click.option("--reps", type=int, default=1, show_default=True)
+@click.option("--robot", default=None, hidden=True, help="Be this robot's process.")
+@click.option("--world", default=None, hidden=True, help="Be the world's process; its result JSON goes here.")
+@click.option("--endpoint", default=None, hidden=True)
+@click.option("--trace", default=None, hidden=True)
+def main(
+    rounds: int,
+    max_ticks: int | None,
+    reps: int,
+    robot: str | None,
+    world: str | None,
+    endpoint: str | None,
+    trace: str | None,
+) -> None:
+    """The bare Zenoh lock-step of a recorded C4 run's Step/ActionMsg trace (no compute)."""
+    if robot or world:  # one of the processes `run_bare` starts
+        if not (endpoint and trace):
+            raise click.UsageError("--robot and --world need --endpoint and --trace")
+        if robot:
+            asyncio.run(_robot(endpoint, Path(trace), robot))
+        elif world:
+            Path(world).write_text(json.dumps(asyncio.run(_world(endpoint, Path(trace)))))
         return
-    if args.world:
-        result = asyncio.run(_world(args.endpoint, Path(args.trace)))
-        Path(args.world).write_text(json.dumps(result))
-        return
-    cfg = c4_config(args.rounds, args.max_ticks)
+    cfg = c4_config(rounds, max_ticks)
     with tempfile.TemporaryDirectory() as tmp:
-        trace = Path(tmp) / "trace.json"
-        shape = record_trace(cfg, trace)
-        runs = [run_bare(trace, [s.robot_id for s in cfg.robots]) for _ in range(args.reps)]
+        trace_file = Path(tmp) / "trace.json"
+        shape = record_trace(cfg, trace_file)
+        runs = [run_bare(trace_file, [s.robot_id for s in cfg.robots]) for _ in range(reps)]
     print_section(cfg, shape, runs)
 
 

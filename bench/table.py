@@ -44,7 +44,9 @@ class BenchConfig:
     scaling_timeout_s: float = 1800.0
     bus_n: int = 2000
     tls: bool = True
-    tls_args: tuple[str, ...] = ()
+    tls_n: int = 500  # bench/tls.py's --n, --reps and --runs
+    tls_reps: int = 5
+    tls_runs: int = 2
 
 
 FULL = BenchConfig()
@@ -52,7 +54,7 @@ QUICK = BenchConfig(
     name="quick", learner_steps=500, learner_reps=1, learner_warmup=300, inproc_reps=1, c4_rounds=10,
     c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
-    tls_args=("--n", "200", "--reps", "1", "--runs", "1"),
+    tls_n=200, tls_reps=1, tls_runs=1,
 )  # fmt: skip
 
 
@@ -103,9 +105,7 @@ def collect(config: BenchConfig) -> dict[str, Any]:
         **host(),
     }
     res: dict[str, Any] = {"meta": meta, "settings": dataclasses.asdict(config)}
-    argv = ["--steps", str(config.learner_steps), "--reps", str(config.learner_reps),
-            "--warmup", str(config.learner_warmup)]  # fmt: skip
-    res["learner"] = learner.main(argv)
+    res["learner"] = learner.step_rates(config.learner_steps, config.learner_reps, config.learner_warmup)
     res["inproc"] = distributed.c4_wall_time(config.inproc_reps, config.c4_rounds, config.c4_max_ticks)
     res["c4"] = distributed.compare_c4(config.c4_rounds, config.c4_reps, config.c4_max_ticks, bare=True)
     res["boundary"] = distributed.boundary_latency(config.boundary_latency_ms, config.boundary_rounds)
@@ -119,8 +119,8 @@ def collect(config: BenchConfig) -> dict[str, Any]:
         if config.scaling_robots or config.scaling_grouped
         else []
     )
-    res["bus"] = bus.main(["--n", str(config.bus_n)])
-    res["tls"] = tls.main(list(config.tls_args)) if config.tls else None
+    res["bus"] = bus.round_trips(config.bus_n)
+    res["tls"] = tls.secure_cost(config.tls_n, config.tls_reps, config.tls_runs) if config.tls else None
     meta["load_end"] = list(os.getloadavg())
     meta["took_s"] = time.time() - started
     return res

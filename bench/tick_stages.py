@@ -10,13 +10,14 @@ ActionMsg + encode + put; world: decode, execute + TransitionMsg. Medians of 5 r
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import statistics
 import threading
 import time
 import timeit
 from collections.abc import Callable
+
+import click
 
 from contracts import keys
 from contracts import messages as m
@@ -81,11 +82,10 @@ def _hand_over_us(n: int, batched: bool) -> float:
     return float(asyncio.run(scenario()))
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--n", type=int, default=5000)
-    args = parser.parse_args(argv)
-    n: int = args.n
+@click.command()
+@click.option("--n", type=int, default=5000, show_default=True, help="Calls per stage and repetition.")
+def main(n: int) -> None:
+    """Per robot-tick stages in isolation (µs per call)."""
     cfg = resolve_config("C4")
     slot = cfg.robots[0]
     rollout = Rollout(cfg.world_spec, cfg.goal, cfg.max_ticks, 1, [(slot.robot_id, start_pose(cfg, slot))])

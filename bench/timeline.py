@@ -7,7 +7,6 @@ every sample's arrival while a distributed run goes on, and the boundary is cut 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -17,6 +16,7 @@ import threading
 import time
 from pathlib import Path
 
+import click
 import zenoh
 
 from crossllm.launcher import free_port, launch_distributed
@@ -189,18 +189,18 @@ def run(robots: int, rounds: int, timeout_s: float = 1800, per_process: int = 1)
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--robots", type=int, default=3)
-    parser.add_argument("--rounds", type=int, default=6)
-    parser.add_argument("--json", action="store_true", help="one JSON line instead of the table")
-    args = parser.parse_args(argv)
-    result = run(args.robots, args.rounds)
-    if args.json:
+@click.command()
+@click.option("--robots", type=int, default=3, show_default=True)
+@click.option("--rounds", type=int, default=6, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="One JSON line instead of the table.")
+def main(robots: int, rounds: int, as_json: bool) -> None:
+    """Where a round boundary's time goes: its stages, stamped by a passive Zenoh subscriber."""
+    result = run(robots, rounds)
+    if as_json:
         print(json.dumps(result))
         return
     marks: list[dict[str, float]] = result["stages"]  # type: ignore[assignment]
-    print(f"\nBoundary stages, N = {args.robots}, {len(marks)} boundaries (median ms after RoundEnd):")
+    print(f"\nBoundary stages, N = {robots}, {len(marks)} boundaries (median ms after RoundEnd):")
     for stage in STAGES:
         print(f"  {stage:<22} {statistics.median(b[stage] for b in marks):8.1f}")
 

@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import os
@@ -23,6 +22,8 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+
+import click
 
 from bench.bus import pct, ping
 from bench.distributed import _world_log_times
@@ -110,32 +111,32 @@ def compare_runs(plain: str, tls: str, profile: Profile, runs: int, rounds: int)
     return out
 
 
-def main(argv: list[str] | None = None) -> dict[str, float]:
+@click.command()
+@click.option("--n", type=int, default=500, show_default=True, help="Ticks per round-trip repetition.")
+@click.option("--reps", type=int, default=5, show_default=True, help="Alternating round-trip repetitions.")
+@click.option("--runs", type=int, default=2, show_default=True, help="Alternating C4 runs.")
+@click.option("--rounds", type=int, default=3, show_default=True, help="K of the C4 run.")
+def main(n: int, reps: int, runs: int, rounds: int) -> None:
+    """The secure profile's cost: TCP vs mTLS + usrpwd + ACL."""
+    secure_cost(n, reps, runs, rounds)
+
+
+def secure_cost(n: int = 500, reps: int = 5, runs: int = 2, rounds: int = 3) -> dict[str, float]:
     """Prints the section; returns the medians (round trips in µs, walls in s, ticks in ms)."""
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--n", type=int, default=500, help="ticks per round-trip repetition")
-    parser.add_argument("--reps", type=int, default=5, help="alternating round-trip repetitions")
-    parser.add_argument("--runs", type=int, default=2, help="alternating C4 runs")
-    parser.add_argument("--rounds", type=int, default=3, help="K of the C4 run")
-    args = parser.parse_args(argv)
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         profile = init_profile(Path(tmp) / "profile", robots=3)  # any run: bench-bus and bench-tls
         plain = f"tcp/127.0.0.1:{free_port()}"
         with Router(plain), secure_router(profile) as tls:
-            rt = compare_round_trips(plain, tls, profile, args.n, args.reps)
-            runs = compare_runs(plain, tls, profile, args.runs, args.rounds)
-    med = {k: statistics.median(v) for k, v in {**rt, **runs}.items()}
-    print(
-        f"\nSecure profile cost: TCP vs mTLS + usrpwd + ACL (medians of {args.reps} alternating repetitions):"
-    )
+            rt = compare_round_trips(plain, tls, profile, n, reps)
+            c4_runs = compare_runs(plain, tls, profile, runs, rounds)
+    med = {k: statistics.median(v) for k, v in {**rt, **c4_runs}.items()}
+    print(f"\nSecure profile cost: TCP vs mTLS + usrpwd + ACL (medians of {reps} alternating repetitions):")
     print(f"  {'':<44} {'tcp':>9} {'tls':>9} {'tls/tcp':>8}")
     for q in ("p50", "p90"):
         a, b = med[f"tcp {q}"], med[f"tls {q}"]
         print(f"  {f'Step -> ActionMsg round trip {q} (µs)':<44} {a:9.0f} {b:9.0f} {b / a:7.2f}x")
-    print(
-        f"\nSeeded C4 run (K = {args.rounds}, T_max = 1000, N = 3), medians of {args.runs} alternating runs:"
-    )
+    print(f"\nSeeded C4 run (K = {rounds}, T_max = 1000, N = 3), medians of {runs} alternating runs:")
     print(f"  {'':<44} {'tcp':>9} {'tls':>9} {'tls/tcp':>8}")
     a, b = med["tcp"], med["tls"]
     print(f"  {'distributed wall (s)':<44} {a:9.2f} {b:9.2f} {b / a:7.2f}x")
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     a, b = med["tcp tick"], med["tls tick"]
     print(f"  {'world tick loop per global tick (ms)':<44} {a:9.2f} {b:9.2f} {b / a:7.2f}x")
     print(f"  (in-process wall {inproc:.2f} s; bench took {time.perf_counter() - started:.0f} s)")
-    return {**med, "reps": args.reps, "runs": args.runs, "n": args.n, "rounds": args.rounds}
+    return {**med, "reps": reps, "runs": runs, "n": n, "rounds": rounds}
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import os
@@ -24,6 +23,8 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+
+import click
 
 from crossllm.launcher import free_port
 from crossllm.processes import Router, spawn, stop_processes
@@ -161,22 +162,32 @@ def loss(runs: int, code_name: str, before: str, rounds: int = 3, max_ticks: int
         return len(failed) + len(differed)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.transactions")
-    sub = parser.add_subparsers(dest="what", required=True)
-    over = sub.add_parser("overhead")
-    over.add_argument("--rounds", type=int, default=5)
-    over.add_argument("--reps", type=int, default=3)
-    over.add_argument("--before", default=BEFORE)
-    lost = sub.add_parser("loss")
-    lost.add_argument("--runs", type=int, default=100)
-    lost.add_argument("--code", choices=("current", "before"), default="current")
-    lost.add_argument("--before", default=BEFORE)
-    args = parser.parse_args(argv)
-    if args.what == "overhead":
-        overhead(args.rounds, args.reps, args.before)
-    else:
-        sys.exit(1 if loss(args.runs, args.code, args.before) else 0)
+@click.group()
+def main() -> None:
+    """What rounds-as-transactions cost (`overhead`) and what they buy (`loss`)."""
+
+
+_before_option = click.option(
+    "--before", default=BEFORE, show_default=True, help="The git revision of the code before them."
+)
+
+
+@main.command("overhead")
+@click.option("--rounds", type=int, default=5, show_default=True)
+@click.option("--reps", type=int, default=3, show_default=True)
+@_before_option
+def overhead_cmd(rounds: int, reps: int, before: str) -> None:
+    """The distributed/in-process wall ratio, before and after, interleaved."""
+    overhead(rounds, reps, before)
+
+
+@main.command("loss")
+@click.option("--runs", type=int, default=100, show_default=True)
+@click.option("--code", type=click.Choice(("current", "before")), default="current", show_default=True)
+@_before_option
+def loss_cmd(runs: int, code: str, before: str) -> None:
+    """Short distributed runs under load; exit 1 if any failed, hung or differed."""
+    sys.exit(1 if loss(runs, code, before) else 0)
 
 
 if __name__ == "__main__":
