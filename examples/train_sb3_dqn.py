@@ -13,13 +13,13 @@ CPU only, one torch thread.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+import click
 import numpy as np
 
 from crossllm.envs import GoalNavEnv
@@ -56,32 +56,35 @@ def regional_rule(_obs: np.ndarray, info: dict[str, Any]) -> int:
     return int(info["regional_action"])  # the policy's regional action: the paper's C3 controller
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=5000, help="training timesteps (default 5000)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the learner and of training starts")
-    parser.add_argument("--eval-episodes", type=int, default=50, help="evaluation episodes (default 50)")
-    parser.add_argument("--eval-seed", type=int, default=10_000, help="first seed of evaluation starts")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
-    args = parser.parse_args(argv)
-    if args.steps < 1 or args.eval_episodes < 1:
-        parser.error("--steps and --eval-episodes must be at least 1")
+@click.command(help=__doc__.split("\n\n")[0])
+@click.option("--steps", type=int, default=5000, show_default=True, help="Training timesteps.")
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="Seed of the learner and of training starts."
+)
+@click.option("--eval-episodes", type=int, default=50, show_default=True, help="Evaluation episodes.")
+@click.option(
+    "--eval-seed", type=int, default=10_000, show_default=True, help="First seed of evaluation starts."
+)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
+def main(steps: int, seed: int, eval_episodes: int, eval_seed: int, as_json: bool) -> None:
+    if steps < 1 or eval_episodes < 1:
+        raise click.UsageError("--steps and --eval-episodes must be at least 1")
     try:  # imported after the arguments are checked: torch takes seconds to load
         import torch
         from stable_baselines3 import DQN
     except ImportError as exc:  # the example's own dependency, beyond crossllm[envs]
         print(f"this example needs stable-baselines3: pip install stable-baselines3 ({exc})", file=sys.stderr)
-        return 1
+        sys.exit(1)
     torch.set_num_threads(1)
 
     env = GoalNavEnv(**ENV_KWARGS)
-    env.reset(seed=args.seed)
+    env.reset(seed=seed)
     model = DQN(
         "MlpPolicy",
         env,
         learning_rate=2e-3,
         buffer_size=20_000,
-        learning_starts=min(200, args.steps // 4),
+        learning_starts=min(200, steps // 4),
         batch_size=64,
         train_freq=4,
         target_update_interval=100,
@@ -89,34 +92,33 @@ def main(argv: list[str] | None = None) -> int:
         exploration_final_eps=0.05,
         gamma=0.99,
         policy_kwargs={"net_arch": [64, 64]},
-        seed=args.seed,
+        seed=seed,
         device="cpu",
     )
-    rule = evaluate(regional_rule, args.eval_episodes, args.eval_seed)
-    before = evaluate(greedy(model), args.eval_episodes, args.eval_seed)
+    rule = evaluate(regional_rule, eval_episodes, eval_seed)
+    before = evaluate(greedy(model), eval_episodes, eval_seed)
     started = time.monotonic()
-    model.learn(total_timesteps=args.steps)
+    model.learn(total_timesteps=steps)
     train_s = time.monotonic() - started
-    after = evaluate(greedy(model), args.eval_episodes, args.eval_seed)
+    after = evaluate(greedy(model), eval_episodes, eval_seed)
 
     report = {
-        "steps": args.steps,
+        "steps": steps,
         "train_s": round(train_s, 2),
         "before": before,
         "after": after,
         "rule": rule,
     }
-    if args.json:
+    if as_json:
         print(json.dumps(report))
-        return 0
-    print(f"SB3 DQN on GoalNavEnv ({ENV_KWARGS}), {args.steps} steps in {train_s:.1f} s")
-    print(f"evaluation: {args.eval_episodes} episodes, seeds {args.eval_seed}..")
+        return
+    print(f"SB3 DQN on GoalNavEnv ({ENV_KWARGS}), {steps} steps in {train_s:.1f} s")
+    print(f"evaluation: {eval_episodes} episodes, seeds {eval_seed}..")
     for name, r in (("before", before), ("after", after), ("regional rule", rule)):
         print(
             f"  {name:>13}: success rate {r['success_rate']:.2f}, mean episode length {r['mean_length']:.1f}"
         )
-    return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -24,7 +24,6 @@ Exit status: 0, or 1 if the score is below --min-score, a canary survived, or mu
 
 from __future__ import annotations
 
-import argparse
 import difflib
 import json
 import os
@@ -40,6 +39,8 @@ from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+
+import click
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -240,51 +241,87 @@ def run_mutmut(snap: Path, names: list[str], budget: float) -> int:
             return -1
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--modules", default=",".join(ORDER), help=f"comma-separated, of {', '.join(ORDER)}")
-    ap.add_argument("--sample", type=int, default=0, help="test a seeded random sample of N mutants (0: all)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--min-score", type=float, default=0.0, help="exit 1 below this percentage killed")
-    ap.add_argument("--budget", type=float, default=4 * 3600.0, help="wall-clock seconds for mutmut")
-    ap.add_argument(
-        "--workdir", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "crossllm-mutation"
-    )
-    ap.add_argument("--json", type=Path, help="also write the results here")
-    ap.add_argument("--baseline", action="store_true", help="leave out tests/unit/test_mutants_*.py")
-    ap.add_argument("--list", action="store_true", help="only list the mutants per module and the canaries")
-    args = ap.parse_args(argv)
-    names = [n.strip() for n in args.modules.split(",") if n.strip()]
+@click.command(help=__doc__.split("\n\n")[0])
+@click.option(
+    "--modules", default=",".join(ORDER), show_default=True, help=f"Comma-separated, of {', '.join(ORDER)}."
+)
+@click.option(
+    "--sample",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Test a seeded random sample of N mutants (0: all).",
+)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--min-score", type=float, default=0.0, show_default=True, help="Exit 1 below this percentage killed."
+)
+@click.option(
+    "--budget", type=float, default=4 * 3600.0, show_default=True, help="Wall-clock seconds for mutmut."
+)
+@click.option(
+    "--workdir", type=click.Path(path_type=Path), show_default=True,
+    default=Path(os.environ.get("TMPDIR", "/tmp")) / "crossllm-mutation",
+)  # fmt: skip
+@click.option("--json", "json_out", type=click.Path(path_type=Path), help="Also write the results here.")
+@click.option("--baseline", is_flag=True, help="Leave out tests/unit/test_mutants_*.py.")
+@click.option("--list", "list_only", is_flag=True, help="Only list the mutants per module and the canaries.")
+def main(
+    modules: str,
+    sample: int,
+    seed: int,
+    min_score: float,
+    budget: float,
+    workdir: Path,
+    json_out: Path | None,
+    baseline: bool,
+    list_only: bool,
+) -> None:
+    names = [n.strip() for n in modules.split(",") if n.strip()]
     unknown = [n for n in names if n not in MODULES]
     if unknown:
-        ap.error(f"--modules: unknown module(s) {unknown}; known: {', '.join(ORDER)}")
+        raise click.BadParameter(
+            f"unknown module(s) {unknown}; known: {', '.join(ORDER)}", param_hint="--modules"
+        )
+    sys.exit(mutate(names, sample, seed, min_score, budget, workdir, json_out, baseline, list_only))
 
+
+def mutate(
+    names: list[str],
+    sample: int,
+    seed: int,
+    min_score: float,
+    budget: float,
+    workdir: Path,
+    json_out: Path | None,
+    baseline: bool,
+    list_only: bool,
+) -> int:
+    """The whole run; its exit status."""
     t0 = time.monotonic()
-    snap = make_snapshot(args.workdir.resolve())
-    files = write_config(snap, names, args.baseline)
+    snap = make_snapshot(workdir.resolve())
+    files = write_config(snap, names, baseline)
     os.chdir(snap)
     mutants = list_mutants(snap, files)
     canaries = {n: find_canary(n, mutants) for n in names}
     log(f"snapshot ready; {len(mutants)} mutants in {len(files)} files; canaries {sorted(canaries.values())}")
 
-    if args.list:
+    if list_only:
         for n in names:
             print(n, sum(1 for f, _ in mutants.values() if module_of(f) == n), "mutants; canary", canaries[n])
             print(mutants[canaries[n]][1])
         return 0
     chosen: list[str] = []
-    if args.sample:
+    if sample:
         pool = sorted(set(mutants) - set(canaries.values()), key=natural)
-        chosen = sorted(random.Random(args.seed).sample(pool, min(args.sample, len(pool))), key=natural)
+        chosen = sorted(random.Random(seed).sample(pool, min(sample, len(pool))), key=natural)
         chosen += sorted(canaries.values())
-    rc = run_mutmut(snap, chosen, args.budget)
+    rc = run_mutmut(snap, chosen, budget)
     elapsed = time.monotonic() - t0
 
     status = read_results(snap, files)
     tried = chosen or sorted(status, key=natural)
-    counted = {
-        m: status.get(m, "not checked") for m in tried if m not in canaries.values() or not args.sample
-    }
+    counted = {m: status.get(m, "not checked") for m in tried if m not in canaries.values() or not sample}
     ok = True
     print()
     print(
@@ -322,8 +359,8 @@ def main(argv: list[str] | None = None) -> int:
     if rc not in (0, -1):
         print(f"mutmut exited {rc}; see {snap / 'mutmut.log'}")
         ok = False
-    if rc == -1 and args.sample:  # a gate must judge the whole sample and every canary, not a part
-        print(f"the {args.budget:g} s budget ran out before the sample was done: the gate cannot pass")
+    if rc == -1 and sample:  # a gate must judge the whole sample and every canary, not a part
+        print(f"the {budget:g} s budget ran out before the sample was done: the gate cannot pass")
         ok = False
     if checked == 0:
         print("no mutant was checked")
@@ -335,26 +372,26 @@ def main(argv: list[str] | None = None) -> int:
         for m in survivors:
             print(f"\n--- {counted[m]}: {m}")
             print("\n".join(ln for ln in mutants[m][1].splitlines()[2:]))
-    if args.json:
-        args.json.write_text(
+    if json_out:
+        json_out.write_text(
             json.dumps(
                 {
                     "modules": rows,
                     "score": round(score, 1),
                     "elapsed_s": round(elapsed),
                     "status": counted,
-                    "seed": args.seed,
-                    "sample": args.sample,
+                    "seed": seed,
+                    "sample": sample,
                 },
                 indent=1,
             )
         )
-    if score < args.min_score:
-        print(f"\nscore {score:.1f}% is below --min-score {args.min_score}%")
+    if score < min_score:
+        print(f"\nscore {score:.1f}% is below --min-score {min_score}%")
         ok = False
     print(f"\nmutation: {'OK' if ok else 'FAILED'}; snapshot and mutmut.log in {snap}")
     return 0 if ok else 1
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()
