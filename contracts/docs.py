@@ -3,11 +3,13 @@
 `python -m contracts.docs` writes them into `contracts/schema/` (and the README section between
 the topic-map markers); `--check` exits 1 when a committed file differs from what would be
 generated, so the documents cannot drift from `messages.py` and `registry.py`.
+
+Its two flags are read from sys.argv by hand, not with click (every other entry point's library):
+contracts/ imports only the standard library, pydantic and orjson (tests/contract/test_layering.py).
 """
 
 from __future__ import annotations
 
-import argparse
 import inspect
 import json
 import sys
@@ -27,6 +29,7 @@ README_FILE = Path("README.md")
 README_START = "<!-- topic-map:start -->"
 README_END = "<!-- topic-map:end -->"
 REGENERATE = "python -m contracts.docs"
+USAGE = "usage: python -m contracts.docs [--check] [--root DIR]"
 
 # A `*` chunk is named by the chunk before it: the run id follows the root, a robot id follows
 # these. A new wildcard position must be named here before the documents can be generated.
@@ -314,15 +317,28 @@ def stale_files(root: Path) -> list[Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m contracts.docs", description=__doc__)
-    parser.add_argument("--check", action="store_true", help="exit 1 if a generated file is stale")
-    parser.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[1])
-    args = parser.parse_args(argv)
-    root: Path = args.root
+    """`python -m contracts.docs [--check] [--root DIR]`: write the documents, or check them (exit 1
+    if one is stale); 2 on a bad argument."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    check, root = False, Path(__file__).resolve().parents[1]
+    while args:
+        arg = args.pop(0)
+        if arg in ("-h", "--help"):
+            print(f"{USAGE}\n\n{__doc__}")
+            return 0
+        if arg == "--check":
+            check = True
+        elif arg == "--root" and args:
+            root = Path(args.pop(0))
+        elif arg.startswith("--root="):
+            root = Path(arg.removeprefix("--root="))
+        else:
+            print(f"{USAGE}\nerror: unexpected argument {arg!r}", file=sys.stderr)
+            return 2
     readme = root / README_FILE
     if not readme.exists() or readme_with_topic_map(readme.read_text(encoding="utf-8")) is None:
         print(f"note: {README_FILE} has no {README_START} ... {README_END} section; skipped", file=sys.stderr)
-    if args.check:
+    if check:
         stale = stale_files(root)
         if stale:
             names = "\n".join(f"  {p.as_posix()}" for p in stale)

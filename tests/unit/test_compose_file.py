@@ -256,8 +256,10 @@ def test_the_zenohd_stand_in_runs_our_router_with_the_compose_flags(monkeypatch:
     monkeypatch.setattr(module.os, "execvp", lambda file, args: execs.append(list(args)))
     command = _services()["zenoh"]["command"]
     assert command == ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
-    module.main(command)
-    module.main(["-l", "tcp/0.0.0.0:7447,tcp/0.0.0.0:7448", "--listen", "udp/0.0.0.0:7449"])
+    module.main(command, standalone_mode=False)
+    module.main(
+        ["-l", "tcp/0.0.0.0:7447,tcp/0.0.0.0:7448", "--listen", "udp/0.0.0.0:7449"], standalone_mode=False
+    )
     assert execs == [
         ["crossllm", "serve", "router", "--listen", "tcp/0.0.0.0:7447"],
         ["crossllm", "serve", "router", "--listen", "tcp/0.0.0.0:7447,tcp/0.0.0.0:7448,udp/0.0.0.0:7449"],

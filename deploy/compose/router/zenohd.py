@@ -2,32 +2,36 @@
 official `eclipse/zenoh` image where no registry is reachable (deploy/compose/e2e.sh builds it under
 that name). docker-compose.yml's `zenoh` service runs `--listen tcp/0.0.0.0:7447
 --no-multicast-scouting --rest-http-port none`; every other zenohd flag is refused by name.
+
+click, as every entry point: the router image is built FROM the project's image (Dockerfile here),
+whose /opt/venv holds crossllm and its dependencies, click among them.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
+import click
 
-def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="zenohd (crossllm serve router)", allow_abbrev=False)
-    parser.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
-                        help="endpoint to listen on (repeatable or comma-separated)")  # fmt: skip
-    parser.add_argument("--no-multicast-scouting", action="store_true",
-                        help="accepted: the crossllm router never scouts")  # fmt: skip
-    parser.add_argument("--rest-http-port", default="none", metavar="PORT",
-                        help="only 'none' (the crossllm router has no REST plugin)")  # fmt: skip
-    args = parser.parse_args(argv)
-    if args.rest_http_port != "none":
-        parser.error(f"--rest-http-port {args.rest_http_port!r}: this router has no REST plugin, give 'none'")
-    listen = ",".join(e for item in args.listen for e in item.split(",") if e) or "tcp/0.0.0.0:7447"
-    command = ["crossllm", "serve", "router", "--listen", listen]
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("-l", "--listen", multiple=True, metavar="ENDPOINT",
+              help="Endpoint to listen on (repeatable or comma-separated).")  # fmt: skip
+@click.option("--no-multicast-scouting", is_flag=True, help="Accepted: the crossllm router never scouts.")
+@click.option("--rest-http-port", default="none", metavar="PORT",
+              help="Only 'none' (the crossllm router has no REST plugin).")  # fmt: skip
+def main(listen: tuple[str, ...], no_multicast_scouting: bool, rest_http_port: str) -> None:
+    """zenohd (crossllm serve router)."""
+    if rest_http_port != "none":
+        raise click.UsageError(
+            f"--rest-http-port {rest_http_port!r}: this router has no REST plugin, give 'none'"
+        )
+    endpoints = ",".join(e for item in listen for e in item.split(",") if e) or "tcp/0.0.0.0:7447"
+    command = ["crossllm", "serve", "router", "--listen", endpoints]
     print(f"zenohd stand-in: {' '.join(command)}", file=sys.stderr, flush=True)
-    os.execvp(command[0], command)
-    return 127  # not reached: execvp replaces the process or raises
+    os.execvp(command[0], command)  # replaces the process or raises
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    main(prog_name="zenohd (crossllm serve router)")
