@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 OUT ?= runs/paper
 SEED ?= 0
 
-.PHONY: install install-bench install-local-llm install-ray run test test-fast lint bench chaos llm-faults secure-init deploy-check compose-e2e install-browser image clean mutation mutation-sample
+.PHONY: install install-bench install-local-llm install-ray install-docs docs run test test-fast lint bench chaos llm-faults secure-init deploy-check compose-e2e install-browser image clean mutation mutation-sample
 
 install: $(VENV)/.installed
 
@@ -26,6 +26,13 @@ install-ray: $(VENV)/.installed-ray
 
 $(VENV)/.installed-ray: $(VENV)/.installed
 	$(PY) -m pip install --quiet -e '.[test,dev,ray]'
+	touch $@
+
+## The documentation site's tools (mkdocs, mkdocs-material: the docs extra).
+install-docs: $(VENV)/.installed-docs
+
+$(VENV)/.installed-docs: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e '.[test,dev,docs]'
 	touch $@
 
 ## Debian's chromium for the live view's browser tests (Playwright drives it; no browser download).
@@ -58,6 +65,11 @@ test-fast: install
 	@$(PY) -m pytest -q -m "not slow"; status=$$?; \
 	if [ $$status -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; exit 1; fi; \
 	exit $$status
+
+## The documentation site, strict: a broken link or anchor, or a page left out of the nav, fails it.
+## The site lands in site/ (git-ignored); the pages are docs/ and mkdocs.yml lists them.
+docs: install-docs
+	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict --site-dir site
 
 lint: install
 	$(VENV)/bin/ruff check crossllm shared contracts services tests bench examples tools

@@ -484,14 +484,16 @@ def test_generated_documents_are_up_to_date() -> None:
 
 
 def test_check_mode_reports_stale_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    (tmp_path / "README.md").write_text(f"# x\n{docs.README_START}\nold\n{docs.README_END}\ntail\n")
+    page = tmp_path / docs.README_FILE
+    page.parent.mkdir(parents=True)
+    page.write_text(f"# x\n{docs.README_START}\nold\n{docs.README_END}\ntail\n")
     assert docs.main(["--check", "--root", str(tmp_path)]) == 1
     err = capsys.readouterr().err
-    assert "contracts/schema/asyncapi.json" in err and "README.md" in err
+    assert "contracts/schema/asyncapi.json" in err and docs.README_FILE.as_posix() in err
     assert "python -m contracts.docs" in err
     assert docs.main(["--root", str(tmp_path)]) == 0
     assert docs.main(["--check", "--root", str(tmp_path)]) == 0
-    readme = (tmp_path / "README.md").read_text()
+    readme = page.read_text()
     assert readme.startswith(f"# x\n{docs.README_START}\n| key expression |") and readme.endswith(
         f"{docs.README_END}\ntail\n"
     )
@@ -499,9 +501,11 @@ def test_check_mode_reports_stale_files(tmp_path: Path, capsys: pytest.CaptureFi
 
 
 def test_readme_without_markers_is_left_alone(tmp_path: Path) -> None:
-    (tmp_path / "README.md").write_text("# no markers\n")
+    page = tmp_path / docs.README_FILE
+    page.parent.mkdir(parents=True)
+    page.write_text("# no markers\n")
     assert docs.main(["--root", str(tmp_path)]) == 0
-    assert (tmp_path / "README.md").read_text() == "# no markers\n"
+    assert page.read_text() == "# no markers\n"
     assert docs.README_FILE not in docs.generated_files(tmp_path)
 
 

@@ -1,0 +1,127 @@
+"""The layer picture and the package map of docs/architecture.md, drawn from the import graph.
+
+The imports are the ones `test_layering.py` parses (every .py file, with `ast`; function-local and
+type-only imports included). An arrow is one importing module and one imported module of ours;
+the picture counts them between the layers, the map between packages (a package is a module's
+first two names: `shared.world`, `services.bus`, `crossllm.cli`).
+
+`python -m tests.contract.architecture` writes both between their markers in docs/architecture.md;
+`tests/contract/test_docs.py` fails when what is there differs from what this would write.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+from pathlib import Path
+
+from tests.contract import test_layering as layering
+from tests.helpers import REPO
+
+PAGE = Path("docs") / "architecture.md"
+LAYERS = ("crossllm", "services", "shared", "contracts")  # top to bottom: each imports only below it
+ROLE = {
+    "crossllm": "the tool: the crossllm command",
+    "services": "the processes and their plumbing",
+    "shared": "the pure core: no I/O",
+    "contracts": "the wire vocabulary",
+}
+MARKERS = {
+    "layers": ("<!-- layers:start -->", "<!-- layers:end -->"),
+    "packages": ("<!-- packages:start -->", "<!-- packages:end -->"),
+}
+REGENERATE = "python -m tests.contract.architecture"
+
+
+def package_of(module: str) -> str:
+    return ".".join(module.split(".")[:2])
+
+
+def arrows() -> Counter[tuple[str, str]]:
+    """(importing module, imported module) -> 1 for every pair of our modules with an import between."""
+    pairs: Counter[tuple[str, str]] = Counter()
+    for source in layering.PROJECT_SOURCES:
+        for imp in layering.IMPORTS[source]:
+            target = layering.module_of(imp, layering.PROJECT_MODULES)
+            if target in layering.PROJECT_MODULES and target != source.module:
+                pairs[(source.module, target)] = 1
+    return pairs
+
+
+def layer_arrows() -> Counter[tuple[str, str]]:
+    out: Counter[tuple[str, str]] = Counter()
+    for a, b in arrows():
+        la, lb = a.split(".")[0], b.split(".")[0]
+        if la != lb:
+            out[(la, lb)] += 1
+    return out
+
+
+def upward(counts: Counter[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Layer arrows that point up the stack (the layering test forbids each of them)."""
+    return [(a, b) for a, b in counts if LAYERS.index(b) < LAYERS.index(a)]
+
+
+def layer_diagram() -> str:
+    modules: dict[str, set[str]] = {layer: set() for layer in LAYERS}
+    for source in layering.PROJECT_SOURCES:
+        top, _, rest = source.module.partition(".")
+        if rest:
+            modules[top].add(rest.split(".")[0])
+    counts = layer_arrows()
+    lines = ["```mermaid", "flowchart TB"]
+    for layer in LAYERS:
+        names = sorted(modules[layer])
+        rows = [" · ".join(names[i : i + 6]) for i in range(0, len(names), 6)]
+        n = sum(1 for s in layering.PROJECT_SOURCES if s.module.split(".")[0] == layer)
+        label = f"<b>{layer}/</b> — {ROLE[layer]}, {n} modules<br/>" + "<br/>".join(rows)
+        lines.append(f'    {layer}["{label}"]')
+    for (a, b), n in sorted(counts.items(), key=lambda kv: (LAYERS.index(kv[0][0]), LAYERS.index(kv[0][1]))):
+        lines.append(f'    {a} -- "{n} imports" --> {b}')
+    lines.append("```")
+    return "\n".join(lines) + "\n"
+
+
+def package_table() -> str:
+    pairs = arrows()
+    sizes = Counter(package_of(s.module) for s in layering.PROJECT_SOURCES)
+    imports: dict[str, Counter[str]] = {p: Counter() for p in sizes}
+    for a, b in pairs:
+        pa, pb = package_of(a), package_of(b)
+        if pa != pb:
+            imports[pa][pb] += 1
+    order = sorted(sizes, key=lambda p: (LAYERS.index(p.split(".")[0]), p))
+    lines = ["| package | modules | imports from (arrows) |", "|---|---:|---|"]
+    for package in order:
+        used = ", ".join(f"`{p}` {n}" for p, n in sorted(imports[package].items()))
+        lines.append(f"| `{package}` | {sizes[package]} | {used or '–'} |")
+    return "\n".join(lines) + "\n"
+
+
+def sections() -> dict[str, str]:
+    return {"layers": layer_diagram(), "packages": package_table()}
+
+
+def with_sections(page: str) -> str:
+    """The page with every generated section between its markers (a marker missing is an error)."""
+    for name, body in sections().items():
+        start, end = MARKERS[name]
+        i, j = page.find(start), page.find(end)
+        if i < 0 or j < i:
+            raise ValueError(f"{PAGE} lacks {start} ... {end}")
+        page = page[: i + len(start)] + "\n" + body + page[j:]
+    return page
+
+
+def main() -> int:
+    path = REPO / PAGE
+    page = path.read_text(encoding="utf-8")
+    new = with_sections(page)
+    if new != page:
+        path.write_text(new, encoding="utf-8")
+        print(f"wrote {PAGE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
