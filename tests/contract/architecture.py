@@ -71,18 +71,20 @@ def layer_diagram() -> str:
     counts = layer_arrows()
     lines = ["```mermaid", "flowchart TB"]
     for layer in LAYERS:
-        names = sorted(modules[layer])
-        rows = [" · ".join(names[i : i + 6]) for i in range(0, len(names), 6)]
+        names = sorted(n for n in modules[layer] if not n.startswith("_"))
+        rows = [" · ".join(names[i : i + 3]) for i in range(0, len(names), 3)]
         n = sum(1 for s in layering.PROJECT_SOURCES if s.module.split(".")[0] == layer)
-        label = f"<b>{layer}/</b> — {ROLE[layer]}, {n} modules<br/>" + "<br/>".join(rows)
+        label = "<br/>".join([f"<b>{layer}/</b>", ROLE[layer], f"{n} modules", *rows])
         lines.append(f'    {layer}["{label}"]')
     for (a, b), n in sorted(counts.items(), key=lambda kv: (LAYERS.index(kv[0][0]), LAYERS.index(kv[0][1]))):
-        lines.append(f'    {a} -- "{n} imports" --> {b}')
+        lines.append(f'    {a} -- "{n} import{"s" if n != 1 else ""}" --> {b}')
     lines.append("```")
     return "\n".join(lines) + "\n"
 
 
 def package_table() -> str:
+    """One table per layer: each package, its modules, and the packages of ours it imports (×N: N
+    arrows). A layer's own `__init__` is left out when it imports nothing."""
     pairs = arrows()
     sizes = Counter(package_of(s.module) for s in layering.PROJECT_SOURCES)
     imports: dict[str, Counter[str]] = {p: Counter() for p in sizes}
@@ -90,12 +92,21 @@ def package_table() -> str:
         pa, pb = package_of(a), package_of(b)
         if pa != pb:
             imports[pa][pb] += 1
-    order = sorted(sizes, key=lambda p: (LAYERS.index(p.split(".")[0]), p))
-    lines = ["| package | modules | imports from (arrows) |", "|---|---:|---|"]
-    for package in order:
-        used = ", ".join(f"`{p}` {n}" for p, n in sorted(imports[package].items()))
-        lines.append(f"| `{package}` | {sizes[package]} | {used or '–'} |")
-    return "\n".join(lines) + "\n"
+    out: list[str] = []
+    for layer in LAYERS:
+        rows = sorted(p for p in sizes if p.split(".")[0] == layer and (p != layer or imports[p]))
+        out += [f"**{layer}/**", "", "| package | modules | imports |", "|---|---:|---|"]
+        for package in rows:
+            used = ", ".join(
+                f"`{p}`" + (f" ×{n}" if n > 1 else "")
+                for p, n in sorted(
+                    imports[package].items(), key=lambda kv: (LAYERS.index(kv[0].split(".")[0]), kv[0])
+                )
+            )
+            name = package.partition(".")[2] or package
+            out.append(f"| **{name}** | {sizes[package]} | {used or '–'} |")
+        out.append("")
+    return "\n".join(out)
 
 
 def sections() -> dict[str, str]:
