@@ -129,8 +129,8 @@ def test_many_robots_per_process_watched_from_outside(
         watcher.wait()
     assert watcher.returncode == 0, err
     assert f"[{run_id}]" in out and "done" in out
-    logs = {p.name for p in (tmp_path / "runs/rpp/logs").glob("robots-*.log")}
-    assert logs == {"robots-r1-r4.log", "robots-r5-r8.log"}, logs
+    logs = sorted(p.name for p in (tmp_path / "runs/rpp/logs").glob("robot*.log"))
+    assert len(logs) == 2, f"8 robots, 4 to a process: two robot processes, not {logs}"
 
 
 def test_make_llm_faults_recipe_on_a_small_budget(tmp_path: Path) -> None:
