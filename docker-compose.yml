@@ -1,4 +1,4 @@
-# crossllm as services over one Zenoh router: the topology crossllm/launcher.py starts as local
+# crossllm as services over one Zenoh router: the topology crossllm/launch/ starts as local
 # processes (`crossllm run` without --in-process), one container per role, one image for all roles.
 #
 # Each service's command `serve ROLE` is `crossllm serve ROLE`, which executes the one module of that

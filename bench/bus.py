@@ -18,8 +18,7 @@ import time
 
 from contracts import keys
 from contracts import messages as m
-from crossllm.launcher import free_port
-from crossllm.processes import Router
+from crossllm.launch import Router, free_port
 from services.bus.memory import MemoryBus, MemoryHub
 from services.bus.zenoh_bus import ZenohBus
 

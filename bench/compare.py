@@ -21,7 +21,7 @@ HERE = Path(__file__).resolve().parent
 C4 = """
 import json, resource, sys, time, tempfile
 from pathlib import Path
-from crossllm.launcher import free_port, launch_distributed
+from crossllm.launch import free_port, launch_distributed
 from shared.config import resolve_config
 from shared.experiment import run_experiment
 from shared.llm.writers import StubPolicyWriter

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from bench import lockstep, timeline
-from crossllm.launcher import free_port, launch_distributed
+from crossllm.launch import free_port, launch_distributed
 from shared.config import ExperimentConfig, resolve_config
 from shared.experiment import run_experiment
 from shared.llm.writers import StubPolicyWriter

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 from contracts import keys
 from contracts import messages as m
 from contracts.registry import decode
-from crossllm.processes import Router, spawn, stop_processes
+from crossllm.launch import Router, spawn, stop_processes
 from services.bus import Subscription
 from services.bus.memory import MemoryHub
 from services.bus.zenoh_bus import ZenohBus

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from crossllm.launcher import free_port, launch_distributed
+from crossllm.launch import free_port, launch_distributed
 from services.bus.zenoh_bus import open_session
 from shared.config import generated_roster, resolve_config
 

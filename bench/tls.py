@@ -26,8 +26,7 @@ from pathlib import Path
 
 from bench.bus import pct, ping
 from bench.distributed import _world_log_times
-from crossllm.launcher import free_port, launch_distributed
-from crossllm.processes import Router, service_command, spawn, stop_processes
+from crossllm.launch import Router, free_port, launch_distributed, service_command, spawn, stop_processes
 from crossllm.secure import Profile, init_profile
 from services.bus.zenoh_bus import (
     IDENTITY_ENV,

@@ -25,8 +25,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from crossllm.launcher import free_port
-from crossllm.processes import Router, spawn, stop_processes
+from crossllm.launch import Router, free_port, spawn, stop_processes
 from services.run_dir import write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment
@@ -38,7 +37,7 @@ BEFORE = "49358ef"  # main before issue #8 (no acknowledgements, no commits)
 _RUN = """
 import json, sys
 from pathlib import Path
-from crossllm.launcher import launch_distributed
+from crossllm.launch import launch_distributed
 from shared.config import resolve_config
 cfg = resolve_config("C4", overrides=[("rounds", int(sys.argv[1])), ("max_ticks", int(sys.argv[2])),
                                       ("seed", int(sys.argv[3]))])

@@ -50,8 +50,7 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 
-from crossllm.launcher import launch_distributed
-from crossllm.processes import Router
+from crossllm.launch import Router, launch_distributed
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT
 from services.llm_writers import roster_writer
 from services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from services.run_dir import write_run
-from shared.config import resolve_config
+from shared.config import ConfigError, resolve_config
 from shared.experiment import run_experiment
-from shared.llm.recorded import RecordedPolicyWriter
+from shared.llm.recorded import RecordedPolicyWriter, RecordingMismatch
 
 
 @dataclass(frozen=True)
@@ -53,3 +54,33 @@ def replay(source: Path, target: Path) -> ReplayOutcome:
         for name in ("records.csv", "ticks.csv")
     }
     return ReplayOutcome(source, target, identical, len(writer.used))
+
+
+def replay_all(
+    replay_dir: Path, out: Path | None, say: Callable[[str], None], warn: Callable[[str], None]
+) -> bool:
+    """Replay every recorded run in `replay_dir` (`recorded_runs`; FileNotFoundError when it holds
+    none) into `out` [replay_dir/replay], a subdirectory each when there are several; `say` gets a
+    line per run, `warn` each run that could not be replayed. True when every replay reproduced its
+    records and ticks byte for byte."""
+    sources = recorded_runs(replay_dir)
+    target_root = out or replay_dir / "replay"
+    ok = True
+    for source in sources:
+        target = target_root / source.name if len(sources) > 1 else target_root
+        try:
+            outcome = replay(source, target)
+        except (RecordingMismatch, FileNotFoundError, ConfigError) as exc:
+            warn(f"{source}: replay failed: {exc}")
+            ok = False
+            continue
+        same = all(outcome.identical.values())
+        ok = ok and same
+        verdict = (
+            "identical"
+            if same
+            else "DIFFERENT: " + ", ".join(k for k, v in outcome.identical.items() if not v)
+        )
+        replayed = f"{outcome.calls_replayed} LLM replies replayed"
+        say(f"{source} -> {target}: {replayed}, records and ticks {verdict}")
+    return ok

@@ -37,7 +37,9 @@ class ConfigError(ValueError):
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+    """Frozen, no unknown key; a field's attribute docstring is its description (the help of the
+    command-line option that sets it, crossllm/cli/options.py)."""
 
 
 class Obstacle(_Frozen):

@@ -73,7 +73,7 @@ def zenoh_router(endpoint: str = "tcp/127.0.0.1:0", timeout_s: float = 60) -> It
     """A Zenoh router as its own process (`python -m services.router`, started by the tool's
     `Router`); by default it binds a free loopback port itself and reports it. Yields its endpoint
     once a client can reach it, and stops it afterwards."""
-    from crossllm.processes import Router
+    from crossllm.launch import Router
 
     with Router(endpoint, start_timeout_s=timeout_s) as router:
         yield router.endpoint

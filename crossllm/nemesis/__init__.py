@@ -47,9 +47,8 @@ from pathlib import Path
 
 import click
 
-from crossllm.launcher import free_port
+from crossllm.launch import SERVICE_MODULES, free_port, service_command, spawn, stop_processes
 from crossllm.nemesis.checker import FileDiff, check_run
-from crossllm.processes import SERVICE_MODULES, service_command, spawn, stop_processes
 from services.bus.zenoh_bus import router_reachable
 
 ROLES = ("robot", "world", "board", "metrics", "llm-stub", "router")

@@ -44,8 +44,7 @@ from typing import Any
 import click
 import httpx
 
-from crossllm.launcher import free_port
-from crossllm.processes import spawn, stop_processes
+from crossllm.launch import free_port, spawn, stop_processes
 from services.llm_client import AttemptRecord, SyncHttpPolicyWriter
 from services.run_dir import write_run
 from shared.config import ExperimentConfig, LlmEndpoint, generated_roster, resolve_config

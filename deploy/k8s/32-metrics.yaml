@@ -9,7 +9,7 @@ metadata:
     app.kubernetes.io/part-of: crossllm
 spec:
   backoffLimit: 5
-  # Like the launcher (crossllm/processes.py RestartPolicy) and compose's on-failure:5: a failed
+  # Like the launcher (crossllm/launch/processes.py RestartPolicy) and compose's on-failure:5: a failed
   # container gets a new pod (restartPolicy Never: the pod failure policy needs it), at most 5
   # times, with the Job controller's backoff (10 s doubling); exit 2 (bad arguments or
   # configuration) and 3 (stopped at a round commit by `crossllm stop`: resumable) end the Job

@@ -228,7 +228,7 @@ def strongly_connected(graph: Mapping[str, Iterable[str]]) -> list[list[str]]:
 def test_every_layer_has_files() -> None:
     for folder, sources in LAYER_SOURCES.items():
         assert len(sources) > 3, folder
-    assert {"crossllm.cli", "crossllm.launcher"} <= TOOL_MODULES
+    assert {"crossllm.cli", "crossllm.launch.launcher"} <= TOOL_MODULES
 
 
 def test_no_symlink_in_the_repository() -> None:

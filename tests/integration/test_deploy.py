@@ -1,4 +1,4 @@
-"""Deployment files: docker-compose.yml mirrors the launcher's topology (services/launcher.py), the
+"""Deployment files: docker-compose.yml mirrors the launcher's topology (crossllm/launch/topology.py), the
 Kubernetes manifests and config files resolve, and the real tools accept them (docker-compose
 config, hadolint, kubernetes-validate --strict) where they are installed."""
 
@@ -16,8 +16,7 @@ from typing import Any
 
 import pytest
 
-from crossllm.launcher import Launcher, ServiceSpec, topology
-from crossllm.processes import SERVICE_MODULES
+from crossllm.launch import SERVICE_MODULES, Launcher, ServiceSpec, topology
 from shared.config import ExperimentConfig, load_config_file, paper_roster, resolve_config
 from tests.helpers import REPO
 

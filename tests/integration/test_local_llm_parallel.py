@@ -21,8 +21,9 @@ import httpx
 import pytest
 from click.testing import CliRunner
 
-from crossllm import cli, launcher
-from crossllm.processes import LaunchFailed
+from crossllm import cli
+from crossllm.launch import LaunchFailed, LocalLlmRecord, local_llm, runs
+from crossllm.launch.local_llm import local_sets, slots_from_env
 from services.llm_writers import roster_writer
 from services.local_llm import LocalLlmServer, LocalLlmSettings, _server_params
 from services.local_model import ENDPOINT_MAX_TOKENS, local_llm_available
@@ -67,10 +68,10 @@ def _spawned_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, **kwargs: Any)
         seen.update(env)
         return _Proc()
 
-    monkeypatch.setattr(launcher, "spawn", spawn)
-    monkeypatch.setattr(launcher, "wait_healthy", lambda *a, **k: None)
-    monkeypatch.setattr(launcher, "stop_processes", lambda procs: None)
-    with launcher.LocalLlm(tmp_path, **kwargs) as llm:
+    monkeypatch.setattr(local_llm, "spawn", spawn)
+    monkeypatch.setattr(local_llm, "wait_healthy", lambda *a, **k: None)
+    monkeypatch.setattr(local_llm, "stop_processes", lambda procs: None)
+    with local_llm.LocalLlm(tmp_path, **kwargs) as llm:
         assert llm.base_url.startswith("http://127.0.0.1:") and llm.base_url.endswith("/v1")
     return seen
 
@@ -99,8 +100,8 @@ def _slots_asked(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args: str) ->
         def __exit__(self, *exc: object) -> None:
             pass
 
-    monkeypatch.setattr(cli, "LocalLlm", FakeLocalLlm)
-    monkeypatch.setattr(cli, "local_llm_available", lambda: None)
+    monkeypatch.setattr(local_llm, "LocalLlm", FakeLocalLlm)
+    monkeypatch.setattr(local_llm, "local_llm_available", lambda: None)
     result = CliRunner().invoke(cli.main, ["run", "--llm", "local", "--out", str(tmp_path / "run"), *args])
     assert result.exit_code == 2, result.output
     return asked[0] if asked else None
@@ -131,7 +132,7 @@ def test_cli_local_refuses_a_bad_configuration_before_starting(
 
 
 def test_local_sets_write_the_history_as_a_table_and_the_user_still_wins() -> None:
-    sets = cli._local_sets("http://127.0.0.1:9/v1", ["llm.prompt_history=full"])
+    sets = local_sets("http://127.0.0.1:9/v1", ["llm.prompt_history=full"])
     assert sets[0] == 'llm.backend="http"' and sets[-2:] == [
         "llm.prompt_history=table",
         "llm.prompt_history=full",
@@ -217,7 +218,7 @@ def test_a_slot_count_from_the_environment_is_what_runs_and_what_is_recorded(
         monkeypatch.delenv("LOCAL_LLM_N_PARALLEL", raising=False)
     else:
         monkeypatch.setenv("LOCAL_LLM_N_PARALLEL", env)
-    assert cli._slots_from_env(3) == slots
+    assert slots_from_env(3) == slots
 
 
 def _recorded_local_llm(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args: str) -> Any:
@@ -238,9 +239,9 @@ def _recorded_local_llm(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args: 
         seen.append(kw["local_llm"])
         raise LaunchFailed("not launched in this test")
 
-    monkeypatch.setattr(cli, "LocalLlm", FakeLocalLlm)
-    monkeypatch.setattr(cli, "local_llm_available", lambda: None)
-    monkeypatch.setattr(cli, "launch_distributed", fake_launch)
+    monkeypatch.setattr(local_llm, "LocalLlm", FakeLocalLlm)
+    monkeypatch.setattr(local_llm, "local_llm_available", lambda: None)
+    monkeypatch.setattr(runs, "launch_distributed", fake_launch)
     argv = ["run", "--llm", "local", "--rounds", "1", "--out", str(tmp_path / "run"), *args]
     result = CliRunner().invoke(cli.main, argv)
     assert result.exit_code == 1, result.output
@@ -251,6 +252,6 @@ def test_the_run_records_the_local_server_only_when_it_points_at_it(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     record = _recorded_local_llm(monkeypatch, tmp_path)
-    assert record == launcher.LocalLlmRecord("http://127.0.0.1:5/v1", 3)
+    assert record == LocalLlmRecord("http://127.0.0.1:5/v1", 3)
     moved = _recorded_local_llm(monkeypatch, tmp_path, "--set", "llm.endpoint.base_url=http://10.0.0.9/v1")
     assert moved is None  # the user sent every call elsewhere: nothing to restart on --resume

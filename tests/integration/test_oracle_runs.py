@@ -21,7 +21,7 @@ from typing import Any
 
 import pytest
 
-from crossllm.launcher import launch_distributed
+from crossllm.launch import launch_distributed
 from crossllm.report import build_report
 from services.run_dir import write_run
 from shared.config import ExperimentConfig, resolve_config

@@ -32,7 +32,7 @@ from typing import Any
 import click
 import pytest
 
-from crossllm.launcher import launch_distributed
+from crossllm.launch import launch_distributed
 from services.llm_stub import StubServerSettings, background_server
 from services.llm_writers import roster_writer
 from services.run_dir import write_run

@@ -27,8 +27,7 @@ import zenoh
 
 from contracts import keys
 from crossllm import secure
-from crossllm.launcher import ServiceSpec, launch_distributed, topology
-from crossllm.processes import service_command, spawn, stop_processes
+from crossllm.launch import ServiceSpec, launch_distributed, service_command, spawn, stop_processes, topology
 from services.bus import BusError
 from services.bus.zenoh_bus import Credentials, open_session, router_reachable
 from shared.config import resolve_config

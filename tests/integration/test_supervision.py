@@ -22,8 +22,7 @@ from typing import Any
 
 import pytest
 
-from crossllm.launcher import Launcher, ask_world_to_stop
-from crossllm.processes import LaunchFailed
+from crossllm.launch import Launcher, LaunchFailed, ask_world_to_stop
 from services.run_dir import write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment
@@ -159,7 +158,7 @@ def test_ctrl_c_asks_for_a_stop_at_the_commit_and_twice_stops_now(
 def test_a_child_dies_with_its_parent_even_when_the_parent_is_sigkilled(tmp_path: Path) -> None:
     parent = subprocess.Popen(
         [sys.executable, "-c", "import os, subprocess, sys, time\n"
-         "from crossllm.processes import spawn\n"
+         "from crossllm.launch import spawn\n"
          "child = spawn(['sleep', '60'], os.environ, subprocess.DEVNULL)\n"
          "print(child.pid, flush=True)\n"
          "time.sleep(60)\n"],

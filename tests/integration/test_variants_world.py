@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.launcher import launch_distributed
+from crossllm.launch import launch_distributed
 from services.run_dir import write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment

@@ -34,7 +34,7 @@ import pytest
 
 from contracts import keys
 from contracts import messages as m
-from crossllm.launcher import launch_distributed
+from crossllm.launch import launch_distributed
 from shared.config import generated_roster, resolve_config
 from tests.helpers import REPO, ready_info
 

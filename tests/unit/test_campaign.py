@@ -24,7 +24,7 @@ from crossllm.campaign import (
     run_campaign,
     run_cell,
 )
-from crossllm.launcher import free_port
+from crossllm.launch import free_port
 from services.bus.zenoh_bus import router_reachable
 from shared.config import ConfigError
 from shared.metrics.aggregate import (

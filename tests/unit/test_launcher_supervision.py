@@ -14,21 +14,23 @@ from pathlib import Path
 import click
 import pytest
 
-from crossllm.launcher import (
+from crossllm.launch import (
     Launcher,
+    LaunchFailed,
     LocalLlmRecord,
+    RestartPolicy,
     ResumeError,
     RunIdentity,
     RunInterrupted,
     SecureProfileError,
+    describe_exit,
     launch_distributed,
-    llm_call_bound_s,
     read_run_identity,
     run_deadline_s,
     topology,
-    write_run_identity,
 )
-from crossllm.processes import LaunchFailed, RestartPolicy, describe_exit
+from crossllm.launch.deadline import llm_call_bound_s
+from crossllm.launch.run_identity import write_run_identity
 from services.bus import BusError
 from services.local_model import moved_local_endpoint
 from services.robot import parse_slots, several

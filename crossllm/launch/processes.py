@@ -20,6 +20,7 @@ import ctypes
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -57,6 +58,14 @@ class LaunchFailed(RuntimeError):
 def service_command(role: str, *args: str) -> list[str]:
     """The command line of one service process."""
     return [sys.executable, "-m", SERVICE_MODULES[role], *args]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (for a server that cannot bind port 0
+    itself and report it)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 # -- starting and stopping -------------------------------------------------------------------

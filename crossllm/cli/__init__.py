@@ -1,0 +1,39 @@
+"""The `crossllm` command line: one file per command group; each parses its options, calls one
+function of the package that does the work, and maps its errors to exit codes (2: bad input).
+
+- `run`      — `crossllm run` (with --resume, --replay-llm, --llm local): crossllm/launch/;
+- `campaign` — `crossllm campaign`: crossllm/campaign;
+- `report`   — `crossllm report`: crossllm/report;
+- `config`   — `crossllm config`, `crossllm presets`: shared/config.py;
+- `serve`    — `crossllm serve ROLE`: one service, `python -m services.ROLE`;
+- `secure`   — `crossllm secure init`: crossllm/secure.py;
+- `watch`    — `crossllm watch`, `crossllm stop`: a run from any machine that reaches its router;
+- `options`  — what they share: the configuration options, help from the configuration's docstrings.
+
+`crossllm view` lives beside its page, in crossllm/view/cli.py.
+"""
+
+from __future__ import annotations
+
+import click
+
+from crossllm.cli.campaign import campaign_cmd
+from crossllm.cli.config import presets, show_config
+from crossllm.cli.report import report_cmd
+from crossllm.cli.run import run
+from crossllm.cli.secure import secure_group
+from crossllm.cli.serve import serve_cmd
+from crossllm.cli.watch import stop_cmd, watch_cmd
+from crossllm.view.cli import view
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def main() -> None:
+    """crossllm: one LLM per robot, UCB-guided refinement, a policy-conditioned Double DQN."""
+
+
+for _command in (run, campaign_cmd, report_cmd, show_config, serve_cmd, secure_group, watch_cmd, stop_cmd,
+                 presets, view):  # fmt: skip
+    main.add_command(_command)
+
+__all__ = ["main"]

@@ -1,0 +1,102 @@
+"""What the commands share: failing with exit 2, the configuration options, and the help of every
+option that sets a configuration field, taken from that field's docstring in shared/config.py
+(written once, there: the models keep their attribute docstrings as field descriptions)."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn, TypeVar
+
+import click
+from pydantic import BaseModel
+
+from shared.config import (
+    ExperimentConfig,
+    load_config_file,
+    parse_override,
+    preset_names,
+    resolve_config,
+)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def fail(message: str) -> NoReturn:
+    """A usage error: the message on stderr, exit 2."""
+    click.echo(f"crossllm: error: {message}", err=True)
+    sys.exit(2)
+
+
+# -- help from the configuration's docstrings -----------------------------------------------
+FIELD_OPTIONS = {
+    "rounds": "rounds",
+    "max_ticks": "max_ticks",
+    "seed": "seed",
+    "stub_faults": "llm.stub_faults",
+}
+"""Option (its parameter name, in every command) -> the ExperimentConfig field it sets, dotted."""
+
+
+def field_help(model: type[BaseModel], name: str) -> str:
+    """The docstring of `model`'s field `name`, on one line (ValueError when it has none: an option
+    must not go without help because a field lost its docstring)."""
+    description = model.model_fields[name].description
+    if not description:
+        raise ValueError(f"{model.__name__}.{name} has no docstring to serve as an option's help")
+    return " ".join(description.split())
+
+
+def config_help(path: str) -> str:
+    """The help of an option that sets ExperimentConfig's field `path` (dotted: `llm.stub_faults`):
+    the field's docstring, and its default in brackets unless it is empty."""
+    model: type[BaseModel] = ExperimentConfig
+    *parents, name = path.split(".")
+    for parent in parents:
+        annotation = model.model_fields[parent].annotation
+        assert isinstance(annotation, type) and issubclass(annotation, BaseModel), path
+        model = annotation
+    text = field_help(model, name)
+    default = model.model_fields[name].default
+    return f"{text} [{default}]" if default not in ("", None) else text
+
+
+def config_option(*decls: str, **kwargs: Any) -> Callable[[F], F]:
+    """`click.option` for an option of FIELD_OPTIONS: its help is the field's (`config_help`)."""
+    name = click.Option(list(decls)).name
+    assert name in FIELD_OPTIONS, name
+    return click.option(*decls, help=config_help(FIELD_OPTIONS[name]), **kwargs)
+
+
+# -- the configuration options ----------------------------------------------------------------
+config_preset_option = click.option(
+    "--config", "config", default=None,
+    help="Preset (`crossllm presets`), a comma list, 'all' (C1-C4) or 'ablations' (C4 variants, baselines)"
+    " [the config file's preset, else C4].",
+)  # fmt: skip
+config_file_option = click.option(
+    "--config-file", type=click.Path(path_type=Path, dir_okay=False),
+    help="TOML or JSON file of factor values (keys as in `crossllm config`).",
+)  # fmt: skip
+set_option = click.option(
+    "--set", "sets", multiple=True, metavar="KEY=VALUE",
+    help="Override one factor, dotted keys allowed (e.g. --set ucb_c=2.8 --set world.topology=torus).",
+)  # fmt: skip
+
+
+def build_configs(
+    config: str | None,
+    config_file: Path | None,
+    sets: Sequence[str],
+    flags: dict[str, Any],
+) -> list[ExperimentConfig]:
+    """The configurations one invocation asks for, each fully resolved and validated."""
+    file_values = load_config_file(config_file) if config_file else {}
+    where = f"config file {config_file}" if config_file else "command line"
+    overrides = [parse_override(item) for item in sets]
+    overrides += [(key, value) for key, value in flags.items() if value is not None]
+    names: list[str | None] = (
+        list(preset_names(config)) if config else [None]
+    )  # None: the file's preset, or C4
+    return [resolve_config(name, file_values, overrides, where=where) for name in names]

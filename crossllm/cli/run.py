@@ -1,0 +1,281 @@
+"""`crossllm run`: one configuration or several, in this process or as services; `--resume`,
+`--replay-llm` and `--llm local` (the work itself: crossllm/launch/runs.py, crossllm/replay_llm.py)."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as dt
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import click
+
+from crossllm.cli.options import (
+    build_configs,
+    config_file_option,
+    config_option,
+    config_preset_option,
+    fail,
+    set_option,
+)
+from crossllm.cli.report import write_report
+from crossllm.launch import (
+    ConfigFailed,
+    LocalLlmError,
+    ResumeError,
+    RunSettings,
+    RunStopped,
+    SecureProfileError,
+    check_grouping,
+    resume_run,
+    run_configs,
+    serving_local_llm,
+)
+from crossllm.launch.local_llm import PLACEHOLDER_URL, local_sets, wanted_slots
+from services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from services.llm_writers import roster_writer
+from shared.config import ConfigError, ExperimentConfig, generated_roster
+from shared.llm.writers import PolicyWriter
+from shared.metrics.tables import table_ii, table_iii, table_iv
+
+SECURE_ENDPOINT = "tls/127.0.0.1:7447"
+
+# What --resume takes from RUN_DIR/run.json instead: giving one of these with it is a usage error.
+_RUN_SHAPING = ("config", "rounds", "max_ticks", "seed", "out", "run_id", "in_process", "robots",
+                "stub_faults", "config_file", "sets", "llm", "replay_dir")  # fmt: skip
+_UNSET = (None, click.core.ParameterSource.DEFAULT)
+
+
+def _echo_err(line: str) -> None:
+    click.echo(line, err=True)
+
+
+@click.command()
+@config_preset_option
+@config_option("--rounds", type=click.IntRange(min=1))
+@config_option("--max-ticks", type=click.IntRange(min=1))
+@config_option("--seed", type=int)
+@click.option(
+    "--out", type=click.Path(path_type=Path, file_okay=False), help="Run directory [runs/<run-id>]."
+)
+@click.option("--run-id", help="Run id recorded in every export [<config>-s<seed>-<time>].")
+@click.option(
+    "--in-process", is_flag=True, help="Run everything in this process instead of as services over Zenoh."
+)
+@click.option(
+    "--robots",
+    type=click.IntRange(min=1, max=64),
+    help="N robots: starts at the paper's distance, models cycled.",
+)
+@click.option(
+    "--endpoint", default=None,
+    help=f"Zenoh router (started if none listens) [{DEFAULT_ENDPOINT}; with --secure {SECURE_ENDPOINT}].",
+)  # fmt: skip
+@click.option(
+    "--secure", "secure_dir", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="DIR",
+    help="Run under the secure profile in DIR (`crossllm secure init`): mTLS, a password per service, the"
+    " router's ACL; the endpoint is tls/.",
+)  # fmt: skip
+@config_option("--stub-faults")
+@config_file_option
+@set_option
+@click.option(
+    "--quiet", "-q", is_flag=True,
+    help="No live progress (a bar per configuration on a terminal: round k/K, pending LLM calls,"
+    " elapsed, ETA; one line per round elsewhere).",
+)  # fmt: skip
+@click.option(
+    "--llm",
+    "llm",
+    type=click.Choice(["config", "stub", "local"]),
+    default="config",
+    show_default=True,
+    help="Policy writer: as configured, the deterministic stub, or a real local model (llama.cpp + SmolLM2).",
+)
+@click.option(
+    "--report/--no-report", default=True, show_default=True, help="Write the report (tables, figures)."
+)
+@click.option(
+    "--replay-llm", "replay_dir", type=click.Path(path_type=Path, file_okay=False, exists=True),
+    help="Re-execute a recorded run from its LLM transcripts, with no LLM, and compare its records.",
+)  # fmt: skip
+@click.option(
+    "--resume", "resume_dir", type=click.Path(path_type=Path, file_okay=False), metavar="RUN_DIR",
+    help="Continue the stopped or interrupted distributed run in RUN_DIR (its run.json names the run"
+    " id and configuration; nothing there is removed).",
+)  # fmt: skip
+@click.option(
+    "--run-timeout", type=click.FloatRange(min=1.0), metavar="SECONDS",
+    help="Give up on a distributed run after this long [sized from the run: rounds x ticks x 0.5 s"
+    " + per-boundary bound + join and margin].",
+)  # fmt: skip
+@click.option(
+    "--robots-per-process", type=click.IntRange(min=1), default=1, show_default=True, metavar="K",
+    help="Run K robots in each robot process, on one Zenoh session (hosts with many robots; a"
+    " crashed process restarts its K robots from their checkpoints). Not with --secure.",
+)  # fmt: skip
+def run(
+    config: str | None,
+    rounds: int | None,
+    max_ticks: int | None,
+    seed: int | None,
+    out: Path | None,
+    run_id: str | None,
+    in_process: bool,
+    robots: int | None,
+    endpoint: str | None,
+    secure_dir: Path | None,
+    stub_faults: str | None,
+    config_file: Path | None,
+    sets: tuple[str, ...],
+    quiet: bool,
+    llm: str,
+    report: bool,
+    replay_dir: Path | None,
+    resume_dir: Path | None,
+    run_timeout: float | None,
+    robots_per_process: int,
+) -> None:
+    """Run one configuration (or C1-C4 with --config all) and write its exports.
+
+    As services (the default) `crossllm run` supervises them: a crashed service is restarted (at
+    most 5 times, with backoff); Ctrl-C stops the run at the next round commit (exit 3, resumable
+    with --resume), a second Ctrl-C (exit 130), SIGTERM (143) or SIGHUP (129) stop it at once.
+
+    With --secure DIR every service connects over mutual TLS with its own certificate and password,
+    and the router's access control lets each publish and subscribe only what the topic map gives it."""
+    endpoint = endpoint or (SECURE_ENDPOINT if secure_dir else DEFAULT_ENDPOINT)
+    if secure_dir is not None and in_process:
+        fail("--secure secures the services' Zenoh traffic; --in-process has none")
+    if robots_per_process > 1 and in_process:
+        fail("--robots-per-process groups robot processes; --in-process runs none")
+    try:
+        check_grouping(robots_per_process, secure_dir)  # before a local LLM or a router is started
+    except ValueError as exc:
+        fail(str(exc))
+    settings = RunSettings(in_process, endpoint, run_timeout, secure_dir, quiet, robots_per_process)
+    if resume_dir is not None:
+        _resume(click.get_current_context(), resume_dir, settings, report)
+        return
+    if replay_dir is not None:
+        _replay(replay_dir, out)
+        return
+    roster = {"roster": [s.model_dump(mode="json") for s in generated_roster(robots)]} if robots else {}
+    flags: dict[str, Any] = {
+        "rounds": rounds,
+        "max_ticks": max_ticks,
+        "seed": seed,
+        "llm.stub_faults": stub_faults,
+        **roster,
+    }
+    if llm == "stub":
+        sets = (*sets, "llm.backend=stub")
+    if llm != "local":
+        configs, writers = _configs(config, config_file, sets, flags)
+        _run(configs, writers, config, out, run_id, settings, report)
+        return
+    # --llm local: llama.cpp with the shipped SmolLM2 on loopback, every robot pointed at it
+    log_dir = (out or Path("runs") / "local-llm") / "logs"
+
+    def slots() -> int:  # a slot per robot the server answers; a bad configuration fails before it starts
+        return wanted_slots(_built(config, config_file, local_sets(PLACEHOLDER_URL, sets), roster))
+
+    try:
+        with serving_local_llm(log_dir, slots, _echo_err) as server:
+            configs, writers = _configs(config, config_file, local_sets(server.base_url, sets), flags)
+            local = dataclasses.replace(settings, local_llm=server)
+            _run(configs, writers, config, out, run_id, local, report)
+    except LocalLlmError as exc:
+        fail(str(exc))
+
+
+def _built(
+    config: str | None, config_file: Path | None, sets: Sequence[str], flags: dict[str, Any]
+) -> list[ExperimentConfig]:
+    """The configurations asked for (exit 2 if one cannot run)."""
+    try:
+        return build_configs(config, config_file, sets, flags)
+    except (ConfigError, ValueError) as exc:
+        fail(str(exc))
+
+
+def _configs(
+    config: str | None, config_file: Path | None, sets: Sequence[str], flags: dict[str, Any]
+) -> tuple[list[ExperimentConfig], list[PolicyWriter]]:
+    """The configurations asked for and their in-process policy writers (exit 2 if one cannot run)."""
+    try:
+        configs = build_configs(config, config_file, sets, flags)
+        return configs, [roster_writer(cfg) for cfg in configs]
+    except (ConfigError, ValueError) as exc:
+        fail(str(exc))
+
+
+def _run(
+    configs: list[ExperimentConfig], writers: list[PolicyWriter], config: str | None, out: Path | None,
+    run_id: str | None, settings: RunSettings, report: bool,
+) -> None:  # fmt: skip
+    first = configs[0]
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+    base_id = run_id or f"{config or first.config}-s{first.seed}-{stamp}"
+    out_dir = out or Path("runs") / base_id
+    with _exit_codes():
+        summaries = run_configs(configs, writers, base_id, out_dir, settings, _echo_err)
+    _print_results(summaries, first, out_dir, report)
+
+
+def _resume(ctx: click.Context, run_dir: Path, settings: RunSettings, report: bool) -> None:
+    """`crossllm run --resume RUN_DIR` (crossllm.launch.resume_run); the options that would shape
+    another run are refused."""
+    flags = {param.name: param.opts[0] for param in ctx.command.params}
+    given = [flags[name] for name in _RUN_SHAPING if ctx.get_parameter_source(name) not in _UNSET]
+    if given:
+        fail(
+            f"--resume takes the run id, configuration and directory from {run_dir / 'run.json'}; "
+            f"drop {', '.join(given)}"
+        )
+    with _exit_codes():
+        cfg, summary = resume_run(run_dir, settings, _echo_err)
+    _print_results({cfg.config: summary}, cfg, run_dir, report)
+
+
+@contextlib.contextmanager
+def _exit_codes() -> Iterator[None]:
+    """A distributed run's outcome as the command's exit code when it did not finish: 1 failed,
+    2 a usage error (nothing to resume, a profile that does not fit, no local LLM), 3 stopped at a
+    commit (resumable; the launcher already said how to resume), 128 + signal interrupted."""
+    try:
+        yield
+    except RunStopped:
+        raise SystemExit(3) from None
+    except ConfigFailed as exc:
+        click.echo(f"crossllm: {exc}", err=True)
+        raise SystemExit(exc.exit_code) from None
+    except (ResumeError, SecureProfileError, LocalLlmError) as exc:
+        fail(str(exc))
+
+
+def _print_results(
+    summaries: dict[str, dict[str, Any]], first: ExperimentConfig, out_dir: Path, report: bool
+) -> None:
+    labels = {slot.robot_id: slot.model for slot in first.robots}
+    click.echo("\nTable II: overall performance (ours, with the paper's values beneath)\n")
+    click.echo(table_ii(summaries, reference=True))
+    click.echo("\nTable III: complementary efficiency and slow-tail summaries\n")
+    click.echo(table_iii(summaries, reference=True))
+    click.echo("\nTable IV: successful completion-tick medians by robot\n")
+    click.echo(table_iv(summaries, labels, reference=True))
+    if report:
+        write_report([out_dir], None)
+    click.echo(f"\nOutputs: {out_dir.resolve()}")
+
+
+def _replay(replay_dir: Path, out: Path | None) -> None:
+    from crossllm.replay_llm import replay_all
+
+    try:
+        ok = replay_all(replay_dir, out, click.echo, _echo_err)
+    except FileNotFoundError as exc:
+        fail(str(exc))
+    raise SystemExit(0 if ok else 1)

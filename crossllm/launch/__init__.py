@@ -1,0 +1,73 @@
+"""Running experiments as supervised processes: the tool's one way to start, supervise and stop them.
+
+- `processes`    — spawn (dies with the tool), the stop ladder, `Supervisor` (on-failure restarts), `Router`;
+- `topology`     — the services of one run, and who each one is under a secure profile;
+- `run_identity` — RUN_DIR/run.json: which run a directory holds, whether it can be resumed;
+- `deadline`     — how long a healthy run may take;
+- `launcher`     — `Launcher` supervises one run's processes; `launch_distributed` runs one configuration;
+- `stop`         — a StopRequest to a run's world (`crossllm stop`);
+- `local_llm`    — the local LLM server of `crossllm run --llm local`;
+- `runs`         — what `crossllm run` runs: configurations one after another, or a resumption.
+"""
+
+from crossllm.launch.deadline import run_deadline_s
+from crossllm.launch.launcher import Launcher, RunInterrupted, RunStopped, launch_distributed
+from crossllm.launch.local_llm import LocalLlm, LocalLlmError, serving_local_llm
+from crossllm.launch.processes import (
+    SERVICE_MODULES,
+    LaunchFailed,
+    RestartPolicy,
+    Router,
+    Supervisor,
+    describe_exit,
+    free_port,
+    service_command,
+    spawn,
+    stop_processes,
+)
+from crossllm.launch.run_identity import LocalLlmRecord, ResumeError, RunIdentity, read_run_identity
+from crossllm.launch.runs import ConfigFailed, RunSettings, resume_run, run_configs
+from crossllm.launch.stop import ask_world_to_stop, request_stop
+from crossllm.launch.topology import (
+    LAUNCHER_IDENTITY,
+    SecureProfileError,
+    ServiceSpec,
+    check_grouping,
+    topology,
+)
+
+__all__ = [
+    "LAUNCHER_IDENTITY",
+    "SERVICE_MODULES",
+    "ConfigFailed",
+    "LaunchFailed",
+    "Launcher",
+    "LocalLlm",
+    "LocalLlmError",
+    "LocalLlmRecord",
+    "RestartPolicy",
+    "ResumeError",
+    "Router",
+    "RunIdentity",
+    "RunInterrupted",
+    "RunSettings",
+    "RunStopped",
+    "SecureProfileError",
+    "ServiceSpec",
+    "Supervisor",
+    "ask_world_to_stop",
+    "check_grouping",
+    "describe_exit",
+    "free_port",
+    "launch_distributed",
+    "read_run_identity",
+    "request_stop",
+    "resume_run",
+    "run_configs",
+    "run_deadline_s",
+    "service_command",
+    "serving_local_llm",
+    "spawn",
+    "stop_processes",
+    "topology",
+]
