@@ -33,7 +33,7 @@ import click
 from contracts import keys
 from contracts import messages as m
 from contracts.registry import decode
-from crossllm.processes import Router, spawn, stop_processes
+from crossllm.launch import Router, spawn, stop_processes
 from services.bus import Subscription
 from services.bus.memory import MemoryHub
 from services.bus.zenoh_bus import ZenohBus

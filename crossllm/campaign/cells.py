@@ -14,8 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from crossllm.campaign.spec import CampaignSpec, Cell, write_spec
-from crossllm.launcher import launch_distributed
-from crossllm.processes import Router
+from crossllm.launch import Router, launch_distributed
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT
 from services.llm_writers import roster_writer
 from services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run

@@ -30,7 +30,7 @@ from crossllm.campaign.executors import (
 )
 from crossllm.campaign.reports import aggregate_cells, write_reports
 from crossllm.campaign.spec import CampaignSpec, Cell, load_spec, write_spec
-from crossllm.processes import Router
+from crossllm.launch import Router
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT
 
 

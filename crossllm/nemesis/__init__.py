@@ -47,9 +47,8 @@ from pathlib import Path
 
 import click
 
-from crossllm.launcher import free_port
+from crossllm.launch import SERVICE_MODULES, free_port, service_command, spawn, stop_processes
 from crossllm.nemesis.checker import FileDiff, check_run
-from crossllm.processes import SERVICE_MODULES, service_command, spawn, stop_processes
 from services.bus.zenoh_bus import router_reachable
 
 ROLES = ("robot", "world", "board", "metrics", "llm-stub", "router")
@@ -467,7 +466,7 @@ def run_suite(workload: Workload, faults: Sequence[Fault], out: Path, *, jobs: i
         emit(run_line(result))
         return result
 
-    # a spawned child dies with the thread that spawned it (PR_SET_PDEATHSIG, crossllm.processes):
+    # a spawned child dies with the thread that spawned it (PR_SET_PDEATHSIG, crossllm.launch.processes):
     # the pool's threads live until every run is done
     with ThreadPoolExecutor(max_workers=jobs) as pool:
         results = list(pool.map(one, faults))

@@ -1,6 +1,6 @@
 """`build_report`: load the run directories, draw the figures, write report.md (SPEC section 9).
 
-The one front door is `crossllm report RUN_DIR... [--out DIR]` (crossllm/cli.py), which calls
+The one front door is `crossllm report RUN_DIR... [--out DIR]` (crossllm/cli/report.py), which calls
 `build_report(run_dirs, out or default_out_dir(run_dirs))`.
 """
 
