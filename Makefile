@@ -77,14 +77,14 @@ FAULTS ?= 56
 ## The nemesis (issue #8): seeded kill -9 of every service, SIGSTOP of a robot past the Zenoh lease and
 ## router restarts against short distributed runs; prints the table, fails on any lost or differing row.
 chaos: install
-	$(PY) -m crossllm.nemesis --faults $(FAULTS) --seed $(SEED) --out runs/nemesis-s$(SEED)
+	$(PY) -m crossllm.testing.nemesis --faults $(FAULTS) --seed $(SEED) --out runs/nemesis-s$(SEED)
 
 LLM_FAULTS ?= 1000
 
 ## Hostile LLM replies at volume (issue #9): >= 1,000 seeded faults of 12 kinds against in-process runs;
 ## prints the table, fails on any crash or mismatch.
 llm-faults: install
-	$(PY) -m crossllm.nemesis.llm_faults --faults $(LLM_FAULTS) --seed $(SEED) --out runs/llm-faults-s$(SEED)
+	$(PY) -m crossllm.testing.nemesis.llm_faults --faults $(LLM_FAULTS) --seed $(SEED) --out runs/llm-faults-s$(SEED)
 
 SECURE_DIR ?= secure
 ROBOTS ?= 3

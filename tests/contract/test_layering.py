@@ -4,6 +4,9 @@
     shared/     the pure core: of ours only shared and contracts; no asyncio, Zenoh, HTTP or CLI
     services/   the processes and their plumbing: never the `crossllm` tool
     crossllm/   the tool: the services' plumbing, never a service module
+    crossllm/testing/  the test wing (hostile servers, nemeses): may import all of the above, service
+                modules included; nothing of contracts/, shared/, services/ or the rest of crossllm/
+                imports it, nor names it in a string (`"-m", "crossllm.testing.x"`)
 
 Every import counts: module-level, function-local, under `if TYPE_CHECKING:` and string imports
 (`importlib.import_module("x")`, `__import__("x")`). Only the cycle check leaves out imports under
@@ -38,6 +41,7 @@ SERVICE_MODULES = tuple(
 CONTRACTS_THIRD_PARTY = {"pydantic", "orjson"}
 SHARED_FORBIDDEN = {"asyncio", "zenoh", "httpx", "starlette", "uvicorn", "click"}
 ZENOH_HOME = "services.bus.zenoh_bus"
+TESTING = "crossllm.testing"  # the test wing: importable by tests, bench and the Makefile only
 OLD_NAMES = ("crossllm.shared", "crossllm.services", "crossllm.contracts")  # when the folders were links
 
 
@@ -133,6 +137,9 @@ TOOL_SOURCES = _sources(TOOL_DIR, PACKAGE)
 PROJECT_SOURCES = [s for sources in LAYER_SOURCES.values() for s in sources] + TOOL_SOURCES
 PROJECT_MODULES = {s.module for s in PROJECT_SOURCES}
 TOOL_MODULES = {s.module for s in TOOL_SOURCES} - {PACKAGE}
+PRODUCT_SOURCES = [
+    s for s in PROJECT_SOURCES if s.module != TESTING and not s.module.startswith(TESTING + ".")
+]
 ALL_SOURCES = PROJECT_SOURCES + [s for folder, pkg in OUTSIDE.items() for s in _sources(folder, pkg)]
 
 
@@ -142,6 +149,19 @@ def _parsed(source: Source) -> list[Import]:
 
 
 IMPORTS: dict[Source, list[Import]] = {source: _parsed(source) for source in ALL_SOURCES}
+
+
+def module_names_in_strings(tree: ast.AST, package: str) -> list[tuple[int, str]]:
+    """(line, text) of every string constant that is a dotted module name within `package`
+    (`"crossllm.testing.hostile_server"` in `[sys.executable, "-m", ...]`, say)."""
+    return [
+        (node.lineno, node.value)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Constant)
+        and isinstance(node.value, str)
+        and (node.value == package or node.value.startswith(package + "."))
+        and all(part.isidentifier() for part in node.value.split("."))
+    ]
 
 
 def module_of(imp: Import, modules: set[str]) -> str:
@@ -280,8 +300,20 @@ def test_services_never_import_the_tool() -> None:
 
 
 def test_the_tool_imports_services_plumbing_but_no_service() -> None:
-    violations = _violations(TOOL_SOURCES, lambda s, m: _within(m, SERVICE_MODULES))
+    tool = [s for s in TOOL_SOURCES if s in PRODUCT_SOURCES]  # the test wing may run a service's code
+    violations = _violations(tool, lambda s, m: _within(m, SERVICE_MODULES))
     assert not violations, _report("the tool imports a service module", violations)
+
+
+def test_the_product_never_imports_the_test_wing() -> None:
+    violations = _violations(PRODUCT_SOURCES, lambda s, m: _within(m, [TESTING]))
+    for source in PRODUCT_SOURCES:
+        tree = ast.parse(source.path.read_text(encoding="utf-8"), filename=str(source.path))
+        violations += [
+            f"{source.rel}:{line}: names {text}" for line, text in module_names_in_strings(tree, TESTING)
+        ]
+    assert len(PRODUCT_SOURCES) < len(PROJECT_SOURCES), "no module of the test wing found"
+    assert not violations, _report(f"the product imports (or runs) {TESTING}", violations)
 
 
 def test_nothing_imports_the_layers_by_their_old_linked_names() -> None:
@@ -347,6 +379,8 @@ def test_the_checker_sees_every_kind_of_import() -> None:
         ("crossllm.cli", False),  # importlib.import_module("...")
         ("shared.wire", False),  # __import__("...")
     }
+    code = 'run([sys.executable, "-m", "crossllm.testing.x"]); doc = "crossllm.testing is apart."'
+    assert module_names_in_strings(ast.parse(code), "crossllm.testing") == [(1, "crossllm.testing.x")]
     in_package = {imp.target for imp in imports_of(ast.parse("from . import a"), "p.q", is_package=True)}
     assert in_package == {"p.q.a"}
 

@@ -395,8 +395,8 @@ def test_injected_errors_reach_the_openai_client_before_the_stream() -> None:
 
 def test_the_hostile_server_refuses_streams_in_openai_shape() -> None:
     """Its faults break whole bodies; a stream request is a 400, not a body the SSE reader skips."""
-    from services.llm_stub.hostile import hostile_server
-    from shared.llm.hostile import FaultPlan
+    from crossllm.testing.hostile import FaultPlan
+    from crossllm.testing.hostile_server import hostile_server
 
     with hostile_server(FaultPlan.parse("")) as server:
         with openai.OpenAI(

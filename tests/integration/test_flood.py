@@ -2,7 +2,7 @@
 
 A real Zenoh router, the launcher's topology (stub LLM over HTTP, board, metrics, world, one robot
 process per slot), and the flood nemesis as a separate Zenoh client (`python -m
-crossllm.nemesis.flood`) sending >= 10,000 hostile messages once round 1 runs and through several
+crossllm.testing.nemesis.flood`) sending >= 10,000 hostile messages once round 1 runs and through several
 rounds. The run completes, records.csv and ticks.csv are byte-identical to an undisturbed
 in-process run of the same seed, the services' rejection counters (rejections.json) show the
 rejections, and no log grows with the flood.
@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from crossllm.launcher import launch_distributed
-from crossllm.nemesis.flood import INVALID_KINDS
+from crossllm.testing.nemesis.flood import INVALID_KINDS
 from services.run_dir import write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment
@@ -42,7 +42,7 @@ def _flooder(run_id: str, router: str, out: Path) -> subprocess.Popen[str]:
     args = ["--run-id", run_id, "--connect", router, "--messages", str(MESSAGES), "--seed", "0",
             "--rate", str(RATE), "--wait-running", "120", "--json"]  # fmt: skip
     return subprocess.Popen(
-        [sys.executable, "-m", "crossllm.nemesis.flood", *args],
+        [sys.executable, "-m", "crossllm.testing.nemesis.flood", *args],
         cwd=REPO,
         stdout=out.open("w"),
         stderr=subprocess.STDOUT,

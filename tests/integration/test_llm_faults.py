@@ -15,8 +15,8 @@ from typing import Any
 
 import pytest
 
-from crossllm.nemesis.llm_faults import Campaign, Report, run_campaign, table
-from shared.llm.hostile import CHUNK, HOSTILE_KINDS, FaultEvent, request_key
+from crossllm.testing.hostile import CHUNK, HOSTILE_KINDS, FaultEvent, request_key
+from crossllm.testing.nemesis.llm_faults import Campaign, Report, run_campaign, table
 
 pytestmark = pytest.mark.slow
 

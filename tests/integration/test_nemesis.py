@@ -3,7 +3,7 @@
 One uninterrupted run is the reference (and itself equals an in-process run: the bus changes
 nothing); then one run per kind, each with its own router port and run id, checked row by row
 against it: completed, 0 rows differing, missing or extra, no process of the run left behind.
-`make chaos` (`python -m crossllm.nemesis`) runs the seeded schedule of 50 or more faults.
+`make chaos` (`python -m crossllm.testing.nemesis`) runs the seeded schedule of 50 or more faults.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.nemesis import Fault, RunResult, Workload, check_against, run_line, run_workload
-from crossllm.nemesis.checker import check_run
+from crossllm.testing.nemesis import Fault, RunResult, Workload, check_against, run_line, run_workload
+from crossllm.testing.nemesis.checker import check_run
 from services.run_dir import write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment

@@ -265,8 +265,8 @@ def _options(command: click.Command, path: str) -> Iterator[tuple[str, click.Par
 
 def test_no_command_line_option_takes_a_key() -> None:
     from crossllm import cli
+    from crossllm.testing import hostile_server as hostile
     from services import board, metrics, robot, router, world
-    from services.llm_stub import hostile
 
     words = ("key", "token", "secret", "password", "passwd", "credential", "auth", "bearer")
     commands = [cli.main, board.main, metrics.main, robot.main, router.main, world.main, hostile.main]

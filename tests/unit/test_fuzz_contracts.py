@@ -19,7 +19,8 @@ from hypothesis import strategies as st
 
 from contracts import messages as m
 from contracts.registry import TOPICS, InvalidMessage, Topic, decode, decode_as, encode, topic_for
-from crossllm.nemesis import flood
+from crossllm.testing.nemesis import flood
+from crossllm.testing.nemesis.flood import corruptions
 
 MB = 1024 * 1024
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -107,7 +108,7 @@ NAN_LIKE = [b"NaN", b"-NaN", b"Infinity", b"-Infinity", b"inf", b"nan", b"1e999"
 def test_nan_like_tokens_as_raw_bytes_are_rejected(topic: Topic, token: bytes, seed: int) -> None:
     doc = _example_doc(topic)
     rng = random.Random(seed)
-    payload = flood._with_token(doc, rng, token)
+    payload = corruptions._with_token(doc, rng, token)
     with pytest.raises(InvalidMessage):
         decode(_key(topic), payload)
 
@@ -144,7 +145,7 @@ def test_a_dropped_field_decodes_only_when_it_has_a_default(topic: Topic, data: 
 def test_a_field_of_an_incoercible_type_is_rejected(topic: Topic, data: st.DataObject, seed: int) -> None:
     doc = _example_doc(topic)
     name = data.draw(st.sampled_from(sorted(doc)))
-    doc[name] = flood._incoercible(doc[name])
+    doc[name] = corruptions._incoercible(doc[name])
     with pytest.raises(InvalidMessage):
         decode(_key(topic), _dumps(doc))
 
@@ -257,7 +258,7 @@ def test_10000_deep_nesting_is_rejected_on_every_key(topic: Topic) -> None:
     for payload in (
         b"[" * depth + b"]" * depth,
         b'{"a":' * depth + b"1" + b"}" * depth,
-        flood._with_token(
+        corruptions._with_token(
             doc, random.Random(0), b"[" * depth + b"]" * depth
         ),  # inside a real-looking message
     ):

@@ -29,7 +29,7 @@ from hypothesis import strategies as st
 from contracts import keys
 from contracts import messages as m
 from contracts.registry import TOPICS, InvalidMessage, decode, encode
-from crossllm.nemesis.flood import INVALID_KINDS, Flooder, FloodReport, pattern_name
+from crossllm.testing.nemesis.flood import INVALID_KINDS, Flooder, FloodReport, pattern_name
 from services.board import BoardService
 from services.bus import query_handler
 from services.bus.memory import MemoryBus, MemoryHub

@@ -2,7 +2,7 @@
 hostile server sends, and what each hostile reply becomes in llm_calls.jsonl.
 
 The pure parts are tested directly; the rest against the hostile server
-(`services.llm_stub.hostile`) on 127.0.0.1, started in the test, with small timeouts.
+(`crossllm.testing.hostile_server`) on 127.0.0.1, started in the test, with small timeouts.
 """
 
 from __future__ import annotations
@@ -19,6 +19,18 @@ import httpx
 import orjson
 import pytest
 
+from crossllm.testing.hostile import (
+    CHUNK,
+    CONTENT_VARIANTS,
+    HOSTILE_KINDS,
+    STATUS_5XX,
+    VARIANTS,
+    FaultPlan,
+    HostileKind,
+    layer_of,
+    retry_after_variant,
+)
+from crossllm.testing.hostile_server import HostileServer
 from services.llm_client import (
     ORJSON_MAX_DEPTH,
     AttemptRecord,
@@ -31,19 +43,7 @@ from services.llm_client import (
     read_api_key,
     scrub_secret,
 )
-from services.llm_stub.hostile import HostileServer
 from shared.config import ConfigError, LlmEndpoint, resolve_config
-from shared.llm.hostile import (
-    CHUNK,
-    CONTENT_VARIANTS,
-    HOSTILE_KINDS,
-    STATUS_5XX,
-    VARIANTS,
-    FaultPlan,
-    HostileKind,
-    layer_of,
-    retry_after_variant,
-)
 from shared.llm.writers import LlmResponse
 from shared.policy.parsing import parse_policy_reply, unparseable_reason
 from shared.policy.schema import (

@@ -13,20 +13,21 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from crossllm import nemesis
-from crossllm.nemesis import (
+from crossllm.testing.nemesis import (
     KINDS,
     Fault,
     LogTail,
     RunResult,
     Workload,
     fault_schedule,
+    observe,
     parse_kinds,
     progress_after,
     service_pids,
     table,
 )
-from crossllm.nemesis.checker import FileDiff, check_run
+from crossllm.testing.nemesis import suite as nemesis
+from crossllm.testing.nemesis.checker import FileDiff, check_run
 
 TICK_HEADER = "run_id,robot_id,round,tick,x,reward\n"
 RECORD_HEADER = "run_id,robot_id,round,success,finish_tick\n"
@@ -176,9 +177,9 @@ def test_log_tail_reads_growing_and_replaced_logs_and_finds_progress(tmp_path: P
         handle.write("00 crossllm.world INFO round 1 rollout done after 40 ticks\n")
     tail.poll()
     assert tail.where() == "boundary after round 1"
-    t0 = nemesis.line_time("2026-01-02 03:04:05,100", 0.0)
-    assert nemesis.line_time("2026-01-02 03:04:05,900 x", 0.0) == pytest.approx(t0 + 0.8)
-    assert nemesis.line_time("not a timestamp", 42.0) == 42.0
+    t0 = observe.line_time("2026-01-02 03:04:05,100", 0.0)
+    assert observe.line_time("2026-01-02 03:04:05,900 x", 0.0) == pytest.approx(t0 + 0.8)
+    assert observe.line_time("not a timestamp", 42.0) == 42.0
     assert progress_after(tail, t0 + 0.1) is None
     log.write_text("2026-01-02 03:04:07,000 crossllm.world INFO round 2 starts\n")  # a restarted world's log
     tail.poll()
@@ -197,7 +198,7 @@ def fake_robot() -> Iterator[subprocess.Popen[bytes]]:
     env = {**os.environ, "CROSSLLM_RUN_ID": "fake-run", "ROBOT_SLOT": "1"}
     proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "services.robot"], env=env)
     deadline = time.monotonic() + 5
-    while not nemesis.pids_of_run("fake-run") and time.monotonic() < deadline:
+    while not observe.pids_of_run("fake-run") and time.monotonic() < deadline:
         time.sleep(0.02)  # until exec replaced the forked environment
     yield proc
     proc.kill()
@@ -207,7 +208,7 @@ def fake_robot() -> Iterator[subprocess.Popen[bytes]]:
 def test_service_pids_from_services_json_or_from_proc(
     tmp_path: Path, fake_robot: subprocess.Popen[bytes]
 ) -> None:
-    assert nemesis.pids_of_run("fake-run") == [fake_robot.pid]
+    assert observe.pids_of_run("fake-run") == [fake_robot.pid]
     assert service_pids(tmp_path, "fake-run", "robot-r2", "robot", 1) == [fake_robot.pid]  # no services.json
     assert service_pids(tmp_path, "fake-run", "robot-r1", "robot", 0) == []  # another slot
     assert service_pids(tmp_path, "fake-run", "world", "world", None) == []  # another role
@@ -218,7 +219,7 @@ def test_service_pids_from_services_json_or_from_proc(
     assert service_pids(tmp_path, "fake-run", "robot-r2", "robot", 1) == [fake_robot.pid]  # stale: scanned
     status.write_text(json.dumps({"robot-r2": {"pid": fake_robot.pid, "restarts": 0, "exit_codes": []}}))
     assert service_pids(tmp_path, "fake-run", "robot-r2", "robot", 1) == [fake_robot.pid]
-    assert nemesis._reap("fake-run") == [fake_robot.pid]
+    assert observe.reap("fake-run") == [fake_robot.pid]
     assert fake_robot.wait(5) == -9
 
 

@@ -1,6 +1,6 @@
 """A hostile OpenAI-compatible server: the HTTP stub's replies, broken on a seeded schedule.
 
-    python -m services.llm_stub.hostile --faults all=0.05 --port 8002 --seed 0
+    python -m crossllm.testing.hostile_server --faults all=0.05 --port 8002 --seed 0
 
 It speaks just enough HTTP/1.1 itself (asyncio streams, one request per connection) to break an
 exchange in ways an ASGI app cannot: stall, reset the connection (RST), dribble bytes, send a
@@ -9,7 +9,7 @@ exchange in ways an ASGI app cannot: stall, reset the connection (RST), dribble 
 
 The fault plan (`FaultPlan.parse("timeout=0.1,http_429=0.05")`, `all=RATE`) gives each kind a
 per-attempt probability; the kinds, their variants and what a correct client makes of each are in
-`shared.llm.hostile`. Every injected fault is counted by kind and variant (`GET /faults`)
+`crossllm.testing.hostile`. Every injected fault is counted by kind and variant (`GET /faults`)
 and logged per request (`GET /faults/events`, one FaultEvent each), so a campaign can check every
 call. `HostileServer` runs it in a thread of this process (tests); `main` as its own process.
 """
@@ -34,8 +34,7 @@ import click
 import orjson
 
 from contracts.http import ATTEMPT_HEADER
-from services.llm_stub.app import BadRequest, authorized, completion_body, parse_chat_request
-from shared.llm.hostile import (
+from crossllm.testing.hostile import (
     CHUNK,
     CONTENT_VARIANTS,
     DEPTH,
@@ -51,6 +50,7 @@ from shared.llm.hostile import (
     request_key,
     retry_after_variant,
 )
+from services.llm_stub.app import BadRequest, authorized, completion_body, parse_chat_request
 from shared.llm.stub import stub_reply
 
 MAX_REQUEST_BYTES = 8 * 1024 * 1024

@@ -1,6 +1,6 @@
 """What a hostile LLM server does, and what a correct client makes of it: the pure vocabulary of the
-hostile server (`services.llm_stub.hostile`) and of the fault campaign that checks a run
-against it (`crossllm.nemesis.llm_faults`). No I/O here.
+hostile server (`crossllm.testing.hostile_server`) and of the fault campaign that checks a run
+against it (`crossllm.testing.nemesis.llm_faults`). No I/O here.
 
 [decision] As for the stub's own transport faults, the fault of one attempt is a pure function of
 (plan seed, request key, attempt): the same request breaks the same way every time, its retry

@@ -1,6 +1,6 @@
 """The nemesis suite (issue #8, item 7): Jepsen's workload + fault injector + checker, for crossllm.
 
-    python -m crossllm.nemesis --faults 50 --seed 0 --out runs/nemesis
+    python -m crossllm.testing.nemesis --faults 50 --seed 0 --out runs/nemesis
 
 Workload: one short distributed run on the stub LLM (`crossllm run --distributed` in a subprocess,
 C4, 4 rounds of T_max = 40, 3 robots, its own Zenoh port and run id), once uninterrupted (the
@@ -28,19 +28,16 @@ uninterrupted round, for scale).
 
 from __future__ import annotations
 
-import contextlib
-import datetime as dt
 import itertools
 import json
 import os
 import random
-import re
 import signal
 import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -48,8 +45,18 @@ from pathlib import Path
 import click
 
 from crossllm.launcher import free_port
-from crossllm.nemesis.checker import FileDiff, check_run
-from crossllm.processes import SERVICE_MODULES, service_command, spawn, stop_processes
+from crossllm.processes import service_command, spawn, stop_processes
+from crossllm.testing.nemesis.checker import FileDiff, check_run
+from crossllm.testing.nemesis.observe import (
+    ROLLOUT_DONE,
+    ROUND_STARTS,
+    LogTail,
+    pids_of_run,
+    progress_after,
+    reap,
+    service_pids,
+    signal_all,
+)
 from services.bus.zenoh_bus import router_reachable
 
 ROLES = ("robot", "world", "board", "metrics", "llm-stub", "router")
@@ -61,10 +68,6 @@ POLL_S = 0.02
 ROUTER_START_S = 20.0
 ORPHAN_GRACE_S = 3.0
 FIND_S = 2.0  # how long the nemesis looks for its target once the trigger fired
-
-ROUND_STARTS = re.compile(r"\bround (\d+) starts\b")
-ROLLOUT_DONE = re.compile(r"\bround (\d+) rollout done\b")
-RUN_DONE = re.compile(r"\brun \S+ done\b")
 
 
 # -- the workload and the fault schedule ------------------------------------------------------------
@@ -144,114 +147,6 @@ def fault_schedule(count: int, seed: int, kinds: Sequence[str], workload: Worklo
     return faults
 
 
-# -- finding a run's processes ----------------------------------------------------------------------
-def _proc_strings(pid: int, what: str) -> list[str] | None:
-    try:
-        data = Path(f"/proc/{pid}/{what}").read_bytes()
-    except OSError:
-        return None
-    return [part.decode(errors="replace") for part in data.split(b"\0") if part]
-
-
-def pids_of_run(run_id: str) -> list[int]:
-    """Every live process whose environment carries CROSSLLM_RUN_ID=run_id (zombies have none)."""
-    marker = f"CROSSLLM_RUN_ID={run_id}"
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit() and marker in (_proc_strings(int(entry.name), "environ") or []):
-            pids.append(int(entry.name))
-    return sorted(pids)
-
-
-def _is_service(pid: int, run_id: str, role: str, slot: int | None) -> bool:
-    env = _proc_strings(pid, "environ") or []
-    if f"CROSSLLM_RUN_ID={run_id}" not in env:
-        return False
-    if slot is not None and f"ROBOT_SLOT={slot}" not in env:
-        return False
-    return SERVICE_MODULES[role] in (_proc_strings(pid, "cmdline") or [])
-
-
-def service_pids(run_dir: Path, run_id: str, name: str, role: str, slot: int | None = None) -> list[int]:
-    """The pid of one service: from the launcher's RUN_DIR/logs/services.json ({name: {"pid": ...}})
-    when it names a live process of that run and role, else by scanning /proc for the run id, the
-    module in the command line and, for a robot, its ROBOT_SLOT."""
-    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-        pid = int(json.loads((run_dir / "logs" / "services.json").read_text())[name]["pid"])
-        if _is_service(pid, run_id, role, slot):
-            return [pid]
-    return [pid for pid in pids_of_run(run_id) if _is_service(pid, run_id, role, slot)]
-
-
-def _signal(pids: Iterable[int], sig: signal.Signals) -> None:
-    for pid in pids:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, sig)
-
-
-# -- watching the world's log -----------------------------------------------------------------------
-def line_time(line: str, default: float) -> float:
-    """The wall time a log line was written (logging's asctime), else `default`."""
-    try:
-        return dt.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
-    except ValueError:
-        return default
-
-
-@dataclass
-class LogTail:
-    """The lines of a log file as they come, across truncation or replacement (a restarted service
-    may reopen its log): (wall time written, line)."""
-
-    path: Path
-    lines: list[tuple[float, str]] = field(default_factory=list)
-    _offset: int = 0
-    _inode: int = -1
-    _partial: bytes = b""
-
-    def poll(self) -> None:
-        try:
-            stat = self.path.stat()
-        except FileNotFoundError:
-            return
-        if stat.st_ino != self._inode or stat.st_size < self._offset:
-            self._inode, self._offset, self._partial = stat.st_ino, 0, b""
-        if stat.st_size == self._offset:
-            return
-        with self.path.open("rb") as handle:
-            handle.seek(self._offset)
-            data = self._partial + handle.read()
-        self._offset += len(data) - len(self._partial)
-        *complete, self._partial = data.split(b"\n")
-        now = time.time()
-        texts = [c.decode(errors="replace") for c in complete]
-        self.lines += [(line_time(text, now), text) for text in texts]
-
-    def first(self, pattern: re.Pattern[str], after: float = 0.0, group: str | None = None) -> float | None:
-        for written, text in self.lines:
-            found = pattern.search(text)
-            if found and written >= after and (group is None or found.group(1) == group):
-                return written
-        return None
-
-    def where(self) -> str:
-        """Where the world is, from its last progress line."""
-        for _, text in reversed(self.lines):
-            if found := ROUND_STARTS.search(text):
-                return f"round {found.group(1)} rollout"
-            if found := ROLLOUT_DONE.search(text):
-                return f"boundary after round {found.group(1)}"
-            if RUN_DONE.search(text):
-                return "after the world finished"
-        return "before round 1"
-
-
-def progress_after(tail: LogTail, after: float) -> float | None:
-    """The world's next progress after `after`: a round start or the run's end (see the module doc)."""
-    found = [t for t in (tail.first(ROUND_STARTS, after), tail.first(RUN_DONE, after)) if t is not None]
-    return min(found) if found else None
-
-
 # -- one run ----------------------------------------------------------------------------------------
 @dataclass
 class RunResult:
@@ -300,7 +195,7 @@ class HarnessRouter:
 
     def kill(self) -> None:
         if self.proc is not None:
-            _signal([self.proc.pid], signal.SIGKILL)
+            signal_all([self.proc.pid], signal.SIGKILL)
             self.proc.wait()
 
     def stop(self) -> None:
@@ -331,7 +226,7 @@ class Injector:
         elif not self.result.injected and not self.result.note and now >= self.fire_at:
             self._fire(tail)
         elif self.resume_at is not None and now >= self.resume_at:
-            _signal(self.result.targets, signal.SIGCONT)
+            signal_all(self.result.targets, signal.SIGCONT)
             self.resume_at, self.ended_at = None, time.time()
         elif self.ended_at is not None and self.result.recover_s is None:
             progressed = progress_after(tail, self.ended_at)
@@ -351,29 +246,21 @@ class Injector:
             return
         self.result.targets, self.result.injected = pids, True
         if self.fault.action == "sigstop":
-            _signal(pids, signal.SIGSTOP)
+            signal_all(pids, signal.SIGSTOP)
             self.resume_at = time.time() + SIGSTOP_HOLD_S
         elif self.fault.kind == "restart:router" and self.router is not None:
             self.router.kill()
             self.router.start()
             self.ended_at = time.time()
         else:
-            _signal(pids, signal.SIGKILL)
+            signal_all(pids, signal.SIGKILL)
             self.ended_at = time.time()
 
     def finish(self, exit_code: int | None) -> None:
         if self.resume_at is not None:  # never leave a stopped process behind
-            _signal(self.result.targets, signal.SIGCONT)
+            signal_all(self.result.targets, signal.SIGCONT)
         if self.ended_at is not None and self.result.recover_s is None and exit_code == 0:
             self.result.recover_s = round(max(0.0, time.time() - self.ended_at), 3)
-
-
-def _reap(run_id: str) -> list[int]:
-    """SIGKILL whatever of the run is still alive (SIGCONT too: nothing stays stopped); its pids."""
-    left = pids_of_run(run_id)
-    _signal(left, signal.SIGCONT)
-    _signal(left, signal.SIGKILL)
-    return left
 
 
 def run_workload(workload: Workload, run_id: str, run_dir: Path, fault: Fault | None = None,
@@ -413,14 +300,14 @@ def run_workload(workload: Workload, run_id: str, run_dir: Path, fault: Fault | 
             injector.finish(result.exit_code)
     finally:
         if proc is not None and proc.poll() is None:
-            _signal(pids_of_run(run_id), signal.SIGCONT)  # a stopped service cannot take the SIGTERM
+            signal_all(pids_of_run(run_id), signal.SIGCONT)  # a stopped service cannot take the SIGTERM
             stop_processes([proc], grace_s=10.0)  # the launcher's own stop ladder first
         if router is not None:
             router.stop()
         deadline = time.monotonic() + ORPHAN_GRACE_S
         while pids_of_run(run_id) and time.monotonic() < deadline:
             time.sleep(0.1)
-        result.orphans = _reap(run_id)
+        result.orphans = reap(run_id)
     result.wall_s = round(time.monotonic() - started, 2)
     result.completed = result.exit_code == 0 and (run_dir / "summary.json").exists()
     return result

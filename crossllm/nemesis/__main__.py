@@ -1,5 +1,0 @@
-"""`python -m crossllm.nemesis`: see the package docstring."""
-
-from crossllm.nemesis import main
-
-main()
