@@ -1,8 +1,13 @@
-"""Fixtures shared by every test, and the `unit` / `contract` / `integration` markers by folder.
+"""Fixtures shared by every test, and the kind of a test by its folder.
 
-`pytest -m "not slow"` is the quick loop (`make test-fast`); `pytest -m unit` (or contract,
-integration) runs one kind. Plain helpers (REPO, run_cli, loopback_port, the router) are in
-tests/helpers.py.
+- tests/unit/: no process, no socket; each test bounded at UNIT_TIMEOUT_S (setup included).
+- tests/contract/: the wire and source contracts, checked in this process.
+- tests/integration/: real processes, real Zenoh, real HTTP; every one is `slow`.
+
+The folder adds the `unit` / `contract` / `integration` marker and, for integration, `slow`: no
+test marks itself slow. `pytest -m "not slow"` is the quick loop (`make test-fast`); `pytest -m unit`
+(or contract, integration) runs one kind. A test file outside the three folders is refused. Plain
+helpers (REPO, run_cli, loopback_port, the router) are in tests/helpers.py.
 """
 
 from __future__ import annotations
@@ -20,16 +25,27 @@ from tests.no_skips import pytest_sessionfinish  # noqa: F401  (the CROSSLLM_NO_
 
 TESTS = Path(__file__).resolve().parent
 KINDS = ("unit", "contract", "integration")
+SLOW_KINDS = {"integration"}
+UNIT_TIMEOUT_S = 30.0
+TIMEOUTS = {"unit": UNIT_TIMEOUT_S}  # the others keep pyproject's default (timeout = 900)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         try:
-            kind = item.path.resolve().relative_to(TESTS).parts[0]
+            parts = item.path.resolve().relative_to(TESTS).parts
         except ValueError:
-            continue
-        if kind in KINDS:
-            item.add_marker(getattr(pytest.mark, kind))
+            continue  # a test outside tests/ (pytest run on another path): no kind
+        kind = parts[0]
+        if kind not in KINDS:
+            raise pytest.UsageError(
+                f"{item.nodeid}: a test lives in tests/{'|'.join(KINDS)}/, which says its kind"
+            )
+        item.add_marker(getattr(pytest.mark, kind))
+        if kind in SLOW_KINDS:
+            item.add_marker(pytest.mark.slow)
+        if kind in TIMEOUTS and item.get_closest_marker("timeout") is None:
+            item.add_marker(pytest.mark.timeout(TIMEOUTS[kind]))
 
 
 @pytest.fixture

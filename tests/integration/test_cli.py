@@ -9,8 +9,6 @@ import pytest
 
 from tests.helpers import run_cli as crossllm
 
-pytestmark = pytest.mark.slow  # every test runs the CLI in a fresh interpreter
-
 
 @pytest.mark.parametrize(
     ("args", "message"),

@@ -261,7 +261,6 @@ def test_k8s_containers_are_non_root_with_resources() -> None:
 # ---------------------------------------------------------------- the real tools, where installed
 
 
-@pytest.mark.slow
 def test_docker_compose_config_is_valid() -> None:
     compose = _tool("docker-compose")
     if compose is None:
@@ -271,7 +270,6 @@ def test_docker_compose_config_is_valid() -> None:
     _run([compose, "-f", str(COMPOSE_FILE), "--profile", "view", "config", "--quiet"])
 
 
-@pytest.mark.slow
 def test_docker_compose_interpolates_one_run_id() -> None:
     compose = _tool("docker-compose")
     if compose is None:
@@ -289,7 +287,6 @@ def test_docker_compose_interpolates_one_run_id() -> None:
     assert "ROBOT_SLOT" not in services["robot"]["environment"]
 
 
-@pytest.mark.slow
 def test_hadolint_accepts_the_dockerfile() -> None:
     hadolint = _tool("hadolint")
     if hadolint is None:
@@ -297,7 +294,6 @@ def test_hadolint_accepts_the_dockerfile() -> None:
     _run([hadolint, "--no-color", str(REPO / "Dockerfile")])
 
 
-@pytest.mark.slow
 def test_kubernetes_validate_strict() -> None:
     validate = _tool("kubernetes-validate")
     if validate is None:

@@ -26,7 +26,6 @@ from shared.llm.writers import StubPolicyWriter
 from tests.helpers import pids_with_env
 from tests.oracle import check_run
 
-pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
 
 

@@ -6,11 +6,8 @@ import json
 import subprocess
 import sys
 
-import pytest
-
 from tests.helpers import REPO
 
-pytestmark = pytest.mark.slow
 EXAMPLE = REPO / "examples" / "train_sb3_dqn.py"
 SMALL = ("--steps", "500", "--eval-episodes", "4")
 

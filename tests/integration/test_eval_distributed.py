@@ -11,8 +11,6 @@ import csv
 from collections.abc import Callable
 from pathlib import Path
 
-import pytest
-
 from crossllm.launcher import launch_distributed
 from services.run_dir import write_run
 from shared.config import resolve_config
@@ -22,7 +20,6 @@ from tests.helpers import pids_with_env
 from tests.helpers import run_cli as crossllm
 from tests.oracle import check_run
 
-pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
 
 

@@ -24,8 +24,6 @@ from shared.llm.writers import StubPolicyWriter
 from tests.integration.test_recovery_memory import RUN, Harness, run_scenario, running, until
 from tests.oracle import check_run
 
-pytestmark = pytest.mark.slow  # whole (small) runs, a few seconds each
-
 TRAINING = ("records.csv", "ticks.csv", "llm_transcripts.jsonl", "summary.json")
 EVAL_CFG = resolve_config(
     "C4", overrides=[("rounds", 3), ("max_ticks", 60), ("seed", 11), ("eval_every", 2), ("eval_episodes", 2)]

@@ -18,8 +18,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import pytest
-
 from crossllm.launcher import launch_distributed
 from crossllm.testing.nemesis.flood import INVALID_KINDS
 from services.run_dir import write_run
@@ -29,7 +27,6 @@ from shared.llm.writers import StubPolicyWriter
 from tests.helpers import REPO, pids_with_env
 from tests.oracle import check_run
 
-pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
 MESSAGES = 10_500
 RATE = 2500.0

@@ -18,8 +18,6 @@ import pytest
 from crossllm.testing.hostile import CHUNK, HOSTILE_KINDS, FaultEvent, request_key
 from crossllm.testing.nemesis.llm_faults import Campaign, Report, run_campaign, table
 
-pytestmark = pytest.mark.slow
-
 CAMPAIGN = Campaign(faults=200, seed=7, robots=4, rounds=6, max_ticks=20, jobs=3, deadline_s=150.0)
 
 

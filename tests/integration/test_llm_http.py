@@ -553,14 +553,12 @@ def live_stub() -> Iterator[Callable[..., Any]]:
     yield start
 
 
-@pytest.mark.slow
 def test_background_server_serves_models_and_health(live_stub: Callable[..., Any]) -> None:
     with live_stub(models=["m1"]) as base_url:
         assert httpx.get(f"{base_url}/models", timeout=5).json()["data"][0]["id"] == "m1"
         assert httpx.get(base_url.removesuffix("/v1") + "/health", timeout=5).json() == {"status": "ok"}
 
 
-@pytest.mark.slow
 async def test_async_and_sync_clients_over_http_with_server_errors(live_stub: Callable[..., Any]) -> None:
     requests = [llm_request(f"r{i}", model) for i, model in enumerate(PAPER_MODELS, start=1)]
     # A seed whose first request fails its first attempt, so retries happen end to end.
@@ -587,7 +585,6 @@ async def test_async_and_sync_clients_over_http_with_server_errors(live_stub: Ca
     assert [r.retries for r in async_responses] == [r.retries for r in sync_responses]  # deterministic
 
 
-@pytest.mark.slow
 def test_client_timeout_against_a_stalling_server(live_stub: Callable[..., Any]) -> None:
     with live_stub(timeout=1.0, timeout_sleep_s=1.0) as base_url:
         config = LlmEndpoint(base_url=base_url, max_retries=1, backoff_s=0.0, timeout_s=0.2)
@@ -608,7 +605,6 @@ def test_unreachable_llm_is_a_failed_call() -> None:
     assert response.error is not None and response.error.startswith("connection error after 2 retries")
 
 
-@pytest.mark.slow
 def test_python_dash_m_serves_the_stub(tmp_path: Path) -> None:
     ready = tmp_path / "stub.ready.json"
     env = {**os.environ, "STUB_SEED": "2", "CROSSLLM_READY_FILE": str(ready)}

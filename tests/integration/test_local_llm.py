@@ -187,7 +187,6 @@ def test_a_stopped_server_has_no_url() -> None:
 
 
 @needs_local_llm
-@pytest.mark.slow
 def test_server_starts_on_a_free_loopback_port_and_stops() -> None:
     with LocalLlmServer() as llm:
         assert llm.base_url.startswith("http://127.0.0.1:") and llm.base_url.endswith("/v1")
@@ -202,7 +201,6 @@ def test_server_starts_on_a_free_loopback_port_and_stops() -> None:
 
 
 @needs_local_llm
-@pytest.mark.slow
 def test_cli_local_llm_that_cannot_start_fails_fast_with_its_reason(tmp_path: Path) -> None:
     """`crossllm run --llm local` starts the local-llm service as a child; when that child exits
     (here: a model file that does not exist) the run fails at once with the child's own reason."""
@@ -226,7 +224,6 @@ SMOKE_ROBOTS = 2
 
 
 @needs_local_llm
-@pytest.mark.slow
 def test_two_round_run_against_the_real_model(tmp_path: Path) -> None:
     """C3, 2 rounds, max_ticks 300: 2 calls per robot, every one answered with HTTP 200."""
     from services.llm_writers import roster_writer
@@ -269,7 +266,6 @@ def test_two_round_run_against_the_real_model(tmp_path: Path) -> None:
 
 
 @needs_local_llm
-@pytest.mark.slow
 def test_a_stopped_local_llm_run_resumes_on_a_new_server(tmp_path: Path) -> None:
     """`crossllm run --llm local`, stopped by Ctrl-C at a round commit, then `crossllm run --resume`:
     the resumption starts a server of its own (the run's slot count, on a new port), moves the

@@ -170,7 +170,6 @@ def _overlap(server: LocalLlmServer) -> tuple[bool, str]:
 
 
 @needs_local_llm
-@pytest.mark.slow
 def test_with_a_slot_per_call_a_second_call_is_answered_while_the_first_runs() -> None:
     with LocalLlmServer(n_parallel=2) as server:
         overlapped, _ = _overlap(server)
@@ -196,7 +195,6 @@ def _tokens(server: LocalLlmServer, messages: list[dict[str, str]]) -> int:
 
 
 @needs_local_llm
-@pytest.mark.slow
 def test_a_k30_table_prompt_fits_a_slot_and_the_full_one_does_not(tmp_path: Path) -> None:
     """SmolLM2's own tokenizer (the server's /tokenize) on the round-30 prompts of three robots."""
     slot = LocalLlmSettings().n_ctx

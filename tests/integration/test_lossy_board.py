@@ -22,7 +22,6 @@ from tests.helpers import pids_of_run
 from tests.integration.test_supervision import crossllm_run, services, stderr_of, wait_until_running
 from tests.oracle import check_run
 
-pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
 FILES = ("records.csv", "ticks.csv", "llm_calls.jsonl", "llm_transcripts.jsonl", "board_views.jsonl",
          "summary.json", "config.json")  # fmt: skip

@@ -20,8 +20,6 @@ from shared.config import resolve_config
 from shared.experiment import run_experiment
 from shared.llm.writers import StubPolicyWriter
 
-pytestmark = pytest.mark.slow
-
 WORKLOAD = Workload(rounds=4, max_ticks=40, seed=3)
 DEADLINE_S = 120.0  # an uninterrupted run takes ~8-12 s here (both cores busy: ~30 s); a SIGSTOP run
 # gets its hold on top

@@ -31,7 +31,6 @@ from shared.llm.writers import StubPolicyWriter
 from tests.helpers import pids_with_env, run_cli
 from tests.oracle import Verdict, check_run, report_problems
 
-pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
 
 PAPER = [

@@ -17,11 +17,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import pytest
-
 from tests.helpers import REPO
 
-pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
 ROUNDS = 3
 ROUND_LINE = re.compile(

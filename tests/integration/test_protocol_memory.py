@@ -17,8 +17,6 @@ import asyncio
 from collections import Counter
 from pathlib import Path
 
-import pytest
-
 from contracts import keys
 from contracts import messages as m
 from services.bus.memory import MemoryBus, MemoryHub
@@ -32,8 +30,6 @@ from tests.integration.test_recovery_memory import (
     running,
     until,
 )
-
-pytestmark = pytest.mark.slow  # each scenario is a whole (small) run
 
 
 def rejected(h: Harness) -> Counter[tuple[str, str]]:

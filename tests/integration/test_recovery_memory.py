@@ -36,8 +36,6 @@ from shared.experiment import run_experiment
 from shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter, StubPolicyWriter
 from tests.helpers import queued
 
-pytestmark = pytest.mark.slow  # each scenario is a whole (small) run, a few seconds
-
 RUN = "recov"
 CFG = resolve_config("C4", overrides=[("rounds", 3), ("max_ticks", 60), ("seed", 11)])
 """Every robot runs all 60 ticks of round 2; in round 3 r2 reaches the goal at tick 36, r3 runs 60."""

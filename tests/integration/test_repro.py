@@ -52,7 +52,6 @@ def test_config_json_records_provenance_without_secrets(
     assert "MY_SECRET_KEY" in text and "sk-do-not-leak" not in text and "127.0.0.1:9" in text
 
 
-@pytest.mark.slow
 def test_replay_reproduces_a_run_exactly_with_no_llm(tmp_path: Path) -> None:
     run = _cli("run", "--config", "C4", "--rounds", "4", "--max-ticks", "400", "--in-process", "-q",
                "--stub-faults", "all=0.3", "--out", str(tmp_path / "orig"))  # fmt: skip
@@ -64,7 +63,6 @@ def test_replay_reproduces_a_run_exactly_with_no_llm(tmp_path: Path) -> None:
         assert (tmp_path / "orig" / name).read_bytes() == (tmp_path / "again" / name).read_bytes()
 
 
-@pytest.mark.slow
 def test_replay_refuses_a_run_whose_prompts_changed(tmp_path: Path) -> None:
     cfg = resolve_config("C3", overrides=[("rounds", 3), ("max_ticks", 300)])
     write_run(tmp_path / "orig", run_experiment(cfg, StubPolicyWriter(cfg.seed), "orig"))
@@ -77,7 +75,6 @@ def test_replay_refuses_a_run_whose_prompts_changed(tmp_path: Path) -> None:
     assert "message 1 differs from the recorded prompt" in replayed.stderr
 
 
-@pytest.mark.slow
 def test_token_budget_stops_calls_and_the_robots_fall_back(tmp_path: Path) -> None:
     # the init boundary spends roughly 3 x 900 tokens: a budget of 3000 allows the next boundary
     # only if the first spent less; from then on every call is refused and falls back
@@ -97,7 +94,6 @@ def test_token_budget_stops_calls_and_the_robots_fall_back(tmp_path: Path) -> No
         assert (tmp_path / "bus" / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
 
 
-@pytest.mark.slow
 def test_rl_only_baseline_makes_no_llm_call(tmp_path: Path) -> None:
     cfg = resolve_config("RL-only", overrides=[("rounds", 4), ("max_ticks", 300)])
     write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), "rl"))
@@ -138,7 +134,6 @@ def test_tick_replies_name_one_action(text: str | None, action: str | None) -> N
     assert (parsed.value if parsed else None) == action
 
 
-@pytest.mark.slow
 def test_llm_per_tick_baseline_counts_and_caps_calls(tmp_path: Path) -> None:
     cfg = resolve_config(
         "LLM-per-tick", overrides=[("rounds", 3), ("max_ticks", 300), ("llm.tick_call_cap", 25)]

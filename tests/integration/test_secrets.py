@@ -40,8 +40,6 @@ from shared.config import resolve_config
 from shared.experiment import run_experiment
 from tests.helpers import REPO, loopback_port, pids_with_env
 
-pytestmark = pytest.mark.slow
-
 KEY_VAR = "CROSSLLM_CANARY_API_KEY"
 RunIds = Callable[[str], str]
 

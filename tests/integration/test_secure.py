@@ -34,8 +34,6 @@ from services.bus.zenoh_bus import Credentials, open_session, router_reachable
 from shared.config import resolve_config
 from tests.helpers import REPO, ready_info
 
-pytestmark = pytest.mark.slow
-
 RUN = "sec-it"
 ACL_TRACE = "zenoh::net::routing::interceptor::access_control=trace"
 WAIT_S = 5.0  # for a sample that must arrive; one that must not gets the same time to show up

@@ -212,7 +212,6 @@ def test_robots_over_http_to_the_stub_equal_in_process(tmp_path: Path) -> None:
     assert all(c["http_status"] == 200 and c["retries"] == 0 for c in _calls(tmp_path / "http"))
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("fault", ["http_429", "http_500", "malformed", "timeout"])
 def test_transport_faults_are_retried_and_recorded(tmp_path: Path, fault: str) -> None:
     """Over real HTTP to a stub server on 127.0.0.1 (timeouts need a real socket)."""

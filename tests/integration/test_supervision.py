@@ -30,7 +30,6 @@ from shared.experiment import run_experiment
 from shared.llm.writers import StubPolicyWriter
 from tests.helpers import REPO, pids_of_run, run_cli
 
-pytestmark = pytest.mark.slow  # real runs, and fresh interpreters that import zenoh
 RunIds = Callable[[str], str]
 NO_ORPHAN_S = 30.0  # after SIGKILL of the launcher, every process of the run is gone within this
 # (PR_SET_PDEATHSIG acts at once, ~10 ms here; without it they would stay: the bound only needs to be finite)

@@ -38,7 +38,6 @@ from crossllm.launcher import launch_distributed
 from shared.config import generated_roster, resolve_config
 from tests.helpers import REPO, ready_info
 
-pytestmark = pytest.mark.slow
 RunIds = Callable[[str], str]
 CHROMIUM = "/usr/bin/chromium"
 ROUND_TICK = re.compile(r"^round (\d+) · tick (\d+)$")

@@ -12,8 +12,6 @@ from contracts import messages as m
 from crossllm.watch import watch
 from services.bus.zenoh_bus import ZenohBus
 
-pytestmark = pytest.mark.slow
-
 
 async def _watch_while_publishing(
     endpoint: str, run_id: str, events: list[tuple[str, m.Message]]

@@ -251,7 +251,6 @@ def test_lossy_preset() -> None:
     )
 
 
-@pytest.mark.slow
 def test_the_oracle_rederives_board_views_and_can_fail(tmp_path: Path) -> None:
     """An in-process C4-lossy-board run: the oracle's own re-derivation agrees line for line, and
     a received tick changed by one in board_views.jsonl is a problem it names."""
@@ -280,7 +279,6 @@ def test_the_oracle_rederives_board_views_and_can_fail(tmp_path: Path) -> None:
     assert any("cannot read" in p for p in check_run(tmp_path).problems)
 
 
-@pytest.mark.slow
 def test_perfect_board_runs_write_no_board_views(tmp_path: Path) -> None:
     from services.run_dir import write_run
     from shared.experiment import run_experiment

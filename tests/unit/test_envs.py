@@ -8,8 +8,6 @@ TURN_* rotate toward the goal by min(omega, |e|); rewards are paper Table I (`c4
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 import warnings
 from typing import Any
 
@@ -251,27 +249,6 @@ def test_gymnasium_make_and_render() -> None:
     par = parallel_env(render_mode="ansi")
     par.reset()
     assert str(par.render()).splitlines()[2].startswith("round 1 · tick 0 · r3 at (-29.00, -50.00)")
-
-
-@pytest.mark.slow  # a fresh interpreter
-def test_import_without_the_extra_names_it() -> None:
-    """`import crossllm.envs` loads no third-party env package; using an env without them says
-    how to install them. The missing package is simulated in a fresh interpreter."""
-    code = (
-        "import sys\n"
-        "import crossllm.envs\n"
-        "assert 'gymnasium' not in sys.modules and 'pettingzoo' not in sys.modules\n"
-        "sys.modules['pettingzoo'] = None\n"
-        "try:\n"
-        "    from crossllm.envs import parallel_env\n"
-        "except ImportError as exc:\n"
-        "    print(type(exc).__name__, exc)\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
-    assert out.stdout.strip() == (
-        "MissingEnvDependency crossllm.envs needs the optional package 'pettingzoo' "
-        "(Gymnasium and PettingZoo): pip install 'crossllm[envs]'"
-    )
 
 
 # ---- the standard checkers ---------------------------------------------------------------

@@ -175,7 +175,6 @@ def test_a_timeout_is_recorded_at_t_max(tmp_path: Path) -> None:
     assert [(r["after_round"], r["success"], r["finish_tick"]) for r in rows] == [(2, False, 40)] * 3
 
 
-@pytest.mark.slow  # whole runs (a few seconds)
 @pytest.mark.parametrize("name", ["C1", "C3", "C4"])
 def test_evaluation_leaves_the_training_exports_byte_identical(tmp_path: Path, name: str) -> None:
     off, on = tmp_path / "off", tmp_path / "on"
@@ -282,7 +281,6 @@ def test_metrics_commits_an_evaluated_round_only_with_its_evals_and_rejects_bad_
 
 
 # -- the report -------------------------------------------------------------------------------------
-@pytest.mark.slow  # whole runs (a few seconds)
 def test_the_report_adds_table_ii_on_the_evaluation_episodes_and_the_figure(tmp_path: Path) -> None:
     cfg = _cfg(
         "C3",

@@ -116,7 +116,6 @@ def test_c1_carries_no_ucb_arms(runs: dict[str, Path]) -> None:
     assert refine and all('"board":null' in t["messages"][-1]["content"] for t in refine)
 
 
-@pytest.mark.slow
 def test_same_seed_gives_byte_identical_exports(tmp_path: Path) -> None:
     a, b = _run(tmp_path / "a", "C4"), _run(tmp_path / "b", "C4")
     for name in EXPORT_FILES:
@@ -148,7 +147,6 @@ def test_faulty_llm_replies_fall_back_and_are_counted(tmp_path: Path) -> None:
             assert all(now[f] == before[f] for f in POLICY_FIELDS)
 
 
-@pytest.mark.slow
 def test_torus_and_more_robots_run(tmp_path: Path) -> None:
     models = ["Phi-4", "Phi-4", "some-other-model", "Llama-3.1-70B-Instruct"]
     roster = [{"robot_id": f"a{i}", "start": [-40 + 10 * i, 40], "model": m} for i, m in enumerate(models)]

@@ -175,7 +175,6 @@ def test_spec_rejects_nonsense(change: dict[str, object]) -> None:
         dataclasses.replace(double_dqn_spec(), **change)  # type: ignore[arg-type]
 
 
-@pytest.mark.slow
 def test_init_params_follow_torch_linear_default_and_are_shared_by_backends() -> None:
     spec = double_dqn_spec()
     params = init_params(spec, np.random.default_rng(0))
@@ -460,7 +459,6 @@ def equivalent(spec: LearnerSpec, reference: tuple[DqnAgent, list[int]], tol: fl
     return actions == ref_actions and diff <= tol, diff
 
 
-@pytest.mark.slow  # with the module fixture reference_runs (float64 reference runs, ~12 s)
 @pytest.mark.parametrize("name", PRESETS)
 def test_fast_and_reference_backends_are_equivalent(
     name: str, reference_runs: dict[str, tuple[DqnAgent, list[int]]]
@@ -521,7 +519,6 @@ def _target_with_bias_in_value(
     return y
 
 
-@pytest.mark.slow  # uses reference_runs
 @pytest.mark.parametrize("variant", [_target_without_prior, _target_with_bias_in_value])
 def test_equivalence_check_catches_a_rule_change(
     variant: Callable[..., Array],
@@ -538,9 +535,7 @@ def test_equivalence_check_catches_a_rule_change(
 # ------------------------------------------------------------------------ checkpoints
 
 
-@pytest.mark.parametrize(
-    "backend", [pytest.param(b, marks=pytest.mark.slow) if b == "reference" else b for b in BACKENDS]
-)
+@pytest.mark.parametrize("backend", list(BACKENDS))
 def test_state_dict_round_trip_continues_identically(backend: BackendName) -> None:
     spec = double_dqn_spec(backend=backend)
     agent = DqnAgent(spec, 0)

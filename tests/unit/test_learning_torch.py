@@ -334,7 +334,6 @@ def _run(tmp: Path, backend: str) -> Path:
     return out
 
 
-@pytest.mark.slow  # three in-process C4 runs, one on the autograd reference (~10-20 s)
 def test_a_whole_c4_run_on_torch_is_the_reference_run_byte_for_byte(tmp_path: Path) -> None:
     """In-process C4 (K = 3, T_max = 300, N = 3, stub LLM): every export of the torch run equals
     the reference run's byte for byte. Against numpy `fast` the robots' steps are the same here

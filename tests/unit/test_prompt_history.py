@@ -229,7 +229,6 @@ def _records(tmp_path: Path, preset: str, form: str) -> bytes:
     return (target / "records.csv").read_bytes()
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["C4", "C1", "C4-hetero"])
 def test_the_same_stub_run_with_either_history_form_writes_the_same_records(
     tmp_path: Path, preset: str

@@ -8,14 +8,10 @@ import asyncio
 import threading
 from collections.abc import Callable
 
-import pytest
-
 from contracts import keys
 from contracts import messages as m
 from services.bus import Sample, Subscription
 from services.bus.zenoh_bus import ZenohBus
-
-pytestmark = pytest.mark.slow
 
 OBS = m.ObservationMsg(x=1.0, y=2.0, heading=3.0, distance=4.0, angle_error=5.0)
 

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3", reason="the bench extra is not installed: make install-bench")
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+pytestmark = pytest.mark.timeout(600)
 
 ROW_HEAD = "| measurement | unit | value | anchor | anchor value | ratio | n |"
 

@@ -34,8 +34,6 @@ from shared.policy.parsing import parse_policy_reply
 from shared.policy.prompts import policy_json_schema
 from tests.helpers import REPO, paper_messages, ready_info
 
-pytestmark = pytest.mark.slow
-
 FENCED = "Llama-3.3-70B-Instruct"  # writes ```json fences with prose around them
 BARE = "Phi-4"  # writes one line of bare JSON
 PREFIXED = "Llama-3.1-70B-Instruct"  # writes "Here is the initial policy:" before the JSON

@@ -11,8 +11,6 @@ import pytest
 
 from tests.helpers import REPO
 
-pytestmark = pytest.mark.slow
-
 SUITE = """
 import pytest
 
