@@ -2,7 +2,8 @@
 
 - tests/unit/: no process, no socket; each test bounded at UNIT_TIMEOUT_S (setup included).
 - tests/contract/: the wire and source contracts, checked in this process.
-- tests/integration/: real processes, real Zenoh, real HTTP; every one is `slow`.
+- tests/integration/: real processes, real Zenoh, real HTTP (and the few in-process runs too long
+  for the unit bound); every one is `slow`.
 
 The folder adds the `unit` / `contract` / `integration` marker and, for integration, `slow`: no
 test marks itself slow. `pytest -m "not slow"` is the quick loop (`make test-fast`); `pytest -m unit`

@@ -47,8 +47,9 @@ REPO = Path(__file__).resolve().parent.parent
 @dataclass(frozen=True)
 class Module:
     files: tuple[str, ...]  # paths under the snapshot, shared/...
-    tests: tuple[str, ...]  # fast unit tests that exercise them, plus tests/unit/test_mutants_<name>*.py
+    tests: tuple[str, ...]  # fast unit tests (tests/unit/<name>.py) that exercise them
     canary: tuple[str, str]  # (function, regex on the mutant's added line): a mutant the tests must kill
+    kills: tuple[str, ...] = ()  # the tests written to kill surviving mutants (left out by --baseline)
 
 
 MODULES: dict[str, Module] = {
@@ -56,17 +57,19 @@ MODULES: dict[str, Module] = {
         files=tuple(f"shared/control/{f}.py" for f in ("encoding", "rewards", "controllers", "tick_llm")),
         tests=(
             "test_rules",
-            "test_glue_controllers",
+            "test_controllers",
             "test_hand_cases",
             "test_boundary",
-            "test_glue_boundary",
+            "test_boundary_credit_and_history",
         ),
         canary=("x_c4_reward", r"r \+= -1\.02"),
+        kills=("test_tick_llm_and_rewards",),
     ),
     "ucb": Module(
         files=("shared/robot/ucb.py",),
-        tests=("test_rules", "test_glue_boundary", "test_boundary"),
+        tests=("test_rules", "test_boundary_credit_and_history", "test_boundary"),
         canary=("xǁUcbStateǁcredit", r"counts\[arm\] \+= 2"),
+        kills=("test_ucb",),
     ),
     "learning": Module(
         files=tuple(
@@ -75,24 +78,27 @@ MODULES: dict[str, Module] = {
         ),
         tests=("test_learning", "test_learning_torch"),
         canary=("xǁReplayBufferǁadd", r"."),
+        kills=("test_learning_checkpoints_and_specs", "test_learning_precision"),
     ),
     "metrics": Module(
         files=tuple(f"shared/metrics/{f}.py" for f in ("aggregate", "report_data", "summary", "tables")),
         tests=("test_metrics", "test_report", "test_campaign", "test_oracle_metrics"),
         canary=("x_success_rate", r"."),
+        kills=("test_metrics_aggregate", "test_metrics_tables"),
     ),
     "world": Module(
         files=("shared/world/geometry.py", "shared/world/rollout.py"),
         tests=(
             "test_world",
             "test_hand_cases",
-            "test_glue_controllers",
-            "test_glue_boundary",
+            "test_controllers",
+            "test_boundary_credit_and_history",
             "test_obstacles",  # issue #11: obstacle motion, platforms and their noise, evaluation streams
             "test_platform",
             "test_eval",
         ),
         canary=("x_patch_of", r"."),
+        kills=("test_world_box", "test_world_edges", "test_world_torus"),
     ),
     "policy": Module(
         files=tuple(f"shared/policy/{f}.py" for f in ("schema", "parsing", "prompts")),
@@ -100,12 +106,14 @@ MODULES: dict[str, Module] = {
             "test_policy",
             "test_stub_llm",
             "test_llm_client_limits",
-            "test_glue_boundary",
+            "test_boundary_credit_and_history",
             "test_platform",  # issue #11: platform caps, obstacle and platform prompt text
             "test_obstacles",
             "test_prompt_history",  # issue #12: the compact (table) history of a refinement prompt
         ),
         canary=("x_parse_policy_reply", r"."),
+        # the first kills of policy and of its history table now live in test_policy, test_prompt_history
+        kills=("test_policy_parser_edges", "test_policy_platform_prompt"),
     ),
 }
 ORDER = ("control", "ucb", "learning", "metrics", "world", "policy")  # nobody else edits the first four
@@ -147,14 +155,7 @@ def write_config(snap: Path, names: list[str], baseline: bool = False) -> list[s
     files = [f for n in names for f in MODULES[n].files if (snap / f).exists()]
     tests: list[str] = []
     for n in names:
-        for t in (
-            *MODULES[n].tests,
-            *(
-                ()
-                if baseline
-                else sorted(p.stem for p in (snap / "tests/unit").glob(f"test_mutants_{n}*.py"))
-            ),
-        ):
+        for t in (*MODULES[n].tests, *(() if baseline else MODULES[n].kills)):
             path = f"tests/unit/{t}.py"
             if (snap / path).exists() and path not in tests:
                 tests.append(path)
