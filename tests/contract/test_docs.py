@@ -469,7 +469,7 @@ def test_the_checker_parses_commands(tmp_path: Path) -> None:
     ]
     assert commands[0].block.annotation == ("tested-by", f"{SELF}::test_the_checker_parses_commands")
     assert commands[-1].block.annotation is None
-    chaos = ("crossllm.nemesis", "--faults", "--seed", "--out")  # the Makefile's recipe
+    chaos = ("crossllm.testing.nemesis", "--faults", "--seed", "--out")  # the Makefile's recipe
     assert required_words(commands[4]) == [("make chaos",), chaos]
     assert required_words(commands[-1]) == [("serve", "world", "--run-id"), ("services.world", "--run-id")]
 

@@ -15,10 +15,8 @@ from typing import Any
 
 import pytest
 
-from crossllm.nemesis.llm_faults import Campaign, Report, run_campaign, table
-from shared.llm.hostile import CHUNK, HOSTILE_KINDS, FaultEvent, request_key
-
-pytestmark = pytest.mark.slow
+from crossllm.testing.hostile import CHUNK, HOSTILE_KINDS, FaultEvent, request_key
+from crossllm.testing.nemesis.llm_faults import Campaign, Report, run_campaign, table
 
 CAMPAIGN = Campaign(faults=200, seed=7, robots=4, rounds=6, max_ticks=20, jobs=3, deadline_s=150.0)
 
