@@ -284,8 +284,27 @@ def words_of(ref: str) -> frozenset[str] | None:
     target = [n for n in tests if n.name == name]
     if not target:
         return None
-    module_code = [n for n in tree.body if not (isinstance(n, ast.FunctionDef) and n.name.startswith("test"))]
-    return frozenset(_strings([*target, *module_code]))
+    return frozenset(_strings([*target, *_module_code(tree)]))
+
+
+def _module_code(tree: ast.Module, seen: frozenset[str] = frozenset()) -> list[ast.AST]:
+    """A test module's code outside its tests, with that of the test modules it imports from
+    (`from tests.unit.test_x import TINY_FLAGS`: the flags a test passes can live there)."""
+    code: list[ast.AST] = []
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.name.startswith("test"):
+            continue
+        code.append(node)
+        if (
+            isinstance(node, ast.ImportFrom)
+            and (node.module or "").startswith("tests.")
+            and node.module not in seen
+        ):
+            source = REPO / Path(*node.module.split(".")).with_suffix(".py")
+            if source.is_file():
+                imported = ast.parse(source.read_text(encoding="utf-8"))
+                code += _module_code(imported, seen | {node.module})
+    return code
 
 
 def required_words(command: Command) -> list[tuple[str, ...]]:
