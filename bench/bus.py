@@ -40,8 +40,9 @@ async def echo(bus: ZenohBus | MemoryBus, n: int) -> None:
             step = sample.message
             assert isinstance(step, m.Step)
             reply = m.ActionMsg(
-                round=step.round, tick=step.tick, action="FORWARD", llm_action="FORWARD", epsilon=0.1
-            )
+                round=step.round, tick=step.tick, action="FORWARD", turn_deg=0.0, forward=1.5,
+                llm_action="FORWARD", epsilon=0.1,
+            )  # fmt: skip
             await bus.publish(keys.robot_action(RUN, "r1"), reply)
             if step.round == STOP_ROUND:
                 return

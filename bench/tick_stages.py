@@ -91,10 +91,12 @@ def main(argv: list[str] | None = None) -> None:
     rollout = Rollout(cfg.world_spec, cfg.goal, cfg.max_ticks, 1, [(slot.robot_id, start_pose(cfg, slot))])
     rid = slot.robot_id
     obs = observation_msg(rollout.observe(rid))
-    transition = rollout.step(rid, Action.FORWARD, DEFAULT_POLICY)
+    transition = rollout.step(rid, Action.FORWARD, rollout.policy_motion(rid, Action.FORWARD, DEFAULT_POLICY))
     prev = transition_msg(transition)
     step = m.Step(round=1, tick=5, observation=obs, previous=prev)
-    action = m.ActionMsg(round=1, tick=5, action="FORWARD", llm_action="FORWARD", epsilon=0.1)
+    action = m.ActionMsg(
+        round=1, tick=5, action="FORWARD", turn_deg=0.0, forward=1.5, llm_action="FORWARD", epsilon=0.1
+    )
     ks, ka = keys.robot_step(RUN, "r1"), keys.robot_action(RUN, "r1")
     bs, ba = encode(step), encode(action)
 

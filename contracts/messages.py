@@ -8,11 +8,17 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 SCHEMA_VERSION: Literal[1] = 1
 ActionName = Literal["FORWARD", "FORWARD_SMALL", "TURN_ONLY", "TURN_AND_FORWARD", "TURN_AND_FORWARD_SMALL"]
 ArmName = Literal["KEEP_CURRENT", "ADOPT_BEST_SHARED", "SMALL_MUTATION", "EXPLORE_NEW", "HYBRID_WITH_BEST"]
+MAX_TURN_DEG = 60.0
+"""The largest turn a robot may command in one tick: the upper bound of a policy's max_turn_deg
+(shared/policy/schema.py POLICY_RANGES; tests/contract holds the two equal)."""
+MAX_FORWARD = 3.0
+"""The largest forward distance a robot may command in one tick: the upper bound of a policy's
+step_size (POLICY_RANGES, held equal by the same test)."""
 
 
 class Message(BaseModel):
@@ -182,13 +188,25 @@ class Step(Message):
 
 
 class ActionMsg(Message):
-    """A robot's reply to a Step: the chosen action (None = acknowledgement only)."""
+    """A robot's reply to a Step: the chosen action and the motion it commands for it (SPEC 2: from
+    its own policy and the observed angle error); all three None = acknowledgement only. The world
+    caps the motion at the robot's platform, adds the platform's noise and executes it."""
 
     round: int = Field(ge=1)
     tick: int = Field(ge=0)
     action: ActionName | None
+    turn_deg: float | None = Field(ge=-MAX_TURN_DEG, le=MAX_TURN_DEG)
+    """Commanded signed rotation in degrees, + = clockwise (right); null with no action."""
+    forward: float | None = Field(ge=0.0, le=MAX_FORWARD)
+    """Commanded forward distance in patches; null with no action."""
     llm_action: ActionName | None = None
     epsilon: float | None = None
+
+    @model_validator(mode="after")
+    def _motion_with_action(self) -> ActionMsg:
+        if not ((self.action is None) == (self.turn_deg is None) == (self.forward is None)):
+            raise ValueError("an action carries turn_deg and forward, an acknowledgement neither")
+        return self
 
 
 class OutcomeMsg(Message):
@@ -225,12 +243,14 @@ class EvalStep(Message):
 
 
 class EvalAction(Message):
-    """A robot's greedy action for an EvalStep."""
+    """A robot's greedy action for an EvalStep and the motion it commands (as in ActionMsg)."""
 
     round: int = Field(ge=1)
     episode: int = Field(ge=1)
     tick: int = Field(ge=0)
     action: ActionName
+    turn_deg: float = Field(ge=-MAX_TURN_DEG, le=MAX_TURN_DEG)
+    forward: float = Field(ge=0.0, le=MAX_FORWARD)
 
 
 class EvalRow(Message):
@@ -258,11 +278,12 @@ class EvalBatch(Message):
 
 
 class PolicyReady(Message):
-    """A robot installed the sanitized policy it will run in `round`."""
+    """A robot installed the sanitized policy it will run in `round`: the boundary's barrier (the
+    world starts the round once every robot sent one). The policy itself stays with the robot,
+    which commands the motion of every action (ActionMsg turn_deg, forward)."""
 
     robot_id: str
     round: int = Field(ge=1)
-    policy: PolicyFields
     source: Literal["llm", "default", "fallback_default", "fallback_previous"]
     tokens: int = Field(default=0, ge=0)
     """Prompt + completion tokens the call behind this policy spent."""

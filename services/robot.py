@@ -49,11 +49,10 @@ from shared.wire import (
     board_of,
     observation_of,
     outcome_of,
-    policy_msg,
     summary_msg,
     transition_of,
 )
-from shared.world.geometry import on_patch
+from shared.world.geometry import Motion, action_motion, on_patch
 from shared.world.rollout import Observation
 
 log = logging.getLogger("crossllm.robot")
@@ -284,23 +283,20 @@ class RobotService:
         plan = plan_boundary(self.cfg, tokens_spent)
         call_key: str | None = None
         if plan.kind == "default":  # RL-only baseline: no call at all
-            policy, source, tokens = self.agent.install_default(), self.agent.policy_source, 0
+            self.agent.install_default()
+            source, tokens = self.agent.policy_source, 0
         else:
             if plan.refusal is None:
                 response = await self.writer.complete(request)
             else:
                 response = plan.refusal
             call = install_reply(self.agent, request, response)
-            policy, source, tokens = call.install.policy, call.install.source, call.tokens
+            source, tokens = call.install.source, call.tokens
             call_key = keys.telemetry_llm(self.run_id, self.robot_id)
             self.outbox.add(call_key, m.LlmCallRow(**call.wire_row()))
         self.installed = request.policy_round
         self.ready = m.PolicyReady(
-            robot_id=self.robot_id,
-            round=request.policy_round,
-            policy=policy_msg(policy),
-            source=source,
-            tokens=tokens,
+            robot_id=self.robot_id, round=request.policy_round, source=source, tokens=tokens
         )
         self._checkpoint("policy", request.policy_round)  # ahead of what it makes public
         if call_key is not None:
@@ -420,18 +416,19 @@ class RobotService:
             self._rows.append(tick_row(self.run_id, transition, choice, learned))
             self._last = None
             await self._publish_tick_calls()
-        reply: Choice | None = None
+        decided: tuple[Choice, Motion] | None = None
         if step.observation is not None:
             obs = observation_of(step.observation, self.robot_id, k, t)
             if self.agent.blocking:  # e.g. an LLM call per tick: off the loop
-                reply = await asyncio.to_thread(self.agent.act, obs)
+                choice = await asyncio.to_thread(self.agent.act, obs)
             else:
-                reply = self.agent.act(obs)
-            self._last = (obs, reply)
+                choice = self.agent.act(obs)
+            decided = (choice, action_motion(choice.action, self.agent.policy, obs.angle_error))
+            self._last = (obs, choice)
             self._expected_tick = t + 1
         else:
             self._rolled = k
-        action = action_msg(k, t, reply)
+        action = action_msg(k, t, decided)
         self._answered = (k, t, action)
         await self.bus.publish(keys.robot_action(self.run_id, self.robot_id), action)
 
@@ -447,7 +444,9 @@ class RobotService:
             return
         obs = observation_of(step.observation, self.robot_id, k, step.tick)
         action = greedy_action(self.agent.controller, self.agent.policy, obs)
-        reply = m.EvalAction(round=k, episode=step.episode, tick=step.tick, action=action.value)
+        motion = action_motion(action, self.agent.policy, obs.angle_error)
+        reply = m.EvalAction(round=k, episode=step.episode, tick=step.tick, action=action.value,
+                             turn_deg=motion.turn_deg, forward=motion.forward)  # fmt: skip
         await self.bus.publish(keys.robot_eval_action(self.run_id, self.robot_id), reply)
 
     async def _reannounce(self) -> None:

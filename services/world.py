@@ -32,9 +32,9 @@ from services.world_eval import EvalFailed, run_evals
 from shared.config import ConfigError, ExperimentConfig
 from shared.control.factory import calls_llm_per_tick
 from shared.evaluation import check_eval_config, evaluates_after
-from shared.policy.schema import Action, Policy
+from shared.policy.schema import Action
 from shared.robot.agent import start_pose
-from shared.wire import observation_msg, outcome_msg, policy_of, transition_msg
+from shared.wire import motion_of, observation_msg, outcome_msg, transition_msg
 from shared.world.rollout import Rollout
 
 log = logging.getLogger("crossllm.world")
@@ -99,7 +99,6 @@ class WorldService:
         self.alive: set[str] = set()
         self.lost_since: dict[str, float] = {}
         self.running = False
-        self.policies: dict[str, Policy] = {}
         self._joined = asyncio.Event()
         self._inbox: dict[str, Subscription] = {}
         self._last_actions: dict[str, Action] = {}
@@ -254,7 +253,8 @@ class WorldService:
 
     # -- protocol ---------------------------------------------------------------------------
     async def _collect_policies(self, sub: Subscription, p: int, announce: bool) -> None:
-        """Every robot's PolicyReady for round `p`. BoundaryStart goes out at once with `announce`
+        """Every robot's PolicyReady for round `p` (the barrier: each robot keeps its policy and
+        commands the motion of every action itself). BoundaryStart goes out at once with `announce`
         (round 1's boundary, or a resumed run; otherwise the board is the trigger) and is repeated
         while any policy is missing: a robot that lost its boundary does it again, one that has it
         answers again."""
@@ -289,12 +289,6 @@ class WorldService:
                 elif msg.round > p:
                     self._reject(sample.key, "future", f"PolicyReady of round {msg.round} (boundary {p})")
                 elif msg.round == p and msg.robot_id in waiting:
-                    try:  # a robot sends a sanitized policy: anything out of range is not its
-                        policy = policy_of(msg.policy)
-                    except ValueError as exc:
-                        self._reject(sample.key, "invalid", f"PolicyReady of {msg.robot_id}: {exc}")
-                        continue
-                    self.policies[msg.robot_id] = policy
                     self.tokens_spent += msg.tokens
                     waiting.discard(msg.robot_id)
             elif (joined := self._new_join(sample.key, msg)) is not None:
@@ -361,7 +355,7 @@ class WorldService:
                 raise RunFailed(f"{rid} acknowledged round {k} tick {tick} without an action")
             action = Action(msg.action)
             self._last_actions[rid] = action
-            pending = transition_msg(rollout.step(rid, action, self.policies[rid]))
+            pending = transition_msg(rollout.step(rid, action, motion_of(msg)))
             rollout.advance_robot(rid)
 
     async def _await_action(self, rid: str, step: m.Step) -> m.ActionMsg:

@@ -23,7 +23,7 @@ from contracts import messages as m
 from shared.evaluation import eval_rollout, eval_row
 from shared.policy.schema import Action
 from shared.robot.agent import start_pose
-from shared.wire import observation_msg
+from shared.wire import motion_of, observation_msg
 from shared.world.rollout import Rollout
 
 if TYPE_CHECKING:
@@ -91,7 +91,7 @@ async def _eval_ticks(world: WorldService, rollout: Rollout, rid: str, k: int, e
             round=k, episode=episode, tick=tick, observation=observation_msg(rollout.observe(rid))
         )
         reply = await _await_eval_action(world, rid, step)
-        rollout.step(rid, Action(reply.action), world.policies[rid])
+        rollout.step(rid, Action(reply.action), motion_of(reply))
         rollout.advance_robot(rid)
 
 

@@ -33,6 +33,7 @@ from shared.control.encoding import encode_state, prior_one_hot
 from shared.metrics.summary import RoundOutcome
 from shared.policy.schema import ACTIONS, Action, Policy, regional_action
 from shared.robot.ucb import platform_lower_bound
+from shared.world.geometry import action_motion
 from shared.world.rollout import NOISE_TAG_EVAL, Observation, Outcome, Rollout
 
 if TYPE_CHECKING:
@@ -135,8 +136,9 @@ def run_eval_phase(
                 if rollout.settle_if_on_goal(robot_id):
                     continue
                 robot = by_id[robot_id]
-                action = greedy_action(robot.controller, robot.policy, rollout.observe(robot_id))
-                rollout.step(robot_id, action, robot.policy)
+                obs = rollout.observe(robot_id)
+                action = greedy_action(robot.controller, robot.policy, obs)
+                rollout.step(robot_id, action, action_motion(action, robot.policy, obs.angle_error))
             rollout.advance_tick()
         for slot, robot in enumerate(robots):
             outcome = rollout.outcome(robot.robot_id)

@@ -19,6 +19,7 @@ from shared.metrics.summary import RoundOutcome, summarize
 from shared.robot.agent import RobotAgent
 from shared.robot.board import Board, RoundSummary, board_view_rows, build_board, received_board
 from shared.robot.boundary import install_reply, plan_boundary
+from shared.world.geometry import action_motion
 from shared.world.rollout import Rollout
 
 
@@ -84,8 +85,10 @@ def run_rollout(
             if rollout.settle_if_on_goal(robot_id):
                 continue
             robot = by_id[robot_id]
-            choice = robot.act(rollout.observe(robot_id))
-            transition = rollout.step(robot_id, choice.action, robot.policy)
+            obs = rollout.observe(robot_id)
+            choice = robot.act(obs)
+            motion = action_motion(choice.action, robot.policy, obs.angle_error)  # the robot's side
+            transition = rollout.step(robot_id, choice.action, motion)
             learned = robot.learn(transition)
             result.ticks.append(tick_row(result.run_id, transition, choice, learned))
             for tick_call in robot.drain_tick_calls():

@@ -14,7 +14,7 @@ from contracts import messages as m
 from shared.control.types import Choice
 from shared.policy.schema import Action, Policy, policy_from_dict
 from shared.robot.board import BestRecord, Board, RoundSummary
-from shared.world.geometry import Pose
+from shared.world.geometry import Motion, Pose
 from shared.world.rollout import Observation, Outcome, Transition
 
 
@@ -73,13 +73,17 @@ def transition_of(msg: m.TransitionMsg, before: Observation) -> Transition:
     )
 
 
-def action_msg(round_index: int, tick: int, choice: Choice | None) -> m.ActionMsg:
-    if choice is None:
-        return m.ActionMsg(round=round_index, tick=tick, action=None)
+def action_msg(round_index: int, tick: int, decided: tuple[Choice, Motion] | None) -> m.ActionMsg:
+    """The reply to a Step: the robot's choice and the motion it commands (None: an acknowledgement)."""
+    if decided is None:
+        return m.ActionMsg(round=round_index, tick=tick, action=None, turn_deg=None, forward=None)
+    choice, motion = decided
     return m.ActionMsg(
         round=round_index,
         tick=tick,
         action=choice.action.value,
+        turn_deg=motion.turn_deg,
+        forward=motion.forward,
         llm_action=choice.llm_action.value,
         epsilon=choice.epsilon,
     )
@@ -89,6 +93,13 @@ def choice_of(msg: m.ActionMsg) -> Choice:
     if msg.action is None or msg.llm_action is None:
         raise ValueError(f"round {msg.round} tick {msg.tick}: an acknowledgement carries no action")
     return Choice(Action(msg.action), Action(msg.llm_action), msg.epsilon)
+
+
+def motion_of(msg: m.ActionMsg | m.EvalAction) -> Motion:
+    """The motion an action message commands (an acknowledgement commands none)."""
+    if msg.turn_deg is None or msg.forward is None:
+        raise ValueError(f"round {msg.round} tick {msg.tick}: an acknowledgement commands no motion")
+    return Motion(msg.turn_deg, msg.forward)
 
 
 def outcome_msg(o: Outcome) -> m.OutcomeMsg:

@@ -377,7 +377,8 @@ class NavEpisode:
         if self.rollout.settle_if_on_goal(robot_id):  # on the goal at the start of its turn
             return RobotStep(0.0, True, False, None)
         policy = self.policies[robot_id]
-        t = self.rollout.step(robot_id, ACTIONS[index], policy)
+        action = ACTIONS[index]
+        t = self.rollout.step(robot_id, action, self.rollout.policy_motion(robot_id, action, policy))
         self._prev[robot_id] = t.before.distance
         self._last[robot_id] = t
         terminated = t.on_goal_next

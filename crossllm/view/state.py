@@ -91,7 +91,8 @@ class RobotView:
     distance: float | None = None
     action: str | None = None
     done: bool = False
-    policy: dict[str, Any] | None = None
+    policy: dict[str, Any] | None = None  # the values of policy `policy_values_round`, from the board
+    policy_values_round: int = 0  # (PolicyReady announces a policy, its values stay with the robot)
     policy_round: int = 0
     source: str | None = None
     arm: str | None = None
@@ -122,7 +123,8 @@ class RobotView:
             "id": self.robot_id, "slot": self.slot, "model": self.model, "start": list(self.start),
             "x": self.x, "y": self.y, "heading": self.heading, "heading_from": self.heading_from,
             "distance": self.distance, "action": self.action, "done": self.done, "policy": self.policy,
-            "policy_round": self.policy_round, "source": self.source, "arm": self.arm,
+            "policy_values_round": self.policy_values_round, "policy_round": self.policy_round,
+            "source": self.source, "arm": self.arm,
             "next_arm": self.next_arm, "credit": self.credit, "arm_round": self.arm_round,
             "last_call": self.last_call, "tick_calls": self.tick_calls, "pending": self.pending,
             "trail_round": self.trail_round, "trail_exact": self.trail_exact,
@@ -487,7 +489,6 @@ class ViewState:
         self._arrived(now)
         if msg.round < robot.policy_round:
             return
-        robot.policy = msg.policy.model_dump(exclude={"schema_version"})
         robot.policy_round, robot.source = msg.round, msg.source
         if robot.pending is not None and robot.pending["round"] <= msg.round:
             if robot.last_call is None or robot.last_call.get("round") != msg.round:
@@ -571,12 +572,16 @@ class ViewState:
             return
         self._arrived(now)
         for e in msg.entries[:MAX_ROBOTS]:
-            if self._robot(key, e.robot_id, "BoardMsg") is None:
+            robot = self._robot(key, e.robot_id, "BoardMsg")
+            if robot is None:
                 continue
             cell = self._cells(msg.round).setdefault(e.robot_id, Cell())
             if cell.finish_tick is None:
                 cell.success, cell.finish_tick = e.success, e.finish_tick
             self._arms(key, msg.round, e.robot_id, e.current_arm, e.next_arm, e.ucb_credit)
+            if msg.round >= robot.policy_values_round:  # the policy that ran in round msg.round
+                robot.policy = e.policy.model_dump(exclude={"schema_version"})
+                robot.policy_values_round = msg.round
             if not live:
                 self.ended.add(msg.round)
         last = self.cfg is not None and msg.round >= self.cfg.rounds

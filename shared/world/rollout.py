@@ -7,6 +7,8 @@ the start of its turn executes nothing and is recorded with the current `ticks`.
 phi_{t+1} = 1[t + 1 >= T_max], y = 0, T = T_max. [decision] When arrival and timeout coincide, the
 turtle is on the goal patch, so the record is a success at T = T_max (the DQN still sees both flags).
 
+The world owns the physics, the robot its policy: a step executes the motion the robot commands
+(`action_motion` of its action, its policy and the observed angle error, computed on its side).
 Platforms (issue #11): a robot with an Actuator in the WorldSpec has its commanded motion capped at
 the platform's limits (a no-op for a policy the sanitizer already clamped), and, on a noisy
 platform, the executed move perturbed by two standard-normal draws (z_turn, z_step) from
@@ -172,15 +174,15 @@ class Rollout:
             return True
         return turtle.outcome is not None
 
-    def step(self, robot_id: str, action: Action, policy: Policy) -> Transition:
-        """Execute one action for an active robot with its active policy."""
+    def step(self, robot_id: str, action: Action, motion: Motion) -> Transition:
+        """Execute one action of an active robot: the motion it commands for it (the robot computes
+        it from its own policy, `policy_motion`), capped at its platform, noise added."""
         turtle = self._turtles[robot_id]
         if turtle.outcome is not None:
             raise ValueError(f"robot {robot_id} is terminal in round {self.round}")
         if turtle.ticks >= self.max_ticks:
             raise ValueError(f"round {self.round} is past T_max = {self.max_ticks}")
         before = self.observe(robot_id)
-        motion = action_motion(action, policy, before.angle_error)
         executed = motion
         actuator = self._actuators.get(robot_id)
         if actuator is not None:
@@ -207,6 +209,12 @@ class Rollout:
             on_goal_next=arrived,
             timeout_next=timeout,
         )
+
+    def policy_motion(self, robot_id: str, action: Action, policy: Policy) -> Motion:
+        """The motion robot `robot_id` commands for `action` with `policy` at its current
+        observation: the robot's side of a step, for the places that play both (in-process runs,
+        the gym adapters)."""
+        return action_motion(action, policy, self.observe(robot_id).angle_error)
 
     def _noisy(self, actuator: Actuator, motion: Motion, tick: int) -> Motion:
         tag = (self.noise_tag,) if isinstance(self.noise_tag, int) else tuple(self.noise_tag)

@@ -138,16 +138,24 @@ EXAMPLES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.ObservationMsg: _observation,
     m.TransitionMsg: _transition,
     m.Step: lambda: m.Step(round=2, tick=5, observation=_observation(), previous=_transition()),
-    m.ActionMsg: lambda: m.ActionMsg(round=2, tick=5, action="FORWARD", llm_action="TURN_ONLY", epsilon=0.25),
+    m.ActionMsg: lambda: m.ActionMsg(
+        round=2,
+        tick=5,
+        action="TURN_AND_FORWARD",
+        turn_deg=-12.5,
+        forward=1.5,
+        llm_action="TURN_ONLY",
+        epsilon=0.25,
+    ),
     m.OutcomeMsg: _outcome,
     m.RoundEnd: lambda: m.RoundEnd(round=2, outcomes=[_outcome(), _outcome()]),
     m.EvalStep: lambda: m.EvalStep(round=5, episode=2, tick=7, observation=_observation()),
-    m.EvalAction: lambda: m.EvalAction(round=5, episode=2, tick=7, action="FORWARD_SMALL"),
+    m.EvalAction: lambda: m.EvalAction(
+        round=5, episode=2, tick=7, action="FORWARD_SMALL", turn_deg=0.0, forward=0.5
+    ),
     m.EvalRow: lambda: _eval_row(),
     m.EvalBatch: lambda: m.EvalBatch(round=5, rows=[_eval_row(), _eval_row()]),
-    m.PolicyReady: lambda: m.PolicyReady(
-        robot_id=ROBOT, round=2, policy=_policy(), source="fallback_default"
-    ),
+    m.PolicyReady: lambda: m.PolicyReady(robot_id=ROBOT, round=2, source="fallback_default"),
     m.BestRecordMsg: _best,
     m.RoundSummaryMsg: _summary,
     m.BoardMsg: _board,
@@ -553,6 +561,36 @@ def test_row_models_follow_the_export_columns() -> None:
     llm_fields = _wire_fields(m.LlmCallRow)
     assert llm_fields[: len(exports.LLM_CALL_FIELDS)] == list(exports.LLM_CALL_FIELDS)
     assert _wire_fields(m.PolicyFields) == list(policy.POLICY_FIELDS)
+
+
+def test_motion_bounds_follow_the_policy_ranges() -> None:
+    assert policy.POLICY_RANGES["max_turn_deg"][1] == m.MAX_TURN_DEG
+    assert policy.POLICY_RANGES["step_size"][1] == policy.STEP_SIZE_MAX == m.MAX_FORWARD
+
+
+@pytest.mark.parametrize(
+    ("change", "error"),
+    [
+        ({"turn_deg": 60.5}, "turn_deg: .*less than or equal to 60"),
+        ({"turn_deg": -61.0}, "turn_deg: .*greater than or equal to -60"),
+        ({"forward": 3.01}, "forward: .*less than or equal to 3"),
+        ({"forward": -0.5}, "forward: .*greater than or equal to 0"),
+        ({"forward": "inf"}, "forward: "),
+        ({"turn_deg": None}, "an action carries turn_deg and forward"),
+        ({"action": None}, "an action carries turn_deg and forward"),
+        ({"forward": None, "turn_deg": None}, "an action carries turn_deg and forward"),
+    ],
+)
+def test_a_motion_out_of_bounds_or_of_another_action_is_rejected(
+    change: dict[str, object], error: str
+) -> None:
+    payload = {**_payload(EXAMPLES[m.ActionMsg]()), **change}
+    with pytest.raises(InvalidMessage, match=f"invalid ActionMsg: .*{error}"):
+        decode_as(m.ActionMsg, orjson.dumps(payload))
+    ack = {"round": 1, "tick": 0, "action": None, "turn_deg": None, "forward": None}
+    assert decode_as(m.ActionMsg, orjson.dumps(ack)).turn_deg is None
+    with pytest.raises(InvalidMessage, match=r"invalid EvalAction: forward: .*less than or equal to 3"):
+        decode_as(m.EvalAction, orjson.dumps({**_payload(EXAMPLES[m.EvalAction]()), "forward": 4.0}))
 
 
 def test_action_and_arm_names_follow_the_core() -> None:

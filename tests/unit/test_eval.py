@@ -327,7 +327,9 @@ def test_an_evaluation_episode_draws_its_own_actuation_noise_stream() -> None:
     starts = [(s.robot_id, start_pose(cfg, s)) for s in cfg.robots]
 
     def first_move(rollout: Rollout) -> tuple[float, float]:
-        after = rollout.step("r3", Action.FORWARD, DEFAULT_POLICY).after
+        after = rollout.step(
+            "r3", Action.FORWARD, rollout.policy_motion("r3", Action.FORWARD, DEFAULT_POLICY)
+        ).after
         return after.x, after.y
 
     assert NOISE_TAG_EVAL != NOISE_TAG_TRAIN

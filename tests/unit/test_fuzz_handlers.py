@@ -44,7 +44,7 @@ from shared.experiment import run_experiment
 from shared.llm.writers import StubPolicyWriter
 from shared.policy.schema import Action
 from shared.robot.agent import start_pose
-from shared.wire import observation_msg, policy_of, transition_msg
+from shared.wire import motion_of, observation_msg, transition_msg
 from shared.world.rollout import Rollout
 from tests.helpers import queued
 
@@ -281,7 +281,6 @@ class RobotRig:
             1,
             [(self.rid, start_pose(self.cfg, slot))],
         )
-        policy = policy_of(self.robot.ready.policy)
         pending: m.TransitionMsg | None = None
         self.last_step: m.Step | None = None
         self.last_action: bytes = b""
@@ -294,7 +293,7 @@ class RobotRig:
             (action,) = self.drain()
             assert isinstance(action, m.ActionMsg) and action.action is not None
             self.last_step, self.last_action = step, encode(action)
-            pending = transition_msg(rollout.step(self.rid, Action(action.action), policy))
+            pending = transition_msg(rollout.step(self.rid, Action(action.action), motion_of(action)))
             rollout.advance_robot(self.rid)
         self.next_tick = rollout.robot_ticks(self.rid)
 

@@ -245,7 +245,7 @@ def test_the_robot_service_refuses_its_call_when_the_world_says_the_budget_is_sp
     (msg,) = ready
     assert isinstance(msg, m.PolicyReady)
     assert (msg.round, msg.source, msg.tokens) == (1, "fallback_default", 0)
-    assert msg.policy.far_misaligned == Action.TURN_AND_FORWARD.value  # DEFAULT_POLICY
+    assert robot.agent.policy.far_misaligned == Action.TURN_AND_FORWARD  # DEFAULT_POLICY
     (entry,) = robot.outbox.entries.values()
     row = entry[1]
     assert isinstance(row, m.LlmCallRow)

@@ -26,7 +26,7 @@ from shared.config import ExperimentConfig, resolve_config
 from shared.llm.writers import LlmRequest, LlmResponse
 from shared.policy.schema import Action
 from shared.robot.agent import start_pose
-from shared.wire import observation_msg, outcome_msg, transition_msg
+from shared.wire import motion_of, observation_msg, outcome_msg, transition_msg
 from shared.world.rollout import Rollout
 from tests.helpers import queued
 
@@ -314,7 +314,9 @@ def test_robot_repeated_and_out_of_order_messages_are_handled_once() -> None:
             got = queued(actions)
             answers.extend(got)
             assert isinstance(got[0], m.ActionMsg) and got[0].action is not None
-            pending = transition_msg(rollout.step("r1", Action(got[0].action), installed))
+            action = Action(got[0].action)
+            assert motion_of(got[0]) == rollout.policy_motion("r1", action, installed)  # its own policy
+            pending = transition_msg(rollout.step("r1", action, motion_of(got[0])))
             rollout.advance_robot("r1")
             if tick == 0:  # a Step from the future (tick 3) is refused and learns nothing
                 ahead = m.Step(

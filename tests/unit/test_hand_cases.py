@@ -33,7 +33,7 @@ BOX = WorldSpec()  # patches -50..50, edge at -50.5 / +50.5
 
 def _step(start: Pose, action: Action, max_ticks: int = 1000):  # type: ignore[no-untyped-def]
     rollout = Rollout(BOX, GOAL, max_ticks, 1, [("r1", start)])
-    return rollout.step("r1", action, DEFAULT_POLICY)
+    return rollout.step("r1", action, rollout.policy_motion("r1", action, DEFAULT_POLICY))
 
 
 # ---- 1. TURN_AND_FORWARD without the corrective bonus ----------------------------------------------

@@ -43,10 +43,15 @@ def test_stepping_past_t_max_or_after_the_end_is_refused_by_name() -> None:
     start = Pose(0.0, 0.0, 0.0)
     rollout = Rollout(world=WorldSpec(), goal=(10, 10), max_ticks=0, round=1, starts=[("r1", start)])
     with pytest.raises(ValueError) as info:
-        rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)
+        rollout.step("r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY))
     assert str(info.value) == "round 1 is past T_max = 0"
     rollout = Rollout(world=WorldSpec(), goal=(10, 10), max_ticks=1, round=2, starts=[("r1", start)])
-    assert rollout.step("r1", Action.FORWARD, DEFAULT_POLICY).timeout_next is True
+    assert (
+        rollout.step(
+            "r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY)
+        ).timeout_next
+        is True
+    )
     with pytest.raises(ValueError) as info:
-        rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)
+        rollout.step("r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY))
     assert str(info.value) == "robot r1 is terminal in round 2"

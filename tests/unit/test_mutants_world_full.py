@@ -46,7 +46,9 @@ def test_a_zero_angle_error_turns_by_plus_zero() -> None:
     rollout = Rollout(
         world=WorldSpec(), goal=(0, 10), max_ticks=5, round=1, starts=[("r1", Pose(0.0, 0.0, 0.0))]
     )
-    t = rollout.step("r1", Action.TURN_AND_FORWARD, DEFAULT_POLICY)  # facing the goal exactly
+    t = rollout.step(
+        "r1", Action.TURN_AND_FORWARD, rollout.policy_motion("r1", Action.TURN_AND_FORWARD, DEFAULT_POLICY)
+    )  # facing the goal exactly
     assert str(t.turn_deg) == "0.0" and t.forward == 1.5
 
 
@@ -80,7 +82,7 @@ def _two_robots() -> Rollout:
 
 def test_an_outcome_names_its_robot() -> None:
     rollout = _two_robots()
-    rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)
+    rollout.step("r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY))
     # arrival after the executed action at tick 0: T = 0 + 1; 0.5 left to the goal centre
     assert rollout.outcome("r1") == Outcome("r1", True, 1, Pose(0.0, 1.5, 0.0), 0.5)
     assert rollout.outcome("r2") is None
@@ -94,14 +96,14 @@ def test_advance_robot_moves_only_that_robots_tick_by_one() -> None:
     rollout.advance_robot("r2")
     assert (rollout.robot_ticks("r1"), rollout.robot_ticks("r2"), rollout.ticks) == (2, 1, 2)
     # its next action happens at tick 2: the arrival is recorded at T = 3
-    rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)
+    rollout.step("r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY))
     assert rollout.outcome("r1") == Outcome("r1", True, 3, Pose(0.0, 1.5, 0.0), 0.5)
 
 
 def test_restart_robot_replays_one_robot_from_its_start_at_tick_zero() -> None:
     rollout = _two_robots()
-    rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)
-    rollout.step("r2", Action.FORWARD, DEFAULT_POLICY)
+    rollout.step("r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY))
+    rollout.step("r2", Action.FORWARD, rollout.policy_motion("r2", Action.FORWARD, DEFAULT_POLICY))
     rollout.advance_tick()
     assert rollout.active() == ["r2"]
     rollout.restart_robot("r1")
@@ -109,5 +111,5 @@ def test_restart_robot_replays_one_robot_from_its_start_at_tick_zero() -> None:
     assert rollout.outcome("r1") is None and rollout.robot_ticks("r1") == 0
     assert rollout.active() == ["r1", "r2"]  # roster order kept
     assert rollout.pose("r2") == Pose(5.0, 1.5, 0.0) and rollout.robot_ticks("r2") == 1  # untouched
-    rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)
+    rollout.step("r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY))
     assert rollout.outcome("r1") == Outcome("r1", True, 1, Pose(0.0, 1.5, 0.0), 0.5)

@@ -126,7 +126,7 @@ def test_a_robot_facing_an_obstacle_toward_the_goal_stays_until_timeout() -> Non
     rollout = Rollout(world, (10, 0), max_ticks=4, round=1, starts=[("r1", Pose(0.0, 0.0, 90.0))])
     rows = []
     while not rollout.finished:
-        t = rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)
+        t = rollout.step("r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY))
         rows.append(t)
         rollout.advance_tick()
     # 1 then the 0.5 jump to 1.5 (patch 2); next the unit step to 2.5 ends in patch 3: the move ends
@@ -259,7 +259,8 @@ def test_facing_the_goal_the_straight_line_is_a_trap() -> None:
         for agent in agents:
             rid = agent.robot_id
             if rid in rollout.active() and not rollout.settle_if_on_goal(rid):
-                rollout.step(rid, agent.act(rollout.observe(rid)).action, agent.policy)
+                action = agent.act(rollout.observe(rid)).action
+                rollout.step(rid, action, rollout.policy_motion(rid, action, agent.policy))
         rollout.advance_tick()
     for agent in agents:
         outcome = rollout.outcome(agent.robot_id)

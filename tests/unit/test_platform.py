@@ -110,7 +110,9 @@ def test_the_world_caps_a_commanded_move_beyond_the_platform() -> None:
     rollout = Rollout(
         _world(Actuator(0, max_step=1.0, max_turn_deg=10.0)), (20, 0), 10, 1, [("r", Pose(0, 0, 0))]
     )
-    t = rollout.step("r", Action.TURN_AND_FORWARD, DEFAULT_POLICY)
+    t = rollout.step(
+        "r", Action.TURN_AND_FORWARD, rollout.policy_motion("r", Action.TURN_AND_FORWARD, DEFAULT_POLICY)
+    )
     assert (t.turn_deg, t.forward) == (10.0, 1.0)
     assert t.after.heading == 10.0
     assert (t.after.x, t.after.y) == pytest.approx(
@@ -125,7 +127,9 @@ def test_one_noisy_step_by_hand() -> None:
     assert np.random.default_rng([7, 2, 3, 1101, 0]).standard_normal(2).tolist() == [z_turn, z_step]
     actuator = Actuator(2, step_noise=0.1, turn_noise_deg=5.0)
     rollout = Rollout(_world(actuator), (20, 0), 10, 3, [("r", Pose(0.0, 0.0, 0.0))])
-    t = rollout.step("r", Action.TURN_AND_FORWARD, DEFAULT_POLICY)
+    t = rollout.step(
+        "r", Action.TURN_AND_FORWARD, rollout.policy_motion("r", Action.TURN_AND_FORWARD, DEFAULT_POLICY)
+    )
     # commanded: e = 90 -> turn min(30, 90) = 30 right, forward delta = 1.5 (exported as commanded)
     assert (t.turn_deg, t.forward) == (30.0, 1.5)
     # executed: turn 30 + 5 * 2.2428 = 41.2139 deg; forward 1.5 * (1 + 0.1 * -0.7166) = 1.39251
@@ -146,7 +150,9 @@ def test_noise_streams_are_stateless_per_tick_and_tagged() -> None:
     def first_after(tag: Any = None) -> Pose:
         kwargs = {} if tag is None else {"noise_tag": tag}
         r = Rollout(_world(actuator), (20, 0), 10, 3, [("r", Pose(0.0, 0.0, 0.0))], **kwargs)
-        return r.step("r", Action.TURN_AND_FORWARD, DEFAULT_POLICY).after
+        return r.step(
+            "r", Action.TURN_AND_FORWARD, r.policy_motion("r", Action.TURN_AND_FORWARD, DEFAULT_POLICY)
+        ).after
 
     assert first_after() == first_after(NOISE_TAG_TRAIN) == first_after((NOISE_TAG_TRAIN,))
     evaluated = first_after((NOISE_TAG_EVAL, 0))
@@ -159,13 +165,15 @@ def test_noise_streams_are_stateless_per_tick_and_tagged() -> None:
 def test_an_unturned_component_gets_no_noise_and_a_step_never_goes_backwards() -> None:
     actuator = Actuator(0, step_noise=1.0, turn_noise_deg=5.0)
     r = Rollout(_world(actuator), (0, 20), 10, 1, [("r", Pose(0.0, 0.0, 0.0))])  # aligned: e = 0
-    t = r.step("r", Action.TURN_ONLY, DEFAULT_POLICY)  # commands a zero turn, zero forward
+    t = r.step(
+        "r", Action.TURN_ONLY, r.policy_motion("r", Action.TURN_ONLY, DEFAULT_POLICY)
+    )  # commands a zero turn, zero forward
     assert t.after == Pose(0.0, 0.0, 0.0)
     # sd 1.0: over 40 draws some have 1 + z < 0; those steps stay put instead of moving backwards
     ys = []
     for tick in range(40):
         r2 = Rollout(_world(actuator, seed=tick), (0, 20), 10, 1, [("r", Pose(0.0, 0.0, 0.0))])
-        ys.append(r2.step("r", Action.FORWARD, DEFAULT_POLICY).after.y)
+        ys.append(r2.step("r", Action.FORWARD, r2.policy_motion("r", Action.FORWARD, DEFAULT_POLICY)).after.y)
     assert min(ys) == 0.0 and all(y >= 0.0 for y in ys)
 
 
@@ -180,13 +188,14 @@ def test_the_papers_robots_draw_nothing(monkeypatch: pytest.MonkeyPatch) -> None
         starts = [(s.robot_id, Pose(*s.start, 0.0)) for s in cfg.robots[:2]]  # r1, r2: no noise
         r = Rollout(world, cfg.goal, 10, 1, starts)
         for rid, _ in starts:
-            r.step(rid, Action.TURN_AND_FORWARD, DEFAULT_POLICY)
+            r.step(
+                rid, Action.TURN_AND_FORWARD, r.policy_motion(rid, Action.TURN_AND_FORWARD, DEFAULT_POLICY)
+            )
     assert resolve_config("C4").world_spec.actuators == ()
     with pytest.raises(AssertionError, match="drew noise"):
         cfg = resolve_config("C4-hetero")
-        Rollout(cfg.world_spec, cfg.goal, 10, 1, [("r3", Pose(-29.0, -50.0, 0.0))]).step(
-            "r3", Action.FORWARD, DEFAULT_POLICY
-        )
+        noisy = Rollout(cfg.world_spec, cfg.goal, 10, 1, [("r3", Pose(-29.0, -50.0, 0.0))])
+        noisy.step("r3", Action.FORWARD, noisy.policy_motion("r3", Action.FORWARD, DEFAULT_POLICY))
 
 
 def test_c4_hetero_is_the_paper_task_on_three_platforms() -> None:

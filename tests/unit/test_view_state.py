@@ -20,6 +20,16 @@ POLICY = m.PolicyFields(step_size=2.0, near_step_size=0.5, max_turn_deg=30.0, al
                         near_misaligned="TURN_ONLY", near_aligned="FORWARD_SMALL")  # fmt: skip
 
 
+def _entry(robot_id: str, round_index: int) -> m.RoundSummaryMsg:
+    return m.RoundSummaryMsg(
+        slot=0, robot_id=robot_id, model="Phi-4", round=round_index, success=True, finish_tick=41,
+        final_x=10.0, final_y=-5.0, final_heading=0.0, final_distance=0.0, policy=POLICY,
+        policy_source="llm", mission="", rationale="", expected_dqn_improvement="", cross_llm_summary="",
+        current_arm=None, next_arm=None, ucb_credit=None, episode_reward=None, epsilon=None,
+        action_counts={}, mean_loss=None, best=None,
+    )  # fmt: skip
+
+
 def _cfg(**overrides: Any) -> dict[str, Any]:
     return resolved_config_dict(
         resolve_config("C4", overrides=[("rounds", 3), ("max_ticks", 100), *overrides.items()])
@@ -91,12 +101,10 @@ def test_a_run_goes_through_its_phases() -> None:
     assert [(c["robot"], c["round"], c["stage"], c["since_ms"]) for c in inflight] == [
         ("r1", 1, "init", 101_000.0), ("r2", 1, "init", 101_000.0), ("r3", 1, "init", 101_000.0)]  # fmt: skip
     state.on_llm_call(keys.telemetry_llm(RUN, "r1"), _llm("r1", 1, 812.0), 101.9)
-    state.on_policy(
-        keys.robot_policy(RUN, "r1"), m.PolicyReady(robot_id="r1", round=1, policy=POLICY, source="llm"), 102
-    )
+    state.on_policy(keys.robot_policy(RUN, "r1"), m.PolicyReady(robot_id="r1", round=1, source="llm"), 102)
     state.on_policy(
         keys.robot_policy(RUN, "r2"),
-        m.PolicyReady(robot_id="r2", round=1, policy=POLICY, source="llm"),
+        m.PolicyReady(robot_id="r2", round=1, source="llm"),
         102.5,
     )
     llm = state.section("llm")
@@ -120,9 +128,12 @@ def test_a_run_goes_through_its_phases() -> None:
         "r1": {"ok": True, "tick": 41, "arm": None, "next": None, "credit": None},
         "r2": {"ok": False, "tick": 100, "arm": None, "next": None, "credit": None},
         "r3": {"ok": True, "tick": 12, "arm": None, "next": None, "credit": None}}}]  # fmt: skip
-    board = m.BoardMsg(round=1, entries=[], best_shared=None)
+    board = m.BoardMsg(round=1, entries=[_entry("r1", 1)], best_shared=None)
     state.on_board(keys.board_round(RUN), board, 105.0)
     assert state.phase == "boundary" and {c["round"] for c in state.section("llm")["inflight"]} == {2}
+    r1 = state.section("robots")[0]  # PolicyReady announces policy 1, the board shows its values
+    assert r1["policy"] == POLICY.model_dump(exclude={"schema_version"}) and r1["policy_values_round"] == 1
+    assert r1["policy_round"] == 1 and r1["source"] == "llm" and state.robots["r2"].policy is None
     state.on_status(keys.world_status(RUN), m.RunStatus(phase="done", round=3), 120.0)
     assert state.phase == "done" and state.section("llm")["inflight"] == []
 
@@ -203,9 +214,7 @@ def test_what_does_not_fit_the_run_is_counted_and_changes_nothing() -> None:
     state = ViewState(RUN)
     _config(state)
     before = state.version
-    state.on_policy(
-        keys.robot_policy(RUN, "r2"), m.PolicyReady(robot_id="r1", round=1, policy=POLICY, source="llm"), 1
-    )
+    state.on_policy(keys.robot_policy(RUN, "r2"), m.PolicyReady(robot_id="r1", round=1, source="llm"), 1)
     state.on_progress(keys.telemetry_progress(RUN), _progress(1, 1, ("r9", 0.0, 0.0)), 1.0)
     state.on_round_end(keys.world_round_end(RUN), _end(4, ("r1", True, 3)), 1.0)  # K = 3
     state.on_progress(keys.telemetry_progress(RUN), _progress(1, 101, ("r1", 0.0, 0.0)), 1.0)  # T_max = 100

@@ -134,7 +134,9 @@ def _one_robot(start: Pose, goal: tuple[int, int] = (0, 10), max_ticks: int = 10
 
 def test_arrival_is_recorded_at_ticks_plus_one() -> None:
     rollout = _one_robot(Pose(0.0, 8.0, 0.0))  # 2 patches south of the goal, facing it
-    t = rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)  # 8.0 -> 9.5, patch 10 = goal
+    t = rollout.step(
+        "r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY)
+    )  # 8.0 -> 9.5, patch 10 = goal
     assert t.on_goal_next and not t.timeout_next and t.done
     outcome = rollout.outcome("r1")
     assert outcome is not None and outcome.success and outcome.finish_tick == 1
@@ -144,15 +146,19 @@ def test_arrival_is_recorded_at_ticks_plus_one() -> None:
 def test_timeout_at_t_max_and_success_on_the_same_transition() -> None:
     rollout = _one_robot(Pose(0.0, 0.0, 0.0), max_ticks=3)
     for _ in range(2):
-        rollout.step("r1", Action.TURN_ONLY, DEFAULT_POLICY)  # e = 0: no turn, no move
+        rollout.step(
+            "r1", Action.TURN_ONLY, rollout.policy_motion("r1", Action.TURN_ONLY, DEFAULT_POLICY)
+        )  # e = 0: no turn, no move
         rollout.advance_tick()
-    t = rollout.step("r1", Action.TURN_ONLY, DEFAULT_POLICY)  # ticks = 2: 2 + 1 >= 3
+    t = rollout.step(
+        "r1", Action.TURN_ONLY, rollout.policy_motion("r1", Action.TURN_ONLY, DEFAULT_POLICY)
+    )  # ticks = 2: 2 + 1 >= 3
     assert t.timeout_next and not t.on_goal_next
     outcome = rollout.outcome("r1")
     assert outcome is not None and not outcome.success and outcome.finish_tick == 3
     # arrival on the timeout transition: both flags set, the record is a success at T_max
     rollout = _one_robot(Pose(0.0, 8.0, 0.0), max_ticks=1)
-    t = rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)
+    t = rollout.step("r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY))
     assert t.on_goal_next and t.timeout_next
     outcome = rollout.outcome("r1")
     assert outcome is not None and outcome.success and outcome.finish_tick == 1
@@ -166,4 +172,4 @@ def test_robot_already_on_goal_keeps_current_ticks() -> None:
     outcome = rollout.outcome("r1")
     assert outcome is not None and outcome.success and outcome.finish_tick == 7
     with pytest.raises(ValueError, match="terminal"):
-        rollout.step("r1", Action.FORWARD, DEFAULT_POLICY)
+        rollout.step("r1", Action.FORWARD, rollout.policy_motion("r1", Action.FORWARD, DEFAULT_POLICY))

@@ -265,12 +265,12 @@
   }
 
   function policyCell(r) {
-    if (!r.policy) return el("td", null, "–");
+    if (!r.policy_round) return el("td", null, "–");
     const kind = r.source === "llm" ? "llm" : r.source && r.source.startsWith("fallback") ? "fallback" : "default";
-    const p = r.policy;
+    const p = r.policy;  // the values of the last board's round (the robot keeps its policy)
     return el("td", null,
       el("span", {class: `tag ${kind}`}, `p${r.policy_round} · ${r.source}`),
-      el("span", {class: "sub"}, `step ${fmt(p.step_size, 2)}/${fmt(p.near_step_size, 2)} · turn ${fmt(p.max_turn_deg, 0)}° · align ${fmt(p.align_threshold_deg, 0)}° · near ${fmt(p.near_distance, 0)}`),
+      p ? el("span", {class: "sub"}, `p${r.policy_values_round}: step ${fmt(p.step_size, 2)}/${fmt(p.near_step_size, 2)} · turn ${fmt(p.max_turn_deg, 0)}° · align ${fmt(p.align_threshold_deg, 0)}° · near ${fmt(p.near_distance, 0)}`) : null,
     );
   }
 
