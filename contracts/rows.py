@@ -27,3 +27,9 @@ def row_id(msg: RowMessage) -> str:
 def row_round(row: str) -> int:
     """The round a row id belongs to (the round whose commit needs it)."""
     return int(row.split("/")[1])
+
+
+def columns(model: type[m.Message]) -> tuple[str, ...]:
+    """A row model's fields in declaration order, schema_version aside: the columns of its export
+    (SPEC section 9). The models are the one place the columns are written."""
+    return tuple(name for name in model.model_fields if name != "schema_version")

@@ -34,7 +34,6 @@ from shared.config import ExperimentConfig
 from shared.control.factory import calls_llm_per_tick
 from shared.evaluation import evaluates_after
 from shared.experiment import RunResult
-from shared.exports import LLM_CALL_FIELDS, split_transcript
 from shared.metrics.summary import RoundOutcome
 from shared.robot.board import board_view_rows, build_board
 from shared.robot.ucb import platform_lower_bound
@@ -43,6 +42,7 @@ from shared.wire import summary_of
 log = logging.getLogger("crossllm.metrics")
 REJECTIONS_FILE = "rejections.json"  # what every service rejected (written only when any did)
 Row = TypeVar("Row", m.TickBatch, m.RecordRow, m.LlmCallRow, m.RoundSummaryMsg)
+Kept = TypeVar("Kept", m.TickRow, m.RecordRow, m.LlmCallRow)
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT);
@@ -58,7 +58,6 @@ CREATE TABLE IF NOT EXISTS summaries (round INTEGER, slot INTEGER, row BLOB, PRI
 -- the evaluation episodes after round `round` (issue #11 item 1): the world's EvalBatch rows
 CREATE TABLE IF NOT EXISTS evals (round INTEGER PRIMARY KEY, rows BLOB);
 """
-_LLM_EXTRA = ("policy_source", "clamped", "defaulted")
 _GROUP = re.compile(r"robots\.(\d{1,4})-(\d{1,4})")
 _COUNTS = (  # what a round needs of each slot, counted in one query (MetricsStore.missing)
     ("record", "COUNT(*) FROM records WHERE {where} GROUP BY slot"),
@@ -222,24 +221,22 @@ class MetricsStore:
             for (blob,) in self.db.execute("SELECT row FROM summaries ORDER BY round, slot")
         ]
 
-    def _rows(self, sql: str) -> list[dict[str, Any]]:
-        return [orjson.loads(blob) for (blob,) in self.db.execute(sql)]
+    def _rows(self, model: type[Kept], sql: str) -> list[Kept]:
+        """Stored rows as their models (validated again: the store is a file another process wrote)."""
+        return [model.model_validate_json(blob) for (blob,) in self.db.execute(sql)]
 
     def result(self, cfg: ExperimentConfig, run_id: str) -> RunResult:
         """The run's rows in the in-process order: by round, then tick, then roster slot."""
         result = RunResult(cfg, run_id)
-        result.records = self._rows("SELECT row FROM records ORDER BY round, slot")
-        result.ticks = self._rows("SELECT row FROM ticks ORDER BY round, tick, slot")
+        result.records = self._rows(m.RecordRow, "SELECT row FROM records ORDER BY round, slot")
+        result.ticks = self._rows(m.TickRow, "SELECT row FROM ticks ORDER BY round, tick, slot")
         batches = self.db.execute("SELECT rows FROM evals ORDER BY round")
-        result.evals = [row for (blob,) in batches for row in orjson.loads(blob)]
-        for wire in self._rows("SELECT row FROM llm_calls ORDER BY round, phase, tick, slot"):
-            call, transcript = split_transcript(wire)
-            extra = ("tick",) if "tick" in call else ()
-            result.llm_calls.append({k: call[k] for k in (*LLM_CALL_FIELDS, *_LLM_EXTRA, *extra)})
-            result.transcripts.append(transcript)
+        result.evals = [m.EvalRow.model_validate(row) for (blob,) in batches for row in orjson.loads(blob)]
+        result.llm_calls = self._rows(
+            m.LlmCallRow, "SELECT row FROM llm_calls ORDER BY round, phase, tick, slot"
+        )
         result.outcomes = [
-            RoundOutcome(r["robot_id"], r["round"], r["success"], r["finish_tick"], r["lower_bound"])
-            for r in result.records
+            RoundOutcome(r.robot_id, r.round, r.success, r.finish_tick, r.lower_bound) for r in result.records
         ]
         if cfg.board and not cfg.board_delivery.perfect and cfg.rounds > 1:
             # board_views.jsonl: the views are a pure function of the true boards (the robots

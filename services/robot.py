@@ -171,7 +171,7 @@ class RobotService:
     ready: m.PolicyReady | None = None
     outbox: Outbox = field(default_factory=Outbox)
     _board: m.BoardMsg | None = None
-    _rows: list[dict[str, Any]] = field(default_factory=list)
+    _rows: list[m.TickRow] = field(default_factory=list)
     _last: tuple[Observation, Choice] | None = None
     _begun: int = 0  # the round whose tick loop has begun here
     _expected_tick: int = 0
@@ -293,7 +293,7 @@ class RobotService:
             call = install_reply(self.agent, request, response)
             source, tokens = call.install.source, call.tokens
             call_key = keys.telemetry_llm(self.run_id, self.robot_id)
-            self.outbox.add(call_key, m.LlmCallRow(**call.wire_row()))
+            self.outbox.add(call_key, call.row)
         self.installed = request.policy_round
         self.ready = m.PolicyReady(
             robot_id=self.robot_id, round=request.policy_round, source=source, tokens=tokens
@@ -461,9 +461,8 @@ class RobotService:
         key = keys.telemetry_llm(self.run_id, self.robot_id)
         for row in self.agent.drain_tick_calls():
             self._tick_calls += 1
-            msg = m.LlmCallRow(**row)
-            self.outbox.add(key, msg)
-            await self.bus.publish(key, msg)
+            self.outbox.add(key, row)
+            await self.bus.publish(key, row)
 
     async def _round_end(self, key: str, end: m.RoundEnd) -> None:
         k = end.round
@@ -489,11 +488,10 @@ class RobotService:
             self.agent.begin_round(k)
         summary = self.agent.end_round(outcome_of(mine[0]))
         rid = self.run_id
-        rows = [m.TickRow(**row) for row in self._rows]
-        self._rows = []
+        rows, self._rows = self._rows, []
         calls, self._tick_calls = self._tick_calls, 0
         batch = m.TickBatch(robot_id=self.robot_id, round=k, rows=rows, llm_calls=calls)
-        record = m.RecordRow(**record_row(self.cfg, rid, self.agent, summary))
+        record = record_row(self.cfg, rid, self.agent, summary)
         ids = [
             self.outbox.add(keys.telemetry_ticks(rid, self.robot_id), batch),
             self.outbox.add(keys.telemetry_record(rid, self.robot_id), record),

@@ -5,11 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from contracts import messages as m
 from services.provenance import provenance
 from shared.config import ExperimentConfig
-from shared.evaluation import EVAL_COLUMNS
 from shared.experiment import RunResult
-from shared.exports import RECORD_COLUMNS, TICK_COLUMNS, render_csv, render_json, render_jsonl
+from shared.exports import llm_call_line, render_csv, render_json, render_jsonl, transcript_line
 
 EXPORT_FILES = (
     "records.csv",
@@ -46,14 +46,16 @@ def write_run(out_dir: Path, result: RunResult) -> dict[str, Any]:
     """Write every export of one run; returns the run's summary metrics."""
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = result.summary()
-    (out_dir / "records.csv").write_text(render_csv(RECORD_COLUMNS, result.records), encoding="utf-8")
-    (out_dir / "ticks.csv").write_text(render_csv(TICK_COLUMNS, result.ticks), encoding="utf-8")
+    (out_dir / "records.csv").write_text(render_csv(m.RecordRow, result.records), encoding="utf-8")
+    (out_dir / "ticks.csv").write_text(render_csv(m.TickRow, result.ticks), encoding="utf-8")
     if result.config.eval_every > 0:  # evaluation rollouts (issue #11 item 1): only when asked for
-        (out_dir / EVALS_FILE).write_text(render_csv(EVAL_COLUMNS, result.evals), encoding="utf-8")
+        (out_dir / EVALS_FILE).write_text(render_csv(m.EvalRow, result.evals), encoding="utf-8")
     else:  # a run without evaluation leaves no earlier run's evals.csv behind as its own
         (out_dir / EVALS_FILE).unlink(missing_ok=True)
-    (out_dir / "llm_calls.jsonl").write_bytes(render_jsonl(result.llm_calls))
-    (out_dir / "llm_transcripts.jsonl").write_bytes(render_jsonl(result.transcripts))
+    (out_dir / "llm_calls.jsonl").write_bytes(render_jsonl(llm_call_line(row) for row in result.llm_calls))
+    (out_dir / "llm_transcripts.jsonl").write_bytes(
+        render_jsonl(transcript_line(row) for row in result.llm_calls)
+    )
     if result.board_views:  # issue #11: what each robot received of a lossy or late board
         (out_dir / BOARD_VIEWS_FILE).write_bytes(render_jsonl(result.board_views))
     else:  # a perfect board leaves no earlier run's board_views.jsonl behind as its own

@@ -62,7 +62,7 @@ async def run_evals(world: WorldService, round_rollout: Rollout, k: int) -> m.Ev
                 for slot, rid in enumerate(world.order):
                     outcome = rollout.outcome(rid)
                     assert outcome is not None  # every robot's loop ran to its terminal tick
-                    rows.append(m.EvalRow(**eval_row(cfg, world.run_id, slot, k, episode, outcome)))
+                    rows.append(eval_row(cfg, world.run_id, slot, k, episode, outcome))
         except* EvalRejoined as rejoined:
             back = [exc for exc in rejoined.exceptions if isinstance(exc, EvalRejoined)]
         except* Exception as failures:  # EvalFailed, or the world's RunFailed: the first, unwrapped

@@ -27,6 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from contracts import messages as m
+from contracts.rows import columns
 from shared.config import ConfigError, ExperimentConfig
 from shared.control.controllers import DqnController, RuleController
 from shared.control.encoding import encode_state, prior_one_hot
@@ -40,10 +42,8 @@ if TYPE_CHECKING:
     from shared.control.types import Controller
     from shared.robot.agent import RobotAgent
 
-EVAL_COLUMNS: tuple[str, ...] = (
-    "run_id", "config", "seed", "robot_id", "after_round", "episode", "success", "finish_tick",
-    "start_distance", "lower_bound",
-)  # fmt: skip
+EVAL_COLUMNS = columns(m.EvalRow)
+"""The columns of evals.csv: the fields of its row model."""
 EVAL_CONTROLLERS = ("rule", "dqn", "double_dqn")
 
 
@@ -102,32 +102,32 @@ def eval_rollout(cfg: ExperimentConfig, round_index: int, episode: int, starts: 
 
 def eval_row(
     cfg: ExperimentConfig, run_id: str, slot: int, round_index: int, episode: int, outcome: Outcome
-) -> dict[str, Any]:
+) -> m.EvalRow:
     """One row of evals.csv."""
     d0 = cfg.start_distance(cfg.robots[slot])
     platform = cfg.robots[slot].platform
-    return {
-        "run_id": run_id,
-        "config": cfg.config,
-        "seed": cfg.seed,
-        "robot_id": cfg.robots[slot].robot_id,
-        "after_round": round_index,
-        "episode": episode,
-        "success": outcome.success,
-        "finish_tick": outcome.finish_tick,
-        "start_distance": d0,
-        "lower_bound": platform_lower_bound(d0, platform.max_step if platform else None),
-    }
+    return m.EvalRow(
+        run_id=run_id,
+        config=cfg.config,
+        seed=cfg.seed,
+        robot_id=cfg.robots[slot].robot_id,
+        after_round=round_index,
+        episode=episode,
+        success=outcome.success,
+        finish_tick=outcome.finish_tick,
+        start_distance=d0,
+        lower_bound=platform_lower_bound(d0, platform.max_step if platform else None),
+    )
 
 
 def run_eval_phase(
     cfg: ExperimentConfig, run_id: str, robots: Sequence[RobotAgent], round_index: int
-) -> list[dict[str, Any]]:
+) -> list[m.EvalRow]:
     """In-process: every evaluation episode after round `round_index`, rows by episode then slot.
 
     The same loop as a round's (every active robot acts once per tick, then the tick advances),
     with the greedy action and nothing learned or recorded but the outcome."""
-    rows: list[dict[str, Any]] = []
+    rows: list[m.EvalRow] = []
     by_id = {r.robot_id: r for r in robots}
     for episode in range(1, cfg.eval_episodes + 1):
         rollout = eval_rollout(cfg, round_index, episode, [(r.robot_id, r.start) for r in robots])

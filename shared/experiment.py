@@ -11,9 +11,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from contracts import messages as m
 from shared.config import ExperimentConfig
 from shared.evaluation import check_eval_config, evaluates_after, run_eval_phase
-from shared.exports import record_row, split_transcript, tick_row
+from shared.exports import record_row, tick_row, transcript_line
 from shared.llm.writers import LlmRequest, PolicyWriter, complete_all
 from shared.metrics.summary import RoundOutcome, summarize
 from shared.robot.agent import RobotAgent
@@ -25,19 +26,25 @@ from shared.world.rollout import Rollout
 
 @dataclass
 class RunResult:
-    """Everything one run exports, as rows ready for the SPEC section 9 files."""
+    """Everything one run exports, as the typed rows of the SPEC section 9 files (the models of
+    contracts/messages.py an in-process run builds and the metrics service loads)."""
 
     config: ExperimentConfig
     run_id: str
-    records: list[dict[str, Any]] = field(default_factory=list)
-    ticks: list[dict[str, Any]] = field(default_factory=list)
-    llm_calls: list[dict[str, Any]] = field(default_factory=list)
-    transcripts: list[dict[str, Any]] = field(default_factory=list)
-    evals: list[dict[str, Any]] = field(default_factory=list)
+    records: list[m.RecordRow] = field(default_factory=list)
+    ticks: list[m.TickRow] = field(default_factory=list)
+    llm_calls: list[m.LlmCallRow] = field(default_factory=list)
+    """Every call with its transcript: llm_calls.jsonl and llm_transcripts.jsonl, one line each."""
+    evals: list[m.EvalRow] = field(default_factory=list)
     """evals.csv rows (evaluation episodes, issue #11 item 1); empty when eval_every = 0."""
     outcomes: list[RoundOutcome] = field(default_factory=list)
     board_views: list[dict[str, Any]] = field(default_factory=list)  # only with a lossy/late board
     tokens_spent: int = 0
+
+    @property
+    def transcripts(self) -> list[dict[str, Any]]:
+        """The llm_transcripts.jsonl lines."""
+        return [transcript_line(row) for row in self.llm_calls]
 
     def summary(self) -> dict[str, Any]:
         cfg = self.config
@@ -61,9 +68,7 @@ def _boundary(
     responses = complete_all(writer, requests) if plan.refusal is None else [plan.refusal] * len(requests)
     calls = [install_reply(r, req, resp) for r, req, resp in zip(robots, requests, responses, strict=True)]
     result.tokens_spent += sum(call.tokens for call in calls)
-    for call in calls:
-        result.llm_calls.append(call.row)
-        result.transcripts.append(call.transcript)
+    result.llm_calls.extend(call.row for call in calls)
 
 
 def run_rollout(
@@ -91,10 +96,7 @@ def run_rollout(
             transition = rollout.step(robot_id, choice.action, motion)
             learned = robot.learn(transition)
             result.ticks.append(tick_row(result.run_id, transition, choice, learned))
-            for tick_call in robot.drain_tick_calls():
-                row, transcript = split_transcript(tick_call)
-                result.llm_calls.append(row)
-                result.transcripts.append(transcript)
+            result.llm_calls.extend(robot.drain_tick_calls())
         rollout.advance_tick()
     return rollout
 

@@ -1,6 +1,8 @@
 """The export rows and their text form (SPEC sections 9 and 10); the names are the contract.
 
-Rows are built here from core objects and rendered to text here; writing files is the caller's.
+A row is one typed model of contracts/messages.py (TickRow, RecordRow, LlmCallRow, EvalRow), built
+here from core objects once; the same object is sent on the bus, stored, loaded and written, and
+its export's columns are its fields (`contracts.rows.columns`). Writing files is the caller's.
 Floats are written with full round-trip precision (repr), booleans as 0/1, missing values as ''.
 """
 
@@ -13,6 +15,8 @@ from typing import TYPE_CHECKING, Any
 
 import orjson
 
+from contracts import messages as m
+from contracts.rows import columns
 from shared.policy.schema import POLICY_FIELDS
 
 if TYPE_CHECKING:
@@ -22,111 +26,114 @@ if TYPE_CHECKING:
     from shared.robot.board import RoundSummary
     from shared.world.rollout import Transition
 
-RECORD_COLUMNS: tuple[str, ...] = (
-    "run_id", "config", "seed", "robot_id", "model", "round", "success", "finish_tick",
-    "start_distance", "lower_bound", "ucb_arm", "ucb_credit", "next_arm", *POLICY_FIELDS,
-    "policy_source", "episode_reward", "epsilon_end", "mean_loss",
-)  # fmt: skip
-TICK_COLUMNS: tuple[str, ...] = (
-    "run_id", "robot_id", "round", "tick", "x", "y", "heading", "action", "turn_deg", "forward",
-    "x_next", "y_next", "heading_next", "distance", "angle_error", "distance_next",
-    "angle_error_next", "on_goal_next", "timeout_next", "reward", "epsilon", "llm_action",
-)  # fmt: skip
-LLM_CALL_FIELDS: tuple[str, ...] = (
-    "robot_id", "model", "round", "stage", "mode", "latency_ms", "prompt_tokens",
-    "completion_tokens", "http_status", "retries", "parsed", "fallback", "error",
-)  # fmt: skip
+RECORD_COLUMNS = columns(m.RecordRow)
+TICK_COLUMNS = columns(m.TickRow)
+LLM_CALL_COLUMNS = tuple(name for name in columns(m.LlmCallRow) if name not in ("messages", "reply"))
+"""The keys of an llm_calls.jsonl line, in order (`tick` only on a tick call's)."""
 
 
-def record_row(cfg: ExperimentConfig, run_id: str, robot: RobotAgent, s: RoundSummary) -> dict[str, Any]:
+def record_row(cfg: ExperimentConfig, run_id: str, robot: RobotAgent, s: RoundSummary) -> m.RecordRow:
     """One robot-round of records.csv."""
-    return {
-        "run_id": run_id,
-        "config": cfg.config,
-        "seed": cfg.seed,
-        "robot_id": s.robot_id,
-        "model": s.model,
-        "round": s.round,
-        "success": s.success,
-        "finish_tick": s.finish_tick,
-        "start_distance": robot.start_distance,
-        "lower_bound": robot.lower_bound,
-        "ucb_arm": s.current_arm,
-        "ucb_credit": s.ucb_credit,
-        "next_arm": s.next_arm,
+    return m.RecordRow(
+        run_id=run_id,
+        config=cfg.config,
+        seed=cfg.seed,
+        robot_id=s.robot_id,
+        model=s.model,
+        round=s.round,
+        success=s.success,
+        finish_tick=s.finish_tick,
+        start_distance=robot.start_distance,
+        lower_bound=robot.lower_bound,
+        ucb_arm=s.current_arm,
+        ucb_credit=s.ucb_credit,
+        next_arm=s.next_arm,
         **{name: s.policy[name] for name in POLICY_FIELDS},
-        "policy_source": s.policy_source,
-        "episode_reward": s.episode_reward,
-        "epsilon_end": s.epsilon,
-        "mean_loss": s.mean_loss,
-    }
+        policy_source=s.policy_source,
+        episode_reward=s.episode_reward,
+        epsilon_end=s.epsilon,
+        mean_loss=s.mean_loss,
+    )
 
 
-def tick_row(run_id: str, t: Transition, choice: Choice, learned: LearnOutcome) -> dict[str, Any]:
-    """One executed robot action of ticks.csv; `epsilon` is the value used to select it."""
+def tick_row(run_id: str, t: Transition, choice: Choice, learned: LearnOutcome) -> m.TickRow:
+    """One executed robot action of ticks.csv; `epsilon` is the value used to select it. Validated
+    (pydantic-core validates the 22 fields faster than `model_construct` sets them, ~10 us a row)."""
     b = t.before
-    return {
-        "run_id": run_id,
-        "robot_id": b.robot_id,
-        "round": b.round,
-        "tick": b.tick,
-        "x": b.pose.x,
-        "y": b.pose.y,
-        "heading": b.pose.heading,
-        "action": t.action.value,
-        "turn_deg": t.turn_deg,
-        "forward": t.forward,
-        "x_next": t.after.x,
-        "y_next": t.after.y,
-        "heading_next": t.after.heading,
-        "distance": b.distance,
-        "angle_error": b.angle_error,
-        "distance_next": t.distance_next,
-        "angle_error_next": t.angle_error_next,
-        "on_goal_next": t.on_goal_next,
-        "timeout_next": t.timeout_next,
-        "reward": learned.reward,
-        "epsilon": choice.epsilon,
-        "llm_action": choice.llm_action.value,
-    }
+    return m.TickRow(
+        run_id=run_id,
+        robot_id=b.robot_id,
+        round=b.round,
+        tick=b.tick,
+        x=b.pose.x,
+        y=b.pose.y,
+        heading=b.pose.heading,
+        action=t.action.value,
+        turn_deg=t.turn_deg,
+        forward=t.forward,
+        x_next=t.after.x,
+        y_next=t.after.y,
+        heading_next=t.after.heading,
+        distance=b.distance,
+        angle_error=b.angle_error,
+        distance_next=t.distance_next,
+        angle_error_next=t.angle_error_next,
+        on_goal_next=t.on_goal_next,
+        timeout_next=t.timeout_next,
+        reward=learned.reward,
+        epsilon=choice.epsilon,
+        llm_action=choice.llm_action.value,
+    )
 
 
-def llm_call_row(install: PolicyInstall) -> dict[str, Any]:
-    """One line of llm_calls.jsonl (plus what the sanitizer did)."""
+def llm_call_row(
+    install: PolicyInstall, messages: Sequence[Mapping[str, str]], reply: str | None, error: str | None
+) -> m.LlmCallRow:
+    """One boundary call: its llm_calls.jsonl line (plus what the sanitizer did) and its transcript."""
     req, resp, report = install.request, install.response, install.report
-    return {
-        "robot_id": req.robot_id,
-        "model": req.model,
-        "round": req.policy_round,
-        "stage": req.stage,
-        "mode": req.mode or "",
-        "latency_ms": resp.latency_ms,
-        "prompt_tokens": resp.prompt_tokens,
-        "completion_tokens": resp.completion_tokens,
-        "http_status": resp.http_status,
-        "retries": resp.retries,
-        "parsed": install.parsed,
-        "fallback": install.fallback,
-        "error": resp.error,
-        "policy_source": install.source,
-        "clamped": list(report.clamped) if report else [],
-        "defaulted": list(report.defaulted) if report else [],
-    }
+    return m.LlmCallRow(
+        robot_id=req.robot_id,
+        model=req.model,
+        round=req.policy_round,
+        stage=req.stage,
+        mode=req.mode or "",
+        latency_ms=resp.latency_ms,
+        prompt_tokens=resp.prompt_tokens,
+        completion_tokens=resp.completion_tokens,
+        http_status=resp.http_status,
+        retries=resp.retries,
+        parsed=install.parsed,
+        fallback=install.fallback,
+        error=error,
+        policy_source=install.source,
+        clamped=list(report.clamped) if report else [],
+        defaulted=list(report.defaulted) if report else [],
+        messages=[dict(message) for message in messages],
+        reply=reply,
+    )
 
 
 TRANSCRIPT_KEYS: tuple[str, ...] = ("robot_id", "round", "stage", "tick")
 """What identifies a call in llm_transcripts.jsonl (`tick` only for tick-level calls)."""
 
 
-def split_transcript(row: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """An llm-call row carrying `messages` and `reply` -> (its llm_calls.jsonl line, its
-    llm_transcripts.jsonl line). The call keeps every other key in order; the transcript holds the
-    call's identity (TRANSCRIPT_KEYS present in the row), then the messages and the reply."""
-    call = {k: v for k, v in row.items() if k not in ("messages", "reply")}
-    transcript = {k: row[k] for k in TRANSCRIPT_KEYS if k in row}
-    transcript["messages"] = row["messages"]
-    transcript["reply"] = row["reply"]
-    return call, transcript
+def llm_call_line(row: m.LlmCallRow) -> dict[str, Any]:
+    """The call's llm_calls.jsonl line: every field but the transcript, `tick` only on a tick call."""
+    line = {name: getattr(row, name) for name in LLM_CALL_COLUMNS}
+    if row.tick is None:
+        del line["tick"]
+    return line
+
+
+def transcript_line(row: m.LlmCallRow) -> dict[str, Any]:
+    """The call's llm_transcripts.jsonl line: its identity (TRANSCRIPT_KEYS, `tick` only on a
+    tick call), then the messages and the reply."""
+    line: dict[str, Any] = {name: getattr(row, name) for name in TRANSCRIPT_KEYS}
+    if row.tick is None:
+        del line["tick"]
+    line["messages"] = row.messages
+    line["reply"] = row.reply
+    return line
 
 
 def csv_cell(value: Any) -> str:
@@ -140,12 +147,14 @@ def csv_cell(value: Any) -> str:
     return str(value)
 
 
-def render_csv(columns: Sequence[str], rows: Iterable[Mapping[str, Any]]) -> str:
+def render_csv(model: type[m.Message], rows: Iterable[m.Message]) -> str:
+    """A CSV export: the header is the row model's fields, one line a row (SPEC 10 cells)."""
+    names = columns(model)
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
+    writer.writerow(names)
     for row in rows:
-        writer.writerow([csv_cell(row[c]) for c in columns])
+        writer.writerow([csv_cell(getattr(row, c)) for c in names])
     return buffer.getvalue()
 
 

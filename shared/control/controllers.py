@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from contracts import messages as m
 from shared.config import ExperimentConfig
 from shared.control.encoding import encode_state, prior_one_hot
 from shared.control.rewards import c4_reward, progress_reward
@@ -39,7 +40,7 @@ class RuleController:
     def round_stats(self) -> RoundStats:
         return RoundStats(None, None, None)
 
-    def drain_tick_calls(self) -> list[dict[str, Any]]:
+    def drain_tick_calls(self) -> list[m.LlmCallRow]:
         return []
 
     def state_dict(self) -> dict[str, Any]:
@@ -103,7 +104,7 @@ class DqnController:
         mean_loss = float(np.mean(self._losses)) if self._losses else None
         return RoundStats(self._episode_reward, self.agent.epsilon, mean_loss)
 
-    def drain_tick_calls(self) -> list[dict[str, Any]]:
+    def drain_tick_calls(self) -> list[m.LlmCallRow]:
         return []
 
     def state_dict(self) -> Any:

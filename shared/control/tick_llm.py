@@ -11,8 +11,9 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
+from contracts import messages as m
 from shared.control.types import Choice, LearnOutcome, RoundStats
 from shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter, WriterAbort
 from shared.policy.parsing import parse_policy_reply
@@ -79,7 +80,7 @@ class TickCall:
     tick: int
     action: Action
     parsed: bool
-    fallback: str  # none | rule
+    fallback: Literal["none", "rule"]
 
 
 @dataclass
@@ -127,13 +128,9 @@ class LlmTickController:
         calls, self.pending = self.pending, []
         return calls
 
-    def drain_tick_calls(self) -> list[dict[str, Any]]:
-        """The drained calls as llm_calls rows plus their transcript (`messages`, `reply`)."""
-        rows = []
-        for call in self.drain():
-            reply = call.response.text if call.response else None
-            rows.append({**tick_call_row(call), "messages": list(call.request.messages), "reply": reply})
-        return rows
+    def drain_tick_calls(self) -> list[m.LlmCallRow]:
+        """The drained calls as llm_calls rows with their transcript (`messages`, `reply`)."""
+        return [tick_call_row(call) for call in self.drain()]
 
     def state_dict(self) -> Any:
         return {"calls_made": self.calls_made}
@@ -142,25 +139,27 @@ class LlmTickController:
         self.calls_made = int(state["calls_made"])
 
 
-def tick_call_row(call: TickCall) -> dict[str, Any]:
-    """llm_calls.jsonl row of a tick call (same fields as the boundary calls, stage `tick`)."""
+def tick_call_row(call: TickCall) -> m.LlmCallRow:
+    """The row of a tick call (the boundary calls' fields, stage `tick`) with its transcript."""
     resp = call.response
-    return {
-        "robot_id": call.request.robot_id,
-        "model": call.request.model,
-        "round": call.request.policy_round,
-        "stage": "tick",
-        "mode": "",
-        "latency_ms": resp.latency_ms if resp else 0.0,
-        "prompt_tokens": resp.prompt_tokens if resp else None,
-        "completion_tokens": resp.completion_tokens if resp else None,
-        "http_status": resp.http_status if resp else None,
-        "retries": resp.retries if resp else 0,
-        "parsed": call.parsed,
-        "fallback": call.fallback,
-        "error": (resp.error if resp else "tick call cap reached"),
-        "policy_source": "",
-        "clamped": [],
-        "defaulted": [],
-        "tick": call.tick,
-    }
+    return m.LlmCallRow(
+        robot_id=call.request.robot_id,
+        model=call.request.model,
+        round=call.request.policy_round,
+        stage="tick",
+        mode="",
+        latency_ms=resp.latency_ms if resp else 0.0,
+        prompt_tokens=resp.prompt_tokens if resp else None,
+        completion_tokens=resp.completion_tokens if resp else None,
+        http_status=resp.http_status if resp else None,
+        retries=resp.retries if resp else 0,
+        parsed=call.parsed,
+        fallback=call.fallback,
+        error=(resp.error if resp else "tick call cap reached"),
+        policy_source="",
+        clamped=[],
+        defaulted=[],
+        messages=[dict(message) for message in call.request.messages],
+        reply=resp.text if resp else None,
+        tick=call.tick,
+    )

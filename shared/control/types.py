@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from contracts import messages as m
 from shared.policy.schema import Action, Policy
 from shared.world.rollout import Observation, Transition
 
@@ -53,8 +54,8 @@ class Controller(Protocol):
     def choose(self, policy: Policy, obs: Observation) -> Choice: ...
     def learn(self, policy: Policy, transition: Transition) -> LearnOutcome: ...
     def round_stats(self) -> RoundStats: ...
-    def drain_tick_calls(self) -> list[dict[str, Any]]:
-        """llm_calls rows (plus `messages` and `reply`) of the tick-level LLM calls made since the
+    def drain_tick_calls(self) -> list[m.LlmCallRow]:
+        """The rows (with their transcripts) of the tick-level LLM calls made since the
         last drain; always [] for controllers that make none."""
         ...
 

@@ -13,6 +13,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from contracts import messages as m
 from shared.config import ExperimentConfig, RobotSlot
 from shared.control.factory import make_controller
 from shared.control.types import Choice, Controller, LearnOutcome
@@ -208,8 +209,8 @@ class RobotAgent:
         """Whether act() may block on I/O (a tick-level LLM call): run it off an event loop."""
         return self.controller.blocking
 
-    def drain_tick_calls(self) -> list[dict[str, Any]]:
-        """llm_calls rows (plus `messages`, `reply`) of the tick-level calls since the last drain."""
+    def drain_tick_calls(self) -> list[m.LlmCallRow]:
+        """The rows (with their transcripts) of the tick-level LLM calls since the last drain."""
         return self.controller.drain_tick_calls()
 
     def end_round(self, outcome: Outcome) -> RoundSummary:

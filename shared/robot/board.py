@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from contracts.messages import ArmName
+
 if TYPE_CHECKING:
     from shared.config import BoardDelivery
 
@@ -47,8 +49,8 @@ class RoundSummary:
     rationale: str
     expected_dqn_improvement: str
     cross_llm_summary: str
-    current_arm: str | None  # advice z^k that produced this round's policy
-    next_arm: str | None  # advice z^{k+1}
+    current_arm: ArmName | None  # advice z^k that produced this round's policy
+    next_arm: ArmName | None  # advice z^{k+1}
     ucb_credit: float | None
     episode_reward: float | None  # DQN round feedback; None without a learner
     epsilon: float | None

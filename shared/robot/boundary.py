@@ -10,10 +10,11 @@ exactly this; they differ only in how they make the call and where the rows go.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
+from contracts import messages as m
 from shared.config import ExperimentConfig
-from shared.exports import llm_call_row, split_transcript
+from shared.exports import llm_call_row
 from shared.llm.writers import LlmRequest, LlmResponse, budget_refusal, calls_allowed, tokens_of
 from shared.policy.parsing import unparseable_reason
 from shared.robot.agent import PolicyInstall, RobotAgent
@@ -42,20 +43,15 @@ def plan_boundary(cfg: ExperimentConfig, tokens_spent: int) -> BoundaryPlan:
 
 @dataclass(frozen=True)
 class BoundaryCall:
-    """One installed boundary reply: the install, its llm_calls.jsonl line and its transcript."""
+    """One installed boundary reply: the install and its row (llm_calls.jsonl line + transcript)."""
 
     install: PolicyInstall
-    row: dict[str, Any]
-    transcript: dict[str, Any]
+    row: m.LlmCallRow
 
     @property
     def tokens(self) -> int:
         """Prompt + completion tokens the call spent (counted against the budget)."""
         return tokens_of(self.install.response)
-
-    def wire_row(self) -> dict[str, Any]:
-        """The row with its transcript (`messages`, `reply`), as an LlmCallRow message carries it."""
-        return {**self.row, "messages": self.transcript["messages"], "reply": self.transcript["reply"]}
 
 
 def install_reply(agent: RobotAgent, request: LlmRequest, response: LlmResponse) -> BoundaryCall:
@@ -63,9 +59,7 @@ def install_reply(agent: RobotAgent, request: LlmRequest, response: LlmResponse)
     A reply that came back but held no recoverable dict gets an `error` saying why (a failed call
     already has its own)."""
     install = agent.install(request, response)
-    call_row = llm_call_row(install)
-    if not install.parsed and call_row["error"] is None:
-        call_row["error"] = unparseable_reason(response.text)
-    transcribed = {**call_row, "messages": list(request.messages), "reply": response.text}
-    row, transcript = split_transcript(transcribed)
-    return BoundaryCall(install, row, transcript)
+    error = response.error
+    if not install.parsed and error is None:
+        error = unparseable_reason(response.text)
+    return BoundaryCall(install, llm_call_row(install, request.messages, response.text, error))

@@ -14,6 +14,7 @@ from contracts import docs, keys
 from contracts import messages as m
 from contracts.registry import TOPICS, InvalidMessage, Topic, decode, decode_as, encode, topic_for
 from shared import exports
+from shared.evaluation import EVAL_COLUMNS
 from shared.policy import schema as policy
 from shared.robot import ucb
 from tests.helpers import REPO
@@ -555,11 +556,27 @@ def _wire_fields(model: type[m.Message]) -> list[str]:
     return [name for name in model.model_fields if name != "schema_version"]
 
 
-def test_row_models_follow_the_export_columns() -> None:
-    assert _wire_fields(m.TickRow) == list(exports.TICK_COLUMNS)
-    assert _wire_fields(m.RecordRow) == list(exports.RECORD_COLUMNS)
-    llm_fields = _wire_fields(m.LlmCallRow)
-    assert llm_fields[: len(exports.LLM_CALL_FIELDS)] == list(exports.LLM_CALL_FIELDS)
+def test_the_export_columns_are_the_row_models_fields_in_the_specs_order() -> None:
+    """SPEC section 9's headers, pinned: a reordered or renamed field changes every export."""
+    assert ",".join(exports.TICK_COLUMNS) == (
+        "run_id,robot_id,round,tick,x,y,heading,action,turn_deg,forward,x_next,y_next,heading_next,"
+        "distance,angle_error,distance_next,angle_error_next,on_goal_next,timeout_next,reward,epsilon,"
+        "llm_action"
+    )
+    assert ",".join(exports.RECORD_COLUMNS) == (
+        "run_id,config,seed,robot_id,model,round,success,finish_tick,start_distance,lower_bound,ucb_arm,"
+        "ucb_credit,next_arm,step_size,near_step_size,max_turn_deg,align_threshold_deg,near_distance,"
+        "far_misaligned,far_aligned,near_misaligned,near_aligned,policy_source,episode_reward,epsilon_end,"
+        "mean_loss"
+    )
+    assert ",".join(exports.LLM_CALL_COLUMNS) == (
+        "robot_id,model,round,stage,mode,latency_ms,prompt_tokens,completion_tokens,http_status,retries,"
+        "parsed,fallback,error,policy_source,clamped,defaulted,tick"
+    )
+    assert ",".join(EVAL_COLUMNS) == (
+        "run_id,config,seed,robot_id,after_round,episode,success,finish_tick,start_distance,lower_bound"
+    )
+    assert _wire_fields(m.RecordRow)[13:22] == list(policy.POLICY_FIELDS)
     assert _wire_fields(m.PolicyFields) == list(policy.POLICY_FIELDS)
 
 

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from contracts import messages as m
+from contracts.registry import decode_as, encode
 from shared.config import ExperimentConfig, resolve_config
 from shared.control.controllers import DqnController, RuleController
 from shared.control.factory import calls_llm_per_tick, make_controller
 from shared.control.tick_llm import LlmTickController
-from shared.exports import LLM_CALL_FIELDS, split_transcript
+from shared.exports import LLM_CALL_COLUMNS, llm_call_line, transcript_line
 from shared.llm.writers import LlmResponse, StubPolicyWriter
 from shared.policy.schema import DEFAULT_POLICY, Action
 from shared.robot.agent import RobotAgent
@@ -62,7 +63,7 @@ def test_refused_init_falls_back_to_the_default_and_records_it() -> None:
     call = install_reply(agent, request, _refusal())
     assert agent.policy == DEFAULT_POLICY and agent.policy_source == "fallback_default"
     assert call.tokens == 0
-    assert call.row == {
+    assert llm_call_line(call.row) == {
         "robot_id": "r1",
         "model": agent.slot.model,
         "round": 1,
@@ -80,15 +81,15 @@ def test_refused_init_falls_back_to_the_default_and_records_it() -> None:
         "clamped": [],
         "defaulted": [],
     }
-    assert list(call.row) == [*LLM_CALL_FIELDS, "policy_source", "clamped", "defaulted"]
-    assert call.transcript == {
+    assert list(llm_call_line(call.row)) == [*LLM_CALL_COLUMNS[:-1]]  # no tick on a boundary call
+    assert transcript_line(call.row) == {
         "robot_id": "r1",
         "round": 1,
         "stage": "init",
         "messages": list(request.messages),
         "reply": None,
     }
-    assert list(call.transcript) == ["robot_id", "round", "stage", "messages", "reply"]
+    assert list(transcript_line(call.row)) == ["robot_id", "round", "stage", "messages", "reply"]
 
 
 def test_a_valid_reply_is_installed_and_its_tokens_counted() -> None:
@@ -101,10 +102,10 @@ def test_a_valid_reply_is_installed_and_its_tokens_counted() -> None:
     assert agent.policy.far_aligned is Action.TURN_ONLY
     assert agent.texts["mission"] == "go" and agent.policy_source == "llm"
     row = call.row
-    assert (row["parsed"], row["fallback"], row["policy_source"]) == (True, "none", "llm")
-    assert (row["clamped"], row["defaulted"], row["error"]) == (["step_size"], [], None)
-    assert (row["latency_ms"], row["prompt_tokens"], row["completion_tokens"]) == (12.5, 40, 2)
-    assert call.transcript["reply"] == json.dumps(reply)
+    assert (row.parsed, row.fallback, row.policy_source) == (True, "none", "llm")
+    assert (row.clamped, row.defaulted, row.error) == (["step_size"], [], None)
+    assert (row.latency_ms, row.prompt_tokens, row.completion_tokens) == (12.5, 40, 2)
+    assert row.reply == json.dumps(reply)
 
 
 def test_a_failed_refine_keeps_the_previous_policy() -> None:
@@ -116,33 +117,31 @@ def test_a_failed_refine_keeps_the_previous_policy() -> None:
     request = agent.refine_request(None)
     call = install_reply(agent, request, LlmResponse(text="no json here", completion_tokens=3))
     assert agent.policy == before and agent.policy_source == "fallback_previous"
-    assert (call.row["stage"], call.row["round"], call.row["fallback"]) == ("refine", 2, "previous")
-    assert (call.row["parsed"], call.row["policy_source"], call.tokens) == (False, "fallback_previous", 3)
-    assert call.transcript["reply"] == "no json here"
+    assert (call.row.stage, call.row.round, call.row.fallback) == ("refine", 2, "previous")
+    assert (call.row.parsed, call.row.policy_source, call.tokens) == (False, "fallback_previous", 3)
+    assert call.row.reply == "no json here"
 
 
-def test_the_wire_row_is_a_valid_message_and_splits_back() -> None:
+def test_the_row_survives_the_wire_unchanged() -> None:
     agent = RobotAgent(_cfg(), 0)
     call = install_reply(agent, agent.init_request(), _refusal())
-    wire = call.wire_row()
-    row = m.LlmCallRow(**wire).model_dump(exclude={"schema_version"})
-    del row["tick"]  # boundary calls carry none, as the metrics service stores them
-    assert split_transcript(row) == (call.row, call.transcript)
+    assert decode_as(m.LlmCallRow, encode(call.row)) == call.row
 
 
-# ---- split_transcript ------------------------------------------------------------------
-def test_split_keeps_the_order_and_the_tick_of_tick_calls() -> None:
-    row = {"robot_id": "R2", "model": "x", "round": 4, "stage": "tick", "error": None,
-           "messages": [{"role": "user", "content": "hi"}], "reply": "FORWARD", "tick": 17}  # fmt: skip
-    call, transcript = split_transcript(row)
-    assert list(call.items()) == [
-        ("robot_id", "R2"), ("model", "x"), ("round", 4), ("stage", "tick"), ("error", None), ("tick", 17),
-    ]  # fmt: skip
-    assert list(transcript.items()) == [
+# ---- the two lines of a call -----------------------------------------------------------
+def test_the_lines_keep_the_order_and_the_tick_of_tick_calls() -> None:
+    row = m.LlmCallRow(
+        robot_id="R2", model="x", round=4, stage="tick", mode="", latency_ms=1.5, prompt_tokens=None,
+        completion_tokens=None, http_status=200, retries=0, parsed=True, fallback="none", error=None,
+        policy_source="", clamped=[], defaulted=[], messages=[{"role": "user", "content": "hi"}],
+        reply="FORWARD", tick=17,
+    )  # fmt: skip
+    line = llm_call_line(row)
+    assert list(line) == list(LLM_CALL_COLUMNS) and line["tick"] == 17 and "messages" not in line
+    assert list(transcript_line(row).items()) == [
         ("robot_id", "R2"), ("round", 4), ("stage", "tick"), ("tick", 17),
         ("messages", [{"role": "user", "content": "hi"}]), ("reply", "FORWARD"),
     ]  # fmt: skip
-    assert "messages" in row and "reply" in row  # the input is left alone
 
 
 # ---- the controller protocol -------------------------------------------------------------
@@ -164,8 +163,8 @@ def test_every_controller_drains_and_says_whether_it_blocks() -> None:
     assert isinstance(tick, LlmTickController) and tick.blocking is True
     tick.choose(DEFAULT_POLICY, _obs())
     (row,) = tick.drain_tick_calls()
-    assert (row["stage"], row["tick"], row["round"]) == ("tick", 0, 1)
-    assert row["messages"][0]["role"] == "system" and "reply" in row
+    assert (row.stage, row.tick, row.round) == ("tick", 0, 1)
+    assert row.messages[0]["role"] == "system" and row.reply is not None
     assert tick.drain_tick_calls() == []
 
 

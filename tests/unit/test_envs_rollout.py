@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 
+from contracts import messages as m
 from crossllm.envs import GoalNavEnv, parallel_env
 from shared.config import ExperimentConfig, resolve_config
 from shared.experiment import RunResult, run_experiment
@@ -66,29 +67,27 @@ def _run(name: str) -> tuple[ExperimentConfig, RunResult]:
 
 def _round_policies(result: RunResult, k: int) -> dict[str, dict[str, Any]]:
     return {
-        row["robot_id"]: {f: row[f] for f in POLICY_FIELDS} for row in result.records if row["round"] == k
+        row.robot_id: {f: getattr(row, f) for f in POLICY_FIELDS} for row in result.records if row.round == k
     }
 
 
-def _ticks_by_round(result: RunResult) -> dict[int, dict[int, list[dict[str, Any]]]]:
-    out: dict[int, dict[int, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+def _ticks_by_round(result: RunResult) -> dict[int, dict[int, list[m.TickRow]]]:
+    out: dict[int, dict[int, list[m.TickRow]]] = defaultdict(lambda: defaultdict(list))
     for row in result.ticks:
-        out[row["round"]][row["tick"]].append(row)
+        out[row.round][row.tick].append(row)
     return out
 
 
-def _check_row(row: dict[str, Any], info: dict[str, Any], reward: float, term: bool, trunc: bool) -> None:
-    where = f"{row['robot_id']} round {row['round']} tick {row['tick']}"
-    assert (info["x"], info["y"], info["heading"]) == (row["x_next"], row["y_next"], row["heading_next"]), (
-        where
-    )
-    assert info["tick"] == row["tick"] + 1, where
-    assert (info["distance"], info["angle_error"]) == (row["distance_next"], row["angle_error_next"]), where
-    assert (info["turn_deg"], info["forward"]) == (row["turn_deg"], row["forward"]), where
-    if row["reward"] is not None:  # C3 has no learner, so no reward column
-        assert reward == row["reward"], where
-    assert term == row["on_goal_next"], where
-    assert trunc == (row["timeout_next"] and not row["on_goal_next"]), where
+def _check_row(row: m.TickRow, info: dict[str, Any], reward: float, term: bool, trunc: bool) -> None:
+    where = f"{row.robot_id} round {row.round} tick {row.tick}"
+    assert (info["x"], info["y"], info["heading"]) == (row.x_next, row.y_next, row.heading_next), where
+    assert info["tick"] == row.tick + 1, where
+    assert (info["distance"], info["angle_error"]) == (row.distance_next, row.angle_error_next), where
+    assert (info["turn_deg"], info["forward"]) == (row.turn_deg, row.forward), where
+    if row.reward is not None:  # C3 has no learner, so no reward column
+        assert reward == row.reward, where
+    assert term == row.on_goal_next, where
+    assert trunc == (row.timeout_next and not row.on_goal_next), where
 
 
 @pytest.mark.parametrize("name", list(SCENARIOS))
@@ -102,24 +101,24 @@ def test_parallel_env_replays_the_projects_rollout(name: str) -> None:
         _, infos = env.reset(options={"policy": _round_policies(result, k)})
         rows_of = ticks[k]
         for t in range(max(rows_of) + 1):
-            rows = {row["robot_id"]: row for row in rows_of[t]}
+            rows = {row.robot_id: row for row in rows_of[t]}
             assert set(rows) == set(env.agents), f"round {k} tick {t}: live robots differ"
             for rid, row in rows.items():  # the pose the robot acted from
                 assert (infos[rid]["x"], infos[rid]["y"], infos[rid]["heading"]) == (
-                    row["x"],
-                    row["y"],
-                    row["heading"],
+                    row.x,
+                    row.y,
+                    row.heading,
                 )
-            actions = {rid: Action(row["action"]).position for rid, row in rows.items()}
+            actions = {rid: Action(row.action).position for rid, row in rows.items()}
             _, rewards, terms, truncs, step_infos = env.step(actions)
             for rid, row in rows.items():
                 _check_row(row, step_infos[rid], rewards[rid], terms[rid], truncs[rid])
             infos = {**infos, **step_infos}
         assert env.agents == [], f"round {k}: the env has live robots after the rollout ended"
-        for rec in (r for r in result.records if r["round"] == k):
-            info = infos[rec["robot_id"]]
-            assert (info["success"], info["finish_tick"]) == (rec["success"], rec["finish_tick"])
-            outcomes_seen.add(rec["success"])
+        for rec in (r for r in result.records if r.round == k):
+            info = infos[rec.robot_id]
+            assert (info["success"], info["finish_tick"]) == (rec.success, rec.finish_tick)
+            outcomes_seen.add(rec.success)
     assert outcomes_seen == COVERS[name], f"{name} was meant to cover outcomes {COVERS[name]}"
 
 
@@ -130,9 +129,9 @@ def test_gym_env_replays_each_robot_of_the_projects_rollout(name: str) -> None:
         env = GoalNavEnv(cfg, robot=slot.robot_id)
         for k in range(1, cfg.rounds + 1):
             env.reset(options={"policy": _round_policies(result, k)[slot.robot_id]})
-            rows = [r for r in result.ticks if r["robot_id"] == slot.robot_id and r["round"] == k]
+            rows = [r for r in result.ticks if r.robot_id == slot.robot_id and r.round == k]
             for row in rows:
-                _, reward, term, trunc, info = env.step(Action(row["action"]).position)
+                _, reward, term, trunc, info = env.step(Action(row.action).position)
                 _check_row(row, info, float(reward), term, trunc)
             assert term or trunc
 
@@ -140,9 +139,5 @@ def test_gym_env_replays_each_robot_of_the_projects_rollout(name: str) -> None:
 def test_the_edge_robot_was_held_by_the_box_edge() -> None:
     """The box-timeouts scenario really exercises the edge rule (else its replay proves little)."""
     _, result = _run("C4-box-timeouts")
-    held = [
-        r
-        for r in result.ticks
-        if r["robot_id"] == "edge" and r["forward"] > 0 and r["x_next"] == r["x"] == 50.0
-    ]
+    held = [r for r in result.ticks if r.robot_id == "edge" and r.forward > 0 and r.x_next == r.x == 50.0]
     assert held, "no FORWARD of the edge robot was stopped at the east edge"

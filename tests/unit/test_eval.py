@@ -172,7 +172,7 @@ def test_a_timeout_is_recorded_at_t_max(tmp_path: Path) -> None:
         "C3", rounds=2, max_ticks=40, eval_every=2, ucb=False, board=False, llm={"backend": "none"}
     )  # 44 > 40 ticks
     rows = run_experiment(cfg, StubPolicyWriter(0), "to").evals
-    assert [(r["after_round"], r["success"], r["finish_tick"]) for r in rows] == [(2, False, 40)] * 3
+    assert [(r.after_round, r.success, r.finish_tick) for r in rows] == [(2, False, 40)] * 3
 
 
 @pytest.mark.slow  # whole runs (a few seconds)
@@ -190,7 +190,7 @@ def test_evaluation_leaves_the_training_exports_byte_identical(tmp_path: Path, n
     # an open world and a greedy controller: the episodes of one evaluation are the same
     by_point: dict[tuple[str, int], set[tuple[bool, int]]] = {}
     for r in result.evals:
-        by_point.setdefault((r["robot_id"], r["after_round"]), set()).add((r["success"], r["finish_tick"]))
+        by_point.setdefault((r.robot_id, r.after_round), set()).add((r.success, r.finish_tick))
     assert all(len(v) == 1 for v in by_point.values())
     assert not check_run(on).problems
     write_run(on, run_experiment(_cfg(name), StubPolicyWriter(5), "same"))  # the same directory, no eval
@@ -241,10 +241,11 @@ def test_a_repeated_eval_batch_is_stored_once_and_a_different_one_is_a_conflict(
     assert store.add_evals(_batch(cfg, 2, tick=45)) == "conflict"
     assert store.has_evals(2) and not store.has_evals(4)
     evals = store.result(cfg, "mx").evals
-    assert len(evals) == 6 and {r["finish_tick"] for r in evals} == {44}  # the first batch is kept
-    assert evals[0] == {"run_id": "mx", "config": "C4", "seed": 5, "robot_id": "r1", "after_round": 2,
-                        "episode": 1, "success": True, "finish_tick": 44, "start_distance": D0,
-                        "lower_bound": 20}  # fmt: skip
+    assert len(evals) == 6 and {r.finish_tick for r in evals} == {44}  # the first batch is kept
+    first = evals[0].model_dump(exclude={"schema_version"})
+    assert first == {"run_id": "mx", "config": "C4", "seed": 5, "robot_id": "r1", "after_round": 2,
+                     "episode": 1, "success": True, "finish_tick": 44, "start_distance": D0,
+                     "lower_bound": 20}  # fmt: skip
     store.close()
 
 
@@ -352,8 +353,8 @@ def test_an_evaluation_row_has_the_robots_platform_lower_bound(tmp_path: Path) -
     (r1 and r3 keep the paper's L = ceil(59.548 / 3) = 20); the metrics check and the oracle agree."""
     cfg = resolve_config("C4-hetero", overrides=[("rounds", 2), ("max_ticks", 60), ("eval_every", 1)])
     result = run_experiment(cfg, StubPolicyWriter(0), "hetero-eval")
-    assert {(r["robot_id"], r["lower_bound"]) for r in result.evals} == {("r1", 20), ("r2", 60), ("r3", 20)}
-    assert {(r["robot_id"], r["lower_bound"]) for r in result.records} == {("r1", 20), ("r2", 60), ("r3", 20)}
+    assert {(r.robot_id, r.lower_bound) for r in result.evals} == {("r1", 20), ("r2", 60), ("r3", 20)}
+    assert {(r.robot_id, r.lower_bound) for r in result.records} == {("r1", 20), ("r2", 60), ("r3", 20)}
     write_run(tmp_path, result)
     verdict = check_run(tmp_path)
     assert not verdict.problems, verdict.text()

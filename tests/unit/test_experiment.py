@@ -17,7 +17,7 @@ import pytest
 from services.run_dir import EXPORT_FILES, write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment
-from shared.exports import LLM_CALL_FIELDS, RECORD_COLUMNS, TICK_COLUMNS
+from shared.exports import LLM_CALL_COLUMNS, RECORD_COLUMNS, TICK_COLUMNS
 from shared.llm.stub import StubFaults
 from shared.llm.writers import StubPolicyWriter
 from shared.policy.schema import POLICY_FIELDS, policy_from_dict
@@ -67,7 +67,7 @@ def test_exports_carry_every_column_and_the_llm_schedule(runs: dict[str, Path], 
     )
     assert tuple(records[0]) == RECORD_COLUMNS
     assert tuple(ticks[0]) == TICK_COLUMNS
-    assert all(set(LLM_CALL_FIELDS) <= set(c) for c in calls)
+    assert all(list(c) == [name for name in LLM_CALL_COLUMNS if name != "tick"] for c in calls)
     # one record per robot-round, N = 3
     assert sorted((r["robot_id"], int(r["round"])) for r in records) == sorted(
         (rid, k) for rid in ("r1", "r2", "r3") for k in range(1, ROUNDS + 1)

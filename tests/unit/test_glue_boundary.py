@@ -179,8 +179,8 @@ def test_a_spent_budget_makes_no_call_and_records_a_refusal_credited_to_its_arm(
         ("r1", "init"), ("r2", "init"), ("r3", "init"),
     ]  # fmt: skip
     assert result.tokens_spent == 300
-    calls = [(c["robot_id"], c["round"], c["stage"], c["mode"], c["parsed"], c["fallback"],
-              c["policy_source"], c["prompt_tokens"], c["completion_tokens"], c["error"])
+    calls = [(c.robot_id, c.round, c.stage, c.mode, c.parsed, c.fallback,
+              c.policy_source, c.prompt_tokens, c.completion_tokens, c.error)
              for c in result.llm_calls]  # fmt: skip
     refusal = "token budget exhausted: 300 of 300 tokens spent"
     assert calls == [
@@ -193,8 +193,8 @@ def test_a_spent_budget_makes_no_call_and_records_a_refusal_credited_to_its_arm(
     ]  # fmt: skip
     # each robot keeps the round-1 policy, and the refused rounds' arms are credited: every robot
     # times out in 5 ticks (d0 = 59.5 > 5 * 2.0), so R = 0.0 for both arms
-    rows = [(r["robot_id"], r["round"], r["ucb_arm"], r["ucb_credit"], r["next_arm"], r["policy_source"],
-             r["step_size"], r["success"], r["finish_tick"]) for r in result.records]  # fmt: skip
+    rows = [(r.robot_id, r.round, r.ucb_arm, r.ucb_credit, r.next_arm, r.policy_source,
+             r.step_size, r.success, r.finish_tick) for r in result.records]  # fmt: skip
     assert rows == [
         *[(r, 1, None, None, "KEEP_CURRENT", "llm", 2.0, False, 5) for r in ("r1", "r2", "r3")],
         *[(r, 2, "KEEP_CURRENT", 0.0, "ADOPT_BEST_SHARED", "fallback_previous", 2.0, False, 5)
@@ -214,7 +214,7 @@ def test_a_budget_just_above_the_spent_tokens_still_calls() -> None:
         (1, "r1"), (1, "r2"), (1, "r3"), (2, "r1"), (2, "r2"), (2, "r3"),
     ]  # fmt: skip
     assert result.tokens_spent == 600
-    errors = [c["error"] for c in result.llm_calls if c["round"] == 3]
+    errors = [c.error for c in result.llm_calls if c.round == 3]
     assert errors == ["token budget exhausted: 600 of 301 tokens spent"] * 3
 
 

@@ -146,7 +146,7 @@ def test_a_move_stopped_by_the_edge_exports_the_commanded_forward() -> None:
     learned = controller.learn(DEFAULT_POLICY, t)
     assert learned.reward == pytest.approx(-0.01, abs=1e-12)
     row = tick_row("edge", t, choice, learned)
-    assert (row["x"], row["x_next"], row["forward"], row["turn_deg"]) == (50.2, 50.2, 1.5, 0.0)
+    assert (row.x, row.x_next, row.forward, row.turn_deg) == (50.2, 50.2, 1.5, 0.0)
 
 
 # ---- 3. epsilon recorded before its update -----------------------------------------------------------
@@ -175,14 +175,14 @@ def test_ticks_csv_epsilon_is_the_value_before_each_update() -> None:
     cfg = resolve_config("RL-only", overrides=[("rounds", 1), ("max_ticks", 36), ("seed", 5)])
     result = run_experiment(cfg, StubPolicyWriter(cfg.seed), "eps")
     for robot in ("r1", "r2", "r3"):
-        rows = sorted((r for r in result.ticks if r["robot_id"] == robot), key=lambda r: r["tick"])
-        assert [r["tick"] for r in rows] == list(range(36))
-        eps = [r["epsilon"] for r in rows]
+        rows = sorted((r for r in result.ticks if r.robot_id == robot), key=lambda r: r.tick)
+        assert [r.tick for r in rows] == list(range(36))
+        eps = [r.epsilon for r in rows]
         # ticks 0..31: 1.0 (the update after the 32nd stored transition comes after its selection);
         # tick 32: 0.997; 33: 0.997^2 = 0.994009; 34: 0.997^3 = 0.991026973; 35: 0.997^4 = 0.988053892081
         assert eps[:32] == [1.0] * 32
         assert eps[32:] == pytest.approx([0.997, 0.994009, 0.991026973, 0.988053892081], abs=1e-15)
-        (record,) = [r for r in result.records if r["robot_id"] == robot]
+        (record,) = [r for r in result.records if r.robot_id == robot]
         # 5 updates (after transitions 32..36): epsilon_end = 0.997^5 = 0.985089730404757
-        assert record["epsilon_end"] == pytest.approx(0.985089730404757, abs=1e-15)
-        assert (record["success"], record["finish_tick"]) == (False, 36)
+        assert record.epsilon_end == pytest.approx(0.985089730404757, abs=1e-15)
+        assert (record.success, record.finish_tick) == (False, 36)

@@ -113,7 +113,7 @@ def test_tick_controller_asks_then_falls_back_at_the_cap_and_on_errors() -> None
     assert ctl.learn(DEFAULT_POLICY, None) == LearnOutcome(None, None)  # type: ignore[arg-type]
     assert ctl.round_stats() == RoundStats(None, None, None)
 
-    rows = ctl.drain_tick_calls()
+    rows = [row.model_dump(exclude={"schema_version"}) for row in ctl.drain_tick_calls()]
     assert ctl.drain_tick_calls() == []  # drained
     common: dict[str, object] = {
         "robot_id": "r0",
