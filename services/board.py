@@ -21,7 +21,7 @@ from services import runtime
 from services.bus import Bus, BusError, Dispatch, query_handler, query_until
 from shared.config import ExperimentConfig
 from shared.robot.board import build_board
-from shared.wire import board_msg, summary_of
+from shared.wire import board_msg
 
 log = logging.getLogger("crossllm.board")
 
@@ -79,8 +79,7 @@ class BoardService:
         pending[summary.robot_id] = summary
         if len(pending) < len(self.order):
             return None
-        core = build_board(summary.round, [summary_of(pending[rid]) for rid in self.order])
-        board = board_msg(core, {rid: i for i, rid in enumerate(self.order)})
+        board = board_msg(build_board(summary.round, [pending[rid] for rid in self.order]))
         self.boards[summary.round] = board
         del self._pending[summary.round]
         return board

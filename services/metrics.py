@@ -37,7 +37,6 @@ from shared.experiment import RunResult
 from shared.metrics.summary import RoundOutcome
 from shared.robot.board import board_view_rows, build_board
 from shared.robot.ucb import platform_lower_bound
-from shared.wire import summary_of
 
 log = logging.getLogger("crossllm.metrics")
 REJECTIONS_FILE = "rejections.json"  # what every service rejected (written only when any did)
@@ -244,7 +243,7 @@ class MetricsStore:
             by_round: dict[int, list[m.RoundSummaryMsg]] = {}
             for msg in self.summaries():
                 by_round.setdefault(msg.round, []).append(msg)
-            boards = {k: build_board(k, [summary_of(s) for s in sorted(msgs, key=lambda s: s.slot)])
+            boards = {k: build_board(k, sorted(msgs, key=lambda s: s.slot))
                       for k, msgs in by_round.items() if k < cfg.rounds}  # fmt: skip
             ids = [slot.robot_id for slot in cfg.robots]
             result.board_views = board_view_rows(run_id, boards, len(ids), cfg.rounds, cfg.board_delivery,

@@ -49,7 +49,6 @@ from shared.wire import (
     board_of,
     observation_of,
     outcome_of,
-    summary_msg,
     transition_of,
 )
 from shared.world.geometry import Motion, action_motion, on_patch
@@ -495,7 +494,7 @@ class RobotService:
         ids = [
             self.outbox.add(keys.telemetry_ticks(rid, self.robot_id), batch),
             self.outbox.add(keys.telemetry_record(rid, self.robot_id), record),
-            self.outbox.add(keys.board_summary(rid, self.robot_id), summary_msg(self.slot, summary)),
+            self.outbox.add(keys.board_summary(rid, self.robot_id), summary),
         ]
         self.ended, self.tokens_spent = k, end.tokens_spent
         self._checkpoint("round", k)  # ahead of what it makes public

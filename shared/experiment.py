@@ -18,7 +18,7 @@ from shared.exports import record_row, tick_row, transcript_line
 from shared.llm.writers import LlmRequest, PolicyWriter, complete_all
 from shared.metrics.summary import RoundOutcome, summarize
 from shared.robot.agent import RobotAgent
-from shared.robot.board import Board, RoundSummary, board_view_rows, build_board, received_board
+from shared.robot.board import Board, board_view_rows, build_board, received_board
 from shared.robot.boundary import install_reply, plan_boundary
 from shared.world.geometry import action_motion
 from shared.world.rollout import Rollout
@@ -52,7 +52,7 @@ class RunResult:
         return summarize(self.outcomes, cfg.rounds, cfg.max_ticks, order)
 
 
-ProgressFn = Callable[[int, Sequence[RoundSummary]], None]
+ProgressFn = Callable[[int, Sequence[m.RoundSummaryMsg]], None]
 
 
 def _boundary(

@@ -23,7 +23,6 @@ if TYPE_CHECKING:
     from shared.config import ExperimentConfig
     from shared.control.types import Choice, LearnOutcome
     from shared.robot.agent import PolicyInstall, RobotAgent
-    from shared.robot.board import RoundSummary
     from shared.world.rollout import Transition
 
 RECORD_COLUMNS = columns(m.RecordRow)
@@ -32,7 +31,7 @@ LLM_CALL_COLUMNS = tuple(name for name in columns(m.LlmCallRow) if name not in (
 """The keys of an llm_calls.jsonl line, in order (`tick` only on a tick call's)."""
 
 
-def record_row(cfg: ExperimentConfig, run_id: str, robot: RobotAgent, s: RoundSummary) -> m.RecordRow:
+def record_row(cfg: ExperimentConfig, run_id: str, robot: RobotAgent, s: m.RoundSummaryMsg) -> m.RecordRow:
     """One robot-round of records.csv."""
     return m.RecordRow(
         run_id=run_id,
@@ -48,7 +47,7 @@ def record_row(cfg: ExperimentConfig, run_id: str, robot: RobotAgent, s: RoundSu
         ucb_arm=s.current_arm,
         ucb_credit=s.ucb_credit,
         next_arm=s.next_arm,
-        **{name: s.policy[name] for name in POLICY_FIELDS},
+        **{name: getattr(s.policy, name) for name in POLICY_FIELDS},
         policy_source=s.policy_source,
         episode_reward=s.episode_reward,
         epsilon_end=s.epsilon,

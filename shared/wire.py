@@ -7,13 +7,12 @@ the objects (and prompts) an in-process run has.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict
 from typing import Any
 
 from contracts import messages as m
 from shared.control.types import Choice
 from shared.policy.schema import Action, Policy, policy_from_dict
-from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.robot.board import Board
 from shared.world.geometry import Motion, Pose
 from shared.world.rollout import Observation, Outcome, Transition
 
@@ -25,10 +24,6 @@ def policy_msg(policy: Policy | Mapping[str, Any]) -> m.PolicyFields:
 
 def policy_of(msg: m.PolicyFields) -> Policy:
     return policy_from_dict(msg.model_dump(exclude={"schema_version"}))
-
-
-def _policy_dict(msg: m.PolicyFields) -> dict[str, Any]:
-    return msg.model_dump(exclude={"schema_version"})
 
 
 def observation_msg(obs: Observation) -> m.ObservationMsg:
@@ -120,39 +115,9 @@ def outcome_of(msg: m.OutcomeMsg) -> Outcome:
     return Outcome(msg.robot_id, msg.success, msg.finish_tick, pose, msg.final_distance)
 
 
-def best_msg(best: BestRecord | None) -> m.BestRecordMsg | None:
-    if best is None:
-        return None
-    return m.BestRecordMsg(
-        robot_id=best.robot_id, round=best.round, finish_tick=best.finish_tick, policy=policy_msg(best.policy)
-    )
-
-
-def best_of(msg: m.BestRecordMsg | None) -> BestRecord | None:
-    if msg is None:
-        return None
-    return BestRecord(msg.robot_id, msg.round, msg.finish_tick, _policy_dict(msg.policy))
-
-
-def summary_msg(slot: int, s: RoundSummary) -> m.RoundSummaryMsg:
-    data = asdict(s)
-    data["policy"] = policy_msg(s.policy)
-    data["best"] = best_msg(s.best)
-    return m.RoundSummaryMsg(slot=slot, **data)
-
-
-def summary_of(msg: m.RoundSummaryMsg) -> RoundSummary:
-    data = msg.model_dump(exclude={"schema_version", "slot", "policy", "best"})
-    return RoundSummary(**data, policy=_policy_dict(msg.policy), best=best_of(msg.best))
-
-
-def board_msg(board: Board, slots: Mapping[str, int]) -> m.BoardMsg:
-    return m.BoardMsg(
-        round=board.round,
-        entries=[summary_msg(slots[e.robot_id], e) for e in board.entries],
-        best_shared=best_msg(board.best_shared),
-    )
+def board_msg(board: Board) -> m.BoardMsg:
+    return m.BoardMsg(round=board.round, entries=list(board.entries), best_shared=board.best_shared)
 
 
 def board_of(msg: m.BoardMsg) -> Board:
-    return Board(msg.round, tuple(summary_of(e) for e in msg.entries), best_of(msg.best_shared))
+    return Board(msg.round, tuple(msg.entries), msg.best_shared)

@@ -28,6 +28,7 @@ import re
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
+from contracts import messages as m
 from shared.policy.schema import (
     ACTIONS,
     NUMERIC_FIELDS,
@@ -37,7 +38,7 @@ from shared.policy.schema import (
     TEXT_FIELDS,
     PlatformCaps,
 )
-from shared.robot.board import BestRecord, Board
+from shared.robot.board import Board, best_dict, summary_dict
 from shared.robot.ucb import Arm
 
 Message = dict[str, str]
@@ -281,7 +282,7 @@ def history_entries(table: Any) -> list[dict[str, Any]]:
 
 # ---- the board B^k as a table (the `table` form) ---------------------------------------------
 BOARD_COLUMNS: tuple[str, ...] = ("robot_id", "model", "success", "finish_tick", "current_arm", "next_arm")
-"""The leading columns of the board table; every other key of a RoundSummary follows, sorted, a
+"""The leading columns of the board table; every other key of a RoundSummaryMsg follows, sorted, a
 nested object (policy, action_counts, best, best.policy) flattened to dotted columns."""
 _BOARD_ARMS = frozenset({"current_arm", "next_arm"})
 _LEADS = frozenset((name,) for name in BOARD_COLUMNS)
@@ -444,7 +445,7 @@ def refine_messages(
     start: Mapping[str, float],
     current_policy: Mapping[str, Any],
     history: Sequence[Mapping[str, Any]],
-    best_own: BestRecord | None,
+    best_own: m.BestRecordMsg | None,
     board: Board | None,
     mode: Arm | None,
     platform: Mapping[str, Any] | None = None,
@@ -458,7 +459,7 @@ def refine_messages(
     if history_form not in HISTORY_FORMS:
         raise ValueError(f"history_form must be one of {list(HISTORY_FORMS)}, got {history_form!r}")
     last = history[-1] if history else None
-    entries = [e.as_dict() for e in board.entries] if board is not None else None
+    entries = [summary_dict(e) for e in board.entries] if board is not None else None
     context = {
         "stage": "refine",
         "robot_id": robot_id,
@@ -473,8 +474,8 @@ def refine_messages(
         "actions": [a.value for a in ACTIONS],
         "current_policy": dict(current_policy),
         "history": [dict(h) for h in history],
-        "best_own": _best_dict(best_own),
-        "best_shared": _best_dict(board.best_shared) if board else None,
+        "best_own": best_dict(best_own),
+        "best_shared": best_dict(board.best_shared) if board else None,
         "board": entries,
         **({"platform": dict(platform)} if platform is not None else {}),
     }
@@ -507,7 +508,7 @@ end), then the per-round state; the full form's keys, in this order."""
 
 
 def _round_lines(
-    last: Mapping[str, Any] | None, best_own: BestRecord | None, board: Board | None,
+    last: Mapping[str, Any] | None, best_own: m.BestRecordMsg | None, board: Board | None,
     entries: Sequence[Mapping[str, Any]] | None, mode: Arm | None, *, board_lines: bool,
 ) -> list[str]:  # fmt: skip
     """The per-round prose: the last outcome, the best so far, the board (its lines, or with
@@ -536,17 +537,6 @@ TABLE_PREAMBLE = (
     'and advice names. The shared board, when there is one, is the table "board" written the '
     "same way: one row per robot."
 )
-
-
-def _best_dict(best: BestRecord | None) -> dict[str, Any] | None:
-    if best is None:
-        return None
-    return {
-        "robot_id": best.robot_id,
-        "round": best.round,
-        "finish_tick": best.finish_tick,
-        "policy": dict(best.policy),
-    }
 
 
 _TABLE_USER = re.compile(

@@ -8,7 +8,7 @@ closes rounds (UCB credit, next advice, best-so-far records, history).
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -31,7 +31,7 @@ from shared.policy.schema import (
     policy_from_dict,
     sanitize_policy,
 )
-from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.robot.board import Board, best_dict
 from shared.robot.ucb import Arm, UcbState, platform_lower_bound, ucb_credit
 from shared.world.geometry import Pose, towards
 from shared.world.rollout import Observation, Outcome, Transition
@@ -67,6 +67,7 @@ class RobotAgent:
         self, cfg: ExperimentConfig, slot_index: int, tick_writer: PolicyWriter | None = None
     ) -> None:
         self.cfg = cfg
+        self.slot_index = slot_index
         self.slot = cfg.robots[slot_index]
         self.robot_id = self.slot.robot_id
         self.start = start_pose(cfg, self.slot)
@@ -87,7 +88,7 @@ class RobotAgent:
         self.current_arm: Arm | None = None  # z^k: the advice that produced the active policy
         self.next_arm: Arm | None = None  # z^{k+1}
         self.history: list[dict[str, Any]] = []
-        self.best: BestRecord | None = None
+        self.best: m.BestRecordMsg | None = None
         self._round = 0
         self._actions: Counter[str] = Counter()
 
@@ -104,7 +105,7 @@ class RobotAgent:
             "next_arm": self.next_arm.value if self.next_arm else None,
             "ucb": self.ucb.to_dict() if self.ucb else None,
             "history": list(self.history),
-            "best": asdict(self.best) if self.best else None,
+            "best": best_dict(self.best),
             "controller": self.controller.state_dict(),
         }
 
@@ -119,7 +120,7 @@ class RobotAgent:
         self.next_arm = Arm(state["next_arm"]) if state["next_arm"] else None
         self.ucb = UcbState.from_dict(state["ucb"]) if state["ucb"] else None
         self.history = list(state["history"])
-        self.best = BestRecord(**state["best"]) if state["best"] else None
+        self.best = m.BestRecordMsg.model_validate(state["best"]) if state["best"] else None
         self.controller.load_state_dict(state["controller"])
 
     # ---- round-level path -------------------------------------------------------------
@@ -213,7 +214,7 @@ class RobotAgent:
         """The rows (with their transcripts) of the tick-level LLM calls since the last drain."""
         return self.controller.drain_tick_calls()
 
-    def end_round(self, outcome: Outcome) -> RoundSummary:
+    def end_round(self, outcome: Outcome) -> m.RoundSummaryMsg:
         """Credit z^k, select z^{k+1}, update best-so-far, append to H (paper Algorithm 1)."""
         credit: float | None = None
         if self.ucb is not None and self.current_arm is not None:
@@ -221,8 +222,11 @@ class RobotAgent:
             self.ucb.credit(self.current_arm, credit)
         self.next_arm = self.ucb.select() if self.ucb is not None else None
         policy_dict = self.policy.as_dict()
+        policy = m.PolicyFields(**policy_dict)
         if outcome.success and (self.best is None or outcome.finish_tick < self.best.finish_tick):
-            self.best = BestRecord(self.robot_id, self._round, outcome.finish_tick, policy_dict)
+            self.best = m.BestRecordMsg(
+                robot_id=self.robot_id, round=self._round, finish_tick=outcome.finish_tick, policy=policy
+            )
         stats = self.controller.round_stats()
         self.history.append(
             {
@@ -237,7 +241,8 @@ class RobotAgent:
                 "final_distance": outcome.final_distance,
             }
         )
-        return RoundSummary(
+        return m.RoundSummaryMsg(
+            slot=self.slot_index,
             robot_id=self.robot_id,
             model=self.slot.model,
             round=self._round,
@@ -247,7 +252,7 @@ class RobotAgent:
             final_y=outcome.final_pose.y,
             final_heading=outcome.final_pose.heading,
             final_distance=outcome.final_distance,
-            policy=policy_dict,
+            policy=policy,
             policy_source=self.policy_source,
             mission=self.texts["mission"],
             rationale=self.texts["rationale"],

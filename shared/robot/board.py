@@ -9,73 +9,33 @@ by the lowest robot index (roster order).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from contracts.messages import ArmName
+from contracts import messages as m
 
 if TYPE_CHECKING:
     from shared.config import BoardDelivery
 
 
-@dataclass(frozen=True)
-class BestRecord:
-    """A robot's best-so-far successful round: `best-tick` and `best-policy`."""
-
-    robot_id: str
-    round: int
-    finish_tick: int
-    policy: Mapping[str, Any]
+# One robot's completed round as it goes onto the board is contracts' RoundSummaryMsg itself (built
+# once by the robot, `RobotAgent.end_round`, then sent, stored and read back as it is); a robot's
+# best-so-far successful round (`best-tick`, `best-policy`) is its BestRecordMsg.
+_PLAIN_BEST: dict[str, Any] = {"schema_version": True, "policy": {"schema_version"}}
+_PLAIN_SUMMARY: dict[str, Any] = {"schema_version": True, "slot": True, "policy": {"schema_version"},
+                                  "best": _PLAIN_BEST}  # fmt: skip
 
 
-@dataclass(frozen=True)
-class RoundSummary:
-    """One robot's completed round as it goes onto the board."""
+def summary_dict(summary: m.RoundSummaryMsg) -> dict[str, Any]:
+    """A summary as the prompts show it: every field but the slot and the wire's schema_version."""
+    return summary.model_dump(exclude=_PLAIN_SUMMARY)
 
-    robot_id: str
-    model: str
-    round: int
-    success: bool
-    finish_tick: int
-    final_x: float
-    final_y: float
-    final_heading: float
-    final_distance: float
-    policy: Mapping[str, Any]
-    policy_source: str
-    mission: str
-    rationale: str
-    expected_dqn_improvement: str
-    cross_llm_summary: str
-    current_arm: ArmName | None  # advice z^k that produced this round's policy
-    next_arm: ArmName | None  # advice z^{k+1}
-    ucb_credit: float | None
-    episode_reward: float | None  # DQN round feedback; None without a learner
-    epsilon: float | None
-    action_counts: Mapping[str, int]
-    mean_loss: float | None
-    best: BestRecord | None  # this robot's best-so-far after this round
 
-    def as_dict(self) -> dict[str, Any]:
-        """`dataclasses.asdict(self)`, written out: asdict's generic deep copy was half of a
-        24-robot refinement prompt's build time (24 entries a prompt)."""
-        best = self.best
-        return {
-            "robot_id": self.robot_id, "model": self.model, "round": self.round, "success": self.success,
-            "finish_tick": self.finish_tick, "final_x": self.final_x, "final_y": self.final_y,
-            "final_heading": self.final_heading, "final_distance": self.final_distance,
-            "policy": dict(self.policy), "policy_source": self.policy_source, "mission": self.mission,
-            "rationale": self.rationale, "expected_dqn_improvement": self.expected_dqn_improvement,
-            "cross_llm_summary": self.cross_llm_summary, "current_arm": self.current_arm,
-            "next_arm": self.next_arm, "ucb_credit": self.ucb_credit, "episode_reward": self.episode_reward,
-            "epsilon": self.epsilon, "action_counts": dict(self.action_counts), "mean_loss": self.mean_loss,
-            "best": None if best is None else {
-                "robot_id": best.robot_id, "round": best.round, "finish_tick": best.finish_tick,
-                "policy": dict(best.policy),
-            },
-        }  # fmt: skip
+def best_dict(best: m.BestRecordMsg | None) -> dict[str, Any] | None:
+    """A best record as the prompts show it (None stays None)."""
+    return None if best is None else best.model_dump(exclude=_PLAIN_BEST)
 
 
 @dataclass(frozen=True)
@@ -83,27 +43,27 @@ class Board:
     """B^k: every robot's summary of round k plus the best shared policy so far."""
 
     round: int
-    entries: tuple[RoundSummary, ...]
-    best_shared: BestRecord | None
+    entries: tuple[m.RoundSummaryMsg, ...]
+    best_shared: m.BestRecordMsg | None
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "round": self.round,
-            "entries": [e.as_dict() for e in self.entries],
-            "best_shared": asdict(self.best_shared) if self.best_shared else None,
+            "entries": [summary_dict(e) for e in self.entries],
+            "best_shared": best_dict(self.best_shared),
         }
 
 
-def best_shared_policy(bests: Sequence[BestRecord | None]) -> BestRecord | None:
+def best_shared_policy(bests: Sequence[m.BestRecordMsg | None]) -> m.BestRecordMsg | None:
     """Lowest best-so-far successful finish tick over all robots; ties: the earliest in order."""
-    best: BestRecord | None = None
+    best: m.BestRecordMsg | None = None
     for record in bests:
         if record is not None and (best is None or record.finish_tick < best.finish_tick):
             best = record
     return best
 
 
-def build_board(round_index: int, summaries: Sequence[RoundSummary]) -> Board:
+def build_board(round_index: int, summaries: Sequence[m.RoundSummaryMsg]) -> Board:
     """B^k from all robots' summaries, in roster order (the order given)."""
     ordered = tuple(summaries)
     if any(s.round != round_index for s in ordered):
@@ -146,7 +106,7 @@ class BoardView:
     lost: tuple[str, ...]
     finish_ticks: Mapping[str, tuple[int, int]]  # received robot -> (true, received) entry tick
     best_ticks: Mapping[str, tuple[int, int]]  # received robot -> (true, received) best-record tick
-    best_shared: BestRecord | None  # as recomputed from the received view
+    best_shared: m.BestRecordMsg | None  # as recomputed from the received view
 
     def row(self, run_id: str) -> dict[str, Any]:
         best = self.best_shared
@@ -208,7 +168,7 @@ def deliver(
     u = np.random.default_rng([seed, reader, after_round, LOSS_STREAM]).random(n)
     z = np.random.default_rng([seed, reader, after_round, NOISE_STREAM]).standard_normal((n, 2))
     sd = float(delivery.tick_noise)
-    kept: list[RoundSummary] = []
+    kept: list[m.RoundSummaryMsg] = []
     lost: list[str] = []
     ticks: dict[str, tuple[int, int]] = {}
     best_ticks: dict[str, tuple[int, int]] = {}
@@ -230,8 +190,8 @@ def deliver(
             else:
                 best_tick = _noisy(best.finish_tick, sd * float(z[j, 1]), max_ticks)
             best_ticks[entry.robot_id] = (best.finish_tick, best_tick)
-            best = replace(best, finish_tick=best_tick)
-        kept.append(replace(entry, finish_tick=tick, best=best))
+            best = best.model_copy(update={"finish_tick": best_tick})
+        kept.append(entry.model_copy(update={"finish_tick": tick, "best": best}))
     received = Board(board.round, tuple(kept), best_shared_policy([e.best for e in kept]))
     view = BoardView(
         reader_id, after_round, board.round, tuple(e.robot_id for e in kept), tuple(lost), ticks, best_ticks,

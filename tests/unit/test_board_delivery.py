@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from contracts import messages as m
 from shared.config import BoardDelivery, resolve_config
+from shared.policy.schema import DEFAULT_POLICY
 from shared.robot.board import (
     LOSS_STREAM,
     NOISE_STREAM,
-    BestRecord,
     Board,
-    RoundSummary,
     best_shared_policy,
     board_view_rows,
     build_board,
@@ -26,13 +26,22 @@ from shared.robot.board import (
     source_round,
 )
 
-POLICY = {"step_size": 1.0}
+POLICY = {**DEFAULT_POLICY.as_dict(), "step_size": 1.0}
 
 
-def entry(rid: str, k: int, success: bool, tick: int, best: tuple[int, int] | None) -> RoundSummary:
+def _policy(step_size: float) -> dict[str, object]:
+    return {**DEFAULT_POLICY.as_dict(), "step_size": step_size}
+
+
+def entry(rid: str, k: int, success: bool, tick: int, best: tuple[int, int] | None) -> m.RoundSummaryMsg:
     """An entry of B^k; `best` = (round, finish_tick) of the robot's best-so-far."""
-    rec = BestRecord(rid, best[0], best[1], {"step_size": float(best[1])}) if best else None
-    return RoundSummary(
+    rec = (
+        m.BestRecordMsg(robot_id=rid, round=best[0], finish_tick=best[1], policy=_policy(float(best[1])))
+        if best
+        else None
+    )
+    return m.RoundSummaryMsg(
+        slot=0,
         robot_id=rid, model="m", round=k, success=success, finish_tick=tick, final_x=0.0, final_y=0.0,
         final_heading=0.0, final_distance=0.0, policy=POLICY, policy_source="llm", mission="",
         rationale="", expected_dqn_improvement="", cross_llm_summary="", current_arm=None, next_arm=None,
@@ -212,7 +221,7 @@ def test_best_shared_recomputed_from_a_lossy_noisy_view() -> None:
             want = min(bests)  # lowest tick, ties to the lowest slot
             assert got.best_shared is not None
             assert (got.best_shared.finish_tick, got.best_shared.robot_id) == (want[0], f"r{want[1] + 1}")
-            assert got.best_shared.policy == {"step_size": float([40, 35, 50][want[1]])}  # policy untouched
+            assert got.best_shared.policy.step_size == float([40, 35, 50][want[1]])  # policy untouched
             assert view.best_shared == got.best_shared
             assert best_shared_policy([e.best for e in got.entries]) == got.best_shared
 

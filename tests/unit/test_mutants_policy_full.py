@@ -15,6 +15,7 @@ from typing import Any
 
 import pytest
 
+from contracts import messages as m
 from shared.policy.parsing import parse_policy_reply, recover_dicts
 from shared.policy.prompts import init_messages, refine_messages
 from shared.policy.schema import (
@@ -25,7 +26,7 @@ from shared.policy.schema import (
     clean_text,
     sanitize_policy,
 )
-from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.robot.board import Board
 from shared.robot.ucb import Arm
 
 # ---- parsing ----------------------------------------------------------------------------------
@@ -217,15 +218,20 @@ def test_the_paper_system_prompt_line_by_line() -> None:
     assert messages[0]["content"].split("\n") == HEAD + _ranges(3.0, 60.0, 1.0) + TAIL
 
 
+def _best(rid: str, round_index: int, tick: int) -> m.BestRecordMsg:
+    return m.BestRecordMsg(robot_id=rid, round=round_index, finish_tick=tick, policy=POLICY)
+
+
 def _entry(
     rid: str, success: bool, tick: int, arms: tuple[str | None, str | None], mission: str
-) -> RoundSummary:
-    return RoundSummary(
+) -> m.RoundSummaryMsg:
+    return m.RoundSummaryMsg(
+        slot=0,
         robot_id=rid, model="m", round=1, success=success, finish_tick=tick, final_x=0.0, final_y=0.0,
         final_heading=0.0, final_distance=0.0, policy=POLICY, policy_source="llm", mission=mission,
         rationale="", expected_dqn_improvement="", cross_llm_summary="s" if mission else "",
         current_arm=arms[0], next_arm=arms[1], ucb_credit=None, episode_reward=None, epsilon=None,
-        action_counts={}, mean_loss=None, best=BestRecord(rid, 1, tick, POLICY) if success else None,
+        action_counts={}, mean_loss=None, best=_best(rid, 1, tick) if success else None,
     )  # fmt: skip
 
 
@@ -233,7 +239,7 @@ def _refine(
     world: dict[str, Any],
     platform: dict[str, Any] | None,
     board: Board | None,
-    best_own: BestRecord | None = None,
+    best_own: m.BestRecordMsg | None = None,
 ) -> list[dict[str, str]]:
     return refine_messages(
         robot_id="r1", model="m", policy_round=2, rounds_total=3, goal=(10, -5), world=world,
@@ -270,9 +276,9 @@ def test_the_refinement_prompt_board_lines_roles_and_context_board() -> None:
             _entry("r1", True, 40, (None, None), ""),
             _entry("r2", False, 1000, ("SMALL_MUTATION", "EXPLORE_NEW"), "go"),
         ),
-        BestRecord("r1", 1, 40, POLICY),
+        _best("r1", 1, 40),
     )
-    messages = _refine(WORLD, None, board, BestRecord("r1", 1, 33, POLICY))
+    messages = _refine(WORLD, None, board, _best("r1", 1, 33))
     assert [sorted(m) for m in messages] == [["content", "role"], ["content", "role"]]
     assert [m["role"] for m in messages] == ["system", "user"]
     user = messages[1]["content"]

@@ -7,10 +7,11 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from contracts import messages as m
 from shared.policy.parsing import _carries_policy, _nesting_depth
 from shared.policy.prompts import refine_messages
 from shared.policy.schema import clean_text
-from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.robot.board import Board
 from shared.robot.ucb import Arm
 
 POLICY = {"step_size": 1.5, "near_step_size": 0.5, "max_turn_deg": 30.0, "align_threshold_deg": 10.0,
@@ -19,13 +20,14 @@ POLICY = {"step_size": 1.5, "near_step_size": 0.5, "max_turn_deg": 30.0, "align_
 SLOW = {"max_step": 1.0, "max_turn_deg": 30.0, "step_noise": 0.0, "turn_noise_deg": 5.0}
 
 
-def _entry(rid: str, next_arm: str | None) -> RoundSummary:
-    return RoundSummary(
+def _entry(rid: str, next_arm: str | None) -> m.RoundSummaryMsg:
+    return m.RoundSummaryMsg(
+        slot=0,
         robot_id=rid, model="m", round=1, success=True, finish_tick=40, final_x=0.0, final_y=0.0,
         final_heading=0.0, final_distance=0.0, policy=POLICY, policy_source="llm", mission="",
         rationale="", expected_dqn_improvement="", cross_llm_summary="", current_arm=None,
         next_arm=next_arm, ucb_credit=None, episode_reward=None, epsilon=None, action_counts={},
-        mean_loss=None, best=BestRecord(rid, 1, 40, POLICY),
+        mean_loss=None, best=m.BestRecordMsg(robot_id=rid, round=1, finish_tick=40, policy=POLICY),
     )  # fmt: skip
 
 
@@ -61,7 +63,11 @@ def test_turn_noise_alone_is_stated_and_no_noise_adds_nothing() -> None:
 
 
 def test_the_board_in_the_prompt_shows_a_missing_next_arm_as_a_dash_and_the_best_shared() -> None:
-    board = Board(1, (_entry("r1", None), _entry("r2", "EXPLORE_NEW")), BestRecord("r2", 1, 33, POLICY))
+    board = Board(
+        1,
+        (_entry("r1", None), _entry("r2", "EXPLORE_NEW")),
+        m.BestRecordMsg(robot_id="r2", round=1, finish_tick=33, policy=POLICY),
+    )
     _, user, context = _refine(None, board)
     assert "- r1 (m): reached the goal at tick 40; advice - -> -; mission: -; summary: -" in user
     assert "- r2 (m): reached the goal at tick 40; advice - -> EXPLORE_NEW;" in user

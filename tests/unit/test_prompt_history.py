@@ -5,13 +5,13 @@ Expected values are written out by hand."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from contracts import messages as m
 from services.llm_writers import roster_writer
 from services.run_dir import write_run
 from shared.config import ConfigError, resolve_config
@@ -25,7 +25,7 @@ from shared.policy.prompts import (
     history_table,
     refine_messages,
 )
-from shared.robot.board import BestRecord, Board, RoundSummary
+from shared.robot.board import Board, summary_dict
 from shared.robot.ucb import Arm
 
 P1 = {"step_size": 2.5, "near_step_size": 0.4, "max_turn_deg": 30.0, "align_threshold_deg": 12.5,
@@ -110,17 +110,22 @@ def test_a_malformed_row_is_skipped() -> None:
     assert history_entries(table) == [{"round": 1, "success": True}, {"round": 4, "success": False}]
 
 
-def _summary(rid: str) -> RoundSummary:
-    return RoundSummary(
+def _best(rid: str, round_index: int, tick: int, policy: dict[str, Any]) -> m.BestRecordMsg:
+    return m.BestRecordMsg(robot_id=rid, round=round_index, finish_tick=tick, policy=policy)
+
+
+def _summary(rid: str) -> m.RoundSummaryMsg:
+    return m.RoundSummaryMsg(
+        slot=0,
         robot_id=rid, model="m", round=2, success=True, finish_tick=40, final_x=10.0, final_y=-5.0,
         final_heading=90.0, final_distance=0.5, policy=P2, policy_source="llm", mission="go",
         rationale="r", expected_dqn_improvement="e", cross_llm_summary="s", current_arm="SMALL_MUTATION",
         next_arm="KEEP_CURRENT", ucb_credit=0.5, episode_reward=1.0, epsilon=0.9,
-        action_counts={"FORWARD": 40}, mean_loss=0.1, best=BestRecord(rid, 2, 40, P2),
+        action_counts={"FORWARD": 40}, mean_loss=0.1, best=_best(rid, 2, 40, P2),
     )  # fmt: skip
 
 
-BOARD = Board(2, (_summary("r1"), _summary("r2")), BestRecord("r2", 2, 40, P2))
+BOARD = Board(2, (_summary("r1"), _summary("r2")), _best("r2", 2, 40, P2))
 P2_SORTED = [12.5, "F", "TF", 30.0, "FS", 4.0, "T", 0.4, 2.75]  # P2's fields in name order, coded
 POLICY_COLUMNS = ["align_threshold_deg", "far_aligned", "far_misaligned", "max_turn_deg", "near_aligned",
                   "near_distance", "near_misaligned", "near_step_size", "step_size"]  # fmt: skip
@@ -144,7 +149,7 @@ def _refine(form: str, board: Board | None = BOARD, platform: dict[str, Any] | N
     return refine_messages(
         robot_id="r1", model="Phi-4", policy_round=3, rounds_total=30, goal=(10, -5), world=WORLD,
         max_ticks=1000, start=START, current_policy=P2, history=HISTORY,
-        best_own=BestRecord("r1", 1, 68, P1), board=board, mode=Arm.SMALL_MUTATION, platform=platform,
+        best_own=_best("r1", 1, 68, P1), board=board, mode=Arm.SMALL_MUTATION, platform=platform,
         history_form=form,  # type: ignore[arg-type]
     )  # fmt: skip
 
@@ -243,15 +248,15 @@ def test_the_same_stub_run_with_either_history_form_writes_the_same_records(
 
 
 def test_the_board_as_a_table_and_back() -> None:
-    entries = [e.as_dict() for e in BOARD.entries]
+    entries = [summary_dict(e) for e in BOARD.entries]
     assert board_table(entries) == BOARD_TABLE
     assert board_entries(BOARD_TABLE) == entries
     assert board_table([]) == {"columns": [], "rows": []} and board_entries(board_table([])) == []
 
 
 def test_a_robot_with_no_best_and_fewer_action_kinds_reads_back_exactly() -> None:
-    first = {**_summary("r1").as_dict(), "best": None, "action_counts": {"TURN_ONLY": 3}}
-    second = {**_summary("r2").as_dict(), "action_counts": {"FORWARD": 39, "TURN_ONLY": 1}}
+    first = {**summary_dict(_summary("r1")), "best": None, "action_counts": {"TURN_ONLY": 3}}
+    second = {**summary_dict(_summary("r2")), "action_counts": {"FORWARD": 39, "TURN_ONLY": 1}}
     table = board_table([first, second])
     assert isinstance(table, dict)
     columns = table["columns"]
@@ -324,7 +329,7 @@ def test_every_table_prompt_of_a_run_is_the_full_runs_prompt_rewritten(tmp_path:
 
 
 def test_a_board_no_table_carries_stays_a_list_with_its_lines_in_the_prose() -> None:
-    odd = Board(2, (dataclasses.replace(_summary("r1"), action_counts={}), _summary("r2")), None)
+    odd = Board(2, (_summary("r1").model_copy(update={"action_counts": {}}), _summary("r2")), None)
     table = _refine("table", odd)[1]["content"]
     assert "Shared board after round 2:\n- r1 (m): reached the goal" in table  # not the pointer
     block = json.loads(table.split("<context>\n", 1)[1].split("\n</context>", 1)[0])

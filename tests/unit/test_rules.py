@@ -5,10 +5,11 @@ import math
 import numpy as np
 import pytest
 
+from contracts import messages as m
 from shared.control.encoding import encode_state, prior_one_hot
 from shared.control.rewards import c4_reward, progress_reward
 from shared.policy.schema import DEFAULT_POLICY, Action
-from shared.robot.board import BestRecord, RoundSummary, best_shared_policy, build_board
+from shared.robot.board import best_shared_policy, build_board, summary_dict
 from shared.robot.ucb import ARMS, Arm, UcbState, lower_bound_ticks, ucb_credit
 
 P = DEFAULT_POLICY  # delta 1.5, delta_near 0.5, omega 30, alpha 10, d_near 5
@@ -130,8 +131,9 @@ def test_ucb_ties_within_1e12_go_to_the_earlier_arm() -> None:
     assert UcbState.from_dict(ucb.to_dict()) == ucb
 
 
-def _summary(robot_id: str, best: BestRecord | None) -> RoundSummary:
-    return RoundSummary(
+def _summary(robot_id: str, best: m.BestRecordMsg | None) -> m.RoundSummaryMsg:
+    return m.RoundSummaryMsg(
+        slot=0,
         robot_id=robot_id, model="m", round=3, success=True, finish_tick=50, final_x=0.0, final_y=0.0,
         final_heading=0.0, final_distance=0.3, policy=P.as_dict(), policy_source="llm", mission="",
         rationale="", expected_dqn_improvement="", cross_llm_summary="", current_arm=None, next_arm=None,
@@ -139,31 +141,32 @@ def _summary(robot_id: str, best: BestRecord | None) -> RoundSummary:
     )  # fmt: skip
 
 
-def test_a_summary_as_a_dict_is_a_deep_copy_of_every_field() -> None:
-    """RoundSummary.as_dict is written out by hand (for speed): it must stay dataclasses.asdict,
-    every field (a field added later included) in declaration order, nested objects copied."""
-    import dataclasses
+def _best(robot_id: str, round_index: int, tick: int, step_size: float) -> m.BestRecordMsg:
+    policy = {**P.as_dict(), "step_size": step_size}
+    return m.BestRecordMsg(robot_id=robot_id, round=round_index, finish_tick=tick, policy=policy)
 
-    for best in (None, BestRecord("r1", 2, 40, {"step_size": 1.0})):
-        summary = dataclasses.replace(_summary("r1", best), action_counts={"FORWARD": 3}, ucb_credit=0.5)
-        d = summary.as_dict()
-        assert d == dataclasses.asdict(summary)
-        assert list(d) == [f.name for f in dataclasses.fields(RoundSummary)]
-        assert d["policy"] is not summary.policy and d["action_counts"] is not summary.action_counts
+
+def test_a_summary_as_the_prompts_show_it_is_every_field_but_the_slot() -> None:
+    """summary_dict: every field of the wire model (a field added later included) in declaration
+    order, the slot and the schema_version left out, nested objects as plain dicts."""
+    for best in (None, _best("r1", 2, 40, 1.0)):
+        summary = _summary("r1", best).model_copy(update={"action_counts": {"FORWARD": 3}, "ucb_credit": 0.5})
+        d = summary_dict(summary)
+        assert list(d) == [f for f in m.RoundSummaryMsg.model_fields if f not in ("schema_version", "slot")]
+        assert d["policy"] == P.as_dict() and d["action_counts"] == {"FORWARD": 3} and d["ucb_credit"] == 0.5
         if best is not None:
             assert d["best"] == {
                 "robot_id": "r1",
                 "round": 2,
                 "finish_tick": 40,
-                "policy": {"step_size": 1.0},
+                "policy": {**P.as_dict(), "step_size": 1.0},
             }
-            assert d["best"]["policy"] is not best.policy
+        else:
+            assert d["best"] is None
 
 
 def test_best_shared_policy_lowest_tick_ties_to_lowest_index() -> None:
-    a = BestRecord("r1", 2, 40, {"step_size": 1.0})
-    b = BestRecord("r2", 1, 38, {"step_size": 2.0})
-    c = BestRecord("r3", 3, 38, {"step_size": 3.0})
+    a, b, c = _best("r1", 2, 40, 1.0), _best("r2", 1, 38, 2.0), _best("r3", 3, 38, 3.0)
     assert best_shared_policy([a, b, c]) is b  # 38 beats 40; r2 beats r3 on the tie
     assert best_shared_policy([None, None]) is None
     board = build_board(3, [_summary("r1", a), _summary("r2", None), _summary("r3", c)])
