@@ -6,24 +6,12 @@ the objects (and prompts) an in-process run has.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any
-
 from contracts import messages as m
 from shared.control.types import Choice
-from shared.policy.schema import Action, Policy, policy_from_dict
+from shared.policy.schema import Action
 from shared.robot.board import Board
 from shared.world.geometry import Motion, Pose
 from shared.world.rollout import Observation, Outcome, Transition
-
-
-def policy_msg(policy: Policy | Mapping[str, Any]) -> m.PolicyFields:
-    data = policy.as_dict() if isinstance(policy, Policy) else dict(policy)
-    return m.PolicyFields.model_validate(data)
-
-
-def policy_of(msg: m.PolicyFields) -> Policy:
-    return policy_from_dict(msg.model_dump(exclude={"schema_version"}))
 
 
 def observation_msg(obs: Observation) -> m.ObservationMsg:
