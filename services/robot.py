@@ -49,11 +49,9 @@ from shared.wire import (
     board_of,
     observation_of,
     outcome_of,
-    policy_msg,
-    summary_msg,
     transition_of,
 )
-from shared.world.geometry import on_patch
+from shared.world.geometry import Motion, action_motion, on_patch
 from shared.world.rollout import Observation
 
 log = logging.getLogger("crossllm.robot")
@@ -172,7 +170,7 @@ class RobotService:
     ready: m.PolicyReady | None = None
     outbox: Outbox = field(default_factory=Outbox)
     _board: m.BoardMsg | None = None
-    _rows: list[dict[str, Any]] = field(default_factory=list)
+    _rows: list[m.TickRow] = field(default_factory=list)
     _last: tuple[Observation, Choice] | None = None
     _begun: int = 0  # the round whose tick loop has begun here
     _expected_tick: int = 0
@@ -284,23 +282,20 @@ class RobotService:
         plan = plan_boundary(self.cfg, tokens_spent)
         call_key: str | None = None
         if plan.kind == "default":  # RL-only baseline: no call at all
-            policy, source, tokens = self.agent.install_default(), self.agent.policy_source, 0
+            self.agent.install_default()
+            source, tokens = self.agent.policy_source, 0
         else:
             if plan.refusal is None:
                 response = await self.writer.complete(request)
             else:
                 response = plan.refusal
             call = install_reply(self.agent, request, response)
-            policy, source, tokens = call.install.policy, call.install.source, call.tokens
+            source, tokens = call.install.source, call.tokens
             call_key = keys.telemetry_llm(self.run_id, self.robot_id)
-            self.outbox.add(call_key, m.LlmCallRow(**call.wire_row()))
+            self.outbox.add(call_key, call.row)
         self.installed = request.policy_round
         self.ready = m.PolicyReady(
-            robot_id=self.robot_id,
-            round=request.policy_round,
-            policy=policy_msg(policy),
-            source=source,
-            tokens=tokens,
+            robot_id=self.robot_id, round=request.policy_round, source=source, tokens=tokens
         )
         self._checkpoint("policy", request.policy_round)  # ahead of what it makes public
         if call_key is not None:
@@ -420,18 +415,19 @@ class RobotService:
             self._rows.append(tick_row(self.run_id, transition, choice, learned))
             self._last = None
             await self._publish_tick_calls()
-        reply: Choice | None = None
+        decided: tuple[Choice, Motion] | None = None
         if step.observation is not None:
             obs = observation_of(step.observation, self.robot_id, k, t)
             if self.agent.blocking:  # e.g. an LLM call per tick: off the loop
-                reply = await asyncio.to_thread(self.agent.act, obs)
+                choice = await asyncio.to_thread(self.agent.act, obs)
             else:
-                reply = self.agent.act(obs)
-            self._last = (obs, reply)
+                choice = self.agent.act(obs)
+            decided = (choice, action_motion(choice.action, self.agent.policy, obs.angle_error))
+            self._last = (obs, choice)
             self._expected_tick = t + 1
         else:
             self._rolled = k
-        action = action_msg(k, t, reply)
+        action = action_msg(k, t, decided)
         self._answered = (k, t, action)
         await self.bus.publish(keys.robot_action(self.run_id, self.robot_id), action)
 
@@ -447,7 +443,9 @@ class RobotService:
             return
         obs = observation_of(step.observation, self.robot_id, k, step.tick)
         action = greedy_action(self.agent.controller, self.agent.policy, obs)
-        reply = m.EvalAction(round=k, episode=step.episode, tick=step.tick, action=action.value)
+        motion = action_motion(action, self.agent.policy, obs.angle_error)
+        reply = m.EvalAction(round=k, episode=step.episode, tick=step.tick, action=action.value,
+                             turn_deg=motion.turn_deg, forward=motion.forward)  # fmt: skip
         await self.bus.publish(keys.robot_eval_action(self.run_id, self.robot_id), reply)
 
     async def _reannounce(self) -> None:
@@ -462,9 +460,8 @@ class RobotService:
         key = keys.telemetry_llm(self.run_id, self.robot_id)
         for row in self.agent.drain_tick_calls():
             self._tick_calls += 1
-            msg = m.LlmCallRow(**row)
-            self.outbox.add(key, msg)
-            await self.bus.publish(key, msg)
+            self.outbox.add(key, row)
+            await self.bus.publish(key, row)
 
     async def _round_end(self, key: str, end: m.RoundEnd) -> None:
         k = end.round
@@ -490,15 +487,14 @@ class RobotService:
             self.agent.begin_round(k)
         summary = self.agent.end_round(outcome_of(mine[0]))
         rid = self.run_id
-        rows = [m.TickRow(**row) for row in self._rows]
-        self._rows = []
+        rows, self._rows = self._rows, []
         calls, self._tick_calls = self._tick_calls, 0
         batch = m.TickBatch(robot_id=self.robot_id, round=k, rows=rows, llm_calls=calls)
-        record = m.RecordRow(**record_row(self.cfg, rid, self.agent, summary))
+        record = record_row(self.cfg, rid, self.agent, summary)
         ids = [
             self.outbox.add(keys.telemetry_ticks(rid, self.robot_id), batch),
             self.outbox.add(keys.telemetry_record(rid, self.robot_id), record),
-            self.outbox.add(keys.board_summary(rid, self.robot_id), summary_msg(self.slot, summary)),
+            self.outbox.add(keys.board_summary(rid, self.robot_id), summary),
         ]
         self.ended, self.tokens_spent = k, end.tokens_spent
         self._checkpoint("round", k)  # ahead of what it makes public

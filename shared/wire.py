@@ -6,29 +6,12 @@ the objects (and prompts) an in-process run has.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import asdict
-from typing import Any
-
 from contracts import messages as m
 from shared.control.types import Choice
-from shared.policy.schema import Action, Policy, policy_from_dict
-from shared.robot.board import BestRecord, Board, RoundSummary
-from shared.world.geometry import Pose
+from shared.policy.schema import Action
+from shared.robot.board import Board
+from shared.world.geometry import Motion, Pose
 from shared.world.rollout import Observation, Outcome, Transition
-
-
-def policy_msg(policy: Policy | Mapping[str, Any]) -> m.PolicyFields:
-    data = policy.as_dict() if isinstance(policy, Policy) else dict(policy)
-    return m.PolicyFields.model_validate(data)
-
-
-def policy_of(msg: m.PolicyFields) -> Policy:
-    return policy_from_dict(msg.model_dump(exclude={"schema_version"}))
-
-
-def _policy_dict(msg: m.PolicyFields) -> dict[str, Any]:
-    return msg.model_dump(exclude={"schema_version"})
 
 
 def observation_msg(obs: Observation) -> m.ObservationMsg:
@@ -73,13 +56,17 @@ def transition_of(msg: m.TransitionMsg, before: Observation) -> Transition:
     )
 
 
-def action_msg(round_index: int, tick: int, choice: Choice | None) -> m.ActionMsg:
-    if choice is None:
-        return m.ActionMsg(round=round_index, tick=tick, action=None)
+def action_msg(round_index: int, tick: int, decided: tuple[Choice, Motion] | None) -> m.ActionMsg:
+    """The reply to a Step: the robot's choice and the motion it commands (None: an acknowledgement)."""
+    if decided is None:
+        return m.ActionMsg(round=round_index, tick=tick, action=None, turn_deg=None, forward=None)
+    choice, motion = decided
     return m.ActionMsg(
         round=round_index,
         tick=tick,
         action=choice.action.value,
+        turn_deg=motion.turn_deg,
+        forward=motion.forward,
         llm_action=choice.llm_action.value,
         epsilon=choice.epsilon,
     )
@@ -89,6 +76,13 @@ def choice_of(msg: m.ActionMsg) -> Choice:
     if msg.action is None or msg.llm_action is None:
         raise ValueError(f"round {msg.round} tick {msg.tick}: an acknowledgement carries no action")
     return Choice(Action(msg.action), Action(msg.llm_action), msg.epsilon)
+
+
+def motion_of(msg: m.ActionMsg | m.EvalAction) -> Motion:
+    """The motion an action message commands (an acknowledgement commands none)."""
+    if msg.turn_deg is None or msg.forward is None:
+        raise ValueError(f"round {msg.round} tick {msg.tick}: an acknowledgement commands no motion")
+    return Motion(msg.turn_deg, msg.forward)
 
 
 def outcome_msg(o: Outcome) -> m.OutcomeMsg:
@@ -109,39 +103,9 @@ def outcome_of(msg: m.OutcomeMsg) -> Outcome:
     return Outcome(msg.robot_id, msg.success, msg.finish_tick, pose, msg.final_distance)
 
 
-def best_msg(best: BestRecord | None) -> m.BestRecordMsg | None:
-    if best is None:
-        return None
-    return m.BestRecordMsg(
-        robot_id=best.robot_id, round=best.round, finish_tick=best.finish_tick, policy=policy_msg(best.policy)
-    )
-
-
-def best_of(msg: m.BestRecordMsg | None) -> BestRecord | None:
-    if msg is None:
-        return None
-    return BestRecord(msg.robot_id, msg.round, msg.finish_tick, _policy_dict(msg.policy))
-
-
-def summary_msg(slot: int, s: RoundSummary) -> m.RoundSummaryMsg:
-    data = asdict(s)
-    data["policy"] = policy_msg(s.policy)
-    data["best"] = best_msg(s.best)
-    return m.RoundSummaryMsg(slot=slot, **data)
-
-
-def summary_of(msg: m.RoundSummaryMsg) -> RoundSummary:
-    data = msg.model_dump(exclude={"schema_version", "slot", "policy", "best"})
-    return RoundSummary(**data, policy=_policy_dict(msg.policy), best=best_of(msg.best))
-
-
-def board_msg(board: Board, slots: Mapping[str, int]) -> m.BoardMsg:
-    return m.BoardMsg(
-        round=board.round,
-        entries=[summary_msg(slots[e.robot_id], e) for e in board.entries],
-        best_shared=best_msg(board.best_shared),
-    )
+def board_msg(board: Board) -> m.BoardMsg:
+    return m.BoardMsg(round=board.round, entries=list(board.entries), best_shared=board.best_shared)
 
 
 def board_of(msg: m.BoardMsg) -> Board:
-    return Board(msg.round, tuple(summary_of(e) for e in msg.entries), best_of(msg.best_shared))
+    return Board(msg.round, tuple(msg.entries), msg.best_shared)
