@@ -90,11 +90,11 @@ def example(
         m.TransitionMsg: lambda: transition,
         m.Step: lambda: m.Step(round=k, tick=5, observation=obs, previous=transition),
         m.ActionMsg: lambda: m.ActionMsg(
-            round=k, tick=5, action="FORWARD", llm_action="TURN_ONLY", epsilon=0.5
+            round=k, tick=5, action="FORWARD", turn_deg=0.0, forward=1.5, llm_action="TURN_ONLY", epsilon=0.5
         ),
         m.OutcomeMsg: lambda: outcome,
         m.RoundEnd: lambda: m.RoundEnd(round=k, outcomes=[outcome], tokens_spent=99),
-        m.PolicyReady: lambda: m.PolicyReady(robot_id=rid, round=k, policy=_policy(), source="llm", tokens=5),
+        m.PolicyReady: lambda: m.PolicyReady(robot_id=rid, round=k, source="llm", tokens=5),
         m.BestRecordMsg: lambda: m.BestRecordMsg(robot_id=rid, round=k, finish_tick=42, policy=_policy()),
         m.RoundSummaryMsg: lambda: _summary(rid, k),
         m.BoardMsg: lambda: board,
