@@ -82,7 +82,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic(f"{_R}/robot/*/joined", m.RobotJoined, "pub", "robot", "world",
           "a robot process (re)joined with the checkpoint stage it restored"),
     Topic(f"{_R}/robot/*/policy", m.PolicyReady, "pub", "robot", "world, watch",
-          "the sanitized policy a robot will run next round"),
+          "a robot finished its boundary: where its next policy came from and the tokens it spent"),
     Topic(f"{_R}/board/summary/*", m.RoundSummaryMsg, "pub", "robot", "board, metrics",
           "a robot's round summary (a row: metrics stores and acknowledges it)", max_bytes=1 * MiB),
     Topic(f"{_R}/board/round", m.BoardMsg, "pub", "board", "robot, world, watch", "the board B^k",
