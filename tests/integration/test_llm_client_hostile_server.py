@@ -96,12 +96,12 @@ def test_a_10_mb_body_is_cut_at_the_byte_cap(hostile: Any, variant: int) -> None
     assert attempt.bytes_read <= 256 * 1024 + CHUNK  # never the 10 MB
     if variant == 0:  # refused on its Content-Length alone
         assert attempt.bytes_read == 0
-        assert re.search(r"Content-Length \d{8} exceeds the 262144-byte cap", call.row["error"])
+        assert re.search(r"Content-Length \d{8} exceeds the 262144-byte cap", call.row.error)
     else:
         assert attempt.bytes_read > 256 * 1024
-        assert "more than 262144 bytes (max_response_bytes); cut off after" in call.row["error"]
-    assert call.row["error"].startswith("response too large")
-    assert (call.row["parsed"], call.row["fallback"], call.row["http_status"]) == (False, "default", 200)
+        assert "more than 262144 bytes (max_response_bytes); cut off after" in call.row.error
+    assert call.row.error.startswith("response too large")
+    assert (call.row.parsed, call.row.fallback, call.row.http_status) == (False, "default", 200)
     assert elapsed < 5.0  # cut off at the cap, not at the 5 s timeout (it takes ~0.1 s here)
 
 
@@ -114,8 +114,8 @@ def test_a_dribbling_server_is_cut_at_the_time_cap(hostile: Any, variant: int) -
     # cut at the cap: the dribble would go on for a minute (the slack is for a loaded machine)
     assert TIMEOUT_S <= attempt.seconds < TIMEOUT_S + 2.0 and elapsed < TIMEOUT_S + 2.5
     phase = "body incomplete after" if variant == 0 else "no response headers"
-    assert call.row["error"].startswith(f"timeout: attempt not complete within {TIMEOUT_S} s ({phase}")
-    assert (call.row["parsed"], call.row["fallback"]) == (False, "default")
+    assert call.row.error.startswith(f"timeout: attempt not complete within {TIMEOUT_S} s ({phase}")
+    assert (call.row.parsed, call.row.fallback) == (False, "default")
     assert 0 < attempt.bytes_read < 20 if variant == 0 else attempt.bytes_read == 0
 
 
@@ -148,8 +148,8 @@ def test_retry_after_is_honoured_and_capped(hostile: Any, variant: int) -> None:
     asked = retry_after_variant(variant, time.time())[1]
     want = [min(asked, 0.05)] * 2 if asked is not None else [0.01, 0.02]
     assert recorder.sleeps == pytest.approx(want, abs=1e-3)
-    assert (call.row["retries"], call.row["http_status"], call.row["fallback"]) == (2, 429, "default")
-    assert call.row["error"] == "HTTP 429 after 2 retries: rate limit reached (injected)"
+    assert (call.row.retries, call.row.http_status, call.row.fallback) == (2, 429, "default")
+    assert call.row.error == "HTTP 429 after 2 retries: rate limit reached (injected)"
 
 
 def _hostile_cases() -> list[tuple[HostileKind, int]]:
@@ -185,23 +185,23 @@ def test_each_hostile_reply_gets_the_prescribed_fallback(
     assert elapsed < 2 * TIMEOUT_S + 2.5  # two capped attempts (two 2 s stalls would take 4 s)
     assert all(a.bytes_read <= (1 << 20) + CHUNK for a in recorder.attempts)
     if layer_of(kind, variant) == "transport":
-        assert (row["parsed"], row["fallback"], row["policy_source"], row["retries"]) == (
+        assert (row.parsed, row.fallback, row.policy_source, row.retries) == (
             False, "default", "fallback_default", 1,
         )  # fmt: skip
-        assert row["error"].startswith(_expected_cause(kind, variant).replace(":", " after 1 retries:", 1))
+        assert row.error.startswith(_expected_cause(kind, variant).replace(":", " after 1 retries:", 1))
         assert agent.policy == DEFAULT_POLICY
         # two attempts, the last one meeting the fault (the row's error says so); on a loaded
         # machine the first can meet the 0.4 s cap before the server has read it, unlogged there
         assert len(recorder.attempts) == 2 and 1 <= server.log.counts()["by_kind"][kind] <= 2
     elif CONTENT_VARIANTS[(kind, variant)]:
-        assert (row["parsed"], row["fallback"], row["error"], row["retries"]) == (True, "none", None, 0)
+        assert (row.parsed, row.fallback, row.error, row.retries) == (True, "none", None, 0)
         if kind == "injection":
             for name, text in agent.texts.items():
                 assert len(text) <= TEXT_FIELD_MAX_CHARS and "\x1b" not in text and "\x00" not in text, name
     else:
-        assert (row["parsed"], row["fallback"], row["retries"]) == (False, "default", 0)
-        assert row["error"].startswith("unparseable reply: ")
-        assert ("nested" in row["error"]) == (kind == "deep")
+        assert (row.parsed, row.fallback, row.retries) == (False, "default", 0)
+        assert row.error.startswith("unparseable reply: ")
+        assert ("nested" in row.error) == (kind == "deep")
 
 
 def test_a_failed_refinement_keeps_the_previous_policy(hostile: Any) -> None:
@@ -214,8 +214,8 @@ def test_a_failed_refinement_keeps_the_previous_policy(hostile: Any) -> None:
     writer = SyncHttpPolicyWriter(_endpoint(server, max_retries=1), 0, sleep=lambda s: None)
     call = install_reply(agent, request, writer.complete(request))
     assert agent.policy == before and before.step_size == 2.5
-    assert (call.row["stage"], call.row["parsed"], call.row["fallback"]) == ("refine", False, "previous")
-    assert call.row["error"] == (
+    assert (call.row.stage, call.row.parsed, call.row.fallback) == ("refine", False, "previous")
+    assert call.row.error == (
         "connection error after 1 retries: ReadError: the server closed or reset the connection"
     )
 
@@ -225,4 +225,4 @@ def test_only_a_refused_connection_is_waited_for_past_max_retries(hostile: Any) 
     and then resets: a reset is retried max_retries times, no more."""
     server = hostile("reset", 2)
     call, recorder, _ = _complete(_endpoint(server, max_retries=1, unreachable_s=60.0))
-    assert call.row["retries"] == 1 and len(recorder.attempts) == 2
+    assert call.row.retries == 1 and len(recorder.attempts) == 2
