@@ -53,7 +53,7 @@ def test_every_module_sits_at_its_source_path_in_the_wheel(wheel: Path) -> None:
     for module in (
         "contracts/keys.py",
         "shared/world/geometry.py",
-        "services/world.py",
+        "services/world/service.py",
         "crossllm/__init__.py",
     ):
         assert module in names, module

@@ -28,7 +28,7 @@ from contracts.messages import Message
 from services import runtime
 from services.bus import Bus, Subscription, query_handler, query_typed
 from services.run_dir import resolved_config_dict
-from services.world_eval import EvalFailed, run_evals
+from services.world.evals import EvalFailed, run_evals
 from shared.config import ConfigError, ExperimentConfig
 from shared.control.factory import calls_llm_per_tick
 from shared.evaluation import check_eval_config, evaluates_after

@@ -27,7 +27,7 @@ from shared.wire import motion_of, observation_msg
 from shared.world.rollout import Rollout
 
 if TYPE_CHECKING:
-    from services.world import WorldService
+    from services.world.service import WorldService
 
 log = logging.getLogger("crossllm.world")
 

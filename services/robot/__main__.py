@@ -1,0 +1,3 @@
+from services.robot.service import main
+
+main()

@@ -1,0 +1,3 @@
+from services.world.service import main
+
+main()
