@@ -3,7 +3,7 @@
 #
 # Each service's command `serve ROLE` is `crossllm serve ROLE`, which executes the one module of that
 # service, `python -m services.ROLE` (source: services/ROLE.py or services/ROLE/):
-#   world -> services/world.py      robot-N, robot -> services/robot.py    board -> services/board.py
+#   world -> services/world/        robot-N, robot -> services/robot/      board -> services/board.py
 #   metrics -> services/metrics.py  llm-stub -> services/llm_stub/         local-llm -> services/local_llm.py
 #   zenoh -> the official zenohd image (`crossllm serve router`, services/router.py, stands in for it)
 #

@@ -1,3 +1,3 @@
-from services.robot.service import main
+from services.robot.process import main
 
 main()

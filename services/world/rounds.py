@@ -1,0 +1,204 @@
+"""Rounds as transactions: the boundary barrier before a round, the commit after it.
+
+Before round k every robot's PolicyReady (`_collect_policies`); after it metrics' commit and the
+board B^k (`_await_commit`), read from metrics' state, never from a hint alone; at the end the
+exports (`_await_exports`). A restarted world starts after the last committed round
+(`_recovery_point`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Literal
+
+from contracts import keys
+from contracts import messages as m
+from services.bus import Subscription, query_typed
+from services.world.state import RunFailed
+from services.world.ticks import WorldTicks
+from shared.world.rollout import Rollout
+
+log = logging.getLogger("crossllm.world")
+
+
+class WorldRounds(WorldTicks):
+    """The barriers around each round: policies before it, its commit and board after it."""
+
+    async def _collect_policies(self, sub: Subscription, p: int, announce: bool) -> None:
+        """Every robot's PolicyReady for round `p` (the barrier: each robot keeps its policy and
+        commands the motion of every action itself). BoundaryStart goes out at once with `announce`
+        (round 1's boundary, or a resumed run; otherwise the board is the trigger) and is repeated
+        while any policy is missing: a robot that lost its boundary does it again, one that has it
+        answers again."""
+        stage: Literal["init", "refine"] = "init" if p == 1 else "refine"
+        trigger = m.BoundaryStart(policy_round=p, stage=stage, tokens_spent=self.tokens_spent)
+        if announce:
+            await self.bus.publish(keys.world_boundary(self.run_id), trigger)
+        waiting, started = set(self.order), self._now()
+        triggered = started
+        robots = [keys.alive(self.run_id, "robot", rid) for rid in self.order]
+        while waiting:  # the deadlines are checked whatever arrives (a trickle cannot suspend them)
+            try:
+                sample = await sub.get(max(0.0, triggered + self.timeouts.retrigger_s - self._now()))
+            except TimeoutError:
+                sample = None
+            if self._now() - triggered >= self.timeouts.retrigger_s:
+                extra = self._check_lost(robots)
+                if self._now() - started > self.timeouts.boundary_s + extra:
+                    raise RunFailed(
+                        f"no policies for round {p} from {sorted(waiting)} within "
+                        f"{self.timeouts.boundary_s + extra:.0f} s"
+                    ) from None
+                await self.bus.publish(keys.world_restore(self.run_id), self._restore_msg())  # if lost
+                await self.bus.publish(keys.world_boundary(self.run_id), trigger)
+                triggered = self._now()
+            if sample is None:
+                continue
+            msg = sample.message
+            if isinstance(msg, m.PolicyReady):
+                if keys.robot_of(sample.key) != msg.robot_id:
+                    self._reject(sample.key, "wrong_sender", f"PolicyReady of {msg.robot_id}")
+                elif msg.round > p:
+                    self._reject(sample.key, "future", f"PolicyReady of round {msg.round} (boundary {p})")
+                elif msg.round == p and msg.robot_id in waiting:
+                    self.tokens_spent += msg.tokens
+                    waiting.discard(msg.robot_id)
+            elif (joined := self._new_join(sample.key, msg)) is not None:
+                if p > 1 and m.stage_index(joined.stage, joined.round) < m.stage_index("round", p - 1):
+                    raise RunFailed(
+                        f"{joined.robot_id} came back restored to {joined.stage} {joined.round}, not to "
+                        f"round {p - 1}'s end (are its checkpoints on a volume that survives restarts?)"
+                    )
+                await self.bus.publish(keys.world_boundary(self.run_id), trigger)
+
+    async def _await_commit(self, sub: Subscription, rollout: Rollout, end: m.RoundEnd) -> None:
+        """Until metrics committed round k and the board B^k is out. A robot that comes back
+        restored to the round's start (it lost its rows) has its round replayed and the RoundEnd
+        repeated; every wait re-asks metrics and the board, and the failure names what is missing."""
+        k = end.round
+        have_board = False
+        started = polled = repeated = self._now()
+        while not (have_board and self.committed >= k):
+            try:
+                sample = await sub.get(1.0)
+            except TimeoutError:
+                sample = None
+            if sample is not None:
+                msg = sample.message
+                if isinstance(msg, m.BoardMsg):
+                    if msg.round > k:
+                        self._reject(sample.key, "future", f"board of round {msg.round} (round {k} ended)")
+                    have_board = have_board or msg.round == k
+                elif isinstance(msg, m.RoundCommitted):
+                    await self._commit_hint(sample.key, msg, k)
+                elif (joined := self._new_join(sample.key, msg)) is not None:
+                    if (joined.stage, joined.round) == ("policy", k):
+                        self.replays += 1
+                        log.warning("%s lost its rows of round %d: replaying its round", joined.robot_id, k)
+                        self.restore_point = ("policy", k)  # while the round replays
+                        rollout.restart_robot(joined.robot_id)
+                        await self._robot_loop(rollout, joined.robot_id)
+                        self.restore_point = ("round", k)
+                        await self.bus.publish(keys.world_round_end(self.run_id), end)
+                        started = self._now()  # the commit deadline counts from the replay's end
+                    elif (joined.stage, joined.round) != ("round", k):
+                        raise RunFailed(f"{joined.robot_id} came back restored to {joined.stage} "
+                                        f"{joined.round}, not to round {k}")  # fmt: skip
+            if self._now() - polled >= 1.0:
+                polled = self._now()
+                await self._poll_metrics()
+                if not have_board:
+                    have_board = await self._board_exists(k)
+            if self._now() - repeated >= self.timeouts.retrigger_s:  # a robot that missed it ends
+                repeated = self._now()  # its round now (a repeat is a no-op for the others)
+                await self.bus.publish(keys.world_round_end(self.run_id), end)
+                if self._evals is not None and self._evals.round == k:  # metrics may have missed it
+                    await self.bus.publish(keys.world_evals(self.run_id), self._evals)
+            extra = self._check_lost()
+            if self._now() - started > self.timeouts.board_s + extra:
+                lacks = []
+                if self.committed < k:
+                    lacks.append(
+                        f"metrics lacks {'; '.join(self._missing) or 'rows (metrics did not answer)'}"
+                    )
+                if not have_board:
+                    lacks.append(f"no board of round {k}")
+                raise RunFailed(f"round {k} not committed within {self.timeouts.board_s + extra:.0f} s: "
+                                + " and ".join(lacks))  # fmt: skip
+
+    async def _commit_hint(self, key: str, msg: m.RoundCommitted, k: int) -> None:
+        """A RoundCommitted is a hint: the commit itself is read from metrics' state queryable
+        (at most every 0.2 s), so a forged one cannot start the next round early."""
+        if msg.round > k:
+            self._reject(key, "future", f"RoundCommitted {msg.round} while round {k} commits")
+            return
+        if msg.round == k and self.committed < k and self._hint_due(("round", k)):
+            await self._poll_metrics()
+
+    def _hint_due(self, about: object) -> bool:
+        """Whether a hint (a RoundCommitted or ExportsWritten, which anyone could forge) may make
+        the world ask metrics now: the first hint of each round or of the exports at once, repeats
+        of it at most every 0.2 s. (One limit for all hints held a round's commit back to the next
+        1 s poll whenever the round before had committed less than 0.2 s earlier.)"""
+        last, at = self._hinted
+        if about == last and self._now() - at < 0.2:
+            return False
+        self._hinted = (about, self._now())
+        return True
+
+    async def _poll_metrics(self) -> m.MetricsState | None:
+        replies = await query_typed(
+            self.bus,
+            keys.metrics_state(self.run_id),
+            m.MetricsStateQuery(requester="world"),
+            m.MetricsState,
+            2.0,
+        )
+        if not replies:
+            return None
+        state = replies[0]
+        self.committed = max(self.committed, state.committed)
+        self._missing = state.missing
+        return state
+
+    async def _board_exists(self, k: int) -> bool:
+        replies = await query_typed(
+            self.bus, keys.board_history(self.run_id), m.BoardQuery(round=k), m.BoardHistory, 2.0
+        )
+        return any(reply.boards for reply in replies)
+
+    async def _await_exports(self, sub: Subscription) -> None:
+        started, polled = self._now(), self._now()
+        while True:
+            try:
+                sample = await sub.get(1.0)
+                if isinstance(sample.message, m.ExportsWritten) and self._hint_due("exports"):
+                    state = await self._poll_metrics()  # a hint: metrics' state says whether it is so
+                    if state is not None and state.exports_written:
+                        return
+            except TimeoutError:
+                pass
+            if self._now() - polled >= 1.0:
+                polled = self._now()
+                state = await self._poll_metrics()
+                if state is not None and state.exports_written:
+                    return
+            extra = self._check_lost([keys.alive(self.run_id, "metrics")])
+            if self._now() - started > self.timeouts.exports_s + extra:
+                raise RunFailed(f"metrics wrote no exports within {self.timeouts.exports_s + extra:.0f} s")
+
+    async def _recovery_point(self) -> int:
+        """The last committed round, from metrics (0 on a fresh run): where this world starts."""
+        deadline = self._now() + self.timeouts.join_s
+        while True:
+            state = await self._poll_metrics()
+            if state is not None:
+                self.committed = state.committed
+                self.tokens_spent = state.tokens_through_committed
+                return state.committed
+            if self._now() > deadline:
+                raise RunFailed(f"metrics did not answer {keys.metrics_state(self.run_id)} "
+                                f"within {self.timeouts.join_s:.0f} s")  # fmt: skip
+            await self._status("waiting", 0, "waiting for metrics")
+            await asyncio.sleep(0.2)

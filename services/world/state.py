@@ -1,0 +1,97 @@
+"""The world's state and the small helpers every part of it uses.
+
+`WorldState` holds the fields of `WorldService` (services/world/service.py), which adds, one
+module each, the roster (`roster`), one tick's exchange (`ticks`) and one round's transaction
+(`rounds`) on top of it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+from contracts import keys
+from contracts import messages as m
+from services.bus import Bus, Subscription
+from services.run_dir import resolved_config_dict
+from shared.config import ExperimentConfig
+from shared.control.factory import calls_llm_per_tick
+from shared.evaluation import check_eval_config
+from shared.policy.schema import Action
+
+Phase = Literal["waiting", "running", "done", "failed", "stopped"]
+
+
+class RunFailed(RuntimeError):
+    """The run cannot go on (a participant vanished and did not come back, or stopped answering)."""
+
+
+@dataclass
+class WorldTimeouts:
+    join_s: float = 120.0  # robots, board and metrics to appear
+    step_s: float = 60.0  # one tick's reply (re-sent every resend_s meanwhile)
+    boundary_s: float = 1800.0  # one LLM boundary (real models can be slow)
+    board_s: float = 60.0  # a round's board and commit after its end
+    recover_s: float = 60.0  # a vanished participant to come back (restarted or reconnected)
+    exports_s: float = 120.0  # metrics to write the exports after the last commit
+    resend_s: float = 2.0  # re-send an unanswered Step
+    retrigger_s: float = 5.0  # repeat a BoundaryStart while policies are missing
+    claim_s: float = 30.0  # a granted slot whose robot shows no liveliness token by then is free again
+
+
+@dataclass
+class WorldState:
+    """The world's fields (`WorldService` is the coordinator built on them)."""
+
+    bus: Bus
+    cfg: ExperimentConfig
+    run_id: str
+    timeouts: WorldTimeouts = field(default_factory=WorldTimeouts)
+    progress_every_s: float = 0.1
+    boundary_ms: list[float] = field(default_factory=list)
+    config_doc: dict[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.order = [slot.robot_id for slot in self.cfg.robots]
+        check_eval_config(self.cfg)
+        self._evals: m.EvalBatch | None = None  # the evaluation episodes of the round committing
+        if calls_llm_per_tick(self.cfg):  # a Step's answer waits for an LLM call
+            self.timeouts.step_s = max(self.timeouts.step_s, self.timeouts.boundary_s)
+        if not self.config_doc:  # what robots, board and metrics resolve their configuration from
+            self.config_doc = resolved_config_dict(self.cfg)
+        self.claims: dict[str, int] = {}  # instance id -> slot
+        self._claimed_at: dict[str, float] = {}
+        self.instance_of: dict[str, str] = {}  # robot id -> the instance that holds its slot
+        self._announced: set[str] = set()  # instances whose RobotJoined this world handled
+        self.rejections = self.bus.stats.rejections
+        self._hinted: tuple[object, float] = (None, -1e9)  # what the last hint was about, and when
+        self.alive: set[str] = set()
+        self.lost_since: dict[str, float] = {}
+        self.running = False
+        self._joined = asyncio.Event()
+        self._inbox: dict[str, Subscription] = {}
+        self._last_actions: dict[str, Action] = {}
+        self._handled: set[tuple[str, str, str, int]] = set()
+        self.tokens_spent = 0
+        self.committed = 0
+        self.epoch = int(time.time() * 1000)
+        self.restore_point: tuple[Literal["policy", "round"], int] = ("policy", 1)
+        self.stop_requested = ""
+        self.replays = 0
+        self._missing: list[str] = []
+
+    def _now(self) -> float:
+        return asyncio.get_running_loop().time()
+
+    def _restore_msg(self) -> m.Restore:
+        stage, round_index = self.restore_point
+        return m.Restore(stage=stage, round=round_index, epoch=self.epoch)
+
+    def _reject(self, key: str, reason: str, detail: str) -> None:
+        self.rejections.note(key, reason, f"world: {detail}")
+
+    async def _status(self, phase: Phase, round_index: int = 0, message: str = "") -> None:
+        status = m.RunStatus(phase=phase, round=round_index, message=message)
+        await self.bus.publish(keys.world_status(self.run_id), status)
