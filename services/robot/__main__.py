@@ -1,0 +1,3 @@
+from services.robot.process import main
+
+main()
