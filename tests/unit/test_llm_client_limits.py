@@ -23,9 +23,9 @@ from services.llm_client import (
     ChatCompletionsCall,
     MissingApiKey,
     SyncHttpPolicyWriter,
-    _retry_after_s,
     json_problem,
     read_api_key,
+    retry_after_s,
     scrub_secret,
 )
 from shared.config import ConfigError, LlmEndpoint, resolve_config
@@ -63,7 +63,7 @@ TIMEOUT_S = 0.4
     ],
 )
 def test_retry_after_in_seconds_or_as_a_date(headers: dict[str, str], seconds: float | None) -> None:
-    got = _retry_after_s(httpx.Headers(headers), NOW)
+    got = retry_after_s(httpx.Headers(headers), NOW)
     assert got == (pytest.approx(seconds) if seconds is not None and math.isfinite(seconds) else seconds)
 
 

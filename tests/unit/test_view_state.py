@@ -1,4 +1,4 @@
-"""The live view's state (crossllm/view/state.py): what each message does, the bounds, new runs,
+"""The live view's state (crossllm/view/state/): what each message does, the bounds, new runs,
 and what a browser's cursor is sent. Every expected value is worked out by hand."""
 
 from __future__ import annotations
