@@ -60,16 +60,32 @@ test: install
 	if [ $$status -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; \
 	exit $$status
 
-## The quick loop: everything but the tests marked slow (real processes, servers, Zenoh, > ~2 s).
+## The quick loop: everything but tests/integration (real processes, servers, Zenoh: marked slow by folder).
 test-fast: install
 	@$(PY) -m pytest -q -m "not slow"; status=$$?; \
 	if [ $$status -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; exit 1; fi; \
 	exit $$status
 
+## Mermaid, served with the site so that its diagrams render with no internet (mkdocs-material uses
+## a `mermaid` already on the page, else loads it from unpkg). From the npm registry, pinned and
+## checked; without npm the site still builds and the diagrams come from unpkg.
+MERMAID_VERSION := 11.17.2
+MERMAID_SHA256 := 581ed7d74bd9048d0e3a91363927d72ef22942d7722546b27f7cc29e35390eb8
+MERMAID_JS := docs/javascripts/mermaid.min.js
+
 ## The documentation site, strict: a broken link or anchor, or a page left out of the nav, fails it.
 ## The site lands in site/ (git-ignored); the pages are docs/ and mkdocs.yml lists them.
-docs: install-docs
+docs: install-docs $(MERMAID_JS)
 	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict --site-dir site
+
+$(MERMAID_JS):
+	@mkdir -p $(@D)
+	@if command -v npm >/dev/null; then \
+	  tmp=$$(mktemp -d) && (cd $$tmp && npm pack --silent mermaid@$(MERMAID_VERSION) >/dev/null && \
+	    tar xzf mermaid-$(MERMAID_VERSION).tgz package/dist/mermaid.min.js) && \
+	  echo "$(MERMAID_SHA256)  $$tmp/package/dist/mermaid.min.js" | sha256sum -c --quiet - && \
+	  mv $$tmp/package/dist/mermaid.min.js $@; rm -rf $$tmp; \
+	else echo "make docs: no npm: the diagrams will load Mermaid from unpkg" >&2; fi
 
 lint: install
 	$(VENV)/bin/ruff check crossllm shared contracts services tests bench examples tools

@@ -16,6 +16,9 @@ theme:
 extra_css:
   - stylesheets/extra.css
 
+extra_javascript:
+  - javascripts/mermaid.min.js  # fetched by `make docs` (git-ignored); without it, from unpkg
+
 markdown_extensions:
   - admonition
   - attr_list
