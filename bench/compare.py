@@ -2,7 +2,8 @@
 
 `--before DIR` is a checkout of the old code (e.g. `git worktree add /tmp/wt HEAD`); each
 measurement runs in a fresh interpreter with that tree first on PYTHONPATH, so every service
-process it starts runs that tree's code too.
+process it starts runs that tree's code too (the C4 script imports either layout, before and after
+issue #20's top-level packages; the scaling table runs each tree's own bench/timeline.py).
 
     python -m bench.compare --before /tmp/wt [--reps 2] [--robots 3,8,24]
 """
@@ -22,10 +23,16 @@ HERE = Path(__file__).resolve().parent
 C4 = """
 import json, resource, sys, time, tempfile
 from pathlib import Path
-from crossllm.launch import free_port, launch_distributed
-from shared.config import resolve_config
-from shared.experiment import run_experiment
-from shared.llm.writers import StubPolicyWriter
+try:  # the layout since issue #20; a --before tree may predate it
+    from crossllm.launch import free_port, launch_distributed
+    from shared.config import resolve_config
+    from shared.experiment import run_experiment
+    from shared.llm.writers import StubPolicyWriter
+except ImportError:
+    from crossllm.launcher import free_port, launch_distributed
+    from crossllm.shared.config import resolve_config
+    from crossllm.shared.experiment import run_experiment
+    from crossllm.shared.llm.writers import StubPolicyWriter
 cfg = resolve_config("C4", overrides=[("rounds", int(sys.argv[1]))])
 def cpu(who):
     r = resource.getrusage(who)
@@ -44,7 +51,10 @@ print(json.dumps({"dist_s": dist, "inproc_s": inproc, "dist_cpu_s": dist_cpu, "i
 
 def _run(tree: Path, argv: list[str]) -> dict[str, object]:
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    out = subprocess.run([sys.executable, *argv], env=env, capture_output=True, text=True, timeout=3600)
+    # cwd = the tree: `python -m` puts the working directory before PYTHONPATH, in every child
+    out = subprocess.run(
+        [sys.executable, *argv], env=env, cwd=tree, capture_output=True, text=True, timeout=3600
+    )
     if out.returncode:
         raise RuntimeError(f"{argv[:2]} on {tree} failed:\n{out.stderr[-2000:]}")
     result: dict[str, object] = json.loads(out.stdout.strip().splitlines()[-1])
@@ -69,9 +79,11 @@ def _scaling(trees: dict[str, Path], robots: list[int], rounds: int) -> None:
     print(f"\nN-scaling ({rounds} rounds, zero-latency stub), boundary = RoundEnd -> next round:")
     head = f"  {'N':>3} {'tree':<7} {'boundary ms':>12} {'agg steps/s':>12} {'per robot':>10}"
     print(f"{head} {'RSS MiB/robot':>14}")
-    timeline = str(HERE / "timeline.py")
     for n in robots:
         for name, tree in trees.items():
+            # each tree's own timeline.py (its imports follow that tree's layout), else this one's
+            own = tree / "bench" / "timeline.py"
+            timeline = str(own if own.is_file() else HERE / "timeline.py")
             r = _run(tree, [timeline, "--json", "--robots", str(n), "--rounds", str(rounds)])
             bounds: list[float] = r["boundary_ms"]  # type: ignore[assignment]
             rss: list[float] = r["rss_mib"]  # type: ignore[assignment]

@@ -38,8 +38,12 @@ BEFORE = "49358ef"  # main before issue #8 (no acknowledgements, no commits)
 _RUN = """
 import json, sys
 from pathlib import Path
-from crossllm.launch import launch_distributed
-from shared.config import resolve_config
+try:  # the layout since issue #20; BEFORE predates it
+    from crossllm.launch import launch_distributed
+    from shared.config import resolve_config
+except ImportError:
+    from crossllm.launcher import launch_distributed
+    from crossllm.shared.config import resolve_config
 cfg = resolve_config("C4", overrides=[("rounds", int(sys.argv[1])), ("max_ticks", int(sys.argv[2])),
                                       ("seed", int(sys.argv[3]))])
 launch_distributed(cfg, sys.argv[4], Path(sys.argv[5]), sys.argv[6], timeout_s=float(sys.argv[7]))
@@ -71,7 +75,8 @@ def distributed_run(code: Path | None, rounds: int, max_ticks: int, seed: int, r
             str(timeout_s)]  # fmt: skip
     started = time.perf_counter()
     try:
-        proc = subprocess.run(argv, env=env, capture_output=True, timeout=timeout_s + 60)
+        # cwd = the checkout: `python -m` children put the working directory before PYTHONPATH
+        proc = subprocess.run(argv, env=env, cwd=code, capture_output=True, timeout=timeout_s + 60)
         code_ = proc.returncode
     except subprocess.TimeoutExpired:
         code_ = -1
