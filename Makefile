@@ -147,7 +147,7 @@ MUTATION_MIN_SCORE ?= 85
 
 ## Mutation testing of the pure core (issue #13): mutmut on a snapshot in $TMPDIR (not the work tree),
 ## the fast unit tests of each module, one worker at nice 19; prints the score per module and every
-## surviving mutant. All 4,855 mutants take about two hours here; MUTATION_MODULES=control,ucb 5 min.
+## surviving mutant. All 5,441 mutants took 23 minutes here (2026-12-24); MUTATION_MODULES=control,ucb a minute.
 mutation: install
 	nice -n 19 $(PY) tools/mutation.py --modules $(MUTATION_MODULES)
 

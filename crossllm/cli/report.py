@@ -1,4 +1,4 @@
-"""`crossllm report`: the paper's tables and figures from run directories (crossllm/report.py)."""
+"""`crossllm report`: the paper's tables and figures from run directories (crossllm/report/)."""
 
 from __future__ import annotations
 

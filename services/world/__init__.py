@@ -1,7 +1,8 @@
 """The world service: owns poses, ticks and rounds; runs the lock-step and round protocols.
 
 Per tick it sends every robot that needs one a Step (its previous transition, and its next
-observation while it is active), waits for every reply, then executes the actions in roster order.
+observation while it is active), waits for every reply, then executes the motions the robots chose,
+capped at each robot's platform limits, in roster order.
 Robots are independent in the world, so this equals the in-process loop action for action.
 Rounds are transactions: round k+1 starts only once metrics committed round k. A participant
 that disappears is waited for (bounded); a restarted robot has the round it lost replayed; a
