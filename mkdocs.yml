@@ -26,6 +26,9 @@ markdown_extensions:
   - toc:
       permalink: true
   - pymdownx.highlight
+  # docs/index.md includes the README's results tables (one copy, generated: tests/contract/results.py)
+  - pymdownx.snippets:
+      check_paths: true
   - pymdownx.superfences:
       custom_fences:
         - name: mermaid

@@ -1,11 +1,16 @@
-"""The layer picture and the package map of docs/architecture.md, drawn from the import graph.
+"""The layer picture, the package map and the services picture of docs/architecture.md, from the code.
 
 The imports are the ones `test_layering.py` parses (every .py file, with `ast`; function-local and
 type-only imports included). An arrow is one importing module and one imported module of ours;
 the picture counts them between the layers, the map between packages (a package is a module's
 first two names: `shared.world`, `services.bus`, `crossllm.cli`).
 
-`python -m tests.contract.architecture` writes both between their markers in docs/architecture.md;
+The services picture is drawn from the topic registry (`contracts.registry.TOPICS`): one arrow
+per producer → consumer pair, labelled with the models that travel on it (a query's in italics).
+Consumers in `UNDRAWN` (the live view, "anyone") and the producer "every service" are left out of
+the picture and listed under it, so it stays readable.
+
+`python -m tests.contract.architecture` writes all three between their markers in docs/architecture.md;
 `tests/contract/test_docs.py` fails when what is there differs from what this would write.
 """
 
@@ -15,6 +20,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from contracts.registry import TOPICS, Topic
 from tests.contract import test_layering as layering
 from tests.helpers import REPO
 
@@ -29,6 +35,7 @@ ROLE = {
 MARKERS = {
     "layers": ("<!-- layers:start -->", "<!-- layers:end -->"),
     "packages": ("<!-- packages:start -->", "<!-- packages:end -->"),
+    "services": ("<!-- services:start -->", "<!-- services:end -->"),
 }
 REGENERATE = "python -m tests.contract.architecture"
 
@@ -109,8 +116,88 @@ def package_table() -> str:
     return "\n".join(out)
 
 
+# The services picture: each party of the registry -> its node (id, label); the launcher and
+# `crossllm stop` are both the tool, so they share one.
+PARTIES = {
+    "world": ("world", "<b>world</b><br/>poses, ticks, rounds"),
+    "robot": ("robot", "<b>robot ×N</b><br/>policy, DQN, UCB1"),
+    "board": ("board", "<b>board</b><br/>B^k"),
+    "metrics": ("metrics", "<b>metrics</b><br/>rows, commits"),
+    "launcher": ("tool", "<b>the tool</b><br/>crossllm run's launcher,<br/>crossllm stop"),
+    "crossllm stop": ("tool", "<b>the tool</b><br/>crossllm run's launcher,<br/>crossllm stop"),
+}
+UNDRAWN = {
+    "watch": "`crossllm watch` (the live view) listens to",
+    "anyone": "any client may read",
+    "every service": "every service publishes",
+}
+# Not on the bus, so not in the registry: the robots' LLMs and the run directory.
+OFF_BUS = (
+    '    llm["<b>LLM</b><br/>llm-stub, local-llm<br/>or any OpenAI-compatible"]',
+    '    out[("run directory")]',
+    '    robot <-- "HTTP chat completions" --> llm',
+    '    metrics -- "files" --> out',
+)
+
+
+def _names(text: str) -> list[str]:
+    return [name.strip() for name in text.split(",") if name.strip()]
+
+
+def _label(topic: Topic) -> str:
+    """The model on the wire; a query by its request (its reply is in the topic map), in italics."""
+    name = topic.model.__name__
+    return f"<i>{name}</i>" if topic.kind == "query" else name
+
+
+def topic_edges() -> dict[tuple[str, str], list[str]]:
+    """(producer node, consumer node) -> the models on that arrow, in registry order."""
+    edges: dict[tuple[str, str], list[str]] = {}
+    for topic in TOPICS:
+        for consumer in _names(topic.consumers):
+            if topic.producer in PARTIES and consumer in PARTIES:
+                pair = (PARTIES[topic.producer][0], PARTIES[consumer][0])
+                models = edges.setdefault(pair, [])
+                if _label(topic) not in models:
+                    models.append(_label(topic))
+    return edges
+
+
+def undrawn() -> dict[str, list[str]]:
+    """What the picture leaves out: for each of `UNDRAWN`, the models it receives (or sends, with
+    their consumers)."""
+    out: dict[str, list[str]] = {who: [] for who in UNDRAWN}
+    for topic in TOPICS:
+        name = topic.model.__name__
+        for who in UNDRAWN:
+            if topic.producer == who:
+                out[who].append(f"`{name}` (to {topic.consumers})")
+            elif who in _names(topic.consumers):
+                out[who].append(f"`{name}`")
+    return out
+
+
+def services_diagram() -> str:
+    unknown = {p for t in TOPICS for p in [t.producer, *_names(t.consumers)]} - set(PARTIES) - set(UNDRAWN)
+    if unknown:
+        raise ValueError(f"the registry names parties the services picture does not know: {sorted(unknown)}")
+    lines = ["```mermaid", '%%{init: {"themeVariables": {"fontSize": "20px"}}}%%', "flowchart TB"]
+    lines += [f'    {node}["{label}"]' for node, label in dict(PARTIES.values()).items()]
+    lines += OFF_BUS[:2]
+    for (producer, consumer), models in topic_edges().items():
+        label = "<br/>".join(models)  # one a line: a narrow picture is drawn larger
+        lines.append(f'    {producer} -- "{label}" --> {consumer}')
+    lines += OFF_BUS[2:]
+    lines.append("```")
+    lines.append("")
+    for who, models in undrawn().items():
+        if models:
+            lines.append(f"- Not drawn: {UNDRAWN[who]} {', '.join(models)}.")
+    return "\n".join(lines) + "\n"
+
+
 def sections() -> dict[str, str]:
-    return {"layers": layer_diagram(), "packages": package_table()}
+    return {"layers": layer_diagram(), "packages": package_table(), "services": services_diagram()}
 
 
 def with_sections(page: str) -> str:

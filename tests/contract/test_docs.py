@@ -432,7 +432,7 @@ def test_the_nav_lists_every_page_and_strict_validation_is_on() -> None:
 
 def test_the_architecture_pictures_are_generated_from_the_code() -> None:
     page = (REPO / architecture.PAGE).read_text(encoding="utf-8")
-    stale = f"the layer picture or the package map in {architecture.PAGE} is stale"
+    stale = f"the layer picture, the package map or the services picture in {architecture.PAGE} is stale"
     assert architecture.with_sections(page) == page, f"{stale}: run `{architecture.REGENERATE}`"
 
 
