@@ -3,15 +3,19 @@
 A row is one typed model of contracts/messages.py (TickRow, RecordRow, LlmCallRow, EvalRow), built
 here from core objects once; the same object is sent on the bus, stored, loaded and written, and
 its export's columns are its fields (`contracts.rows.columns`). Writing files is the caller's.
-Floats are written with full round-trip precision (repr), booleans as 0/1, missing values as ''.
+Floats are written with full round-trip precision (repr), booleans as 0/1, missing values as '';
+`read_rows` / `parse_csv` read an export back as the same rows (`render_csv` of them is the text).
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import types
+import typing
 from collections.abc import Iterable, Mapping, Sequence
-from typing import TYPE_CHECKING, Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import orjson
 
@@ -155,6 +159,54 @@ def render_csv(model: type[m.Message], rows: Iterable[m.Message]) -> str:
     for row in rows:
         writer.writerow([csv_cell(getattr(row, c)) for c in names])
     return buffer.getvalue()
+
+
+R = TypeVar("R", bound=m.Message)
+
+
+def _admits_none(annotation: Any) -> bool:
+    return annotation is None or (
+        typing.get_origin(annotation) in (typing.Union, types.UnionType)
+        and type(None) in typing.get_args(annotation)
+    )
+
+
+def parse_csv(model: type[R], text: str) -> list[R]:
+    """The rows of a CSV export's text, the inverse of `render_csv`: `render_csv(model,
+    parse_csv(model, text)) == text` for any text render_csv wrote. The header must be the model's
+    columns; an empty cell is None where the field admits None (else the empty string), the rest
+    are validated by the model (0/1 or true/false booleans, repr floats parsed exactly).
+    Raises ValueError (a pydantic ValidationError is one) on a header or cell that does not fit."""
+    names = columns(model)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next(reader, None)
+    except csv.Error as exc:
+        raise ValueError(f"line 1: {exc}") from exc
+    if header is None or tuple(header) != names:
+        raise ValueError(f"columns {header}, not {list(names)}")
+    nullable = [_admits_none(model.model_fields[name].annotation) for name in names]
+    rows = []
+    try:
+        for cells in reader:
+            if len(cells) != len(names):
+                raise ValueError(f"line {reader.line_num}: {len(cells)} cells, not {len(names)}")
+            rows.append(
+                model.model_validate(
+                    {
+                        name: (None if cell == "" and none else cell)
+                        for name, cell, none in zip(names, cells, nullable, strict=True)
+                    }
+                )
+            )
+    except csv.Error as exc:
+        raise ValueError(f"line {reader.line_num}: {exc}") from exc
+    return rows
+
+
+def read_rows(model: type[R], path: Path) -> list[R]:
+    """The rows of the CSV export at `path` (`parse_csv` of its text); OSError if unreadable."""
+    return parse_csv(model, path.read_text(encoding="utf-8"))
 
 
 def render_jsonl(rows: Iterable[Mapping[str, Any]]) -> bytes:

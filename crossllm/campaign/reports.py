@@ -4,13 +4,13 @@ the model x start table of an assignments campaign, the markdown and the figure.
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, get_args
 
+from contracts import messages as m
 from crossllm.campaign.cells import (
     FINISHED,
     CampaignResult,
@@ -20,7 +20,7 @@ from crossllm.campaign.cells import (
     relative_path,
 )
 from crossllm.campaign.spec import Cell
-from shared.exports import render_json
+from shared.exports import read_rows, render_json
 from shared.metrics.aggregate import (
     BOOTSTRAP_RESAMPLES,
     CONFIDENCE_LEVEL,
@@ -52,15 +52,14 @@ ASSIGNMENT_METRICS: tuple[str, ...] = ("success_rate", "mean")
 
 def _robot_values(run_dir: Path) -> dict[str, tuple[str, dict[str, float | None]]]:
     """records.csv of one run -> robot_id: (model, {success_rate, mean completion of successes})."""
-    rows: dict[str, list[dict[str, str]]] = {}
-    with (run_dir / "records.csv").open(encoding="utf-8", newline="") as fh:
-        for row in csv.DictReader(fh):
-            rows.setdefault(row["robot_id"], []).append(row)
+    rows: dict[str, list[m.RecordRow]] = {}
+    for row in read_rows(m.RecordRow, run_dir / "records.csv"):
+        rows.setdefault(row.robot_id, []).append(row)
     out: dict[str, tuple[str, dict[str, float | None]]] = {}
     for rid, mine in rows.items():
-        ticks = [int(r["finish_tick"]) for r in mine if r["success"] == "1"]
+        ticks = [r.finish_tick for r in mine if r.success]
         mean = math.fsum(ticks) / len(ticks) if ticks else None
-        out[rid] = (mine[0]["model"], {"success_rate": len(ticks) / len(mine), "mean": mean})
+        out[rid] = (mine[0].model, {"success_rate": len(ticks) / len(mine), "mean": mean})
     return out
 
 

@@ -8,14 +8,15 @@ recomputed values, and a disagreement becomes a `Finding` (a warning line in the
 
 from __future__ import annotations
 
-import csv
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.evaluation import EVAL_COLUMNS, eval_outcomes
+from contracts import messages as m
+from shared.evaluation import eval_outcomes
+from shared.exports import read_rows
 from shared.metrics.report_data import order_configs, outcomes_from_records, robot_order, summary_mismatches
 from shared.metrics.summary import RoundOutcome, summarize
 
@@ -94,11 +95,6 @@ def _read_jsonl(path: Path, warnings: list[Finding]) -> list[dict[str, Any]]:
     return rows
 
 
-def _read_csv(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="", encoding="utf-8") as fh:
-        return list(csv.DictReader(fh))
-
-
 def _config_name(path: Path) -> str:
     """The configuration label of a run directory: config.json, else records.csv, else its name."""
     cfg_file = path / "config.json"
@@ -106,10 +102,12 @@ def _config_name(path: Path) -> str:
         data = _read_json(cfg_file)
         if isinstance(data, dict) and data.get("config"):
             return str(data["config"])
-    with (path / "records.csv").open(newline="", encoding="utf-8") as fh:
-        first = next(csv.DictReader(fh), None)
-    if first and first.get("config"):
-        return first["config"]
+    try:
+        records = read_rows(m.RecordRow, path / "records.csv")
+    except (OSError, ValueError):  # load_run reports it
+        return path.name
+    if records and records[0].config:
+        return records[0].config
     return path.name
 
 
@@ -165,12 +163,12 @@ def load_run(path: Path, parent: Path | None = None) -> RunData:
     warnings: list[Finding] = []
     records_file = path / "records.csv"
     try:
-        records = _read_csv(records_file)
-        outcomes = outcomes_from_records(records)
-    except (OSError, csv.Error) as exc:
+        records = read_rows(m.RecordRow, records_file)
+    except OSError as exc:
         raise ReportError(f"{records_file}: cannot read ({exc})") from exc
-    except (KeyError, ValueError, TypeError) as exc:
+    except ValueError as exc:
         raise ReportError(f"{records_file}: not a records.csv export (bad or missing cell: {exc})") from exc
+    outcomes = outcomes_from_records(records)
 
     factors: dict[str, Any] = {}
     if (path / "config.json").is_file():
@@ -181,13 +179,13 @@ def load_run(path: Path, parent: Path | None = None) -> RunData:
             Finding("config.json is missing: K, T_max and the roster are inferred from records.csv")
         )
 
-    configs_in_records = list(dict.fromkeys(r.get("config", "") for r in records))
+    configs_in_records = list(dict.fromkeys(r.config for r in records))
     config = str(factors.get("config") or (configs_in_records[0] if configs_in_records else path.name))
     if len(configs_in_records) > 1:
         warnings.append(Finding(f"records.csv mixes configurations {configs_in_records} (SPEC 9 forbids it)"))
-    run_ids = list(dict.fromkeys(r.get("run_id", "") for r in records))
+    run_ids = list(dict.fromkeys(r.run_id for r in records))
     run_id = str(factors.get("run_id") or (run_ids[0] if run_ids else ""))
-    seed_value = factors.get("seed", records[0].get("seed") if records else None)
+    seed_value = factors.get("seed", records[0].seed if records else None)
     seed = int(seed_value) if seed_value not in (None, "") else None
 
     rounds = factors.get("rounds")
@@ -206,7 +204,7 @@ def load_run(path: Path, parent: Path | None = None) -> RunData:
     for slot in factors.get("roster") or []:
         if isinstance(slot, dict) and slot.get("robot_id"):
             roster.append((str(slot["robot_id"]), str(slot.get("model") or "")))
-    models = {r["robot_id"]: r.get("model", "") for r in records}
+    models = {r.robot_id: r.model for r in records}
     known = {robot for robot, _ in roster}
     roster += [(robot, models[robot]) for robot in robot_order([], outcomes) if robot not in known]
 
@@ -278,12 +276,8 @@ def load_evals(run: RunData) -> str | None:
     if not path.is_file():
         return None
     try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            reader = csv.DictReader(fh)
-            if tuple(reader.fieldnames or ()) != EVAL_COLUMNS:
-                raise ValueError(f"columns {reader.fieldnames}, not {list(EVAL_COLUMNS)}")
-            outcomes = eval_outcomes(list(reader))
-    except (OSError, csv.Error, ValueError, KeyError) as exc:
+        outcomes = eval_outcomes([row.model_dump() for row in read_rows(m.EvalRow, path)])
+    except (OSError, ValueError) as exc:
         return f"{EVALS_CSV} is not an evaluation export ({exc}); left out"
     run.evals = outcomes
     run.eval_summary = summarize(outcomes, run.rounds, run.max_ticks, [robot for robot, _ in run.roster])

@@ -8,7 +8,6 @@ that timed out ends in a cross.
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
+from contracts import messages as m
 from crossllm.report.load import RunData
+from shared.exports import read_rows
 
 PATHS_PNG = "fig_world_paths.png"
 
@@ -41,22 +42,23 @@ def read_paths(
     run_dir: Path,
 ) -> tuple[dict[tuple[str, int], list[tuple[float, float]]], set[tuple[str, int]]]:
     """(robot, round) -> the poses of that round from ticks.csv (start, then every x_next), and the
-    robot-rounds whose last action ended on the goal patch."""
+    robot-rounds whose last action ended on the goal patch; none when ticks.csv is missing or is
+    not a ticks.csv export."""
     paths: dict[tuple[str, int], list[tuple[float, float]]] = {}
     reached: set[tuple[str, int]] = set()
     file = run_dir / "ticks.csv"
     if not file.is_file():
         return paths, reached
-    with file.open(newline="", encoding="utf-8") as fh:
-        for row in csv.DictReader(fh):
-            try:
-                key = (row["robot_id"], int(row["round"]))
-                points = paths.setdefault(key, [(float(row["x"]), float(row["y"]))])
-                points.append((float(row["x_next"]), float(row["y_next"])))
-            except (KeyError, TypeError, ValueError):
-                continue
-            if row.get("on_goal_next") == "1":
-                reached.add(key)
+    try:
+        rows = read_rows(m.TickRow, file)
+    except (OSError, ValueError):
+        return paths, reached
+    for row in rows:
+        key = (row.robot_id, row.round)
+        points = paths.setdefault(key, [(row.x, row.y)])
+        points.append((row.x_next, row.y_next))
+        if row.on_goal_next:
+            reached.add(key)
     return paths, reached
 
 

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from contracts import messages as m
 from shared.metrics.summary import SUMMARY_KEYS, RoundOutcome, round_medians, tick_cost
 
 PAPER_CONFIG_ORDER: tuple[str, ...] = ("C1", "C2", "C3", "C4")
@@ -87,27 +88,10 @@ def robot_labels(roster: Sequence[tuple[str, str]]) -> dict[str, str]:
 # ---------------------------------------------------------------- records.csv rows
 
 
-def _int_cell(value: Any) -> int:
-    return int(float(value)) if isinstance(value, str) else int(value)
-
-
-def _bool_cell(value: Any) -> bool:
-    if isinstance(value, str):
-        return value.strip().lower() in ("1", "true", "yes")
-    return bool(value)
-
-
-def outcomes_from_records(rows: Iterable[Mapping[str, Any]]) -> list[RoundOutcome]:
-    """The metrics' view of records.csv rows (text cells as csv.DictReader gives them)."""
+def outcomes_from_records(rows: Iterable[m.RecordRow]) -> list[RoundOutcome]:
+    """The metrics' view of records.csv rows (as `shared.exports.read_rows` reads them)."""
     return [
-        RoundOutcome(
-            robot_id=str(row["robot_id"]),
-            round=_int_cell(row["round"]),
-            success=_bool_cell(row["success"]),
-            finish_tick=_int_cell(row["finish_tick"]),
-            lower_bound=_int_cell(row["lower_bound"]),
-        )
-        for row in rows
+        RoundOutcome(row.robot_id, row.round, row.success, row.finish_tick, row.lower_bound) for row in rows
     ]
 
 

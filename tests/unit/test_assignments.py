@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from contracts import messages as m
 from crossllm.campaign import (
     CampaignSpec,
     Cell,
@@ -21,6 +22,7 @@ from crossllm.campaign import (
     parse_assignments,
 )
 from shared.config import PAPER_MODELS, ConfigError, resolve_config
+from shared.exports import render_csv
 
 
 def test_all_permutations_for_three_in_lexicographic_order() -> None:
@@ -103,12 +105,27 @@ def test_campaign_cells_and_labels() -> None:
 
 
 def _records(path: Path, rows: list[tuple[str, str, int, int]]) -> None:
-    """records.csv with just the columns the assignment table reads: (robot, model, success, tick)."""
+    """records.csv whose rows differ in what the assignment table reads: (robot, model, success, tick)."""
     path.mkdir(parents=True)
-    lines = ["robot_id,model,success,finish_tick"] + [f"{r},{m},{s},{t}" for r, m, s, t in rows]
-    (path / "records.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    base = _record_row()
+    records = [
+        base.model_copy(update={"robot_id": r, "model": model, "success": bool(s), "finish_tick": t})
+        for r, model, s, t in rows
+    ]
+    (path / "records.csv").write_text(render_csv(m.RecordRow, records), encoding="utf-8")
     roster = [{"robot_id": "r1", "start": [1.0, 2.0]}, {"robot_id": "r2", "start": [-3.0, 4.0]}]
     (path / "config.json").write_text(json.dumps({"roster": roster}), encoding="utf-8")
+
+
+def _record_row() -> m.RecordRow:
+    return m.RecordRow(
+        run_id="t", config="C4", seed=0, robot_id="r1", model="A", round=1, success=True, finish_tick=1,
+        start_distance=5.0, lower_bound=1, ucb_arm=None, ucb_credit=None, next_arm=None, step_size=1.0,
+        near_step_size=0.5, max_turn_deg=45.0, align_threshold_deg=10.0, near_distance=5.0,
+        far_misaligned="TURN_ONLY", far_aligned="FORWARD", near_misaligned="TURN_AND_FORWARD_SMALL",
+        near_aligned="FORWARD_SMALL", policy_source="llm", episode_reward=None,
+        epsilon_end=None, mean_loss=None,
+    )  # fmt: skip
 
 
 def test_model_by_start_table_by_hand(tmp_path: Path) -> None:

@@ -28,7 +28,6 @@ from shared.metrics.report_data import (
     account_llm_calls,
     describe_config,
     eval_points,
-    outcomes_from_records,
     pooled_trace,
     robot_labels,
     summary_mismatches,
@@ -218,13 +217,6 @@ def test_a_robot_without_a_model_is_labelled_by_its_id() -> None:
         "r3": "r3: m",
         "r4": "solo",
     }
-
-
-def test_records_cells_that_are_not_text() -> None:
-    (o,) = outcomes_from_records(
-        [{"robot_id": "r1", "round": 2, "success": 1, "finish_tick": 40, "lower_bound": 12}]
-    )
-    assert o == RoundOutcome("r1", 2, True, 40, 12)
 
 
 # ---------------------------------------------------------------- traces, windows, the scale

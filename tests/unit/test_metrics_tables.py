@@ -11,6 +11,9 @@ from typing import Any
 
 import pytest
 
+from contracts import messages as m
+from contracts.rows import columns
+from shared.exports import parse_csv
 from shared.metrics.aggregate import aggregate_metric, bootstrap_ci
 from shared.metrics.report_data import (
     PAPER_SCALE,
@@ -168,18 +171,19 @@ def test_paper_scale_inverse_clips_to_the_ends() -> None:
     assert PAPER_SCALE.inverse(0.85) == pytest.approx(200.0)  # 100 + 200 * 0.15 / 0.3
 
 
-def test_records_cells_from_csv_text_and_from_json_values() -> None:
-    rows: list[dict[str, Any]] = [
-        {"robot_id": "r0", "round": "3", "success": " True ", "finish_tick": "41.0", "lower_bound": "7"},
-        {"robot_id": "r1", "round": 4, "success": "yes", "finish_tick": 2**60 + 1, "lower_bound": 1},
-        {"robot_id": "r2", "round": 5, "success": "no", "finish_tick": 1000, "lower_bound": 2},
-        {"robot_id": 7, "round": 6, "success": 0, "finish_tick": 9, "lower_bound": 3},
+def test_records_rows_as_outcomes() -> None:
+    header = ",".join(columns(m.RecordRow))
+    policy = "9.0,3.0,45.0,10.0,8.0,TURN_ONLY,FORWARD,TURN_AND_FORWARD_SMALL,FORWARD_SMALL"
+    lines = [
+        f"run,C4,1,r0,m,3,1,41,59.5,7,,,,{policy},llm,,,",
+        f"run,C4,1,r1,m,4,true,{2**60 + 1},59.5,1,,,,{policy},llm,,,",
+        f"run,C4,1,r2,m,5,0,1000,59.5,2,,,,{policy},llm,,,",
     ]
+    rows = parse_csv(m.RecordRow, "\n".join([header, *lines]) + "\n")
     assert outcomes_from_records(rows) == [
         RoundOutcome("r0", 3, True, 41, 7),
         RoundOutcome("r1", 4, True, 2**60 + 1, 1),  # an int stays exact (no float round trip)
         RoundOutcome("r2", 5, False, 1000, 2),
-        RoundOutcome("7", 6, False, 9, 3),
     ]
 
 

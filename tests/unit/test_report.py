@@ -8,11 +8,12 @@ from pathlib import Path
 
 import pytest
 
+from contracts import messages as m
 from crossllm.report import ReportError, build_report, default_out_dir, expand_run_dirs
 from services.run_dir import summary_document, write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment
-from shared.exports import render_json
+from shared.exports import read_rows, render_json
 from shared.llm.stub import StubFaults
 from shared.llm.writers import StubPolicyWriter
 from shared.metrics.report_data import (
@@ -214,9 +215,13 @@ def test_config_order_labels_and_descriptions() -> None:
     )
 
 
-def test_outcomes_from_csv_cells() -> None:
-    rows = [{"robot_id": "r1", "round": "2", "success": "0", "finish_tick": "1000", "lower_bound": "20"}]
-    assert outcomes_from_records(rows) == [RoundOutcome("r1", 2, False, 1000, 20)]
+def test_outcomes_from_records_rows(tmp_path: Path) -> None:
+    _run(tmp_path, "C3")
+    rows = read_rows(m.RecordRow, tmp_path / "records.csv")
+    assert outcomes_from_records(rows) == [
+        RoundOutcome(r.robot_id, r.round, r.success, r.finish_tick, r.lower_bound) for r in rows
+    ]
+    assert len(rows) == 3 * 4 and {type(r.success) for r in rows} == {bool}
 
 
 def test_summary_mismatches_name_the_metric_and_the_round() -> None:
