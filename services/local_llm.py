@@ -30,7 +30,6 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -46,6 +45,7 @@ from services.local_model import (
     local_endpoint,
     wait_healthy,
 )
+from services.options import settings_command
 
 log = logging.getLogger("crossllm.local_llm")
 
@@ -237,14 +237,13 @@ def serve_local_llm(settings: LocalLlmSettings | None = None) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    """`python -m services.local_llm [--port 8000 --n_threads 1 ...]`; also LOCAL_LLM_*."""
+@settings_command(LocalLlmSettings, env_only=["api_key"], name="local-llm")
+def main(settings: LocalLlmSettings) -> None:
+    """llama.cpp's OpenAI-compatible server with SmolLM2-135M (or --model-path): serves until
+    SIGINT/SIGTERM. Every option also reads from its LOCAL_LLM_* environment variable; the API key
+    only from LOCAL_LLM_API_KEY."""
     logging.basicConfig(level="INFO", format="%(asctime)s %(name)s %(levelname)s %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # not one line per health probe
-    cli_args: Any = list(argv) if argv is not None else True
-    settings = LocalLlmSettings(_cli_parse_args=cli_args)  # type: ignore[call-arg]
-    if settings.api_key != LocalLlmSettings().api_key:  # other users can read a process's argv
-        raise SystemExit("local-llm: the API key is never given on the command line: set LOCAL_LLM_API_KEY")
     raise SystemExit(serve_local_llm(settings))
 
 

@@ -23,6 +23,7 @@ import click
 
 from contracts import keys
 from contracts import messages as m
+from services import options
 from services.bus import Bus, BusError, Rejections, query_until
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
 from shared.config import (
@@ -337,4 +338,4 @@ connect_option = click.option(
     help="Zenoh router endpoint(s), comma-separated [ZENOH_CONNECT].",
 )  # fmt: skip
 log_option = click.option("--log-level", envvar="CROSSLLM_LOG_LEVEL", default="INFO", show_default=True)
-CONTEXT = {"help_option_names": ["-h", "--help"]}
+CONTEXT = options.CONTEXT  # -h is --help

@@ -58,9 +58,9 @@ def ready_info(path: Path, proc: subprocess.Popen[Any], what: str, timeout_s: fl
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    """`python -m crossllm.cli ARGS` in a fresh interpreter from the repository root, output captured."""
+    """`python -m crossllm ARGS` in a fresh interpreter from the repository root, output captured."""
     return subprocess.run(
-        [sys.executable, "-m", "crossllm.cli", *args],
+        [sys.executable, "-m", "crossllm", *args],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -1,6 +1,7 @@
-"""What the commands share: failing with exit 2, the configuration options, and the help of every
-option that sets a configuration field, taken from that field's docstring in shared/config.py
-(written once, there: the models keep their attribute docstrings as field descriptions)."""
+"""What the commands share: failing with exit 2, the configuration options (services/options.py's,
+which the world service takes too), and the help of every option that sets a configuration field,
+taken from that field's docstring in shared/config.py (written once, there: the models keep their
+attribute docstrings as field descriptions; `field_help` reads one)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from typing import Any, NoReturn, TypeVar
 import click
 from pydantic import BaseModel
 
+from services import options as service_options
+from services.options import field_help
 from shared.config import (
     ExperimentConfig,
     load_config_file,
@@ -39,15 +42,6 @@ FIELD_OPTIONS = {
 """Option (its parameter name, in every command) -> the ExperimentConfig field it sets, dotted."""
 
 
-def field_help(model: type[BaseModel], name: str) -> str:
-    """The docstring of `model`'s field `name`, on one line (ValueError when it has none: an option
-    must not go without help because a field lost its docstring)."""
-    description = model.model_fields[name].description
-    if not description:
-        raise ValueError(f"{model.__name__}.{name} has no docstring to serve as an option's help")
-    return " ".join(description.split())
-
-
 def config_help(path: str) -> str:
     """The help of an option that sets ExperimentConfig's field `path` (dotted: `llm.stub_faults`):
     the field's docstring, and its default in brackets unless it is empty."""
@@ -69,20 +63,10 @@ def config_option(*decls: str, **kwargs: Any) -> Callable[[F], F]:
     return click.option(*decls, help=config_help(FIELD_OPTIONS[name]), **kwargs)
 
 
-# -- the configuration options ----------------------------------------------------------------
-config_preset_option = click.option(
-    "--config", "config", default=None,
-    help="Preset (`crossllm presets`), a comma list, 'all' (C1-C4) or 'ablations' (C4 variants, baselines)"
-    " [the config file's preset, else C4].",
-)  # fmt: skip
-config_file_option = click.option(
-    "--config-file", type=click.Path(path_type=Path, dir_okay=False),
-    help="TOML or JSON file of factor values (keys as in `crossllm config`).",
-)  # fmt: skip
-set_option = click.option(
-    "--set", "sets", multiple=True, metavar="KEY=VALUE",
-    help="Override one factor, dotted keys allowed (e.g. --set ucb_c=2.8 --set world.topology=torus).",
-)  # fmt: skip
+# -- the configuration options (written once in services/options.py: the world takes them too) -
+config_preset_option = service_options.config_preset_option()
+config_file_option = service_options.config_file_option()
+set_option = service_options.set_option
 
 
 def build_configs(

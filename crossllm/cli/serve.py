@@ -8,7 +8,7 @@ import sys
 import click
 
 from crossllm.cli.options import fail
-from crossllm.launch import SERVICE_MODULES
+from crossllm.launch import SERVICE_MODULES, service_command
 
 
 @click.command(
@@ -28,5 +28,5 @@ def serve_cmd(role: str | None, args: tuple[str, ...]) -> None:
         sys.exit(0 if role else 2)  # no role at all is a usage error
     if role not in SERVICE_MODULES:
         fail(f"no service {role!r}: choose one of {', '.join(sorted(SERVICE_MODULES))}")
-    argv = [sys.executable, "-m", SERVICE_MODULES[role], *args]
-    os.execv(sys.executable, argv)  # the service replaces this process: signals and exit code are its own
+    argv = service_command(role, *args)
+    os.execv(argv[0], argv)  # the service replaces this process: signals and exit code are its own

@@ -4,7 +4,8 @@ stub (`shared.llm.stub.stub_reply`), with seeded content and transport fault inj
 It speaks what the official `openai` client expects: /v1/models and /v1/models/{id}, completions
 and their `stream=True` Server-Sent Events (`streaming`), `response_format` json_object and
 json_schema as pure JSON (`formats`), usage counts and OpenAI-shaped errors (`app`).
-`python -m services.llm_stub` serves it; settings come from STUB_* environment variables.
+`python -m services.llm_stub` serves it; its settings (`StubServerSettings`) come from its options
+or their STUB_* environment variables.
 """
 
 from contracts.http import ATTEMPT_HEADER

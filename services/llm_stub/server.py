@@ -6,10 +6,9 @@ from __future__ import annotations
 import logging
 import os
 import socket
-import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from contextlib import contextmanager
 
 import uvicorn
@@ -17,6 +16,7 @@ import uvicorn
 from services.llm_stub.app import create_app
 from services.llm_stub.settings import StubServerSettings
 from services.llm_stub.streaming import StreamCut
+from services.options import settings_command
 from services.ready import READY_FILE_ENV, write_ready_file
 
 
@@ -96,14 +96,9 @@ def background_server(settings: StubServerSettings, *, start_timeout_s: float = 
         sock.close()
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    """`python -m services.llm_stub [--port 8001 --seed 3 --http_500 0.2 ...]`; every option
-    also reads from its STUB_* environment variable."""
-    args = list(argv) if argv is not None else sys.argv[1:]
-    settings = StubServerSettings(_cli_parse_args=args)  # type: ignore[call-arg]
-    if settings.api_key != StubServerSettings().api_key:
-        raise SystemExit(
-            "llm-stub: an API key is never given on the command line (other users can read it there): "
-            "set STUB_API_KEY or --api_key_file"
-        )
+@settings_command(StubServerSettings, env_only=["api_key"], name="llm-stub")
+def main(settings: StubServerSettings) -> None:
+    """The OpenAI-compatible stub LLM: serves until interrupted. Every option also reads from its
+    STUB_* environment variable (compose and Kubernetes set those); a required API key comes from
+    STUB_API_KEY or from a file (STUB_API_KEY_FILE), never from the command line."""
     serve(settings, os.environ.get(READY_FILE_ENV))

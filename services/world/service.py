@@ -14,7 +14,7 @@ import click
 
 from contracts import keys
 from contracts import messages as m
-from services import runtime
+from services import options, runtime
 from services.bus import Bus, query_handler
 from services.world.evals import EvalFailed, run_evals
 from services.world.rounds import WorldRounds
@@ -142,10 +142,9 @@ def serve(cfg: ExperimentConfig, run_id: str, connect: list[str], join_timeout_s
 @runtime.run_id_option
 @runtime.connect_option
 @runtime.log_option
-@click.option("--config", "config", envvar="CROSSLLM_CONFIG", default=None, help="Preset [CROSSLLM_CONFIG].")
-@click.option("--config-file", envvar="CROSSLLM_CONFIG_FILE", type=click.Path(path_type=Path, dir_okay=False),
-              help="TOML/JSON configuration [CROSSLLM_CONFIG_FILE].")  # fmt: skip
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override one factor.")
+@options.config_preset_option(several=False, envvar="CROSSLLM_CONFIG")
+@options.config_file_option(envvar="CROSSLLM_CONFIG_FILE")
+@options.set_option
 @click.option("--join-timeout", envvar="CROSSLLM_JOIN_TIMEOUT", type=float, default=120.0, show_default=True)
 @click.option("--robots", envvar="CROSSLLM_ROBOTS", type=click.IntRange(min=1, max=64), default=None,
               help="Roster of N generated robots [CROSSLLM_ROBOTS].")  # fmt: skip

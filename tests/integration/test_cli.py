@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import json
+import os
+import re
+import subprocess
+import sys
 from pathlib import Path
 
+import httpx
 import pytest
 
+from crossllm.launch import SERVICE_MODULES
+from tests.helpers import REPO, ready_info
 from tests.helpers import run_cli as crossllm
 
 
@@ -102,3 +109,37 @@ def test_serve_runs_the_module_of_each_role() -> None:
     assert "no service 'warp-core': choose one of board, llm-stub, local-llm" in unknown.stderr
     no_run_id = crossllm("serve", "metrics", "--out", "/tmp/unused")
     assert no_run_id.returncode == 2 and "--run-id" in no_run_id.stderr
+
+
+@pytest.mark.parametrize("role", sorted(SERVICE_MODULES))
+def test_serve_role_help_exits_0_and_shows_only_dashed_options(role: str) -> None:
+    """`crossllm serve ROLE --help` is the service's own click help (it replaces the process)."""
+    result = crossllm("serve", role, "--help")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith(f"Usage: python -m {SERVICE_MODULES[role]} [OPTIONS]")
+    flags = re.findall(r"(?<![\w-])--[A-Za-z0-9][\w-]*", result.stdout)
+    assert "--help" in flags and [f for f in flags if "_" in f] == []
+
+
+def test_serve_llm_stub_takes_its_options_and_its_variables(tmp_path: Path) -> None:
+    """`crossllm serve llm-stub --port N` (docs/llms.md) serves; a STUB_* variable still configures
+    what no option overrides (compose and Kubernetes set only those)."""
+    ready = tmp_path / "ready.json"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("STUB_")}
+    env |= {"CROSSLLM_READY_FILE": str(ready), "STUB_MODELS": "m-one,m-two", "STUB_PORT": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "crossllm", "serve", "llm-stub", "--port", "0", "--strict-models"],
+        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        url = str(ready_info(ready, proc, "crossllm serve llm-stub")["url"])
+        assert not url.endswith(":1/v1")  # --port 0 won over STUB_PORT=1
+        models = httpx.get(f"{url}/models", timeout=10).json()
+        assert [m["id"] for m in models["data"]] == ["m-one", "m-two"]
+        body = {"model": "other", "messages": [{"role": "user", "content": "hi"}]}
+        assert httpx.post(f"{url}/chat/completions", json=body, timeout=10).status_code == 404  # strict
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        assert proc.stderr is not None
+        proc.stderr.close()

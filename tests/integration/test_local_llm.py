@@ -207,7 +207,7 @@ def test_cli_local_llm_that_cannot_start_fails_fast_with_its_reason(tmp_path: Pa
     env = {**os.environ, "LOCAL_LLM_MODEL_PATH": str(tmp_path / "missing.gguf")}
     started = time.monotonic()
     done = subprocess.run(
-        [sys.executable, "-m", "crossllm.cli", "run", "--llm", "local", "--rounds", "1", "--in-process",
+        [sys.executable, "-m", "crossllm", "run", "--llm", "local", "--rounds", "1", "--in-process",
          "--out", str(tmp_path / "run")],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
     )  # fmt: skip

@@ -168,7 +168,7 @@ def crossllm_run(
     out: Path, ep: dict[str, Any], extra_env: dict[str, str]
 ) -> subprocess.CompletedProcess[str]:
     """`crossllm run --in-process` as a user types it (the key never on the command line)."""
-    args = [sys.executable, "-m", "crossllm.cli", "run", "--in-process", "--config", "C3", "--rounds", "3",
+    args = [sys.executable, "-m", "crossllm", "run", "--in-process", "--config", "C3", "--rounds", "3",
             "--max-ticks", "40", "--out", str(out), "--run-id", "secret-inproc",
             "--set", "llm.backend=http", "--set", f"llm.endpoint={json.dumps(ep)}"]  # fmt: skip
     env = {**os.environ, **extra_env}
@@ -264,31 +264,38 @@ def _options(command: click.Command, path: str) -> Iterator[tuple[str, click.Par
 def test_no_command_line_option_takes_a_key() -> None:
     from crossllm import cli
     from crossllm.testing import hostile_server as hostile
-    from services import board, metrics, robot, router, world
+    from services import board, llm_stub, local_llm, metrics, robot, router, world
 
     words = ("key", "token", "secret", "password", "passwd", "credential", "auth", "bearer")
-    commands = [cli.main, board.main, metrics.main, robot.main, router.main, world.main, hostile.main]
+    key_files = {"api_key_file"}  # the stub's: a path to the key (a Docker secret), not the key
+    commands = [cli.main, board.main, metrics.main, robot.main, router.main, world.main, hostile.main,
+                llm_stub.main, local_llm.main]  # fmt: skip
     offending = [
         f"{path}: {'/'.join(param.opts)}"
         for command in commands
         for path, param in _options(command, command.name or "?")
-        if any(word in (param.name or "").lower() for word in words)
+        if any(word in (param.name or "").lower() for word in words) and param.name not in key_files
     ]
     assert offending == []
 
 
 @pytest.mark.parametrize(
-    ("module", "prefix"),
-    [("services.llm_stub", "STUB"), ("services.local_llm", "LOCAL_LLM")],
+    ("module", "prefix", "flag"),
+    [
+        ("services.llm_stub", "STUB", "--api-key"),
+        ("services.local_llm", "LOCAL_LLM", "--api-key"),
+        ("services.llm_stub", "STUB", "--api_key"),
+    ],
 )
-def test_the_servers_refuse_a_key_on_their_command_line(module: str, prefix: str) -> None:
-    """Both settings classes have an api_key field, which pydantic-settings would make a flag."""
+def test_the_servers_refuse_a_key_on_their_command_line(module: str, prefix: str, flag: str) -> None:
+    """Both settings classes have an api_key field: from the environment only, any spelling of
+    its option is refused (other users can read a process's arguments), naming the variable."""
     key = canary()
     result = subprocess.run(
-        [sys.executable, "-m", module, "--api_key", key, "--port", str(loopback_port())],
+        [sys.executable, "-m", module, flag, key, "--port", str(loopback_port())],
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
-    assert result.returncode != 0
+    assert result.returncode == 2
     assert f"set {prefix}_API_KEY" in result.stderr
     assert leaks((result.stdout + result.stderr).encode(), key) == []
 

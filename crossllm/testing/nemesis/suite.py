@@ -82,7 +82,7 @@ class Workload:
 
     def argv(self, run_id: str, out: Path, endpoint: str) -> list[str]:
         return [
-            sys.executable, "-m", "crossllm.cli", "run", "--config", self.config,
+            sys.executable, "-m", "crossllm", "run", "--config", self.config,
             "--rounds", str(self.rounds), "--max-ticks", str(self.max_ticks), "--seed", str(self.seed),
             "--run-id", run_id, "--out", str(out), "--endpoint", endpoint, "--llm", "stub",
             "--no-report", "--quiet",
