@@ -103,7 +103,7 @@ def compare_c4(
             started = time.perf_counter()
             result = run_experiment(cfg, StubPolicyWriter(cfg.seed), "bench-dist")
             out["inproc_s"].append(time.perf_counter() - started)
-            out["ticks"] = len({(r["round"], r["tick"]) for r in result.ticks})
+            out["ticks"] = len({(r.round, r.tick) for r in result.ticks})
             where = Path(tmp) / f"dist-{rep}"
             out["dist_s"].append(_timed_distributed(cfg, where))
             tick_loop, joined_run, _ = _world_log_times(where / "logs" / "world.log")

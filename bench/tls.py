@@ -99,7 +99,7 @@ def compare_runs(plain: str, tls: str, profile: Profile, runs: int, rounds: int)
             started = time.perf_counter()
             result = run_experiment(cfg, StubPolicyWriter(cfg.seed), "bench-tls")
             out["inproc"].append(time.perf_counter() - started)
-            ticks = len({(r["round"], r["tick"]) for r in result.ticks})
+            ticks = len({(r.round, r.tick) for r in result.ticks})
             for name, endpoint, secure_dir in (("tcp", plain, None), ("tls", tls, profile.directory)):
                 where = Path(tmp) / f"{name}-{rep}"
                 started = time.perf_counter()
