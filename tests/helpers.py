@@ -10,10 +10,16 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+
+from contracts import messages as m
+from crossllm.launch import Launcher, RestartPolicy
+from shared.learning import DqnAgent, LearnerSpec, double_dqn_spec, vanilla_dqn_spec
 
 REPO = Path(__file__).resolve().parents[1]
 """The repository's root: pyproject.toml, docker-compose.yml, deploy/, the source folders."""
@@ -106,3 +112,229 @@ def pids_with_env(*pairs: str) -> list[int]:
 def pids_of_run(run_id: str) -> list[int]:
     """Every live process of one run (the launcher gives each child CROSSLLM_RUN_ID)."""
     return pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
+
+
+# ---------------------------------------------------------------- shared by unit and integration tests
+# (an integration test never imports a unit test module: what both use lives here)
+
+
+# -- the launcher on tiny fake services (`python -c ...`)
+
+FAST_RESTARTS = RestartPolicy(max_restarts=3, first_backoff_s=0.05, max_backoff_s=0.1)
+
+FLAKY = """
+import pathlib, sys
+counter, fails, final = pathlib.Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+n = int(counter.read_text()) if counter.exists() else 0
+counter.write_text(str(n + 1))
+print(f"start {n + 1}", flush=True)
+sys.exit(1 if n < fails else final)
+"""
+"""A fake service: exits 1 on its first `fails` starts, then `final`; counts its starts in a file."""
+
+
+def py(code: str, *args: object) -> list[str]:
+    """The command line running `code` in this interpreter, with `args` as sys.argv[1:]."""
+    return [sys.executable, "-c", code, *map(str, args)]
+
+
+def launcher(tmp_path: Path, notes: list[str] | None = None, **kwargs: object) -> Launcher:
+    """A Launcher in tmp_path with quick restarts, its notes appended to `notes`."""
+    sink = notes.append if notes is not None else (lambda _: None)
+    return Launcher(tmp_path, "tcp/127.0.0.1:1", sink, FAST_RESTARTS, **kwargs)  # type: ignore[arg-type]
+
+
+# -- the bus
+
+
+class Lost(RuntimeError):
+    """What a test fails a bus subscription with."""
+
+
+def run_status(phase: str = "running", round_index: int = 0) -> m.RunStatus:
+    return m.RunStatus(phase=phase, round=round_index)  # type: ignore[arg-type]
+
+
+# -- the DQN learners
+
+PRESETS: dict[str, Callable[..., LearnerSpec]] = {"double": double_dqn_spec, "vanilla": vanilla_dqn_spec}
+EQUIV_STEPS = 2000
+EQUIV_TOL_F64 = 1e-9  # observed ~1e-14 over 2,000 steps
+
+
+class Stream:
+    """A closed-loop synthetic task where the prior matters: following the one-hot prior
+    (argmax of the first five state entries) pays, and the action shifts the next state."""
+
+    def __init__(self, state_dim: int, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.state_dim = state_dim
+        self.state = self.rng.uniform(-1, 1, state_dim).astype(np.float32)
+        self.t = 0
+
+    @staticmethod
+    def prior(state: np.ndarray) -> np.ndarray:
+        p = np.zeros(5, dtype=np.float32)
+        p[int(np.argmax(state[:5]))] = 1.0
+        return p
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool]:
+        s = self.state
+        drift = 0.2 * self.rng.standard_normal(self.state_dim) + 0.1 * (action - 2)
+        next_state = np.clip(s + drift, -1.0, 1.0).astype(np.float32)
+        reward = (0.1 if action == int(np.argmax(s[:5])) else -0.05) + 0.01 * float(
+            self.rng.standard_normal()
+        )
+        self.t += 1
+        done = self.t % 50 == 0
+        self.state = self.rng.uniform(-1, 1, self.state_dim).astype(np.float32) if done else next_state
+        return next_state, reward, done
+
+
+def drive(agent: DqnAgent, stream: Stream, steps: int) -> tuple[list[int], list[float | None]]:
+    """Closed loop: the agent's actions shape the stream it learns from."""
+    actions: list[int] = []
+    losses: list[float | None] = []
+    for _ in range(steps):
+        s = stream.state
+        a = agent.select_action(s, stream.prior(s))
+        next_state, reward, done = stream.step(a)
+        losses.append(agent.observe(s, a, reward, next_state, stream.prior(next_state), done))
+        actions.append(a)
+    return actions, losses
+
+
+def run_agent(spec: LearnerSpec, steps: int, seed: int = 0) -> tuple[DqnAgent, list[int]]:
+    agent = DqnAgent(spec, seed)
+    actions, _ = drive(agent, Stream(spec.state_dim, 123), steps)
+    return agent, actions
+
+
+def max_param_diff(a: DqnAgent, b: DqnAgent) -> float:
+    return max(float(np.abs(x - y).max()) for x, y in zip(a.params(), b.params(), strict=True))
+
+
+# -- the stub LLM's prompts
+
+MIDDLE_POLICY = {
+    "step_size": 1.23456,
+    "near_step_size": 0.4321,
+    "max_turn_deg": 27.5,
+    "align_threshold_deg": 12.25,
+    "near_distance": 5.5,
+    "far_misaligned": "TURN_AND_FORWARD",
+    "far_aligned": "FORWARD",
+    "near_misaligned": "TURN_ONLY",
+    "near_aligned": "FORWARD_SMALL",
+}
+FAST_POLICY = {
+    "step_size": 2.9,
+    "near_step_size": 0.8,
+    "max_turn_deg": 55.0,
+    "align_threshold_deg": 3.0,
+    "near_distance": 2.0,
+    "far_misaligned": "TURN_ONLY",
+    "far_aligned": "TURN_AND_FORWARD",
+    "near_misaligned": "TURN_AND_FORWARD_SMALL",
+    "near_aligned": "TURN_AND_FORWARD_SMALL",
+}
+
+
+def init_context(**over: Any) -> dict[str, Any]:
+    """The <context> block of an initialisation prompt, with `over` replacing its fields."""
+    from shared.policy.schema import ACTIONS, POLICY_RANGES
+
+    ctx: dict[str, Any] = {
+        "stage": "init",
+        "robot_id": "robot-0",
+        "model": "Phi-4",
+        "policy_round": 1,
+        "rounds_total": 30,
+        "mode": None,
+        "goal": [10, -5],
+        "start": {"x": 49, "y": 40, "heading": 220.9, "distance": 59.54},
+        "world": {"min": -50, "max": 50, "topology": "box"},
+        "ranges": {name: list(bounds) for name, bounds in POLICY_RANGES.items()},
+        "actions": [a.value for a in ACTIONS],
+        "current_policy": None,
+        "history": [],
+        "best_own": None,
+        "best_shared": None,
+        "board": None,
+    }
+    return ctx | over
+
+
+def refine_context(mode: str | None, *, board: bool = True, **over: Any) -> dict[str, Any]:
+    """The <context> block of a refinement prompt (round 3, two rounds of history) in `mode`."""
+    history = [
+        {
+            "round": 1,
+            "policy": MIDDLE_POLICY,
+            "success": True,
+            "finish_tick": 80,
+            "arm": None,
+            "credit": None,
+            "episode_reward": -0.5,
+            "source": "llm",
+        },
+        {
+            "round": 2,
+            "policy": MIDDLE_POLICY,
+            "success": True,
+            "finish_tick": 70,
+            "arm": "KEEP_CURRENT",
+            "credit": 0.28,
+            "episode_reward": -0.3,
+            "source": "llm",
+        },
+    ]
+    best_shared = {"robot_id": "robot-2", "finish_tick": 41, "policy": FAST_POLICY}
+    ctx = init_context(
+        stage="refine",
+        policy_round=3,
+        mode=mode,
+        current_policy=MIDDLE_POLICY,
+        history=history,
+        best_own={"round": 2, "finish_tick": 70, "policy": MIDDLE_POLICY},
+        best_shared=best_shared if board else None,
+        board=[{"robot_id": "robot-2"}] if board else None,
+    )
+    return ctx | over
+
+
+def context_messages(ctx: dict[str, Any] | None) -> list[dict[str, str]]:
+    """A chat whose user message carries `ctx` as a <context> block (none if ctx is None)."""
+    block = "" if ctx is None else f"\n<context>\n{json.dumps(ctx)}\n</context>\n"
+    return [
+        {"role": "system", "content": "You write navigation policies as JSON."},
+        {"role": "user", "content": f"Write the policy.{block}Answer with one JSON object."},
+    ]
+
+
+# -- docker-compose.yml
+
+COMPOSE_FILE = REPO / "docker-compose.yml"
+E2E = REPO / "deploy" / "compose" / "e2e.sh"
+RUN_SERVICES = {"world", "board", "metrics", "secure-world", "secure-board", "secure-metrics"}
+"""Never restarted: compose cannot tell their crash from "the run failed"; a restart begins the run again."""
+ALL_PROFILES = ["--profile", "scale", "--profile", "secure", "--profile", "view", "--profile", "local-llm"]
+TOOL_TIMEOUT_S = 60
+
+
+def compose_services() -> dict[str, dict[str, Any]]:
+    """docker-compose.yml's services, as YAML reads them (the << anchors merged)."""
+    import yaml
+
+    doc: dict[str, Any] = yaml.safe_load(COMPOSE_FILE.read_text(encoding="utf-8"))
+    services: dict[str, dict[str, Any]] = doc["services"]
+    return services
+
+
+# -- campaigns
+
+TINY = (("rounds", 3), ("max_ticks", 200))
+"""Overrides that make a cell quick: 3 rounds of at most 200 ticks."""
+TINY_FLAGS = ("--rounds", "3", "--max-ticks", "200", "--in-process")
+CELL_FILES = ("records.csv", "ticks.csv", "llm_calls.jsonl", "llm_transcripts.jsonl", "summary.json")
+"""Every export but config.json, whose provenance block names the code commit and package versions."""

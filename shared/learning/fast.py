@@ -3,7 +3,8 @@
 Same targets, loss and optimiser as `reference.py`, no autograd: for networks this small,
 framework dispatch costs more than the arithmetic. All parameters live in one flat vector (with
 per-layer views), so Adam and the target sync are a handful of vector operations.
-Tests hold this backend to the reference one (tests/test_learning.py).
+Tests hold this backend to the reference one (tests/unit/test_learning.py, and over 2,000 steps
+in float64 tests/integration/test_learning_equivalence.py).
 """
 
 from __future__ import annotations

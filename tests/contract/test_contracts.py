@@ -240,7 +240,7 @@ def _payload(message: m.Message) -> dict[str, object]:
 
 def test_every_model_has_an_example() -> None:
     missing = sorted(cls.__name__ for cls in set(MODELS) - set(EXAMPLES))
-    assert not missing, f"add an example to EXAMPLES in tests/test_contracts.py for: {missing}"
+    assert not missing, f"add an example to EXAMPLES in tests/contract/test_contracts.py for: {missing}"
     assert all(cls.__module__ == m.__name__ for cls in MODELS), "wire models live in contracts/messages.py"
     assert set(docs.message_models()) == set(MODELS)
     for cls, make in EXAMPLES.items():

@@ -289,7 +289,7 @@ def words_of(ref: str) -> frozenset[str] | None:
 
 def _module_code(tree: ast.Module, seen: frozenset[str] = frozenset()) -> list[ast.AST]:
     """A test module's code outside its tests, with that of the test modules it imports from
-    (`from tests.unit.test_x import TINY_FLAGS`: the flags a test passes can live there)."""
+    (`from tests.helpers import TINY_FLAGS`: the flags a test passes can live there)."""
     code: list[ast.AST] = []
     for node in tree.body:
         if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.name.startswith("test"):

@@ -8,7 +8,9 @@ import pytest
 
 from contracts import keys
 from contracts import messages as m
-from tests.unit.test_bus import RUN, Lost, _status
+from tests.helpers import Lost, run_status
+
+RUN = "bus"
 
 
 def test_fail_on_the_zenoh_bus() -> None:
@@ -20,14 +22,14 @@ def test_fail_on_the_zenoh_bus() -> None:
         bus = ZenohBus(session, asyncio.get_running_loop())
         try:
             sub = bus.subscribe(keys.world_status(RUN))
-            await bus.publish(keys.world_status(RUN), _status())
+            await bus.publish(keys.world_status(RUN), run_status())
             assert isinstance((await sub.get(timeout=5)).message, m.RunStatus)
             waiting = asyncio.create_task(sub.get())
             await asyncio.sleep(0.01)
             sub.fail(Lost("gone"))
             with pytest.raises(Lost):
                 await asyncio.wait_for(waiting, 1)
-            await bus.publish(keys.world_status(RUN), _status())
+            await bus.publish(keys.world_status(RUN), run_status())
             await asyncio.sleep(0.05)
             with pytest.raises(Lost):
                 await sub.get(timeout=1)

@@ -21,8 +21,7 @@ from crossllm.campaign import (
     run_campaign,
     write_spec,
 )
-from tests.helpers import REPO, run_cli
-from tests.unit.test_campaign_executors import CELL_FILES, TINY, TINY_FLAGS
+from tests.helpers import CELL_FILES, REPO, TINY, TINY_FLAGS, run_cli
 
 
 def _cell_bytes(out: Path, spec: CampaignSpec) -> dict[str, bytes]:

@@ -26,8 +26,8 @@ from services.bus.zenoh_bus import router_reachable
 from shared.metrics.aggregate import (
     SCALAR_METRICS,
 )
+from tests.helpers import TINY
 from tests.oracle import check_run
-from tests.unit.test_campaign import TINY
 
 
 def _flaky_runner(task: CellTask) -> CellOutcome:

@@ -15,14 +15,15 @@ from typing import Any
 
 import pytest
 
-from tests.helpers import REPO, ready_info
-from tests.unit.test_compose_file import (
+from tests.helpers import (
     ALL_PROFILES,
     COMPOSE_FILE,
     E2E,
+    REPO,
     RUN_SERVICES,
     TOOL_TIMEOUT_S,
-    _services,
+    compose_services,
+    ready_info,
 )
 
 
@@ -54,7 +55,7 @@ def test_compose_resolves_one_build_in_every_profile_but_local_llm() -> None:
 
 
 def _stub_healthcheck(port: int) -> str:
-    test: str = _services()["llm-stub"]["healthcheck"]["test"][1]
+    test: str = compose_services()["llm-stub"]["healthcheck"]["test"][1]
     assert test.startswith("python ") and ":8000/health" in test
     return shlex.quote(sys.executable) + test.removeprefix("python").replace(":8000/", f":{port}/")
 

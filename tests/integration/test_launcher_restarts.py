@@ -1,5 +1,5 @@
 """The launcher's supervision with real child processes: restarts with the log kept, exit 2 never
-restarted, the run's end with the world, deadlines, signals."""
+restarted, the run's end with the world, deadlines, signals, and the environment each service gets."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from crossllm.launch import Launcher, LaunchFailed, RestartPolicy, RunInterrupted
-from tests.unit.test_launcher_supervision import FLAKY, launcher, py
+from tests.helpers import FLAKY, launcher, py
 
 
 def exits(code: int, after_s: float = 0.0) -> list[str]:
@@ -192,3 +192,24 @@ def test_a_first_sigint_asks_the_world_to_stop_and_a_second_stops_now(tmp_path: 
     finally:
         run.stop_all()
     assert interrupted.value.exit_code == 130
+
+
+def test_a_users_robot_slot_variables_do_not_reach_the_services(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """ROBOT_SLOT / ROBOT_SLOTS in the launcher's own environment (left from `crossllm serve robot`,
+    say) would pin every robot it starts: the launcher sets them per service, or not at all."""
+    monkeypatch.setenv("ROBOT_SLOTS", "0,1,2")
+    monkeypatch.setenv("ROBOT_SLOT", "1")
+    monkeypatch.setenv("CROSSLLM_KEEP", "yes")  # everything else is passed on
+    names = "('ROBOT_SLOT', 'ROBOT_SLOTS', 'CROSSLLM_KEEP')"
+    show = f"import os; print('env', *(os.environ.get(k) for k in {names}))"
+    run = launcher(tmp_path)
+    run.start_command("world", py(show), {})
+    run.start_command("metrics", py(show), {"ROBOT_SLOTS": "4,5"})
+    try:
+        assert run.run(timeout_s=30) == 0
+    finally:
+        run.stop_all()
+    assert "env None None yes" in (tmp_path / "logs" / "world.log").read_text()
+    assert "env None 4,5 yes" in (tmp_path / "logs" / "metrics.log").read_text()

@@ -17,14 +17,9 @@ from shared.learning import (
     double_dqn_spec,
 )
 from shared.learning.network import Array
-from tests.unit.test_learning import (
-    _PAPER_DOUBLE_TARGET,
-    EQUIV_STEPS,
-    EQUIV_TOL_F64,
-    PRESETS,
-    max_param_diff,
-    run_agent,
-)
+from tests.helpers import EQUIV_STEPS, EQUIV_TOL_F64, PRESETS, max_param_diff, run_agent
+
+_PAPER_DOUBLE_TARGET = fast_module.double_dqn_target
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,8 @@ from shared.policy.schema import (
 )
 from shared.robot.agent import RobotAgent
 from shared.robot.boundary import install_reply
-from tests.unit.test_llm_client_limits import TIMEOUT_S
+
+TIMEOUT_S = 0.4
 
 
 # -- against a real hostile server on loopback -----------------------------------------------------

@@ -11,7 +11,7 @@ from shared.llm.stub import (
     StubFaults,
     stub_reply,
 )
-from tests.unit.test_stub_llm import messages, refine_context
+from tests.helpers import context_messages, refine_context
 
 
 def test_same_text_across_processes() -> None:
@@ -22,7 +22,7 @@ def test_same_text_across_processes() -> None:
         "faults = StubFaults.parse('all=0.2')\n"
         "sys.stdout.write(stub_reply(11, 'Llama-3.3-70B-Instruct', msgs, faults))\n"
     )
-    msgs = messages(refine_context("HYBRID_WITH_BEST"))
+    msgs = context_messages(refine_context("HYBRID_WITH_BEST"))
     outs = set()
     for hash_seed in ("1", "12345"):
         env = dict(os.environ, PYTHONHASHSEED=hash_seed)

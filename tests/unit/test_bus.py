@@ -19,16 +19,9 @@ from services.bus import (
     query_until,
 )
 from services.bus.memory import MemoryBus, MemoryHub
+from tests.helpers import Lost, run_status
 
 RUN = "bus"
-
-
-class Lost(RuntimeError):
-    pass
-
-
-def _status(phase: str = "running", round_index: int = 0) -> m.RunStatus:
-    return m.RunStatus(phase=phase, round=round_index)  # type: ignore[arg-type]
 
 
 # -- Subscription.fail ---------------------------------------------------------------------
@@ -46,7 +39,7 @@ def test_fail_raises_in_a_waiting_get_and_in_every_later_get() -> None:
             await sub.get()
         with pytest.raises(Lost):
             await sub.get(timeout=0.01)  # raises at once, not a timeout
-        await bus.publish(keys.world_status(RUN), _status())  # arrives after the failure
+        await bus.publish(keys.world_status(RUN), run_status())  # arrives after the failure
         with pytest.raises(Lost):
             await sub.get()
         with pytest.raises(Lost):
@@ -62,10 +55,10 @@ def test_fail_comes_after_the_samples_already_queued_and_the_first_failure_wins(
         bus = MemoryBus(MemoryHub())
         sub = bus.subscribe(keys.world_status(RUN))
         for i in (1, 2):
-            await bus.publish(keys.world_status(RUN), _status(round_index=i))
+            await bus.publish(keys.world_status(RUN), run_status(round_index=i))
         sub.fail(Lost("first"))
         sub.fail(Lost("second"))
-        await bus.publish(keys.world_status(RUN), _status(round_index=3))  # after the failure: dropped
+        await bus.publish(keys.world_status(RUN), run_status(round_index=3))  # after the failure: dropped
         for i in (1, 2):  # in stream order, as if the failure were one more sample
             sample = await sub.get()
             assert isinstance(sample.message, m.RunStatus) and sample.message.round == i
@@ -87,7 +80,7 @@ def test_fail_wakes_every_waiting_getter_and_leaves_other_subscriptions_alone() 
         sub.fail(Lost("gone"))
         results = await asyncio.wait_for(asyncio.gather(*getters, return_exceptions=True), 1)
         assert all(isinstance(r, Lost) for r in results)
-        await bus.publish(keys.world_status(RUN), _status("done"))
+        await bus.publish(keys.world_status(RUN), run_status("done"))
         sample = await other.get(timeout=1)
         assert isinstance(sample.message, m.RunStatus) and sample.message.phase == "done"
 
@@ -97,8 +90,8 @@ def test_fail_wakes_every_waiting_getter_and_leaves_other_subscriptions_alone() 
 def test_a_full_subscription_can_still_be_failed() -> None:
     async def scenario() -> None:
         sub = Subscription(("x",), lambda: None, maxsize=1)
-        assert sub.offer(Sample("x", _status()))
-        assert not sub.offer(Sample("x", _status()))  # full: the bus counts an overflow
+        assert sub.offer(Sample("x", run_status()))
+        assert not sub.offer(Sample("x", run_status()))  # full: the bus counts an overflow
         sub.fail(Lost("gone"))
         assert (await sub.get()).key == "x"
         with pytest.raises(Lost):
@@ -116,7 +109,7 @@ def test_get_without_failure_is_unchanged() -> None:
         with pytest.raises(TimeoutError):
             await sub.get(timeout=0.01)
         for i in range(3):
-            await bus.publish(keys.world_status(RUN), _status(round_index=i))
+            await bus.publish(keys.world_status(RUN), run_status(round_index=i))
         rounds = [(await sub.get()).message for _ in range(3)]
         assert [r.round for r in rounds if isinstance(r, m.RunStatus)] == [0, 1, 2]
 
@@ -128,7 +121,7 @@ def test_receive_skips_and_counts_other_types() -> None:
     async def scenario() -> tuple[m.RunStatus, int]:
         sub = Subscription(("x",), lambda: None)
         sub.queue.put_nowait(Sample("x", m.BoundaryStart(policy_round=1, tokens_spent=0)))
-        sub.queue.put_nowait(Sample("x", _status("done")))
+        sub.queue.put_nowait(Sample("x", run_status("done")))
         return await sub.receive(m.RunStatus, timeout=1), sub.unexpected.count
 
     status, unexpected = asyncio.run(scenario())
@@ -152,12 +145,12 @@ def test_dispatch_routes_by_type_in_arrival_order_until_a_result(caplog: pytest.
         sub = bus.subscribe(keys.world_status(RUN), keys.world_boundary(RUN), keys.world_round_end(RUN))
         dispatch = Dispatch[str]("test").on(m.BoundaryStart, on_boundary).on(m.RunStatus, on_status)
         await bus.publish(keys.world_boundary(RUN), m.BoundaryStart(policy_round=1, tokens_spent=0))
-        await bus.publish(keys.world_status(RUN), _status("running"))
+        await bus.publish(keys.world_status(RUN), run_status("running"))
         for k in range(3):  # no handler: counted, logged once (bounded rate), not fatal
             await bus.publish(keys.world_round_end(RUN), m.RoundEnd(round=k + 1, outcomes=[], tokens_spent=0))
         await bus.publish(keys.world_boundary(RUN), m.BoundaryStart(policy_round=2, tokens_spent=0))
-        await bus.publish(keys.world_status(RUN), _status("done"))
-        await bus.publish(keys.world_status(RUN), _status("failed"))  # never reached
+        await bus.publish(keys.world_status(RUN), run_status("done"))
+        await bus.publish(keys.world_status(RUN), run_status("failed"))  # never reached
         return await asyncio.wait_for(dispatch.run(sub), 1), dispatch.unexpected.count
 
     with caplog.at_level(logging.WARNING, logger="crossllm.bus"):
@@ -186,7 +179,7 @@ def test_dispatch_of_one_sample_returns_the_handler_result() -> None:
 
     async def scenario() -> tuple[str | None, str | None]:
         dispatch = Dispatch[str]("test").on(m.RunStatus, on_status)
-        known = await dispatch(Sample("k", _status("done")))
+        known = await dispatch(Sample("k", run_status("done")))
         unknown = await dispatch(Sample("k", m.BoundaryStart(policy_round=1, tokens_spent=0)))
         return known, unknown
 

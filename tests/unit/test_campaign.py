@@ -24,9 +24,7 @@ from shared.metrics.aggregate import (
     aggregate_metric,
     bootstrap_ci,
 )
-from tests.helpers import REPO
-
-TINY = (("rounds", 3), ("max_ticks", 200))
+from tests.helpers import REPO, TINY
 
 
 def _interrupting_runner(task: CellTask) -> CellOutcome:

@@ -22,12 +22,7 @@ from crossllm.campaign import (
     write_spec,
 )
 from crossllm.campaign.k8s import job_name, k8s_job_documents, k8s_job_yaml
-
-TINY = (("rounds", 3), ("max_ticks", 200))
-TINY_FLAGS = ("--rounds", "3", "--max-ticks", "200", "--in-process")
-CELL_FILES = ("records.csv", "ticks.csv", "llm_calls.jsonl", "llm_transcripts.jsonl", "summary.json")
-"""Every export but config.json, whose provenance block names the code commit and package versions."""
-
+from tests.helpers import TINY
 
 # ------------------------------------------------------------------------------------ the spec file
 

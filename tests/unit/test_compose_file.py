@@ -13,39 +13,30 @@ import importlib.util
 import re
 import tomllib
 from types import ModuleType
-from typing import Any
 
 import pytest
 
 from services import world
-from tests.helpers import REPO
+from tests.helpers import (
+    REPO,
+    RUN_SERVICES,
+    compose_services,
+)
 
 yaml = pytest.importorskip("yaml", reason="PyYAML is not installed (it belongs in the test extra)")
 
-COMPOSE_FILE = REPO / "docker-compose.yml"
-E2E = REPO / "deploy" / "compose" / "e2e.sh"
 CONF_TEMPLATE = REPO / "deploy" / "compose" / "containers.conf.in"
 ZENOHD = REPO / "deploy" / "compose" / "router" / "zenohd.py"
 SHARED_IMAGE = "${CROSSLLM_IMAGE:-crossllm:latest}"
-RUN_SERVICES = {"world", "board", "metrics", "secure-world", "secure-board", "secure-metrics"}
-"""Never restarted: compose cannot tell their crash from "the run failed"; a restart begins the run again."""
 SERVERS = {"zenoh", "router", "local-llm"}
 """Long-running servers outside any one run: restarted unless stopped (they exit 0 only when stopped)."""
-ALL_PROFILES = ["--profile", "scale", "--profile", "secure", "--profile", "view", "--profile", "local-llm"]
-TOOL_TIMEOUT_S = 60
-
-
-def _services() -> dict[str, dict[str, Any]]:
-    doc: dict[str, Any] = yaml.safe_load(COMPOSE_FILE.read_text(encoding="utf-8"))  # merges the << anchors
-    services: dict[str, dict[str, Any]] = doc["services"]
-    return services
 
 
 # ---------------------------------------------------------------- one build
 
 
 def test_only_one_service_builds_the_shared_image() -> None:
-    services = _services()
+    services = compose_services()
     sharing = {name for name, s in services.items() if s.get("image") == SHARED_IMAGE}
     assert {"world", "board", "metrics", "llm-stub", "robot", "robot-1", "view", "secure-world"} <= sharing
     builders = sorted(name for name in sharing if "build" in services[name])
@@ -60,7 +51,7 @@ def test_only_one_service_builds_the_shared_image() -> None:
 
 def test_healthchecks_are_one_shell_string() -> None:
     checked = []
-    for name, service in _services().items():
+    for name, service in compose_services().items():
         test = service.get("healthcheck", {}).get("test")
         if test is None:
             continue
@@ -76,7 +67,7 @@ def test_healthchecks_are_one_shell_string() -> None:
 
 
 def test_the_world_is_given_crossllm_robots() -> None:
-    services = _services()
+    services = compose_services()
     for name in ("world", "secure-world"):
         assert services[name]["environment"]["CROSSLLM_ROBOTS"] == "${CROSSLLM_ROBOTS:-}", name
     [option] = [p for p in world.main.params if p.name == "robots"]
@@ -98,7 +89,7 @@ def test_the_worlds_command_line_reads_crossllm_robots(
 
 def test_restarts_are_bounded_and_the_run_services_never_restart() -> None:
     bounded = re.compile(r"on-failure:([1-9]\d*)")
-    for name, service in _services().items():
+    for name, service in compose_services().items():
         policy = str(service.get("restart", ""))
         if name in RUN_SERVICES:
             assert policy == "no", (
@@ -115,7 +106,7 @@ def test_restarts_are_bounded_and_the_run_services_never_restart() -> None:
 
 
 def test_the_view_service() -> None:
-    view = _services()["view"]
+    view = compose_services()["view"]
     assert view["profiles"] == ["view"]
     assert view["command"] == ["view", "--host", "0.0.0.0", "--port", "8080"]
     env = view["environment"]
@@ -149,7 +140,7 @@ def test_the_zenohd_stand_in_runs_our_router_with_the_compose_flags(monkeypatch:
     module = _zenohd()
     execs: list[list[str]] = []
     monkeypatch.setattr(module.os, "execvp", lambda file, args: execs.append(list(args)))
-    command = _services()["zenoh"]["command"]
+    command = compose_services()["zenoh"]["command"]
     assert command == ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
     module.main(command, standalone_mode=False)
     module.main(

@@ -1,12 +1,13 @@
-"""The launcher's supervision loop, run on tiny fake services (`python -c ...`): restarts on
-failure with backoff, exit 2 and exit 3 are final, the restart budget, the end of a run, the
-deadline, signals; and the run identity file and the deadline sized from the run."""
+"""The launcher's pieces that start no process: the restart backoff, exit descriptions, the
+deadline sized from the run, the run identity file, the topology and the robots' slots.
+
+Supervision with real child processes (restarts, exit 2 and 3, the end of a run, deadlines,
+signals, the services' environment) is in tests/integration/test_launcher_restarts.py."""
 
 from __future__ import annotations
 
 import asyncio
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -14,7 +15,6 @@ import click
 import pytest
 
 from crossllm.launch import (
-    Launcher,
     LocalLlmRecord,
     RestartPolicy,
     ResumeError,
@@ -33,27 +33,6 @@ from services.local_model import moved_local_endpoint
 from services.robot import parse_slots, several
 from services.run_dir import resolved_config_dict
 from shared.config import ExperimentConfig, LlmEndpoint, generated_roster, resolve_config
-
-FAST = RestartPolicy(max_restarts=3, first_backoff_s=0.05, max_backoff_s=0.1)
-
-# exits 1 on its first `fails` starts, then `final`; counts its starts in a file
-FLAKY = """
-import pathlib, sys
-counter, fails, final = pathlib.Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
-n = int(counter.read_text()) if counter.exists() else 0
-counter.write_text(str(n + 1))
-print(f"start {n + 1}", flush=True)
-sys.exit(1 if n < fails else final)
-"""
-
-
-def py(code: str, *args: object) -> list[str]:
-    return [sys.executable, "-c", code, *map(str, args)]
-
-
-def launcher(tmp_path: Path, notes: list[str] | None = None, **kwargs: object) -> Launcher:
-    sink = notes.append if notes is not None else (lambda _: None)
-    return Launcher(tmp_path, "tcp/127.0.0.1:1", sink, FAST, **kwargs)  # type: ignore[arg-type]
 
 
 def test_backoff_doubles_from_half_a_second_to_eight() -> None:
@@ -259,24 +238,3 @@ def test_several_robots_give_the_process_one_exit_code() -> None:
     with pytest.raises(BusError, match="robot r2"):
         asyncio.run(several([sleeper, boom()]))
     assert time.monotonic() - started < 10  # the other robot was cancelled, not waited for
-
-
-def test_a_users_robot_slot_variables_do_not_reach_the_services(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """ROBOT_SLOT / ROBOT_SLOTS in the launcher's own environment (left from `crossllm serve robot`,
-    say) would pin every robot it starts: the launcher sets them per service, or not at all."""
-    monkeypatch.setenv("ROBOT_SLOTS", "0,1,2")
-    monkeypatch.setenv("ROBOT_SLOT", "1")
-    monkeypatch.setenv("CROSSLLM_KEEP", "yes")  # everything else is passed on
-    names = "('ROBOT_SLOT', 'ROBOT_SLOTS', 'CROSSLLM_KEEP')"
-    show = f"import os; print('env', *(os.environ.get(k) for k in {names}))"
-    run = launcher(tmp_path)
-    run.start_command("world", py(show), {})
-    run.start_command("metrics", py(show), {"ROBOT_SLOTS": "4,5"})
-    try:
-        assert run.run(timeout_s=30) == 0
-    finally:
-        run.stop_all()
-    assert "env None None yes" in (tmp_path / "logs" / "world.log").read_text()
-    assert "env None 4,5 yes" in (tmp_path / "logs" / "metrics.log").read_text()

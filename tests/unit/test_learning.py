@@ -10,13 +10,11 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-from collections.abc import Callable
 
 import numpy as np
 import pytest
 import torch
 
-import shared.learning.fast as fast_module
 from shared.learning import (
     Adam,
     Batch,
@@ -33,6 +31,7 @@ from shared.learning import (
 )
 from shared.learning.network import Array, Learner
 from shared.learning.spec import BackendName
+from tests.helpers import PRESETS, Stream, drive, max_param_diff, run_agent
 
 BACKENDS: tuple[BackendName, ...] = ("fast", "reference")
 
@@ -90,52 +89,6 @@ def make_batch(
         next_priors=priors,
         dones=np.array(dones, dtype=np.float32),
     )
-
-
-class Stream:
-    """A closed-loop synthetic task where the prior matters: following the one-hot prior
-    (argmax of the first five state entries) pays, and the action shifts the next state."""
-
-    def __init__(self, state_dim: int, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
-        self.state_dim = state_dim
-        self.state = self.rng.uniform(-1, 1, state_dim).astype(np.float32)
-        self.t = 0
-
-    @staticmethod
-    def prior(state: np.ndarray) -> np.ndarray:
-        p = np.zeros(5, dtype=np.float32)
-        p[int(np.argmax(state[:5]))] = 1.0
-        return p
-
-    def step(self, action: int) -> tuple[np.ndarray, float, bool]:
-        s = self.state
-        drift = 0.2 * self.rng.standard_normal(self.state_dim) + 0.1 * (action - 2)
-        next_state = np.clip(s + drift, -1.0, 1.0).astype(np.float32)
-        reward = (0.1 if action == int(np.argmax(s[:5])) else -0.05) + 0.01 * float(
-            self.rng.standard_normal()
-        )
-        self.t += 1
-        done = self.t % 50 == 0
-        self.state = self.rng.uniform(-1, 1, self.state_dim).astype(np.float32) if done else next_state
-        return next_state, reward, done
-
-
-def drive(agent: DqnAgent, stream: Stream, steps: int) -> tuple[list[int], list[float | None]]:
-    """Closed loop: the agent's actions shape the stream it learns from."""
-    actions: list[int] = []
-    losses: list[float | None] = []
-    for _ in range(steps):
-        s = stream.state
-        a = agent.select_action(s, stream.prior(s))
-        next_state, reward, done = stream.step(a)
-        losses.append(agent.observe(s, a, reward, next_state, stream.prior(next_state), done))
-        actions.append(a)
-    return actions, losses
-
-
-def max_param_diff(a: DqnAgent, b: DqnAgent) -> float:
-    return max(float(np.abs(x - y).max()) for x, y in zip(a.params(), b.params(), strict=True))
 
 
 # ------------------------------------------------------------------------------- spec
@@ -427,20 +380,8 @@ def test_select_action_prior_bias_and_one_generator(backend: BackendName) -> Non
 
 # ---------------------------------------------------------------------- equivalence
 
-PRESETS: dict[str, Callable[..., LearnerSpec]] = {
-    "double": double_dqn_spec,
-    "vanilla": vanilla_dqn_spec,
-}
-EQUIV_STEPS = 2000
-EQUIV_TOL_F64 = 1e-9  # observed ~1e-14 over 2,000 steps
 EQUIV_STEPS_F32 = 500
 EQUIV_TOL_F32 = 1e-4  # observed ~1e-6 over 500 steps; see the note in the float32 test
-
-
-def run_agent(spec: LearnerSpec, steps: int, seed: int = 0) -> tuple[DqnAgent, list[int]]:
-    agent = DqnAgent(spec, seed)
-    actions, _ = drive(agent, Stream(spec.state_dim, 123), steps)
-    return agent, actions
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -452,9 +393,6 @@ def test_fast_and_reference_agree_in_float32_over_a_short_horizon(name: str) -> 
     ref_agent, ref_actions = run_agent(PRESETS[name](backend="reference"), EQUIV_STEPS_F32)
     assert fast_actions == ref_actions
     assert max_param_diff(fast_agent, ref_agent) <= EQUIV_TOL_F32
-
-
-_PAPER_DOUBLE_TARGET = fast_module.double_dqn_target
 
 
 # ------------------------------------------------------------------------ checkpoints

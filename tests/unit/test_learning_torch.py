@@ -38,7 +38,8 @@ from shared.learning.network import Array, Learner
 from shared.learning.spec import BackendName
 from shared.learning.torch_fast import TorchLearner
 from shared.llm.writers import StubPolicyWriter
-from tests.unit.test_learning import Stream, drive, identity_params, make_batch, random_transition
+from tests.helpers import Stream, drive
+from tests.unit.test_learning import identity_params, make_batch, random_transition
 
 PRESETS: dict[str, Callable[..., LearnerSpec]] = {"double": double_dqn_spec, "vanilla": vanilla_dqn_spec}
 UPDATES = 250  # mini-batch updates per equivalence case: two target syncs (at 100 and 200)

@@ -1,8 +1,9 @@
 """The LLM client's limits (issue #9, item 3): byte cap, per-attempt time cap, Retry-After, JSON a
 hostile server sends, and what each hostile reply becomes in llm_calls.jsonl.
 
-The pure parts are tested directly; the rest against the hostile server
-(`crossllm.testing.hostile_server`) on 127.0.0.1, started in the test, with small timeouts.
+Only the pure parts, tested directly: no server is started. The calls against the hostile server
+(`crossllm.testing.hostile_server`) on 127.0.0.1 are in
+tests/integration/test_llm_client_hostile_server.py.
 """
 
 from __future__ import annotations
@@ -39,7 +40,6 @@ from shared.policy.schema import (
 from shared.robot.agent import RobotAgent
 
 NOW = 1_700_000_000.0  # a fixed wall clock for Retry-After dates
-TIMEOUT_S = 0.4
 
 
 # -- pure: Retry-After, delays, JSON problems, scrubbing -------------------------------------------
@@ -226,6 +226,3 @@ def test_a_key_in_the_configuration_is_refused_without_being_echoed(
     with pytest.raises(ConfigError, match=message) as info:
         resolve_config("C4", overrides=[("llm.backend", "http"), ("llm.endpoint", fields)])
     assert "sk-canary" not in str(info.value)
-
-
-# -- against a real hostile server on loopback -----------------------------------------------------

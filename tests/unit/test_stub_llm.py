@@ -23,7 +23,6 @@ from shared.llm.stub import (
 from shared.llm.stub.context import find_context
 from shared.policy.parsing import parse_policy_reply
 from shared.policy.schema import (
-    ACTIONS,
     DEFAULT_POLICY,
     NUMERIC_FIELDS,
     POLICY_FIELDS,
@@ -31,6 +30,7 @@ from shared.policy.schema import (
     TEXT_FIELDS,
     sanitize_policy,
 )
+from tests.helpers import FAST_POLICY, MIDDLE_POLICY, context_messages, init_context, refine_context
 
 MODELS = (*PAPER_PERSONALITIES, "some-other-model-7B")
 MODES = (
@@ -41,97 +41,6 @@ MODES = (
     "EXPLORE_NEW",
     "HYBRID_WITH_BEST",
 )
-MIDDLE = {
-    "step_size": 1.23456,
-    "near_step_size": 0.4321,
-    "max_turn_deg": 27.5,
-    "align_threshold_deg": 12.25,
-    "near_distance": 5.5,
-    "far_misaligned": "TURN_AND_FORWARD",
-    "far_aligned": "FORWARD",
-    "near_misaligned": "TURN_ONLY",
-    "near_aligned": "FORWARD_SMALL",
-}
-FAST = {
-    "step_size": 2.9,
-    "near_step_size": 0.8,
-    "max_turn_deg": 55.0,
-    "align_threshold_deg": 3.0,
-    "near_distance": 2.0,
-    "far_misaligned": "TURN_ONLY",
-    "far_aligned": "TURN_AND_FORWARD",
-    "near_misaligned": "TURN_AND_FORWARD_SMALL",
-    "near_aligned": "TURN_AND_FORWARD_SMALL",
-}
-
-
-# --- helpers -------------------------------------------------------------------------------------
-
-
-def init_context(**over: Any) -> dict[str, Any]:
-    ctx: dict[str, Any] = {
-        "stage": "init",
-        "robot_id": "robot-0",
-        "model": "Phi-4",
-        "policy_round": 1,
-        "rounds_total": 30,
-        "mode": None,
-        "goal": [10, -5],
-        "start": {"x": 49, "y": 40, "heading": 220.9, "distance": 59.54},
-        "world": {"min": -50, "max": 50, "topology": "box"},
-        "ranges": {name: list(bounds) for name, bounds in POLICY_RANGES.items()},
-        "actions": [a.value for a in ACTIONS],
-        "current_policy": None,
-        "history": [],
-        "best_own": None,
-        "best_shared": None,
-        "board": None,
-    }
-    return ctx | over
-
-
-def refine_context(mode: str | None, *, board: bool = True, **over: Any) -> dict[str, Any]:
-    history = [
-        {
-            "round": 1,
-            "policy": MIDDLE,
-            "success": True,
-            "finish_tick": 80,
-            "arm": None,
-            "credit": None,
-            "episode_reward": -0.5,
-            "source": "llm",
-        },
-        {
-            "round": 2,
-            "policy": MIDDLE,
-            "success": True,
-            "finish_tick": 70,
-            "arm": "KEEP_CURRENT",
-            "credit": 0.28,
-            "episode_reward": -0.3,
-            "source": "llm",
-        },
-    ]
-    ctx = init_context(
-        stage="refine",
-        policy_round=3,
-        mode=mode,
-        current_policy=MIDDLE,
-        history=history,
-        best_own={"round": 2, "finish_tick": 70, "policy": MIDDLE},
-        best_shared={"robot_id": "robot-2", "finish_tick": 41, "policy": FAST} if board else None,
-        board=[{"robot_id": "robot-2"}] if board else None,
-    )
-    return ctx | over
-
-
-def messages(ctx: dict[str, Any] | None) -> list[dict[str, str]]:
-    block = "" if ctx is None else f"\n<context>\n{json.dumps(ctx)}\n</context>\n"
-    return [
-        {"role": "system", "content": "You write navigation policies as JSON."},
-        {"role": "user", "content": f"Write the policy.{block}Answer with one JSON object."},
-    ]
 
 
 def reply_obj(text: str) -> dict[str, Any]:
@@ -144,7 +53,7 @@ def reply_obj(text: str) -> dict[str, Any]:
 
 
 def write(seed: int, model: str, ctx: dict[str, Any] | None, faults: StubFaults = NO_FAULTS) -> str:
-    return stub_reply(seed, model, messages(ctx), faults)
+    return stub_reply(seed, model, context_messages(ctx), faults)
 
 
 def policy_fields(text: str) -> dict[str, Any]:
@@ -204,22 +113,22 @@ def test_different_seed_or_model_differs() -> None:
 @pytest.mark.parametrize("model", MODELS)
 def test_keep_current_returns_current_exactly(model: str) -> None:
     for seed in range(5):
-        assert policy_fields(write(seed, model, refine_context("KEEP_CURRENT"))) == MIDDLE
+        assert policy_fields(write(seed, model, refine_context("KEEP_CURRENT"))) == MIDDLE_POLICY
 
 
 @pytest.mark.parametrize("model", MODELS)
 def test_adopt_best_shared(model: str) -> None:
-    assert policy_fields(write(3, model, refine_context("ADOPT_BEST_SHARED"))) == FAST
+    assert policy_fields(write(3, model, refine_context("ADOPT_BEST_SHARED"))) == FAST_POLICY
     # No best shared policy yet: keep the current one.
     ctx = refine_context("ADOPT_BEST_SHARED", best_shared=None)
-    assert policy_fields(write(3, model, ctx)) == MIDDLE
+    assert policy_fields(write(3, model, ctx)) == MIDDLE_POLICY
 
 
 def mean_normalised_move(model: str, mode: str, seeds: range) -> float:
     total = 0.0
     for seed in seeds:
         new = policy_fields(write(seed, model, refine_context(mode)))
-        total += sum(abs(new[n] - MIDDLE[n]) / width(n) for n in NUMERIC_FIELDS)
+        total += sum(abs(new[n] - MIDDLE_POLICY[n]) / width(n) for n in NUMERIC_FIELDS)
     return total / (len(seeds) * len(NUMERIC_FIELDS))
 
 
@@ -229,7 +138,7 @@ def test_small_mutation_is_bounded_and_explore_moves_farther(model: str) -> None
     for seed in seeds:
         new = policy_fields(write(seed, model, refine_context("SMALL_MUTATION")))
         for name in NUMERIC_FIELDS:
-            assert abs(new[name] - MIDDLE[name]) <= 0.12 * width(name) + 1e-3, (seed, name)
+            assert abs(new[name] - MIDDLE_POLICY[name]) <= 0.12 * width(name) + 1e-3, (seed, name)
     small = mean_normalised_move(model, "SMALL_MUTATION", seeds)
     far = mean_normalised_move(model, "EXPLORE_NEW", seeds)
     assert 0.005 < small < 0.08
@@ -242,15 +151,15 @@ def test_hybrid_mixes_current_and_best(model: str) -> None:
     for seed in range(20):
         new = policy_fields(write(seed, model, refine_context("HYBRID_WITH_BEST")))
         for name in NUMERIC_FIELDS:
-            lo, hi = sorted((MIDDLE[name], FAST[name]))
+            lo, hi = sorted((MIDDLE_POLICY[name], FAST_POLICY[name]))
             assert lo - 1e-3 <= new[name] <= hi + 1e-3
-            took_own |= new[name] == MIDDLE[name]
-            took_best |= new[name] == FAST[name]
+            took_own |= new[name] == MIDDLE_POLICY[name]
+            took_best |= new[name] == FAST_POLICY[name]
         for name in ("far_misaligned", "far_aligned"):
-            assert new[name] == FAST[name]
+            assert new[name] == FAST_POLICY[name]
         for name in ("near_misaligned", "near_aligned"):
-            assert new[name] == MIDDLE[name]
-        assert new != MIDDLE and new != FAST
+            assert new[name] == MIDDLE_POLICY[name]
+        assert new != MIDDLE_POLICY and new != FAST_POLICY
     assert took_own and took_best
 
 
@@ -258,28 +167,28 @@ def test_hybrid_without_best_is_a_small_mutation() -> None:
     for seed in range(10):
         new = policy_fields(write(seed, "Phi-4", refine_context("HYBRID_WITH_BEST", best_shared=None)))
         for name in NUMERIC_FIELDS:
-            assert abs(new[name] - MIDDLE[name]) <= 0.12 * width(name) + 1e-3
+            assert abs(new[name] - MIDDLE_POLICY[name]) <= 0.12 * width(name) + 1e-3
 
 
 def test_local_history_moves_back_toward_best_own() -> None:
     """C1 (mode null, no board): a slower last round pulls the policy back toward best_own."""
     history = [
-        {"round": 1, "policy": FAST, "success": True, "finish_tick": 45},
-        {"round": 2, "policy": MIDDLE, "success": True, "finish_tick": 90},
+        {"round": 1, "policy": FAST_POLICY, "success": True, "finish_tick": 45},
+        {"round": 2, "policy": MIDDLE_POLICY, "success": True, "finish_tick": 90},
     ]
     ctx = refine_context(
         None,
         board=False,
         history=history,
-        best_own={"round": 1, "finish_tick": 45, "policy": FAST},
+        best_own={"round": 1, "finish_tick": 45, "policy": FAST_POLICY},
     )
     for seed in range(10):
         new = policy_fields(write(seed, "Llama-3.1-70B-Instruct", ctx))
-        before = sum(abs(MIDDLE[n] - FAST[n]) / width(n) for n in NUMERIC_FIELDS)
-        after = sum(abs(new[n] - FAST[n]) / width(n) for n in NUMERIC_FIELDS)
+        before = sum(abs(MIDDLE_POLICY[n] - FAST_POLICY[n]) / width(n) for n in NUMERIC_FIELDS)
+        after = sum(abs(new[n] - FAST_POLICY[n]) / width(n) for n in NUMERIC_FIELDS)
         assert after < 0.6 * before
         regions = [n for n in POLICY_FIELDS if n not in NUMERIC_FIELDS]
-        assert sum(new[n] != FAST[n] for n in regions) <= 1  # best's actions, rarely one mutated
+        assert sum(new[n] != FAST_POLICY[n] for n in regions) <= 1  # best's actions, rarely one mutated
     text = write(0, "Llama-3.1-70B-Instruct", ctx)
     assert "best own" in reply_obj(text)["rationale"]
 
@@ -337,7 +246,7 @@ def test_output_styles_differ() -> None:
 
 
 def test_missing_or_broken_context_is_an_init_call() -> None:
-    assert read_context(messages(None)).stage == "init"
+    assert read_context(context_messages(None)).stage == "init"
     broken = [{"role": "user", "content": "<context>\n{not json\n</context>"}]
     assert read_context(broken).stage == "init"
     assert read_context([]).stage == "init"
@@ -346,7 +255,7 @@ def test_missing_or_broken_context_is_an_init_call() -> None:
 
 
 def test_context_is_read_from_the_last_user_message() -> None:
-    msgs = messages(refine_context("KEEP_CURRENT"))
+    msgs = context_messages(refine_context("KEEP_CURRENT"))
     msgs.insert(1, {"role": "user", "content": f"<context>{json.dumps(init_context())}</context>"})
     assert read_context(msgs).mode == "KEEP_CURRENT"
 
