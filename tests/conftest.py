@@ -6,9 +6,10 @@
   for the unit bound); every one is `slow`.
 
 The folder adds the `unit` / `contract` / `integration` marker and, for integration, `slow`: no
-test marks itself slow. `pytest -m "not slow"` is the quick loop (`make test-fast`); `pytest -m unit`
-(or contract, integration) runs one kind. A test file outside the three folders is refused. Plain
-helpers (REPO, run_cli, loopback_port, the router) are in tests/helpers.py.
+test marks itself slow (one that does is refused at collection). `pytest -m "not slow"` is the
+quick loop (`make test-fast`); `pytest -m unit` (or contract, integration) runs one kind. A test
+file outside the three folders is refused. Plain helpers (REPO, run_cli, loopback_port, the
+router) are in tests/helpers.py.
 """
 
 from __future__ import annotations
@@ -41,6 +42,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if kind not in KINDS:
             raise pytest.UsageError(
                 f"{item.nodeid}: a test lives in tests/{'|'.join(KINDS)}/, which says its kind"
+            )
+        if item.get_closest_marker("slow") is not None:
+            raise pytest.UsageError(
+                f"{item.nodeid}: marks itself slow; the folder decides (every test in "
+                f"tests/{'|'.join(sorted(SLOW_KINDS))}/ is slow, no other is)"
             )
         item.add_marker(getattr(pytest.mark, kind))
         if kind in SLOW_KINDS:

@@ -15,11 +15,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-import pytest
-
 from tests.helpers import REPO
-
-pytestmark = pytest.mark.slow
 
 RunIds = Callable[[str], str]
 VARIANT_TOML = """\

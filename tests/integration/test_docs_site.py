@@ -13,8 +13,6 @@ import pytest
 
 from tests.helpers import REPO
 
-pytestmark = pytest.mark.slow
-
 
 def _build(config: Path, site: Path) -> subprocess.CompletedProcess[str]:
     pytest.importorskip("material", reason="the docs extra is not installed: make install-docs")
