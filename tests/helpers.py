@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from contracts import messages as m
-from crossllm.launch import Launcher, RestartPolicy
+from crossllm.launch.launcher import Launcher
+from crossllm.launch.processes import RestartPolicy
 from shared.learning import DqnAgent, LearnerSpec, double_dqn_spec, vanilla_dqn_spec
 
 REPO = Path(__file__).resolve().parents[1]

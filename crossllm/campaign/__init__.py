@@ -33,64 +33,24 @@ The modules, each importing only those above it:
     k8s.py          `--emit k8s-job`: the campaign as a Kubernetes Indexed Job (uses spec.py only)
 """
 
-from crossllm.campaign.assignments import assign_models, assignment_list, parse_assignments
-from crossllm.campaign.cells import (
-    FINISHED,
-    CampaignResult,
-    CellOutcome,
-    CellResult,
-    CellStatus,
-    CellTask,
-    completed_summary,
-    partial_dir,
-    run_cell,
-    run_cell_index,
-)
-from crossllm.campaign.executors import EXECUTORS, ExecutorUnavailable, check_executor
-from crossllm.campaign.k8s import k8s_job_documents, k8s_job_yaml
-from crossllm.campaign.reports import aggregate_assignments, aggregate_cells, write_reports
+from crossllm.campaign.assignments import parse_assignments
+from crossllm.campaign.cells import FINISHED, run_cell_index
+from crossllm.campaign.executors import ExecutorUnavailable, check_executor
+from crossllm.campaign.k8s import k8s_job_yaml
 from crossllm.campaign.run import collect_campaign, run_campaign
-from crossllm.campaign.spec import (
-    SPEC_FILE,
-    CampaignSpec,
-    Cell,
-    load_spec,
-    parse_seeds,
-    parse_variant,
-    spec_document,
-    write_spec,
-)
+from crossllm.campaign.spec import CampaignSpec, load_spec, parse_seeds, parse_variant
 
 __all__ = [
-    "EXECUTORS",
     "FINISHED",
-    "SPEC_FILE",
-    "CampaignResult",
     "CampaignSpec",
-    "Cell",
-    "CellOutcome",
-    "CellResult",
-    "CellStatus",
-    "CellTask",
     "ExecutorUnavailable",
-    "aggregate_assignments",
-    "aggregate_cells",
-    "assign_models",
-    "assignment_list",
     "check_executor",
     "collect_campaign",
-    "completed_summary",
-    "k8s_job_documents",
     "k8s_job_yaml",
     "load_spec",
     "parse_assignments",
     "parse_seeds",
     "parse_variant",
-    "partial_dir",
     "run_campaign",
-    "run_cell",
     "run_cell_index",
-    "spec_document",
-    "write_reports",
-    "write_spec",
 ]

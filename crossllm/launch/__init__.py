@@ -10,64 +10,39 @@
 - `runs`         — what `crossllm run` runs: configurations one after another, or a resumption.
 """
 
-from crossllm.launch.deadline import run_deadline_s
-from crossllm.launch.launcher import Launcher, RunInterrupted, RunStopped, launch_distributed
-from crossllm.launch.local_llm import LocalLlm, LocalLlmError, serving_local_llm
+from crossllm.launch.launcher import RunStopped, launch_distributed
+from crossllm.launch.local_llm import LocalLlmError, serving_local_llm
 from crossllm.launch.processes import (
     SERVICE_MODULES,
-    LaunchFailed,
-    RestartPolicy,
     Router,
-    Supervisor,
-    describe_exit,
     free_port,
     service_command,
     spawn,
     stop_processes,
 )
-from crossllm.launch.run_identity import LocalLlmRecord, ResumeError, RunIdentity, read_run_identity
+from crossllm.launch.run_identity import ResumeError
 from crossllm.launch.runs import ConfigFailed, RunSettings, resume_run, run_configs
-from crossllm.launch.stop import ask_world_to_stop, request_stop
-from crossllm.launch.topology import (
-    LAUNCHER_IDENTITY,
-    SecureProfileError,
-    ServiceSpec,
-    check_grouping,
-    topology,
-)
+from crossllm.launch.stop import request_stop
+from crossllm.launch.topology import LAUNCHER_IDENTITY, SecureProfileError, check_grouping
 
 __all__ = [
     "LAUNCHER_IDENTITY",
     "SERVICE_MODULES",
     "ConfigFailed",
-    "LaunchFailed",
-    "Launcher",
-    "LocalLlm",
     "LocalLlmError",
-    "LocalLlmRecord",
-    "RestartPolicy",
     "ResumeError",
     "Router",
-    "RunIdentity",
-    "RunInterrupted",
     "RunSettings",
     "RunStopped",
     "SecureProfileError",
-    "ServiceSpec",
-    "Supervisor",
-    "ask_world_to_stop",
     "check_grouping",
-    "describe_exit",
     "free_port",
     "launch_distributed",
-    "read_run_identity",
     "request_stop",
     "resume_run",
     "run_configs",
-    "run_deadline_s",
     "service_command",
     "serving_local_llm",
     "spawn",
     "stop_processes",
-    "topology",
 ]

@@ -4,3 +4,5 @@
 `server` serves the page (`static/`: plain HTML, CSS and JavaScript, no build step, nothing from a
 CDN), `/health`, `/state` and the `/events` stream, `cli` is the `view` command.
 """
+
+__all__: list[str] = []  # the public names are in the modules named above

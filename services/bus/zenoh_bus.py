@@ -34,7 +34,7 @@ from contracts.registry import (
     encode,
     topic_for,
 )
-from services.bus import (
+from services.bus.core import (
     BusError,
     BusStats,
     Presence,

@@ -23,60 +23,8 @@ outcomes, attempt records), `reading` (replies, server messages, JSON problems, 
 exchange and both writers). Import from the package: these names are its interface.
 """
 
-from services.llm_client.api_key import (
-    MAX_KEY_FILE_BYTES,
-    SCRUB_MIN_RUN,
-    LlmClientError,
-    MissingApiKey,
-    read_api_key,
-    scrub_secret,
-)
-from services.llm_client.call import (
-    MAX_DELAY_S,
-    UNREACHABLE_MIN_DELAY_S,
-    ChatCompletionsCall,
-    Clock,
-    response_format_payload,
-)
-from services.llm_client.outcomes import (
-    AttemptObserver,
-    AttemptRecord,
-    AttemptTimedOut,
-    Outcome,
-    Received,
-    ResponseTooLarge,
-    Send,
-    Sleep,
-    Step,
-)
-from services.llm_client.reading import ORJSON_MAX_DEPTH, json_problem, retry_after_s
-from services.llm_client.writers import HttpPolicyWriter, SyncHttpPolicyWriter, exchange
+from services.llm_client.call import MAX_DELAY_S
+from services.llm_client.outcomes import AttemptRecord
+from services.llm_client.writers import HttpPolicyWriter, SyncHttpPolicyWriter
 
-__all__ = [
-    "MAX_DELAY_S",
-    "MAX_KEY_FILE_BYTES",
-    "ORJSON_MAX_DEPTH",
-    "SCRUB_MIN_RUN",
-    "UNREACHABLE_MIN_DELAY_S",
-    "AttemptObserver",
-    "AttemptRecord",
-    "AttemptTimedOut",
-    "ChatCompletionsCall",
-    "Clock",
-    "HttpPolicyWriter",
-    "LlmClientError",
-    "MissingApiKey",
-    "Outcome",
-    "Received",
-    "ResponseTooLarge",
-    "Send",
-    "Sleep",
-    "Step",
-    "SyncHttpPolicyWriter",
-    "exchange",
-    "json_problem",
-    "read_api_key",
-    "response_format_payload",
-    "retry_after_s",
-    "scrub_secret",
-]
+__all__ = ["MAX_DELAY_S", "AttemptRecord", "HttpPolicyWriter", "SyncHttpPolicyWriter"]

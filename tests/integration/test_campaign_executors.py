@@ -14,13 +14,8 @@ from typing import Any
 import pytest
 import yaml
 
-from crossllm.campaign import (
-    SPEC_FILE,
-    CampaignSpec,
-    load_spec,
-    run_campaign,
-    write_spec,
-)
+from crossllm.campaign import CampaignSpec, load_spec, run_campaign
+from crossllm.campaign.spec import SPEC_FILE, write_spec
 from tests.helpers import CELL_FILES, REPO, TINY, TINY_FLAGS, run_cli
 
 

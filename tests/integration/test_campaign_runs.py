@@ -11,14 +11,13 @@ from typing import Any
 
 import pytest
 
-from crossllm.campaign import (
+from crossllm.campaign import CampaignSpec, run_campaign
+from crossllm.campaign.cells import (
     CampaignResult,
-    CampaignSpec,
     CellOutcome,
     CellTask,
     completed_summary,
     partial_dir,
-    run_campaign,
     run_cell,
 )
 from crossllm.launch import free_port

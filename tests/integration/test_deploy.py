@@ -16,7 +16,9 @@ from typing import Any
 
 import pytest
 
-from crossllm.launch import SERVICE_MODULES, Launcher, ServiceSpec, topology
+from crossllm.launch import SERVICE_MODULES
+from crossllm.launch.launcher import Launcher
+from crossllm.launch.topology import ServiceSpec, topology
 from shared.config import ExperimentConfig, load_config_file, paper_roster, resolve_config
 from tests.helpers import REPO
 

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from crossllm.launch import Launcher, LaunchFailed, RestartPolicy, RunInterrupted
+from crossllm.launch.launcher import Launcher, RunInterrupted
+from crossllm.launch.processes import LaunchFailed, RestartPolicy
 from tests.helpers import FLAKY, launcher, py
 
 

@@ -23,12 +23,8 @@ from crossllm.testing.hostile import (
     retry_after_variant,
 )
 from crossllm.testing.hostile_server import HostileServer
-from services.llm_client import (
-    ORJSON_MAX_DEPTH,
-    AttemptRecord,
-    HttpPolicyWriter,
-    SyncHttpPolicyWriter,
-)
+from services.llm_client import AttemptRecord, HttpPolicyWriter, SyncHttpPolicyWriter
+from services.llm_client.reading import ORJSON_MAX_DEPTH
 from shared.config import LlmEndpoint, resolve_config
 from shared.llm.writers import LlmResponse
 from shared.policy.schema import (

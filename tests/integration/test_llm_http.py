@@ -19,11 +19,8 @@ import orjson
 import pytest
 from pydantic import ValidationError
 
-from services.llm_client import (
-    HttpPolicyWriter,
-    MissingApiKey,
-    SyncHttpPolicyWriter,
-)
+from services.llm_client import HttpPolicyWriter, SyncHttpPolicyWriter
+from services.llm_client.api_key import MissingApiKey
 from services.llm_stub import (
     StubServerSettings,
     TransportFault,

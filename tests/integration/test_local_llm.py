@@ -22,7 +22,8 @@ import httpx
 import pytest
 
 from services import local_model
-from services.llm_client import ChatCompletionsCall, LlmClientError
+from services.llm_client.api_key import LlmClientError
+from services.llm_client.call import ChatCompletionsCall
 from services.local_llm import LocalLlmServer, LocalLlmSettings
 from services.local_model import (
     INTEGER_LIKE_FIELDS,

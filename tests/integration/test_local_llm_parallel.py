@@ -22,8 +22,10 @@ import pytest
 from click.testing import CliRunner
 
 from crossllm import cli
-from crossllm.launch import LaunchFailed, LocalLlmRecord, local_llm, runs
+from crossllm.launch import local_llm, runs
 from crossllm.launch.local_llm import local_sets, slots_from_env
+from crossllm.launch.processes import LaunchFailed
+from crossllm.launch.run_identity import LocalLlmRecord
 from services.llm_writers import roster_writer
 from services.local_llm import LocalLlmServer, LocalLlmSettings, _server_params
 from services.local_model import ENDPOINT_MAX_TOKENS, local_llm_available

@@ -27,7 +27,8 @@ import zenoh
 
 from contracts import keys
 from crossllm import secure
-from crossllm.launch import ServiceSpec, launch_distributed, service_command, spawn, stop_processes, topology
+from crossllm.launch import launch_distributed, service_command, spawn, stop_processes
+from crossllm.launch.topology import ServiceSpec, topology
 from services.bus import BusError
 from services.bus.zenoh_bus import Credentials, open_session, router_reachable
 from shared.config import resolve_config

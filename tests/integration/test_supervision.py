@@ -22,7 +22,9 @@ from typing import Any
 
 import pytest
 
-from crossllm.launch import Launcher, LaunchFailed, ask_world_to_stop
+from crossllm.launch.launcher import Launcher
+from crossllm.launch.processes import LaunchFailed
+from crossllm.launch.stop import ask_world_to_stop
 from services.run_dir import write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment

@@ -10,16 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from crossllm.campaign import (
-    CampaignSpec,
-    Cell,
-    CellOutcome,
-    CellResult,
-    aggregate_assignments,
-    assign_models,
-    assignment_list,
-    parse_assignments,
-)
+from crossllm.campaign import CampaignSpec, parse_assignments
+from crossllm.campaign.assignments import assign_models, assignment_list
+from crossllm.campaign.cells import CellOutcome, CellResult
+from crossllm.campaign.reports import aggregate_assignments
+from crossllm.campaign.spec import Cell
 from shared.config import PAPER_MODELS, ConfigError, resolve_config
 
 

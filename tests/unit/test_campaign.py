@@ -9,16 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from crossllm.campaign import (
-    CampaignSpec,
-    CellOutcome,
-    CellTask,
-    completed_summary,
-    parse_seeds,
-    parse_variant,
-    run_campaign,
-    run_cell,
-)
+from crossllm.campaign import CampaignSpec, parse_seeds, parse_variant, run_campaign
+from crossllm.campaign.cells import CellOutcome, CellTask, completed_summary, run_cell
 from shared.config import ConfigError
 from shared.metrics.aggregate import (
     aggregate_metric,
@@ -211,4 +203,4 @@ def test_the_campaign_modules_import_only_the_ones_before_them() -> None:
     for name, ok in allowed.items():
         imported = _campaign_imports(folder / f"{name}.py")
         assert imported <= ok, f"crossllm/campaign/{name}.py imports {sorted(imported - ok)}"
-    assert _campaign_imports(folder / "__init__.py") == {*allowed}  # it re-exports from every module
+    assert _campaign_imports(folder / "__init__.py") <= {*allowed}  # it re-exports from the modules only

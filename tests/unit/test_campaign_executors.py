@@ -11,17 +11,9 @@ from typing import Any
 import pytest
 import yaml
 
-from crossllm.campaign import (
-    SPEC_FILE,
-    CampaignSpec,
-    collect_campaign,
-    load_spec,
-    run_campaign,
-    run_cell_index,
-    spec_document,
-    write_spec,
-)
+from crossllm.campaign import CampaignSpec, collect_campaign, load_spec, run_campaign, run_cell_index
 from crossllm.campaign.k8s import job_name, k8s_job_documents, k8s_job_yaml
+from crossllm.campaign.spec import SPEC_FILE, spec_document, write_spec
 from tests.helpers import TINY
 
 # ------------------------------------------------------------------------------------ the spec file

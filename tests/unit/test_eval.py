@@ -22,7 +22,7 @@ import pytest
 
 from contracts import keys
 from contracts import messages as m
-from crossllm.launch import run_deadline_s
+from crossllm.launch.deadline import run_deadline_s
 from crossllm.report import build_report
 from services.bus.memory import MemoryBus, MemoryHub
 from services.metrics import MetricsService, MetricsStore

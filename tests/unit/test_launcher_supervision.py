@@ -14,20 +14,11 @@ from pathlib import Path
 import click
 import pytest
 
-from crossllm.launch import (
-    LocalLlmRecord,
-    RestartPolicy,
-    ResumeError,
-    RunIdentity,
-    SecureProfileError,
-    describe_exit,
-    launch_distributed,
-    read_run_identity,
-    run_deadline_s,
-    topology,
-)
-from crossllm.launch.deadline import llm_call_bound_s
-from crossllm.launch.run_identity import write_run_identity
+from crossllm.launch import ResumeError, SecureProfileError, launch_distributed
+from crossllm.launch.deadline import llm_call_bound_s, run_deadline_s
+from crossllm.launch.processes import RestartPolicy, describe_exit
+from crossllm.launch.run_identity import LocalLlmRecord, RunIdentity, read_run_identity, write_run_identity
+from crossllm.launch.topology import topology
 from services.bus import BusError
 from services.local_model import moved_local_endpoint
 from services.robot import parse_slots, several

@@ -18,17 +18,10 @@ import httpx
 import orjson
 import pytest
 
-from services.llm_client import (
-    ORJSON_MAX_DEPTH,
-    AttemptRecord,
-    ChatCompletionsCall,
-    MissingApiKey,
-    SyncHttpPolicyWriter,
-    json_problem,
-    read_api_key,
-    retry_after_s,
-    scrub_secret,
-)
+from services.llm_client import AttemptRecord, SyncHttpPolicyWriter
+from services.llm_client.api_key import MissingApiKey, read_api_key, scrub_secret
+from services.llm_client.call import ChatCompletionsCall
+from services.llm_client.reading import ORJSON_MAX_DEPTH, json_problem, retry_after_s
 from shared.config import ConfigError, LlmEndpoint, resolve_config
 from shared.policy.parsing import parse_policy_reply, unparseable_reason
 from shared.policy.schema import (

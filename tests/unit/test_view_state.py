@@ -10,7 +10,8 @@ import pytest
 
 from contracts import keys
 from contracts import messages as m
-from crossllm.view.state import TRAIL_POINTS, Cursor, ViewState, decimate, heading_of, text
+from crossllm.view.state import Cursor, ViewState
+from crossllm.view.state.bounds import TRAIL_POINTS, decimate, heading_of, text
 from services.run_dir import resolved_config_dict
 from shared.config import resolve_config
 

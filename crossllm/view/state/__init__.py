@@ -23,48 +23,6 @@ The modules: `bounds` (the limits, `text`, `decimate`, `heading_of`), `tables` (
 `Cursor`). Import from the package: these names are its interface.
 """
 
-from crossllm.view.state.bounds import (
-    LATENCIES,
-    MAX_PRESENCE,
-    MAX_ROBOTS,
-    MAX_ROUND_INDEX,
-    MAX_ROUNDS,
-    MAX_SERVICES,
-    RECENT_CALLS,
-    SECTIONS,
-    SEEN_ROWS,
-    TERMINAL,
-    TEXT_CAP,
-    TRAIL_POINTS,
-    Phase,
-    Reject,
-    decimate,
-    heading_of,
-    text,
-)
 from crossllm.view.state.browsers import Cursor, ViewState
-from crossllm.view.state.tables import Cell, RobotView
 
-__all__ = [
-    "LATENCIES",
-    "MAX_PRESENCE",
-    "MAX_ROBOTS",
-    "MAX_ROUNDS",
-    "MAX_ROUND_INDEX",
-    "MAX_SERVICES",
-    "RECENT_CALLS",
-    "SECTIONS",
-    "SEEN_ROWS",
-    "TERMINAL",
-    "TEXT_CAP",
-    "TRAIL_POINTS",
-    "Cell",
-    "Cursor",
-    "Phase",
-    "Reject",
-    "RobotView",
-    "ViewState",
-    "decimate",
-    "heading_of",
-    "text",
-]
+__all__ = ["Cursor", "ViewState"]
