@@ -14,15 +14,9 @@ from typing import Any
 import pytest
 import yaml
 
-from crossllm.campaign import (
-    SPEC_FILE,
-    CampaignSpec,
-    load_spec,
-    run_campaign,
-    write_spec,
-)
-from tests.helpers import REPO, run_cli
-from tests.unit.test_campaign_executors import CELL_FILES, TINY, TINY_FLAGS
+from crossllm.campaign import CampaignSpec, load_spec, run_campaign
+from crossllm.campaign.spec import SPEC_FILE, write_spec
+from tests.helpers import CELL_FILES, REPO, TINY, TINY_FLAGS, run_cli
 
 
 def _cell_bytes(out: Path, spec: CampaignSpec) -> dict[str, bytes]:

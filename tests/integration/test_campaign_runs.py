@@ -11,14 +11,13 @@ from typing import Any
 
 import pytest
 
-from crossllm.campaign import (
+from crossllm.campaign import CampaignSpec, run_campaign
+from crossllm.campaign.cells import (
     CampaignResult,
-    CampaignSpec,
     CellOutcome,
     CellTask,
     completed_summary,
     partial_dir,
-    run_campaign,
     run_cell,
 )
 from crossllm.launch import free_port
@@ -26,8 +25,8 @@ from services.bus.zenoh_bus import router_reachable
 from shared.metrics.aggregate import (
     SCALAR_METRICS,
 )
+from tests.helpers import TINY
 from tests.oracle import check_run
-from tests.unit.test_campaign import TINY
 
 
 def _flaky_runner(task: CellTask) -> CellOutcome:

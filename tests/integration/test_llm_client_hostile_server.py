@@ -23,12 +23,8 @@ from crossllm.testing.hostile import (
     retry_after_variant,
 )
 from crossllm.testing.hostile_server import HostileServer
-from services.llm_client import (
-    ORJSON_MAX_DEPTH,
-    AttemptRecord,
-    HttpPolicyWriter,
-    SyncHttpPolicyWriter,
-)
+from services.llm_client import AttemptRecord, HttpPolicyWriter, SyncHttpPolicyWriter
+from services.llm_client.reading import ORJSON_MAX_DEPTH
 from shared.config import LlmEndpoint, resolve_config
 from shared.llm.writers import LlmResponse
 from shared.policy.schema import (
@@ -37,7 +33,8 @@ from shared.policy.schema import (
 )
 from shared.robot.agent import RobotAgent
 from shared.robot.boundary import install_reply
-from tests.unit.test_llm_client_limits import TIMEOUT_S
+
+TIMEOUT_S = 0.4
 
 
 # -- against a real hostile server on loopback -----------------------------------------------------

@@ -11,16 +11,11 @@ import numpy as np
 import pytest
 
 from contracts import messages as m
-from crossllm.campaign import (
-    CampaignSpec,
-    Cell,
-    CellOutcome,
-    CellResult,
-    aggregate_assignments,
-    assign_models,
-    assignment_list,
-    parse_assignments,
-)
+from crossllm.campaign import CampaignSpec, parse_assignments
+from crossllm.campaign.assignments import assign_models, assignment_list
+from crossllm.campaign.cells import CellOutcome, CellResult
+from crossllm.campaign.reports import aggregate_assignments
+from crossllm.campaign.spec import Cell
 from shared.config import PAPER_MODELS, ConfigError, resolve_config
 from shared.exports import render_csv
 

@@ -11,23 +11,10 @@ from typing import Any
 import pytest
 import yaml
 
-from crossllm.campaign import (
-    SPEC_FILE,
-    CampaignSpec,
-    collect_campaign,
-    load_spec,
-    run_campaign,
-    run_cell_index,
-    spec_document,
-    write_spec,
-)
+from crossllm.campaign import CampaignSpec, collect_campaign, load_spec, run_campaign, run_cell_index
 from crossllm.campaign.k8s import job_name, k8s_job_documents, k8s_job_yaml
-
-TINY = (("rounds", 3), ("max_ticks", 200))
-TINY_FLAGS = ("--rounds", "3", "--max-ticks", "200", "--in-process")
-CELL_FILES = ("records.csv", "ticks.csv", "llm_calls.jsonl", "llm_transcripts.jsonl", "summary.json")
-"""Every export but config.json, whose provenance block names the code commit and package versions."""
-
+from crossllm.campaign.spec import SPEC_FILE, spec_document, write_spec
+from tests.helpers import TINY
 
 # ------------------------------------------------------------------------------------ the spec file
 

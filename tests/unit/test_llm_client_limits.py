@@ -1,8 +1,9 @@
 """The LLM client's limits (issue #9, item 3): byte cap, per-attempt time cap, Retry-After, JSON a
 hostile server sends, and what each hostile reply becomes in llm_calls.jsonl.
 
-The pure parts are tested directly; the rest against the hostile server
-(`crossllm.testing.hostile_server`) on 127.0.0.1, started in the test, with small timeouts.
+Only the pure parts, tested directly: no server is started. The calls against the hostile server
+(`crossllm.testing.hostile_server`) on 127.0.0.1 are in
+tests/integration/test_llm_client_hostile_server.py.
 """
 
 from __future__ import annotations
@@ -17,17 +18,10 @@ import httpx
 import orjson
 import pytest
 
-from services.llm_client import (
-    ORJSON_MAX_DEPTH,
-    AttemptRecord,
-    ChatCompletionsCall,
-    MissingApiKey,
-    SyncHttpPolicyWriter,
-    json_problem,
-    read_api_key,
-    retry_after_s,
-    scrub_secret,
-)
+from services.llm_client import AttemptRecord, SyncHttpPolicyWriter
+from services.llm_client.api_key import MissingApiKey, read_api_key, scrub_secret
+from services.llm_client.call import ChatCompletionsCall
+from services.llm_client.reading import ORJSON_MAX_DEPTH, json_problem, retry_after_s
 from shared.config import ConfigError, LlmEndpoint, resolve_config
 from shared.policy.parsing import parse_policy_reply, unparseable_reason
 from shared.policy.schema import (
@@ -39,7 +33,6 @@ from shared.policy.schema import (
 from shared.robot.agent import RobotAgent
 
 NOW = 1_700_000_000.0  # a fixed wall clock for Retry-After dates
-TIMEOUT_S = 0.4
 
 
 # -- pure: Retry-After, delays, JSON problems, scrubbing -------------------------------------------
@@ -226,6 +219,3 @@ def test_a_key_in_the_configuration_is_refused_without_being_echoed(
     with pytest.raises(ConfigError, match=message) as info:
         resolve_config("C4", overrides=[("llm.backend", "http"), ("llm.endpoint", fields)])
     assert "sk-canary" not in str(info.value)
-
-
-# -- against a real hostile server on loopback -----------------------------------------------------
