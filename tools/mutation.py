@@ -160,7 +160,11 @@ def write_config(snap: Path, names: list[str], baseline: bool = False) -> list[s
             path = f"tests/unit/{t}.py"
             if (snap / path).exists() and path not in tests:
                 tests.append(path)
-    base.update(source_paths=["shared"], only_mutate=files, pytest_add_cli_args_test_selection=tests)
+    # the other packages are copied whole into mutants/ too: tests import them and read their files
+    also = ["crossllm", "contracts", "services"]
+    base.update(
+        source_paths=["shared"], also_copy=also, only_mutate=files, pytest_add_cli_args_test_selection=tests
+    )
     body = "\n".join(f"{k} = {toml_value(v)}" for k, v in base.items())
     text = re.sub(r"(?ms)^\[tool\.mutmut\]\n.*?(?=^\[|\Z)", "", text)
     (snap / "pyproject.toml").write_text(f"{text.rstrip()}\n\n[tool.mutmut]\n{body}\n")
