@@ -25,9 +25,10 @@ from crossllm.cli.secure import secure_group
 from crossllm.cli.serve import serve_cmd
 from crossllm.cli.watch import stop_cmd, watch_cmd
 from crossllm.view.cli import view
+from services.options import CONTEXT
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(context_settings=CONTEXT)
 def main() -> None:
     """crossllm: one LLM per robot, UCB-guided refinement, a policy-conditioned Double DQN."""
 

@@ -17,6 +17,7 @@ import click
 from contracts import keys
 from services.bus import BusError
 from services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV, SecureConfigError
+from services.options import CONTEXT
 from services.ready import READY_FILE_ENV, write_ready_file
 from services.runtime import connect_option, endpoints, setup_logging
 
@@ -107,7 +108,7 @@ async def serve_view(run_id: str, connect: list[str], host: str, port: int, log_
     return 0
 
 
-@click.command("view", context_settings={"help_option_names": ["-h", "--help"]})
+@click.command("view", context_settings=CONTEXT)
 @click.option("--run-id", envvar="CROSSLLM_RUN_ID", required=True, callback=_run_id,
               help="The run to follow [CROSSLLM_RUN_ID].")  # fmt: skip
 @click.option("--port", type=click.IntRange(0, 65535), default=8080, show_default=True, help="HTTP port.")

@@ -40,6 +40,7 @@ import click
 
 from crossllm.testing.nemesis.llm_checks import CallVerdict, Report, check, problems_text, table
 from crossllm.testing.nemesis.llm_workload import Campaign, ExperimentOutcome, HostileProcess, run_one
+from services.options import CONTEXT
 
 __all__ = ["Campaign", "Report", "check", "main", "problems_text", "report_document", "run_campaign", "table"]
 
@@ -114,7 +115,7 @@ def report_document(report: Report) -> dict[str, Any]:
     }
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(context_settings=CONTEXT)
 @click.option("--faults", type=click.IntRange(min=1), default=1000, show_default=True,
               help="Stop once the hostile server injected this many faults.")  # fmt: skip
 @click.option(

@@ -57,6 +57,7 @@ from crossllm.testing.nemesis.observe import (
     signal_all,
 )
 from services.bus.zenoh_bus import router_reachable
+from services.options import CONTEXT
 
 ROLES = ("robot", "world", "board", "metrics", "llm-stub", "router")
 KINDS = (*(f"kill9:{role}" for role in ROLES), "sigstop:robot", "restart:router")
@@ -411,7 +412,7 @@ def suite_ok(reference: RunResult, results: Sequence[RunResult]) -> bool:
     return reference.completed and all(r.ok for r in results)
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(context_settings=CONTEXT)
 @click.option("--faults", "count", type=click.IntRange(min=1), default=50, show_default=True,
               help="Faults to inject, one per run.")  # fmt: skip
 @click.option("--seed", type=int, default=0, show_default=True, help="Seeds the schedule and the workload.")
