@@ -34,7 +34,6 @@ import os
 import random
 import signal
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -44,8 +43,11 @@ from pathlib import Path
 
 import click
 
-from crossllm.launch import free_port, service_command, spawn, stop_processes
+from crossllm.launch import free_port, spawn, stop_processes
 from crossllm.testing.nemesis.checker import FileDiff, check_run
+from crossllm.testing.nemesis.edges import EDGE_KINDS, EdgeInjector
+from crossllm.testing.nemesis.edges import EXTRA_S as EDGE_EXTRA_S
+from crossllm.testing.nemesis.netfaults import NET_FAULTS, NET_KINDS, HarnessRouter, NetInjector, start_proxy
 from crossllm.testing.nemesis.observe import (
     ROLLOUT_DONE,
     ROUND_STARTS,
@@ -56,16 +58,15 @@ from crossllm.testing.nemesis.observe import (
     service_pids,
     signal_all,
 )
-from services.bus.zenoh_bus import router_reachable
+from crossllm.testing.nemesis.proxy import FaultProxy
 from services.options import CONTEXT
 
 ROLES = ("robot", "world", "board", "metrics", "llm-stub", "router")
-KINDS = (*(f"kill9:{role}" for role in ROLES), "sigstop:robot", "restart:router")
+KINDS = (*(f"kill9:{role}" for role in ROLES), "sigstop:robot", "restart:router", *NET_KINDS, *EDGE_KINDS)
 TIMINGS = ("tick", "boundary")
 SIGSTOP_HOLD_S = 12.0  # > the Zenoh lease (10 s): the stopped robot's liveliness token expires
 TICK_DELAY_S = 0.2  # `tick` timing: a uniform delay in [0, this] after the round starts (< a rollout)
 POLL_S = 0.02
-ROUTER_START_S = 20.0
 ORPHAN_GRACE_S = 3.0
 FIND_S = 2.0  # how long the nemesis looks for its target once the trigger fired
 
@@ -88,6 +89,11 @@ class Workload:
             "--run-id", run_id, "--out", str(out), "--endpoint", endpoint, "--llm", "stub",
             "--no-report", "--quiet",
         ]  # fmt: skip
+
+    def resume_argv(self, out: Path, endpoint: str) -> list[str]:
+        """`crossllm run --resume OUT`: the run id and configuration come from OUT/run.json."""
+        return [sys.executable, "-m", "crossllm", "run", "--resume", str(out), "--endpoint", endpoint,
+                "--no-report", "--quiet"]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -167,40 +173,15 @@ class RunResult:
     orphans: list[int] = field(default_factory=list)
     files: list[FileDiff] = field(default_factory=list)
     note: str = ""
+    detail: str = ""  # what the fault did beyond landing (connections re-opened through the proxy, ...)
+    problems: list[str] = field(default_factory=list)  # an expected outcome of the kind that failed
 
     def count(self, what: str) -> int:
         return sum(getattr(f, what) for f in self.files)
 
     @property
     def ok(self) -> bool:
-        return self.completed and not self.orphans and all(f.ok for f in self.files)
-
-
-class HarnessRouter:
-    """The router of a `restart:router` run: started before the run (the launcher then reuses it and
-    leaves it alone), killed and restarted on the same endpoint by the nemesis."""
-
-    def __init__(self, endpoint: str, log_path: Path, env: dict[str, str]) -> None:
-        self.endpoint, self.log_path, self.env = endpoint, log_path, env
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def start(self) -> None:
-        with self.log_path.open("ab") as log:
-            self.proc = spawn(service_command("router", "--listen", self.endpoint), self.env, log)
-        deadline = time.monotonic() + ROUTER_START_S
-        while not router_reachable(self.endpoint):
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the harness router on {self.endpoint} did not come up")
-            time.sleep(0.1)
-
-    def kill(self) -> None:
-        if self.proc is not None:
-            signal_all([self.proc.pid], signal.SIGKILL)
-            self.proc.wait()
-
-    def stop(self) -> None:
-        if self.proc is not None:
-            stop_processes([self.proc], grace_s=5.0)
+        return self.completed and not self.orphans and not self.problems and all(f.ok for f in self.files)
 
 
 class Injector:
@@ -263,37 +244,60 @@ class Injector:
             self.result.recover_s = round(max(0.0, time.time() - self.ended_at), 3)
 
 
+Nemesis = Injector | NetInjector | EdgeInjector
+
+
 def run_workload(workload: Workload, run_id: str, run_dir: Path, fault: Fault | None = None,
                  deadline_s: float = 90.0) -> RunResult:  # fmt: skip
     """The workload once, with `fault` (or none), bounded by `deadline_s`; everything of the run id
-    is gone when it returns (what outlived the launcher is reported in `orphans`, then killed)."""
+    is gone when it returns (what outlived the launcher is reported in `orphans`, then killed). An
+    edge fault may run the launcher again (`EdgeInjector.relaunch`: a `--resume`)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     result = RunResult(run_id, str(run_dir), fault, fault.label(workload) if fault else "uninterrupted")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "CROSSLLM_RUN_ID": run_id, "PYTHONUNBUFFERED": "1"}  # marks every child
-    router = None
-    if fault is not None and fault.kind == "restart:router":
-        router = HarnessRouter(endpoint, run_dir / "harness-router.log", env)
-        router.start()
-    injector = Injector(fault, workload, run_id, run_dir, router, result) if fault else None
-    tail = LogTail(run_dir / "logs" / "world.log")
-    started = time.monotonic()
-    if fault is not None and fault.action == "sigstop":
-        deadline_s += SIGSTOP_HOLD_S
+    out = run_dir / "out" if fault is not None and fault.kind == "disk:full" else run_dir  # the tmpfs
+    router: HarnessRouter | None = None
+    proxy: FaultProxy | None = None
+    injector: Nemesis | None = None
     proc = None
+    started = time.monotonic()
     try:
-        with (run_dir / "crossllm-run.log").open("wb") as log:
-            proc = spawn(workload.argv(run_id, run_dir, endpoint), env, log)
-        while proc.poll() is None and time.monotonic() - started < deadline_s:
-            tail.poll()
-            if injector is not None:
-                injector.step(tail)
-            time.sleep(POLL_S)
-        if proc.poll() is None:
-            result.timed_out = True
-            result.note = f"not finished after {deadline_s:.0f} s: stopped"
-        else:
-            result.exit_code = proc.returncode
+        if fault is not None and (fault.kind == "restart:router" or fault.kind in NET_KINDS):
+            router = HarnessRouter(endpoint, run_dir / "harness-router.log", env)
+            router.start()
+        if fault is not None and fault.kind in NET_KINDS:
+            proxy = start_proxy(endpoint, workload.seed)  # the run's endpoint: the proxy, the router behind
+            endpoint = proxy.endpoint
+            injector = NetInjector(fault, workload.robot_ids, run_id, run_dir, proxy, result)
+            deadline_s += NET_FAULTS[fault.kind].hold_s
+        elif fault is not None and fault.kind in EDGE_KINDS:
+            injector = EdgeInjector(fault, workload, run_id, out, endpoint, env, result)
+            injector.setup()
+            deadline_s += EDGE_EXTRA_S.get(fault.kind, 0.0)
+        elif fault is not None:
+            injector = Injector(fault, workload, run_id, run_dir, router, result)
+            deadline_s += SIGSTOP_HOLD_S if fault.action == "sigstop" else 0.0
+        tail = LogTail(out / "logs" / "world.log")
+        argv: list[str] | None = workload.argv(run_id, out, endpoint)
+        while argv is not None:
+            with (run_dir / "crossllm-run.log").open("ab") as log:
+                proc = spawn(argv, env, log)
+            if isinstance(injector, EdgeInjector):
+                injector.launcher = proc
+            while proc.poll() is None and time.monotonic() - started < deadline_s:
+                tail.poll()
+                if injector is not None:
+                    injector.step(tail)
+                time.sleep(POLL_S)
+            argv = None
+            if proc.poll() is None:
+                result.timed_out = True
+                result.note = f"not finished after {deadline_s:.0f} s: stopped"
+            else:
+                result.exit_code = proc.returncode
+                if isinstance(injector, EdgeInjector):
+                    argv = injector.relaunch(proc.returncode)
         tail.poll()
         if injector is not None:
             injector.step(tail)
@@ -302,12 +306,16 @@ def run_workload(workload: Workload, run_id: str, run_dir: Path, fault: Fault | 
         if proc is not None and proc.poll() is None:
             signal_all(pids_of_run(run_id), signal.SIGCONT)  # a stopped service cannot take the SIGTERM
             stop_processes([proc], grace_s=10.0)  # the launcher's own stop ladder first
+        if proxy is not None:
+            proxy.stop()
         if router is not None:
             router.stop()
         deadline = time.monotonic() + ORPHAN_GRACE_S
         while pids_of_run(run_id) and time.monotonic() < deadline:
             time.sleep(0.1)
         result.orphans = reap(run_id)
+        if isinstance(injector, EdgeInjector):
+            injector.teardown(run_dir)  # disk:full: the tmpfs copied into run_dir and unmounted
     result.wall_s = round(time.monotonic() - started, 2)
     result.completed = result.exit_code == 0 and (run_dir / "summary.json").exists()
     return result
@@ -369,6 +377,8 @@ def run_line(r: RunResult) -> str:
     rows += f", {r.count('retried')} retried calls" if r.count("retried") else ""
     tail = f", orphans {r.orphans}" if r.orphans else ""
     code = f"exit {r.exit_code}" + (", timed out" if r.timed_out else "")
+    tail += f" ({r.detail})" if r.detail else ""
+    tail += "".join(f"; PROBLEM: {p}" for p in r.problems)
     return f"[{verdict}] {r.label}: {injected}, {code}, {rows}, {recover}{tail}"
 
 
