@@ -100,10 +100,11 @@ BENCH_ARGS ?=
 bench: install-bench
 	$(PY) -m bench $(BENCH_ARGS)
 
-FAULTS ?= 56
+FAULTS ?= 65
 
-## The nemesis (issue #8): seeded kill -9 of every service, SIGSTOP of a robot past the Zenoh lease and
-## router restarts against short distributed runs; prints the table, fails on any lost or differing row.
+## The nemesis (issues #8, #21): seeded kill -9 of every service, SIGSTOP of a robot past the Zenoh lease,
+## router restarts, and delay / partitions / resets through a fault proxy (5 faults of each of 13 kinds)
+## against short distributed runs; prints the table, fails on any lost or differing row.
 chaos: install
 	$(PY) -m crossllm.testing.nemesis --faults $(FAULTS) --seed $(SEED) --out runs/nemesis-s$(SEED)
 

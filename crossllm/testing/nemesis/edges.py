@@ -9,9 +9,11 @@ the outcome it must have, against the same short distributed run as every kind.
 - `launch:twice`: a second `crossllm run` of the same command into the live run's `--out`, then a
   `crossllm run --resume` of it. Expected: each exits 2 within `REFUSED_S` of an interpreter's
   start-up (`startup_s`), naming the owner's pid; the first run's exports equal.
-- `corrupt:checkpoint`: SIGINT to the launcher at the trigger (it stops at the next commit, exit 3),
-  one robot's newest `round-NNNN.ckpt` truncated to half (even fault index) or one bit flipped
-  (odd), then `--resume`. Expected: exit 3, then exit 0, exports equal.
+- `corrupt:checkpoint`: as round 1 starts, the StopRequest the launcher's Ctrl-C sends (sent from
+  here: the launcher's helper is a new interpreter, seconds on a busy machine, which land after this
+  short run's end); the run stops at the next commit, exit 3; one robot's newest `round-NNNN.ckpt`
+  truncated to half (even fault index) or one bit flipped (odd); then `--resume`. Expected: exit 3,
+  then exit 0, exports equal.
 - `freeze:robot`: SIGSTOP of one robot for `FREEZE_S`, past the world's 60 s vanish timeout, then
   SIGCONT. Expected: the supervisor kills and restarts it: exit 0, exports equal, services.json
   shows restarts for that robot only.
@@ -43,6 +45,7 @@ import orjson
 
 from contracts import keys
 from contracts import messages as m
+from crossllm.launch.stop import ask_world_to_stop
 from crossllm.testing.nemesis.flood.examples import example
 from crossllm.testing.nemesis.observe import ROLLOUT_DONE, ROUND_STARTS, LogTail, service_pids, signal_all
 from services.bus import BusError, query_typed
@@ -144,8 +147,15 @@ class EdgeInjector:
         self.endpoint, self.env, self.result = endpoint, env, result
         self.robot = workload.robot_ids[fault.slot]
         self.round = fault.round  # a fault that stops the run needs a round after it to resume into
-        if fault.kind in ("corrupt:checkpoint", "disk:full"):
+        if fault.kind == "disk:full":
             self.round = min(fault.round, workload.rounds - 1)
+        if fault.kind == "corrupt:checkpoint":  # asked as round 1 starts, the stop lands in time
+            self.round = 1
+        who = f" {self.robot}" if fault.role in ("robot", "checkpoint") else ""
+        when = {"forge:board": f"on round {self.round}'s RoundEnd", "corrupt:checkpoint": "as round 1 starts",
+                "disk:full": f"after round {self.round}'s commit"}  # fmt: skip
+        if fault.kind in when:  # these fire at their own moment, whatever the schedule's timing
+            result.label = f"{fault.kind}{who} {when[fault.kind]}"
         self.launcher: subprocess.Popen[bytes] | None = None  # set by the poll loop
         self.fire_at: float | None = None
         self.resume_at: float | None = None  # freeze:robot's SIGCONT
@@ -186,8 +196,10 @@ class EdgeInjector:
         if self.fire_at is None:
             if self.fault.kind == "disk:full":
                 pattern = COMMITTED
+            elif self.fault.kind == "corrupt:checkpoint" or self.fault.timing == "tick":
+                pattern = ROUND_STARTS
             else:
-                pattern = ROUND_STARTS if self.fault.timing == "tick" else ROLLOUT_DONE
+                pattern = ROLLOUT_DONE
             seen = tail.first(pattern, group=str(self.round))
             if seen is not None:
                 self.fire_at = seen + (self.fault.delay_s if pattern is ROUND_STARTS else 0.0)
@@ -208,9 +220,9 @@ class EdgeInjector:
         elif kind == "launch:twice":
             self.result.injected = True
             self._thread(self._launch_twice)
-        elif kind == "corrupt:checkpoint" and self.launcher is not None:
-            self.result.injected, self.result.targets = True, [self.launcher.pid]
-            signal_all([self.launcher.pid], signal.SIGINT)
+        elif kind == "corrupt:checkpoint":
+            self.result.injected = True
+            self._thread(self._stop_at_commit)
         elif kind == "freeze:robot":
             pids = service_pids(self.out, self.run_id, f"robot-{self.robot}", "robot", self.fault.slot)
             if not pids:
@@ -340,6 +352,15 @@ class EdgeInjector:
         self.result.detail = f"{len(replies)} replies, {len(accepted)} accepting"
         if accepted:
             self.result.problems.append(f"an anonymous stop was accepted: {accepted[0].message!r}")
+
+    def _stop_at_commit(self) -> None:
+        """What the launcher's first Ctrl-C sends (crossllm.launch.stop), from this process: the
+        launcher's own helper is a new interpreter, which on a busy machine starts after this short
+        run has ended."""
+        reply = asyncio.run(ask_world_to_stop([self.endpoint], self.run_id, "nemesis", self.fault.kind,
+                                              CONNECT_S))  # fmt: skip
+        if reply is None or not reply.accepted:
+            self.result.problems.append(f"the world did not accept the stop: {reply}")
 
     def _launch_twice(self) -> None:
         owner = self.launcher.pid if self.launcher is not None else -1

@@ -10,9 +10,13 @@ Nemesis: one fault per run, drawn from `random.Random(seed)` (`fault_schedule`):
 (SIGKILL of the robot, world, board, metrics, llm-stub or router process), `sigstop:robot` (SIGSTOP
 for `SIGSTOP_HOLD_S`, past the Zenoh lease of 10 s, then SIGCONT) and `restart:router` (the harness
 owns that run's router: SIGKILL and start it again on the same endpoint). For `kill9:router` the
-launcher owns the router, so restarting it is the supervisor's job. Timing: `tick` fires a random
-delay after world.log says "round k starts" (mid-rollout); `boundary` fires as soon as it says
-"round k rollout done" (round end, board, LLM calls, commit).
+launcher owns the router, so restarting it is the supervisor's job. The network kinds
+(`netfaults`: delay, partitions of one robot or of all, a reset) go through a fault proxy in front
+of a harness-owned router; the edge kinds (`edges`: a forged board, an outside stop, a second
+launcher, a corrupt checkpoint, a frozen robot, a full disk) each check their own expected outcome
+(`RunResult.problems`) besides the exports. `--kinds` defaults to the process and network kinds.
+Timing: `tick` fires a random delay after world.log says "round k starts" (mid-rollout);
+`boundary` fires as soon as it says "round k rollout done" (round end, board, LLM calls, commit).
 
 Checker (`check_run`): records.csv, ticks.csv and llm_calls.jsonl against the reference, row by row
 by key, `latency_ms` ignored and the run id column mapped to the reference's. A row of llm_calls
@@ -62,7 +66,9 @@ from crossllm.testing.nemesis.proxy import FaultProxy
 from services.options import CONTEXT
 
 ROLES = ("robot", "world", "board", "metrics", "llm-stub", "router")
-KINDS = (*(f"kill9:{role}" for role in ROLES), "sigstop:robot", "restart:router", *NET_KINDS, *EDGE_KINDS)
+PROCESS_KINDS = (*(f"kill9:{role}" for role in ROLES), "sigstop:robot", "restart:router")
+KINDS = (*PROCESS_KINDS, *NET_KINDS, *EDGE_KINDS)
+GROUPS = {"process": PROCESS_KINDS, "network": NET_KINDS, "edges": EDGE_KINDS, "all": KINDS}
 TIMINGS = ("tick", "boundary")
 SIGSTOP_HOLD_S = 12.0  # > the Zenoh lease (10 s): the stopped robot's liveliness token expires
 TICK_DELAY_S = 0.2  # `tick` timing: a uniform delay in [0, this] after the round starts (< a rollout)
@@ -122,15 +128,22 @@ class Fault:
 
 
 def parse_kinds(text: str) -> tuple[str, ...]:
-    """`robot,world,sigstop,restart:router` -> full kinds; a bare role means `kill9:<role>`."""
+    """`robot,world,sigstop,restart:router` -> full kinds; a bare role means `kill9:<role>`, and
+    `process`, `network`, `edges` and `all` stand for their groups (`GROUPS`)."""
     aliases = {"sigstop": "sigstop:robot", "restart": "restart:router", "restart-router": "restart:router"}
-    kinds = []
+    kinds: list[str] = []
     for item in (part.strip() for part in text.split(",")):
         if not item:
             continue
+        if item in GROUPS:
+            kinds += GROUPS[item]
+            continue
         kind = aliases.get(item, item if ":" in item else f"kill9:{item}")
         if kind not in KINDS:
-            raise ValueError(f"no fault kind {item!r}: choose from {', '.join(KINDS)} (or a bare role)")
+            raise ValueError(
+                f"no fault kind {item!r}: choose from {', '.join(KINDS)} (or a bare role, or a group: "
+                f"{', '.join(GROUPS)})"
+            )
         kinds.append(kind)
     return tuple(dict.fromkeys(kinds))
 
@@ -428,8 +441,9 @@ def suite_ok(reference: RunResult, results: Sequence[RunResult]) -> bool:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seeds the schedule and the workload.")
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="Suite directory [runs/nemesis-s<seed>].")  # fmt: skip
-@click.option("--kinds", default=",".join(KINDS), show_default=True,
-              help="Fault kinds, comma-separated; a bare role means kill9:<role>.")  # fmt: skip
+@click.option("--kinds", default="process,network", show_default=True,
+              help="Fault kinds, comma-separated; a bare role means kill9:<role>; groups: process, "
+                   "network, edges (disk:full needs root), all.")  # fmt: skip
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Runs at once.")
 @click.option("--rounds", type=click.IntRange(min=2), default=4, show_default=True)
 @click.option("--max-ticks", type=click.IntRange(min=10), default=40, show_default=True)
@@ -437,8 +451,9 @@ def suite_ok(reference: RunResult, results: Sequence[RunResult]) -> bool:
               help="Seconds a run may take (plus the SIGSTOP hold); then all of it is killed.")  # fmt: skip
 def main(count: int, seed: int, out: Path | None, kinds: str, jobs: int, rounds: int, max_ticks: int,
          deadline_s: float) -> None:  # fmt: skip
-    """Kill -9, SIGSTOP and restart services of short distributed runs; compare with an uninterrupted
-    run; print the table. Exits 1 when a run did not complete, differs or left orphans."""
+    """Kill -9, SIGSTOP and restart services, delay, partition and reset their connections, and
+    the edge faults, against short distributed runs; compare with an uninterrupted run; print the
+    table. Exits 1 when a run did not complete, differs, failed its kind's check or left orphans."""
     try:
         chosen = parse_kinds(kinds)
     except ValueError as exc:
