@@ -26,7 +26,7 @@ EDGES = [  # (kind, timing, round, delay s, robot slot)
     Fault(0, "forge:board", "boundary", 2),
     Fault(1, "stop:outside", "tick", 2, 0.05),
     Fault(2, "launch:twice", "tick", 1, 0.05),
-    Fault(3, "corrupt:checkpoint", "boundary", 1, slot=1),  # even index: the checkpoint is truncated
+    Fault(3, "corrupt:checkpoint", "boundary", 1, slot=1),  # odd index: one bit flipped
     Fault(4, "freeze:robot", "tick", 2, 0.05, 2),
     Fault(5, "disk:full", "boundary", 2),
 ]

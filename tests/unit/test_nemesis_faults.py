@@ -80,24 +80,28 @@ def test_a_failed_expectation_fails_the_run_and_is_reported() -> None:
 
 
 def _checkpoints(tmp_path: Path) -> Path:
+    """A robot stopped after round 2's boundary: policy-0003 (round 3's policy) is the newest."""
     folder = tmp_path / "checkpoints" / "run" / "r2"
     folder.mkdir(parents=True)
-    (folder / "round-0001.ckpt").write_bytes(bytes(range(10)))
-    (folder / "round-0002.ckpt").write_bytes(bytes(range(10)))
-    (folder / "policy-0003.ckpt").write_bytes(bytes(range(10)))  # a policy checkpoint is not a round's
+    for name in ("policy-0001", "round-0001", "policy-0002", "round-0002", "policy-0003"):
+        (folder / f"{name}.ckpt").write_bytes(bytes(range(10)))
+    (folder / "llm-journal.jsonl").write_text("{}\n")  # not a checkpoint
     return folder
 
 
-def test_corrupt_newest_truncates_or_flips_one_bit_of_the_newest_round(tmp_path: Path) -> None:
+def test_corrupt_newest_truncates_or_flips_one_bit_of_the_newest_checkpoint(tmp_path: Path) -> None:
     folder = _checkpoints(tmp_path)
     said = corrupt_newest(tmp_path, "run", "r2", truncate=True)
-    assert said == "checkpoints/run/r2/round-0002.ckpt truncated to 5 of 10 bytes"
-    assert (folder / "round-0002.ckpt").read_bytes() == bytes(range(5))
-    assert (folder / "round-0001.ckpt").read_bytes() == bytes(range(10))
-    (folder / "round-0002.ckpt").write_bytes(bytes(range(10)))
-    assert corrupt_newest(tmp_path, "run", "r2", truncate=False).endswith("one bit flipped at byte 5")
+    assert said == "checkpoints/run/r2/policy-0003.ckpt truncated to 5 of 10 bytes"
+    assert (folder / "policy-0003.ckpt").read_bytes() == bytes(range(5))
+    assert (folder / "round-0002.ckpt").read_bytes() == bytes(range(10))
+    (folder / "policy-0003.ckpt").unlink()  # now round 2's end is the newest
+    assert corrupt_newest(tmp_path, "run", "r2", truncate=False).endswith(
+        "round-0002.ckpt: one bit flipped at byte 5"
+    )
     assert (folder / "round-0002.ckpt").read_bytes() == bytes([0, 1, 2, 3, 4, 4, 6, 7, 8, 9])  # 5 ^ 1
-    with pytest.raises(FileNotFoundError, match="no round-"):
+    assert (folder / "policy-0002.ckpt").read_bytes() == bytes(range(10))
+    with pytest.raises(FileNotFoundError, match=r"no policy-/round-NNNN\.ckpt"):
         corrupt_newest(tmp_path, "run", "r9", truncate=True)
 
 

@@ -11,9 +11,9 @@ the outcome it must have, against the same short distributed run as every kind.
   start-up (`startup_s`), naming the owner's pid; the first run's exports equal.
 - `corrupt:checkpoint`: as round 1 starts, the StopRequest the launcher's Ctrl-C sends (sent from
   here: the launcher's helper is a new interpreter, seconds on a busy machine, which land after this
-  short run's end); the run stops at the next commit, exit 3; one robot's newest `round-NNNN.ckpt`
-  truncated to half (even fault index) or one bit flipped (odd); then `--resume`. Expected: exit 3,
-  then exit 0, exports equal.
+  short run's end); the run stops at the next commit, exit 3; one robot's newest checkpoint (the
+  one a resume restores: `policy-NNNN.ckpt` or `round-NNNN.ckpt`) truncated to half (even fault
+  index) or one bit flipped (odd); then `--resume`. Expected: exit 3, then exit 0, exports equal.
 - `freeze:robot`: SIGSTOP of one robot for `FREEZE_S`, past the world's 60 s vanish timeout, then
   SIGCONT. Expected: the supervisor kills and restarts it: exit 0, exports equal, services.json
   shows restarts for that robot only.
@@ -63,6 +63,7 @@ EDGE_KINDS = (
     "disk:full",
 )
 COMMITTED = re.compile(r"\bround (\d+) committed\b")
+CKPT = re.compile(r"(policy|round)-(\d{4,})\.ckpt")  # as services/robot/recovery.py names them
 FORGERIES = 3
 REFUSED_S = 1.0  # a second launcher must be refused within this (measured from its own start-up line)
 REFUSED_WALL_S = 20.0  # the bound on the whole second command, interpreter start-up included
@@ -96,13 +97,21 @@ def rejected(out: Path, reason: str) -> int:
     )  # fmt: skip
 
 
+def _ckpt_order(path: Path) -> tuple[int, int]:
+    """policy-k (installed before round k) < round-k (its end) < policy-(k+1)."""
+    found = CKPT.fullmatch(path.name)
+    return (int(found[2]), found[1] == "round") if found else (-1, 0)
+
+
 def corrupt_newest(out: Path, run_id: str, robot_id: str, truncate: bool) -> str:
-    """Truncate to half, or flip one byte in the middle of, the robot's newest round checkpoint
-    (the largest file inside it, when a checkpoint is a directory); what was done."""
+    """Truncate to half, or flip one bit in the middle of, the robot's newest checkpoint, the one
+    a resume restores (`policy-NNNN.ckpt` or `round-NNNN.ckpt`; the largest file inside it, when a
+    checkpoint is a directory); what was done."""
     folder = out / "checkpoints" / run_id / robot_id
-    newest = max(folder.glob("round-*.ckpt"), default=None)
+    found = [p for p in folder.glob("*.ckpt") if CKPT.fullmatch(p.name)]
+    newest = max(found, key=_ckpt_order, default=None)
     if newest is None:
-        raise FileNotFoundError(f"no round-*.ckpt in {folder}")
+        raise FileNotFoundError(f"no policy-/round-NNNN.ckpt in {folder}")
     target = newest
     if newest.is_dir():
         target = max((p for p in newest.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
