@@ -7,8 +7,10 @@ the outcome it must have, against the same short distributed run as every kind.
 - `stop:outside`: an anonymous StopRequest on `world/stop` at the trigger. Expected: no accepting
   reply; the run exits 0, exports equal.
 - `launch:twice`: a second `crossllm run` of the same command into the live run's `--out`, then a
-  `crossllm run --resume` of it. Expected: each exits 2 within `REFUSED_S` of an interpreter's
-  start-up (`startup_s`), naming the owner's pid; the first run's exports equal.
+  `crossllm run --resume` of it, the live run's launcher held (SIGSTOP, its services carry on) until
+  they are done, so that the run is still live when they look. Expected: each exits 2 within
+  `REFUSED_S` of an interpreter's start-up (`startup_s`), naming the owner's pid; the first run's
+  exports equal.
 - `corrupt:checkpoint`: as round 1 starts, the StopRequest the launcher's Ctrl-C sends (sent from
   here: the launcher's helper is a new interpreter, seconds on a busy machine, which land after this
   short run's end); the run stops at the next commit, exit 3; one robot's newest checkpoint (the
@@ -226,8 +228,11 @@ class EdgeInjector:
         if kind == "stop:outside":
             self.result.injected = True
             self._thread(self._stop_outside)
-        elif kind == "launch:twice":
-            self.result.injected = True
+        elif kind == "launch:twice" and self.launcher is not None:
+            # the owner held (SIGSTOP) while the second ones start, however slowly: the run is still
+            # live when they look (its services carry on; the held launcher only supervises)
+            self.result.injected, self.result.targets = True, [self.launcher.pid]
+            signal_all(self.result.targets, signal.SIGSTOP)
             self._thread(self._launch_twice)
         elif kind == "corrupt:checkpoint":
             self.result.injected = True
@@ -278,12 +283,12 @@ class EdgeInjector:
         return None
 
     def finish(self, exit_code: int | None) -> None:
-        if self.resume_at is not None:
-            signal_all(self.result.targets, signal.SIGCONT)
-            self.resume_at = None
         self.stop.set()
         for thread in self.threads:
             thread.join(CONNECT_S + 5)
+        if self.resume_at is not None or self.fault.kind == "launch:twice":  # nothing stays stopped
+            signal_all(self.result.targets, signal.SIGCONT)
+            self.resume_at = None
         if exit_code != 0 or not self.result.injected:
             return
         if self.fault.kind == "forge:board":
@@ -372,7 +377,12 @@ class EdgeInjector:
             self.result.problems.append(f"the world did not accept the stop: {reply}")
 
     def _launch_twice(self) -> None:
-        owner = self.launcher.pid if self.launcher is not None else -1
+        try:
+            self._second_launches(self.result.targets[0])
+        finally:
+            signal_all(self.result.targets, signal.SIGCONT)
+
+    def _second_launches(self, owner: int) -> None:
         started = time.monotonic()  # what an interpreter and the CLI's imports take here, for scale
         subprocess.run([sys.executable, "-m", "crossllm", "--help"], env=self.env, capture_output=True,
                        timeout=REFUSED_WALL_S, check=False)  # fmt: skip
