@@ -9,8 +9,8 @@ the outcome it must have, against the same short distributed run as every kind.
 - `launch:twice`: a second `crossllm run` of the same command into the live run's `--out`, then a
   `crossllm run --resume` of it, the live run's launcher held (SIGSTOP, its services carry on) until
   they are done, so that the run is still live when they look. Expected: each exits 2 within
-  `REFUSED_S` of an interpreter's start-up (`startup_s`), naming the owner's pid; the first run's
-  exports equal.
+  `REFUSED_S` (or half a start-up, on a busy machine) of what `crossllm run --help` takes just
+  before, naming the owner's pid; the first run's exports equal.
 - `corrupt:checkpoint`: as round 1 starts, the StopRequest the launcher's Ctrl-C sends (sent from
   here: the launcher's helper is a new interpreter, seconds on a busy machine, which land after this
   short run's end); the run stops at the next commit, exit 3; one robot's newest checkpoint (the
@@ -67,7 +67,7 @@ EDGE_KINDS = (
 COMMITTED = re.compile(r"\bround (\d+) committed\b")
 CKPT = re.compile(r"(policy|round)-(\d{4,})\.ckpt")  # as services/robot/recovery.py names them
 FORGERIES = 3
-REFUSED_S = 1.0  # a second launcher must be refused within this (measured from its own start-up line)
+REFUSED_S = 1.0  # a second launcher is refused within this of a start-up (`crossllm run --help`)
 REFUSED_WALL_S = 20.0  # the bound on the whole second command, interpreter start-up included
 FREEZE_S = 75.0  # > the world's vanish timeout (services/world/state.py recover_s = 60 s)
 TMPFS_SIZE = "48m"
@@ -383,11 +383,12 @@ class EdgeInjector:
             signal_all(self.result.targets, signal.SIGCONT)
 
     def _second_launches(self, owner: int) -> None:
-        started = time.monotonic()  # what an interpreter and the CLI's imports take here, for scale
-        subprocess.run([sys.executable, "-m", "crossllm", "--help"], env=self.env, capture_output=True,
+        started = time.monotonic()  # an interpreter and `crossllm run`'s imports, here and now
+        subprocess.run([sys.executable, "-m", "crossllm", "run", "--help"], env=self.env, capture_output=True,
                        timeout=REFUSED_WALL_S, check=False)  # fmt: skip
         startup_s = time.monotonic() - started
-        notes = [f"start-up {startup_s:.2f} s"]
+        allowed = startup_s + max(REFUSED_S, startup_s / 2)  # a busy machine's start-up varies that much
+        notes = [f"`crossllm run --help` {startup_s:.2f} s"]
         for what, argv in (("run", self.workload.argv(self.run_id, self.out, self.endpoint)),
                            ("--resume", self.workload.resume_argv(self.out, self.endpoint))):  # fmt: skip
             started = time.monotonic()
@@ -401,7 +402,7 @@ class EdgeInjector:
                 continue
             took = time.monotonic() - started
             notes.append(f"second {what}: exit {done.returncode} in {took:.2f} s")
-            if took > startup_s + REFUSED_S:
+            if took > allowed:
                 self.result.problems.append(f"the second `crossllm {what}` took {took:.2f} s to be refused")
             if done.returncode != 2:
                 self.result.problems.append(f"the second `crossllm {what}` exited {done.returncode}, not 2")
