@@ -275,6 +275,8 @@ class EdgeInjector:
             said = _last_lines(self.out.parent / "crossllm-run.log")
             if exit_code != 1:
                 self.result.problems.append(f"the launcher on a full disk exited {exit_code}, not 1")
+            elif any("Traceback" in line for line in said):
+                self.result.problems.append("a traceback at the end of the launcher's output")
             elif not any(str(self.out) in line for line in said[-3:]):
                 self.result.problems.append(f"no line naming {self.out} at the end of the launcher's output")
             if self.ballast is not None:
@@ -289,6 +291,10 @@ class EdgeInjector:
         if self.resume_at is not None or self.fault.kind == "launch:twice":  # nothing stays stopped
             signal_all(self.result.targets, signal.SIGCONT)
             self.resume_at = None
+        if len(self.exits) > 1:
+            self.result.detail += (
+                f"{'; ' if self.result.detail else ''}exits {' then '.join(map(str, self.exits))}"
+            )
         if exit_code != 0 or not self.result.injected:
             return
         if self.fault.kind == "forge:board":
