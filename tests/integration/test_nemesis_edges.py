@@ -32,6 +32,24 @@ EDGES = [  # (kind, timing, round, delay s, robot slot)
 ]
 
 
+PENDING = {  # kind -> the issue #21 fix it waits for; strict: once the fix is on main the test
+    # passes, fails as XPASS, and the entry goes (each was run against its fix's branch: it passed)
+    "forge:board": "signed messages (branch h-sign) not on main yet",
+    "stop:outside": "signed messages (branch h-sign) not on main yet",
+    "launch:twice": "one owner per run directory (branch h-dir) not on main yet",
+    "corrupt:checkpoint": "checkpoint verification and fallback (branch h-ckpt) not on main yet",
+    "freeze:robot": "hung-service detection (branch h-ops) not on main yet",
+    "disk:full": "the out-of-disk stop (branch h-ops) not on main yet",
+}
+needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="disk:full mounts a small tmpfs: root only")
+
+
+def _param(fault: Fault) -> object:
+    marks = [pytest.mark.xfail(strict=True, reason=PENDING[fault.kind])] if fault.kind in PENDING else []
+    marks += [needs_root] if fault.kind == "disk:full" else []
+    return pytest.param(fault, marks=marks, id=fault.kind)
+
+
 def test_every_edge_kind_is_tested() -> None:
     assert sorted(f.kind for f in EDGES) == sorted(EDGE_KINDS)
 
@@ -45,7 +63,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> RunResult:
     return result
 
 
-@pytest.mark.parametrize("fault", EDGES, ids=[f.kind for f in EDGES])
+@pytest.mark.parametrize("fault", [_param(f) for f in EDGES])
 def test_an_edge_fault_has_its_expected_outcome(fault: Fault, reference: RunResult, tmp_path: Path) -> None:
     result = run_workload(WORKLOAD, f"edge-f{fault.index}-{os.getpid()}", tmp_path, fault, DEADLINE_S)
     check_against(result, reference)
