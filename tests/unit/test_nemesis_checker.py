@@ -202,9 +202,9 @@ def test_the_table_sums_per_kind_and_in_total(tmp_path: Path) -> None:
         RunResult("c", str(run), Fault(2, "kill9:world", "tick", 1), completed=False, injected=True),
     ]  # fmt: skip
     lines = table(results, round_s=0.5).splitlines()
-    assert lines[2] == "kill9:robot | 2 | 2 | 2 | 1 | 0 | 0 | 0 | 0 | 2.00"
-    assert lines[3] == "kill9:world | 1 | 1 | 0 | 0 | 0 | 0 | 0 | 0 | -"
-    assert lines[4] == "total | 3 | 3 | 2 | 1 | 0 | 0 | 0 | 0 | 2.00"
+    assert lines[2] == "kill9:robot | 2 | 2 | 2 | 1 | 0 | 0 | 0 | 0 | 0 | 2.00"
+    assert lines[3] == "kill9:world | 1 | 1 | 0 | 0 | 0 | 0 | 0 | 0 | 0 | -"
+    assert lines[4] == "total | 3 | 3 | 2 | 1 | 0 | 0 | 0 | 0 | 0 | 2.00"
     assert "an uninterrupted round takes 0.50 s here" in lines[-1]
     assert [r.ok for r in results] == [True, False, False]
     reference = RunResult("ref", str(ref), None, completed=True)

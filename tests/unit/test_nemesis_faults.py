@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from contracts import messages as m
-from crossllm.testing.nemesis import KINDS, Fault, RunResult, Workload, parse_kinds, run_line
+from crossllm.testing.nemesis import KINDS, Fault, RunResult, Workload, parse_kinds, run_line, table
 from crossllm.testing.nemesis.edges import EDGE_KINDS, corrupt_newest, forged_board, rejected
 from crossllm.testing.nemesis.netfaults import NET_FAULTS, NET_KINDS, ZENOH_LEASE_S
 from crossllm.testing.nemesis.proxy import Conn, Stall, _hex_addr, socket_inode
@@ -77,6 +77,7 @@ def test_a_failed_expectation_fails_the_run_and_is_reported() -> None:
     result.detail = "1 replies, 1 accepting"
     assert not result.ok
     assert run_line(result).endswith("(1 replies, 1 accepting); PROBLEM: an anonymous stop was accepted")
+    assert table([result]).splitlines()[2] == "stop:outside | 1 | 1 | 1 | 0 | 0 | 0 | 0 | 0 | 1 | -"
 
 
 def _checkpoints(tmp_path: Path) -> Path:

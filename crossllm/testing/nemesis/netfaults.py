@@ -168,7 +168,7 @@ class NetInjector:
             self.heal_at = self.fired_at + self.net.hold_s
 
     def finish(self, exit_code: int | None) -> None:
-        if self.fired_at is not None:
+        if self.result.injected:
             again = self.proxy.accepted - self.accepted_before
             self.result.detail = f"{self.hit} connection(s) hit, {again} opened after"
         if self.heal_at is not None:

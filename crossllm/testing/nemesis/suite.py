@@ -396,7 +396,7 @@ def run_line(r: RunResult) -> str:
 
 
 TABLE_COLUMNS = ("fault kind", "faults", "injected", "runs completed", "rows differing", "missing",
-                 "extra", "retried calls", "orphans", "median recover s")  # fmt: skip
+                 "extra", "retried calls", "orphans", "checks failed", "median recover s")  # fmt: skip
 
 
 def table(results: Sequence[RunResult], round_s: float | None = None) -> str:
@@ -412,7 +412,7 @@ def table(results: Sequence[RunResult], round_s: float | None = None) -> str:
             kind, len(group), sum(r.injected for r in group), sum(r.completed for r in group),
             sum(r.count("differing") for r in group), sum(r.count("missing") for r in group),
             sum(r.count("extra") for r in group), sum(r.count("retried") for r in group),
-            sum(len(r.orphans) for r in group),
+            sum(len(r.orphans) for r in group), sum(len(r.problems) for r in group),
             f"{statistics.median(recovered):.2f}" if recovered else "-",
         ]  # fmt: skip
         lines.append(" | ".join(str(c) for c in cells))
@@ -424,8 +424,10 @@ def table(results: Sequence[RunResult], round_s: float | None = None) -> str:
         "the reference has and the run lacks, and the reverse. retried calls: llm_calls rows differing in",
         "nothing but retries / http_status, a retried HTTP call after the stub went down (expected under",
         "kill9:llm-stub; not counted as differing). orphans: processes of the run id alive after the",
-        "launcher exited.",
-        "recover s: from the end of the fault (the SIGKILL, the SIGCONT, the restarted router reachable)",
+        "launcher exited. checks failed: an edge kind's own expected outcome that did not happen (the",
+        "run's line says PROBLEM: what).",
+        "recover s: from the end of the fault (the SIGKILL, the SIGCONT, the restarted router reachable,",
+        "the proxy healed or the reset sent)",
         f"to the world's next round start or end of run{scale}.",
     ]
     return "\n".join(lines)
