@@ -17,7 +17,7 @@ import click
 from contracts import keys
 from contracts import messages as m
 from contracts.messages import Message
-from services import runtime
+from services import health, runtime
 from services.bus import Bus, BusError, Dispatch, query_handler, query_until
 from shared.config import ExperimentConfig
 from shared.robot.board import build_board
@@ -156,6 +156,7 @@ def serve(run_id: str, connect: list[str]) -> int:
     async def body(bus: Bus) -> int:
         cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())
         log.info("board of run %s up (%d robots)", run_id, len(cfg.robots))
+        health.mark_up()
         phase = await runtime.until_world_gone(bus, run_id, "board", BoardService(bus, run_id, cfg).run())
         return runtime.finished("board", run_id, phase)
 

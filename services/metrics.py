@@ -27,7 +27,7 @@ import orjson
 from contracts import keys
 from contracts import messages as m
 from contracts.rows import row_id
-from services import runtime
+from services import health, runtime
 from services.bus import Bus, Dispatch, Handler, query_handler
 from services.run_dir import STORE_FILE, write_run
 from shared.config import ExperimentConfig
@@ -552,6 +552,7 @@ def serve(run_id: str, connect: list[str], out_dir: Path) -> int:
         cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())
         service = MetricsService(bus, run_id, cfg, out_dir)
         log.info("metrics of run %s up, writing to %s", run_id, out_dir)
+        health.mark_up()
         phase = await runtime.until_world_gone(bus, run_id, "metrics", service.run())
         return runtime.finished("metrics", run_id, phase)
 

@@ -3,7 +3,10 @@
 A service's entry point parses its flags (each also read from an environment variable, as compose
 and Kubernetes set them), connects to Zenoh, runs the service until the experiment is over, closes
 the session on every exit path and exits with a code: 0 = done, 1 = failed, 2 = bad arguments or
-configuration, 3 = stopped on request at a round commit (resumable), 130 = interrupted.
+configuration, 3 = stopped on request at a round commit (resumable), 4 = out of disk (the run's
+folder is full: final, the launcher stops the run; services/health.py), 130 = interrupted.
+Beside every service's work its event loop touches the heartbeat file the launcher names
+(services/health.py), so that the launcher can tell a hung service from a busy one.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import click
 
 from contracts import keys
 from contracts import messages as m
-from services import options
+from services import health, options
 from services.bus import Bus, BusError, Rejections, query_until
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
 from shared.config import (
@@ -38,10 +41,12 @@ from shared.config import (
 log = logging.getLogger("crossllm.serve")
 
 EXIT_DONE, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_DISK_FULL = 4
 
 
 def setup_logging(level: str = "INFO") -> None:
     logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    health.watch_log_writes()
 
 
 def fail_usage(message: str) -> NoReturn:
@@ -313,18 +318,42 @@ def run_main(main: Callable[[], Awaitable[int]]) -> int:
         profiler.dump_stats(str(Path(profile_dir) / f"{os.getpid()}.prof"))
 
 
+async def _with_heartbeat(main: Callable[[], Awaitable[int]]) -> int:
+    """`main` beside the heartbeat (services/health.py); a disk found full by a log write that
+    failed ends `main` (cancelled: its sessions close) with EXIT_DISK_FULL."""
+    work = asyncio.ensure_future(main())
+    beat = asyncio.ensure_future(health.heartbeat(os.environ.get(health.HEARTBEAT_ENV)))
+    try:
+        done, _ = await asyncio.wait({work, beat}, return_when=asyncio.FIRST_COMPLETED)
+        if work in done:
+            return work.result()
+        work.cancel()
+        await asyncio.gather(work, return_exceptions=True)
+        return _out_of_disk(beat.result())
+    finally:
+        beat.cancel()
+        await asyncio.gather(beat, return_exceptions=True)
+
+
+def _out_of_disk(what: str) -> int:
+    log.error("out of disk: %s; stopping (exit %d, final: free space and resume)", what, EXIT_DISK_FULL)
+    return EXIT_DISK_FULL
+
+
 def _run_plain(main: Callable[[], Awaitable[int]]) -> int:
     try:
-        return asyncio.run(main())  # type: ignore[arg-type]
+        return asyncio.run(_with_heartbeat(main))
     except SecureConfigError as exc:  # a settings error: restarting it would not help
         log.error("%s", exc)
         return EXIT_USAGE
-    except BusError as exc:
-        log.error("%s", exc)
-        return EXIT_FAILED
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
-    except Exception:
+    except Exception as exc:
+        if health.is_disk_full(exc):
+            return _out_of_disk(f"{type(exc).__name__}: {exc}")
+        if isinstance(exc, BusError):
+            log.error("%s", exc)
+            return EXIT_FAILED
         log.exception("service crashed")
         return EXIT_FAILED
 

@@ -7,6 +7,12 @@ them (a failed service is restarted, processes.RestartPolicy) until the world fi
 stopped at a round commit (exit 3), waits bounded for the others, then stops everything it
 started: no orphan on any exit path (SIGKILL included: processes.spawn).
 
+Each participant (world, board, metrics, robots) beats a heartbeat file, and one that stops beating
+is killed and restarted as hung (processes.Supervisor). A run whose folder's filesystem has less
+free than the run needs is refused before anything starts (`check_free_space`); a full disk during
+the run stops it at its last commit (DiskFull: a service exited 4, or a write of the launcher's own
+failed), resumable once there is space.
+
 A run directory belongs to one run, named by RUN_DIR/run.json (`run_identity`): a fresh run
 replaces what an earlier one left there; `resume=True` continues the run of run.json in place (the
 metrics store and the checkpoints are kept).
@@ -27,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from crossllm.launch.deadline import run_deadline_s
+from crossllm.launch.health import SERVICE_LIVENESS, Liveness, free_bytes, space_needed, used_bytes
 from crossllm.launch.processes import (
     EXIT_DONE,
     EXIT_STOPPED,
@@ -34,10 +41,12 @@ from crossllm.launch.processes import (
     ROUTER_START_S,
     STOP_GRACE_S,
     Child,
+    DiskFull,
     LaunchFailed,
     RestartPolicy,
     Supervisor,
     describe_exit,
+    describe_free,
     service_command,
     spawn,
     stop_processes,
@@ -139,6 +148,9 @@ class Launcher:
         self.logs = out_dir / "logs"
         self.supervisor = Supervisor(self.logs, policy, notify, self.logs / STATUS_FILE)
         self.finish_grace_s = FINISH_GRACE_S
+        self.liveness: Liveness | None = SERVICE_LIVENESS
+        """The heartbeat deadline of every participant (the servers have none: a router or stub
+        that stops answering is retried by its clients)."""
         self._signals: list[int] = []
         self._stop_requested = False
         self._helpers: list[subprocess.Popen[bytes]] = []
@@ -152,7 +164,8 @@ class Launcher:
         full_env = {**inherited, **env, "PYTHONUNBUFFERED": "1"}
         if self.run_id is not None:
             full_env.setdefault("CROSSLLM_RUN_ID", self.run_id)
-        return self.supervisor.start(name, argv, full_env, append=self.append_logs)
+        liveness = None if name in SERVERS else self.liveness
+        return self.supervisor.start(name, argv, full_env, append=self.append_logs, liveness=liveness)
 
     def ensure_router(self) -> None:
         """Start a router unless one listens (a router found is shared and left alone; one
@@ -323,6 +336,22 @@ def handling_signals(launcher: Launcher) -> Iterator[None]:
 
 
 # -- one run ---------------------------------------------------------------------------------
+def check_free_space(cfg: ExperimentConfig, out_dir: Path) -> None:
+    """Refuse (DiskFull) a run whose folder's filesystem has less free than the run still needs:
+    `space_needed` less what the folder already holds (a resumed run's rounds)."""
+    need = space_needed(cfg) - used_bytes(out_dir)
+    try:
+        free = free_bytes(out_dir)
+    except OSError:
+        return  # cannot tell: the run's own writes will say
+    if free < need:
+        raise DiskFull(
+            out_dir,
+            f"{out_dir}'s filesystem has {describe_free(out_dir)} and this run needs about "
+            f"{need / 1e6:.0f} MB: free space or choose another --out (nothing was started)",
+        )
+
+
 def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoint: str = DEFAULT_ENDPOINT,
                        timeout_s: float | None = None, notify: Callable[[str], None] = lambda _: None,
                        *, resume: bool = False, handle_signals: bool = False,
@@ -377,6 +406,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
             what = "a finished run" if finished else "an unfinished run"
             notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
         identity = RunIdentity(run_id, cfg, _now(), local_llm=local_llm)
+    check_free_space(cfg, out_dir)
     write_run_identity(out_dir, identity)
     launcher = Launcher(out_dir, endpoint, notify, policy, run_id=run_id, append_logs=resume,
                         secure_dir=secure_dir)  # fmt: skip

@@ -17,10 +17,11 @@ from typing import Any
 
 from crossllm.launch.launcher import RunInterrupted, launch_distributed
 from crossllm.launch.local_llm import restart_local_llm
-from crossllm.launch.processes import LaunchFailed
+from crossllm.launch.processes import DiskFull, LaunchFailed
 from crossllm.launch.run_identity import LocalLlmRecord, read_run_identity
 from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from services.health import is_disk_full
 from services.run_dir import summary_document, write_run
 from shared.config import ExperimentConfig
 from shared.experiment import run_experiment
@@ -54,6 +55,9 @@ class ConfigFailed(Exception):
         self.config = config
         self.cause = cause
         self.exit_code = cause.exit_code if isinstance(cause, RunInterrupted) else 1
+        if isinstance(cause, DiskFull):  # the line names the folder, and how to go on
+            super().__init__(str(cause))
+            return
         verb = "" if isinstance(cause, RunInterrupted) else " failed:"
         super().__init__(f"{config}{verb} {cause}")
 
@@ -145,3 +149,7 @@ def _launch(
         )  # fmt: skip
     except (LaunchFailed, RunInterrupted) as exc:
         raise ConfigFailed(cfg.config, exc) from exc
+    except OSError as exc:  # a write of the launcher's own (run.json, its logs): no traceback
+        if not is_disk_full(exc):
+            raise
+        raise ConfigFailed(cfg.config, DiskFull(target)) from exc

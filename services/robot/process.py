@@ -15,7 +15,7 @@ import click
 
 from contracts import keys
 from contracts import messages as m
-from services import llm_writers, runtime
+from services import health, llm_writers, runtime
 from services.bus import Bus, BusError, query_until
 from services.llm_journal import JOURNAL_FILE, JournaledAsync, JournaledSync, LlmJournal
 from services.llm_writers import AsyncWriter
@@ -80,6 +80,7 @@ def serve(
         stage, round_index = service.restore(assignment.restore)
         log.info("robot %s (slot %d, %s) joined run %s at %s %d", service.robot_id, index,
                  cfg.robots[index].model, run_id, stage, round_index)  # fmt: skip
+        health.mark_up()
         try:
             phase = await runtime.until_world_gone(bus, run_id, f"robot {service.robot_id}", service.run())
         finally:

@@ -14,7 +14,7 @@ import click
 
 from contracts import keys
 from contracts import messages as m
-from services import options, runtime
+from services import health, options, runtime
 from services.bus import Bus, query_handler
 from services.world.evals import EvalFailed, run_evals
 from services.world.rounds import WorldRounds
@@ -67,6 +67,7 @@ class WorldService(WorldRounds):
                             self.tokens_spent)  # fmt: skip
             served.append(self.bus.serve(keys.world_claim(rid), query_handler(m.SlotClaim, self._on_claim)))
             await self._wait_for_participants()
+            health.mark_up()
             self.running = True
             await self.bus.publish(keys.world_restore(rid), self._restore_msg())
             if first <= rounds:
