@@ -1,6 +1,7 @@
 """Running experiments as supervised processes: the tool's one way to start, supervise and stop them.
 
 - `processes`    — spawn (dies with the tool), the stop ladder, `Supervisor` (on-failure restarts), `Router`;
+- `health`       — what the supervisor reads beside exit codes: heartbeats, start-up failures, free space;
 - `topology`     — the services of one run, and who each one is under a secure profile;
 - `run_identity` — RUN_DIR/run.json: which run a directory holds, whether it can be resumed;
 - `deadline`     — how long a healthy run may take;

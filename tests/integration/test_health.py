@@ -110,30 +110,39 @@ def assert_exports_equal_an_uninterrupted_run(
 def test_a_robot_stopped_past_the_vanish_timeout_is_killed_and_restarted(
     tmp_path: Path, router: str, unique_run_id: RunIds
 ) -> None:
-    """SIGSTOP of one robot for 75 s (the world gives a vanished robot 60 s): its heartbeat stops,
+    """SIGSTOP of one robot for 12 s (the nemesis' hold: past the Zenoh lease) is survived without a
+    restart; SIGSTOP of another for 75 s (the world gives a vanished robot 60 s) stops its heartbeat,
     the supervisor kills it after its 20 s deadline and restarts it, the robot comes back from its
     checkpoint, and the run ends 0 with the uninterrupted run's exports; nothing else restarts."""
     run_id = unique_run_id("hung")
     out = tmp_path / "run"
     err = tmp_path / "run.err"
     rounds, ticks, seed = 4, 300, 2
+    world_log = out / "logs" / "world.log"
     with crossllm_run(err, router, "--out", str(out), "--run-id", run_id, "--rounds", str(rounds),
                       "--max-ticks", str(ticks), "--seed", str(seed)) as proc:  # fmt: skip
-        wait_for(lambda: log_has(out / "logs" / "world.log", "round 2 starts")() or proc.poll() is not None,
-                 180, "round 2")  # fmt: skip
+        wait_for(lambda: log_has(world_log, "round 2 starts")() or proc.poll() is not None, 180, "round 2")
+        assert proc.poll() is None, err.read_text()
+        brief = int(services(out)["robot-r1"]["pid"])
+        os.kill(brief, signal.SIGSTOP)
+        time.sleep(12.0)
+        os.kill(brief, signal.SIGCONT)
+        wait_for(lambda: log_has(world_log, "round 3 starts")() or proc.poll() is not None, 120, "round 3")
         assert proc.poll() is None, err.read_text()
         robot = int(services(out)["robot-r2"]["pid"])
         os.kill(robot, signal.SIGSTOP)
         stopped = time.monotonic()
         try:
             took = wait_for(lambda: services(out)["robot-r2"]["restarts"] == 1, 60, "robot-r2 restarted")
-            assert proc.wait(max(1.0, 75 - (time.monotonic() - stopped)) + 240) == 0, err.read_text()
+            assert proc.wait(240) == 0, err.read_text()
         finally:
             with contextlib.suppress(ProcessLookupError):  # killed by the supervisor, normally
                 os.kill(robot, signal.SIGCONT)
+        assert time.monotonic() - stopped < 75  # the run did not wait for the 75 s to pass
     print(f"the stopped robot was restarted {took:.1f} s after its SIGSTOP")
-    assert 20 <= took < 40
+    assert 18 <= took < 40  # 20 s of silence, counted from its last beat (up to a second before the stop)
     status = services(out)
+    assert status["robot-r1"]["pid"] == brief  # the 12 s SIGSTOP: the same process, never restarted
     assert status["robot-r2"]["restarts"] == 1 and status["robot-r2"]["hangs"] == 1
     assert status["robot-r2"]["exit_codes"][0] == -signal.SIGKILL
     assert {name: s["restarts"] for name, s in status.items() if name != "robot-r2"} == dict.fromkeys(
@@ -206,7 +215,6 @@ def test_a_full_disk_stops_the_run_at_its_last_commit_and_resume_finishes_it(
         assert f"{full}--resume {out}" in text.splitlines()
         assert "Traceback" not in text
         assert not pids_of_run(run_id)
-        print({name: s["exit_codes"] for name, s in services(out).items()})  # who noticed first
         world_log = (out / "logs" / "world.log").read_text(errors="replace")
         assert "round 10 committed" not in world_log  # stopped mid-run
         ballast.unlink()

@@ -214,3 +214,28 @@ def test_a_users_robot_slot_variables_do_not_reach_the_services(
         run.stop_all()
     assert "env None None yes" in (tmp_path / "logs" / "world.log").read_text()
     assert "env None 4,5 yes" in (tmp_path / "logs" / "metrics.log").read_text()
+
+
+def test_the_same_start_up_failure_twice_is_not_retried(tmp_path: Path) -> None:
+    """A service that fails the same way at every start (a corrupt file, say) stops the run after its
+    second start, naming the error and the log, instead of being retried to its limit."""
+    notes: list[str] = []
+    run = launcher(tmp_path, notes)
+    run.start_command("world", exits(0, after_s=30), {})
+    crash = (
+        "import logging; logging.basicConfig(); raise ValueError('r1/round-0002.ckpt is not a checkpoint')"
+    )
+    robot = run.start_command("robot-r1", py(crash), {})
+    started = time.monotonic()
+    try:
+        with pytest.raises(LaunchFailed) as failure:
+            run.run(timeout_s=30)
+    finally:
+        run.stop_all()
+    assert time.monotonic() - started < 10
+    assert str(failure.value) == (
+        "robot-r1 failed the same way at two starts in a row (code 1: ValueError: r1/round-0002.ckpt "
+        f"is not a checkpoint); not restarted again (log: {robot.log_path})"
+    )
+    assert status(tmp_path)["robot-r1"]["restarts"] == 1
+    assert notes == ["robot-r1 exited with code 1: restart 1/3 in 0.1 s"]
