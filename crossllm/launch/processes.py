@@ -438,10 +438,10 @@ class Supervisor:
 
     def _why(self, child: Child, code: int, verb: bool = False) -> str:
         """How an incarnation ended: `code 1`, or `code -9 (SIGKILL), hung: ...` (with `verb`:
-        `exited with code 1`, or `was hung (...): killed`)."""
+        `exited with code 1`, or `was hung (...) and killed`)."""
         if child.hung is None:
             return f"exited with {describe_exit(code)}" if verb else describe_exit(code)
-        return f"was hung ({child.hung}): killed" if verb else f"{describe_exit(code)}, hung: {child.hung}"
+        return f"was hung ({child.hung}) and killed" if verb else f"{describe_exit(code)}, hung: {child.hung}"
 
     def _check_liveness(self, child: Child, now: float, stalled: bool) -> None:
         """Kill `child` when it is hung (its exit is then noted and restarted like a crash)."""

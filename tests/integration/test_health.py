@@ -151,7 +151,7 @@ def test_a_robot_stopped_past_the_vanish_timeout_is_killed_and_restarted(
     text = err.read_text()
     assert (
         "crossllm: robot-r2 was hung (no heartbeat for 2" in text
-        and "s): killed: restart 1/5 in 0.5 s" in text
+        and "s) and killed: restart 1/5 in 0.5 s" in text
     )
     assert "which was hung (no heartbeat for" in (out / "logs" / "robot-r2.log").read_text()
     assert_exports_equal_an_uninterrupted_run(out, tmp_path / "ref", run_id, rounds=rounds, max_ticks=ticks,

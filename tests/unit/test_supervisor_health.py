@@ -109,11 +109,11 @@ def test_a_child_beating_is_left_alone_and_one_that_stops_is_killed_after_its_de
     assert w.killed == [robot.popen.pid]
     assert robot.hung == "no heartbeat for 20 s"
     w.at(50.6)  # its exit (-9) is noted like a crash's, and its restart scheduled
-    assert w.notes == ["robot-r1 was hung (no heartbeat for 20 s): killed: restart 1/5 in 0.5 s"]
+    assert w.notes == ["robot-r1 was hung (no heartbeat for 20 s) and killed: restart 1/5 in 0.5 s"]
     w.at(51.1)
     assert robot.restarts == 1 and robot.popen is w.procs[1] and robot.hung is None
     log = robot.log_path.read_text()
-    assert "--- crossllm: restart 1/5 of robot-r1, which was hung (no heartbeat for 20 s): killed ---" in log
+    assert "--- crossllm: restart 1/5 of robot-r1, which was hung (no heartbeat for 20 s) and killed ---" in log
     doc = json.loads((tmp_path / "logs" / "services.json").read_text())
     assert doc["robot-r1"] == {"pid": robot.popen.pid, "restarts": 1, "hangs": 1, "exit_codes": [-9],
                                "state": "running"}  # fmt: skip
