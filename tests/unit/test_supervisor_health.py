@@ -113,7 +113,8 @@ def test_a_child_beating_is_left_alone_and_one_that_stops_is_killed_after_its_de
     w.at(51.1)
     assert robot.restarts == 1 and robot.popen is w.procs[1] and robot.hung is None
     log = robot.log_path.read_text()
-    assert "--- crossllm: restart 1/5 of robot-r1, which was hung (no heartbeat for 20 s) and killed ---" in log
+    marker = "--- crossllm: restart 1/5 of robot-r1, which was hung (no heartbeat for 20 s) and killed ---"
+    assert marker in log
     doc = json.loads((tmp_path / "logs" / "services.json").read_text())
     assert doc["robot-r1"] == {"pid": robot.popen.pid, "restarts": 1, "hangs": 1, "exit_codes": [-9],
                                "state": "running"}  # fmt: skip
