@@ -8,6 +8,7 @@ The services' side (the heartbeat, exit 4) is in tests/unit/test_service_health.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -339,3 +340,30 @@ def test_a_run_is_refused_when_its_folder_has_less_free_than_it_still_needs(
     out.mkdir()
     (out / "metrics.sqlite").write_bytes(b"\0" * 1000)  # a resumed run's rounds: it needs less
     launcher.check_free_space(cfg, out)
+
+
+def test_a_write_of_the_launchers_own_on_a_full_disk_is_the_one_line_not_a_traceback(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """run.json, world-config.json or a log that the launcher itself cannot write: ConfigFailed
+    (exit 1) with the full-disk line; any other OSError is not disguised as one."""
+    from crossllm.launch import runs
+
+    cfg = resolve_config("C4", overrides=[("rounds", 2)])
+    settings = runs.RunSettings(quiet=True)
+    monkeypatch.setattr(processes, "free_bytes", lambda _: 0)
+    errors = [OSError(errno.ENOSPC, "No space left on device"), OSError(errno.EACCES, "Permission denied")]
+
+    def launch(*args: object, **kwargs: object) -> None:
+        raise errors.pop(0)
+
+    monkeypatch.setattr(runs, "launch_distributed", launch)
+    with pytest.raises(runs.ConfigFailed) as failed:
+        runs._launch(cfg, "t-full", tmp_path, settings, runs.progress_display(cfg, True), resume=False)
+    assert failed.value.exit_code == 1
+    assert str(failed.value) == (
+        f"{tmp_path}'s filesystem is full (0 MB free): free space and resume with "
+        f"crossllm run --resume {tmp_path}"
+    )
+    with pytest.raises(PermissionError):
+        runs._launch(cfg, "t-full", tmp_path, settings, runs.progress_display(cfg, True), resume=False)
