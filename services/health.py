@@ -56,6 +56,7 @@ class _State:
     up = False
     disk_full: str | None = None  # what failed first, once the disk was found full
     changed: asyncio.Event | None = None
+    loop: asyncio.AbstractEventLoop | None = None  # the heartbeat's: `changed` is set in it
 
 
 _state = _State()
@@ -71,8 +72,9 @@ def note_disk_full(what: str) -> None:
     """Something of this service could not be written for want of space (the first one is kept)."""
     if _state.disk_full is None:
         _state.disk_full = what
-    if _state.changed is not None:
-        _state.changed.set()
+    if _state.changed is not None and _state.loop is not None:  # a log line of any thread
+        with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: nobody waits
+            _state.loop.call_soon_threadsafe(_state.changed.set)
 
 
 def disk_full() -> str | None:
@@ -117,7 +119,7 @@ def _beat(path: Path) -> None:
 async def heartbeat(path: str | Path | None, every_s: float = BEAT_S) -> str:
     """Touch `path` every `every_s` (nothing to touch when it is empty) until the disk was found
     full; returns what could not be written then. Runs beside a service's work (runtime.run_main)."""
-    _state.changed = asyncio.Event()
+    _state.changed, _state.loop = asyncio.Event(), asyncio.get_running_loop()
     target = Path(path) if path else None
     while _state.disk_full is None:
         if target is not None:
