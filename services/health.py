@@ -22,6 +22,7 @@ import errno
 import logging
 import os
 import sys
+import threading
 from pathlib import Path
 
 HEARTBEAT_ENV = "CROSSLLM_HEARTBEAT_FILE"
@@ -114,6 +115,22 @@ def _beat(path: Path) -> None:
         pass
     with contextlib.suppress(OSError):
         path.write_text(state, encoding="utf-8")
+
+
+def beat_in_thread(path: str | Path | None, stop: threading.Event, every_s: float = BEAT_S) -> None:
+    """Touch `path` every `every_s` from a daemon thread until `stop` is set (nothing when `path` is
+    empty): for a process whose work runs in threads not its own (the router's are Zenoh's), so a
+    beat tells that the process runs (not SIGSTOPped), not that Zenoh inside it does."""
+    if not path:
+        return
+    target = Path(path)
+
+    def beat() -> None:
+        while not stop.is_set():
+            _beat(target)
+            stop.wait(every_s)
+
+    threading.Thread(target=beat, name="heartbeat", daemon=True).start()
 
 
 async def heartbeat(path: str | Path | None, every_s: float = BEAT_S) -> str:

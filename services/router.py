@@ -10,6 +10,7 @@ directory) it is the secure profile's router: mTLS listener, usrpwd dictionary, 
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -19,7 +20,7 @@ from typing import Any
 
 import click
 
-from services import runtime
+from services import health, runtime
 from services.bus import BusError
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SECURE_DIR_ENV, run_router
 from services.ready import READY_FILE_ENV, write_ready_file
@@ -31,10 +32,15 @@ def serve(listen: Sequence[str], secure_dir: Path | None = None, ready_file: Pat
     def on_signal(signum: int, frame: Any) -> None:
         stop.set()
 
+    def listening(bound: list[str]) -> None:
+        write_ready_file(ready_file, endpoints=bound)
+        health.mark_up()
+
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    health.beat_in_thread(os.environ.get(health.HEARTBEAT_ENV), stop)
     try:
-        run_router(listen, stop, secure_dir, lambda bound: write_ready_file(ready_file, endpoints=bound))
+        run_router(listen, stop, secure_dir, listening)
     except BusError as exc:
         runtime.log.error("%s", exc)
         return runtime.EXIT_FAILED

@@ -67,7 +67,8 @@ class Liveness:
 
 
 SERVICE_LIVENESS = Liveness()
-"""World, board, metrics and robots: the same deadline (docs/transactions.md)."""
+"""Every service the launcher starts: the same deadline (the router's and the stub's beats come
+from a thread and from uvicorn's loop; docs/transactions.md)."""
 STALL_S = 5.0
 """A supervision pass this much later than the one before (the supervisor itself was stopped or
 starved): nobody watched meanwhile, so every heartbeat's silence counts from now."""

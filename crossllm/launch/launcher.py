@@ -7,8 +7,8 @@ them (a failed service is restarted, processes.RestartPolicy) until the world fi
 stopped at a round commit (exit 3), waits bounded for the others, then stops everything it
 started: no orphan on any exit path (SIGKILL included: processes.spawn).
 
-Each participant (world, board, metrics, robots) beats a heartbeat file, and one that stops beating
-is killed and restarted as hung (processes.Supervisor). A run whose folder's filesystem has less
+Each service beats a heartbeat file, and one that stops beating is killed and restarted as hung
+(processes.Supervisor). A run whose folder's filesystem has less
 free than the run needs is refused before anything starts (`check_free_space`); a full disk during
 the run stops it at its last commit (DiskFull: a service exited 4, or a write of the launcher's own
 failed), resumable once there is space.
@@ -149,8 +149,7 @@ class Launcher:
         self.supervisor = Supervisor(self.logs, policy, notify, self.logs / STATUS_FILE)
         self.finish_grace_s = FINISH_GRACE_S
         self.liveness: Liveness | None = SERVICE_LIVENESS
-        """The heartbeat deadline of every participant (the servers have none: a router or stub
-        that stops answering is retried by its clients)."""
+        """The heartbeat deadline of every service it starts (None: hung ones are not detected)."""
         self._signals: list[int] = []
         self._stop_requested = False
         self._helpers: list[subprocess.Popen[bytes]] = []
@@ -164,8 +163,7 @@ class Launcher:
         full_env = {**inherited, **env, "PYTHONUNBUFFERED": "1"}
         if self.run_id is not None:
             full_env.setdefault("CROSSLLM_RUN_ID", self.run_id)
-        liveness = None if name in SERVERS else self.liveness
-        return self.supervisor.start(name, argv, full_env, append=self.append_logs, liveness=liveness)
+        return self.supervisor.start(name, argv, full_env, append=self.append_logs, liveness=self.liveness)
 
     def ensure_router(self) -> None:
         """Start a router unless one listens (a router found is shared and left alone; one

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import os
 import socket
@@ -13,6 +14,7 @@ from contextlib import contextmanager
 
 import uvicorn
 
+from services import health
 from services.llm_stub.app import create_app
 from services.llm_stub.settings import StubServerSettings
 from services.llm_stub.streaming import StreamCut
@@ -63,10 +65,22 @@ def serve(settings: StubServerSettings, ready_file: str | None = None) -> None:
     url = f"http://{host}:{port}/v1"
     print(f"stub LLM serving {url}", flush=True)
     write_ready_file(ready_file, url=url)
+    health.mark_up()
     try:
-        uvicorn.Server(_config(settings, graceful_s=5)).run(sockets=[sock])
+        asyncio.run(_serving(uvicorn.Server(_config(settings, graceful_s=5)), sock))
     finally:
         sock.close()
+
+
+async def _serving(server: uvicorn.Server, sock: socket.socket) -> None:
+    """uvicorn's server beside the heartbeat its starter may have asked for (services/health.py):
+    the server's event loop touches the file, so a blocked or stopped stub stops beating."""
+    beat = asyncio.ensure_future(health.heartbeat(os.environ.get(health.HEARTBEAT_ENV)))
+    try:
+        await server.serve(sockets=[sock])
+    finally:
+        beat.cancel()
+        await asyncio.gather(beat, return_exceptions=True)
 
 
 @contextmanager

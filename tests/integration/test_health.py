@@ -159,6 +159,35 @@ def test_a_robot_stopped_past_the_vanish_timeout_is_killed_and_restarted(
     assert not pids_of_run(run_id)
 
 
+def test_a_stopped_stub_llm_is_restarted_and_the_run_finishes(
+    tmp_path: Path, router: str, unique_run_id: RunIds
+) -> None:
+    """The stub LLM beats from its event loop like the participants do: SIGSTOPped for good, it is
+    killed and restarted, and the robots' HTTP clients reach the new one on the same port."""
+    run_id = unique_run_id("hung-stub")
+    out = tmp_path / "run"
+    err = tmp_path / "run.err"
+    with crossllm_run(err, router, "--out", str(out), "--run-id", run_id, "--rounds", "4",
+                      "--max-ticks", "300") as proc:  # fmt: skip
+        world_log = out / "logs" / "world.log"
+        wait_for(lambda: log_has(world_log, "round 2 starts")() or proc.poll() is not None, 180, "round 2")
+        assert proc.poll() is None, err.read_text()
+        stub = int(services(out)["llm-stub"]["pid"])
+        os.kill(stub, signal.SIGSTOP)
+        try:
+            took = wait_for(lambda: services(out)["llm-stub"]["restarts"] == 1, 60, "llm-stub restarted")
+            assert proc.wait(240) == 0, err.read_text()
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(stub, signal.SIGCONT)
+    print(f"the stopped stub was restarted {took:.1f} s after its SIGSTOP")
+    status = services(out)
+    assert status["llm-stub"]["hangs"] == 1 and status["llm-stub"]["exit_codes"][0] == -signal.SIGKILL
+    assert all(s["restarts"] == 0 for name, s in status.items() if name != "llm-stub"), status
+    assert len((out / "records.csv").read_text().splitlines()) == 1 + 4 * 3
+    assert not pids_of_run(run_id)
+
+
 # ---------------------------------------------------------------- a full disk
 
 

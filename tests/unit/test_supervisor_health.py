@@ -149,7 +149,7 @@ def test_a_restarted_child_gets_the_first_beat_grace_again(tmp_path: Path) -> No
     assert w.killed == [w.procs[0].pid, w.procs[1].pid]
 
 
-def test_only_the_hung_child_is_killed_and_servers_have_no_deadline(tmp_path: Path) -> None:
+def test_only_the_hung_child_is_killed_and_one_without_liveness_has_no_deadline(tmp_path: Path) -> None:
     w = World(tmp_path)
     hung = w.sup.start("robot-r1", ["robot"], {}, liveness=LIVE)
     healthy = w.sup.start("robot-r2", ["robot"], {}, liveness=LIVE)
