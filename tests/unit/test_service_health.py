@@ -10,6 +10,8 @@ import io
 import logging
 import os
 import sqlite3
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -122,3 +124,22 @@ def test_run_main_beats_the_file_the_launcher_names(tmp_path: Path, monkeypatch:
 
     assert runtime.run_main(main) == runtime.EXIT_DONE
     assert beat.read_text() == "starting"
+
+
+def test_a_process_without_an_event_loop_beats_from_a_thread_until_stopped(tmp_path: Path) -> None:
+    beat = tmp_path / "router.beat"
+    stop = threading.Event()
+    health.beat_in_thread(beat, stop, every_s=0.01)
+    deadline = time.monotonic() + 5
+    while not beat.exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    health.mark_up()
+    while beat.read_text() != "up" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert beat.read_text() == "up"
+    stop.set()
+    time.sleep(0.05)  # a beat in flight lands
+    last = beat.stat().st_mtime_ns
+    time.sleep(0.1)
+    assert beat.stat().st_mtime_ns == last  # stopped: no more beats
+    health.beat_in_thread("", stop)  # no file named: nothing to beat
