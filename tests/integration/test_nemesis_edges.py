@@ -38,8 +38,6 @@ PENDING = {  # kind -> the issue #21 fix it waits for; strict: once the fix is o
     "stop:outside": "signed messages (branch h-sign) not on main yet",
     "launch:twice": "one owner per run directory (branch h-dir) not on main yet",
     "corrupt:checkpoint": "checkpoint verification and fallback (branch h-ckpt) not on main yet",
-    "freeze:robot": "hung-service detection (branch h-ops) not on main yet",
-    "disk:full": "the out-of-disk stop (branch h-ops) not on main yet",
 }
 needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="disk:full mounts a small tmpfs: root only")
 
