@@ -32,14 +32,20 @@ _ENV_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _USERINFO = re.compile(r"^https?://[^/?#]*@")
 
 
+MAX_SEED = 2**63 - 1
+"""The largest seed: numpy's generators take non-negative seeds, and run ids and exports carry it
+as a signed 64-bit integer."""
+
+
 class ConfigError(ValueError):
     """A configuration that cannot run; the message says what and where."""
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
-    """Frozen, no unknown key; a field's attribute docstring is its description (the help of the
-    command-line option that sets it, crossllm/cli/options.py)."""
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True, allow_inf_nan=False)
+    """Frozen, no unknown key, no NaN or infinity in any number (a `beta=inf` got through every
+    bound and failed deep in a run); a field's attribute docstring is its description (the help of
+    the command-line option that sets it, crossllm/cli/options.py)."""
 
 
 class Obstacle(_Frozen):
@@ -254,8 +260,8 @@ class ExperimentConfig(_Frozen):
 
     config: str = "C4"
     """Preset name this configuration was built from (C1-C4 or a variant)."""
-    seed: int = 0
-    """Master seed; every robot's generator derives from (seed, slot index)."""
+    seed: int = Field(default=0, ge=0, le=MAX_SEED)
+    """Master seed; every robot's generator derives from (seed, slot index). 0 to 2^63 - 1."""
     rounds: int = Field(default=30, ge=1)
     """K: rounds per experiment (= LLM calls per robot)."""
     max_ticks: int = Field(default=1000, ge=1, le=40_000)
@@ -552,7 +558,9 @@ def resolve_config(
     values = dict(file_values or {})
     file_preset = values.pop("preset", None)
     label = values.get("config")
-    name = preset or file_preset or (label if label in PRESETS else None) or "C4"
+    if not isinstance(file_preset, str | None):
+        raise ConfigError(f"{where}: preset must be a preset name, got {file_preset!r}")
+    name = preset or file_preset or (label if isinstance(label, str) and label in PRESETS else None) or "C4"
     if name not in PRESETS:
         raise ConfigError(f"{where}: unknown preset {name!r}; presets are {', '.join(PRESETS)}")
     layered: dict[str, Any] = {**copy.deepcopy(dict(PRESETS[name])), "config": name}

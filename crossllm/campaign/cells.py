@@ -8,14 +8,15 @@ import json
 import shutil
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
 from crossllm.campaign.spec import CampaignSpec, Cell, write_spec
 from crossllm.launch import Router, launch_distributed
-from services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from crossllm.launch.run_lock import LOCK_FILE, check_free, owning
+from crossllm.launch.processes import PRIVATE_ENDPOINT
 from services.llm_writers import roster_writer
 from services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run
 from shared.config import ExperimentConfig
@@ -184,21 +185,11 @@ def run_cell(task: CellTask) -> CellOutcome:
     started = time.perf_counter()
     final, partial = task.run_dir, partial_dir(task.run_dir)
     try:
-        _remove(partial)
-        _remove(final)
-        if task.distributed:
-            summary = launch_distributed(task.cfg, task.run_id, partial, task.endpoint, task.timeout_s)
-        else:
-            if task.cfg.learner_backend in ("reference", "torch"):
-                import torch
-
-                torch.set_num_threads(1)
-            result = run_experiment(task.cfg, roster_writer(task.cfg), task.run_id)
-            summary = write_run(partial, result)
-        if completed_summary(partial, task.cfg, task.run_id) is None:
-            raise RuntimeError(f"the run finished but {partial} does not hold a complete run")
-        partial.rename(final)
-        return CellOutcome("done", summary, None, time.perf_counter() - started)
+        with owning(partial):  # a live run in either directory is refused before anything is removed
+            check_free(final)
+            _clear(partial)
+            _remove(final)
+            return _run_owned(task, partial, final, started)
     except Exception as exc:
         try:
             partial.mkdir(parents=True, exist_ok=True)
@@ -206,6 +197,40 @@ def run_cell(task: CellTask) -> CellOutcome:
         except OSError:
             pass
         return CellOutcome("failed", None, f"{type(exc).__name__}: {exc}", time.perf_counter() - started)
+
+
+def _clear(run_dir: Path) -> None:
+    """Everything in `run_dir` but its lock file (held by this process: removing it would free
+    the path for a second owner)."""
+    for path in run_dir.iterdir():
+        if path.name != LOCK_FILE:
+            _remove(path)
+
+
+def _run_owned(task: CellTask, partial: Path, final: Path, started: float) -> CellOutcome:
+    """The cell's run in `partial` (held), renamed to `final` once complete (the lock file moves
+    with it, still held, until the caller lets go)."""
+    if task.distributed:
+        summary = launch_distributed(task.cfg, task.run_id, partial, task.endpoint, task.timeout_s)
+    else:
+        if task.cfg.learner_backend in ("reference", "torch"):
+            import torch
+
+            torch.set_num_threads(1)
+        result = run_experiment(task.cfg, roster_writer(task.cfg), task.run_id)
+        summary = write_run(partial, result)
+    if completed_summary(partial, task.cfg, task.run_id) is None:
+        raise RuntimeError(f"the run finished but {partial} does not hold a complete run")
+    partial.rename(final)
+    return CellOutcome("done", summary, None, time.perf_counter() - started)
+
+
+def check_cells_free(tasks: Sequence[CellTask]) -> None:
+    """RunDirBusy (exit 2) when a live run owns a cell's directory or its partial one: refused
+    before any cell starts (each cell also holds its own while it runs: `run_cell`)."""
+    for task in tasks:
+        check_free(task.run_dir)
+        check_free(partial_dir(task.run_dir))
 
 
 CellRunner = Callable[[CellTask], CellOutcome]
@@ -227,7 +252,7 @@ def cell_task(
     out_dir: Path,
     cell: Cell,
     distributed: bool = False,
-    endpoint: str = DEFAULT_ENDPOINT,
+    endpoint: str = PRIVATE_ENDPOINT,
     timeout_s: float | None = None,
 ) -> CellTask:
     """Everything that defines one cell's run (its configuration, run id and directory)."""
@@ -242,7 +267,7 @@ def run_cell_index(
     index: int,
     *,
     distributed: bool = False,
-    endpoint: str = DEFAULT_ENDPOINT,
+    endpoint: str = PRIVATE_ENDPOINT,
     timeout_s: float | None = None,
     cell_runner: CellRunner | None = None,
 ) -> CellResult:
@@ -262,6 +287,7 @@ def run_cell_index(
     summary = completed_summary(task.run_dir, task.cfg, task.run_id)
     if summary is not None:
         return CellResult(task.cell, task.run_id, task.run_dir, CellOutcome("skipped (done)", summary))
+    check_cells_free([task])
     runner = cell_runner or run_cell
     if not distributed:
         return CellResult(task.cell, task.run_id, task.run_dir, runner(task))

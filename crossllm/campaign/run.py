@@ -16,6 +16,7 @@ from crossllm.campaign.cells import (
     CellStatus,
     CellTask,
     cell_task,
+    check_cells_free,
     completed_summary,
     partial_dir,
     run_cell,
@@ -31,7 +32,7 @@ from crossllm.campaign.executors import (
 from crossllm.campaign.reports import aggregate_cells, write_reports
 from crossllm.campaign.spec import CampaignSpec, Cell, load_spec, write_spec
 from crossllm.launch import Router
-from services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from crossllm.launch.processes import PRIVATE_ENDPOINT
 
 
 def run_campaign(
@@ -39,7 +40,7 @@ def run_campaign(
     out_dir: Path,
     jobs: int | None = None,
     distributed: bool = False,
-    endpoint: str = DEFAULT_ENDPOINT,
+    endpoint: str = PRIVATE_ENDPOINT,
     progress: bool = True,
     *,
     timeout_s: float | None = None,
@@ -51,8 +52,9 @@ def run_campaign(
     `jobs` (default os.cpu_count()) cells run at once in spawned worker processes (spawned, not
     forked: the parent may hold Zenoh or tqdm threads; so a calling script needs the usual
     `if __name__ == "__main__":` guard); `jobs = 1` runs them one after another in this process.
-    `distributed` runs each cell as services over Zenoh on `endpoint` (a router is started for the
-    campaign if none listens). `cell_runner` replaces
+    `distributed` runs each cell as services over Zenoh on `endpoint`: by default a router of the
+    campaign's own on a free loopback port; a fixed port joins a router that listens there (one is
+    started if none does). `cell_runner` replaces
     `run_cell` (a picklable module-level function; a seam for tests). ConfigError / ValueError for
     a bad spec before anything runs. On KeyboardInterrupt the reports are written for the cells
     that finished (the others `interrupted`) and the KeyboardInterrupt is re-raised.
@@ -86,12 +88,11 @@ def run_campaign(
         results[task.cell] = CellResult(task.cell, task.run_id, task.run_dir, outcome)
         bar.finished(results[task.cell])
 
-    pending: list[CellTask] = []
+    pending = [task for task in tasks if completed_summary(task.run_dir, task.cfg, task.run_id) is None]
+    check_cells_free(pending)
     for task in tasks:
-        summary = completed_summary(task.run_dir, task.cfg, task.run_id)
-        if summary is None:
-            pending.append(task)
-        else:
+        summary = None if task in pending else completed_summary(task.run_dir, task.cfg, task.run_id)
+        if summary is not None:
             record(task, CellOutcome("skipped (done)", summary))
 
     interrupted = False

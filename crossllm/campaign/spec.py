@@ -4,6 +4,7 @@ the cells in report order and resolves each one's configuration, the command-lin
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import re
@@ -13,8 +14,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from contracts import keys
 from crossllm.campaign.assignments import assign_models, assignment_list, assignment_text
-from shared.config import PRESETS, ConfigError, ExperimentConfig, resolve_config
+from shared.config import MAX_SEED, PRESETS, ConfigError, ExperimentConfig, resolve_config
 from shared.exports import render_json
 
 SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -22,7 +24,7 @@ SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
 def _check_name(kind: str, name: str) -> None:
-    if not SAFE_NAME.match(name):
+    if not isinstance(name, str) or not SAFE_NAME.fullmatch(name):
         raise ValueError(
             f"{kind} name {name!r} is not run-id safe: use 1-64 letters, digits, '_', '-' or '.', "
             "starting with a letter or digit"
@@ -101,6 +103,9 @@ class CampaignSpec:
         labels = [cell.label for cell in self.cells() if cell.seed == self.seeds[0]]
         if len(set(labels)) != len(labels):
             raise ValueError(f"configuration labels collide: {labels}")
+        for cell in self.cells():  # a bad factor (beta=inf, a seed past 2^63 - 1) before any cell runs
+            self.resolve(cell)
+            keys.check_chunk(cell.run_id(self.name), f"campaign cell {cell.key}: run id")
 
     def cells(self) -> list[Cell]:
         """The grid in report order: configuration, then variant, then seed."""
@@ -174,8 +179,8 @@ class CampaignSpec:
         configs, seeds = doc["configs"], doc["seeds"]
         if not isinstance(configs, list) or not all(isinstance(c, str) for c in configs):
             raise bad("configs", "a list of preset names")
-        if not isinstance(seeds, list) or not all(type(s) is int and s >= 0 for s in seeds):
-            raise bad("seeds", "a list of non-negative integers")
+        if not isinstance(seeds, list) or not all(type(s) is int and 0 <= s <= MAX_SEED for s in seeds):
+            raise bad("seeds", "a list of integers 0 to 2^63 - 1")
         variants = doc.get("variants", {})
         if not isinstance(variants, dict):
             raise bad("variants", "an object NAME: [[KEY, VALUE], ...]")
@@ -207,6 +212,10 @@ SPEC_KEYS = frozenset(
 )
 
 
+MAX_CAMPAIGN_SEEDS = 10_000
+"""More seeds than this is a typo ('0-99999'), not a campaign: refused before a list is built."""
+
+
 def parse_seeds(text: str) -> list[int]:
     """`"0-4"` -> [0, 1, 2, 3, 4]; `"0,2,5"`; `"3"`; mixed `"0-2,7"`. Non-negative, no repeats."""
     items = [item.strip() for item in text.split(",")]
@@ -224,10 +233,14 @@ def parse_seeds(text: str) -> list[int]:
             ) from None
         if lo < 0 or hi < 0:
             raise ValueError(f"seeds {text!r}: seeds are non-negative, got {item!r}")
+        if hi > MAX_SEED:
+            raise ValueError(f"seeds {text!r}: a seed is at most 2^63 - 1 ({MAX_SEED}), got {item!r}")
         if hi < lo:
             raise ValueError(f"seeds {text!r}: range {item!r} runs backwards (write '{hi}-{lo}')")
+        if len(seeds) + hi - lo + 1 > MAX_CAMPAIGN_SEEDS:
+            raise ValueError(f"seeds {text!r}: more than {MAX_CAMPAIGN_SEEDS} seeds")
         seeds.extend(range(lo, hi + 1))
-    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    repeated = sorted(s for s, n in collections.Counter(seeds).items() if n > 1)
     if repeated:
         raise ValueError(f"seeds {text!r}: seed(s) {repeated} listed more than once")
     return seeds

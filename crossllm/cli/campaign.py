@@ -7,8 +7,16 @@ from pathlib import Path
 
 import click
 
-from crossllm.cli.options import config_file_option, config_option, fail, set_option
-from services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from crossllm.cli.options import (
+    ENDPOINT_ENV,
+    config_file_option,
+    config_option,
+    endpoint_callback,
+    fail,
+    out_dir_callback,
+    set_option,
+)
+from crossllm.launch import PRIVATE_ENDPOINT, RunDirBusy
 from shared.config import ConfigError, load_config_file, parse_override, preset_names
 
 
@@ -26,7 +34,7 @@ from shared.config import ConfigError, load_config_file, parse_override, preset_
 @click.option("--name", default="campaign", show_default=True, help="Campaign name (prefix of every run id).")
 @click.option("--spec", "spec_file", type=click.Path(path_type=Path, dir_okay=False, exists=True),
               help="The grid from a campaign.spec.json (replaces --config, --seeds, ...).")  # fmt: skip
-@click.option("--out", type=click.Path(path_type=Path, file_okay=False),
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), callback=out_dir_callback,
               help="Campaign directory (not with --collect; --emit: the out dir in the pods).")  # fmt: skip
 @click.option("--jobs", type=click.IntRange(min=1), default=None,
               help="Experiments at once [cores; a Ray cluster: its CPUs; --emit: parallelism].")  # fmt: skip
@@ -34,8 +42,10 @@ from shared.config import ConfigError, load_config_file, parse_override, preset_
     "--in-process", is_flag=True, help="Each experiment in one process instead of services over Zenoh."
 )
 @click.option(
-    "--endpoint", default=DEFAULT_ENDPOINT, show_default=True, help="Zenoh router shared by all runs."
-)
+    "--endpoint", envvar=ENDPOINT_ENV, default=PRIVATE_ENDPOINT, show_default=True, callback=endpoint_callback,
+    help=f"Zenoh router of the campaign's runs: by default its own on a free port; a fixed port joins a"
+    f" router that listens there [{ENDPOINT_ENV}].",
+)  # fmt: skip
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="Where cells run: local processes, or Ray tasks (RAY_ADDRESS: a cluster).")  # fmt: skip
 @click.option("--cell-index", type=click.IntRange(min=0), default=None,
@@ -148,7 +158,7 @@ def campaign_cmd(
     if cell_index is not None:
         try:
             cell = camp.run_cell_index(spec, out, cell_index, distributed=not in_process, endpoint=endpoint)
-        except (ConfigError, ValueError) as exc:
+        except (ConfigError, ValueError) as exc:  # RunDirBusy included
             fail(str(exc))
         except KeyboardInterrupt:
             sys.exit(130)
@@ -160,7 +170,7 @@ def campaign_cmd(
         result = camp.run_campaign(
             spec, out, jobs, distributed=distributed, endpoint=endpoint, progress=not quiet, executor=executor
         )
-    except camp.ExecutorUnavailable as exc:
+    except (camp.ExecutorUnavailable, RunDirBusy) as exc:
         fail(str(exc))
     except KeyboardInterrupt:
         click.echo(

@@ -5,7 +5,9 @@ attribute docstrings as field descriptions; `field_help` reads one)."""
 
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
@@ -13,7 +15,9 @@ from typing import Any, NoReturn, TypeVar
 import click
 from pydantic import BaseModel
 
+from crossllm.launch import check_run_id
 from services import options as service_options
+from services.bus.endpoint import check_endpoint
 from services.options import field_help
 from shared.config import (
     ExperimentConfig,
@@ -84,3 +88,62 @@ def build_configs(
         list(preset_names(config)) if config else [None]
     )  # None: the file's preset, or C4
     return [resolve_config(name, file_values, overrides, where=where) for name in names]
+
+
+# -- refusing bad arguments before anything starts -------------------------------------------
+ENDPOINT_ENV = "CROSSLLM_ENDPOINT"
+"""The shared Zenoh router a run joins instead of starting its own (what `--endpoint` sets)."""
+
+
+def _bad(param: click.Parameter | None, exc: ValueError) -> click.BadParameter:
+    return click.BadParameter(str(exc), param=param)
+
+
+def endpoint_callback(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    """`--endpoint`: a Zenoh endpoint (port 0: a router of the run's own on a free port)."""
+    if value is None:
+        return None
+    try:
+        return check_endpoint(value, "endpoint", any_port=True)
+    except ValueError as exc:
+        raise _bad(param, exc) from None
+
+
+def run_id_callback(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    """`--run-id`: a safe name (`check_run_id`): it names a directory and a key chunk."""
+    if value is None:
+        return None
+    try:
+        return check_run_id(value)
+    except ValueError as exc:
+        raise _bad(param, exc) from None
+
+
+def out_dir_callback(ctx: click.Context, param: click.Parameter, value: Path | None) -> Path | None:
+    """`--out`: a directory this process can create or write (`check_out_dir`)."""
+    if value is None:
+        return None
+    try:
+        return check_out_dir(value, param.opts[0])
+    except ValueError as exc:
+        raise _bad(param, exc) from None
+
+
+def check_out_dir(path: Path, what: str) -> Path:
+    """`path` if it is a directory this process can write, or can create: its nearest existing
+    ancestor is a writable directory. ValueError otherwise (a file, a file on the way, no write
+    permission), before a run writes anything there."""
+    probe = path
+    while not probe.exists() and probe != probe.parent:
+        if probe.is_symlink():  # a dangling link
+            raise ValueError(f"{what} {path}: {probe} is a broken symbolic link")
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ValueError(f"{what} {path}: {probe} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {path}: {probe} is not writable")
+    try:  # access() says yes to root everywhere, even in /proc: a directory made and removed says
+        tempfile.TemporaryDirectory(dir=probe, prefix=".crossllm-probe-").cleanup()
+    except OSError as exc:
+        raise ValueError(f"{what} {path}: cannot create a directory in {probe} ({exc.strerror})") from None
+    return path

@@ -13,28 +13,34 @@ from typing import Any
 import click
 
 from crossllm.cli.options import (
+    ENDPOINT_ENV,
     build_configs,
     config_file_option,
     config_option,
     config_preset_option,
+    endpoint_callback,
     fail,
+    out_dir_callback,
+    run_id_callback,
     set_option,
 )
 from crossllm.cli.report import write_report
 from crossllm.launch import (
+    PRIVATE_ENDPOINT,
     ConfigFailed,
     LocalLlmError,
     ResumeError,
+    RunDirBusy,
     RunSettings,
     RunStopped,
     SecureProfileError,
     check_grouping,
+    check_run_id,
     resume_run,
     run_configs,
     serving_local_llm,
 )
 from crossllm.launch.local_llm import PLACEHOLDER_URL, local_sets, wanted_slots
-from services.bus.zenoh_bus import DEFAULT_ENDPOINT
 from services.llm_writers import roster_writer
 from shared.config import ConfigError, ExperimentConfig, generated_roster
 from shared.llm.writers import PolicyWriter
@@ -58,9 +64,13 @@ def _echo_err(line: str) -> None:
 @config_option("--max-ticks", type=click.IntRange(min=1))
 @config_option("--seed", type=int)
 @click.option(
-    "--out", type=click.Path(path_type=Path, file_okay=False), help="Run directory [runs/<run-id>]."
-)
-@click.option("--run-id", help="Run id recorded in every export [<config>-s<seed>-<time>].")
+    "--out", type=click.Path(path_type=Path, file_okay=False), callback=out_dir_callback,
+    help="Run directory [runs/<run-id>].",
+)  # fmt: skip
+@click.option(
+    "--run-id", callback=run_id_callback,
+    help="Run id recorded in every export (1-64 letters, digits, '_', '-', '.') [<config>-s<seed>-<time>].",
+)  # fmt: skip
 @click.option(
     "--in-process", is_flag=True, help="Run everything in this process instead of as services over Zenoh."
 )
@@ -70,8 +80,9 @@ def _echo_err(line: str) -> None:
     help="N robots: starts at the paper's distance, models cycled.",
 )
 @click.option(
-    "--endpoint", default=None,
-    help=f"Zenoh router (started if none listens) [{DEFAULT_ENDPOINT}; with --secure {SECURE_ENDPOINT}].",
+    "--endpoint", envvar=ENDPOINT_ENV, default=None, callback=endpoint_callback,
+    help="Join the shared Zenoh router there (started if none listens) [a router of the run's own on a"
+    f" free loopback port; with --secure {SECURE_ENDPOINT}; {ENDPOINT_ENV}].",
 )  # fmt: skip
 @click.option(
     "--secure", "secure_dir", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="DIR",
@@ -103,6 +114,7 @@ def _echo_err(line: str) -> None:
 )  # fmt: skip
 @click.option(
     "--resume", "resume_dir", type=click.Path(path_type=Path, file_okay=False), metavar="RUN_DIR",
+    callback=out_dir_callback,
     help="Continue the stopped or interrupted distributed run in RUN_DIR (its run.json names the run"
     " id and configuration; nothing there is removed).",
 )  # fmt: skip
@@ -146,7 +158,7 @@ def run(
 
     With --secure DIR every service connects over mutual TLS with its own certificate and password,
     and the router's access control lets each publish and subscribe only what the topic map gives it."""
-    endpoint = endpoint or (SECURE_ENDPOINT if secure_dir else DEFAULT_ENDPOINT)
+    endpoint = endpoint or (SECURE_ENDPOINT if secure_dir else PRIVATE_ENDPOINT)
     if secure_dir is not None and in_process:
         fail("--secure secures the services' Zenoh traffic; --in-process has none")
     if robots_per_process > 1 and in_process:
@@ -219,6 +231,11 @@ def _run(
     first = configs[0]
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
     base_id = run_id or f"{config or first.config}-s{first.seed}-{stamp}"
+    try:  # every run id the configurations get (`<base>-<config>` for several): exit 2 before any starts
+        for cfg in configs:
+            check_run_id(f"{base_id}-{cfg.config}" if len(configs) > 1 else base_id)
+    except ValueError as exc:
+        fail(f"--run-id: {exc}" if run_id else str(exc))
     out_dir = out or Path("runs") / base_id
     with _exit_codes():
         summaries = run_configs(configs, writers, base_id, out_dir, settings, _echo_err)
@@ -252,7 +269,7 @@ def _exit_codes() -> Iterator[None]:
     except ConfigFailed as exc:
         click.echo(f"crossllm: {exc}", err=True)
         raise SystemExit(exc.exit_code) from None
-    except (ResumeError, SecureProfileError, LocalLlmError) as exc:
+    except (ResumeError, RunDirBusy, SecureProfileError, LocalLlmError) as exc:
         fail(str(exc))
 
 

@@ -12,13 +12,33 @@ import click
 from crossllm.cli.options import fail
 from crossllm.launch import LAUNCHER_IDENTITY
 from services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV
-from services.runtime import connect_option, endpoints
+from services.runtime import connect_option
 
 secure_option = click.option(
     "--secure", "secure_dir", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="DIR",
     help=f"Connect as the secure profile's {LAUNCHER_IDENTITY!r} identity (a profile directory, or"
     f" its {LAUNCHER_IDENTITY}/; else {SECURE_DIR_ENV} and {IDENTITY_ENV}, if set); --connect tls/HOST:PORT.",
 )  # fmt: skip
+
+
+run_dir_option = click.option(
+    "--run-dir", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="DIR",
+    help="The run in DIR: its run.json names the run id and the run's own Zenoh router (--connect wins).",
+)  # fmt: skip
+
+
+def _connect_to(connect: str, run_dir: Path | None, run_id: str | None) -> tuple[list[str], str | None]:
+    """The endpoints and run id this command uses (`crossllm.launch.run_connect`): an explicit
+    --connect or ZENOH_CONNECT, else the run's own router from its run directory (--run-dir, or
+    runs/<run-id>/), else the shared default. Exit 2 on a bad endpoint or run directory."""
+    from crossllm.launch import run_connect
+
+    source = click.get_current_context().get_parameter_source("connect")
+    explicit = source not in (None, click.core.ParameterSource.DEFAULT)
+    try:
+        return run_connect(connect, explicit, run_dir, run_id)
+    except ValueError as exc:
+        fail(str(exc))
 
 
 def _as_launcher(secure_dir: Path | None) -> None:
@@ -32,18 +52,22 @@ def _as_launcher(secure_dir: Path | None) -> None:
 @click.option(
     "--run-id", default=None, help="Only this run (default: every run on the network, until Ctrl-C)."
 )
+@run_dir_option
 @connect_option
 @secure_option
-def watch_cmd(run_id: str | None, connect: str, secure_dir: Path | None) -> None:
-    """Live per-robot progress of a run, from any machine that reaches the Zenoh router."""
+def watch_cmd(run_id: str | None, run_dir: Path | None, connect: str, secure_dir: Path | None) -> None:
+    """Live per-robot progress of a run, from any machine that reaches the Zenoh router (a run's
+    own router: --run-dir DIR, or --run-id of a run in runs/)."""
     from crossllm.watch import run_watch
 
+    targets, run_id = _connect_to(connect, run_dir, run_id)
     _as_launcher(secure_dir)
-    sys.exit(run_watch(endpoints(connect), run_id, lambda line: click.echo(line)))
+    sys.exit(run_watch(targets, run_id, lambda line: click.echo(line)))
 
 
 @click.command("stop")
-@click.option("--run-id", required=True, help="The run to stop (its id, as in `crossllm watch`).")
+@click.option("--run-id", default=None, help="The run to stop (its id, as in `crossllm watch`; or --run-dir).")
+@run_dir_option
 @connect_option
 @click.option(
     "--timeout", type=click.FloatRange(min=0.1), default=10.0, show_default=True, metavar="SECONDS",
@@ -51,19 +75,25 @@ def watch_cmd(run_id: str | None, connect: str, secure_dir: Path | None) -> None
 )  # fmt: skip
 @click.option("--reason", default="crossllm stop", show_default=True, help="Recorded by the world.")
 @secure_option
-def stop_cmd(run_id: str, connect: str, timeout: float, reason: str, secure_dir: Path | None) -> None:
+def stop_cmd(
+    run_id: str | None, run_dir: Path | None, connect: str, timeout: float, reason: str, secure_dir: Path | None
+) -> None:  # fmt: skip
     """Ask a run's world to stop cleanly at the next round commit (resume it later with
     `crossllm run --resume RUN_DIR`). Exit 0 accepted, 1 refused or no answer, 2 bad run id."""
     from contracts import keys
     from crossllm.launch import request_stop
     from services.runtime import instance_name
 
+    targets, run_id = _connect_to(connect, run_dir, run_id)
+    if run_id is None:
+        fail("give --run-id or --run-dir: which run to stop")
     try:
         key = keys.world_stop(run_id)
     except ValueError as exc:
         fail(str(exc))
     _as_launcher(secure_dir)
-    reply = request_stop(endpoints(connect), run_id, f"crossllm-stop-{instance_name()}", reason, timeout)
+    connect = ",".join(targets)
+    reply = request_stop(targets, run_id, f"crossllm-stop-{instance_name()}", reason, timeout)
     if reply is None:
         click.echo(f"crossllm: no world answered {key} within {timeout:g} s (via {connect})", err=True)
         sys.exit(1)

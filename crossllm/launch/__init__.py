@@ -2,7 +2,8 @@
 
 - `processes`    — spawn (dies with the tool), the stop ladder, `Supervisor` (on-failure restarts), `Router`;
 - `topology`     — the services of one run, and who each one is under a secure profile;
-- `run_identity` — RUN_DIR/run.json: which run a directory holds, whether it can be resumed;
+- `run_identity` — RUN_DIR/run.json: which run a directory holds, whether it can be resumed, its router;
+- `run_lock`     — RUN_DIR/.lock: one live owner per run directory;
 - `deadline`     — how long a healthy run may take;
 - `launcher`     — `Launcher` supervises one run's processes; `launch_distributed` runs one configuration;
 - `stop`         — a StopRequest to a run's world (`crossllm stop`);
@@ -13,6 +14,7 @@
 from crossllm.launch.launcher import RunStopped, launch_distributed
 from crossllm.launch.local_llm import LocalLlmError, serving_local_llm
 from crossllm.launch.processes import (
+    PRIVATE_ENDPOINT,
     SERVICE_MODULES,
     Router,
     free_port,
@@ -20,27 +22,32 @@ from crossllm.launch.processes import (
     spawn,
     stop_processes,
 )
-from crossllm.launch.run_identity import ResumeError
+from crossllm.launch.run_identity import ResumeError, check_run_id, run_connect
+from crossllm.launch.run_lock import RunDirBusy
 from crossllm.launch.runs import ConfigFailed, RunSettings, resume_run, run_configs
 from crossllm.launch.stop import request_stop
 from crossllm.launch.topology import LAUNCHER_IDENTITY, SecureProfileError, check_grouping
 
 __all__ = [
     "LAUNCHER_IDENTITY",
+    "PRIVATE_ENDPOINT",
     "SERVICE_MODULES",
     "ConfigFailed",
     "LocalLlmError",
     "ResumeError",
     "Router",
+    "RunDirBusy",
     "RunSettings",
     "RunStopped",
     "SecureProfileError",
     "check_grouping",
+    "check_run_id",
     "free_port",
     "launch_distributed",
     "request_stop",
     "resume_run",
     "run_configs",
+    "run_connect",
     "service_command",
     "serving_local_llm",
     "spawn",

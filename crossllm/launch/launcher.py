@@ -15,6 +15,7 @@ metrics store and the checkpoints are kept).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import signal
@@ -31,6 +32,7 @@ from crossllm.launch.processes import (
     EXIT_DONE,
     EXIT_STOPPED,
     ON_FAILURE_5,
+    PRIVATE_ENDPOINT,
     ROUTER_START_S,
     STOP_GRACE_S,
     Child,
@@ -43,6 +45,7 @@ from crossllm.launch.processes import (
     stop_processes,
     tail,
 )
+from crossllm.launch.run_lock import owning
 from crossllm.launch.run_identity import (
     RUN_FILE,
     LocalLlmRecord,
@@ -323,7 +326,7 @@ def handling_signals(launcher: Launcher) -> Iterator[None]:
 
 
 # -- one run ---------------------------------------------------------------------------------
-def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoint: str = DEFAULT_ENDPOINT,
+def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoint: str = PRIVATE_ENDPOINT,
                        timeout_s: float | None = None, notify: Callable[[str], None] = lambda _: None,
                        *, resume: bool = False, handle_signals: bool = False,
                        policy: RestartPolicy = ON_FAILURE_5, secure_dir: Path | None = None,
@@ -354,69 +357,72 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
     check_grouping(robots_per_process, secure_dir)
     if secure_dir is not None:
         check_secure(secure_dir, cfg, run_id, endpoint)
-    if resume:
-        previous = read_run_identity(out_dir)
-        if previous.run_id != run_id:
-            raise ResumeError(f"{out_dir} belongs to run {previous.run_id}, not {run_id}")
-        expected = previous.config
-        if previous.local_llm is not None:
-            if local_llm is None:
-                raise ResumeError(
-                    f"run {run_id} talks to a local LLM server that is gone ({previous.local_llm.base_url}, "
-                    f"{out_dir / RUN_FILE}); resume it with crossllm run --resume {out_dir}, which starts one"
+    with owning(out_dir):  # before anything there is removed or written (run_lock)
+        if resume:
+            previous = read_run_identity(out_dir)
+            if previous.run_id != run_id:
+                raise ResumeError(f"{out_dir} belongs to run {previous.run_id}, not {run_id}")
+            expected = previous.config
+            if previous.local_llm is not None:
+                if local_llm is None:
+                    raise ResumeError(
+                        f"run {run_id} talks to a local LLM server that is gone ({previous.local_llm.base_url}, "
+                        f"{out_dir / RUN_FILE}); resume it with crossllm run --resume {out_dir}, which starts one"
+                    )
+                expected = moved_local_endpoint(expected, previous.local_llm.base_url, local_llm.base_url)
+            if resolved_config_dict(expected) != resolved_config_dict(cfg):
+                raise ResumeError(f"run {run_id} was started with another configuration ({out_dir / RUN_FILE})")
+            identity = RunIdentity(run_id, cfg, previous.started, (*previous.resumed, _now()), local_llm)
+            notify(f"resuming run {run_id} in {out_dir} ({len(identity.resumed)}. resumption)")
+        else:
+            removed = clear_previous_run(out_dir)
+            if removed:
+                finished = "summary.json" in removed
+                what = "a finished run" if finished else "an unfinished run"
+                notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
+            identity = RunIdentity(run_id, cfg, _now(), local_llm=local_llm)
+        write_run_identity(out_dir, identity)
+        launcher = Launcher(out_dir, endpoint, notify, policy, run_id=run_id, append_logs=resume,
+                            secure_dir=secure_dir)  # fmt: skip
+        config_file = out_dir / "logs" / "world-config.json"
+        config_file.parent.mkdir(parents=True, exist_ok=True)
+        config_file.write_text(json.dumps(resolved_config_dict(cfg)), encoding="utf-8")
+        deadline = run_deadline_s(cfg) if timeout_s is None else timeout_s
+        with handling_signals(launcher) if handle_signals else contextlib.nullcontext():
+            try:
+                launcher.ensure_router()
+                endpoint = launcher.endpoint  # resolved, when it had port 0
+                write_run_identity(out_dir, dataclasses.replace(identity, endpoint=endpoint))
+                notify(f"Zenoh router {endpoint} (follow the run: crossllm watch --run-dir {out_dir})")
+                stub_url = None
+                if cfg.llm.backend == "stub":
+                    stub_url = launcher.start_stub(cfg.seed, cfg.llm.stub_faults, cfg.llm.stub_latency_ms)
+                address = None  # the stub's URL, waited for when the first robot starts
+                placeholder = PENDING_STUB_URL if stub_url else None
+                for spec in topology(cfg, run_id, config_file, out_dir, endpoint, placeholder, secure_dir,
+                                     robots_per_process):  # fmt: skip
+                    env = spec.env
+                    if stub_url is not None and env.get("LLM_STUB_URL") == PENDING_STUB_URL:
+                        address = address or stub_url()
+                        env = {**env, "LLM_STUB_URL": address}
+                    launcher.start(spec.name, spec.args, env)
+                following = (
+                    RunFollower(endpoint, run_id, progress.progress, progress, launcher.credentials)
+                    if progress is not None and progress.mode != "quiet"
+                    else contextlib.nullcontext()
                 )
-            expected = moved_local_endpoint(expected, previous.local_llm.base_url, local_llm.base_url)
-        if resolved_config_dict(expected) != resolved_config_dict(cfg):
-            raise ResumeError(f"run {run_id} was started with another configuration ({out_dir / RUN_FILE})")
-        identity = RunIdentity(run_id, cfg, previous.started, (*previous.resumed, _now()), local_llm)
-        notify(f"resuming run {run_id} in {out_dir} ({len(identity.resumed)}. resumption)")
-    else:
-        removed = clear_previous_run(out_dir)
-        if removed:
-            finished = "summary.json" in removed
-            what = "a finished run" if finished else "an unfinished run"
-            notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
-        identity = RunIdentity(run_id, cfg, _now(), local_llm=local_llm)
-    write_run_identity(out_dir, identity)
-    launcher = Launcher(out_dir, endpoint, notify, policy, run_id=run_id, append_logs=resume,
-                        secure_dir=secure_dir)  # fmt: skip
-    config_file = out_dir / "logs" / "world-config.json"
-    config_file.parent.mkdir(parents=True, exist_ok=True)
-    config_file.write_text(json.dumps(resolved_config_dict(cfg)), encoding="utf-8")
-    deadline = run_deadline_s(cfg) if timeout_s is None else timeout_s
-    with handling_signals(launcher) if handle_signals else contextlib.nullcontext():
+                with following:
+                    code = launcher.run(deadline)
+            finally:
+                launcher.stop_all()
+        if code == EXIT_STOPPED:
+            stopped = RunStopped(run_id, out_dir)
+            notify(str(stopped))
+            raise stopped
         try:
-            launcher.ensure_router()
-            endpoint = launcher.endpoint  # resolved, when it had port 0
-            stub_url = None
-            if cfg.llm.backend == "stub":
-                stub_url = launcher.start_stub(cfg.seed, cfg.llm.stub_faults, cfg.llm.stub_latency_ms)
-            address = None  # the stub's URL, waited for when the first robot starts
-            placeholder = PENDING_STUB_URL if stub_url else None
-            for spec in topology(cfg, run_id, config_file, out_dir, endpoint, placeholder, secure_dir,
-                                 robots_per_process):  # fmt: skip
-                env = spec.env
-                if stub_url is not None and env.get("LLM_STUB_URL") == PENDING_STUB_URL:
-                    address = address or stub_url()
-                    env = {**env, "LLM_STUB_URL": address}
-                launcher.start(spec.name, spec.args, env)
-            following = (
-                RunFollower(endpoint, run_id, progress.progress, progress, launcher.credentials)
-                if progress is not None and progress.mode != "quiet"
-                else contextlib.nullcontext()
-            )
-            with following:
-                code = launcher.run(deadline)
-        finally:
-            launcher.stop_all()
-    if code == EXIT_STOPPED:
-        stopped = RunStopped(run_id, out_dir)
-        notify(str(stopped))
-        raise stopped
-    try:
-        doc = json.loads((out_dir / "summary.json").read_text())
-        summary: dict[str, Any] = doc["configurations"][cfg.config]
-    except (OSError, ValueError, KeyError) as exc:
-        where = out_dir / "summary.json"
-        raise LaunchFailed(f"the run finished but {where} is missing or incomplete: {exc}") from exc
-    return summary
+            doc = json.loads((out_dir / "summary.json").read_text())
+            summary: dict[str, Any] = doc["configurations"][cfg.config]
+        except (OSError, ValueError, KeyError) as exc:
+            where = out_dir / "summary.json"
+            raise LaunchFailed(f"the run finished but {where} is missing or incomplete: {exc}") from exc
+        return summary

@@ -35,6 +35,9 @@ from services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 
 STOP_GRACE_S = 5.0
 ROUTER_START_S = 60.0
+PRIVATE_ENDPOINT = "tcp/127.0.0.1:0"
+"""A run's (or a campaign's) own router on a free loopback port: what it uses unless told to join
+a shared one (`--endpoint`, CROSSLLM_ENDPOINT), so that it never meets someone else's run."""
 """A router process binding its port, on a loaded machine (measured: about a second)."""
 
 SERVICE_MODULES = {  # role -> the module `python -m` runs (what `crossllm serve ROLE` executes)
@@ -339,7 +342,7 @@ class Router:
     until a client can connect; a router that exits or does not come up raises LaunchFailed."""
 
     def __init__(
-        self, endpoint: str = "tcp/127.0.0.1:0", log_path: Path | None = None,
+        self, endpoint: str = PRIVATE_ENDPOINT, log_path: Path | None = None,
         start_timeout_s: float = ROUTER_START_S,
     ) -> None:  # fmt: skip
         self.endpoint = endpoint

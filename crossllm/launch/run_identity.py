@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from contracts import keys
+from services.bus.endpoint import check_endpoints
 from services.run_dir import (
     BOARD_VIEWS_FILE,
     EVALS_FILE,
@@ -26,7 +27,8 @@ from services.run_dir import (
 from shared.config import ExperimentConfig, resolve_config
 
 RUN_FILE = "run.json"
-"""The run identity file: {"run_id", "config" (resolved), "started", "resumed": [...]} and, for a
+"""The run identity file: {"run_id", "config" (resolved), "started", "resumed": [...], "endpoint"
+(the run's Zenoh router, once it is up)} and, for a
 run against a local LLM server that `crossllm run --llm local` started, "local_llm": {"base_url",
 "n_parallel"} (a resumption starts such a server again and moves the endpoint to it)."""
 
@@ -44,6 +46,9 @@ class RunIdentity:
     started: str
     resumed: tuple[str, ...] = ()
     local_llm: LocalLlmRecord | None = None
+    endpoint: str | None = None
+    """The Zenoh router the run's services use (by default one of its own on a free port, new at
+    each resumption): where `crossllm watch --run-dir` and `crossllm stop --run-dir` connect."""
 
 
 @dataclass(frozen=True)
@@ -69,6 +74,8 @@ def write_run_identity(out_dir: Path, identity: RunIdentity) -> None:
     if identity.local_llm is not None:
         local = identity.local_llm
         doc["local_llm"] = {"base_url": local.base_url, "n_parallel": local.n_parallel}
+    if identity.endpoint is not None:
+        doc["endpoint"] = identity.endpoint
     out_dir.mkdir(parents=True, exist_ok=True)
     temp = out_dir / f".{RUN_FILE}.tmp"
     temp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
@@ -105,6 +112,60 @@ def read_run_identity(run_dir: Path) -> RunIdentity:
             f"{records} records); nothing to resume (run it afresh with crossllm run --out {run_dir})"
         )
     return identity
+
+
+def recorded_router(run_dir: Path) -> tuple[str, str]:
+    """(run id, Zenoh router) of the run in `run_dir`, as its run.json records them (what `crossllm
+    watch --run-dir` follows and connects to); ValueError says why there is none."""
+    path = run_dir / RUN_FILE
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        nested = sorted(p.parent.name for p in run_dir.glob(f"*/{RUN_FILE}"))
+        hint = f" (its sub-directories {', '.join(nested)} have one: pick one)" if nested else ""
+        raise ValueError(f"{path}: no such file{hint}; only a distributed run writes one") from None
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a run identity file: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: not a run identity file")
+    endpoint, run_id = doc.get("endpoint"), doc.get("run_id")
+    if not isinstance(run_id, str):
+        raise ValueError(f"{path}: not a run identity file (no run_id)")
+    if not isinstance(endpoint, str) or not endpoint:
+        raise ValueError(f"{path} records no Zenoh router (the run had not started one yet): give --connect")
+    return check_run_id(run_id), endpoint
+
+
+def check_run_id(value: str, what: str = "run id") -> str:
+    """A run id names a directory (runs/<run-id>) and a key chunk: `keys.check_chunk`'s charset
+    and length, and not `.` or `..` (which that charset allows, and which leave runs/)."""
+    keys.check_chunk(value, what)
+    if set(value) == {"."}:
+        raise ValueError(f"{what} {value!r} must not be only dots (it names a directory)")
+    return value
+
+
+RUNS_ROOT = Path("runs")
+"""Where `crossllm run` puts a run by default (runs/<run-id>): `--run-id` alone finds it there."""
+
+
+def run_connect(
+    connect: str, explicit: bool, run_dir: Path | None, run_id: str | None
+) -> tuple[list[str], str | None]:
+    """Where a command that follows a run (watch, view, stop) connects, and the run id: an
+    explicit `--connect` (or ZENOH_CONNECT) wins; else the router recorded in `run_dir`'s run.json
+    (whose run id is the one followed unless `run_id` names one), else in runs/<run_id>/run.json
+    when that exists (a run's own router is private, on a port of its own); else `connect`'s
+    default, a shared router. Every endpoint is checked; ValueError says what is wrong."""
+    if run_id is not None:
+        check_run_id(run_id)
+    if run_dir is not None:
+        recorded_id, recorded = recorded_router(run_dir)
+        run_id = run_id or recorded_id
+        connect = connect if explicit else recorded
+    elif not explicit and run_id is not None and (RUNS_ROOT / run_id / RUN_FILE).is_file():
+        connect = recorded_router(RUNS_ROOT / run_id)[1]
+    return check_endpoints(connect, "--connect"), run_id
 
 
 def _slots(value: object) -> int:

@@ -3,7 +3,7 @@ supervised services over Zenoh), or the resumption of a stopped or interrupted d
 
 The command line only parses options into configurations and `RunSettings`, calls `run_configs`
 or `resume_run`, and turns their exceptions into exit codes: `ConfigFailed` (1, or 128 + signal),
-RunStopped (3), ResumeError, SecureProfileError and LocalLlmError (2: usage errors).
+RunStopped (3), ResumeError, RunDirBusy, SecureProfileError and LocalLlmError (2: usage errors).
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from typing import Any
 
 from crossllm.launch.launcher import RunInterrupted, launch_distributed
 from crossllm.launch.local_llm import restart_local_llm
-from crossllm.launch.processes import LaunchFailed
+from crossllm.launch.processes import PRIVATE_ENDPOINT, LaunchFailed
 from crossllm.launch.run_identity import LocalLlmRecord, read_run_identity
+from crossllm.launch.run_lock import owning
 from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
-from services.bus.zenoh_bus import DEFAULT_ENDPOINT
 from services.run_dir import summary_document, write_run
 from shared.config import ExperimentConfig
 from shared.experiment import run_experiment
@@ -36,7 +36,8 @@ class RunSettings:
     """How `crossllm run` runs its configurations (what is not the configuration itself)."""
 
     in_process: bool = False
-    endpoint: str = DEFAULT_ENDPOINT
+    endpoint: str = PRIVATE_ENDPOINT
+    """A router of the run's own on a free port (port 0), unless `--endpoint` names a shared one."""
     run_timeout: float | None = None
     """None: sized from the run (`run_deadline_s`)."""
     secure_dir: Path | None = None
@@ -71,6 +72,14 @@ def run_configs(
     """Run every configuration (its policy writer beside it) and return their summaries. One
     configuration is run `base_id` in `out_dir`; several are `<base_id>-<config>` in
     `out_dir/<config>`, with a summary.json of them all in `out_dir`."""
+    with owning(out_dir):  # the whole invocation owns its directory (run_lock)
+        return _run_configs(configs, writers, base_id, out_dir, settings, echo)
+
+
+def _run_configs(
+    configs: Sequence[ExperimentConfig], writers: Sequence[PolicyWriter], base_id: str, out_dir: Path,
+    settings: RunSettings, echo: Echo,
+) -> dict[str, dict[str, Any]]:  # fmt: skip
     several = len(configs) > 1
     summaries: dict[str, dict[str, Any]] = {}
     for cfg, writer in zip(configs, writers, strict=True):
@@ -80,8 +89,9 @@ def run_configs(
         display = progress_display(cfg, settings.quiet)
         try:
             if settings.in_process:
-                result = run_experiment(cfg, writer, rid, display.on_round)
-                summaries[cfg.config] = write_run(target, result)
+                with owning(target):
+                    result = run_experiment(cfg, writer, rid, display.on_round)
+                    summaries[cfg.config] = write_run(target, result)
             else:
                 summaries[cfg.config] = _launch(cfg, rid, target, settings, display, resume=False)
         finally:
@@ -106,6 +116,7 @@ def resume_run(run_dir: Path, settings: RunSettings, echo: Echo) -> tuple[Experi
     cfg = identity.config
     started = time.perf_counter()
     with contextlib.ExitStack() as stack:
+        stack.enter_context(owning(run_dir))  # a live run's directory: refused before anything starts
         local = None
         if identity.local_llm is not None:
             cfg, local = restart_local_llm(stack, identity.local_llm, cfg, run_dir, echo)

@@ -13,19 +13,22 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import click
+from click.core import ParameterSource
 
 from contracts import keys
 from services.bus import BusError
 from services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV, SecureConfigError
 from services.options import CONTEXT
 from services.ready import READY_FILE_ENV, write_ready_file
-from services.runtime import connect_option, endpoints, setup_logging
+from services.runtime import connect_option, setup_logging
 
 log = logging.getLogger("crossllm.view")
 LAUNCHER_IDENTITY = "launcher"  # the secure profile's read-only watcher (as `crossllm watch`)
 
 
-def _run_id(ctx: click.Context, param: click.Parameter, value: str) -> str:
+def _run_id(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    if value is None:
+        return None
     try:
         return keys.check_chunk(value, "run id")
     except ValueError as exc:
@@ -109,8 +112,11 @@ async def serve_view(run_id: str, connect: list[str], host: str, port: int, log_
 
 
 @click.command("view", context_settings=CONTEXT)
-@click.option("--run-id", envvar="CROSSLLM_RUN_ID", required=True, callback=_run_id,
-              help="The run to follow [CROSSLLM_RUN_ID].")  # fmt: skip
+@click.option("--run-id", envvar="CROSSLLM_RUN_ID", default=None, callback=_run_id,
+              help="The run to follow [CROSSLLM_RUN_ID; or --run-dir].")  # fmt: skip
+@click.option("--run-dir", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="DIR",
+              help="The run in DIR: its run.json names the run id and the run's own Zenoh router"
+                   " (--connect wins).")  # fmt: skip
 @click.option("--port", type=click.IntRange(0, 65535), default=8080, show_default=True, help="HTTP port.")
 @click.option("--host", default="127.0.0.1", show_default=True,
               help="Address to listen on (0.0.0.0 in a container).")  # fmt: skip
@@ -119,19 +125,27 @@ async def serve_view(run_id: str, connect: list[str], host: str, port: int, log_
               metavar="DIR", help="Connect as the secure profile's read-only 'launcher' identity.",
               )  # fmt: skip
 @click.option("--log-level", envvar="CROSSLLM_LOG_LEVEL", default="INFO", show_default=True)
-def view(run_id: str, port: int, host: str, connect: str, secure_dir: Path | None, log_level: str) -> None:
+def view(run_id: str | None, run_dir: Path | None, port: int, host: str, connect: str, secure_dir: Path | None,
+         log_level: str) -> None:  # fmt: skip
     """Serve a live page of one run: the world with the goal, every robot's position, heading and
     trail, the round and tick, policies and UCB arms, completion ticks per round, the LLM calls in
     flight and the run's phase. It follows the run id across runs and keeps the final tables after
     a run ends. `GET /health` answers 200 with JSON (a healthcheck), `/state` the whole state,
     `/events` the live stream (Server-Sent Events)."""
+    from crossllm.launch import run_connect
+
+    source = click.get_current_context().get_parameter_source("connect")
+    try:  # the run's own router from its run directory, unless --connect names one (run_identity)
+        targets, found = run_connect(connect, source is not ParameterSource.DEFAULT, run_dir, run_id)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    if found is None:
+        raise click.UsageError("give --run-id or --run-dir: which run to follow")
+    run_id = found
     setup_logging(log_level)
     if secure_dir is not None:
         os.environ[SECURE_DIR_ENV] = str(secure_dir)
         os.environ[IDENTITY_ENV] = LAUNCHER_IDENTITY
-    targets = endpoints(connect)
-    if not targets:
-        raise click.BadParameter("no Zenoh endpoint given", param_hint="--connect")
     try:
         code = asyncio.run(serve_view(run_id, targets, host, port, log_level))
     except KeyboardInterrupt:
