@@ -15,8 +15,8 @@ from typing import Any, Literal
 
 from crossllm.campaign.spec import CampaignSpec, Cell, write_spec
 from crossllm.launch import Router, launch_distributed
-from crossllm.launch.run_lock import LOCK_FILE, check_free, owning
 from crossllm.launch.processes import PRIVATE_ENDPOINT
+from crossllm.launch.run_lock import LOCK_FILE, check_free, owning
 from services.llm_writers import roster_writer
 from services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run
 from shared.config import ExperimentConfig

@@ -42,7 +42,8 @@ from shared.config import ConfigError, load_config_file, parse_override, preset_
     "--in-process", is_flag=True, help="Each experiment in one process instead of services over Zenoh."
 )
 @click.option(
-    "--endpoint", envvar=ENDPOINT_ENV, default=PRIVATE_ENDPOINT, show_default=True, callback=endpoint_callback,
+    "--endpoint", envvar=ENDPOINT_ENV, default=PRIVATE_ENDPOINT, show_default=True,
+    callback=endpoint_callback,
     help=f"Zenoh router of the campaign's runs: by default its own on a free port; a fixed port joins a"
     f" router that listens there [{ENDPOINT_ENV}].",
 )  # fmt: skip

@@ -66,7 +66,9 @@ def watch_cmd(run_id: str | None, run_dir: Path | None, connect: str, secure_dir
 
 
 @click.command("stop")
-@click.option("--run-id", default=None, help="The run to stop (its id, as in `crossllm watch`; or --run-dir).")
+@click.option(
+    "--run-id", default=None, help="The run to stop (its id, as in `crossllm watch`; or --run-dir)."
+)
 @run_dir_option
 @connect_option
 @click.option(
@@ -76,7 +78,8 @@ def watch_cmd(run_id: str | None, run_dir: Path | None, connect: str, secure_dir
 @click.option("--reason", default="crossllm stop", show_default=True, help="Recorded by the world.")
 @secure_option
 def stop_cmd(
-    run_id: str | None, run_dir: Path | None, connect: str, timeout: float, reason: str, secure_dir: Path | None
+    run_id: str | None, run_dir: Path | None, connect: str, timeout: float, reason: str,
+    secure_dir: Path | None,
 ) -> None:  # fmt: skip
     """Ask a run's world to stop cleanly at the next round commit (resume it later with
     `crossllm run --resume RUN_DIR`). Exit 0 accepted, 1 refused or no answer, 2 bad run id."""

@@ -45,7 +45,6 @@ from crossllm.launch.processes import (
     stop_processes,
     tail,
 )
-from crossllm.launch.run_lock import owning
 from crossllm.launch.run_identity import (
     RUN_FILE,
     LocalLlmRecord,
@@ -56,6 +55,7 @@ from crossllm.launch.run_identity import (
     read_run_identity,
     write_run_identity,
 )
+from crossllm.launch.run_lock import owning
 from crossllm.launch.stop import STOP_QUERY_S
 from crossllm.launch.topology import LAUNCHER_IDENTITY, check_grouping, check_secure, secure_env, topology
 from crossllm.progress import ProgressDisplay, RunFollower
@@ -358,29 +358,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
     if secure_dir is not None:
         check_secure(secure_dir, cfg, run_id, endpoint)
     with owning(out_dir):  # before anything there is removed or written (run_lock)
-        if resume:
-            previous = read_run_identity(out_dir)
-            if previous.run_id != run_id:
-                raise ResumeError(f"{out_dir} belongs to run {previous.run_id}, not {run_id}")
-            expected = previous.config
-            if previous.local_llm is not None:
-                if local_llm is None:
-                    raise ResumeError(
-                        f"run {run_id} talks to a local LLM server that is gone ({previous.local_llm.base_url}, "
-                        f"{out_dir / RUN_FILE}); resume it with crossllm run --resume {out_dir}, which starts one"
-                    )
-                expected = moved_local_endpoint(expected, previous.local_llm.base_url, local_llm.base_url)
-            if resolved_config_dict(expected) != resolved_config_dict(cfg):
-                raise ResumeError(f"run {run_id} was started with another configuration ({out_dir / RUN_FILE})")
-            identity = RunIdentity(run_id, cfg, previous.started, (*previous.resumed, _now()), local_llm)
-            notify(f"resuming run {run_id} in {out_dir} ({len(identity.resumed)}. resumption)")
-        else:
-            removed = clear_previous_run(out_dir)
-            if removed:
-                finished = "summary.json" in removed
-                what = "a finished run" if finished else "an unfinished run"
-                notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
-            identity = RunIdentity(run_id, cfg, _now(), local_llm=local_llm)
+        identity = _identity(cfg, run_id, out_dir, notify, resume, local_llm)
         write_run_identity(out_dir, identity)
         launcher = Launcher(out_dir, endpoint, notify, policy, run_id=run_id, append_logs=resume,
                             secure_dir=secure_dir)  # fmt: skip
@@ -426,3 +404,33 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
             where = out_dir / "summary.json"
             raise LaunchFailed(f"the run finished but {where} is missing or incomplete: {exc}") from exc
         return summary
+
+
+def _identity(cfg: ExperimentConfig, run_id: str, out_dir: Path, notify: Callable[[str], None], resume: bool,
+              local_llm: LocalLlmRecord | None) -> RunIdentity:  # fmt: skip
+    """The run identity `out_dir` gets (its owner holds it): with `resume` the recorded run's,
+    checked against this one; else a new run's, once what an earlier run left there is removed."""
+    if resume:
+        previous = read_run_identity(out_dir)
+        if previous.run_id != run_id:
+            raise ResumeError(f"{out_dir} belongs to run {previous.run_id}, not {run_id}")
+        expected = previous.config
+        if previous.local_llm is not None:
+            if local_llm is None:
+                gone = previous.local_llm.base_url
+                raise ResumeError(
+                    f"run {run_id} talks to a local LLM server that is gone ({gone}, {out_dir / RUN_FILE}); "
+                    f"resume it with crossllm run --resume {out_dir}, which starts one"
+                )
+            expected = moved_local_endpoint(expected, previous.local_llm.base_url, local_llm.base_url)
+        if resolved_config_dict(expected) != resolved_config_dict(cfg):
+            raise ResumeError(f"run {run_id} was started with another configuration ({out_dir / RUN_FILE})")
+        identity = RunIdentity(run_id, cfg, previous.started, (*previous.resumed, _now()), local_llm)
+        notify(f"resuming run {run_id} in {out_dir} ({len(identity.resumed)}. resumption)")
+        return identity
+    removed = clear_previous_run(out_dir)
+    if removed:
+        finished = "summary.json" in removed
+        what = "a finished run" if finished else "an unfinished run"
+        notify(f"{out_dir} held {what}: replaced ({', '.join(removed)} removed)")
+    return RunIdentity(run_id, cfg, _now(), local_llm=local_llm)

@@ -154,8 +154,8 @@ def run_connect(
 ) -> tuple[list[str], str | None]:
     """Where a command that follows a run (watch, view, stop) connects, and the run id: an
     explicit `--connect` (or ZENOH_CONNECT) wins; else the router recorded in `run_dir`'s run.json
-    (whose run id is the one followed unless `run_id` names one), else in runs/<run_id>/run.json
-    when that exists (a run's own router is private, on a port of its own); else `connect`'s
+    (whose run id is the one followed unless `run_id` names one), else in the run.json of run `run_id`
+    under runs/ (`find_run_dir`) (a run's own router is private, on a port of its own); else `connect`'s
     default, a shared router. Every endpoint is checked; ValueError says what is wrong."""
     if run_id is not None:
         check_run_id(run_id)
@@ -163,9 +163,27 @@ def run_connect(
         recorded_id, recorded = recorded_router(run_dir)
         run_id = run_id or recorded_id
         connect = connect if explicit else recorded
-    elif not explicit and run_id is not None and (RUNS_ROOT / run_id / RUN_FILE).is_file():
-        connect = recorded_router(RUNS_ROOT / run_id)[1]
+    elif not explicit and run_id is not None:
+        found = find_run_dir(run_id)
+        if found is not None:
+            connect = recorded_router(found)[1]
     return check_endpoints(connect, "--connect"), run_id
+
+
+def find_run_dir(run_id: str, root: Path | None = None) -> Path | None:
+    """The directory of run `run_id` under runs/: runs/<run-id>, else the newest run.json one or
+    two levels down that names it (`make run`'s runs/paper/C4 holds run paper-s0-C4)."""
+    root = RUNS_ROOT if root is None else root
+    if (root / run_id / RUN_FILE).is_file():
+        return root / run_id
+    matches = []
+    for path in (*root.glob(f"*/{RUN_FILE}"), *root.glob(f"*/*/{RUN_FILE}")):
+        try:
+            if json.loads(path.read_text(encoding="utf-8")).get("run_id") == run_id:
+                matches.append(path)
+        except (OSError, ValueError, AttributeError):
+            continue
+    return max(matches, key=lambda p: p.stat().st_mtime).parent if matches else None
 
 
 def _slots(value: object) -> int:

@@ -112,11 +112,13 @@ def resume_run(run_dir: Path, settings: RunSettings, echo: Echo) -> tuple[Experi
     started again; the metrics store and the checkpoints carry the run on from its last commit.
     A `--llm local` run gets a local LLM server again, with the slots it had, on a new port.
     Returns the configuration run and its summary."""
-    identity = read_run_identity(run_dir)
-    cfg = identity.config
+    if not run_dir.is_dir():
+        read_run_identity(run_dir)  # ResumeError: no such directory (not created by a lock)
     started = time.perf_counter()
     with contextlib.ExitStack() as stack:
-        stack.enter_context(owning(run_dir))  # a live run's directory: refused before anything starts
+        stack.enter_context(owning(run_dir))  # a live run's directory: refused before anything is read
+        identity = read_run_identity(run_dir)
+        cfg = identity.config
         local = None
         if identity.local_llm is not None:
             cfg, local = restart_local_llm(stack, identity.local_llm, cfg, run_dir, echo)

@@ -125,8 +125,10 @@ async def serve_view(run_id: str, connect: list[str], host: str, port: int, log_
               metavar="DIR", help="Connect as the secure profile's read-only 'launcher' identity.",
               )  # fmt: skip
 @click.option("--log-level", envvar="CROSSLLM_LOG_LEVEL", default="INFO", show_default=True)
-def view(run_id: str | None, run_dir: Path | None, port: int, host: str, connect: str, secure_dir: Path | None,
-         log_level: str) -> None:  # fmt: skip
+def view(
+    run_id: str | None, run_dir: Path | None, port: int, host: str, connect: str, secure_dir: Path | None,
+    log_level: str,
+) -> None:  # fmt: skip
     """Serve a live page of one run: the world with the goal, every robot's position, heading and
     trail, the round and tick, policies and UCB arms, completion ticks per round, the LLM calls in
     flight and the run's phase. It follows the run id across runs and keeps the final tables after

@@ -14,7 +14,9 @@ import re
 
 SCHEMES = ("tcp", "tls", "udp", "quic")
 """The transports the tool's endpoints use (Zenoh's `proto/address`)."""
-_HOSTNAME = re.compile(r"(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
+_HOSTNAME = re.compile(
+    r"(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*"
+)
 
 
 def check_endpoint(text: str, what: str, *, any_port: bool = False) -> str:
@@ -25,7 +27,9 @@ def check_endpoint(text: str, what: str, *, any_port: bool = False) -> str:
     scheme, slash, address = text.partition("/")
     example = "e.g. tcp/127.0.0.1:7447"
     if not slash or scheme not in SCHEMES:
-        raise ValueError(f"{what} {text!r}: expected SCHEME/HOST:PORT with SCHEME one of {', '.join(SCHEMES)} ({example})")
+        raise ValueError(
+            f"{what} {text!r}: expected SCHEME/HOST:PORT with SCHEME one of {', '.join(SCHEMES)} ({example})"
+        )
     address = re.split(r"[?#]", address, maxsplit=1)[0]
     host, colon, port_text = address.rpartition(":")
     if not colon or not host:

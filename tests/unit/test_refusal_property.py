@@ -27,7 +27,9 @@ numbers = st.one_of(
     st.sampled_from([0, 1, -1, 2**63 - 1, 2**63, 2**64]),
 )
 words = st.text(min_size=0, max_size=70)
-numeric_text = st.one_of(numbers.map(repr), numbers.map(str), words, st.sampled_from(["inf", "nan", "-inf", "1e999"]))
+numeric_text = st.one_of(
+    numbers.map(repr), numbers.map(str), words, st.sampled_from(["inf", "nan", "-inf", "1e999"])
+)
 endpoints = st.one_of(
     words,
     st.builds(
@@ -51,9 +53,9 @@ def _option(draw: st.DrawFn, out: Path) -> list[str]:
     if kind == "endpoint":
         return ["--endpoint", draw(endpoints)]
     if kind == "out":  # inside the temporary directory, or a path that cannot be a run directory
-        bad = ["/proc/crossllm-x", str(out / "afile"), str(out / "afile" / "sub"), "/"]
-        return ["--out", draw(st.one_of(st.sampled_from(bad), st.from_regex(r"[a-z]{1,8}", fullmatch=True).map(
-            lambda name: str(out / name))))]  # fmt: skip
+        bad = st.sampled_from(["/proc/crossllm-x", "/proc", str(out / "afile"), str(out / "afile" / "sub")])
+        good = st.from_regex(r"[a-z]{1,8}", fullmatch=True).map(lambda name: str(out / name))
+        return ["--out", draw(st.one_of(bad, good))]
     if kind == "config":
         return ["--config", draw(st.one_of(st.sampled_from(["C1", "C3", "all", "ablations"]), words))]
     return ["--stub-faults", draw(words)]
@@ -66,7 +68,9 @@ def run_argv(draw: st.DrawFn, out: Path) -> list[str]:
 
 
 json_values = st.recursive(
-    st.one_of(st.none(), st.booleans(), numbers, words), lambda inner: st.lists(inner, max_size=3), max_leaves=6
+    st.one_of(st.none(), st.booleans(), numbers, words),
+    lambda inner: st.lists(inner, max_size=3),
+    max_leaves=6,
 )
 
 
@@ -128,7 +132,9 @@ def _toml(value: Any) -> str:
 
 @st.composite
 def campaign_argv(draw: st.DrawFn, out: Path) -> list[str]:
-    seeds = draw(st.one_of(st.sampled_from(["0", "0-1", "3,1", "-1", "0-99999999999", "9223372036854775808"]), words))
+    seeds = draw(
+        st.one_of(st.sampled_from(["0", "0-1", "3,1", "-1", "0-99999999999", "9223372036854775808"]), words)
+    )
     argv = ["campaign", *TINY, "--config", "C3", "--seeds", seeds, "--out", str(out / "camp")]
     for _ in range(draw(st.integers(0, 2))):
         kind = draw(st.sampled_from(["set", "variant", "name", "endpoint", "jobs"]))

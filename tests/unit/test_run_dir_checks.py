@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -75,7 +76,8 @@ def test_endpoints_zenoh_takes_pass(text: str) -> None:
     [("garbage", "SCHEME/HOST:PORT"), ("tcp/127.0.0.1:99999", "port 99999 is outside 1-65535"),
      ("tcp/127.0.0.1:0", "port 0 is outside 1-65535"), ("http/127.0.0.1:80", "SCHEME/HOST:PORT"),
      ("tcp/127.0.0.1", "HOST:PORT"), ("tcp/:7447", "HOST:PORT"), ("tcp/h:port", "'port' is not a number"),
-     ("tcp/bad host:7447", "not a host name"), ("tcp/[::zz]:7447", "not an IPv6"), ("tcp/h:-1", "not a number")],
+     ("tcp/bad host:7447", "not a host name"), ("tcp/[::zz]:7447", "not an IPv6"),
+     ("tcp/h:-1", "not a number")],
 )  # fmt: skip
 def test_bad_endpoints_are_refused_saying_why(text: str, why: str) -> None:
     with pytest.raises(ValueError, match="--connect") as caught:
@@ -164,7 +166,10 @@ def test_a_run_id_finds_runs_slash_id(tmp_path: Path, monkeypatch: pytest.Monkey
     _run_json(tmp_path / "runs" / "mine", run_id="mine", endpoint="tcp/127.0.0.1:40002")
     assert run_connect("tcp/127.0.0.1:7447", False, None, "mine") == (["tcp/127.0.0.1:40002"], "mine")
     # no such run directory: the shared default, as before
-    assert run_connect("tcp/127.0.0.1:7447", False, None, "elsewhere") == (["tcp/127.0.0.1:7447"], "elsewhere")
+    assert run_connect("tcp/127.0.0.1:7447", False, None, "elsewhere") == (
+        ["tcp/127.0.0.1:7447"],
+        "elsewhere",
+    )
     with pytest.raises(ValueError, match="run id"):
         run_connect("tcp/127.0.0.1:7447", False, None, "../mine")
 
@@ -179,3 +184,47 @@ def test_a_run_dir_without_a_router_says_so(tmp_path: Path) -> None:
         recorded_router(_run_json(tmp_path / "early", run_id="early"))
     with pytest.raises(ValueError, match="port 99999"):
         run_connect("x", False, _run_json(tmp_path / "odd", run_id="o", endpoint="tcp/h:99999"), None)
+
+
+def test_a_run_id_finds_its_run_json_a_level_or_two_down(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`make run`: runs/paper/C4/run.json holds run paper-s0-C4 (`watch --run-id paper-s0-C4`)."""
+    monkeypatch.chdir(tmp_path)
+    _run_json(tmp_path / "runs" / "paper" / "C4", run_id="paper-s0-C4", endpoint="tcp/127.0.0.1:40003")
+    _run_json(tmp_path / "runs" / "paper" / "C3", run_id="paper-s0-C3", endpoint="tcp/127.0.0.1:40004")
+    (tmp_path / "runs" / "broken").mkdir()
+    (tmp_path / "runs" / "broken" / RUN_FILE).write_text("[1, 2")
+    assert run_connect("tcp/127.0.0.1:7447", False, None, "paper-s0-C4") == (
+        ["tcp/127.0.0.1:40003"],
+        "paper-s0-C4",
+    )
+
+
+def test_the_endpoint_comes_from_the_option_or_crossllm_endpoint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`crossllm run` without --endpoint: a private router (port 0); CROSSLLM_ENDPOINT or
+    --endpoint join a shared one; `crossllm campaign` likewise (what reaches the launcher)."""
+    from click.testing import CliRunner
+
+    import crossllm.campaign as camp
+    from crossllm.cli import main
+
+    cli_run = sys.modules["crossllm.cli.run"]  # the package's `run` is the command
+
+    seen: list[str] = []
+    monkeypatch.setattr(cli_run, "run_configs", lambda *a, **k: seen.append(a[4].endpoint) or {})
+    monkeypatch.setattr(cli_run, "_print_results", lambda *a: None)
+    monkeypatch.setattr(camp, "run_campaign", lambda *a, **k: seen.append(k["endpoint"]) or sys.exit(0))
+    runner = CliRunner()
+    out = str(tmp_path / "o")
+    for env, extra in (({}, []), ({"CROSSLLM_ENDPOINT": "tcp/10.0.0.5:7447"}, []),
+                       ({}, ["--endpoint", "tcp/10.0.0.5:7447"])):  # fmt: skip
+        result = runner.invoke(main, ["run", "--config", "C4", "--out", out, *extra], env=env)
+        assert result.exit_code == 0, result.output
+        result = runner.invoke(
+            main, ["campaign", "--config", "C4", "--seeds", "0-4", "--out", out, *extra], env=env
+        )
+        assert result.exit_code == 0, result.output
+    assert seen == ["tcp/127.0.0.1:0"] * 2 + ["tcp/10.0.0.5:7447"] * 4, "crossllm run / campaign endpoints"
