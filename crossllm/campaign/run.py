@@ -104,6 +104,7 @@ def run_campaign(
                     router.__enter__()
                     if router.endpoint != endpoint:  # port 0: the router picked its own
                         pending = [replace(t, endpoint=router.endpoint) for t in pending]
+                        endpoint = router.endpoint  # the reports name the one the cells used
                 if executor == "ray":
                     run_ray(pending, runner, asked_jobs if ray_cluster else jobs, record, bar)
                 elif jobs == 1:

@@ -180,6 +180,25 @@ def test_a_stopped_then_killed_run_is_taken_over_by_its_resumption(
                 proc.communicate(timeout=30)
 
 
+def test_a_distributed_campaign_meets_only_its_own_router(tmp_path: Path, unique_run_id: RunIds) -> None:
+    name = unique_run_id("camp")
+    out = tmp_path / "camp"
+    with _shared_router() as shared:
+        stranger = _start("watch", "--connect", shared)  # every run on the shared router
+        try:
+            grid = ["--config", "C3", "--seeds", "0", "--rounds", "2", "--max-ticks", "100", "--name", name]
+            done = run_cli("campaign", *grid, "--out", str(out), "--jobs", "1", "-q", timeout=300)
+            assert done.returncode == 0, done.stderr
+        finally:
+            stranger.send_signal(signal.SIGINT)
+        seen, _ = stranger.communicate(timeout=30)
+    assert name not in seen, f"the shared router carried the campaign's traffic: {seen}"
+    doc = json.loads((out / "campaign.json").read_text())
+    assert doc["mode"] == "distributed" and doc["endpoint"].startswith("tcp/127.0.0.1:")
+    assert doc["endpoint"] not in (shared, "tcp/127.0.0.1:0")  # its own router, on the port it bound
+    assert json.loads((out / "C3" / "s0" / "run.json").read_text())["endpoint"] == doc["endpoint"]
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [(["--seed", "-1"], "seed: Input should be greater than or equal to 0"),

@@ -228,3 +228,27 @@ def test_the_endpoint_comes_from_the_option_or_crossllm_endpoint(
         )
         assert result.exit_code == 0, result.output
     assert seen == ["tcp/127.0.0.1:0"] * 2 + ["tcp/10.0.0.5:7447"] * 4, "crossllm run / campaign endpoints"
+
+
+def test_a_campaign_cell_pointed_at_a_live_run_is_refused_before_any_runs(tmp_path: Path) -> None:
+    """Another process owns C3/s1's directory: the campaign exits 2 naming it, and no cell ran
+    (s0, first in the grid, is not written either)."""
+    from click.testing import CliRunner
+
+    from crossllm.cli import main
+
+    out = tmp_path / "camp"
+    fd = run_lock._acquire(out / "C3" / "s1")  # as another process holds it: not in this one's holds
+    try:
+        grid = ["--config", "C3", "--seeds", "0-1", "--rounds", "1", "--max-ticks", "3"]
+        argv = ["campaign", "--in-process", *grid, "--out", str(out), "-q", "--jobs", "1"]
+        result = CliRunner().invoke(main, argv)
+        assert result.exit_code == 2, result.output
+        assert f"{out / 'C3' / 's1'} belongs to a run still going: pid {os.getpid()}" in result.output
+        assert not (out / "C3" / "s0").exists()
+        one = CliRunner().invoke(main, [*argv, "--cell-index", "1"])
+        assert one.exit_code == 2 and "belongs to a run still going" in one.output, one.output
+    finally:
+        os.close(fd)
+    assert CliRunner().invoke(main, argv).exit_code == 0  # released: the campaign runs
+    assert (out / "C3" / "s1" / "records.csv").is_file()
