@@ -25,6 +25,7 @@ from contracts import keys
 from contracts import messages as m
 from services import options
 from services.bus import Bus, BusError, Rejections, query_until
+from services.bus.endpoint import check_endpoints
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
 from shared.config import (
     ConfigError,
@@ -333,8 +334,18 @@ def _run_plain(main: Callable[[], Awaitable[int]]) -> int:
 run_id_option = click.option(
     "--run-id", envvar="CROSSLLM_RUN_ID", required=True, help="Experiment id [CROSSLLM_RUN_ID]."
 )
+def _checked_connect(ctx: click.Context, param: click.Parameter, value: str) -> str:
+    """A bad endpoint is exit 2 at once (a usage error: not restarted), not a session that retries
+    it for its whole wait."""
+    try:
+        check_endpoints(value, "--connect")
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param=param) from None
+    return value
+
+
 connect_option = click.option(
-    "--connect", envvar="ZENOH_CONNECT", default=DEFAULT_ENDPOINT, show_default=True,
+    "--connect", envvar="ZENOH_CONNECT", default=DEFAULT_ENDPOINT, show_default=True, callback=_checked_connect,
     help="Zenoh router endpoint(s), comma-separated [ZENOH_CONNECT].",
 )  # fmt: skip
 log_option = click.option("--log-level", envvar="CROSSLLM_LOG_LEVEL", default="INFO", show_default=True)

@@ -16,7 +16,7 @@ from typing import Any, Literal
 from crossllm.campaign.spec import CampaignSpec, Cell, write_spec
 from crossllm.launch import Router, launch_distributed
 from crossllm.launch.processes import PRIVATE_ENDPOINT
-from crossllm.launch.run_lock import LOCK_FILE, check_free, owning
+from crossllm.launch.run_lock import LOCK_FILE, RunDirBusy, check_free, owning
 from services.llm_writers import roster_writer
 from services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run
 from shared.config import ExperimentConfig
@@ -177,7 +177,9 @@ def _remove(path: Path) -> None:
 
 
 def run_cell(task: CellTask) -> CellOutcome:
-    """Run one cell from scratch into its partial directory, then rename it into place.
+    """Run one cell from scratch into its partial directory, then rename it into place. The cell's
+    process owns the partial directory (`run_lock`) from before anything in it is removed to the
+    end; a live run in either directory fails the cell untouched.
 
     An error is caught and reported (traceback in `<run_dir>.partial/error.log`); KeyboardInterrupt
     propagates (an interrupted cell leaves only its partial directory, removed on the next run).
@@ -190,6 +192,8 @@ def run_cell(task: CellTask) -> CellOutcome:
             _clear(partial)
             _remove(final)
             return _run_owned(task, partial, final, started)
+    except RunDirBusy as exc:  # another live run's directory: nothing of it is touched, not even error.log
+        return CellOutcome("failed", None, str(exc), time.perf_counter() - started)
     except Exception as exc:
         try:
             partial.mkdir(parents=True, exist_ok=True)

@@ -41,6 +41,7 @@ from crossllm.launch import (
     serving_local_llm,
 )
 from crossllm.launch.local_llm import PLACEHOLDER_URL, local_sets, wanted_slots
+from crossllm.launch.run_lock import check_free
 from services.llm_writers import roster_writer
 from shared.config import ConfigError, ExperimentConfig, generated_roster
 from shared.llm.writers import PolicyWriter
@@ -166,6 +167,12 @@ def run(
     try:
         check_grouping(robots_per_process, secure_dir)  # before a local LLM or a router is started
     except ValueError as exc:
+        fail(str(exc))
+    try:  # a live run's directory: refused before a local LLM server or a router is started for it
+        for busy in (out, resume_dir):
+            if busy is not None:
+                check_free(busy)
+    except RunDirBusy as exc:
         fail(str(exc))
     settings = RunSettings(in_process, endpoint, run_timeout, secure_dir, quiet, robots_per_process)
     if resume_dir is not None:
