@@ -237,7 +237,8 @@ def _run(
 ) -> None:  # fmt: skip
     first = configs[0]
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
-    base_id = run_id or f"{config or first.config}-s{first.seed}-{stamp}"
+    label = (config or first.config).replace(",", "_")  # `--config C1,C4`: a comma is no run id's
+    base_id = run_id or f"{label}-s{first.seed}-{stamp}"
     try:  # every run id the configurations get (`<base>-<config>` for several): exit 2 before any starts
         for cfg in configs:
             check_run_id(f"{base_id}-{cfg.config}" if len(configs) > 1 else base_id)

@@ -57,7 +57,10 @@ def _option(draw: st.DrawFn, out: Path) -> list[str]:
         good = st.from_regex(r"[a-z]{1,8}", fullmatch=True).map(lambda name: str(out / name))
         return ["--out", draw(st.one_of(bad, good))]
     if kind == "config":
-        return ["--config", draw(st.one_of(st.sampled_from(["C1", "C3", "all", "ablations"]), words))]
+        return [
+            "--config",
+            draw(st.one_of(st.sampled_from(["C1", "C3", "C1,C3", "all", "ablations"]), words)),
+        ]
     return ["--stub-faults", draw(words)]
 
 

@@ -252,3 +252,29 @@ def test_a_campaign_cell_pointed_at_a_live_run_is_refused_before_any_runs(tmp_pa
         os.close(fd)
     assert CliRunner().invoke(main, argv).exit_code == 0  # released: the campaign runs
     assert (out / "C3" / "s1" / "records.csv").is_file()
+
+
+def test_the_default_run_id_of_several_presets_is_a_safe_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from click.testing import CliRunner
+
+    from crossllm.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    argv = [
+        "run",
+        "--config",
+        "C1,C3",
+        "--rounds",
+        "1",
+        "--max-ticks",
+        "3",
+        "--in-process",
+        "-q",
+        "--no-report",
+    ]
+    result = CliRunner().invoke(main, argv)
+    assert result.exit_code == 0, result.output
+    [run_dir] = (tmp_path / "runs").iterdir()
+    assert run_dir.name.startswith("C1_C3-s0-") and (run_dir / "C1" / "records.csv").is_file()
