@@ -29,6 +29,11 @@ from tests.oracle import check_run
 RunIds = Callable[[str], str]
 
 
+def router_endpoint(run_dir: Path) -> str:
+    """The router run.json records for the run (here the one the test passed)."""
+    return str(json.loads((run_dir / "run.json").read_text())["endpoint"])
+
+
 @pytest.fixture
 def router(zenoh_router: str) -> str:
     """The session's router process (tests/conftest.py)."""
@@ -68,7 +73,8 @@ def test_the_same_run_twice_into_one_directory_replaces_the_first(
     assert second == first
     assert (out / "records.csv").read_bytes() == records and (out / "ticks.csv").read_bytes() == ticks
     assert not (out / "checkpoints" / "stale.ckpt").exists()
-    (notice,) = notices
+    notice, router = notices  # what was replaced, then the run's router (given: the test's own)
+    assert router == f"Zenoh router {router_endpoint(out)} (follow the run: crossllm watch --run-dir {out})"
     assert notice.startswith(f"{out} held a finished run: replaced (")
     assert "metrics.sqlite" in notice and "summary.json" in notice and "checkpoints" in notice
     assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
