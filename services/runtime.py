@@ -334,6 +334,8 @@ def _run_plain(main: Callable[[], Awaitable[int]]) -> int:
 run_id_option = click.option(
     "--run-id", envvar="CROSSLLM_RUN_ID", required=True, help="Experiment id [CROSSLLM_RUN_ID]."
 )
+
+
 def _checked_connect(ctx: click.Context, param: click.Parameter, value: str) -> str:
     """A bad endpoint is exit 2 at once (a usage error: not restarted), not a session that retries
     it for its whole wait."""
@@ -345,7 +347,8 @@ def _checked_connect(ctx: click.Context, param: click.Parameter, value: str) -> 
 
 
 connect_option = click.option(
-    "--connect", envvar="ZENOH_CONNECT", default=DEFAULT_ENDPOINT, show_default=True, callback=_checked_connect,
+    "--connect", envvar="ZENOH_CONNECT", default=DEFAULT_ENDPOINT, show_default=True,
+    callback=_checked_connect,
     help="Zenoh router endpoint(s), comma-separated [ZENOH_CONNECT].",
 )  # fmt: skip
 log_option = click.option("--log-level", envvar="CROSSLLM_LOG_LEVEL", default="INFO", show_default=True)
