@@ -278,3 +278,19 @@ def test_the_default_run_id_of_several_presets_is_a_safe_one(
     assert result.exit_code == 0, result.output
     [run_dir] = (tmp_path / "runs").iterdir()
     assert run_dir.name.startswith("C1_C3-s0-") and (run_dir / "C1" / "records.csv").is_file()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["watch", "--connect", "garbage"], ["stop", "--run-id", "x", "--connect", "tcp/127.0.0.1:99999"],
+     ["view", "--run-id", "x", "--connect", "tcp/127.0.0.1:0"], ["watch", "--run-id", "../x"],
+     ["stop"], ["view"]],
+)  # fmt: skip
+def test_watch_stop_and_view_refuse_bad_endpoints_and_run_ids_before_connecting(argv: list[str]) -> None:
+    from click.testing import CliRunner
+
+    from crossllm.cli import main
+
+    result = CliRunner().invoke(main, argv)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output and ("rror" in result.output), result.output
