@@ -134,6 +134,12 @@ class RobotJoined(Message):
     stage: Stage
     round: int = Field(ge=0)
     """The round of the stage (0 with `fresh`)."""
+    epoch: int = Field(default=-1, ge=-1)
+    """The epoch of the world's restore point it applied (-1: none yet): after the world rolls the
+    run back, only announcements of the new epoch count."""
+    unusable: list[str] = Field(default_factory=list, max_length=16)
+    """Its checkpoint files that failed to load and were set aside (`round-0010.ckpt.bad`): the
+    world names them when no usable checkpoint is left."""
 
 
 class StopRequest(Message):
@@ -503,6 +509,9 @@ class MetricsStateQuery(Message):
     """Ask metrics where its store stands (the world's commit check and recovery point)."""
 
     requester: str
+    tokens_through: int | None = Field(default=None, ge=0)
+    """Also report the tokens of the boundary calls of policies 1..tokens_through (a world rolling
+    the run back to an earlier round)."""
 
 
 class MetricsState(Message):
@@ -516,6 +525,8 @@ class MetricsState(Message):
     missing: list[str]
     """What round committed+1 still lacks, e.g. `r2: ticks, record` (empty once complete)."""
     exports_written: bool
+    tokens_through: int | None = Field(default=None, ge=0)
+    """Tokens of the boundary calls producing policies 1..the query's `tokens_through` (when asked)."""
 
 
 class SummariesQuery(Message):

@@ -27,7 +27,7 @@ import orjson
 from contracts import keys
 from contracts import messages as m
 from contracts.rows import row_id
-from services import runtime
+from services import durable, runtime
 from services.bus import Bus, Dispatch, Handler, query_handler
 from services.run_dir import STORE_FILE, write_run
 from shared.config import ExperimentConfig
@@ -87,11 +87,13 @@ class MetricsStore:
 
     def __init__(self, path: Path | str, run_id: str) -> None:
         self.db = sqlite3.connect(str(path))
-        # WAL + NORMAL: a commit survives the process being killed (the failure rounds-as-transactions
-        # recover from); only an OS crash can lose the last commits, which the robots' outboxes
-        # re-send until acknowledged. One fsync per checkpoint instead of one per row (issue #12).
+        # WAL + FULL: every commit fsyncs the WAL before it returns, so a row is on disk before it
+        # is acknowledged (a robot forgets an acknowledged row). WAL + NORMAL survived the process
+        # being killed but not a power loss: it fsyncs only at WAL checkpoints, so the last commits
+        # (rows their robots no longer hold) could vanish and the round never commit again (issue
+        # #21; its cost per row is in `make bench`, which turns services.durable.SYNC off to compare).
         self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=NORMAL")
+        self.db.execute(f"PRAGMA synchronous={'FULL' if durable.SYNC else 'NORMAL'}")
         self.db.executescript(SCHEMA)
         columns = {row[1] for row in self.db.execute("PRAGMA table_info(tick_batches)")}
         if "digest" not in columns:  # a store written before batches were fingerprinted
@@ -104,6 +106,8 @@ class MetricsStore:
             self.db.close()
             raise StoreOfAnotherRun(f"{path} holds the rows of run {found[0]!r}, not {run_id!r}")
         self.run_id = run_id
+        if str(path) != ":memory:":  # the store's and its WAL's names are durable too (once)
+            durable.fsync_dir(Path(path).resolve().parent)
 
     def close(self) -> None:
         self.db.close()
@@ -466,6 +470,8 @@ class MetricsService:
             tokens_through_committed=self.store.boundary_tokens(self.committed),
             missing=self._missing(nxt) if nxt <= self.cfg.rounds else [],
             exports_written=self.exports_written,
+            tokens_through=None if request.tokens_through is None else self.store.boundary_tokens(
+                request.tokens_through),
         )  # fmt: skip
 
     async def _on_summaries(self, key: str, request: m.SummariesQuery) -> m.Message:

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from contracts import messages as m
+from services.durable import durable_write
 from services.provenance import provenance
 from shared.config import ExperimentConfig
 from shared.experiment import RunResult
@@ -43,26 +44,27 @@ def summary_document(run_id: str, seed: int, summaries: dict[str, dict[str, Any]
 
 
 def write_run(out_dir: Path, result: RunResult) -> dict[str, Any]:
-    """Write every export of one run; returns the run's summary metrics."""
+    """Write every export of one run, each durably (services/durable.py: the world says `done`
+    only once metrics reported them written); returns the run's summary metrics."""
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = result.summary()
-    (out_dir / "records.csv").write_text(render_csv(m.RecordRow, result.records), encoding="utf-8")
-    (out_dir / "ticks.csv").write_text(render_csv(m.TickRow, result.ticks), encoding="utf-8")
+    durable_write(out_dir / "records.csv", render_csv(m.RecordRow, result.records).encode())
+    durable_write(out_dir / "ticks.csv", render_csv(m.TickRow, result.ticks).encode())
     if result.config.eval_every > 0:  # evaluation rollouts (issue #11 item 1): only when asked for
-        (out_dir / EVALS_FILE).write_text(render_csv(m.EvalRow, result.evals), encoding="utf-8")
+        durable_write(out_dir / EVALS_FILE, render_csv(m.EvalRow, result.evals).encode())
     else:  # a run without evaluation leaves no earlier run's evals.csv behind as its own
         (out_dir / EVALS_FILE).unlink(missing_ok=True)
-    (out_dir / "llm_calls.jsonl").write_bytes(render_jsonl(llm_call_line(row) for row in result.llm_calls))
-    (out_dir / "llm_transcripts.jsonl").write_bytes(
-        render_jsonl(transcript_line(row) for row in result.llm_calls)
+    durable_write(out_dir / "llm_calls.jsonl", render_jsonl(llm_call_line(row) for row in result.llm_calls))
+    durable_write(
+        out_dir / "llm_transcripts.jsonl", render_jsonl(transcript_line(row) for row in result.llm_calls)
     )
     if result.board_views:  # issue #11: what each robot received of a lossy or late board
-        (out_dir / BOARD_VIEWS_FILE).write_bytes(render_jsonl(result.board_views))
+        durable_write(out_dir / BOARD_VIEWS_FILE, render_jsonl(result.board_views))
     else:  # a perfect board leaves no earlier run's board_views.jsonl behind as its own
         (out_dir / BOARD_VIEWS_FILE).unlink(missing_ok=True)
     doc = summary_document(result.run_id, result.config.seed, {result.config.config: summary})
-    (out_dir / "summary.json").write_bytes(render_json(doc))
+    durable_write(out_dir / "summary.json", render_json(doc))
     config = resolved_config_dict(result.config, result.run_id)
     config["provenance"] = provenance(result.config)
-    (out_dir / "config.json").write_bytes(render_json(config))
+    durable_write(out_dir / "config.json", render_json(config))
     return summary

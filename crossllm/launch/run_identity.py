@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 from contracts import keys
+from services.durable import durable_write
 from services.run_dir import (
     BOARD_VIEWS_FILE,
     EVALS_FILE,
@@ -69,10 +69,8 @@ def write_run_identity(out_dir: Path, identity: RunIdentity) -> None:
     if identity.local_llm is not None:
         local = identity.local_llm
         doc["local_llm"] = {"base_url": local.base_url, "n_parallel": local.n_parallel}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    temp = out_dir / f".{RUN_FILE}.tmp"
-    temp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    os.replace(temp, out_dir / RUN_FILE)
+    # durable (temp, fsync, rename, fsync of the directory): `--resume` trusts it after a power loss
+    durable_write(out_dir / RUN_FILE, (json.dumps(doc, indent=2) + "\n").encode())
 
 
 def read_run_identity(run_dir: Path) -> RunIdentity:

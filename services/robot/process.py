@@ -69,18 +69,22 @@ def serve(
     async def one(bus: Bus, cfg: ExperimentConfig, me: str, slot: int | None) -> int:
         assignment = await claim_slot(bus, run_id, me, slot)
         assert assignment.slot is not None and assignment.robot_id is not None
+        # the liveliness token goes up with the claim, before the restore: if this process dies
+        # restoring, the world sees the token go and frees the slot at once (without it, the
+        # restarted robot waited out the claim's claim_s, 30 s, at every restart)
+        token = bus.token(keys.alive(run_id, "robot", assignment.robot_id))
         index = assignment.slot
         if not slots:
             bus.stats.rejections.where = f"robot.{assignment.robot_id}"
         where = checkpoint_dir / run_id / assignment.robot_id if checkpoint_dir else None
         writer, tick, journal = journaled(cfg, index, stub_url, where)
         service = RobotService(
-            bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick, instance_id=me
+            bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick, instance_id=me, token=token
         )
-        stage, round_index = service.restore(assignment.restore)
-        log.info("robot %s (slot %d, %s) joined run %s at %s %d", service.robot_id, index,
-                 cfg.robots[index].model, run_id, stage, round_index)  # fmt: skip
         try:
+            stage, round_index = service.restore(assignment.restore)
+            log.info("robot %s (slot %d, %s) joined run %s at %s %d", service.robot_id, index,
+                     cfg.robots[index].model, run_id, stage, round_index)  # fmt: skip
             phase = await runtime.until_world_gone(bus, run_id, f"robot {service.robot_id}", service.run())
         finally:
             close = getattr(writer, "aclose", None)
@@ -88,6 +92,7 @@ def serve(
                 await close()
             if journal is not None:
                 journal.close()
+            token.close()
         return runtime.finished(f"robot {service.robot_id}", run_id, phase)
 
     async def body(bus: Bus) -> int:

@@ -7,14 +7,16 @@ from __future__ import annotations
 import logging
 import re
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from contracts import keys
 from contracts import messages as m
 from contracts.messages import stage_index
 from contracts.registry import encode
 from services.bus import query_typed
-from services.checkpoint import load_checkpoint, save_checkpoint
+from services.checkpoint import CorruptCheckpoint, load_checkpoint, save_checkpoint
 from services.robot.outbox import Outbox
 from services.robot.state import RobotState
 from shared.robot.agent import RobotAgent
@@ -23,6 +25,27 @@ log = logging.getLogger("crossllm.robot")
 VERIFY_EVERY_S = 1.0  # at most one check of a new restore point with the world per this long
 KEEP_CHECKPOINTS = 6  # the world's restore point is at most a few stages behind the newest
 _CKPT = re.compile(r"(policy|round)-(\d{4,})\.ckpt")
+BAD_SUFFIX = ".bad"  # a checkpoint that failed to load, set aside for a post-mortem (never listed)
+
+
+def choose_checkpoint(
+    found: list[tuple[int, Path]], limit: int, load: Callable[[Path], dict[str, Any]]
+) -> tuple[int, Path, dict[str, Any]] | None:
+    """The newest checkpoint of `found` (stage index, path) not past `limit` that loads, with
+    its state; None when none does. One that fails to load (CorruptCheckpoint) is logged with
+    why, renamed `<name>.bad` and the next older one is tried."""
+    for index, path in sorted((c for c in found if c[0] <= limit), key=lambda c: c[0], reverse=True):
+        try:
+            return index, path, load(path)
+        except CorruptCheckpoint as exc:
+            aside = path.with_name(path.name + BAD_SUFFIX)
+            try:
+                path.replace(aside)
+            except OSError as move:
+                log.error("could not set %s aside: %s", path, move)
+            log.error("checkpoint %s is unusable (%s); set aside as %s, trying the next older one",
+                      path, exc.reason, aside.name)  # fmt: skip
+    return None
 
 
 class RobotRecovery(RobotState):
@@ -49,9 +72,16 @@ class RobotRecovery(RobotState):
         save_checkpoint(
             where / f"{stage}-{round_index:04d}.ckpt", {"agent": self.agent.state_dict(), "service": service}
         )
-        found = sorted(self._checkpoints(), key=lambda c: c[0])
+        found = sorted(self._checkpoints(), key=lambda c: c[0])  # `.bad` ones are not counted
         for _, path in found[:-KEEP_CHECKPOINTS]:
             path.unlink(missing_ok=True)
+
+    def _set_aside(self) -> list[str]:
+        """The checkpoints of this robot set aside as unusable (`*.ckpt.bad`), by name."""
+        where = self._ckpt_dir
+        if where is None or not where.is_dir():
+            return []
+        return sorted(p.name for p in where.iterdir() if p.name.endswith(".ckpt" + BAD_SUFFIX))
 
     def _checkpoints(self) -> list[tuple[int, Path]]:
         where = self._ckpt_dir
@@ -70,18 +100,17 @@ class RobotRecovery(RobotState):
         if point is not None:
             self._epoch = point.epoch
         limit = stage_index(point.stage, point.round) if point else 0
-        usable = [c for c in self._checkpoints() if c[0] <= limit]
+        chosen = choose_checkpoint(self._checkpoints(), limit, load_checkpoint)
         self._rows, self._last, self._answered, self._board = [], None, None, None
         self._begun = self._rolled = self._expected_tick = self._tick_calls = 0
         self.agent.drain_tick_calls()  # tick calls of a round being rolled back are replayed
-        if not usable:
+        if chosen is None:
             self.agent = RobotAgent(self.cfg, self.slot, tick_writer=self.tick_writer)
             self.installed = self.ended = self.tokens_spent = 0
             self.ready, self.outbox = None, Outbox()
             self.stage = ("fresh", 0)
             return self.stage
-        index, path = max(usable, key=lambda c: c[0])
-        state = load_checkpoint(path)
+        index, path, state = chosen
         self.agent.load_state_dict(state["agent"])
         service = state["service"]
         self.installed, self.ended = int(service["installed"]), int(service["ended"])
@@ -101,7 +130,12 @@ class RobotRecovery(RobotState):
         """Tell the world the stage this process restored; re-send what it had not confirmed."""
         stage, round_index = self.stage
         joined = m.RobotJoined(
-            robot_id=self.robot_id, instance_id=self.instance_id, stage=stage, round=round_index
+            robot_id=self.robot_id,
+            instance_id=self.instance_id,
+            stage=stage,
+            round=round_index,
+            epoch=max(self._epoch, -1),
+            unusable=self._set_aside()[-16:],
         )
         await self.bus.publish(keys.robot_joined(self.run_id, self.robot_id), joined)
         for key, msg in self.outbox.due(0.0):

@@ -60,7 +60,7 @@ class RobotService(RobotTicks, RobotBoundaries):
             keys.world_status(rid),
         )
         acks = self.bus.subscribe(keys.metrics_ack(rid, self.robot_id))
-        token = self.bus.token(keys.alive(rid, "robot", self.robot_id))
+        token = self.token or self.bus.token(keys.alive(rid, "robot", self.robot_id))
 
         end = runtime.WorldEnd(self.bus, rid)
         dispatch = (  # one sample at a time, in arrival order

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from contracts import messages as m
 from services.bus import Bus
+from services.bus.core import Closeable
 from services.llm_writers import AsyncWriter
 from services.robot.outbox import Outbox
 from shared.config import ExperimentConfig
@@ -36,6 +37,7 @@ class RobotState:
     tick_writer: PolicyWriter | None = None
     instance_id: str = "robot"
     resend_s: float = RESEND_S
+    token: Closeable | None = None  # its liveliness token, when the process declared it (at the claim)
     agent: RobotAgent = field(init=False)
     installed: int = 0
     ended: int = 0

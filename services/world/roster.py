@@ -137,6 +137,8 @@ class WorldRoster(WorldState):
             return None
         if iid in self._announced:
             return None  # a repeat (a robot says it again when a Step comes out of sequence)
+        if msg.epoch < self.rolled_back_at:
+            return None  # said before the run rolled back (a copy still queued): the robot says again
         holder = self.instance_of.get(rid)
         if holder is None:  # this world restarted: the robots of the run are already up
             self.instance_of[rid] = holder = iid

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from typing import Literal
 
 from contracts import keys
 from contracts import messages as m
 from services.bus import Subscription, query_typed
-from services.world.state import RunFailed
+from services.world.state import MAX_ROLLBACKS, RollBack, RunFailed
 from services.world.ticks import WorldTicks
 from shared.world.rollout import Rollout
 
@@ -66,10 +67,7 @@ class WorldRounds(WorldTicks):
                     waiting.discard(msg.robot_id)
             elif (joined := self._new_join(sample.key, msg)) is not None:
                 if p > 1 and m.stage_index(joined.stage, joined.round) < m.stage_index("round", p - 1):
-                    raise RunFailed(
-                        f"{joined.robot_id} came back restored to {joined.stage} {joined.round}, not to "
-                        f"round {p - 1}'s end (are its checkpoints on a volume that survives restarts?)"
-                    )
+                    raise self._older(joined, f"round {p - 1}'s end")  # a RollBack, unless it has nothing
                 await self.bus.publish(keys.world_boundary(self.run_id), trigger)
 
     async def _await_commit(self, sub: Subscription, rollout: Rollout, end: m.RoundEnd) -> None:
@@ -102,6 +100,8 @@ class WorldRounds(WorldTicks):
                         self.restore_point = ("round", k)
                         await self.bus.publish(keys.world_round_end(self.run_id), end)
                         started = self._now()  # the commit deadline counts from the replay's end
+                    elif m.stage_index(joined.stage, joined.round) < m.stage_index("policy", k):
+                        raise self._older(joined, f"round {k}")
                     elif (joined.stage, joined.round) != ("round", k):
                         raise RunFailed(f"{joined.robot_id} came back restored to {joined.stage} "
                                         f"{joined.round}, not to round {k}")  # fmt: skip
@@ -147,11 +147,11 @@ class WorldRounds(WorldTicks):
         self._hinted = (about, self._now())
         return True
 
-    async def _poll_metrics(self) -> m.MetricsState | None:
+    async def _poll_metrics(self, tokens_through: int | None = None) -> m.MetricsState | None:
         replies = await query_typed(
             self.bus,
             keys.metrics_state(self.run_id),
-            m.MetricsStateQuery(requester="world"),
+            m.MetricsStateQuery(requester="world", tokens_through=tokens_through),
             m.MetricsState,
             2.0,
         )
@@ -202,3 +202,35 @@ class WorldRounds(WorldTicks):
                                 f"within {self.timeouts.join_s:.0f} s")  # fmt: skip
             await self._status("waiting", 0, "waiting for metrics")
             await asyncio.sleep(0.2)
+
+    async def _roll_back(self, back: RollBack) -> int:
+        """Take the whole run back to the start of round `back.round` (SPEC's recovery: the world
+        resumes from the newest round every robot can restore): a new epoch and restore point,
+        which every robot applies (each restores its newest checkpoint not past it), the budget
+        as it stood then, and every instance's next RobotJoined handled again. The rounds from
+        there are replayed; their rows are the ones metrics holds (determinism), which it takes as
+        re-sent. Returns the round to start from."""
+        self.rollbacks += 1
+        if self.rollbacks > MAX_ROLLBACKS:
+            raise RunFailed(f"rolled back {MAX_ROLLBACKS} times; last: {back}") from None
+        r, joined = back.round, back.joined
+        log.warning("%s came back restored to %s %d (its newer checkpoints are unusable): every robot "
+                    "rolls back to the start of round %d and rounds %d..%d are replayed", joined.robot_id,
+                    joined.stage, joined.round, r, r, self.committed)  # fmt: skip
+        deadline = self._now() + self.timeouts.board_s
+        while True:
+            state = await self._poll_metrics(tokens_through=r - 1)
+            if state is not None and state.tokens_through is not None:
+                break
+            if self._now() > deadline:
+                what = f"{keys.metrics_state(self.run_id)} within {self.timeouts.board_s:.0f} s"
+                raise RunFailed(f"metrics did not answer {what} (rolling back to round {r})") from None
+            await asyncio.sleep(0.2)
+        self.tokens_spent = state.tokens_through
+        self.epoch = max(self.epoch + 1, int(time.time() * 1000))
+        self.restore_point = ("policy", r)
+        self._announced.clear()  # each instance announces what it restored at the new epoch
+        self.rolled_back_at = self.epoch
+        self._evals = None
+        self.replay_until = max(self.replay_until, self.committed)
+        return r

@@ -15,10 +15,10 @@ import click
 from contracts import keys
 from contracts import messages as m
 from services import options, runtime
-from services.bus import Bus, query_handler
+from services.bus import Bus, Subscription, query_handler
 from services.world.evals import EvalFailed, run_evals
 from services.world.rounds import WorldRounds
-from services.world.state import Phase, RunFailed
+from services.world.state import Phase, RollBack, RunFailed
 from shared.config import ConfigError, ExperimentConfig
 from shared.evaluation import evaluates_after
 from shared.wire import outcome_msg
@@ -68,48 +68,11 @@ class WorldService(WorldRounds):
             served.append(self.bus.serve(keys.world_claim(rid), query_handler(m.SlotClaim, self._on_claim)))
             await self._wait_for_participants()
             self.running = True
-            await self.bus.publish(keys.world_restore(rid), self._restore_msg())
-            if first <= rounds:
-                await self._status("running", first - 1, f"boundary writing the policy of round {first}")
-                await self._collect_policies(policies, first, announce=True)
-            for k in range(first, rounds + 1):
-                log.info("round %d starts", k)
-                self.restore_point = ("policy", k)
-                await self._status("running", k)
-                finished = await self._run_round(k)
-                if evaluates_after(self.cfg, k):  # greedy episodes with theta^k, part of round k
-                    try:
-                        self._evals = await run_evals(self, finished, k)
-                    except EvalFailed as exc:
-                        raise RunFailed(str(exc)) from None
-                    await self.bus.publish(keys.world_evals(rid), self._evals)
-                outcomes = []
-                for robot_id in self.order:
-                    outcome = finished.outcome(robot_id)
-                    assert outcome is not None
-                    outcomes.append(outcome_msg(outcome))
-                log.info("round %d rollout done after %d ticks", k, finished.ticks)
-                boundary_started = time.perf_counter()
-                self.restore_point = ("round", k)
-                end = m.RoundEnd(round=k, outcomes=outcomes, tokens_spent=self.tokens_spent)
-                await self.bus.publish(keys.world_round_end(rid), end)
-                await self._await_commit(after, finished, end)
-                log.info("round %d committed, board %d published", k, k)
-                if k < rounds:
-                    self.restore_point = ("policy", k + 1)
-                    await self._collect_policies(policies, k + 1, announce=False)
-                    elapsed_ms = (time.perf_counter() - boundary_started) * 1000
-                    self.boundary_ms.append(elapsed_ms)
-                    log.info("boundary %d -> %d took %.1f ms", k, k + 1, elapsed_ms)
-                if self.stop_requested and k < rounds:  # after the boundary the commit started:
-                    self.running = False  # its LLM replies (paid for) are in the checkpoints
-                    message = f"stopped after round {k} committed ({self.stop_requested}); resumable"
-                    await self._status("stopped", k, message)
-                    return "stopped"
-            await self._await_exports(after)
-            self.running = False
-            await self._status("done", rounds, "all rounds complete, exports written")
-            return "done"
+            while True:
+                try:
+                    return await self._rounds(first, policies, after)
+                except RollBack as back:  # a robot restored an older stage: everyone goes back to it
+                    first = await self._roll_back(back)
         except RunFailed as exc:
             self.running = False
             await self._status("failed", 0, str(exc))
@@ -121,6 +84,54 @@ class WorldService(WorldRounds):
             for handle in served:
                 handle.close()
             token.close()
+
+    async def _rounds(self, first: int, policies: Subscription, after: Subscription) -> Phase:
+        """Rounds `first`..K from the restore point (the policies of round `first` first), then the
+        exports; "stopped" on request at a commit. A RollBack leaves it for `run` to start again."""
+        rid, rounds = self.run_id, self.cfg.rounds
+        await self.bus.publish(keys.world_restore(rid), self._restore_msg())
+        if first <= rounds:
+            await self._status("running", first - 1, f"boundary writing the policy of round {first}")
+            await self._collect_policies(policies, first, announce=True)
+        for k in range(first, rounds + 1):
+            log.info("round %d starts", k)
+            self.restore_point = ("policy", k)
+            await self._status("running", k)
+            finished = await self._run_round(k)
+            if evaluates_after(self.cfg, k):  # greedy episodes with theta^k, part of round k
+                try:
+                    self._evals = await run_evals(self, finished, k)
+                except EvalFailed as exc:
+                    raise RunFailed(str(exc)) from None
+                await self.bus.publish(keys.world_evals(rid), self._evals)
+            outcomes = []
+            for robot_id in self.order:
+                outcome = finished.outcome(robot_id)
+                assert outcome is not None
+                outcomes.append(outcome_msg(outcome))
+            log.info("round %d rollout done after %d ticks", k, finished.ticks)
+            boundary_started = time.perf_counter()
+            self.restore_point = ("round", k)
+            end = m.RoundEnd(round=k, outcomes=outcomes, tokens_spent=self.tokens_spent)
+            await self.bus.publish(keys.world_round_end(rid), end)
+            await self._await_commit(after, finished, end)
+            log.info("round %d committed, board %d published", k, k)
+            if k < rounds:
+                self.restore_point = ("policy", k + 1)
+                # a replayed round's board was out before: no new one triggers the boundary
+                await self._collect_policies(policies, k + 1, announce=k <= self.replay_until)
+                elapsed_ms = (time.perf_counter() - boundary_started) * 1000
+                self.boundary_ms.append(elapsed_ms)
+                log.info("boundary %d -> %d took %.1f ms", k, k + 1, elapsed_ms)
+            if self.stop_requested and k < rounds:  # after the boundary the commit started:
+                self.running = False  # its LLM replies (paid for) are in the checkpoints
+                message = f"stopped after round {k} committed ({self.stop_requested}); resumable"
+                await self._status("stopped", k, message)
+                return "stopped"
+        await self._await_exports(after)
+        self.running = False
+        await self._status("done", rounds, "all rounds complete, exports written")
+        return "done"
 
 
 # -- the process: `python -m services.world` (what `crossllm serve world` executes) ----------

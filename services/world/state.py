@@ -28,6 +28,20 @@ class RunFailed(RuntimeError):
     """The run cannot go on (a participant vanished and did not come back, or stopped answering)."""
 
 
+class RollBack(RunFailed):
+    """A robot came back restored to an older stage than the run is at (its newer checkpoints
+    were unusable): the run goes back to the start of `round`, every robot restores its checkpoint
+    of that point (they keep several) and the rounds from there are replayed exactly. A RunFailed,
+    so it leaves the round's tasks like one; `WorldService.run` catches it first."""
+
+    def __init__(self, joined: m.RobotJoined, round_index: int) -> None:
+        super().__init__(f"{joined.robot_id} came back restored to {joined.stage} {joined.round}")
+        self.joined, self.round = joined, round_index
+
+
+MAX_ROLLBACKS = 16  # each one set aside a corrupt checkpoint: a bound, not a budget
+
+
 @dataclass
 class WorldTimeouts:
     join_s: float = 120.0  # robots, board and metrics to appear
@@ -80,6 +94,9 @@ class WorldState:
         self.restore_point: tuple[Literal["policy", "round"], int] = ("policy", 1)
         self.stop_requested = ""
         self.replays = 0
+        self.rollbacks = 0  # times the run went back to an earlier round (a robot's unusable checkpoints)
+        self.rolled_back_at = -1  # the epoch of the last rollback: older announcements are stale
+        self.replay_until = 0  # rounds 1..this were committed before a rollback: their boards are out
         self._missing: list[str] = []
 
     def _now(self) -> float:
@@ -91,6 +108,20 @@ class WorldState:
 
     def _reject(self, key: str, reason: str, detail: str) -> None:
         self.rejections.note(key, reason, f"world: {detail}")
+
+    def _older(self, joined: m.RobotJoined, needed: str) -> RunFailed:
+        """What a robot that came back restored to before `needed` (e.g. "round 9's end") means:
+        a RollBack to the start of the round after what it restored, or, when it restored nothing
+        at all, a RunFailed naming the checkpoints it found unusable."""
+        if joined.stage != "fresh":
+            return RollBack(joined, joined.round if joined.stage == "policy" else joined.round + 1)
+        if joined.unusable:
+            return RunFailed(
+                f"{joined.robot_id} has no usable checkpoint to resume from (needed: {needed}); set "
+                f"aside as unusable: {', '.join(joined.unusable)} (see its log for why)"
+            )
+        return RunFailed(f"{joined.robot_id} came back restored to fresh 0, not to {needed} (are its "
+                         "checkpoints on a volume that survives restarts?)")  # fmt: skip
 
     async def _status(self, phase: Phase, round_index: int = 0, message: str = "") -> None:
         status = m.RunStatus(phase=phase, round=round_index, message=message)

@@ -64,6 +64,8 @@ class WorldTicks(WorldRoster):
                 return await self._robot_ticks(rollout, rid)
             except Rejoined as back:
                 joined = back.joined
+                if m.stage_index(joined.stage, joined.round) < m.stage_index("policy", k):
+                    raise self._older(joined, f"the start of round {k}") from None
                 if (joined.stage, joined.round) != ("policy", k):
                     raise RunFailed(
                         f"{rid} came back restored to {joined.stage} {joined.round}, not to the start of "

@@ -1,0 +1,178 @@
+"""Durable writes and checkpoints that say when they are damaged (issue #21 item 3).
+
+The durable write's fsyncs in their order (a recorder stands in for os.fsync); every truncation
+and every single flipped bit of a checkpoint detected, as CorruptCheckpoint naming the file; and
+the fallback's choice of checkpoint given a listing with damaged ones and a restore point.
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from services import durable
+from services.checkpoint import MAGIC, CorruptCheckpoint, load_checkpoint, save_checkpoint
+from services.robot.recovery import BAD_SUFFIX, choose_checkpoint
+
+STATE = {"weights": np.arange(40, dtype=np.float32).reshape(4, 10), "eps": 0.25, "history": [1, 2, 3]}
+
+
+def _same(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return bool(np.array_equal(a["weights"], b["weights"])) and (a["eps"], a["history"]) == (b["eps"], b["history"])
+
+
+def test_the_durable_write_fsyncs_the_file_before_the_rename_and_the_directory_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    events: list[str] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd: int) -> None:
+        target = os.readlink(f"/proc/self/fd/{fd}")
+        events.append(f"fsync {'dir' if os.path.isdir(target) else 'file'} {Path(target).name}")
+        real_fsync(fd)
+
+    def replace(src: str | Path, dst: str | Path) -> None:
+        events.append(f"rename -> {Path(dst).name}")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    target = tmp_path / "run.json"
+    durable.durable_write(target, b"{}\n")
+    assert len(events) == 3
+    assert events[0].startswith("fsync file .run.json.") and events[0].endswith(".tmp")
+    assert events[1:] == ["rename -> run.json", f"fsync dir {tmp_path.name}"]
+    assert target.read_bytes() == b"{}\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["run.json"]  # no temp file left behind
+    assert target.stat().st_mode & 0o777 == 0o666 & ~_umask()
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_a_failed_durable_write_leaves_the_old_file_and_no_temp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    target = tmp_path / "a.ckpt"
+    target.write_bytes(b"old")
+
+    def boom(fd: int) -> None:
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(os, "fsync", boom)
+    with pytest.raises(OSError):
+        durable.durable_write(target, b"new")
+    assert target.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["a.ckpt"]
+
+
+def test_a_checkpoint_round_trips_with_its_header(tmp_path: Path) -> None:
+    path = tmp_path / "round-0003.ckpt"
+    save_checkpoint(path, STATE)
+    blob = path.read_bytes()
+    assert blob.startswith(MAGIC) and int.from_bytes(blob[48:56], "big") == len(blob) - 56
+    assert _same(load_checkpoint(path), STATE)
+
+
+def test_every_truncation_at_each_eighth_of_the_file_is_detected(tmp_path: Path) -> None:
+    path = tmp_path / "round-0003.ckpt"
+    save_checkpoint(path, STATE)
+    blob = path.read_bytes()
+    for eighth in range(8):  # 0/8 (empty) .. 7/8, and one byte short
+        for size in {len(blob) * eighth // 8, len(blob) - 1}:
+            path.write_bytes(blob[:size])
+            with pytest.raises(CorruptCheckpoint) as caught:
+                load_checkpoint(path)
+            assert caught.value.path == path and str(path) in str(caught.value)
+            assert "truncated" in caught.value.reason, (size, caught.value.reason)
+
+
+def test_a_flipped_bit_anywhere_is_detected(tmp_path: Path) -> None:
+    path = tmp_path / "policy-0004.ckpt"
+    save_checkpoint(path, STATE)
+    blob = path.read_bytes()
+    offsets = range(len(blob))  # every byte: header, zip headers, directory and data
+    reasons = set()
+    for offset in offsets:
+        damaged = bytearray(blob)
+        damaged[offset] ^= 1 << (offset % 8)
+        path.write_bytes(bytes(damaged))
+        with pytest.raises(CorruptCheckpoint) as caught:
+            load_checkpoint(path)
+        reasons.add(caught.value.reason.split(":")[0].split(" (")[0])
+    assert len(offsets) > 500
+    assert reasons == {"not a checkpoint", "SHA-256 mismatch", "truncated or extended"}
+
+
+def test_a_file_that_is_not_a_checkpoint_and_a_missing_one_name_the_file(tmp_path: Path) -> None:
+    junk = tmp_path / "round-0001.ckpt"
+    junk.write_bytes(b"hello, this is not a checkpoint at all, but it is long enough to have a header")
+    with pytest.raises(CorruptCheckpoint, match=r"round-0001\.ckpt: not a checkpoint"):
+        load_checkpoint(junk)
+    with pytest.raises(CorruptCheckpoint, match=r"round-0002\.ckpt: unreadable: No such file"):
+        load_checkpoint(tmp_path / "round-0002.ckpt")
+
+
+def test_a_checkpoint_of_the_older_format_still_loads_and_its_damage_is_named(tmp_path: Path) -> None:
+    """A bare zip (written before the header): loaded by zip's own checks, damage still a
+    CorruptCheckpoint rather than a BadZipFile traceback."""
+    path = tmp_path / "round-0002.ckpt"
+    save_checkpoint(path, STATE)
+    path.write_bytes(path.read_bytes()[56:])  # the payload alone: the old format
+    assert zipfile.is_zipfile(path)
+    assert _same(load_checkpoint(path), STATE)
+    path.write_bytes(path.read_bytes()[:-30])
+    with pytest.raises(CorruptCheckpoint, match=r"round-0002\.ckpt: unreadable content \("):
+        load_checkpoint(path)
+
+
+# -- the fallback's choice ------------------------------------------------------------------------
+def _listing(tmp_path: Path, names: list[str], corrupt: set[str]) -> list[tuple[int, Path]]:
+    """Files of the given names (stage index from the name); the `corrupt` ones truncated."""
+    out = []
+    for name in names:
+        path = tmp_path / name
+        save_checkpoint(path, {"name": name})
+        if name in corrupt:
+            path.write_bytes(path.read_bytes()[:100])
+        stage, number = name.removesuffix(".ckpt").split("-")
+        out.append((2 * int(number) - (1 if stage == "policy" else 0), path))
+    return out
+
+
+NAMES = ["policy-0009.ckpt", "round-0009.ckpt", "policy-0010.ckpt", "round-0010.ckpt", "policy-0011.ckpt"]
+
+
+@pytest.mark.parametrize(
+    ("limit", "corrupt", "chosen", "set_aside"),
+    [
+        (21, set(), "policy-0011.ckpt", []),  # the restore point policy 11: its checkpoint
+        (21, {"policy-0011.ckpt"}, "round-0010.ckpt", ["policy-0011.ckpt"]),
+        (21, {"policy-0011.ckpt", "round-0010.ckpt"}, "policy-0010.ckpt", ["policy-0011.ckpt", "round-0010.ckpt"]),
+        (20, {"policy-0011.ckpt"}, "round-0010.ckpt", []),  # past the restore point: not even read
+        (19, {"round-0010.ckpt"}, "policy-0010.ckpt", []),
+        (21, {"round-0010.ckpt"}, "policy-0011.ckpt", []),  # an older damaged one is not touched
+        (16, set(), None, []),  # nothing at or before round 8
+        (21, set(NAMES), None, sorted(NAMES)),
+    ],
+)
+def test_the_newest_intact_checkpoint_not_past_the_restore_point_is_chosen(
+    tmp_path: Path, limit: int, corrupt: set[str], chosen: str | None, set_aside: list[str]
+) -> None:
+    listing = _listing(tmp_path, NAMES, corrupt)
+    got = choose_checkpoint(listing, limit, load_checkpoint)
+    if chosen is None:
+        assert got is None
+    else:
+        assert got is not None and got[1].name == chosen and got[2] == {"name": chosen}
+    bad = sorted(p.name.removesuffix(BAD_SUFFIX) for p in tmp_path.iterdir() if p.name.endswith(BAD_SUFFIX))
+    assert bad == sorted(set_aside)
+    for name in set_aside:
+        assert not (tmp_path / name).exists()  # moved aside, never listed again
