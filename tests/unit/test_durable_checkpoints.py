@@ -23,7 +23,10 @@ STATE = {"weights": np.arange(40, dtype=np.float32).reshape(4, 10), "eps": 0.25,
 
 
 def _same(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    return bool(np.array_equal(a["weights"], b["weights"])) and (a["eps"], a["history"]) == (b["eps"], b["history"])
+    return bool(np.array_equal(a["weights"], b["weights"])) and (a["eps"], a["history"]) == (
+        b["eps"],
+        b["history"],
+    )
 
 
 def test_the_durable_write_fsyncs_the_file_before_the_rename_and_the_directory_after(
@@ -59,7 +62,9 @@ def _umask() -> int:
     return mask
 
 
-def test_a_failed_durable_write_leaves_the_old_file_and_no_temp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_failed_durable_write_leaves_the_old_file_and_no_temp(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     target = tmp_path / "a.ckpt"
     target.write_bytes(b"old")
 
@@ -155,7 +160,12 @@ NAMES = ["policy-0009.ckpt", "round-0009.ckpt", "policy-0010.ckpt", "round-0010.
     [
         (21, set(), "policy-0011.ckpt", []),  # the restore point policy 11: its checkpoint
         (21, {"policy-0011.ckpt"}, "round-0010.ckpt", ["policy-0011.ckpt"]),
-        (21, {"policy-0011.ckpt", "round-0010.ckpt"}, "policy-0010.ckpt", ["policy-0011.ckpt", "round-0010.ckpt"]),
+        (
+            21,
+            {"policy-0011.ckpt", "round-0010.ckpt"},
+            "policy-0010.ckpt",
+            ["policy-0011.ckpt", "round-0010.ckpt"],
+        ),
         (20, {"policy-0011.ckpt"}, "round-0010.ckpt", []),  # past the restore point: not even read
         (19, {"round-0010.ckpt"}, "policy-0010.ckpt", []),
         (21, {"round-0010.ckpt"}, "policy-0011.ckpt", []),  # an older damaged one is not touched
