@@ -41,8 +41,8 @@ def _calls(path: Path, http_status: int | None) -> list[dict[str, Any]]:
 
 def _stopped_run(tmp_path: Path, router: str, run_id: str) -> Path:
     out = tmp_path / "run"
-    with crossllm_run(out, run_id, router, "--config", "C4", "--rounds", str(ROUNDS), "--max-ticks", str(TICKS),
-                      "--seed", str(SEED)) as proc:  # fmt: skip
+    size = ["--rounds", str(ROUNDS), "--max-ticks", str(TICKS), "--seed", str(SEED)]
+    with crossllm_run(out, run_id, router, "--config", "C4", *size) as proc:
         wait_until_running(proc, out, round_=2)
         proc.send_signal(signal.SIGINT)  # Ctrl-C once: stop at the next commit
         assert proc.wait(120) == 3, stderr_of(out, run_id)

@@ -23,8 +23,8 @@ from tests.integration.test_recovery_memory import (
     ROBOTS,
     RUN,
     Harness,
-    assert_same_exports,
     ask,
+    assert_same_exports,
     reference,  # noqa: F401  (a fixture)
     references,  # noqa: F401  (a fixture)
     run_scenario,
@@ -75,9 +75,9 @@ def _resume(tmp_path: Path, statuses: list[m.RunStatus]) -> Harness:
 @pytest.mark.parametrize("how", ["truncate", "flip"])
 def test_a_damaged_newest_checkpoint_falls_back_to_the_round_end_before_it(
     tmp_path: Path,
-    reference: Path,
+    reference: Path,  # noqa: F811  (the fixture)
     how: str,
-    caplog: pytest.LogCaptureFixture,  # noqa: F811
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     """policy-0003 of r2 damaged: r2 restores round-0002 (still at the restore point, policy 3)
     and writes policy 3 again, its reply from the journal; no rollback of the others."""
@@ -100,8 +100,8 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_round_end_before_it(
 
 def test_damaged_checkpoints_back_to_round_2s_start_roll_every_robot_back(
     tmp_path: Path,
-    reference: Path,
-    caplog: pytest.LogCaptureFixture,  # noqa: F811
+    reference: Path,  # noqa: F811  (the fixture)
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     """policy-0003 and round-0002 of r2 damaged: r2 restores policy-0002, the start of round 2,
     which metrics committed: the world rolls r1 and r3 back to it too and replays round 2; the
