@@ -47,6 +47,9 @@ class BenchConfig:
     tls_n: int = 500  # bench/tls.py's --n, --reps and --runs
     tls_reps: int = 5
     tls_runs: int = 2
+    durability_rounds: int = 10  # bench/durability.py: fsync on vs off
+    durability_reps: int = 3
+    durability_saves: int = 30
 
 
 FULL = BenchConfig()
@@ -54,7 +57,7 @@ QUICK = BenchConfig(
     name="quick", learner_steps=500, learner_reps=1, learner_warmup=300, inproc_reps=1, c4_rounds=10,
     c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
-    tls_n=200, tls_reps=1, tls_runs=1,
+    tls_n=200, tls_reps=1, tls_runs=1, durability_rounds=3, durability_reps=1, durability_saves=10,
 )  # fmt: skip
 
 
@@ -95,7 +98,7 @@ def host() -> dict[str, Any]:
 
 def collect(config: BenchConfig) -> dict[str, Any]:
     """Run every section once, in the order of `make bench`; return their numbers."""
-    from bench import bus, distributed, learner, tls
+    from bench import bus, distributed, durability, learner, tls
 
     started = time.time()
     meta: dict[str, Any] = {
@@ -121,6 +124,9 @@ def collect(config: BenchConfig) -> dict[str, Any]:
     )
     res["bus"] = bus.round_trips(config.bus_n)
     res["tls"] = tls.secure_cost(config.tls_n, config.tls_reps, config.tls_runs) if config.tls else None
+    res["durability"] = durability.cost(
+        config.durability_rounds, config.durability_reps, config.durability_saves, config.c4_max_ticks
+    )
     meta["load_end"] = list(os.getloadavg())
     meta["took_s"] = time.time() - started
     return res
@@ -197,6 +203,16 @@ def rows(res: dict[str, Any]) -> list[Row]:
             Row("Step -> ActionMsg round trip p50, mTLS + ACL", "µs", tls["tls p50"], "TCP p50",
                 tls["tcp p50"], rtt),
             Row(f"C4 K = {k_tls} distributed wall, mTLS + ACL", "s", tls["tls"], "TCP", tls["tcp"], runs),
+        ]  # fmt: skip
+    dur = res.get("durability")
+    if dur:  # issue #21: what the fsyncs of checkpoints, run.json, exports and metrics commits cost
+        saves, runs, k_dur = len(dur["save_on_ms"]), len(dur["run_on_s"]), dur["rounds"]
+        per_round = [1000 * s / k_dur for s in dur["run_on_s"]], [1000 * s / k_dur for s in dur["run_off_s"]]
+        out += [
+            Row(f"checkpoint save ({dur['checkpoint_bytes'] // 1024} KiB), fsync file + directory", "ms",
+                _med(dur["save_on_ms"]), "the same without fsync", _med(dur["save_off_ms"]), saves),
+            Row(f"C4 K = {k_dur} per round, in-memory bus, durable (fsync, SQLite FULL)", "ms",
+                _med(per_round[0]), "no fsync, SQLite NORMAL", _med(per_round[1]), runs),
         ]  # fmt: skip
     return out
 

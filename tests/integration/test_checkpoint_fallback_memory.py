@@ -9,6 +9,7 @@ LLM reply is asked for twice, and metrics takes the replayed rows as re-sent (no
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections import Counter
 from pathlib import Path
@@ -17,6 +18,7 @@ import pytest
 
 from contracts import keys
 from contracts import messages as m
+from services.robot import claim_slot
 from services.world import RunFailed
 from tests.helpers import queued
 from tests.integration.test_recovery_memory import (
@@ -146,3 +148,58 @@ def test_a_robot_with_no_usable_checkpoint_fails_the_run_naming_the_files(tmp_pa
         f"r2 has no usable checkpoint to resume from (needed: round 2's end); set aside as unusable: {names} "
         "(see its log for why)"
     ]
+
+
+def test_a_robot_that_dies_after_its_claim_frees_its_slot_at_once(tmp_path: Path) -> None:
+    """A robot process holds its liveliness token from its claim on (services/robot/process.py):
+    dying in its restore, its token goes, the world frees the slot and the restarted robot gets it
+    at once. Without the token the claim held the slot for claim_s (30 s), at every restart."""
+    waits: list[float] = []
+
+    async def body(h: Harness) -> None:
+        h.start_metrics()
+        h.start_board()
+        world = h.start_world()
+        assert world.timeouts.claim_s == 30.0
+        crashed = h.bus()
+        assert (await claim_slot(crashed, RUN, "robot-r2-first", 1)).granted
+        squatter = h.bus()  # a claim without a token still holds its slot for claim_s
+        reply = await squatter.query(keys.world_claim(RUN), m.SlotClaim(instance_id="other", slot=1))
+        assert isinstance(reply[0], m.SlotAssignment) and reply[0].reason == "slot 1 is taken"
+        token = crashed.token(keys.alive(RUN, "robot", "r2"))
+        await asyncio.sleep(0.05)
+        token.close()  # the process died restoring: its token goes with it
+        started = asyncio.get_running_loop().time()
+        again = await claim_slot(h.bus(), RUN, "robot-r2-second", 1, timeout_s=10)
+        waits.append(asyncio.get_running_loop().time() - started)
+        assert again.granted and again.robot_id == "r2"
+        for task in h.tasks.values():
+            task.cancel()
+
+    run_scenario(tmp_path, body)
+    assert waits[0] < 1.5, waits
+
+
+def test_a_robot_killed_mid_round_with_a_damaged_round_start_rolls_the_round_back(
+    tmp_path: Path,
+    reference: Path,  # noqa: F811  (the fixture)
+) -> None:
+    """r2 dies at tick 12 of round 2 and its policy-0002 (the round's start) is damaged: it
+    restores round-0001, one stage short of round 2's start. The world stops round 2 mid-way for
+    every robot, rolls them back to policy 2 (r2 writes it again, from its journal) and runs
+    round 2 again from tick 0."""
+
+    async def body(h: Harness) -> None:
+        await h.start_all_until_action("r2", 2, 12)
+        await h.kill("r2")
+        _damage(h.checkpoints / RUN / "r2" / "policy-0002.ckpt", "flip")
+        robot = await h.start_robot(1)
+        assert robot.stage == ("round", 1)
+        assert await h.finish() == "done"
+        assert h.world is not None and h.world.rollbacks == 1
+
+    h = run_scenario(tmp_path, body)
+    assert_same_exports(h.out_dir, reference)
+    assert h.calls("r2") == [[1, 2], [3]]  # policy 2 again from the journal, not from the LLM
+    assert h.calls("r1") == [[1, 2, 3]]
+    assert _rejected(h)["conflict"] == 0

@@ -1,0 +1,148 @@
+"""What durability costs (issue #21): fsync on vs off, side by side in one invocation.
+
+1. one checkpoint save (`services.checkpoint.save_checkpoint` of a C4 robot's real state after
+   its last round: learner, replay buffer, optimiser), durable (fsync of the file and of its
+   directory) vs the same write without the fsyncs, interleaved rep by rep;
+2. a whole C4 run of every service on one loop over the in-memory bus, with the robots'
+   checkpoints and the metrics store on disk: durable (the checkpoints' fsyncs, SQLite
+   `synchronous=FULL`, the exports) vs not (`services.durable.SYNC = False`, SQLite `NORMAL`),
+   interleaved; per round = wall / K.
+
+The files go under runs/ (the disk the runs use: /tmp may be a RAM disk, where fsync is free).
+
+    python -m bench.durability [--rounds 5] [--reps 3] [--saves 30]
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+
+from services import durable
+from services.board import BoardService
+from services.bus.memory import MemoryBus, MemoryHub
+from services.checkpoint import load_checkpoint, save_checkpoint
+from services.in_memory import threaded_stub
+from services.metrics import MetricsService
+from services.robot import RobotService, claim_slot
+from services.world import WorldService
+from shared.config import ExperimentConfig, resolve_config
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+async def _run(cfg: ExperimentConfig, where: Path) -> None:
+    """Every service of `cfg` on one loop, checkpoints and the store under `where`."""
+    hub, buses = MemoryHub(), []
+
+    def bus() -> MemoryBus:
+        buses.append(MemoryBus(hub))
+        return buses[-1]
+
+    run_id = "durability"
+    world = WorldService(bus(), cfg, run_id)
+    tasks = [asyncio.create_task(BoardService(bus(), run_id, cfg).run()),
+             asyncio.create_task(MetricsService(bus(), run_id, cfg, where / "out").run())]  # fmt: skip
+    running = asyncio.create_task(world.run())
+    try:
+        for i in range(len(cfg.robots)):
+            robot_bus, me = bus(), f"robot-{i}"
+            assignment = await claim_slot(robot_bus, run_id, me, i)
+            robot = RobotService(robot_bus, run_id, cfg, i, threaded_stub(cfg, i), where / "checkpoints",
+                                 instance_id=me)  # fmt: skip
+            robot.restore(assignment.restore)
+            tasks.append(asyncio.create_task(robot.run()))
+        await running
+        await asyncio.wait_for(tasks[1], 60.0)
+    finally:
+        for task in (*tasks, running):
+            task.cancel()
+        await asyncio.gather(*tasks, running, return_exceptions=True)
+        for b in buses:
+            await b.close()
+
+
+def _timed_run(cfg: ExperimentConfig, sync: bool, base: Path) -> tuple[float, Path]:
+    where = Path(tempfile.mkdtemp(prefix="durability-", dir=base))
+    durable.SYNC = sync
+    try:
+        started = time.perf_counter()
+        asyncio.run(_run(cfg, where))
+        return time.perf_counter() - started, where
+    finally:
+        durable.SYNC = True
+
+
+def cost(rounds: int = 5, reps: int = 3, saves: int = 30, max_ticks: int | None = None) -> dict[str, Any]:
+    """The numbers of both sections (lists of reps, seconds and milliseconds)."""
+    overrides: list[tuple[str, Any]] = [("rounds", rounds), ("seed", 0)]
+    if max_ticks is not None:
+        overrides.append(("max_ticks", max_ticks))
+    cfg = resolve_config("C4", overrides=overrides)
+    base = REPO / "runs" / "bench"
+    base.mkdir(parents=True, exist_ok=True)
+    lists = ("run_on_s", "run_off_s", "save_on_ms", "save_off_ms")
+    res: dict[str, Any] = {"rounds": rounds, **{name: [] for name in lists}}
+    kept: Path | None = None
+    try:
+        for _ in range(reps):
+            for sync in (True, False):
+                wall, where = _timed_run(cfg, sync, base)
+                res["run_on_s" if sync else "run_off_s"].append(wall)
+                if kept is None:
+                    kept = where
+                else:
+                    shutil.rmtree(where, ignore_errors=True)
+        assert kept is not None
+        newest = sorted((kept / "checkpoints" / "durability" / "r1").glob("round-*.ckpt"))[-1]
+        state = load_checkpoint(newest)
+        res["checkpoint_bytes"] = newest.stat().st_size
+        target = kept / "bench.ckpt"
+        for _ in range(saves):
+            for sync in (True, False):
+                durable.SYNC = sync
+                try:
+                    started = time.perf_counter()
+                    save_checkpoint(target, state)
+                    took_ms = (time.perf_counter() - started) * 1000
+                    res["save_on_ms" if sync else "save_off_ms"].append(took_ms)
+                finally:
+                    durable.SYNC = True
+    finally:
+        if kept is not None:
+            shutil.rmtree(kept, ignore_errors=True)
+    return res
+
+
+def summary(res: dict[str, Any]) -> str:
+    med = statistics.median
+    on, off = med(res["save_on_ms"]), med(res["save_off_ms"])
+    k = res["rounds"]
+    r_on, r_off = med(res["run_on_s"]) / k * 1000, med(res["run_off_s"]) / k * 1000
+    size = res["checkpoint_bytes"] / 1024
+    return (f"checkpoint save ({size:.0f} KiB): fsync on {on:.2f} ms, off {off:.2f} ms ({on / off:.2f}x); "
+            f"per round of C4 (K = {k}, in-memory bus): on {r_on:.1f} ms, off {r_off:.1f} ms "
+            f"({r_on / r_off:.2f}x)")  # fmt: skip
+
+
+@click.command()
+@click.option("--rounds", type=int, default=5, show_default=True)
+@click.option("--reps", type=int, default=3, show_default=True)
+@click.option("--saves", type=int, default=30, show_default=True)
+@click.option("--max-ticks", type=int, default=None)
+def main(rounds: int, reps: int, saves: int, max_ticks: int | None) -> None:
+    """fsync on vs off: one checkpoint save, and a C4 run's rounds."""
+    logging.disable(logging.WARNING)  # the services' warnings are not the measurement
+    print(summary(cost(rounds, reps, saves, max_ticks)))
+
+
+if __name__ == "__main__":
+    main()
