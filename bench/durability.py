@@ -3,7 +3,8 @@
 1. one checkpoint save (`services.checkpoint.save_checkpoint` of a C4 robot's real state after
    its last round: learner, replay buffer, optimiser), durable (fsync of the file and of its
    directory) vs the same write without the fsyncs, interleaved rep by rep;
-2. a whole C4 run of every service on one loop over the in-memory bus, with the robots'
+2. one metrics row commit (`MetricsStore.add_record`), SQLite `synchronous=FULL` vs `NORMAL`;
+3. a whole C4 run of every service on one loop over the in-memory bus, with the robots'
    checkpoints and the metrics store on disk: durable (the checkpoints' fsyncs, SQLite
    `synchronous=FULL`, the exports) vs not (`services.durable.SYNC = False`, SQLite `NORMAL`),
    interleaved; per round = wall / K.
@@ -26,12 +27,13 @@ from typing import Any
 
 import click
 
+from contracts import messages as m
 from services import durable
 from services.board import BoardService
 from services.bus.memory import MemoryBus, MemoryHub
 from services.checkpoint import load_checkpoint, save_checkpoint
 from services.in_memory import threaded_stub
-from services.metrics import MetricsService
+from services.metrics import MetricsService, MetricsStore
 from services.robot import RobotService, claim_slot
 from services.world import WorldService
 from shared.config import ExperimentConfig, resolve_config
@@ -81,6 +83,38 @@ def _timed_run(cfg: ExperimentConfig, sync: bool, base: Path) -> tuple[float, Pa
         durable.SYNC = True
 
 
+def _row(k: int) -> m.RecordRow:
+    return m.RecordRow(
+        run_id="durability", config="C4", seed=0, robot_id="r1", model="stub", round=k, success=True,
+        finish_tick=100, start_distance=1.0, lower_bound=10, ucb_arm=None, ucb_credit=None, next_arm=None,
+        step_size=0.1, near_step_size=0.05, max_turn_deg=30.0, align_threshold_deg=10.0, near_distance=0.5,
+        far_misaligned="TURN_ONLY", far_aligned="FORWARD", near_misaligned="TURN_ONLY",
+        near_aligned="FORWARD",
+        policy_source="llm", episode_reward=None, epsilon_end=None, mean_loss=None,
+    )  # fmt: skip
+
+
+def commit_cost(base: Path, rows: int) -> tuple[float, float]:
+    """Median ms of one metrics row commit (MetricsStore.add_record), SQLite FULL vs NORMAL."""
+    out = []
+    for sync in (True, False):
+        where = Path(tempfile.mkdtemp(prefix="durability-store-", dir=base))
+        durable.SYNC = sync
+        try:
+            store = MetricsStore(where / "metrics.sqlite", "durability")
+            times = []
+            for k in range(1, rows + 1):
+                started = time.perf_counter()
+                store.add_record(0, _row(k))
+                times.append((time.perf_counter() - started) * 1000)
+            store.close()
+            out.append(statistics.median(times))
+        finally:
+            durable.SYNC = True
+            shutil.rmtree(where, ignore_errors=True)
+    return out[0], out[1]
+
+
 def cost(rounds: int = 5, reps: int = 3, saves: int = 30, max_ticks: int | None = None) -> dict[str, Any]:
     """The numbers of both sections (lists of reps, seconds and milliseconds)."""
     overrides: list[tuple[str, Any]] = [("rounds", rounds), ("seed", 0)]
@@ -119,6 +153,8 @@ def cost(rounds: int = 5, reps: int = 3, saves: int = 30, max_ticks: int | None 
     finally:
         if kept is not None:
             shutil.rmtree(kept, ignore_errors=True)
+    res["commit_on_ms"], res["commit_off_ms"] = commit_cost(base, 4 * saves)
+    res["commits"] = 4 * saves
     return res
 
 
@@ -130,7 +166,8 @@ def summary(res: dict[str, Any]) -> str:
     size = res["checkpoint_bytes"] / 1024
     return (f"checkpoint save ({size:.0f} KiB): fsync on {on:.2f} ms, off {off:.2f} ms ({on / off:.2f}x); "
             f"per round of C4 (K = {k}, in-memory bus): on {r_on:.1f} ms, off {r_off:.1f} ms "
-            f"({r_on / r_off:.2f}x)")  # fmt: skip
+            f"({r_on / r_off:.2f}x); one metrics row commit: SQLite FULL {res['commit_on_ms']:.2f} ms, "
+            f"NORMAL {res['commit_off_ms']:.2f} ms")  # fmt: skip
 
 
 @click.command()

@@ -211,6 +211,8 @@ def rows(res: dict[str, Any]) -> list[Row]:
         out += [
             Row(f"checkpoint save ({dur['checkpoint_bytes'] // 1024} KiB), fsync file + directory", "ms",
                 _med(dur["save_on_ms"]), "the same without fsync", _med(dur["save_off_ms"]), saves),
+            Row("metrics row commit, SQLite synchronous=FULL", "ms", dur["commit_on_ms"], "NORMAL",
+                dur["commit_off_ms"], dur["commits"]),
             Row(f"C4 K = {k_dur} per round, in-memory bus, durable (fsync, SQLite FULL)", "ms",
                 _med(per_round[0]), "no fsync, SQLite NORMAL", _med(per_round[1]), runs),
         ]  # fmt: skip
