@@ -16,6 +16,7 @@ from typing import Any, Literal
 from crossllm.campaign.spec import CampaignSpec, Cell, write_spec
 from crossllm.launch import Router, launch_distributed
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT
+from services.durable import fsync_dir
 from services.llm_writers import roster_writer
 from services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run
 from shared.config import ExperimentConfig
@@ -198,6 +199,7 @@ def run_cell(task: CellTask) -> CellOutcome:
         if completed_summary(partial, task.cfg, task.run_id) is None:
             raise RuntimeError(f"the run finished but {partial} does not hold a complete run")
         partial.rename(final)
+        fsync_dir(final.parent)  # a cell found done is never run again: the rename must survive a power loss
         return CellOutcome("done", summary, None, time.perf_counter() - started)
     except Exception as exc:
         try:

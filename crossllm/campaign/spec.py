@@ -5,15 +5,14 @@ the cells in report order and resolves each one's configuration, the command-lin
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from crossllm.campaign.assignments import assign_models, assignment_list, assignment_text
+from services.durable import durable_write
 from shared.config import PRESETS, ConfigError, ExperimentConfig, resolve_config
 from shared.exports import render_json
 
@@ -292,15 +291,7 @@ def write_spec(spec: CampaignSpec, out_dir: Path) -> Path:
             return path
     except OSError:
         pass
-    # a unique scratch name: pods on a shared volume all run as pid 1
-    fd, scratch = tempfile.mkstemp(prefix=f".{SPEC_FILE}.", suffix=".tmp", dir=out_dir)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(scratch, path)
-    except BaseException:
-        Path(scratch).unlink(missing_ok=True)
-        raise
+    durable_write(path, data)  # a unique temp name per writer: pods on a shared volume all run as pid 1
     return path
 
 
