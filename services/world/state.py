@@ -42,6 +42,22 @@ class RollBack(RunFailed):
 MAX_ROLLBACKS = 16  # each one set aside a corrupt checkpoint: a bound, not a budget
 
 
+def older_restore(joined: m.RobotJoined, needed: str) -> RunFailed:
+    """What a robot that came back restored to before `needed` (e.g. "round 9's end") means: a
+    RollBack to the start of the round after what it restored (policy k: round k; round k: round
+    k+1), or, when it restored nothing at all, a RunFailed naming the checkpoints it found
+    unusable (a fresh state replayed from round 1 would hide a lost volume)."""
+    if joined.stage != "fresh":
+        return RollBack(joined, joined.round if joined.stage == "policy" else joined.round + 1)
+    if joined.unusable:
+        return RunFailed(
+            f"{joined.robot_id} has no usable checkpoint to resume from (needed: {needed}); set "
+            f"aside as unusable: {', '.join(joined.unusable)} (see its log for why)"
+        )
+    return RunFailed(f"{joined.robot_id} came back restored to fresh 0, not to {needed} (are its "
+                     "checkpoints on a volume that survives restarts?)")  # fmt: skip
+
+
 @dataclass
 class WorldTimeouts:
     join_s: float = 120.0  # robots, board and metrics to appear
@@ -110,18 +126,7 @@ class WorldState:
         self.rejections.note(key, reason, f"world: {detail}")
 
     def _older(self, joined: m.RobotJoined, needed: str) -> RunFailed:
-        """What a robot that came back restored to before `needed` (e.g. "round 9's end") means:
-        a RollBack to the start of the round after what it restored, or, when it restored nothing
-        at all, a RunFailed naming the checkpoints it found unusable."""
-        if joined.stage != "fresh":
-            return RollBack(joined, joined.round if joined.stage == "policy" else joined.round + 1)
-        if joined.unusable:
-            return RunFailed(
-                f"{joined.robot_id} has no usable checkpoint to resume from (needed: {needed}); set "
-                f"aside as unusable: {', '.join(joined.unusable)} (see its log for why)"
-            )
-        return RunFailed(f"{joined.robot_id} came back restored to fresh 0, not to {needed} (are its "
-                         "checkpoints on a volume that survives restarts?)")  # fmt: skip
+        return older_restore(joined, needed)
 
     async def _status(self, phase: Phase, round_index: int = 0, message: str = "") -> None:
         status = m.RunStatus(phase=phase, round=round_index, message=message)

@@ -98,3 +98,5 @@ def test_a_resume_past_damaged_checkpoints_gives_the_uninterrupted_runs_exports(
         assert (out / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
     assert _calls(out / "llm_calls.jsonl", 200) == _calls(tmp_path / "inproc" / "llm_calls.jsonl", None)
     assert not pids_of_run(run_id)
+    rejections = out / "rejections.json"  # the replayed rows are re-sent ones to metrics, not conflicts
+    assert not rejections.exists() or '"conflict"' not in rejections.read_text(), rejections.read_text()

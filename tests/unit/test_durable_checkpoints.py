@@ -15,9 +15,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from contracts import messages as m
 from services import durable
 from services.checkpoint import MAGIC, CorruptCheckpoint, load_checkpoint, save_checkpoint
 from services.robot.recovery import BAD_SUFFIX, choose_checkpoint
+from services.world.state import RollBack, RunFailed, older_restore
 
 STATE = {"weights": np.arange(40, dtype=np.float32).reshape(4, 10), "eps": 0.25, "history": [1, 2, 3]}
 
@@ -186,3 +188,28 @@ def test_the_newest_intact_checkpoint_not_past_the_restore_point_is_chosen(
     assert bad == sorted(set_aside)
     for name in set_aside:
         assert not (tmp_path / name).exists()  # moved aside, never listed again
+
+
+# -- what the world makes of a robot restored to an older stage ----------------------------------
+@pytest.mark.parametrize(
+    ("stage", "round_index", "back_to"),
+    [("round", 9, 10), ("policy", 10, 10), ("policy", 1, 1), ("round", 1, 2)],
+)
+def test_a_robot_restored_to_an_older_stage_rolls_the_run_back_to_the_next_round_start(
+    stage: m.Stage, round_index: int, back_to: int
+) -> None:
+    joined = m.RobotJoined(robot_id="r2", instance_id="i", stage=stage, round=round_index)
+    outcome = older_restore(joined, "round 10's end")
+    assert isinstance(outcome, RollBack) and outcome.round == back_to and outcome.joined is joined
+
+
+def test_a_robot_restored_to_nothing_fails_the_run_naming_its_bad_files() -> None:
+    bad = m.RobotJoined(robot_id="r2", instance_id="i", stage="fresh", round=0,
+                        unusable=["policy-0011.ckpt.bad", "round-0010.ckpt.bad"])  # fmt: skip
+    failed = older_restore(bad, "round 10's end")
+    assert type(failed) is RunFailed and str(failed) == (
+        "r2 has no usable checkpoint to resume from (needed: round 10's end); set aside as unusable: "
+        "policy-0011.ckpt.bad, round-0010.ckpt.bad (see its log for why)"
+    )
+    lost = older_restore(m.RobotJoined(robot_id="r2", instance_id="i", stage="fresh", round=0), "round 3")
+    assert type(lost) is RunFailed and "are its checkpoints on a volume that survives restarts?" in str(lost)
