@@ -28,6 +28,12 @@ class RunFailed(RuntimeError):
     """The run cannot go on (a participant vanished and did not come back, or stopped answering)."""
 
 
+class Unrecoverable(RunFailed):
+    """A failure no restart of the world can mend (a robot with no usable checkpoint left): the
+    world process exits 2 (services/runtime.py's EXIT_USAGE), which the launcher never restarts,
+    so the run stops at once with this message instead of every service failing five times."""
+
+
 class RollBack(RunFailed):
     """A robot came back restored to an older stage than the run is at (its newer checkpoints
     were unusable): the run goes back to the start of `round`, every robot restores its checkpoint
@@ -50,7 +56,7 @@ def older_restore(joined: m.RobotJoined, needed: str) -> RunFailed:
     if joined.stage != "fresh":
         return RollBack(joined, joined.round if joined.stage == "policy" else joined.round + 1)
     if joined.unusable:
-        return RunFailed(
+        return Unrecoverable(
             f"{joined.robot_id} has no usable checkpoint to resume from (needed: {needed}); set "
             f"aside as unusable: {', '.join(joined.unusable)} (see its log for why)"
         )

@@ -10,6 +10,7 @@ and r2's log names the bad files and why. Before issue #21 the robot crashed on 
 from __future__ import annotations
 
 import json
+import re
 import signal
 import time
 from collections.abc import Callable
@@ -100,3 +101,29 @@ def test_a_resume_past_damaged_checkpoints_gives_the_uninterrupted_runs_exports(
     assert not pids_of_run(run_id)
     rejections = out / "rejections.json"  # the replayed rows are re-sent ones to metrics, not conflicts
     assert not rejections.exists() or '"conflict"' not in rejections.read_text(), rejections.read_text()
+
+
+def test_a_resume_with_every_checkpoint_of_a_robot_damaged_fails_naming_the_files(
+    tmp_path: Path, zenoh_router: str, unique_run_id: Callable[[str], str]
+) -> None:
+    """Nothing of r2 loads: the resume exits 1 with one message naming the files set aside (the
+    world exits 2 on it, which the launcher does not restart), never a crash loop nor a traceback
+    of the robot."""
+    run_id = unique_run_id("all-damaged")
+    out = _stopped_run(tmp_path, zenoh_router, run_id)
+    where = out / "checkpoints" / run_id / "r2"
+    names = sorted(p.name for p in where.glob("*.ckpt"))
+    assert len(names) == 6  # KEEP_CHECKPOINTS
+    for name in names:
+        _truncate(where / name)
+    resumed = run_cli("run", "--resume", str(out), "--endpoint", zenoh_router, "--no-report", timeout=400)
+    assert resumed.returncode == 1, resumed.stderr
+    # no crash loop: the services that saw the world fail first may have one restart scheduled
+    assert not re.search(r"restart [2-9]/", resumed.stderr), resumed.stderr
+    assert "world exited with code 2 (bad arguments or configuration; not restarted)" in resumed.stderr
+    bad = ", ".join(f"{name}.bad" for name in names)
+    assert "r2 has no usable checkpoint to resume from (needed: round " in resumed.stderr, resumed.stderr
+    assert f"set aside as unusable: {bad} (see its log for why)" in resumed.stderr, resumed.stderr
+    robot_log = (out / "logs" / "robot-r2.log").read_text(errors="replace")
+    assert "Traceback" not in robot_log and "BadZipFile" not in robot_log, robot_log[-3000:]
+    assert not pids_of_run(run_id)

@@ -19,7 +19,7 @@ from contracts import messages as m
 from services import durable
 from services.checkpoint import MAGIC, CorruptCheckpoint, load_checkpoint, save_checkpoint
 from services.robot.recovery import BAD_SUFFIX, choose_checkpoint
-from services.world.state import RollBack, RunFailed, older_restore
+from services.world.state import RollBack, RunFailed, Unrecoverable, older_restore
 
 STATE = {"weights": np.arange(40, dtype=np.float32).reshape(4, 10), "eps": 0.25, "history": [1, 2, 3]}
 
@@ -207,7 +207,7 @@ def test_a_robot_restored_to_nothing_fails_the_run_naming_its_bad_files() -> Non
     bad = m.RobotJoined(robot_id="r2", instance_id="i", stage="fresh", round=0,
                         unusable=["policy-0011.ckpt.bad", "round-0010.ckpt.bad"])  # fmt: skip
     failed = older_restore(bad, "round 10's end")
-    assert type(failed) is RunFailed and str(failed) == (
+    assert type(failed) is Unrecoverable and str(failed) == (  # the world exits 2: not restarted
         "r2 has no usable checkpoint to resume from (needed: round 10's end); set aside as unusable: "
         "policy-0011.ckpt.bad, round-0010.ckpt.bad (see its log for why)"
     )
