@@ -17,6 +17,7 @@ from pathlib import Path
 
 import orjson
 
+from services.durable import fsync_dir
 from services.llm_writers import AsyncWriter
 from shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter
 
@@ -48,7 +49,10 @@ class LlmJournal:
                 except (orjson.JSONDecodeError, KeyError, TypeError):
                     log.warning("%s: ignored a torn or invalid journal line", path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        new = not path.exists()
         self._file = path.open("ab")
+        if new:  # its name is durable too, not only the lines fsynced into it
+            fsync_dir(path.parent)
 
     def lookup(self, request: LlmRequest) -> LlmResponse | None:
         response = self.replies.get(request_key(request))
