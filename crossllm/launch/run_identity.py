@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 from contracts import keys
 from services.bus.endpoint import check_endpoints
+from services.durable import durable_write
 from services.run_dir import (
     BOARD_VIEWS_FILE,
     EVALS_FILE,
@@ -76,10 +76,8 @@ def write_run_identity(out_dir: Path, identity: RunIdentity) -> None:
         doc["local_llm"] = {"base_url": local.base_url, "n_parallel": local.n_parallel}
     if identity.endpoint is not None:
         doc["endpoint"] = identity.endpoint
-    out_dir.mkdir(parents=True, exist_ok=True)
-    temp = out_dir / f".{RUN_FILE}.tmp"
-    temp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    os.replace(temp, out_dir / RUN_FILE)
+    # durable (temp, fsync, rename, fsync of the directory): `--resume` trusts it after a power loss
+    durable_write(out_dir / RUN_FILE, (json.dumps(doc, indent=2) + "\n").encode())
 
 
 def read_run_identity(run_dir: Path) -> RunIdentity:
