@@ -17,6 +17,7 @@ from crossllm.campaign.spec import CampaignSpec, Cell, write_spec
 from crossllm.launch import Router, launch_distributed
 from crossllm.launch.processes import PRIVATE_ENDPOINT
 from crossllm.launch.run_lock import LOCK_FILE, RunDirBusy, check_free, owning
+from services.durable import fsync_dir
 from services.llm_writers import roster_writer
 from services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run
 from shared.config import ExperimentConfig
@@ -226,6 +227,7 @@ def _run_owned(task: CellTask, partial: Path, final: Path, started: float) -> Ce
     if completed_summary(partial, task.cfg, task.run_id) is None:
         raise RuntimeError(f"the run finished but {partial} does not hold a complete run")
     partial.rename(final)
+    fsync_dir(final.parent)  # a cell found done is never run again: the rename must survive a power loss
     return CellOutcome("done", summary, None, time.perf_counter() - started)
 
 
