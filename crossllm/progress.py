@@ -324,7 +324,7 @@ class RunFollower:
         self._stop = asyncio.Event()
         self._ready.set()
         connecting = asyncio.ensure_future(
-            ZenohBus.connect([self.endpoint], wait_s=self.connect_s, secure=self.credentials)
+            ZenohBus.connect([self.endpoint], wait_s=self.connect_s, secure=self.credentials, reader=True)
         )
         stopping = asyncio.ensure_future(self._stop.wait())
         await asyncio.wait({connecting, stopping}, return_when=asyncio.FIRST_COMPLETED)

@@ -107,7 +107,7 @@ async def watch(
         .on(m.ExportsWritten, on_exports)
         .on(m.TickProgress, on_progress)
     )
-    bus = await ZenohBus.connect(endpoints)
+    bus = await ZenohBus.connect(endpoints, reader=True)
     sub = bus.subscribe(*patterns(run_id))
     try:
         return await dispatch.run(sub)

@@ -25,6 +25,7 @@ from contracts import keys
 from contracts import messages as m
 from services import options
 from services.bus import Bus, BusError, Rejections, query_until
+from services.bus.signing import RunKeyError
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
 from shared.config import (
     ConfigError,
@@ -267,7 +268,7 @@ def run_on_bus(
     .where` then names it); at exit the totals go to the log and out once more."""
 
     async def main() -> int:
-        bus = await ZenohBus.connect(connect)
+        bus = await ZenohBus.connect(connect, sender=service)
 
         async def report() -> None:
             while bus.stats.rejections.where == "robot":  # its id comes with the slot assignment
@@ -316,7 +317,7 @@ def run_main(main: Callable[[], Awaitable[int]]) -> int:
 def _run_plain(main: Callable[[], Awaitable[int]]) -> int:
     try:
         return asyncio.run(main())  # type: ignore[arg-type]
-    except SecureConfigError as exc:  # a settings error: restarting it would not help
+    except (SecureConfigError, RunKeyError) as exc:  # a settings error: restarting it would not help
         log.error("%s", exc)
         return EXIT_USAGE
     except BusError as exc:

@@ -50,12 +50,21 @@ def watch_cmd(run_id: str | None, connect: str, secure_dir: Path | None) -> None
     help="How long to wait for the world's answer.",
 )  # fmt: skip
 @click.option("--reason", default="crossllm stop", show_default=True, help="Recorded by the world.")
+@click.option(
+    "--run-dir", type=click.Path(path_type=Path, file_okay=False, exists=True), default=None,
+    help="The run's directory: its run.key signs the request [else CROSSLLM_RUN_KEY_FILE, else "
+    "runs/<run-id>/run.key if present].",
+)  # fmt: skip
 @secure_option
-def stop_cmd(run_id: str, connect: str, timeout: float, reason: str, secure_dir: Path | None) -> None:
+def stop_cmd(
+    run_id: str, connect: str, timeout: float, reason: str, run_dir: Path | None, secure_dir: Path | None
+) -> None:
     """Ask a run's world to stop cleanly at the next round commit (resume it later with
     `crossllm run --resume RUN_DIR`). Exit 0 accepted, 1 refused or no answer, 2 bad run id."""
     from contracts import keys
     from crossllm.launch import request_stop
+    from crossllm.launch.stop import stop_key
+    from services.bus.signing import RunKeyError
     from services.runtime import instance_name
 
     try:
@@ -63,7 +72,12 @@ def stop_cmd(run_id: str, connect: str, timeout: float, reason: str, secure_dir:
     except ValueError as exc:
         fail(str(exc))
     _as_launcher(secure_dir)
-    reply = request_stop(endpoints(connect), run_id, f"crossllm-stop-{instance_name()}", reason, timeout)
+    try:
+        run_key = stop_key(run_id, run_dir)
+    except RunKeyError as exc:
+        fail(str(exc))
+    requester = f"crossllm-stop-{instance_name()}"
+    reply = request_stop(endpoints(connect), run_id, requester, reason, timeout, run_key)
     if reply is None:
         click.echo(f"crossllm: no world answered {key} within {timeout:g} s (via {connect})", err=True)
         sys.exit(1)

@@ -63,6 +63,7 @@ from services.bus.zenoh_bus import (
     any_port,
     router_reachable,
 )
+from services.bus.signing import KEY_FILE_ENV, KEY_FILE_NAME, create_key_file
 from services.local_model import moved_local_endpoint
 from services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 from services.run_dir import resolved_config_dict
@@ -142,6 +143,7 @@ class Launcher:
         self._signals: list[int] = []
         self._stop_requested = False
         self._helpers: list[subprocess.Popen[bytes]] = []
+        self.run_key_file: Path | None = None  # handed to every child (CROSSLLM_RUN_KEY_FILE)
 
     # starting
     def start(self, name: str, args: Sequence[str], env: dict[str, str]) -> Child:
@@ -149,10 +151,14 @@ class Launcher:
 
     def start_command(self, name: str, argv: Sequence[str], env: dict[str, str]) -> Child:
         inherited = {k: v for k, v in os.environ.items() if k not in _ASSIGNED}
-        full_env = {**inherited, **env, "PYTHONUNBUFFERED": "1"}
+        full_env = {**inherited, **env, "PYTHONUNBUFFERED": "1", **self._key_env()}
         if self.run_id is not None:
             full_env.setdefault("CROSSLLM_RUN_ID", self.run_id)
         return self.supervisor.start(name, argv, full_env, append=self.append_logs)
+
+    def _key_env(self) -> dict[str, str]:
+        """The run key's path for a child (the key itself never goes into env, argv or logs)."""
+        return {KEY_FILE_ENV: str(self.run_key_file.resolve())} if self.run_key_file else {}
 
     def ensure_router(self) -> None:
         """Start a router unless one listens (a router found is shared and left alone; one
@@ -300,7 +306,8 @@ class Launcher:
         except (AttributeError, OSError, ValueError):  # stderr replaced by something without a file
             out = None
         who = secure_env(self.secure_dir, LAUNCHER_IDENTITY) if self.secure_dir else {}
-        self._helpers.append(spawn(argv, {**os.environ, **who, "PYTHONUNBUFFERED": "1"}, out))
+        env = {**os.environ, **who, "PYTHONUNBUFFERED": "1", **self._key_env()}
+        self._helpers.append(spawn(argv, env, out))
 
     def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
         self.supervisor.stop_all(grace_s)
@@ -380,6 +387,8 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
     write_run_identity(out_dir, identity)
     launcher = Launcher(out_dir, endpoint, notify, policy, run_id=run_id, append_logs=resume,
                         secure_dir=secure_dir)  # fmt: skip
+    # a fresh key for every launch (a resumption restarts every process): 0600 from the start
+    launcher.run_key_file = create_key_file(out_dir / KEY_FILE_NAME)
     config_file = out_dir / "logs" / "world-config.json"
     config_file.parent.mkdir(parents=True, exist_ok=True)
     config_file.write_text(json.dumps(resolved_config_dict(cfg)), encoding="utf-8")

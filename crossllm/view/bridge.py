@@ -129,7 +129,7 @@ class Bridge:
     async def run(self) -> None:
         while True:
             try:
-                bus = await ZenohBus.connect(self.endpoints, wait_s=30.0)
+                bus = await ZenohBus.connect(self.endpoints, wait_s=30.0, reader=True)
             except SecureConfigError:
                 raise
             except BusError as exc:

@@ -35,6 +35,7 @@ class Sample:
     key: str
     message: Message
     size: int = 0  # payload bytes (a subscription's queue is bounded in bytes too)
+    sender: str = ""  # the signature's sender name (a keyed bus; "" when nothing was verified)
 
 
 @dataclass
@@ -47,7 +48,8 @@ class Presence:
 
 class Rejections:
     """Messages not acted on, counted per (key pattern, reason): invalid at the edge (`too_large`,
-    `not_json`, `too_deep`, `schema_version`, `invalid`, `unregistered_key`) or out of protocol in a
+    `not_json`, `too_deep`, `schema_version`, `invalid`, `unregistered_key`; and with a run key
+    `unsigned`, `forged`, `replayed`, services/bus/signing.py) or out of protocol in a
     service (`stale`, `future`, `duplicate`, `conflict`, `unknown_robot`, `wrong_sender`, ...).
 
     Memory is bounded (patterns come from the topic map) and so is the log: the first rejection
@@ -102,8 +104,9 @@ class BusStats:
 
 
 EDGE_REASONS = frozenset(
-    {"too_large", "not_json", "too_deep", "schema_version", "invalid", "unregistered_key"}
-)
+    {"too_large", "not_json", "too_deep", "schema_version", "invalid", "unregistered_key",
+     "unsigned", "forged", "replayed"}
+)  # fmt: skip
 
 
 class Unexpected:

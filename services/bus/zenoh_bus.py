@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import os
 import threading
 from collections.abc import Awaitable, Callable, Mapping, Sequence
@@ -44,6 +45,19 @@ from services.bus.core import (
     Subscription,
     count_invalid,
 )
+from services.bus.signing import (
+    OPEN_QUERIES,
+    PUT,
+    QUERY,
+    REPLY,
+    Kind,
+    ReplayWindow,
+    RunAuth,
+    Signature,
+    key_from_env,
+)
+
+log = logging.getLogger("crossllm.bus")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 INFLIGHT_BYTES = 256 * 1024 * 1024  # decoded but not yet on the service's loop
@@ -229,6 +243,18 @@ class _Declared:
                 entity.undeclare()
 
 
+def _attachment(carrier: Any) -> bytes | None:
+    attachment = carrier.attachment
+    return None if attachment is None else bytes(attachment.to_bytes())
+
+
+class _FromEnv:
+    """`ZenohBus.connect(run_key=FROM_ENV)`: the key CROSSLLM_RUN_KEY_FILE points at, if any."""
+
+
+FROM_ENV = _FromEnv()
+
+
 async def _as_coroutine(awaitable: Awaitable[Message | None]) -> Message | None:
     return await awaitable
 
@@ -236,9 +262,13 @@ async def _as_coroutine(awaitable: Awaitable[Message | None]) -> Message | None:
 class ZenohBus:
     """A Bus over one Zenoh session (client of a router by default)."""
 
-    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(
+        self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, auth: RunAuth | None = None
+    ) -> None:
         self.session = session
         self.loop = loop
+        self.auth = auth  # None: neither signs nor verifies (no run key)
+        self._reply_window = ReplayWindow()
         self.stats = BusStats()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[_Declared] = []
@@ -256,8 +286,16 @@ class ZenohBus:
         mode: str | None = None,
         wait_s: float = 30.0,
         secure: Credentials | None = None,
+        run_key: bytes | None | _FromEnv = FROM_ENV,
+        sender: str = "",
+        reader: bool = False,
     ) -> ZenohBus:
         """Open a session, retrying while the router is not up yet (compose starts in parallel).
+
+        `run_key` (default: the file CROSSLLM_RUN_KEY_FILE names, services.bus.signing) signs
+        every message as `sender` and drops what is not signed with it; without a key the bus
+        neither signs nor verifies, and says so in one warning line unless it is a `reader`
+        (watch, the live view, the launcher's progress: reading needs no key).
 
         Mode `client` (default) routes everything through the router; `peer` (ZENOH_MODE=peer,
         listening on ZENOH_PEER_LISTEN, loopback by default) lets services talk directly, one
@@ -275,13 +313,18 @@ class ZenohBus:
             check_robot_pin(secure)
         if secure is not None:
             session_config(mode, endpoints, (), secure)  # settings errors now, not after wait_s
+        key = key_from_env() if isinstance(run_key, _FromEnv) else run_key  # RunKeyError now, too
+        auth = RunAuth.from_key(key, sender or mode) if key is not None else None
+        if auth is None and not reader:
+            log.warning("no run key (CROSSLLM_RUN_KEY_FILE unset): this process neither signs nor "
+                        "verifies messages; anyone who reaches the router can speak for the run")  # fmt: skip
         listen = [os.environ.get("ZENOH_PEER_LISTEN", "tcp/127.0.0.1:0")] if mode == "peer" else []
         loop = asyncio.get_running_loop()
         deadline = loop.time() + wait_s
         while True:
             try:
                 session = await asyncio.to_thread(_open_as, mode, endpoints, listen, secure)
-                return cls(session, loop)
+                return cls(session, loop, auth)
             except SecureConfigError:
                 raise
             except BusError:
@@ -331,15 +374,34 @@ class ZenohBus:
             self._publishers[key] = pub
         return pub
 
+    def _sign(self, kind: Kind, key: str, payload: bytes) -> bytes | None:
+        return None if self.auth is None else self.auth.signer.sign(kind, key, payload)
+
     async def publish(self, key: str, message: Message) -> None:
-        self._publisher(key).put(encode(message))
+        payload = encode(message)
+        self._publisher(key).put(payload, attachment=self._sign(PUT, key, payload))
 
     def _overflowed(self) -> None:
         self.stats.overflow += 1
 
-    def publish_raw(self, key: str, payload: bytes) -> None:
-        """Put arbitrary bytes on a key (tests of the validation edge)."""
-        self._publisher(key).put(payload)
+    def publish_raw(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Put arbitrary bytes on a key (tests of the validation edge), signed by this bus's key
+        if it has one, or with exactly `attachment` when given (a forgery, a replay)."""
+        self._publisher(key).put(payload, attachment=attachment or self._sign(PUT, key, payload))
+
+    def _verified(
+        self, kind: Kind, key: str, payload: bytes, attachment: bytes | None, window: ReplayWindow
+    ) -> Signature | None | bool:
+        """True without a key (nothing verified), the Signature when it proves the message, or
+        None: it did not, and was counted under `unsigned`, `forged` or `replayed`."""
+        if self.auth is None:
+            return True
+        checked = self.auth.verifier.check(kind, key, payload, attachment, window)
+        if isinstance(checked, str):
+            detail = f"{'an unsigned' if checked == 'unsigned' else 'a ' + checked} message on {key}"
+            self._hand_over(self.stats.rejections.note, key, checked, detail)
+            return None
+        return checked
 
     def _offer(self, sub: Subscription, sample: Sample) -> None:
         with self._inflight_lock:
@@ -365,13 +427,18 @@ class ZenohBus:
 
         sub = Subscription(patterns, close, rejections=self.stats.rejections)
 
-        def on_sample(sample: zenoh.Sample) -> None:
+        def on_sample(sample: zenoh.Sample, window: ReplayWindow) -> None:
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
             if self.loop.is_closed():
                 return
             if not self._admit(len(payload)):
                 self._hand_over(self._overflowed)
+                return
+            signed = self._verified(PUT, key, payload, _attachment(sample), window)  # before decoding
+            if signed is None:
+                with self._inflight_lock:
+                    self._inflight -= len(payload)
                 return
             try:
                 message = decode(key, payload)
@@ -380,10 +447,14 @@ class ZenohBus:
                     self._inflight -= len(payload)
                 self._hand_over(count_invalid, self.stats, key, exc)
                 return
-            self._hand_over(self._offer, sub, Sample(key, message, len(payload)))
+            sender = signed.sender if isinstance(signed, Signature) else ""
+            self._hand_over(self._offer, sub, Sample(key, message, len(payload), sender))
 
         for pattern, handle in zip(patterns, declared, strict=True):
-            handle.entity = self.session.declare_subscriber(pattern, on_sample)
+            window = ReplayWindow()  # per Zenoh subscriber: overlapping patterns each get the sample
+            handle.entity = self.session.declare_subscriber(
+                pattern, lambda sample, window=window: on_sample(sample, window)
+            )
             self._declared.append(handle)
         return sub
 
@@ -391,15 +462,24 @@ class ZenohBus:
     def serve(self, pattern: str, handler: QueryHandler) -> _Declared:
         """A queryable whose handler runs on the service's loop (single-threaded state)."""
 
+        window = ReplayWindow()
+
         def on_query(query: zenoh.Query) -> None:
             key = str(query.key_expr)
             try:
-                payload = query.payload.to_bytes() if query.payload is not None else b"{}"
+                raw = query.payload.to_bytes() if query.payload is not None else None
+                payload = b"{}" if raw is None else raw
+                attachment = _attachment(query)
+                topic = topic_for(key)
+                if attachment is not None or topic is None or topic.short not in OPEN_QUERIES:
+                    if self._verified(QUERY, key, raw or b"", attachment, window) is None:
+                        return  # an unauthentic request gets no answer at all (counted)
                 request = decode_request(key, payload)
                 future = asyncio.run_coroutine_threadsafe(_as_coroutine(handler(key, request)), self.loop)
                 reply = future.result(timeout=10.0)
                 if reply is not None:
-                    query.reply(key, encode(reply))
+                    body = encode(reply)
+                    query.reply(key, body, attachment=self._sign(REPLY, key, body))
             except InvalidMessage as exc:
                 self.loop.call_soon_threadsafe(count_invalid, self.stats, key, exc)
                 query.reply_err(str(exc).encode())
@@ -419,28 +499,33 @@ class ZenohBus:
 
         def run() -> list[Message]:
             out: list[Message] = []
-            for reply in self.session.get(key, payload=encode(request), timeout=timeout):
-                if reply.ok is None:
-                    continue
+            for body in self._get(key, encode(request), None, timeout):
                 try:
-                    out.append(decode_reply(key, reply.ok.payload.to_bytes()))
+                    out.append(decode_reply(key, body))
                 except InvalidMessage as exc:
                     self.loop.call_soon_threadsafe(count_invalid, self.stats, key, exc)
             return out
 
         return await asyncio.to_thread(run)
 
-    async def query_raw(self, key: str, payload: bytes, timeout: float = 5.0) -> list[bytes]:
+    def _get(self, key: str, payload: bytes, attachment: bytes | None, timeout: float) -> list[bytes]:
+        """The ok replies' payloads of one query, signed like `publish_raw`; a keyed querier
+        keeps only the replies signed with its key (the others are counted)."""
+        signature = attachment or self._sign(QUERY, key, payload)
+        out: list[bytes] = []
+        for reply in self.session.get(key, payload=payload, attachment=signature, timeout=timeout):
+            if reply.ok is None:
+                continue
+            body = reply.ok.payload.to_bytes()
+            if self._verified(REPLY, key, body, _attachment(reply.ok), self._reply_window) is not None:
+                out.append(body)
+        return out
+
+    async def query_raw(
+        self, key: str, payload: bytes, timeout: float = 5.0, attachment: bytes | None = None
+    ) -> list[bytes]:
         """A query with arbitrary request bytes (tests of the validation edge): the ok replies."""
-
-        def run() -> list[bytes]:
-            return [
-                reply.ok.payload.to_bytes()
-                for reply in self.session.get(key, payload=payload, timeout=timeout)
-                if reply.ok is not None
-            ]
-
-        return await asyncio.to_thread(run)
+        return await asyncio.to_thread(self._get, key, payload, attachment, timeout)
 
     # -- presence ---------------------------------------------------------------------------
     def token(self, key: str) -> _Declared:

@@ -110,7 +110,7 @@ class RobotBoundaries(RobotRecovery):
                 self._reject(key, "future", f"board of round {board.round} (round {self.ended} ended)")
             return  # an earlier board (a repeat, or one published again by a restarted board)
         if self._board is not None and self._board.round == board.round:
-            if board != self._board:
+            if board != self._board:  # a well-formed one fails the run (WorldRounds._check_board)
                 self._reject(key, "conflict", f"a second, different board of round {board.round}")
             return  # the first board of a round is the one this robot refines from
         if [e.robot_id for e in board.entries] != [s.robot_id for s in self.cfg.robots]:

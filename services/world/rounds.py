@@ -9,12 +9,14 @@ exports (`_await_exports`). A restarted world starts after the last committed ro
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import logging
 from typing import Literal
 
 from contracts import keys
 from contracts import messages as m
-from services.bus import Subscription, query_typed
+from contracts.registry import encode
+from services.bus import Sample, Subscription, query_typed
 from services.world.state import RunFailed
 from services.world.ticks import WorldTicks
 from shared.world.rollout import Rollout
@@ -87,6 +89,7 @@ class WorldRounds(WorldTicks):
             if sample is not None:
                 msg = sample.message
                 if isinstance(msg, m.BoardMsg):
+                    self._check_board(sample, msg, k)
                     if msg.round > k:
                         self._reject(sample.key, "future", f"board of round {msg.round} (round {k} ended)")
                     have_board = have_board or msg.round == k
@@ -126,6 +129,28 @@ class WorldRounds(WorldTicks):
                     lacks.append(f"no board of round {k}")
                 raise RunFailed(f"round {k} not committed within {self.timeouts.board_s + extra:.0f} s: "
                                 + " and ".join(lacks))  # fmt: skip
+
+    def _check_board(self, sample: Sample, board: m.BoardMsg, k: int) -> None:
+        """Two different boards of one round are a protocol violation, never resolved by arrival
+        order (a robot refines from the first it sees): the run fails naming both. Checked for
+        the round committing (`k`) and the one before it (a late second board may still meet a
+        slow robot); older ones no robot reads any more. A board that does not list the roster
+        in order is no board of this run (counted `invalid`). With a run key both were signed
+        by a member of the run: an unsigned one never gets here."""
+        if board.round not in (k - 1, k):
+            return
+        if [e.robot_id for e in board.entries] != self.order:
+            self._reject(sample.key, "invalid", f"board of round {board.round} does not list the roster")
+            return
+        digest = hashlib.sha256(encode(board)).hexdigest()[:12]
+        sender = sample.sender or "unverified"
+        first = self._boards_seen.setdefault(board.round, (digest, sender))
+        if first[0] != digest:
+            raise RunFailed(
+                f"two different boards of round {board.round}: {first[0]} (from {first[1]}) and "
+                f"{digest} (from {sender}) on {sample.key}; a member of the run published a "
+                "conflicting board (the robots may have refined from either)"
+            )
 
     async def _commit_hint(self, key: str, msg: m.RoundCommitted, k: int) -> None:
         """A RoundCommitted is a hint: the commit itself is read from metrics' state queryable
@@ -173,6 +198,8 @@ class WorldRounds(WorldTicks):
         while True:
             try:
                 sample = await sub.get(1.0)
+                if isinstance(sample.message, m.BoardMsg):
+                    self._check_board(sample, sample.message, self.cfg.rounds)
                 if isinstance(sample.message, m.ExportsWritten) and self._hint_due("exports"):
                     state = await self._poll_metrics()  # a hint: metrics' state says whether it is so
                     if state is not None and state.exports_written:

@@ -76,6 +76,7 @@ class WorldState:
         self._handled: set[tuple[str, str, str, int]] = set()
         self.tokens_spent = 0
         self.committed = 0
+        self._boards_seen: dict[int, tuple[str, str]] = {}  # round -> (digest, sender) of its board
         self.epoch = int(time.time() * 1000)
         self.restore_point: tuple[Literal["policy", "round"], int] = ("policy", 1)
         self.stop_requested = ""
