@@ -458,6 +458,17 @@ class ZenohBus:
             self._declared.append(handle)
         return sub
 
+    def capture(self, pattern: str, on_sample: Callable[[str, bytes, bytes | None], None]) -> _Declared:
+        """Every sample on `pattern` as it came, undecoded and unverified: (key, payload,
+        attachment) on Zenoh's thread (tests of the edge: a genuine sample to replay)."""
+        declared = _Declared(
+            self.session.declare_subscriber(
+                pattern, lambda s: on_sample(str(s.key_expr), s.payload.to_bytes(), _attachment(s))
+            )
+        )
+        self._declared.append(declared)
+        return declared
+
     # -- queries ----------------------------------------------------------------------------
     def serve(self, pattern: str, handler: QueryHandler) -> _Declared:
         """A queryable whose handler runs on the service's loop (single-threaded state)."""
