@@ -3,7 +3,9 @@
 A real Zenoh router, the launcher's topology (stub LLM over HTTP, board, metrics, world, one robot
 process per slot), and the flood nemesis as a separate Zenoh client (`python -m
 crossllm.testing.nemesis.flood`) sending >= 10,000 hostile messages once round 1 runs and through several
-rounds. The run completes, records.csv and ticks.csv are byte-identical to an undisturbed
+rounds. The flooder holds the run key (`--run-key-file`, an insider): its messages pass the
+signature check and reach the decoders and the services' protocol checks, the edge under test
+(an anonymous flood is dropped before decoding: tests/integration/test_signed_runs.py). The run completes, records.csv and ticks.csv are byte-identical to an undisturbed
 in-process run of the same seed, the services' rejection counters (rejections.json) show the
 rejections, and no log grows with the flood.
 """
@@ -14,6 +16,7 @@ import json
 import re
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -34,10 +37,10 @@ MAX_LOG_LINES = 2000
 IN_ALL = re.compile(r"rejected (\d+) message\(s\) in all")
 
 
-def _flooder(run_id: str, router: str, out: Path) -> subprocess.Popen[str]:
+def _flooder(run_id: str, router: str, out: Path, key_file: Path) -> subprocess.Popen[str]:
     """The flood tool against the run, as a user would point it at theirs; it waits for round 1."""
     args = ["--run-id", run_id, "--connect", router, "--messages", str(MESSAGES), "--seed", "0",
-            "--rate", str(RATE), "--wait-running", "120", "--json"]  # fmt: skip
+            "--rate", str(RATE), "--wait-running", "120", "--run-key-file", str(key_file), "--json"]  # fmt: skip
     return subprocess.Popen(
         [sys.executable, "-m", "crossllm.testing.nemesis.flood", *args],
         cwd=REPO,
@@ -63,18 +66,31 @@ def test_a_flooded_distributed_run_ends_with_the_undisturbed_exports(
     run_id = unique_run_id("flood")
     write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), run_id))
     flood_out = tmp_path / "flood.json"
-    flooder = _flooder(run_id, zenoh_router, flood_out)
+    dist = tmp_path / "dist"
+    done: dict[str, float] = {}
+
+    def launch() -> None:  # the flooder needs the key, which the launch creates
+        launch_distributed(cfg, run_id, dist, zenoh_router, timeout_s=600)
+        done["ended_at"] = time.time()
+
+    started, started_at = time.monotonic(), time.time()
+    runner = threading.Thread(target=launch, daemon=True)
+    runner.start()
+    deadline = time.monotonic() + 60
+    while not (dist / "run.key").exists():
+        assert time.monotonic() < deadline and runner.is_alive(), "the launch created no run key"
+        time.sleep(0.05)
+    flooder = _flooder(run_id, zenoh_router, flood_out, dist / "run.key")
     try:
-        started, started_at = time.monotonic(), time.time()
-        launch_distributed(cfg, run_id, tmp_path / "dist", zenoh_router, timeout_s=600)
-        flooded_s, ended_at = time.monotonic() - started, time.time()
+        runner.join(600)
+        assert "ended_at" in done, "the flooded run did not finish"
+        flooded_s, ended_at = time.monotonic() - started, done["ended_at"]
         flooder.wait(timeout=60)
     finally:
         flooder.kill()
         flooder.wait(10)
     text = flood_out.read_text()
     report = json.loads(text[text.index("{") :])
-    dist = tmp_path / "dist"
     rejections = (
         json.loads((dist / "rejections.json").read_text()) if (dist / "rejections.json").exists() else {}
     )
@@ -118,6 +134,7 @@ def test_a_flooded_distributed_run_ends_with_the_undisturbed_exports(
     assert rejections, "no rejections.json in the run directory"
     assert {"world", "board", "metrics"} <= set(services), services.keys()
     assert rejections["total"] >= 0.5 * invalid, (rejections["total"], invalid)
+    assert not {"unsigned", "forged", "replayed"} & set(by_reason), by_reason  # an insider's: decoded
     # and no log grew with the flood (a summary line at most every 10 s per service)
     assert logs and all(n < MAX_LOG_LINES for n in logs.values()), logs
     assert flooded_s < 10 * calm_s + 60, (flooded_s, calm_s)

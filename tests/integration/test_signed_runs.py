@@ -30,6 +30,7 @@ from contracts import keys
 from contracts import messages as m
 from crossllm.launch import RunStopped, launch_distributed
 from crossllm.testing.nemesis.flood.examples import example
+from services.bus.signing import OPEN_QUERIES
 from services.bus.zenoh_bus import ZenohBus
 from services.run_dir import write_run
 from shared.config import resolve_config
@@ -228,3 +229,33 @@ def test_a_service_with_a_bad_key_file_exits_2_naming_it(tmp_path: Path, bad: st
     )  # fmt: skip
     assert done.returncode == 2, done
     assert str(key) in done.stderr and ("holds 5 bytes" in done.stderr or "readable by others" in done.stderr)
+
+
+def test_an_anonymous_flood_is_dropped_as_unsigned_before_any_decoder(
+    tmp_path: Path, zenoh_router: str, unique_run_id: RunIds
+) -> None:
+    cfg = resolve_config("C4", overrides=[("rounds", 3), ("max_ticks", 30), ("seed", 7)])
+    run_id = unique_run_id("signedflood")
+    write_run(tmp_path / "inproc", run_experiment(cfg, StubPolicyWriter(cfg.seed), run_id))
+    args = ["--run-id", run_id, "--connect", zenoh_router, "--messages", "1500", "--seed", "1",
+            "--rate", "1500", "--wait-running", "120", "--json"]  # fmt: skip
+    out = tmp_path / "flood.json"
+    flooder = subprocess.Popen(
+        [sys.executable, "-m", "crossllm.testing.nemesis.flood", *args],
+        cwd=REPO, stdout=out.open("w"), stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    dist = tmp_path / "dist"
+    try:
+        launch_distributed(cfg, run_id, dist, zenoh_router, timeout_s=300)
+        flooder.wait(timeout=60)
+    finally:
+        flooder.kill()
+        flooder.wait(10)
+    for name in ("records.csv", "ticks.csv"):
+        assert (dist / name).read_bytes() == (tmp_path / "inproc" / name).read_bytes(), name
+    counts = _counted(dist / "logs")
+    print(f"\n{out.read_text()[-400:]}\nrejections: {counts}")
+    assert sum(n for (_, reason), n in counts.items() if reason == "unsigned") >= 200, counts
+    # what got past the signature check: only requests to the read-only queries (answered unsigned)
+    decoded = {pattern for (pattern, reason) in counts if reason != "unsigned"}
+    assert decoded <= OPEN_QUERIES, decoded

@@ -6,6 +6,7 @@ import asyncio
 import json
 import logging
 import sys
+from pathlib import Path
 
 import click
 
@@ -15,10 +16,12 @@ from crossllm.testing.nemesis.flood.report import FloodReport
 
 # -- the command ----------------------------------------------------------------------------------------
 async def _main(run_id: str, connect: list[str], count: int, seed: int, rate: float, robots: int | None,
-                wait_s: float) -> FloodReport:  # fmt: skip
+                wait_s: float, key_file: Path | None = None) -> FloodReport:  # fmt: skip
+    from services.bus.signing import load_key
     from services.bus.zenoh_bus import ZenohBus
 
-    bus = await ZenohBus.connect(connect, mode="client", wait_s=10.0)
+    key = load_key(key_file) if key_file is not None else None  # an insider, or an anonymous client
+    bus = await ZenohBus.connect(connect, mode="client", wait_s=10.0, run_key=key, sender="flood", reader=True)
     try:
         ids = [f"r{i}" for i in range(1, robots + 1)] if robots else []
         flooder = Flooder(bus, run_id, seed=seed, messages=count, rate=rate, robot_ids=ids)
@@ -61,14 +64,22 @@ async def _main(run_id: str, connect: list[str], count: int, seed: int, rate: fl
     show_default=True,
     help="Seconds to wait for the run to be in a round before flooding (0: at once).",
 )
+@click.option(
+    "--run-key-file",
+    "key_file",
+    type=click.Path(path_type=Path, dir_okay=False, exists=True),
+    default=None,
+    help="Sign as a member of the run (RUN_DIR/run.key): the flood reaches the decoders. Without it"
+    " a keyed run drops every message as `unsigned` before decoding it.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the counts as JSON.")
 def main(run_id: str, connect: str, messages: int, seed: int, rate: float, robots: int | None, wait_s: float,
-         as_json: bool) -> None:  # fmt: skip
+         key_file: Path | None, as_json: bool) -> None:  # fmt: skip
     """Flood one run with hostile messages on every key of the topic map; print what was sent."""
     logging.basicConfig(level=logging.ERROR)  # our own subscription drops our garbage: not worth a line each
     endpoints = [e.strip() for e in connect.split(",") if e.strip()]
     try:
-        report = asyncio.run(_main(run_id, endpoints, messages, seed, rate, robots, wait_s))
+        report = asyncio.run(_main(run_id, endpoints, messages, seed, rate, robots, wait_s, key_file))
     except KeyboardInterrupt:
         sys.exit(130)
     click.echo(json.dumps(report.as_dict(), indent=2) if as_json else report.table())

@@ -24,8 +24,10 @@ the real robot ids and unknown ones substituted:
 What it never sends: a well-formed StopRequest (it legitimately stops the run), a terminal
 RunStatus or a well-formed ExportsWritten, or any forgery that exactly fits the protocol state (a
 Step for exactly the next tick, an action copied onto another robot's key in the same tick, a
-well-formed claim of a free roster slot). Those cannot be told from the real messages without
-authentication: that is what the secure profile (TLS + ACL) is for.
+well-formed claim of a free roster slot). Those cannot be told from the real messages by their
+content: what keeps them out is authentication (the run key, services/bus/signing.py, and the
+secure profile's TLS + ACL). Against a keyed run the flooder is an insider only with the run key
+(`--run-key-file`); without it every message is dropped as `unsigned` before it is decoded.
 
 `FloodReport` counts what was sent by kind, by key pattern and by mutation.
 """
