@@ -68,10 +68,11 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1
 
 # A fixed numeric uid/gid, so Kubernetes' runAsNonRoot can verify it and fsGroup can match it.
-# /data/* exist in the image owned by that user: an empty named volume mounted there inherits it.
+# /data/* exist in the image owned by that user: an empty named volume mounted there inherits it
+# (/data/run-key: compose's keygen writes the run key there, 0600).
 RUN groupadd --system --gid 10001 crossllm \
     && useradd --system --uid 10001 --gid crossllm --home-dir /app --shell /usr/sbin/nologin crossllm \
-    && mkdir -p /app /data/checkpoints /data/results \
+    && mkdir -p /app /data/checkpoints /data/results /data/run-key \
     && chown -R crossllm:crossllm /app /data
 
 COPY --from=build /opt/venv /opt/venv

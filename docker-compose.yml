@@ -75,12 +75,17 @@ x-crossllm: &crossllm
   depends_on: &after-router
     zenoh:
       condition: service_started
+    keygen:
+      condition: service_completed_successfully
 
 x-env: &env
   CROSSLLM_RUN_ID: ${CROSSLLM_RUN_ID:-paper}
   CROSSLLM_STOPPED_EXIT_CODE: "0"
   ZENOH_CONNECT: tcp/zenoh:7447
   CROSSLLM_LOG_LEVEL: ${CROSSLLM_LOG_LEVEL:-INFO}
+  # The run key every service signs with and requires (services/bus/signing.py): written by the
+  # one-shot `keygen` into the `run-key` volume, mounted read-only by the others.
+  CROSSLLM_RUN_KEY_FILE: /data/run-key/run.key
 
 # What every robot shares; the named robots add ROBOT_SLOT, the scalable one claims a free slot.
 x-robot: &robot
@@ -90,6 +95,7 @@ x-robot: &robot
     # CHECKPOINT_DIR: every robot's checkpoints and LLM journal, per run id and robot id, so that a
     # restarted (or rescheduled) robot restores its last committed round
     - checkpoints:/data/checkpoints
+    - run-key:/data/run-key:ro
   depends_on:
     <<: *after-router
     llm-stub:
@@ -143,6 +149,20 @@ x-secure-robot-env: &secure-robot-env
   LLM_STUB_URL: http://llm-stub:8000/v1
 
 services:
+  # The run key (32 random bytes, mode 0600, owned by the image's user) in the `run-key` volume,
+  # before any other service starts (`service_completed_successfully`). --keep: a `docker compose
+  # up -d` that resumes a run keeps its key; `docker compose down -v` removes it with the volumes.
+  keygen:
+    <<: *crossllm
+    command: ["serve", "keygen"]
+    restart: "no"
+    depends_on: {}
+    environment:
+      <<: *env
+      CROSSLLM_KEEP_RUN_KEY: "1"
+    volumes:
+      - run-key:/data/run-key
+
   zenoh:
     # The official router. Its image guarantees no shell tools (no curl, wget or nc), so there is
     # no healthcheck: the services retry their connection until the router is up.
@@ -198,6 +218,7 @@ services:
       CROSSLLM_JOIN_TIMEOUT: ${CROSSLLM_JOIN_TIMEOUT:-300}
     volumes:
       - ./deploy/config:/config:ro
+      - run-key:/data/run-key:ro
 
   board:
     <<: *crossllm
@@ -205,6 +226,8 @@ services:
     restart: "no"
     environment:
       <<: *env
+    volumes:
+      - run-key:/data/run-key:ro
 
   metrics:
     <<: *crossllm
@@ -215,6 +238,7 @@ services:
       CROSSLLM_OUT_DIR: /data/results/${CROSSLLM_RUN_ID:-paper}
     volumes:
       - results:/data/results
+      - run-key:/data/run-key:ro
 
   robot-1:
     <<: *robot
@@ -401,3 +425,4 @@ services:
 volumes:
   checkpoints:
   results:
+  run-key:

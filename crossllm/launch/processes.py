@@ -45,6 +45,7 @@ SERVICE_MODULES = {  # role -> the module `python -m` runs (what `crossllm serve
     "router": "services.router",
     "llm-stub": "services.llm_stub",
     "local-llm": "services.local_llm",
+    "keygen": "services.keygen",
 }
 
 EXIT_DONE, EXIT_USAGE, EXIT_STOPPED = 0, 2, 3  # services/runtime.py's codes that are never restarted

@@ -1,4 +1,8 @@
 # What every crossllm service reads from its environment (envFrom).
+# The plain profile's workloads (30-40) also mount the Secret crossllm-run-key at /run-key (the run
+# key they sign with, CROSSLLM_RUN_KEY_FILE, services/bus/signing.py). It is not in these manifests:
+# a key is never committed. Create it once per run, before applying them:
+#   kubectl -n crossllm create secret generic crossllm-run-key --from-file=run.key=<(head -c 32 /dev/urandom)
 apiVersion: v1
 kind: ConfigMap
 metadata:

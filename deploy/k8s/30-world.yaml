@@ -48,6 +48,8 @@ spec:
             - configMapRef:
                 name: crossllm-env
           env:
+            - name: CROSSLLM_RUN_KEY_FILE
+              value: /run-key/run.key
             - name: CROSSLLM_CONFIG_FILE
               value: /config/experiment.toml
             - name: CROSSLLM_JOIN_TIMEOUT
@@ -67,12 +69,19 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: run-key  # CROSSLLM_RUN_KEY_FILE (crossllm-env): the run key it signs with
+              mountPath: /run-key
+              readOnly: true
             - name: tmp
               mountPath: /tmp
             - name: experiment
               mountPath: /config
               readOnly: true
       volumes:
+        - name: run-key
+          secret:
+            secretName: crossllm-run-key  # kubectl create secret (docs/deployment.md)
+            defaultMode: 0400
         - name: tmp
           emptyDir: {}
         - name: experiment

@@ -47,6 +47,9 @@ spec:
           envFrom:
             - configMapRef:
                 name: crossllm-env
+          env:
+            - name: CROSSLLM_RUN_KEY_FILE
+              value: /run-key/run.key
           # No probes: a run-to-completion process with no port; the world notices a robot that
           # is gone (liveliness tokens) and a failed container is replaced (podFailurePolicy).
           resources:
@@ -62,8 +65,15 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: run-key  # CROSSLLM_RUN_KEY_FILE (crossllm-env): the run key it signs with
+              mountPath: /run-key
+              readOnly: true
             - name: tmp
               mountPath: /tmp
       volumes:
+        - name: run-key
+          secret:
+            secretName: crossllm-run-key  # kubectl create secret (docs/deployment.md)
+            defaultMode: 0400
         - name: tmp
           emptyDir: {}

@@ -48,6 +48,8 @@ spec:
             - configMapRef:
                 name: crossllm-env
           env:
+            - name: CROSSLLM_RUN_KEY_FILE
+              value: /run-key/run.key
             - name: CROSSLLM_OUT_DIR
               value: /data/results/$(CROSSLLM_RUN_ID)
           # No probes: a run-to-completion process with no port; the world notices a robot that
@@ -65,12 +67,19 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: run-key  # CROSSLLM_RUN_KEY_FILE (crossllm-env): the run key it signs with
+              mountPath: /run-key
+              readOnly: true
             - name: tmp
               mountPath: /tmp
             - name: data
               mountPath: /data/results
               subPath: results
       volumes:
+        - name: run-key
+          secret:
+            secretName: crossllm-run-key  # kubectl create secret (docs/deployment.md)
+            defaultMode: 0400
         - name: tmp
           emptyDir: {}
         - name: data

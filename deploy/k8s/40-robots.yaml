@@ -55,6 +55,8 @@ spec:
             - configMapRef:
                 name: crossllm-env
           env:
+            - name: CROSSLLM_RUN_KEY_FILE
+              value: /run-key/run.key
             - name: CHECKPOINT_DIR
               value: /data/checkpoints
             - name: LLM_STUB_URL
@@ -74,12 +76,19 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: run-key  # CROSSLLM_RUN_KEY_FILE (crossllm-env): the run key it signs with
+              mountPath: /run-key
+              readOnly: true
             - name: tmp
               mountPath: /tmp
             - name: data
               mountPath: /data/checkpoints
               subPath: checkpoints
       volumes:
+        - name: run-key
+          secret:
+            secretName: crossllm-run-key  # kubectl create secret (docs/deployment.md)
+            defaultMode: 0400
         - name: tmp
           emptyDir: {}
         - name: data

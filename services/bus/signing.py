@@ -85,14 +85,15 @@ def create_key_file(path: str | Path) -> Path:
 
 
 def load_key(path: str | Path) -> bytes:
-    """The key in `path`: exactly KEY_BYTES bytes, in a file no group or other may read."""
+    """The key in `path`: exactly KEY_BYTES bytes, in a file no other user may read (nor its
+    group write)."""
     path = Path(path)
     try:
         mode = path.stat().st_mode
         data = path.read_bytes()
     except OSError as exc:
         raise RunKeyError(f"cannot read the run key {path}: {exc.strerror or exc}") from exc
-    if mode & 0o077:
+    if mode & 0o027:  # group-read is allowed: Kubernetes' fsGroup adds it to a Secret's files
         raise RunKeyError(f"the run key {path} is readable by others (mode {mode & 0o777:o}): chmod 600 it")
     if len(data) != KEY_BYTES:
         raise RunKeyError(f"the run key {path} holds {len(data)} bytes, not {KEY_BYTES}")

@@ -219,6 +219,37 @@ def test_compose_wiring() -> None:
     assert set(_compose()["volumes"]) >= {"results", "checkpoints"}
 
 
+def test_compose_hands_every_plain_service_the_run_key_of_keygen() -> None:
+    services = _services()
+    keygen = services["keygen"]
+    assert keygen["command"] == ["serve", "keygen"] and keygen["restart"] == "no"
+    assert "run-key:/data/run-key" in keygen["volumes"] and _env(keygen)["CROSSLLM_KEEP_RUN_KEY"] == "1"
+    signing = [n for n, s in services.items() if s.get("command", [None, None])[1:2] and
+               s["command"][1] in {"world", "board", "metrics", "robot"} and "secure" not in s.get("profiles", [])]
+    assert {"world", "board", "metrics", "robot-1", "robot-2", "robot-3", "robot"} <= set(signing)
+    for name in signing:
+        service = services[name]
+        assert _env(service)["CROSSLLM_RUN_KEY_FILE"] == "/data/run-key/run.key", name
+        assert "run-key:/data/run-key:ro" in service["volumes"], name
+        assert service["depends_on"]["keygen"]["condition"] == "service_completed_successfully", name
+    for name, service in services.items():  # the secure profile keeps mTLS + ACL, without the key
+        if "secure" in service.get("profiles", []):
+            assert "CROSSLLM_RUN_KEY_FILE" not in _env(service), name
+    assert "run-key" in _compose()["volumes"]
+
+
+def test_k8s_plain_workloads_mount_the_run_key_secret() -> None:
+    for name in ("world", "board", "metrics", "robot"):
+        spec = _pod_spec(_k8s("Job", name))
+        [container] = spec["containers"]
+        env = {e["name"]: e.get("value") for e in container.get("env", [])}
+        assert env["CROSSLLM_RUN_KEY_FILE"] == "/run-key/run.key", name
+        assert {"name": "run-key", "mountPath": "/run-key", "readOnly": True} in container["volumeMounts"], name
+        [volume] = [v for v in spec["volumes"] if v["name"] == "run-key"]
+        assert volume["secret"] == {"secretName": "crossllm-run-key", "defaultMode": 0o400}, name
+    assert not [d for d in _k8s_docs() if d["kind"] == "Secret"], "a key is never committed"
+
+
 def test_compose_config_files_resolve() -> None:
     files = sorted(CONFIG_DIR.glob("*.toml")) + sorted(CONFIG_DIR.glob("*.json"))
     assert files, "deploy/config/ (mounted at /config in the world) has no example"
