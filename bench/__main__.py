@@ -8,7 +8,8 @@
    (bench/distributed.py);
 4. the per-tick bus overhead (p50 / p90 of a Step -> ActionMsg round trip);
 5. the secure profile's cost: that round trip and a small distributed C4 run, TCP vs mTLS (bench/tls.py);
-6. the table (bench/table.py): printed as Markdown and written to runs/bench/latest.md + latest.json.
+6. the run key's cost: sign + verify per message, that round trip signing on vs off (bench/signing.py);
+7. the table (bench/table.py): printed as Markdown and written to runs/bench/latest.md + latest.json.
 
     python -m bench [--quick] [--out runs/bench]     # --quick: fewer reps, K = 10, N = 3, 8
 """

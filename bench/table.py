@@ -47,6 +47,9 @@ class BenchConfig:
     tls_n: int = 500  # bench/tls.py's --n, --reps and --runs
     tls_reps: int = 5
     tls_runs: int = 2
+    signing: bool = True
+    signing_n: int = 500  # bench/signing.py's --n and --reps
+    signing_reps: int = 5
 
 
 FULL = BenchConfig()
@@ -54,7 +57,7 @@ QUICK = BenchConfig(
     name="quick", learner_steps=500, learner_reps=1, learner_warmup=300, inproc_reps=1, c4_rounds=10,
     c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
-    tls_n=200, tls_reps=1, tls_runs=1,
+    tls_n=200, tls_reps=1, tls_runs=1, signing_n=200, signing_reps=1,
 )  # fmt: skip
 
 
@@ -95,7 +98,7 @@ def host() -> dict[str, Any]:
 
 def collect(config: BenchConfig) -> dict[str, Any]:
     """Run every section once, in the order of `make bench`; return their numbers."""
-    from bench import bus, distributed, learner, tls
+    from bench import bus, distributed, learner, signing, tls
 
     started = time.time()
     meta: dict[str, Any] = {
@@ -121,6 +124,7 @@ def collect(config: BenchConfig) -> dict[str, Any]:
     )
     res["bus"] = bus.round_trips(config.bus_n)
     res["tls"] = tls.secure_cost(config.tls_n, config.tls_reps, config.tls_runs) if config.tls else None
+    res["signing"] = signing.signing_cost(config.signing_n, config.signing_reps) if config.signing else None
     meta["load_end"] = list(os.getloadavg())
     meta["took_s"] = time.time() - started
     return res
@@ -197,6 +201,15 @@ def rows(res: dict[str, Any]) -> list[Row]:
             Row("Step -> ActionMsg round trip p50, mTLS + ACL", "µs", tls["tls p50"], "TCP p50",
                 tls["tcp p50"], rtt),
             Row(f"C4 K = {k_tls} distributed wall, mTLS + ACL", "s", tls["tls"], "TCP", tls["tcp"], runs),
+        ]  # fmt: skip
+    sig = res.get("signing")
+    if sig:
+        n_sig = sig["reps"]
+        out += [
+            Row("Step -> ActionMsg round trip p50, run key signing on", "µs", sig["on p50"],
+                "signing off p50", sig["off p50"], n_sig),
+            Row("sign + verify one Step (HMAC-SHA256)", "µs", sig["sign_us"] + sig["verify_us"],
+                "round trip p50, signing off", sig["off p50"], 5),
         ]  # fmt: skip
     return out
 

@@ -109,11 +109,14 @@ def key_from_env(env: Mapping[str, str] | None = None) -> bytes | None:
 
 def mac_of(key: bytes, kind: bytes, key_expr: str, header: bytes, payload: bytes) -> bytes:
     """The HMAC-SHA256 of one message (see the module's docstring for the layout)."""
+    return _mac(hmac.new(key, digestmod=hashlib.sha256), kind, key_expr, header, payload)
+
+
+def _mac(keyed: hmac.HMAC, kind: bytes, key_expr: str, header: bytes, payload: bytes) -> bytes:
+    """`mac_of` from a keyed HMAC object (copied: the key's two pads are hashed once, not per message)."""
+    mac = keyed.copy()
     expr = key_expr.encode()
-    mac = hmac.new(key, kind, hashlib.sha256)
-    mac.update(struct.pack(">I", len(expr)))
-    mac.update(expr)
-    mac.update(header)
+    mac.update(b"".join((kind, struct.pack(">I", len(expr)), expr, header)))
     mac.update(payload)
     return mac.digest()
 
@@ -158,7 +161,7 @@ class Signer:
         raw = sender.encode()[:MAX_SENDER_BYTES]
         self.sender = raw.decode(errors="ignore")
         self.instance = secrets.token_bytes(INSTANCE_BYTES)
-        self._key = key
+        self._keyed = hmac.new(key, digestmod=hashlib.sha256)
         self._prefix = MAGIC + bytes([len(self.sender.encode())]) + self.sender.encode() + self.instance
         self._counter = itertools.count(1)  # next() is atomic under the GIL: Zenoh threads sign too
         self._clock = clock
@@ -169,7 +172,7 @@ class Signer:
     def sign(self, kind: Kind, key_expr: str, payload: bytes) -> bytes:
         """The attachment of one new message."""
         header = self._prefix + _FIXED.pack(next(self._counter), int(self._clock() * 1000))
-        return header + mac_of(self._key, kind, key_expr, header, payload)
+        return header + _mac(self._keyed, kind, key_expr, header, payload)
 
 
 class ReplayWindow:
@@ -212,7 +215,7 @@ class Verifier:
     def __init__(self, key: bytes, window_s: float = WINDOW_S, clock: Callable[[], float] = time.time) -> None:
         if len(key) != KEY_BYTES:
             raise RunKeyError(f"a run key has {KEY_BYTES} bytes, not {len(key)}")
-        self._key = key
+        self._keyed = hmac.new(key, digestmod=hashlib.sha256)
         self.window_s = window_s
         self._clock = clock
 
@@ -228,7 +231,7 @@ class Verifier:
         signature = parse(attachment)
         if signature is None:
             return "forged"
-        expected = mac_of(self._key, kind, key_expr, signature.header, payload)
+        expected = _mac(self._keyed, kind, key_expr, signature.header, payload)
         if not hmac.compare_digest(expected, signature.mac):
             return "forged"
         if abs(self._clock() * 1000 - signature.timestamp_ms) > self.window_s * 1000:
