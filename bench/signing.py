@@ -82,7 +82,8 @@ def signing_cost(n: int = 500, reps: int = 5, ops: int = 20_000) -> dict[str, fl
                     out[f"{name} p50"].append(pct(lat, 50))
                     out[f"{name} p90"].append(pct(lat, 90))
     med = {k: statistics.median(v) for k, v in out.items()}
-    print(f"\nRun key signing cost (HMAC-SHA256, services/bus/signing.py), a {ops_us['payload_bytes']}-byte Step:")
+    size = ops_us["payload_bytes"]
+    print(f"\nRun key signing cost (HMAC-SHA256, services/bus/signing.py), a {size:.0f}-byte Step:")
     print(f"  sign {ops_us['sign_us']:.1f} µs, verify {ops_us['verify_us']:.1f} µs per message (medians)")
     print(f"Step -> ActionMsg round trip, {n} ticks, medians of {reps} alternating repetitions:")
     print(f"  {'':<20} {'off':>9} {'on':>9} {'on/off':>8}")

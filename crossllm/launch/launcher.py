@@ -56,6 +56,7 @@ from crossllm.launch.run_identity import (
 from crossllm.launch.stop import STOP_QUERY_S
 from crossllm.launch.topology import LAUNCHER_IDENTITY, check_grouping, check_secure, secure_env, topology
 from crossllm.progress import ProgressDisplay, RunFollower
+from services.bus.signing import KEY_FILE_ENV, KEY_FILE_NAME, create_key_file
 from services.bus.zenoh_bus import (
     DEFAULT_ENDPOINT,
     SECURE_DIR_ENV,
@@ -63,7 +64,6 @@ from services.bus.zenoh_bus import (
     any_port,
     router_reachable,
 )
-from services.bus.signing import KEY_FILE_ENV, KEY_FILE_NAME, create_key_file
 from services.local_model import moved_local_endpoint
 from services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 from services.run_dir import resolved_config_dict

@@ -18,9 +18,7 @@ STOP_QUERY_S = 10.0
 """How long Ctrl-C's stop request waits for the world's answer."""
 
 
-def stop_key(
-    run_id: str, run_dir: Path | None = None, env: Mapping[str, str] | None = None
-) -> bytes | None:
+def stop_key(run_id: str, run_dir: Path | None = None, env: Mapping[str, str] | None = None) -> bytes | None:
     """The run key a stop request is signed with (a world with a key obeys only signed ones):
     RUN_DIR/run.key with `run_dir`, else the file CROSSLLM_RUN_KEY_FILE names, else
     runs/<run-id>/run.key when it exists; None when there is none (an unkeyed run)."""

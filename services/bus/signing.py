@@ -212,7 +212,9 @@ class ReplayWindow:
 class Verifier:
     """Checks attachments against the run key; `check` returns the Signature or a reason."""
 
-    def __init__(self, key: bytes, window_s: float = WINDOW_S, clock: Callable[[], float] = time.time) -> None:
+    def __init__(
+        self, key: bytes, window_s: float = WINDOW_S, clock: Callable[[], float] = time.time
+    ) -> None:
         if len(key) != KEY_BYTES:
             raise RunKeyError(f"a run key has {KEY_BYTES} bytes, not {len(key)}")
         self._keyed = hmac.new(key, digestmod=hashlib.sha256)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -286,7 +287,7 @@ class ZenohBus:
         mode: str | None = None,
         wait_s: float = 30.0,
         secure: Credentials | None = None,
-        run_key: bytes | None | _FromEnv = FROM_ENV,
+        run_key: bytes | _FromEnv | None = FROM_ENV,
         sender: str = "",
         reader: bool = False,
     ) -> ZenohBus:
@@ -391,7 +392,7 @@ class ZenohBus:
 
     def _verified(
         self, kind: Kind, key: str, payload: bytes, attachment: bytes | None, window: ReplayWindow
-    ) -> Signature | None | bool:
+    ) -> Signature | bool | None:
         """True without a key (nothing verified), the Signature when it proves the message, or
         None: it did not, and was counted under `unsigned`, `forged` or `replayed`."""
         if self.auth is None:
@@ -453,7 +454,7 @@ class ZenohBus:
         for pattern, handle in zip(patterns, declared, strict=True):
             window = ReplayWindow()  # per Zenoh subscriber: overlapping patterns each get the sample
             handle.entity = self.session.declare_subscriber(
-                pattern, lambda sample, window=window: on_sample(sample, window)
+                pattern, functools.partial(on_sample, window=window)
             )
             self._declared.append(handle)
         return sub
@@ -482,9 +483,9 @@ class ZenohBus:
                 payload = b"{}" if raw is None else raw
                 attachment = _attachment(query)
                 topic = topic_for(key)
-                if attachment is not None or topic is None or topic.short not in OPEN_QUERIES:
-                    if self._verified(QUERY, key, raw or b"", attachment, window) is None:
-                        return  # an unauthentic request gets no answer at all (counted)
+                guarded = attachment is not None or topic is None or topic.short not in OPEN_QUERIES
+                if guarded and self._verified(QUERY, key, raw or b"", attachment, window) is None:
+                    return  # an unauthentic request gets no answer at all (counted)
                 request = decode_request(key, payload)
                 future = asyncio.run_coroutine_threadsafe(_as_coroutine(handler(key, request)), self.loop)
                 reply = future.result(timeout=10.0)

@@ -224,8 +224,9 @@ def test_compose_hands_every_plain_service_the_run_key_of_keygen() -> None:
     keygen = services["keygen"]
     assert keygen["command"] == ["serve", "keygen"] and keygen["restart"] == "no"
     assert "run-key:/data/run-key" in keygen["volumes"] and _env(keygen)["CROSSLLM_KEEP_RUN_KEY"] == "1"
-    signing = [n for n, s in services.items() if s.get("command", [None, None])[1:2] and
-               s["command"][1] in {"world", "board", "metrics", "robot"} and "secure" not in s.get("profiles", [])]
+    roles = {"world", "board", "metrics", "robot"}
+    signing = [name for name, s in services.items() if s.get("command", ["", ""])[1:2] and
+               s["command"][1] in roles and "secure" not in s.get("profiles", [])]  # fmt: skip
     assert {"world", "board", "metrics", "robot-1", "robot-2", "robot-3", "robot"} <= set(signing)
     for name in signing:
         service = services[name]
@@ -244,7 +245,8 @@ def test_k8s_plain_workloads_mount_the_run_key_secret() -> None:
         [container] = spec["containers"]
         env = {e["name"]: e.get("value") for e in container.get("env", [])}
         assert env["CROSSLLM_RUN_KEY_FILE"] == "/run-key/run.key", name
-        assert {"name": "run-key", "mountPath": "/run-key", "readOnly": True} in container["volumeMounts"], name
+        mount = {"name": "run-key", "mountPath": "/run-key", "readOnly": True}
+        assert mount in container["volumeMounts"], name
         [volume] = [v for v in spec["volumes"] if v["name"] == "run-key"]
         assert volume["secret"] == {"secretName": "crossllm-run-key", "defaultMode": 0o400}, name
     assert not [d for d in _k8s_docs() if d["kind"] == "Secret"], "a key is never committed"

@@ -5,7 +5,8 @@ process per slot), and the flood nemesis as a separate Zenoh client (`python -m
 crossllm.testing.nemesis.flood`) sending >= 10,000 hostile messages once round 1 runs and through several
 rounds. The flooder holds the run key (`--run-key-file`, an insider): its messages pass the
 signature check and reach the decoders and the services' protocol checks, the edge under test
-(an anonymous flood is dropped before decoding: tests/integration/test_signed_runs.py). The run completes, records.csv and ticks.csv are byte-identical to an undisturbed
+(an anonymous flood is dropped before decoding: tests/integration/test_signed_runs.py).
+The run completes, records.csv and ticks.csv are byte-identical to an undisturbed
 in-process run of the same seed, the services' rejection counters (rejections.json) show the
 rejections, and no log grows with the flood.
 """
@@ -40,7 +41,8 @@ IN_ALL = re.compile(r"rejected (\d+) message\(s\) in all")
 def _flooder(run_id: str, router: str, out: Path, key_file: Path) -> subprocess.Popen[str]:
     """The flood tool against the run, as a user would point it at theirs; it waits for round 1."""
     args = ["--run-id", run_id, "--connect", router, "--messages", str(MESSAGES), "--seed", "0",
-            "--rate", str(RATE), "--wait-running", "120", "--run-key-file", str(key_file), "--json"]  # fmt: skip
+            "--rate", str(RATE), "--wait-running", "120", "--run-key-file", str(key_file),
+            "--json"]  # fmt: skip
     return subprocess.Popen(
         [sys.executable, "-m", "crossllm.testing.nemesis.flood", *args],
         cwd=REPO,

@@ -13,8 +13,8 @@ the run directory's key stops it.
 from __future__ import annotations
 
 import asyncio
-import re
 import os
+import re
 import secrets
 import subprocess
 import sys
@@ -22,7 +22,6 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -107,7 +106,8 @@ class Attacker:
                     self.counts["replays"] += 1
                 if end.round == 1:
                     stop = m.StopRequest(requester="anonymous", reason="forged stop")
-                    self.counts["stop_replies"] = len(await anon.query(keys.world_stop(rid), stop, timeout=2.0))
+                    replies = await anon.query(keys.world_stop(rid), stop, timeout=2.0)
+                    self.counts["stop_replies"] = len(replies)
         finally:
             await anon.close()
             await wrong.close()
@@ -148,7 +148,8 @@ def test_forged_raced_replayed_and_anonymous_messages_change_nothing(
     assert attacker.error is None, attacker.error
     print(f"\nattacker: {attacker.counts}")
     assert attacker.counts["unsigned_boards"] == 3 and attacker.counts["forged_boards"] == 3
-    assert attacker.counts["replays"] >= 2 and attacker.counts["stop_replies"] == 0  # the world did not answer
+    assert attacker.counts["replays"] >= 2
+    assert attacker.counts["stop_replies"] == 0  # the world did not answer the unsigned stop
 
     # the run ended as the undisturbed one: no forged board reached a robot's LLM
     for name in ("records.csv", "ticks.csv"):

@@ -73,7 +73,9 @@ def test_a_genuine_message_verifies_once_and_its_copy_is_replayed() -> None:
 def test_a_resent_message_is_a_new_publication() -> None:
     s, window = signer(), ReplayWindow()
     for _ in range(3):  # the robot's outbox, the world's repeated RoundEnd: same bytes, new counter
-        assert isinstance(verifier().check(PUT, KEY_EXPR, PAYLOAD, s.sign(PUT, KEY_EXPR, PAYLOAD), window), Signature)
+        assert isinstance(
+            verifier().check(PUT, KEY_EXPR, PAYLOAD, s.sign(PUT, KEY_EXPR, PAYLOAD), window), Signature
+        )
 
 
 def test_unsigned_forged_and_tampered_messages_are_refused() -> None:
@@ -117,7 +119,7 @@ def test_the_replay_window_is_bounded_per_instance_and_in_instances() -> None:
 
 
 def test_the_signer_never_shows_the_key() -> None:
-    assert KEY.hex() not in repr(signer()) and "Verifier()" == repr(verifier())
+    assert KEY.hex() not in repr(signer()) and repr(verifier()) == "Verifier()"
     with pytest.raises(RunKeyError, match="32 bytes, not 3"):
         Signer(b"abc", "x")
 
@@ -149,5 +151,5 @@ def test_a_bad_key_file_says_what_is_wrong(tmp_path: Path) -> None:
     shared = tmp_path / "shared"
     shared.write_bytes(KEY)
     shared.chmod(0o644)
-    with pytest.raises(RunKeyError, match="readable by others .mode 644."):
+    with pytest.raises(RunKeyError, match=r"readable by others \(mode 644\)"):
         load_key(shared)

@@ -21,7 +21,9 @@ async def _main(run_id: str, connect: list[str], count: int, seed: int, rate: fl
     from services.bus.zenoh_bus import ZenohBus
 
     key = load_key(key_file) if key_file is not None else None  # an insider, or an anonymous client
-    bus = await ZenohBus.connect(connect, mode="client", wait_s=10.0, run_key=key, sender="flood", reader=True)
+    bus = await ZenohBus.connect(
+        connect, mode="client", wait_s=10.0, run_key=key, sender="flood", reader=True
+    )
     try:
         ids = [f"r{i}" for i in range(1, robots + 1)] if robots else []
         flooder = Flooder(bus, run_id, seed=seed, messages=count, rate=rate, robot_ids=ids)
