@@ -155,8 +155,7 @@ services:
   keygen:
     <<: *crossllm
     command: ["serve", "keygen"]
-    restart: "no"
-    depends_on: {}
+    depends_on: {}  # on-failure:5 like the rest (it exits 0 once the key is there)
     environment:
       <<: *env
       CROSSLLM_KEEP_RUN_KEY: "1"

@@ -222,7 +222,7 @@ def test_compose_wiring() -> None:
 def test_compose_hands_every_plain_service_the_run_key_of_keygen() -> None:
     services = _services()
     keygen = services["keygen"]
-    assert keygen["command"] == ["serve", "keygen"] and keygen["restart"] == "no"
+    assert keygen["command"] == ["serve", "keygen"] and not keygen["depends_on"]
     assert "run-key:/data/run-key" in keygen["volumes"] and _env(keygen)["CROSSLLM_KEEP_RUN_KEY"] == "1"
     roles = {"world", "board", "metrics", "robot"}
     signing = [name for name, s in services.items() if s.get("command", ["", ""])[1:2] and
