@@ -106,7 +106,7 @@ def test_serve_runs_the_module_of_each_role() -> None:
     assert missing.returncode == 2 and "Roles:" in missing.stdout
     unknown = crossllm("serve", "warp-core")
     assert unknown.returncode == 2
-    assert "no service 'warp-core': choose one of board, llm-stub, local-llm" in unknown.stderr
+    assert "no service 'warp-core': choose one of board, keygen, llm-stub, local-llm" in unknown.stderr
     no_run_id = crossllm("serve", "metrics", "--out", "/tmp/unused")
     assert no_run_id.returncode == 2 and "--run-id" in no_run_id.stderr
 

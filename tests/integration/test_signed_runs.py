@@ -177,7 +177,7 @@ def test_forged_raced_replayed_and_anonymous_messages_change_nothing(
 def test_watch_reads_a_signed_run_without_a_key_and_only_the_keyed_stop_stops_it(
     tmp_path: Path, zenoh_router: str, unique_run_id: RunIds
 ) -> None:
-    overrides = [("rounds", 8), ("max_ticks", 30), ("seed", 2), ("llm.stub_latency_ms", 800.0)]
+    overrides = [("rounds", 20), ("max_ticks", 30), ("seed", 2), ("llm.stub_latency_ms", 1000.0)]  # > 20 s
     cfg = resolve_config("C4", overrides=overrides)
     run_id = unique_run_id("signedstop")
     dist = tmp_path / "dist"
@@ -199,7 +199,12 @@ def test_watch_reads_a_signed_run_without_a_key_and_only_the_keyed_stop_stops_it
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 120
-        while not (dist / "run.key").exists() or b"round 1" not in (dist / "logs" / "world.log").read_bytes():
+        world_log = dist / "logs" / "world.log"
+        while (
+            not (dist / "run.key").exists()
+            or not world_log.exists()
+            or b"round 1" not in world_log.read_bytes()
+        ):
             assert time.monotonic() < deadline and runner.is_alive(), "the run did not reach round 1"
             time.sleep(0.2)
         anonymous = run_cli("stop", "--run-id", run_id, "--connect", zenoh_router, "--timeout", "3")
@@ -258,5 +263,9 @@ def test_an_anonymous_flood_is_dropped_as_unsigned_before_any_decoder(
     print(f"\n{out.read_text()[-400:]}\nrejections: {counts}")
     assert sum(n for (_, reason), n in counts.items() if reason == "unsigned") >= 200, counts
     # what got past the signature check: only requests to the read-only queries (answered unsigned)
-    decoded = {pattern for (pattern, reason) in counts if reason != "unsigned"}
+    # (metrics' own signed report, which comes back to it as `unknown_service`, is a member's)
+    member = {("telemetry/rejections/*", "unknown_service")}
+    decoded = {
+        pattern for (pattern, reason) in counts if reason != "unsigned" and (pattern, reason) not in member
+    }
     assert decoded <= OPEN_QUERIES, decoded
