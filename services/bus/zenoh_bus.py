@@ -533,6 +533,13 @@ class ZenohBus:
                 out.append(body)
         return out
 
+    def query_later(self, key: str, payload: bytes, timeout: float = 5.0) -> Any:
+        """Send a query with arbitrary request bytes (signed like `publish_raw`) and return at
+        once: Zenoh's reply iterator, complete once `timeout` has passed (the flood's queries)."""
+        return self.session.get(
+            key, payload=payload, attachment=self._sign(QUERY, key, payload), timeout=timeout
+        )
+
     async def query_raw(
         self, key: str, payload: bytes, timeout: float = 5.0, attachment: bytes | None = None
     ) -> list[bytes]:

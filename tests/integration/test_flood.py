@@ -55,10 +55,11 @@ def _flooder(run_id: str, router: str, out: Path, key_file: Path) -> subprocess.
 def test_a_flooded_distributed_run_ends_with_the_undisturbed_exports(
     tmp_path: Path, zenoh_router: str, unique_run_id: RunIds
 ) -> None:
-    # The run must outlast the flood (~9 s of sending from round 1 on, CPU-bound): each boundary's
-    # stub reply takes 1.5 s (wall time that no CPU load shortens), about 10 s over 7 boundaries.
+    # The run must outlast the flood (~9 s of sending from round 1 on, CPU-bound; 23 s at a load
+    # average of 13 on 2 cores): each boundary's stub reply takes 2.5 s (wall time that no CPU load
+    # shortens), about 17 s over 7 boundaries.
     # The latency shows only in llm_calls.csv, not in the records and ticks compared below.
-    overrides = [("rounds", 6), ("max_ticks", 300), ("seed", 3), ("llm.stub_latency_ms", 1500.0)]
+    overrides = [("rounds", 6), ("max_ticks", 300), ("seed", 3), ("llm.stub_latency_ms", 2500.0)]
     cfg = resolve_config("C4", overrides=overrides)
     calm_id = unique_run_id("calm")
     started = time.monotonic()

@@ -194,11 +194,9 @@ class Flooder(Forger):
         self.report.by_pattern[pattern_name(topic)] += 1
 
     async def _query(self, key: str, payload: bytes) -> None:
-        session = getattr(self.bus, "session", None)
-        if session is not None:  # Zenoh: a get returns at once; its replies are counted later
-            self._pending.append(
-                (time.monotonic(), session.get(key, payload=payload, timeout=self.query_timeout_s))
-            )
+        query_later = getattr(self.bus, "query_later", None)
+        if query_later is not None:  # Zenoh: a get returns at once; its replies are counted later
+            self._pending.append((time.monotonic(), query_later(key, payload, self.query_timeout_s)))
             self._count_replies(time.monotonic() - self.query_timeout_s - 0.5)
             return
         query_raw = getattr(self.bus, "query_raw", None)  # the in-memory bus: the handlers run here
