@@ -4,12 +4,14 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from contracts import keys
 from contracts import messages as m
+from crossllm.launch.run_identity import RUN_FILE
 from services.bus import BusError, query_typed
 from services.bus.signing import KEY_FILE_ENV, KEY_FILE_NAME, load_key
 from services.bus.zenoh_bus import Credentials, ZenohBus
@@ -20,15 +22,31 @@ STOP_QUERY_S = 10.0
 
 def stop_key(run_id: str, run_dir: Path | None = None, env: Mapping[str, str] | None = None) -> bytes | None:
     """The run key a stop request is signed with (a world with a key obeys only signed ones):
-    RUN_DIR/run.key with `run_dir`, else the file CROSSLLM_RUN_KEY_FILE names, else
-    runs/<run-id>/run.key when it exists; None when there is none (an unkeyed run)."""
+    RUN_DIR/run.key with `run_dir`, else the file CROSSLLM_RUN_KEY_FILE names, else the run.key
+    beside the run.json of run `run_id` under ./runs (up to three levels down: runs/<run-id>/,
+    runs/<campaign>/<config>/, ...); None when there is none (an unkeyed run)."""
     env = os.environ if env is None else env
     if run_dir is not None:
         return load_key(run_dir / KEY_FILE_NAME)
     if env.get(KEY_FILE_ENV, "").strip():
         return load_key(env[KEY_FILE_ENV].strip())
-    default = Path("runs") / run_id / KEY_FILE_NAME
-    return load_key(default) if default.is_file() else None
+    found = _run_dir_of(run_id, Path("runs"))
+    return load_key(found / KEY_FILE_NAME) if found is not None else None
+
+
+def _run_dir_of(run_id: str, runs: Path) -> Path | None:
+    """The newest directory under `runs` (depth <= 3) whose run.json is run `run_id`'s and holds a key."""
+    candidates = [runs / run_id / RUN_FILE, *runs.glob(f"*/{RUN_FILE}"), *runs.glob(f"*/*/{RUN_FILE}"),
+                  *runs.glob(f"*/*/*/{RUN_FILE}")]  # fmt: skip
+    mine = []
+    for path in dict.fromkeys(candidates):
+        try:
+            if json.loads(path.read_text(encoding="utf-8")).get("run_id") == run_id:
+                mine.append(path.parent)
+        except (OSError, ValueError, AttributeError):
+            continue
+    keyed = [d for d in mine if (d / KEY_FILE_NAME).is_file()]
+    return max(keyed, key=lambda d: (d / KEY_FILE_NAME).stat().st_mtime, default=None)
 
 
 async def ask_world_to_stop(

@@ -278,7 +278,8 @@ def test_stop_then_resume_gives_the_uninterrupted_runs_exports(
     with crossllm_run(out, run_id, router, "--rounds", str(rounds), "--max-ticks", str(ticks),
                       "--seed", str(seed)) as proc:  # fmt: skip
         wait_until_running(proc, out, round_=2)
-        stop = run_cli("stop", "--run-id", run_id, "--connect", router, "--timeout", "10", timeout=60)
+        args = ["--run-id", run_id, "--connect", router, "--timeout", "10", "--run-dir", str(out)]  # its key
+        stop = run_cli("stop", *args, timeout=60)
         assert stop.returncode == 0, stop.stderr
         assert f"run {run_id} stops after the next round commit" in stop.stdout
         assert proc.wait(120) == 3, stderr_of(out, run_id)

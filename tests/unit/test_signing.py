@@ -153,3 +153,25 @@ def test_a_bad_key_file_says_what_is_wrong(tmp_path: Path) -> None:
     shared.chmod(0o644)
     with pytest.raises(RunKeyError, match=r"readable by others \(mode 644\)"):
         load_key(shared)
+
+
+def test_crossllm_stop_finds_the_runs_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from crossllm.launch.stop import stop_key
+
+    monkeypatch.chdir(tmp_path)
+    assert stop_key("r-1", env={}) is None  # no run directory at all: an unkeyed run
+    nested = tmp_path / "runs" / "paper" / "C4"  # a run directory that is not runs/<run-id>/
+    nested.mkdir(parents=True)
+    (nested / "run.json").write_text('{"run_id": "r-1"}')
+    assert stop_key("r-1", env={}) is None  # its run.json, but no key yet
+    create_key_file(nested / "run.key")
+    other = tmp_path / "runs" / "r-2"
+    other.mkdir()
+    (other / "run.json").write_text('{"run_id": "r-2"}')
+    create_key_file(other / "run.key")
+    assert stop_key("r-1", env={}) == load_key(nested / "run.key")
+    assert stop_key("r-2", env={}) == load_key(other / "run.key")
+    assert stop_key("r-1", run_dir=other, env={}) == load_key(other / "run.key")  # --run-dir first
+    assert stop_key("r-1", env={KEY_FILE_ENV: str(other / "run.key")}) == load_key(other / "run.key")
+    with pytest.raises(RunKeyError, match="cannot read the run key"):
+        stop_key("r-1", run_dir=tmp_path, env={})
