@@ -3,7 +3,8 @@
 A service's entry point parses its flags (each also read from an environment variable, as compose
 and Kubernetes set them), connects to Zenoh, runs the service until the experiment is over, closes
 the session on every exit path and exits with a code: 0 = done, 1 = failed, 2 = bad arguments or
-configuration, 3 = stopped on request at a round commit (resumable), 130 = interrupted.
+configuration, 3 = stopped on request at a round commit (resumable), 4 = two conflicting authentic
+messages (the world: a protocol violation no restart mends), 130 = interrupted.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from shared.config import (
 
 log = logging.getLogger("crossllm.serve")
 
-EXIT_DONE, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_DONE, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED, EXIT_CONFLICT, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
 
 
 def setup_logging(level: str = "INFO") -> None:

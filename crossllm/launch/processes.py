@@ -48,8 +48,8 @@ SERVICE_MODULES = {  # role -> the module `python -m` runs (what `crossllm serve
     "keygen": "services.keygen",
 }
 
-EXIT_DONE, EXIT_USAGE, EXIT_STOPPED = 0, 2, 3  # services/runtime.py's codes that are never restarted
-FINAL_EXITS = frozenset({EXIT_DONE, EXIT_USAGE, EXIT_STOPPED})
+EXIT_DONE, EXIT_USAGE, EXIT_STOPPED, EXIT_CONFLICT = 0, 2, 3, 4  # runtime.py's codes never restarted
+FINAL_EXITS = frozenset({EXIT_DONE, EXIT_USAGE, EXIT_STOPPED, EXIT_CONFLICT})
 
 
 class LaunchFailed(RuntimeError):
@@ -261,6 +261,11 @@ class Supervisor:
                 if code == EXIT_USAGE and self.restarting:
                     raise LaunchFailed(
                         f"{child.name} exited with code 2 (bad arguments or configuration; not "
+                        f"restarted): {tail(child.log_path)}"
+                    )
+                if code == EXIT_CONFLICT and self.restarting:
+                    raise LaunchFailed(
+                        f"{child.name} exited with code 4 (two conflicting authentic messages; not "
                         f"restarted): {tail(child.log_path)}"
                     )
                 continue

@@ -12,7 +12,8 @@ spec:
   # Like the launcher (crossllm/launch/processes.py RestartPolicy) and compose's on-failure:5: a failed
   # container gets a new pod (restartPolicy Never: the pod failure policy needs it), at most 5
   # times, with the Job controller's backoff (10 s doubling); exit 2 (bad arguments or
-  # configuration) and 3 (stopped at a round commit by `crossllm stop`: resumable) end the Job
+  # configuration), 3 (stopped at a round commit by `crossllm stop`: resumable) and 4 (two
+  # conflicting authentic boards: services/world/state.py RunConflict) end the Job
   # instead; an eviction (drain, preemption) does not count.
   podFailurePolicy:
     rules:
@@ -20,7 +21,7 @@ spec:
         onExitCodes:
           containerName: world
           operator: In
-          values: [2, 3]
+          values: [2, 3, 4]
       - action: Ignore
         onPodConditions:
           - type: DisruptionTarget

@@ -17,7 +17,7 @@ from contracts import keys
 from contracts import messages as m
 from contracts.registry import encode
 from services.bus import Sample, Subscription, query_typed
-from services.world.state import RunFailed
+from services.world.state import RunConflict, RunFailed
 from services.world.ticks import WorldTicks
 from shared.world.rollout import Rollout
 
@@ -146,7 +146,7 @@ class WorldRounds(WorldTicks):
         sender = sample.sender or "unverified"
         first = self._boards_seen.setdefault(board.round, (digest, sender))
         if first[0] != digest:
-            raise RunFailed(
+            raise RunConflict(
                 f"two different boards of round {board.round}: {first[0]} (from {first[1]}) and "
                 f"{digest} (from {sender}) on {sample.key}; a member of the run published a "
                 "conflicting board (the robots may have refined from either)"

@@ -18,7 +18,7 @@ from services import options, runtime
 from services.bus import Bus, query_handler
 from services.world.evals import EvalFailed, run_evals
 from services.world.rounds import WorldRounds
-from services.world.state import Phase, RunFailed
+from services.world.state import Phase, RunConflict, RunFailed
 from shared.config import ConfigError, ExperimentConfig
 from shared.evaluation import evaluates_after
 from shared.wire import outcome_msg
@@ -132,7 +132,7 @@ def serve(cfg: ExperimentConfig, run_id: str, connect: list[str], join_timeout_s
             phase = await world.run()
         except RunFailed as exc:
             log.error("run %s failed: %s", run_id, exc)
-            return runtime.EXIT_FAILED
+            return runtime.EXIT_CONFLICT if isinstance(exc, RunConflict) else runtime.EXIT_FAILED
         return runtime.finished("world", run_id, phase)
 
     return runtime.run_on_bus(connect, body, run_id, "world")

@@ -28,6 +28,12 @@ class RunFailed(RuntimeError):
     """The run cannot go on (a participant vanished and did not come back, or stopped answering)."""
 
 
+class RunConflict(RunFailed):
+    """Two conflicting authentic messages (two boards of one round): no restart mends it, so the
+    world exits EXIT_CONFLICT, which the launcher does not restart (a restarted world would resume
+    from the committed rounds as if nothing had happened)."""
+
+
 @dataclass
 class WorldTimeouts:
     join_s: float = 120.0  # robots, board and metrics to appear

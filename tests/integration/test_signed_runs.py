@@ -28,8 +28,9 @@ import pytest
 from contracts import keys
 from contracts import messages as m
 from crossllm.launch import RunStopped, launch_distributed
+from crossllm.launch.processes import LaunchFailed
 from crossllm.testing.nemesis.flood.examples import example
-from services.bus.signing import OPEN_QUERIES
+from services.bus.signing import OPEN_QUERIES, load_key
 from services.bus.zenoh_bus import ZenohBus
 from services.run_dir import write_run
 from shared.config import resolve_config
@@ -269,3 +270,57 @@ def test_an_anonymous_flood_is_dropped_as_unsigned_before_any_decoder(
         pattern for (pattern, reason) in counts if reason != "unsigned" and (pattern, reason) not in member
     }
     assert decoded <= OPEN_QUERIES, decoded
+
+
+class Insider(Attacker):
+    """A client holding the run key (read from the run directory once the launch created it) that
+    answers the first RoundEnd with a conflicting, authentic board."""
+
+    def __init__(self, endpoint: str, run_id: str, key_file: Path) -> None:
+        super().__init__(endpoint, run_id)
+        self.key_file = key_file
+
+    async def _attack(self) -> None:
+        deadline = time.monotonic() + 60
+        while not self.key_file.exists() and not self.stop.is_set():
+            assert time.monotonic() < deadline, "the launch created no run key"
+            await asyncio.sleep(0.05)
+        bus = await ZenohBus.connect([self.endpoint], run_key=load_key(self.key_file), sender="insider")
+        try:
+            ends = bus.subscribe(keys.world_round_end(self.run_id))
+            self.ready.set()
+            while not self.stop.is_set():
+                try:
+                    sample = await ends.get(timeout=0.5)
+                except TimeoutError:
+                    continue
+                if isinstance(sample.message, m.RoundEnd):
+                    await bus.publish(keys.board_round(self.run_id), _forged_board(sample.message.round))
+                    self.counts["forged_boards"] += 1
+                    return
+        finally:
+            await bus.close()
+
+
+def test_two_authentic_boards_of_a_round_fail_the_run_naming_both(
+    tmp_path: Path, zenoh_router: str, unique_run_id: RunIds
+) -> None:
+    cfg = resolve_config("C4", overrides=[("rounds", 3), ("max_ticks", 30), ("seed", 5)])
+    run_id = unique_run_id("conflict")
+    dist = tmp_path / "dist"
+    insider = Insider(zenoh_router, run_id, dist / "run.key")
+    insider.thread.start()
+    try:
+        with pytest.raises(LaunchFailed) as failed:
+            launch_distributed(cfg, run_id, dist, zenoh_router, timeout_s=300)
+    finally:
+        insider.stop.set()
+        insider.thread.join(30)
+    assert insider.error is None and insider.counts["forged_boards"] == 1, (insider.error, insider.counts)
+    text = str(failed.value)
+    assert "world exited with code 4 (two conflicting authentic messages; not restarted)" in text, text
+    assert re.search(r"two different boards of round 1: \w{12} \(from \w+\) and \w{12} \(from \w+\)", text), (
+        text
+    )
+    assert "(from insider)" in text, text
+    assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
