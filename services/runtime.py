@@ -4,9 +4,10 @@ A service's entry point parses its flags (each also read from an environment var
 and Kubernetes set them), connects to Zenoh, runs the service until the experiment is over, closes
 the session on every exit path and exits with a code: 0 = done, 1 = failed, 2 = bad arguments or
 configuration, 3 = stopped on request at a round commit (resumable), 4 = out of disk (the run's
-folder is full: final, the launcher stops the run; services/health.py), 130 = interrupted.
-Beside every service's work its event loop touches the heartbeat file the launcher names
-(services/health.py), so that the launcher can tell a hung service from a busy one.
+folder is full: final, the launcher stops the run; services/health.py), 5 = a failure no restart
+mends (the world: two conflicting authentic messages, a robot with no usable checkpoint; final),
+130 = interrupted. Beside every service's work its event loop touches the heartbeat file the
+launcher names (services/health.py), so that the launcher can tell a hung service from a busy one.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from contracts import messages as m
 from services import health, options
 from services.bus import Bus, BusError, Rejections, query_until
 from services.bus.endpoint import check_endpoints
+from services.bus.signing import RunKeyError
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
 from shared.config import (
     ConfigError,
@@ -43,6 +45,7 @@ log = logging.getLogger("crossllm.serve")
 
 EXIT_DONE, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 EXIT_DISK_FULL = 4
+EXIT_FATAL = 5  # the run cannot go on and a restart would not mend it (services/world/state.py Unrecoverable)
 
 
 def setup_logging(level: str = "INFO") -> None:
@@ -273,7 +276,7 @@ def run_on_bus(
     .where` then names it); at exit the totals go to the log and out once more."""
 
     async def main() -> int:
-        bus = await ZenohBus.connect(connect)
+        bus = await ZenohBus.connect(connect, sender=service)
 
         async def report() -> None:
             while bus.stats.rejections.where == "robot":  # its id comes with the slot assignment
@@ -344,7 +347,7 @@ def _out_of_disk(what: str) -> int:
 def _run_plain(main: Callable[[], Awaitable[int]]) -> int:
     try:
         return asyncio.run(_with_heartbeat(main))
-    except SecureConfigError as exc:  # a settings error: restarting it would not help
+    except (SecureConfigError, RunKeyError) as exc:  # a settings error: restarting it would not help
         log.error("%s", exc)
         return EXIT_USAGE
     except KeyboardInterrupt:

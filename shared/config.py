@@ -515,7 +515,28 @@ def parse_override(text: str) -> tuple[str, Any]:
         value: Any = json.loads(raw)
     except ValueError:
         value = raw
+    check_numbers(value, f"override {text!r}")
     return key.strip(), value
+
+
+MAX_INT = MAX_SEED
+"""The largest whole number a configuration value may be (a seed's bound too): every export and
+spec is JSON, and a wider integer would not survive it (orjson, SQLite: 64 bits)."""
+
+
+def check_numbers(value: Any, where: str) -> None:
+    """ConfigError when `value` (a parsed override or file, walked whole) holds a whole number past
+    64 bits: caught here, where it was written, not when a spec or an export is rendered."""
+    if isinstance(value, bool):
+        return
+    if isinstance(value, int) and not -MAX_INT - 1 <= value <= MAX_INT:
+        raise ConfigError(f"{where}: the number {value} does not fit in 64 bits (at most {MAX_INT})")
+    if isinstance(value, dict):
+        for item in value.values():
+            check_numbers(item, where)
+    elif isinstance(value, list):
+        for item in value:
+            check_numbers(item, where)
 
 
 def load_config_file(path: Path) -> dict[str, Any]:
@@ -532,6 +553,7 @@ def load_config_file(path: Path) -> dict[str, Any]:
         ) from exc
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path}: the top level must be a table/object")
+    check_numbers(data, f"config file {path}")
     return data
 
 

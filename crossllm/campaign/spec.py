@@ -15,7 +15,7 @@ from typing import Any
 from contracts import keys
 from crossllm.campaign.assignments import assign_models, assignment_list, assignment_text
 from services.durable import durable_write
-from shared.config import MAX_SEED, PRESETS, ConfigError, ExperimentConfig, resolve_config
+from shared.config import MAX_SEED, PRESETS, ConfigError, ExperimentConfig, check_numbers, resolve_config
 from shared.exports import render_json
 
 SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -325,6 +325,7 @@ def load_spec(path: Path) -> CampaignSpec:
         raise ValueError(f"{file}: not a campaign spec (expected format {SPEC_FORMAT} with a 'spec' object)")
     spec = CampaignSpec.from_dict(doc["spec"], where=str(file))
     try:
+        check_numbers(doc["spec"], "its spec")
         spec.validate()
     except (ConfigError, ValueError) as exc:
         raise ValueError(f"{file}: {exc}") from None

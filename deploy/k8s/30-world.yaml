@@ -12,7 +12,9 @@ spec:
   # Like the launcher (crossllm/launch/processes.py RestartPolicy) and compose's on-failure:5: a failed
   # container gets a new pod (restartPolicy Never: the pod failure policy needs it), at most 5
   # times, with the Job controller's backoff (10 s doubling); exit 2 (bad arguments or
-  # configuration) and 3 (stopped at a round commit by `crossllm stop`: resumable) end the Job
+  # configuration), 3 (stopped at a round commit by `crossllm stop`: resumable), 4 (out of disk)
+  # and 5 (a failure no restart mends: two conflicting authentic boards, no usable checkpoint;
+  # services/world/state.py Unrecoverable) end the Job
   # instead; an eviction (drain, preemption) does not count.
   podFailurePolicy:
     rules:
@@ -20,7 +22,7 @@ spec:
         onExitCodes:
           containerName: world
           operator: In
-          values: [2, 3]
+          values: [2, 3, 4, 5]
       - action: Ignore
         onPodConditions:
           - type: DisruptionTarget
@@ -48,6 +50,8 @@ spec:
             - configMapRef:
                 name: crossllm-env
           env:
+            - name: CROSSLLM_RUN_KEY_FILE
+              value: /run-key/run.key
             - name: CROSSLLM_CONFIG_FILE
               value: /config/experiment.toml
             - name: CROSSLLM_JOIN_TIMEOUT
@@ -67,12 +71,19 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: run-key  # CROSSLLM_RUN_KEY_FILE (crossllm-env): the run key it signs with
+              mountPath: /run-key
+              readOnly: true
             - name: tmp
               mountPath: /tmp
             - name: experiment
               mountPath: /config
               readOnly: true
       volumes:
+        - name: run-key
+          secret:
+            secretName: crossllm-run-key  # kubectl create secret (docs/deployment.md)
+            defaultMode: 0400
         - name: tmp
           emptyDir: {}
         - name: experiment

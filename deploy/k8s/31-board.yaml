@@ -12,7 +12,7 @@ spec:
   # Like the launcher (crossllm/launch/processes.py RestartPolicy) and compose's on-failure:5: a failed
   # container gets a new pod (restartPolicy Never: the pod failure policy needs it), at most 5
   # times, with the Job controller's backoff (10 s doubling); exit 2 (bad arguments or
-  # configuration) and 3 (stopped at a round commit by `crossllm stop`: resumable) end the Job
+  # configuration), 3 (stopped at a round commit by `crossllm stop`: resumable) and 4 (out of disk) end the Job
   # instead; an eviction (drain, preemption) does not count.
   podFailurePolicy:
     rules:
@@ -20,7 +20,7 @@ spec:
         onExitCodes:
           containerName: board
           operator: In
-          values: [2, 3]
+          values: [2, 3, 4]
       - action: Ignore
         onPodConditions:
           - type: DisruptionTarget
@@ -47,6 +47,9 @@ spec:
           envFrom:
             - configMapRef:
                 name: crossllm-env
+          env:
+            - name: CROSSLLM_RUN_KEY_FILE
+              value: /run-key/run.key
           # No probes: a run-to-completion process with no port; the world notices a robot that
           # is gone (liveliness tokens) and a failed container is replaced (podFailurePolicy).
           resources:
@@ -62,8 +65,15 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: run-key  # CROSSLLM_RUN_KEY_FILE (crossllm-env): the run key it signs with
+              mountPath: /run-key
+              readOnly: true
             - name: tmp
               mountPath: /tmp
       volumes:
+        - name: run-key
+          secret:
+            secretName: crossllm-run-key  # kubectl create secret (docs/deployment.md)
+            defaultMode: 0400
         - name: tmp
           emptyDir: {}

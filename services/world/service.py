@@ -144,7 +144,7 @@ def serve(cfg: ExperimentConfig, run_id: str, connect: list[str], join_timeout_s
             phase = await world.run()
         except RunFailed as exc:
             log.error("run %s failed: %s", run_id, exc)
-            return runtime.EXIT_USAGE if isinstance(exc, Unrecoverable) else runtime.EXIT_FAILED
+            return runtime.EXIT_FATAL if isinstance(exc, Unrecoverable) else runtime.EXIT_FAILED
         return runtime.finished("world", run_id, phase)
 
     return runtime.run_on_bus(connect, body, run_id, "world")

@@ -17,7 +17,7 @@ from crossllm.launch import run_lock
 from crossllm.launch.run_identity import RUN_FILE, check_run_id, recorded_router, run_connect
 from crossllm.launch.run_lock import LOCK_FILE, RunDirBusy, check_free, owning
 from services.bus.endpoint import check_endpoint, check_endpoints
-from shared.config import MAX_SEED, ConfigError, resolve_config
+from shared.config import MAX_SEED, ConfigError, load_config_file, parse_override, resolve_config
 
 
 # -- the lock -----------------------------------------------------------------------------------
@@ -294,3 +294,20 @@ def test_watch_stop_and_view_refuse_bad_endpoints_and_run_ids_before_connecting(
     result = CliRunner().invoke(main, argv)
     assert result.exit_code == 2, result.output
     assert "Traceback" not in result.output and ("rror" in result.output), result.output
+
+
+@pytest.mark.parametrize("text", ["beta=18446744073709551616", "llm.stub_faults=[1, -9223372036854775809]"])
+def test_a_number_past_64_bits_is_refused_where_it_was_written(text: str) -> None:
+    """The property test's find: `--set beta=2**64` passed validation (a float field takes it) and
+    crashed only when the campaign's spec was rendered to JSON."""
+    with pytest.raises(ConfigError, match=r"does not fit in 64 bits \(at most 9223372036854775807\)"):
+        parse_override(text)
+    assert parse_override("seed=9223372036854775807") == ("seed", 2**63 - 1)
+
+
+def test_a_config_file_with_a_number_past_64_bits_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "c.json"
+    path.write_text('{"ucb": {"c": 1}, "roster": [{"x": 99999999999999999999}]}')
+    wanted = f"config file {path}: the number 99999999999999999999 does not fit"
+    with pytest.raises(ConfigError, match=wanted):
+        load_config_file(path)

@@ -24,8 +24,10 @@ the real robot ids and unknown ones substituted:
 What it never sends: a well-formed StopRequest (it legitimately stops the run), a terminal
 RunStatus or a well-formed ExportsWritten, or any forgery that exactly fits the protocol state (a
 Step for exactly the next tick, an action copied onto another robot's key in the same tick, a
-well-formed claim of a free roster slot). Those cannot be told from the real messages without
-authentication: that is what the secure profile (TLS + ACL) is for.
+well-formed claim of a free roster slot). Those cannot be told from the real messages by their
+content: what keeps them out is authentication (the run key, services/bus/signing.py, and the
+secure profile's TLS + ACL). Against a keyed run the flooder is an insider only with the run key
+(`--run-key-file`); without it every message is dropped as `unsigned` before it is decoded.
 
 `FloodReport` counts what was sent by kind, by key pattern and by mutation.
 """
@@ -192,11 +194,9 @@ class Flooder(Forger):
         self.report.by_pattern[pattern_name(topic)] += 1
 
     async def _query(self, key: str, payload: bytes) -> None:
-        session = getattr(self.bus, "session", None)
-        if session is not None:  # Zenoh: a get returns at once; its replies are counted later
-            self._pending.append(
-                (time.monotonic(), session.get(key, payload=payload, timeout=self.query_timeout_s))
-            )
+        query_later = getattr(self.bus, "query_later", None)
+        if query_later is not None:  # Zenoh: a get returns at once; its replies are counted later
+            self._pending.append((time.monotonic(), query_later(key, payload, self.query_timeout_s)))
             self._count_replies(time.monotonic() - self.query_timeout_s - 0.5)
             return
         query_raw = getattr(self.bus, "query_raw", None)  # the in-memory bus: the handlers run here
