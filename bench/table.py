@@ -50,6 +50,9 @@ class BenchConfig:
     durability_rounds: int = 10  # bench/durability.py: fsync on vs off
     durability_reps: int = 3
     durability_saves: int = 30
+    signing: bool = True
+    signing_n: int = 500  # bench/signing.py's --n and --reps
+    signing_reps: int = 5
 
 
 FULL = BenchConfig()
@@ -58,6 +61,7 @@ QUICK = BenchConfig(
     c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
     tls_n=200, tls_reps=1, tls_runs=1, durability_rounds=3, durability_reps=1, durability_saves=10,
+    signing_n=200, signing_reps=1,
 )  # fmt: skip
 
 
@@ -98,7 +102,7 @@ def host() -> dict[str, Any]:
 
 def collect(config: BenchConfig) -> dict[str, Any]:
     """Run every section once, in the order of `make bench`; return their numbers."""
-    from bench import bus, distributed, durability, learner, tls
+    from bench import bus, distributed, durability, learner, signing, tls
 
     started = time.time()
     meta: dict[str, Any] = {
@@ -127,6 +131,7 @@ def collect(config: BenchConfig) -> dict[str, Any]:
     res["durability"] = durability.cost(
         config.durability_rounds, config.durability_reps, config.durability_saves, config.c4_max_ticks
     )
+    res["signing"] = signing.signing_cost(config.signing_n, config.signing_reps) if config.signing else None
     meta["load_end"] = list(os.getloadavg())
     meta["took_s"] = time.time() - started
     return res
@@ -215,6 +220,15 @@ def rows(res: dict[str, Any]) -> list[Row]:
                 dur["commit_off_ms"], dur["commits"]),
             Row(f"C4 K = {k_dur} per round, in-memory bus, durable (fsync, SQLite FULL)", "ms",
                 _med(per_round[0]), "no fsync, SQLite NORMAL", _med(per_round[1]), runs),
+        ]  # fmt: skip
+    sig = res.get("signing")
+    if sig:
+        n_sig = sig["reps"]
+        out += [
+            Row("Step -> ActionMsg round trip p50, run key signing on", "µs", sig["on p50"],
+                "signing off p50", sig["off p50"], n_sig),
+            Row("sign + verify one Step (HMAC-SHA256)", "µs", sig["sign_us"] + sig["verify_us"],
+                "round trip p50, signing off", sig["off p50"], 5),
         ]  # fmt: skip
     return out
 

@@ -85,6 +85,8 @@ def stop_cmd(
     `crossllm run --resume RUN_DIR`). Exit 0 accepted, 1 refused or no answer, 2 bad run id."""
     from contracts import keys
     from crossllm.launch import request_stop
+    from crossllm.launch.stop import stop_key
+    from services.bus.signing import RunKeyError
     from services.runtime import instance_name
 
     targets, run_id = _connect_to(connect, run_dir, run_id)
@@ -95,8 +97,12 @@ def stop_cmd(
     except ValueError as exc:
         fail(str(exc))
     _as_launcher(secure_dir)
+    try:
+        run_key = stop_key(run_id, run_dir)
+    except RunKeyError as exc:
+        fail(str(exc))
     connect = ",".join(targets)
-    reply = request_stop(targets, run_id, f"crossllm-stop-{instance_name()}", reason, timeout)
+    reply = request_stop(targets, run_id, f"crossllm-stop-{instance_name()}", reason, timeout, run_key)
     if reply is None:
         click.echo(f"crossllm: no world answered {key} within {timeout:g} s (via {connect})", err=True)
         sys.exit(1)

@@ -54,10 +54,12 @@ SERVICE_MODULES = {  # role -> the module `python -m` runs (what `crossllm serve
     "router": "services.router",
     "llm-stub": "services.llm_stub",
     "local-llm": "services.local_llm",
+    "keygen": "services.keygen",
 }
 
-EXIT_DONE, EXIT_USAGE, EXIT_STOPPED, EXIT_DISK_FULL = 0, 2, 3, 4  # services/runtime.py's final codes
-FINAL_EXITS = frozenset({EXIT_DONE, EXIT_USAGE, EXIT_STOPPED, EXIT_DISK_FULL})
+# services/runtime.py's final codes: done, usage, stopped, out of disk, a failure no restart mends
+EXIT_DONE, EXIT_USAGE, EXIT_STOPPED, EXIT_DISK_FULL, EXIT_FATAL = 0, 2, 3, 4, 5
+FINAL_EXITS = frozenset({EXIT_DONE, EXIT_USAGE, EXIT_STOPPED, EXIT_DISK_FULL, EXIT_FATAL})
 
 
 class LaunchFailed(RuntimeError):
@@ -410,6 +412,12 @@ class Supervisor:
             raise LaunchFailed(
                 f"{child.name} exited with code 2 (bad arguments or configuration; not "
                 f"restarted): {tail(child.log_path)}"
+            )
+        if code == EXIT_FATAL:
+            self.write_status()
+            raise LaunchFailed(
+                f"{child.name} stopped the run (exit 5: a failure no restart mends; not restarted): "
+                f"{tail(child.log_path)}"
             )
         if code == EXIT_DISK_FULL:
             self._out_of_disk()

@@ -29,9 +29,14 @@ class RunFailed(RuntimeError):
 
 
 class Unrecoverable(RunFailed):
-    """A failure no restart of the world can mend (a robot with no usable checkpoint left): the
-    world process exits 2 (services/runtime.py's EXIT_USAGE), which the launcher never restarts,
-    so the run stops at once with this message instead of every service failing five times."""
+    """A failure no restart of the world can mend (a robot with no usable checkpoint left, two
+    conflicting authentic messages): the world process exits EXIT_FATAL (services/runtime.py),
+    which the launcher never restarts, so the run stops at once with this message instead of every
+    service failing five times (or a restarted world resuming as if nothing had happened)."""
+
+
+class RunConflict(Unrecoverable):
+    """Two conflicting authentic messages (two boards of one round): a protocol violation."""
 
 
 class RollBack(RunFailed):
@@ -112,6 +117,7 @@ class WorldState:
         self._handled: set[tuple[str, str, str, int]] = set()
         self.tokens_spent = 0
         self.committed = 0
+        self._boards_seen: dict[int, tuple[str, str]] = {}  # round -> (digest, sender) of its board
         self.epoch = int(time.time() * 1000)
         self.restore_point: tuple[Literal["policy", "round"], int] = ("policy", 1)
         self.stop_requested = ""

@@ -107,7 +107,7 @@ def test_a_resume_with_every_checkpoint_of_a_robot_damaged_fails_naming_the_file
     tmp_path: Path, zenoh_router: str, unique_run_id: Callable[[str], str]
 ) -> None:
     """Nothing of r2 loads: the resume exits 1 with one message naming the files set aside (the
-    world exits 2 on it, which the launcher does not restart), never a crash loop nor a traceback
+    world exits 5 on it, which the launcher does not restart), never a crash loop nor a traceback
     of the robot."""
     run_id = unique_run_id("all-damaged")
     out = _stopped_run(tmp_path, zenoh_router, run_id)
@@ -120,7 +120,7 @@ def test_a_resume_with_every_checkpoint_of_a_robot_damaged_fails_naming_the_file
     assert resumed.returncode == 1, resumed.stderr
     # no crash loop: the services that saw the world fail first may have one restart scheduled
     assert not re.search(r"restart [2-9]/", resumed.stderr), resumed.stderr
-    assert "world exited with code 2 (bad arguments or configuration; not restarted)" in resumed.stderr
+    assert "world stopped the run (exit 5: a failure no restart mends; not restarted)" in resumed.stderr
     bad = ", ".join(f"{name}.bad" for name in names)
     assert "r2 has no usable checkpoint to resume from (needed: round " in resumed.stderr, resumed.stderr
     assert f"set aside as unusable: {bad} (see its log for why)" in resumed.stderr, resumed.stderr
