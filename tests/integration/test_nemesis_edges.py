@@ -34,8 +34,6 @@ EDGES = [  # (kind, timing, round, delay s, robot slot)
 
 PENDING = {  # kind -> the issue #21 fix it waits for; strict: once the fix is on main the test
     # passes, fails as XPASS, and the entry goes (each was run against its fix's branch: it passed)
-    "forge:board": "signed messages (branch h-sign) not on main yet",
-    "stop:outside": "signed messages (branch h-sign) not on main yet",
 }
 needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="disk:full mounts a small tmpfs: root only")
 

@@ -10,7 +10,13 @@ import pytest
 
 from contracts import messages as m
 from crossllm.testing.nemesis import KINDS, Fault, RunResult, Workload, parse_kinds, run_line, table
-from crossllm.testing.nemesis.edges import EDGE_KINDS, corrupt_newest, forged_board, rejected
+from crossllm.testing.nemesis.edges import (
+    EDGE_KINDS,
+    corrupt_newest,
+    forged_board,
+    logged_rejections,
+    rejected,
+)
 from crossllm.testing.nemesis.netfaults import NET_FAULTS, NET_KINDS, ZENOH_LEASE_S
 from crossllm.testing.nemesis.proxy import Conn, Stall, _hex_addr, socket_inode
 
@@ -127,3 +133,18 @@ def test_the_forged_board_is_well_formed_and_claims_what_nobody_did() -> None:
         (0, "r1", 2, True, 1), (1, "r2", 2, True, 1), (2, "r3", 2, True, 1),
     ]  # fmt: skip
     assert m.BoardMsg.model_validate_json(board.model_dump_json()) == board
+
+
+def test_logged_rejections_reads_each_services_last_exit_report(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    line = "2026-12-25 00:44:36,469 crossllm.serve INFO robot.r1 rejected {} message(s) in all: {}\n"
+    (logs / "robot-r1.log").write_text(
+        line.format(1, "board/round unsigned x1")  # an earlier run of a restarted service: superseded
+        + line.format(4, "board/round unsigned x3, world/stop forged x1")
+    )
+    (logs / "world.log").write_text(line.format(2, "board/round unsigned x2"))
+    (logs / "board.log").write_text("nothing rejected\n")
+    assert logged_rejections(tmp_path, "unsigned") == 5
+    assert logged_rejections(tmp_path, "forged") == 1
+    assert logged_rejections(tmp_path, "replayed") == 0

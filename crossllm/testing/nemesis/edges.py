@@ -2,8 +2,10 @@
 the outcome it must have, against the same short distributed run as every kind.
 
 - `forge:board`: an anonymous Zenoh client (no run key), subscribed to `world/round_end`, publishes
-  a forged B^k on `board/round` the instant round k's RoundEnd arrives (`FORGERIES` times).
-  Expected: exports equal; the forgeries counted `unsigned` in rejections.json.
+  a forged B^1 on `board/round` the instant round 1's RoundEnd arrives (`FORGERIES` times).
+  Expected: exports equal; the forgeries counted `unsigned` in the rejection reports
+  (rejections.json, or the services' exit reports in their logs when the run ended before a
+  robot's 2-second report reached metrics).
 - `stop:outside`: an anonymous StopRequest on `world/stop` at the trigger. Expected: no accepting
   reply; the run exits 0, exports equal.
 - `launch:twice`: a second `crossllm run` of the same command into the live run's `--out`, then a
@@ -47,7 +49,7 @@ import orjson
 
 from contracts import keys
 from contracts import messages as m
-from crossllm.launch.stop import ask_world_to_stop
+from crossllm.launch.stop import ask_world_to_stop, stop_key
 from crossllm.testing.nemesis.flood.examples import example
 from crossllm.testing.nemesis.observe import ROLLOUT_DONE, ROUND_STARTS, LogTail, service_pids, signal_all
 from services.bus import BusError, query_typed
@@ -105,6 +107,24 @@ def _ckpt_order(path: Path) -> tuple[int, int]:
     return (int(found[2]), found[1] == "round") if found else (-1, 0)
 
 
+EXIT_REPORT = re.compile(r"rejected \d+ message\(s\) in all: (.*)$")
+
+
+def logged_rejections(out: Path, reason: str) -> int:
+    """The same count from each service's last report in its log (`services.runtime` logs its
+    totals at exit: "... rejected N message(s) in all: board/round unsigned x3, ...")."""
+    total = 0
+    for log in (out / "logs").glob("*.log"):
+        with contextlib.suppress(OSError):
+            found = [EXIT_REPORT.search(line) for line in log.read_text(errors="replace").splitlines()]
+            last = [f for f in found if f is not None][-1:]
+            for item in last[0][1].split(", ") if last else []:
+                words = item.rsplit(" ", 2)
+                if len(words) == 3 and words[1] == reason and words[2].startswith("x"):
+                    total += int(words[2][1:])
+    return total
+
+
 def corrupt_newest(out: Path, run_id: str, robot_id: str, truncate: bool) -> str:
     """Truncate to half, or flip one bit in the middle of, the robot's newest checkpoint, the one
     a resume restores (`policy-NNNN.ckpt` or `round-NNNN.ckpt`; the largest file inside it, when a
@@ -160,6 +180,8 @@ class EdgeInjector:
         self.round = fault.round  # a fault that stops the run needs a round after it to resume into
         if fault.kind == "disk:full":
             self.round = min(fault.round, workload.rounds - 1)
+        if fault.kind == "forge:board":  # early: the robots' rejection reports reach metrics in time
+            self.round = 1
         if fault.kind == "corrupt:checkpoint":  # asked as round 1 starts, the stop lands in time
             self.round = 1
         who = f" {self.robot}" if fault.role in ("robot", "checkpoint") else ""
@@ -298,9 +320,11 @@ class EdgeInjector:
         if exit_code != 0 or not self.result.injected:
             return
         if self.fault.kind == "forge:board":
-            count = rejected(self.out, "unsigned")
-            self.result.detail += f"; {count} counted unsigned in rejections.json"
-            if count < 1:
+            count, logged = rejected(self.out, "unsigned"), logged_rejections(self.out, "unsigned")
+            self.result.detail += f"; {count} counted unsigned in rejections.json, {logged} in the logs"
+            if count < 1 and logged >= 1:  # a service reports every 2 s: the run ended before metrics heard
+                self.result.detail += " (rejections.json missed them: reported after metrics had finished)"
+            if max(count, logged) < 1:
                 self.result.problems.append(
                     "no forged board counted as rejected (unsigned) in rejections.json"
                 )
@@ -332,23 +356,23 @@ class EdgeInjector:
     async def _forge_async(self) -> None:
         """Anonymous (this process holds no run key): wait for round k's RoundEnd, then publish."""
         try:
-            bus = await ZenohBus.connect([self.endpoint], wait_s=CONNECT_S)
+            bus = await ZenohBus.connect([self.endpoint], wait_s=CONNECT_S, run_key=None)  # anonymous
         except BusError as exc:
             self.result.note = f"the forger could not connect: {exc}"
             return
         try:
             sub = bus.subscribe(keys.world_round_end(self.run_id))
-            board = forged_board(self.run_id, self.workload.robot_ids, self.fault.round)
+            board = forged_board(self.run_id, self.workload.robot_ids, self.round)
             while not self.stop.is_set():
                 try:
                     sample = await sub.get(timeout=0.5)
                 except TimeoutError:
                     continue
-                if isinstance(sample.message, m.RoundEnd) and sample.message.round == self.fault.round:
+                if isinstance(sample.message, m.RoundEnd) and sample.message.round == self.round:
                     for _ in range(FORGERIES):
                         await bus.publish(keys.board_round(self.run_id), board)
                     self.result.injected = True
-                    self.result.landed = f"round {self.fault.round}'s RoundEnd"
+                    self.result.landed = f"round {self.round}'s RoundEnd"
                     self.result.detail = f"{FORGERIES} forged boards published"
                     return
         finally:
@@ -359,7 +383,7 @@ class EdgeInjector:
 
     async def _stop_async(self) -> None:
         try:
-            bus = await ZenohBus.connect([self.endpoint], wait_s=CONNECT_S)
+            bus = await ZenohBus.connect([self.endpoint], wait_s=CONNECT_S, run_key=None)  # anonymous
         except BusError as exc:
             self.result.problems.append(f"the outsider could not connect: {exc}")
             return
@@ -377,8 +401,9 @@ class EdgeInjector:
         """What the launcher's first Ctrl-C sends (crossllm.launch.stop), from this process: the
         launcher's own helper is a new interpreter, which on a busy machine starts after this short
         run has ended."""
+        key = stop_key(self.run_id, self.out)  # signed like `crossllm stop --run-dir` (a keyed run)
         reply = asyncio.run(ask_world_to_stop([self.endpoint], self.run_id, "nemesis", self.fault.kind,
-                                              CONNECT_S))  # fmt: skip
+                                              CONNECT_S, run_key=key))  # fmt: skip
         if reply is None or not reply.accepted:
             self.result.problems.append(f"the world did not accept the stop: {reply}")
 
