@@ -32,15 +32,11 @@ EDGES = [  # (kind, timing, round, delay s, robot slot)
 ]
 
 
-PENDING = {  # kind -> the issue #21 fix it waits for; strict: once the fix is on main the test
-    # passes, fails as XPASS, and the entry goes (each was run against its fix's branch: it passed)
-}
 needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="disk:full mounts a small tmpfs: root only")
 
 
 def _param(fault: Fault) -> object:
-    marks = [pytest.mark.xfail(strict=True, reason=PENDING[fault.kind])] if fault.kind in PENDING else []
-    marks += [needs_root] if fault.kind == "disk:full" else []
+    marks = [needs_root] if fault.kind == "disk:full" else []
     return pytest.param(fault, marks=marks, id=fault.kind)
 
 
