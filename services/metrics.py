@@ -10,6 +10,7 @@ as an in-process run does and announces it. Restarted, it reopens its store and 
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import logging
 import re
@@ -28,7 +29,7 @@ from contracts import keys
 from contracts import messages as m
 from contracts.rows import row_id
 from services import durable, health, runtime
-from services.bus import Bus, Dispatch, Handler, query_handler
+from services.bus import Bus, Dispatch, Handler, Subscription, query_handler
 from services.run_dir import STORE_FILE, write_run
 from shared.config import ExperimentConfig
 from shared.control.factory import calls_llm_per_tick
@@ -40,6 +41,11 @@ from shared.robot.ucb import platform_lower_bound
 
 log = logging.getLogger("crossllm.metrics")
 REJECTIONS_FILE = "rejections.json"  # what every service rejected (written only when any did)
+LATE_REPORTS_S = 5.0
+"""How long metrics, once the run ended, still takes the other services' last rejection reports:
+each publishes its totals as it exits (services/runtime.py run_on_bus), after the world's end
+that metrics saw; metrics stops waiting as soon as every other service's liveliness token is gone
+(the report goes out before the token), or after this long."""
 Row = TypeVar("Row", m.TickBatch, m.RecordRow, m.LlmCallRow, m.RoundSummaryMsg)
 Kept = TypeVar("Kept", m.TickRow, m.RecordRow, m.LlmCallRow)
 
@@ -508,6 +514,32 @@ class MetricsService:
         tmp.write_bytes(orjson.dumps(doc, option=orjson.OPT_INDENT_2))
         tmp.replace(path)
 
+    async def _last_reports(self, inbox: Subscription, wait_s: float = LATE_REPORTS_S) -> None:
+        """The rejection reports the other services send as they exit, until none of them is left
+        (their liveliness tokens gone) or `wait_s` passed: a forgery rejected in the run's last
+        seconds is in rejections.json too. Every other message is late and ignored."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + wait_s
+        watch = self.bus.watch_presence(keys.alive_all(self.run_id))
+        me = keys.alive(self.run_id, "metrics")
+        alive: set[str] = set()
+        try:
+            while (left := deadline - loop.time()) > 0:
+                while not watch.queue.empty():
+                    change = watch.queue.get_nowait()
+                    if change.key != me:
+                        (alive.add if change.alive else alive.discard)(change.key)
+                if not alive and loop.time() - (deadline - wait_s) > 0.2:  # the history had its turn
+                    break
+                try:
+                    sample = await inbox.get(min(left, 0.1))
+                except TimeoutError:
+                    continue
+                if isinstance(sample.message, m.RejectionReport):
+                    await self._on_rejections(sample.key, sample.message)
+        finally:
+            watch.close()
+
     async def run(self) -> str:
         """Ingest, acknowledge and commit until the world ends the run; returns its last phase."""
         rid = self.run_id
@@ -542,7 +574,9 @@ class MetricsService:
             await self._advance()  # a reopened store may already hold committed rounds
             if self.committed:
                 log.info("reopened the store of run %s: rounds 1..%d committed", rid, self.committed)
-            return await runtime.serve_until_end(dispatch.run(inbox), end)
+            phase = await runtime.serve_until_end(dispatch.run(inbox), end)
+            await self._last_reports(inbox)
+            return phase
         finally:
             self.write_rejections()
             token.close()

@@ -4,8 +4,8 @@ the outcome it must have, against the same short distributed run as every kind.
 - `forge:board`: an anonymous Zenoh client (no run key), subscribed to `world/round_end`, publishes
   a forged B^1 on `board/round` the instant round 1's RoundEnd arrives (`FORGERIES` times).
   Expected: exports equal; the forgeries counted `unsigned` in the rejection reports
-  (rejections.json, or the services' exit reports in their logs when the run ended before a
-  robot's 2-second report reached metrics).
+  (rejections.json, and the same number in the services' exit reports in their logs: metrics takes
+  the last reports of the services as they exit, services/metrics.py LATE_REPORTS_S).
 - `stop:outside`: an anonymous StopRequest on `world/stop` at the trigger. Expected: no accepting
   reply; the run exits 0, exports equal.
 - `launch:twice`: a second `crossllm run` of the same command into the live run's `--out`, then a
@@ -322,11 +322,13 @@ class EdgeInjector:
         if self.fault.kind == "forge:board":
             count, logged = rejected(self.out, "unsigned"), logged_rejections(self.out, "unsigned")
             self.result.detail += f"; {count} counted unsigned in rejections.json, {logged} in the logs"
-            if count < 1 and logged >= 1:  # a service reports every 2 s: the run ended before metrics heard
-                self.result.detail += " (rejections.json missed them: reported after metrics had finished)"
-            if max(count, logged) < 1:
+            if count < 1:
                 self.result.problems.append(
                     "no forged board counted as rejected (unsigned) in rejections.json"
+                )
+            elif count != logged:  # metrics waits for every service's last report (LATE_REPORTS_S)
+                self.result.problems.append(
+                    f"rejections.json counts {count} unsigned, the services' exit reports {logged}"
                 )
         elif self.fault.kind == "freeze:robot":
             self._check_restarts()
