@@ -65,9 +65,10 @@ ANYONE = "anyone"
 # The consumer names TOPICS uses that are not identities of their own.
 CONSUMER_ALIASES = {"watch": "launcher", "crossllm stop": "launcher", "launcher": "launcher"}
 EVERY_SERVICE = "every service"  # a producer column: each service on its own key (its rejection counts)
-# Liveliness: every service holds a token under alive/; the world watches every token, the others
+# Liveliness: every service holds a token under alive/; the world watches every token (and metrics,
+# for the last rejection reports of the services as they exit: services/metrics.py), the others
 # the world's (runtime.world_watchdog). Not in TOPICS: tokens carry no message.
-PRESENCE_WATCH = {"world": "all", "board": "world", "metrics": "world", "robot": "world"}
+PRESENCE_WATCH = {"world": "all", "board": "world", "metrics": "all", "robot": "world"}
 
 Flow = Literal["ingress", "egress"]
 _PLACEHOLDER_RUN = "_"

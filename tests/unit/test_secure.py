@@ -244,12 +244,14 @@ def test_liveliness_tokens_are_per_identity_and_the_watchers_see_them(profile: s
     assert secure.allowed(acl, "r1", "liveliness_token", "ingress", keys.alive(RUN, "robot", "r1"))
     assert not secure.allowed(acl, "r1", "liveliness_token", "ingress", keys.alive(RUN, "robot", "r2"))
     assert not secure.allowed(acl, "r1", "liveliness_token", "ingress", keys.alive(RUN, "world"))
-    assert secure.allowed(acl, "world", "declare_liveliness_subscriber", "ingress", keys.alive_all(RUN))
-    assert secure.allowed(acl, "world", "liveliness_token", "egress", keys.alive(RUN, "robot", "r3"))
+    for who in ("world", "metrics"):  # metrics: the services' last rejection reports as they exit
+        assert secure.allowed(acl, who, "declare_liveliness_subscriber", "ingress", keys.alive_all(RUN))
+        assert secure.allowed(acl, who, "liveliness_token", "egress", keys.alive(RUN, "robot", "r3"))
     for who in ("board", "metrics", "r2"):  # runtime.world_watchdog
         assert secure.allowed(acl, who, "declare_liveliness_subscriber", "ingress", keys.alive(RUN, "world"))
         assert secure.allowed(acl, who, "liveliness_token", "egress", keys.alive(RUN, "world"))
-        assert not secure.allowed(acl, who, "declare_liveliness_subscriber", "ingress", keys.alive_all(RUN))
+        if who != "metrics":
+            assert not secure.allowed(acl, who, "declare_liveliness_subscriber", "ingress", keys.alive_all(RUN))
 
 
 def test_a_run_scoped_profile_covers_its_run_only_and_an_any_run_profile_every_run(
