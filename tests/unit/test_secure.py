@@ -250,8 +250,8 @@ def test_liveliness_tokens_are_per_identity_and_the_watchers_see_them(profile: s
     for who in ("board", "metrics", "r2"):  # runtime.world_watchdog
         assert secure.allowed(acl, who, "declare_liveliness_subscriber", "ingress", keys.alive(RUN, "world"))
         assert secure.allowed(acl, who, "liveliness_token", "egress", keys.alive(RUN, "world"))
-        if who != "metrics":
-            assert not secure.allowed(acl, who, "declare_liveliness_subscriber", "ingress", keys.alive_all(RUN))
+        everyone = secure.allowed(acl, who, "declare_liveliness_subscriber", "ingress", keys.alive_all(RUN))
+        assert everyone == (who == "metrics")
 
 
 def test_a_run_scoped_profile_covers_its_run_only_and_an_any_run_profile_every_run(
