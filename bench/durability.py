@@ -29,47 +29,12 @@ import click
 
 from contracts import messages as m
 from services import durable
-from services.board import BoardService
-from services.bus.memory import MemoryBus, MemoryHub
 from services.checkpoint import load_checkpoint, save_checkpoint
-from services.in_memory import threaded_stub
-from services.metrics import MetricsService, MetricsStore
-from services.robot import RobotService, claim_slot
-from services.world import WorldService
+from services.in_memory import run_in_memory
+from services.metrics import MetricsStore
 from shared.config import ExperimentConfig, resolve_config
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-async def _run(cfg: ExperimentConfig, where: Path) -> None:
-    """Every service of `cfg` on one loop, checkpoints and the store under `where`."""
-    hub, buses = MemoryHub(), []
-
-    def bus() -> MemoryBus:
-        buses.append(MemoryBus(hub))
-        return buses[-1]
-
-    run_id = "durability"
-    world = WorldService(bus(), cfg, run_id)
-    tasks = [asyncio.create_task(BoardService(bus(), run_id, cfg).run()),
-             asyncio.create_task(MetricsService(bus(), run_id, cfg, where / "out").run())]  # fmt: skip
-    running = asyncio.create_task(world.run())
-    try:
-        for i in range(len(cfg.robots)):
-            robot_bus, me = bus(), f"robot-{i}"
-            assignment = await claim_slot(robot_bus, run_id, me, i)
-            robot = RobotService(robot_bus, run_id, cfg, i, threaded_stub(cfg, i), where / "checkpoints",
-                                 instance_id=me)  # fmt: skip
-            robot.restore(assignment.restore)
-            tasks.append(asyncio.create_task(robot.run()))
-        await running
-        await asyncio.wait_for(tasks[1], 60.0)
-    finally:
-        for task in (*tasks, running):
-            task.cancel()
-        await asyncio.gather(*tasks, running, return_exceptions=True)
-        for b in buses:
-            await b.close()
 
 
 def _timed_run(cfg: ExperimentConfig, sync: bool, base: Path) -> tuple[float, Path]:
@@ -77,7 +42,7 @@ def _timed_run(cfg: ExperimentConfig, sync: bool, base: Path) -> tuple[float, Pa
     durable.SYNC = sync
     try:
         started = time.perf_counter()
-        asyncio.run(_run(cfg, where))
+        asyncio.run(run_in_memory(cfg, "durability", where / "out", checkpoint_dir=where / "checkpoints"))
         return time.perf_counter() - started, where
     finally:
         durable.SYNC = True

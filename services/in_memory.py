@@ -28,8 +28,10 @@ def threaded_stub(cfg: ExperimentConfig, slot: int) -> AsyncWriter:
 
 
 async def run_in_memory(
-    cfg: ExperimentConfig, run_id: str, out_dir: Path, writer: WriterFactory = threaded_stub
-) -> dict[str, Any]:
+    cfg: ExperimentConfig, run_id: str, out_dir: Path, writer: WriterFactory = threaded_stub,
+    checkpoint_dir: Path | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """The run's summary; with `checkpoint_dir` the robots checkpoint there, as their processes do."""
     hub = MemoryHub()
     buses: list[MemoryBus] = []
 
@@ -46,8 +48,8 @@ async def run_in_memory(
         for i in range(len(cfg.robots)):  # as a robot process does: claim the slot, then run
             robot_bus, me = bus(), f"in-memory-robot-{i}"
             assignment = await claim_slot(robot_bus, run_id, me, i)
-            robot = RobotService(robot_bus, run_id, cfg, i, writer(cfg, i), tick_writer=tick_writer(cfg, i),
-                                 instance_id=me)  # fmt: skip
+            robot = RobotService(robot_bus, run_id, cfg, i, writer(cfg, i), checkpoint_dir,
+                                 tick_writer=tick_writer(cfg, i), instance_id=me)  # fmt: skip
             robot.restore(assignment.restore)
             tasks.append(asyncio.create_task(robot.run()))
         await running
