@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from contracts import messages as m
 from crossllm.launch.launcher import Launcher
@@ -132,6 +133,32 @@ print(f"start {n + 1}", flush=True)
 sys.exit(1 if n < fails else final)
 """
 """A fake service: exits 1 on its first `fails` starts, then `final`; counts its starts in a file."""
+
+
+# -- waiting on a distributed run's files ------------------------------------------------------
+def wait_for(condition: Callable[[], bool], timeout_s: float, what: str) -> float:
+    """Poll until `condition()`; returns the seconds it took (fails the test after `timeout_s`)."""
+    started = time.monotonic()
+    while not condition():
+        if time.monotonic() - started > timeout_s:
+            pytest.fail(f"{what}: not within {timeout_s:.0f} s")
+        time.sleep(0.02)
+    return time.monotonic() - started
+
+
+def log_has(path: Path, text: str) -> Callable[[], bool]:
+    def check() -> bool:
+        try:
+            return text in path.read_text(errors="replace")
+        except OSError:
+            return False
+
+    return check
+
+
+def services(out: Path) -> dict[str, dict[str, Any]]:
+    doc: dict[str, dict[str, Any]] = json.loads((out / "logs" / "services.json").read_text())
+    return doc
 
 
 def py(code: str, *args: object) -> list[str]:

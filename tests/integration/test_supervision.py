@@ -18,7 +18,6 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -29,7 +28,7 @@ from services.run_dir import write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment
 from shared.llm.writers import StubPolicyWriter
-from tests.helpers import REPO, pids_of_run, run_cli
+from tests.helpers import REPO, log_has, pids_of_run, run_cli, services, wait_for
 
 RunIds = Callable[[str], str]
 NO_ORPHAN_S = 30.0  # after SIGKILL of the launcher, every process of the run is gone within this
@@ -42,31 +41,6 @@ def router(zenoh_router: str) -> str:
 
 
 # ---------------------------------------------------------------- helpers
-
-
-def wait_for(condition: Callable[[], bool], timeout_s: float, what: str) -> float:
-    """Poll until `condition()`; returns the seconds it took (fails the test after `timeout_s`)."""
-    started = time.monotonic()
-    while not condition():
-        if time.monotonic() - started > timeout_s:
-            pytest.fail(f"{what}: not within {timeout_s:.0f} s")
-        time.sleep(0.02)
-    return time.monotonic() - started
-
-
-def log_has(path: Path, text: str) -> Callable[[], bool]:
-    def check() -> bool:
-        try:
-            return text in path.read_text(errors="replace")
-        except OSError:
-            return False
-
-    return check
-
-
-def services(out: Path) -> dict[str, dict[str, Any]]:
-    doc: dict[str, dict[str, Any]] = json.loads((out / "logs" / "services.json").read_text())
-    return doc
 
 
 @contextmanager
