@@ -161,6 +161,16 @@ def services(out: Path) -> dict[str, dict[str, Any]]:
     return doc
 
 
+def run_logs(run_dir: Path, lines: int = 4) -> str:
+    """The last lines of every log of a run, for the failure message."""
+    out = []
+    for log in sorted([*run_dir.glob("logs/*.log"), run_dir / "crossllm-run.log"]):
+        if log.exists():
+            text = log.read_text(errors="replace").strip().splitlines()[-lines:]
+            out.append(f"\n--- {log.name}\n" + "\n".join(line[:300] for line in text))
+    return "".join(out)
+
+
 def py(code: str, *args: object) -> list[str]:
     """The command line running `code` in this interpreter, with `args` as sys.argv[1:]."""
     return [sys.executable, "-c", code, *map(str, args)]

@@ -19,6 +19,7 @@ from services.run_dir import write_run
 from shared.config import resolve_config
 from shared.experiment import run_experiment
 from shared.llm.writers import StubPolicyWriter
+from tests.helpers import run_logs
 
 WORKLOAD = Workload(rounds=4, max_ticks=40, seed=3)
 DEADLINE_S = 120.0  # an uninterrupted run takes ~8-12 s here (both cores busy: ~30 s); a SIGSTOP run
@@ -42,7 +43,7 @@ def _run_id(tag: str) -> str:
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> RunResult:
     result = run_workload(WORKLOAD, _run_id("ref"), tmp_path_factory.mktemp("nemesis") / "ref", None, 60.0)
-    assert result.completed and not result.orphans, run_line(result) + _logs(Path(result.run_dir))
+    assert result.completed and not result.orphans, run_line(result) + run_logs(Path(result.run_dir))
     return result
 
 
@@ -65,17 +66,7 @@ def test_a_fault_changes_no_row(fault: Fault, reference: RunResult, tmp_path: Pa
     report = run_line(result) + "".join(f"\n  {e}" for d in result.files for e in d.examples)
     print(report)  # pytest -rP shows the recover time of each kind
     assert result.injected, report
-    assert result.completed, report + _logs(tmp_path)
+    assert result.completed, report + run_logs(tmp_path)
     assert not result.orphans, report
     assert all(d.ok for d in result.files), report
     assert result.recover_s is not None, report
-
-
-def _logs(run_dir: Path, lines: int = 4) -> str:
-    """The last lines of every log of a run, for the failure message."""
-    out = []
-    for log in sorted([*run_dir.glob("logs/*.log"), run_dir / "crossllm-run.log"]):
-        if log.exists():
-            text = log.read_text(errors="replace").strip().splitlines()[-lines:]
-            out.append(f"\n--- {log.name}\n" + "\n".join(line[:300] for line in text))
-    return "".join(out)

@@ -18,7 +18,7 @@ import pytest
 
 from crossllm.testing.nemesis import Fault, RunResult, Workload, check_against, run_line, run_workload
 from crossllm.testing.nemesis.netfaults import NET_KINDS
-from tests.helpers import REPO
+from tests.helpers import REPO, run_logs
 
 WORKLOAD = Workload(rounds=4, max_ticks=40, seed=3)
 DEADLINE_S = 120.0  # the fault's hold is added by run_workload
@@ -50,7 +50,7 @@ def test_a_network_fault_changes_no_row(fault: Fault, reference: RunResult, tmp_
     report = run_line(result) + "".join(f"\n  {e}" for d in result.files for e in d.examples)
     print(report)
     assert result.injected, report
-    assert result.completed, report + _logs(tmp_path)
+    assert result.completed, report + run_logs(tmp_path)
     assert not result.orphans, report
     assert all(d.ok for d in result.files), report
     assert result.recover_s is not None, report
@@ -75,12 +75,3 @@ def test_the_suite_command_runs_a_network_kind(tmp_path: Path) -> None:
     assert "reset:robot | 1 | 1 | 1 | 0 | 0 | 0" in done.stdout, done.stdout
     doc = json.loads((out / "nemesis.json").read_text())
     assert [r["fault"]["kind"] for r in doc["runs"]] == ["reset:robot"]
-
-
-def _logs(run_dir: Path, lines: int = 4) -> str:
-    out = []
-    for log in sorted([*run_dir.glob("logs/*.log"), run_dir / "crossllm-run.log"]):
-        if log.exists():
-            text = log.read_text(errors="replace").strip().splitlines()[-lines:]
-            out.append(f"\n--- {log.name}\n" + "\n".join(line[:300] for line in text))
-    return "".join(out)
