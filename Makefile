@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 OUT ?= runs/paper
 SEED ?= 0
 
-.PHONY: install install-bench install-local-llm install-ray install-docs docs run test test-fast lint bench chaos llm-faults secure-init deploy-check compose-e2e install-browser image clean mutation mutation-sample
+.PHONY: install install-bench install-local-llm install-ray install-ros2 install-docs docs run test test-fast lint bench chaos llm-faults secure-init deploy-check compose-e2e install-browser image clean mutation mutation-sample
 
 install: $(VENV)/.installed
 
@@ -26,6 +26,13 @@ install-ray: $(VENV)/.installed-ray
 
 $(VENV)/.installed-ray: $(VENV)/.installed
 	$(PY) -m pip install --quiet -e '.[test,dev,ray]'
+	touch $@
+
+## The ROS 2 bridge's libraries, for `crossllm run --ros2` (rosbags, mcap: the ros2 extra).
+install-ros2: $(VENV)/.installed-ros2
+
+$(VENV)/.installed-ros2: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e '.[test,dev,ros2]'
 	touch $@
 
 ## The documentation site's tools (mkdocs, mkdocs-material: the docs extra).

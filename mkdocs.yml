@@ -59,6 +59,7 @@ nav:
       - Deployment: deployment.md
       - Watching a run: live-view.md
       - Environments: environments.md
+      - ROS 2 over rmw_zenoh: ros2.md
   - How it works:
       - Architecture: architecture.md
       - Rounds are transactions: transactions.md

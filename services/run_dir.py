@@ -22,6 +22,8 @@ EXPORT_FILES = (
 )
 BOARD_VIEWS_FILE = "board_views.jsonl"
 """Written only when the board's delivery is not perfect (config board_delivery)."""
+ROS2_BAG_FILE = "ros2.mcap"
+"""`crossllm run --ros2 --record`: the ROS 2 bridge's rosbag2-compatible MCAP (docs/ros2.md)."""
 EVALS_FILE = "evals.csv"
 """The evaluation episodes (issue #11 item 1): written only when eval_every > 0."""
 STORE_FILE = "metrics.sqlite"

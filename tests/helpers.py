@@ -9,9 +9,11 @@ import json
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +87,50 @@ def zenoh_router(endpoint: str = "tcp/127.0.0.1:0", timeout_s: float = 60) -> It
 
     with Router(endpoint, start_timeout_s=timeout_s) as router:
         yield router.endpoint
+
+
+@dataclass
+class RawCapture:
+    """What `raw_capture` saw: (key, payload, attachment) of every put, and every liveliness
+    token that came up (its key) or went (`gone`)."""
+
+    samples: list[tuple[str, bytes, bytes | None]] = field(default_factory=list)
+    tokens: list[str] = field(default_factory=list)
+    gone: list[str] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def snapshot(self) -> tuple[list[tuple[str, bytes, bytes | None]], list[str], list[str]]:
+        with self.lock:
+            return list(self.samples), list(self.tokens), list(self.gone)
+
+
+@contextmanager
+def raw_capture(endpoint: str, pattern: str, liveliness: str) -> Iterator[RawCapture]:
+    """A plain Zenoh client session of the test's own (no Bus: nothing decoded, verified or
+    dropped) subscribed to `pattern` and to the liveliness tokens under `liveliness`, as an
+    outside tool on the router would be; closed on the way out."""
+    import zenoh
+
+    from services.bus.zenoh_bus import open_session
+
+    seen = RawCapture()
+
+    def on_sample(sample: Any) -> None:
+        attachment = None if sample.attachment is None else bytes(sample.attachment.to_bytes())
+        with seen.lock:
+            seen.samples.append((str(sample.key_expr), bytes(sample.payload.to_bytes()), attachment))
+
+    def on_token(sample: Any) -> None:
+        with seen.lock:
+            (seen.tokens if sample.kind == zenoh.SampleKind.PUT else seen.gone).append(str(sample.key_expr))
+
+    session = open_session("client", [endpoint], from_env=False)
+    try:
+        session.declare_subscriber(pattern, on_sample)
+        session.liveliness().declare_subscriber(liveliness, on_token, history=True)
+        yield seen
+    finally:
+        session.close()
 
 
 def queued(sub: Any) -> list[Any]:

@@ -26,6 +26,7 @@ from shared.config import (
     preset_names,
     resolve_config,
 )
+from shared.ros2 import check_domain
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -115,6 +116,14 @@ def run_id_callback(ctx: click.Context, param: click.Parameter, value: str | Non
         return None
     try:
         return check_run_id(value)
+    except ValueError as exc:
+        raise _bad(param, exc) from None
+
+
+def ros_domain_callback(ctx: click.Context, param: click.Parameter, value: int) -> int:
+    """`--ros-domain-id` (or ROS_DOMAIN_ID): a ROS 2 domain id, 0-232."""
+    try:
+        return check_domain(value, f"{param.opts[0]} (or ROS_DOMAIN_ID)")
     except ValueError as exc:
         raise _bad(param, exc) from None
 

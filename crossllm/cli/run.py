@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as dt
+import importlib.util
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ from crossllm.cli.options import (
     endpoint_callback,
     fail,
     out_dir_callback,
+    ros_domain_callback,
     run_id_callback,
     set_option,
 )
@@ -42,10 +44,12 @@ from crossllm.launch import (
 )
 from crossllm.launch.local_llm import PLACEHOLDER_URL, local_sets, wanted_slots
 from crossllm.launch.run_lock import check_free
+from crossllm.launch.topology import Ros2Export
 from services.llm_writers import roster_writer
 from shared.config import ConfigError, ExperimentConfig, generated_roster
 from shared.llm.writers import PolicyWriter
 from shared.metrics.tables import table_ii, table_iii, table_iv
+from shared.ros2 import DOMAIN_MAX
 
 SECURE_ENDPOINT = "tls/127.0.0.1:7447"
 
@@ -125,6 +129,20 @@ def _echo_err(line: str) -> None:
     " + per-boundary bound + join and margin].",
 )  # fmt: skip
 @click.option(
+    "--ros2", is_flag=True,
+    help="Publish the robots to ROS 2 over rmw_zenoh on the run's router: /<robot>/pose, /<robot>/cmd_vel,"
+    " /crossllm/status (docs/ros2.md; read-only, unsigned). Distributed runs only.",
+)  # fmt: skip
+@click.option(
+    "--ros-domain-id", type=int, envvar="ROS_DOMAIN_ID", default=0, show_default=True, metavar="N",
+    callback=ros_domain_callback, help=f"The ROS 2 domain id for --ros2, 0-{DOMAIN_MAX} [ROS_DOMAIN_ID].",
+)  # fmt: skip
+@click.option(
+    "--record", is_flag=True,
+    help="Record the run in its directory: with --ros2, ros2.mcap (a rosbag2-compatible MCAP of the"
+    " ROS 2 topics).",
+)  # fmt: skip
+@click.option(
     "--robots-per-process", type=click.IntRange(min=1), default=1, show_default=True, metavar="K",
     help="Run K robots in each robot process, on one Zenoh session (hosts with many robots; a"
     " crashed process restarts its K robots from their checkpoints). Not with --secure.",
@@ -150,6 +168,9 @@ def run(
     resume_dir: Path | None,
     run_timeout: float | None,
     robots_per_process: int,
+    ros2: bool,
+    ros_domain_id: int,
+    record: bool,
 ) -> None:
     """Run one configuration (or C1-C4 with --config all) and write its exports.
 
@@ -164,6 +185,15 @@ def run(
         fail("--secure secures the services' Zenoh traffic; --in-process has none")
     if robots_per_process > 1 and in_process:
         fail("--robots-per-process groups robot processes; --in-process runs none")
+    if ros2 and in_process:
+        fail("--ros2 is exported by a bridge service on the run's Zenoh router; --in-process has none")
+    if ros2 and secure_dir is not None:
+        fail("--ros2 publishes unsigned ROS 2 topics, which the secure profile's router does not allow")
+    if record and not ros2:
+        fail("--record records the ROS 2 export here: give --ros2 with it")
+    missing = [name for name in ("rosbags", "mcap") if ros2 and importlib.util.find_spec(name) is None]
+    if missing:
+        fail(f"--ros2 needs {' and '.join(missing)}: pip install -e '.[ros2]' (make install-ros2)")
     try:
         check_grouping(robots_per_process, secure_dir)  # before a local LLM or a router is started
     except ValueError as exc:
@@ -174,7 +204,8 @@ def run(
                 check_free(busy)
     except RunDirBusy as exc:
         fail(str(exc))
-    settings = RunSettings(in_process, endpoint, run_timeout, secure_dir, quiet, robots_per_process)
+    settings = RunSettings(in_process, endpoint, run_timeout, secure_dir, quiet, robots_per_process,
+                           ros2=Ros2Export(ros_domain_id, record) if ros2 else None)  # fmt: skip
     if resume_dir is not None:
         _resume(click.get_current_context(), resume_dir, settings, report)
         return

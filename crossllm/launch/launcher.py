@@ -66,7 +66,14 @@ from crossllm.launch.run_identity import (
 )
 from crossllm.launch.run_lock import owning
 from crossllm.launch.stop import STOP_QUERY_S
-from crossllm.launch.topology import LAUNCHER_IDENTITY, check_grouping, check_secure, secure_env, topology
+from crossllm.launch.topology import (
+    LAUNCHER_IDENTITY,
+    Ros2Export,
+    check_grouping,
+    check_secure,
+    secure_env,
+    topology,
+)
 from crossllm.progress import ProgressDisplay, RunFollower
 from services.bus.signing import KEY_FILE_ENV, KEY_FILE_NAME, create_key_file
 from services.bus.zenoh_bus import (
@@ -365,7 +372,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                        *, resume: bool = False, handle_signals: bool = False,
                        policy: RestartPolicy = ON_FAILURE_5, secure_dir: Path | None = None,
                        progress: ProgressDisplay | None = None, local_llm: LocalLlmRecord | None = None,
-                       robots_per_process: int = 1,
+                       robots_per_process: int = 1, ros2: Ros2Export | None = None,
                        ) -> dict[str, Any]:  # fmt: skip
     """Run one configuration as supervised processes; returns the summary the metrics service wrote.
 
@@ -382,7 +389,8 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
 
     With `progress` the run's Zenoh traffic feeds that display live (a bar, or a line per round).
 
-    `robots_per_process` > 1 runs that many robots in each robot process (`topology`).
+    `robots_per_process` > 1 runs that many robots in each robot process (`topology`); `ros2`
+    adds the ROS 2 bridge (docs/ros2.md).
 
     `local_llm` names the local LLM server that `cfg`'s endpoint points at (run.json keeps it).
     Resuming such a run needs the server started for the resumption: `cfg` is then the recorded
@@ -415,7 +423,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                 address = None  # the stub's URL, waited for when the first robot starts
                 placeholder = PENDING_STUB_URL if stub_url else None
                 for spec in topology(cfg, run_id, config_file, out_dir, endpoint, placeholder, secure_dir,
-                                     robots_per_process):  # fmt: skip
+                                     robots_per_process, ros2):  # fmt: skip
                     env = spec.env
                     if stub_url is not None and env.get("LLM_STUB_URL") == PENDING_STUB_URL:
                         address = address or stub_url()

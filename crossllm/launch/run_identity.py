@@ -21,6 +21,7 @@ from services.run_dir import (
     BOARD_VIEWS_FILE,
     EVALS_FILE,
     EXPORT_FILES,
+    ROS2_BAG_FILE,
     STORE_FILES,
     resolved_config_dict,
 )
@@ -209,7 +210,7 @@ def clear_previous_run(out_dir: Path) -> list[str]:
     behind as if it were its own: the metrics store (whose rows would count as this run's), the
     exports and the checkpoints. Logs are overwritten service by service. Returns what was removed."""
     removed = []
-    for name in (*EXPORT_FILES, EVALS_FILE, BOARD_VIEWS_FILE, *STORE_FILES, "checkpoints"):
+    for name in (*EXPORT_FILES, EVALS_FILE, BOARD_VIEWS_FILE, *STORE_FILES, "checkpoints", ROS2_BAG_FILE):
         path = out_dir / name
         if path.is_dir():
             shutil.rmtree(path)

@@ -20,6 +20,7 @@ from crossllm.launch.local_llm import restart_local_llm
 from crossllm.launch.processes import PRIVATE_ENDPOINT, DiskFull, LaunchFailed
 from crossllm.launch.run_identity import LocalLlmRecord, read_run_identity
 from crossllm.launch.run_lock import owning
+from crossllm.launch.topology import Ros2Export
 from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
 from services.health import is_disk_full
 from services.run_dir import summary_document, write_run
@@ -46,6 +47,8 @@ class RunSettings:
     robots_per_process: int = 1
     local_llm: LocalLlmRecord | None = None
     """The server `--llm local` started (run.json keeps it, so that --resume starts its like)."""
+    ros2: Ros2Export | None = None
+    """`--ros2`: the ROS 2 bridge (its domain, and with `--record` its ros2.mcap)."""
 
 
 class ConfigFailed(Exception):
@@ -158,7 +161,7 @@ def _launch(
         return launch_distributed(
             cfg, run_id, target, settings.endpoint, settings.run_timeout, notify=notify,
             resume=resume, handle_signals=True, secure_dir=settings.secure_dir, progress=display,
-            local_llm=local_llm, robots_per_process=settings.robots_per_process,
+            local_llm=local_llm, robots_per_process=settings.robots_per_process, ros2=settings.ros2,
         )  # fmt: skip
     except (LaunchFailed, RunInterrupted) as exc:
         raise ConfigFailed(cfg.config, exc) from exc

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV
+from services.run_dir import ROS2_BAG_FILE
 from shared.config import ExperimentConfig
 
 LAUNCHER_IDENTITY = "launcher"
@@ -15,6 +16,14 @@ LAUNCHER_IDENTITY = "launcher"
 
 class SecureProfileError(ValueError):
     """`--secure DIR` does not fit the run (a usage error: exit 2)."""
+
+
+@dataclass(frozen=True)
+class Ros2Export:
+    """`crossllm run --ros2`: the ROS 2 bridge on `domain`; with `record`, its ros2.mcap too."""
+
+    domain: int = 0
+    record: bool = False
 
 
 @dataclass
@@ -28,13 +37,14 @@ class ServiceSpec:
 
 def topology(
     cfg: ExperimentConfig, run_id: str, config_file: Path, out_dir: Path, endpoint: str, stub_url: str | None,
-    secure_dir: Path | None = None, robots_per_process: int = 1,
+    secure_dir: Path | None = None, robots_per_process: int = 1, ros2: Ros2Export | None = None,
 ) -> list[ServiceSpec]:  # fmt: skip
     """The services of one run, in start order (robots pin their slots here). With `secure_dir`
     (a profile of `crossllm secure init`) each service is its own identity: world, board,
     metrics, and every robot its robot id. `robots_per_process` > 1 groups consecutive roster
     slots into one robot process each (`robots-<first>-<last>`, sharing one Zenoh session);
-    a secure profile needs one process per robot, as each robot is its own identity."""
+    a secure profile needs one process per robot, as each robot is its own identity. With `ros2`
+    the ROS 2 bridge comes last (services/ros2_bridge; not under a secure profile)."""
     check_grouping(robots_per_process, secure_dir)
     common = {"CROSSLLM_RUN_ID": run_id, "ZENOH_CONNECT": endpoint}
 
@@ -59,6 +69,11 @@ def topology(
             env = {**robot_env, "ROBOT_SLOTS": ",".join(map(str, group))}
             name = f"robots-{ids[0]}-{ids[-1]}" if len(ids) > 1 else f"robots-{ids[0]}"
             specs.append(ServiceSpec(name, ["robot"], env))
+    if ros2 is not None:
+        bridge_env = {**common, "ROS_DOMAIN_ID": str(ros2.domain)}
+        if ros2.record:
+            bridge_env["CROSSLLM_ROS2_BAG"] = str(out_dir / ROS2_BAG_FILE)
+        specs.append(ServiceSpec("ros2-bridge", ["ros2-bridge"], bridge_env))
     return specs
 
 

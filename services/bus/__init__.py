@@ -12,7 +12,8 @@ The modules:
 
     core.py       the interface and what both implementations share (this package's names)
     memory.py     `MemoryBus` on a `MemoryHub`: one process, for tests and in-process runs
-    zenoh_bus.py  `ZenohBus`: the only module that imports zenoh
+    zenoh_bus.py  `ZenohBus`: with the raw sessions beside it, the only modules that import zenoh
+    zenoh_ros.py  `RosSession`: unsigned puts and tokens on rmw_zenoh's keys (the ROS 2 export)
 """
 
 from services.bus.core import (

@@ -41,7 +41,8 @@ MKDOCS = REPO / "mkdocs.yml"
 MAKEFILE = REPO / "Makefile"
 CI = REPO / ".ci" / "run"
 README_MAX_LINES = 250
-MAX_HUMAN_ONLY = 13  # commands only a person can run (a cluster, a hosted key); raise it only with a reason
+MAX_HUMAN_ONLY = 15  # commands only a person can run (a cluster, a hosted key); raise it only with a reason
+# 13 -> 15: the ROS 2 machine's side of docs/ros2.md (`ros2 topic list`, `ros2 topic echo`): no ROS 2 here
 
 SHELL = {"bash", "sh", "shell", "console"}
 WRAPPERS = {"sudo", "nice", "timeout", "exec"}  # `nice -n 10 X`, `timeout 900 X`: the command is X
