@@ -44,7 +44,9 @@ def topology(
     metrics, and every robot its robot id. `robots_per_process` > 1 groups consecutive roster
     slots into one robot process each (`robots-<first>-<last>`, sharing one Zenoh session);
     a secure profile needs one process per robot, as each robot is its own identity. With `ros2`
-    the ROS 2 bridge comes last (services/ros2_bridge; not under a secure profile)."""
+    the ROS 2 bridge (services/ros2_bridge; not under a secure profile) starts right after the
+    world, before the robots: the world does not wait for it, and it exports only what it sees
+    once subscribed."""
     check_grouping(robots_per_process, secure_dir)
     common = {"CROSSLLM_RUN_ID": run_id, "ZENOH_CONNECT": endpoint}
 
@@ -56,6 +58,11 @@ def topology(
         ServiceSpec("metrics", ["metrics"], {**common, "CROSSLLM_OUT_DIR": str(out_dir), **who("metrics")}),
         ServiceSpec("world", ["world"], {**common, "CROSSLLM_CONFIG_FILE": str(config_file), **who("world")}),
     ]
+    if ros2 is not None:
+        bridge_env = {**common, "ROS_DOMAIN_ID": str(ros2.domain)}
+        if ros2.record:
+            bridge_env["CROSSLLM_ROS2_BAG"] = str(out_dir / ROS2_BAG_FILE)
+        specs.append(ServiceSpec("ros2-bridge", ["ros2-bridge"], bridge_env))
     robot_env = {**common, "CHECKPOINT_DIR": str(out_dir / "checkpoints")}
     if stub_url:
         robot_env["LLM_STUB_URL"] = stub_url
@@ -69,11 +76,6 @@ def topology(
             env = {**robot_env, "ROBOT_SLOTS": ",".join(map(str, group))}
             name = f"robots-{ids[0]}-{ids[-1]}" if len(ids) > 1 else f"robots-{ids[0]}"
             specs.append(ServiceSpec(name, ["robot"], env))
-    if ros2 is not None:
-        bridge_env = {**common, "ROS_DOMAIN_ID": str(ros2.domain)}
-        if ros2.record:
-            bridge_env["CROSSLLM_ROS2_BAG"] = str(out_dir / ROS2_BAG_FILE)
-        specs.append(ServiceSpec("ros2-bridge", ["ros2-bridge"], bridge_env))
     return specs
 
 

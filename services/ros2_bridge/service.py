@@ -34,7 +34,7 @@ import click
 from contracts import keys
 from contracts import messages as m
 from services import health, runtime
-from services.bus import Bus, Dispatch
+from services.bus import Bus, Dispatch, Subscription
 from services.bus.zenoh_ros import RosSession
 from services.ros2_bridge import encode
 from shared import ros2
@@ -128,12 +128,10 @@ class Bridge:
         self.export.publish(ros2.STATUS_TOPIC, encode.string(text), stamp)
         self.exported["status"] += 1
 
-    async def run(self) -> str:
-        """Export until the world ends the run; returns its final phase."""
+    async def run(self, inbox: Subscription) -> str:
+        """Export what `inbox` (from `subscribe_exported`) holds and receives until the world ends
+        the run; returns its final phase."""
         rid = self.run_id
-        inbox = self.bus.subscribe(
-            keys.robot_step_all(rid), keys.robot_action_all(rid), keys.world_status(rid)
-        )
         end = runtime.WorldEnd(self.bus, rid)
 
         async def on_status(key: str, status: m.RunStatus) -> str | None:
@@ -146,6 +144,13 @@ class Bridge:
             return await runtime.serve_until_end(dispatch.run(inbox), end)
         finally:
             inbox.close()
+
+
+def subscribe_exported(bus: Bus, run_id: str) -> Subscription:
+    """What the bridge exports: every robot's Steps and actions, and the world's status."""
+    return bus.subscribe(
+        keys.robot_step_all(run_id), keys.robot_action_all(run_id), keys.world_status(run_id)
+    )
 
 
 # -- the process: `python -m services.ros2_bridge` --------------------------------------------
@@ -169,6 +174,9 @@ async def _until_sigterm(work: asyncio.Future[str]) -> str:
 
 def serve(run_id: str, connect: list[str], domain: int, bag_path: Path | None) -> int:
     async def body(bus: Bus) -> int:
+        samples = subscribe_exported(
+            bus, run_id
+        )  # before the configuration: the first ticks wait here meanwhile
         cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())
         ros = await RosSession.connect(connect)
         bag = encode.RosBag(bag_path) if bag_path is not None else None
@@ -178,7 +186,7 @@ def serve(run_id: str, connect: list[str], domain: int, bag_path: Path | None) -
             log.info("ros2 bridge of run %s up: domain %d, node %s, zid %s, %d robots%s", run_id, domain,
                      ros2.NODE_NAME, ros.zid, len(cfg.robots), where)  # fmt: skip
             health.mark_up()
-            work = asyncio.ensure_future(runtime.until_world_gone(bus, run_id, SERVICE, bridge.run()))
+            work = asyncio.ensure_future(runtime.until_world_gone(bus, run_id, SERVICE, bridge.run(samples)))
             phase = await _until_sigterm(work)
             log.info("ros2 bridge exported %s", ", ".join(f"{n} {k}" for k, n in bridge.exported.items()))
         finally:

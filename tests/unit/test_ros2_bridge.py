@@ -145,8 +145,11 @@ def test_topology_adds_the_bridge_only_with_ros2(tmp_path: Path) -> None:
     cfg = resolve_config("C4")
     args = (cfg, RUN, tmp_path / "world.json", tmp_path / "run", "tcp/127.0.0.1:7447", None)
     assert "ros2-bridge" not in [s.name for s in topology(*args)]
-    bridge = topology(*args, ros2=Ros2Export(5, record=True))[-1]
+    names = [s.name for s in topology(*args, ros2=Ros2Export(5, record=True))]
+    assert names[names.index("world") + 1] == "ros2-bridge"  # before the robots: every tick is seen
+    bridge = next(s for s in topology(*args, ros2=Ros2Export(5, record=True)) if s.name == "ros2-bridge")
     assert (bridge.name, bridge.args) == ("ros2-bridge", ["ros2-bridge"])
     assert bridge.env["ROS_DOMAIN_ID"] == "5" and bridge.env["CROSSLLM_RUN_ID"] == RUN
     assert bridge.env["CROSSLLM_ROS2_BAG"] == str(tmp_path / "run" / "ros2.mcap")
-    assert "CROSSLLM_ROS2_BAG" not in topology(*args, ros2=Ros2Export(0))[-1].env
+    plain = next(s for s in topology(*args, ros2=Ros2Export(0)) if s.name == "ros2-bridge")
+    assert "CROSSLLM_ROS2_BAG" not in plain.env
