@@ -174,13 +174,13 @@ async def _until_sigterm(work: asyncio.Future[str]) -> str:
 
 def serve(run_id: str, connect: list[str], domain: int, bag_path: Path | None) -> int:
     async def body(bus: Bus) -> int:
-        samples = subscribe_exported(
-            bus, run_id
-        )  # before the configuration: the first ticks wait here meanwhile
+        # subscribed before the configuration is asked for: the first ticks wait here meanwhile
+        samples = subscribe_exported(bus, run_id)
         cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())
         ros = await RosSession.connect(connect)
-        bag = encode.RosBag(bag_path) if bag_path is not None else None
+        bag: encode.RosBag | None = None
         try:
+            bag = encode.RosBag(bag_path) if bag_path is not None else None
             bridge = Bridge(bus, run_id, cfg, Export(ros, domain, bag))
             where = f", bag {bag.path}" if bag else ""
             log.info("ros2 bridge of run %s up: domain %d, node %s, zid %s, %d robots%s", run_id, domain,
