@@ -5,7 +5,10 @@ written out by hand (docs/ros2.md)."""
 
 from __future__ import annotations
 
+import asyncio
 import json
+import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -21,7 +24,7 @@ from contracts import messages as m
 from crossllm.launch.topology import Ros2Export, topology
 from services.bus.memory import MemoryBus, MemoryHub
 from services.ros2_bridge.encode import RosBag, free_bag_path
-from services.ros2_bridge.service import Bridge, Export
+from services.ros2_bridge.service import Bridge, Export, _until_sigterm
 from shared.config import resolve_config
 
 RUN = "run1"
@@ -153,3 +156,23 @@ def test_topology_adds_the_bridge_only_with_ros2(tmp_path: Path) -> None:
     assert bridge.env["CROSSLLM_ROS2_BAG"] == str(tmp_path / "run" / "ros2.mcap")
     plain = next(s for s in topology(*args, ros2=Ros2Export(0)) if s.name == "ros2-bridge")
     assert "CROSSLLM_ROS2_BAG" not in plain.env
+
+
+async def test_sigterm_cancels_the_work_and_says_stopped() -> None:
+    """The launcher's stop ladder sends SIGTERM: the bridge's work is cancelled (its finally
+    blocks close the bag) instead of the process dying with the bag unfinished."""
+    cancelled = asyncio.Event()
+
+    async def forever() -> str:
+        try:
+            await asyncio.sleep(3600)
+        except asyncio.CancelledError:
+            cancelled.set()
+            raise
+        return "done"
+
+    work = asyncio.ensure_future(forever())
+    asyncio.get_running_loop().call_later(0.05, os.kill, os.getpid(), signal.SIGTERM)
+    assert await asyncio.wait_for(_until_sigterm(work), 5) == "stopped"
+    assert cancelled.is_set() and work.cancelled()
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone again
