@@ -4,7 +4,8 @@
 PolicyReady, round ends) and read by a display:
 
 - on a terminal a live tqdm bar per configuration: rounds done of K, the phase ("round 3/30",
-  "boundary 4: 2 LLM calls pending"), elapsed and ETA;
+  "boundary 4: 2 LLM calls pending"), elapsed and ETA (`eta_s`: from measured round and
+  boundary times, see there);
 - elsewhere (a log file, CI) one plain line per round, with elapsed and ETA;
 - nothing with `--quiet`.
 
@@ -22,6 +23,7 @@ import contextlib
 import io
 import logging
 import os
+import statistics
 import sys
 import threading
 import time
@@ -33,6 +35,15 @@ from contracts import keys
 from contracts import messages as m
 
 log = logging.getLogger("crossllm.progress")
+
+ETA_WINDOW = 5
+"""The ETA's moving median: over the last this many measured rounds (and boundaries)."""
+
+
+def moving_median(values: Sequence[float], window: int = ETA_WINDOW) -> float | None:
+    """The median of the last `window` values; None without any."""
+    return statistics.median(values[-window:]) if values else None
+
 
 Mode = Literal["bar", "lines", "quiet"]
 
@@ -85,12 +96,31 @@ class RunProgress:
     counted_from: int | None = None
     """The round before the first round end seen (0 in a fresh run, k - 1 when resumed at k): the
     ETA's pace counts only the rounds this process watched."""
+    first_event: float | None = None
+    """When the run was first heard doing something (a boundary or a running status): the
+    first round's time is counted from there, not from the launch (services and model start-up)."""
+    last_end: float | None = None
+    round_times: list[float] = field(default_factory=list)
+    """Measured durations of the rounds watched from one round end to the next (boundary included)."""
+    tick_times: list[float] = field(default_factory=list)
+    """The same rounds without their measured boundary: the time the world spent ticking."""
+    boundary_times: list[float] = field(default_factory=list)
+    """Measured durations of the refinement boundaries: opened until the last robot's PolicyReady."""
+    boundary_opened: float | None = None
+    boundary_in_round: float = 0.0
+    """Boundary time measured since the last round end (subtracted from that round's tick time)."""
 
     def __post_init__(self) -> None:
         self.started = self.clock()
 
+    def _heard(self) -> None:
+        if self.first_event is None:
+            self.first_event = self.clock()
+
     # -- events ---------------------------------------------------------------------------
     def on_status(self, phase: str, round_index: int) -> bool:
+        if phase == "running":
+            self._heard()
         changed = (phase, round_index) != (self.phase, self.round)
         self.phase = phase
         self.round = max(self.round, round_index)
@@ -101,6 +131,7 @@ class RunProgress:
         which changes nothing). Refinement boundaries open at the round end before them."""
         if self.boundary_round == policy_round or policy_round <= self.rounds_done:
             return False
+        self._heard()
         self._open(policy_round)
         return True
 
@@ -108,10 +139,22 @@ class RunProgress:
         self.boundary_round = policy_round
         self.pending = {r for r in self.robots if (r, policy_round) not in self.early}
         self.early = {(r, k) for r, k in self.early if k > policy_round}
+        self.boundary_opened = self.clock() if self.pending else None
+
+    def _close_boundary(self) -> None:
+        """The last PolicyReady of an open refinement boundary: its time is measured (round 1's
+        initialisation is not: it is no refinement, and start-up may be in it)."""
+        if self.boundary_opened is not None and self.boundary_round is not None and self.boundary_round > 1:
+            took = self.clock() - self.boundary_opened
+            self.boundary_times.append(took)
+            self.boundary_in_round += took
+        self.boundary_opened = None
 
     def on_policy_ready(self, robot_id: str, round_index: int) -> bool:
         if round_index == self.boundary_round and robot_id in self.pending:
             self.pending.discard(robot_id)
+            if not self.pending:
+                self._close_boundary()
             return True
         if round_index > (self.boundary_round or self.rounds_done) and robot_id in self.robots:
             self.early.add((robot_id, round_index))
@@ -121,8 +164,14 @@ class RunProgress:
         """True the first time round `round_index` is reported (a re-sent RoundEnd is ignored)."""
         if round_index <= self.rounds_done:
             return False
+        now = self.clock()
         if self.counted_from is None:
             self.counted_from = round_index - 1
+        elif self.last_end is not None and round_index == self.rounds_done + 1:
+            self.round_times.append(now - self.last_end)
+            self.tick_times.append(max(0.0, now - self.last_end - self.boundary_in_round))
+        self.last_end = now
+        self.boundary_in_round = 0.0
         self.rounds_done = round_index
         self.round = max(self.round, round_index)
         self.last_outcomes = list(outcomes)
@@ -139,11 +188,40 @@ class RunProgress:
         return self.clock() - (self.started if self.started is not None else self.clock())
 
     def eta_s(self) -> float | None:
-        """Remaining time at the mean pace of the rounds done (None before the first)."""
-        watched = self.rounds_done - (self.counted_from or 0)
-        if watched <= 0:
+        """Remaining time from measured times (None before the first round end).
+
+        With two or more round ends watched: each remaining round costs the moving median of the
+        measured round times; when refinement boundaries were measured (a distributed run hears
+        each robot's PolicyReady), a round is split into its tick time (round time minus its
+        boundary) and its boundary (the LLM calls), each with its own moving median, and a
+        boundary already over in the current round is not counted again. The time already spent
+        in the current round is taken off (never below 0). After the first round end only: that
+        round's time, counted from the first event heard (a boundary or the running status), so
+        the services' and a local model's start-up are not taken for the pace of every round.
+        """
+        remaining = self.rounds - self.rounds_done
+        if self.rounds_done - (self.counted_from or 0) <= 0:
             return None
-        return self.elapsed_s() / watched * (self.rounds - self.rounds_done)
+        if remaining <= 0:
+            return 0.0
+        now = self.clock()
+        if not self.round_times:
+            origin = self.first_event if self.first_event is not None else self.started
+            first = (self.last_end or now) - (origin if origin is not None else now)
+            return max(0.0, first * remaining - (now - (self.last_end or now)))
+        per_round = moving_median(self.round_times) or 0.0
+        boundaries = remaining
+        per_boundary = moving_median(self.boundary_times)
+        if per_boundary is not None:
+            per_tick = moving_median(self.tick_times) or 0.0
+            if self.boundary_round == self.rounds_done + 1 and not self.pending:
+                boundaries -= 1  # this round's boundary is over
+            total = per_tick * remaining + per_boundary * boundaries
+            into = now - (self.last_end or now) - self.boundary_in_round
+        else:
+            total = per_round * remaining
+            into = now - (self.last_end or now)
+        return max(0.0, total - max(0.0, into))
 
     def status_text(self) -> str:
         """What the run is doing now: `boundary 4: 2 of 3 LLM calls pending`, `round 3/30`."""

@@ -11,7 +11,11 @@ the same campaign skips every cell whose directory holds a complete run of the s
 configuration (summary.json with N*K records, the same config.json, keys added by a later version
 counted at their defaults) and reruns the others from scratch. The campaign ends with
 `OUT/campaign.json`, `OUT/campaign.md` and `OUT/campaign_ci.png`: per-seed results and the
-across-seed mean with a 95 % bootstrap interval (`shared.metrics.aggregate`).
+across-seed mean with a 95 % bootstrap interval (`shared.metrics.aggregate`), the statistics of
+today's standard (IQM and mean with stratified-bootstrap CIs over runs, performance profiles, the
+probability of improvement of every pair: `shared.metrics.campaign_stats`, issue #23) in
+`campaign_stats.png`, the comparison with the paper, `campaign_records.csv/.parquet` (every cell's
+records, long format) and `marl_eval.json` (marl-eval's raw-data format).
 
 With `assignments` (`--assignments all|K`, issue #11 item 5) every configuration also runs one cell
 per LLM-to-start assignment (label `<config>-a<perm>`, e.g. `C4-a102`), and the reports add a model x
@@ -27,8 +31,10 @@ The modules, each importing only those above it:
     assignments.py  LLM-to-start permutations: `--assignments`, the permuted roster
     spec.py         `Cell`, `CampaignSpec` (the grid), `--seeds` / `--variant`, campaign.spec.json
     cells.py        one cell's run: `run_cell`, the complete-run check, `run_cell_index`, `CampaignResult`
+    statistics.py   the statistics block and its files: campaign_stats.png, records table, marl_eval.json
     reports.py      campaign.json / campaign.md / campaign_ci.png from a `CampaignResult`
-    executors.py    where pending cells run: in this process, a spawned pool, or Ray; the progress bar
+    executors.py    where pending cells run: in this process, a spawned pool, or Ray; the progress
+                    (a bar on a terminal, plain lines elsewhere, an ETA from measured cell times)
     run.py          `run_campaign` (run or resume, then report) and `collect_campaign` (report only)
     k8s.py          `--emit k8s-job`: the campaign as a Kubernetes Indexed Job (uses spec.py only)
 """

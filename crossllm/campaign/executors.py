@@ -6,20 +6,24 @@ the same (run.py picks one)."""
 from __future__ import annotations
 
 import concurrent.futures as cf
+import math
 import multiprocessing
 import os
 import signal
+import statistics
 import sys
+import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import replace
 from types import FrameType
-from typing import Any
+from typing import IO, Any
 
 from crossllm.campaign.cells import CellOutcome, CellResult, CellRunner, CellTask
 from crossllm.campaign.reports import fmt_value
+from crossllm.progress import choose_mode, format_duration
 
 THREAD_ENV = {
     "OMP_NUM_THREADS": "1",
@@ -65,24 +69,71 @@ def check_executor(executor: str) -> None:
 
 
 class Progress:
-    """A tqdm bar over cells naming the cells in flight (silent when disabled)."""
+    """A campaign's progress: a tqdm bar over cells naming the cells in flight on a terminal, one
+    plain line per finished cell elsewhere (a log file, CI: no carriage returns), nothing when
+    disabled. Both show the elapsed time and an ETA from the measured cell times (`eta_s`)."""
 
-    def __init__(self, total: int, name: str, enabled: bool) -> None:
+    def __init__(
+        self,
+        total: int,
+        name: str,
+        enabled: bool,
+        *,
+        workers: int = 1,
+        labels: Sequence[str] = (),
+        stream: IO[str] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.enabled = enabled
+        self.total = total
+        self.name = name
+        self.workers = max(1, workers)
+        self.stream = stream if stream is not None else sys.stderr
+        self.clock = clock
+        self.started = clock()
+        self.done = 0
+        self.remaining: list[str] = list(labels)
+        """The labels of the cells not finished yet (one entry per cell)."""
+        self.times: dict[str, list[float]] = {}
+        """Measured wall times of the cells run here, per label (a skipped cell took none)."""
+        self.mode = choose_mode(not enabled, self.stream)
         self.bar: Any = None
-        if enabled:
+        if self.mode == "bar":
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, desc=name, unit="cell", file=sys.stderr, dynamic_ncols=True)
+            self.bar = tqdm(total=total, desc=name, unit="cell", file=self.stream, dynamic_ncols=True,
+                            bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} cells "
+                            "[{elapsed}{postfix}]")  # fmt: skip
+
+    def eta_s(self) -> float | None:
+        """Each remaining cell at the median measured time of its label's cells (of all cells
+        measured when its label has none yet), over the workers; None before a cell was measured."""
+        every = [t for times in self.times.values() for t in times]
+        if not every:
+            return None if self.remaining else 0.0
+        overall = statistics.median(every)
+        work = math.fsum(statistics.median(self.times[label]) if label in self.times else overall
+                         for label in self.remaining)  # fmt: skip
+        return work / min(self.workers, max(1, len(self.remaining)))
+
+    def _eta_text(self) -> str:
+        return f"ETA {format_duration(self.eta_s())}"
 
     def running(self, keys: Sequence[str]) -> None:
         if self.bar is not None:
-            self.bar.set_postfix_str("running: " + (", ".join(keys) or "-"), refresh=True)
+            self.bar.set_postfix_str(
+                f"{self._eta_text()}, running: " + (", ".join(keys) or "-"), refresh=True
+            )
 
     def finished(self, result: CellResult) -> None:
-        if self.bar is None:
-            return
         o = result.outcome
+        self.done += 1
+        if result.cell.label in self.remaining:
+            self.remaining.remove(result.cell.label)
+        if o.status in ("done", "failed") and o.wall_s > 0:
+            self.times.setdefault(result.cell.label, []).append(o.wall_s)
+        if self.mode == "quiet":
+            return
         if o.status == "done" and o.summary is not None:
             s = o.summary
             line = (f"{result.cell.key}: done in {o.wall_s:.1f} s, {s['successes']}/{s['records']} "
@@ -91,8 +142,13 @@ class Progress:
             line = f"{result.cell.key}: FAILED: {o.error}"
         else:
             line = f"{result.cell.key}: {o.status}"
-        self.bar.write(line, file=sys.stderr)
-        self.bar.update(1)
+        if self.bar is not None:
+            self.bar.write(line, file=self.stream)
+            self.bar.update(1)
+            return
+        elapsed = format_duration(self.clock() - self.started)
+        head = f"  {self.name} {self.done:>3}/{self.total} cells"
+        print(f"{head}: {line}  [{elapsed} elapsed, {self._eta_text()}]", file=self.stream, flush=True)
 
     def close(self) -> None:
         if self.bar is not None:

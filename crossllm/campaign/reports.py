@@ -1,6 +1,8 @@
 """A campaign's reports: campaign.json, campaign.md and campaign_ci.png. The across-seed mean of
 every metric per configuration label with a 95 % bootstrap interval (`shared.metrics.aggregate`),
-the model x start table of an assignments campaign, the markdown and the figure."""
+the model x start table of an assignments campaign, the markdown and the figure; the statistics
+of today's standard and their files (IQM, profiles, probability of improvement, the long-format
+records, marl_eval.json: `crossllm.campaign.statistics`) and the comparison with the paper."""
 
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ from crossllm.campaign.cells import (
     relative_path,
 )
 from crossllm.campaign.spec import Cell
+from crossllm.campaign.statistics import STATS_PNG, statistics_block, statistics_lines, write_statistics
 from shared.exports import read_rows, render_json
 from shared.metrics.aggregate import (
     BOOTSTRAP_RESAMPLES,
@@ -27,6 +30,9 @@ from shared.metrics.aggregate import (
     SCALAR_METRICS,
     aggregate_groups,
 )
+from shared.metrics.campaign_stats import improvement_of
+from shared.metrics.paper_compare import comparison_paragraph
+from shared.metrics.tables import PAPER_RESULTS
 
 
 def aggregate_cells(
@@ -139,15 +145,41 @@ def write_reports(
     }
     if result.spec.assignments is not None:
         doc["assignments"] = aggregate_assignments(result.cells)
+    stats_block = statistics_block(result.cells)
+    doc["statistics"] = stats_block
+    extra, parquet_note = write_statistics(result.spec.name, result.cells, out, stats_block)
+    doc["files"] = {key: path.name for key, path in extra.items()}
+    doc["parquet_note"] = parquet_note or None
     files = {
         "json": out / "campaign.json",
         "markdown": out / "campaign.md",
         "figure": out / "campaign_ci.png",
+        **extra,
     }
     files["json"].write_bytes(render_json(doc))
     files["markdown"].write_text(render_markdown(result, doc), encoding="utf-8")
     plot_campaign(result, files["figure"])
     return files
+
+
+def paper_lines(result: CampaignResult, doc: Mapping[str, Any]) -> list[str]:
+    """campaign.md's comparison with the paper: the across-seed means of the configurations the
+    paper has (no variant), with the campaign's probability of improvement per pair."""
+    agg = result.aggregate
+    plain = {label: b for label, b in agg.items() if b.get("variant") is None and label in PAPER_RESULTS}
+    stats_block = doc.get("statistics") or {}
+    sentences = comparison_paragraph(
+        {label: b["metrics"]["median"]["mean"] for label, b in plain.items()},
+        {label: b["metrics"]["success_rate"]["mean"] for label, b in plain.items()},
+        (lambda x, y: improvement_of(stats_block, "median_ticks", x, y)) if stats_block else None,
+        source="this campaign (across-seed means)",
+        improvement_basis="; ".join(
+            dict.fromkeys(b["source_text"] for b in (stats_block.get("labels") or {}).values())
+        ),
+    )
+    if not sentences:
+        return []
+    return ["", "## Compared with the paper", "", " ".join(sentences)]
 
 
 # -------------------------------------------------------------------------------------- campaign.md
@@ -252,6 +284,13 @@ def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
             lines.append("| " + " | ".join(row) + " |")
     for base, block in doc.get("assignments", {}).items():
         lines += _assignment_lines(base, block)
+    stats_block = doc.get("statistics") or {}
+    lines += statistics_lines(stats_block, STATS_PNG if "stats_figure" in doc.get("files", {}) else None)
+    lines += paper_lines(result, doc)
+    lines += ["", "## Files", ""]
+    lines += [f"- `{name}`" for name in doc.get("files", {}).values()]
+    if doc.get("parquet_note"):
+        lines.append(f"- **{doc['parquet_note']}**")
     missing = [c for c in result.cells if c.status == "missing"]
     if missing:
         lines += ["", f"## Missing cells ({len(missing)} of {len(result.cells)})", ""]
@@ -337,6 +376,7 @@ def plot_campaign(result: CampaignResult, path: Path) -> None:
     FigureCanvasAgg(fig)
     axes = fig.subplots(2, 3, squeeze=False).ravel()
     xs = list(range(len(labels)))
+    marked = False
     for ax, (metric, title) in zip(axes, PLOT_METRICS, strict=True):
         ax.set_title(title, fontsize=10)
         ax.grid(axis="y", alpha=0.3, linewidth=0.6)
@@ -364,6 +404,10 @@ def plot_campaign(result: CampaignResult, path: Path) -> None:
             ax.errorbar([x + 0.06], [mean], yerr=[[mean - lo], [hi - mean]], fmt="o", color=color,
                         ecolor=color, elinewidth=2.0, capsize=5, capthick=1.6, markersize=7,
                         markeredgecolor="white", zorder=3)  # fmt: skip
+            paper = PAPER_RESULTS.get(agg[label]["config"], {}).get(metric)
+            if paper is not None and agg[label].get("variant") is None:  # the paper's value: a dashed bar
+                ax.plot([x - 0.32, x + 0.32], [paper, paper], color="black", ls="--", lw=1.2, zorder=4)
+                marked = True
         ax.set_xticks(xs)
         ax.set_xticklabels(ticks, rotation=30 if crowded else 0, ha="right" if crowded else "center",
                            fontsize=9)  # fmt: skip
@@ -377,7 +421,8 @@ def plot_campaign(result: CampaignResult, path: Path) -> None:
             ax.axhline(0.0, color="0.4", linewidth=0.8, linestyle="--", zorder=1)
     fig.suptitle(
         f"Campaign {result.spec.name}: mean over {_seed_text(result.spec.seeds)} with 95 % "
-        "percentile-bootstrap CI (bars); dots = individual seeds",
+        "percentile-bootstrap CI (bars); dots = individual seeds"
+        + ("; dashed = the paper's value" if marked else ""),
         fontsize=11,
     )
     fig.savefig(path)

@@ -82,14 +82,16 @@ def run_campaign(
     write_spec(spec, out_dir)
 
     results: dict[Cell, CellResult] = {}
-    bar = Progress(len(tasks), spec.name, progress)
+    pending = [task for task in tasks if completed_summary(task.run_dir, task.cfg, task.run_id) is None]
+    check_cells_free(pending)
+    workers = 1 if jobs == 1 and executor != "ray" else (asked_jobs or jobs)
+    bar = Progress(len(tasks), spec.name, progress, workers=min(workers, max(1, len(pending))),
+                   labels=[t.cell.label for t in tasks])  # fmt: skip
 
     def record(task: CellTask, outcome: CellOutcome) -> None:
         results[task.cell] = CellResult(task.cell, task.run_id, task.run_dir, outcome)
         bar.finished(results[task.cell])
 
-    pending = [task for task in tasks if completed_summary(task.run_dir, task.cfg, task.run_id) is None]
-    check_cells_free(pending)
     for task in tasks:
         summary = None if task in pending else completed_summary(task.run_dir, task.cfg, task.run_id)
         if summary is not None:

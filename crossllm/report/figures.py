@@ -33,12 +33,16 @@ from shared.metrics.report_data import (
     robot_traces,
     stack_levels,
 )
+from shared.metrics.tables import PAPER_RESULTS
 
 FIG2_PNG = "fig2_trajectories.png"
 FIG3_PNG = "fig3_completion.png"
 ROBOT_COLORS = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
 """Okabe-Ito, colour-blind safe; robot i keeps colour i in every panel."""
 ROBOT_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+PAPER_COLOR = "#B2182B"
+"""The paper's values in every figure: a dark red dashed line."""
+PAPER_MEDIAN_LABEL = "paper's median (its Table II)"
 CONFIG_COLORS = ("#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#937860", "#DA8BC3", "#8C8C8C")
 
 
@@ -203,6 +207,12 @@ def _draw_panel(
             if level is not None and p.placement.label is not None:
                 _top_label(ax, p.round, top, level, p.placement.label, "black", bold=False)
 
+    paper = PAPER_RESULTS.get(panel.run.label, {}).get("median")
+    if paper is not None:  # the paper's pooled median over all rounds, on the same scale
+        (line,) = ax.plot([0.5, panel.run.rounds + 0.5], [scale.forward(paper)] * 2, color=PAPER_COLOR,
+                          ls=(0, (4, 3)), lw=1.1, zorder=2, label=PAPER_MEDIAN_LABEL)  # fmt: skip
+        handles.setdefault(PAPER_MEDIAN_LABEL, line)
+
     rounds = panel.run.rounds
     ax.set_ylim(-0.02, ylim_top)
     ax.set_yticks([t.position for t in ticks], labels=[t.label for t in ticks])
@@ -316,10 +326,19 @@ def draw_completion(runs: Sequence[RunData], path: Path) -> None:
         for patch, color in zip(artists["boxes"], colors, strict=True):
             patch.set_facecolor((*to_rgb(color), 0.18))
             patch.set_zorder(1.5)  # the fill behind the points; median, whiskers and caps above them
+    papers = [
+        (n, PAPER_RESULTS[run.label]) for n, run in enumerate(runs, start=1) if run.label in PAPER_RESULTS
+    ]
+    for n, paper in papers:  # the paper's median and IQR beside ours
+        ax.plot(
+            [n - 0.34, n + 0.34], [paper["median"]] * 2, color=PAPER_COLOR, ls=(0, (4, 3)), lw=1.4, zorder=4
+        )
+        ax.plot([n + 0.34] * 2, list(paper["iqr"]), color=PAPER_COLOR, lw=2.2, alpha=0.6, zorder=4)
     ax.text(
         0.99,
         0.98,
-        "box: IQR, bar: median, whiskers: P5-P95\npoints: successful records (jittered); timeouts excluded",
+        "box: IQR, bar: median, whiskers: P5-P95\npoints: successful records (jittered); timeouts excluded"
+        + ("\nred dashed: the paper's median, red bar: its IQR" if papers else ""),
         transform=ax.transAxes,
         ha="right",
         va="top",

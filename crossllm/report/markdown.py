@@ -10,6 +10,7 @@ from crossllm.report.evals import EVAL_PNG, eval_markdown
 from crossllm.report.figures import robot_styles
 from crossllm.report.load import RunData
 from crossllm.report.world import world_markdown
+from shared.metrics.paper_compare import comparison_paragraph, medians_of, success_rates_of
 from shared.metrics.report_data import LlmAccount, describe_config, llm_accounting, robot_labels
 from shared.metrics.tables import MISSING, PAPER_RESULTS, fmt_number, table_ii, table_iii, table_iv
 
@@ -129,6 +130,20 @@ def _shape_note(runs: Sequence[RunData]) -> str | None:
     )
 
 
+def _paper_section(runs: Sequence[RunData]) -> list[str]:
+    """Where our ordering matches the paper's and where not, in words (no lines without a paper
+    configuration). One run per configuration: no interval; a campaign's report has them."""
+    plain = {run.label: run.summary for run in runs if run.label in PAPER_RESULTS}
+    sentences = comparison_paragraph(medians_of(plain), success_rates_of(plain), source="this report")
+    if not sentences:
+        return []
+    sentences.append(
+        "One run per configuration gives no interval: `crossllm campaign` over seeds gives each "
+        "difference a confidence interval and a probability of improvement."
+    )
+    return ["## Compared with the paper", "", " ".join(sentences), ""]
+
+
 def render_markdown(
     runs: Sequence[RunData], fig2: str, fig3: str, fig_eval: str = EVAL_PNG, fig_world: str | None = None
 ) -> str:
@@ -142,7 +157,9 @@ def render_markdown(
         "Metrics are recomputed from each run's `records.csv` (SPEC section 7) and cross-checked against "
         "its `summary.json`."
         + (
-            f" Rows marked *paper* give the paper's published values ({', '.join(paper_configs)})."
+            f" Rows marked *paper* give the paper's published values ({', '.join(paper_configs)}) and rows"
+            " marked *Δ* our value minus the paper's (with the difference as a % of the paper's value;"
+            " percentages in percentage points, pp)."
             if paper_configs
             else ""
         ),
@@ -196,26 +213,28 @@ def render_markdown(
         "medians pool the successful records of the first and last min(5, K) rounds; "
         'I_c = 100 (M_early - M_late) / M_early. "–" marks a metric without data.',
         "",
-        table_ii(summaries, reference=True, markdown=True),
+        table_ii(summaries, reference=True, markdown=True, difference=True),
         "## Table III: complementary efficiency and slow-tail summaries",
         "",
         "LBSE = (1/NK) sum y min(1, L_i / T) (higher is better); WDC_0.10 = mean of the worst 10 % tick "
         "costs, a timeout counted as T_max (lower is better).",
         "",
-        table_iii(summaries, reference=True, markdown=True),
+        table_iii(summaries, reference=True, markdown=True, difference=True),
         "## Table IV: successful completion-tick medians by robot",
         "",
         "Columns are the robots in roster order, labelled by their LLM; the *paper* row matches robots "
         "by roster position.",
         "",
-        table_iv(summaries, labels, reference=True, markdown=True),
+        table_iv(summaries, labels, reference=True, markdown=True, difference=True),
+        *_paper_section(runs),
         "## Figure 2: completion ticks over rounds",
         "",
         f"![Figure 2: completion ticks over rounds per configuration]({fig2})",
         "",
         "*Completion ticks per round, one panel per configuration. Each curve is one robot (legend by its "
         "LLM); the dashed line is the pooled round-wise median of the N robots, a timeout counted as "
-        "T_max. All panels share the paper's piecewise-linear vertical scale: 0-100 ticks occupy 70 % of "
+        "T_max; the dark red dashed line is the paper's median (its Table II, pooled over all rounds). "
+        "All panels share the paper's piecewise-linear vertical scale: 0-100 ticks occupy 70 % of "
         "the height and 100-300 ticks the remaining 30 %; the break marks on the axis at 100 show the "
         "change of scale. Values above 300 ticks are placed on the upper boundary (shaded band above "
         "it) and labelled with their actual value; a timeout is marked `TO` there.*",
@@ -226,7 +245,8 @@ def render_markdown(
         "",
         "*Boxes span the IQR [P25, P75] with the median as the bar; whiskers span the 5th-95th percentiles "
         "(not 1.5 IQR); the points are the individual successful records, jittered horizontally with a "
-        "fixed seed. Timeouts are excluded here (their count is under each label) and retained in "
+        "fixed seed. The dark red dashed line is the paper's median and the red bar its IQR. Timeouts "
+        "are excluded here (their count is under each label) and retained in "
         "Table II's success rate and Table III's WDC_0.10. Linear vertical scale.*",
         "",
         *eval_markdown(runs, fig_eval),

@@ -4,8 +4,9 @@ Input: configuration name -> summary (the per-configuration block of `summary.js
 the order given. Tables II and III put configurations in columns like the paper's Table II; Table IV
 puts configurations in rows and robots in columns like the paper's Table IV. With `reference=True`
 each of our rows is followed by the paper's published value (`PAPER_RESULTS`), so a reproduction
-and the paper read at a glance. A missing value is "–" (SPEC section 10); a configuration the paper
-does not have gets a blank reference cell.
+and the paper read at a glance; with `difference=True` also by the difference, ours - paper (and
+as a % of the paper's value, or in percentage points for the percentages SR and I_c). A missing
+value is "–" (SPEC section 10); a configuration the paper does not have gets a blank reference cell.
 
 Rounding is half-up on the shortest decimal form of the float, as the paper prints (an
 interpolated quartile 49.25 shows as 49.3, where Python's format would give 49.2).
@@ -160,17 +161,44 @@ def _paper_label(markdown: bool) -> str:
 _Cell = Callable[[Mapping[str, Any]], str]
 """Renders one table cell from one summary."""
 
+_Value = Callable[[Mapping[str, Any]], Any]
+"""The number a Δ row compares (None: the row has no difference)."""
+
+
+def fmt_difference(ours: Any, paper: Any, digits: int, kind: str = "relative") -> str:
+    """Δ = ours - paper, signed, `digits` decimals; `relative` adds Δ as a % of the paper's value
+    (none when that is 0), `points` marks a difference of two percentages (pp), any other kind
+    gives the difference alone; "–" when either value is missing."""
+    if not (_is_number(ours) and _is_number(paper)):
+        return MISSING
+    delta = float(ours) - float(paper)
+    text = fmt_number(delta, digits)
+    text = text if text.startswith("-") or float(text) == 0 else "+" + text
+    if kind == "points":
+        return f"{text} pp"
+    if kind == "relative" and float(paper) != 0:
+        pct = fmt_number(100.0 * delta / abs(float(paper)), 0)
+        pct = pct if pct.startswith("-") or float(pct) == 0 else "+" + pct
+        return f"{text} ({pct} %)"
+    return text
+
+
+def _difference_label(markdown: bool) -> str:
+    return "*Δ ours − paper*" if markdown else "  Δ"
+
 
 def _metric_table(
     summaries: Mapping[str, Mapping[str, Any]],
     metrics: Sequence[tuple[str, _Cell]],
     reference: bool,
     markdown: bool,
+    differences: Sequence[tuple[_Value, int, str] | None] | None = None,
 ) -> str:
-    """Rows = metrics, columns = configurations; a "paper" row under each row when `reference`."""
+    """Rows = metrics, columns = configurations; a "paper" row under each row when `reference`,
+    and a Δ row under that when `differences` gives the row's (value, digits, kind)."""
     names = list(summaries)
     rows: list[list[str]] = []
-    for label, cell in metrics:
+    for i, (label, cell) in enumerate(metrics):
         rows.append([label, *(cell(summaries[n]) for n in names)])
         if reference:
             rows.append(
@@ -179,6 +207,20 @@ def _metric_table(
                     *(cell(PAPER_RESULTS[n]) if n in PAPER_RESULTS else "" for n in names),
                 ]
             )
+            spec = differences[i] if differences is not None else None
+            if spec is not None:
+                value, digits, kind = spec
+                rows.append(
+                    [
+                        _difference_label(markdown),
+                        *(
+                            fmt_difference(value(summaries[n]), value(PAPER_RESULTS[n]), digits, kind)
+                            if n in PAPER_RESULTS
+                            else ""
+                            for n in names
+                        ),
+                    ]
+                )
     return _render(["Metric", *names], rows, markdown)
 
 
@@ -186,9 +228,15 @@ def _metric_table(
 
 
 def table_ii(
-    summaries: Mapping[str, Mapping[str, Any]], *, reference: bool = False, markdown: bool = False
+    summaries: Mapping[str, Mapping[str, Any]],
+    *,
+    reference: bool = False,
+    markdown: bool = False,
+    difference: bool = False,
 ) -> str:
-    """Table II, overall performance: SR, median [IQR], mean, P90, early / late medians, I_c."""
+    """Table II, overall performance: SR, median [IQR], mean, P90, early / late medians, I_c.
+    `difference` (with `reference`): a Δ row (ours - paper, and as a % of the paper's value;
+    SR and I_c in percentage points) under each paper row."""
     metrics: list[tuple[str, _Cell]] = [
         ("Success (SR %)", fmt_success),
         ("Median [IQR]", fmt_median_iqr),
@@ -198,18 +246,40 @@ def table_ii(
         ("Late", lambda s: fmt_tick_median(s.get("late_median"))),
         ("I_c (%)", lambda s: fmt_number(s.get("improvement_pct"), 1)),
     ]
-    return _metric_table(summaries, metrics, reference, markdown)
+    deltas: list[tuple[_Value, int, str] | None] = [
+        (lambda s: _percent(s.get("success_rate")), 1, "points"),
+        (lambda s: s.get("median"), 1, "relative"),
+        (lambda s: s.get("mean"), 1, "relative"),
+        (lambda s: s.get("p90"), 1, "relative"),
+        (lambda s: s.get("early_median"), 1, "relative"),
+        (lambda s: s.get("late_median"), 1, "relative"),
+        (lambda s: s.get("improvement_pct"), 1, "points"),
+    ]
+    return _metric_table(summaries, metrics, reference, markdown, deltas if difference else None)
+
+
+def _percent(rate: Any) -> Any:
+    return 100.0 * rate if _is_number(rate) else None
 
 
 def table_iii(
-    summaries: Mapping[str, Mapping[str, Any]], *, reference: bool = False, markdown: bool = False
+    summaries: Mapping[str, Mapping[str, Any]],
+    *,
+    reference: bool = False,
+    markdown: bool = False,
+    difference: bool = False,
 ) -> str:
-    """Table III, complementary summaries: LBSE (higher is better), WDC_0.10 (lower is better)."""
+    """Table III, complementary summaries: LBSE (higher is better), WDC_0.10 (lower is better);
+    `difference` as in `table_ii`."""
     metrics: list[tuple[str, _Cell]] = [
         ("LBSE ↑", lambda s: fmt_number(s.get("lbse"), 3)),
         ("WDC_0.10 (ticks) ↓", lambda s: fmt_number(s.get("wdc_10"), 1)),
     ]
-    return _metric_table(summaries, metrics, reference, markdown)
+    deltas: list[tuple[_Value, int, str] | None] = [
+        (lambda s: s.get("lbse"), 3, "relative"),
+        (lambda s: s.get("wdc_10"), 1, "relative"),
+    ]
+    return _metric_table(summaries, metrics, reference, markdown, deltas if difference else None)
 
 
 def table_iv(
@@ -218,6 +288,7 @@ def table_iv(
     *,
     reference: bool = False,
     markdown: bool = False,
+    difference: bool = False,
 ) -> str:
     """Table IV, per-robot successful medians: rows = configurations, columns = robots.
 
@@ -243,4 +314,14 @@ def table_iv(
                     *(fmt_number(paper[j], 1) if j < len(paper) else "" for j in range(len(robots))),
                 ]
             )
+            if difference:
+                rows.append(
+                    [
+                        _difference_label(markdown),
+                        *(
+                            fmt_difference(medians.get(r), paper[j], 1) if j < len(paper) else ""
+                            for j, r in enumerate(robots)
+                        ),
+                    ]
+                )
     return _render(["Config.", *(labels.get(r, r) for r in robots)], rows, markdown)

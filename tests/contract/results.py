@@ -1,4 +1,5 @@
-"""The README's results tables (ours beside the paper's Tables II-IV), from a run's summary.json.
+"""The README's results tables (ours, the paper's Tables II-IV and the difference), from a run's
+summary.json, and the two orderings by median.
 
 Our numbers come from `summary.json` of a `crossllm run --config all` directory, the paper's from
 `shared.metrics.tables.PAPER_RESULTS`, and both are rounded by that module's `fmt_number` (half-up,
@@ -18,7 +19,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from shared.metrics.tables import PAPER_RESULTS, fmt_number, fmt_tick_median
+from shared.metrics.paper_compare import order_text
+from shared.metrics.tables import PAPER_RESULTS, fmt_difference, fmt_number, fmt_tick_median
 from tests.helpers import REPO
 
 PAGE = Path("README.md")
@@ -44,29 +46,40 @@ def _iqr(s: Summary) -> str:
     return f"{_num(iqr[0], 1)}–{_num(iqr[1], 1)}"
 
 
+def _delta(ours: Any, paper: Any, digits: int) -> str:
+    """ours - paper, signed, without the report's % (the README stays short)."""
+    return fmt_difference(ours, paper, digits, kind="absolute").replace("-", "−")
+
+
+# (label, cell, the value its Δ compares or None, Δ digits)
 TABLE_II = (
-    ("successes of 90", lambda s: str(s.get("successes", "–"))),
-    ("median", lambda s: _num(s.get("median"), 1)),
-    ("IQR (P25–P75)", _iqr),
-    ("mean", lambda s: _num(s.get("mean"), 1)),
-    ("P90", lambda s: _num(s.get("p90"), 1)),
-    ("early (rounds 1–5)", lambda s: _median(s.get("early_median"))),
-    ("late (rounds 26–30)", lambda s: _median(s.get("late_median"))),
-    ("I_c %", lambda s: _num(s.get("improvement_pct"), 1)),
+    ("successes of 90", lambda s: str(s.get("successes", "–")), lambda s: s.get("successes"), 0),
+    ("median", lambda s: _num(s.get("median"), 1), lambda s: s.get("median"), 1),
+    ("IQR (P25–P75)", _iqr, None, 0),
+    ("mean", lambda s: _num(s.get("mean"), 1), lambda s: s.get("mean"), 1),
+    ("P90", lambda s: _num(s.get("p90"), 1), lambda s: s.get("p90"), 1),
+    ("early (rounds 1–5)", lambda s: _median(s.get("early_median")), lambda s: s.get("early_median"), 1),
+    ("late (rounds 26–30)", lambda s: _median(s.get("late_median")), lambda s: s.get("late_median"), 1),
+    ("I_c %", lambda s: _num(s.get("improvement_pct"), 1), lambda s: s.get("improvement_pct"), 1),
 )
 TABLE_III = (
-    ("LBSE ↑", lambda s: _num(s.get("lbse"), 3)),
-    ("WDC_0.10 ↓", lambda s: _num(s.get("wdc_10"), 1)),
+    ("LBSE ↑", lambda s: _num(s.get("lbse"), 3), lambda s: s.get("lbse"), 3),
+    ("WDC_0.10 ↓", lambda s: _num(s.get("wdc_10"), 1), lambda s: s.get("wdc_10"), 1),
 )
 
 
 def _metric_table(ours: Mapping[str, Summary], rows: Any) -> list[str]:
     lines = [
-        "| metric | " + " | ".join(f"{c} ours / paper" for c in CONFIGS) + " |",
+        "| metric | " + " | ".join(f"{c} ours / paper / Δ" for c in CONFIGS) + " |",
         "|---|" + "---:|" * len(CONFIGS),
     ]
-    for label, cell in rows:
-        cells = [f"{cell(ours[c])} / {cell(PAPER_RESULTS[c])}" for c in CONFIGS]
+    for label, cell, value, digits in rows:
+        cells = []
+        for c in CONFIGS:
+            text = f"{cell(ours[c])} / {cell(PAPER_RESULTS[c])}"
+            if value is not None:
+                text += f" / {_delta(value(ours[c]), value(PAPER_RESULTS[c]), digits)}"
+            cells.append(text)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines
 
@@ -74,13 +87,16 @@ def _metric_table(ours: Mapping[str, Summary], rows: Any) -> list[str]:
 def _per_robot_table(ours: Mapping[str, Summary]) -> list[str]:
     n = len(ROBOT_MODELS)
     lines = [
-        "| config | " + " | ".join(f"r{i + 1} ours / paper" for i in range(n)) + " |",
+        "| config | " + " | ".join(f"r{i + 1} ours / paper / Δ" for i in range(n)) + " |",
         "|---|" + "---:|" * n,
     ]
     for c in CONFIGS:
         mine = list((ours[c].get("per_robot_median") or {}).values())
         theirs = list(PAPER_RESULTS[c]["per_robot_median"].values())
-        cells = [f"{_num(mine[i] if i < len(mine) else None, 1)} / {_num(theirs[i], 1)}" for i in range(n)]
+        cells = []
+        for i in range(n):
+            value = mine[i] if i < len(mine) else None
+            cells.append(f"{_num(value, 1)} / {_num(theirs[i], 1)} / {_delta(value, theirs[i], 1)}")
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     return lines
 
@@ -101,6 +117,12 @@ def tables(summary: Mapping[str, Any]) -> str:
         f"Table IV, median completion ticks per robot ({models}):",
         "",
         *_per_robot_table(ours),
+        "",
+        "By median completion ticks (fewer is better) this run orders "
+        + order_text({c: ours[c]["median"] for c in CONFIGS if ours[c].get("median") is not None}, True)
+        + "; the paper "
+        + order_text({c: PAPER_RESULTS[c]["median"] for c in CONFIGS}, True)
+        + ".",
     ]
     return "\n".join(lines) + "\n"
 

@@ -170,7 +170,7 @@ def test_variants_get_their_own_label_run_id_and_directory(tmp_path: Path) -> No
 
 # ------------------------------------------------------------------------------------- the package
 
-CAMPAIGN_MODULES = ("assignments", "spec", "cells", "reports", "executors", "run")
+CAMPAIGN_MODULES = ("assignments", "spec", "cells", "statistics", "reports", "executors", "run")
 """crossllm/campaign/ in the package docstring's order: each module imports only those before it."""
 
 

@@ -63,17 +63,52 @@ def test_a_boundary_counts_its_pending_calls_down() -> None:
     assert p.status_text() == "round 1/4"
 
 
-def test_eta_is_the_mean_pace_of_the_rounds_watched() -> None:
+def test_eta_after_one_round_counts_from_the_first_event_not_the_launch() -> None:
     p, clock = _progress(rounds=4)
     assert p.eta_s() is None
-    clock.now = 130.0  # 30 s in, round 1 ends
+    clock.now = 160.0  # 60 s of start-up (services, a local model) before anything is heard
+    p.on_boundary(1)
+    clock.now = 190.0  # round 1 (its initialisation included) took 30 s from there
     assert p.on_round_end(1, [Outcome("r1", True, 41), Outcome("r2", False, 1000), Outcome("r3", True, 7)])
-    assert p.eta_s() == 90.0  # 3 rounds left at 30 s each
+    assert p.eta_s() == 90.0  # 3 rounds left at 30 s each (the launch-time pace would say 270)
+    clock.now = 200.0
+    assert p.eta_s() == 80.0  # 10 s into round 2 already
+
+
+def test_eta_is_the_moving_median_of_the_measured_rounds() -> None:
+    p, clock = _progress(rounds=10)
+    for k, t in enumerate((110.0, 130.0, 140.0, 190.0), start=1):  # rounds 2-4: 20, 10, 50 s
+        clock.now = t
+        assert p.on_round_end(k, [])
+    assert p.round_times == [20.0, 10.0, 50.0]
+    assert p.eta_s() == 6 * 20.0  # median(20, 10, 50) = 20, 6 rounds left
+    assert not p.on_round_end(4, []), "a re-sent RoundEnd"
+    for k, t in enumerate((200.0, 210.0, 220.0, 230.0), start=5):  # four 10 s rounds
+        clock.now = t
+        p.on_round_end(k, [])
+    # the last 5 measured: 10 50 10 10 10 -> 10; 2 rounds left
+    assert p.eta_s() == 20.0
+
+
+def test_eta_splits_rounds_into_ticks_and_measured_boundaries() -> None:
+    """A distributed run hears every PolicyReady: round 2's 40 s were a 30 s boundary (LLM calls)
+    and 10 s of ticks; with 2 rounds left, 2 x (10 + 30) s, then the boundary already over in the
+    current round is not counted again."""
+    p, clock = _progress(rounds=4)
+    clock.now = 100.0
+    p.on_round_end(1, [])  # opens boundary 2
+    clock.now = 130.0
+    for rid in ("r1", "r2", "r3"):
+        p.on_policy_ready(rid, 2)  # boundary 2 took 30 s
+    assert p.boundary_times == [30.0]
+    clock.now = 140.0
+    p.on_round_end(2, [])  # 40 s: 30 s boundary + 10 s ticks
+    assert (p.round_times, p.tick_times) == ([40.0], [10.0])
+    assert p.eta_s() == 2 * 10.0 + 2 * 30.0
     clock.now = 150.0
-    assert p.on_round_end(2, [])
-    assert p.eta_s() == 50.0  # 25 s per round, 2 left
-    assert not p.on_round_end(2, []), "a re-sent RoundEnd"
-    assert p.rounds_done == 2
+    for rid in ("r1", "r2", "r3"):
+        p.on_policy_ready(rid, 3)  # this time 10 s: boundary median(30, 10) = 20
+    assert p.eta_s() == 2 * 10.0 + 1 * 20.0  # round 3's boundary is over and took no tick time yet
 
 
 def test_a_resumed_run_counts_its_pace_from_the_first_round_it_saw() -> None:

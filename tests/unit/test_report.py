@@ -282,17 +282,22 @@ def test_single_run_report(campaign: Path, tmp_path: Path) -> None:
     table2 = _table(md, "## Table II")
     assert table2[0] == "| Metric | C1 |"
     labels = [line.split("|")[1].strip() for line in table2[2:]]
+    delta = "*Δ ours − paper*"
     assert labels == [
-        "Success (SR %)", "*paper*", "Median [IQR]", "*paper*", "Mean", "*paper*", "P90", "*paper*",
-        "Early", "*paper*", "Late", "*paper*", "I_c (%)", "*paper*",
+        "Success (SR %)", "*paper*", delta, "Median [IQR]", "*paper*", delta, "Mean", "*paper*", delta,
+        "P90", "*paper*", delta, "Early", "*paper*", delta, "Late", "*paper*", delta,
+        "I_c (%)", "*paper*", delta,
     ]  # fmt: skip
     assert "| *paper* | 90/90 (100.0) |" in table2
+    assert f"| {delta} | 0.0 pp |" in table2  # 12/12 here, 90/90 in the paper
     assert [line.split("|")[1].strip() for line in _table(md, "## Table III")[2:]] == [
-        "LBSE ↑", "*paper*", "WDC_0.10 (ticks) ↓", "*paper*",
+        "LBSE ↑", "*paper*", delta, "WDC_0.10 (ticks) ↓", "*paper*", delta,
     ]  # fmt: skip
     table4 = _table(md, "## Table IV")
     assert table4[0] == "| Config. | Llama-3.3-70B-Instruct | Phi-4 | Llama-3.1-70B-Instruct |"
     assert table4[2].startswith("| C1 |") and table4[3] == "| *paper* | 57.5 | 80.0 | 46.5 |"
+    assert table4[4].startswith(f"| {delta} |")
+    assert "## Compared with the paper" in md and "the paper orders C1 (69.0)." in md
     assert "![Figure 2: completion ticks over rounds per configuration](fig2_trajectories.png)" in md
     assert "](fig3_completion.png)" in md
     assert "K = 4" in md.split("## Checks", 1)[1].split("## Table II", 1)[0]  # differs from the paper
@@ -313,7 +318,7 @@ def test_parent_dir_expands_in_config_order_and_accounts_llm_faults(campaign: Pa
     assert report_problems(md, {name: v.summary for name, v in oracles.items()}) == []
     assert _table(md, "## Table II")[0] == "| Metric | C1 | C4 |"
     assert [line.split("|")[1].strip() for line in _table(md, "## Table IV")[2:]] == [
-        "C1", "*paper*", "C4", "*paper*",
+        "C1", "*paper*", "*Δ ours − paper*", "C4", "*paper*", "*Δ ours − paper*",
     ]  # fmt: skip
     assert f"OK C4: recomputed metrics agree with summary.json, {campaign.name}/summary.json." in md
     calls = [json.loads(line) for line in (campaign / "a-C4" / "llm_calls.jsonl").read_text().splitlines()]
