@@ -113,9 +113,10 @@ def comparison_paragraph(
         )
         if min(rates.values()) >= EASY_SUCCESS_RATE:
             lines.append(
-                "Every configuration succeeds almost always: the open task is easy (an untrained network "
-                "already reaches the goal most of the time), so the comparison rests on completion ticks; "
-                "obstacles make it harder (docs: Configurations, task difficulty)."
+                "Every configuration succeeds almost always: the open task is easy (no action turns a robot "
+                "away from the goal, and an untrained network already reaches it in its first round), so the "
+                "comparison rests on completion ticks; obstacles make it harder (docs: Configurations, how "
+                "hard is the task)."
             )
     return lines
 

@@ -77,6 +77,8 @@ def test_cells_run_one_by_one_as_job_pods_collect_to_the_local_campaign(tmp_path
     assert proc.returncode == 0, proc.stderr
     got, want = _doc(pods), _doc(local)
     assert got["aggregate"] == want["aggregate"] and got["spec"] == want["spec"]
+    assert got["statistics"] == want["statistics"]  # IQM, profiles, P(improvement): a function of the cells
+    assert (pods / "campaign_records.csv").read_bytes() == (local / "campaign_records.csv").read_bytes()
     strip = ("wall_s", "status")  # collected cells are "done", resumed ones would be "skipped (done)"
     assert [{k: v for k, v in c.items() if k not in strip} for c in got["cells"]] == [
         {k: v for k, v in c.items() if k not in strip} for c in want["cells"]
