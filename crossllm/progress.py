@@ -118,8 +118,10 @@ class RunProgress:
             self.first_event = self.clock()
 
     # -- events ---------------------------------------------------------------------------
-    def on_status(self, phase: str, round_index: int) -> bool:
-        if phase == "running":
+    def on_status(self, phase: str, round_index: int, heard: bool = True) -> bool:
+        """The world's status; `heard` False when it is not news of the run starting (the
+        in-process runner reports "running" only with each round's end)."""
+        if phase == "running" and heard:
             self._heard()
         changed = (phase, round_index) != (self.phase, self.round)
         self.phase = phase
@@ -309,7 +311,7 @@ class ProgressDisplay:
     def on_round(self, k: int, summaries: Sequence[Any]) -> None:
         outcomes = [Outcome(s.robot_id, bool(s.success), int(s.finish_tick)) for s in summaries]
         with self._lock:
-            self.progress.on_status("running", k)
+            self.progress.on_status("running", k, heard=False)  # at the round's end: no start time
             ended = self.progress.on_round_end(k, outcomes)
             # in one process nothing reports a boundary's calls: show none pending
             self.progress.boundary_round, self.progress.pending = None, set()

@@ -75,6 +75,19 @@ def test_eta_after_one_round_counts_from_the_first_event_not_the_launch() -> Non
     assert p.eta_s() == 80.0  # 10 s into round 2 already
 
 
+def test_in_process_the_first_round_counts_from_the_start() -> None:
+    """The in-process runner reports "running" only with a round's end: the first round is timed
+    from the display's start, not from that report (which would make it 0 s long)."""
+    p, clock = _progress(rounds=3)
+    display = ProgressDisplay(p, "quiet", io.StringIO())
+    clock.now = 125.0
+    display.on_round(1, [])
+    assert p.eta_s() == 50.0  # 25 s from the start at 100, 2 rounds left
+    clock.now = 135.0
+    display.on_round(2, [])
+    assert p.eta_s() == 10.0  # round 2 measured: 10 s
+
+
 def test_eta_is_the_moving_median_of_the_measured_rounds() -> None:
     p, clock = _progress(rounds=10)
     for k, t in enumerate((110.0, 130.0, 140.0, 190.0), start=1):  # rounds 2-4: 20, 10, 50 s
