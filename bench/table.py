@@ -53,6 +53,7 @@ class BenchConfig:
     signing: bool = True
     signing_n: int = 500  # bench/signing.py's --n and --reps
     signing_reps: int = 5
+    floors_ticks: int = 3000  # bench/floors.py: one 3-robot tick per transport (0: skipped)
 
 
 FULL = BenchConfig()
@@ -61,7 +62,7 @@ QUICK = BenchConfig(
     c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
     tls_n=200, tls_reps=1, tls_runs=1, durability_rounds=3, durability_reps=1, durability_saves=10,
-    signing_n=200, signing_reps=1,
+    signing_n=200, signing_reps=1, floors_ticks=1000,
 )  # fmt: skip
 
 
@@ -102,7 +103,7 @@ def host() -> dict[str, Any]:
 
 def collect(config: BenchConfig) -> dict[str, Any]:
     """Run every section once, in the order of `make bench`; return their numbers."""
-    from bench import bus, distributed, durability, learner, signing, tls
+    from bench import bus, distributed, durability, floors, learner, signing, tls
 
     started = time.time()
     meta: dict[str, Any] = {
@@ -132,6 +133,7 @@ def collect(config: BenchConfig) -> dict[str, Any]:
         config.durability_rounds, config.durability_reps, config.durability_saves, config.c4_max_ticks
     )
     res["signing"] = signing.signing_cost(config.signing_n, config.signing_reps) if config.signing else None
+    res["floors"] = floors.every_floor(3, config.floors_ticks) if config.floors_ticks else None
     meta["load_end"] = list(os.getloadavg())
     meta["took_s"] = time.time() - started
     return res
@@ -229,6 +231,15 @@ def rows(res: dict[str, Any]) -> list[Row]:
                 "signing off p50", sig["off p50"], n_sig),
             Row("sign + verify one Step (HMAC-SHA256)", "µs", sig["sign_us"] + sig["verify_us"],
                 "round trip p50, signing off", sig["off p50"], 5),
+        ]  # fmt: skip
+    fl = res.get("floors")
+    if fl:  # bench/floors.py: one 3-robot tick, each transport a fresh command
+        peer = fl["zenoh-peer"]
+        out += [
+            Row(f"one {peer['robots']}-robot tick p50, {name}", "µs", fl[variant]["per_tick_us_median"],
+                "raw Zenoh peer floor p50", peer["per_tick_us_median"], fl[variant]["ticks"])
+            for variant, name in (("bus", "this project's bus (peers, signed)"),
+                                  ("zenoh-client", "raw Zenoh via a router"), ("pipe", "os.pipe"))
         ]  # fmt: skip
     return out
 

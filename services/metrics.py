@@ -11,13 +11,14 @@ as an in-process run does and announces it. Restarted, it reopens its store and 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
 import logging
 import re
 import sqlite3
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -46,6 +47,7 @@ LATE_REPORTS_S = 5.0
 each publishes its totals as it exits (services/runtime.py run_on_bus), after the world's end
 that metrics saw; metrics stops waiting as soon as every other service's liveliness token is gone
 (the report goes out before the token), or after this long."""
+GROUP_MAX = 256  # rows committed as one group at most (a steady inflow still gets acknowledged)
 Row = TypeVar("Row", m.TickBatch, m.RecordRow, m.LlmCallRow, m.RoundSummaryMsg)
 Kept = TypeVar("Kept", m.TickRow, m.RecordRow, m.LlmCallRow)
 
@@ -112,11 +114,35 @@ class MetricsStore:
             self.db.close()
             raise StoreOfAnotherRun(f"{path} holds the rows of run {found[0]!r}, not {run_id!r}")
         self.run_id = run_id
+        self.deferred = False  # True: rows wait in the open transaction for `commit` (a group)
         if str(path) != ":memory:":  # the store's and its WAL's names are durable too (once)
             durable.fsync_dir(Path(path).resolve().parent)
 
     def close(self) -> None:
         self.db.close()
+
+    @contextlib.contextmanager
+    def _write(self) -> Iterator[None]:
+        """One row's writes: committed at once (one fsync each), or with `deferred` left in the
+        open transaction until `commit` makes the whole group durable with one fsync."""
+        if not self.deferred:
+            with self.db:
+                yield
+            return
+        if not self.db.in_transaction:
+            self.db.execute("BEGIN")
+        self.db.execute("SAVEPOINT row")  # a row that fails half-way leaves nothing in the group
+        try:
+            yield
+        except BaseException:
+            self.db.execute("ROLLBACK TO row")
+            raise
+        finally:
+            self.db.execute("RELEASE row")
+
+    def commit(self) -> None:
+        """Make every deferred write durable (WAL + synchronous FULL: one fsync for the group)."""
+        self.db.commit()
 
     def _existing(self, sql: str, args: tuple[Any, ...], blob: bytes | str) -> Stored | None:
         found = self.db.execute(sql, args).fetchone()
@@ -130,7 +156,7 @@ class MetricsStore:
         sql = "SELECT digest FROM tick_batches WHERE round = ? AND slot = ?"
         if (seen := self._existing(sql, (batch.round, slot), digest)) is not None:
             return seen
-        with self.db:
+        with self._write():
             self.db.execute("DELETE FROM ticks WHERE round = ? AND slot = ?", (batch.round, slot))
             self.db.executemany("INSERT INTO ticks VALUES (?, ?, ?, ?)", rows)
             self.db.execute(
@@ -143,7 +169,7 @@ class MetricsStore:
         sql = "SELECT row FROM records WHERE round = ? AND slot = ?"
         if (seen := self._existing(sql, (record.round, slot), blob)) is not None:
             return seen
-        with self.db:
+        with self._write():
             self.db.execute("INSERT INTO records VALUES (?, ?, ?)", (record.round, slot, blob))
         return "new"
 
@@ -152,7 +178,7 @@ class MetricsStore:
         sql = "SELECT row FROM summaries WHERE round = ? AND slot = ?"
         if (seen := self._existing(sql, (summary.round, slot), blob)) is not None:
             return seen
-        with self.db:
+        with self._write():
             self.db.execute("INSERT INTO summaries VALUES (?, ?, ?)", (summary.round, slot, blob))
         return "new"
 
@@ -165,7 +191,7 @@ class MetricsStore:
         sql = "SELECT row FROM llm_calls WHERE round = ? AND phase = ? AND tick = ? AND slot = ?"
         if (seen := self._existing(sql, (call.round, phase, tick, slot), blob)) is not None:
             return seen
-        with self.db:
+        with self._write():
             self.db.execute("INSERT INTO llm_calls VALUES (?, ?, ?, ?, ?)", (call.round, phase, tick, slot,
                                                                             blob))  # fmt: skip
         return "new"
@@ -176,7 +202,7 @@ class MetricsStore:
         sql = "SELECT rows FROM evals WHERE round = ?"
         if (seen := self._existing(sql, (batch.round,), blob)) is not None:
             return seen
-        with self.db:
+        with self._write():
             self.db.execute("INSERT INTO evals VALUES (?, ?)", (batch.round, blob))
         return "new"
 
@@ -303,6 +329,8 @@ class MetricsService:
         # a slot's completeness only grows, so a new row checks its own slot, not the whole round
         self._ready: set[int] = set()
         self._ready_round = 0
+        self._after_commit: list[Callable[[], Awaitable[None]]] = []  # what waits for the group's commit
+        self._announced = 0  # the last round a RoundCommitted went out for
 
     def _reject(self, key: str, reason: str, detail: str) -> None:
         self.bus.stats.rejections.note(key, reason, f"metrics: {detail}")
@@ -419,14 +447,19 @@ class MetricsService:
         return len(self._ready) == n
 
     async def _advance(self) -> None:
-        """Commit every complete round after the last committed one; write the exports after K."""
+        """Commit every complete round after the last committed one; write the exports after K.
+        What it announces (RoundCommitted, the exports) waits for the group's fsync."""
         assert self.store is not None
-        advanced = False
         while self.committed < self.cfg.rounds and not self._missing(self.committed + 1):
             self.committed += 1
-            advanced = True
             log.info("round %d committed", self.committed)
-        if advanced:
+        await self._once_durable(self._announce)
+
+    async def _announce(self) -> None:
+        """RoundCommitted for rounds not yet announced; the exports once round K committed."""
+        assert self.store is not None
+        if self.committed > self._announced:
+            self._announced = self.committed
             await self.bus.publish(
                 keys.metrics_committed(self.run_id), m.RoundCommitted(round=self.committed)
             )
@@ -453,7 +486,8 @@ class MetricsService:
                 what = f"a different {type(row).__name__} {row_id(row)}: the first is kept"
                 self._reject(key, "conflict", what)
             ack = m.RowsAck(robot_id=self.order[slot], ids=[row_id(row)])
-            await self.bus.publish(keys.metrics_ack(self.run_id, self.order[slot]), ack)
+            ack_key = keys.metrics_ack(self.run_id, self.order[slot])
+            await self._once_durable(lambda: self.bus.publish(ack_key, ack))
             # a tick call completes its round only once the TickBatch announcing it is in (the
             # per-tick LLM sends thousands of them a round: no full round check for each)
             tick_call = isinstance(row, m.LlmCallRow) and row.tick is not None
@@ -468,8 +502,42 @@ class MetricsService:
 
         return handle
 
+    async def _once_durable(self, action: Callable[[], Awaitable[None]]) -> None:
+        """`action` now if the store commits every row itself, else after the group's commit."""
+        assert self.store is not None
+        if self.store.deferred:
+            self._after_commit.append(action)
+        else:
+            await action()
+
+    async def _flush(self) -> None:
+        """Group commit: the rows stored since the last flush become durable with one fsync, and
+        only then are they acknowledged and the rounds they completed announced, in arrival
+        order. A row per transaction cost a WAL fsync each: 3N + calls of them at a round's end.
+        (A round counts as committed within its group, so the next round's rows that arrive in
+        the same group are not refused as future ones; nobody hears of it before the fsync.)"""
+        if not self._after_commit or self.store is None:
+            return
+        self.store.commit()
+        actions, self._after_commit = self._after_commit, []
+        for action in actions:
+            await action()
+
+    async def _ingest(self, dispatch: Dispatch[str], inbox: Subscription) -> str:
+        """Handle every sample in order until a handler returns the run's end phase; the rows
+        stored meanwhile are committed as a group whenever nothing more is waiting in the inbox
+        (or GROUP_MAX rows are), before any of them is acknowledged."""
+        while True:
+            if self._after_commit and (inbox.queue.empty() or len(self._after_commit) >= GROUP_MAX):
+                await self._flush()
+            phase = await dispatch(await inbox.get())
+            if phase is not None:
+                await self._flush()
+                return phase
+
     async def _on_state(self, key: str, request: m.MetricsStateQuery) -> m.Message:
         assert self.store is not None
+        await self._flush()  # what it reports holding is durable (and its acks out)
         nxt = self.committed + 1
         return m.MetricsState(
             run_id=self.run_id, committed=self.committed,
@@ -482,6 +550,7 @@ class MetricsService:
 
     async def _on_summaries(self, key: str, request: m.SummariesQuery) -> m.Message:
         assert self.store is not None
+        await self._flush()  # only durable rows leave the store
         return m.SummariesReply(summaries=self.store.summaries())
 
     async def _on_rejections(self, key: str, report: m.RejectionReport) -> None:
@@ -574,7 +643,8 @@ class MetricsService:
             await self._advance()  # a reopened store may already hold committed rounds
             if self.committed:
                 log.info("reopened the store of run %s: rounds 1..%d committed", rid, self.committed)
-            phase = await runtime.serve_until_end(dispatch.run(inbox), end)
+            self.store.deferred = True  # group commits (`_ingest`)
+            phase = await runtime.serve_until_end(self._ingest(dispatch, inbox), end)
             await self._last_reports(inbox)
             return phase
         finally:

@@ -167,8 +167,9 @@ class Subscription:
             sample = self.queue.get_nowait()
         elif timeout is None:
             sample = await self.queue.get()
-        else:
-            sample = await asyncio.wait_for(self.queue.get(), timeout)
+        else:  # asyncio.timeout, not wait_for: no task per wait (a reply per robot per tick waits here)
+            async with asyncio.timeout(timeout):
+                sample = await self.queue.get()
         if sample is None:
             assert self._failure is not None, "only fail() queues None"
             self._mark_end()  # for the next get, or another getter waiting too
@@ -319,7 +320,8 @@ class PresenceWatch:
     async def get(self, timeout: float | None = None) -> Presence:
         if timeout is None:
             return await self.queue.get()
-        return await asyncio.wait_for(self.queue.get(), timeout)
+        async with asyncio.timeout(timeout):
+            return await self.queue.get()
 
     def close(self) -> None:
         self._close()

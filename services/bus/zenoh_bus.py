@@ -46,6 +46,7 @@ from services.bus.core import (
     Subscription,
     count_invalid,
 )
+from services.bus.peering import peer_listen, session_mode
 from services.bus.signing import (
     OPEN_QUERIES,
     PUT,
@@ -298,20 +299,25 @@ class ZenohBus:
         neither signs nor verifies, and says so in one warning line unless it is a `reader`
         (watch, the live view, the launcher's progress: reading needs no key).
 
-        Mode `client` (default) routes everything through the router; `peer` (ZENOH_MODE=peer,
-        listening on ZENOH_PEER_LISTEN, loopback by default) lets services talk directly, one
-        network hop instead of two, which the lock-step tick protocol feels.
+        A service (`sender` given, not a `reader`) is a Zenoh peer by default: the world and the
+        robots talk over one direct link, the router kept for discovery and for clients; readers,
+        the secure profile and everything else are clients (services/bus/peering.py: ZENOH_MODE
+        overrides, ZENOH_PEER_LISTEN says where a peer listens).
 
         `secure` (default: the environment's identity, credentials_from_env) connects over mTLS
         with usrpwd; a settings error (SecureConfigError) is raised at once, not retried, and a
         robot identity must pin its slot (check_robot_pin).
         """
-        mode = mode or os.environ.get("ZENOH_MODE", "client")
-        if mode not in ("client", "peer"):
-            raise BusError(f"ZENOH_MODE must be 'client' or 'peer', got {mode!r}")
         if secure is None:
             secure = credentials_from_env()
             check_robot_pin(secure)
+        try:
+            mode = session_mode(
+                mode, os.environ, service=bool(sender) and not reader, secure=secure is not None
+            )
+            listen = peer_listen(endpoints, os.environ) if mode == "peer" else []
+        except ValueError as exc:
+            raise BusError(str(exc)) from None
         if secure is not None:
             session_config(mode, endpoints, (), secure)  # settings errors now, not after wait_s
         key = key_from_env() if isinstance(run_key, _FromEnv) else run_key  # RunKeyError now, too
@@ -319,7 +325,6 @@ class ZenohBus:
         if auth is None and not reader:
             log.warning("no run key (CROSSLLM_RUN_KEY_FILE unset): this process neither signs nor "
                         "verifies messages; anyone who reaches the router can speak for the run")  # fmt: skip
-        listen = [os.environ.get("ZENOH_PEER_LISTEN", "tcp/127.0.0.1:0")] if mode == "peer" else []
         loop = asyncio.get_running_loop()
         deadline = loop.time() + wait_s
         while True:

@@ -590,3 +590,69 @@ def test_rejection_reports_are_kept_from_the_runs_services_and_robot_processes(
     reports, counts = asyncio.run(scenario())
     assert (service in reports) is kept
     assert (sum(n for (_, reason), n in counts.items() if reason == "unknown_service") == 0) is kept
+
+
+# -- group commit: one fsync for the rows that arrived together, acknowledged only after it -------
+def _durable_records(path: Path) -> int:
+    """Records another connection sees: what a commit made durable (WAL), nothing uncommitted."""
+    import sqlite3
+
+    other = sqlite3.connect(str(path))
+    try:
+        return int(other.execute("SELECT COUNT(*) FROM records").fetchone()[0])
+    finally:
+        other.close()
+
+
+def test_a_deferred_store_keeps_its_rows_for_one_commit_and_a_failed_row_leaves_nothing(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "m.sqlite"
+    store = MetricsStore(path, RUN)
+    store.deferred = True
+    assert store.add_record(0, _record("r1", 1)) == "new"
+    assert store.add_record(1, _record("r2", 1)) == "new"
+    assert store.add_record(0, _record("r1", 1)) == "same"  # idempotent inside the group too
+    assert _durable_records(path) == 0  # not yet durable: nobody may be told of them
+    with pytest.raises(RuntimeError), store._write():  # a row that fails half-way
+        store.db.execute("INSERT INTO records VALUES (1, 2, x'00')")
+        raise RuntimeError("half-way")
+    store.commit()
+    assert _durable_records(path) == 2  # both good rows, not the failed one
+    store.close()
+
+
+def test_metrics_acknowledges_a_burst_of_rows_after_one_commit_that_made_them_durable(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = resolve_config("C4", overrides=[("rounds", 2), ("seed", 7)])
+    commits: list[int] = []
+    original = MetricsStore.commit
+
+    def counted(store: MetricsStore) -> None:
+        commits.append(_durable_records(tmp_path / "metrics.sqlite"))  # durable before this commit
+        original(store)
+
+    monkeypatch.setattr(MetricsStore, "commit", counted)
+
+    async def scenario() -> list[tuple[str, list[str], int]]:
+        hub = MemoryHub()
+        bus = MemoryBus(hub)
+        acks = bus.subscribe(keys.metrics_ack_all(RUN))
+        service = MetricsService(MemoryBus(hub), RUN, cfg, tmp_path, db_path=tmp_path / "metrics.sqlite")
+        task = asyncio.create_task(service.run())
+        await _state(bus)
+        commits.clear()
+        for robot in ROBOTS:  # one burst: all three in the inbox before metrics runs again
+            await bus.publish(keys.telemetry_record(RUN, robot), _record(robot, 1))
+        seen = []
+        for ack in await _take(acks, 3):
+            assert isinstance(ack, m.RowsAck)
+            seen.append((ack.robot_id, ack.ids, _durable_records(tmp_path / "metrics.sqlite")))
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        return seen
+
+    seen = asyncio.run(scenario())
+    assert commits == [0]  # one commit for the burst, with none of it durable before
+    assert seen == [("r1", ["record/1"], 3), ("r2", ["record/1"], 3), ("r3", ["record/1"], 3)]

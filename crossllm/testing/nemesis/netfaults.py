@@ -4,7 +4,12 @@ faults (issue #21, item 8).
 A run with a network fault (`NET_KINDS`) gets a router the harness starts (`HarnessRouter`, as
 `restart:router` does) and a `FaultProxy` in front of it; the run is launched with
 `--endpoint tcp/127.0.0.1:<proxy port>`, so every service's Zenoh session crosses the proxy (and
-re-connects through it after a fault). The faults, fired at the fault's trigger like every kind:
+re-connects through it after a fault). Such a run's services are Zenoh clients (ZENOH_MODE=client):
+as peers (the default, services/bus/peering.py) the world and the robots would talk over direct
+links the proxy never sees, so a partition of "one robot" would cut only its link to the router.
+A proxy on every peer link would need the peers' gossiped locators rewritten to proxy ports; the
+faults test the protocol's recovery (re-sends, the lease, re-connects), which is the same in
+both modes. The faults, fired at the fault's trigger like every kind:
 
 - `delay:all`: 50 ms ± 20 ms on every chunk of every connection, from the trigger until the world's
   next round starts (or the run ends): about one round;

@@ -281,6 +281,7 @@ def run_workload(workload: Workload, run_id: str, run_dir: Path, fault: Fault | 
             router.start()
         if fault is not None and fault.kind in NET_KINDS:
             proxy = start_proxy(endpoint, workload.seed)  # the run's endpoint: the proxy, the router behind
+            env["ZENOH_MODE"] = "client"  # every link through the proxy (peers would bypass it: netfaults)
             endpoint = proxy.endpoint
             injector = NetInjector(fault, workload.robot_ids, run_id, run_dir, proxy, result)
             deadline_s += NET_FAULTS[fault.kind].hold_s
