@@ -19,6 +19,7 @@ from crossllm.testing.nemesis.edges import (
 )
 from crossllm.testing.nemesis.netfaults import NET_FAULTS, NET_KINDS, ZENOH_LEASE_S
 from crossllm.testing.nemesis.proxy import Conn, Stall, _hex_addr, socket_inode
+from crossllm.testing.nemesis.suite import run_env
 
 # /proc/net/tcp as the kernel writes it: one listener and one established connection
 TCP_TABLE = """\
@@ -148,3 +149,14 @@ def test_logged_rejections_reads_each_services_last_exit_report(tmp_path: Path) 
     assert logged_rejections(tmp_path, "unsigned") == 5
     assert logged_rejections(tmp_path, "forged") == 1
     assert logged_rejections(tmp_path, "replayed") == 0
+
+
+def test_a_network_faults_run_is_all_zenoh_clients_and_the_others_keep_the_default(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.delenv("ZENOH_MODE", raising=False)
+    for kind in ("partition:robot", "partition-long:robot", "partition:all", "delay:all", "reset:robot"):
+        env = run_env("n1", Fault(0, kind, "tick", 2))
+        assert (env["ZENOH_MODE"], env["CROSSLLM_RUN_ID"]) == ("client", "n1"), kind  # through the proxy
+    for fault in (None, Fault(0, "kill9:robot", "tick", 2), Fault(0, "restart:router", "tick", 2)):
+        assert "ZENOH_MODE" not in run_env("n1", fault)  # peers, as a user's run

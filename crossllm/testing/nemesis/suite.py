@@ -260,6 +260,16 @@ class Injector:
 Nemesis = Injector | NetInjector | EdgeInjector
 
 
+def run_env(run_id: str, fault: Fault | None) -> dict[str, str]:
+    """The environment of a workload's run: the run id marks every child; a network fault's run
+    is all Zenoh clients, so that every link crosses the fault proxy (as peers, the default, the
+    world and the robots would talk over direct links the proxy never sees: netfaults.py)."""
+    env = {**os.environ, "CROSSLLM_RUN_ID": run_id, "PYTHONUNBUFFERED": "1"}
+    if fault is not None and fault.kind in NET_KINDS:
+        env["ZENOH_MODE"] = "client"
+    return env
+
+
 def run_workload(workload: Workload, run_id: str, run_dir: Path, fault: Fault | None = None,
                  deadline_s: float = 90.0) -> RunResult:  # fmt: skip
     """The workload once, with `fault` (or none), bounded by `deadline_s`; everything of the run id
@@ -268,7 +278,7 @@ def run_workload(workload: Workload, run_id: str, run_dir: Path, fault: Fault | 
     run_dir.mkdir(parents=True, exist_ok=True)
     result = RunResult(run_id, str(run_dir), fault, fault.label(workload) if fault else "uninterrupted")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "CROSSLLM_RUN_ID": run_id, "PYTHONUNBUFFERED": "1"}  # marks every child
+    env = run_env(run_id, fault)
     out = run_dir / "out" if fault is not None and fault.kind == "disk:full" else run_dir  # the tmpfs
     router: HarnessRouter | None = None
     proxy: FaultProxy | None = None
@@ -281,7 +291,6 @@ def run_workload(workload: Workload, run_id: str, run_dir: Path, fault: Fault | 
             router.start()
         if fault is not None and fault.kind in NET_KINDS:
             proxy = start_proxy(endpoint, workload.seed)  # the run's endpoint: the proxy, the router behind
-            env["ZENOH_MODE"] = "client"  # every link through the proxy (peers would bypass it: netfaults)
             endpoint = proxy.endpoint
             injector = NetInjector(fault, workload.robot_ids, run_id, run_dir, proxy, result)
             deadline_s += NET_FAULTS[fault.kind].hold_s
