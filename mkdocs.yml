@@ -56,6 +56,7 @@ nav:
       - LLMs: llms.md
       - Outputs and reproducing a run: outputs.md
       - Campaigns: campaigns.md
+      - Python API: python-api.md
       - Deployment: deployment.md
       - Watching a run: live-view.md
       - Environments: environments.md

@@ -446,6 +446,9 @@ class LlmCallRow(Message):
     defaulted: list[str]
     messages: list[dict[str, str]]
     reply: str | None
+    truncated: bool = False
+    """The server stopped the reply at max_tokens (finish_reason `length`): a cut reply, whether or
+    not a policy could still be recovered from it."""
     tick: int | None = None
     """The tick of a tick-level call (per-tick-LLM baseline); None for boundary calls."""
 

@@ -1,7 +1,8 @@
 """Every LLM writer a run uses, chosen in one place.
 
-A robot's writer answers from, in this order: its slot's own HTTP endpoint (backend `http`), the
-HTTP stub at `stub_url` (when one is given), or the deterministic stub in this process. It comes
+A robot's writer answers from, in this order: the rule-based advisor (backend `rule`), its slot's
+own HTTP endpoint (backend `http`), the HTTP stub at `stub_url` (when one is given), or the
+deterministic stub in this process. It comes
 sync (the `PolicyWriter` protocol: the in-process runner's concurrent calls, the tick-LLM
 controller's calls from a worker thread) or async (the robot service's awaited calls).
 """
@@ -15,6 +16,7 @@ from typing import Protocol
 from services.llm_client import HttpPolicyWriter, SyncHttpPolicyWriter
 from shared.config import ExperimentConfig, LlmEndpoint
 from shared.control.factory import calls_llm_per_tick
+from shared.llm.rule import RulePolicyWriter
 from shared.llm.stub import StubFaults
 from shared.llm.writers import (
     LlmRequest,
@@ -31,9 +33,10 @@ class AsyncWriter(Protocol):
 
 @dataclass
 class ThreadedStub:
-    """The pure stub behind the async interface (used when no HTTP stub is configured)."""
+    """A pure in-process writer (the stub when no HTTP stub is configured, the rule-based
+    advisor) behind the async interface."""
 
-    stub: StubPolicyWriter
+    stub: PolicyWriter
 
     async def complete(self, request: LlmRequest) -> LlmResponse:
         return await asyncio.to_thread(self.stub.complete, request)
@@ -55,12 +58,16 @@ def slot_endpoint(cfg: ExperimentConfig, slot_index: int, stub_url: str | None =
 
 def sync_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | None = None) -> PolicyWriter:
     """Robot `slot_index`'s blocking writer (thread-safe)."""
+    if cfg.llm.backend == "rule":
+        return RulePolicyWriter(cfg.seed)
     endpoint = slot_endpoint(cfg, slot_index, stub_url)
     return SyncHttpPolicyWriter(endpoint, cfg.seed) if endpoint is not None else stub_writer(cfg)
 
 
 def async_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | None = None) -> AsyncWriter:
     """Robot `slot_index`'s async writer (close it with `aclose()` where it has one)."""
+    if cfg.llm.backend == "rule":
+        return ThreadedStub(RulePolicyWriter(cfg.seed))
     endpoint = slot_endpoint(cfg, slot_index, stub_url)
     return HttpPolicyWriter(endpoint, cfg.seed) if endpoint is not None else ThreadedStub(stub_writer(cfg))
 
@@ -73,7 +80,9 @@ def tick_writer(cfg: ExperimentConfig, slot_index: int, stub_url: str | None = N
 
 def roster_writer(cfg: ExperimentConfig) -> PolicyWriter:
     """The in-process runner's writer for the whole roster: each robot's own endpoint behind one
-    `RoutedPolicyWriter` (backend `http`), else the stub."""
+    `RoutedPolicyWriter` (backend `http`), the rule-based advisor (backend `rule`), else the stub."""
+    if cfg.llm.backend == "rule":
+        return RulePolicyWriter(cfg.seed)
     if cfg.llm.backend != "http":
         return stub_writer(cfg)
     writers: dict[str, PolicyWriter] = {}

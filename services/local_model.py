@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 
 import httpx
 
+from shared.policy.schema import TEXT_FIELDS
+
 if TYPE_CHECKING:
     from shared.config import ExperimentConfig
 
@@ -49,14 +51,35 @@ about 70 s to read on one thread without the prefix cache."""
 ENDPOINT_MAX_RETRIES = 1
 """A retry only helps against a connection error (a server still starting); a timed-out request
 would queue its whole prompt again."""
-ENDPOINT_TEXT_MAX_CHARS = 120
-"""The reply's text fields are capped at 120 characters in the schema: SmolLM2 loops inside free
-text and hits max_tokens mid-JSON otherwise (measured on C4, 3 rounds: 8/9 replies parsed with the
-cap, 5-6/9 without)."""
-ENDPOINT_MAX_TOKENS = 300
-"""A complete reply is 200-300 tokens. A reply cut off here is not recoverable JSON (=> fallback),
-but a larger cap buys little: with 800, the one looping reply of nine still ran out, and every
-call got slower (the free texts grow, and with them the board in the next prompts)."""
+ENDPOINT_TEXT_MAX_CHARS = 64
+"""The reply's text fields are capped at 64 characters in the schema (the compact reply form):
+SmolLM2 loops inside free text, and the grammar then closes the string at the cap. With 600 it ran
+out of tokens mid-JSON (5-6/9 parsed on C4, 3 rounds); with 120 and 300 tokens 11 of 90 replies of
+a K = 30 run (2 of 9 in 3 rounds) were still cut at max_tokens. 64 characters keep a sentence for
+the board and bound the reply (REPLY_STRUCTURE_TOKENS)."""
+REPLY_STRUCTURE_TOKENS = 230
+"""SmolLM2 tokens of the longest reply the schema admits, its texts left empty: the keys, the
+longest action names, the integer fields at their widest bound, the two `number` fields at the
+longest number llama.cpp's grammar writes (16 integral and 16 decimal digits, a digit a token) and
+one indented line a key. Measured through the server's /tokenize: 230
+(tests/integration/test_local_llm.py::test_max_tokens_holds_the_longest_reply re-measures it)."""
+REPLY_WHITESPACE_TOKENS = 48
+"""Margin for the whitespace the grammar lets a model put between tokens (up to 21 characters at
+each of ~40 places; a model writing its JSON indented spends about one token a line)."""
+
+
+def reply_token_bound(text_max_chars: int) -> int:
+    """max_tokens sized from the reply schema: the structure, plus every text field at its cap at
+    one token a character (the most an ASCII string costs: each token holds at least one of its
+    characters; measured, an alternating `x!x!...` costs exactly that), plus the whitespace margin.
+    A reply that stays in ASCII cannot be cut at this limit; escapes (`\\u00e9`, one character of
+    the cap, six of the reply) and non-ASCII text can still be, and are counted (`truncated`)."""
+    return REPLY_STRUCTURE_TOKENS + len(TEXT_FIELDS) * text_max_chars + REPLY_WHITESPACE_TOKENS
+
+
+ENDPOINT_MAX_TOKENS = reply_token_bound(ENDPOINT_TEXT_MAX_CHARS)
+"""534 tokens: no schema-valid ASCII reply is cut (a complete reply is typically 200-300 tokens;
+the limit only matters for a reply that loops, which the text caps now end first)."""
 ENDPOINT_TEMPERATURE = 0.2
 
 

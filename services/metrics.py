@@ -37,6 +37,7 @@ from shared.evaluation import evaluates_after
 from shared.experiment import RunResult
 from shared.metrics.summary import RoundOutcome
 from shared.robot.board import board_view_rows, build_board
+from shared.robot.boundary import calls_writer
 from shared.robot.ucb import platform_lower_bound
 
 log = logging.getLogger("crossllm.metrics")
@@ -296,7 +297,6 @@ class MetricsService:
     def __post_init__(self) -> None:
         self.slots = {slot.robot_id: i for i, slot in enumerate(self.cfg.robots)}
         self.order = [slot.robot_id for slot in self.cfg.robots]
-        self.boundary_calls = self.cfg.llm.backend != "none"
         self.tick_calls = calls_llm_per_tick(self.cfg)
         self.store: MetricsStore | None = None
         # the slots whose rows of round `_ready_round` (= committed + 1 when current) are all stored:
@@ -351,8 +351,8 @@ class MetricsService:
                 return f"a {row.stage} call with tick {row.tick}"
             if row.tick is not None and not (self.tick_calls and 0 <= row.tick < cfg.max_ticks):
                 return f"tick call at {row.tick} (tick-level calls: {self.tick_calls}, T_max {cfg.max_ticks})"
-            if row.tick is None and not self.boundary_calls:
-                return "a boundary call in a configuration without an LLM"
+            if row.tick is None and not calls_writer(cfg, row.round):
+                return f"a boundary call of policy {row.round}, which asks no policy writer"
             if row.model != cfg.robots[slot].model:
                 return f"model {row.model!r}, not {cfg.robots[slot].model!r}"
         elif row.slot != slot:
@@ -361,7 +361,7 @@ class MetricsService:
 
     def _missing(self, round_index: int) -> list[str]:
         assert self.store is not None
-        lacks = self.store.missing(round_index, len(self.order), self.boundary_calls)
+        lacks = self.store.missing(round_index, len(self.order), calls_writer(self.cfg, round_index))
         out = [f"{self.order[slot]}: {', '.join(kinds)}" for slot, kinds in sorted(lacks.items())]
         if evaluates_after(self.cfg, round_index) and not self.store.has_evals(round_index):
             out.append("world: evaluation episodes")
@@ -412,9 +412,12 @@ class MetricsService:
         assert self.store is not None
         nxt, n = self.committed + 1, len(self.order)
         if self._ready_round != nxt:
-            self._ready = set(range(n)) - set(self.store.missing(nxt, n, self.boundary_calls))
+            calls = calls_writer(self.cfg, nxt)
+            self._ready = set(range(n)) - set(self.store.missing(nxt, n, calls))
             self._ready_round = nxt
-        elif slot not in self._ready and not self.store.missing(nxt, n, self.boundary_calls, slot=slot):
+        elif slot not in self._ready and not self.store.missing(
+            nxt, n, calls_writer(self.cfg, nxt), slot=slot
+        ):
             self._ready.add(slot)
         return len(self._ready) == n
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from shared.config import ExperimentConfig
+from shared.llm.rule import RULE_VERSION
 
 PACKAGES = ("crossllm", "numpy", "torch", "pydantic", "orjson", "eclipse-zenoh", "httpx", "click")
 REPO = Path(__file__).resolve().parents[1]
@@ -54,6 +55,8 @@ def endpoint_of(cfg: ExperimentConfig, robot_index: int) -> dict[str, Any]:
     slot = cfg.robots[robot_index]
     if cfg.llm.backend == "none":
         return {"backend": "none"}
+    if cfg.llm.backend == "rule":  # no model: the scripted advisor, named by its rule's version
+        return {"backend": "rule", "advisor": RULE_VERSION}
     if cfg.llm.backend == "stub":
         # the same deterministic stub, in-process or behind the llm-stub HTTP service
         return {"backend": "stub", "faults": cfg.llm.stub_faults}

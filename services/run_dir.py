@@ -11,6 +11,7 @@ from services.provenance import provenance
 from shared.config import ExperimentConfig
 from shared.experiment import RunResult
 from shared.exports import llm_call_line, render_csv, render_json, render_jsonl, transcript_line
+from shared.llm.advisor import describe_advisor
 
 EXPORT_FILES = (
     "records.csv",
@@ -38,9 +39,15 @@ def resolved_config_dict(cfg: ExperimentConfig, run_id: str | None = None) -> di
     return data
 
 
-def summary_document(run_id: str, seed: int, summaries: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """summary.json: section 7 metrics per configuration, side by side."""
-    return {"run_id": run_id, "seed": seed, "configurations": summaries}
+def summary_document(
+    run_id: str, seed: int, summaries: dict[str, dict[str, Any]], advisors: dict[str, str] | None = None
+) -> dict[str, Any]:
+    """summary.json: section 7 metrics per configuration, side by side, and which policy writer
+    produced each configuration's policies (`advisors`, shared/llm/advisor.py)."""
+    doc: dict[str, Any] = {"run_id": run_id, "seed": seed, "configurations": summaries}
+    if advisors:
+        doc["advisors"] = advisors
+    return doc
 
 
 def write_run(out_dir: Path, result: RunResult) -> dict[str, Any]:
@@ -62,9 +69,10 @@ def write_run(out_dir: Path, result: RunResult) -> dict[str, Any]:
         durable_write(out_dir / BOARD_VIEWS_FILE, render_jsonl(result.board_views))
     else:  # a perfect board leaves no earlier run's board_views.jsonl behind as its own
         (out_dir / BOARD_VIEWS_FILE).unlink(missing_ok=True)
-    doc = summary_document(result.run_id, result.config.seed, {result.config.config: summary})
-    durable_write(out_dir / "summary.json", render_json(doc))
     config = resolved_config_dict(result.config, result.run_id)
+    advisors = {result.config.config: describe_advisor(config)}
+    doc = summary_document(result.run_id, result.config.seed, {result.config.config: summary}, advisors)
+    durable_write(out_dir / "summary.json", render_json(doc))
     config["provenance"] = provenance(result.config)
     durable_write(out_dir / "config.json", render_json(config))
     return summary

@@ -211,9 +211,10 @@ class RobotSlot(_Frozen):
 class LlmConfig(_Frozen):
     """How policies are written. `stub` is the deterministic in-process policy writer."""
 
-    backend: Literal["stub", "http", "none"] = "stub"
+    backend: Literal["stub", "http", "none", "rule"] = "stub"
     """`stub`: the deterministic stub; `http`: an OpenAI-compatible endpoint; `none`: no LLM at
-    all, every robot runs DEFAULT_POLICY (the RL-only baseline)."""
+    all, every robot runs DEFAULT_POLICY (the RL-only baseline); `rule`: the rule-based advisor
+    (shared/llm/rule.py), a scripted policy writer reading the prompt's data in the LLM's place."""
     endpoint: LlmEndpoint | None = None
     """Default endpoint of every robot for the `http` backend (a slot's `llm` overrides it)."""
     stub_faults: str = ""
@@ -296,6 +297,9 @@ class ExperimentConfig(_Frozen):
     llm: LlmConfig = LlmConfig()
     board_delivery: BoardDelivery = BoardDelivery()
     """Communication quality of the board; the default is the paper's lossless, timely board."""
+    refine_rounds: int | None = Field(default=None, ge=0)
+    """Advice timing M: the policy writer refines only after rounds 1..M; from then on every robot
+    keeps its policy, with no call (0 = the initial policy only; None = every boundary, the paper)."""
     eval_every: int = Field(default=0, ge=0)
     """E: after every E-th round each robot runs greedy evaluation episodes (0 = none)."""
     eval_episodes: int = Field(default=1, ge=1, le=100)
@@ -308,6 +312,22 @@ class ExperimentConfig(_Frozen):
                 f"eval_every = {self.eval_every}: evaluation rollouts need a controller that acts greedily "
                 "without an LLM (rule, dqn, double_dqn); controller 'llm_tick' calls its LLM every tick "
                 "and an evaluation makes no LLM call (set eval_every = 0)"
+            )
+        if self.refine_rounds is not None:
+            if self.refine_rounds > self.rounds:
+                raise ValueError(
+                    f"refine_rounds = {self.refine_rounds} exceeds rounds (K = {self.rounds}): the advice "
+                    f"timing M refines after rounds 1..M, so M may be at most K"
+                )
+            if self.llm.backend == "none":
+                raise ValueError(
+                    f"refine_rounds = {self.refine_rounds} with llm.backend 'none': there is no policy "
+                    "writer whose advice could be timed (drop refine_rounds or choose a backend)"
+                )
+        if self.llm.backend == "rule" and self.controller == "llm_tick":
+            raise ValueError(
+                "llm.backend 'rule' with controller 'llm_tick': the rule-based advisor writes round "
+                "policies, not per-tick actions (choose controller rule, dqn or double_dqn)"
             )
         world = self.world.spec()
         gx, gy = self.goal
@@ -444,6 +464,12 @@ PRESETS: Mapping[str, Mapping[str, Any]] = {
     "C4-ucb-c2.8": {**_C4, "ucb_c": 2.8},
     # Baselines: C4's Double DQN under a fixed DEFAULT_POLICY with no LLM call at all.
     "RL-only": {**_C4, "board": False, "ucb": False, "llm": {"backend": "none"}},
+    # C4 with the rule-based advisor in the LLM's place (issue #23): same data, same boundaries.
+    "C4-rule": {**_C4, "llm": {"backend": "rule"}},
+    # Advice timing (issue #23): C4 whose LLM refines only after the first M rounds, then keeps.
+    "C4-M5": {**_C4, "refine_rounds": 5},
+    "C4-M10": {**_C4, "refine_rounds": 10},
+    "C4-M15": {**_C4, "refine_rounds": 15},
     # C3 with the LLM instead of the regional rule at every tick: what the paper's design avoids.
     "LLM-per-tick": {"board": True, "ucb": True, "controller": "llm_tick"},
     # Issue #11 communication quality: C4 with each robot's board lossy (30 % of the other robots'
@@ -469,16 +495,22 @@ PRESETS: Mapping[str, Mapping[str, Any]] = {
 }  # fmt: skip
 VARIANTS: tuple[str, ...] = ("C4-obstacles", "C4-lossy-board", "C4-hetero")
 """The Future Work's task variants (issue #11): C4 on a changed task, not a changed method."""
-ABLATIONS: tuple[str, ...] = tuple(n for n in PRESETS if n.startswith("C4-") and n not in VARIANTS)
-BASELINES: tuple[str, ...] = ("RL-only", "LLM-per-tick")
+BASELINES: tuple[str, ...] = ("RL-only", "LLM-per-tick", "C4-rule")
+TIMING: tuple[str, ...] = ("C4-M5", "C4-M10", "C4-M15")
+"""The advice-timing sweep (issue #23): refine only after the first M of K = 30 rounds, then keep."""
+ABLATIONS: tuple[str, ...] = tuple(
+    n for n in PRESETS if n.startswith("C4-") and n not in (*VARIANTS, *BASELINES, *TIMING)
+)
 
 
 def preset_names(spec: str) -> list[str]:
     """`all` = C1-C4, `ablations` = the C4 single-factor variants and the baselines, `variants` =
-    C4 and its task variants (obstacles, lossy board, heterogeneous platforms), or a
-    comma-separated list of preset names."""
+    C4 and its task variants (obstacles, lossy board, heterogeneous platforms), `timing` = C4 and
+    its advice-timing sweep (C4-M5, C4-M10, C4-M15), or a comma-separated list of preset names."""
     if spec == "all":
         return list(PAPER_CONFIGS)
+    if spec == "timing":
+        return ["C4", *TIMING]
     if spec == "variants":
         return ["C4", *VARIANTS]
     if spec == "ablations":

@@ -1,8 +1,9 @@
 """Algorithm 1 of the paper for one configuration, in one process (SPEC sections 1-5).
 
-Exactly K LLM calls per robot: one initialisation before round 1 and one refinement after every
-non-final round, the N calls of a boundary issued concurrently; none inside the tick loop, none
-after round K. Everything is seeded: the same configuration and seed give the same rows.
+Exactly K LLM calls per robot (M + 1 with the advice timing M, `refine_rounds`): one
+initialisation before round 1 and one refinement after every non-final round (the first M), the
+N calls of a boundary issued concurrently; none inside the tick loop, none after round K.
+Everything is seeded: the same configuration and seed give the same rows.
 """
 
 from __future__ import annotations
@@ -59,10 +60,14 @@ def _boundary(
     writer: PolicyWriter, robots: Sequence[RobotAgent], requests: Sequence[LlmRequest], result: RunResult
 ) -> None:
     """Query the N dedicated LLMs concurrently; each reply is loaded only by its own robot."""
-    plan = plan_boundary(result.config, result.tokens_spent)
+    plan = plan_boundary(result.config, result.tokens_spent, requests[0].policy_round)
     if plan.kind == "default":
         for robot in robots:
             robot.install_default()
+        return
+    if plan.kind == "keep":
+        for robot in robots:
+            robot.keep_policy()
         return
     # plan.refusal: the budget is spent, every robot of the boundary is refused (and falls back)
     responses = complete_all(writer, requests) if plan.refusal is None else [plan.refusal] * len(requests)

@@ -21,6 +21,7 @@ from crossllm.campaign.cells import (
 )
 from crossllm.campaign.spec import Cell
 from shared.exports import read_rows, render_json
+from shared.llm.advisor import describe_advisor
 from shared.metrics.aggregate import (
     BOOTSTRAP_RESAMPLES,
     CONFIDENCE_LEVEL,
@@ -185,6 +186,19 @@ def _fmt_agg(block: Mapping[str, Any], digits: int) -> str:
     return text
 
 
+def _advisor_lines(result: CampaignResult) -> list[str]:
+    """Which policy writer produced each configuration's results (issue #23): an LLM, the stub,
+    the rule-based advisor or none, and its advice timing."""
+    first: dict[str, Any] = {}
+    for c in result.cells:
+        first.setdefault(c.cell.label, c.cell)
+    lines = ["Advisors (who wrote the policies):"]
+    for label, cell in first.items():
+        cfg = result.spec.resolve(cell)
+        lines.append(f"- {label}: {describe_advisor(cfg.model_dump(mode='json'))}")
+    return lines
+
+
 def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
     spec = result.spec
     lines = [f"# Campaign `{spec.name}`", ""]
@@ -222,6 +236,7 @@ def render_markdown(result: CampaignResult, doc: Mapping[str, Any]) -> str:
         f"Percentile bootstrap over seeds (B = {resamples:,} resamples with replacement, fixed seed). "
         "† one seed: the interval is degenerate. (n/m): the metric is defined for n of m seeds.",
     ]
+    lines += ["", *_advisor_lines(result)]
     for label in agg:
         lines += ["", f"## {label}: per seed", ""]
         header = ["seed", "status", "SR", "median [IQR]", "mean", "P90", "early / late", "I_c %", "LBSE",

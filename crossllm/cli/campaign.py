@@ -22,7 +22,7 @@ from shared.config import ConfigError, load_config_file, parse_override, preset_
 
 @click.command("campaign")
 @click.option("--config", "config", default="all", show_default=True,
-              help="Presets: a comma list, 'all' (C1-C4) or 'ablations'.")  # fmt: skip
+              help="Presets: a comma list, 'all' (C1-C4), 'ablations', 'variants' or 'timing'.")  # fmt: skip
 @click.option("--seeds", default="0-4", show_default=True, help="Seeds: '0-4', '0,2,5' or '3'.")
 @click.option("--variant", "variants", multiple=True, metavar="NAME:KEY=V[,KEY=V]",
               help="A factor-override variant of every configuration, e.g. c2.8:ucb_c=2.8.")  # fmt: skip

@@ -22,10 +22,11 @@ from crossllm.launch.run_identity import LocalLlmRecord, read_run_identity
 from crossllm.launch.run_lock import owning
 from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
 from services.health import is_disk_full
-from services.run_dir import summary_document, write_run
+from services.run_dir import resolved_config_dict, summary_document, write_run
 from shared.config import ExperimentConfig
 from shared.experiment import run_experiment
 from shared.exports import render_json
+from shared.llm.advisor import describe_advisor
 from shared.llm.writers import PolicyWriter
 
 Echo = Callable[[str], None]
@@ -106,7 +107,8 @@ def _run_configs(
             f"{time.perf_counter() - started:.1f} s -> {target}"
         )
     if several:
-        doc = summary_document(base_id, configs[0].seed, summaries)
+        advisors = {cfg.config: describe_advisor(resolved_config_dict(cfg)) for cfg in configs}
+        doc = summary_document(base_id, configs[0].seed, summaries, advisors)
         (out_dir / "summary.json").write_bytes(render_json(doc))
     return summaries
 

@@ -10,6 +10,7 @@ from crossllm.report.evals import EVAL_PNG, eval_markdown
 from crossllm.report.figures import robot_styles
 from crossllm.report.load import RunData
 from crossllm.report.world import world_markdown
+from shared.llm.advisor import describe_advisor
 from shared.metrics.report_data import LlmAccount, describe_config, llm_accounting, robot_labels
 from shared.metrics.tables import MISSING, PAPER_RESULTS, fmt_number, table_ii, table_iii, table_iv
 
@@ -76,6 +77,7 @@ def _llm_section(run: RunData) -> list[str]:
             f"{acc.fallback_default} / {acc.fallback_previous}",
             f"{acc.clamped_fields} ({acc.clamped_calls})",
             f"{acc.defaulted_fields} ({acc.defaulted_calls})",
+            str(acc.truncated),
             str(acc.errors),
         ]
         for name, acc in groups
@@ -88,6 +90,7 @@ def _llm_section(run: RunData) -> list[str]:
                 "Fallbacks default / previous",
                 "Clamped fields (calls)",
                 "Defaulted fields (calls)",
+                "Truncated at max_tokens",
                 "Errors",
             ],
             quality_rows,
@@ -153,8 +156,7 @@ def render_markdown(
     run_rows = []
     for run in runs:
         llm = run.factors.get("llm") if isinstance(run.factors.get("llm"), dict) else {}
-        backend = str(llm.get("backend", MISSING)) if llm else MISSING
-        faults = str(llm.get("stub_faults") or "") if llm else ""
+        advisor = describe_advisor(run.factors) if llm else MISSING
         run_rows.append(
             [
                 run.label,
@@ -164,13 +166,13 @@ def render_markdown(
                 str(len(run.roster)),
                 str(run.rounds),
                 str(run.max_ticks),
-                backend + (f" (faults {faults})" if faults else ""),
+                advisor,
                 f"`{run.path}`",
             ]
         )
     lines.append(
         _md_table(
-            ["Config.", "Run id", "Seed", "Factors", "N", "K", "T_max", "LLM backend", "Directory"],
+            ["Config.", "Run id", "Seed", "Factors", "N", "K", "T_max", "Advisor", "Directory"],
             run_rows,
             "llrlrrrll",
         )

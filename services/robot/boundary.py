@@ -29,10 +29,13 @@ class RobotBoundaries(RobotRecovery):
     async def _boundary(self, request: LlmRequest, tokens_spent: int) -> None:
         """Write the policy of `request.policy_round`: call the LLM (unless there is none, or the
         token budget is spent), install the sanitized reply, tell the world and metrics."""
-        plan = plan_boundary(self.cfg, tokens_spent)
+        plan = plan_boundary(self.cfg, tokens_spent, request.policy_round)
         call_key: str | None = None
-        if plan.kind == "default":  # RL-only baseline: no call at all
-            self.agent.install_default()
+        if plan.kind in ("default", "keep"):  # RL-only baseline, or past the advice timing: no call
+            if plan.kind == "default":
+                self.agent.install_default()
+            else:
+                self.agent.keep_policy()
             source, tokens = self.agent.policy_source, 0
         else:
             if plan.refusal is None:

@@ -161,5 +161,6 @@ def tick_call_row(call: TickCall) -> m.LlmCallRow:
         defaulted=[],
         messages=[dict(message) for message in call.request.messages],
         reply=resp.text if resp else None,
+        truncated=resp.truncated if resp else False,
         tick=call.tick,
     )

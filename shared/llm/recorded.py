@@ -28,6 +28,7 @@ class RecordedCall:
     prompt_tokens: int | None
     completion_tokens: int | None
     http_status: int | None
+    truncated: bool = False
 
 
 @dataclass
@@ -52,6 +53,7 @@ class RecordedPolicyWriter:
                 prompt_tokens=u.get("prompt_tokens"),
                 completion_tokens=u.get("completion_tokens"),
                 http_status=u.get("http_status"),
+                truncated=u.get("truncated") is True,
             )
         return cls(calls)
 
@@ -78,4 +80,5 @@ class RecordedPolicyWriter:
             prompt_tokens=recorded.prompt_tokens,
             completion_tokens=recorded.completion_tokens,
             http_status=recorded.http_status,
+            extra={"finish_reason": "length"} if recorded.truncated else {},
         )

@@ -7,10 +7,10 @@ the service edge.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 from shared.llm.stub import NO_FAULTS, StubFaults, estimate_tokens, stub_reply
 
@@ -28,6 +28,10 @@ class LlmRequest:
     mode: str | None  # UCB advice z^{k+1}; None at init and wherever UCB is off
     messages: tuple[dict[str, str], ...]
     tick: int | None = None  # tick-level calls only (per-tick-LLM baseline)
+    context: Mapping[str, Any] | None = field(default=None, compare=False, repr=False)
+    """The data the messages were rendered from (shared/policy/context.py), for a writer that reads
+    data, not text (the rule-based advisor); never sent to an LLM, never recorded. None for
+    tick-level calls."""
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,11 @@ class LlmResponse:
     retries: int = 0
     error: str | None = None
     extra: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def truncated(self) -> bool:
+        """The server stopped at max_tokens (OpenAI's finish_reason `length`): the reply is cut."""
+        return self.extra.get("finish_reason") == "length"
 
 
 class WriterAbort(Exception):

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from contracts import messages as m
+from shared.llm.advisor import writer_kind
 from shared.metrics.summary import SUMMARY_KEYS, RoundOutcome, round_medians, tick_cost
 
 PAPER_CONFIG_ORDER: tuple[str, ...] = ("C1", "C2", "C3", "C4")
@@ -64,7 +65,8 @@ def describe_config(factors: Mapping[str, Any]) -> str:
     board = bool(factors.get("board"))
     ucb = bool(factors.get("ucb"))
     controller = str(factors.get("controller", ""))
-    parts = ["LLM + shared board" if board else "LLM (no shared board)"]
+    writer = writer_kind(factors)
+    parts = [f"{writer} + shared board" if board else f"{writer} (no shared board)"]
     if ucb:
         parts.append("UCB")
     learner = {"dqn": "DQN", "double_dqn": "Double DQN"}.get(controller)
@@ -335,6 +337,8 @@ class LlmAccount:
     retried_calls: int
     clamped_by_field: dict[str, int] = field(default_factory=dict)
     defaulted_by_field: dict[str, int] = field(default_factory=dict)
+    truncated: int = 0
+    """Replies the server cut at max_tokens (`truncated` true; rows from before the column: 0)."""
 
     @property
     def has_http(self) -> bool:
@@ -393,6 +397,7 @@ def account_llm_calls(rows: Sequence[Mapping[str, Any]], top: int = 3) -> LlmAcc
         retried_calls=sum(1 for r in retries if r > 0),
         clamped_by_field=dict(Counter(f for c in clamped for f in c).most_common()),
         defaulted_by_field=dict(Counter(f for d in defaulted for f in d).most_common()),
+        truncated=sum(1 for r in rows if r.get("truncated") is True),
     )
 
 

@@ -29,6 +29,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 from contracts import messages as m
+from shared.policy.context import effective_ranges, init_context, refine_context
 from shared.policy.schema import (
     ACTIONS,
     NUMERIC_FIELDS,
@@ -36,9 +37,8 @@ from shared.policy.schema import (
     POLICY_RANGES,
     REGION_FIELDS,
     TEXT_FIELDS,
-    PlatformCaps,
 )
-from shared.robot.board import Board, best_dict, summary_dict
+from shared.robot.board import Board
 from shared.robot.ucb import Arm
 
 Message = dict[str, str]
@@ -102,13 +102,6 @@ def policy_json_schema(integer_fields: Sequence[str] = (), text_max_chars: int =
         "required": list(POLICY_FIELDS + TEXT_FIELDS),
         "additionalProperties": False,
     }
-
-
-def effective_ranges(platform: Mapping[str, Any] | None) -> dict[str, tuple[float, float]]:
-    """The numeric ranges this robot may run: the schema's, capped by its platform if it has one."""
-    if platform is None:
-        return dict(POLICY_RANGES)
-    return PlatformCaps(float(platform["max_step"]), float(platform["max_turn_deg"])).ranges()
 
 
 def _obstacle_text(world: Mapping[str, Any]) -> str:
@@ -384,25 +377,8 @@ def init_messages(
     platform: Mapping[str, Any] | None = None,
 ) -> list[Message]:
     """Before round 1: the environment, the robot's start state, goal, vocabulary, schema."""
-    context = {
-        "stage": "init",
-        "robot_id": robot_id,
-        "model": model,
-        "policy_round": 1,
-        "rounds_total": rounds_total,
-        "mode": None,
-        "goal": list(goal),
-        "start": dict(start),
-        "world": dict(world),
-        "ranges": {k: list(v) for k, v in effective_ranges(platform).items()},
-        "actions": [a.value for a in ACTIONS],
-        "current_policy": None,
-        "history": [],
-        "best_own": None,
-        "best_shared": None,
-        "board": None,
-        **({"platform": dict(platform)} if platform is not None else {}),
-    }
+    context = init_context(robot_id=robot_id, model=model, rounds_total=rounds_total, goal=goal,
+                           world=world, start=start, platform=platform)  # fmt: skip
     user = (
         f"You are robot {robot_id}. Start: x={start['x']:.2f}, y={start['y']:.2f}, heading "
         f"{start['heading']:.1f} deg, distance to goal {start['distance']:.2f}. "
@@ -459,26 +435,12 @@ def refine_messages(
     if history_form not in HISTORY_FORMS:
         raise ValueError(f"history_form must be one of {list(HISTORY_FORMS)}, got {history_form!r}")
     last = history[-1] if history else None
-    entries = [summary_dict(e) for e in board.entries] if board is not None else None
-    context = {
-        "stage": "refine",
-        "robot_id": robot_id,
-        "model": model,
-        "policy_round": policy_round,
-        "rounds_total": rounds_total,
-        "mode": mode.value if mode else None,
-        "goal": list(goal),
-        "start": dict(start),
-        "world": dict(world),
-        "ranges": {k: list(v) for k, v in effective_ranges(platform).items()},
-        "actions": [a.value for a in ACTIONS],
-        "current_policy": dict(current_policy),
-        "history": [dict(h) for h in history],
-        "best_own": best_dict(best_own),
-        "best_shared": best_dict(board.best_shared) if board else None,
-        "board": entries,
-        **({"platform": dict(platform)} if platform is not None else {}),
-    }
+    context = refine_context(
+        robot_id=robot_id, model=model, policy_round=policy_round, rounds_total=rounds_total,
+        goal=goal, world=world, start=start, current_policy=current_policy, history=history,
+        best_own=best_own, board=board, mode=mode, platform=platform,
+    )  # fmt: skip
+    entries = context["board"]
     task = f"Write the policy for round {policy_round} of {rounds_total}."
     table = history_form == "table"
     board_block = board_table(entries) if table and entries is not None else None

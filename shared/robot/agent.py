@@ -18,6 +18,7 @@ from shared.config import ExperimentConfig, RobotSlot
 from shared.control.factory import make_controller
 from shared.control.types import Choice, Controller, LearnOutcome
 from shared.llm.writers import LlmRequest, LlmResponse, PolicyWriter
+from shared.policy.context import init_context, refine_context
 from shared.policy.parsing import parse_policy_reply
 from shared.policy.prompts import init_messages, refine_messages
 from shared.policy.schema import (
@@ -145,24 +146,29 @@ class RobotAgent:
         }
 
     def init_request(self) -> LlmRequest:
-        messages = init_messages(**self._common_prompt_args())
-        return LlmRequest(self.robot_id, self.slot.model, 1, "init", None, tuple(messages))
+        args = self._common_prompt_args()
+        messages = init_messages(**args)
+        context = init_context(**{k: v for k, v in args.items() if k != "max_ticks"})
+        return LlmRequest(self.robot_id, self.slot.model, 1, "init", None, tuple(messages), context=context)
 
     def refine_request(self, board: Board | None) -> LlmRequest:
         """After round k < K: H^k, theta^k, B^k (None when the board is off) and z^{k+1}."""
         policy_round = self._round + 1
-        messages = refine_messages(
+        args = {
             **self._common_prompt_args(),
-            policy_round=policy_round,
-            current_policy=self.policy.as_dict(),
-            history=self.history,
-            best_own=self.best,
-            board=board if self.cfg.board else None,
-            mode=self.next_arm,
-            history_form=self.cfg.llm.prompt_history,
-        )
+            "policy_round": policy_round,
+            "current_policy": self.policy.as_dict(),
+            "history": self.history,
+            "best_own": self.best,
+            "board": board if self.cfg.board else None,
+            "mode": self.next_arm,
+        }
+        messages = refine_messages(**args, history_form=self.cfg.llm.prompt_history)
+        context = refine_context(**{k: v for k, v in args.items() if k != "max_ticks"})
         mode = self.next_arm.value if self.next_arm else None
-        return LlmRequest(self.robot_id, self.slot.model, policy_round, "refine", mode, tuple(messages))
+        return LlmRequest(
+            self.robot_id, self.slot.model, policy_round, "refine", mode, tuple(messages), context=context
+        )
 
     def install(self, request: LlmRequest, response: LlmResponse) -> PolicyInstall:
         """S[reply]: sanitize from DEFAULT_POLICY, or the stage-dependent fallback (SPEC 2)."""
@@ -187,6 +193,12 @@ class RobotAgent:
         """No LLM at all (the RL-only baseline): DEFAULT_POLICY, source `default`, no call."""
         self.policy, self.policy_source = self.default_policy, "default"
         self.texts = dict.fromkeys(TEXT_FIELDS, "")
+        self.current_arm = None
+        return self.policy
+
+    def keep_policy(self) -> Policy:
+        """Past the advice timing M (`refine_rounds`): the policy stays, with its source, and no
+        advice produced it, so no UCB arm is credited for the round."""
         self.current_arm = None
         return self.policy
 

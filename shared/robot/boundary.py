@@ -1,7 +1,8 @@
 """One round-boundary step of one robot (SPEC sections 2-3), minus the call itself.
 
 At a boundary a robot either installs DEFAULT_POLICY without any call (no LLM: the RL-only
-baseline), "receives" a refusal because the token budget is spent, or calls its LLM; whatever
+baseline), keeps its policy without any call (past the advice timing M, `refine_rounds`),
+"receives" a refusal because the token budget is spent, or calls its LLM; whatever
 came back is then installed and recorded as one llm_calls.jsonl line plus one transcript line.
 The in-process runner (N sync calls at once) and the robot service (one awaited call) both do
 exactly this; they differ only in how they make the call and where the rows go.
@@ -19,22 +20,35 @@ from shared.llm.writers import LlmRequest, LlmResponse, budget_refusal, calls_al
 from shared.policy.parsing import unparseable_reason
 from shared.robot.agent import PolicyInstall, RobotAgent
 
-BoundaryKind = Literal["default", "refuse", "call"]
+BoundaryKind = Literal["default", "keep", "refuse", "call"]
 
 
 @dataclass(frozen=True)
 class BoundaryPlan:
-    """What a boundary does: `default` (install DEFAULT_POLICY, no call, no row), `refuse` (the
-    budget is spent: install `refusal` as the reply) or `call` (ask the LLM)."""
+    """What a boundary does: `default` (install DEFAULT_POLICY, no call, no row), `keep` (keep the
+    current policy, no call, no row), `refuse` (the budget is spent: install `refusal` as the
+    reply) or `call` (ask the LLM)."""
 
     kind: BoundaryKind
     refusal: LlmResponse | None = None  # set exactly when kind is `refuse`
 
 
-def plan_boundary(cfg: ExperimentConfig, tokens_spent: int) -> BoundaryPlan:
-    """The boundary's plan from the LLM backend and the tokens the calls before it spent."""
+def calls_writer(cfg: ExperimentConfig, policy_round: int) -> bool:
+    """Whether the boundary producing policy `policy_round` asks the policy writer: never without
+    one (backend `none`), and past the advice timing M (`refine_rounds`) only the first M
+    refinements (policies 2..M+1) do. The metrics service expects a boundary row exactly then."""
+    if cfg.llm.backend == "none":
+        return False
+    return cfg.refine_rounds is None or policy_round <= cfg.refine_rounds + 1
+
+
+def plan_boundary(cfg: ExperimentConfig, tokens_spent: int, policy_round: int) -> BoundaryPlan:
+    """The boundary's plan from the LLM backend, the advice timing and the tokens the calls before
+    it spent."""
     if cfg.llm.backend == "none":
         return BoundaryPlan("default")
+    if not calls_writer(cfg, policy_round):
+        return BoundaryPlan("keep")
     budget = cfg.llm.token_budget
     if calls_allowed(budget, tokens_spent):
         return BoundaryPlan("call")

@@ -37,7 +37,7 @@ from shared.config import LlmEndpoint, generated_roster, resolve_config
 from shared.experiment import run_experiment
 from shared.llm.writers import LlmRequest
 from shared.policy.prompts import policy_json_schema
-from shared.policy.schema import NUMERIC_FIELDS, POLICY_RANGES
+from shared.policy.schema import NUMERIC_FIELDS, POLICY_RANGES, REGION_FIELDS, TEXT_FIELDS
 from tests.helpers import REPO
 
 URL = "http://127.0.0.1:5999/v1"
@@ -319,3 +319,44 @@ def test_a_stopped_local_llm_run_resumes_on_a_new_server(tmp_path: Path) -> None
     assert len((out / "records.csv").read_text().splitlines()) == 1 + 2 * rounds
     log = (out / "logs" / "local-llm.log").read_text(errors="replace")
     assert log.count(") serving http://127.0.0.1:") == 2, log[-2000:]  # appended, not replaced
+
+
+LONGEST_NUMBER = "-1234567890123456.1234567890123456"
+"""The longest `number` llama.cpp's JSON grammar writes (16 integral, 16 decimal digits), short of
+an exponent a policy number never has."""
+
+
+def _longest_reply(text: str) -> str:
+    """The schema's longest reply, indented, with every text field set to `text`."""
+    lines = [f'  "{name}": {LONGEST_NUMBER}' for name in ("step_size", "near_step_size")]
+    lines += [f'  "{name}": {POLICY_RANGES[name][1]:.0f}' for name in INTEGER_LIKE_FIELDS]
+    lines += [f'  "{name}": "TURN_AND_FORWARD_SMALL"' for name in REGION_FIELDS]
+    lines += [f'  "{name}": "{text}"' for name in TEXT_FIELDS]
+    return "{\n" + ",\n".join(lines) + "\n}"
+
+
+@needs_local_llm
+def test_max_tokens_holds_the_longest_reply() -> None:
+    """ENDPOINT_MAX_TOKENS, measured with SmolLM2's own tokenizer (the server's /tokenize): the
+    structure fits REPLY_STRUCTURE_TOKENS, an ASCII text costs at most one token a character and
+    `x!x!...` costs exactly that, so the longest ASCII reply fits max_tokens with the whitespace
+    margin to spare."""
+    with LocalLlmServer() as llm:
+
+        def tokens(text: str) -> int:
+            response = httpx.post(llm.address + "/tokenize", json={"content": text}, timeout=30)
+            response.raise_for_status()
+            return len(response.json()["tokens"])
+
+        cap = local_model.ENDPOINT_TEXT_MAX_CHARS
+        structure = tokens(_longest_reply(""))
+        dense = ("x!" * cap)[:cap]
+        longest = tokens(_longest_reply(dense))
+        print(
+            f"\nreply tokens: structure {structure}, longest {longest}, "
+            f"max_tokens {local_model.ENDPOINT_MAX_TOKENS}"
+        )
+        assert tokens(dense) == cap  # the bound of one token a character is reached
+        assert tokens("the goal is south-west; turn first, then go straight") < cap
+        assert structure <= local_model.REPLY_STRUCTURE_TOKENS
+        assert longest <= local_model.ENDPOINT_MAX_TOKENS - local_model.REPLY_WHITESPACE_TOKENS

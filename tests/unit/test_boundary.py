@@ -19,7 +19,7 @@ from shared.exports import LLM_CALL_COLUMNS, llm_call_line, transcript_line
 from shared.llm.writers import LlmResponse, StubPolicyWriter
 from shared.policy.schema import DEFAULT_POLICY, Action
 from shared.robot.agent import RobotAgent
-from shared.robot.boundary import BoundaryPlan, install_reply, plan_boundary
+from shared.robot.boundary import BoundaryPlan, calls_writer, install_reply, plan_boundary
 from shared.world.geometry import Pose
 from shared.world.rollout import Observation
 
@@ -31,25 +31,39 @@ def _cfg(preset: str = "C4", **over: Any) -> ExperimentConfig:
 # ---- plan_boundary ---------------------------------------------------------------------
 def test_no_llm_installs_the_default_without_a_call() -> None:
     cfg = _cfg(**{"llm.backend": "none", "llm.token_budget": 10})
-    assert plan_boundary(cfg, 0) == BoundaryPlan("default")
-    assert plan_boundary(cfg, 10**6) == BoundaryPlan("default")  # the budget is irrelevant
+    assert plan_boundary(cfg, 0, 2) == BoundaryPlan("default")
+    assert plan_boundary(cfg, 10**6, 2) == BoundaryPlan("default")  # the budget is irrelevant
 
 
 def test_calls_are_made_while_the_spent_tokens_are_below_the_budget() -> None:
-    assert plan_boundary(_cfg(), 10**9) == BoundaryPlan("call")  # no budget: always call
+    assert plan_boundary(_cfg(), 10**9, 2) == BoundaryPlan("call")  # no budget: always call
     cfg = _cfg(**{"llm.token_budget": 100})
-    assert plan_boundary(cfg, 0) == BoundaryPlan("call")
-    assert plan_boundary(cfg, 99) == BoundaryPlan("call")
+    assert plan_boundary(cfg, 0, 2) == BoundaryPlan("call")
+    assert plan_boundary(cfg, 99, 2) == BoundaryPlan("call")
 
 
 def test_a_spent_budget_refuses_with_no_reply() -> None:
     cfg = _cfg(**{"llm.token_budget": 100})
-    plan = plan_boundary(cfg, 100)
+    plan = plan_boundary(cfg, 100, 2)
     assert plan.kind == "refuse"
     assert plan.refusal == LlmResponse(text=None, error="token budget exhausted: 100 of 100 tokens spent")
-    assert plan_boundary(cfg, 250).refusal == LlmResponse(
+    assert plan_boundary(cfg, 250, 2).refusal == LlmResponse(
         text=None, error="token budget exhausted: 250 of 100 tokens spent"
     )
+
+
+def test_past_the_advice_timing_the_policy_is_kept_without_a_call() -> None:
+    """refine_rounds = M: the init call and the refinements after rounds 1..M (policies 2..M+1)
+    ask the writer; every later boundary keeps (K = 3, M = 1: policies 1 and 2 call, 3 keeps)."""
+    cfg = _cfg(refine_rounds=1)
+    assert [plan_boundary(cfg, 0, p).kind for p in (1, 2, 3)] == ["call", "call", "keep"]
+    assert [calls_writer(cfg, p) for p in (1, 2, 3)] == [True, True, False]
+    initial_only = _cfg(refine_rounds=0)
+    assert [plan_boundary(initial_only, 0, p).kind for p in (1, 2, 3)] == ["call", "keep", "keep"]
+    assert [plan_boundary(_cfg(refine_rounds=3), 0, p).kind for p in (1, 2, 3)] == ["call"] * 3
+    assert not calls_writer(_cfg(**{"llm.backend": "none"}), 1)
+    # keeping beats a spent budget: nothing is asked, so nothing is refused
+    assert plan_boundary(_cfg(refine_rounds=1, **{"llm.token_budget": 10}), 99, 3).kind == "keep"
 
 
 # ---- install_reply ---------------------------------------------------------------------
@@ -80,6 +94,7 @@ def test_refused_init_falls_back_to_the_default_and_records_it() -> None:
         "policy_source": "fallback_default",
         "clamped": [],
         "defaulted": [],
+        "truncated": False,
     }
     assert list(llm_call_line(call.row)) == [*LLM_CALL_COLUMNS[:-1]]  # no tick on a boundary call
     assert transcript_line(call.row) == {
