@@ -232,7 +232,8 @@ class RobotAgent:
         if self.ucb is not None and self.current_arm is not None:
             credit = ucb_credit(outcome.success, outcome.finish_tick, self.lower_bound)
             self.ucb.credit(self.current_arm, credit)
-        self.next_arm = self.ucb.select() if self.ucb is not None else None
+        advised = self.cfg.refine_rounds is None or self._round <= self.cfg.refine_rounds
+        self.next_arm = self.ucb.select() if self.ucb is not None and advised else None  # none past M
         policy_dict = self.policy.as_dict()
         policy = m.PolicyFields(**policy_dict)
         if outcome.success and (self.best is None or outcome.finish_tick < self.best.finish_tick):

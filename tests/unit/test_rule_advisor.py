@@ -247,3 +247,5 @@ def test_past_m_rounds_every_robot_keeps_its_policy_without_a_call() -> None:
         assert all(getattr(rows[k], f) == getattr(rows[2], f) for k in (3, 4) for f in fields)
         assert [r.ucb_arm for r in rows[3:]] == [None, None]  # no advice produced a kept policy
         assert rows[2].ucb_arm is not None
+        # round 2's end advises policy 3 (asked), round 3's and later advise nothing
+        assert [r.next_arm is None for r in rows] == [False, False, True, True, True]

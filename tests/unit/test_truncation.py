@@ -4,8 +4,12 @@ sized from the reply schema."""
 
 from __future__ import annotations
 
+import dataclasses
+from pathlib import Path
+
 import orjson
 
+from crossllm.report.build import build_report
 from services.llm_client.reading import parse_completion
 from services.local_model import (
     ENDPOINT_MAX_TOKENS,
@@ -13,10 +17,12 @@ from services.local_model import (
     local_endpoint,
     reply_token_bound,
 )
+from services.run_dir import write_run
 from shared.config import resolve_config
+from shared.experiment import run_experiment
 from shared.exports import llm_call_line
 from shared.llm.recorded import RecordedPolicyWriter
-from shared.llm.writers import LlmResponse
+from shared.llm.writers import LlmRequest, LlmResponse, StubPolicyWriter
 from shared.metrics.report_data import account_llm_calls
 from shared.robot.agent import RobotAgent
 from shared.robot.boundary import install_reply
@@ -63,3 +69,30 @@ def test_local_max_tokens_is_sized_from_the_reply_schema() -> None:
     assert ENDPOINT_TEXT_MAX_CHARS == 64 and ENDPOINT_MAX_TOKENS == 534
     endpoint = local_endpoint("http://127.0.0.1:1/v1")
     assert (endpoint["max_tokens"], endpoint["schema_text_max_chars"]) == (534, 64)
+
+
+class _CutsR1:
+    """The stub's replies, r1's marked as cut at max_tokens (the text itself left whole)."""
+
+    def __init__(self, seed: int) -> None:
+        self.stub = StubPolicyWriter(seed)
+
+    def complete(self, request: LlmRequest) -> LlmResponse:
+        reply = self.stub.complete(request)
+        if request.robot_id != "r1":
+            return reply
+        return dataclasses.replace(reply, extra={"finish_reason": "length"})
+
+
+def test_the_report_s_accounting_shows_the_truncated_calls(tmp_path: Path) -> None:
+    cfg = resolve_config("C4", overrides=[("rounds", 2), ("max_ticks", 60)])
+    write_run(tmp_path / "run", run_experiment(cfg, _CutsR1(cfg.seed), "cut"))
+    text = build_report([tmp_path / "run"], tmp_path / "report").markdown.read_text()
+    lines = text.splitlines()
+    at = next(i for i, line in enumerate(lines) if "Truncated at max_tokens" in line)
+    column = [cell.strip() for cell in lines[at].split("|")].index("Truncated at max_tokens")
+    table = lines[at + 2 : lines.index("", at)]  # the accounting table's rows, after its rule line
+    cells = {row.split("|")[1].strip(): row.split("|")[column].strip() for row in table}
+    assert [cells[name] for name in cells if name.startswith("Llama-3.3")] == ["2"]  # r1's two calls
+    assert [cells[name] for name in cells if name.startswith("Phi-4")] == ["0"]
+    assert "LLM: stub" in text  # the Runs table names the advisor
