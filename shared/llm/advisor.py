@@ -24,8 +24,22 @@ def _llm(config: Mapping[str, Any]) -> Mapping[str, Any]:
     return llm if isinstance(llm, Mapping) else {}
 
 
+def _urls(config: Mapping[str, Any]) -> str:
+    default = _llm(config).get("endpoint")
+    urls = []
+    for slot in config.get("roster") or []:
+        own = slot.get("llm") if isinstance(slot, Mapping) else None
+        endpoint = own if isinstance(own, Mapping) else default
+        if isinstance(endpoint, Mapping) and endpoint.get("base_url"):
+            urls.append(str(endpoint["base_url"]))
+    if not urls and isinstance(default, Mapping) and default.get("base_url"):
+        urls.append(str(default["base_url"]))
+    unique = list(dict.fromkeys(urls))
+    return f" at {', '.join(unique)}" if unique else ""
+
+
 def describe_advisor(config: Mapping[str, Any]) -> str:
-    """E.g. `rule-based (crossllm rule v1)`, `LLM: stub`, `LLM: SmolLM2-360M-Instruct (http)`,
+    """E.g. `rule-based (crossllm rule v1)`, `LLM: stub`, `LLM: Phi-4 (http at http://h:8080/v1)`,
     `none (RL-only: DEFAULT_POLICY)`; with the advice timing M, `; refines after rounds 1..M, then
     keeps` (`; initial policy only, then keeps` for M = 0)."""
     llm = _llm(config)
@@ -37,9 +51,9 @@ def describe_advisor(config: Mapping[str, Any]) -> str:
     elif backend == "stub":
         faults = str(llm.get("stub_faults") or "")
         text = "LLM: stub" + (f" (faults {faults})" if faults else "")
-    else:
+    else:  # the roster's model names, and where they were asked (one local server may answer all)
         models = _models(config)
-        text = f"LLM: {', '.join(models) if models else '?'} ({backend})"
+        text = f"LLM: {', '.join(models) if models else '?'} ({backend}{_urls(config)})"
     m = config.get("refine_rounds")
     if isinstance(m, int) and not isinstance(m, bool):
         text += (

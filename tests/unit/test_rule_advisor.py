@@ -18,6 +18,7 @@ from shared.experiment import run_experiment
 from shared.llm.advisor import describe_advisor
 from shared.llm.rule import RULE_VERSION, RulePolicyWriter, rule_policy, rule_reply
 from shared.llm.writers import LlmRequest, StubPolicyWriter
+from shared.metrics.report_data import describe_config
 from shared.policy.parsing import parse_policy_reply
 from shared.policy.schema import sanitize_policy
 from shared.robot.agent import RobotAgent
@@ -206,11 +207,23 @@ def test_advisor_descriptions() -> None:
         describe_advisor({"llm": {"backend": "http"}, "roster": roster})
         == "LLM: SmolLM2-135M-Instruct (http)"
     )
+    local = {"llm": {"backend": "http", "endpoint": {"base_url": "http://127.0.0.1:5/v1"}}, "roster": roster}
+    assert describe_advisor(local) == "LLM: SmolLM2-135M-Instruct (http at http://127.0.0.1:5/v1)"
+    roster[1] = {"model": "Phi-4", "llm": {"base_url": "https://api.example/v1"}}
+    assert describe_advisor(local) == (
+        "LLM: SmolLM2-135M-Instruct, Phi-4 (http at http://127.0.0.1:5/v1, https://api.example/v1)"
+    )
     assert describe_advisor({"llm": {"backend": "rule"}, "refine_rounds": 5}) == (
         "rule-based (crossllm rule v1); refines after rounds 1..5, then keeps"
     )
     assert describe_advisor({"llm": {"backend": "stub"}, "refine_rounds": 0}) == (
         "LLM: stub; initial policy only, then keeps"
+    )
+    rule = resolve_config("C4-rule").model_dump(mode="json")
+    assert describe_config(rule) == "rule advisor + shared board + UCB + Double DQN"
+    assert (
+        describe_config(resolve_config("RL-only").model_dump(mode="json"))
+        == "no LLM (no shared board) + Double DQN"
     )
 
 
