@@ -23,10 +23,11 @@ from crossllm.launch.run_lock import owning
 from crossllm.launch.topology import Ros2Export
 from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
 from services.health import is_disk_full
-from services.run_dir import summary_document, write_run
+from services.run_dir import resolved_config_dict, summary_document, write_run
 from shared.config import ExperimentConfig
 from shared.experiment import run_experiment
 from shared.exports import render_json
+from shared.llm.advisor import describe_advisor
 from shared.llm.writers import PolicyWriter
 
 Echo = Callable[[str], None]
@@ -109,7 +110,8 @@ def _run_configs(
             f"{time.perf_counter() - started:.1f} s -> {target}"
         )
     if several:
-        doc = summary_document(base_id, configs[0].seed, summaries)
+        advisors = {cfg.config: describe_advisor(resolved_config_dict(cfg)) for cfg in configs}
+        doc = summary_document(base_id, configs[0].seed, summaries, advisors)
         (out_dir / "summary.json").write_bytes(render_json(doc))
     return summaries
 
