@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 OUT ?= runs/paper
 SEED ?= 0
 
-.PHONY: install install-bench install-local-llm install-ray install-docs docs run test test-fast lint bench chaos llm-faults secure-init deploy-check compose-e2e install-browser image clean mutation mutation-sample
+.PHONY: install install-bench install-local-llm install-ray install-track install-docs docs run test test-fast lint bench chaos llm-faults secure-init deploy-check compose-e2e install-browser image clean mutation mutation-sample
 
 install: $(VENV)/.installed
 
@@ -26,6 +26,13 @@ install-ray: $(VENV)/.installed-ray
 
 $(VENV)/.installed-ray: $(VENV)/.installed
 	$(PY) -m pip install --quiet -e '.[test,dev,ray]'
+	touch $@
+
+## The experiment trackers for --track (TensorBoard, W&B offline, MLflow: the track extra).
+install-track: $(VENV)/.installed-track
+
+$(VENV)/.installed-track: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e '.[test,dev,track]'
 	touch $@
 
 ## The documentation site's tools (mkdocs, mkdocs-material: the docs extra).

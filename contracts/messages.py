@@ -112,6 +112,8 @@ class BoundaryStart(Message):
     stage: Literal["init", "refine"] = "init"
     tokens_spent: int = Field(default=0, ge=0)
     """LLM tokens spent by every call so far (against `llm.token_budget`)."""
+    cost_spent_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What every boundary call so far cost (against `llm.cost_budget_usd`)."""
 
 
 class Restore(Message):
@@ -234,6 +236,8 @@ class RoundEnd(Message):
     outcomes: list[OutcomeMsg]
     tokens_spent: int = Field(default=0, ge=0)
     """LLM tokens spent by every call so far; the next boundary calls only below the budget."""
+    cost_spent_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What every boundary call so far cost; the next boundary calls only below the money budget."""
 
 
 class EvalStep(Message):
@@ -293,6 +297,8 @@ class PolicyReady(Message):
     source: Literal["llm", "default", "fallback_default", "fallback_previous"]
     tokens: int = Field(default=0, ge=0)
     """Prompt + completion tokens the call behind this policy spent."""
+    cost_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What the call behind this policy cost (`llm.prices`)."""
 
 
 # -- board ---------------------------------------------------------------------------------
@@ -446,6 +452,10 @@ class LlmCallRow(Message):
     defaulted: list[str]
     messages: list[dict[str, str]]
     reply: str | None
+    cached_tokens: int | None = Field(default=None, ge=0)
+    """Prompt tokens the server served from its prompt cache (when it says; None otherwise)."""
+    cost_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What the call cost at the run's price table `llm.prices` (0 for a model it does not name)."""
     tick: int | None = None
     """The tick of a tick-level call (per-tick-LLM baseline); None for boundary calls."""
 
@@ -522,11 +532,15 @@ class MetricsState(Message):
     """The last round r such that rounds 1..r are complete in the store."""
     tokens_through_committed: int = Field(ge=0)
     """Tokens of the boundary calls producing policies 1..committed (the world's budget count)."""
+    cost_through_committed_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What those boundary calls cost (the world's money-budget count)."""
     missing: list[str]
     """What round committed+1 still lacks, e.g. `r2: ticks, record` (empty once complete)."""
     exports_written: bool
     tokens_through: int | None = Field(default=None, ge=0)
     """Tokens of the boundary calls producing policies 1..the query's `tokens_through` (when asked)."""
+    cost_through_usd: float | None = Field(default=None, ge=0.0, allow_inf_nan=False)
+    """What those boundary calls cost (when asked)."""
 
 
 class SummariesQuery(Message):

@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from shared.prices import ModelPrice
 from shared.world.geometry import Actuator, Block, WorldSpec, distance_to, patch_of
 
 PAPER_GOAL = (10, -5)
@@ -225,6 +226,12 @@ class LlmConfig(_Frozen):
     token_budget: int | None = Field(default=None, ge=0)
     """Per-run budget of prompt + completion tokens over all robots. A boundary's calls are made
     only while the calls before it spent less; after that every robot falls back (SPEC 2)."""
+    prices: dict[str, ModelPrice] = Field(default_factory=dict)
+    """USD per million tokens by model name (`llm.prices."Phi-4" = {input = 0.07, output = 0.14}`);
+    a model not named costs 0 (the stub and the local model are free). docs/llms.md has examples."""
+    cost_budget_usd: float | None = Field(default=None, ge=0.0)
+    """Per-run budget in USD over all robots, beside `token_budget` and with the same rule: a
+    boundary's calls are made only while the calls before it cost less; then every robot falls back."""
     prompt_history: Literal["full", "table"] = "full"
     """How a refinement prompt writes the robot's complete history H_i^k: `full` = one JSON object
     per round (~195 SmolLM2 tokens a round), `table` = the same values, none rounded, as one
@@ -300,6 +307,8 @@ class ExperimentConfig(_Frozen):
     """E: after every E-th round each robot runs greedy evaluation episodes (0 = none)."""
     eval_episodes: int = Field(default=1, ge=1, le=100)
     """Evaluation episodes per evaluation point and robot."""
+    track: tuple[Literal["tensorboard", "wandb", "mlflow"], ...] = ()
+    """Experiment trackers the metrics service logs each committed round to (docs/tracking.md)."""
 
     @model_validator(mode="after")
     def _check_task(self) -> ExperimentConfig:

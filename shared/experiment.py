@@ -17,6 +17,7 @@ from shared.evaluation import check_eval_config, evaluates_after, run_eval_phase
 from shared.exports import record_row, tick_row, transcript_line
 from shared.llm.writers import LlmRequest, PolicyWriter, complete_all
 from shared.metrics.summary import RoundOutcome, summarize
+from shared.prices import NANO, nano_usd
 from shared.robot.agent import RobotAgent
 from shared.robot.board import Board, board_view_rows, build_board, received_board
 from shared.robot.boundary import install_reply, plan_boundary
@@ -40,6 +41,7 @@ class RunResult:
     outcomes: list[RoundOutcome] = field(default_factory=list)
     board_views: list[dict[str, Any]] = field(default_factory=list)  # only with a lossy/late board
     tokens_spent: int = 0
+    cost_nano: int = 0  # what the boundary calls cost, in whole nano-dollars (as the world sums it)
 
     @property
     def transcripts(self) -> list[dict[str, Any]]:
@@ -59,7 +61,7 @@ def _boundary(
     writer: PolicyWriter, robots: Sequence[RobotAgent], requests: Sequence[LlmRequest], result: RunResult
 ) -> None:
     """Query the N dedicated LLMs concurrently; each reply is loaded only by its own robot."""
-    plan = plan_boundary(result.config, result.tokens_spent)
+    plan = plan_boundary(result.config, result.tokens_spent, result.cost_nano / NANO)
     if plan.kind == "default":
         for robot in robots:
             robot.install_default()
@@ -68,6 +70,7 @@ def _boundary(
     responses = complete_all(writer, requests) if plan.refusal is None else [plan.refusal] * len(requests)
     calls = [install_reply(r, req, resp) for r, req, resp in zip(robots, requests, responses, strict=True)]
     result.tokens_spent += sum(call.tokens for call in calls)
+    result.cost_nano += sum(nano_usd(call.cost_usd) for call in calls)
     result.llm_calls.extend(call.row for call in calls)
 
 

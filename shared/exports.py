@@ -113,6 +113,7 @@ def llm_call_row(
         defaulted=list(report.defaulted) if report else [],
         messages=[dict(message) for message in messages],
         reply=reply,
+        cached_tokens=resp.cached_tokens,
     )
 
 

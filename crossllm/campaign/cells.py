@@ -20,6 +20,7 @@ from crossllm.launch.run_lock import LOCK_FILE, RunDirBusy, check_free, owning
 from services.durable import fsync_dir
 from services.llm_writers import roster_writer
 from services.run_dir import BOARD_VIEWS_FILE, EXPORT_FILES, resolved_config_dict, write_run
+from services.tracking import track_result
 from shared.config import ExperimentConfig
 from shared.experiment import run_experiment
 from shared.metrics.aggregate import SCALAR_METRICS
@@ -224,6 +225,7 @@ def _run_owned(task: CellTask, partial: Path, final: Path, started: float) -> Ce
             torch.set_num_threads(1)
         result = run_experiment(task.cfg, roster_writer(task.cfg), task.run_id)
         summary = write_run(partial, result)
+        track_result(result, partial)
     if completed_summary(partial, task.cfg, task.run_id) is None:
         raise RuntimeError(f"the run finished but {partial} does not hold a complete run")
     partial.rename(final)

@@ -15,8 +15,10 @@ from crossllm.cli.options import (
     fail,
     out_dir_callback,
     set_option,
+    track_option,
 )
 from crossllm.launch import PRIVATE_ENDPOINT, RunDirBusy
+from services.tracking import TrackerMissing, check_available
 from shared.config import ConfigError, load_config_file, parse_override, preset_names
 
 
@@ -64,6 +66,7 @@ from shared.config import ConfigError, load_config_file, parse_override, preset_
               help="--emit: retries of a failed cell (backoffLimitPerIndex).")  # fmt: skip
 @config_file_option
 @set_option
+@track_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 def campaign_cmd(
     config: str,
@@ -89,6 +92,7 @@ def campaign_cmd(
     backoff_per_index: int,
     config_file: Path | None,
     sets: tuple[str, ...],
+    track: tuple[str, ...],
     quiet: bool,
 ) -> None:
     """Configurations x seeds (x variants) as independent runs, resumable, with 95 % bootstrap CIs.
@@ -114,7 +118,7 @@ def campaign_cmd(
     if out is None:
         fail("--out is required (the campaign directory), except with --collect")
     grid = {"config", "seeds", "variants", "rounds", "max_ticks", "assignments", "name", "config_file"}
-    grid |= {"sets"}  # the flags a --spec replaces
+    grid |= {"sets", "track"}  # the flags a --spec replaces
     ctx = click.get_current_context()
     given = [param.opts[0] for param in ctx.command.params if param.name in grid
              and ctx.get_parameter_source(param.name) is not click.core.ParameterSource.DEFAULT]  # fmt: skip
@@ -126,6 +130,7 @@ def campaign_cmd(
         else:
             overrides = [parse_override(item) for item in sets]
             overrides += [(k, v) for k, v in (("rounds", rounds), ("max_ticks", max_ticks)) if v is not None]
+            overrides += [("track", list(track))] if track else []
             spec = camp.CampaignSpec(
                 name,
                 preset_names(config),
@@ -136,6 +141,7 @@ def campaign_cmd(
                 assignments=camp.parse_assignments(assignments) if assignments is not None else None,
             )
         spec.validate()
+        check_available(name for cell in spec.cells() for name in spec.resolve(cell).track)
         if emit is not None:
             from crossllm.campaign import k8s_job_yaml
 
@@ -144,7 +150,7 @@ def campaign_cmd(
                                 backoff_per_index=backoff_per_index)  # fmt: skip
         elif cell_index is None:
             camp.check_executor(executor)
-    except (ConfigError, ValueError, camp.ExecutorUnavailable) as exc:
+    except (ConfigError, ValueError, camp.ExecutorUnavailable, TrackerMissing) as exc:
         fail(str(exc))
     if emit is not None:
         if emit_out == "-":

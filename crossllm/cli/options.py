@@ -19,6 +19,7 @@ from crossllm.launch import check_run_id
 from services import options as service_options
 from services.bus.endpoint import check_endpoint
 from services.options import field_help
+from services.tracking import TrackerMissing, check_available
 from shared.config import (
     ExperimentConfig,
     load_config_file,
@@ -88,6 +89,23 @@ def build_configs(
         list(preset_names(config)) if config else [None]
     )  # None: the file's preset, or C4
     return [resolve_config(name, file_values, overrides, where=where) for name in names]
+
+
+def track_option(f: F) -> F:
+    """`--track NAME` (repeatable): the experiment trackers of the run (ExperimentConfig.track)."""
+    return click.option(
+        "--track", "track", multiple=True, type=click.Choice(["tensorboard", "wandb", "mlflow"]),
+        help="Log each committed round to TensorBoard (<run>/tensorboard), W&B offline (<run>/wandb) or "
+        "MLflow (<run>/mlflow.db); repeatable [the config's `track`, none]. Needs the 'track' extra.",
+    )(f)  # fmt: skip
+
+
+def check_tracking(configs: Sequence[ExperimentConfig]) -> None:
+    """Exit 2, before anything starts, when a tracker asked for is not installed."""
+    try:
+        check_available(name for cfg in configs for name in cfg.track)
+    except TrackerMissing as exc:
+        fail(str(exc))
 
 
 # -- refusing bad arguments before anything starts -------------------------------------------

@@ -15,6 +15,7 @@ import click
 from crossllm.cli.options import (
     ENDPOINT_ENV,
     build_configs,
+    check_tracking,
     config_file_option,
     config_option,
     config_preset_option,
@@ -23,6 +24,7 @@ from crossllm.cli.options import (
     out_dir_callback,
     run_id_callback,
     set_option,
+    track_option,
 )
 from crossllm.cli.report import write_report
 from crossllm.launch import (
@@ -93,6 +95,7 @@ def _echo_err(line: str) -> None:
 @config_option("--stub-faults")
 @config_file_option
 @set_option
+@track_option
 @click.option(
     "--quiet", "-q", is_flag=True,
     help="No live progress (a bar per configuration on a terminal: round k/K, pending LLM calls,"
@@ -143,6 +146,7 @@ def run(
     stub_faults: str | None,
     config_file: Path | None,
     sets: tuple[str, ...],
+    track: tuple[str, ...],
     quiet: bool,
     llm: str,
     report: bool,
@@ -187,6 +191,7 @@ def run(
         "max_ticks": max_ticks,
         "seed": seed,
         "llm.stub_faults": stub_faults,
+        "track": list(track) if track else None,
         **roster,
     }
     if llm == "stub":
@@ -226,9 +231,11 @@ def _configs(
     """The configurations asked for and their in-process policy writers (exit 2 if one cannot run)."""
     try:
         configs = build_configs(config, config_file, sets, flags)
-        return configs, [roster_writer(cfg) for cfg in configs]
+        writers = [roster_writer(cfg) for cfg in configs]
     except (ConfigError, ValueError) as exc:
         fail(str(exc))
+    check_tracking(configs)
+    return configs, writers
 
 
 def _run(

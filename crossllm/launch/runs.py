@@ -23,6 +23,7 @@ from crossllm.launch.run_lock import owning
 from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
 from services.health import is_disk_full
 from services.run_dir import summary_document, write_run
+from services.tracking import track_result
 from shared.config import ExperimentConfig
 from shared.experiment import run_experiment
 from shared.exports import render_json
@@ -96,6 +97,7 @@ def _run_configs(
                 with owning(target):
                     result = run_experiment(cfg, writer, rid, display.on_round)
                     summaries[cfg.config] = write_run(target, result)
+                    track_result(result, target)
             else:
                 summaries[cfg.config] = _launch(cfg, rid, target, settings, display, resume=False)
         finally:

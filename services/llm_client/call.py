@@ -193,6 +193,7 @@ class ChatCompletionsCall:
                     latency_ms=(self._clock() - start) * 1000.0,
                     prompt_tokens=result.prompt_tokens,
                     completion_tokens=result.completion_tokens,
+                    cached_tokens=result.cached_tokens,
                     http_status=result.status,
                     retries=retries,
                     extra=result.extra,

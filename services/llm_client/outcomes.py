@@ -86,6 +86,7 @@ class Reply:
     prompt_tokens: int | None
     completion_tokens: int | None
     extra: dict[str, str]
+    cached_tokens: int | None = None  # usage.prompt_tokens_details.cached_tokens (OpenAI's field)
 
 
 @dataclass(frozen=True)

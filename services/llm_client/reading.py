@@ -108,6 +108,13 @@ def _token_count(usage: Mapping[str, Any], key: str) -> int | None:
     return value if isinstance(value, int) and not isinstance(value, bool) and value >= 0 else None
 
 
+def _cached_tokens(usage: Mapping[str, Any]) -> int | None:
+    """The prompt tokens a server served from its cache: OpenAI's `prompt_tokens_details.
+    cached_tokens` (the price table charges them at the cached-input price)."""
+    details = usage.get("prompt_tokens_details")
+    return _token_count(details, "cached_tokens") if isinstance(details, dict) else None
+
+
 def parse_completion(status: int, body: bytes) -> Reply | Failure:
     def malformed(why: str) -> Failure:
         return Failure("malformed response body", why, retryable=True, status=status)
@@ -134,5 +141,6 @@ def parse_completion(status: int, body: bytes) -> Reply | Failure:
         status=status,
         prompt_tokens=_token_count(usage, "prompt_tokens"),
         completion_tokens=_token_count(usage, "completion_tokens"),
+        cached_tokens=_cached_tokens(usage),
         extra={"finish_reason": finish} if isinstance(finish, str) else {},
     )

@@ -26,26 +26,26 @@ log = logging.getLogger("crossllm.robot")
 class RobotBoundaries(RobotRecovery):
     """RoundEnd, BoundaryStart and the board: the robot's side of a round's transaction."""
 
-    async def _boundary(self, request: LlmRequest, tokens_spent: int) -> None:
+    async def _boundary(self, request: LlmRequest, tokens_spent: int, cost_spent_usd: float) -> None:
         """Write the policy of `request.policy_round`: call the LLM (unless there is none, or the
-        token budget is spent), install the sanitized reply, tell the world and metrics."""
-        plan = plan_boundary(self.cfg, tokens_spent)
+        token or money budget is spent), install the sanitized reply, tell the world and metrics."""
+        plan = plan_boundary(self.cfg, tokens_spent, cost_spent_usd)
         call_key: str | None = None
         if plan.kind == "default":  # RL-only baseline: no call at all
             self.agent.install_default()
-            source, tokens = self.agent.policy_source, 0
+            source, tokens, cost = self.agent.policy_source, 0, 0.0
         else:
             if plan.refusal is None:
                 response = await self.writer.complete(request)
             else:
                 response = plan.refusal
             call = install_reply(self.agent, request, response)
-            source, tokens = call.install.source, call.tokens
+            source, tokens, cost = call.install.source, call.tokens, call.cost_usd
             call_key = keys.telemetry_llm(self.run_id, self.robot_id)
             self.outbox.add(call_key, call.row)
         self.installed = request.policy_round
         self.ready = m.PolicyReady(
-            robot_id=self.robot_id, round=request.policy_round, source=source, tokens=tokens
+            robot_id=self.robot_id, round=request.policy_round, source=source, tokens=tokens, cost_usd=cost
         )
         self._checkpoint("policy", request.policy_round)  # ahead of what it makes public
         if call_key is not None:
@@ -85,7 +85,7 @@ class RobotBoundaries(RobotRecovery):
                     return  # the world sends BoundaryStart again
                 true = board_of(found)
             board, _ = deliver(true, self.slot, k, delivery, self.cfg.seed, self.cfg.max_ticks)
-        await self._boundary(self.agent.refine_request(board), self.tokens_spent)
+        await self._boundary(self.agent.refine_request(board), self.tokens_spent, self.cost_spent_usd)
 
     async def _on_boundary_start(self, key: str, start: m.BoundaryStart) -> None:
         p = start.policy_round
@@ -97,7 +97,7 @@ class RobotBoundaries(RobotRecovery):
                 await self.bus.publish(keys.robot_policy(self.run_id, self.robot_id), self.ready)
             return
         if p == 1:
-            await self._boundary(self.agent.init_request(), start.tokens_spent)
+            await self._boundary(self.agent.init_request(), start.tokens_spent, start.cost_spent_usd)
         elif p == self.ended + 1 and self.installed == self.ended and p <= self.cfg.rounds:
             if self._board is None or self._board.round != self.ended:
                 self._board = await self._fetch_board(self.ended)
@@ -153,7 +153,7 @@ class RobotBoundaries(RobotRecovery):
             self.outbox.add(keys.telemetry_record(rid, self.robot_id), record),
             self.outbox.add(keys.board_summary(rid, self.robot_id), summary),
         ]
-        self.ended, self.tokens_spent = k, end.tokens_spent
+        self.ended, self.tokens_spent, self.cost_spent_usd = k, end.tokens_spent, end.cost_spent_usd
         self._checkpoint("round", k)  # ahead of what it makes public
         for row in ids:
             await self._send(row)

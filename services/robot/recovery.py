@@ -66,6 +66,7 @@ class RobotRecovery(RobotState):
             "installed": self.installed,
             "ended": self.ended,
             "tokens_spent": self.tokens_spent,
+            "cost_spent_usd": self.cost_spent_usd,
             "ready": encode(self.ready).decode() if self.ready else None,
             "outbox": self.outbox.dump(),
         }
@@ -107,6 +108,7 @@ class RobotRecovery(RobotState):
         if chosen is None:
             self.agent = RobotAgent(self.cfg, self.slot, tick_writer=self.tick_writer)
             self.installed = self.ended = self.tokens_spent = 0
+            self.cost_spent_usd = 0.0
             self.ready, self.outbox = None, Outbox()
             self.stage = ("fresh", 0)
             return self.stage
@@ -115,6 +117,7 @@ class RobotRecovery(RobotState):
         service = state["service"]
         self.installed, self.ended = int(service["installed"]), int(service["ended"])
         self.tokens_spent = int(service["tokens_spent"])
+        self.cost_spent_usd = float(service.get("cost_spent_usd", 0.0))  # older checkpoints: none
         ready = service["ready"]
         self.ready = m.PolicyReady.model_validate_json(ready) if ready else None
         self.outbox = Outbox.load(service["outbox"])

@@ -42,6 +42,7 @@ class RobotState:
     installed: int = 0
     ended: int = 0
     tokens_spent: int = 0
+    cost_spent_usd: float = 0.0
     ready: m.PolicyReady | None = None
     outbox: Outbox = field(default_factory=Outbox)
     _board: m.BoardMsg | None = None

@@ -20,6 +20,7 @@ from contracts.registry import encode
 from services.bus import Sample, Subscription, query_typed
 from services.world.state import MAX_ROLLBACKS, RollBack, RunConflict, RunFailed
 from services.world.ticks import WorldTicks
+from shared.prices import NANO, nano_usd
 from shared.world.rollout import Rollout
 
 log = logging.getLogger("crossllm.world")
@@ -35,7 +36,8 @@ class WorldRounds(WorldTicks):
         while any policy is missing: a robot that lost its boundary does it again, one that has it
         answers again."""
         stage: Literal["init", "refine"] = "init" if p == 1 else "refine"
-        trigger = m.BoundaryStart(policy_round=p, stage=stage, tokens_spent=self.tokens_spent)
+        trigger = m.BoundaryStart(policy_round=p, stage=stage, tokens_spent=self.tokens_spent,
+                                  cost_spent_usd=self.cost_nano / NANO)  # fmt: skip
         if announce:
             await self.bus.publish(keys.world_boundary(self.run_id), trigger)
         waiting, started = set(self.order), self._now()
@@ -66,6 +68,7 @@ class WorldRounds(WorldTicks):
                     self._reject(sample.key, "future", f"PolicyReady of round {msg.round} (boundary {p})")
                 elif msg.round == p and msg.robot_id in waiting:
                     self.tokens_spent += msg.tokens
+                    self.cost_nano += nano_usd(msg.cost_usd)  # whole nano-dollars: order-free
                     waiting.discard(msg.robot_id)
             elif (joined := self._new_join(sample.key, msg)) is not None:
                 if p > 1 and m.stage_index(joined.stage, joined.round) < m.stage_index("round", p - 1):
@@ -223,6 +226,7 @@ class WorldRounds(WorldTicks):
             if state is not None:
                 self.committed = state.committed
                 self.tokens_spent = state.tokens_through_committed
+                self.cost_nano = nano_usd(state.cost_through_committed_usd)
                 return state.committed
             if self._now() > deadline:
                 raise RunFailed(f"metrics did not answer {keys.metrics_state(self.run_id)} "
@@ -254,6 +258,7 @@ class WorldRounds(WorldTicks):
                 raise RunFailed(f"metrics did not answer {what} (rolling back to round {r})") from None
             await asyncio.sleep(0.2)
         self.tokens_spent = state.tokens_through
+        self.cost_nano = nano_usd(state.cost_through_usd or 0.0)
         self.epoch = max(self.epoch + 1, int(time.time() * 1000))
         self.restore_point = ("policy", r)
         self._announced.clear()  # each instance announces what it restored at the new epoch

@@ -21,6 +21,7 @@ from services.world.rounds import WorldRounds
 from services.world.state import Phase, RollBack, RunFailed, Unrecoverable
 from shared.config import ConfigError, ExperimentConfig
 from shared.evaluation import evaluates_after
+from shared.prices import NANO
 from shared.wire import outcome_msg
 
 log = logging.getLogger("crossllm.world")
@@ -113,7 +114,8 @@ class WorldService(WorldRounds):
             log.info("round %d rollout done after %d ticks", k, finished.ticks)
             boundary_started = time.perf_counter()
             self.restore_point = ("round", k)
-            end = m.RoundEnd(round=k, outcomes=outcomes, tokens_spent=self.tokens_spent)
+            end = m.RoundEnd(round=k, outcomes=outcomes, tokens_spent=self.tokens_spent,
+                             cost_spent_usd=self.cost_nano / NANO)  # fmt: skip
             await self.bus.publish(keys.world_round_end(rid), end)
             await self._await_commit(after, finished, end)
             log.info("round %d committed, board %d published", k, k)

@@ -116,6 +116,7 @@ class WorldState:
         self._last_actions: dict[str, Action] = {}
         self._handled: set[tuple[str, str, str, int]] = set()
         self.tokens_spent = 0
+        self.cost_nano = 0  # what the boundary calls cost, in whole nano-dollars (shared/prices.py)
         self.committed = 0
         self._boards_seen: dict[int, tuple[str, str]] = {}  # round -> (digest, sender) of its board
         self.epoch = int(time.time() * 1000)

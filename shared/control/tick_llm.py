@@ -162,4 +162,5 @@ def tick_call_row(call: TickCall) -> m.LlmCallRow:
         messages=[dict(message) for message in call.request.messages],
         reply=resp.text if resp else None,
         tick=call.tick,
+        cached_tokens=resp.cached_tokens if resp else None,
     )

@@ -41,6 +41,7 @@ class LlmResponse:
     http_status: int | None = None
     retries: int = 0
     error: str | None = None
+    cached_tokens: int | None = None  # prompt tokens the server took from its prompt cache
     extra: dict[str, str] = field(default_factory=dict)
 
 
@@ -100,6 +101,19 @@ def calls_allowed(budget: int | None, spent: int) -> bool:
 def budget_refusal(budget: int | None, spent: int) -> LlmResponse:
     """What a robot 'receives' when the budget forbids its call: no reply, so it falls back."""
     return LlmResponse(text=None, error=f"{BUDGET_ERROR}: {spent} of {budget} tokens spent")
+
+
+COST_BUDGET_ERROR = "cost budget exhausted"
+
+
+def cost_allowed(budget_usd: float | None, spent_usd: float) -> bool:
+    """The money budget's rule is the token budget's: calls only while the calls before cost less."""
+    return budget_usd is None or spent_usd < budget_usd
+
+
+def cost_refusal(budget_usd: float | None, spent_usd: float) -> LlmResponse:
+    """The money budget's refusal: no reply, so the robot falls back as for the token budget."""
+    return LlmResponse(text=None, error=f"{COST_BUDGET_ERROR}: ${spent_usd:.6f} of ${budget_usd} spent")
 
 
 def complete_all(writer: PolicyWriter, requests: Sequence[LlmRequest]) -> list[LlmResponse]:

@@ -31,6 +31,7 @@ from shared.policy.schema import (
     policy_from_dict,
     sanitize_policy,
 )
+from shared.prices import price_of
 from shared.robot.board import Board, best_dict
 from shared.robot.ucb import Arm, UcbState, platform_lower_bound, ucb_credit
 from shared.world.geometry import Pose, towards
@@ -211,8 +212,17 @@ class RobotAgent:
         return self.controller.blocking
 
     def drain_tick_calls(self) -> list[m.LlmCallRow]:
-        """The rows (with their transcripts) of the tick-level LLM calls since the last drain."""
-        return self.controller.drain_tick_calls()
+        """The rows (with their transcripts) of the tick-level LLM calls since the last drain,
+        each with its cost at the run's price table."""
+        price = price_of(dict(self.cfg.llm.prices), self.cfg.llm.backend, self.slot.model)
+        rows = self.controller.drain_tick_calls()
+        if price is None:
+            return rows
+        return [
+            row.model_copy(update={"cost_usd": price.cost_usd(row.prompt_tokens, row.completion_tokens,
+                                                               row.cached_tokens)})
+            for row in rows
+        ]  # fmt: skip
 
     def end_round(self, outcome: Outcome) -> m.RoundSummaryMsg:
         """Credit z^k, select z^{k+1}, update best-so-far, append to H (paper Algorithm 1)."""

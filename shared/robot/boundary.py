@@ -15,8 +15,17 @@ from typing import Literal
 from contracts import messages as m
 from shared.config import ExperimentConfig
 from shared.exports import llm_call_row
-from shared.llm.writers import LlmRequest, LlmResponse, budget_refusal, calls_allowed, tokens_of
+from shared.llm.writers import (
+    LlmRequest,
+    LlmResponse,
+    budget_refusal,
+    calls_allowed,
+    cost_allowed,
+    cost_refusal,
+    tokens_of,
+)
 from shared.policy.parsing import unparseable_reason
+from shared.prices import price_of
 from shared.robot.agent import PolicyInstall, RobotAgent
 
 BoundaryKind = Literal["default", "refuse", "call"]
@@ -31,14 +40,25 @@ class BoundaryPlan:
     refusal: LlmResponse | None = None  # set exactly when kind is `refuse`
 
 
-def plan_boundary(cfg: ExperimentConfig, tokens_spent: int) -> BoundaryPlan:
-    """The boundary's plan from the LLM backend and the tokens the calls before it spent."""
+def plan_boundary(cfg: ExperimentConfig, tokens_spent: int, cost_spent_usd: float = 0.0) -> BoundaryPlan:
+    """The boundary's plan from the LLM backend and what the calls before it spent: tokens
+    against `llm.token_budget`, dollars against `llm.cost_budget_usd` (either one spent refuses)."""
     if cfg.llm.backend == "none":
         return BoundaryPlan("default")
     budget = cfg.llm.token_budget
-    if calls_allowed(budget, tokens_spent):
-        return BoundaryPlan("call")
-    return BoundaryPlan("refuse", budget_refusal(budget, tokens_spent))
+    if not calls_allowed(budget, tokens_spent):
+        return BoundaryPlan("refuse", budget_refusal(budget, tokens_spent))
+    if not cost_allowed(cfg.llm.cost_budget_usd, cost_spent_usd):
+        return BoundaryPlan("refuse", cost_refusal(cfg.llm.cost_budget_usd, cost_spent_usd))
+    return BoundaryPlan("call")
+
+
+def call_cost_usd(cfg: ExperimentConfig, model: str, response: LlmResponse) -> float:
+    """What one call of `model` cost at the run's price table (0 for a model it does not name)."""
+    price = price_of(dict(cfg.llm.prices), cfg.llm.backend, model)
+    if price is None:
+        return 0.0
+    return price.cost_usd(response.prompt_tokens, response.completion_tokens, response.cached_tokens)
 
 
 @dataclass(frozen=True)
@@ -53,6 +73,11 @@ class BoundaryCall:
         """Prompt + completion tokens the call spent (counted against the budget)."""
         return tokens_of(self.install.response)
 
+    @property
+    def cost_usd(self) -> float:
+        """What the call cost (counted against the money budget)."""
+        return self.row.cost_usd
+
 
 def install_reply(agent: RobotAgent, request: LlmRequest, response: LlmResponse) -> BoundaryCall:
     """Install `response` (sanitized, or the stage's fallback) as `agent`'s policy and record it.
@@ -62,4 +87,6 @@ def install_reply(agent: RobotAgent, request: LlmRequest, response: LlmResponse)
     error = response.error
     if not install.parsed and error is None:
         error = unparseable_reason(response.text)
-    return BoundaryCall(install, llm_call_row(install, request.messages, response.text, error))
+    row = llm_call_row(install, request.messages, response.text, error)
+    cost = call_cost_usd(agent.cfg, request.model, response)
+    return BoundaryCall(install, row.model_copy(update={"cost_usd": cost}))

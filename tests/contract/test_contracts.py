@@ -575,7 +575,7 @@ def test_the_export_columns_are_the_row_models_fields_in_the_specs_order() -> No
     )
     assert ",".join(exports.LLM_CALL_COLUMNS) == (
         "robot_id,model,round,stage,mode,latency_ms,prompt_tokens,completion_tokens,http_status,retries,"
-        "parsed,fallback,error,policy_source,clamped,defaulted,tick"
+        "parsed,fallback,error,policy_source,clamped,defaulted,cached_tokens,cost_usd,tick"
     )
     assert ",".join(EVAL_COLUMNS) == (
         "run_id,config,seed,robot_id,after_round,episode,success,finish_tick,start_distance,lower_bound"

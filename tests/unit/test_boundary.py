@@ -80,6 +80,8 @@ def test_refused_init_falls_back_to_the_default_and_records_it() -> None:
         "policy_source": "fallback_default",
         "clamped": [],
         "defaulted": [],
+        "cached_tokens": None,
+        "cost_usd": 0.0,
     }
     assert list(llm_call_line(call.row)) == [*LLM_CALL_COLUMNS[:-1]]  # no tick on a boundary call
     assert transcript_line(call.row) == {
