@@ -13,6 +13,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 SCHEMA_VERSION: Literal[1] = 1
 ActionName = Literal["FORWARD", "FORWARD_SMALL", "TURN_ONLY", "TURN_AND_FORWARD", "TURN_AND_FORWARD_SMALL"]
 ArmName = Literal["KEEP_CURRENT", "ADOPT_BEST_SHARED", "SMALL_MUTATION", "EXPLORE_NEW", "HYBRID_WITH_BEST"]
+ADVICE_MAX_CHARS = 600
+"""The longest advice text a PolicyReady carries: a policy reply's text fields are capped at this
+before any prompt (shared/policy/schema.py TEXT_FIELD_MAX_CHARS; tests/contract holds the two equal)."""
 MAX_TURN_DEG = 60.0
 """The largest turn a robot may command in one tick: the upper bound of a policy's max_turn_deg
 (shared/policy/schema.py POLICY_RANGES; tests/contract holds the two equal)."""
@@ -299,6 +302,16 @@ class PolicyReady(Message):
     """Prompt + completion tokens the call behind this policy spent."""
     cost_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
     """What the call behind this policy cost (`llm.prices`)."""
+    # the advice as installed, for observers (`crossllm watch`, the live view; issue #23 item 5):
+    # the world does not read these
+    policy: PolicyFields | None = None
+    """The installed policy's values (None from older robots)."""
+    mode: str = Field(default="", max_length=32)
+    """The UCB refinement mode the policy was asked under ('' at init or without UCB)."""
+    summary: str = Field(default="", max_length=ADVICE_MAX_CHARS)
+    """The reply's `cross_llm_summary` as installed (sanitized; '' after a fallback)."""
+    rationale: str = Field(default="", max_length=ADVICE_MAX_CHARS)
+    """The reply's `rationale` as installed (sanitized; '' after a fallback)."""
 
 
 # -- board ---------------------------------------------------------------------------------

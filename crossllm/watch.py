@@ -1,8 +1,8 @@
 """`crossllm watch`: live per-robot progress from outside, over Zenoh.
 
-Subscribes to the world's status, the round ends, the per-tick progress, the services' rejection
-counts and the metrics' done message of one run (or of every run on the network) and prints them
-as they come.
+Subscribes to the world's status, the round ends, the per-tick progress, each robot's installed
+policy with the LLM's advice behind it (crossllm/advice.py), the services' rejection counts and
+the metrics' done message of one run (or of every run on the network) and prints them as they come.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 
 from contracts import keys
 from contracts import messages as m
+from crossllm.advice import advice_line, policy_values
 from services.bus import Dispatch
 from services.bus.zenoh_bus import ZenohBus
 
@@ -61,7 +62,7 @@ def rejections_line(key: str, msg: m.RejectionReport) -> str:
 def patterns(run_id: str | None) -> tuple[str, ...]:
     """What `watch` subscribes to: one run's keys, or the same keys of every run."""
     builders = (keys.world_status, keys.world_round_end, keys.telemetry_progress, keys.metrics_done,
-                keys.telemetry_rejections_any)  # fmt: skip
+                keys.robot_policy_all, keys.telemetry_rejections_any)  # fmt: skip
     if run_id:
         return tuple(build(run_id) for build in builders)
     return tuple(keys.every_run(build) for build in builders)
@@ -69,7 +70,7 @@ def patterns(run_id: str | None) -> tuple[str, ...]:
 
 async def watch(
     endpoints: Sequence[str], run_id: str | None, emit: Callable[[str], None], progress_every_s: float = 0.5,
-    until_done: bool = True,
+    until_done: bool = True, advice_width: int = 160,
 ) -> int:  # fmt: skip
     """Print events until the watched run's exports are written (0), its world failed (1) or it
     was stopped at a round commit (3, resumable)."""
@@ -96,6 +97,19 @@ async def watch(
             last_progress = now
             emit(progress_line(key, msg))
 
+    policies: dict[tuple[str, str], tuple[int, dict[str, object] | None]] = {}  # (run, robot) -> last
+
+    async def on_policy(key: str, msg: m.PolicyReady) -> None:
+        """A robot's installed policy and the advice behind it, once per policy round (the world's
+        repeated BoundaryStart makes a robot announce it again)."""
+        who = (_run(key), msg.robot_id)
+        seen = policies.get(who)
+        if seen is not None and seen[0] >= msg.round:
+            return
+        previous = seen[1] if seen is not None and seen[0] == msg.round - 1 else None
+        policies[who] = (msg.round, policy_values(msg.policy))
+        emit(_printable(f"[{who[0]}] {advice_line(msg, previous, advice_width)}"))
+
     async def on_rejections(key: str, msg: m.RejectionReport) -> None:
         emit(rejections_line(key, msg))  # each service reports at most every 2 s, when it changed
 
@@ -106,6 +120,7 @@ async def watch(
         .on(m.RoundEnd, on_round_end)
         .on(m.ExportsWritten, on_exports)
         .on(m.TickProgress, on_progress)
+        .on(m.PolicyReady, on_policy)
     )
     bus = await ZenohBus.connect(endpoints, reader=True)
     sub = bus.subscribe(*patterns(run_id))
@@ -116,8 +131,10 @@ async def watch(
         await bus.close()
 
 
-def run_watch(endpoints: Sequence[str], run_id: str | None, emit: Callable[[str], None]) -> int:
+def run_watch(
+    endpoints: Sequence[str], run_id: str | None, emit: Callable[[str], None], advice_width: int = 160
+) -> int:
     try:
-        return asyncio.run(watch(endpoints, run_id, emit))
+        return asyncio.run(watch(endpoints, run_id, emit, advice_width=advice_width))
     except KeyboardInterrupt:
         return 130

@@ -55,14 +55,21 @@ def _as_launcher(secure_dir: Path | None) -> None:
 @run_dir_option
 @connect_option
 @secure_option
-def watch_cmd(run_id: str | None, run_dir: Path | None, connect: str, secure_dir: Path | None) -> None:
+@click.option(
+    "--advice-width", type=click.IntRange(min=20), default=160, show_default=True, metavar="CHARS",
+    help="Cut each robot's advice text (the reply's summary and rationale) to this many characters.",
+)  # fmt: skip
+def watch_cmd(
+    run_id: str | None, run_dir: Path | None, connect: str, secure_dir: Path | None, advice_width: int
+) -> None:
     """Live per-robot progress of a run, from any machine that reaches the Zenoh router (a run's
-    own router: --run-dir DIR, or --run-id of a run in runs/)."""
+    own router: --run-dir DIR, or --run-id of a run in runs/): status, round ends, positions,
+    and at each boundary every robot's installed policy with the LLM's advice behind it."""
     from crossllm.watch import run_watch
 
     targets, run_id = _connect_to(connect, run_dir, run_id)
     _as_launcher(secure_dir)
-    sys.exit(run_watch(targets, run_id, lambda line: click.echo(line)))
+    sys.exit(run_watch(targets, run_id, lambda line: click.echo(line), advice_width))
 
 
 @click.command("stop")

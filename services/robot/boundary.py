@@ -44,9 +44,12 @@ class RobotBoundaries(RobotRecovery):
             call_key = keys.telemetry_llm(self.run_id, self.robot_id)
             self.outbox.add(call_key, call.row)
         self.installed = request.policy_round
+        texts = self.agent.texts
         self.ready = m.PolicyReady(
-            robot_id=self.robot_id, round=request.policy_round, source=source, tokens=tokens, cost_usd=cost
-        )
+            robot_id=self.robot_id, round=request.policy_round, source=source, tokens=tokens, cost_usd=cost,
+            policy=m.PolicyFields(**self.agent.policy.as_dict()), mode=request.mode or "",
+            summary=texts["cross_llm_summary"], rationale=texts["rationale"],
+        )  # fmt: skip
         self._checkpoint("policy", request.policy_round)  # ahead of what it makes public
         if call_key is not None:
             await self._send(f"llm/{request.policy_round}/boundary")

@@ -586,6 +586,7 @@ def test_the_export_columns_are_the_row_models_fields_in_the_specs_order() -> No
 
 def test_motion_bounds_follow_the_policy_ranges() -> None:
     assert policy.POLICY_RANGES["max_turn_deg"][1] == m.MAX_TURN_DEG
+    assert policy.TEXT_FIELD_MAX_CHARS == m.ADVICE_MAX_CHARS  # PolicyReady carries installed advice text
     assert policy.POLICY_RANGES["step_size"][1] == policy.STEP_SIZE_MAX == m.MAX_FORWARD
 
 

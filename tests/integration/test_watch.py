@@ -77,3 +77,36 @@ def test_watch_ends_when_the_exports_are_written(
     got, lines = asyncio.run(_watch_while_publishing(zenoh_router, run_id, events))
     assert got == 0
     assert len(lines) == 1 and lines[0].startswith(f"[{run_id}]") and "/runs/x" in lines[0]
+
+
+def _ready(k: int, step: float, summary: str, source: str = "llm", mode: str = "") -> m.PolicyReady:
+    policy = m.PolicyFields(
+        step_size=step, near_step_size=0.5, max_turn_deg=30.0, align_threshold_deg=10.0, near_distance=3.0,
+        far_misaligned="TURN_ONLY", far_aligned="FORWARD", near_misaligned="TURN_ONLY", near_aligned="FORWARD",
+    )  # fmt: skip
+    return m.PolicyReady(robot_id="r1", round=k, source=source, policy=policy, mode=mode, summary=summary,
+                         rationale="closer\x1b[31m faster")  # fmt: skip
+
+
+def test_watch_prints_each_robots_advice_once_per_policy(
+    zenoh_router: str, unique_run_id: Callable[[str], str]
+) -> None:
+    run_id = unique_run_id("watch")
+    key = keys.robot_policy(run_id, "r1")
+    done = m.ExportsWritten(out_dir="/runs/x", records=3, ticks=30, llm_calls=3, summary={})
+    events: list[tuple[str, m.Message]] = [
+        (key, _ready(1, 1.0, "start slow")),
+        (key, _ready(1, 1.0, "start slow")),  # a repeat (the world re-sent BoundaryStart): printed once
+        (key, _ready(2, 1.5, "x" * 400, mode="SMALL_MUTATION")),
+        (key, _ready(3, 1.5, "", source="fallback_previous", mode="EXPLORE_NEW")),
+        (keys.metrics_done(run_id), done),
+    ]
+    got, lines = asyncio.run(_watch_while_publishing(zenoh_router, run_id, events))
+    assert got == 0
+    assert lines[:3] == [
+        f"[{run_id}] r1 policy 1: parsed | summary: start slow | rationale: closer [31m faster",
+        f"[{run_id}] r1 policy 2 (SMALL_MUTATION): parsed | summary: {'x' * 159}… | rationale: closer [31m faster"
+        " | changes: step_size 1 → 1.5",
+        f"[{run_id}] r1 policy 3 (EXPLORE_NEW): not usable: previous policy kept | rationale: closer [31m"
+        " faster | changes: none",
+    ]

@@ -33,7 +33,7 @@ class ViewState(WorldMessages, RobotMessages, BoardMessages):
             lat = list(self.latencies)
             return {
                 "inflight": inflight, "recent": list(self.recent)[::-1], "calls": self.calls,
-                "fallbacks": self.fallbacks, "tick_calls": self.tick_calls,
+                "fallbacks": self.fallbacks, "tick_calls": self.tick_calls, "cost_usd": self.cost_usd,
                 "latency_p50": statistics.median(lat) if lat else None,
                 "latency_max": max(lat) if lat else None,
             }  # fmt: skip

@@ -76,6 +76,7 @@ class StateCore:
         self.calls = 0
         self.fallbacks = 0
         self.tick_calls = 0
+        self.cost_usd = 0.0
         self.seen_rows: OrderedDict[tuple[str, ...], None] = OrderedDict()
         self.history_loaded = False
         self.want_config = True

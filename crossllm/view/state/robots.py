@@ -3,10 +3,15 @@ ticks (the exact trail)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from contracts import messages as m
+from crossllm.advice import PARSE_RESULTS, policy_diff, policy_values
 from crossllm.view.state.bounds import TRAIL_POINTS, decimate, text
 from crossllm.view.state.core import StateCore
-from crossllm.view.state.tables import Cell
+from crossllm.view.state.tables import Cell, RobotView
+
+ADVICE_MAX_CHARS = m.ADVICE_MAX_CHARS
 
 
 class RobotMessages(StateCore):
@@ -20,6 +25,8 @@ class RobotMessages(StateCore):
         self._arrived(now)
         if msg.round < robot.policy_round:
             return
+        if msg.round > robot.announced_round:
+            self._advice(robot, msg)
         robot.policy_round, robot.source = msg.round, msg.source
         if robot.pending is not None and robot.pending["round"] <= msg.round:
             if robot.last_call is None or robot.last_call.get("round") != msg.round:
@@ -29,6 +36,26 @@ class RobotMessages(StateCore):
                                    "fallback": None, "error": None}  # fmt: skip
             robot.pending = None
         self._touch("robots", "llm")
+
+    def _advice(self, robot: RobotView, msg: m.PolicyReady) -> None:
+        """The advice behind a robot's new policy: its texts (bounded; the browser escapes and
+        folds them), mode, parse result and the fields it changed against the policy before."""
+        new = policy_values(msg.policy)
+        old: dict[str, Any] | None = None
+        if robot.announced_round == msg.round - 1:
+            old = robot.announced
+        elif robot.policy_values_round == msg.round - 1:  # the view came in late: the board's values
+            old = robot.policy
+        robot.advice = {
+            "round": msg.round, "mode": text(msg.mode, 32), "source": msg.source,
+            "result": PARSE_RESULTS.get(msg.source, text(msg.source, 32)),
+            "summary": text(msg.summary, ADVICE_MAX_CHARS),
+            "rationale": text(msg.rationale, ADVICE_MAX_CHARS),
+            "diff": None if old is None or new is None else [[f, a, b] for f, a, b in policy_diff(old, new)],
+            "cost_usd": msg.cost_usd,
+        }  # fmt: skip
+        if new is not None:
+            robot.announced, robot.announced_round = new, msg.round
 
     def on_llm_call(self, key: str, msg: m.LlmCallRow, now: float) -> None:
         robot = self._own(key, msg.robot_id, "LlmCallRow")
@@ -43,8 +70,13 @@ class RobotMessages(StateCore):
             "error": text(msg.error, 160) if msg.error else None, "retries": msg.retries,
             "http_status": msg.http_status, "measured": "robot",
             "tokens": (msg.prompt_tokens or 0) + (msg.completion_tokens or 0),
+            "mode": text(msg.mode, 32), "cost_usd": msg.cost_usd,
+            "clamped": [text(f, 32) for f in msg.clamped[:12]],
+            "defaulted": [text(f, 32) for f in msg.defaulted[:12]],
         }  # fmt: skip
         self.calls += 1
+        self.cost_usd += msg.cost_usd
+        robot.cost_usd += msg.cost_usd
         self.latencies.append(msg.latency_ms)
         if msg.fallback != "none":
             self.fallbacks += 1

@@ -31,6 +31,10 @@ class RobotView:
     arm_round: int = 0
     last_call: dict[str, Any] | None = None
     tick_calls: int = 0
+    cost_usd: float = 0.0  # what its LLM calls cost so far (llm.prices)
+    advice: dict[str, Any] | None = None  # the latest installed advice (crossllm/advice.py)
+    announced: dict[str, Any] | None = None  # the values of policy `announced_round`, from PolicyReady
+    announced_round: int = 0
     pending: dict[str, Any] | None = None  # the LLM call in flight: round, stage, since_ms
     trail: list[tuple[float, float]] = field(default_factory=list)
     trail_gen: int = 0
@@ -57,6 +61,7 @@ class RobotView:
             "source": self.source, "arm": self.arm,
             "next_arm": self.next_arm, "credit": self.credit, "arm_round": self.arm_round,
             "last_call": self.last_call, "tick_calls": self.tick_calls, "pending": self.pending,
+            "cost_usd": self.cost_usd, "advice": self.advice,
             "trail_round": self.trail_round, "trail_exact": self.trail_exact,
         }  # fmt: skip
 

@@ -7,6 +7,7 @@
                    "#4361ee", "#f9c74f", "#43aa8b", "#e56b6f"];
   const ARM_SHORT = {KEEP_CURRENT: "keep", ADOPT_BEST_SHARED: "adopt", SMALL_MUTATION: "mutate",
                      EXPLORE_NEW: "explore", HYBRID_WITH_BEST: "hybrid"};
+  const ADVICE_FOLD = 140;  // characters of an advice text shown folded
   const PHASE_TEXT = {idle: "waiting for the run", joining: "joining", boundary: "boundary", running: "running",
                       committing: "committing", finishing: "finishing", done: "done", failed: "failed",
                       stopped: "stopped"};
@@ -117,6 +118,7 @@
     renderHeader();
     renderWorld();
     renderRobots();
+    renderAdvice();
     renderLlm();
     renderChart();
     renderRounds();
@@ -305,6 +307,47 @@
     fill($("robots").tBodies[0], ...rows);
   }
 
+  // the advice texts a person unfolded stay unfolded while the table is redrawn (robot -> field)
+  const unfolded = new Set();
+  function foldable(rid, field, label, text) {
+    if (!text) return null;
+    const key = `${rid}/${field}`;
+    const short = text.length > ADVICE_FOLD ? `${text.slice(0, ADVICE_FOLD - 1)}…` : text;
+    if (short === text) return el("div", {class: "advice-text"}, el("b", null, label), text);
+    const node = el("details", {class: "advice-text", "data-field": field},
+      el("summary", {title: "unfold"}, el("b", null, label), short),
+      el("div", null, el("b", null, label), text));
+    node.open = unfolded.has(key);
+    node.addEventListener("toggle", () => { if (node.open) unfolded.add(key); else unfolded.delete(key); });
+    return node;
+  }
+
+  function diffCell(a) {
+    if (!a.diff) return el("td", null, el("span", {class: "sub"}, a.round > 1 ? "previous policy not seen" : "first policy"));
+    if (!a.diff.length) return el("td", null, el("span", {class: "sub"}, "no field changed"));
+    return el("td", null, ...a.diff.map(([field, old, now]) => el("span", {class: "diff", title: `${field}: ${old} → ${now}`},
+      `${field} `, el("span", {class: "old"}, String(old)), " → ", el("span", {class: "new"}, String(now)))));
+  }
+
+  function renderAdvice() {
+    const rows = S.robots.map((r) => {
+      const a = r.advice;
+      const name = el("td", null, el("span", {class: "robot-id"}, el("span", {class: "sw", color: colorOf(r)}), r.id),
+        el("span", {class: "sub"}, r.cost_usd ? `$${r.cost_usd.toFixed(4)}` : ""));
+      if (!a) return el("tr", null, name, el("td", {colspan: "4"}, el("span", {class: "sub"}, "no policy installed yet")));
+      const kind = a.source === "llm" ? "ok" : a.source === "default" ? "default" : "fallback";
+      return el("tr", {"data-robot": r.id},
+        name,
+        el("td", null, `p${a.round}`, el("span", {class: "sub"}, a.mode || (a.round === 1 ? "init" : "–"))),
+        el("td", null, el("span", {class: `tag ${kind}`}, a.result)),
+        el("td", null, foldable(r.id, "summary", "summary", a.summary), foldable(r.id, "rationale", "why", a.rationale),
+          !a.summary && !a.rationale ? el("span", {class: "sub"}, "no text") : null),
+        diffCell(a),
+      );
+    });
+    fill($("advice").tBodies[0], ...rows);
+  }
+
   function renderLlm() {
     const llm = S.llm;
     const box = $("inflight");
@@ -327,6 +370,7 @@
     if (llm.latency_p50 !== null) stats.push(`p50 ${ms(llm.latency_p50)}`, `max ${ms(llm.latency_max)}`);
     if (llm.fallbacks) stats.push(`${llm.fallbacks} fallback${llm.fallbacks === 1 ? "" : "s"}`);
     if (llm.tick_calls) stats.push(`${llm.tick_calls} tick-level`);
+    if (llm.cost_usd) stats.push(`$${llm.cost_usd.toFixed(4)}`);
     $("llm-stats").textContent = stats.join(" · ");
     fill($("recent").tBodies[0], ...(llm.recent || []).slice(0, 9).map((c) => el("tr", null,
       el("td", null, el("b", null, c.robot)),
