@@ -52,6 +52,7 @@ def _llm_section(run: RunData) -> list[str]:
             f"{_cell(acc.latency_p50_ms)} / {_cell(acc.latency_p90_ms)}",
             f"{acc.prompt_tokens} ({_cell(acc.prompt_tokens_mean)})",
             f"{acc.completion_tokens} ({_cell(acc.completion_tokens_mean)})",
+            f"{acc.cost_usd:.6f}",
         ]
         for name, acc in groups
     ]
@@ -64,9 +65,10 @@ def _llm_section(run: RunData) -> list[str]:
                 "Latency p50 / p90 (ms)",
                 "Prompt tokens sum (mean)",
                 "Completion tokens sum (mean)",
+                "Cost (USD)",
             ],
             cost_rows,
-            "lrlrrr",
+            "lrlrrrr",
         )
     )
     quality_rows = [

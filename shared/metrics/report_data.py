@@ -28,6 +28,7 @@ import numpy as np
 
 from contracts import messages as m
 from shared.metrics.summary import SUMMARY_KEYS, RoundOutcome, round_medians, tick_cost
+from shared.prices import NANO, nano_usd
 
 PAPER_CONFIG_ORDER: tuple[str, ...] = ("C1", "C2", "C3", "C4")
 TIMEOUT_LABEL = "TO"
@@ -335,6 +336,8 @@ class LlmAccount:
     retried_calls: int
     clamped_by_field: dict[str, int] = field(default_factory=dict)
     defaulted_by_field: dict[str, int] = field(default_factory=dict)
+    cost_usd: float = 0.0
+    """What the calls cost at the run's price table (`cost_usd` of each row; 0 for older runs)."""
 
     @property
     def has_http(self) -> bool:
@@ -393,6 +396,7 @@ def account_llm_calls(rows: Sequence[Mapping[str, Any]], top: int = 3) -> LlmAcc
         retried_calls=sum(1 for r in retries if r > 0),
         clamped_by_field=dict(Counter(f for c in clamped for f in c).most_common()),
         defaulted_by_field=dict(Counter(f for d in defaulted for f in d).most_common()),
+        cost_usd=sum(nano_usd(v) for v in (_number(r.get("cost_usd")) for r in rows) if v is not None) / NANO,
     )
 
 

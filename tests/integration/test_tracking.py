@@ -69,9 +69,8 @@ def test_a_tracker_not_installed_is_a_usage_error_before_the_run(tmp_path: Path)
         cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)},
     )  # fmt: skip
     assert done.returncode == 2, done.stderr
-    assert "--track wandb needs the 'track' extra (wandb is not installed): pip install 'crossllm[track]'" in (
-        done.stderr
-    )
+    missing = "--track wandb needs the 'track' extra (wandb is not installed): pip install 'crossllm[track]'"
+    assert missing in done.stderr
     assert not out.exists()  # nothing started
     # the config file's `track` is checked the same way
     cfg = tmp_path / "c.json"

@@ -36,6 +36,7 @@ from contracts import keys
 from contracts import messages as m
 from crossllm.launch import launch_distributed
 from shared.config import generated_roster, resolve_config
+from shared.policy.parsing import parse_policy_reply
 from tests.helpers import REPO, ready_info
 
 RunIds = Callable[[str], str]
@@ -441,3 +442,116 @@ def test_a_browser_that_stops_reading_gets_coalesced_updates(
         assert ticks and ticks[-1] == updates, ticks[-5:]
         assert len(events) <= elapsed * 10 + 20, len(events)  # at most 10 a second, everything coalesced
         assert grown < 30_000, grown
+
+
+def _advice_rows(page: Any) -> dict[str, dict[str, Any]]:
+    """The advice table as shown: robot -> policy cell, reply result, the texts (unfolded) and the
+    changes listed."""
+    rows: list[dict[str, Any]] = page.evaluate(
+        """() => [...document.querySelectorAll('#advice tbody tr[data-robot]')].map((tr) => {
+             const td = tr.children;
+             const texts = {};
+             for (const node of td[3].querySelectorAll('.advice-text')) {
+               const full = node.tagName === 'DETAILS' ? node.querySelector('div') : node;
+               texts[node.dataset.field] = full.textContent.replace(/^(summary|why)/, '');
+             }
+             return {robot: tr.dataset.robot, policy: td[1].firstChild.textContent,
+                     mode: td[1].querySelector('.sub').textContent, result: td[2].textContent, texts,
+                     changed: [...td[4].querySelectorAll('.diff')].map((d) =>
+                       d.firstChild.textContent.trim())};
+           })"""
+    )
+    return {row["robot"]: row for row in rows}
+
+
+def test_the_view_shows_each_robots_advice_and_fits_1280_px(
+    tmp_path: Path, zenoh_router: str, unique_run_id: RunIds, browser: Any
+) -> None:
+    """Issue #23 item 5: per robot the latest reply's texts (escaped, folded, unfoldable), the mode,
+    the parse result and the policy's changes against the policy before, as records.csv and the
+    transcripts have them; the run's cost at its price table; the robots table fits 1280 px."""
+    run_id = unique_run_id("advice")
+    prices = {
+        "Llama-3.3-70B-Instruct": {"input": 0.13, "output": 0.40},
+        "Phi-4": {"input": 0.07, "output": 0.14},
+    }
+    overrides = [("rounds", 3), ("max_ticks", 60), ("seed", 2), ("llm.prices", prices)]
+    cfg = resolve_config("C4", overrides=overrides)
+    with view_process(run_id, zenoh_router, tmp_path / "view.log") as (url, _proc):
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(url)
+        page.wait_for_function("() => window.crossllmView && window.crossllmView.state.run !== null",
+                               timeout=10_000)  # fmt: skip
+        thread, result = _run_in_thread(cfg, run_id, tmp_path / "run", zenoh_router)
+        thread.join(300)
+        assert not thread.is_alive() and "error" not in result, result.get("error")
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('#advice tbody tr[data-robot]')].filter((tr) =>"
+            " tr.children[1].firstChild.textContent === 'p3').length === 3", timeout=20_000,
+        )  # fmt: skip
+        run = tmp_path / "run"
+        with (run / "records.csv").open() as f:
+            records = {(int(r["round"]), r["robot_id"]): r for r in csv.DictReader(f)}
+        lines = (run / "llm_transcripts.jsonl").read_text().splitlines()
+        replies = {(t["robot_id"], t["round"]): parse_policy_reply(t["reply"]) or {}
+                   for t in map(json.loads, lines)}  # fmt: skip
+        policy = ("step_size", "near_step_size", "max_turn_deg", "align_threshold_deg", "near_distance",
+                  "far_misaligned", "far_aligned", "near_misaligned", "near_aligned")  # fmt: skip
+        for details in page.query_selector_all("#advice details"):  # unfold every folded text
+            details.click()
+        page.wait_for_timeout(300)
+        shown = _advice_rows(page)
+        assert set(shown) == {"r1", "r2", "r3"}
+        for rid, row in shown.items():
+            last, before = records[(3, rid)], records[(2, rid)]
+            assert row["policy"] == "p3" and row["mode"] == last["ucb_arm"]
+            assert row["result"] == "parsed" and last["policy_source"] == "llm"
+            reply = replies[(rid, 3)]
+            assert " ".join(row["texts"]["summary"].split()) == " ".join(reply["cross_llm_summary"].split())
+            assert " ".join(row["texts"]["rationale"].split()) == " ".join(reply["rationale"].split())
+            want = [f for f in policy if float_or(last[f]) != float_or(before[f])]
+            assert row["changed"] == want, (rid, row["changed"], want)
+        # the unfolded texts stay unfolded while the page redraws
+        assert page.evaluate("document.querySelectorAll('#advice details[open]').length") == len(
+            page.query_selector_all("#advice details")
+        )
+        # the cost of the run at its price table (r3's Llama-3.1 is not priced), beside the calls
+        calls = [json.loads(line) for line in (run / "llm_calls.jsonl").read_text().splitlines()]
+        total = sum(c["cost_usd"] for c in calls)
+        assert total > 0 and f"${total:.4f}" in page.text_content("#llm-stats")
+        # both tables fit the 1280 px window: nothing wider than its card, no page scrolling sideways
+        widths = page.evaluate(
+            """() => ({page: document.documentElement.scrollWidth,
+                      robots: [document.getElementById('robots').scrollWidth,
+                               document.querySelector('.robots-card').clientWidth],
+                      advice: [document.getElementById('advice').scrollWidth,
+                               document.querySelector('.advice-card').clientWidth]})"""
+        )
+        assert widths["page"] <= 1280, widths
+        assert widths["robots"][0] <= widths["robots"][1], widths
+        assert widths["advice"][0] <= widths["advice"][1], widths
+        for details in page.query_selector_all("#advice details[open]"):  # fold them again for the picture
+            details.click()
+        page.wait_for_timeout(300)
+        _save(page, tmp_path, "view-advice.png")
+        # remote text is text: an advice carrying markup is shown as written, never parsed
+        hostile = '<img src=x onerror="window.pwned=1"><b>bold</b>'
+        page.evaluate(
+            "(t) => { const v = window.crossllmView; v.pause(true);"
+            " v.state.robots[0].advice.summary = t; v.pause(false); }", hostile,
+        )  # fmt: skip
+        page.wait_for_timeout(300)
+        assert page.evaluate("document.querySelectorAll('#advice img').length") == 0
+        assert hostile in (page.text_content("#advice") or "")
+        assert page.evaluate("window.pwned === undefined")
+        assert not errors, errors
+        page.close()
+
+
+def float_or(value: str) -> float | str:
+    try:
+        return float(value)
+    except ValueError:
+        return value

@@ -21,12 +21,15 @@ async def _watch_while_publishing(
     bus = await ZenohBus.connect([endpoint])
     try:
         # the watcher's subscriptions are declared once a probe on the first (world status) and one
-        # on the last (rejection reports) come through; they go to the router in order (no sleep)
+        # on the last (rejection reports) come through; they go to the router in order (no sleep).
+        # A wildcard one (robot/*/policy) may reach this publisher later: it is probed too
         status = m.RunStatus(phase="running", round=0)
         report = m.RejectionReport(service="probe", total=0, counts=[])
+        probe_policy = m.PolicyReady(robot_id="probe", round=1, source="default")
         probes = {
             f"[{run_id}] running round 0": (keys.world_status(run_id), status),
             f"[{run_id}] probe rejected 0 message(s): ": (keys.telemetry_rejections(run_id, "probe"), report),
+            f"[{run_id}] probe policy 1: ": (keys.robot_policy(run_id, "probe"), probe_policy),
         }
         loop = asyncio.get_running_loop()
         deadline = loop.time() + 30.0
@@ -82,7 +85,8 @@ def test_watch_ends_when_the_exports_are_written(
 def _ready(k: int, step: float, summary: str, source: str = "llm", mode: str = "") -> m.PolicyReady:
     policy = m.PolicyFields(
         step_size=step, near_step_size=0.5, max_turn_deg=30.0, align_threshold_deg=10.0, near_distance=3.0,
-        far_misaligned="TURN_ONLY", far_aligned="FORWARD", near_misaligned="TURN_ONLY", near_aligned="FORWARD",
+        far_misaligned="TURN_ONLY", far_aligned="FORWARD", near_misaligned="TURN_ONLY",
+        near_aligned="FORWARD",
     )  # fmt: skip
     return m.PolicyReady(robot_id="r1", round=k, source=source, policy=policy, mode=mode, summary=summary,
                          rationale="closer\x1b[31m faster")  # fmt: skip
@@ -105,8 +109,8 @@ def test_watch_prints_each_robots_advice_once_per_policy(
     assert got == 0
     assert lines[:3] == [
         f"[{run_id}] r1 policy 1: parsed | summary: start slow | rationale: closer [31m faster",
-        f"[{run_id}] r1 policy 2 (SMALL_MUTATION): parsed | summary: {'x' * 159}… | rationale: closer [31m faster"
-        " | changes: step_size 1 → 1.5",
+        f"[{run_id}] r1 policy 2 (SMALL_MUTATION): parsed | summary: {'x' * 159}… | rationale: closer [31m"
+        " faster | changes: step_size 1 → 1.5",
         f"[{run_id}] r1 policy 3 (EXPLORE_NEW): not usable: previous policy kept | rationale: closer [31m"
         " faster | changes: none",
     ]

@@ -313,7 +313,7 @@
     if (!text) return null;
     const key = `${rid}/${field}`;
     const short = text.length > ADVICE_FOLD ? `${text.slice(0, ADVICE_FOLD - 1)}…` : text;
-    if (short === text) return el("div", {class: "advice-text"}, el("b", null, label), text);
+    if (short === text) return el("div", {class: "advice-text", "data-field": field}, el("b", null, label), text);
     const node = el("details", {class: "advice-text", "data-field": field},
       el("summary", {title: "unfold"}, el("b", null, label), short),
       el("div", null, el("b", null, label), text));
