@@ -1,17 +1,13 @@
 """`crossllm run --track ...` as a user runs it (issue #23 item 1): a distributed run logs every
 committed round to TensorBoard, W&B (offline) and MLflow (a local SQLite store), all under the
 run directory, each read back with its own library and compared with records.csv; an
-in-process run logs the same; a tracker that is not installed is exit 2 before anything runs."""
+in-process run logs the same (a tracker that is not installed: tests/unit/test_tracking.py)."""
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
-from tests.helpers import REPO, run_cli
+from tests.helpers import run_cli
 from tests.tracking_readers import (
     assert_series_match,
     expected_from_records,
@@ -54,29 +50,3 @@ def test_an_in_process_run_logs_the_same_rounds(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr[-3000:]
     tb, _ = tensorboard_scalars(out)
     assert_series_match(tb, expected_from_records(out), "tensorboard (in process)")
-
-
-def test_a_tracker_not_installed_is_a_usage_error_before_the_run(tmp_path: Path) -> None:
-    """wandb hidden from the interpreter (find_spec answers None for it, as when it is not installed)."""
-    code = (
-        "import sys, importlib.util; real = importlib.util.find_spec;"
-        "importlib.util.find_spec = lambda n, *a: None if n == 'wandb' else real(n, *a);"
-        "from crossllm.cli import main; sys.argv = ['crossllm'] + sys.argv[1:]; main()"
-    )
-    out = tmp_path / "run"
-    done = subprocess.run(
-        [sys.executable, "-c", code, "run", "--rounds", "1", "--out", str(out), "--track", "wandb"],
-        cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)},
-    )  # fmt: skip
-    assert done.returncode == 2, done.stderr
-    missing = "--track wandb needs the 'track' extra (wandb is not installed): pip install 'crossllm[track]'"
-    assert missing in done.stderr
-    assert not out.exists()  # nothing started
-    # the config file's `track` is checked the same way
-    cfg = tmp_path / "c.json"
-    cfg.write_text(json.dumps({"track": ["wandb"]}))
-    done = subprocess.run(
-        [sys.executable, "-c", code, "run", "--rounds", "1", "--out", str(out), "--config-file", str(cfg)],
-        cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)},
-    )  # fmt: skip
-    assert done.returncode == 2 and "--track wandb needs the 'track' extra" in done.stderr, done.stderr

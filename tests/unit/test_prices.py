@@ -153,3 +153,13 @@ def test_tick_calls_are_priced_too() -> None:
         tokens_in, tokens_out = row.prompt_tokens or 0, row.completion_tokens or 0
         assert row.cost_usd == round((tokens_in * a + tokens_out * b) / 1e6, 9)
     assert any(row.cost_usd > 0 for row in ticks)
+
+
+def test_the_report_sums_the_cost_per_robot_and_run() -> None:
+    from shared.metrics.report_data import account_llm_calls, llm_accounting
+
+    rows = [{"robot_id": "r1", "cost_usd": 0.1}, {"robot_id": "r1", "cost_usd": 0.2},
+            {"robot_id": "r2", "cost_usd": 0.000000001}, {"robot_id": "r2"}]  # fmt: skip
+    per_robot = llm_accounting(rows, ["r1", "r2"])
+    assert per_robot["r1"].cost_usd == 0.3 and per_robot["r2"].cost_usd == 1e-9  # an older row: 0
+    assert account_llm_calls(rows).cost_usd == 0.300000001

@@ -137,3 +137,31 @@ def test_flat_params() -> None:
     doc = {"seed": 3, "llm": {"backend": "stub", "endpoint": None}, "goal": [10, -5], "board": True}
     assert flat_params(doc) == {"seed": 3, "llm.backend": "stub", "llm.endpoint": "None", "goal": "[10, -5]",
                                 "board": True}  # fmt: skip
+
+
+@pytest.mark.parametrize("where", ["flag", "config file", "campaign"])
+def test_a_tracker_not_installed_is_a_usage_error_before_the_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, where: str
+) -> None:
+    """`crossllm run --track wandb` (or a config file's `track`, or `campaign --track`) without
+    wandb: exit 2 and one line saying what to install, before any directory is made."""
+    from click.testing import CliRunner
+
+    from crossllm.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "wandb" else real(n, *a))
+    out = tmp_path / "run"
+    (tmp_path / "c.json").write_text('{"track": ["wandb"]}')
+    args = {
+        "flag": ["run", "--in-process", "--rounds", "1", "--out", str(out), "--track", "wandb"],
+        "config file": ["run", "--in-process", "--rounds", "1", "--out", str(out), "--config-file",
+                        str(tmp_path / "c.json")],
+        "campaign": ["campaign", "--in-process", "--config", "C4", "--seeds", "0", "--rounds", "1", "--out",
+                     str(out), "--track", "wandb"],
+    }[where]  # fmt: skip
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2, result.output
+    missing = "--track wandb needs the 'track' extra (wandb is not installed): pip install 'crossllm[track]'"
+    assert missing in result.output
+    assert not out.exists()

@@ -306,3 +306,36 @@ def test_a_message_the_state_cannot_place_is_counted_and_the_view_goes_on() -> N
     for _ in range(3):
         assert asyncio.run(dispatch(Sample(key, m.RunStatus(phase="running", round=1)))) is None
     assert state.local_rejections == {"unplaceable": 3}
+
+
+def _ready(k: int, step: float, source: str = "llm", summary: str = "s") -> m.PolicyReady:
+    policy = POLICY.model_copy(update={"step_size": step})
+    mode = "SMALL_MUTATION" if k > 1 else ""
+    return m.PolicyReady(robot_id="r1", round=k, source=source, cost_usd=0.25, policy=policy,  # type: ignore[arg-type]
+                         mode=mode, summary=summary, rationale="r\x1b")  # fmt: skip
+
+
+def test_each_robots_advice_the_changes_it_made_and_its_cost() -> None:
+    """Issue #23 item 5: the advice of the newest policy, its diff against the policy before (from
+    the robot's previous PolicyReady) and the LLM cost, per robot and for the run."""
+    state = ViewState(RUN)
+    _config(state)
+    key = keys.robot_policy(RUN, "r1")
+    state.on_policy(key, _ready(1, 2.0), 1.0)
+    first = state.robots["r1"].advice
+    assert first is not None and first["diff"] is None  # nothing before policy 1
+    assert (first["round"], first["result"], first["rationale"]) == (1, "parsed", "r?")
+    state.on_policy(key, _ready(2, 2.5, summary="<b>x</b>"), 2.0)
+    second = state.robots["r1"].advice
+    assert second is not None and second["diff"] == [["step_size", 2.0, 2.5]]
+    assert (second["mode"], second["summary"]) == ("SMALL_MUTATION", "<b>x</b>")  # text; the page escapes it
+    state.on_policy(key, _ready(2, 9.0), 3.0)  # a repeat of policy 2 changes nothing
+    assert state.robots["r1"].advice == second
+    state.on_policy(key, _ready(3, 2.5, source="fallback_previous", summary=""), 4.0)
+    third = state.robots["r1"].advice
+    assert third is not None and third["diff"] == [] and third["result"] == "not usable: previous policy kept"
+    call = _llm("r1", 1, 100.0).model_copy(update={"cost_usd": 0.125})
+    state.on_llm_call(keys.telemetry_llm(RUN, "r1"), call, 5.0)
+    state.on_llm_call(keys.telemetry_llm(RUN, "r1"), call, 5.0)  # re-sent: counted once
+    assert state.robots["r1"].cost_usd == 0.125 and state.section("llm")["cost_usd"] == 0.125
+    assert state.section("robots")[0]["advice"] == third
