@@ -308,7 +308,8 @@ class ExperimentConfig(_Frozen):
     eval_episodes: int = Field(default=1, ge=1, le=100)
     """Evaluation episodes per evaluation point and robot."""
     track: tuple[Literal["tensorboard", "wandb", "mlflow"], ...] = ()
-    """Experiment trackers the metrics service logs each committed round to (docs/tracking.md)."""
+    """Experiment trackers to log each committed round to: TensorBoard (<run>/tensorboard), W&B offline
+    (<run>/wandb), MLflow (<run>/mlflow.db); repeatable; the 'track' extra (docs/tracking.md)."""
 
     @model_validator(mode="after")
     def _check_task(self) -> ExperimentConfig:

@@ -43,6 +43,7 @@ FIELD_OPTIONS = {
     "max_ticks": "max_ticks",
     "seed": "seed",
     "stub_faults": "llm.stub_faults",
+    "track": "track",
 }
 """Option (its parameter name, in every command) -> the ExperimentConfig field it sets, dotted."""
 
@@ -58,7 +59,7 @@ def config_help(path: str) -> str:
         model = annotation
     text = field_help(model, name)
     default = model.model_fields[name].default
-    return f"{text} [{default}]" if default not in ("", None) else text
+    return f"{text} [{default}]" if default not in ("", None, ()) else text
 
 
 def config_option(*decls: str, **kwargs: Any) -> Callable[[F], F]:
@@ -93,11 +94,8 @@ def build_configs(
 
 def track_option(f: F) -> F:
     """`--track NAME` (repeatable): the experiment trackers of the run (ExperimentConfig.track)."""
-    return click.option(
-        "--track", "track", multiple=True, type=click.Choice(["tensorboard", "wandb", "mlflow"]),
-        help="Log each committed round to TensorBoard (<run>/tensorboard), W&B offline (<run>/wandb) or "
-        "MLflow (<run>/mlflow.db); repeatable [the config's `track`, none]. Needs the 'track' extra.",
-    )(f)  # fmt: skip
+    trackers = click.Choice(["tensorboard", "wandb", "mlflow"])
+    return config_option("--track", "track", multiple=True, type=trackers)(f)
 
 
 def check_tracking(configs: Sequence[ExperimentConfig]) -> None:

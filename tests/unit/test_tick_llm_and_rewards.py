@@ -123,7 +123,7 @@ def test_tick_controller_asks_then_falls_back_at_the_cap_and_on_errors() -> None
         "mode": "",
         "tick": 7,
     }
-    common |= {"policy_source": "", "clamped": [], "defaulted": []}
+    common |= {"policy_source": "", "clamped": [], "defaulted": [], "cached_tokens": None, "cost_usd": 0.0}
     assert rows[0] == {
         **common,
         "latency_ms": 12.5,
