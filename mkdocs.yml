@@ -59,6 +59,7 @@ nav:
       - Python API: python-api.md
       - Deployment: deployment.md
       - Watching a run: live-view.md
+      - Experiment tracking: tracking.md
       - Environments: environments.md
       - ROS 2 over rmw_zenoh: ros2.md
   - How it works:

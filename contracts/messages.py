@@ -13,6 +13,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 SCHEMA_VERSION: Literal[1] = 1
 ActionName = Literal["FORWARD", "FORWARD_SMALL", "TURN_ONLY", "TURN_AND_FORWARD", "TURN_AND_FORWARD_SMALL"]
 ArmName = Literal["KEEP_CURRENT", "ADOPT_BEST_SHARED", "SMALL_MUTATION", "EXPLORE_NEW", "HYBRID_WITH_BEST"]
+ADVICE_MAX_CHARS = 600
+"""The longest advice text a PolicyReady carries: a policy reply's text fields are capped at this
+before any prompt (shared/policy/schema.py TEXT_FIELD_MAX_CHARS; tests/contract holds the two equal)."""
 MAX_TURN_DEG = 60.0
 """The largest turn a robot may command in one tick: the upper bound of a policy's max_turn_deg
 (shared/policy/schema.py POLICY_RANGES; tests/contract holds the two equal)."""
@@ -112,6 +115,8 @@ class BoundaryStart(Message):
     stage: Literal["init", "refine"] = "init"
     tokens_spent: int = Field(default=0, ge=0)
     """LLM tokens spent by every call so far (against `llm.token_budget`)."""
+    cost_spent_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What every boundary call so far cost (against `llm.cost_budget_usd`)."""
 
 
 class Restore(Message):
@@ -234,6 +239,8 @@ class RoundEnd(Message):
     outcomes: list[OutcomeMsg]
     tokens_spent: int = Field(default=0, ge=0)
     """LLM tokens spent by every call so far; the next boundary calls only below the budget."""
+    cost_spent_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What every boundary call so far cost; the next boundary calls only below the money budget."""
 
 
 class EvalStep(Message):
@@ -293,6 +300,18 @@ class PolicyReady(Message):
     source: Literal["llm", "default", "fallback_default", "fallback_previous"]
     tokens: int = Field(default=0, ge=0)
     """Prompt + completion tokens the call behind this policy spent."""
+    cost_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What the call behind this policy cost (`llm.prices`)."""
+    # the advice as installed, for observers (`crossllm watch`, the live view; issue #23 item 5):
+    # the world does not read these
+    policy: PolicyFields | None = None
+    """The installed policy's values (None from older robots)."""
+    mode: str = Field(default="", max_length=32)
+    """The UCB refinement mode the policy was asked under ('' at init or without UCB)."""
+    summary: str = Field(default="", max_length=ADVICE_MAX_CHARS)
+    """The reply's `cross_llm_summary` as installed (sanitized; '' after a fallback)."""
+    rationale: str = Field(default="", max_length=ADVICE_MAX_CHARS)
+    """The reply's `rationale` as installed (sanitized; '' after a fallback)."""
 
 
 # -- board ---------------------------------------------------------------------------------
@@ -449,6 +468,10 @@ class LlmCallRow(Message):
     truncated: bool = False
     """The server stopped the reply at max_tokens (finish_reason `length`): a cut reply, whether or
     not a policy could still be recovered from it."""
+    cached_tokens: int | None = Field(default=None, ge=0)
+    """Prompt tokens the server served from its prompt cache (when it says; None otherwise)."""
+    cost_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What the call cost at the run's price table `llm.prices` (0 for a model it does not name)."""
     tick: int | None = None
     """The tick of a tick-level call (per-tick-LLM baseline); None for boundary calls."""
 
@@ -525,11 +548,15 @@ class MetricsState(Message):
     """The last round r such that rounds 1..r are complete in the store."""
     tokens_through_committed: int = Field(ge=0)
     """Tokens of the boundary calls producing policies 1..committed (the world's budget count)."""
+    cost_through_committed_usd: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """What those boundary calls cost (the world's money-budget count)."""
     missing: list[str]
     """What round committed+1 still lacks, e.g. `r2: ticks, record` (empty once complete)."""
     exports_written: bool
     tokens_through: int | None = Field(default=None, ge=0)
     """Tokens of the boundary calls producing policies 1..the query's `tokens_through` (when asked)."""
+    cost_through_usd: float | None = Field(default=None, ge=0.0, allow_inf_nan=False)
+    """What those boundary calls cost (when asked)."""
 
 
 class SummariesQuery(Message):

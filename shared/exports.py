@@ -114,6 +114,7 @@ def llm_call_row(
         messages=[dict(message) for message in messages],
         reply=reply,
         truncated=resp.truncated,
+        cached_tokens=resp.cached_tokens,
     )
 
 

@@ -19,6 +19,7 @@ from crossllm.launch import check_run_id
 from services import options as service_options
 from services.bus.endpoint import check_endpoint
 from services.options import field_help
+from services.tracking import TrackerMissing, check_available
 from shared.config import (
     ExperimentConfig,
     load_config_file,
@@ -43,6 +44,7 @@ FIELD_OPTIONS = {
     "max_ticks": "max_ticks",
     "seed": "seed",
     "stub_faults": "llm.stub_faults",
+    "track": "track",
 }
 """Option (its parameter name, in every command) -> the ExperimentConfig field it sets, dotted."""
 
@@ -58,7 +60,7 @@ def config_help(path: str) -> str:
         model = annotation
     text = field_help(model, name)
     default = model.model_fields[name].default
-    return f"{text} [{default}]" if default not in ("", None) else text
+    return f"{text} [{default}]" if default not in ("", None, ()) else text
 
 
 def config_option(*decls: str, **kwargs: Any) -> Callable[[F], F]:
@@ -89,6 +91,20 @@ def build_configs(
         list(preset_names(config)) if config else [None]
     )  # None: the file's preset, or C4
     return [resolve_config(name, file_values, overrides, where=where) for name in names]
+
+
+def track_option(f: F) -> F:
+    """`--track NAME` (repeatable): the experiment trackers of the run (ExperimentConfig.track)."""
+    trackers = click.Choice(["tensorboard", "wandb", "mlflow"])
+    return config_option("--track", "track", multiple=True, type=trackers)(f)
+
+
+def check_tracking(configs: Sequence[ExperimentConfig]) -> None:
+    """Exit 2, before anything starts, when a tracker asked for is not installed."""
+    try:
+        check_available(name for cfg in configs for name in cfg.track)
+    except TrackerMissing as exc:
+        fail(str(exc))
 
 
 # -- refusing bad arguments before anything starts -------------------------------------------

@@ -16,6 +16,7 @@ import click
 from crossllm.cli.options import (
     ENDPOINT_ENV,
     build_configs,
+    check_tracking,
     config_file_option,
     config_option,
     config_preset_option,
@@ -25,6 +26,7 @@ from crossllm.cli.options import (
     ros_domain_callback,
     run_id_callback,
     set_option,
+    track_option,
 )
 from crossllm.cli.report import write_report
 from crossllm.launch import (
@@ -97,6 +99,7 @@ def _echo_err(line: str) -> None:
 @config_option("--stub-faults")
 @config_file_option
 @set_option
+@track_option
 @click.option(
     "--quiet", "-q", is_flag=True,
     help="No live progress (a bar per configuration on a terminal: round k/K, pending LLM calls,"
@@ -161,6 +164,7 @@ def run(
     stub_faults: str | None,
     config_file: Path | None,
     sets: tuple[str, ...],
+    track: tuple[str, ...],
     quiet: bool,
     llm: str,
     report: bool,
@@ -218,6 +222,7 @@ def run(
         "max_ticks": max_ticks,
         "seed": seed,
         "llm.stub_faults": stub_faults,
+        "track": list(track) if track else None,
         **roster,
     }
     if llm == "stub":
@@ -257,9 +262,11 @@ def _configs(
     """The configurations asked for and their in-process policy writers (exit 2 if one cannot run)."""
     try:
         configs = build_configs(config, config_file, sets, flags)
-        return configs, [roster_writer(cfg) for cfg in configs]
+        writers = [roster_writer(cfg) for cfg in configs]
     except (ConfigError, ValueError) as exc:
         fail(str(exc))
+    check_tracking(configs)
+    return configs, writers
 
 
 def _run(

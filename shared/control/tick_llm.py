@@ -163,4 +163,5 @@ def tick_call_row(call: TickCall) -> m.LlmCallRow:
         reply=resp.text if resp else None,
         truncated=resp.truncated if resp else False,
         tick=call.tick,
+        cached_tokens=resp.cached_tokens if resp else None,
     )
