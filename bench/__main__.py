@@ -10,6 +10,7 @@
 5. the secure profile's cost: that round trip and a small distributed C4 run, TCP vs mTLS (bench/tls.py);
 6. what durability costs: a checkpoint save and a C4 round, fsync on vs off (bench/durability.py);
 7. the run key's cost: sign + verify per message, that round trip signing on vs off (bench/signing.py);
+7b. the recorder's cost: a distributed C4 run without and with --record (bench/recording.py);
 8. the table (bench/table.py): printed as Markdown and written to runs/bench/latest.md + latest.json.
 
     python -m bench [--quick] [--out runs/bench]     # --quick: fewer reps, K = 10, N = 3, 8

@@ -90,12 +90,12 @@ def record_trace(cfg: ExperimentConfig, path: Path) -> dict[str, Any]:
     round_ends: dict[int, str] = {}
     step_bytes = action_bytes = 0
     for key, payload in recorded:
-        parts = key.split("/")
-        if len(parts) == 5 and parts[2] == "robot" and parts[4] in ("step", "action"):
+        parts = keys.tail_of(key).split("/")
+        if len(parts) == 3 and parts[0] == "robot" and parts[2] in ("step", "action"):
             msg = decode(key, payload)
             assert isinstance(msg, m.Step | m.ActionMsg)
-            table = steps if parts[4] == "step" else actions
-            slot = table.setdefault((msg.round, parts[3]), {})
+            table = steps if parts[2] == "step" else actions
+            slot = table.setdefault((msg.round, parts[1]), {})
             if msg.tick not in slot:  # a re-sent Step (or its repeated answer) counts once
                 slot[msg.tick] = _b64(payload)
                 if parts[4] == "step":

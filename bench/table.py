@@ -53,6 +53,8 @@ class BenchConfig:
     signing: bool = True
     signing_n: int = 500  # bench/signing.py's --n and --reps
     signing_reps: int = 5
+    recording_runs: int = 3  # bench/recording.py's --runs and --rounds: C4 without and with --record
+    recording_rounds: int = 3
 
 
 FULL = BenchConfig()
@@ -61,7 +63,7 @@ QUICK = BenchConfig(
     c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
     tls_n=200, tls_reps=1, tls_runs=1, durability_rounds=3, durability_reps=1, durability_saves=10,
-    signing_n=200, signing_reps=1,
+    signing_n=200, signing_reps=1, recording_runs=1, recording_rounds=2,
 )  # fmt: skip
 
 
@@ -102,7 +104,7 @@ def host() -> dict[str, Any]:
 
 def collect(config: BenchConfig) -> dict[str, Any]:
     """Run every section once, in the order of `make bench`; return their numbers."""
-    from bench import bus, distributed, durability, learner, signing, tls
+    from bench import bus, distributed, durability, learner, recording, signing, tls
 
     started = time.time()
     meta: dict[str, Any] = {
@@ -132,6 +134,9 @@ def collect(config: BenchConfig) -> dict[str, Any]:
         config.durability_rounds, config.durability_reps, config.durability_saves, config.c4_max_ticks
     )
     res["signing"] = signing.signing_cost(config.signing_n, config.signing_reps) if config.signing else None
+    res["recording"] = (
+        recording.recording_cost(config.recording_runs, config.recording_rounds) if config.recording_runs else None
+    )
     meta["load_end"] = list(os.getloadavg())
     meta["took_s"] = time.time() - started
     return res
@@ -230,6 +235,10 @@ def rows(res: dict[str, Any]) -> list[Row]:
             Row("sign + verify one Step (HMAC-SHA256)", "µs", sig["sign_us"] + sig["verify_us"],
                 "round trip p50, signing off", sig["off p50"], 5),
         ]  # fmt: skip
+    rec = res.get("recording")
+    if rec:  # issue #24: the recorder beside the run's services
+        out.append(Row(f"C4 K = {rec['rounds']} distributed wall, --record", "s", rec["on"], "without --record",
+                       rec["off"], rec["runs"]))  # fmt: skip
     return out
 
 

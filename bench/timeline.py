@@ -19,6 +19,7 @@ from pathlib import Path
 import click
 import zenoh
 
+from contracts import keys
 from crossllm.launch import free_port, launch_distributed
 from services.bus.zenoh_bus import open_session
 from shared.config import generated_roster, resolve_config
@@ -79,7 +80,7 @@ def step_rate(events: list[tuple[float, str]]) -> float:
 
 
 def _kind(key: str) -> str:
-    parts = key.split("/")[2:]
+    parts = keys.tail_of(key).split("/")
     if parts[0] == "robot":
         return f"robot/{parts[2]}"
     if parts[0] in ("board", "telemetry", "metrics") and len(parts) > 2:
@@ -148,7 +149,7 @@ def run(robots: int, rounds: int, timeout_s: float = 1800, per_process: int = 1)
             with lock:
                 events.append((time.perf_counter(), _kind(str(sample.key_expr))))
 
-        sub = session.declare_subscriber("crossllm/bench-timeline/**", on)
+        sub = session.declare_subscriber(keys.everything("bench-timeline"), on)
         stop.wait()
         sub.undeclare()  # type: ignore[no-untyped-call]
         session.close()  # type: ignore[no-untyped-call]

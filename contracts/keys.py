@@ -1,4 +1,12 @@
-"""Key expressions of the bus, all under one experiment prefix `crossllm/<run_id>/...`.
+"""Key expressions of the bus, all under one experiment prefix `crossllm/@v1/<run_id>/...`.
+
+`@v1` is the wire version, a Zenoh verbatim chunk: it matches only itself (neither `*` nor `**`
+matches a chunk that starts with `@`), so a service of another wire version neither hears nor is
+heard by this one's subscriptions, not even by `crossllm/**` (rmw_zenoh changed its wire format
+once in a backport: a version in every key makes such a change a clean refusal, not garbage). The
+one version-independent place is `crossllm/@wire/<run_id>/<version>/<service>`: every service
+declares a liveliness token there and refuses to join a run that holds a token of another
+version (`wire_token`, `wire_version_of`; services/bus/zenoh_tap.py checks it).
 
 Services build keys only through these functions, and read the ids back out of a key only through
 the parsers at the end (`run_of`, `robot_of`, `alive_of`), so several experiments can share one
@@ -15,6 +23,13 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 ROOT = "crossllm"
+WIRE_VERSION = 1
+"""Bump on a change of the key layout or of the messages' meaning that old services cannot read."""
+VERSION = f"@v{WIRE_VERSION}"  # a verbatim chunk: no wildcard matches it
+SPACE = f"{ROOT}/{VERSION}"
+"""Every key of this wire version lives under it: `crossllm/@v1`."""
+WIRE = f"{ROOT}/@wire"
+"""The version-independent discovery space: `crossllm/@wire/<run_id>/v<N>/<service>` tokens."""
 ANY = "*"  # one key chunk, whatever it is (Zenoh wildcard)
 _CHUNK = ID_CHUNK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 
@@ -28,7 +43,7 @@ def check_chunk(value: str, what: str) -> str:
 
 
 def prefix(run_id: str) -> str:
-    return f"{ROOT}/{check_chunk(run_id, 'run id')}"
+    return f"{SPACE}/{check_chunk(run_id, 'run id')}"
 
 
 # -- world ---------------------------------------------------------------------------------
@@ -208,7 +223,34 @@ def alive_all(run_id: str) -> str:
 
 def everything(run_id: str | None = None) -> str:
     """Subscribe to all of one experiment, or of every experiment on the network."""
-    return f"{prefix(run_id)}/**" if run_id else f"{ROOT}/**"
+    return f"{prefix(run_id)}/**" if run_id else f"{SPACE}/**"
+
+
+# -- the wire version (version-independent) -------------------------------------------------
+def wire_token(run_id: str, service: str, version: int = WIRE_VERSION) -> str:
+    """The liveliness token a service of wire version `version` declares in run `run_id`."""
+    return f"{WIRE}/{check_chunk(run_id, 'run id')}/v{version}/{check_chunk(service, 'service')}"
+
+
+def wire_tokens(run_id: str) -> str:
+    """Every wire-version token of one run, whatever its version."""
+    return f"{WIRE}/{check_chunk(run_id, 'run id')}/**"
+
+
+def legacy_tokens(run_id: str) -> str:
+    """The liveliness tokens of a service from before versioned keys (`crossllm/<run>/alive/**`):
+    such a run speaks wire version 0."""
+    return f"{ROOT}/{check_chunk(run_id, 'run id')}/alive/**"
+
+
+def wire_version_of(key: str) -> int:
+    """The version of a `wire_token` key (a `legacy_tokens` key: 0)."""
+    parts = key.split("/")
+    if len(parts) >= 3 and parts[0] == ROOT and parts[2] == "alive":
+        return 0
+    if len(parts) < 4 or "/".join(parts[:2]) != WIRE or not re.fullmatch(r"v[0-9]{1,6}", parts[3]):
+        raise ValueError(f"{key!r} is not a wire-version token ({WIRE}/<run_id>/v<N>/<service>)")
+    return int(parts[3][1:])
 
 
 _PLACEHOLDER_RUN = "_"
@@ -221,28 +263,30 @@ def every_run(builder: Callable[[str], str]) -> str:
     key = builder(_PLACEHOLDER_RUN)
     if not key.startswith(f"{one}/"):
         raise ValueError(f"{builder.__name__} does not build a key under {one}/")
-    return f"{ROOT}/{ANY}{key[len(one) :]}"
+    return f"{SPACE}/{ANY}{key[len(one) :]}"
 
 
 @functools.lru_cache(maxsize=4096)
 def matches(pattern: str, key: str) -> bool:
-    """Zenoh-style matching: `*` is one chunk, `**` any number of chunks (including none)."""
+    """Zenoh-style matching: `*` is one chunk, `**` any number of chunks (including none); a
+    verbatim chunk (`@v1`) is matched only by itself."""
     return _match(pattern.split("/"), key.split("/"))
 
 
 def _match(p: list[str], k: list[str]) -> bool:
     if not p:
         return not k
-    if p[0] == "**":
-        return any(_match(p[1:], k[i:]) for i in range(len(k) + 1))
+    if p[0] == "**":  # any run of chunks, none of them verbatim
+        return any(_match(p[1:], k[i:]) for i in range(len(k) + 1) if not any(c.startswith("@") for c in k[:i]))
     if not k:
         return False
-    # a key chunk is never empty, so `*` does not match one (as in Zenoh)
-    return (p[0] == k[0] or (p[0] == "*" and k[0] != "")) and _match(p[1:], k[1:])
+    # a key chunk is never empty, so `*` does not match one (as in Zenoh), nor a verbatim one
+    wild = p[0] == "*" and k[0] != "" and not k[0].startswith("@")
+    return (p[0] == k[0] or wild) and _match(p[1:], k[1:])
 
 
 # -- parsers -------------------------------------------------------------------------------
-# The per-robot keys after `crossllm/<run_id>/`; _ROBOT marks the robot id's chunk.
+# The per-robot keys after `crossllm/@v1/<run_id>/`; _ROBOT marks the robot id's chunk.
 _ROBOT = None
 _PER_ROBOT: tuple[tuple[str | None, ...], ...] = (
     ("robot", _ROBOT, "step"),
@@ -260,15 +304,27 @@ _PER_ROBOT: tuple[tuple[str | None, ...], ...] = (
 
 
 def _run_chunks(key: str) -> tuple[str, list[str]]:
-    """The run id of a key under `crossllm/<run_id>/` and the chunks after it."""
+    """The run id of a key under `crossllm/@v1/<run_id>/` and the chunks after it."""
     parts = key.split("/")
-    if len(parts) < 3 or parts[0] != ROOT:
-        raise ValueError(f"{key!r} is not a key under {ROOT}/<run_id>/")
-    return check_chunk(parts[1], f"run id in {key!r}:"), parts[2:]
+    if len(parts) >= 4 and parts[0] == ROOT and parts[1].startswith("@v") and parts[1] != VERSION:
+        raise ValueError(f"{key!r} is a key of wire version {parts[1][1:]}; this crossllm speaks {VERSION[1:]}")
+    if len(parts) < 4 or parts[0] != ROOT or parts[1] != VERSION:
+        raise ValueError(f"{key!r} is not a key under {SPACE}/<run_id>/")
+    return check_chunk(parts[2], f"run id in {key!r}:"), parts[3:]
+
+
+def tail_of(key: str) -> str:
+    """What follows the run id: `robot/r1/step` of `crossllm/@v1/<run>/robot/r1/step`."""
+    return "/".join(_run_chunks(key)[1])
+
+
+def with_run(key: str, run_id: str) -> str:
+    """The same key in another run (a replay republishes a recording under a fresh run id)."""
+    return f"{prefix(run_id)}/{tail_of(key)}"
 
 
 def run_of(key: str) -> str:
-    """The run id of any key of one experiment (`crossllm/<run_id>/...`)."""
+    """The run id of any key of one experiment (`crossllm/@v1/<run_id>/...`)."""
     return _run_chunks(key)[0]
 
 
@@ -299,7 +355,7 @@ def alive_of(key: str) -> Alive:
     """The run, role and name of a liveliness key built by `alive`."""
     run_id, rest = _run_chunks(key)
     if rest[0] != "alive" or len(rest) not in (2, 3):
-        raise ValueError(f"{key!r} is not a liveliness key ({ROOT}/<run_id>/alive/<role>[/<name>])")
+        raise ValueError(f"{key!r} is not a liveliness key ({SPACE}/<run_id>/alive/<role>[/<name>])")
     role = check_chunk(rest[1], f"role in {key!r}:")
     name = check_chunk(rest[2], f"name in {key!r}:") if len(rest) == 3 else None
     return Alive(run_id, role, name)

@@ -476,7 +476,7 @@ class RejectionCount(Message):
     """How many messages on one key pattern a service rejected for one reason."""
 
     key: str
-    """The topic pattern after `crossllm/<run_id>/`, e.g. `robot/*/step` (or `(unregistered)`)."""
+    """The topic pattern after `crossllm/@v1/<run_id>/`, e.g. `robot/*/step` (or `(unregistered)`)."""
     reason: str
     count: int = Field(ge=0)
 

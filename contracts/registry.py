@@ -21,7 +21,7 @@ from pydantic import ValidationError
 
 from contracts import messages as m
 from contracts.keys import ID_CHUNK as _ID
-from contracts.keys import ROOT, matches
+from contracts.keys import SPACE, matches
 
 M = TypeVar("M", bound=m.Message)
 
@@ -35,7 +35,7 @@ Reason = Literal["too_large", "not_json", "too_deep", "schema_version", "invalid
 class Topic:
     """One key expression pattern: who publishes it, who listens, what travels on it."""
 
-    pattern: str  # under crossllm/<run_id>/; `*` = one chunk
+    pattern: str  # under crossllm/@v1/<run_id>/; `*` = one chunk
     model: type[m.Message]
     kind: Literal["pub", "query"]
     producer: str
@@ -49,11 +49,11 @@ class Topic:
 
     @property
     def short(self) -> str:
-        """The pattern after `crossllm/*/` (`robot/*/step`): the key rejections are counted under."""
+        """The pattern after `crossllm/@v1/*/` (`robot/*/step`): the key rejections are counted under."""
         return self.pattern.removeprefix(f"{_R}/")
 
 
-_R = f"{ROOT}/*"
+_R = f"{SPACE}/*"
 TICK_BATCH_MAX_BYTES = 32 * MiB  # a round's ticks: at most 0.72 KiB a row, so max_ticks <= 40,000
 TOPICS: tuple[Topic, ...] = (
     Topic(f"{_R}/world/config", m.ConfigQuery, "query", "world", "robot, board, metrics, watch",
@@ -123,8 +123,10 @@ class InvalidMessage(ValueError):
 @functools.lru_cache(maxsize=4096)
 def topic_for(key: str) -> Topic | None:
     """The topic of a concrete key; None when none matches or a chunk is not a valid id (the
-    services parse run and robot ids out of keys)."""
-    if not all(_ID.fullmatch(chunk) for chunk in key.split("/")):
+    services parse run and robot ids out of keys); the version chunk must be this wire version's."""
+    if not key.startswith(f"{SPACE}/"):
+        return None
+    if not all(_ID.fullmatch(chunk) for chunk in key[len(SPACE) + 1 :].split("/")):
         return None
     for topic in TOPICS:
         if matches(topic.pattern, key):

@@ -109,8 +109,8 @@ def _roles(names: str) -> set[str]:
 
 
 def _tail(topic: Topic) -> str:
-    """The pattern after `crossllm/*/`."""
-    return topic.pattern.split("/", 2)[2]
+    """The pattern after `crossllm/@v1/*/`."""
+    return topic.pattern.split("/", 3)[3]
 
 
 def consumers(topic: Topic) -> set[str]:
@@ -121,7 +121,7 @@ def _per_robot(tail: str) -> bool:
     """True when the pattern's one `*` chunk is a robot id (robot/*/action, board/summary/*)."""
     if tail.count("*") != 1:
         return False
-    key = f"{keys.ROOT}/{_PLACEHOLDER_RUN}/{tail.replace('*', _PLACEHOLDER_ROBOT)}"
+    key = f"{keys.SPACE}/{_PLACEHOLDER_RUN}/{tail.replace('*', _PLACEHOLDER_ROBOT)}"
     try:
         return keys.robot_of(key) == _PLACEHOLDER_ROBOT
     except ValueError:
@@ -133,14 +133,14 @@ def _key(tail: str, run_id: str | None, who: Identity | None) -> str:
     run = keys.check_chunk(run_id, "run id") if run_id else keys.ANY
     if who is not None and who.role == "robot" and _per_robot(tail):
         tail = tail.replace("*", who.name)
-    return f"{keys.ROOT}/{run}/{tail}"
+    return f"{keys.SPACE}/{run}/{tail}"
 
 
 def _run_key(builder_key: str, run_id: str | None) -> str:
     """A key built for the placeholder run, moved to `run_id` (or every run)."""
-    one = f"{keys.ROOT}/{_PLACEHOLDER_RUN}/"
+    one = f"{keys.SPACE}/{_PLACEHOLDER_RUN}/"
     assert builder_key.startswith(one), builder_key
-    return f"{keys.ROOT}/{run_id or keys.ANY}/{builder_key[len(one) :]}"
+    return f"{keys.SPACE}/{run_id or keys.ANY}/{builder_key[len(one) :]}"
 
 
 @dataclass
@@ -195,6 +195,14 @@ def grants(who: Identity, run_id: str | None = None) -> Grants:
     token_key = keys.alive(_PLACEHOLDER_RUN, who.role, who.name if who.role == "robot" else None)
     if who.role != "launcher":
         g.add(["liveliness_token"], "ingress", _run_key(token_key, run_id))
+    if who.role != "launcher":  # the wire-version check of every service (services/bus/zenoh_tap.py)
+        run = run_id or keys.ANY
+        g.add(["liveliness_token"], "ingress", keys.wire_token(_PLACEHOLDER_RUN, who.role).replace(
+            f"/{_PLACEHOLDER_RUN}/", f"/{run}/", 1))
+        for tokens in (keys.wire_tokens, keys.legacy_tokens):
+            key = tokens(_PLACEHOLDER_RUN).replace(f"/{_PLACEHOLDER_RUN}/", f"/{run}/", 1)
+            g.add(["liveliness_query"], "ingress", key)
+            g.add(["liveliness_token"], "egress", key)
     watched = PRESENCE_WATCH.get(who.role)
     if watched is not None:
         one = _PLACEHOLDER_RUN

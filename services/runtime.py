@@ -32,6 +32,7 @@ from services.bus import Bus, BusError, Rejections, query_until
 from services.bus.endpoint import check_endpoints
 from services.bus.signing import RunKeyError
 from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
+from services.bus.zenoh_tap import WireVersionError, check_wire_version
 from shared.config import (
     ConfigError,
     ExperimentConfig,
@@ -273,10 +274,19 @@ def run_on_bus(
 
     Meanwhile the service's rejection counts go out on `telemetry/rejections/<service>` (`service`
     is `world`, `board`, `metrics`, or `robot` until the robot knows its id: `bus.stats.rejections
-    .where` then names it); at exit the totals go to the log and out once more."""
+    .where` then names it); at exit the totals go to the log and out once more.
+
+    First the service checks the run's wire version (`keys.wire_token`): a run that speaks another
+    one is refused (WireVersionError, exit 5: no restart mends it), else it declares its own."""
 
     async def main() -> int:
         bus = await ZenohBus.connect(connect, sender=service)
+        try:
+            await asyncio.to_thread(check_wire_version, bus.session, run_id)
+        except BaseException:
+            await bus.close()
+            raise
+        bus.token(keys.wire_token(run_id, service))  # closed with the bus
 
         async def report() -> None:
             while bus.stats.rejections.where == "robot":  # its id comes with the slot assignment
@@ -350,6 +360,9 @@ def _run_plain(main: Callable[[], Awaitable[int]]) -> int:
     except (SecureConfigError, RunKeyError) as exc:  # a settings error: restarting it would not help
         log.error("%s", exc)
         return EXIT_USAGE
+    except WireVersionError as exc:  # nothing the user typed is wrong, and no restart mends it
+        log.error("%s", exc)
+        return EXIT_FATAL
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
     except Exception as exc:

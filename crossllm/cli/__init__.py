@@ -8,6 +8,8 @@ function of the package that does the work, and maps its errors to exit codes (2
 - `serve`    — `crossllm serve ROLE`: one service, `python -m services.ROLE`;
 - `secure`   — `crossllm secure init`: crossllm/secure.py;
 - `watch`    — `crossllm watch`, `crossllm stop`: a run from any machine that reaches its router;
+- `record`   — `crossllm record`: a run already going into an MCAP file (services/recorder.py);
+- `replay`   — `crossllm replay FILE`: a recording back onto a bus as a live run (crossllm/bus_replay.py);
 - `options`  — what they share: the configuration options, help from the configuration's docstrings.
 
 `crossllm view` lives beside its page, in crossllm/view/cli.py.
@@ -20,6 +22,8 @@ import click
 from crossllm.cli.campaign import campaign_cmd
 from crossllm.cli.config import presets, show_config
 from crossllm.cli.report import report_cmd
+from crossllm.cli.record import record_cmd
+from crossllm.cli.replay import replay_cmd
 from crossllm.cli.run import run
 from crossllm.cli.secure import secure_group
 from crossllm.cli.serve import serve_cmd
@@ -34,7 +38,7 @@ def main() -> None:
 
 
 for _command in (run, campaign_cmd, report_cmd, show_config, serve_cmd, secure_group, watch_cmd, stop_cmd,
-                 presets, view):  # fmt: skip
+                 presets, view, record_cmd, replay_cmd):  # fmt: skip
     main.add_command(_command)
 
 __all__ = ["main"]

@@ -129,6 +129,12 @@ def _echo_err(line: str) -> None:
     help="Run K robots in each robot process, on one Zenoh session (hosts with many robots; a"
     " crashed process restarts its K robots from their checkpoints). Not with --secure.",
 )  # fmt: skip
+@click.option(
+    "--record", is_flag=True,
+    help="Record the run's bus traffic into RUN_DIR/recording.mcap (MCAP, one channel per key, the"
+    " contracts' JSON Schema: Foxglove opens it; `crossllm replay` plays it back). Not with --in-process"
+    " or --secure.",
+)  # fmt: skip
 def run(
     config: str | None,
     rounds: int | None,
@@ -150,6 +156,7 @@ def run(
     resume_dir: Path | None,
     run_timeout: float | None,
     robots_per_process: int,
+    record: bool,
 ) -> None:
     """Run one configuration (or C1-C4 with --config all) and write its exports.
 
@@ -164,6 +171,10 @@ def run(
         fail("--secure secures the services' Zenoh traffic; --in-process has none")
     if robots_per_process > 1 and in_process:
         fail("--robots-per-process groups robot processes; --in-process runs none")
+    if record and in_process:
+        fail("--record records the services' Zenoh traffic; --in-process has none (drop --in-process)")
+    if record and secure_dir is not None:
+        fail("--record is not available with --secure: the profile has no recorder identity")
     try:
         check_grouping(robots_per_process, secure_dir)  # before a local LLM or a router is started
     except ValueError as exc:
@@ -174,7 +185,8 @@ def run(
                 check_free(busy)
     except RunDirBusy as exc:
         fail(str(exc))
-    settings = RunSettings(in_process, endpoint, run_timeout, secure_dir, quiet, robots_per_process)
+    settings = RunSettings(in_process, endpoint, run_timeout, secure_dir, quiet, robots_per_process,
+                           record=record)  # fmt: skip
     if resume_dir is not None:
         _resume(click.get_current_context(), resume_dir, settings, report)
         return

@@ -198,6 +198,17 @@ class Launcher:
                     raise LaunchFailed(f"{exc} (log: {child.log_path})") from exc
                 child.argv[child.argv.index("--listen") + 1] = self.endpoint
 
+    def start_recorder(self, args: Sequence[str], env: dict[str, str]) -> None:
+        """Start the recorder and wait (bounded) until it is subscribed: it misses nothing."""
+        ready = self.logs / "recorder.ready.json"
+        ready.unlink(missing_ok=True)
+        child = self.start("recorder", args, {**env, READY_FILE_ENV: str(ready)})
+        try:
+            wait_ready_file(ready, "the recorder", ROUTER_START_S, lambda: child.popen.poll() is None,
+                            pid=child.popen.pid)  # fmt: skip
+        except NotReady as exc:
+            raise LaunchFailed(f"{exc} (log: {child.log_path})") from exc
+
     def start_stub(self, seed: int, faults: str, latency_ms: float) -> Callable[[], str]:
         """Start the HTTP stub LLM on a port it binds itself (port 0); the returned function waits
         (bounded) for the port it reports and pins it, so a restarted stub serves the same URL.
@@ -365,7 +376,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                        *, resume: bool = False, handle_signals: bool = False,
                        policy: RestartPolicy = ON_FAILURE_5, secure_dir: Path | None = None,
                        progress: ProgressDisplay | None = None, local_llm: LocalLlmRecord | None = None,
-                       robots_per_process: int = 1,
+                       robots_per_process: int = 1, record: bool = False,
                        ) -> dict[str, Any]:  # fmt: skip
     """Run one configuration as supervised processes; returns the summary the metrics service wrote.
 
@@ -383,6 +394,9 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
     With `progress` the run's Zenoh traffic feeds that display live (a bar, or a line per round).
 
     `robots_per_process` > 1 runs that many robots in each robot process (`topology`).
+
+    With `record` a recorder writes RUN_DIR/recording.mcap (services/recorder.py); it is up and
+    subscribed (its ready file) before any other service starts.
 
     `local_llm` names the local LLM server that `cfg`'s endpoint points at (run.json keeps it).
     Resuming such a run needs the server started for the resumption: `cfg` is then the recorded
@@ -415,11 +429,14 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                 address = None  # the stub's URL, waited for when the first robot starts
                 placeholder = PENDING_STUB_URL if stub_url else None
                 for spec in topology(cfg, run_id, config_file, out_dir, endpoint, placeholder, secure_dir,
-                                     robots_per_process):  # fmt: skip
+                                     robots_per_process, record):  # fmt: skip
                     env = spec.env
                     if stub_url is not None and env.get("LLM_STUB_URL") == PENDING_STUB_URL:
                         address = address or stub_url()
                         env = {**env, "LLM_STUB_URL": address}
+                    if spec.name == "recorder":
+                        launcher.start_recorder(spec.args, env)
+                        continue
                     launcher.start(spec.name, spec.args, env)
                 following = (
                     RunFollower(endpoint, run_id, progress.progress, progress, launcher.credentials)

@@ -55,6 +55,7 @@ SERVICE_MODULES = {  # role -> the module `python -m` runs (what `crossllm serve
     "llm-stub": "services.llm_stub",
     "local-llm": "services.local_llm",
     "keygen": "services.keygen",
+    "recorder": "services.recorder",
 }
 
 # services/runtime.py's final codes: done, usage, stopped, out of disk, a failure no restart mends

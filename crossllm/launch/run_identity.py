@@ -209,7 +209,8 @@ def clear_previous_run(out_dir: Path) -> list[str]:
     behind as if it were its own: the metrics store (whose rows would count as this run's), the
     exports and the checkpoints. Logs are overwritten service by service. Returns what was removed."""
     removed = []
-    for name in (*EXPORT_FILES, EVALS_FILE, BOARD_VIEWS_FILE, *STORE_FILES, "checkpoints"):
+    recordings = sorted(p.name for p in out_dir.glob("recording*.mcap"))  # `crossllm run --record`
+    for name in (*EXPORT_FILES, EVALS_FILE, BOARD_VIEWS_FILE, *STORE_FILES, "checkpoints", *recordings):
         path = out_dir / name
         if path.is_dir():
             shutil.rmtree(path)

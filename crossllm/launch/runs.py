@@ -46,6 +46,8 @@ class RunSettings:
     robots_per_process: int = 1
     local_llm: LocalLlmRecord | None = None
     """The server `--llm local` started (run.json keeps it, so that --resume starts its like)."""
+    record: bool = False
+    """`--record`: the run's bus traffic into RUN_DIR/recording.mcap (services/recorder.py)."""
 
 
 class ConfigFailed(Exception):
@@ -158,7 +160,7 @@ def _launch(
         return launch_distributed(
             cfg, run_id, target, settings.endpoint, settings.run_timeout, notify=notify,
             resume=resume, handle_signals=True, secure_dir=settings.secure_dir, progress=display,
-            local_llm=local_llm, robots_per_process=settings.robots_per_process,
+            local_llm=local_llm, robots_per_process=settings.robots_per_process, record=settings.record,
         )  # fmt: skip
     except (LaunchFailed, RunInterrupted) as exc:
         raise ConfigFailed(cfg.config, exc) from exc

@@ -28,20 +28,23 @@ class ServiceSpec:
 
 def topology(
     cfg: ExperimentConfig, run_id: str, config_file: Path, out_dir: Path, endpoint: str, stub_url: str | None,
-    secure_dir: Path | None = None, robots_per_process: int = 1,
+    secure_dir: Path | None = None, robots_per_process: int = 1, record: bool = False,
 ) -> list[ServiceSpec]:  # fmt: skip
     """The services of one run, in start order (robots pin their slots here). With `secure_dir`
     (a profile of `crossllm secure init`) each service is its own identity: world, board,
     metrics, and every robot its robot id. `robots_per_process` > 1 groups consecutive roster
     slots into one robot process each (`robots-<first>-<last>`, sharing one Zenoh session);
-    a secure profile needs one process per robot, as each robot is its own identity."""
+    a secure profile needs one process per robot, as each robot is its own identity. With `record`
+    the recorder comes first (services/recorder.py: RUN_DIR/recording.mcap), so that it hears
+    everything the others say."""
     check_grouping(robots_per_process, secure_dir)
     common = {"CROSSLLM_RUN_ID": run_id, "ZENOH_CONNECT": endpoint}
 
     def who(identity: str) -> dict[str, str]:
         return secure_env(secure_dir, identity) if secure_dir else {}
 
-    specs = [
+    specs = [recorder_spec(common, out_dir)] if record else []
+    specs += [
         ServiceSpec("board", ["board"], {**common, **who("board")}),
         ServiceSpec("metrics", ["metrics"], {**common, "CROSSLLM_OUT_DIR": str(out_dir), **who("metrics")}),
         ServiceSpec("world", ["world"], {**common, "CROSSLLM_CONFIG_FILE": str(config_file), **who("world")}),
@@ -60,6 +63,20 @@ def topology(
             name = f"robots-{ids[0]}-{ids[-1]}" if len(ids) > 1 else f"robots-{ids[0]}"
             specs.append(ServiceSpec(name, ["robot"], env))
     return specs
+
+
+RECORDING_FILE = "recording.mcap"
+RECORD_FILE_ENV = "CROSSLLM_RECORD_FILE"  # what services/recorder.py reads (the tool imports no service)
+
+
+def recorder_spec(common: dict[str, str], out_dir: Path) -> ServiceSpec:
+    """The recorder of `crossllm run --record`: the run's traffic into RUN_DIR/recording.mcap (a
+    resumption's into recording.2.mcap, .3, ...: a recording is never overwritten)."""
+    path, n = out_dir / RECORDING_FILE, 1
+    while path.exists():
+        n += 1
+        path = out_dir / f"recording.{n}.mcap"
+    return ServiceSpec("recorder", ["recorder"], {**common, RECORD_FILE_ENV: str(path)})
 
 
 def check_grouping(robots_per_process: int, secure_dir: Path | None) -> None:

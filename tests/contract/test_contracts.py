@@ -229,9 +229,9 @@ REGISTERED = [(t, t.model) for t in TOPICS] + [(t, t.reply) for t in TOPICS if t
 
 
 def _key(pattern: str) -> str:
-    """A concrete key for a registry pattern: the run id after the root, a robot id elsewhere."""
+    """A concrete key for a registry pattern: the run id after the version, a robot id elsewhere."""
     chunks = pattern.split("/")
-    return "/".join(RUN if i == 1 else ROBOT if c == "*" else c for i, c in enumerate(chunks))
+    return "/".join(RUN if i == 2 else ROBOT if c == "*" else c for i, c in enumerate(chunks))
 
 
 def _payload(message: m.Message) -> dict[str, object]:
@@ -320,13 +320,16 @@ def test_json_that_is_not_an_object_is_rejected(payload: bytes) -> None:
 @pytest.mark.parametrize(
     "key",
     [
-        f"crossllm/{RUN}/nope",
-        f"crossllm/{RUN}/robot/{ROBOT}",
-        f"crossllm/{RUN}/robot/{ROBOT}/step/extra",
-        f"crossllm/{RUN}/world/status/extra",
-        f"other/{RUN}/world/status",
-        "crossllm/world/status",
-        f"crossllm/{RUN}/alive/robot/{ROBOT}",
+        f"crossllm/@v1/{RUN}/nope",
+        f"crossllm/@v1/{RUN}/robot/{ROBOT}",
+        f"crossllm/@v1/{RUN}/robot/{ROBOT}/step/extra",
+        f"crossllm/@v1/{RUN}/world/status/extra",
+        f"other/@v1/{RUN}/world/status",
+        "crossllm/@v1/world/status",
+        f"crossllm/@v1/{RUN}/alive/robot/{ROBOT}",
+        f"crossllm/{RUN}/world/status",  # the unversioned layout
+        f"crossllm/@v2/{RUN}/world/status",  # another wire version
+        f"crossllm/@v1/@v1/{RUN}/world/status",
         "",
     ],
 )
@@ -394,7 +397,8 @@ BUILT: dict[str, str] = {
 NOT_TOPICS = {"check_chunk", "prefix", "alive", "alive_all", "everything", "matches", "every_run"}
 NOT_TOPICS |= {"telemetry_rejections_any"}  # the pattern of every service's rejection counts
 NOT_TOPICS |= {name for name in vars(keys) if name.endswith("_all")}  # patterns (tests/contract/test_keys.py)
-NOT_TOPICS |= {"run_of", "robot_of", "alive_of", "Alive"}  # parsers
+NOT_TOPICS |= {"run_of", "robot_of", "alive_of", "Alive", "tail_of", "with_run"}  # parsers
+NOT_TOPICS |= {"wire_token", "wire_tokens", "legacy_tokens", "wire_version_of"}  # version-independent
 
 
 def test_every_key_builder_is_listed_here() -> None:
@@ -423,7 +427,7 @@ def test_no_key_matches_two_topics() -> None:
 
 def test_every_pattern_lives_under_the_run_prefix() -> None:
     for topic in TOPICS:
-        assert topic.pattern.startswith(f"{keys.ROOT}/*/"), topic.pattern
+        assert topic.pattern.startswith("crossllm/@v1/*/"), topic.pattern
         assert "**" not in topic.pattern
         assert (topic.kind == "query") == (topic.reply is not None), topic.pattern
 
@@ -526,10 +530,11 @@ def test_documents_cover_every_model_and_topic() -> None:
     assert set(api["components"]["schemas"]) == {cls.__name__ for cls in MODELS}
     assert {c["address"] for c in api["channels"].values()} == {docs.address(t.pattern) for t in TOPICS}
     assert all("*" not in c["address"] for c in api["channels"].values())
-    assert docs.address("crossllm/*/robot/*/step") == "crossllm/{run_id}/robot/{robot_id}/step"
-    assert docs.address("crossllm/*/board/summary/*") == "crossllm/{run_id}/board/summary/{robot_id}"
+    assert docs.address("crossllm/@v1/*/robot/*/step") == "crossllm/@v1/{run_id}/robot/{robot_id}/step"
+    assert docs.address("crossllm/@v1/*/board/summary/*") == "crossllm/@v1/{run_id}/board/summary/{robot_id}"
     with pytest.raises(ValueError, match="no parameter name"):
-        docs.address("crossllm/*/mystery/*")
+        docs.address("crossllm/@v1/*/mystery/*")
+    assert api["info"]["x-wire-version"] == "v1"
     for topic in TOPICS:
         ref = f"#/channels/{docs.channel_id(topic)}"
         ops = [op for op in api["operations"].values() if op["channel"]["$ref"] == ref]

@@ -36,11 +36,11 @@ TOOL_DIR = "crossllm"
 OUTSIDE = {"tests": "tests", "bench": "bench"}  # checked for bare imports only
 
 SERVICE_MODULES = tuple(
-    f"services.{name}" for name in ("world", "robot", "board", "metrics", "router", "llm_stub", "local_llm")
+    f"services.{name}" for name in ("world", "robot", "board", "metrics", "router", "llm_stub", "local_llm", "recorder")
 )
 CONTRACTS_THIRD_PARTY = {"pydantic", "orjson"}
 SHARED_FORBIDDEN = {"asyncio", "zenoh", "httpx", "starlette", "uvicorn", "click"}
-ZENOH_HOME = "services.bus.zenoh_bus"
+ZENOH_HOME = "services.bus.zenoh_"  # services.bus.zenoh_bus and its siblings (zenoh_tap, ...)
 TESTING = "crossllm.testing"  # the test wing: importable by tests, bench and the Makefile only
 OLD_NAMES = ("crossllm.shared", "crossllm.services", "crossllm.contracts")  # when the folders were links
 
@@ -290,7 +290,7 @@ def test_shared_imports_only_shared_and_contracts_and_no_io_framework() -> None:
 
 
 def test_only_the_zenoh_bus_imports_zenoh() -> None:
-    violations = _violations(PROJECT_SOURCES, lambda s, m: _top(m) == "zenoh" and s.module != ZENOH_HOME)
+    violations = _violations(PROJECT_SOURCES, lambda s, m: _top(m) == "zenoh" and not s.module.startswith(ZENOH_HOME))
     assert not violations, _report(f"zenoh imported outside {ZENOH_HOME}", violations)
 
 

@@ -155,8 +155,8 @@ def test_a_second_init_into_the_same_directory_needs_force(profile: secure.Profi
 
 def _example_key(pattern: str, robot: str) -> str:
     """A concrete key of one TOPICS pattern in run RUN (the robot chunk, if any, = `robot`)."""
-    tail = pattern.split("/", 2)[2].replace("*", robot)
-    return f"{keys.ROOT}/{RUN}/{tail}"
+    tail = pattern.split("/", 3)[3].replace("*", robot)
+    return f"crossllm/@v1/{RUN}/{tail}"
 
 
 def _identity_for(role: str) -> list[str]:
@@ -171,7 +171,7 @@ def test_every_producer_may_publish_its_topic_and_nobody_else(profile: secure.Pr
             continue
         for robot in ("r1", "r2"):
             key = _example_key(topic.pattern, robot)
-            per_robot = "*" in topic.pattern.split("/", 2)[2]
+            per_robot = "*" in topic.pattern.split("/", 3)[3]
             for who in NAMES:
                 producer = who in _identity_for(topic.producer)
                 own = not per_robot or topic.producer != "robot" or who == robot
@@ -188,7 +188,7 @@ def test_consumers_may_subscribe_and_receive_and_nobody_else(profile: secure.Pro
             continue
         roles = secure.consumers(topic)
         key = _example_key(topic.pattern, "r2")
-        per_robot = "*" in topic.pattern.split("/", 2)[2]
+        per_robot = "*" in topic.pattern.split("/", 3)[3]
         for who in NAMES:
             role = "robot" if who.startswith("r") and who[1:].isdigit() else who
             expected = secure.ANYONE in roles or role in roles

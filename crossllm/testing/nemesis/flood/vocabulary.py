@@ -29,15 +29,14 @@ DIGESTS = 500_000  # at most this many digests of our own valid-shaped messages 
 
 
 def pattern_name(topic: Topic) -> str:
-    """`crossllm/*/robot/*/step` -> `robot/*/step` (how the rejection counters name a pattern)."""
-    return topic.pattern.split("/", 2)[2]
+    """`crossllm/@v1/*/robot/*/step` -> `robot/*/step` (how the rejection counters name a pattern)."""
+    return topic.short
 
 
 def key_of(topic: Topic, run_id: str, robot_id: str = "r1") -> str:
     """The concrete key of `topic` for one run (and one robot, on a per-robot pattern)."""
-    parts = topic.pattern.split("/")
-    parts[1] = run_id
-    return "/".join(robot_id if p == "*" else p for p in parts)
+    tail = topic.short.split("/")
+    return "/".join([keys.prefix(run_id), *(robot_id if p == "*" else p for p in tail)])
 
 
 @functools.cache
