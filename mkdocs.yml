@@ -58,6 +58,7 @@ nav:
       - Campaigns: campaigns.md
       - Deployment: deployment.md
       - Watching a run: live-view.md
+      - Recording and replay: recording.md
       - Environments: environments.md
   - How it works:
       - Architecture: architecture.md

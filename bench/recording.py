@@ -23,7 +23,14 @@ from shared.config import resolve_config
 def compare_runs(runs: int, rounds: int) -> dict[str, list[float]]:
     """Wall seconds, world tick loop (ms per global tick) and recording bytes/messages per run."""
     cfg = resolve_config("C4", overrides=[("rounds", rounds), ("seed", 3)])
-    out: dict[str, list[float]] = {"off": [], "on": [], "off tick": [], "on tick": [], "bytes": [], "messages": []}
+    out: dict[str, list[float]] = {
+        "off": [],
+        "on": [],
+        "off tick": [],
+        "on tick": [],
+        "bytes": [],
+        "messages": [],
+    }
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(runs):
             for name, record in (("off", False), ("on", True)):

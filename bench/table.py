@@ -135,7 +135,9 @@ def collect(config: BenchConfig) -> dict[str, Any]:
     )
     res["signing"] = signing.signing_cost(config.signing_n, config.signing_reps) if config.signing else None
     res["recording"] = (
-        recording.recording_cost(config.recording_runs, config.recording_rounds) if config.recording_runs else None
+        recording.recording_cost(config.recording_runs, config.recording_rounds)
+        if config.recording_runs
+        else None
     )
     meta["load_end"] = list(os.getloadavg())
     meta["took_s"] = time.time() - started
@@ -237,7 +239,8 @@ def rows(res: dict[str, Any]) -> list[Row]:
         ]  # fmt: skip
     rec = res.get("recording")
     if rec:  # issue #24: the recorder beside the run's services
-        out.append(Row(f"C4 K = {rec['rounds']} distributed wall, --record", "s", rec["on"], "without --record",
+        k_rec = rec["rounds"]
+        out.append(Row(f"C4 K = {k_rec} distributed wall, --record", "s", rec["on"], "without --record",
                        rec["off"], rec["runs"]))  # fmt: skip
     return out
 

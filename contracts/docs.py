@@ -269,13 +269,13 @@ def topic_map_table() -> str:
     lines += [
         "",
         "For a query the producer is the queryable that answers; the reply comes back on the same key.",
-        f"Presence: liveliness tokens on `{SPACE}/{{run_id}}/alive/{{role}}[/{{name}}]` (`contracts.keys.alive`),",
-        "no payload.",
+        f"Presence: liveliness tokens on `{SPACE}/{{run_id}}/alive/{{role}}[/{{name}}]`",
+        "(`contracts.keys.alive`), no payload.",
         "",
-        f"Wire version {VERSION[1:]}: every key lives under `{SPACE}/`, a Zenoh verbatim chunk that no wildcard",
-        f"matches (`{ROOT}/**` sees nothing of it; subscribe to `{SPACE}/**`). Every service declares a",
-        f"liveliness token `{WIRE}/{{run_id}}/{VERSION[1:]}/{{service}}` and refuses to join a run where a",
-        "token of another version is (exit 5, `contracts.keys.wire_token`).",
+        f"Wire version {VERSION[1:]}: every key lives under `{SPACE}/`, a Zenoh verbatim chunk that no",
+        f"wildcard matches (`{ROOT}/**` sees nothing of it; subscribe to `{SPACE}/**`). Every service",
+        f"declares a liveliness token `{WIRE}/{{run_id}}/{VERSION[1:]}/{{service}}` and refuses to join a",
+        "run where a token of another version is (exit 5, `contracts.keys.wire_token`).",
     ]
     return "\n".join(lines) + "\n"
 

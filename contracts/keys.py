@@ -277,7 +277,9 @@ def _match(p: list[str], k: list[str]) -> bool:
     if not p:
         return not k
     if p[0] == "**":  # any run of chunks, none of them verbatim
-        return any(_match(p[1:], k[i:]) for i in range(len(k) + 1) if not any(c.startswith("@") for c in k[:i]))
+        return any(
+            _match(p[1:], k[i:]) for i in range(len(k) + 1) if not any(c.startswith("@") for c in k[:i])
+        )
     if not k:
         return False
     # a key chunk is never empty, so `*` does not match one (as in Zenoh), nor a verbatim one
@@ -307,7 +309,9 @@ def _run_chunks(key: str) -> tuple[str, list[str]]:
     """The run id of a key under `crossllm/@v1/<run_id>/` and the chunks after it."""
     parts = key.split("/")
     if len(parts) >= 4 and parts[0] == ROOT and parts[1].startswith("@v") and parts[1] != VERSION:
-        raise ValueError(f"{key!r} is a key of wire version {parts[1][1:]}; this crossllm speaks {VERSION[1:]}")
+        raise ValueError(
+            f"{key!r} is a key of wire version {parts[1][1:]}; this crossllm speaks {VERSION[1:]}"
+        )
     if len(parts) < 4 or parts[0] != ROOT or parts[1] != VERSION:
         raise ValueError(f"{key!r} is not a key under {SPACE}/<run_id>/")
     return check_chunk(parts[2], f"run id in {key!r}:"), parts[3:]

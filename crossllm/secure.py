@@ -197,8 +197,11 @@ def grants(who: Identity, run_id: str | None = None) -> Grants:
         g.add(["liveliness_token"], "ingress", _run_key(token_key, run_id))
     if who.role != "launcher":  # the wire-version check of every service (services/bus/zenoh_tap.py)
         run = run_id or keys.ANY
-        g.add(["liveliness_token"], "ingress", keys.wire_token(_PLACEHOLDER_RUN, who.role).replace(
-            f"/{_PLACEHOLDER_RUN}/", f"/{run}/", 1))
+        g.add(
+            ["liveliness_token"],
+            "ingress",
+            keys.wire_token(_PLACEHOLDER_RUN, who.role).replace(f"/{_PLACEHOLDER_RUN}/", f"/{run}/", 1),
+        )
         for tokens in (keys.wire_tokens, keys.legacy_tokens):
             key = tokens(_PLACEHOLDER_RUN).replace(f"/{_PLACEHOLDER_RUN}/", f"/{run}/", 1)
             g.add(["liveliness_query"], "ingress", key)

@@ -113,7 +113,9 @@ class RecordingWriter:
             name = topic.model.__name__
             schema = self._schemas.get(name)
             if schema is None:
-                schema = self._mcap.register_schema(name, "jsonschema", orjson.dumps(model_schema(topic.model)))
+                schema = self._mcap.register_schema(
+                    name, "jsonschema", orjson.dumps(model_schema(topic.model))
+                )
                 self._schemas[name] = schema
             channel = self._mcap.register_channel(tail, "json", schema, meta)
         self._channels[key] = channel
@@ -257,7 +259,9 @@ def _read(path: Path, stream: IO[bytes]) -> Recording:
     except (McapError, EOFError, struct.error, ValueError) as exc:
         if not seen_any:
             raise RecordingError(f"{path}: not an MCAP file ({exc})") from exc
-        problem = f"cut short after {path.stat().st_size} bytes ({type(exc).__name__}: {exc or 'end of file'})"
+        problem = (
+            f"cut short after {path.stat().st_size} bytes ({type(exc).__name__}: {exc or 'end of file'})"
+        )
     if meta is None:
         raise RecordingError(f"{path}: an MCAP file, but not a crossllm recording (no '{META}' metadata)")
     run_id = meta.get("run_id", "")
@@ -302,6 +306,33 @@ def _json(path: Path, data: bytes, what: str) -> dict[str, Any]:
 
 def _config(path: Path, metadata: dict[str, str]) -> dict[str, Any]:
     return _json(path, metadata.get("json", "").encode(), f"the '{META_CONFIG}' metadata")
+
+
+def field_table(rec: Recording, width: int = 100) -> str:
+    """The recording as a viewer lists it: per topic its schema, message count and the fields of
+    its first message, decoded (what Foxglove's topic list and raw-message panel show)."""
+    counts: dict[str, int] = {}
+    first: dict[str, Entry] = {}
+    for entry in rec.entries:
+        counts[entry.tail] = counts.get(entry.tail, 0) + 1
+        first.setdefault(entry.tail, entry)
+    state = "complete" if rec.complete else f"cut short: {rec.problem}"
+    lines = [f"{rec.path}: run {rec.run_id}, {len(rec.entries)} messages on {len(counts)} topics ({state})",
+             f"{'topic':<28} {'schema':<16} {'count':>6}  first message", "-" * width]  # fmt: skip
+    for tail in sorted(counts):
+        schema, _ = rec.channels.get(tail, ("", ""))
+        try:
+            doc = orjson.loads(first[tail].payload)
+            sample = (
+                ", ".join(f"{k}={json.dumps(v)}" for k, v in doc.items())
+                if isinstance(doc, dict)
+                else str(doc)
+            )
+        except orjson.JSONDecodeError:
+            sample = f"({len(first[tail].payload)} bytes, not JSON)"
+        line = f"{tail:<28} {schema or '-':<16} {counts[tail]:>6}  {sample}"
+        lines.append(line if len(line) <= width else line[: width - 3] + "...")
+    return "\n".join(lines) + "\n"
 
 
 # -- replaying -------------------------------------------------------------------------------

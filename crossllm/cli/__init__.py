@@ -21,9 +21,9 @@ import click
 
 from crossllm.cli.campaign import campaign_cmd
 from crossllm.cli.config import presets, show_config
-from crossllm.cli.report import report_cmd
 from crossllm.cli.record import record_cmd
 from crossllm.cli.replay import replay_cmd
+from crossllm.cli.report import report_cmd
 from crossllm.cli.run import run
 from crossllm.cli.secure import secure_group
 from crossllm.cli.serve import serve_cmd

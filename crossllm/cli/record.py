@@ -23,7 +23,8 @@ RECORDING_FILE = "recording.mcap"
 @connect_option
 @click.option(
     "--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
-    help="The MCAP file to write [RUN_DIR/recording.mcap with --run-dir, else ./<run-id>.mcap]; never overwritten.",
+    help="The MCAP file to write [RUN_DIR/recording.mcap with --run-dir, else ./<run-id>.mcap];"
+    " never overwritten.",
 )  # fmt: skip
 def record_cmd(run_id: str | None, run_dir: Path | None, connect: str, out: Path | None) -> None:
     """Record every message of a run already going into an MCAP file, until the run ends (or

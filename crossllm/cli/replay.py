@@ -11,7 +11,7 @@ from crossllm.cli.options import fail
 from services.bus.core import BusError
 from services.bus.endpoint import check_endpoints
 from services.bus.zenoh_tap import WireVersionError
-from services.recording import RecordingError
+from services.recording import RecordingError, field_table, read_recording
 
 
 def _endpoint(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
@@ -42,12 +42,23 @@ def _endpoint(ctx: click.Context, param: click.Parameter, value: str | None) -> 
     "--lead", "lead_s", type=click.FloatRange(min=0.0, max=600.0), default=2.0, show_default=True,
     metavar="SECONDS", help="Wait this long before the first message (time to start a viewer).",
 )  # fmt: skip
+@click.option(
+    "--list", "list_only", is_flag=True,
+    help="Print the recording's topics (schema, count, the first message's fields) and exit;"
+    " publish nothing.",
+)  # fmt: skip
 def replay_cmd(file: Path, speed: float, connect: str | None, run_id: str | None, out: Path | None,
-               lead_s: float) -> None:  # fmt: skip
+               lead_s: float, list_only: bool) -> None:  # fmt: skip
     """Republish a recording (`crossllm run --record`, `crossllm record`) onto a bus under a fresh
     run id, signed with a fresh key, with its original timing scaled by --speed: `crossllm watch`,
     `crossllm view` and any subscriber see it as a live run."""
     plan = ReplayPlan(file, speed, connect, run_id, out, lead_s)
+    if list_only:
+        try:
+            click.echo(field_table(read_recording(file)), nl=False)
+        except RecordingError as exc:
+            fail(str(exc))
+        return
     try:
         replay(plan, lambda line: click.echo(line, err=True))
     except (RecordingError, ValueError) as exc:

@@ -12,7 +12,8 @@ The modules:
 
     core.py       the interface and what both implementations share (this package's names)
     memory.py     `MemoryBus` on a `MemoryHub`: one process, for tests and in-process runs
-    zenoh_bus.py  `ZenohBus`: the only module that imports zenoh
+    zenoh_bus.py  `ZenohBus`: the Zenoh implementation (only `zenoh_*` modules import zenoh)
+    zenoh_tap.py  raw samples for the recorder and replay; the wire-version check of a joining service
 """
 
 from services.bus.core import (

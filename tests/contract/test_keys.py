@@ -100,7 +100,8 @@ def test_robot_of_rejects_anything_but_a_per_robot_key(bad: str) -> None:
 
 @pytest.mark.parametrize(
     "bad",
-    ["", "crossllm", "crossllm/run", "crossllm/run/world/status", "crossllm/@v1/run", "other/run/world/status",
+    ["", "crossllm", "crossllm/run", "crossllm/run/world/status", "crossllm/@v1/run",
+     "other/run/world/status",
      "crossllm/@v1/a b/x", "crossllm/@wire/run/v1/world"],
 )  # fmt: skip
 def test_run_of_rejects_keys_outside_one_run(bad: str) -> None:

@@ -36,7 +36,8 @@ TOOL_DIR = "crossllm"
 OUTSIDE = {"tests": "tests", "bench": "bench"}  # checked for bare imports only
 
 SERVICE_MODULES = tuple(
-    f"services.{name}" for name in ("world", "robot", "board", "metrics", "router", "llm_stub", "local_llm", "recorder")
+    f"services.{name}"
+    for name in ("world", "robot", "board", "metrics", "router", "llm_stub", "local_llm", "recorder")
 )
 CONTRACTS_THIRD_PARTY = {"pydantic", "orjson"}
 SHARED_FORBIDDEN = {"asyncio", "zenoh", "httpx", "starlette", "uvicorn", "click"}
@@ -290,7 +291,9 @@ def test_shared_imports_only_shared_and_contracts_and_no_io_framework() -> None:
 
 
 def test_only_the_zenoh_bus_imports_zenoh() -> None:
-    violations = _violations(PROJECT_SOURCES, lambda s, m: _top(m) == "zenoh" and not s.module.startswith(ZENOH_HOME))
+    violations = _violations(
+        PROJECT_SOURCES, lambda s, m: _top(m) == "zenoh" and not s.module.startswith(ZENOH_HOME)
+    )
     assert not violations, _report(f"zenoh imported outside {ZENOH_HOME}", violations)
 
 

@@ -98,11 +98,11 @@ conf = zenoh.Config.from_json5(json.dumps({"mode": "client", "connect": {"endpoi
 session = zenoh.open(conf)
 seen, done = {}, threading.Event()
 def on_sample(sample):
-    kind = "/".join(str(sample.key_expr).split("/")[2:4])
+    kind = "/".join(str(sample.key_expr).split("/")[3:5])
     seen[kind] = seen.get(kind, 0) + 1
     if kind == "metrics/done":
         done.set()
-sub = session.declare_subscriber(f"crossllm/{run_id}/**", on_sample)
+sub = session.declare_subscriber(f"crossllm/@v1/{run_id}/**", on_sample)
 print("subscribed", flush=True)
 done.wait(180)
 sub.undeclare()

@@ -34,7 +34,7 @@ def test_the_site_builds_strict(tmp_path: Path) -> None:
     assert "make run" in index
     architecture = (tmp_path / "site" / "architecture" / "index.html").read_text(encoding="utf-8")
     assert '<pre class="mermaid">' in architecture, "the layer picture is a Mermaid diagram"
-    assert "crossllm/{run_id}/robot/{robot_id}/step" in architecture, "the topic map is on the page"
+    assert "crossllm/@v1/{run_id}/robot/{robot_id}/step" in architecture, "the topic map is on the page"
 
 
 def test_a_broken_link_and_a_page_left_out_fail_the_strict_build(tmp_path: Path) -> None:

@@ -61,7 +61,8 @@ def _mcap(path: Path) -> tuple[dict[str, Any], list[tuple[str, dict[str, str], b
 
 def test_a_recorded_run_replays_as_a_live_run_and_records_the_same(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    result = run_cli("run", "--config", "C4", "--rounds", "2", "--max-ticks", "20", "--llm", "stub", "--record",
+    result = run_cli("run", "--config", "C4", "--rounds", "2", "--max-ticks", "20", "--llm", "stub",
+                     "--record",
                      "--quiet", "--no-report", "--out", str(out), "--run-id", RUN, timeout=300)  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
     recorded = out / "recording.mcap"
@@ -90,7 +91,8 @@ def test_a_recorded_run_replays_as_a_live_run_and_records_the_same(tmp_path: Pat
                          "--out", str(again)], tmp_path / "record.log")  # fmt: skip
         try:
             wait_for(log_has(tmp_path / "record.log", "recording run rt"), 60, "the second recorder up")
-            replay = run_cli("replay", str(recorded), "--connect", endpoint, "--run-id", "rt", "--speed", "10",
+            replay = run_cli("replay", str(recorded), "--connect", endpoint, "--run-id", "rt",
+                             "--speed", "10",
                              "--lead", "1", "--out", str(tmp_path / "replay"), timeout=120)  # fmt: skip
             assert replay.returncode == 0, replay.stderr[-2000:]
             assert f"crossllm watch --run-id rt --connect {endpoint}" in replay.stderr
@@ -135,7 +137,7 @@ def test_a_recorder_killed_with_kill_9_leaves_a_readable_file(tmp_path: Path) ->
         records, error = [], None
         try:
             records.extend(StreamReader(f, validate_crcs=True).records)
-        except Exception as exc:  # noqa: BLE001 (whatever the truncation raises)
+        except Exception as exc:
             error = exc
     assert error is not None, "no footer: the file was never finished"
     rec = read_recording(path)
@@ -153,7 +155,11 @@ def test_versioned_keys_on_a_real_router_and_a_service_refusing_another_version(
         listener, other = Tap.open([endpoint]), Tap.open([endpoint])
         try:
             heard: dict[str, list[str]] = {"v1": [], "all": [], "run": []}
-            for name, pattern in (("v1", "crossllm/@v1/**"), ("all", "crossllm/**"), ("run", "crossllm/*/vr/**")):
+            for name, pattern in (
+                ("v1", "crossllm/@v1/**"),
+                ("all", "crossllm/**"),
+                ("run", "crossllm/*/vr/**"),
+            ):
                 listener.capture(pattern, _keys_into(heard[name]))
             time.sleep(0.5)
             other.put(keys.world_status("vr"), encode(m.RunStatus(phase="running")))
@@ -163,7 +169,8 @@ def test_versioned_keys_on_a_real_router_and_a_service_refusing_another_version(
             assert heard["v1"] == ["crossllm/@v1/vr/world/status"]  # `**` does not cross the verbatim @v1
             assert heard["all"] == ["crossllm/vr/world/status"] and heard["run"] == []
             other.token(keys.wire_token("vr", "world", version=2))  # a world of a newer crossllm
-            board = subprocess.run([sys.executable, "-m", "services.board", "--run-id", "vr", "--connect", endpoint],
+            argv = [sys.executable, "-m", "services.board", "--run-id", "vr", "--connect", endpoint]
+            board = subprocess.run(argv,
                                    cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
         finally:
             listener.close()

@@ -222,7 +222,7 @@ def test_crossllm_stop_without_a_world_exits_1_naming_the_key(router: str, uniqu
     run_id = unique_run_id("nobody")
     result = run_cli("stop", "--run-id", run_id, "--connect", router, "--timeout", "2", timeout=60)
     assert result.returncode == 1, result.stderr
-    assert f"no world answered crossllm/{run_id}/world/stop within 2 s (via {router})" in result.stderr
+    assert f"no world answered crossllm/@v1/{run_id}/world/stop within 2 s (via {router})" in result.stderr
 
 
 def test_crossllm_stop_rejects_a_bad_run_id() -> None:

@@ -39,7 +39,7 @@ def _write(path: Path, n: int = 3) -> list[bytes]:
         attachments.append(attachment)
         assert writer.add(STATUS_KEY, STATUS, attachment, received_ns=1_000_000_000 * (i + 1))
     assert writer.add(f"crossllm/@v1/{RUN}/mystery/thing", b"\x00raw", None, received_ns=9_000_000_000)
-    assert not writer.add(f"crossllm/@v1/other-run/world/status", STATUS, None, received_ns=1)  # another run
+    assert not writer.add("crossllm/@v1/other-run/world/status", STATUS, None, received_ns=1)  # another run
     assert not writer.add("crossllm/rec-1/world/status", STATUS, None, received_ns=1)  # unversioned
     writer.add_config({"rounds": 2, "config": "C4"})
     writer.close()
@@ -61,7 +61,9 @@ def test_the_file_has_a_channel_per_key_with_the_contracts_json_schema(tmp_path:
         schema = summary.schemas[status.schema_id]
         assert (schema.name, schema.encoding) == ("RunStatus", "jsonschema")
         assert set(json.loads(schema.data)["properties"]) >= {"phase", "round", "message", "schema_version"}
-        assert topics["mystery/thing"].schema_id == 0 and topics["mystery/thing"].message_encoding == "unknown"
+        assert (
+            topics["mystery/thing"].schema_id == 0 and topics["mystery/thing"].message_encoding == "unknown"
+        )
         data = [(c.topic, m) for _, c, m in reader.iter_messages() if c.topic != "signatures"]
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     assert [t for t, _ in data] == ["world/status"] * 3 + ["mystery/thing"]
@@ -80,7 +82,9 @@ def test_read_recording_returns_the_messages_with_their_signers(tmp_path: Path) 
     rec = read_recording(path)
     assert rec.complete and rec.run_id == RUN and rec.config == {"config": "C4", "rounds": 2}
     assert [e.sequence for e in rec.entries] == [1, 2, 3, 4]
-    assert [(e.tail, e.sender) for e in rec.entries] == [("world/status", "world")] * 3 + [("mystery/thing", "")]
+    assert [(e.tail, e.sender) for e in rec.entries] == [("world/status", "world")] * 3 + [
+        ("mystery/thing", "")
+    ]
     assert [e.counter for e in rec.entries[:3]] == [1, 1, 1]  # a new Signer each: counter 1
     assert rec.entries[3].payload == b"\x00raw"
 
@@ -139,10 +143,13 @@ def test_refusal_names_both_versions_and_what_to_do() -> None:
     assert refusal("r", {}) is None
     newer = refusal("r", {1: "a", 2: "crossllm/@wire/r/v2/world"})
     assert newer == (
-        "run r speaks wire version v2; this crossllm speaks v1: upgrade this crossllm (seen: crossllm/@wire/r/v2/world)"
+        "run r speaks wire version v2; this crossllm speaks v1: upgrade this crossllm"
+        " (seen: crossllm/@wire/r/v2/world)"
     )
     older = refusal("r", {0: "crossllm/r/alive/world"})
-    assert older is not None and older.startswith("run r speaks wire version v0; this crossllm speaks v1: downgrade")
+    assert older is not None and older.startswith(
+        "run r speaks wire version v0; this crossllm speaks v1: downgrade"
+    )
 
 
 # -- `crossllm replay` on bad input: exit 2, saying what and where --------------------------------
@@ -190,3 +197,17 @@ def test_replay_refuses_a_bad_speed_and_an_empty_recording(tmp_path: Path) -> No
         assert code == 2 and "--speed" in out, speed
     code, out = _replay(str(path), "--run-id", "x")
     assert code == 2 and "holds no message" in out
+
+
+def test_replay_list_prints_each_topic_with_its_schema_count_and_first_fields(tmp_path: Path) -> None:
+    path = tmp_path / "r.mcap"
+    _write(path)
+    code, out = _replay(str(path), "--list")
+    assert code == 0, out
+    lines = out.splitlines()
+    assert lines[0] == f"{path}: run {RUN}, 4 messages on 2 topics (complete)"
+    assert lines[3].split()[:3] == ["mystery/thing", "-", "1"] and "(4 bytes, not JSON)" in lines[3]
+    assert lines[4].split()[:3] == ["world/status", "RunStatus", "3"]
+    assert (
+        'schema_version=1, phase="running", round=1,...' in lines[4] and len(lines[4]) == 100
+    )  # cut to width
