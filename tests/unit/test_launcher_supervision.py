@@ -17,7 +17,13 @@ import pytest
 from crossllm.launch import ResumeError, SecureProfileError, launch_distributed
 from crossllm.launch.deadline import llm_call_bound_s, run_deadline_s
 from crossllm.launch.processes import RestartPolicy, describe_exit
-from crossllm.launch.run_identity import LocalLlmRecord, RunIdentity, read_run_identity, write_run_identity
+from crossllm.launch.run_identity import (
+    LocalLlmRecord,
+    RunIdentity,
+    clear_previous_run,
+    read_run_identity,
+    write_run_identity,
+)
 from crossllm.launch.topology import topology
 from services.bus import BusError
 from services.local_model import moved_local_endpoint
@@ -192,6 +198,21 @@ def test_grouping_is_refused_under_a_secure_profile_and_below_one(tmp_path: Path
         topology(cfg, "t", Path("w"), Path("o"), "tls/127.0.0.1:1", None, tmp_path, robots_per_process=2)
     with pytest.raises(ValueError, match="robots per process must be >= 1, got 0"):
         topology(cfg, "t", Path("w"), Path("o"), "tcp/127.0.0.1:1", None, robots_per_process=0)
+
+
+def test_the_recorder_starts_first_and_never_overwrites_a_recording(tmp_path: Path) -> None:
+    cfg = resolve_config("C4")
+    specs = topology(cfg, "t-r", Path("w"), tmp_path, "tcp/127.0.0.1:1", None, record=True)
+    assert [s.name for s in specs[:4]] == ["recorder", "board", "metrics", "world"]
+    assert specs[0].args == ["recorder"] and specs[0].env["CROSSLLM_RUN_ID"] == "t-r"
+    assert specs[0].env["CROSSLLM_RECORD_FILE"] == str(tmp_path / "recording.mcap")
+    (tmp_path / "recording.mcap").write_bytes(b"first")  # a resumed run records beside it
+    (tmp_path / "recording.2.mcap").write_bytes(b"second")
+    again = topology(cfg, "t-r", Path("w"), tmp_path, "tcp/127.0.0.1:1", None, record=True)[0]
+    assert again.env["CROSSLLM_RECORD_FILE"] == str(tmp_path / "recording.3.mcap")
+    assert "recorder" not in [s.name for s in topology(cfg, "t-r", Path("w"), tmp_path, "tcp/127.0.0.1:1", None)]
+    assert clear_previous_run(tmp_path) == ["recording.2.mcap", "recording.mcap"]  # a fresh run's start
+    assert not list(tmp_path.glob("*.mcap"))
 
 
 @pytest.mark.parametrize(
