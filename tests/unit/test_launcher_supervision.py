@@ -210,7 +210,8 @@ def test_the_recorder_starts_first_and_never_overwrites_a_recording(tmp_path: Pa
     (tmp_path / "recording.2.mcap").write_bytes(b"second")
     again = topology(cfg, "t-r", Path("w"), tmp_path, "tcp/127.0.0.1:1", None, record=True)[0]
     assert again.env["CROSSLLM_RECORD_FILE"] == str(tmp_path / "recording.3.mcap")
-    assert "recorder" not in [s.name for s in topology(cfg, "t-r", Path("w"), tmp_path, "tcp/127.0.0.1:1", None)]
+    plain = topology(cfg, "t-r", Path("w"), tmp_path, "tcp/127.0.0.1:1", None)
+    assert "recorder" not in [s.name for s in plain]
     assert clear_previous_run(tmp_path) == ["recording.2.mcap", "recording.mcap"]  # a fresh run's start
     assert not list(tmp_path.glob("*.mcap"))
 

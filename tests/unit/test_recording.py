@@ -216,6 +216,7 @@ def test_replay_list_prints_each_topic_with_its_schema_count_and_first_fields(tm
 def test_run_record_is_refused_in_process_and_under_a_secure_profile(tmp_path: Path) -> None:
     result = CliRunner().invoke(main, ["run", "--record", "--in-process", "--out", str(tmp_path / "a")])
     assert result.exit_code == 2 and "--in-process has none" in result.output
-    result = CliRunner().invoke(main, ["run", "--record", "--secure", str(tmp_path), "--out", str(tmp_path / "b")])
+    secure = ["run", "--record", "--secure", str(tmp_path), "--out", str(tmp_path / "b")]
+    result = CliRunner().invoke(main, secure)
     assert result.exit_code == 2 and "no recorder identity" in result.output
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # refused before anything started
