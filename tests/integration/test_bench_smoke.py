@@ -45,7 +45,7 @@ def test_tiny_table(tmp_path: Path) -> None:
         name="tiny", learner_steps=40, learner_reps=1, learner_warmup=40, inproc_reps=1, c4_rounds=1,
         c4_max_ticks=60, c4_reps=1, boundary_rounds=2, scaling_robots=(2,), scaling_grouped=((2, 2),),
         scaling_rounds=2, scaling_timeout_s=300, bus_n=50, tls=False, durability_rounds=2, durability_reps=1,
-        durability_saves=3, signing_n=50, signing_reps=1,
+        durability_saves=3, signing_n=50, signing_reps=1, recording_runs=1, recording_rounds=1,
     )  # fmt: skip
     results = table.collect(tiny)
     md, js = table.write(results, tmp_path)
@@ -71,7 +71,8 @@ def test_tiny_table(tmp_path: Path) -> None:
                    "round boundary at stub latency 500 ms",
                    "Step -> ActionMsg round trip p50, Zenoh", "checkpoint save (",
                    "per round, in-memory bus, durable (fsync, SQLite FULL)",
-                   "round trip p50, run key signing on", "sign + verify one Step"):  # fmt: skip
+                   "round trip p50, run key signing on", "sign + verify one Step",
+                   "C4 K = 1 distributed wall, --record"):  # fmt: skip
         assert any(wanted in name for name in names), (wanted, names)
     anchors = {row[0]: row[3] for row in body}
     assert anchors["learner step, ours (fast)"] == "SB3 DQN"
