@@ -29,9 +29,7 @@ the operating system: a kill -9 loses at most that much.
 from __future__ import annotations
 
 import base64
-import contextlib
 import json
-import struct
 import threading
 import time
 from collections.abc import Iterator
@@ -40,7 +38,6 @@ from pathlib import Path
 from typing import IO, Any
 
 import orjson
-from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -256,12 +253,11 @@ def _read(path: Path, stream: IO[bytes]) -> Recording:
         complete = True
     except RecordingError:
         raise
-    except (McapError, EOFError, struct.error, ValueError) as exc:
+    except Exception as exc:  # a cut or damaged file fails in mcap, struct, zstd or lz4: readable up to here
         if not seen_any:
-            raise RecordingError(f"{path}: not an MCAP file ({exc})") from exc
-        problem = (
-            f"cut short after {path.stat().st_size} bytes ({type(exc).__name__}: {exc or 'end of file'})"
-        )
+            raise RecordingError(f"{path}: not an MCAP file ({type(exc).__name__}: {exc})") from exc
+        what = f"{type(exc).__name__}: {exc}" if str(exc) else f"{type(exc).__name__}: end of file"
+        problem = f"cut short or damaged after its last complete chunk ({what})"
     if meta is None:
         raise RecordingError(f"{path}: an MCAP file, but not a crossllm recording (no '{META}' metadata)")
     run_id = meta.get("run_id", "")
@@ -290,8 +286,10 @@ def _check_version(path: Path, meta: dict[str, str]) -> None:
         raise RecordingError(
             f"{path}: a recording of wire version {version}; this crossllm speaks {keys.VERSION[1:]}"
         )
-    with contextlib.suppress(KeyError):
-        keys.check_chunk(meta["run_id"], "run id")
+    try:
+        keys.check_chunk(meta.get("run_id", ""), "run id")
+    except ValueError as exc:
+        raise RecordingError(f"{path}: the '{META}' metadata names no valid run: {exc}") from exc
 
 
 def _json(path: Path, data: bytes, what: str) -> dict[str, Any]:
@@ -316,7 +314,7 @@ def field_table(rec: Recording, width: int = 100) -> str:
     for entry in rec.entries:
         counts[entry.tail] = counts.get(entry.tail, 0) + 1
         first.setdefault(entry.tail, entry)
-    state = "complete" if rec.complete else f"cut short: {rec.problem}"
+    state = "complete" if rec.complete else rec.problem
     lines = [f"{rec.path}: run {rec.run_id}, {len(rec.entries)} messages on {len(counts)} topics ({state})",
              f"{'topic':<28} {'schema':<16} {'count':>6}  first message", "-" * width]  # fmt: skip
     for tail in sorted(counts):

@@ -106,6 +106,12 @@ def test_a_file_cut_short_reads_up_to_its_last_complete_chunk(
     assert not rec.complete and "cut short" in rec.problem
     assert [e.sequence for e in rec.entries] == [1, 2, 3]
     assert all(e.payload == STATUS for e in rec.entries)
+    damaged = bytearray(path.read_bytes())
+    damaged[sizes[2] + 80] ^= 0xFF  # past the 4th chunk's 53-byte header: its compressed data
+    (tmp_path / "damaged.mcap").write_bytes(bytes(damaged))
+    rec = read_recording(tmp_path / "damaged.mcap")
+    assert not rec.complete and "damaged" in rec.problem
+    assert [e.sequence for e in rec.entries] == [1, 2, 3]
 
 
 def test_with_run_id_rewrites_every_run_id_of_the_old_run_only() -> None:
@@ -220,3 +226,14 @@ def test_run_record_is_refused_in_process_and_under_a_secure_profile(tmp_path: P
     result = CliRunner().invoke(main, secure)
     assert result.exit_code == 2 and "no recorder identity" in result.output
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # refused before anything started
+
+
+def test_a_recording_naming_no_valid_run_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "bad-run.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("crossllm", {"run_id": "a/b", "wire_version": "v1"})
+        w.finish()
+    code, out = _replay(str(path))
+    assert code == 2 and f"{path}: the 'crossllm' metadata names no valid run" in out
