@@ -98,7 +98,7 @@ def record_trace(cfg: ExperimentConfig, path: Path) -> dict[str, Any]:
             slot = table.setdefault((msg.round, parts[1]), {})
             if msg.tick not in slot:  # a re-sent Step (or its repeated answer) counts once
                 slot[msg.tick] = _b64(payload)
-                if parts[4] == "step":
+                if parts[2] == "step":
                     step_bytes += len(payload)
                 else:
                     action_bytes += len(payload)
