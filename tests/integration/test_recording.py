@@ -1,7 +1,7 @@
 """Recording and replay as a user runs them (issue #24): `crossllm run --record`, the recording read
 by the `mcap` library and every message checked against its channel's JSON Schema (jsonschema, not
-our models), `crossllm replay` onto a router with `crossllm watch` and `crossllm record` following
-it (the same messages in the same order), a recorder killed with kill -9, the versioned keys on a
+our models), `crossllm replay` onto a router with `crossllm watch`, `crossllm view` and `crossllm record`
+following it (the same messages in the same order), a recorder killed with kill -9, the versioned keys on a
 real router, and a service refusing a run of another wire version."""
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,7 @@ from contracts import messages as m
 from contracts.registry import decode, encode
 from services.bus.zenoh_tap import RawSample, Tap
 from services.recording import read_recording, with_run_id
-from tests.helpers import REPO, log_has, run_cli, wait_for, zenoh_router
+from tests.helpers import REPO, log_has, ready_info, run_cli, wait_for, zenoh_router
 
 RUN = "it-rec"
 
@@ -89,7 +90,16 @@ def test_a_recorded_run_replays_as_a_live_run_and_records_the_same(tmp_path: Pat
                        tmp_path / "watch.log")  # fmt: skip
         record = _spawn([sys.executable, "-m", "crossllm", "record", "--run-id", "rt", "--connect", endpoint,
                          "--out", str(again)], tmp_path / "record.log")  # fmt: skip
+        ready = tmp_path / "view.ready.json"
+        view_argv = [sys.executable, "-m", "crossllm", "view", "--run-id", "rt", "--port", "0",
+                     "--connect", endpoint]  # fmt: skip
+        view = subprocess.Popen(
+            view_argv,
+            cwd=REPO, stdout=subprocess.DEVNULL, stderr=(tmp_path / "view.log").open("wb"),
+            env={**os.environ, "CROSSLLM_READY_FILE": str(ready)},
+        )  # fmt: skip
         try:
+            url = ready_info(ready, view, "the live view")["url"].rstrip("/")
             wait_for(log_has(tmp_path / "record.log", "recording run rt"), 60, "the second recorder up")
             replay = run_cli("replay", str(recorded), "--connect", endpoint, "--run-id", "rt",
                              "--speed", "10",
@@ -98,9 +108,13 @@ def test_a_recorded_run_replays_as_a_live_run_and_records_the_same(tmp_path: Pat
             assert f"crossllm watch --run-id rt --connect {endpoint}" in replay.stderr
             assert record.wait(timeout=60) == 0, (tmp_path / "record.log").read_text()[-2000:]
             assert watch.wait(timeout=30) == 0, (tmp_path / "watch.log").read_text()[-2000:]
+            wait_for(lambda: _health(url).get("phase") == "done", 30, "the live view seeing the replay end")
+            health = _health(url)
+            assert health["run_id"] == "rt" and health["round"] == 2 and health["messages"] > 0, health
         finally:
             _stop(record)
             _stop(watch)
+            _stop(view)
     seen = (tmp_path / "watch.log").read_text()
     assert "[rt] running round 1" in seen and "[rt] round 1 done:" in seen and "[rt] exports written" in seen
     first, second = read_recording(recorded), read_recording(again)
@@ -108,6 +122,12 @@ def test_a_recorded_run_replays_as_a_live_run_and_records_the_same(tmp_path: Pat
     a = [(e.tail, with_run_id(e.payload, RUN, "X"), e.sender) for e in first.entries]
     b = [(e.tail, with_run_id(e.payload, "rt", "X"), e.sender) for e in second.entries]
     assert len(a) > 200 and a == b
+
+
+def _health(url: str) -> dict[str, Any]:
+    with urllib.request.urlopen(f"{url}/health", timeout=5) as reply:
+        doc: dict[str, Any] = json.loads(reply.read())
+    return doc
 
 
 def _publish_statuses(endpoint: str, run_id: str, n: int, every_s: float) -> None:
