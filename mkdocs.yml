@@ -60,6 +60,7 @@ nav:
       - Deployment: deployment.md
       - Watching a run: live-view.md
       - Experiment tracking: tracking.md
+      - Recording and replay: recording.md
       - Environments: environments.md
       - ROS 2 over rmw_zenoh: ros2.md
   - How it works:

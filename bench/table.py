@@ -54,6 +54,8 @@ class BenchConfig:
     signing_n: int = 500  # bench/signing.py's --n and --reps
     signing_reps: int = 5
     floors_ticks: int = 3000  # bench/floors.py: one 3-robot tick per transport (0: skipped)
+    recording_runs: int = 3  # bench/recording.py's --runs and --rounds: C4 without and with --record
+    recording_rounds: int = 3
 
 
 FULL = BenchConfig()
@@ -62,7 +64,7 @@ QUICK = BenchConfig(
     c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
     tls_n=200, tls_reps=1, tls_runs=1, durability_rounds=3, durability_reps=1, durability_saves=10,
-    signing_n=200, signing_reps=1, floors_ticks=1000,
+    signing_n=200, signing_reps=1, floors_ticks=1000, recording_runs=1, recording_rounds=2,
 )  # fmt: skip
 
 
@@ -103,7 +105,7 @@ def host() -> dict[str, Any]:
 
 def collect(config: BenchConfig) -> dict[str, Any]:
     """Run every section once, in the order of `make bench`; return their numbers."""
-    from bench import bus, distributed, durability, floors, learner, signing, tls
+    from bench import bus, distributed, durability, floors, learner, recording, signing, tls
 
     started = time.time()
     meta: dict[str, Any] = {
@@ -134,6 +136,11 @@ def collect(config: BenchConfig) -> dict[str, Any]:
     )
     res["signing"] = signing.signing_cost(config.signing_n, config.signing_reps) if config.signing else None
     res["floors"] = floors.every_floor(3, config.floors_ticks) if config.floors_ticks else None
+    res["recording"] = (
+        recording.recording_cost(config.recording_runs, config.recording_rounds)
+        if config.recording_runs
+        else None
+    )
     meta["load_end"] = list(os.getloadavg())
     meta["took_s"] = time.time() - started
     return res
@@ -241,6 +248,11 @@ def rows(res: dict[str, Any]) -> list[Row]:
             for variant, name in (("bus", "this project's bus (peers, signed)"),
                                   ("zenoh-client", "raw Zenoh via a router"), ("pipe", "os.pipe"))
         ]  # fmt: skip
+    rec = res.get("recording")
+    if rec:  # issue #24: the recorder beside the run's services
+        k_rec = rec["rounds"]
+        out.append(Row(f"C4 K = {k_rec} distributed wall, --record", "s", rec["on"], "without --record",
+                       rec["off"], rec["runs"]))  # fmt: skip
     return out
 
 

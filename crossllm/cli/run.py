@@ -141,14 +141,15 @@ def _echo_err(line: str) -> None:
     callback=ros_domain_callback, help=f"The ROS 2 domain id for --ros2, 0-{DOMAIN_MAX} [ROS_DOMAIN_ID].",
 )  # fmt: skip
 @click.option(
-    "--record", is_flag=True,
-    help="Record the run in its directory: with --ros2, ros2.mcap (a rosbag2-compatible MCAP of the"
-    " ROS 2 topics).",
-)  # fmt: skip
-@click.option(
     "--robots-per-process", type=click.IntRange(min=1), default=1, show_default=True, metavar="K",
     help="Run K robots in each robot process, on one Zenoh session (hosts with many robots; a"
     " crashed process restarts its K robots from their checkpoints). Not with --secure.",
+)  # fmt: skip
+@click.option(
+    "--record", is_flag=True,
+    help="Record the run's bus traffic into RUN_DIR/recording.mcap (MCAP, one channel per key, the"
+    " contracts' JSON Schema: Foxglove opens it; `crossllm replay` plays it back); with --ros2 also"
+    " ros2.mcap (a rosbag2-compatible MCAP of the ROS 2 topics). Not with --in-process or --secure.",
 )  # fmt: skip
 def run(
     config: str | None,
@@ -193,11 +194,13 @@ def run(
         fail("--ros2 is exported by a bridge service on the run's Zenoh router; --in-process has none")
     if ros2 and secure_dir is not None:
         fail("--ros2 publishes unsigned ROS 2 topics, which the secure profile's router does not allow")
-    if record and not ros2:
-        fail("--record records the ROS 2 export here: give --ros2 with it")
     missing = [name for name in ("rosbags", "mcap") if ros2 and importlib.util.find_spec(name) is None]
     if missing:
         fail(f"--ros2 needs {' and '.join(missing)}: pip install -e '.[ros2]' (make install-ros2)")
+    if record and in_process:
+        fail("--record records the services' Zenoh traffic; --in-process has none (drop --in-process)")
+    if record and secure_dir is not None:
+        fail("--record is not available with --secure: the profile has no recorder identity")
     try:
         check_grouping(robots_per_process, secure_dir)  # before a local LLM or a router is started
     except ValueError as exc:
@@ -209,7 +212,8 @@ def run(
     except RunDirBusy as exc:
         fail(str(exc))
     settings = RunSettings(in_process, endpoint, run_timeout, secure_dir, quiet, robots_per_process,
-                           ros2=Ros2Export(ros_domain_id, record) if ros2 else None)  # fmt: skip
+                           ros2=Ros2Export(ros_domain_id, record) if ros2 else None,
+                           record=record)  # fmt: skip
     if resume_dir is not None:
         _resume(click.get_current_context(), resume_dir, settings, report)
         return

@@ -51,6 +51,8 @@ class RunSettings:
     """The server `--llm local` started (run.json keeps it, so that --resume starts its like)."""
     ros2: Ros2Export | None = None
     """`--ros2`: the ROS 2 bridge (its domain, and with `--record` its ros2.mcap)."""
+    record: bool = False
+    """`--record`: the run's bus traffic into RUN_DIR/recording.mcap (services/recorder.py)."""
 
 
 class ConfigFailed(Exception):
@@ -166,6 +168,7 @@ def _launch(
             cfg, run_id, target, settings.endpoint, settings.run_timeout, notify=notify,
             resume=resume, handle_signals=True, secure_dir=settings.secure_dir, progress=display,
             local_llm=local_llm, robots_per_process=settings.robots_per_process, ros2=settings.ros2,
+            record=settings.record,
         )  # fmt: skip
     except (LaunchFailed, RunInterrupted) as exc:
         raise ConfigFailed(cfg.config, exc) from exc

@@ -37,7 +37,17 @@ OUTSIDE = {"tests": "tests", "bench": "bench"}  # checked for bare imports only
 
 SERVICE_MODULES = tuple(
     f"services.{name}"
-    for name in ("world", "robot", "board", "metrics", "router", "llm_stub", "local_llm", "ros2_bridge")
+    for name in (
+        "world",
+        "robot",
+        "board",
+        "metrics",
+        "router",
+        "llm_stub",
+        "local_llm",
+        "ros2_bridge",
+        "recorder",
+    )
 )
 CONTRACTS_THIRD_PARTY = {"pydantic", "orjson"}
 SHARED_FORBIDDEN = {"asyncio", "zenoh", "httpx", "starlette", "uvicorn", "click"}

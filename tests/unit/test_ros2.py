@@ -138,7 +138,7 @@ def test_domain_range() -> None:
     [
         (["--ros2", "--in-process"], "--in-process has none"),
         (["--ros2", "--ros-domain-id", "233"], "a ROS 2 domain id is 0-232, got 233"),
-        (["--record"], "give --ros2 with it"),
+        (["--record", "--in-process"], "--in-process has none"),
     ],
 )
 def test_run_refuses_what_ros2_cannot_do(args: list[str], message: str) -> None:
