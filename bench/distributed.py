@@ -1,16 +1,15 @@
 """Distributed vs in-process, side by side, and the cost of a round boundary.
 
-1. A seeded C4 run (K = 30, T_max = 1000, N = 3) as separate processes over Zenoh against the
-   same run in one process: wall times and their ratio (start-up included, and the tick loop
-   alone, read from the world's log); with --bare also the bare Zenoh lock-step of the run's own
-   messages (bench/lockstep.py, no compute: the physical limit), interleaved rep by rep.
+1. A seeded C4 run (K = 30, T_max = 1000, N = 3) in-process and distributed: bench/fair.py, every
+   variant a whole command from a fresh process (an in-process run timed inside an interpreter
+   that already imported everything is not comparable with a distributed command).
 2. A round boundary with stub LLM latency 500 ms and N = 3: the N calls run concurrently across
    robot processes, so a boundary should cost ~one call (sequential would be 1,500 ms).
 3. N-scaling with a zero-latency stub (bench/timeline.py): per N, the boundary time (RoundEnd ->
    next round, from the world's log) and its stages, the aggregate and per-robot step rates inside
    rollouts, and the peak RSS per robot process.
 
-    python -m bench.distributed [--rounds 30] [--robots 3,8,24] [--reps 1] [--bare]
+    python -m bench.distributed [--rounds 30] [--robots 3,8,24] [--reps 3]
 """
 
 from __future__ import annotations
@@ -26,9 +25,9 @@ from typing import Any
 
 import click
 
-from bench import lockstep, timeline
+from bench import fair, lockstep, timeline
 from crossllm.launch import free_port, launch_distributed
-from shared.config import ExperimentConfig, resolve_config
+from shared.config import resolve_config
 from shared.experiment import run_experiment
 from shared.llm.writers import StubPolicyWriter
 
@@ -57,7 +56,8 @@ def _world_log_times(log: Path) -> tuple[float, float, list[float]]:
 
 
 def c4_wall_time(reps: int = 3, rounds: int = 30, max_ticks: int | None = None) -> list[float]:
-    """The in-process C4 run alone (`make bench`'s second section); returns every rep's wall."""
+    """The in-process C4 run alone, inside this (already imported) interpreter: the run's own
+    cost (`make bench`'s second section); returns every rep's wall."""
     cfg = lockstep.c4_config(rounds, max_ticks)
     times = []
     steps = 0
@@ -74,74 +74,6 @@ def c4_wall_time(reps: int = 3, rounds: int = 30, max_ticks: int | None = None) 
         f"{steps} robot steps, {steps / median:,.0f} steps/s"
     )
     return times
-
-
-def _timed_distributed(cfg: ExperimentConfig, where: Path, robots_per_process: int = 1) -> float:
-    """The wall time of one distributed run, on a router of its own (no other run's traffic)."""
-    started = time.perf_counter()
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    launch_distributed(cfg, "bench-dist", where, endpoint=endpoint, timeout_s=1800,
-                       robots_per_process=robots_per_process)  # fmt: skip
-    return time.perf_counter() - started
-
-
-def compare_c4(
-    rounds: int, reps: int = 1, max_ticks: int | None = None, bare: bool = False
-) -> dict[str, Any]:
-    """The seeded C4 run in-process, distributed and (with `bare`) as the bare Zenoh lock-step of
-    its own messages (bench/lockstep.py), interleaved rep by rep; prints the section and returns
-    every rep's numbers (lists) plus the trace's shape."""
-    cfg = lockstep.c4_config(rounds, max_ticks)
-    keys_ = ("inproc_s", "dist_s", "dist_joined_s", "dist_tick_loop_s", "dist_one_process_s")
-    out: dict[str, Any] = {k: [] for k in keys_}
-    out |= {"bare_s": [], "bare_tick_loop_s": [], "bare_resends": 0, "trace": None, "ticks": 0}
-    with tempfile.TemporaryDirectory() as tmp:
-        trace = Path(tmp) / "trace.json"
-        if bare:
-            out["trace"] = lockstep.record_trace(cfg, trace)
-        for rep in range(reps):
-            started = time.perf_counter()
-            result = run_experiment(cfg, StubPolicyWriter(cfg.seed), "bench-dist")
-            out["inproc_s"].append(time.perf_counter() - started)
-            out["ticks"] = len({(r.round, r.tick) for r in result.ticks})
-            where = Path(tmp) / f"dist-{rep}"
-            out["dist_s"].append(_timed_distributed(cfg, where))
-            tick_loop, joined_run, _ = _world_log_times(where / "logs" / "world.log")
-            out["dist_joined_s"].append(joined_run)
-            out["dist_tick_loop_s"].append(tick_loop)
-            grouped = _timed_distributed(cfg, Path(tmp) / f"grouped-{rep}", len(cfg.robots))
-            out["dist_one_process_s"].append(grouped)  # every robot in one process
-            if bare:
-                got = lockstep.run_bare(trace, [slot.robot_id for slot in cfg.robots])
-                out["bare_s"].append(got["wall_s"])
-                out["bare_tick_loop_s"].append(got["tick_loop_s"])
-                out["bare_resends"] += got["resends"]
-    med = {k: statistics.median(v) for k, v in out.items() if isinstance(v, list) and v}
-    inproc, dist = med["inproc_s"], med["dist_s"]
-    per_tick = 1000 * med["dist_tick_loop_s"] / max(out["ticks"], 1)
-    shape = f"K = {rounds}, T_max = {cfg.max_ticks}, N = {len(cfg.robots)}"
-    what = "distributed vs in-process vs the bare lock-step" if bare else "distributed vs in-process"
-    print(f"\nSeeded C4 run ({shape}), {what}, medians of {reps} interleaved reps:")
-    print(f"  in-process wall                  {inproc:7.2f} s")
-    print(f"  distributed wall (with start-up) {dist:7.2f} s   ratio {dist / inproc:5.2f}x (target <= 1.5x)")
-    joined = med["dist_joined_s"]
-    print(f"  distributed, robots joined->done {joined:7.2f} s   ratio {joined / inproc:5.2f}x")
-    one = med["dist_one_process_s"]
-    print(f"  distributed, robots in 1 process {one:7.2f} s   ratio {one / inproc:5.2f}x")
-    loop = med["dist_tick_loop_s"]
-    print(f"  distributed tick loops only      {loop:7.2f} s   {per_tick:.2f} ms per global tick")
-    if bare:
-        b, bl = med["bare_s"], med["bare_tick_loop_s"]
-        print(f"  bare lock-step wall (start-up)   {b:7.2f} s   distributed / bare {dist / b:5.2f}x, "
-              f"bare / in-process {b / inproc:5.2f}x")  # fmt: skip
-        bare_tick = 1000 * bl / max(out["ticks"], 1)
-        print(f"  bare lock-step tick loops only   {bl:7.2f} s   {bare_tick:.2f} ms per "
-              f"global tick; distributed / bare {loop / bl:5.2f}x "
-              f"({out['bare_resends']} re-sent Steps)")  # fmt: skip
-        shape_ = out["trace"]
-        print(f"  (bare: {shape_['messages_per_direction']} Steps + as many ActionMsgs per run, recorded "
-              f"from the run over the in-memory bus, {shape_['in_memory_wall_s']:.2f} s)")  # fmt: skip
-    return out
 
 
 def boundary_latency(latency_ms: float = 500.0, rounds: int = 4) -> dict[str, Any]:
@@ -197,11 +129,10 @@ def scaling(
 @click.command()
 @click.option("--rounds", type=int, default=30, show_default=True)
 @click.option("--robots", default="3,8,24", show_default=True, help="N of the scaling table ('': none).")
-@click.option("--reps", type=int, default=1, show_default=True, help="Interleaved reps of the C4 comparison.")
-@click.option("--bare", is_flag=True, help="And the bare lock-step (bench/lockstep.py).")
-def main(rounds: int, robots: str, reps: int, bare: bool) -> None:
+@click.option("--reps", type=int, default=3, show_default=True, help="Interleaved reps of the C4 comparison.")
+def main(rounds: int, robots: str, reps: int) -> None:
     """C4 in-process vs distributed, a round boundary at stub latency, N-scaling."""
-    compare_c4(rounds, reps, bare=bare)
+    fair.compare(rounds, reps)
     boundary_latency()
     if robots:
         scaling([int(n) for n in robots.split(",")])

@@ -35,7 +35,10 @@ class BenchConfig:
     inproc_reps: int = 3  # the in-process C4 section (K = 30)
     c4_rounds: int = 30
     c4_max_ticks: int | None = None  # None: C4's T_max (1000)
-    c4_reps: int = 5  # interleaved in-process / distributed / bare reps
+    c4_reps: int = 3  # interleaved reps of every whole-command variant (bench/fair.py)
+    floor_ticks: int = 3000  # bench/floors.py's --ticks
+    memory_robots: tuple[int, ...] = (3, 24)  # robot PSS / RSS at these N, forked and spawned
+    memory_rounds: int = 2
     boundary_latency_ms: float = 500.0
     boundary_rounds: int = 4
     scaling_robots: tuple[int, ...] = (3, 8, 24, 48)
@@ -58,7 +61,8 @@ class BenchConfig:
 FULL = BenchConfig()
 QUICK = BenchConfig(
     name="quick", learner_steps=500, learner_reps=1, learner_warmup=300, inproc_reps=1, c4_rounds=10,
-    c4_reps=1, boundary_rounds=3, scaling_robots=(3, 8), scaling_grouped=((8, 4),), scaling_rounds=3,
+    c4_reps=1, floor_ticks=1000, memory_robots=(3,), boundary_rounds=3, scaling_robots=(3, 8),
+    scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
     tls_n=200, tls_reps=1, tls_runs=1, durability_rounds=3, durability_reps=1, durability_saves=10,
     signing_n=200, signing_reps=1,
@@ -102,7 +106,7 @@ def host() -> dict[str, Any]:
 
 def collect(config: BenchConfig) -> dict[str, Any]:
     """Run every section once, in the order of `make bench`; return their numbers."""
-    from bench import bus, distributed, durability, learner, signing, tls
+    from bench import bus, distributed, durability, fair, learner, signing, tls
 
     started = time.time()
     meta: dict[str, Any] = {
@@ -114,7 +118,8 @@ def collect(config: BenchConfig) -> dict[str, Any]:
     res: dict[str, Any] = {"meta": meta, "settings": dataclasses.asdict(config)}
     res["learner"] = learner.step_rates(config.learner_steps, config.learner_reps, config.learner_warmup)
     res["inproc"] = distributed.c4_wall_time(config.inproc_reps, config.c4_rounds, config.c4_max_ticks)
-    res["c4"] = distributed.compare_c4(config.c4_rounds, config.c4_reps, config.c4_max_ticks, bare=True)
+    res["fair"] = fair.compare(config.c4_rounds, config.c4_reps, config.c4_max_ticks, config.floor_ticks)
+    res["memory"] = fair.memory(config.memory_robots, config.memory_rounds, config.c4_max_ticks)
     res["boundary"] = distributed.boundary_latency(config.boundary_latency_ms, config.boundary_rounds)
     res["scaling"] = (
         distributed.scaling(
@@ -174,26 +179,8 @@ def rows(res: dict[str, Any]) -> list[Row]:
     for side, what in names.items():
         if side in rates:
             out.append(Row(what, "steps/s", _med(rates[side]), "SB3 DQN", _med(sb3), len(sb3)))
-    c4 = res["c4"]
-    s = res["settings"]
-    k, reps = s["c4_rounds"], len(c4["inproc_s"])
-    shape = f"C4 K = {k}"
-    inproc, dist, bare = _med(c4["inproc_s"]), _med(c4["dist_s"]), _med(c4["bare_s"])
-    inproc_name = f"{shape} in-process wall"
-    bare_name = f"{shape} bare Zenoh lock-step wall"
-    joined, loop, bare_loop = (_med(c4[k]) for k in ("dist_joined_s", "dist_tick_loop_s", "bare_tick_loop_s"))
-    out += [
-        Row(f"{shape} distributed wall (start-up included)", "s", dist, inproc_name, inproc, reps),
-        Row(f"{shape} distributed, robots joined -> done", "s", joined, inproc_name, inproc, reps),
-        Row(f"{shape} distributed, all robots in one process", "s", _med(c4["dist_one_process_s"]),
-            inproc_name, inproc, reps),
-        Row(f"{bare_name} (start-up included)", "s", bare, inproc_name, inproc, reps),
-        Row(f"{shape} distributed wall", "s", dist, bare_name, bare, reps),
-        Row(f"{shape} distributed tick loops", "s", loop, "bare lock-step tick loops", bare_loop, reps),
-    ]  # fmt: skip
-    if c4.get("trace"):
-        mem = c4["trace"]["in_memory_wall_s"]
-        out.append(Row(f"{shape} all services on one loop, in-memory bus", "s", mem, inproc_name, inproc, 1))
+    out += fair_rows(res["fair"], res["settings"]["c4_rounds"])
+    out += memory_rows(res.get("memory") or [])
     b = res["boundary"]
     lat = b["latency_ms"]
     out.append(Row(f"round boundary at stub latency {lat:.0f} ms, N = 3", "ms", _med(b["boundary_ms"]),
@@ -233,6 +220,63 @@ def rows(res: dict[str, Any]) -> list[Row]:
     return out
 
 
+def fair_rows(f: dict[str, Any], k: int) -> list[Row]:
+    """bench/fair.py's whole commands: every distributed variant against the in-process CLI, the
+    forked start-up against the spawned one, its stages, its tick loop against the floors."""
+    from bench.fair import stage_medians
+
+    shape, reps = f"C4 K = {k}", len(f["inproc_s"])
+    inproc, anchor = _med(f["inproc_s"]), f"C4 K = {k} in-process CLI wall"
+    fork, spawned, grouped = (
+        f[n] for n in ("distributed", "distributed, spawned", "distributed, robots in one process")
+    )
+    st_fork, st_spawn = stage_medians(fork), stage_medians(spawned)
+    out = [
+        Row(f"{shape} distributed CLI wall (services forked)", "s", _med(fork["wall_s"]), anchor, inproc,
+            reps),
+        Row(f"{shape} distributed CLI wall, services spawned", "s", _med(spawned["wall_s"]), anchor, inproc,
+            reps),
+        Row(f"{shape} distributed CLI wall, all robots in one process", "s", _med(grouped["wall_s"]), anchor,
+            inproc, reps),
+        Row(f"{shape} distributed CLI wall (services forked)", "s", _med(fork["wall_s"]),
+            "services spawned", _med(spawned["wall_s"]), reps),
+        Row(f"{shape} distributed start-up (command -> round 1), forked", "s", st_fork["startup_s"],
+            "spawned", st_spawn["startup_s"], reps),
+        Row(f"{shape} distributed, all robots joined, forked", "s", st_fork["joined_s"], "spawned",
+            st_spawn["joined_s"], reps),
+    ]  # fmt: skip
+    for stage, what in (("tick_loops_s", "tick loops"), ("boundaries_s", "boundaries and last commit"),
+                        ("shutdown_s", "shutdown (world done -> command exit)")):  # fmt: skip
+        out.append(Row(f"{shape} distributed {what}, forked", "s", st_fork[stage], anchor, inproc, reps))
+    ticks = max(int(f["global_ticks"]), 1)
+    per_tick = 1e6 * st_fork["tick_loops_s"] / ticks
+    for name, runs in f["floors"].items():
+        got = [r for r in runs if r]
+        floor = _med([r["per_tick_us_median"] for r in got])
+        missing = "" if got else " (not available: no bench/floors.py)"
+        out.append(Row(f"{shape} distributed tick loop per global tick, forked", "µs", per_tick,
+                       f"bare lock-step floor `{name}` per tick{missing}", floor, len(got)))  # fmt: skip
+    return out
+
+
+def memory_rows(rows_: list[dict[str, Any]]) -> list[Row]:
+    """Per N: a robot process's PSS forked against spawned, and its RSS."""
+    by = {(r["n"], r["start"]): r for r in rows_ if "error" not in r}
+    out = []
+    for n in sorted({n for n, _ in by}):
+        fork, spawned = by.get((n, "fork")), by.get((n, "spawn"))
+        if fork and spawned:
+            out += [
+                Row(f"robot process PSS, N = {n}, forked", "MiB", fork["pss_mib"], "spawned",
+                    spawned["pss_mib"],
+                    fork["processes"]),
+                Row(f"robot process RSS, N = {n}, forked", "MiB", fork["rss_mib"], "spawned",
+                    spawned["rss_mib"],
+                    fork["processes"]),
+            ]  # fmt: skip
+    return out
+
+
 def scaling_rows(res: dict[str, Any]) -> tuple[int | None, list[dict[str, Any]]]:
     ok = [r for r in res["scaling"] if "error" not in r and r.get("per_process", 1) == 1]
     anchor = next((r for r in ok if r["n"] == 3), ok[0] if ok else None)
@@ -255,7 +299,8 @@ def render(res: dict[str, Any]) -> str:
         f"load average (1/5/15 min) at start {ls[0]:.2f} / {ls[1]:.2f} / {ls[2]:.2f}, "
         f"at end {le[0]:.2f} / {le[1]:.2f} / {le[2]:.2f}",
         f"medians of n reps (n round trips for the bus rows); ratio = value / anchor value; learner "
-        f"{s['learner_reps']} x {s['learner_steps']} steps; C4 in-process / distributed / bare interleaved",
+        f"{s['learner_reps']} x {s['learner_steps']} steps; C4 variants whole commands from fresh processes, "
+        f"interleaved (bench/fair.py)",
         "",
         "| measurement | unit | value | anchor | anchor value | ratio | n |",
         "|---|---|---:|---|---:|---:|---:|",
@@ -292,6 +337,23 @@ def render(res: dict[str, Any]) -> str:
                 f"{num(r['rss_mib_per_robot'])} | {num(total)} | {num(r['wall_s'])} |"
             )
     return "\n".join(lines) + "\n"
+
+
+TABLE_START, TABLE_END = "<!-- bench-table:start -->", "<!-- bench-table:end -->"
+"""docs/benchmarks.md's latest table lies between these lines (`python -m bench --docs` rewrites it)."""
+
+
+def splice(page: str, table: str, where: str = "docs/benchmarks.md") -> str:
+    """`page` with the text between TABLE_START and TABLE_END replaced by `table`."""
+    if (
+        page.count(TABLE_START) != 1
+        or page.count(TABLE_END) != 1
+        or page.index(TABLE_START) > page.index(TABLE_END)
+    ):
+        raise ValueError(f"{where}: wants one {TABLE_START} line and one {TABLE_END} line after it")
+    head, rest = page.split(TABLE_START)
+    _, tail = rest.split(TABLE_END)
+    return f"{head}{TABLE_START}\n\n{table.strip()}\n\n{TABLE_END}{tail}"
 
 
 def write(res: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:

@@ -15,17 +15,21 @@ function of the package that does the work, and maps its errors to exit codes (2
 
 from __future__ import annotations
 
-import click
+from crossllm import prestart
 
-from crossllm.cli.campaign import campaign_cmd
-from crossllm.cli.config import presets, show_config
-from crossllm.cli.report import report_cmd
-from crossllm.cli.run import run
-from crossllm.cli.secure import secure_group
-from crossllm.cli.serve import serve_cmd
-from crossllm.cli.watch import stop_cmd, watch_cmd
-from crossllm.view.cli import view
-from services.options import CONTEXT
+prestart.prestart()  # a distributed `crossllm run`: the zygote imports while the rest of the tool does
+
+import click  # noqa: E402
+
+from crossllm.cli.campaign import campaign_cmd  # noqa: E402
+from crossllm.cli.config import presets, show_config  # noqa: E402
+from crossllm.cli.report import report_cmd  # noqa: E402
+from crossllm.cli.run import run  # noqa: E402
+from crossllm.cli.secure import secure_group  # noqa: E402
+from crossllm.cli.serve import serve_cmd  # noqa: E402
+from crossllm.cli.watch import stop_cmd, watch_cmd  # noqa: E402
+from crossllm.view.cli import view  # noqa: E402
+from services.options import CONTEXT  # noqa: E402
 
 
 @click.group(context_settings=CONTEXT)

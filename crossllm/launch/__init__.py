@@ -1,6 +1,8 @@
 """Running experiments as supervised processes: the tool's one way to start, supervise and stop them.
 
-- `processes`    — spawn (dies with the tool), the stop ladder, `Supervisor` (on-failure restarts), `Router`;
+- `processes`    — spawn (dies with the tool), the stop ladder, `Supervisor` (on-failure restarts);
+- `forkserver`   — services forked from one process that imported their code (services/zygote.py);
+- `router`       — `Router`: a Zenoh router process for as long as a context lasts;
 - `health`       — what the supervisor reads beside exit codes: heartbeats, start-up failures, free space;
 - `topology`     — the services of one run, and who each one is under a secure profile;
 - `run_identity` — RUN_DIR/run.json: which run a directory holds, whether it can be resumed, its router;
@@ -17,12 +19,12 @@ from crossllm.launch.local_llm import LocalLlmError, serving_local_llm
 from crossllm.launch.processes import (
     PRIVATE_ENDPOINT,
     SERVICE_MODULES,
-    Router,
     free_port,
     service_command,
     spawn,
     stop_processes,
 )
+from crossllm.launch.router import Router
 from crossllm.launch.run_identity import ResumeError, check_run_id, run_connect
 from crossllm.launch.run_lock import RunDirBusy
 from crossllm.launch.runs import ConfigFailed, RunSettings, resume_run, run_configs

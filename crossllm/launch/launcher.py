@@ -29,11 +29,12 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from crossllm.launch.deadline import run_deadline_s
+from crossllm.launch.forkserver import Forkserver, start_method
 from crossllm.launch.health import SERVICE_LIVENESS, Liveness, free_bytes, space_needed, used_bytes
 from crossllm.launch.processes import (
     EXIT_DONE,
@@ -45,6 +46,7 @@ from crossllm.launch.processes import (
     Child,
     DiskFull,
     LaunchFailed,
+    Process,
     RestartPolicy,
     Supervisor,
     describe_exit,
@@ -84,6 +86,10 @@ from shared.evaluation import check_eval_config
 
 STATUS_FILE = "services.json"
 """In RUN_DIR/logs/: {name: {"pid", "restarts", "exit_codes", "state"}}, for fault injectors."""
+TIMELINE_FILE = "launch.json"
+"""In RUN_DIR/logs/: when (wall clock, epoch seconds) the launch began, its router was up, its
+services were started, its world exited, the other participants exited and everything was
+stopped (bench/fair.py reads it)."""
 SERVERS = frozenset({"router", "llm-stub"})
 """Children that serve until stopped; every other one is a participant that ends with the run."""
 _ASSIGNED = frozenset({"ROBOT_SLOT", "ROBOT_SLOTS"})
@@ -150,7 +156,9 @@ class Launcher:
         self.run_id = run_id
         self.append_logs = append_logs
         self.logs = out_dir / "logs"
-        self.supervisor = Supervisor(self.logs, policy, notify, self.logs / STATUS_FILE)
+        self.supervisor = Supervisor(self.logs, policy, notify, self.logs / STATUS_FILE, spawner=self._spawn)
+        self.forkserver: Forkserver | None = None
+        """The zygote the services are forked from (`use_forkserver`); None: each is spawned afresh."""
         self.finish_grace_s = FINISH_GRACE_S
         self.liveness: Liveness | None = SERVICE_LIVENESS
         """The heartbeat deadline of every service it starts (None: hung ones are not detected)."""
@@ -158,8 +166,23 @@ class Launcher:
         self._stop_requested = False
         self._helpers: list[subprocess.Popen[bytes]] = []
         self.run_key_file: Path | None = None  # handed to every child (CROSSLLM_RUN_KEY_FILE)
+        self.primary_exited: float | None = None  # when (epoch s) `run`'s primary exited
 
     # starting
+    def use_forkserver(self) -> None:
+        """Start the zygote now (it imports the service code while the router comes up): from here
+        on the services are forked from it (crossllm/launch/forkserver.py)."""
+        env = {k: v for k, v in os.environ.items() if k not in _ASSIGNED}
+        if self.run_id is not None:  # its children's /proc environ starts as its own
+            env["CROSSLLM_RUN_ID"] = self.run_id
+        self.forkserver = Forkserver(self.logs / "zygote.log", env, self.notify)
+        self.forkserver.start()
+
+    def _spawn(self, argv: Sequence[str], env: Mapping[str, str], log: IO[bytes]) -> Process:
+        if self.forkserver is not None:
+            return self.forkserver.spawn(argv, env, log)
+        return spawn(argv, env, log)
+
     def start(self, name: str, args: Sequence[str], env: dict[str, str]) -> Child:
         return self.start_command(name, service_command(*args), env)
 
@@ -251,6 +274,7 @@ class Launcher:
                 )
             time.sleep(POLL_S)
         code = main.exit_code
+        self.primary_exited = time.time()
         sup.freeze()
         self._await_participants(primary, code)
         return code
@@ -326,6 +350,8 @@ class Launcher:
     def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
         self.supervisor.stop_all(grace_s)
         stop_processes(self._helpers, grace_s=1.0)
+        if self.forkserver is not None:
+            self.forkserver.close()
 
 
 @contextlib.contextmanager
@@ -387,6 +413,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
     `local_llm` names the local LLM server that `cfg`'s endpoint points at (run.json keeps it).
     Resuming such a run needs the server started for the resumption: `cfg` is then the recorded
     configuration with its endpoint moved from the old server's URL to the new one."""
+    launched = time.time()
     check_eval_config(cfg)  # the world would refuse it only once its process is up
     check_grouping(robots_per_process, secure_dir)
     if secure_dir is not None:
@@ -403,9 +430,13 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
         config_file.parent.mkdir(parents=True, exist_ok=True)
         config_file.write_text(json.dumps(resolved_config_dict(cfg)), encoding="utf-8")
         deadline = run_deadline_s(cfg) if timeout_s is None else timeout_s
+        marks = {"launch": launched}
         with handling_signals(launcher) if handle_signals else contextlib.nullcontext():
             try:
+                if start_method() == "fork":
+                    launcher.use_forkserver()
                 launcher.ensure_router()
+                marks["router_up"] = time.time()
                 endpoint = launcher.endpoint  # resolved, when it had port 0
                 write_run_identity(out_dir, dataclasses.replace(identity, endpoint=endpoint))
                 notify(f"Zenoh router {endpoint} (follow the run: crossllm watch --run-dir {out_dir})")
@@ -421,6 +452,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                         address = address or stub_url()
                         env = {**env, "LLM_STUB_URL": address}
                     launcher.start(spec.name, spec.args, env)
+                marks["services_started"] = time.time()
                 following = (
                     RunFollower(endpoint, run_id, progress.progress, progress, launcher.credentials)
                     if progress is not None and progress.mode != "quiet"
@@ -428,8 +460,11 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                 )
                 with following:
                     code = launcher.run(deadline)
+                marks["participants_exited"] = time.time()
             finally:
                 launcher.stop_all()
+                marks["stopped"] = time.time()
+                _write_timeline(out_dir / "logs" / TIMELINE_FILE, marks, launcher)
         if code == EXIT_STOPPED:
             stopped = RunStopped(run_id, out_dir)
             notify(str(stopped))
@@ -441,6 +476,16 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
             where = out_dir / "summary.json"
             raise LaunchFailed(f"the run finished but {where} is missing or incomplete: {exc}") from exc
         return summary
+
+
+def _write_timeline(path: Path, marks: dict[str, float], launcher: Launcher) -> None:
+    """RUN_DIR/logs/launch.json (TIMELINE_FILE); best effort: a full disk loses it, not the run."""
+    forked = launcher.forkserver is not None and launcher.forkserver.failed is None
+    doc = {**marks, "start": "fork" if forked else "spawn"}
+    if launcher.primary_exited is not None:
+        doc["world_exited"] = launcher.primary_exited
+    with contextlib.suppress(OSError):
+        path.write_text(json.dumps(doc), encoding="utf-8")
 
 
 def _identity(cfg: ExperimentConfig, run_id: str, out_dir: Path, notify: Callable[[str], None], resume: bool,

@@ -14,37 +14,35 @@ at most `max_restarts` times per child. Two more rules: a child with a `Liveness
 file stopped changing for its deadline is hung (alive, not progressing: SIGSTOPped, a blocked
 event loop) and is killed and restarted like a crashed one; a child that fails at start-up twice in
 a row the same way (exit code and error line, `failure_line`) is not retried again.
-`Router` is the one way to get a router.
+`Router` (crossllm/launch/router.py) is the one way to get a router; crossllm/launch/forkserver.py
+is a spawner that forks services from one process that imported their code (services/zygote.py).
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import json
 import os
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Literal
+from typing import IO, Any, Literal, Protocol
 
 from crossllm.launch.health import LOW_SPACE_BYTES, STALL_S, Liveness, failure_line, free_bytes
-from services.bus.zenoh_bus import any_port, router_reachable
+from crossllm.prestart import die_with
 from services.health import HEARTBEAT_ENV, UP
-from services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 
 STOP_GRACE_S = 5.0
 ROUTER_START_S = 60.0
+"""A router process binding its port, on a loaded machine (measured: about a second)."""
 PRIVATE_ENDPOINT = "tcp/127.0.0.1:0"
 """A run's (or a campaign's) own router on a free loopback port: what it uses unless told to join
 a shared one (`--endpoint`, CROSSLLM_ENDPOINT), so that it never meets someone else's run."""
-"""A router process binding its port, on a loaded machine (measured: about a second)."""
 
 SERVICE_MODULES = {  # role -> the module `python -m` runs (what `crossllm serve ROLE` executes)
     "world": "services.world",
@@ -101,33 +99,16 @@ def free_port() -> int:
 
 
 # -- starting and stopping -------------------------------------------------------------------
-_PR_SET_PDEATHSIG = 1
+class Process(Protocol):
+    """What the supervisor and the stop ladder use of a child: a subprocess.Popen, or a service
+    the forkserver forked (crossllm/launch/forkserver.py's ForkedProcess)."""
 
+    pid: int
+    returncode: Any
 
-def _prctl() -> Callable[..., int] | None:
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        fn: Callable[..., int] = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    return fn
+    def poll(self) -> int | None: ...
 
-
-_PRCTL = _prctl()  # looked up once, here: the child between fork and exec should do as little as it can
-
-
-def _die_with(parent: int) -> Callable[[], None]:
-    """A preexec_fn: SIGKILL this child when the thread that started it dies. If the parent is
-    already gone (it died between fork and prctl), die now rather than live on as an orphan."""
-
-    def preexec() -> None:
-        if _PRCTL is not None:
-            _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGKILL))
-        if os.getppid() != parent:
-            os.kill(os.getpid(), signal.SIGKILL)
-
-    return preexec
+    def wait(self, timeout: float | None = None) -> int: ...
 
 
 def spawn(
@@ -143,7 +124,7 @@ def spawn(
         stdout=log,
         stderr=subprocess.STDOUT,
         start_new_session=True,
-        preexec_fn=_die_with(os.getpid()),
+        preexec_fn=die_with(os.getpid()),
     )
 
 
@@ -155,12 +136,12 @@ def describe_exit(code: int) -> str:
     return f"code {code}"
 
 
-def _signal_group(proc: subprocess.Popen[bytes], sig: signal.Signals) -> None:
+def _signal_group(proc: Process, sig: signal.Signals) -> None:
     with contextlib.suppress(ProcessLookupError, PermissionError):  # already gone
         os.killpg(proc.pid, sig)
 
 
-def stop_processes(procs: Sequence[subprocess.Popen[bytes]], grace_s: float = STOP_GRACE_S) -> None:
+def stop_processes(procs: Sequence[Process], grace_s: float = STOP_GRACE_S) -> None:
     """The stop ladder: SIGTERM every live group (last started first), wait up to `grace_s` in
     total, SIGKILL what is left, and reap every child (no zombie, no orphan)."""
     for proc in reversed(procs):
@@ -216,7 +197,7 @@ class Child:
     argv: list[str]
     env: dict[str, str]
     log_path: Path
-    popen: subprocess.Popen[bytes]
+    popen: Process
     state: State = "running"
     restarts: int = 0
     exit_codes: list[int] = field(default_factory=list)
@@ -280,10 +261,10 @@ class Child:
             return ""
 
 
-Spawner = Callable[[Sequence[str], Mapping[str, str], IO[bytes]], subprocess.Popen[bytes]]
+Spawner = Callable[[Sequence[str], Mapping[str, str], IO[bytes]], Process]
 
 
-def kill_group(proc: subprocess.Popen[bytes]) -> None:
+def kill_group(proc: Process) -> None:
     """SIGKILL a child's process group (a SIGSTOPped one too)."""
     _signal_group(proc, signal.SIGKILL)
 
@@ -311,7 +292,7 @@ class Supervisor:
         status_file: Path | None = None,
         clock: Callable[[], float] = time.monotonic,
         spawner: Spawner = spawn,
-        kill: Callable[[subprocess.Popen[bytes]], None] = kill_group,
+        kill: Callable[[Process], None] = kill_group,
     ) -> None:
         self.log_dir = log_dir
         self.policy = policy
@@ -352,7 +333,7 @@ class Supervisor:
 
     def _spawn(
         self, argv: Sequence[str], env: Mapping[str, str], log: IO[bytes], beat_file: Path | None
-    ) -> subprocess.Popen[bytes]:
+    ) -> Process:
         if beat_file is not None:  # an earlier incarnation's beats are not this one's
             with contextlib.suppress(OSError):
                 beat_file.unlink(missing_ok=True)
@@ -534,68 +515,3 @@ class Supervisor:
         if self.status_error is not None:
             self.status_error = None
             self.notify(f"{self.status_file} is written again")
-
-
-# -- the router ------------------------------------------------------------------------------
-class Router:
-    """A Zenoh router on `endpoint` for as long as the context lasts. With a fixed port it is
-    started only if none listens there yet (then it is shared, and left alone on exit). With port
-    0 (`tcp/127.0.0.1:0`, the default) the router binds a free port itself and reports it in a
-    ready file: `endpoint` is then the resolved one, and nobody else's. Entering waits, bounded,
-    until a client can connect; a router that exits or does not come up raises LaunchFailed."""
-
-    def __init__(
-        self, endpoint: str = PRIVATE_ENDPOINT, log_path: Path | None = None,
-        start_timeout_s: float = ROUTER_START_S,
-    ) -> None:  # fmt: skip
-        self.endpoint = endpoint
-        self.log_path = log_path
-        self.start_timeout_s = start_timeout_s
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def __enter__(self) -> Router:
-        port_zero = any_port(self.endpoint)
-        if not port_zero and router_reachable(self.endpoint):
-            return self
-        with contextlib.ExitStack() as scratch:
-            argv = service_command("router", "--listen", self.endpoint)
-            env = dict(os.environ)
-            env.pop(READY_FILE_ENV, None)
-            ready = None
-            if port_zero:
-                ready = Path(scratch.enter_context(tempfile.TemporaryDirectory(prefix="crossllm-router-")))
-                ready = ready / "ready.json"
-                env[READY_FILE_ENV] = str(ready)
-            if self.log_path is None:
-                self.proc = spawn(argv, env, subprocess.DEVNULL)
-            else:
-                self.log_path.parent.mkdir(parents=True, exist_ok=True)
-                with self.log_path.open("wb") as log:
-                    self.proc = spawn(argv, env, log)
-            proc = self.proc
-            where = f" (log: {self.log_path})" if self.log_path else ""
-            deadline = time.monotonic() + self.start_timeout_s
-            if ready is not None:
-                try:
-                    info = wait_ready_file(
-                        ready, f"the Zenoh router on {self.endpoint}", self.start_timeout_s,
-                        running=lambda: proc.poll() is None, pid=proc.pid,
-                    )  # fmt: skip
-                    self.endpoint = str(info["endpoints"][0])
-                except (NotReady, KeyError, IndexError, TypeError) as exc:
-                    self.stop()
-                    raise LaunchFailed(f"the Zenoh router did not come up: {exc}{where}") from exc
-        while not router_reachable(self.endpoint):
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise LaunchFailed(f"the Zenoh router on {self.endpoint} did not come up{where}")
-            time.sleep(0.1)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def stop(self) -> None:
-        proc, self.proc = self.proc, None
-        if proc is not None:
-            stop_processes([proc], grace_s=10.0)

@@ -1,4 +1,5 @@
-"""The Zenoh bus: the only module that imports `zenoh`.
+"""The Zenoh bus: with services/router.py (a router process, which needs nothing else) the only
+module that imports `zenoh`.
 
 zenoh-python is synchronous and runs callbacks on its own threads. Each callback decodes and
 validates the sample there, then hands it to the service's event loop with
@@ -590,80 +591,7 @@ def router_reachable(endpoint: str, secure: Credentials | None = None) -> bool:
     return True
 
 
-def secure_router_config(directory: str | Path, listen: Sequence[str] = ()) -> zenoh.Config:
-    """The router's configuration of a secure profile (DIR/router/router.json5, or router.json5 in
-    the router's own mounted directory), its files re-pointed to where the profile is now and its
-    listen endpoints (tls/ only) replaced by `listen` when given."""
-    base = Path(directory)
-    if (base / "router" / "router.json5").is_file():
-        base = base / "router"
-    path = base / "router.json5"
-    if not path.is_file():
-        raise SecureConfigError(f"{SECURE_DIR_ENV}={directory}: no router.json5 (crossllm secure init DIR)")
-    if listen:
-        _require_tls(listen, "the router")
-    try:
-        conf = zenoh.Config.from_file(str(path))
-        files = {"root_ca_certificate": "ca.pem", "listen_certificate": "cert.pem",
-                 "listen_private_key": "key.pem"}  # fmt: skip
-        for option, name in files.items():
-            conf.insert_json5(f"transport/link/tls/{option}", json.dumps(str(base / name)))
-        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(base / "users.txt")))
-        if listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    except zenoh.ZError as exc:
-        raise SecureConfigError(f"{path}: not a valid router configuration: {exc}") from exc
-    return conf
-
-
 def any_port(endpoint: str) -> bool:
     """`tcp/127.0.0.1:0` (the kernel picks the port) rather than a fixed one."""
     address = endpoint.split("/", 1)[-1].split("#", 1)[0].split("?", 1)[0]
     return address.rpartition(":")[2] == "0"
-
-
-def bound_endpoints(session: zenoh.Session, timeout_s: float = 5.0) -> list[str]:
-    """Where a router session listens, ports resolved (its admin space's `locators`)."""
-    for reply in session.get(f"@/{session.zid()}/router", timeout=timeout_s):
-        if reply.ok is not None:
-            locators = json.loads(reply.ok.payload.to_bytes()).get("locators")
-            if isinstance(locators, list) and locators:
-                return [str(locator) for locator in locators]
-    raise BusError("the router did not report its listen endpoints (admin space @/<zid>/router)")
-
-
-def run_router(
-    listen: Sequence[str] = (DEFAULT_ENDPOINT,),
-    stop: threading.Event | None = None,
-    secure_dir: str | Path | None = None,
-    on_ready: Callable[[list[str]], None] | None = None,
-) -> None:
-    """A Zenoh router (no zenohd exists here: a Python session in router mode is a real one).
-    With `secure_dir` (default: CROSSLLM_SECURE_DIR) the secure profile's router: mTLS, usrpwd,
-    access control. RUST_LOG (e.g. `zenoh::net::routing::interceptor::access_control=trace`, the
-    ACL's denials) turns on Zenoh's own log. `on_ready` gets the endpoints it listens on once it
-    does, ports resolved: an endpoint with port 0 (the kernel picks one) is read back from the
-    router's admin space, which is switched on (read-only) only for such an endpoint."""
-    zenoh.try_init_log_from_env()
-    secure_dir = secure_dir or os.environ.get(SECURE_DIR_ENV) or None
-    port_zero = any(any_port(e) for e in listen)
-    if secure_dir is None:
-        conf = session_config("router", listen=listen)
-    else:
-        conf = secure_router_config(secure_dir, listen)
-    if port_zero:
-        conf.insert_json5(
-            "adminspace", json.dumps({"enabled": True, "permissions": {"read": True, "write": False}})
-        )
-    try:
-        session = zenoh.open(conf)
-    except zenoh.ZError as exc:
-        where = ", ".join(listen) or "(its configured endpoints)"
-        kind = "secure Zenoh router" if secure_dir else "Zenoh router"
-        raise BusError(f"cannot open the {kind} at {where}: {exc}") from exc
-    try:
-        if on_ready is not None:
-            on_ready(bound_endpoints(session) if port_zero else list(listen))
-        (stop or threading.Event()).wait()
-    finally:
-        session.close()

@@ -41,6 +41,7 @@ SERVICE_MODULES = tuple(
 CONTRACTS_THIRD_PARTY = {"pydantic", "orjson"}
 SHARED_FORBIDDEN = {"asyncio", "zenoh", "httpx", "starlette", "uvicorn", "click"}
 ZENOH_HOME = "services.bus.zenoh_bus"
+ZENOH_ROUTER = "services.router"  # a router process: zenoh and nothing of the bus (a lean start-up)
 TESTING = "crossllm.testing"  # the test wing: importable by tests, bench and the Makefile only
 OLD_NAMES = ("crossllm.shared", "crossllm.services", "crossllm.contracts")  # when the folders were links
 
@@ -290,8 +291,21 @@ def test_shared_imports_only_shared_and_contracts_and_no_io_framework() -> None:
 
 
 def test_only_the_zenoh_bus_imports_zenoh() -> None:
-    violations = _violations(PROJECT_SOURCES, lambda s, m: _top(m) == "zenoh" and s.module != ZENOH_HOME)
-    assert not violations, _report(f"zenoh imported outside {ZENOH_HOME}", violations)
+    homes = (ZENOH_HOME, ZENOH_ROUTER)
+    violations = _violations(PROJECT_SOURCES, lambda s, m: _top(m) == "zenoh" and s.module not in homes)
+    assert not violations, _report(f"zenoh imported outside {ZENOH_HOME} and {ZENOH_ROUTER}", violations)
+
+
+def test_the_router_process_imports_only_what_it_needs() -> None:
+    """`python -m services.router` starts every run (the launcher waits for it): zenoh, click and
+    the heartbeat, not the contract models, the core, numpy or the bus (~0.4 s of imports)."""
+    probe = ("import sys, services.router; print(' '.join(sorted(m for m in sys.modules "
+             "if m.split('.')[0] in ('contracts', 'shared', 'pydantic', 'numpy', 'httpx') "
+             "or m.startswith(('services.bus', 'services.runtime')))))")  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == [], f"services.router imports {proc.stdout.strip()}"
 
 
 def test_services_never_import_the_tool() -> None:
