@@ -1,15 +1,20 @@
 """`make bench`'s table on a tiny configuration: every section runs for real (learner, in-process,
-distributed and bare lock-step C4, a boundary at 500 ms stub latency, N-scaling at N = 2, the bus
-round trip; not the secure profile), then the table's structure is checked and every ratio it
+the fair benchmark's whole commands (in-process, distributed forked / spawned / one robot process,
+the bus floor), robot memory at N = 2, a boundary at 500 ms stub latency, N-scaling at N = 2, the
+bus round trip; not the secure profile), then the table's structure is checked and every ratio it
 prints is checked against the quotient of the two values printed beside it."""
 
 from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+
+from tests.helpers import REPO
 
 pytest.importorskip("stable_baselines3", reason="the bench extra is not installed: make install-bench")
 
@@ -43,7 +48,8 @@ def test_tiny_table(tmp_path: Path) -> None:
 
     tiny = table.BenchConfig(
         name="tiny", learner_steps=40, learner_reps=1, learner_warmup=40, inproc_reps=1, c4_rounds=1,
-        c4_max_ticks=60, c4_reps=1, boundary_rounds=2, scaling_robots=(2,), scaling_grouped=((2, 2),),
+        c4_max_ticks=60, c4_reps=1, floor_ticks=100, memory_robots=(2,), memory_rounds=1,
+        boundary_rounds=2, scaling_robots=(2,), scaling_grouped=((2, 2),),
         scaling_rounds=2, scaling_timeout_s=300, bus_n=50, tls=False, durability_rounds=2, durability_reps=1,
         durability_saves=3, signing_n=50, signing_reps=1,
     )  # fmt: skip
@@ -66,8 +72,12 @@ def test_tiny_table(tmp_path: Path) -> None:
         body.append(_cells(line))
     names = [row[0] for row in body]
     for wanted in ("learner step, ours (fast)", "learner step, ours (torch)", "learner step, reference",
-                   "distributed wall (start-up included)", "bare Zenoh lock-step wall (start-up included)",
-                   "distributed tick loops", "distributed, all robots in one process",
+                   "distributed CLI wall (services forked)", "distributed CLI wall, services spawned",
+                   "distributed CLI wall, all robots in one process",
+                   "distributed start-up (command -> round 1)",
+                   "distributed tick loops, forked", "distributed boundaries and last commit, forked",
+                   "distributed shutdown", "distributed tick loop per global tick, forked",
+                   "robot process PSS, N = 2, forked", "robot process RSS, N = 2, forked",
                    "round boundary at stub latency 500 ms",
                    "Step -> ActionMsg round trip p50, Zenoh", "checkpoint save (",
                    "per round, in-memory bus, durable (fsync, SQLite FULL)",
@@ -75,9 +85,15 @@ def test_tiny_table(tmp_path: Path) -> None:
         assert any(wanted in name for name in names), (wanted, names)
     anchors = {row[0]: row[3] for row in body}
     assert anchors["learner step, ours (fast)"] == "SB3 DQN"
-    assert anchors["C4 K = 1 distributed wall"] == "C4 K = 1 bare Zenoh lock-step wall"
+    assert anchors["C4 K = 1 distributed CLI wall, services spawned"] == "C4 K = 1 in-process CLI wall"
+    assert anchors["robot process PSS, N = 2, forked"] == "spawned"
+    floors = [row for row in body if row[3].startswith("bare lock-step floor")]
+    assert [row[3].split("`")[1] for row in floors] == ["bus", "zenoh-peer", "zenoh-client", "pipe"]
     assert anchors["round boundary at stub latency 500 ms, N = 3"] == "L (one LLM call)"
-    for what, _unit, value, _anchor, anchor_value, ratio, _reps in body:
+    for what, _unit, value, anchor, anchor_value, ratio, _reps in body:
+        if "(not available" in anchor:  # a floor bench/floors.py would measure, before it exists
+            assert anchor_value == "n/a" and ratio == "n/a", what
+            continue
         assert _number(value) > 0 and _number(anchor_value) > 0, what
         assert ratio.endswith("×") and _close(ratio, value, anchor_value), (what, value, anchor_value, ratio)
     boundary = next(row for row in body if row[0].startswith("round boundary"))
@@ -100,7 +116,25 @@ def test_tiny_table(tmp_path: Path) -> None:
     doc = json.loads(js.read_text(encoding="utf-8"))
     assert [r["what"] for r in doc["rows"]] == names
     for r in doc["rows"]:
-        assert r["ratio"] == pytest.approx(r["value"] / r["anchor_value"])
-    assert doc["c4"]["bare_resends"] == 0
-    steps = doc["c4"]["trace"]["messages_per_direction"]
-    assert steps > 3  # N = 3 robots, each at least one Step and its acknowledgement
+        if r["anchor_value"] == r["anchor_value"]:  # not NaN (a floor not available)
+            assert r["ratio"] == pytest.approx(r["value"] / r["anchor_value"])
+
+    # the fair benchmark's stages add up to each distributed command's wall
+    fair = doc["fair"]
+    for name in ("distributed", "distributed, spawned", "distributed, robots in one process"):
+        (wall,), (stages,) = fair[name]["wall_s"], fair[name]["stages"]
+        parts = ("startup_s", "tick_loops_s", "boundaries_s", "shutdown_s")
+        assert sum(stages[k] for k in parts) == pytest.approx(wall, abs=0.05), (name, stages, wall)
+        assert 0 < stages["router_up_s"] <= stages["services_started_s"] <= stages["round1_s"], (name, stages)
+    assert fair["global_ticks"] > 3 and len(fair["distributed"]["pss_mib"]) == 3  # one process per robot
+    assert len(fair["distributed, robots in one process"]["pss_mib"]) == 1
+
+    # the docs page's table is re-rendered from the JSON twin between its markers
+    page = tmp_path / "page.md"
+    page.write_text(f"# Benchmarks\n\nbefore\n{table.TABLE_START}\nold table\n{table.TABLE_END}\nafter\n")
+    argv = [sys.executable, "-m", "bench", "--from-json", str(js), "--docs", str(page)]
+    proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    spliced = page.read_text(encoding="utf-8")
+    assert "old table" not in spliced and spliced.startswith("# Benchmarks\n\nbefore\n")
+    assert text.strip() in spliced and spliced.endswith(f"{table.TABLE_END}\nafter\n")
