@@ -70,13 +70,14 @@ def test_a_run_is_cut_into_start_up_tick_loops_boundaries_and_shutdown(tmp_path:
 def test_a_world_log_without_a_finish_is_an_error_naming_it(tmp_path: Path) -> None:
     (tmp_path / "logs").mkdir()
     (tmp_path / "logs" / "world.log").write_text(WORLD_LOG.splitlines()[0] + "\n", encoding="utf-8")
-    with pytest.raises(RuntimeError, match="world.log has no round start or no finish line"):
+    with pytest.raises(RuntimeError, match=r"world\.log has no round start or no finish line"):
         fair.stages(tmp_path, 0.0, 1.0)
 
 
 def test_the_docs_table_is_spliced_between_its_markers_only() -> None:
-    page = f"intro\n{table.TABLE_START}\nold\n{table.TABLE_END}\noutro\n"
-    assert table.splice(page, "| new |\n") == f"intro\n{table.TABLE_START}\n\n| new |\n\n{table.TABLE_END}\noutro\n"
-    for bad in ("no markers", f"{table.TABLE_END}\n{table.TABLE_START}", f"{table.TABLE_START}{table.TABLE_START}"):
-        with pytest.raises(ValueError, match="page.md: wants one"):
+    start, end = table.TABLE_START, table.TABLE_END
+    page = f"intro\n{start}\nold\n{end}\noutro\n"
+    assert table.splice(page, "| new |\n") == f"intro\n{start}\n\n| new |\n\n{end}\noutro\n"
+    for bad in ("no markers", f"{end}\n{start}", f"{start}{start}"):
+        with pytest.raises(ValueError, match=r"page\.md: wants one"):
             table.splice(bad, "x", "page.md")
