@@ -26,6 +26,7 @@ any child left.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import gc
@@ -39,7 +40,7 @@ import socket
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 PRELOAD = (  # what `python -m` of each forked role runs, and the modules that bring its imports in
     "services.world.service",
@@ -245,11 +246,15 @@ class Zygote:
                 os.killpg(pid, signal.SIGKILL)
 
 
-def run_child(request: dict[str, Any]) -> None:
-    """Run the child's module as `python -m` would (`__main__`, sys.argv, a normal interpreter
-    exit: threads joined, atexit, flushed); its exit code is the process's."""
+def run_child(request: dict[str, Any]) -> NoReturn:
+    """Run the child's module as `python -m` would (`__main__`, sys.argv, its exit code), then exit
+    as the interpreter does (non-daemon threads joined, atexit handlers, stdio flushed) but
+    without tearing the interpreter down: that frees every object the zygote imported, and each
+    free writes to a page shared with the zygote, copying all of them (measured: a forked world
+    took 5 s from its last log line to its exit on a loaded machine, a spawned one 1 s)."""
     import logging
     import runpy
+    import traceback
 
     argv = [str(a) for a in request["argv"]]
     module = argv[2]
@@ -260,7 +265,40 @@ def run_child(request: dict[str, Any]) -> None:
     torch = sys.modules.get("torch")  # only when a preloaded module brought it in (not imported here)
     if torch is not None:
         torch.set_num_threads(1)  # one thread, as every service (shared/learning/ sets it on import)
-    runpy.run_module(module, run_name="__main__", alter_sys=True)
+    interrupted = False
+    try:
+        runpy.run_module(module, run_name="__main__", alter_sys=True)
+        code = 0
+    except SystemExit as exc:
+        code = _exit_status(exc.code)
+    except KeyboardInterrupt:
+        traceback.print_exc()
+        code, interrupted = 130, True
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    shutdown = getattr(threading, "_shutdown", None)  # what Py_Finalize does first: join the threads
+    with contextlib.suppress(Exception):
+        if shutdown is not None:
+            shutdown()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    if interrupted:  # as CPython ends on an uncaught KeyboardInterrupt: killed by SIGINT
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGINT)
+    os._exit(code)
+
+
+def _exit_status(code: object) -> int:
+    """SystemExit's code as the interpreter turns it into an exit status."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code & 0xFF
+    print(code, file=sys.stderr)
+    return 1
 
 
 def preload() -> list[str]:
