@@ -72,10 +72,13 @@ class Forkserver:
     after the services."""
 
     def __init__(self, log_path: Path, env: Mapping[str, str], notify: Callable[[str], None] = lambda _: None,
-                 adopt: bool = True) -> None:  # fmt: skip
+                 adopt: bool = True, spawned: frozenset[str] = frozenset()) -> None:  # fmt: skip
         self.log_path: Path | None = log_path
         """The zygote's output (None: a prestarted one's goes to the tool's stderr)."""
         self.adopt = adopt
+        self.spawned = spawned
+        """`python -m` modules always spawned, without waiting for the zygote's imports (the router:
+        it imports only zenoh, and every other service waits for it)."""
         self.env = dict(env)
         self.notify = notify
         self.proc: subprocess.Popen[bytes] | None = None
@@ -167,7 +170,9 @@ class Forkserver:
     # the spawner
     def handles(self, argv: Sequence[str]) -> bool:
         """Whether `argv` is `python -m <a module the zygote forks> ...`."""
-        return len(argv) >= 3 and argv[0] == sys.executable and argv[1] == "-m" and self.sock is not None
+        if len(argv) < 3 or argv[0] != sys.executable or argv[1] != "-m" or argv[2] in self.spawned:
+            return False
+        return self.sock is not None
 
     def spawn(self, argv: Sequence[str], env: Mapping[str, str], log: IO[bytes] | int | None) -> Process:
         """The service forked by the zygote, or (not a forked role, no zygote) spawned afresh."""

@@ -42,6 +42,7 @@ from crossllm.launch.processes import (
     ON_FAILURE_5,
     PRIVATE_ENDPOINT,
     ROUTER_START_S,
+    SERVICE_MODULES,
     STOP_GRACE_S,
     Child,
     DiskFull,
@@ -175,7 +176,8 @@ class Launcher:
         env = {k: v for k, v in os.environ.items() if k not in _ASSIGNED}
         if self.run_id is not None:  # its children's /proc environ starts as its own
             env["CROSSLLM_RUN_ID"] = self.run_id
-        self.forkserver = Forkserver(self.logs / "zygote.log", env, self.notify)
+        never = frozenset({SERVICE_MODULES["router"]})  # it starts while the zygote still imports
+        self.forkserver = Forkserver(self.logs / "zygote.log", env, self.notify, spawned=never)
         self.forkserver.start()
 
     def _spawn(self, argv: Sequence[str], env: Mapping[str, str], log: IO[bytes]) -> Process:
