@@ -20,7 +20,7 @@ timeline (router up, services started, all robots joined, round 1) and each robo
 PSS and RSS (/proc/<pid>/smaps_rollup, sampled while it runs; PSS splits a page shared by k
 processes k ways, so forked robots, sharing the zygote's imports, count what they really cost).
 
-    python -m bench.fair [--rounds 30] [--reps 3] [--memory 3,24]
+    python -m bench.fair [--rounds 30] [--reps 3] [--memory 24]
 """
 
 from __future__ import annotations
@@ -327,7 +327,7 @@ def memory(robots: Sequence[int], rounds: int = 2, max_ticks: int | None = None)
 @click.option("--rounds", type=int, default=30, show_default=True)
 @click.option("--reps", type=int, default=3, show_default=True)
 @click.option("--max-ticks", type=int, default=None, help="T_max [C4's].")
-@click.option("--memory", "mem", default="3,24", show_default=True, help="N of the memory runs ('': none).")
+@click.option("--memory", "mem", default="24", show_default=True, help="N of the memory runs ('': none).")
 @click.option("--lockstep-floor", nargs=2, type=int, default=None, hidden=True)
 def main(
     rounds: int, reps: int, max_ticks: int | None, mem: str, lockstep_floor: tuple[int, int] | None

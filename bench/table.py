@@ -37,7 +37,7 @@ class BenchConfig:
     c4_max_ticks: int | None = None  # None: C4's T_max (1000)
     c4_reps: int = 3  # interleaved reps of every whole-command variant (bench/fair.py)
     floor_ticks: int = 3000  # bench/floors.py's --ticks
-    memory_robots: tuple[int, ...] = (3, 24)  # robot PSS / RSS at these N, forked and spawned
+    memory_robots: tuple[int, ...] = (24,)  # robot PSS / RSS at these N too (N = 3: the C4 runs')
     memory_rounds: int = 2
     boundary_latency_ms: float = 500.0
     boundary_rounds: int = 4
@@ -61,7 +61,7 @@ class BenchConfig:
 FULL = BenchConfig()
 QUICK = BenchConfig(
     name="quick", learner_steps=500, learner_reps=1, learner_warmup=300, inproc_reps=1, c4_rounds=10,
-    c4_reps=1, floor_ticks=1000, memory_robots=(3,), boundary_rounds=3, scaling_robots=(3, 8),
+    c4_reps=1, floor_ticks=1000, memory_robots=(), boundary_rounds=3, scaling_robots=(3, 8),
     scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
     tls_n=200, tls_reps=1, tls_runs=1, durability_rounds=3, durability_reps=1, durability_saves=10,
@@ -119,7 +119,8 @@ def collect(config: BenchConfig) -> dict[str, Any]:
     res["learner"] = learner.step_rates(config.learner_steps, config.learner_reps, config.learner_warmup)
     res["inproc"] = distributed.c4_wall_time(config.inproc_reps, config.c4_rounds, config.c4_max_ticks)
     res["fair"] = fair.compare(config.c4_rounds, config.c4_reps, config.c4_max_ticks, config.floor_ticks)
-    res["memory"] = fair.memory(config.memory_robots, config.memory_rounds, config.c4_max_ticks)
+    mem = config.memory_robots
+    res["memory"] = fair.memory(mem, config.memory_rounds, config.c4_max_ticks) if mem else []
     res["boundary"] = distributed.boundary_latency(config.boundary_latency_ms, config.boundary_rounds)
     res["scaling"] = (
         distributed.scaling(
@@ -248,6 +249,10 @@ def fair_rows(f: dict[str, Any], k: int) -> list[Row]:
     for stage, what in (("tick_loops_s", "tick loops"), ("boundaries_s", "boundaries and last commit"),
                         ("shutdown_s", "shutdown (world done -> command exit)")):  # fmt: skip
         out.append(Row(f"{shape} distributed {what}, forked", "s", st_fork[stage], anchor, inproc, reps))
+    for what in ("PSS", "RSS"):  # the C4 runs' robot processes, sampled while they ran
+        key = f"{what.lower()}_mib"
+        out.append(Row(f"robot process {what}, N = 3, forked", "MiB", _med(fork[key]), "spawned",
+                       _med(spawned[key]), len(fork[key])))  # fmt: skip
     ticks = max(int(f["global_ticks"]), 1)
     per_tick = 1e6 * st_fork["tick_loops_s"] / ticks
     for name, runs in f["floors"].items():

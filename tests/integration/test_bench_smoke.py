@@ -1,6 +1,6 @@
 """`make bench`'s table on a tiny configuration: every section runs for real (learner, in-process,
 the fair benchmark's whole commands (in-process, distributed forked / spawned / one robot process,
-the bus floor), robot memory at N = 2, a boundary at 500 ms stub latency, N-scaling at N = 2, the
+the bus floor) with the robots' PSS and RSS, a boundary at 500 ms stub latency, N-scaling at N = 2, the
 bus round trip; not the secure profile), then the table's structure is checked and every ratio it
 prints is checked against the quotient of the two values printed beside it."""
 
@@ -48,7 +48,7 @@ def test_tiny_table(tmp_path: Path) -> None:
 
     tiny = table.BenchConfig(
         name="tiny", learner_steps=40, learner_reps=1, learner_warmup=40, inproc_reps=1, c4_rounds=1,
-        c4_max_ticks=60, c4_reps=1, floor_ticks=100, memory_robots=(2,), memory_rounds=1,
+        c4_max_ticks=60, c4_reps=1, floor_ticks=100, memory_robots=(), memory_rounds=1,
         boundary_rounds=2, scaling_robots=(2,), scaling_grouped=((2, 2),),
         scaling_rounds=2, scaling_timeout_s=300, bus_n=50, tls=False, durability_rounds=2, durability_reps=1,
         durability_saves=3, signing_n=50, signing_reps=1,
@@ -77,7 +77,7 @@ def test_tiny_table(tmp_path: Path) -> None:
                    "distributed start-up (command -> round 1)",
                    "distributed tick loops, forked", "distributed boundaries and last commit, forked",
                    "distributed shutdown", "distributed tick loop per global tick, forked",
-                   "robot process PSS, N = 2, forked", "robot process RSS, N = 2, forked",
+                   "robot process PSS, N = 3, forked", "robot process RSS, N = 3, forked",
                    "round boundary at stub latency 500 ms",
                    "Step -> ActionMsg round trip p50, Zenoh", "checkpoint save (",
                    "per round, in-memory bus, durable (fsync, SQLite FULL)",
@@ -86,7 +86,7 @@ def test_tiny_table(tmp_path: Path) -> None:
     anchors = {row[0]: row[3] for row in body}
     assert anchors["learner step, ours (fast)"] == "SB3 DQN"
     assert anchors["C4 K = 1 distributed CLI wall, services spawned"] == "C4 K = 1 in-process CLI wall"
-    assert anchors["robot process PSS, N = 2, forked"] == "spawned"
+    assert anchors["robot process PSS, N = 3, forked"] == "spawned"
     floors = [row for row in body if row[3].startswith("bare lock-step floor")]
     assert [row[3].split("`")[1] for row in floors] == ["bus", "zenoh-peer", "zenoh-client", "pipe"]
     assert anchors["round boundary at stub latency 500 ms, N = 3"] == "L (one LLM call)"
