@@ -94,8 +94,9 @@ lint: install
 
 BENCH_ARGS ?=
 
-## Every benchmark in one run (learners vs SB3; C4 in-process vs distributed vs the bare Zenoh
-## lock-step; boundary vs L; N = 3, 8, 24, 48; bus; mTLS), then one table of medians and ratios,
+## Every benchmark in one run (learners vs SB3; C4 as whole commands: in-process, distributed forked /
+## spawned / one robot process, the bare lock-step floors, robot PSS; boundary vs L; N = 3, 8, 24, 48;
+## bus; mTLS), then one table of medians and ratios,
 ## printed and written to runs/bench/latest.md + latest.json (~6 min here). BENCH_ARGS=--quick: a smoke run.
 bench: install-bench
 	$(PY) -m bench $(BENCH_ARGS)
