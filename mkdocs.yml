@@ -56,9 +56,11 @@ nav:
       - LLMs: llms.md
       - Outputs and reproducing a run: outputs.md
       - Campaigns: campaigns.md
+      - Python API: python-api.md
       - Deployment: deployment.md
       - Watching a run: live-view.md
       - Environments: environments.md
+      - ROS 2 over rmw_zenoh: ros2.md
   - How it works:
       - Architecture: architecture.md
       - Rounds are transactions: transactions.md

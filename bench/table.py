@@ -36,7 +36,6 @@ class BenchConfig:
     c4_rounds: int = 30
     c4_max_ticks: int | None = None  # None: C4's T_max (1000)
     c4_reps: int = 3  # interleaved reps of every whole-command variant (bench/fair.py)
-    floor_ticks: int = 3000  # bench/floors.py's --ticks
     memory_robots: tuple[int, ...] = (24,)  # robot PSS / RSS at these N too (N = 3: the C4 runs')
     memory_rounds: int = 2
     boundary_latency_ms: float = 500.0
@@ -56,16 +55,17 @@ class BenchConfig:
     signing: bool = True
     signing_n: int = 500  # bench/signing.py's --n and --reps
     signing_reps: int = 5
+    floors_ticks: int = 3000  # bench/floors.py: one 3-robot tick per transport (0: skipped)
 
 
 FULL = BenchConfig()
 QUICK = BenchConfig(
     name="quick", learner_steps=500, learner_reps=1, learner_warmup=300, inproc_reps=1, c4_rounds=10,
-    c4_reps=1, floor_ticks=1000, memory_robots=(), boundary_rounds=3, scaling_robots=(3, 8),
+    c4_reps=1, memory_robots=(), boundary_rounds=3, scaling_robots=(3, 8),
     scaling_grouped=((8, 4),), scaling_rounds=3,
     bus_n=500,
     tls_n=200, tls_reps=1, tls_runs=1, durability_rounds=3, durability_reps=1, durability_saves=10,
-    signing_n=200, signing_reps=1,
+    signing_n=200, signing_reps=1, floors_ticks=1000,
 )  # fmt: skip
 
 
@@ -106,7 +106,7 @@ def host() -> dict[str, Any]:
 
 def collect(config: BenchConfig) -> dict[str, Any]:
     """Run every section once, in the order of `make bench`; return their numbers."""
-    from bench import bus, distributed, durability, fair, learner, signing, tls
+    from bench import bus, distributed, durability, fair, floors, learner, signing, tls
 
     started = time.time()
     meta: dict[str, Any] = {
@@ -118,7 +118,8 @@ def collect(config: BenchConfig) -> dict[str, Any]:
     res: dict[str, Any] = {"meta": meta, "settings": dataclasses.asdict(config)}
     res["learner"] = learner.step_rates(config.learner_steps, config.learner_reps, config.learner_warmup)
     res["inproc"] = distributed.c4_wall_time(config.inproc_reps, config.c4_rounds, config.c4_max_ticks)
-    res["fair"] = fair.compare(config.c4_rounds, config.c4_reps, config.c4_max_ticks, config.floor_ticks)
+    # the floors once, in their own section below (bench/floors.py), not interleaved here as well
+    res["fair"] = fair.compare(config.c4_rounds, config.c4_reps, config.c4_max_ticks, floors=())
     mem = config.memory_robots
     res["memory"] = fair.memory(mem, config.memory_rounds, config.c4_max_ticks) if mem else []
     res["boundary"] = distributed.boundary_latency(config.boundary_latency_ms, config.boundary_rounds)
@@ -138,6 +139,7 @@ def collect(config: BenchConfig) -> dict[str, Any]:
         config.durability_rounds, config.durability_reps, config.durability_saves, config.c4_max_ticks
     )
     res["signing"] = signing.signing_cost(config.signing_n, config.signing_reps) if config.signing else None
+    res["floors"] = floors.every_floor(3, config.floors_ticks) if config.floors_ticks else None
     meta["load_end"] = list(os.getloadavg())
     meta["took_s"] = time.time() - started
     return res
@@ -180,7 +182,7 @@ def rows(res: dict[str, Any]) -> list[Row]:
     for side, what in names.items():
         if side in rates:
             out.append(Row(what, "steps/s", _med(rates[side]), "SB3 DQN", _med(sb3), len(sb3)))
-    out += fair_rows(res["fair"], res["settings"]["c4_rounds"])
+    out += fair_rows(res["fair"], res["settings"]["c4_rounds"], res.get("floors"))
     out += memory_rows(res.get("memory") or [])
     b = res["boundary"]
     lat = b["latency_ms"]
@@ -218,10 +220,19 @@ def rows(res: dict[str, Any]) -> list[Row]:
             Row("sign + verify one Step (HMAC-SHA256)", "µs", sig["sign_us"] + sig["verify_us"],
                 "round trip p50, signing off", sig["off p50"], 5),
         ]  # fmt: skip
+    fl = res.get("floors")
+    if fl:  # bench/floors.py: one 3-robot tick, each transport a fresh command
+        peer = fl["zenoh-peer"]
+        out += [
+            Row(f"one {peer['robots']}-robot tick p50, {name}", "µs", fl[variant]["per_tick_us_median"],
+                "raw Zenoh peer floor p50", peer["per_tick_us_median"], fl[variant]["ticks"])
+            for variant, name in (("bus", "this project's bus (peers, signed)"),
+                                  ("zenoh-client", "raw Zenoh via a router"), ("pipe", "os.pipe"))
+        ]  # fmt: skip
     return out
 
 
-def fair_rows(f: dict[str, Any], k: int) -> list[Row]:
+def fair_rows(f: dict[str, Any], k: int, fl: dict[str, Any] | None = None) -> list[Row]:
     """bench/fair.py's whole commands: every distributed variant against the in-process CLI, the
     forked start-up against the spawned one, its stages, its tick loop against the floors."""
     from bench.fair import stage_medians
@@ -255,12 +266,13 @@ def fair_rows(f: dict[str, Any], k: int) -> list[Row]:
                        _med(spawned[key]), len(fork[key])))  # fmt: skip
     ticks = max(int(f["global_ticks"]), 1)
     per_tick = 1e6 * st_fork["tick_loops_s"] / ticks
-    for name, runs in f["floors"].items():
-        got = [r for r in runs if r]
+    floors = {name: [r for r in runs if r] for name, runs in f["floors"].items()}  # interleaved ones
+    for name, got in (fl or {}).items():  # or `make bench`'s floors section (bench/floors.py)
+        floors.setdefault(name, []).append(got)
+    for name, got in floors.items():
         floor = _med([r["per_tick_us_median"] for r in got])
-        missing = "" if got else " (not available: no bench/floors.py)"
         out.append(Row(f"{shape} distributed tick loop per global tick, forked", "µs", per_tick,
-                       f"bare lock-step floor `{name}` per tick{missing}", floor, len(got)))  # fmt: skip
+                       f"bare lock-step floor `{name}` per tick", floor, len(got)))  # fmt: skip
     return out
 
 

@@ -36,11 +36,12 @@ TOOL_DIR = "crossllm"
 OUTSIDE = {"tests": "tests", "bench": "bench"}  # checked for bare imports only
 
 SERVICE_MODULES = tuple(
-    f"services.{name}" for name in ("world", "robot", "board", "metrics", "router", "llm_stub", "local_llm")
+    f"services.{name}"
+    for name in ("world", "robot", "board", "metrics", "router", "llm_stub", "local_llm", "ros2_bridge")
 )
 CONTRACTS_THIRD_PARTY = {"pydantic", "orjson"}
 SHARED_FORBIDDEN = {"asyncio", "zenoh", "httpx", "starlette", "uvicorn", "click"}
-ZENOH_HOME = "services.bus.zenoh_bus"
+ZENOH_HOME = "services.bus.zenoh_"  # zenoh_bus, and the raw sessions beside it (zenoh_ros, zenoh_tap)
 ZENOH_ROUTER = "services.router"  # a router process: zenoh and nothing of the bus (a lean start-up)
 TESTING = "crossllm.testing"  # the test wing: importable by tests, bench and the Makefile only
 OLD_NAMES = ("crossllm.shared", "crossllm.services", "crossllm.contracts")  # when the folders were links
@@ -291,9 +292,11 @@ def test_shared_imports_only_shared_and_contracts_and_no_io_framework() -> None:
 
 
 def test_only_the_zenoh_bus_imports_zenoh() -> None:
-    homes = (ZENOH_HOME, ZENOH_ROUTER)
-    violations = _violations(PROJECT_SOURCES, lambda s, m: _top(m) == "zenoh" and s.module not in homes)
-    assert not violations, _report(f"zenoh imported outside {ZENOH_HOME} and {ZENOH_ROUTER}", violations)
+    def outside(s: Source, m: str) -> bool:
+        return _top(m) == "zenoh" and not s.module.startswith(ZENOH_HOME) and s.module != ZENOH_ROUTER
+
+    violations = _violations(PROJECT_SOURCES, outside)
+    assert not violations, _report(f"zenoh imported outside {ZENOH_HOME}* and {ZENOH_ROUTER}", violations)
 
 
 def test_the_router_process_imports_only_what_it_needs() -> None:

@@ -48,10 +48,10 @@ def test_tiny_table(tmp_path: Path) -> None:
 
     tiny = table.BenchConfig(
         name="tiny", learner_steps=40, learner_reps=1, learner_warmup=40, inproc_reps=1, c4_rounds=1,
-        c4_max_ticks=60, c4_reps=1, floor_ticks=100, memory_robots=(), memory_rounds=1,
+        c4_max_ticks=60, c4_reps=1, memory_robots=(), memory_rounds=1,
         boundary_rounds=2, scaling_robots=(2,), scaling_grouped=((2, 2),),
         scaling_rounds=2, scaling_timeout_s=300, bus_n=50, tls=False, durability_rounds=2, durability_reps=1,
-        durability_saves=3, signing_n=50, signing_reps=1,
+        durability_saves=3, signing_n=50, signing_reps=1, floors_ticks=50,
     )  # fmt: skip
     results = table.collect(tiny)
     md, js = table.write(results, tmp_path)
@@ -81,7 +81,8 @@ def test_tiny_table(tmp_path: Path) -> None:
                    "round boundary at stub latency 500 ms",
                    "Step -> ActionMsg round trip p50, Zenoh", "checkpoint save (",
                    "per round, in-memory bus, durable (fsync, SQLite FULL)",
-                   "round trip p50, run key signing on", "sign + verify one Step"):  # fmt: skip
+                   "round trip p50, run key signing on", "sign + verify one Step",
+                   "one 3-robot tick p50, this project's bus", "one 3-robot tick p50, os.pipe"):  # fmt: skip
         assert any(wanted in name for name in names), (wanted, names)
     anchors = {row[0]: row[3] for row in body}
     assert anchors["learner step, ours (fast)"] == "SB3 DQN"
@@ -90,10 +91,8 @@ def test_tiny_table(tmp_path: Path) -> None:
     floors = [row for row in body if row[3].startswith("bare lock-step floor")]
     assert [row[3].split("`")[1] for row in floors] == ["bus", "zenoh-peer", "zenoh-client", "pipe"]
     assert anchors["round boundary at stub latency 500 ms, N = 3"] == "L (one LLM call)"
-    for what, _unit, value, anchor, anchor_value, ratio, _reps in body:
-        if "(not available" in anchor:  # a floor bench/floors.py would measure, before it exists
-            assert anchor_value == "n/a" and ratio == "n/a", what
-            continue
+    assert anchors["one 3-robot tick p50, this project's bus (peers, signed)"] == "raw Zenoh peer floor p50"
+    for what, _unit, value, _anchor, anchor_value, ratio, _reps in body:
         assert _number(value) > 0 and _number(anchor_value) > 0, what
         assert ratio.endswith("×") and _close(ratio, value, anchor_value), (what, value, anchor_value, ratio)
     boundary = next(row for row in body if row[0].startswith("round boundary"))
@@ -116,8 +115,7 @@ def test_tiny_table(tmp_path: Path) -> None:
     doc = json.loads(js.read_text(encoding="utf-8"))
     assert [r["what"] for r in doc["rows"]] == names
     for r in doc["rows"]:
-        if r["anchor_value"] == r["anchor_value"]:  # not NaN (a floor not available)
-            assert r["ratio"] == pytest.approx(r["value"] / r["anchor_value"])
+        assert r["ratio"] == pytest.approx(r["value"] / r["anchor_value"])
 
     # the fair benchmark's stages add up to each distributed command's wall
     fair = doc["fair"]
