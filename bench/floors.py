@@ -264,7 +264,7 @@ async def _bus_world(
 def _bus_router(endpoint: str) -> None:
     import threading
 
-    from services.bus.zenoh_bus import run_router
+    from services.router import run_router
 
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
