@@ -71,6 +71,7 @@ from crossllm.launch.run_lock import owning
 from crossllm.launch.stop import STOP_QUERY_S
 from crossllm.launch.topology import (
     LAUNCHER_IDENTITY,
+    SUBSCRIBED_FIRST,
     Ros2Export,
     check_grouping,
     check_secure,
@@ -230,13 +231,14 @@ class Launcher:
                     raise LaunchFailed(f"{exc} (log: {child.log_path})") from exc
                 child.argv[child.argv.index("--listen") + 1] = self.endpoint
 
-    def start_recorder(self, args: Sequence[str], env: dict[str, str]) -> None:
-        """Start the recorder and wait (bounded) until it is subscribed: it misses nothing."""
-        ready = self.logs / "recorder.ready.json"
+    def start_subscribed(self, name: str, args: Sequence[str], env: dict[str, str]) -> None:
+        """Start the recorder or the ROS 2 bridge and wait (bounded) until it is subscribed (its
+        ready file): started before the world, it misses nothing of the run."""
+        ready = self.logs / f"{name}.ready.json"
         ready.unlink(missing_ok=True)
-        child = self.start("recorder", args, {**env, READY_FILE_ENV: str(ready)})
+        child = self.start(name, args, {**env, READY_FILE_ENV: str(ready)})
         try:
-            wait_ready_file(ready, "the recorder", ROUTER_START_S, lambda: child.popen.poll() is None,
+            wait_ready_file(ready, f"the {name}", ROUTER_START_S, lambda: child.popen.poll() is None,
                             pid=child.popen.pid)  # fmt: skip
         except NotReady as exc:
             raise LaunchFailed(f"{exc} (log: {child.log_path})") from exc
@@ -476,8 +478,8 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
                     if stub_url is not None and env.get("LLM_STUB_URL") == PENDING_STUB_URL:
                         address = address or stub_url()
                         env = {**env, "LLM_STUB_URL": address}
-                    if spec.name == "recorder":
-                        launcher.start_recorder(spec.args, env)
+                    if spec.name in SUBSCRIBED_FIRST:
+                        launcher.start_subscribed(spec.name, spec.args, env)
                         continue
                     launcher.start(spec.name, spec.args, env)
                 marks["services_started"] = time.time()

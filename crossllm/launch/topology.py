@@ -11,6 +11,8 @@ from services.run_dir import ROS2_BAG_FILE
 from shared.config import ExperimentConfig
 
 LAUNCHER_IDENTITY = "launcher"
+SUBSCRIBED_FIRST = ("recorder", "ros2-bridge")
+"""Started before the world, each in turn, the next only once it says it is subscribed."""
 """The launcher's (and `crossllm watch` / `crossllm stop`'s) identity in a secure profile."""
 
 
@@ -44,11 +46,10 @@ def topology(
     (a profile of `crossllm secure init`) each service is its own identity: world, board,
     metrics, and every robot its robot id. `robots_per_process` > 1 groups consecutive roster
     slots into one robot process each (`robots-<first>-<last>`, sharing one Zenoh session);
-    a secure profile needs one process per robot, as each robot is its own identity. With `ros2`
-    the ROS 2 bridge (services/ros2_bridge; not under a secure profile) starts right after the
-    world, before the robots: the world does not wait for it, and it exports only what it sees
-    once subscribed. With `record` the recorder comes first (services/recorder.py:
-    RUN_DIR/recording.mcap), so that it hears everything the others say."""
+    a secure profile needs one process per robot, as each robot is its own identity. With `record`
+    the recorder comes first (services/recorder.py: RUN_DIR/recording.mcap), then with `ros2` the
+    ROS 2 bridge (services/ros2_bridge; not under a secure profile): the launcher starts the rest
+    only once each says it is subscribed (SUBSCRIBED_FIRST), so neither misses a tick."""
     check_grouping(robots_per_process, secure_dir)
     common = {"CROSSLLM_RUN_ID": run_id, "ZENOH_CONNECT": endpoint}
 
@@ -56,16 +57,16 @@ def topology(
         return secure_env(secure_dir, identity) if secure_dir else {}
 
     specs = [recorder_spec(common, out_dir)] if record else []
-    specs += [
-        ServiceSpec("board", ["board"], {**common, **who("board")}),
-        ServiceSpec("metrics", ["metrics"], {**common, "CROSSLLM_OUT_DIR": str(out_dir), **who("metrics")}),
-        ServiceSpec("world", ["world"], {**common, "CROSSLLM_CONFIG_FILE": str(config_file), **who("world")}),
-    ]
     if ros2 is not None:
         bridge_env = {**common, "ROS_DOMAIN_ID": str(ros2.domain)}
         if ros2.record:
             bridge_env["CROSSLLM_ROS2_BAG"] = str(out_dir / ROS2_BAG_FILE)
         specs.append(ServiceSpec("ros2-bridge", ["ros2-bridge"], bridge_env))
+    specs += [
+        ServiceSpec("board", ["board"], {**common, **who("board")}),
+        ServiceSpec("metrics", ["metrics"], {**common, "CROSSLLM_OUT_DIR": str(out_dir), **who("metrics")}),
+        ServiceSpec("world", ["world"], {**common, "CROSSLLM_CONFIG_FILE": str(config_file), **who("world")}),
+    ]
     robot_env = {**common, "CHECKPOINT_DIR": str(out_dir / "checkpoints")}
     if stub_url:
         robot_env["LLM_STUB_URL"] = stub_url

@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -36,6 +37,7 @@ from contracts import messages as m
 from services import health, runtime
 from services.bus import Bus, Dispatch, Subscription
 from services.bus.zenoh_ros import RosSession
+from services.ready import READY_FILE_ENV, write_ready_file
 from services.ros2_bridge import encode
 from shared import ros2
 from shared.config import ExperimentConfig
@@ -176,6 +178,8 @@ def serve(run_id: str, connect: list[str], domain: int, bag_path: Path | None) -
     async def body(bus: Bus) -> int:
         # subscribed before the configuration is asked for: the first ticks wait here meanwhile
         samples = subscribe_exported(bus, run_id)
+        # the launcher starts the world only once this file says so: the bridge sees round 1, tick 0
+        write_ready_file(os.environ.get(READY_FILE_ENV), subscribed=run_id)
         cfg, _ = await runtime.fetch_config(bus, run_id, runtime.instance_name())
         ros = await RosSession.connect(connect)
         bag: encode.RosBag | None = None

@@ -149,7 +149,9 @@ def test_topology_adds_the_bridge_only_with_ros2(tmp_path: Path) -> None:
     args = (cfg, RUN, tmp_path / "world.json", tmp_path / "run", "tcp/127.0.0.1:7447", None)
     assert "ros2-bridge" not in [s.name for s in topology(*args)]
     names = [s.name for s in topology(*args, ros2=Ros2Export(5, record=True))]
-    assert names[names.index("world") + 1] == "ros2-bridge"  # before the robots: every tick is seen
+    assert names[0] == "ros2-bridge"  # first, waited for (subscribed) before the world: every tick is seen
+    names = [s.name for s in topology(*args, ros2=Ros2Export(5), record=True)]
+    assert names[:3] == ["recorder", "ros2-bridge", "board"]
     bridge = next(s for s in topology(*args, ros2=Ros2Export(5, record=True)) if s.name == "ros2-bridge")
     assert (bridge.name, bridge.args) == ("ros2-bridge", ["ros2-bridge"])
     assert bridge.env["ROS_DOMAIN_ID"] == "5" and bridge.env["CROSSLLM_RUN_ID"] == RUN

@@ -37,7 +37,9 @@ class WorldMessages(StateCore):
         changed_config = self.config_doc is not None and self.config_doc != reply.config
         new_epoch = restore is not None and self.epoch is not None and restore.epoch != self.epoch
         has_data = bool(self.rounds) or any(r.policy_round for r in self.robots.values())
-        if changed_config or (new_epoch and fresh_start and has_data):
+        # a new run only when the last one left data: a boundary of policy 1 may have started it
+        # already (new_run keeps the old configuration until this reply replaces it)
+        if has_data and (changed_config or (new_epoch and fresh_start)):
             self.new_run(now)
         elif new_epoch and restore is not None:  # the same run, its world restarted (or resumed)
             last_kept = restore.round - 1 if restore.stage == "policy" else restore.round
