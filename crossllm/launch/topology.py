@@ -11,9 +11,9 @@ from services.run_dir import ROS2_BAG_FILE
 from shared.config import ExperimentConfig
 
 LAUNCHER_IDENTITY = "launcher"
+"""The launcher's (and `crossllm watch` / `crossllm stop`'s) identity in a secure profile."""
 SUBSCRIBED_FIRST = ("recorder", "ros2-bridge")
 """Started before the world, each in turn, the next only once it says it is subscribed."""
-"""The launcher's (and `crossllm watch` / `crossllm stop`'s) identity in a secure profile."""
 
 
 class SecureProfileError(ValueError):
