@@ -14,8 +14,11 @@ from services.bus.zenoh_bus import ZenohBus
 
 
 async def _watch_while_publishing(
-    endpoint: str, run_id: str, events: list[tuple[str, m.Message]]
+    endpoint: str, run_id: str, events: list[tuple[str, m.Message]], printed_before_last: int = 0
 ) -> tuple[int, list[str]]:
+    """Publish `events` while `watch` follows the run; with `printed_before_last`, the last event
+    (the one that ends the watch) goes out only once that many event lines were printed, so a line
+    still on its way when the end arrives is not what the test measures."""
     lines: list[str] = []
     watcher = asyncio.create_task(watch([endpoint], run_id, lines.append))
     bus = await ZenohBus.connect([endpoint])
@@ -38,8 +41,15 @@ async def _watch_while_publishing(
             for key, message in probes.values():
                 await bus.publish(key, message)
             await asyncio.sleep(0.2)
-        for key, message in events:
+        for key, message in events[:-1]:
             await bus.publish(key, message)
+        printed = 0
+        deadline = loop.time() + 10.0
+        while printed < printed_before_last:
+            printed = sum(1 for line in lines if not any(line.startswith(p) for p in probes))
+            assert loop.time() < deadline, f"{printed} of {printed_before_last} lines within 10 s: {lines}"
+            await asyncio.sleep(0.05)
+        await bus.publish(*events[-1])
         code = await asyncio.wait_for(watcher, 10.0)
     finally:
         watcher.cancel()
@@ -105,7 +115,7 @@ def test_watch_prints_each_robots_advice_once_per_policy(
         (key, _ready(3, 1.5, "", source="fallback_previous", mode="EXPLORE_NEW")),
         (keys.metrics_done(run_id), done),
     ]
-    got, lines = asyncio.run(_watch_while_publishing(zenoh_router, run_id, events))
+    got, lines = asyncio.run(_watch_while_publishing(zenoh_router, run_id, events, printed_before_last=3))
     assert got == 0
     assert lines[:3] == [
         f"[{run_id}] r1 policy 1: parsed | summary: start slow | rationale: closer [31m faster",
