@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import socket
@@ -315,8 +316,14 @@ def run_on_bus(
     return run_main(main)
 
 
+GC_THRESHOLD = (10_000, 10, 10)
+"""A service allocates many short-lived objects per message (decoded models, dicts); the default
+first-generation threshold (700) ran a collection every few ticks of the lock-step."""
+
+
 def run_main(main: Callable[[], Awaitable[int]]) -> int:
     """asyncio.run with the service exit codes (and a cProfile dump with CROSSLLM_PROFILE_DIR)."""
+    gc.set_threshold(*GC_THRESHOLD)
     profile_dir = os.environ.get("CROSSLLM_PROFILE_DIR")  # developer aid: one cProfile dump per process
     if not profile_dir:
         return _run_plain(main)

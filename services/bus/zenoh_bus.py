@@ -1,11 +1,12 @@
 """The Zenoh bus: with services/router.py (a router process, which needs nothing else) the only
 module that imports `zenoh`.
 
-zenoh-python is synchronous and runs callbacks on its own threads. Each callback decodes and
-validates the sample there, then hands it to the service's event loop with
-`loop.call_soon_threadsafe` into a bounded asyncio queue: the hand-overs wait in one list, and
-one scheduled drain runs all that arrived before it (one wake-up of the loop for a burst, not one
-per sample; arrival order kept). Messages the lock-step protocol cannot
+zenoh-python is synchronous and runs callbacks on its own threads. A subscriber's callback runs
+on Zenoh's network thread itself (`_direct`) and only copies the bytes out and hands them to the
+service's event loop with `loop.call_soon_threadsafe`: the hand-overs wait in one list, and one
+scheduled drain runs all that arrived before it (one wake-up of the loop for a burst, not one per
+sample; arrival order kept); the loop verifies, decodes and queues each sample in a bounded
+asyncio queue. Messages the lock-step protocol cannot
 lose go out with reliable delivery and BLOCK congestion control (DROP lost up to a third of a
 burst in our measurements). Every session is closed on every exit path: an unclosed session
 keeps the process alive.
@@ -246,6 +247,13 @@ class _Declared:
                 entity.undeclare()
 
 
+def _direct(callback: Callable[[zenoh.Sample], None]) -> Any:
+    """Run `callback` on Zenoh's network thread itself (not zenoh-python's default extra Python
+    thread: one thread hop and one GIL hand-off less per message). The callback must stay short:
+    while it holds the GIL the link is not read (ours copy bytes out and hand over)."""
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 def _attachment(carrier: Any) -> bytes | None:
     attachment = carrier.attachment
     return None if attachment is None else bytes(attachment.to_bytes())
@@ -410,12 +418,6 @@ class ZenohBus:
             return None
         return checked
 
-    def _offer(self, sub: Subscription, sample: Sample) -> None:
-        with self._inflight_lock:
-            self._inflight -= sample.size
-        if not sub.offer(sample):
-            self.stats.overflow += 1
-
     def _admit(self, size: int) -> bool:
         """Room for `size` more bytes between Zenoh's threads and the loop (a flood faster than the
         service cannot queue up memory without bound: past INFLIGHT_BYTES samples are dropped)."""
@@ -435,33 +437,35 @@ class ZenohBus:
         sub = Subscription(patterns, close, rejections=self.stats.rejections)
 
         def on_sample(sample: zenoh.Sample, window: ReplayWindow) -> None:
-            key = str(sample.key_expr)
+            """On Zenoh's network thread (a direct callback): copy the bytes out and hand them
+            over, nothing more; the loop verifies and decodes (`receive`)."""
             payload = sample.payload.to_bytes()
             if self.loop.is_closed():
                 return
             if not self._admit(len(payload)):
                 self._hand_over(self._overflowed)
                 return
-            signed = self._verified(PUT, key, payload, _attachment(sample), window)  # before decoding
+            self._hand_over(receive, str(sample.key_expr), payload, _attachment(sample), window)
+
+        def receive(key: str, payload: bytes, attachment: bytes | None, window: ReplayWindow) -> None:
+            with self._inflight_lock:
+                self._inflight -= len(payload)
+            signed = self._verified(PUT, key, payload, attachment, window)  # before decoding
             if signed is None:
-                with self._inflight_lock:
-                    self._inflight -= len(payload)
                 return
             try:
                 message = decode(key, payload)
             except InvalidMessage as exc:
-                with self._inflight_lock:
-                    self._inflight -= len(payload)
-                self._hand_over(count_invalid, self.stats, key, exc)
+                count_invalid(self.stats, key, exc)
                 return
             sender = signed.sender if isinstance(signed, Signature) else ""
-            self._hand_over(self._offer, sub, Sample(key, message, len(payload), sender))
+            if not sub.offer(Sample(key, message, len(payload), sender)):
+                self.stats.overflow += 1
 
         for pattern, handle in zip(patterns, declared, strict=True):
             window = ReplayWindow()  # per Zenoh subscriber: overlapping patterns each get the sample
-            handle.entity = self.session.declare_subscriber(
-                pattern, functools.partial(on_sample, window=window)
-            )
+            callback = functools.partial(on_sample, window=window)
+            handle.entity = self.session.declare_subscriber(pattern, _direct(callback))
             self._declared.append(handle)
         return sub
 
