@@ -56,9 +56,10 @@ def _env(**extra: str) -> dict[str, str]:
 
 
 def run_command(argv: Sequence[str], out: Path, env: dict[str, str], sample: bool = False,
-                timeout_s: float = RUN_TIMEOUT_S) -> dict[str, Any]:  # fmt: skip
-    """One whole command from a fresh process: its wall, and (with `sample`) the peak PSS/RSS of
-    every robot process the run's services.json names, sampled while it runs."""
+                timeout_s: float = RUN_TIMEOUT_S, cwd: Path = REPO) -> dict[str, Any]:  # fmt: skip
+    """One whole command from a fresh process (in `cwd`: `python -m` puts it first on sys.path):
+    its wall, and (with `sample`) the peak PSS/RSS of every robot process the run's services.json
+    names, sampled while it runs."""
     peaks: dict[int, tuple[int, int]] = {}
     stop = threading.Event()
 
@@ -76,7 +77,7 @@ def run_command(argv: Sequence[str], out: Path, env: dict[str, str], sample: boo
     started = time.perf_counter()
     try:
         proc = subprocess.run(
-            list(argv), env=env, cwd=REPO, capture_output=True, timeout=timeout_s, check=False
+            list(argv), env=env, cwd=cwd, capture_output=True, timeout=timeout_s, check=False
         )
     finally:
         stop.set()

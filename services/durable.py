@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import secrets
+from collections.abc import Sequence
 from pathlib import Path
 
 SYNC = True  # False only in `make bench`, to measure what the fsyncs cost side by side
@@ -32,9 +33,10 @@ def fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def durable_write(path: Path, data: bytes) -> None:
-    """Replace `path` with `data`, durably: a reader (or a machine coming back from a power
-    loss) sees the old content or the new, never a mix; once this returns the new one stays."""
+def durable_write(path: Path, data: bytes | Sequence[bytes | memoryview]) -> None:
+    """Replace `path` with `data` (or the concatenation of its parts, written one after the
+    other: no joined copy), durably: a reader (or a machine coming back from a power loss) sees
+    the old content or the new, never a mix; once this returns the new one stays."""
     path.parent.mkdir(parents=True, exist_ok=True)
     # a unique temp name: two writers (pods on a shared volume all run as pid 1) never share one;
     # mode 0o666 less the umask, as open() gives (mkstemp's 0o600 would hide run.json from others)
@@ -42,7 +44,8 @@ def durable_write(path: Path, data: bytes) -> None:
     fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
+            for part in [data] if isinstance(data, bytes) else data:
+                handle.write(part)
             handle.flush()
             if SYNC:
                 os.fsync(handle.fileno())

@@ -53,10 +53,11 @@ class RobotBoundaries(RobotRecovery):
             policy=m.PolicyFields(**self.agent.policy.as_dict()), mode=request.mode or "",
             summary=texts["cross_llm_summary"], rationale=texts["rationale"],
         )  # fmt: skip
-        self._checkpoint("policy", request.policy_round)  # ahead of what it makes public
+        await self._checkpoint("policy", request.policy_round)  # ahead of what it makes public
         if call_key is not None:
             await self._send(f"llm/{request.policy_round}/boundary")
         await self.bus.publish(keys.robot_policy(self.run_id, self.robot_id), self.ready)
+        self._prune_checkpoints()
 
     async def _send(self, rid: str) -> None:
         entry = self.outbox.entries.get(rid)
@@ -160,6 +161,7 @@ class RobotBoundaries(RobotRecovery):
             self.outbox.add(keys.board_summary(rid, self.robot_id), summary),
         ]
         self.ended, self.tokens_spent, self.cost_spent_usd = k, end.tokens_spent, end.cost_spent_usd
-        self._checkpoint("round", k)  # ahead of what it makes public
+        await self._checkpoint("round", k)  # ahead of what it makes public
         for row in ids:
             await self._send(row)
+        self._prune_checkpoints()

@@ -4,6 +4,7 @@ newest one the world's restore point allows, and tell the world which (RobotJoin
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import re
 import time
@@ -57,7 +58,12 @@ class RobotRecovery(RobotState):
             return None
         return self.checkpoint_dir / self.run_id / self.robot_id
 
-    def _checkpoint(self, stage: m.Stage, round_index: int) -> None:
+    async def _checkpoint(self, stage: m.Stage, round_index: int) -> None:
+        """Write the checkpoint of `stage` `round_index`; once this returns it is durable, so the
+        caller may publish what it covers. The write runs in a thread (its hashing, writes and
+        fsyncs release the GIL: robots sharing a process, and this one's acks and heartbeat, go on
+        meanwhile); the state is taken here, on the loop, and this robot handles no other message
+        until it is written (its dispatch awaits each handler)."""
         self.stage = (stage, round_index)
         where = self._ckpt_dir
         if where is None:
@@ -70,9 +76,12 @@ class RobotRecovery(RobotState):
             "ready": encode(self.ready).decode() if self.ready else None,
             "outbox": self.outbox.dump(),
         }
-        save_checkpoint(
-            where / f"{stage}-{round_index:04d}.ckpt", {"agent": self.agent.state_dict(), "service": service}
-        )
+        state = {"agent": self.agent.state_dict(), "service": service}
+        await asyncio.to_thread(save_checkpoint, where / f"{stage}-{round_index:04d}.ckpt", state)
+
+    def _prune_checkpoints(self) -> None:
+        """Keep the newest KEEP_CHECKPOINTS: called after what a checkpoint covers is published
+        (a deletion promises nothing durable, so it waits until the boundary's messages are out)."""
         found = sorted(self._checkpoints(), key=lambda c: c[0])  # `.bad` ones are not counted
         for _, path in found[:-KEEP_CHECKPOINTS]:
             path.unlink(missing_ok=True)

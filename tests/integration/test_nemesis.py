@@ -33,6 +33,9 @@ SUBSET = [  # (kind, timing, round, delay s, robot slot): each kind once, mid-ro
     Fault(5, "kill9:router", "tick", 2, 0.1),
     Fault(6, "sigstop:robot", "tick", 2, 0.05, 0),
     Fault(7, "restart:router", "tick", 3, 0.05),
+    # the robot's checkpoints are written in a thread while its loop goes on (issue #22): killed
+    # at a boundary, it restores one the world can replay (each is durable before it is published)
+    Fault(8, "kill9:robot", "boundary", 2, 0.0, 2),
 ]
 
 
@@ -59,7 +62,9 @@ def test_the_reference_equals_an_in_process_run(reference: RunResult, tmp_path: 
     assert diffs["ticks.csv"].rows > 100
 
 
-@pytest.mark.parametrize("fault", SUBSET, ids=[f.kind for f in SUBSET])
+@pytest.mark.parametrize(
+    "fault", SUBSET, ids=[f.kind if f.index < 8 else f"{f.kind}-{f.timing}" for f in SUBSET]
+)
 def test_a_fault_changes_no_row(fault: Fault, reference: RunResult, tmp_path: Path) -> None:
     result = run_workload(WORKLOAD, _run_id(f"f{fault.index}"), tmp_path, fault, DEADLINE_S)
     check_against(result, reference)

@@ -7,6 +7,9 @@ the fallback's choice of checkpoint given a listing with damaged ones and a rest
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
 import os
 import zipfile
 from pathlib import Path
@@ -17,7 +20,7 @@ import pytest
 
 from contracts import messages as m
 from services import durable
-from services.checkpoint import MAGIC, CorruptCheckpoint, load_checkpoint, save_checkpoint
+from services.checkpoint import MAGIC, MAGIC_V1, CorruptCheckpoint, load_checkpoint, save_checkpoint
 from services.robot.recovery import BAD_SUFFIX, choose_checkpoint
 from services.world.state import RollBack, RunFailed, Unrecoverable, older_restore
 
@@ -105,7 +108,7 @@ def test_a_flipped_bit_anywhere_is_detected(tmp_path: Path) -> None:
     path = tmp_path / "policy-0004.ckpt"
     save_checkpoint(path, STATE)
     blob = path.read_bytes()
-    offsets = range(len(blob))  # every byte: header, zip headers, directory and data
+    offsets = range(len(blob))  # every byte: header, JSON layout and the arrays' bytes
     reasons = set()
     for offset in offsets:
         damaged = bytearray(blob)
@@ -114,7 +117,7 @@ def test_a_flipped_bit_anywhere_is_detected(tmp_path: Path) -> None:
         with pytest.raises(CorruptCheckpoint) as caught:
             load_checkpoint(path)
         reasons.add(caught.value.reason.split(":")[0].split(" (")[0])
-    assert len(offsets) > 500
+    assert len(offsets) > 56 + 160 + 100  # header, 160 bytes of weights, the layout
     assert reasons == {"not a checkpoint", "SHA-256 mismatch", "truncated or extended"}
 
 
@@ -127,16 +130,71 @@ def test_a_file_that_is_not_a_checkpoint_and_a_missing_one_name_the_file(tmp_pat
         load_checkpoint(tmp_path / "round-0002.ckpt")
 
 
-def test_a_checkpoint_of_the_older_format_still_loads_and_its_damage_is_named(tmp_path: Path) -> None:
-    """A bare zip (written before the header): loaded by zip's own checks, damage still a
-    CorruptCheckpoint rather than a BadZipFile traceback."""
+def _format_1_payload(state: dict[str, Any]) -> bytes:
+    """The payload format 1 wrote, built here by hand: a zip of state.json and arrays.npz."""
+    arrays = {"/weights": state["weights"]}
+    tree = {"weights": {"__ndarray__": "/weights"}, "eps": state["eps"], "history": state["history"]}
+    npz = io.BytesIO()
+    np.savez(npz, *arrays.values())
+    payload = io.BytesIO()
+    with zipfile.ZipFile(payload, "w") as zf:
+        zf.writestr("state.json", json.dumps({"tree": tree, "names": {"/weights": "arr_0"}}))
+        zf.writestr("arrays.npz", npz.getvalue())
+    return payload.getvalue()
+
+
+def test_a_checkpoint_of_format_1_still_loads_and_so_does_a_bare_zip(tmp_path: Path) -> None:
+    """Checkpoints written before format 2 (the zip of an .npz) restore: with the header of
+    format 1 by its digest, without any header (a bare zip) by zip's own checks, whose damage is
+    still a CorruptCheckpoint rather than a BadZipFile traceback."""
+    data = _format_1_payload(STATE)
     path = tmp_path / "round-0002.ckpt"
-    save_checkpoint(path, STATE)
-    path.write_bytes(path.read_bytes()[56:])  # the payload alone: the old format
+    path.write_bytes(MAGIC_V1 + hashlib.sha256(data).digest() + len(data).to_bytes(8, "big") + data)
+    assert _same(load_checkpoint(path), STATE)
+    path.write_bytes(MAGIC_V1 + bytes(32) + len(data).to_bytes(8, "big") + data)
+    with pytest.raises(CorruptCheckpoint, match="SHA-256 mismatch"):
+        load_checkpoint(path)
+    path.write_bytes(data)
     assert zipfile.is_zipfile(path)
     assert _same(load_checkpoint(path), STATE)
-    path.write_bytes(path.read_bytes()[:-30])
+    path.write_bytes(data[:-30])
     with pytest.raises(CorruptCheckpoint, match=r"round-0002\.ckpt: unreadable content \("):
+        load_checkpoint(path)
+
+
+def test_format_2_is_the_json_layout_then_each_arrays_raw_bytes(tmp_path: Path) -> None:
+    """The payload byte by byte: 8-byte JSON length, the JSON (tree and each array's dtype,
+    shape and offset), then the arrays as they lie in memory, in the tree's order; a transposed
+    (non-contiguous) array is written in C order and comes back equal and writable."""
+    state = {"a": np.array([1, 2], dtype="<i2"), "b": [np.arange(6, dtype="<f4").reshape(2, 3).T], "n": 7}
+    path = tmp_path / "policy-0001.ckpt"
+    save_checkpoint(path, state)
+    blob = path.read_bytes()
+    assert blob[:16] == MAGIC == b"CROSSLLM-CKPT-2\n"
+    payload = blob[56:]
+    assert blob[16:48] == hashlib.sha256(payload).digest()
+    size = int.from_bytes(payload[:8], "big")
+    doc = json.loads(payload[8 : 8 + size])
+    assert doc == {
+        "tree": {"a": {"__ndarray__": "/a"}, "b": [{"__ndarray__": "/b/0"}], "n": 7},
+        "arrays": {"/a": ["<i2", [2], 0], "/b/0": ["<f4", [3, 2], 4]},
+    }
+    c_order = np.array([[0, 3], [1, 4], [2, 5]], dtype="<f4").tobytes()
+    assert payload[8 + size :] == b"\x01\x00\x02\x00" + c_order  # 4 + 24 bytes, nothing else
+    back = load_checkpoint(path)
+    assert back["n"] == 7 and back["a"].dtype == np.dtype("<i2") and back["a"].tolist() == [1, 2]
+    assert back["b"][0].tolist() == [[0.0, 3.0], [1.0, 4.0], [2.0, 5.0]] and back["b"][0].flags.writeable
+
+
+def test_an_array_of_python_objects_is_refused_on_save_and_on_load(tmp_path: Path) -> None:
+    path = tmp_path / "round-0001.ckpt"
+    with pytest.raises(TypeError, match="/x holds Python objects"):
+        save_checkpoint(path, {"x": np.array([{"a": 1}], dtype=object)})
+    assert not path.exists()
+    doc = json.dumps({"tree": {"__ndarray__": "/x"}, "arrays": {"/x": ["|O", [1], 0]}}).encode()
+    data = len(doc).to_bytes(8, "big") + doc + bytes(8)
+    path.write_bytes(MAGIC + hashlib.sha256(data).digest() + len(data).to_bytes(8, "big") + data)
+    with pytest.raises(CorruptCheckpoint, match="of Python objects"):
         load_checkpoint(path)
 
 
@@ -213,3 +271,10 @@ def test_a_robot_restored_to_nothing_fails_the_run_naming_its_bad_files() -> Non
     )
     lost = older_restore(m.RobotJoined(robot_id="r2", instance_id="i", stage="fresh", round=0), "round 3")
     assert type(lost) is RunFailed and "are its checkpoints on a volume that survives restarts?" in str(lost)
+
+
+def test_a_durable_write_of_parts_writes_them_one_after_the_other(tmp_path: Path) -> None:
+    target = tmp_path / "a.ckpt"
+    durable.durable_write(target, [b"head|", memoryview(b"body"), memoryview(np.arange(2, dtype="<u2"))])
+    assert target.read_bytes() == b"head|body\x00\x00\x01\x00"
+    assert [p.name for p in tmp_path.iterdir()] == ["a.ckpt"]
