@@ -44,6 +44,17 @@ each publishes its totals as it exits (services/runtime.py run_on_bus), after th
 that metrics saw; metrics stops waiting as soon as every other service's liveliness token is gone
 (the report goes out before the token), or after this long."""
 GROUP_MAX = 256  # rows committed as one group at most (a steady inflow still gets acknowledged)
+
+
+@dataclass(frozen=True)
+class _Ack:
+    """A stored row's acknowledgement, waiting for its group's commit."""
+
+    slot: int
+    row: str
+
+
+_Pending = Callable[[], Awaitable[None]] | _Ack  # an action or an ack waiting for the group's commit
 Row = TypeVar("Row", m.TickBatch, m.RecordRow, m.LlmCallRow, m.RoundSummaryMsg)
 __all__ = ["MetricsService", "MetricsStore", "StoreOfAnotherRun", "open_store"]  # the store's, re-exported
 
@@ -77,7 +88,7 @@ class MetricsService:
         # a slot's completeness only grows, so a new row checks its own slot, not the whole round
         self._ready: set[int] = set()
         self._ready_round = 0
-        self._after_commit: list[Callable[[], Awaitable[None]]] = []  # what waits for the group's commit
+        self._after_commit: list[_Pending] = []  # what waits for the group's commit
         self._announced = 0  # the last round a RoundCommitted went out for
         self._tracking_lock = asyncio.Lock()
 
@@ -207,14 +218,18 @@ class MetricsService:
             log.info("round %d committed", self.committed)
         await self._once_durable(self._announce)
 
-    async def _announce(self) -> None:
-        """RoundCommitted for rounds not yet announced; the exports once round K committed."""
-        assert self.store is not None
+    async def _announce_commit(self) -> None:
+        """RoundCommitted, if a round committed since the last one was announced."""
         if self.committed > self._announced:
             self._announced = self.committed
             await self.bus.publish(
                 keys.metrics_committed(self.run_id), m.RoundCommitted(round=self.committed)
             )
+
+    async def _announce(self) -> None:
+        """RoundCommitted for rounds not yet announced; the exports once round K committed."""
+        assert self.store is not None
+        await self._announce_commit()
         if self.tracking is not None:
             await self._track()
         if self.committed == self.cfg.rounds and not self.exports_written:
@@ -266,9 +281,7 @@ class MetricsService:
             if stored == "conflict":  # still acknowledged: a row of that id is stored
                 what = f"a different {type(row).__name__} {row_id(row)}: the first is kept"
                 self._reject(key, "conflict", what)
-            ack = m.RowsAck(robot_id=self.order[slot], ids=[row_id(row)])
-            ack_key = keys.metrics_ack(self.run_id, self.order[slot])
-            await self._once_durable(lambda: self.bus.publish(ack_key, ack))
+            await self._once_durable(_Ack(slot, row_id(row)))
             # a tick call completes its round only once the TickBatch announcing it is in (the
             # per-tick LLM sends thousands of them a round: no full round check for each)
             tick_call = isinstance(row, m.LlmCallRow) and row.tick is not None
@@ -283,26 +296,43 @@ class MetricsService:
 
         return handle
 
-    async def _once_durable(self, action: Callable[[], Awaitable[None]]) -> None:
+    async def _once_durable(self, action: _Pending) -> None:
         """`action` now if the store commits every row itself, else after the group's commit."""
         assert self.store is not None
         if self.store.deferred:
             self._after_commit.append(action)
+        elif isinstance(action, _Ack):
+            await self._acknowledge([action])
         else:
             await action()
 
+    async def _acknowledge(self, acks: list[_Ack]) -> None:
+        """One RowsAck per robot for its rows among `acks`, in the order of their first rows."""
+        ids: dict[int, list[str]] = {}
+        for ack in acks:
+            ids.setdefault(ack.slot, []).append(ack.row)
+        for slot, rows in ids.items():
+            robot = self.order[slot]
+            await self.bus.publish(keys.metrics_ack(self.run_id, robot), m.RowsAck(robot_id=robot, ids=rows))
+
     async def _flush(self) -> None:
         """Group commit: the rows stored since the last flush become durable with one fsync, and
-        only then are they acknowledged and the rounds they completed announced, in arrival
-        order. A row per transaction cost a WAL fsync each: 3N + calls of them at a round's end.
+        only then are the rounds they completed announced and they acknowledged (one RowsAck per
+        robot). A row per transaction cost a WAL fsync each: 3N + calls of them at a round's end.
         (A round counts as committed within its group, so the next round's rows that arrive in
         the same group are not refused as future ones; nobody hears of it before the fsync.)"""
         if not self._after_commit or self.store is None:
             return
         self.store.commit()
         actions, self._after_commit = self._after_commit, []
+        # the commit first, then one ack per robot, then the rest in arrival order: the world
+        # waits for the commit, while an ack only lets a robot drop rows (at N = 48 a round's end
+        # used to publish ~190 single-row acks before it)
+        await self._announce_commit()
+        await self._acknowledge([a for a in actions if isinstance(a, _Ack)])
         for action in actions:
-            await action()
+            if not isinstance(action, _Ack):
+                await action()
 
     async def _ingest(self, dispatch: Dispatch[str], inbox: Subscription) -> str:
         """Handle every sample in order until a handler returns the run's end phase; the rows

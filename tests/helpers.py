@@ -143,6 +143,17 @@ def queued(sub: Any) -> list[Any]:
     return out
 
 
+async def take_acked(sub: Any, rows: int, timeout_s: float = 5.0) -> list[tuple[str, list[str]]]:
+    """(robot, ids) of the next RowsAck messages of `sub` until they acknowledge `rows` rows in
+    all (each within `timeout_s`): metrics sends one per robot per group commit, not one per row."""
+    got: list[tuple[str, list[str]]] = []
+    while sum(len(ids) for _, ids in got) < rows:
+        ack = (await sub.get(timeout_s)).message
+        assert isinstance(ack, m.RowsAck), ack
+        got.append((ack.robot_id, list(ack.ids)))
+    return got
+
+
 def pids_with_env(*pairs: str) -> list[int]:
     """Live processes whose environment holds every `KEY=value` of `pairs` (zombies have none)."""
     wanted = [pair.encode() for pair in pairs]

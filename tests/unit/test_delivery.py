@@ -27,7 +27,7 @@ from services.metrics import MetricsService, MetricsStore, StoreOfAnotherRun, op
 from services.robot import Outbox
 from shared.config import resolve_config
 from shared.llm.writers import LlmRequest, LlmResponse
-from tests.helpers import queued
+from tests.helpers import queued, take_acked
 
 RUN = "deliv"
 
@@ -372,10 +372,10 @@ def test_metrics_acknowledges_every_row_and_commits_rounds_in_order(tmp_path: Pa
         ]
 
         await _publish_round(bus, 1, (100, None))
-        assert len(await _take(acks, 12)) == 12
+        assert sum(len(ids) for _, ids in await take_acked(acks, 12)) == 12
         assert await _take(commits, 1) == [m.RoundCommitted(round=1)]
         await _publish_round(bus, 2, (40, 2))  # re-sent (not acknowledged): now they fit
-        assert len(await _take(acks, 12)) == 12
+        assert sum(len(ids) for _, ids in await take_acked(acks, 12)) == 12
         done = await _take(commits, 2)
         assert done[0] == m.RoundCommitted(round=2)
         assert isinstance(done[1], m.ExportsWritten) and (done[1].records, done[1].ticks) == (6, 12)
@@ -656,3 +656,30 @@ def test_metrics_acknowledges_a_burst_of_rows_after_one_commit_that_made_them_du
     seen = asyncio.run(scenario())
     assert commits == [0]  # one commit for the burst, with none of it durable before
     assert seen == [("r1", ["record/1"], 3), ("r2", ["record/1"], 3), ("r3", ["record/1"], 3)]
+
+
+def test_a_group_commit_announces_the_round_first_then_acknowledges_once_per_robot(tmp_path: Path) -> None:
+    """A whole round in one burst: one fsync, then RoundCommitted (the world waits for it), then
+    one RowsAck per robot naming its four rows in arrival order (not twelve single-row acks)."""
+    cfg = resolve_config("C4", overrides=[("rounds", 2), ("seed", 7)])
+
+    async def scenario() -> list[m.Message]:
+        hub = MemoryHub()
+        bus = MemoryBus(hub)
+        out = bus.subscribe(keys.metrics_ack_all(RUN), keys.metrics_committed(RUN))
+        service = MetricsService(MemoryBus(hub), RUN, cfg, tmp_path, db_path=tmp_path / "metrics.sqlite")
+        task = asyncio.create_task(service.run())
+        await _state(bus)
+        await _publish_round(bus, 1, (100, None))  # all twelve in the inbox before metrics runs again
+        got = await _take(out, 4)
+        await asyncio.sleep(0.05)
+        got += queued(out)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        return got
+
+    got = asyncio.run(scenario())
+    assert got[0] == m.RoundCommitted(round=1)
+    assert _acked(got[1:]) == [
+        (robot, ["ticks/1", "record/1", "summary/1", "llm/1/boundary"]) for robot in ROBOTS
+    ]

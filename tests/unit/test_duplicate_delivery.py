@@ -28,7 +28,7 @@ from shared.policy.schema import Action
 from shared.robot.agent import start_pose
 from shared.wire import motion_of, observation_msg, outcome_msg, transition_msg
 from shared.world.rollout import Rollout
-from tests.helpers import queued
+from tests.helpers import queued, take_acked
 
 RUN = "glue-deliv"
 ROBOTS = ("r1", "r2", "r3")
@@ -142,7 +142,7 @@ def test_metrics_replayed_and_reordered_rows_give_the_in_order_exports_once(tmp_
         # a different record of r2 round 1 (finish 999): kept out, the first one wins
         await bus.publish(keys.telemetry_record(RUN, "r2"), _record("r2", 1, finish_tick=999))
         sent += 1
-        await _take(acks, sent)  # every copy is acknowledged (a re-sent row is stored already)
+        await take_acked(acks, sent)  # every copy is acknowledged (a re-sent row is stored already)
         assert await _take(commits, 1) == [m.RoundCommitted(round=1)]
         # round 2 in yet another order, with round-1 rows re-sent in between (already committed)
         sent = 0
@@ -151,13 +151,13 @@ def test_metrics_replayed_and_reordered_rows_give_the_in_order_exports_once(tmp_
                 await bus.publish(*_rows(robot, 2)[kind])
                 await bus.publish(*_rows(robot, 1)[kind])
                 sent += 2
-        await _take(acks, sent)
+        await take_acked(acks, sent)
         done = await _take(commits, 2)
         # after the exports: the whole of round 2 once more changes nothing
         for robot in ROBOTS:
             for key, row in _rows(robot, 2).values():
                 await bus.publish(key, row)
-        await _take(acks, 12)
+        await take_acked(acks, 12)
         state = await _state(bus)
         assert (state.committed, state.missing, state.exports_written) == (2, [], True)
         late = queued(commits)
