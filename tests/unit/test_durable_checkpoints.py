@@ -278,3 +278,19 @@ def test_a_durable_write_of_parts_writes_them_one_after_the_other(tmp_path: Path
     durable.durable_write(target, [b"head|", memoryview(b"body"), memoryview(np.arange(2, dtype="<u2"))])
     assert target.read_bytes() == b"head|body\x00\x00\x01\x00"
     assert [p.name for p in tmp_path.iterdir()] == ["a.ckpt"]
+
+
+def test_format_2_keeps_every_dtype_and_shape_a_state_may_hold(tmp_path: Path) -> None:
+    """0-d, boolean, big-endian, unsigned and empty arrays (an empty one last: its offset is the
+    payload's end) come back with their dtype, shape and values, writable."""
+    state = {"zero_d": np.array(7, dtype="<i4"), "flags": np.array([True, False]),
+             "big": np.array([1.5, 2.5], dtype=">f8"), "u8": np.arange(3, dtype=np.uint8),
+             "scalar": np.float64(3.5), "empty": np.zeros((0, 15), dtype=np.float32)}  # fmt: skip
+    path = tmp_path / "round-0001.ckpt"
+    save_checkpoint(path, state)
+    back = load_checkpoint(path)
+    assert back["scalar"] == 3.5 and type(back["scalar"]) is float
+    for name in ("zero_d", "flags", "big", "u8", "empty"):
+        want, got = state[name], back[name]
+        assert (got.dtype, got.shape) == (want.dtype, want.shape) and np.array_equal(got, want), name
+        assert got.flags.writeable
