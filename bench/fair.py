@@ -152,7 +152,7 @@ def stages(run_dir: Path, t0: float, t_end: float) -> dict[str, float]:
     }
     with contextlib.suppress(OSError, ValueError):
         marks = json.loads((run_dir / "logs" / "launch.json").read_text(encoding="utf-8"))
-        for key in ("router_up", "services_started"):
+        for key in ("cli", "launch", "router_up", "zygote_ready", "services_started"):
             if key in marks:
                 out[f"{key}_s"] = float(marks[key]) - t0
     return out
@@ -272,13 +272,20 @@ def print_section(out: dict[str, Any]) -> None:
               f"{med(row['rss_mib']):8.1f}")  # fmt: skip
     print(
         "  start-up timeline (s after the command started): "
-        "router up / services started / robots joined / round 1"
+        "launch / router up / zygote ready / services started / robots joined / round 1"
     )
     for name in DISTRIBUTED:
         s = stage_medians(out[name])
         marks = " / ".join(
             f"{s.get(k, float('nan')):.2f}"
-            for k in ("router_up_s", "services_started_s", "joined_s", "round1_s")
+            for k in (
+                "launch_s",
+                "router_up_s",
+                "zygote_ready_s",
+                "services_started_s",
+                "joined_s",
+                "round1_s",
+            )
         )
         print(f"  {name:<36} {marks}")
     ticks = max(out["global_ticks"], 1)

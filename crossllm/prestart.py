@@ -18,6 +18,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO
@@ -29,6 +30,8 @@ ENV_ROOM = 32 * 1024
 TITLE_ROOM = 2048
 """Bytes reserved in the zygote's command line for a child's (what /proc/<pid>/cmdline shows)."""
 _PR_SET_PDEATHSIG = 1
+ENTERED = time.time()
+"""When the tool's code began (this module is its first): RUN_DIR/logs/launch.json's `cli` mark."""
 
 Zygote = tuple["subprocess.Popen[bytes]", socket.socket]
 _prestarted: Zygote | None = None

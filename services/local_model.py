@@ -17,8 +17,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import httpx
-
 from shared.policy.schema import TEXT_FIELDS
 
 if TYPE_CHECKING:
@@ -181,6 +179,8 @@ def moved_local_endpoint(cfg: ExperimentConfig, old_url: str, new_url: str) -> E
 def wait_healthy(address: str, timeout_s: float, running: Callable[[], bool] = lambda: True) -> None:
     """Poll `address`/health until it answers 200. LocalLlmUnavailable when `timeout_s` passes
     (naming the last answer) or as soon as `running()` says the server is gone."""
+    import httpx  # here: the launcher imports this module for `moved_local_endpoint` alone
+
     url = address.replace("://0.0.0.0:", "://127.0.0.1:") + "/health"
     deadline = time.monotonic() + timeout_s
     last = "no answer"

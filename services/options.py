@@ -19,14 +19,16 @@ import types
 import typing
 from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 import click
 from pydantic import BaseModel, ValidationError
-from pydantic_settings import BaseSettings
+
+if TYPE_CHECKING:  # the servers' settings models import it; `crossllm run` needs none of it
+    from pydantic_settings import BaseSettings
 
 F = TypeVar("F", bound=Callable[..., Any])
-S = TypeVar("S", bound=BaseSettings)
+S = TypeVar("S", bound="BaseSettings")
 
 CONTEXT: dict[str, Any] = {"help_option_names": ["-h", "--help"]}
 """The context settings of every command: `-h` is `--help`."""

@@ -36,6 +36,10 @@ log = logging.getLogger("crossllm.serve")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # services/bus/zenoh_bus.py's (tests/unit/test_router.py)
 SECURE_DIR_ENV = "CROSSLLM_SECURE_DIR"  # services/bus/zenoh_bus.py's
 EXIT_DONE, EXIT_FAILED = 0, 1  # services/runtime.py's
+NO_SCOUTING_DELAY = {"multicast": {"enabled": False}, "delay": 0}
+"""Scouting of the router: none by multicast, and no wait in `zenoh.open` for peers to connect
+(Zenoh's default `scouting/delay` is 500 ms; a router that connects to nothing waited it out on
+every start, the largest part of a run's start-up)."""
 
 
 class RouterError(Exception):
@@ -52,8 +56,9 @@ def _require_tls(endpoints: Sequence[str]) -> None:
 
 
 def router_config(listen: Sequence[str]) -> zenoh.Config:
-    """A router on explicit endpoints, multicast scouting off (nothing discovered behind our back)."""
-    conf: dict[str, Any] = {"mode": "router", "scouting": {"multicast": {"enabled": False}}}
+    """A router on explicit endpoints, multicast scouting off (nothing discovered behind our back)
+    and no scouting delay (`NO_SCOUTING_DELAY`)."""
+    conf: dict[str, Any] = {"mode": "router", "scouting": NO_SCOUTING_DELAY}
     if listen:
         conf["listen"] = {"endpoints": list(listen)}
     return zenoh.Config.from_json5(json.dumps(conf))
@@ -78,6 +83,7 @@ def secure_router_config(directory: str | Path, listen: Sequence[str] = ()) -> z
         for option, name in files.items():
             conf.insert_json5(f"transport/link/tls/{option}", json.dumps(str(base / name)))
         conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(base / "users.txt")))
+        conf.insert_json5("scouting/delay", "0")  # it connects to nothing (NO_SCOUTING_DELAY)
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     except zenoh.ZError as exc:

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from contracts import messages as m
 from services.durable import durable_write
-from services.provenance import provenance
-from shared.config import ExperimentConfig
-from shared.experiment import RunResult
-from shared.exports import llm_call_line, render_csv, render_json, render_jsonl, transcript_line
-from shared.llm.advisor import describe_advisor
+
+if TYPE_CHECKING:  # write_run imports what it writes with: the launcher imports this module too
+    from shared.config import ExperimentConfig
+    from shared.experiment import RunResult
 
 EXPORT_FILES = (
     "records.csv",
@@ -55,6 +53,11 @@ def summary_document(
 def write_run(out_dir: Path, result: RunResult) -> dict[str, Any]:
     """Write every export of one run, each durably (services/durable.py: the world says `done`
     only once metrics reported them written); returns the run's summary metrics."""
+    from contracts import messages as m
+    from services.provenance import provenance
+    from shared.exports import llm_call_line, render_csv, render_json, render_jsonl, transcript_line
+    from shared.llm.advisor import describe_advisor
+
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = result.summary()
     durable_write(out_dir / "records.csv", render_csv(m.RecordRow, result.records).encode())

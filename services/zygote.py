@@ -9,6 +9,7 @@ writes would otherwise un-share those pages in every child) and then serves fork
 Unix SEQPACKET socket it inherited (`--fd`):
 
     request  {"op": "spawn", "id", "argv": [python, "-m", module, *args], "env", "cwd"} + the log fd
+    first    {"ready": pid, "forks": [module, ...], "at": epoch seconds (its imports done)}
     replies  {"id", "pid"} | {"id", "error"}        events  {"exited": pid, "code": returncode}
 
 A forked child is what `python -m module args` with that environment would be: its own session and
@@ -39,6 +40,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -152,7 +154,7 @@ class Zygote:
         signal.set_wakeup_fd(self._wake_w)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the launcher ends it by closing the socket
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the launcher's to handle
-        self._send({"ready": self.pid, "forks": self.forks})
+        self._send({"ready": self.pid, "forks": self.forks, "at": time.time()})
         while True:
             readable, _, _ = select.select([self.sock.fileno(), self._wake_r], [], [], 5.0)
             if self._wake_r in readable:

@@ -32,6 +32,10 @@ from contracts.rows import columns
 from shared.config import ConfigError, ExperimentConfig
 from shared.control.controllers import DqnController, RuleController
 from shared.control.encoding import encode_state, prior_one_hot
+from shared.eval_schedule import EVAL_CONTROLLERS as EVAL_CONTROLLERS  # the schedule, re-exported
+from shared.eval_schedule import check_eval_config as check_eval_config
+from shared.eval_schedule import eval_rounds as eval_rounds
+from shared.eval_schedule import evaluates_after as evaluates_after
 from shared.metrics.summary import RoundOutcome
 from shared.policy.schema import ACTIONS, Action, Policy, regional_action
 from shared.robot.ucb import platform_lower_bound
@@ -44,27 +48,6 @@ if TYPE_CHECKING:
 
 EVAL_COLUMNS = columns(m.EvalRow)
 """The columns of evals.csv: the fields of its row model."""
-EVAL_CONTROLLERS = ("rule", "dqn", "double_dqn")
-
-
-def check_eval_config(cfg: ExperimentConfig) -> None:
-    """ConfigError when the configuration asks for an evaluation it cannot run."""
-    if cfg.eval_every > 0 and cfg.controller not in EVAL_CONTROLLERS:
-        raise ConfigError(
-            f"eval_every = {cfg.eval_every}: evaluation rollouts need a controller that acts greedily "
-            f"without an LLM ({', '.join(EVAL_CONTROLLERS)}); controller {cfg.controller!r} calls its "
-            "LLM every tick and an evaluation makes no LLM call (set eval_every = 0)"
-        )
-
-
-def evaluates_after(cfg: ExperimentConfig, round_index: int) -> bool:
-    """Whether evaluation episodes run after round `round_index` (k % E == 0, k = 1..K)."""
-    return cfg.eval_every > 0 and 1 <= round_index <= cfg.rounds and round_index % cfg.eval_every == 0
-
-
-def eval_rounds(cfg: ExperimentConfig) -> list[int]:
-    """The rounds after which evaluation episodes run."""
-    return [k for k in range(1, cfg.rounds + 1) if evaluates_after(cfg, k)]
 
 
 def greedy_action(controller: Controller, policy: Policy, obs: Observation) -> Action:

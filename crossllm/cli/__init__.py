@@ -21,28 +21,47 @@ from crossllm import prestart
 
 prestart.prestart()  # a distributed `crossllm run`: the zygote imports while the rest of the tool does
 
+import importlib  # noqa: E402
+
 import click  # noqa: E402
 
-from crossllm.cli.campaign import campaign_cmd  # noqa: E402
-from crossllm.cli.config import presets, show_config  # noqa: E402
-from crossllm.cli.record import record_cmd  # noqa: E402
-from crossllm.cli.replay import replay_cmd  # noqa: E402
-from crossllm.cli.report import report_cmd  # noqa: E402
-from crossllm.cli.run import run  # noqa: E402
-from crossllm.cli.secure import secure_group  # noqa: E402
-from crossllm.cli.serve import serve_cmd  # noqa: E402
-from crossllm.cli.watch import stop_cmd, watch_cmd  # noqa: E402
-from crossllm.view.cli import view  # noqa: E402
 from services.options import CONTEXT  # noqa: E402
 
+COMMANDS = {  # name -> (module, attribute): a command's module is imported only when it runs
+    "run": ("crossllm.cli.run", "run"),
+    "campaign": ("crossllm.cli.campaign", "campaign_cmd"),
+    "report": ("crossllm.cli.report", "report_cmd"),
+    "config": ("crossllm.cli.config", "show_config"),
+    "serve": ("crossllm.cli.serve", "serve_cmd"),
+    "secure": ("crossllm.cli.secure", "secure_group"),
+    "watch": ("crossllm.cli.watch", "watch_cmd"),
+    "stop": ("crossllm.cli.watch", "stop_cmd"),
+    "presets": ("crossllm.cli.config", "presets"),
+    "view": ("crossllm.view.cli", "view"),
+    "record": ("crossllm.cli.record", "record_cmd"),
+    "replay": ("crossllm.cli.replay", "replay_cmd"),
+}
+"""A distributed `crossllm run` imports what `run` needs, not every command's code (start-up)."""
 
-@click.group(context_settings=CONTEXT)
+
+class LazyGroup(click.Group):
+    """A group whose commands are imported on first use (`COMMANDS`); `--help` imports them all."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted({*COMMANDS, *self.commands})
+
+    def get_command(self, ctx: click.Context | None, cmd_name: str) -> click.Command | None:
+        if cmd_name not in self.commands and cmd_name in COMMANDS:
+            module, attribute = COMMANDS[cmd_name]
+            command = getattr(importlib.import_module(module), attribute)
+            assert isinstance(command, click.Command) and command.name == cmd_name, cmd_name
+            self.add_command(command)
+        return self.commands.get(cmd_name)
+
+
+@click.group(cls=LazyGroup, context_settings=CONTEXT)
 def main() -> None:
     """crossllm: one LLM per robot, UCB-guided refinement, a policy-conditioned Double DQN."""
 
 
-for _command in (run, campaign_cmd, report_cmd, show_config, serve_cmd, secure_group, watch_cmd, stop_cmd,
-                 presets, view, record_cmd, replay_cmd):  # fmt: skip
-    main.add_command(_command)
-
-__all__ = ["main"]
+__all__ = ["COMMANDS", "main"]

@@ -9,7 +9,7 @@ import datetime as dt
 import importlib.util
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -28,7 +28,6 @@ from crossllm.cli.options import (
     set_option,
     track_option,
 )
-from crossllm.cli.report import write_report
 from crossllm.launch import (
     PRIVATE_ENDPOINT,
     ConfigFailed,
@@ -47,11 +46,11 @@ from crossllm.launch import (
 from crossllm.launch.local_llm import PLACEHOLDER_URL, local_sets, wanted_slots
 from crossllm.launch.run_lock import check_free
 from crossllm.launch.topology import Ros2Export
-from services.llm_writers import roster_writer
 from shared.config import ConfigError, ExperimentConfig, generated_roster
-from shared.llm.writers import PolicyWriter
-from shared.metrics.tables import table_ii, table_iii, table_iv
 from shared.ros2 import DOMAIN_MAX
+
+if TYPE_CHECKING:
+    from shared.llm.writers import PolicyWriter
 
 SECURE_ENDPOINT = "tls/127.0.0.1:7447"
 
@@ -232,7 +231,7 @@ def run(
     if llm == "stub":
         sets = (*sets, "llm.backend=stub")
     if llm != "local":
-        configs, writers = _configs(config, config_file, sets, flags)
+        configs, writers = _configs(config, config_file, sets, flags, in_process)
         _run(configs, writers, config, out, run_id, settings, report)
         return
     # --llm local: llama.cpp with the shipped SmolLM2 on loopback, every robot pointed at it
@@ -243,7 +242,9 @@ def run(
 
     try:
         with serving_local_llm(log_dir, slots, _echo_err) as server:
-            configs, writers = _configs(config, config_file, local_sets(server.base_url, sets), flags)
+            configs, writers = _configs(
+                config, config_file, local_sets(server.base_url, sets), flags, in_process
+            )
             local = dataclasses.replace(settings, local_llm=server)
             _run(configs, writers, config, out, run_id, local, report)
     except LocalLlmError as exc:
@@ -261,20 +262,29 @@ def _built(
 
 
 def _configs(
-    config: str | None, config_file: Path | None, sets: Sequence[str], flags: dict[str, Any]
-) -> tuple[list[ExperimentConfig], list[PolicyWriter]]:
-    """The configurations asked for and their in-process policy writers (exit 2 if one cannot run)."""
+    config: str | None, config_file: Path | None, sets: Sequence[str], flags: dict[str, Any], in_process: bool
+) -> tuple[list[ExperimentConfig], list[PolicyWriter | None]]:
+    """The configurations asked for and their in-process policy writers (exit 2 if one cannot run).
+    A distributed run's services make their own: it builds only the remote LLM's (`http`), whose
+    endpoints and keys are checked here, before anything starts (the stub's and the rule's need no
+    check, nor the LLM client's imports)."""
     try:
         configs = build_configs(config, config_file, sets, flags)
-        writers = [roster_writer(cfg) for cfg in configs]
+        writers = [_writer(cfg) if in_process or cfg.llm.backend == "http" else None for cfg in configs]
     except (ConfigError, ValueError) as exc:
         fail(str(exc))
     check_tracking(configs)
     return configs, writers
 
 
+def _writer(cfg: ExperimentConfig) -> PolicyWriter:
+    from services.llm_writers import roster_writer
+
+    return roster_writer(cfg)
+
+
 def _run(
-    configs: list[ExperimentConfig], writers: list[PolicyWriter], config: str | None, out: Path | None,
+    configs: list[ExperimentConfig], writers: list[PolicyWriter | None], config: str | None, out: Path | None,
     run_id: str | None, settings: RunSettings, report: bool,
 ) -> None:  # fmt: skip
     first = configs[0]
@@ -326,6 +336,9 @@ def _exit_codes() -> Iterator[None]:
 def _print_results(
     summaries: dict[str, dict[str, Any]], first: ExperimentConfig, out_dir: Path, report: bool
 ) -> None:
+    from crossllm.cli.report import write_report
+    from shared.metrics.tables import table_ii, table_iii, table_iv
+
     labels = {slot.robot_id: slot.model for slot in first.robots}
     click.echo("\nTable II: overall performance (ours, with the paper's values beneath)\n")
     click.echo(table_ii(summaries, reference=True))

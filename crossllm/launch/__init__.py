@@ -14,22 +14,63 @@
 - `runs`         — what `crossllm run` runs: configurations one after another, or a resumption.
 """
 
-from crossllm.launch.launcher import RunStopped, launch_distributed
-from crossllm.launch.local_llm import LocalLlmError, serving_local_llm
-from crossllm.launch.processes import (
-    PRIVATE_ENDPOINT,
-    SERVICE_MODULES,
-    free_port,
-    service_command,
-    spawn,
-    stop_processes,
-)
-from crossllm.launch.router import Router
-from crossllm.launch.run_identity import ResumeError, check_run_id, run_connect
-from crossllm.launch.run_lock import RunDirBusy
-from crossllm.launch.runs import ConfigFailed, RunSettings, resume_run, run_configs
-from crossllm.launch.stop import request_stop
-from crossllm.launch.topology import LAUNCHER_IDENTITY, SecureProfileError, check_grouping
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from crossllm.launch.launcher import RunStopped, launch_distributed
+    from crossllm.launch.local_llm import LocalLlmError, serving_local_llm
+    from crossllm.launch.processes import (
+        PRIVATE_ENDPOINT,
+        SERVICE_MODULES,
+        free_port,
+        service_command,
+        spawn,
+        stop_processes,
+    )
+    from crossllm.launch.router import Router
+    from crossllm.launch.run_identity import ResumeError, check_run_id, run_connect
+    from crossllm.launch.run_lock import RunDirBusy
+    from crossllm.launch.runs import ConfigFailed, RunSettings, resume_run, run_configs
+    from crossllm.launch.stop import request_stop
+    from crossllm.launch.topology import LAUNCHER_IDENTITY, SecureProfileError, check_grouping
+
+_HOME = {  # name -> its module: imported on first use, so that `crossllm run` imports what it runs
+    "RunStopped": "launcher",
+    "launch_distributed": "launcher",
+    "LocalLlmError": "local_llm",
+    "serving_local_llm": "local_llm",
+    "PRIVATE_ENDPOINT": "processes",
+    "SERVICE_MODULES": "processes",
+    "free_port": "processes",
+    "service_command": "processes",
+    "spawn": "processes",
+    "stop_processes": "processes",
+    "Router": "router",
+    "ResumeError": "run_identity",
+    "check_run_id": "run_identity",
+    "run_connect": "run_identity",
+    "RunDirBusy": "run_lock",
+    "ConfigFailed": "runs",
+    "RunSettings": "runs",
+    "resume_run": "runs",
+    "run_configs": "runs",
+    "request_stop": "stop",
+    "LAUNCHER_IDENTITY": "topology",
+    "SecureProfileError": "topology",
+    "check_grouping": "topology",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "LAUNCHER_IDENTITY",

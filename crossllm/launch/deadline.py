@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from services.llm_client import MAX_DELAY_S
 from shared.config import ExperimentConfig, LlmEndpoint
-from shared.evaluation import eval_rounds
+from shared.eval_schedule import eval_rounds
 
 JOIN_ALLOWANCE_S = 120.0
 """Every service up, connected and joined (the world's default join wait)."""
@@ -18,6 +17,8 @@ DEADLINE_MARGIN_S = 120.0
 
 def llm_call_bound_s(endpoint: LlmEndpoint) -> float:
     """The longest one LLM call can take: every attempt timing out, every backoff waited."""
+    from services.llm_client import MAX_DELAY_S  # httpx and the prompts: only a run with a remote LLM
+
     waits = sum(min(MAX_DELAY_S, endpoint.backoff_s * 2.0**i) for i in range(endpoint.max_retries))
     return endpoint.timeout_s * (endpoint.max_retries + 1) + waits
 

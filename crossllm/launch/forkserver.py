@@ -84,6 +84,8 @@ class Forkserver:
         self.proc: subprocess.Popen[bytes] | None = None
         self.sock: socket.socket | None = None
         self.forks: frozenset[str] | None = None
+        self.ready_at: float | None = None
+        """When (epoch s) the zygote had imported the service code and served its first request."""
         self.failed: str | None = None
         """Why the zygote is not used (it did not come up, or died); services are then spawned."""
         self._children: dict[int, ForkedProcess] = {}
@@ -109,6 +111,7 @@ class Forkserver:
     def _handle(self, doc: dict[str, Any]) -> None:
         if "ready" in doc:
             self.forks = frozenset(str(m) for m in doc.get("forks", []))
+            self.ready_at = float(doc.get("at", time.time()))
         elif "exited" in doc:
             child = self._children.pop(int(doc["exited"]), None)
             if child is not None:

@@ -33,6 +33,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
+from crossllm import prestart
 from crossllm.launch.deadline import run_deadline_s
 from crossllm.launch.forkserver import Forkserver, start_method
 from crossllm.launch.health import SERVICE_LIVENESS, Liveness, free_bytes, space_needed, used_bytes
@@ -91,14 +92,15 @@ from services.local_model import moved_local_endpoint
 from services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 from services.run_dir import resolved_config_dict
 from shared.config import ExperimentConfig
-from shared.evaluation import check_eval_config
+from shared.eval_schedule import check_eval_config
 
 STATUS_FILE = "services.json"
 """In RUN_DIR/logs/: {name: {"pid", "restarts", "exit_codes", "state"}}, for fault injectors."""
 TIMELINE_FILE = "launch.json"
-"""In RUN_DIR/logs/: when (wall clock, epoch seconds) the launch began, its router was up, its
-services were started, its world exited, the other participants exited and everything was
-stopped (bench/fair.py reads it)."""
+"""In RUN_DIR/logs/: when (wall clock, epoch seconds) the tool's code began (`cli`), the launch
+began, its router was up, the zygote had imported the service code (`zygote_ready`), each service
+was started (`started`: {name: t}), all were, its world exited, the other participants exited and
+everything was stopped (bench/fair.py reads it; docs/benchmarks.md has a measured timeline)."""
 SERVERS = frozenset({"router", "llm-stub"})
 """Children that serve until stopped; every other one is a participant that ends with the run."""
 _ASSIGNED = frozenset({"ROBOT_SLOT", "ROBOT_SLOTS"})
@@ -176,6 +178,7 @@ class Launcher:
         self._helpers: list[subprocess.Popen[bytes]] = []
         self.run_key_file: Path | None = None  # handed to every child (CROSSLLM_RUN_KEY_FILE)
         self.primary_exited: float | None = None  # when (epoch s) `run`'s primary exited
+        self.started: dict[str, float] = {}  # when (epoch s) each child was first started
 
     # starting
     def use_forkserver(self) -> None:
@@ -201,7 +204,9 @@ class Launcher:
         full_env = {**inherited, **env, "PYTHONUNBUFFERED": "1", **self._key_env()}
         if self.run_id is not None:
             full_env.setdefault("CROSSLLM_RUN_ID", self.run_id)
-        return self.supervisor.start(name, argv, full_env, append=self.append_logs, liveness=self.liveness)
+        child = self.supervisor.start(name, argv, full_env, append=self.append_logs, liveness=self.liveness)
+        self.started[name] = time.time()
+        return child
 
     def _key_env(self) -> dict[str, str]:
         """The run key's path for a child (the key itself never goes into env, argv or logs)."""
@@ -457,7 +462,7 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
         config_file.parent.mkdir(parents=True, exist_ok=True)
         config_file.write_text(json.dumps(resolved_config_dict(cfg)), encoding="utf-8")
         deadline = run_deadline_s(cfg) if timeout_s is None else timeout_s
-        marks = {"launch": launched}
+        marks = {"cli": prestart.ENTERED, "launch": launched}
         with handling_signals(launcher) if handle_signals else contextlib.nullcontext():
             try:
                 if start_method() == "fork":
@@ -510,8 +515,11 @@ def launch_distributed(cfg: ExperimentConfig, run_id: str, out_dir: Path, endpoi
 
 def _write_timeline(path: Path, marks: dict[str, float], launcher: Launcher) -> None:
     """RUN_DIR/logs/launch.json (TIMELINE_FILE); best effort: a full disk loses it, not the run."""
-    forked = launcher.forkserver is not None and launcher.forkserver.failed is None
-    doc = {**marks, "start": "fork" if forked else "spawn"}
+    server = launcher.forkserver
+    forked = server is not None and server.failed is None
+    doc: dict[str, Any] = {**marks, "start": "fork" if forked else "spawn", "started": launcher.started}
+    if server is not None and server.ready_at is not None:
+        doc["zygote_ready"] = server.ready_at
     if launcher.primary_exited is not None:
         doc["world_exited"] = launcher.primary_exited
     with contextlib.suppress(OSError):

@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from crossllm.launch.launcher import RunInterrupted, launch_distributed
 from crossllm.launch.local_llm import restart_local_llm
@@ -23,13 +23,11 @@ from crossllm.launch.run_lock import owning
 from crossllm.launch.topology import Ros2Export
 from crossllm.progress import ProgressDisplay, RunProgress, choose_mode
 from services.health import is_disk_full
-from services.run_dir import resolved_config_dict, summary_document, write_run
-from services.tracking import track_result
+from services.run_dir import resolved_config_dict, summary_document
 from shared.config import ExperimentConfig
-from shared.experiment import run_experiment
-from shared.exports import render_json
-from shared.llm.advisor import describe_advisor
-from shared.llm.writers import PolicyWriter
+
+if TYPE_CHECKING:
+    from shared.llm.writers import PolicyWriter
 
 Echo = Callable[[str], None]
 """Where a line for the person at the terminal goes (the command line's stderr)."""
@@ -77,10 +75,11 @@ def progress_display(cfg: ExperimentConfig, quiet: bool) -> ProgressDisplay:
 
 
 def run_configs(
-    configs: Sequence[ExperimentConfig], writers: Sequence[PolicyWriter], base_id: str, out_dir: Path,
+    configs: Sequence[ExperimentConfig], writers: Sequence[PolicyWriter | None], base_id: str, out_dir: Path,
     settings: RunSettings, echo: Echo,
 ) -> dict[str, dict[str, Any]]:  # fmt: skip
-    """Run every configuration (its policy writer beside it) and return their summaries. One
+    """Run every configuration (its policy writer beside it: needed in-process only, where None is
+    its `roster_writer`) and return their summaries. One
     configuration is run `base_id` in `out_dir`; several are `<base_id>-<config>` in
     `out_dir/<config>`, with a summary.json of them all in `out_dir`."""
     with owning(out_dir):  # the whole invocation owns its directory (run_lock)
@@ -88,7 +87,7 @@ def run_configs(
 
 
 def _run_configs(
-    configs: Sequence[ExperimentConfig], writers: Sequence[PolicyWriter], base_id: str, out_dir: Path,
+    configs: Sequence[ExperimentConfig], writers: Sequence[PolicyWriter | None], base_id: str, out_dir: Path,
     settings: RunSettings, echo: Echo,
 ) -> dict[str, dict[str, Any]]:  # fmt: skip
     several = len(configs) > 1
@@ -100,10 +99,7 @@ def _run_configs(
         display = progress_display(cfg, settings.quiet)
         try:
             if settings.in_process:
-                with owning(target):
-                    result = run_experiment(cfg, writer, rid, display.on_round)
-                    summaries[cfg.config] = write_run(target, result)
-                    track_result(result, target)
+                summaries[cfg.config] = _in_process(cfg, writer, rid, target, display)
             else:
                 summaries[cfg.config] = _launch(cfg, rid, target, settings, display, resume=False)
         finally:
@@ -114,10 +110,30 @@ def _run_configs(
             f"{time.perf_counter() - started:.1f} s -> {target}"
         )
     if several:
+        from shared.exports import render_json
+        from shared.llm.advisor import describe_advisor
+
         advisors = {cfg.config: describe_advisor(resolved_config_dict(cfg)) for cfg in configs}
         doc = summary_document(base_id, configs[0].seed, summaries, advisors)
         (out_dir / "summary.json").write_bytes(render_json(doc))
     return summaries
+
+
+def _in_process(
+    cfg: ExperimentConfig, writer: PolicyWriter | None, run_id: str, target: Path, display: ProgressDisplay
+) -> dict[str, Any]:
+    """One configuration in this process (the engine is imported here: a distributed run needs none
+    of it)."""
+    from services.llm_writers import roster_writer
+    from services.run_dir import write_run
+    from services.tracking import track_result
+    from shared.experiment import run_experiment
+
+    with owning(target):
+        result = run_experiment(cfg, writer or roster_writer(cfg), run_id, display.on_round)
+        summary = write_run(target, result)
+        track_result(result, target)
+    return summary
 
 
 def resume_run(run_dir: Path, settings: RunSettings, echo: Echo) -> tuple[ExperimentConfig, dict[str, Any]]:

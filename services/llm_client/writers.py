@@ -107,6 +107,20 @@ def _ssl_context() -> ssl.SSLContext:
     return httpx.create_ssl_context()
 
 
+@functools.lru_cache(maxsize=1)
+def _no_ca_context() -> ssl.SSLContext:
+    """A verifying TLS context that trusts no CA: what a plain http:// endpoint's client gets (the
+    stub, a local server), never loading the CA bundle it would not use (~50 ms of every robot's
+    start-up); a redirect to https would fail verification, not go unverified."""
+    return ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+
+
+def _verify(endpoint: LlmEndpoint, transport: object | None) -> ssl.SSLContext | bool:
+    if transport is not None:
+        return True
+    return _ssl_context() if endpoint.base_url.lower().startswith("https:") else _no_ca_context()
+
+
 def _timeouts(endpoint: LlmEndpoint) -> httpx.Timeout:
     return httpx.Timeout(endpoint.timeout_s)
 
@@ -127,7 +141,7 @@ class HttpPolicyWriter:
     ) -> None:
         self._call = ChatCompletionsCall(endpoint, seed, read_api_key(endpoint), clock, now, on_attempt)
         self._sleep = sleep
-        verify: ssl.SSLContext | bool = _ssl_context() if transport is None else True
+        verify = _verify(endpoint, transport)
         self._client = httpx.AsyncClient(transport=transport, timeout=_timeouts(endpoint), verify=verify)
 
     def __repr__(self) -> str:
@@ -187,7 +201,7 @@ class SyncHttpPolicyWriter:
         return _run_coroutine(lambda: self._complete(request))
 
     async def _complete(self, request: LlmRequest) -> LlmResponse:
-        verify: ssl.SSLContext | bool = _ssl_context() if self._transport is None else True
+        verify = _verify(self._endpoint, self._transport)
         async with httpx.AsyncClient(
             transport=self._transport, timeout=_timeouts(self._endpoint), verify=verify
         ) as client:

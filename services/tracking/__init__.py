@@ -12,12 +12,14 @@ import importlib.util
 import logging
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from contracts import messages as m
 from services.tracking.base import Tracker, flat_params, round_scalars
-from shared.config import ExperimentConfig
-from shared.experiment import RunResult
+
+if TYPE_CHECKING:  # `check_available` is called before a run starts: no engine imported for it
+    from contracts import messages as m
+    from shared.config import ExperimentConfig
+    from shared.experiment import RunResult
 
 log = logging.getLogger("crossllm.tracking")
 BACKENDS: dict[str, str] = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}

@@ -255,7 +255,10 @@ def test_an_unreachable_endpoint_and_a_missing_key_say_so_without_the_key(
 # -- no command line takes a key -------------------------------------------------------------------
 def _options(command: click.Command, path: str) -> Iterator[tuple[str, click.Parameter]]:
     if isinstance(command, click.Group):
-        for name, sub in command.commands.items():
+        ctx = click.Context(command)
+        for name in command.list_commands(ctx):  # crossllm.cli imports each command on first use
+            sub = command.get_command(ctx, name)
+            assert sub is not None, name
             yield from _options(sub, f"{path} {name}")
     for param in command.params:
         yield path, param

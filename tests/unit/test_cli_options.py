@@ -32,7 +32,10 @@ def _field_names(model: type[BaseModel]) -> set[str]:
 
 def _options(command: click.Command, path: tuple[str, ...] = ()) -> Iterator[tuple[str, click.Option]]:
     if isinstance(command, click.Group):
-        for name, sub in command.commands.items():
+        ctx = click.Context(command)
+        for name in command.list_commands(ctx):  # crossllm.cli imports each command on first use
+            sub = command.get_command(ctx, name)
+            assert sub is not None, name
             yield from _options(sub, (*path, name))
         return
     for param in command.params:

@@ -4,6 +4,7 @@ seeds), and where `watch`/`view`/`stop` connect (a run's own router, recorded in
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import sys
@@ -211,7 +212,7 @@ def test_the_endpoint_comes_from_the_option_or_crossllm_endpoint(
     import crossllm.campaign as camp
     from crossllm.cli import main
 
-    cli_run = sys.modules["crossllm.cli.run"]  # the package's `run` is the command
+    cli_run = importlib.import_module("crossllm.cli.run")  # imported on first use by crossllm.cli
 
     seen: list[str] = []
     monkeypatch.setattr(cli_run, "run_configs", lambda *a, **k: seen.append(a[4].endpoint) or {})

@@ -127,7 +127,8 @@ def _option(command: click.Command, name: str) -> click.Option:
 
 def test_the_world_and_the_tool_share_the_configuration_options() -> None:
     world = _command("services.world")
-    run = crossllm_main.commands["run"]
+    run = crossllm_main.get_command(None, "run")
+    assert run is not None
     for name, envvar in [("config_file", "CROSSLLM_CONFIG_FILE"), ("sets", None)]:
         mine, tools = _option(world, name), _option(run, name)
         assert mine.opts == tools.opts and mine.metavar == tools.metavar
