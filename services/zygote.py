@@ -322,8 +322,11 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     sock = socket.socket(fileno=int(args[args.index("--fd") + 1]))
     child = Zygote(sock, preload()).serve()
-    if child is None:
-        sys.exit(0)
+    if child is None:  # the launcher closed the socket: exit without tearing down what it imported
+        for stream in (sys.stdout, sys.stderr):  # (~0.1 s of frees the launcher's shutdown waited on)
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(0)
     run_child(child)
 
 

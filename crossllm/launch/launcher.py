@@ -109,6 +109,7 @@ user's ROBOT_SLOTS=0,1,2 (for `crossllm serve robot`) would pin every robot it s
 FINISH_GRACE_S = 120.0
 """How long the participants may take to exit once the world finished."""
 POLL_S = 0.05
+"""The longest a supervision pass waits for news (`Launcher._idle`: a forked child's exit ends it)."""
 
 HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -179,6 +180,7 @@ class Launcher:
         self.run_key_file: Path | None = None  # handed to every child (CROSSLLM_RUN_KEY_FILE)
         self.primary_exited: float | None = None  # when (epoch s) `run`'s primary exited
         self.started: dict[str, float] = {}  # when (epoch s) each child was first started
+        self.stopped: dict[str, float] = {}  # when (epoch s) `stop_all` had stopped what
 
     # starting
     def use_forkserver(self) -> None:
@@ -299,7 +301,7 @@ class Launcher:
                     f"run not finished after {timeout_s:.0f} s (its deadline; --run-timeout sets it): "
                     f"still running: {self._describe_running()}; {primary} log: {tail(main.log_path)}"
                 )
-            time.sleep(POLL_S)
+            self._idle(POLL_S)
         code = main.exit_code
         self.primary_exited = time.time()
         sup.freeze()
@@ -335,7 +337,15 @@ class Launcher:
                     f"exited {code}: stopped"
                 )
                 return
-            time.sleep(POLL_S)
+            self._idle(POLL_S)
+
+    def _idle(self, timeout_s: float) -> None:
+        """Wait for news up to `timeout_s`: a forked child's exit (the zygote's message) ends the
+        wait at once; a spawned one's is seen at the next pass."""
+        if self.forkserver is not None and self.forkserver.sock is not None:
+            self.forkserver.pump(timeout_s)
+        else:
+            time.sleep(timeout_s)
 
     def _describe_running(self) -> str:
         parts = []
@@ -376,9 +386,11 @@ class Launcher:
 
     def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
         self.supervisor.stop_all(grace_s)
+        self.stopped["children_stopped"] = time.time()
         stop_processes(self._helpers, grace_s=1.0)
         if self.forkserver is not None:
             self.forkserver.close()
+            self.stopped["zygote_closed"] = time.time()
 
 
 @contextlib.contextmanager
@@ -517,7 +529,8 @@ def _write_timeline(path: Path, marks: dict[str, float], launcher: Launcher) -> 
     """RUN_DIR/logs/launch.json (TIMELINE_FILE); best effort: a full disk loses it, not the run."""
     server = launcher.forkserver
     forked = server is not None and server.failed is None
-    doc: dict[str, Any] = {**marks, "start": "fork" if forked else "spawn", "started": launcher.started}
+    doc: dict[str, Any] = {**marks, **launcher.stopped, "start": "fork" if forked else "spawn",
+                           "started": launcher.started}  # fmt: skip
     if server is not None and server.ready_at is not None:
         doc["zygote_ready"] = server.ready_at
     if launcher.primary_exited is not None:
