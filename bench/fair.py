@@ -17,8 +17,9 @@ A distributed run's wall is cut, from the world's log and RUN_DIR/logs/launch.js
 (rollout done -> the next round starts, or the last commit -> the world finished) and shutdown
 (the world finished -> the command exited); the four add up to the wall. Beside it the start-up
 timeline (launch, router up, zygote ready, services started, all robots joined, round 1) and each
-robot process's peak PSS and RSS (/proc/<pid>/smaps_rollup, sampled while it runs; PSS splits a page shared by k
-processes k ways, so forked robots, sharing the zygote's imports, count what they really cost).
+robot process's peak PSS and RSS (/proc/<pid>/smaps_rollup, sampled while it runs; PSS splits a
+page shared by k processes k ways, so forked robots, sharing the zygote's imports, count what they
+really cost).
 
     python -m bench.fair [--rounds 30] [--reps 3] [--memory 24]
 """

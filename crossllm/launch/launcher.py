@@ -305,8 +305,20 @@ class Launcher:
         code = main.exit_code
         self.primary_exited = time.time()
         sup.freeze()
+        if code == EXIT_DONE:
+            self._stop_done_with()
         self._await_participants(primary, code)
         return code
+
+    def _stop_done_with(self) -> None:
+        """Once the world is done no robot calls the LLM again: the stub gets its SIGTERM now, so
+        that its exit (~0.1 s: uvicorn looks for it every 0.1 s) overlaps the other participants'
+        instead of following them (`stop_all` reaps it). Not after a stop: a robot may be writing
+        its next policy when the world stops at a commit."""
+        stub = self.supervisor.children.get("llm-stub")
+        if stub is not None and stub.state == "running" and stub.popen.poll() is None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(stub.popen.pid, signal.SIGTERM)
 
     def _await_participants(self, primary: str, code: int) -> None:
         """Wait up to `finish_grace_s` for the others to exit. The world said done (or stopped)
