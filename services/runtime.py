@@ -88,12 +88,36 @@ def stopped_exit_code() -> int:
     return int(os.environ.get("CROSSLLM_STOPPED_EXIT_CODE", EXIT_STOPPED))
 
 
+PRESENCE_WAIT_S = 5.0
+"""How long a starting service waits for the liveliness token of the one it asks first (`until_alive`)
+before it asks anyway, retrying as before."""
+
+
+async def until_alive(bus: Bus, key: str, timeout_s: float = PRESENCE_WAIT_S) -> bool:
+    """Wait until the liveliness token `key` is up (True), at most `timeout_s` (False). A service
+    asks its peer once that peer's token is up (each declares it after serving its queries): its
+    first query is answered instead of retried 0.2 s later (one such retry per hop of the start-up
+    chain world -> metrics -> world -> robots was most of the start-up after the forks)."""
+    watch = bus.watch_presence(key)
+    try:
+        async with asyncio.timeout(timeout_s):
+            while not (await watch.get()).alive:
+                pass
+        return True
+    except TimeoutError:
+        return False
+    finally:
+        watch.close()
+
+
 async def fetch_config(
     bus: Bus, run_id: str, requester: str, timeout_s: float = 120.0
 ) -> tuple[ExperimentConfig, dict[str, Any]]:
-    """Ask the world for the resolved configuration until it answers (or `timeout_s` passes)."""
+    """Ask the world for the resolved configuration until it answers (or `timeout_s` passes),
+    first waiting (bounded) for its token: it serves the configuration before declaring it."""
     key = keys.world_config(run_id)
     what = f"no world answered {key}"
+    await until_alive(bus, keys.alive(run_id, "world"), min(PRESENCE_WAIT_S, timeout_s))
     reply = await query_until(bus, key, m.ConfigQuery(requester=requester), m.ConfigReply, timeout_s, what)
     try:
         return resolve_config(file_values=reply.config, where="world configuration"), reply.config

@@ -60,6 +60,7 @@ class WorldService(WorldRounds):
         subs = [*self._inbox.values(), policies, after]
         presence = asyncio.create_task(self._watch_presence())
         try:
+            await runtime.until_alive(self.bus, keys.alive(rid, "metrics"))  # it serves its state first
             first = await self._recovery_point() + 1
             # every round committed (a world restarted after the last commit): nothing to roll back
             self.restore_point = ("policy", first) if first <= rounds else ("round", rounds)

@@ -1,9 +1,11 @@
 """A distributed `crossllm run` starts its router having imported only what it needs (issue #22
 item 2): no LLM client, no engine, no numpy before the router is up; the rest of the tool's
-commands are imported on first use."""
+commands are imported on first use; the start-up's small waits (the router's, a plain-http LLM
+client's, a service's first query) are cut."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import ssl
@@ -13,9 +15,12 @@ from pathlib import Path
 
 import click
 
+from contracts import keys
 from crossllm.cli import COMMANDS, main
+from services.bus.memory import MemoryBus, MemoryHub
 from services.llm_client.writers import _verify
 from services.router import router_config
+from services.runtime import until_alive
 from shared.config import LlmEndpoint
 
 HEAVY = ("httpx", "numpy", "torch", "pandas", "uvicorn", "fastapi", "pydantic_settings",
@@ -67,3 +72,20 @@ def test_a_plain_http_endpoint_loads_no_ca_bundle_and_https_verifies() -> None:
 def test_the_router_does_not_wait_out_zenoh_s_scouting_delay() -> None:
     conf = router_config(["tcp/127.0.0.1:0"])
     assert json.loads(conf.get_json("scouting/delay")) == 0
+
+
+def test_until_alive_returns_once_the_token_is_up_and_false_after_its_bound() -> None:
+    async def scenario() -> tuple[bool, bool, bool]:
+        hub = MemoryHub()
+        asker, peer = MemoryBus(hub), MemoryBus(hub)
+        key = keys.alive("lean", "world")
+        late = asyncio.create_task(until_alive(asker, key, 5.0))
+        await asyncio.sleep(0.05)
+        token = peer.token(key)  # comes up while it waits
+        came = await asyncio.wait_for(late, 1.0)
+        already = await asyncio.wait_for(until_alive(asker, key, 5.0), 1.0)  # reported at once
+        token.close()
+        never = await until_alive(asker, keys.alive("lean", "metrics"), 0.1)
+        return came, already, never
+
+    assert asyncio.run(scenario()) == (True, True, False)
