@@ -16,9 +16,10 @@ A distributed run's wall is cut, from the world's log and RUN_DIR/logs/launch.js
 (command start -> round 1 starts), tick loops (each round's start -> its rollout done), boundaries
 (rollout done -> the next round starts, or the last commit -> the world finished) and shutdown
 (the world finished -> the command exited); the four add up to the wall. Beside it the start-up
-timeline (router up, services started, all robots joined, round 1) and each robot process's peak
-PSS and RSS (/proc/<pid>/smaps_rollup, sampled while it runs; PSS splits a page shared by k
-processes k ways, so forked robots, sharing the zygote's imports, count what they really cost).
+timeline (launch, router up, zygote ready, services started, all robots joined, round 1) and each
+robot process's peak PSS and RSS (/proc/<pid>/smaps_rollup, sampled while it runs; PSS splits a
+page shared by k processes k ways, so forked robots, sharing the zygote's imports, count what they
+really cost).
 
     python -m bench.fair [--rounds 30] [--reps 3] [--memory 24]
 """
@@ -153,7 +154,7 @@ def stages(run_dir: Path, t0: float, t_end: float) -> dict[str, float]:
     }
     with contextlib.suppress(OSError, ValueError):
         marks = json.loads((run_dir / "logs" / "launch.json").read_text(encoding="utf-8"))
-        for key in ("router_up", "services_started"):
+        for key in ("cli", "launch", "router_up", "zygote_ready", "services_started"):
             if key in marks:
                 out[f"{key}_s"] = float(marks[key]) - t0
     return out
@@ -273,13 +274,20 @@ def print_section(out: dict[str, Any]) -> None:
               f"{med(row['rss_mib']):8.1f}")  # fmt: skip
     print(
         "  start-up timeline (s after the command started): "
-        "router up / services started / robots joined / round 1"
+        "launch / router up / zygote ready / services started / robots joined / round 1"
     )
     for name in DISTRIBUTED:
         s = stage_medians(out[name])
         marks = " / ".join(
             f"{s.get(k, float('nan')):.2f}"
-            for k in ("router_up_s", "services_started_s", "joined_s", "round1_s")
+            for k in (
+                "launch_s",
+                "router_up_s",
+                "zygote_ready_s",
+                "services_started_s",
+                "joined_s",
+                "round1_s",
+            )
         )
         print(f"  {name:<36} {marks}")
     ticks = max(out["global_ticks"], 1)
