@@ -21,6 +21,7 @@ log = logging.getLogger("crossllm.bus")
 M = TypeVar("M", bound=Message)
 R = TypeVar("R")
 QueryHandler = Callable[[str, Message], Awaitable[Message | None]]
+QUERY_RETRY_FIRST_S, QUERY_RETRY_MAX_S = 0.01, 0.2  # query_until's pauses between tries
 REJECT_LOG_EVERY_S = 10.0  # at most one summary line of rejections per this many seconds
 QUEUE_SIZE = 100_000  # per subscription; the lock-step protocol keeps far fewer in flight
 QUEUE_BYTES = 512 * 1024 * 1024  # per subscription: a flood of large messages cannot exhaust memory
@@ -298,16 +299,19 @@ async def query_until(
     what: str,
     accept: Callable[[M], bool] = lambda _: True,
 ) -> M:
-    """Query `key` until a reply of type `reply` that `accept`s comes back (2 s per try, 0.2 s
-    apart); after `timeout_s` a BusError says "`what` within N s"."""
+    """Query `key` until a reply of type `reply` that `accept`s comes back (2 s per try; the
+    pause between tries starts at 10 ms and doubles up to 0.2 s: at start-up the answer is often
+    a few ms away); after `timeout_s` a BusError says "`what` within N s"."""
     deadline = asyncio.get_running_loop().time() + timeout_s
+    pause = QUERY_RETRY_FIRST_S
     while True:
         for message in await query_typed(bus, key, request, reply, timeout=2.0):
             if accept(message):
                 return message
         if asyncio.get_running_loop().time() > deadline:
             raise BusError(f"{what} within {timeout_s:.0f} s")
-        await asyncio.sleep(0.2)
+        await asyncio.sleep(pause)
+        pause = min(2 * pause, QUERY_RETRY_MAX_S)
 
 
 class PresenceWatch:

@@ -242,3 +242,38 @@ def test_query_until_retries_until_an_accepted_reply_and_names_what_it_waited_fo
 
     with pytest.raises(BusError, match=r"^no slot assignment within 0 s$"):
         asyncio.run(nobody())
+
+
+def test_query_until_pauses_10_ms_first_then_doubles_up_to_200_ms(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The answer at start-up is often a few ms away: the first retry comes after 10 ms, then
+    20, 40, 80, 160 and 200 ms from then on (hand-computed doubling, capped)."""
+    import services.bus.core as core
+
+    pauses: list[float] = []
+    real_sleep = asyncio.sleep
+
+    async def recorded(delay: float) -> None:
+        pauses.append(delay)
+        await real_sleep(0)
+
+    monkeypatch.setattr(core.asyncio, "sleep", recorded)
+    answers = iter([None] * 7 + ["me"])  # seven tries without our answer, then ours
+
+    async def on_claim(key: str, request: m.SlotClaim) -> m.Message | None:
+        who = next(answers)
+        return None if who is None else m.SlotAssignment(instance_id=who, granted=True, slot=1, robot_id="r2")
+
+    async def scenario() -> m.SlotAssignment:
+        hub = MemoryHub()
+        MemoryBus(hub).serve(keys.world_claim(RUN), query_handler(m.SlotClaim, on_claim))
+        return await query_until(
+            MemoryBus(hub),
+            keys.world_claim(RUN),
+            m.SlotClaim(instance_id="me"),
+            m.SlotAssignment,
+            60.0,
+            "slot",
+        )
+
+    assert asyncio.run(scenario()).instance_id == "me"
+    assert pauses == [0.01, 0.02, 0.04, 0.08, 0.16, 0.2, 0.2]
