@@ -20,7 +20,7 @@ import os
 import socket
 import sys
 import uuid
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -340,6 +340,8 @@ def run_on_bus(
     return run_main(main)
 
 
+LOOP_ENV = "CROSSLLM_LOOP"
+"""`uvloop` (the default where it is installed) or `asyncio` (the standard library's loop)."""
 GC_THRESHOLD = (10_000, 10, 10)
 """A service allocates many short-lived objects per message (decoded models, dicts); the default
 first-generation threshold (700) ran a collection every few ticks of the lock-step."""
@@ -385,9 +387,32 @@ def _out_of_disk(what: str) -> int:
     return EXIT_DISK_FULL
 
 
+def loop_factory(env: Mapping[str, str] | None = None) -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """The services' event loop: uvloop's (libuv: its wake-ups from Zenoh's thread and its loop
+    iterations cost less; side by side it took a fifth off a distributed C4 run's tick loops),
+    or the standard library's with CROSSLLM_LOOP=asyncio or where uvloop is not installed (None:
+    asyncio's default). Another value is a usage error."""
+    choice = (os.environ if env is None else env).get(LOOP_ENV, "uvloop").strip() or "uvloop"
+    if choice == "asyncio":
+        return None
+    if choice != "uvloop":
+        raise ValueError(f"{LOOP_ENV}={choice!r}: expected 'uvloop' or 'asyncio'")
+    try:
+        import uvloop
+    except ImportError:
+        return None
+    return uvloop.new_event_loop
+
+
 def _run_plain(main: Callable[[], Awaitable[int]]) -> int:
     try:
-        return asyncio.run(_with_heartbeat(main))
+        factory = loop_factory()
+    except ValueError as exc:
+        log.error("%s", exc)
+        return EXIT_USAGE
+    try:
+        with asyncio.Runner(loop_factory=factory) as runner:
+            return runner.run(_with_heartbeat(main))
     except (SecureConfigError, RunKeyError) as exc:  # a settings error: restarting it would not help
         log.error("%s", exc)
         return EXIT_USAGE

@@ -51,6 +51,7 @@ PRELOAD = (  # what `python -m` of each forked role runs, and the modules that b
     "services.metrics",
     "services.llm_stub.server",
 )
+OPTIONAL_PRELOAD = ("uvloop",)  # the services' event loop (services/runtime.py loop_factory), if installed
 FORKED = ("services.world", "services.robot", "services.board", "services.metrics", "services.llm_stub")
 """The `python -m` modules the zygote forks (any other command is spawned afresh by the launcher)."""
 EXTRA_ENV = "CROSSLLM_ZYGOTE_EXTRA"
@@ -310,6 +311,9 @@ def preload() -> list[str]:
     extra = [m.strip() for m in os.environ.get(EXTRA_ENV, "").split(",") if m.strip()]
     for name in (*PRELOAD, *extra):
         importlib.import_module(name)
+    for name in OPTIONAL_PRELOAD:
+        with contextlib.suppress(ImportError):
+            importlib.import_module(name)
     gc.collect()
     gc.freeze()  # the imported objects move to a permanent generation: no GC writes to their pages
     return sorted({*FORKED, *extra})
