@@ -27,6 +27,7 @@ from contracts import messages as m
 from contracts.rows import row_id
 from services import health, runtime
 from services.bus import Bus, Dispatch, Handler, Subscription, query_handler
+from services.bus.core import Presence
 from services.metrics_store import MetricsStore, Stored, StoreOfAnotherRun, open_store
 from services.run_dir import STORE_FILE, write_run
 from services.tracking import RunTracking, config_document
@@ -44,6 +45,27 @@ each publishes its totals as it exits (services/runtime.py run_on_bus), after th
 that metrics saw; metrics stops waiting as soon as every other service's liveliness token is gone
 (the report goes out before the token), or after this long."""
 GROUP_MAX = 256  # rows committed as one group at most (a steady inflow still gets acknowledged)
+
+
+class Leaving:
+    """The other services' liveliness tokens while they exit (`note` each change; `alive` is who is
+    left). A token once seen gone stays gone: its history PUT can arrive after its DELETE (a peer's
+    token is reported both by the peer and by the router), and a late PUT made metrics wait out
+    LATE_REPORTS_S for a service that had already exited."""
+
+    def __init__(self, me: str) -> None:
+        self.me = me
+        self.alive: set[str] = set()
+        self.gone: set[str] = set()
+
+    def note(self, change: Presence) -> None:
+        if change.key == self.me:
+            return
+        if not change.alive:
+            self.alive.discard(change.key)
+            self.gone.add(change.key)
+        elif change.key not in self.gone:
+            self.alive.add(change.key)
 
 
 @dataclass(frozen=True)
@@ -403,15 +425,12 @@ class MetricsService:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + wait_s
         watch = self.bus.watch_presence(keys.alive_all(self.run_id))
-        me = keys.alive(self.run_id, "metrics")
-        alive: set[str] = set()
+        leaving = Leaving(keys.alive(self.run_id, "metrics"))
         try:
             while (left := deadline - loop.time()) > 0:
                 while not watch.queue.empty():
-                    change = watch.queue.get_nowait()
-                    if change.key != me:
-                        (alive.add if change.alive else alive.discard)(change.key)
-                if not alive and loop.time() - (deadline - wait_s) > 0.2:  # the history had its turn
+                    leaving.note(watch.queue.get_nowait())
+                if not leaving.alive and loop.time() - (deadline - wait_s) > 0.2:  # the history had its turn
                     break
                 try:
                     sample = await inbox.get(min(left, 0.1))
