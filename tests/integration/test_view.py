@@ -253,7 +253,9 @@ def test_the_page_follows_runs_live_and_keeps_their_final_tables(
         assert len(seen) >= 4, seen
         assert seen == sorted(seen), seen
         assert len({k for k, _ in seen}) >= 2 and max(t for _, t in seen) > 0, seen
-        assert {"joining", "boundary", "running"} <= phases, phases
+        # "joining" lasts a few ms now that the services start forked (tests/unit/test_view_state.py
+        # and this file's health check see it); the page's 20 ms samples need not catch it
+        assert {"boundary", "running"} <= phases, phases
         assert shot, f"no mid-run screenshot taken: {seen}"
         # the robots were drawn where the page says, in their colours, and they moved
         assert drawn and all(len(frame) == ROBOTS for frame in drawn)

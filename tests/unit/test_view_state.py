@@ -339,3 +339,24 @@ def test_each_robots_advice_the_changes_it_made_and_its_cost() -> None:
     state.on_llm_call(keys.telemetry_llm(RUN, "r1"), call, 5.0)  # re-sent: counted once
     assert state.robots["r1"].cost_usd == 0.125 and state.section("llm")["cost_usd"] == 0.125
     assert state.section("robots")[0]["advice"] == third
+
+
+def test_a_run_seen_first_by_its_boundary_is_one_run_whatever_arrives_before_its_configuration() -> (
+    None
+):
+    """Run 2 under the same id, seen first by its round-1 boundary (a new run, the old roster
+    kept); its round 1 ends before the world's configuration reply comes back (a fast run): that
+    reply is run 2's own, not a third run."""
+    state = ViewState(RUN)
+    _config(state, epoch=1)
+    state.on_round_end(keys.world_round_end(RUN), _end(1, ("r1", True, 41)), 1.0)
+    state.on_status(keys.world_status(RUN), m.RunStatus(phase="done", round=1), 2.0)
+    state.on_boundary(keys.world_boundary(RUN), m.BoundaryStart(policy_round=1), 3.0)
+    assert state.runs == 2 and state.want_config
+    state.on_round_end(keys.world_round_end(RUN), _end(1, ("r1", True, 30)), 4.0)  # run 2's data first
+    _config(state, epoch=2, seed=2)  # then its configuration
+    assert state.runs == 2 and state.cfg is not None and state.cfg.seed == 2
+    assert sorted(state.rounds) == [1]  # run 2's round 1 is kept
+    # a later configuration change with data is a new run again
+    _config(state, epoch=2, seed=3)
+    assert state.runs == 3 and state.rounds == {}

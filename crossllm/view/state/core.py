@@ -60,6 +60,7 @@ class StateCore:
         """Forget the run (a new run under the same id starts)."""
         self.cfg: ExperimentConfig | None = None
         self.config_doc: dict[str, Any] | None = None
+        self.config_kept = False  # cfg is the last run's, kept by new_run until the world's reply
         self.epoch: int | None = None
         self.phase: Phase = "idle"
         self.world_phase = ""
@@ -94,7 +95,7 @@ class StateCore:
         cfg, doc, robots = self.cfg, self.config_doc, self.robots
         self._fresh()
         if keep_config and cfg is not None:
-            self.cfg, self.config_doc = cfg, doc
+            self.cfg, self.config_doc, self.config_kept = cfg, doc, True
             for robot in robots.values():
                 fresh = RobotView(robot.robot_id, robot.slot, robot.model, robot.start, robot.start_heading)
                 fresh.to_start()

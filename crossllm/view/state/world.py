@@ -38,8 +38,11 @@ class WorldMessages(StateCore):
         new_epoch = restore is not None and self.epoch is not None and restore.epoch != self.epoch
         has_data = bool(self.rounds) or any(r.policy_round for r in self.robots.values())
         # a new run only when the last one left data: a boundary of policy 1 may have started it
-        # already (new_run keeps the old configuration until this reply replaces it)
-        if has_data and (changed_config or (new_epoch and fresh_start)):
+        # already (new_run kept the old configuration until this reply replaces it: then this
+        # reply is that run's, whatever of it arrived first)
+        if self.config_kept:
+            self.config_kept = False
+        elif has_data and (changed_config or (new_epoch and fresh_start)):
             self.new_run(now)
         elif new_epoch and restore is not None:  # the same run, its world restarted (or resumed)
             last_kept = restore.round - 1 if restore.stage == "policy" else restore.round
