@@ -341,9 +341,7 @@ def test_each_robots_advice_the_changes_it_made_and_its_cost() -> None:
     assert state.section("robots")[0]["advice"] == third
 
 
-def test_a_run_seen_first_by_its_boundary_is_one_run_whatever_arrives_before_its_configuration() -> (
-    None
-):
+def test_a_run_seen_first_by_its_boundary_is_one_run_whatever_arrives_before_its_configuration() -> None:
     """Run 2 under the same id, seen first by its round-1 boundary (a new run, the old roster
     kept); its round 1 ends before the world's configuration reply comes back (a fast run): that
     reply is run 2's own, not a third run."""
