@@ -128,6 +128,18 @@ def _table(page: Any) -> dict[tuple[int, str], str]:
     return {(int(k), rid): shown for k, rid, shown in cells}
 
 
+def _open(browser: Any, url: str, width: int, height: int) -> tuple[Any, list[str]]:
+    """The view's page at `url` in a new tab of `width` x `height`, once its script has its first
+    state; with the list its page errors are collected into."""
+    page = browser.new_page(viewport={"width": width, "height": height})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(url)
+    page.wait_for_function("() => window.crossllmView && window.crossllmView.state.run !== null",
+                           timeout=10_000)  # fmt: skip
+    return page, errors
+
+
 def _sample(page: Any) -> dict[str, Any]:
     """One look at the page (one round trip): the round/tick text, the phase, each robot the page
     says it drew with the canvas's colour at that point, and the LLM calls shown in flight."""
@@ -206,12 +218,7 @@ def test_the_page_follows_runs_live_and_keeps_their_final_tables(
     cfg = resolve_config("C4", overrides=overrides)
     ids = {f"r{i}" for i in range(1, ROBOTS + 1)}
     with view_process(run_id, zenoh_router, tmp_path / "view.log") as (url, proc):
-        page = browser.new_page(viewport={"width": 1600, "height": 1000})
-        errors: list[str] = []
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(url)
-        page.wait_for_function("() => window.crossllmView && window.crossllmView.state.run !== null",
-                               timeout=10_000)  # fmt: skip
+        page, errors = _open(browser, url, 1600, 1000)
         assert page.text_content("#roundtick") == "round 0 · tick 0"
         assert page.text_content("#phase") == "waiting for the run"
 
@@ -480,12 +487,7 @@ def test_the_view_shows_each_robots_advice_and_fits_1280_px(
     overrides = [("rounds", 3), ("max_ticks", 60), ("seed", 2), ("llm.prices", prices)]
     cfg = resolve_config("C4", overrides=overrides)
     with view_process(run_id, zenoh_router, tmp_path / "view.log") as (url, _proc):
-        page = browser.new_page(viewport={"width": 1280, "height": 800})
-        errors: list[str] = []
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(url)
-        page.wait_for_function("() => window.crossllmView && window.crossllmView.state.run !== null",
-                               timeout=10_000)  # fmt: skip
+        page, errors = _open(browser, url, 1280, 800)
         thread, result = _run_in_thread(cfg, run_id, tmp_path / "run", zenoh_router)
         thread.join(300)
         assert not thread.is_alive() and "error" not in result, result.get("error")
