@@ -3,9 +3,10 @@
 Every tick the world sends each robot a Step and waits for every robot's ActionMsg (a barrier
 per tick: the time of one N-robot tick), over one of four transports:
 
-- `bus`: this project's Bus seam as the services use it (ZenohBus in the services' mode, every
-  message signed with a run key and verified, pydantic validation at the edge, the hand-over to
-  the event loop, the world waiting on its Subscription as services/world/ticks.py does);
+- `bus`: this project's Bus seam as the services use it (ZenohBus in the services' mode and on
+  their event loop, every message signed with a run key and verified, pydantic validation at the
+  edge; the robots' hand-over to their loop, the world's lock-step on a worker thread that took
+  its subscriptions over, as services/world/ticks.py does);
 - `zenoh-peer`: raw zenoh, peer to peer (robots connect straight to the world), the low-latency
   transport, a blocking receive; bytes only;
 - `zenoh-client`: raw zenoh, every session a client of a router process, a blocking receive;
@@ -23,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import queue
 import socket
 import statistics
 import struct
@@ -30,8 +32,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Coroutine
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import click
 
@@ -41,6 +44,7 @@ WARMUP = 50  # ticks after the first complete one, not counted (routes, caches, 
 CONNECT_S = 30.0  # every robot answered within this (a loaded host starts processes slowly)
 TIMEOUT_S = 600.0  # the whole run, whatever happens (the parent kills what is left)
 _FRAME = struct.Struct(">I")
+T = TypeVar("T")
 
 
 def _free_port() -> int:
@@ -212,9 +216,12 @@ async def _bus_robot(endpoint: str, rid: str, key_file: str, action: bytes) -> N
 async def _bus_world(
     endpoint: str, robots: list[str], step_bytes: bytes, ticks: int, key_file: str
 ) -> list[float]:
+    """As services/world/ticks.py: the robots' subscriptions taken over by a worker thread
+    (services.bus.core.Hot), which sends each tick's Steps and waits for every robot's action."""
     from contracts import keys
     from contracts import messages as m
     from contracts.registry import decode
+    from services.bus import Hot, taken
     from services.bus.signing import load_key
     from services.bus.zenoh_bus import ZenohBus
 
@@ -224,37 +231,48 @@ async def _bus_world(
     inbox = {rid: bus.subscribe(keys.robot_action(RUN, rid)) for rid in robots}
     step_keys = {rid: keys.robot_step(RUN, rid) for rid in robots}
 
-    async def one(rid: str, tick: int, wait_s: float) -> None:
-        """As the world's _await_reply: publish, then the reply at (round, tick) (others skipped)."""
-        step = m.Step(round=1, tick=tick, observation=template.observation, previous=template.previous)
-        await bus.publish(step_keys[rid], step)
-        while True:
-            msg = await inbox[rid].receive(m.ActionMsg, wait_s)
-            if (msg.round, msg.tick) == (1, tick):
-                return
-
-    try:
-        deadline = time.monotonic() + CONNECT_S
-        tick = 0
-        while True:  # warm-up: every robot answers one tick (the peers have found each other)
-            tick += 1
+    def tick(hot: Hot, k: int, wait_s: float) -> bool:
+        """One tick on the worker: every Step out, every robot's action at (1, k) back (others skipped)."""
+        for rid in robots:
+            step = m.Step(round=1, tick=k, observation=template.observation, previous=template.previous)
+            bus.publish_now(step_keys[rid], step)
+        waiting, until = set(robots), time.monotonic() + wait_s
+        while waiting:
             try:
-                await asyncio.gather(*(one(rid, tick, 0.2) for rid in robots))
+                rid, item = hot.inbox.get(timeout=max(0.0, until - time.monotonic()))
+            except queue.Empty:
+                return False
+            sample = taken(item)
+            if sample is not None and isinstance(sample.message, m.ActionMsg) and sample.message.tick == k:
+                waiting.discard(rid)
+        return True
+
+    def worker(hot: Hot) -> list[float]:
+        deadline = time.monotonic() + CONNECT_S
+        k = 0
+        while True:  # warm-up: every robot answers one tick (the peers have found each other)
+            k += 1
+            if tick(hot, k, 0.2):
                 break
-            except TimeoutError:
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"the robots did not all answer within {CONNECT_S:.0f} s") from None
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the robots did not all answer within {CONNECT_S:.0f} s")
         out = []
         for _ in range(WARMUP + ticks):
-            tick += 1
+            k += 1
             started = time.perf_counter()
-            await asyncio.gather(*(one(rid, tick, 10.0) for rid in robots))
+            if not tick(hot, k, 10.0):
+                raise RuntimeError(f"tick {k}: not every robot answered within 10 s")
             out.append(time.perf_counter() - started)
+        return out[WARMUP:]
+
+    try:
+        with Hot(inbox) as hot:
+            out = await asyncio.to_thread(worker, hot)
         stop = m.Step(round=2, tick=0, observation=None, previous=None)
         for rid in robots:
             await bus.publish(step_keys[rid], stop)
         await asyncio.sleep(0.1)  # the stop Steps leave before the session closes
-        return out[WARMUP:]
+        return out
     finally:
         for sub in inbox.values():
             sub.close()
@@ -269,6 +287,14 @@ def _bus_router(endpoint: str) -> None:
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     run_router([endpoint], stop)
+
+
+def _services_loop(main: Coroutine[Any, Any, T]) -> T:
+    """Run `main` on the event loop the services run on (services.runtime.loop_factory)."""
+    from services.runtime import loop_factory
+
+    with asyncio.Runner(loop_factory=loop_factory()) as runner:
+        return runner.run(main)
 
 
 # -- pipes ---------------------------------------------------------------------------------------
@@ -350,7 +376,7 @@ def run(variant: str, robots: int, ticks: int) -> dict[str, Any]:
                             "--payload", action.hex()]  # fmt: skip
                     procs.append(subprocess.Popen(argv, env=env))
                 if variant == "bus":
-                    out = asyncio.run(_bus_world(endpoint, rids, step, ticks, str(key_file)))
+                    out = _services_loop(_bus_world(endpoint, rids, step, ticks, str(key_file)))
                 else:
                     out = _raw_world(variant, endpoint, rids, step, ticks)
             for proc in procs:
@@ -402,7 +428,7 @@ def main(variant: str, robots: int, ticks: int, role: str | None, rid: str, endp
             read_fd, write_fd = (int(x) for x in fds.split(","))
             _pipe_robot(read_fd, write_fd, bytes.fromhex(payload))
         elif variant == "bus":
-            asyncio.run(_bus_robot(endpoint, rid, key_file, bytes.fromhex(payload)))
+            _services_loop(_bus_robot(endpoint, rid, key_file, bytes.fromhex(payload)))
         else:
             _raw_robot(variant, endpoint, rid, bytes.fromhex(payload))
     else:

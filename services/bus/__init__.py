@@ -22,6 +22,7 @@ from services.bus.core import (
     BusError,
     Dispatch,
     Handler,
+    Hot,
     PresenceWatch,
     Rejections,
     Sample,
@@ -29,6 +30,7 @@ from services.bus.core import (
     query_handler,
     query_typed,
     query_until,
+    taken,
 )
 
 __all__ = [
@@ -36,6 +38,7 @@ __all__ = [
     "BusError",
     "Dispatch",
     "Handler",
+    "Hot",
     "PresenceWatch",
     "Rejections",
     "Sample",
@@ -43,4 +46,5 @@ __all__ = [
     "query_handler",
     "query_typed",
     "query_until",
+    "taken",
 ]

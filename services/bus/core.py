@@ -8,10 +8,11 @@ import asyncio
 import contextlib
 import logging
 import math
+import queue
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Generic, Protocol, TypeVar, cast
+from typing import Any, Generic, Protocol, TypeVar, cast
 
 from contracts.messages import Message
 from contracts.registry import short_pattern
@@ -125,12 +126,27 @@ class Unexpected:
         self.rejections.note(key, "unexpected_type", f"{self.where}: {type(message).__name__} on {key}")
 
 
+Pending = Sample | Callable[[], Sample | None]
+"""What a worker thread takes from a `Hot` inbox: a sample, or the bus's call that verifies and
+decodes one on that thread (None: it was rejected at the edge, and counted)."""
+
+
+def taken(item: Pending) -> Sample | None:
+    """The sample of a `Pending` (verified and decoded now if it was not yet)."""
+    return item if isinstance(item, Sample) else item()
+
+
 class Subscription:
     """An async stream of validated samples for one key expression pattern.
 
     `fail(exc)` ends the stream with an error, in stream order: the samples that arrived before
     it are still delivered, then a pending `get()` and every later one raise `exc`; a sample
     arriving after it is dropped.
+
+    For a hot path a worker thread can take the stream over (`Hot`): from then on the samples
+    (the ones already queued first) go to the worker's inbox, in order, until it hands them back.
+    `switch_lock` and `flush` are the bus's: the lock under which its network threads route a
+    sample, and the call that runs the hand-overs it queued for the loop but not yet ran.
     """
 
     def __init__(
@@ -139,6 +155,8 @@ class Subscription:
         close: Callable[[], None],
         maxsize: int = QUEUE_SIZE,
         rejections: Rejections | None = None,
+        switch_lock: Any = None,
+        flush: Callable[[], None] = lambda: None,
     ) -> None:
         self.patterns = patterns
         self.queue: asyncio.Queue[Sample | None] = asyncio.Queue(maxsize)  # None: the failure
@@ -147,9 +165,16 @@ class Subscription:
         self._close = close
         self._failure: BaseException | None = None
         self.unexpected = Unexpected(f"subscription {', '.join(patterns)}", rejections)
+        self.switch_lock = switch_lock if switch_lock is not None else contextlib.nullcontext()
+        self._flush = flush
+        self.worker: tuple[queue.SimpleQueue[tuple[str, Pending]], str] | None = None  # (inbox, tag)
 
     def offer(self, sample: Sample) -> bool:
         """Queue a sample from the bus; False when the queue is full (the sample is lost)."""
+        if self.worker is not None:
+            inbox, tag = self.worker
+            inbox.put((tag, sample))
+            return True
         if self._failure is not None:
             return True  # the stream has ended: nobody will read it
         if self.queued_bytes + sample.size > self.max_bytes:
@@ -206,6 +231,64 @@ class Subscription:
 
     def close(self) -> None:
         self._close()
+
+    def _to_worker(self, inbox: queue.SimpleQueue[tuple[str, Pending]], tag: str) -> None:
+        """From now on the samples go to `inbox` as (tag, sample), after the ones queued here."""
+        if self._failure is not None:
+            raise self._failure.with_traceback(None)
+        with self.switch_lock:
+            while not self.queue.empty():
+                sample = self.queue.get_nowait()
+                assert sample is not None, "only fail() queues None"
+                self.queued_bytes -= sample.size
+                inbox.put((tag, sample))
+            self.worker = (inbox, tag)
+            self._flush()  # what the bus had received but not yet handed to the loop comes next
+
+    def _to_loop(self, items: list[Pending]) -> None:
+        """Back to the loop (already switched: `worker` is None), with what the worker did not
+        take queued first, in order: this runs on the loop, so no hand-over of the bus runs first."""
+        for item in items:
+            sample = taken(item)
+            if sample is not None and not self.offer(sample):
+                self.unexpected.rejections.note(sample.key, "overflow", "queue full handing back")
+
+
+class Hot:
+    """A worker thread's inbox over some subscriptions: `with Hot(subs) as hot:` the samples of
+    `subs[tag]` arrive in `hot.inbox` as (tag, Pending) instead of on the loop; on exit every
+    sample the worker left (`hot.leave(tag, item)`, or never took) goes back to its
+    subscription, in order. Entered and exited on the loop."""
+
+    def __init__(self, subs: dict[str, Subscription]) -> None:
+        self.subs = subs
+        self.inbox: queue.SimpleQueue[tuple[str, Pending]] = queue.SimpleQueue()
+        self._left: dict[str, list[Pending]] = {tag: [] for tag in subs}
+        self._entered: list[str] = []
+
+    def leave(self, tag: str, item: Pending) -> None:
+        """A sample the worker does not act on: back to its subscription on exit, in order."""
+        self._left[tag].append(item)
+
+    def __enter__(self) -> Hot:
+        for tag, sub in self.subs.items():
+            sub._to_worker(self.inbox, tag)
+            self._entered.append(tag)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for tag in self._entered:  # no new sample enters the inbox once every one is switched back
+            with self.subs[tag].switch_lock:
+                self.subs[tag].worker = None
+        while True:
+            try:
+                tag, item = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            if tag in self._left:
+                self._left[tag].append(item)
+        for tag in self._entered:
+            self.subs[tag]._to_loop(self._left[tag])
 
 
 Handler = Callable[[str, M], Awaitable[R | None]]
@@ -341,6 +424,10 @@ class Bus(Protocol):
     stats: BusStats
 
     async def publish(self, key: str, message: Message) -> None: ...
+    def publish_now(self, key: str, message: Message) -> None:
+        """`publish` from any thread (a hot path's worker), without waiting."""
+        ...
+
     def subscribe(self, *patterns: str) -> Subscription:
         """One ordered stream of every sample matching any of the patterns."""
         ...

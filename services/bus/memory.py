@@ -7,6 +7,8 @@ services' message handling are exercised for real; only the network is missing.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import threading
 from dataclasses import dataclass, field
 
 from contracts.keys import matches
@@ -82,15 +84,33 @@ class MemoryBus:
         self.hub = hub
         self.stats = BusStats()
         self._handles: list[_Handle] = []
+        self._loop: asyncio.AbstractEventLoop | None = None  # the loop it was first used on
+        self._loop_thread = 0
+        self._note_loop()
+
+    def _note_loop(self) -> None:
+        if self._loop is None:
+            with contextlib.suppress(RuntimeError):
+                self._loop = asyncio.get_running_loop()
+                self._loop_thread = threading.get_ident()
 
     async def publish(self, key: str, message: Message) -> None:
         self.hub.deliver(key, encode(message))
+
+    def publish_now(self, key: str, message: Message) -> None:
+        """From the hub's loop or from any other thread (a hot path's worker): delivered on the
+        loop, where every subscription of the hub lives."""
+        if self._loop is None or self._loop_thread == threading.get_ident():
+            self.hub.deliver(key, encode(message))
+        else:
+            self._loop.call_soon_threadsafe(self.hub.deliver, key, encode(message))
 
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Put arbitrary bytes on a key (tests of the validation edge)."""
         self.hub.deliver(key, payload)
 
     def subscribe(self, *patterns: str) -> Subscription:
+        self._note_loop()
         entries: list[tuple[str, Subscription, BusStats]] = []
 
         def release() -> None:

@@ -288,7 +288,7 @@ class ZenohBus:
         self._inflight_lock = threading.Lock()
         self._handovers: list[tuple[Callable[..., None], tuple[Any, ...]]] = []  # for the next drain
         self._drain_scheduled = False
-        self._handover_lock = threading.Lock()
+        self._handover_lock = threading.RLock()  # re-entered: a drain under it may note a rejection
 
     @classmethod
     async def connect(
@@ -365,6 +365,16 @@ class ZenohBus:
         with self._handover_lock:
             batch, self._handovers = self._handovers, []
             self._drain_scheduled = False
+        self._run_handovers(batch)
+
+    def _drain_now(self) -> None:
+        """The drain, under the hand-over lock (a subscription switching to a worker thread:
+        what came before the switch is queued before anything the network threads route after it)."""
+        with self._handover_lock:
+            batch, self._handovers = self._handovers, []
+            self._run_handovers(batch)
+
+    def _run_handovers(self, batch: list[tuple[Callable[..., None], tuple[Any, ...]]]) -> None:
         for fn, args in batch:
             try:
                 fn(*args)
@@ -393,6 +403,9 @@ class ZenohBus:
         return None if self.auth is None else self.auth.signer.sign(kind, key, payload)
 
     async def publish(self, key: str, message: Message) -> None:
+        self.publish_now(key, message)
+
+    def publish_now(self, key: str, message: Message) -> None:
         payload = encode(message)
         self._publisher(key).put(payload, attachment=self._sign(PUT, key, payload))
 
@@ -434,32 +447,49 @@ class ZenohBus:
             for handle in declared:
                 handle.close()
 
-        sub = Subscription(patterns, close, rejections=self.stats.rejections)
+        sub = Subscription(patterns, close, rejections=self.stats.rejections,
+                           switch_lock=self._handover_lock, flush=self._drain_now)  # fmt: skip
 
         def on_sample(sample: zenoh.Sample, window: ReplayWindow) -> None:
             """On Zenoh's network thread (a direct callback): copy the bytes out and hand them
-            over, nothing more; the loop verifies and decodes (`receive`)."""
+            over, nothing more; the loop verifies and decodes (`receive`), or the worker thread
+            that took the subscription over (services.bus.core.Hot) does (`checked`)."""
             payload = sample.payload.to_bytes()
             if self.loop.is_closed():
                 return
             if not self._admit(len(payload)):
                 self._hand_over(self._overflowed)
                 return
-            self._hand_over(receive, str(sample.key_expr), payload, _attachment(sample), window)
+            args = (str(sample.key_expr), payload, _attachment(sample), window)
+            with self._handover_lock:
+                if sub.worker is not None:  # straight to the worker: no wake-up of the loop
+                    inbox, tag = sub.worker
+                    inbox.put((tag, functools.partial(checked, *args, off_loop=True)))
+                    return
+                self._hand_over(receive, *args)
 
-        def receive(key: str, payload: bytes, attachment: bytes | None, window: ReplayWindow) -> None:
+        def checked(
+            key: str, payload: bytes, attachment: bytes | None, window: ReplayWindow, off_loop: bool = False
+        ) -> Sample | None:
             with self._inflight_lock:
                 self._inflight -= len(payload)
             signed = self._verified(PUT, key, payload, attachment, window)  # before decoding
             if signed is None:
-                return
+                return None
             try:
                 message = decode(key, payload)
             except InvalidMessage as exc:
-                count_invalid(self.stats, key, exc)
-                return
+                if off_loop:  # the counters are the loop's
+                    self._hand_over(count_invalid, self.stats, key, exc)
+                else:
+                    count_invalid(self.stats, key, exc)
+                return None
             sender = signed.sender if isinstance(signed, Signature) else ""
-            if not sub.offer(Sample(key, message, len(payload), sender)):
+            return Sample(key, message, len(payload), sender)
+
+        def receive(key: str, payload: bytes, attachment: bytes | None, window: ReplayWindow) -> None:
+            got = checked(key, payload, attachment, window)
+            if got is not None and not sub.offer(got):
                 self.stats.overflow += 1
 
         for pattern, handle in zip(patterns, declared, strict=True):

@@ -129,7 +129,8 @@ class WorldState:
         self._missing: list[str] = []
 
     def _now(self) -> float:
-        return asyncio.get_running_loop().time()
+        """The world's clock, the same on its loop and its lock-step worker thread (monotonic)."""
+        return time.monotonic()
 
     def _restore_msg(self) -> m.Restore:
         stage, round_index = self.restore_point

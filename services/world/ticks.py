@@ -1,19 +1,31 @@
 """One round's lock-step: per robot, Step (previous transition + observation) out, ActionMsg back.
 
-Robots are independent in the world, so every robot's loop runs concurrently (`_run_round`); a
-robot process that restarted mid-round has its round replayed from tick 0 (`_robot_loop`).
+Robots are independent in the world, so every robot's lock-step runs at once, on one worker
+thread (`_lockstep`): the hot path of a distributed run. The robots' samples go straight from
+Zenoh's network thread to that worker (services.bus.core.Hot), which verifies and decodes them,
+executes the actions and publishes the next Steps, with no hand-over to the event loop and no
+task switch per message; the loop meanwhile serves queries, presence and the live progress. A
+robot process that restarted mid-round has its round replayed from tick 0. Evaluation episodes
+(services/world/evals.py) wait on the loop (`_await_reply`).
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
+import contextlib
 import logging
+import queue
+import threading
+import time
 from collections.abc import Callable
-from typing import TypeVar
+from dataclasses import dataclass
+from typing import Any, TypeVar
 
 from contracts import keys
 from contracts import messages as m
 from contracts.messages import Message
+from services.bus import Hot, Sample, taken
 from services.world.roster import WorldRoster
 from services.world.state import RunFailed
 from shared.policy.schema import Action
@@ -23,22 +35,29 @@ from shared.world.rollout import Rollout
 
 log = logging.getLogger("crossllm.world")
 M = TypeVar("M", bound=Message)
+R = TypeVar("R")
+Loop = asyncio.AbstractEventLoop
 
 
-class Rejoined(Exception):
-    """A robot process came back with the stage it restored: the world replays what it lost."""
+@dataclass
+class _Lane:
+    """One robot's lock-step on the worker: the Step that waits for its action."""
 
-    def __init__(self, joined: m.RobotJoined) -> None:
-        super().__init__(f"{joined.robot_id} rejoined at {joined.stage} {joined.round}")
-        self.joined = joined
+    rid: str
+    key: str  # where its Steps go
+    token: str  # its liveliness token
+    step: m.Step | None = None
+    pending: m.TransitionMsg | None = None  # the transition the next Step carries
+    started: float = 0.0  # when `step` was first sent
+    sent: float = 0.0  # when it was last sent
 
 
 class WorldTicks(WorldRoster):
     """The rollout of a round, tick by tick, and its live progress."""
 
     async def _run_round(self, k: int) -> Rollout:
-        """One round: every robot's lock-step loop runs concurrently (robots do not interact in
-        the world, SPEC 1), each one its own Step -> ActionMsg -> execute cycle per tick."""
+        """One round: every robot's lock-step (robots do not interact in the world, SPEC 1),
+        each one its own Step -> ActionMsg -> execute cycle per tick."""
         cfg = self.cfg
         rollout = Rollout(
             cfg.world_spec, cfg.goal, cfg.max_ticks, k, [(s.robot_id, start_pose(cfg, s)) for s in cfg.robots]
@@ -46,72 +65,150 @@ class WorldTicks(WorldRoster):
         self._last_actions = {}
         progress = asyncio.create_task(self._progress_loop(rollout))
         try:
-            async with asyncio.TaskGroup() as group:
-                for rid in self.order:
-                    group.create_task(self._robot_loop(rollout, rid))
-        except* RunFailed as failures:
-            raise failures.exceptions[0] from None
+            await self._lockstep(rollout, self.order)
         finally:
             progress.cancel()
         await self._progress(rollout)
         return rollout
 
     async def _robot_loop(self, rollout: Rollout, rid: str) -> None:
-        """The robot's round; replayed from tick 0 when it comes back restored to the round's start."""
-        k = rollout.round
-        while True:
-            try:
-                return await self._robot_ticks(rollout, rid)
-            except Rejoined as back:
-                joined = back.joined
-                if m.stage_index(joined.stage, joined.round) < m.stage_index("policy", k):
-                    raise self._older(joined, f"the start of round {k}") from None
-                if (joined.stage, joined.round) != ("policy", k):
-                    raise RunFailed(
-                        f"{rid} came back restored to {joined.stage} {joined.round}, not to the start of "
-                        f"round {k} (are its checkpoints on a volume that survives restarts?)"
-                    ) from None
-                self.replays += 1
-                log.warning("%s lost round %d mid-way: replaying its round from tick 0", rid, k)
-                rollout.restart_robot(rid)
+        """One robot's round again, from tick 0 (it came back restored to the round's start)."""
+        await self._lockstep(rollout, [rid])
 
-    async def _robot_ticks(self, rollout: Rollout, rid: str) -> None:
-        """Step (previous transition + observation) out, action back, execute; until terminal
-        and the terminal transition is acknowledged."""
-        k = rollout.round
-        pending: m.TransitionMsg | None = None
-        while True:
-            active = rollout.outcome(rid) is None and not rollout.settle_if_on_goal(rid)
-            if not active and pending is None:
+    async def _lockstep(self, rollout: Rollout, rids: list[str]) -> None:
+        """The robots `rids` through their round on a worker thread (`_lanes`), until each one's
+        terminal transition is acknowledged; its RunFailed is raised here. Cancelled, the worker
+        is told to stop and its inbox handed back."""
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[None] = loop.create_future()
+        stop = threading.Event()
+
+        def settle(error: BaseException | None) -> None:
+            if done.done():
                 return
-            tick = rollout.robot_ticks(rid)
-            obs = observation_msg(rollout.observe(rid)) if active else None
-            step = m.Step(round=k, tick=tick, observation=obs, previous=pending)
-            msg = await self._await_action(rid, step)
-            if obs is None:
-                return  # the terminal transition is acknowledged
-            if msg.action is None:
-                raise RunFailed(f"{rid} acknowledged round {k} tick {tick} without an action")
-            action = Action(msg.action)
-            self._last_actions[rid] = action
-            pending = transition_msg(rollout.step(rid, action, motion_of(msg)))
-            rollout.advance_robot(rid)
+            if error is None:
+                done.set_result(None)
+            else:
+                done.set_exception(error)
 
-    async def _await_action(self, rid: str, step: m.Step) -> m.ActionMsg:
-        """Send `step` and wait for its action (`_await_reply`); Rejoined when the robot process
-        restarted meanwhile."""
+        with Hot({rid: self._inbox[rid] for rid in rids}) as hot:
 
-        def timed_out(bound: float) -> Exception:
-            return RunFailed(
-                f"no action from {rid} for round {step.round} tick {step.tick} within {bound:.0f} s"
+            def work() -> None:
+                error: BaseException | None = None
+                try:
+                    self._lanes(rollout, rids, hot, stop, loop)
+                except BaseException as exc:  # the loop raises it
+                    error = exc
+                with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                    loop.call_soon_threadsafe(settle, error)
+
+            threading.Thread(target=work, name=f"lockstep-{rollout.round}", daemon=True).start()
+            try:
+                await done
+            except asyncio.CancelledError:
+                stop.set()
+                hot.inbox.put(("", _wake))  # it wakes at once and stops
+                raise
+
+    def _lanes(self, rollout: Rollout, rids: list[str], hot: Hot, stop: threading.Event, loop: Loop) -> None:
+        """The worker: each robot's Step out; then, whatever arrives first, its action executed
+        and its next Step out; an unanswered Step re-sent every `resend_s` (a robot answers a
+        repeat from its cache), RunFailed past `step_s` (plus a lost robot's grace). A stale or
+        early action is counted (`duplicate`, `future`), a robot that restarted meanwhile has its
+        round replayed; what arrives for a robot that is done is left for the loop."""
+        k, resend = rollout.round, self.timeouts.resend_s
+        lanes = {rid: _Lane(rid, keys.robot_step(self.run_id, rid), keys.alive(self.run_id, "robot", rid))
+                 for rid in rids}  # fmt: skip
+        live = {rid for rid, lane in lanes.items() if self._next_step(rollout, lane)}
+        while live and not stop.is_set():
+            wait = min(lanes[rid].sent for rid in live) + resend - time.monotonic()
+            try:
+                tag, item = hot.inbox.get(timeout=max(0.0, wait))
+            except queue.Empty:
+                tag, item = "", _wake
+            now = time.monotonic()
+            for rid in live:  # the deadlines are checked whatever arrives (a trickle cannot suspend them)
+                lane = lanes[rid]
+                if now - lane.sent < resend:
+                    continue
+                extra = self._check_lost([lane.token])
+                if now - lane.started > self.timeouts.step_s + extra:
+                    assert lane.step is not None
+                    raise RunFailed(f"no action from {rid} for round {k} tick {lane.step.tick} within "
+                                    f"{self.timeouts.step_s + extra:.0f} s")  # fmt: skip
+                self.bus.publish_now(lane.key, lane.step)  # type: ignore[arg-type]
+                lane.sent = now
+            if item is _wake:
+                continue
+            if tag not in live:
+                hot.leave(tag, item)  # for the loop, as it would have found it
+                continue
+            sample = taken(item)
+            if sample is not None and not self._on_sample(rollout, lanes[tag], sample, loop):
+                live.discard(tag)
+
+    def _on_sample(self, rollout: Rollout, lane: _Lane, sample: Sample, loop: Loop) -> bool:
+        """One sample of the robot's inbox on the worker; False once its round is done."""
+        msg, step = sample.message, lane.step
+        assert step is not None
+        if isinstance(msg, m.ActionMsg):
+            got, want = (msg.round, msg.tick), (step.round, step.tick)
+            if got != want:
+                reason = "duplicate" if got < want else "future"
+                detail = f"action {got[0]}/{got[1]} while waiting for {want[0]}/{want[1]}"
+                loop.call_soon_threadsafe(self._reject, sample.key, reason, detail)
+                return True
+            return self._acted(rollout, lane, msg)
+        joined = _on_loop(loop, self._new_join, sample.key, msg, bound_s=self.timeouts.step_s)
+        if joined is None:
+            return True  # not one this world acts on (counted there), or another type (ignored)
+        self._replay(rollout, lane, joined)
+        return self._next_step(rollout, lane)
+
+    def _acted(self, rollout: Rollout, lane: _Lane, msg: m.ActionMsg) -> bool:
+        """The action executed and the next Step out; False when it acknowledged the terminal
+        transition (the robot's round is done)."""
+        step, rid = lane.step, lane.rid
+        assert step is not None
+        if step.observation is None:
+            return False
+        if msg.action is None:
+            raise RunFailed(f"{rid} acknowledged round {step.round} tick {step.tick} without an action")
+        action = Action(msg.action)
+        self._last_actions[rid] = action
+        lane.pending = transition_msg(rollout.step(rid, action, motion_of(msg)))
+        rollout.advance_robot(rid)
+        return self._next_step(rollout, lane)
+
+    def _next_step(self, rollout: Rollout, lane: _Lane) -> bool:
+        """The robot's next Step out (its observation and the previous transition; after a
+        terminal one, the transition alone); False when nothing is left to send."""
+        rid = lane.rid
+        active = rollout.outcome(rid) is None and not rollout.settle_if_on_goal(rid)
+        if not active and lane.pending is None:
+            return False
+        tick = rollout.robot_ticks(rid)
+        obs = observation_msg(rollout.observe(rid)) if active else None
+        lane.step = m.Step(round=rollout.round, tick=tick, observation=obs, previous=lane.pending)
+        self.bus.publish_now(lane.key, lane.step)
+        lane.started = lane.sent = time.monotonic()
+        return True
+
+    def _replay(self, rollout: Rollout, lane: _Lane, joined: m.RobotJoined) -> None:
+        """A robot process that came back restored to the round's start has its round replayed
+        from tick 0; restored to anything else, the run cannot go on."""
+        k, rid = rollout.round, lane.rid
+        if m.stage_index(joined.stage, joined.round) < m.stage_index("policy", k):
+            raise self._older(joined, f"the start of round {k}")
+        if (joined.stage, joined.round) != ("policy", k):
+            raise RunFailed(
+                f"{rid} came back restored to {joined.stage} {joined.round}, not to the start of "
+                f"round {k} (are its checkpoints on a volume that survives restarts?)"
             )
-
-        return await self._await_reply(
-            rid, keys.robot_step(self.run_id, rid), step, m.ActionMsg, (step.round, step.tick),
-            lambda msg: (msg.round, msg.tick),
-            lambda got, want: f"action {got[0]}/{got[1]} while waiting for {want[0]}/{want[1]}",
-            timed_out, Rejoined,
-        )  # fmt: skip
+        self.replays += 1
+        log.warning("%s lost round %d mid-way: replaying its round from tick 0", rid, k)
+        rollout.restart_robot(rid)
+        lane.pending = None
 
     async def _await_reply(
         self,
@@ -130,8 +227,9 @@ class WorldTicks(WorldRoster):
         the request every `resend_s` (a robot answers a repeat from its cache). An earlier reply is a
         counted duplicate (at-least-once delivery), a later one a counted future; `ignore` types are
         dropped silently. `timed_out(bound)` is raised past step_s (plus the lost robot's grace),
-        `rejoined(joined)` when the robot process restarted meanwhile. The lock-step of rounds
-        (`_await_action`) and of evaluation episodes (services/world/evals.py) both wait here."""
+        `rejoined(joined)` when the robot process restarted meanwhile. Evaluation episodes
+        (services/world/evals.py) wait here; a round's ticks take the same rules to the worker
+        (`_lanes`)."""
         sub = self._inbox[rid]
         token = keys.alive(self.run_id, "robot", rid)
         await self.bus.publish(key, request)
@@ -183,3 +281,26 @@ class WorldTicks(WorldRoster):
             keys.telemetry_progress(self.run_id),
             m.TickProgress(round=rollout.round, tick=rollout.ticks, robots=robots),
         )
+
+
+def _wake() -> None:
+    """The item that only wakes the worker (a stop, or a deadline)."""
+    return None
+
+
+def _on_loop(loop: Loop, fn: Callable[..., R], *args: Any, bound_s: float) -> R:
+    """`fn(*args)` run on the loop (its state is the loop's), from the worker, waited for."""
+    result: concurrent.futures.Future[R] = concurrent.futures.Future()
+
+    def run() -> None:
+        try:
+            result.set_result(fn(*args))
+        except BaseException as exc:
+            result.set_exception(exc)
+
+    loop.call_soon_threadsafe(run)
+    try:
+        return result.result(timeout=bound_s)
+    except concurrent.futures.TimeoutError:
+        what = getattr(fn, "__name__", repr(fn))
+        raise RunFailed(f"the world's loop did not run {what} within {bound_s:.0f} s") from None

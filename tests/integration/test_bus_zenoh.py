@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import socket
+import time
 
 import pytest
 
@@ -93,3 +94,77 @@ def test_one_subscription_keeps_the_order_of_its_patterns_across_keys() -> None:
     got = asyncio.run(scenario())
     backwards = sum(b < a for a, b in itertools.pairwise(got))
     assert got == list(range(1, count + 1)), f"{backwards} steps backwards"
+
+
+def test_a_worker_taking_a_subscription_over_mid_stream_and_back_loses_and_reorders_nothing() -> None:
+    """The world's lock-step worker (services.bus.core.Hot) takes its robots' subscriptions over
+    while samples stream in, and hands them back while more arrive, again and again: every sample
+    reaches exactly one of the loop or the worker, and the stretches joined are the stream in
+    order (without the flush of the hand-overs under the switch lock, newer samples overtook
+    the ones still on their way to the loop: it failed three runs in three)."""
+    from services.bus import Hot, taken
+    from services.bus.zenoh_bus import ZenohBus, open_session
+
+    with socket.socket() as probe_socket:
+        probe_socket.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{probe_socket.getsockname()[1]}"
+    key = keys.robot_action(RUN, "r1")
+    count, stretch = 6000, 400
+
+    async def scenario() -> list[list[int]]:
+        loop = asyncio.get_running_loop()
+        sender = ZenohBus(await asyncio.to_thread(open_session, "peer", (), [endpoint]), loop)
+        receiver = ZenohBus(await asyncio.to_thread(open_session, "peer", [endpoint], ()), loop)
+
+        def action(tick: int) -> m.ActionMsg:
+            return m.ActionMsg(round=1, tick=tick, action=None, turn_deg=None, forward=None)
+
+        async def on_loop(n: int) -> list[int]:
+            return [(await sub.get(timeout=10)).message.tick for _ in range(n)]  # type: ignore[attr-defined]
+
+        async def on_worker(n: int) -> list[int]:
+            got = []
+            with Hot({"r1": sub}) as hot:
+                while len(got) < n:
+                    _, item = await asyncio.to_thread(hot.inbox.get, True, 10)
+                    sample = taken(item)
+                    assert sample is not None
+                    got.append(sample.message.tick)  # type: ignore[attr-defined]
+            return got
+
+        try:
+            sub = receiver.subscribe(key)
+            deadline = loop.time() + 10
+            while True:  # until the subscription reached the sender
+                await sender.publish(key, action(0))
+                try:
+                    await sub.get(timeout=0.2)
+                    break
+                except TimeoutError:
+                    assert loop.time() < deadline, "the receiver's subscription never reached the sender"
+            while True:
+                try:
+                    await sub.get(timeout=0.3)
+                except TimeoutError:
+                    break
+
+            def flood() -> None:  # from another thread, paced: it runs on through every switch
+                for tick in range(1, count + 1):
+                    sender.publish_now(key, action(tick))
+                    if tick % 10 == 0:
+                        time.sleep(0.0005)
+
+            flooding = asyncio.ensure_future(asyncio.to_thread(flood))
+            stretches: list[list[int]] = []
+            while sum(map(len, stretches)) < count:
+                n = min(stretch, count - sum(map(len, stretches)))
+                stretches.append(await (on_worker(n) if len(stretches) % 2 else on_loop(n)))
+            await flooding
+            return stretches
+        finally:
+            await receiver.close()
+            await sender.close()
+
+    stretches = asyncio.run(scenario())
+    assert [tick for part in stretches for tick in part] == list(range(1, count + 1))
+    assert len(stretches) == count // stretch

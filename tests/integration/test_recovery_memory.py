@@ -192,6 +192,11 @@ class StepTwice(MemoryBus):
         if isinstance(message, m.Step):
             await super().publish(key, message)
 
+    def publish_now(self, key: str, message: m.Message) -> None:  # the world's lock-step sends here
+        super().publish_now(key, message)
+        if isinstance(message, m.Step):
+            super().publish_now(key, message)
+
 
 # -- the harness ---------------------------------------------------------------------------
 _instances = itertools.count(1)
