@@ -347,9 +347,48 @@ GC_THRESHOLD = (10_000, 10, 10)
 first-generation threshold (700) ran a collection every few ticks of the lock-step."""
 
 
+SCHED_ENV = "CROSSLLM_SCHED"
+"""`batch` (the default) or `normal`: the CPU scheduling policy every service runs under."""
+
+
+def scheduling_policy(env: Mapping[str, str] | None = None) -> int | None:
+    """The policy a service runs under: Linux's SCHED_BATCH by default, None (left as it is,
+    SCHED_OTHER) with CROSSLLM_SCHED=normal or where the platform has no SCHED_BATCH. Another
+    value is a usage error.
+
+    A batch task does not preempt the running one when it wakes up. In the lock-step every
+    message wakes a process, and with the world, N robots and Zenoh's threads on few cores each
+    wake-up preempted a robot in the middle of its learning step and evicted its caches: the same
+    learning step cost twice the CPU it costs in-process (measured: ~400 against 196 us). A woken
+    batch task waits until the running one blocks, which in the lock-step is soon."""
+    choice = (os.environ if env is None else env).get(SCHED_ENV, "batch").strip() or "batch"
+    if choice == "normal":
+        return None
+    if choice != "batch":
+        raise ValueError(f"{SCHED_ENV}={choice!r}: expected 'batch' or 'normal'")
+    return getattr(os, "SCHED_BATCH", None)
+
+
+def _schedule(policy: int | None) -> None:
+    """This thread (and every thread it starts) under `policy`; a sandbox that refuses it
+    leaves the service as it was (logged once)."""
+    if policy is None:
+        return
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+    except (OSError, AttributeError) as exc:
+        log.info("could not set the scheduling policy (%s): running under the default", exc)
+
+
 def run_main(main: Callable[[], Awaitable[int]]) -> int:
-    """asyncio.run with the service exit codes (and a cProfile dump with CROSSLLM_PROFILE_DIR)."""
+    """asyncio.run with the service exit codes (and a cProfile dump with CROSSLLM_PROFILE_DIR),
+    under the services' scheduling policy (`scheduling_policy`)."""
     gc.set_threshold(*GC_THRESHOLD)
+    try:
+        _schedule(scheduling_policy())
+    except ValueError as exc:
+        log.error("%s", exc)
+        return EXIT_USAGE
     profile_dir = os.environ.get("CROSSLLM_PROFILE_DIR")  # developer aid: one cProfile dump per process
     if not profile_dir:
         return _run_plain(main)

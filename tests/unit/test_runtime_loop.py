@@ -9,6 +9,13 @@ import pytest
 from services import runtime
 
 
+@pytest.fixture(autouse=True)
+def _normal_scheduling(monkeypatch: pytest.MonkeyPatch) -> None:
+    """run_main runs on this test's own thread here: it keeps the test process's policy (a
+    service's SCHED_BATCH is checked in test_runtime_scheduling.py, on a thread of its own)."""
+    monkeypatch.setenv("CROSSLLM_SCHED", "normal")
+
+
 def test_services_run_on_uvloop_by_default() -> None:
     import uvloop
 

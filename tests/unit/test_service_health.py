@@ -21,6 +21,13 @@ from services import health, runtime
 
 
 @pytest.fixture(autouse=True)
+def _normal_scheduling(monkeypatch: pytest.MonkeyPatch) -> None:
+    """run_main runs on this test's own thread here: it keeps the test process's policy (a
+    service's SCHED_BATCH is checked in test_runtime_scheduling.py, on a thread of its own)."""
+    monkeypatch.setenv("CROSSLLM_SCHED", "normal")
+
+
+@pytest.fixture(autouse=True)
 def fresh_state(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """Each test starts as a new process would: not up, the disk not found full."""
     monkeypatch.setattr(health, "_state", health._State())
