@@ -118,7 +118,8 @@ BENCH_ARGS ?=
 ## Every benchmark in one run (learners vs SB3; C4 as whole commands: in-process, distributed forked /
 ## spawned / one robot process, the bare lock-step floors, robot PSS; boundary vs L; N = 3, 8, 24, 48;
 ## bus; mTLS), then one table of medians and ratios,
-## printed and written to runs/bench/latest.md + latest.json (~6 min here). BENCH_ARGS=--quick: a smoke run.
+## printed and written to runs/bench/latest.md + latest.json (~6 min here). BENCH_ARGS=--quick: a smoke run;
+## BENCH_ARGS="--docs docs/benchmarks.md --readme README.md": the tables of docs/benchmarks.md and the README too.
 bench: install-bench
 	$(PY) -m bench $(BENCH_ARGS)
 

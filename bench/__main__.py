@@ -16,6 +16,7 @@
 
     python -m bench [--quick] [--out runs/bench]     # --quick: fewer reps, K = 10, N = 3, 8
     python -m bench --docs docs/benchmarks.md        # and the table into the docs page
+    python -m bench --docs docs/benchmarks.md --readme README.md   # and the short one into the README
     python -m bench --from-json runs/bench/latest.json --docs docs/benchmarks.md   # re-render only
 """
 
@@ -43,10 +44,14 @@ __all__ = ["c4_wall_time", "main"]
     help="Also put the table into this page, between its bench-table markers (docs/benchmarks.md).",
 )  # fmt: skip
 @click.option(
+    "--readme", "readme", type=click.Path(path_type=Path, dir_okay=False), default=None,
+    help="Also put the short table into this page, between its bench-readme markers (README.md).",
+)  # fmt: skip
+@click.option(
     "--from-json", "from_json", type=click.Path(path_type=Path, dir_okay=False, exists=True), default=None,
     help="Render the table of an earlier run's latest.json instead of measuring.",
 )  # fmt: skip
-def main(quick: bool, out: Path, docs_page: Path | None, from_json: Path | None) -> None:
+def main(quick: bool, out: Path, docs_page: Path | None, readme: Path | None, from_json: Path | None) -> None:
     """Every benchmark side by side in one run, then one table of medians and ratios."""
     if from_json is not None:
         results = json.loads(from_json.read_text(encoding="utf-8"))
@@ -59,6 +64,11 @@ def main(quick: bool, out: Path, docs_page: Path | None, from_json: Path | None)
         docs_page.write_text(table.splice(docs_page.read_text(encoding="utf-8"), table.render(results),
                                           str(docs_page)), encoding="utf-8")  # fmt: skip
         print(f"(and into {docs_page})")
+    if readme is not None:
+        short = table.splice(readme.read_text(encoding="utf-8"), table.render_readme(results), str(readme),
+                             table.README_START, table.README_END)  # fmt: skip
+        readme.write_text(short, encoding="utf-8")
+        print(f"(and the short table into {readme})")
 
 
 if __name__ == "__main__":

@@ -369,20 +369,50 @@ def render(res: dict[str, Any]) -> str:
 
 
 TABLE_START, TABLE_END = "<!-- bench-table:start -->", "<!-- bench-table:end -->"
+README_START, README_END = "<!-- bench-readme:start -->", "<!-- bench-readme:end -->"
+"""The README's short table (`render_readme`): the distributed run against the in-process one."""
 """docs/benchmarks.md's latest table lies between these lines (`python -m bench --docs` rewrites it)."""
 
 
-def splice(page: str, table: str, where: str = "docs/benchmarks.md") -> str:
-    """`page` with the text between TABLE_START and TABLE_END replaced by `table`."""
-    if (
-        page.count(TABLE_START) != 1
-        or page.count(TABLE_END) != 1
-        or page.index(TABLE_START) > page.index(TABLE_END)
-    ):
-        raise ValueError(f"{where}: wants one {TABLE_START} line and one {TABLE_END} line after it")
-    head, rest = page.split(TABLE_START)
-    _, tail = rest.split(TABLE_END)
-    return f"{head}{TABLE_START}\n\n{table.strip()}\n\n{TABLE_END}{tail}"
+def splice(
+    page: str, table: str, where: str = "docs/benchmarks.md", start: str = TABLE_START, end: str = TABLE_END
+) -> str:
+    """`page` with the text between `start` and `end` (the bench-table markers) replaced by `table`."""
+    if page.count(start) != 1 or page.count(end) != 1 or page.index(start) > page.index(end):
+        raise ValueError(f"{where}: wants one {start} line and one {end} line after it")
+    head, rest = page.split(start)
+    _, tail = rest.split(end)
+    return f"{head}{start}\n\n{table.strip()}\n\n{end}{tail}"
+
+
+_README_ROWS = (
+    ("distributed CLI wall (services forked)", "in-process CLI wall"),
+    ("distributed start-up (command -> round 1), forked", "spawned"),
+    ("distributed tick loops, forked", "in-process CLI wall"),
+    ("distributed boundaries and last commit, forked", "in-process CLI wall"),
+    ("distributed shutdown (world done -> command exit), forked", "in-process CLI wall"),
+    ("distributed tick loop per global tick, forked", "floor `zenoh-peer`"),
+    ("robot process PSS, N = 24, forked", "spawned"),
+)
+
+
+def render_readme(res: dict[str, Any]) -> str:
+    """The README's table: a few rows of `rows(res)` (the distributed C4 run against the in-process
+    CLI, its stages, its tick against raw Zenoh, a robot's memory), with the run they came from."""
+    meta = res["meta"]
+    dirty = " + uncommitted changes" if meta["dirty"] else ""
+    every = rows(res)
+    picked = [r for what, vs in _README_ROWS for r in every if r.what.endswith(what) and vs in r.anchor]
+    lines = [
+        "| measurement | value | against | its value | ratio |",
+        "|---|---:|---|---:|---:|",
+        *(f"| {r.what} | {num(r.value)} {r.unit} | {r.anchor} | {num(r.anchor_value)} {r.unit} | "
+          f"{_ratio(r.value, r.anchor_value)} |" for r in picked),
+        "",
+        f"`make bench`, {meta['date']}, commit {meta['commit']}{dirty}; {meta['cores']} cores of an "
+        f"{meta['cpu']}; medians of interleaved whole commands.",
+    ]  # fmt: skip
+    return "\n".join(lines)
 
 
 def write(res: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:

@@ -138,3 +138,26 @@ def test_tiny_table(tmp_path: Path) -> None:
     spliced = page.read_text(encoding="utf-8")
     assert "old table" not in spliced and spliced.startswith("# Benchmarks\n\nbefore\n")
     assert text.strip() in spliced and spliced.endswith(f"{table.TABLE_END}\nafter\n")
+
+    # and the README's short table: the distributed run against the in-process CLI, with ratios
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# crossllm\n{table.README_START}\nold\n{table.README_END}\nrest\n")
+    argv = [sys.executable, "-m", "bench", "--from-json", str(js), "--readme", str(readme)]
+    proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    short = readme.read_text(encoding="utf-8")
+    assert "old" not in short and short.startswith("# crossllm\n") and short.endswith("\nrest\n")
+    short_rows = [_cells(line) for line in short.splitlines() if line.startswith("| C4")]
+    assert [row[0] for row in short_rows] == [
+        f"C4 K = 1 distributed {what}"
+        for what in ("CLI wall (services forked)", "start-up (command -> round 1), forked",
+                     "tick loops, forked", "boundaries and last commit, forked",
+                     "shutdown (world done -> command exit), forked", "tick loop per global tick, forked")
+    ]  # fmt: skip
+    inproc = "C4 K = 1 in-process CLI wall"
+    floor = "bare lock-step floor `zenoh-peer` per tick"
+    assert [row[2] for row in short_rows] == [inproc, "spawned", inproc, inproc, inproc, floor]
+    for what, value, _anchor, anchor_value, ratio in short_rows:  # the same numbers as the big table
+        assert value.split()[0] == next(r[2] for r in body if r[0] == what), what
+        assert _close(ratio, value.split()[0], anchor_value.split()[0]), (what, ratio)
+    assert f"commit {doc['meta']['commit']}" in short
