@@ -29,13 +29,8 @@ from bench.bus import pct, ping
 from bench.distributed import _world_log_times
 from crossllm.launch import Router, free_port, launch_distributed, service_command, spawn, stop_processes
 from crossllm.secure import Profile, init_profile
-from services.bus.zenoh_bus import (
-    IDENTITY_ENV,
-    SECURE_DIR_ENV,
-    Credentials,
-    ZenohBus,
-    router_reachable,
-)
+from services.bus.credentials import IDENTITY_ENV, SECURE_DIR_ENV, Credentials
+from services.bus.zenoh_bus import ZenohBus, router_reachable
 from shared.config import resolve_config
 from shared.experiment import run_experiment
 from shared.llm.writers import StubPolicyWriter

@@ -30,9 +30,10 @@ from contracts import keys
 from contracts import messages as m
 from services import health, options
 from services.bus import Bus, BusError, Rejections, query_until
+from services.bus.credentials import SecureConfigError
 from services.bus.endpoint import check_endpoints
 from services.bus.signing import RunKeyError
-from services.bus.zenoh_bus import DEFAULT_ENDPOINT, SecureConfigError, ZenohBus
+from services.bus.zenoh_bus import DEFAULT_ENDPOINT, ZenohBus
 from services.bus.zenoh_tap import WireVersionError, check_wire_version
 from shared.config import (
     ConfigError,

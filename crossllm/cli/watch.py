@@ -11,7 +11,7 @@ import click
 
 from crossllm.cli.options import fail
 from crossllm.launch import LAUNCHER_IDENTITY
-from services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV
+from services.bus.credentials import IDENTITY_ENV, SECURE_DIR_ENV
 from services.runtime import connect_option
 
 secure_option = click.option(

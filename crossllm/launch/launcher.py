@@ -80,14 +80,9 @@ from crossllm.launch.topology import (
     topology,
 )
 from crossllm.progress import ProgressDisplay, RunFollower
+from services.bus.credentials import SECURE_DIR_ENV, Credentials
 from services.bus.signing import KEY_FILE_ENV, KEY_FILE_NAME, create_key_file
-from services.bus.zenoh_bus import (
-    DEFAULT_ENDPOINT,
-    SECURE_DIR_ENV,
-    Credentials,
-    any_port,
-    router_reachable,
-)
+from services.bus.zenoh_bus import DEFAULT_ENDPOINT, any_port, router_reachable
 from services.local_model import moved_local_endpoint
 from services.ready import READY_FILE_ENV, NotReady, wait_ready_file
 from services.run_dir import resolved_config_dict

@@ -12,8 +12,9 @@ from contracts import keys
 from contracts import messages as m
 from crossllm.launch.run_identity import find_run_dir
 from services.bus import BusError, query_typed
+from services.bus.credentials import Credentials
 from services.bus.signing import KEY_FILE_ENV, KEY_FILE_NAME, load_key
-from services.bus.zenoh_bus import Credentials, ZenohBus
+from services.bus.zenoh_bus import ZenohBus
 
 STOP_QUERY_S = 10.0
 """How long Ctrl-C's stop request waits for the world's answer."""

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV
+from services.bus.credentials import IDENTITY_ENV, SECURE_DIR_ENV
 from services.run_dir import ROS2_BAG_FILE
 from shared.config import ExperimentConfig
 

@@ -33,7 +33,8 @@ from services.bus import (
     Subscription,
     query_typed,
 )
-from services.bus.zenoh_bus import SecureConfigError, ZenohBus
+from services.bus.credentials import SecureConfigError
+from services.bus.zenoh_bus import ZenohBus
 
 log = logging.getLogger("crossllm.view")
 

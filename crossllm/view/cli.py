@@ -17,7 +17,7 @@ from click.core import ParameterSource
 
 from contracts import keys
 from services.bus import BusError
-from services.bus.zenoh_bus import IDENTITY_ENV, SECURE_DIR_ENV, SecureConfigError
+from services.bus.credentials import IDENTITY_ENV, SECURE_DIR_ENV, SecureConfigError
 from services.options import CONTEXT
 from services.ready import READY_FILE_ENV, write_ready_file
 from services.runtime import connect_option, setup_logging

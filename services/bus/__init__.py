@@ -13,6 +13,7 @@ The modules:
     core.py       the interface and what both implementations share (this package's names)
     memory.py     `MemoryBus` on a `MemoryHub`: one process, for tests and in-process runs
     zenoh_bus.py  `ZenohBus`: with the raw sessions beside it, the only modules that import zenoh
+    credentials.py  the secure profile's identity of a process (mTLS files, usrpwd; no zenoh import)
     zenoh_ros.py  `RosSession`: unsigned puts and tokens on rmw_zenoh's keys (the ROS 2 export)
     zenoh_tap.py  raw samples for the recorder and replay; the wire-version check of a joining service
 """

@@ -30,7 +30,8 @@ from crossllm import secure
 from crossllm.launch import launch_distributed, service_command, spawn, stop_processes
 from crossllm.launch.topology import ServiceSpec, topology
 from services.bus import BusError
-from services.bus.zenoh_bus import Credentials, open_session, router_reachable
+from services.bus.credentials import Credentials
+from services.bus.zenoh_bus import open_session, router_reachable
 from shared.config import resolve_config
 from tests.helpers import REPO, ready_info
 

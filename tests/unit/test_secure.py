@@ -18,13 +18,8 @@ from contracts import keys
 from contracts.registry import TOPICS
 from crossllm import secure
 from crossllm.cli import main as cli
-from services.bus.zenoh_bus import (
-    Credentials,
-    SecureConfigError,
-    check_robot_pin,
-    credentials_from_env,
-    session_config,
-)
+from services.bus.credentials import Credentials, SecureConfigError, check_robot_pin, credentials_from_env
+from services.bus.zenoh_bus import session_config
 
 RUN = "sec-run"
 
