@@ -71,13 +71,7 @@ async def run_evals(world: WorldService, round_rollout: Rollout, k: int) -> m.Ev
             return m.EvalBatch(round=k, rows=rows)
         for exc in back:
             joined = exc.joined
-            if m.stage_index(joined.stage, joined.round) < m.stage_index("policy", k):
-                raise world._older(joined, f"the start of round {k}")
-            if (joined.stage, joined.round) != ("policy", k):
-                raise EvalFailed(
-                    f"{joined.robot_id} came back restored to {joined.stage} {joined.round} during the "
-                    f"evaluation after round {k}, not to the start of round {k}"
-                )
+            world._check_back_at_start(joined, k, EvalFailed, f" during the evaluation after round {k}")
             world.replays += 1
             log.warning("%s lost round %d during its evaluation: replaying the round, then the "
                         "evaluation from its first episode", joined.robot_id, k)  # fmt: skip

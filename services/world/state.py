@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -141,6 +142,18 @@ class WorldState:
 
     def _older(self, joined: m.RobotJoined, needed: str) -> RunFailed:
         return older_restore(joined, needed)
+
+    def _check_back_at_start(
+        self, joined: m.RobotJoined, k: int, failure: Callable[[str], Exception], during: str = ""
+    ) -> None:
+        """A robot that came back while round k (or its evaluation `during` it) ran has its round
+        replayed only when it restored round k's start: an older stage rolls the run back
+        (`_older`), anything else is `failure(message)`."""
+        if m.stage_index(joined.stage, joined.round) < m.stage_index("policy", k):
+            raise self._older(joined, f"the start of round {k}")
+        if (joined.stage, joined.round) != ("policy", k):
+            raise failure(f"{joined.robot_id} came back restored to {joined.stage} {joined.round}{during}, "
+                          f"not to the start of round {k}")  # fmt: skip
 
     async def _status(self, phase: Phase, round_index: int = 0, message: str = "") -> None:
         status = m.RunStatus(phase=phase, round=round_index, message=message)

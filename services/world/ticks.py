@@ -198,13 +198,8 @@ class WorldTicks(WorldRoster):
         """A robot process that came back restored to the round's start has its round replayed
         from tick 0; restored to anything else, the run cannot go on."""
         k, rid = rollout.round, lane.rid
-        if m.stage_index(joined.stage, joined.round) < m.stage_index("policy", k):
-            raise self._older(joined, f"the start of round {k}")
-        if (joined.stage, joined.round) != ("policy", k):
-            raise RunFailed(
-                f"{rid} came back restored to {joined.stage} {joined.round}, not to the start of "
-                f"round {k} (are its checkpoints on a volume that survives restarts?)"
-            )
+        hint = " (are its checkpoints on a volume that survives restarts?)"
+        self._check_back_at_start(joined, k, lambda text: RunFailed(text + hint))
         self.replays += 1
         log.warning("%s lost round %d mid-way: replaying its round from tick 0", rid, k)
         rollout.restart_robot(rid)

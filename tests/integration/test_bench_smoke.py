@@ -129,22 +129,18 @@ def test_tiny_table(tmp_path: Path) -> None:
     assert fair["global_ticks"] > 3 and len(fair["distributed"]["pss_mib"]) == 3  # one process per robot
     assert len(fair["distributed, robots in one process"]["pss_mib"]) == 1
 
-    # the docs page's table is re-rendered from the JSON twin between its markers
-    page = tmp_path / "page.md"
+    # the docs page's table is re-rendered from the JSON twin between its markers, and the
+    # README's short one (the distributed run against the in-process CLI, with ratios) between its own
+    page, readme = tmp_path / "page.md", tmp_path / "README.md"
     page.write_text(f"# Benchmarks\n\nbefore\n{table.TABLE_START}\nold table\n{table.TABLE_END}\nafter\n")
-    argv = [sys.executable, "-m", "bench", "--from-json", str(js), "--docs", str(page)]
+    readme.write_text(f"# crossllm\n{table.README_START}\nold\n{table.README_END}\nrest\n")
+    argv = [sys.executable, "-m", "bench", "--from-json", str(js), "--docs", str(page),
+            "--readme", str(readme)]  # fmt: skip
     proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     spliced = page.read_text(encoding="utf-8")
     assert "old table" not in spliced and spliced.startswith("# Benchmarks\n\nbefore\n")
     assert text.strip() in spliced and spliced.endswith(f"{table.TABLE_END}\nafter\n")
-
-    # and the README's short table: the distributed run against the in-process CLI, with ratios
-    readme = tmp_path / "README.md"
-    readme.write_text(f"# crossllm\n{table.README_START}\nold\n{table.README_END}\nrest\n")
-    argv = [sys.executable, "-m", "bench", "--from-json", str(js), "--readme", str(readme)]
-    proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-2000:]
     short = readme.read_text(encoding="utf-8")
     assert "old" not in short and short.startswith("# crossllm\n") and short.endswith("\nrest\n")
     short_rows = [_cells(line) for line in short.splitlines() if line.startswith("| C4")]
