@@ -11,6 +11,7 @@ chains of their own. `Subscription.fail` ends a stream with an error (a particip
 The modules:
 
     core.py       the interface and what both implementations share (this package's names)
+    hot.py        the lock-step's hot path: `Hot` (a worker takes subscriptions over), `Inline`
     memory.py     `MemoryBus` on a `MemoryHub`: one process, for tests and in-process runs
     zenoh_bus.py  `ZenohBus`: with the raw sessions beside it, the only modules that import zenoh
     credentials.py  the secure profile's identity of a process (mTLS files, usrpwd; no zenoh import)
@@ -23,7 +24,6 @@ from services.bus.core import (
     BusError,
     Dispatch,
     Handler,
-    Hot,
     PresenceWatch,
     Rejections,
     Sample,
@@ -33,6 +33,7 @@ from services.bus.core import (
     query_until,
     taken,
 )
+from services.bus.hot import Hot, Inline
 
 __all__ = [
     "Bus",
@@ -40,6 +41,7 @@ __all__ = [
     "Dispatch",
     "Handler",
     "Hot",
+    "Inline",
     "PresenceWatch",
     "Rejections",
     "Sample",

@@ -8,7 +8,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import queue
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -131,6 +130,13 @@ Pending = Sample | Callable[[], Sample | None]
 decodes one on that thread (None: it was rejected at the edge, and counted)."""
 
 
+class Inbox(Protocol):
+    """Where a subscription taken over by a worker (services/bus/hot.py) puts its samples, as
+    (tag, Pending), on whatever thread they arrive (a queue.SimpleQueue, or `Inline`)."""
+
+    def put(self, item: tuple[str, Pending]) -> None: ...
+
+
 def taken(item: Pending) -> Sample | None:
     """The sample of a `Pending` (verified and decoded now if it was not yet)."""
     return item if isinstance(item, Sample) else item()
@@ -143,7 +149,7 @@ class Subscription:
     it are still delivered, then a pending `get()` and every later one raise `exc`; a sample
     arriving after it is dropped.
 
-    For a hot path a worker thread can take the stream over (`Hot`): from then on the samples
+    For a hot path a worker thread can take the stream over (services/bus/hot.py): from then on the samples
     (the ones already queued first) go to the worker's inbox, in order, until it hands them back.
     `switch_lock` and `flush` are the bus's: the lock under which its network threads route a
     sample, and the call that runs the hand-overs it queued for the loop but not yet ran.
@@ -167,7 +173,7 @@ class Subscription:
         self.unexpected = Unexpected(f"subscription {', '.join(patterns)}", rejections)
         self.switch_lock = switch_lock if switch_lock is not None else contextlib.nullcontext()
         self._flush = flush
-        self.worker: tuple[queue.SimpleQueue[tuple[str, Pending]], str] | None = None  # (inbox, tag)
+        self.worker: tuple[Inbox, str] | None = None  # (inbox, tag)
 
     def offer(self, sample: Sample) -> bool:
         """Queue a sample from the bus; False when the queue is full (the sample is lost)."""
@@ -232,7 +238,7 @@ class Subscription:
     def close(self) -> None:
         self._close()
 
-    def _to_worker(self, inbox: queue.SimpleQueue[tuple[str, Pending]], tag: str) -> None:
+    def _to_worker(self, inbox: Inbox, tag: str) -> None:
         """From now on the samples go to `inbox` as (tag, sample), after the ones queued here."""
         if self._failure is not None:
             raise self._failure.with_traceback(None)
@@ -252,43 +258,6 @@ class Subscription:
             sample = taken(item)
             if sample is not None and not self.offer(sample):
                 self.unexpected.rejections.note(sample.key, "overflow", "queue full handing back")
-
-
-class Hot:
-    """A worker thread's inbox over some subscriptions: `with Hot(subs) as hot:` the samples of
-    `subs[tag]` arrive in `hot.inbox` as (tag, Pending) instead of on the loop; on exit every
-    sample the worker left (`hot.leave(tag, item)`, or never took) goes back to its
-    subscription, in order. Entered and exited on the loop."""
-
-    def __init__(self, subs: dict[str, Subscription]) -> None:
-        self.subs = subs
-        self.inbox: queue.SimpleQueue[tuple[str, Pending]] = queue.SimpleQueue()
-        self._left: dict[str, list[Pending]] = {tag: [] for tag in subs}
-        self._entered: list[str] = []
-
-    def leave(self, tag: str, item: Pending) -> None:
-        """A sample the worker does not act on: back to its subscription on exit, in order."""
-        self._left[tag].append(item)
-
-    def __enter__(self) -> Hot:
-        for tag, sub in self.subs.items():
-            sub._to_worker(self.inbox, tag)
-            self._entered.append(tag)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for tag in self._entered:  # no new sample enters the inbox once every one is switched back
-            with self.subs[tag].switch_lock:
-                self.subs[tag].worker = None
-        while True:
-            try:
-                tag, item = self.inbox.get_nowait()
-            except queue.Empty:
-                break
-            if tag in self._left:
-                self._left[tag].append(item)
-        for tag in self._entered:
-            self.subs[tag]._to_loop(self._left[tag])
 
 
 Handler = Callable[[str, M], Awaitable[R | None]]
@@ -422,6 +391,10 @@ class Bus(Protocol):
     """What a service needs from the network."""
 
     stats: BusStats
+    network_threads: bool
+    """True when samples arrive on the bus's own threads (ZenohBus): a handler may then run right
+    where they arrive (services/bus/hot.py `Inline`); False when they arrive on the publisher's
+    loop (MemoryBus: handled there, a chain of handlers would never let the loop run)."""
 
     async def publish(self, key: str, message: Message) -> None: ...
     def publish_now(self, key: str, message: Message) -> None:

@@ -80,6 +80,8 @@ class MemoryHub:
 class MemoryBus:
     """A Bus over a MemoryHub (one per service, all sharing the hub)."""
 
+    network_threads = False  # a sample arrives on the loop that published it
+
     def __init__(self, hub: MemoryHub) -> None:
         self.hub = hub
         self.stats = BusStats()

@@ -150,6 +150,8 @@ async def _as_coroutine(awaitable: Awaitable[Message | None]) -> Message | None:
 class ZenohBus:
     """A Bus over one Zenoh session (client of a router by default)."""
 
+    network_threads = True  # samples arrive on Zenoh's threads
+
     def __init__(
         self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, auth: RunAuth | None = None
     ) -> None:

@@ -79,8 +79,9 @@ def serve(
         where = checkpoint_dir / run_id / assignment.robot_id if checkpoint_dir else None
         writer, tick, journal = journaled(cfg, index, stub_url, where)
         service = RobotService(
-            bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick, instance_id=me, token=token
-        )
+            bus, run_id, cfg, index, writer, checkpoint_dir, tick_writer=tick, instance_id=me, token=token,
+            rides=bus.network_threads and not slots,  # one robot's park would stall the others
+        )  # fmt: skip
         try:
             stage, round_index = service.restore(assignment.restore)
             log.info("robot %s (slot %d, %s) joined run %s at %s %d", service.robot_id, index,

@@ -59,6 +59,7 @@ class RobotService(RobotTicks, RobotBoundaries):
             keys.board_round(rid),
             keys.world_status(rid),
         )
+        self._inbox = inbox  # a ride (ticks.py) takes it over
         acks = self.bus.subscribe(keys.metrics_ack(rid, self.robot_id))
         token = self.token or self.bus.token(keys.alive(rid, "robot", self.robot_id))
 
@@ -78,6 +79,9 @@ class RobotService(RobotTicks, RobotBoundaries):
             await self._announce()
             return await runtime.serve_until_end(dispatch.run(inbox), end)
         finally:
+            if self.rides:
+                log.info("%s: %d Steps handled on the network thread in %d rides", self.robot_id,
+                         self.rode[1], self.rode[0])  # fmt: skip
             for task in helpers:
                 task.cancel()
             await asyncio.gather(*helpers, return_exceptions=True)

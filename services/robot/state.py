@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from contracts import messages as m
-from services.bus import Bus
+from services.bus import Bus, Subscription
 from services.bus.core import Closeable
 from services.llm_writers import AsyncWriter
 from services.robot.outbox import Outbox
@@ -38,6 +38,7 @@ class RobotState:
     instance_id: str = "robot"
     resend_s: float = RESEND_S
     token: Closeable | None = None  # its liveliness token, when the process declared it (at the claim)
+    rides: bool = False  # the loop may park while a round's Steps are handled inline (ticks.py `_ride`)
     agent: RobotAgent = field(init=False)
     installed: int = 0
     ended: int = 0
@@ -53,6 +54,8 @@ class RobotState:
     _rolled: int = 0  # the round whose terminal transition arrived
     _replay: int = 0  # a round this robot lost mid-way (restored before it): the world replays it
     _answered: tuple[int, int, m.ActionMsg] | None = None
+    _inbox: Subscription | None = None  # the world's messages to this robot (service.py `run`)
+    rode: tuple[int, int] = (0, 0)  # (rides, Steps handled on the network thread in them)
     _tick_calls: int = 0
     _epoch: int = -1
     _announced_at: float = 0.0

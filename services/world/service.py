@@ -148,6 +148,9 @@ def serve(cfg: ExperimentConfig, run_id: str, connect: list[str], join_timeout_s
         except RunFailed as exc:
             log.error("run %s failed: %s", run_id, exc)
             return runtime.EXIT_FATAL if isinstance(exc, Unrecoverable) else runtime.EXIT_FAILED
+        finally:
+            log.info("lock-step: %d robot samples handled on the network thread, %d through the worker",
+                     world.inline_samples, world.worker_samples)  # fmt: skip
         return runtime.finished("world", run_id, phase)
 
     return runtime.run_on_bus(connect, body, run_id, "world")

@@ -124,6 +124,8 @@ class WorldState:
         self.restore_point: tuple[Literal["policy", "round"], int] = ("policy", 1)
         self.stop_requested = ""
         self.replays = 0
+        self.inline_samples = 0  # robots' samples handled on the network thread (ticks.py)
+        self.worker_samples = 0  # and those that went to the lock-step's worker
         self.rollbacks = 0  # times the run went back to an earlier round (a robot's unusable checkpoints)
         self.rolled_back_at = -1  # the epoch of the last rollback: older announcements are stale
         self.replay_until = 0  # rounds 1..this were committed before a rollback: their boards are out

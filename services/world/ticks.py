@@ -1,12 +1,15 @@
 """One round's lock-step: per robot, Step (previous transition + observation) out, ActionMsg back.
 
-Robots are independent in the world, so every robot's lock-step runs at once, on one worker
-thread (`_lockstep`): the hot path of a distributed run. The robots' samples go straight from
-Zenoh's network thread to that worker (services.bus.core.Hot), which verifies and decodes them,
-executes the actions and publishes the next Steps, with no hand-over to the event loop and no
-task switch per message; the loop meanwhile serves queries, presence and the live progress. A
-robot process that restarted mid-round has its round replayed from tick 0. Evaluation episodes
-(services/world/evals.py) wait on the loop (`_await_reply`).
+Robots are independent in the world, so every robot's lock-step runs at once, off the event
+loop (`_lockstep`): the hot path of a distributed run. The robots' subscriptions are taken over
+(services/bus/hot.py) by an `Inline` inbox: the action a robot's lane waits for is verified,
+decoded and executed, and the robot's next Step published, right on the Zenoh thread it arrived
+on (`in_stride` in `_lanes`), with no thread woken and no hand-over to the loop. Everything else (a
+duplicate, a restarted robot, a sample of a robot that is done) goes to a worker thread
+(`_lanes`), which also re-sends unanswered Steps and fails the run past the deadlines; the loop
+meanwhile serves queries, presence and the live progress. A robot process that restarted
+mid-round has its round replayed from tick 0. Evaluation episodes (services/world/evals.py)
+wait on the loop (`_await_reply`).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from typing import Any, TypeVar
 from contracts import keys
 from contracts import messages as m
 from contracts.messages import Message
-from services.bus import Hot, Sample, taken
+from services.bus import Hot, Inline, Sample, taken
 from services.world.roster import WorldRoster
 from services.world.state import RunFailed
 from shared.policy.schema import Action
@@ -91,12 +94,13 @@ class WorldTicks(WorldRoster):
             else:
                 done.set_exception(error)
 
-        with Hot({rid: self._inbox[rid] for rid in rids}) as hot:
+        inline = Inline()
+        with Hot({rid: self._inbox[rid] for rid in rids}, inline) as hot:
 
             def work() -> None:
                 error: BaseException | None = None
                 try:
-                    self._lanes(rollout, rids, hot, stop, loop)
+                    self._lanes(rollout, rids, hot, inline, stop, loop)
                 except BaseException as exc:  # the loop raises it
                     error = exc
                 with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
@@ -107,45 +111,83 @@ class WorldTicks(WorldRoster):
                 await done
             except asyncio.CancelledError:
                 stop.set()
-                hot.inbox.put(("", _wake))  # it wakes at once and stops
+                inline.wake()  # it wakes at once and stops
                 raise
+            finally:
+                self.inline_samples += inline.handled
+                self.worker_samples += inline.passed
 
-    def _lanes(self, rollout: Rollout, rids: list[str], hot: Hot, stop: threading.Event, loop: Loop) -> None:
-        """The worker: each robot's Step out; then, whatever arrives first, its action executed
-        and its next Step out; an unanswered Step re-sent every `resend_s` (a robot answers a
-        repeat from its cache), RunFailed past `step_s` (plus a lost robot's grace). A stale or
-        early action is counted (`duplicate`, `future`), a robot that restarted meanwhile has its
-        round replayed; what arrives for a robot that is done is left for the loop."""
+    def _lanes(
+        self, rollout: Rollout, rids: list[str], hot: Hot, inline: Inline, stop: threading.Event, loop: Loop
+    ) -> None:
+        """The worker: each robot's Step out, then the actions `in_stride` takes on the network
+        threads; here, whatever it leaves (`_on_sample`), an unanswered Step re-sent every
+        `resend_s` (a robot answers a repeat from its cache), RunFailed past `step_s` (plus a
+        lost robot's grace). A stale or early action is counted (`duplicate`, `future`), a robot
+        that restarted meanwhile has its round replayed; what arrives for a robot that is done
+        is left for the loop. All of it under `inline.lock`, so one thread at a time."""
         k, resend = rollout.round, self.timeouts.resend_s
         lanes = {rid: _Lane(rid, keys.robot_step(self.run_id, rid), keys.alive(self.run_id, "robot", rid))
                  for rid in rids}  # fmt: skip
-        live = {rid for rid, lane in lanes.items() if self._next_step(rollout, lane)}
-        while live and not stop.is_set():
-            wait = min(lanes[rid].sent for rid in live) + resend - time.monotonic()
+        with inline.lock:
+            live = {rid for rid, lane in lanes.items() if self._next_step(rollout, lane)}
+
+        def in_stride(tag: str, sample: Sample) -> bool:
+            """On a network thread: the action `tag`'s lane waits for, executed and the next Step
+            out (True); anything else is the worker's (False)."""
+            lane, msg = lanes.get(tag), sample.message
+            if tag not in live or lane is None or lane.step is None or not isinstance(msg, m.ActionMsg):
+                return False
+            if (msg.round, msg.tick) != (lane.step.round, lane.step.tick):
+                return False
+            if not self._acted(rollout, lane, msg):
+                live.discard(tag)
+                if not live:
+                    inline.wake()  # the round is done: the worker returns
+            return True
+
+        if self.bus.network_threads:  # on MemoryBus every sample goes through the worker
+            inline.start(in_stride)
+        while not stop.is_set():
+            with inline.lock:
+                if not live:
+                    return
+                wait = min(lanes[rid].sent for rid in live) + resend - time.monotonic()
             try:
-                tag, item = hot.inbox.get(timeout=max(0.0, wait))
+                tag, item = inline.get(timeout=max(0.0, wait))
             except queue.Empty:
                 tag, item = "", _wake
-            now = time.monotonic()
-            for rid in live:  # the deadlines are checked whatever arrives (a trickle cannot suspend them)
-                lane = lanes[rid]
-                if now - lane.sent < resend:
+            with inline.lock:
+                if inline.error is not None:  # raised by `in_stride` on a network thread
+                    raise inline.error
+                self._deadlines(lanes, live, k, resend)
+                if not tag:
                     continue
-                extra = self._check_lost([lane.token])
-                if now - lane.started > self.timeouts.step_s + extra:
-                    assert lane.step is not None
-                    raise RunFailed(f"no action from {rid} for round {k} tick {lane.step.tick} within "
-                                    f"{self.timeouts.step_s + extra:.0f} s")  # fmt: skip
-                self.bus.publish_now(lane.key, lane.step)  # type: ignore[arg-type]
-                lane.sent = now
-            if item is _wake:
+                try:
+                    if tag not in live:
+                        hot.leave(tag, item)  # for the loop, as it would have found it
+                    elif (sample := taken(item)) is not None and not self._on_sample(
+                        rollout, lanes[tag], sample, loop
+                    ):
+                        live.discard(tag)
+                finally:
+                    inline.done(tag)
+
+    def _deadlines(self, lanes: dict[str, _Lane], live: set[str], k: int, resend: float) -> None:
+        """Every live lane's Step unanswered for `resend` re-sent, RunFailed past `step_s` (plus
+        a lost robot's grace): checked whatever arrives (a trickle cannot suspend them)."""
+        now = time.monotonic()
+        for rid in live:
+            lane = lanes[rid]
+            if now - lane.sent < resend:
                 continue
-            if tag not in live:
-                hot.leave(tag, item)  # for the loop, as it would have found it
-                continue
-            sample = taken(item)
-            if sample is not None and not self._on_sample(rollout, lanes[tag], sample, loop):
-                live.discard(tag)
+            extra = self._check_lost([lane.token])
+            if now - lane.started > self.timeouts.step_s + extra:
+                assert lane.step is not None
+                raise RunFailed(f"no action from {rid} for round {k} tick {lane.step.tick} within "
+                                f"{self.timeouts.step_s + extra:.0f} s")  # fmt: skip
+            self.bus.publish_now(lane.key, lane.step)  # type: ignore[arg-type]
+            lane.sent = now
 
     def _on_sample(self, rollout: Rollout, lane: _Lane, sample: Sample, loop: Loop) -> bool:
         """One sample of the robot's inbox on the worker; False once its round is done."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -55,6 +56,21 @@ def test_distributed_run_equals_in_process_record_for_record(
     assert len(calls) == 3 * 4 and all(c["http_status"] == 200 for c in calls)  # went over HTTP
     assert list((tmp_path / "dist" / "checkpoints" / run_id / "r1").glob("round-0004.ckpt"))
     assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
+    # the hot path was taken (services/bus/hot.py `Inline`), not only its fallbacks
+    logs = tmp_path / "dist" / "logs"
+    inline, worker = _counts(r"lock-step: (\d+) robot samples handled on the network thread, (\d+)",
+                             logs / "world.log")  # fmt: skip
+    assert inline > 10 * worker, (inline, worker)
+    for rid in ("r1", "r2", "r3"):
+        strides, rides = _counts(rf"{rid}: (\d+) Steps handled on the network thread in (\d+) rides",
+                                 logs / f"robot-{rid}.log")  # fmt: skip
+        assert rides >= 4 and strides > 10 * rides, (rid, strides, rides)  # one ride a round at least
+
+
+def _counts(pattern: str, log: Path) -> tuple[int, int]:
+    found = re.search(pattern, log.read_text())
+    assert found is not None, f"{log.name} has no line matching {pattern!r}"
+    return int(found.group(1)), int(found.group(2))
 
 
 def test_the_same_run_twice_into_one_directory_replaces_the_first(
@@ -208,6 +224,7 @@ def test_robots_grouped_in_processes_equal_the_in_process_run(
     assert robots == ["robots-r1-r2", "robots-r3-r4", "robots-r5"]
     log = (tmp_path / "dist" / "logs" / "robots-r1-r2.log").read_text()
     assert "robot r1 (slot 0" in log and "robot r2 (slot 1" in log
+    assert "handled on the network thread" not in log  # robots sharing a loop never park it
     assert not pids_with_env(f"CROSSLLM_RUN_ID={run_id}")
 
 
