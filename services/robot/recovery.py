@@ -17,7 +17,7 @@ from contracts import messages as m
 from contracts.messages import stage_index
 from contracts.registry import encode
 from services.bus import query_typed
-from services.checkpoint import CorruptCheckpoint, load_checkpoint, save_checkpoint
+from services.checkpoint import CorruptCheckpoint, checkpoint_base, load_checkpoint, save_checkpoint
 from services.robot.outbox import Outbox
 from services.robot.state import RobotState
 from shared.robot.agent import RobotAgent
@@ -77,14 +77,23 @@ class RobotRecovery(RobotState):
             "outbox": self.outbox.dump(),
         }
         state = {"agent": self.agent.state_dict(), "service": service}
-        await asyncio.to_thread(save_checkpoint, where / f"{stage}-{round_index:04d}.ckpt", state)
+        # a policy checkpoint refers to the round checkpoint of its boundary for the learner they
+        # share (services/checkpoint.py: ~4 KB instead of 0.9 MB); every other one is whole
+        base = self._base if stage == "policy" and self._base_of == round_index - 1 else None
+        path = where / f"{stage}-{round_index:04d}.ckpt"
+        saved = await asyncio.to_thread(save_checkpoint, path, state, base)
+        if stage == "round":
+            self._base, self._base_of = saved, round_index
 
     def _prune_checkpoints(self) -> None:
         """Keep the newest KEEP_CHECKPOINTS: called after what a checkpoint covers is published
         (a deletion promises nothing durable, so it waits until the boundary's messages are out)."""
         found = sorted(self._checkpoints(), key=lambda c: c[0])  # `.bad` ones are not counted
+        kept = {path.name for _, path in found[-KEEP_CHECKPOINTS:]}
+        needed = {checkpoint_base(path) for _, path in found[-KEEP_CHECKPOINTS:]}  # a kept one's base
         for _, path in found[:-KEEP_CHECKPOINTS]:
-            path.unlink(missing_ok=True)
+            if path.name not in kept | needed:
+                path.unlink(missing_ok=True)
 
     def _set_aside(self) -> list[str]:
         """The checkpoints of this robot set aside as unusable (`*.ckpt.bad`), by name."""
@@ -111,6 +120,7 @@ class RobotRecovery(RobotState):
             self._epoch = point.epoch
         limit = stage_index(point.stage, point.round) if point else 0
         chosen = choose_checkpoint(self._checkpoints(), limit, load_checkpoint)
+        self._base, self._base_of = None, -1  # the next policy checkpoint is whole
         self._rows, self._last, self._answered, self._board = [], None, None, None
         self._begun = self._rolled = self._expected_tick = self._tick_calls = 0
         self.agent.drain_tick_calls()  # tick calls of a round being rolled back are replayed

@@ -13,6 +13,7 @@ from pathlib import Path
 from contracts import messages as m
 from services.bus import Bus, Subscription
 from services.bus.core import Closeable
+from services.checkpoint import Saved
 from services.llm_writers import AsyncWriter
 from services.robot.outbox import Outbox
 from shared.config import ExperimentConfig
@@ -55,6 +56,8 @@ class RobotState:
     _replay: int = 0  # a round this robot lost mid-way (restored before it): the world replays it
     _answered: tuple[int, int, m.ActionMsg] | None = None
     _inbox: Subscription | None = None  # the world's messages to this robot (service.py `run`)
+    _base: Saved | None = None  # the last round checkpoint written (recovery.py `_checkpoint`)
+    _base_of: int = -1  # its round
     rode: tuple[int, int] = (0, 0)  # (rides, Steps handled on the network thread in them)
     _tick_calls: int = 0
     _epoch: int = -1

@@ -7,22 +7,35 @@ the fallback's choice of checkpoint given a listing with damaged ones and a rest
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import io
 import json
 import os
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pytest
 
 from contracts import messages as m
 from services import durable
-from services.checkpoint import MAGIC, MAGIC_V1, CorruptCheckpoint, load_checkpoint, save_checkpoint
+from services.bus.memory import MemoryBus, MemoryHub
+from services.checkpoint import (
+    MAGIC,
+    MAGIC_V1,
+    MAGIC_V2,
+    CorruptCheckpoint,
+    Saved,
+    checkpoint_base,
+    load_checkpoint,
+    save_checkpoint,
+)
+from services.robot import RobotService
 from services.robot.recovery import BAD_SUFFIX, choose_checkpoint
 from services.world.state import RollBack, RunFailed, Unrecoverable, older_restore
+from shared.config import resolve_config
 
 STATE = {"weights": np.arange(40, dtype=np.float32).reshape(4, 10), "eps": 0.25, "history": [1, 2, 3]}
 
@@ -162,28 +175,118 @@ def test_a_checkpoint_of_format_1_still_loads_and_so_does_a_bare_zip(tmp_path: P
         load_checkpoint(path)
 
 
-def test_format_2_is_the_json_layout_then_each_arrays_raw_bytes(tmp_path: Path) -> None:
-    """The payload byte by byte: 8-byte JSON length, the JSON (tree and each array's dtype,
-    shape and offset), then the arrays as they lie in memory, in the tree's order; a transposed
-    (non-contiguous) array is written in C order and comes back equal and writable."""
+def test_format_3_is_the_json_layout_with_each_arrays_digest_then_each_arrays_raw_bytes(
+    tmp_path: Path,
+) -> None:
+    """The payload byte by byte: 8-byte JSON length, the JSON (tree and each array's dtype, shape,
+    offset and SHA-256; the header holds the JSON's), then the arrays as they lie in memory, in the
+    tree's order; a transposed (non-contiguous) array is written in C order and comes back equal
+    and writable."""
     state = {"a": np.array([1, 2], dtype="<i2"), "b": [np.arange(6, dtype="<f4").reshape(2, 3).T], "n": 7}
     path = tmp_path / "policy-0001.ckpt"
-    save_checkpoint(path, state)
+    saved = save_checkpoint(path, state)
     blob = path.read_bytes()
-    assert blob[:16] == MAGIC == b"CROSSLLM-CKPT-2\n"
+    assert blob[:16] == MAGIC == b"CROSSLLM-CKPT-3\n"
     payload = blob[56:]
-    assert blob[16:48] == hashlib.sha256(payload).digest()
     size = int.from_bytes(payload[:8], "big")
+    assert blob[16:48] == hashlib.sha256(payload[8 : 8 + size]).digest()
     doc = json.loads(payload[8 : 8 + size])
+    c_order = np.array([[0, 3], [1, 4], [2, 5]], dtype="<f4").tobytes()
+    a_digest, b_digest = hashlib.sha256(b"\x01\x00\x02\x00").hexdigest(), hashlib.sha256(c_order).hexdigest()
     assert doc == {
         "tree": {"a": {"__ndarray__": "/a"}, "b": [{"__ndarray__": "/b/0"}], "n": 7},
-        "arrays": {"/a": ["<i2", [2], 0], "/b/0": ["<f4", [3, 2], 4]},
+        "arrays": {"/a": ["<i2", [2], 0, a_digest], "/b/0": ["<f4", [3, 2], 4, b_digest]},
     }
-    c_order = np.array([[0, 3], [1, 4], [2, 5]], dtype="<f4").tobytes()
     assert payload[8 + size :] == b"\x01\x00\x02\x00" + c_order  # 4 + 24 bytes, nothing else
+    assert saved == Saved(path, {"/a": a_digest, "/b/0": b_digest})
     back = load_checkpoint(path)
     assert back["n"] == 7 and back["a"].dtype == np.dtype("<i2") and back["a"].tolist() == [1, 2]
     assert back["b"][0].tolist() == [[0.0, 3.0], [1.0, 4.0], [2.0, 5.0]] and back["b"][0].flags.writeable
+
+
+def test_a_checkpoint_of_format_2_still_loads_and_its_damage_is_caught(tmp_path: Path) -> None:
+    weights = STATE["weights"].tobytes()
+    tree = {"weights": {"__ndarray__": "/weights"}, "eps": 0.25, "history": [1, 2, 3]}
+    doc = json.dumps({"tree": tree, "arrays": {"/weights": ["<f4", [4, 10], 0]}}).encode()
+    data = len(doc).to_bytes(8, "big") + doc + weights
+    path = tmp_path / "round-0002.ckpt"
+    path.write_bytes(MAGIC_V2 + hashlib.sha256(data).digest() + len(data).to_bytes(8, "big") + data)
+    assert _same(load_checkpoint(path), STATE) and checkpoint_base(path) is None
+    path.write_bytes(
+        MAGIC_V2 + hashlib.sha256(data).digest() + len(data).to_bytes(8, "big") + data[:-1] + b"?"
+    )
+    with pytest.raises(CorruptCheckpoint, match="SHA-256 mismatch: the payload is damaged"):
+        load_checkpoint(path)
+
+
+# -- a checkpoint that refers to a base -------------------------------------------------------------
+LEARNER = {"w": np.arange(3000, dtype=np.float32), "b": np.ones(7, dtype=np.float64)}
+
+
+def _boundary(tmp_path: Path) -> tuple[Path, Path, dict[str, Any]]:
+    """A round checkpoint, then a policy one sharing its learner but not its policy array."""
+    round_path, policy_path = tmp_path / "round-0003.ckpt", tmp_path / "policy-0004.ckpt"
+    base = save_checkpoint(round_path, {"learner": LEARNER, "policy": np.array([1, 2]), "round": 3})
+    assert base is not None
+    policy = {"learner": LEARNER, "policy": np.array([5, 6]), "round": 4}
+    assert save_checkpoint(policy_path, policy, base) is None  # it refers to a base: none itself
+    return round_path, policy_path, policy
+
+
+def test_a_policy_checkpoint_writes_only_what_its_base_lacks_and_loads_whole(tmp_path: Path) -> None:
+    round_path, policy_path, _ = _boundary(tmp_path)
+    full = round_path.stat().st_size
+    assert full > 12_000 + 56 and policy_path.stat().st_size < 2_000  # 12,056 bytes of learner shared
+    assert checkpoint_base(policy_path) == "round-0003.ckpt" and checkpoint_base(round_path) is None
+    back = load_checkpoint(policy_path)
+    assert back["round"] == 4 and back["policy"].tolist() == [5, 6]
+    assert np.array_equal(back["learner"]["w"], LEARNER["w"]) and back["learner"]["w"].flags.writeable
+    assert np.array_equal(back["learner"]["b"], LEARNER["b"])
+
+
+def test_a_policy_checkpoint_whose_base_is_gone_damaged_or_changed_is_unusable_naming_it(
+    tmp_path: Path,
+) -> None:
+    round_path, policy_path, _ = _boundary(tmp_path)
+    blob = round_path.read_bytes()
+    cases = {
+        "unreadable": lambda: round_path.unlink(),
+        "unusable: SHA-256 mismatch: array /learner/w": lambda: round_path.write_bytes(
+            blob[:-100] + bytes(x ^ 1 for x in blob[-100:])
+        ),  # the last bytes are w's
+        "no longer holds array /learner/w": lambda: save_checkpoint(
+            round_path, {"learner": {"w": LEARNER["w"] + 1, "b": LEARNER["b"]}, "policy": np.array([1, 2])}
+        ),
+    }
+    for reason, damage in cases.items():
+        round_path.write_bytes(blob)
+        damage()
+        with pytest.raises(CorruptCheckpoint) as caught:
+            load_checkpoint(policy_path)
+        assert caught.value.path == policy_path and "its base round-0003.ckpt" in caught.value.reason
+        assert reason in caught.value.reason, (reason, caught.value.reason)
+
+
+def test_only_a_whole_checkpoint_in_the_same_directory_can_be_a_base(tmp_path: Path) -> None:
+    round_path, policy_path, policy = _boundary(tmp_path)
+    elsewhere = tmp_path / "other"
+    elsewhere.mkdir()
+    base = Saved(round_path, {})
+    with pytest.raises(ValueError, match="in its own directory"):
+        save_checkpoint(elsewhere / "policy-0004.ckpt", policy, base)
+    # a checkpoint naming a delta as its base (written by hand: save_checkpoint never does)
+    blob = policy_path.read_bytes()
+    size = int.from_bytes(blob[56:64], "big")
+    doc = json.loads(blob[64 : 64 + size])
+    doc["base"] = "policy-0004.ckpt"
+    raw = json.dumps(doc).encode()
+    chained = tmp_path / "policy-0005.ckpt"
+    data = len(raw).to_bytes(8, "big") + raw + blob[64 + size :]
+    chained.write_bytes(MAGIC + hashlib.sha256(raw).digest() + len(data).to_bytes(8, "big") + data)
+    with pytest.raises(
+        CorruptCheckpoint, match=r"its base policy-0004\.ckpt is unusable: refers to a base itself"
+    ):
+        load_checkpoint(chained)
 
 
 def test_an_array_of_python_objects_is_refused_on_save_and_on_load(tmp_path: Path) -> None:
@@ -193,7 +296,12 @@ def test_an_array_of_python_objects_is_refused_on_save_and_on_load(tmp_path: Pat
     assert not path.exists()
     doc = json.dumps({"tree": {"__ndarray__": "/x"}, "arrays": {"/x": ["|O", [1], 0]}}).encode()
     data = len(doc).to_bytes(8, "big") + doc + bytes(8)
-    path.write_bytes(MAGIC + hashlib.sha256(data).digest() + len(data).to_bytes(8, "big") + data)
+    path.write_bytes(MAGIC_V2 + hashlib.sha256(data).digest() + len(data).to_bytes(8, "big") + data)
+    with pytest.raises(CorruptCheckpoint, match="of Python objects"):
+        load_checkpoint(path)
+    doc = json.dumps({"tree": {"__ndarray__": "/x"}, "arrays": {"/x": ["|O", [1], 0, ""]}}).encode()
+    data = len(doc).to_bytes(8, "big") + doc + bytes(8)
+    path.write_bytes(MAGIC + hashlib.sha256(doc).digest() + len(data).to_bytes(8, "big") + data)
     with pytest.raises(CorruptCheckpoint, match="of Python objects"):
         load_checkpoint(path)
 
@@ -294,3 +402,62 @@ def test_format_2_keeps_every_dtype_and_shape_a_state_may_hold(tmp_path: Path) -
         want, got = state[name], back[name]
         assert (got.dtype, got.shape) == (want.dtype, want.shape) and np.array_equal(got, want), name
         assert got.flags.writeable
+
+
+def test_a_robot_writes_its_policy_checkpoints_against_the_round_before_and_keeps_their_bases(
+    tmp_path: Path,
+) -> None:
+    """RobotService's checkpoints (services/robot/recovery.py): each policy-(k+1) refers to
+    round-k; pruning to the newest KEEP_CHECKPOINTS keeps the base of every one kept; the
+    restore from the newest delta gives the robot's state as it was written."""
+    cfg = resolve_config("C4", overrides=[("rounds", 9)])
+    robot = RobotService(MemoryBus(MemoryHub()), "run", cfg, 0, cast(Any, None), checkpoint_dir=tmp_path)
+    where = tmp_path / "run" / "r1"
+
+    replay = robot.agent.controller.agent.replay  # type: ignore[attr-defined]
+    written: dict[str, Any] = {}
+
+    async def boundaries() -> None:
+        await robot._checkpoint("policy", 1)  # the first one has no round before it: whole
+        for k in range(1, 5):
+            replay._states[0, :] = k  # what a round of learning changes
+            robot.ended = robot.installed = k
+            await robot._checkpoint("round", k)
+            robot.installed = k + 1
+            await robot._checkpoint("policy", k + 1)
+            robot._prune_checkpoints()
+        written.update(robot.agent.state_dict())
+        replay._states[0, :] = 5
+        robot.ended = 5
+        await robot._checkpoint("round", 5)  # a stage that ends on a round: its oldest kept delta's
+        robot._prune_checkpoints()  # base is older than the six newest, and kept too
+
+    asyncio.run(boundaries())
+    sizes = {p.name: p.stat().st_size for p in where.glob("*.ckpt")}
+    assert sorted(sizes) == [
+        "policy-0003.ckpt", "policy-0004.ckpt", "policy-0005.ckpt",
+        "round-0002.ckpt", "round-0003.ckpt", "round-0004.ckpt", "round-0005.ckpt",
+    ]  # fmt: skip
+    assert {checkpoint_base(where / name) for name in sizes if name.startswith("policy")} == {
+        "round-0002.ckpt",
+        "round-0003.ckpt",
+        "round-0004.ckpt",
+    }
+    assert all(sizes[f"policy-{k:04d}.ckpt"] * 20 < sizes[f"round-{k - 1:04d}.ckpt"] for k in (3, 4, 5))
+    again = RobotService(MemoryBus(MemoryHub()), "run", cfg, 0, cast(Any, None), checkpoint_dir=tmp_path)
+    assert again.restore(m.Restore(stage="policy", round=5, epoch=1)) == ("policy", 5)
+    assert (again.installed, again.ended) == (5, 4)
+    restored = again.agent.state_dict()
+    assert restored["controller"]["replay"]["states"][0, 0] == 4  # round-4's learner, from the base
+    assert json.dumps(_plain(restored)) == json.dumps(_plain(written))
+
+
+def _plain(tree: Any) -> Any:
+    """A state tree with its arrays as lists (comparable as JSON)."""
+    if isinstance(tree, np.ndarray):
+        return [tree.dtype.str, tree.tolist()]
+    if isinstance(tree, dict):
+        return {k: _plain(v) for k, v in tree.items()}
+    if isinstance(tree, list | tuple):
+        return [_plain(v) for v in tree]
+    return tree
