@@ -48,24 +48,20 @@ GROUP_MAX = 256  # rows committed as one group at most (a steady inflow still ge
 
 
 class Leaving:
-    """The other services' liveliness tokens while they exit (`note` each change; `alive` is who is
-    left). A token once seen gone stays gone: its history PUT can arrive after its DELETE (a peer's
-    token is reported both by the peer and by the router), and a late PUT made metrics wait out
-    LATE_REPORTS_S for a service that had already exited."""
+    """The other services' liveliness tokens while they exit: `alive` starts as a complete
+    snapshot of who is up (the bus's `alive_now`, taken after the watch of changes is declared,
+    so no exit falls between them) and `note` only takes the ones that go away. A PUT is not
+    counted: a token's history PUT can arrive after its DELETE (a peer's token is reported both by
+    the peer and by the router), and a late one made metrics wait out LATE_REPORTS_S for a service
+    that had already exited. (Before the snapshot, a 0.2 s wait for the watch's history to arrive
+    was most of a run's shutdown.)"""
 
-    def __init__(self, me: str) -> None:
-        self.me = me
-        self.alive: set[str] = set()
-        self.gone: set[str] = set()
+    def __init__(self, me: str, up: set[str]) -> None:
+        self.alive = up - {me}
 
     def note(self, change: Presence) -> None:
-        if change.key == self.me:
-            return
         if not change.alive:
             self.alive.discard(change.key)
-            self.gone.add(change.key)
-        elif change.key not in self.gone:
-            self.alive.add(change.key)
 
 
 @dataclass(frozen=True)
@@ -424,16 +420,17 @@ class MetricsService:
         seconds is in rejections.json too. Every other message is late and ignored."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + wait_s
-        watch = self.bus.watch_presence(keys.alive_all(self.run_id))
-        leaving = Leaving(keys.alive(self.run_id, "metrics"))
+        pattern = keys.alive_all(self.run_id)
+        watch = self.bus.watch_presence(pattern)  # declared before the snapshot
         try:
+            leaving = Leaving(keys.alive(self.run_id, "metrics"), await self.bus.alive_now(pattern, 1.0))
             while (left := deadline - loop.time()) > 0:
                 while not watch.queue.empty():
                     leaving.note(watch.queue.get_nowait())
-                if not leaving.alive and loop.time() - (deadline - wait_s) > 0.2:  # the history had its turn
+                if not leaving.alive:
                     break
                 try:
-                    sample = await inbox.get(min(left, 0.1))
+                    sample = await inbox.get(min(left, 0.02))
                 except TimeoutError:
                     continue
                 if isinstance(sample.message, m.RejectionReport):

@@ -174,6 +174,9 @@ class MemoryBus:
         self.hub.watchers.append(entry)
         return watch
 
+    async def alive_now(self, pattern: str, timeout_s: float) -> set[str]:
+        return {key for key, count in self.hub.tokens.items() if count > 0 and matches(pattern, key)}
+
     async def close(self) -> None:
         for handle in self._handles:
             handle.close()

@@ -484,6 +484,13 @@ class ZenohBus:
         self._declared.append(declared)
         return watch
 
+    async def alive_now(self, pattern: str, timeout_s: float) -> set[str]:
+        def snapshot() -> set[str]:
+            replies = self.session.liveliness().get(pattern, timeout=timeout_s)
+            return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
+
+        return await asyncio.to_thread(snapshot)
+
     async def close(self) -> None:
         if self._closed:
             return
