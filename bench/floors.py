@@ -5,8 +5,9 @@ per tick: the time of one N-robot tick), over one of four transports:
 
 - `bus`: this project's Bus seam as the services use it (ZenohBus in the services' mode and on
   their event loop, every message signed with a run key and verified, pydantic validation at the
-  edge; the robots' hand-over to their loop, the world's lock-step on a worker thread that took
-  its subscriptions over, as services/world/ticks.py does);
+  edge; as services/world/ticks.py and services/robot/ticks.py do, the world's subscriptions and
+  each robot's taken over by an `Inline` inbox (services/bus/hot.py): an action, and a Step, are
+  handled on the Zenoh thread they arrive on, the robot's loop parked meanwhile);
 - `zenoh-peer`: raw zenoh, peer to peer (robots connect straight to the world), the low-latency
   transport, a blocking receive; bytes only;
 - `zenoh-client`: raw zenoh, every session a client of a router process, a blocking receive;
@@ -31,6 +32,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Coroutine
 from pathlib import Path
@@ -192,22 +194,35 @@ def _raw_router(endpoint: str) -> None:
 
 # -- the project's bus ---------------------------------------------------------------------------
 async def _bus_robot(endpoint: str, rid: str, key_file: str, action: bytes) -> None:
+    """A robot as services/robot/ticks.py rides a round: its loop parked while every Step is
+    answered on the Zenoh thread it arrives on, until the Step of round 2 (the world's stop)."""
     from contracts import keys
     from contracts import messages as m
     from contracts.registry import decode
+    from services.bus import Hot, Inline, Sample
     from services.bus.signing import load_key
     from services.bus.zenoh_bus import ZenohBus
 
     bus = await ZenohBus.connect([endpoint], run_key=load_key(key_file), sender=rid)
     sub = bus.subscribe(keys.robot_step(RUN, rid))
     action_key = keys.robot_action(RUN, rid)
+    template = decode(action_key, action)
+
+    def stride(tag: str, sample: Sample) -> bool:
+        step = sample.message
+        if not isinstance(step, m.Step) or step.round != 1:
+            return False  # the stop: the loop's
+        reply = template.model_copy(update={"round": step.round, "tick": step.tick})
+        bus.publish_now(action_key, reply)
+        return True
+
     try:
-        while True:  # until the Step of round 2 (the world's stop; the wait is bounded)
-            step = await sub.receive(m.Step, TIMEOUT_S)
-            reply = decode(action_key, action).model_copy(update={"round": step.round, "tick": step.tick})
-            await bus.publish(action_key, reply)
-            if step.round == 2:
-                return
+        inline = Inline(stride)
+        with Hot({"steps": sub}, inline):
+            if not inline.queued.wait(TIMEOUT_S):  # the parent bounds the whole run
+                raise RuntimeError(f"{rid}: no stop Step within {TIMEOUT_S:.0f} s")
+        if inline.error is not None:
+            raise inline.error
     finally:
         sub.close()
         await bus.close()
@@ -216,12 +231,12 @@ async def _bus_robot(endpoint: str, rid: str, key_file: str, action: bytes) -> N
 async def _bus_world(
     endpoint: str, robots: list[str], step_bytes: bytes, ticks: int, key_file: str
 ) -> list[float]:
-    """As services/world/ticks.py: the robots' subscriptions taken over by a worker thread
-    (services.bus.core.Hot), which sends each tick's Steps and waits for every robot's action."""
+    """As services/world/ticks.py: the robots' subscriptions taken over by an `Inline` inbox; the
+    last action of a tick, on the Zenoh thread it arrives on, sends the next tick's Steps."""
     from contracts import keys
     from contracts import messages as m
     from contracts.registry import decode
-    from services.bus import Hot, taken
+    from services.bus import Hot, Inline, Sample, taken
     from services.bus.signing import load_key
     from services.bus.zenoh_bus import ZenohBus
 
@@ -230,49 +245,73 @@ async def _bus_world(
     bus = await ZenohBus.connect([endpoint], run_key=load_key(key_file), sender="world")
     inbox = {rid: bus.subscribe(keys.robot_action(RUN, rid)) for rid in robots}
     step_keys = {rid: keys.robot_step(RUN, rid) for rid in robots}
+    state: dict[str, Any] = {"tick": 0, "waiting": set(), "started": 0.0, "out": [], "last": 0}
+    finished = threading.Event()
 
-    def tick(hot: Hot, k: int, wait_s: float) -> bool:
-        """One tick on the worker: every Step out, every robot's action at (1, k) back (others skipped)."""
+    def send(k: int) -> None:
+        state["tick"], state["waiting"], state["started"] = k, set(robots), time.perf_counter()
         for rid in robots:
             step = m.Step(round=1, tick=k, observation=template.observation, previous=template.previous)
             bus.publish_now(step_keys[rid], step)
-        waiting, until = set(robots), time.monotonic() + wait_s
-        while waiting:
-            try:
-                rid, item = hot.inbox.get(timeout=max(0.0, until - time.monotonic()))
-            except queue.Empty:
-                return False
-            sample = taken(item)
-            if sample is not None and isinstance(sample.message, m.ActionMsg) and sample.message.tick == k:
-                waiting.discard(rid)
-        return True
 
-    def worker(hot: Hot) -> list[float]:
+    def acted(tag: str, sample: Sample) -> bool:
+        msg = sample.message
+        if isinstance(msg, m.ActionMsg) and msg.tick == state["tick"] and tag in state["waiting"]:
+            state["waiting"].discard(tag)
+            if not state["waiting"]:
+                state["out"].append(time.perf_counter() - state["started"])
+                if state["tick"] < state["last"]:
+                    send(state["tick"] + 1)
+                else:
+                    finished.set()
+        return True  # a late repeat of the warm-up: dropped
+
+    def drive(inline: Inline) -> None:
+        """Warm-up ticks 1, 2, ... every 0.2 s until one is answered by every robot (the peers have
+        found each other), then the counted ones; what `acted` could not take where it arrived
+        (the lock was held here) is handled here, as the world's worker does."""
         deadline = time.monotonic() + CONNECT_S
-        k = 0
-        while True:  # warm-up: every robot answers one tick (the peers have found each other)
-            k += 1
-            if tick(hot, k, 0.2):
-                break
+        while not state["out"]:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the robots did not all answer within {CONNECT_S:.0f} s")
-        out = []
-        for _ in range(WARMUP + ticks):
-            k += 1
-            started = time.perf_counter()
-            if not tick(hot, k, 10.0):
-                raise RuntimeError(f"tick {k}: not every robot answered within 10 s")
-            out.append(time.perf_counter() - started)
-        return out[WARMUP:]
+            with inline.lock:
+                state["last"] = state["tick"] + 1
+                send(state["tick"] + 1)
+            until = time.monotonic() + 0.2
+            while not state["out"] and time.monotonic() < until:
+                take(inline, until - time.monotonic())
+        with inline.lock:
+            finished.clear()
+            state["out"], state["last"] = [], state["tick"] + WARMUP + ticks
+            send(state["tick"] + 1)
+        until = time.monotonic() + TIMEOUT_S
+        while not finished.is_set():
+            if time.monotonic() > until:
+                raise RuntimeError(f"not every tick was answered within {TIMEOUT_S:.0f} s")
+            take(inline, 0.1)
+
+    def take(inline: Inline, wait_s: float) -> None:
+        try:
+            tag, item = inline.get(timeout=max(0.0, wait_s))
+        except queue.Empty:
+            return
+        with inline.lock:
+            if inline.error is not None:
+                raise inline.error
+            sample = taken(item) if tag else None
+            if sample is not None:
+                acted(tag, sample)
+            inline.done(tag)
 
     try:
-        with Hot(inbox) as hot:
-            out = await asyncio.to_thread(worker, hot)
+        inline = Inline(acted)
+        with Hot(dict(inbox), inline):
+            await asyncio.to_thread(drive, inline)
         stop = m.Step(round=2, tick=0, observation=None, previous=None)
         for rid in robots:
             await bus.publish(step_keys[rid], stop)
         await asyncio.sleep(0.1)  # the stop Steps leave before the session closes
-        return out
+        return list(state["out"][WARMUP:])
     finally:
         for sub in inbox.values():
             sub.close()

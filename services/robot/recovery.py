@@ -17,7 +17,7 @@ from contracts import messages as m
 from contracts.messages import stage_index
 from contracts.registry import encode
 from services.bus import query_typed
-from services.checkpoint import CorruptCheckpoint, checkpoint_base, load_checkpoint, save_checkpoint
+from services.checkpoint import CorruptCheckpoint, load_checkpoint, save_checkpoint
 from services.robot.outbox import Outbox
 from services.robot.state import RobotState
 from shared.robot.agent import RobotAgent
@@ -27,6 +27,14 @@ VERIFY_EVERY_S = 1.0  # at most one check of a new restore point with the world 
 KEEP_CHECKPOINTS = 6  # the world's restore point is at most a few stages behind the newest
 _CKPT = re.compile(r"(policy|round)-(\d{4,})\.ckpt")
 BAD_SUFFIX = ".bad"  # a checkpoint that failed to load, set aside for a post-mortem (never listed)
+
+
+def _base_name(name: str) -> str | None:
+    """The round checkpoint a policy checkpoint of this robot refers to (policy-0005 -> round-0004)."""
+    match = _CKPT.fullmatch(name)
+    if match is None or match[1] != "policy" or int(match[2]) < 2:
+        return None
+    return f"round-{int(match[2]) - 1:04d}.ckpt"
 
 
 def choose_checkpoint(
@@ -89,10 +97,11 @@ class RobotRecovery(RobotState):
         """Keep the newest KEEP_CHECKPOINTS: called after what a checkpoint covers is published
         (a deletion promises nothing durable, so it waits until the boundary's messages are out)."""
         found = sorted(self._checkpoints(), key=lambda c: c[0])  # `.bad` ones are not counted
-        kept = {path.name for _, path in found[-KEEP_CHECKPOINTS:]}
-        needed = {checkpoint_base(path) for _, path in found[-KEEP_CHECKPOINTS:]}  # a kept one's base
+        # a kept policy-(k+1) refers to round-k (`_checkpoint`): that one stays too (by name: reading
+        # every kept file's layout cost ~1 ms each on the loop, twice a boundary)
+        bases = {_base_name(path.name) for _, path in found[-KEEP_CHECKPOINTS:]}
         for _, path in found[:-KEEP_CHECKPOINTS]:
-            if path.name not in kept | needed:
+            if path.name not in bases:
                 path.unlink(missing_ok=True)
 
     def _set_aside(self) -> list[str]:
