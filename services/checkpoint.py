@@ -126,20 +126,6 @@ def save_checkpoint(path: Path, state: dict[str, Any], base: Saved | None = None
     return None if shared else Saved(path, digests)
 
 
-def checkpoint_base(path: Path) -> str | None:
-    """The name of the base file `path` refers to (None: a full checkpoint, or unreadable)."""
-    try:
-        with path.open("rb") as f:
-            head = f.read(_HEADER + 8)
-            if not head.startswith(MAGIC) or len(head) < _HEADER + 8:
-                return None
-            doc = json.loads(f.read(int.from_bytes(head[_HEADER:], "big")))
-    except (OSError, ValueError):
-        return None
-    base = doc.get("base") if isinstance(doc, dict) else None
-    return base if isinstance(base, str) else None
-
-
 def _payload(path: Path, blob: bytes) -> bytes:
     """The payload of a checkpoint file's bytes, its length checked, and for formats 1 and 2 its
     digest (CorruptCheckpoint when it is not whole; format 3's digests are checked by part)."""

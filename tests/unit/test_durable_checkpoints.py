@@ -28,7 +28,6 @@ from services.checkpoint import (
     MAGIC_V2,
     CorruptCheckpoint,
     Saved,
-    checkpoint_base,
     load_checkpoint,
     save_checkpoint,
 )
@@ -211,7 +210,7 @@ def test_a_checkpoint_of_format_2_still_loads_and_its_damage_is_caught(tmp_path:
     data = len(doc).to_bytes(8, "big") + doc + weights
     path = tmp_path / "round-0002.ckpt"
     path.write_bytes(MAGIC_V2 + hashlib.sha256(data).digest() + len(data).to_bytes(8, "big") + data)
-    assert _same(load_checkpoint(path), STATE) and checkpoint_base(path) is None
+    assert _same(load_checkpoint(path), STATE)
     path.write_bytes(
         MAGIC_V2 + hashlib.sha256(data).digest() + len(data).to_bytes(8, "big") + data[:-1] + b"?"
     )
@@ -221,6 +220,15 @@ def test_a_checkpoint_of_format_2_still_loads_and_its_damage_is_caught(tmp_path:
 
 # -- a checkpoint that refers to a base -------------------------------------------------------------
 LEARNER = {"w": np.arange(3000, dtype=np.float32), "b": np.ones(7, dtype=np.float64)}
+
+
+def _base_of(path: Path) -> str | None:
+    """The base a format-3 checkpoint names in its layout (None: a whole one)."""
+    blob = path.read_bytes()
+    assert blob.startswith(MAGIC)
+    size = int.from_bytes(blob[56:64], "big")
+    base: str | None = json.loads(blob[64 : 64 + size]).get("base")
+    return base
 
 
 def _boundary(tmp_path: Path) -> tuple[Path, Path, dict[str, Any]]:
@@ -237,7 +245,7 @@ def test_a_policy_checkpoint_writes_only_what_its_base_lacks_and_loads_whole(tmp
     round_path, policy_path, _ = _boundary(tmp_path)
     full = round_path.stat().st_size
     assert full > 12_000 + 56 and policy_path.stat().st_size < 2_000  # 12,056 bytes of learner shared
-    assert checkpoint_base(policy_path) == "round-0003.ckpt" and checkpoint_base(round_path) is None
+    assert _base_of(policy_path) == "round-0003.ckpt" and _base_of(round_path) is None
     back = load_checkpoint(policy_path)
     assert back["round"] == 4 and back["policy"].tolist() == [5, 6]
     assert np.array_equal(back["learner"]["w"], LEARNER["w"]) and back["learner"]["w"].flags.writeable
@@ -438,7 +446,7 @@ def test_a_robot_writes_its_policy_checkpoints_against_the_round_before_and_keep
         "policy-0003.ckpt", "policy-0004.ckpt", "policy-0005.ckpt",
         "round-0002.ckpt", "round-0003.ckpt", "round-0004.ckpt", "round-0005.ckpt",
     ]  # fmt: skip
-    assert {checkpoint_base(where / name) for name in sizes if name.startswith("policy")} == {
+    assert {_base_of(where / name) for name in sizes if name.startswith("policy")} == {
         "round-0002.ckpt",
         "round-0003.ckpt",
         "round-0004.ckpt",
