@@ -18,8 +18,8 @@ digests and the length every truncation and every flipped bit is caught on load,
 A checkpoint may refer to a full one beside it (`base`, format 3): an array whose bytes the base
 holds under the same path (equal SHA-256) is not written again, its offset is null and the JSON
 names the base file. A robot's policy checkpoint refers to the round checkpoint of the same
-boundary, whose learner (networks, replay buffer, optimizer) it shares: ~4 KB written instead of
-0.9 MB. Only a full checkpoint can be a base (no chains), and a base that is missing or damaged,
+boundary, whose learner (networks, replay buffer, optimizer) it shares: ~50 KB written instead
+of ~0.95 MB. Only a full checkpoint can be a base (no chains), and a base that is missing or damaged,
 or no longer holds the array, makes the checkpoint that refers to it unusable (CorruptCheckpoint).
 
 Files of format 2 (one SHA-256 of the whole payload, no base), of format 1 (`MAGIC_V1`, a zip of

@@ -86,7 +86,7 @@ class RobotRecovery(RobotState):
         }
         state = {"agent": self.agent.state_dict(), "service": service}
         # a policy checkpoint refers to the round checkpoint of its boundary for the learner they
-        # share (services/checkpoint.py: ~4 KB instead of 0.9 MB); every other one is whole
+        # share (services/checkpoint.py: ~50 KB instead of ~0.95 MB); every other one is whole
         base = self._base if stage == "policy" and self._base_of == round_index - 1 else None
         path = where / f"{stage}-{round_index:04d}.ckpt"
         saved = await asyncio.to_thread(save_checkpoint, path, state, base)

@@ -70,8 +70,9 @@ class RobotTicks(RobotRecovery):
             what = "without the transition of" if step.previous is None else "with a transition but no"
             self._reject(key, "out_of_sequence", f"Step {k}/{t} {what} a preceding action")
             return
-        self._learn_previous(step)
-        await self._publish_tick_calls()
+        if step.previous is not None:
+            self._learn_previous(step)
+            await self._publish_tick_calls()
         obs, choice = self._observed(step), None
         if obs is not None:
             if self.agent.blocking:  # e.g. an LLM call per tick: off the loop
