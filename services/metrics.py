@@ -26,7 +26,7 @@ from contracts import keys
 from contracts import messages as m
 from contracts.rows import row_id
 from services import health, runtime
-from services.bus import Bus, Dispatch, Handler, Subscription, query_handler
+from services.bus import Bus, BusError, Dispatch, Handler, Subscription, query_handler
 from services.bus.core import Presence
 from services.metrics_store import MetricsStore, Stored, StoreOfAnotherRun, open_store
 from services.run_dir import STORE_FILE, write_run
@@ -423,7 +423,12 @@ class MetricsService:
         pattern = keys.alive_all(self.run_id)
         watch = self.bus.watch_presence(pattern)  # declared before the snapshot
         try:
-            leaving = Leaving(keys.alive(self.run_id, "metrics"), await self.bus.alive_now(pattern, 1.0))
+            try:
+                up = await self.bus.alive_now(pattern, 1.0)
+            except BusError as exc:  # the last reports may be missed; the exports are written
+                log.warning("%s: not waiting for the services' last rejection reports", exc)
+                up = set()
+            leaving = Leaving(keys.alive(self.run_id, "metrics"), up)
             while (left := deadline - loop.time()) > 0:
                 while not watch.queue.empty():
                     leaving.note(watch.queue.get_nowait())

@@ -486,8 +486,11 @@ class ZenohBus:
 
     async def alive_now(self, pattern: str, timeout_s: float) -> set[str]:
         def snapshot() -> set[str]:
-            replies = self.session.liveliness().get(pattern, timeout=timeout_s)
-            return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
+            try:
+                replies = self.session.liveliness().get(pattern, timeout=timeout_s)
+                return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
+            except zenoh.ZError as exc:
+                raise BusError(f"no liveliness snapshot of {pattern}: {exc}") from exc
 
         return await asyncio.to_thread(snapshot)
 
