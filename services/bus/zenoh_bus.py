@@ -332,7 +332,7 @@ class ZenohBus:
         def on_sample(sample: zenoh.Sample, window: ReplayWindow) -> None:
             """On Zenoh's network thread (a direct callback): copy the bytes out and hand them
             over, nothing more; the loop verifies and decodes (`receive`), or the worker thread
-            that took the subscription over (services.bus.core.Hot) does (`checked`)."""
+            that took the subscription over (services/bus/hot.py) does (`checked`)."""
             payload = sample.payload.to_bytes()
             if self.loop.is_closed():
                 return

@@ -97,7 +97,7 @@ def test_one_subscription_keeps_the_order_of_its_patterns_across_keys() -> None:
 
 
 def test_a_worker_taking_a_subscription_over_mid_stream_and_back_loses_and_reorders_nothing() -> None:
-    """The world's lock-step worker (services.bus.core.Hot) takes its robots' subscriptions over
+    """The world's lock-step worker (services/bus/hot.py Hot) takes its robots' subscriptions over
     while samples stream in, and hands them back while more arrive, again and again: every sample
     reaches exactly one of the loop or the worker, and the stretches joined are the stream in
     order (without the flush of the hand-overs under the switch lock, newer samples overtook
