@@ -109,7 +109,7 @@ class Inline:
 
     def wake(self) -> None:
         """Wake the owner's `get` with ("", None) (a stop, a deadline)."""
-        self._queue.put(("", _nothing))
+        self._queue.put(("", nothing))
         self.queued.set()
 
     def get(self, timeout: float | None = None) -> tuple[str, Pending]:
@@ -129,6 +129,6 @@ class Inline:
                 self._backlog[tag] -= 1
 
 
-def _nothing() -> None:
-    """What `Inline.wake` queues: no sample."""
+def nothing() -> None:
+    """The item that carries no sample (what `Inline.wake` queues; a timeout's stand-in)."""
     return None

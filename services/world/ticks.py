@@ -29,6 +29,7 @@ from contracts import keys
 from contracts import messages as m
 from contracts.messages import Message
 from services.bus import Hot, Inline, Sample, taken
+from services.bus.hot import nothing
 from services.world.roster import WorldRoster
 from services.world.state import RunFailed
 from shared.policy.schema import Action
@@ -156,7 +157,7 @@ class WorldTicks(WorldRoster):
             try:
                 tag, item = inline.get(timeout=max(0.0, wait))
             except queue.Empty:
-                tag, item = "", _wake
+                tag, item = "", nothing
             with inline.lock:
                 if inline.error is not None:  # raised by `in_stride` on a network thread
                     raise inline.error
@@ -318,11 +319,6 @@ class WorldTicks(WorldRoster):
             keys.telemetry_progress(self.run_id),
             m.TickProgress(round=rollout.round, tick=rollout.ticks, robots=robots),
         )
-
-
-def _wake() -> None:
-    """The item that only wakes the worker (a stop, or a deadline)."""
-    return None
 
 
 def _on_loop(loop: Loop, fn: Callable[..., R], *args: Any, bound_s: float) -> R:
