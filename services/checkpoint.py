@@ -146,39 +146,44 @@ def _payload(path: Path, blob: bytes) -> bytes:
     return data
 
 
-def _arrays_v3(path: Path, digest: bytes, data: bytes) -> tuple[Any, dict[str, np.ndarray]]:
-    """The tree and the arrays of a format-3 payload, each checked against its digest; the ones
-    it shares with its base taken from there."""
+def _arrays_v3(
+    path: Path, digest: bytes, data: bytes, as_base: bool = False
+) -> tuple[Any, dict[str, np.ndarray], dict[str, str]]:
+    """The tree, the arrays and their digests of a format-3 payload, each array checked against
+    its digest; the ones it shares with its base taken from there. `as_base`: it is read as
+    another one's base, which must not refer to a base itself."""
     size = int.from_bytes(data[:8], "big")
     doc_bytes = data[8 : 8 + size]
     if len(doc_bytes) != size or hashlib.sha256(doc_bytes).digest() != digest:
         raise CorruptCheckpoint(path, "SHA-256 mismatch: the layout is damaged")
     doc = json.loads(doc_bytes)
-    start, arrays = 8 + size, {}
-    base: dict[str, np.ndarray] | None = None
+    if as_base and "base" in doc:
+        raise CorruptCheckpoint(path, "refers to a base itself")
+    start, arrays, digests = 8 + size, {}, {}
+    base: tuple[dict[str, np.ndarray], dict[str, str]] | None = None
     for where, (dtype, shape, offset, want) in doc["arrays"].items():
         kind = np.dtype(dtype)
         if kind.hasobject:
             raise ValueError(f"array {where} of Python objects ({dtype})")
+        digests[where] = want
         if offset is None:
             if base is None:
                 base = _base_arrays(path, doc.get("base"))
-            array = base.get(where)
-            if array is None or hashlib.sha256(array.reshape(-1).view(np.uint8).data).hexdigest() != want:
+            if base[1].get(where) != want:  # the base's arrays were checked against its digests
                 raise CorruptCheckpoint(path, f"its base {doc.get('base')} no longer holds array {where}")
-            arrays[where] = array
+            arrays[where] = base[0][where]
             continue
         count, end = math.prod(shape), start + offset + math.prod(shape) * kind.itemsize
         block = memoryview(data)[start + offset : end]
         if end > len(data) or hashlib.sha256(block).hexdigest() != want:
             raise CorruptCheckpoint(path, f"SHA-256 mismatch: array {where} is damaged")
         arrays[where] = np.frombuffer(data, kind, count, start + offset).reshape(shape)
-    return doc["tree"], arrays
+    return doc["tree"], arrays, digests
 
 
-def _base_arrays(path: Path, name: Any) -> dict[str, np.ndarray]:
-    """The arrays of the full checkpoint `name` beside `path` (CorruptCheckpoint of `path`, naming
-    its base and why, when that one cannot serve)."""
+def _base_arrays(path: Path, name: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """The arrays, and their digests, of the full checkpoint `name` beside `path`
+    (CorruptCheckpoint of `path`, naming its base and why, when that one cannot serve)."""
     if not isinstance(name, str) or "/" in name or name in ("", ".", ".."):
         raise CorruptCheckpoint(path, f"refers to no usable base ({name!r})")
     base = path.parent / name
@@ -186,11 +191,8 @@ def _base_arrays(path: Path, name: Any) -> dict[str, np.ndarray]:
         blob = base.read_bytes()
         if not blob.startswith(MAGIC):
             raise CorruptCheckpoint(base, "not a checkpoint of format 3")
-        data = _payload(base, blob)
-        size = int.from_bytes(data[:8], "big")
-        if "base" in json.loads(data[8 : 8 + size]):
-            raise CorruptCheckpoint(base, "refers to a base itself")
-        return _arrays_v3(base, blob[len(MAGIC) : len(MAGIC) + 32], data)[1]
+        _, arrays, digests = _arrays_v3(base, blob[len(MAGIC) : len(MAGIC) + 32], _payload(base, blob), True)
+        return arrays, digests
     except OSError as exc:
         raise CorruptCheckpoint(path, f"its base {name} is unreadable: {exc.strerror or exc}") from exc
     except CorruptCheckpoint as exc:
@@ -231,7 +233,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     data = _payload(path, blob)
     try:
         if blob.startswith(MAGIC):
-            tree, arrays = _arrays_v3(path, blob[len(MAGIC) : len(MAGIC) + 32], data)
+            tree, arrays, _ = _arrays_v3(path, blob[len(MAGIC) : len(MAGIC) + 32], data)
         elif blob.startswith(MAGIC_V2):
             tree, arrays = _arrays_v2(data)
         else:

@@ -87,11 +87,11 @@ class RobotRecovery(RobotState):
         state = {"agent": self.agent.state_dict(), "service": service}
         # a policy checkpoint refers to the round checkpoint of its boundary for the learner they
         # share (services/checkpoint.py: ~50 KB instead of ~0.95 MB); every other one is whole
-        base = self._base if stage == "policy" and self._base_of == round_index - 1 else None
         path = where / f"{stage}-{round_index:04d}.ckpt"
+        base = self._base if self._base and self._base.path.name == _base_name(path.name) else None
         saved = await asyncio.to_thread(save_checkpoint, path, state, base)
         if stage == "round":
-            self._base, self._base_of = saved, round_index
+            self._base = saved
 
     def _prune_checkpoints(self) -> None:
         """Keep the newest KEEP_CHECKPOINTS: called after what a checkpoint covers is published
@@ -129,7 +129,7 @@ class RobotRecovery(RobotState):
             self._epoch = point.epoch
         limit = stage_index(point.stage, point.round) if point else 0
         chosen = choose_checkpoint(self._checkpoints(), limit, load_checkpoint)
-        self._base, self._base_of = None, -1  # the next policy checkpoint is whole
+        self._base = None  # the next policy checkpoint is whole
         self._rows, self._last, self._answered, self._board = [], None, None, None
         self._begun = self._rolled = self._expected_tick = self._tick_calls = 0
         self.agent.drain_tick_calls()  # tick calls of a round being rolled back are replayed

@@ -57,7 +57,6 @@ class RobotState:
     _answered: tuple[int, int, m.ActionMsg] | None = None
     _inbox: Subscription | None = None  # the world's messages to this robot (service.py `run`)
     _base: Saved | None = None  # the last round checkpoint written (recovery.py `_checkpoint`)
-    _base_of: int = -1  # its round
     rode: tuple[int, int] = (0, 0)  # (rides, Steps handled on the network thread in them)
     _tick_calls: int = 0
     _epoch: int = -1
