@@ -61,14 +61,17 @@ def main(quick: bool, out: Path, docs_page: Path | None, readme: Path | None, fr
         print(f"(written to {md} and {js})")
     print("\n" + table.render(results))
     if docs_page is not None:
-        docs_page.write_text(table.splice(docs_page.read_text(encoding="utf-8"), table.render(results),
-                                          str(docs_page)), encoding="utf-8")  # fmt: skip
+        _splice_into(docs_page, table.render(results), table.TABLE_START, table.TABLE_END)
         print(f"(and into {docs_page})")
     if readme is not None:
-        short = table.splice(readme.read_text(encoding="utf-8"), table.render_readme(results), str(readme),
-                             table.README_START, table.README_END)  # fmt: skip
-        readme.write_text(short, encoding="utf-8")
+        _splice_into(readme, table.render_readme(results), table.README_START, table.README_END)
         print(f"(and the short table into {readme})")
+
+
+def _splice_into(page: Path, text: str, start: str, end: str) -> None:
+    """`page` rewritten with `text` between its `start` and `end` markers (table.splice)."""
+    spliced = table.splice(page.read_text(encoding="utf-8"), text, str(page), start, end)
+    page.write_text(spliced, encoding="utf-8")
 
 
 if __name__ == "__main__":

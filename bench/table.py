@@ -369,9 +369,9 @@ def render(res: dict[str, Any]) -> str:
 
 
 TABLE_START, TABLE_END = "<!-- bench-table:start -->", "<!-- bench-table:end -->"
+"""docs/benchmarks.md's latest table lies between these lines (`python -m bench --docs` rewrites it)."""
 README_START, README_END = "<!-- bench-readme:start -->", "<!-- bench-readme:end -->"
 """The README's short table (`render_readme`): the distributed run against the in-process one."""
-"""docs/benchmarks.md's latest table lies between these lines (`python -m bench --docs` rewrites it)."""
 
 
 def splice(
