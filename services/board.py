@@ -146,7 +146,7 @@ class BoardService:
             await self.rebuild()
             return await runtime.serve_until_end(dispatch.run(inbox), end)
         finally:
-            token.close()
+            await runtime.leave(self.bus, rid, token)  # its last rejection report first
             served.close()
             inbox.close()
 

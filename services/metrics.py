@@ -41,9 +41,10 @@ log = logging.getLogger("crossllm.metrics")
 REJECTIONS_FILE = "rejections.json"  # what every service rejected (written only when any did)
 LATE_REPORTS_S = 5.0
 """How long metrics, once the run ended, still takes the other services' last rejection reports:
-each publishes its totals as it exits (services/runtime.py run_on_bus), after the world's end
-that metrics saw; metrics stops waiting as soon as every other service's liveliness token is gone
-(the report goes out before the token), or after this long."""
+each publishes its totals as it exits, before its liveliness token goes (services/runtime.py
+`leave`), after the world's end that metrics saw; metrics stops waiting once every other service's
+token is gone and nothing came for QUIET_S (a report handed over just before), or after this long."""
+QUIET_S = 0.01
 GROUP_MAX = 256  # rows committed as one group at most (a steady inflow still gets acknowledged)
 
 
@@ -429,17 +430,22 @@ class MetricsService:
                 log.warning("%s: not waiting for the services' last rejection reports", exc)
                 up = set()
             leaving = Leaving(keys.alive(self.run_id, "metrics"), up)
+            quiet = None  # once everyone left: when the inbox has been silent for QUIET_S
             while (left := deadline - loop.time()) > 0:
                 while not watch.queue.empty():
                     leaving.note(watch.queue.get_nowait())
                 if not leaving.alive:
-                    break
+                    quiet = loop.time() + QUIET_S if quiet is None else quiet
+                    if (left := min(left, quiet - loop.time())) <= 0:
+                        break
                 try:
                     sample = await inbox.get(min(left, 0.02))
                 except TimeoutError:
                     continue
                 if isinstance(sample.message, m.RejectionReport):
                     await self._on_rejections(sample.key, sample.message)
+                if quiet is not None:
+                    quiet = loop.time() + QUIET_S
         finally:
             watch.close()
 

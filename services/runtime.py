@@ -30,6 +30,7 @@ from contracts import keys
 from contracts import messages as m
 from services import health, options
 from services.bus import Bus, BusError, Rejections, query_until
+from services.bus.core import Closeable
 from services.bus.credentials import SecureConfigError
 from services.bus.endpoint import check_endpoints
 from services.bus.signing import RunKeyError
@@ -293,6 +294,34 @@ async def report_rejections(bus: Bus, run_id: str, service: str, every_s: float 
             await bus.publish(keys.telemetry_rejections(run_id, service), report)
 
 
+LAST_REPORT_S = 2.0  # a service's last rejection report waits at most this long to go out
+UNNAMED = frozenset({"bus", "robot"})  # a bus no service process named; a robot without its id yet
+
+
+async def last_report(bus: Bus, run_id: str) -> None:
+    """Publish the rejection counts of the service `bus` belongs to once more, if it rejected
+    anything (best effort: the router may be gone). A bus `run_on_bus` did not name (an
+    in-memory run's) reports nothing."""
+    rejections = bus.stats.rejections
+    rejections.flush()
+    if rejections.total and rejections.where not in UNNAMED:
+        with contextlib.suppress(Exception):
+            report = rejection_report(rejections.where, rejections)
+            await asyncio.wait_for(bus.publish(keys.telemetry_rejections(run_id, rejections.where), report),
+                                   LAST_REPORT_S)  # fmt: skip
+
+
+async def leave(bus: Bus, run_id: str, token: Closeable) -> None:
+    """Close a service's liveliness token after its last rejection report: metrics takes the
+    reports of the services whose tokens are up at the run's end and stops waiting once they
+    are gone (services/metrics.py `_last_reports`), so a report sent after the token went could
+    miss rejections.json (a board forged in a short run's last seconds did)."""
+    try:
+        await last_report(bus, run_id)
+    finally:
+        token.close()
+
+
 def run_on_bus(
     connect: Sequence[str], body: Callable[[ZenohBus], Awaitable[int]], run_id: str, service: str
 ) -> int:
@@ -327,13 +356,8 @@ def run_on_bus(
             reporter.cancel()
             await asyncio.gather(reporter, return_exceptions=True)
             rejections = bus.stats.rejections
-            rejections.flush()
+            await last_report(bus, run_id)  # again: what was rejected after the service left
             if rejections.total and rejections.where != "robot":
-                with contextlib.suppress(Exception):  # best effort: the router may be gone
-                    await asyncio.wait_for(
-                        bus.publish(keys.telemetry_rejections(run_id, rejections.where),
-                                    rejection_report(rejections.where, rejections)), 2.0,
-                    )  # fmt: skip
                 log.info("%s rejected %d message(s) in all: %s", rejections.where, rejections.total,
                          ", ".join(f"{k} {r} x{n}" for k, r, n in rejections.snapshot()))  # fmt: skip
             await bus.close()

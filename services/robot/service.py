@@ -85,6 +85,6 @@ class RobotService(RobotTicks, RobotBoundaries):
             for task in helpers:
                 task.cancel()
             await asyncio.gather(*helpers, return_exceptions=True)
-            token.close()
+            await runtime.leave(self.bus, rid, token)  # its last rejection report first
             acks.close()
             inbox.close()

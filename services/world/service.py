@@ -86,7 +86,7 @@ class WorldService(WorldRounds):
                 sub.close()
             for handle in served:
                 handle.close()
-            token.close()
+            await runtime.leave(self.bus, rid, token)  # its last rejection report first
 
     async def _rounds(self, first: int, policies: Subscription, after: Subscription) -> Phase:
         """Rounds `first`..K from the restore point (the policies of round `first` first), then the
