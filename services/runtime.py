@@ -285,13 +285,18 @@ async def report_rejections(bus: Bus, run_id: str, service: str, every_s: float 
     """Publish `service`'s rejection counts whenever they changed, at most every `every_s`
     (until cancelled)."""
     rejections = bus.stats.rejections
-    sent = 0
     while True:
         await asyncio.sleep(every_s)
-        if rejections.version != sent:
-            sent = rejections.version
-            report = rejection_report(service, rejections)
-            await bus.publish(keys.telemetry_rejections(run_id, service), report)
+        if rejections.version != rejections.reported:
+            await _report(bus, run_id, service)
+
+
+async def _report(bus: Bus, run_id: str, service: str) -> None:
+    """Publish the counts; once it is out, the version it carried is the one reported."""
+    rejections = bus.stats.rejections
+    version = rejections.version
+    await bus.publish(keys.telemetry_rejections(run_id, service), rejection_report(service, rejections))
+    rejections.reported = version
 
 
 LAST_REPORT_S = 2.0  # a service's last rejection report waits at most this long to go out
@@ -300,15 +305,13 @@ UNNAMED = frozenset({"bus", "robot"})  # a bus no service process named; a robot
 
 async def last_report(bus: Bus, run_id: str) -> None:
     """Publish the rejection counts of the service `bus` belongs to once more, if it rejected
-    anything (best effort: the router may be gone). A bus `run_on_bus` did not name (an
-    in-memory run's) reports nothing."""
+    anything not reported yet (best effort: the router may be gone). A bus `run_on_bus` did not
+    name (an in-memory run's) reports nothing."""
     rejections = bus.stats.rejections
     rejections.flush()
-    if rejections.total and rejections.where not in UNNAMED:
+    if rejections.total and rejections.version != rejections.reported and rejections.where not in UNNAMED:
         with contextlib.suppress(Exception):
-            report = rejection_report(rejections.where, rejections)
-            await asyncio.wait_for(bus.publish(keys.telemetry_rejections(run_id, rejections.where), report),
-                                   LAST_REPORT_S)  # fmt: skip
+            await asyncio.wait_for(_report(bus, run_id, rejections.where), LAST_REPORT_S)
 
 
 async def leave(bus: Bus, run_id: str, token: Closeable) -> None:
@@ -356,7 +359,7 @@ def run_on_bus(
             reporter.cancel()
             await asyncio.gather(reporter, return_exceptions=True)
             rejections = bus.stats.rejections
-            await last_report(bus, run_id)  # again: what was rejected after the service left
+            await last_report(bus, run_id)  # what was rejected after the service left, if anything
             if rejections.total and rejections.where != "robot":
                 log.info("%s rejected %d message(s) in all: %s", rejections.where, rejections.total,
                          ", ".join(f"{k} {r} x{n}" for k, r, n in rejections.snapshot()))  # fmt: skip

@@ -63,6 +63,7 @@ class Rejections:
         self.counts: dict[tuple[str, str], int] = {}
         self.total = 0
         self.version = 0  # bumped by every rejection (reporters publish when it changed)
+        self.reported = 0  # the version the last report that went out carried (services/runtime.py)
         self._window: dict[tuple[str, str], int] = {}
         self._example = ""
         self._logged_at = -math.inf

@@ -9,6 +9,7 @@ from pathlib import Path
 import orjson
 
 from contracts import keys
+from contracts import messages as m
 from services import runtime
 from services.bus.core import Presence
 from services.bus.memory import MemoryBus, MemoryHub
@@ -95,9 +96,35 @@ def test_a_bus_no_service_named_or_one_that_rejected_nothing_sends_no_report_but
         await asyncio.sleep(0.02)
         gone = keys.alive(RUN, "board") not in await watcher.alive_now(keys.alive_all(RUN), 1.0)
         assert at_close == [reports.queue.qsize()]  # the report (if any) was out before the token went
-        return reports.queue.qsize(), gone
+        sent = reports.queue.qsize()
+        await runtime.last_report(bus, RUN)  # as the session closes: nothing new, nothing sent
+        await asyncio.sleep(0.02)
+        assert reports.queue.qsize() == sent
+        return sent, gone
 
     assert asyncio.run(scenario("bus", 2)) == (0, True)  # an in-memory run's shared bus
     assert asyncio.run(scenario("robot", 2)) == (0, True)  # a robot before it knows its id
     assert asyncio.run(scenario("board", 0)) == (0, True)  # nothing rejected
     assert asyncio.run(scenario("board", 2)) == (1, True)
+
+
+def test_the_report_at_the_session_close_goes_out_only_with_rejections_after_the_leave() -> None:
+    async def scenario() -> list[int]:
+        hub = MemoryHub()
+        bus, watcher = MemoryBus(hub), MemoryBus(hub)
+        bus.stats.rejections.where = "world"
+        reports = watcher.subscribe(keys.telemetry_rejections_any(RUN))
+        bus.stats.rejections.note(keys.robot_action(RUN, "r1"), "unsigned")
+        await runtime.leave(bus, RUN, bus.token(keys.alive(RUN, "world")))
+        bus.stats.rejections.note(keys.robot_action(RUN, "r1"), "unsigned")  # after it left
+        await runtime.last_report(bus, RUN)
+        await runtime.last_report(bus, RUN)  # nothing new since
+        await asyncio.sleep(0.02)
+        totals = []
+        while not reports.queue.empty():
+            sample = reports.queue.get_nowait()
+            assert sample is not None and isinstance(sample.message, m.RejectionReport)
+            totals.append(sample.message.total)
+        return totals
+
+    assert asyncio.run(scenario()) == [1, 2]
